@@ -1,0 +1,53 @@
+"""Typed pipeline failures.
+
+A user reading a run summary should know which file to open and why, so every error carries
+the file (and, for manifests, the key path) it is about.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["InputError", "ManifestError", "PipelineError", "StageError"]
+
+
+class PipelineError(Exception):
+    """Base of every error the pipeline raises on purpose."""
+
+    file: str | None = None
+
+    def to_dict(self) -> dict:
+        return {"type": type(self).__name__, "message": str(self), "file": self.file}
+
+
+class ManifestError(PipelineError):
+    """A manifest does not validate: names the file, the key path and what was expected."""
+
+    def __init__(self, file: str | Path, key_path: str, reason: str):
+        self.file = str(file)
+        self.key_path = key_path
+        self.reason = reason
+        where = f" at {key_path}" if key_path else ""
+        super().__init__(f"{self.file}{where}: {reason}")
+
+
+class InputError(PipelineError):
+    """An input file (C3D, WAV, mesh) cannot be used: names the take, the file and the cause."""
+
+    def __init__(self, file: str | Path, reason: str, *, take: str | None = None):
+        self.file = str(file)
+        self.take = take
+        self.reason = reason
+        prefix = f"take {take}: " if take else ""
+        super().__init__(f"{prefix}{self.file}: {reason}")
+
+
+class StageError(PipelineError):
+    """A stage failed on an item for a reason that is not a bad input."""
+
+    def __init__(self, stage: str, item: str, reason: str, *, file: str | Path | None = None):
+        self.stage = stage
+        self.item = item
+        self.reason = reason
+        self.file = None if file is None else str(file)
+        super().__init__(f"{item}: {reason}")
