@@ -1,0 +1,299 @@
+"""The statistics database: one SQLite file that every nightly run appends to.
+
+Tables (schema version in ``PRAGMA user_version``, see :data:`SCHEMA_VERSION`):
+
+- ``runs``: one row per run (``run_id`` primary key, ``started_at``, ``command``,
+  ``manifest_digest``, ``code_version``, ``written_at``, ``n_takes``);
+- ``take_stats``: one row per (``run_id``, ``sentence``, ``character``) with the displacement,
+  actor, ratio, cleaning, alignment and RBF figures (columns in :data:`TAKE_COLUMNS`) and a
+  ``details`` JSON text (per feature point and per region);
+- ``qa_flags`` (since version 2): one row per QA finding.
+
+Writes: :func:`append_run` writes one run in a single ``BEGIN IMMEDIATE`` ... ``COMMIT``
+transaction; any exception rolls it back, so a killed or failed run leaves no rows. The file is
+in WAL journal mode so dashboards can read while a run writes (WAL needs a local file system,
+not NFS). Writing a ``run_id`` that is already present replaces that run's rows (a retried QA item
+of the same run); rows of other runs are never touched.
+
+Migrations: :data:`_MIGRATIONS` holds the SQL from each version to the next; :func:`connect`
+applies the missing ones in one transaction and refuses a file newer than this code.
+"""
+
+from __future__ import annotations
+
+import json
+import sqlite3
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+from typing import Any
+
+__all__ = [
+    "SCHEMA_VERSION",
+    "TAKE_COLUMNS",
+    "append_run",
+    "connect",
+    "previous_row",
+    "read_flags",
+    "read_runs",
+    "read_take_stats",
+]
+
+# Column -> SQL type of take_stats besides the key (run_id, sentence, character) and details.
+TAKE_COLUMNS: dict[str, str] = {
+    "take": "TEXT",
+    "input_digest": "TEXT",
+    "n_frames": "INTEGER",
+    "n_feature_points": "INTEGER",
+    "fps": "REAL",
+    "std": "REAL",
+    "mean": "REAL",
+    "max": "REAL",
+    "rest_size": "REAL",
+    "actor_std": "REAL",
+    "actor_mean": "REAL",
+    "actor_max": "REAL",
+    "actor_rest_size_mm": "REAL",
+    "ratio_std": "REAL",
+    "ratio_max": "REAL",
+    "gap_share_before": "REAL",
+    "gap_share_after": "REAL",
+    "filled_share": "REAL",
+    "missing_share": "REAL",
+    "offset_ms": "REAL",
+    "sync_confidence": "REAL",
+    "rbf_condition_number": "REAL",
+    "rbf_ill_conditioned": "INTEGER",
+}
+_V1_COLUMNS = [c for c in TAKE_COLUMNS if c != "missing_share"]
+
+_MIGRATIONS: list[str] = [
+    # 0 -> 1: runs and take_stats.
+    """
+    CREATE TABLE runs (
+        run_id TEXT PRIMARY KEY,
+        started_at TEXT,
+        command TEXT,
+        manifest_digest TEXT,
+        code_version TEXT,
+        written_at TEXT DEFAULT (strftime('%Y-%m-%dT%H:%M:%fZ', 'now')),
+        n_takes INTEGER
+    );
+    CREATE TABLE take_stats (
+        run_id TEXT NOT NULL REFERENCES runs(run_id) ON DELETE CASCADE,
+        sentence TEXT NOT NULL,
+        character TEXT NOT NULL,
+    """
+    + "".join(f"    {c} {TAKE_COLUMNS[c]},\n" for c in _V1_COLUMNS)
+    + """
+        details TEXT,
+        PRIMARY KEY (run_id, sentence, character)
+    );
+    CREATE INDEX take_stats_lookup ON take_stats (sentence, character, input_digest);
+    """,
+    # 1 -> 2: QA findings, and the sentence's share of missing samples.
+    """
+    ALTER TABLE take_stats ADD COLUMN missing_share REAL;
+    CREATE TABLE qa_flags (
+        run_id TEXT NOT NULL REFERENCES runs(run_id) ON DELETE CASCADE,
+        sentence TEXT,
+        character TEXT,
+        check_name TEXT NOT NULL,
+        severity TEXT NOT NULL,
+        message TEXT NOT NULL,
+        value REAL,
+        limit_value REAL
+    );
+    CREATE INDEX qa_flags_run ON qa_flags (run_id, check_name);
+    """,
+]
+SCHEMA_VERSION = len(_MIGRATIONS)
+_RUN_COLUMNS = ("run_id", "started_at", "command", "manifest_digest", "code_version", "n_takes")
+_FLAG_COLUMNS = ("sentence", "character", "check_name", "severity", "message", "value",
+                 "limit_value")
+
+
+def connect(path: str | Path, *, target_version: int = SCHEMA_VERSION) -> sqlite3.Connection:
+    """Open (creating if needed) the database at ``path`` and migrate it to ``target_version``.
+
+    The connection is in autocommit mode (``isolation_level=None``); writers open their own
+    transactions. Rows come back as :class:`sqlite3.Row`.
+
+    Raises
+    ------
+    ValueError
+        If the file's schema is newer than ``target_version`` (written by newer code).
+    """
+    if not 0 <= target_version <= SCHEMA_VERSION:
+        raise ValueError(f"Expected `target_version` in 0..{SCHEMA_VERSION}, got {target_version}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    conn = sqlite3.connect(str(path), isolation_level=None, timeout=30.0)
+    try:
+        conn.row_factory = sqlite3.Row
+        conn.execute("PRAGMA foreign_keys = ON")
+        conn.execute("PRAGMA journal_mode = WAL")
+        _migrate(conn, path, target_version)
+    except BaseException:
+        conn.close()
+        raise
+    return conn
+
+
+def _migrate(conn: sqlite3.Connection, path: Path, target_version: int) -> None:
+    conn.execute("BEGIN IMMEDIATE")
+    try:
+        version = conn.execute("PRAGMA user_version").fetchone()[0]
+        if version > target_version:
+            raise ValueError(
+                f"{path}: schema version {version} is newer than this code's {target_version}"
+            )
+        for v in range(version, target_version):
+            for statement in _MIGRATIONS[v].split(";"):
+                if statement.strip():
+                    conn.execute(statement)
+        conn.execute(f"PRAGMA user_version = {int(target_version)}")
+        conn.execute("COMMIT")
+    except BaseException:
+        conn.execute("ROLLBACK")
+        raise
+
+
+def append_run(
+    path: str | Path,
+    run: Mapping[str, Any],
+    rows: Iterable[Mapping[str, Any]],
+    flags: Iterable[Mapping[str, Any]] = (),
+) -> int:
+    """Write one run, its take rows and its QA findings in one transaction.
+
+    Parameters
+    ----------
+    path : database file
+    run : mapping with ``run_id`` (required), ``started_at``, ``command``, ``manifest_digest``,
+        ``code_version``
+    rows : mappings with ``sentence``, ``character`` and any of :data:`TAKE_COLUMNS`; other keys
+        go into the ``details`` JSON (or give ``details`` directly)
+    flags : mappings with ``check_name`` (or ``check``), ``severity``, ``message``, ``sentence``,
+        ``character``, ``value``, ``limit_value`` (or ``limit``)
+
+    Returns
+    -------
+    int : the number of take rows written.
+    """
+    if not run.get("run_id"):
+        raise ValueError("Expected `run` to have a non-empty 'run_id'")
+    run_id = str(run["run_id"])
+    rows = list(rows)
+    conn = connect(path)
+    try:
+        conn.execute("BEGIN IMMEDIATE")
+        try:
+            conn.execute("DELETE FROM runs WHERE run_id = ?", (run_id,))  # cascades
+            run_values = {**{c: run.get(c) for c in _RUN_COLUMNS}, "run_id": run_id,
+                          "n_takes": len(rows)}
+            conn.execute(
+                f"INSERT INTO runs ({', '.join(_RUN_COLUMNS)}) "
+                f"VALUES ({', '.join('?' * len(_RUN_COLUMNS))})",
+                [run_values[c] for c in _RUN_COLUMNS],
+            )
+            columns = ["run_id", "sentence", "character", *TAKE_COLUMNS, "details"]
+            sql = (f"INSERT INTO take_stats ({', '.join(columns)}) "
+                   f"VALUES ({', '.join('?' * len(columns))})")
+            for row in rows:
+                conn.execute(sql, _take_values(run_id, row))
+            flag_sql = (f"INSERT INTO qa_flags (run_id, {', '.join(_FLAG_COLUMNS)}) "
+                        f"VALUES ({', '.join('?' * (len(_FLAG_COLUMNS) + 1))})")
+            for flag in flags:
+                conn.execute(flag_sql, _flag_values(run_id, flag))
+            conn.execute("COMMIT")
+        except BaseException:
+            conn.execute("ROLLBACK")
+            raise
+    finally:
+        conn.close()
+    return len(rows)
+
+
+def _take_values(run_id: str, row: Mapping[str, Any]) -> list[Any]:
+    if not row.get("sentence") or not row.get("character"):
+        raise ValueError(f"Expected each row to have 'sentence' and 'character', got {dict(row)}")
+    details = row.get("details")
+    if details is None:
+        known = {"run_id", "sentence", "character", *TAKE_COLUMNS}
+        details = {k: v for k, v in row.items() if k not in known}
+    values: list[Any] = [run_id, str(row["sentence"]), str(row["character"])]
+    for column, kind in TAKE_COLUMNS.items():
+        v = row.get(column)
+        if v is not None and kind == "INTEGER":
+            v = int(v)
+        elif v is not None and kind == "REAL":
+            v = float(v)
+        values.append(v)
+    values.append(json.dumps(details, sort_keys=True, default=str))
+    return values
+
+
+def _flag_values(run_id: str, flag: Mapping[str, Any]) -> list[Any]:
+    f = dict(flag)
+    f.setdefault("check_name", f.get("check"))
+    f.setdefault("limit_value", f.get("limit"))
+    if not f.get("check_name") or not f.get("severity") or f.get("message") is None:
+        raise ValueError(f"Expected a flag with 'check_name', 'severity', 'message', got {flag}")
+    return [run_id, *(f.get(c) for c in _FLAG_COLUMNS)]
+
+
+def _row_dict(row: sqlite3.Row) -> dict[str, Any]:
+    d = dict(row)
+    if isinstance(d.get("details"), str):
+        d["details"] = json.loads(d["details"])
+    return d
+
+
+def read_runs(path: str | Path) -> list[dict[str, Any]]:
+    """Every run, oldest first (by ``started_at``, then insertion order)."""
+    conn = connect(path)
+    try:
+        rows = conn.execute("SELECT * FROM runs ORDER BY started_at, rowid").fetchall()
+        return [dict(r) for r in rows]
+    finally:
+        conn.close()
+
+
+def read_take_stats(path: str | Path, run_id: str | None = None) -> list[dict[str, Any]]:
+    """Take rows (``details`` decoded), of one run or of all, in (run, sentence, character) order."""
+    conn = connect(path)
+    try:
+        if run_id is None:
+            cur = conn.execute("SELECT * FROM take_stats ORDER BY run_id, sentence, character")
+        else:
+            cur = conn.execute(
+                "SELECT * FROM take_stats WHERE run_id = ? ORDER BY sentence, character", (run_id,)
+            )
+        return [_row_dict(r) for r in cur.fetchall()]
+    finally:
+        conn.close()
+
+
+def read_flags(path: str | Path, run_id: str) -> list[dict[str, Any]]:
+    conn = connect(path)
+    try:
+        cur = conn.execute("SELECT * FROM qa_flags WHERE run_id = ? ORDER BY rowid", (run_id,))
+        return [dict(r) for r in cur.fetchall()]
+    finally:
+        conn.close()
+
+
+def previous_row(
+    conn: sqlite3.Connection, *, sentence: str, character: str, input_digest: str,
+    exclude_run: str | None = None,
+) -> dict[str, Any] | None:
+    """The latest earlier row of (sentence, character) with the same input digest, or None."""
+    row = conn.execute(
+        """
+        SELECT t.* FROM take_stats t JOIN runs r ON r.run_id = t.run_id
+        WHERE t.sentence = ? AND t.character = ? AND t.input_digest = ? AND t.run_id IS NOT ?
+        ORDER BY r.started_at DESC, r.rowid DESC LIMIT 1
+        """,
+        (sentence, character, input_digest, exclude_run),
+    ).fetchone()
+    return None if row is None else _row_dict(row)

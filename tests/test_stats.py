@@ -1,0 +1,294 @@
+"""Displacement statistics and MOS: the paper's published figures, CSV parsing, the stats stage."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.artifact_io import save_json, save_npz
+from pipeline.errors import InputError
+from pipeline.item import ItemContext
+from pipeline.stats_cli import format_mos, format_stats, mos_from_csv, stats_from_csv
+from stages import stats
+
+# Table 2 of the lab paper (000_*.txt): displacement of the 13 feature points of the tortoise
+# face, frames 0..6 (the clean copy of the table, not the OCR'd duplicates after it).
+PAPER_TABLE_2 = [
+    [0, 0.03280, 0.01802, 0.02002, 0.02211, 0.05924, 0.04118],
+    [0, 0.04272, 0.05779, 0.05979, 0.05758, 0.08291, 0.04578],
+    [0, 0.04050, 0.06330, 0.06530, 0.06274, 0.09174, 0.06750],
+    [0, 0.00043, 0.02840, 0.03040, 0.01781, 0.05430, 0.06513],
+    [0, 0.03977, 0.00819, 0.01019, 0.01085, 0.07348, 0.03860],
+    [0, 0.02760, 0.01664, 0.01864, 0.02070, 0.07058, 0.05456],
+    [0, 0.05022, 0.05479, 0.05679, 0.05004, 0.08394, 0.02491],
+    [0, 0.03332, 0.05128, 0.05328, 0.05462, 0.08032, 0.05359],
+    [0, 0.06005, 0.07867, 0.08067, 0.06761, 0.06653, 0.03725],
+    [0, 0.07162, 0.08527, 0.08727, 0.06401, 0.05020, 0.02566],
+    [0, 0.04978, 0.07737, 0.07937, 0.07511, 0.06909, 0.04591],
+    [0, 0.07993, 0.08839, 0.09039, 0.08011, 0.05988, 0.03526],
+    [0, 0.05601, 0.07623, 0.07823, 0.06710, 0.04001, 0.02210],
+]
+# Table 5: counts of Very bad, Bad, Adequate, Good, Very good from 30 respondents.
+PAPER_TABLE_5 = {
+    "Human": [0, 0, 5, 10, 15],
+    "Tortoise": [0, 0, 5, 12, 13],
+    "Shrew": [0, 1, 8, 9, 12],
+    "Serpent": [0, 3, 7, 11, 9],
+}
+
+
+def _write_table(path: Path, table, names=None) -> Path:
+    table = np.asarray(table, dtype=float)
+    names = names or [f"fp{k + 1}" for k in range(table.shape[0])]
+    path.write_text(stats.format_table_csv(table, names))
+    return path
+
+
+def test_paper_table_2_std_is_0_028261(tmp_path):
+    table = np.array(PAPER_TABLE_2)
+    assert table.shape == (13, 7)
+    s = stats.table_stats(table, [f"fp{k}" for k in range(13)])
+    assert round(s.std, 6) == 0.028261
+    assert s.n_values == 91
+    # Through the CSV path the CLI uses.
+    d = stats_from_csv(_write_table(tmp_path / "t2.csv", table))
+    assert f"{d['std']:.6f}" == "0.028261"
+    assert d["max"] == 0.09174 and d["n_values"] == 91
+    assert d["per_feature_point"]["fp1"]["max"] == 0.05924
+    assert "0.028261" in format_stats(d)
+
+
+def _ratings_csv(path: Path, *, with_sentence: bool = False) -> Path:
+    lines = ["rater,character,score" + (",sentence" if with_sentence else "")]
+    for character, counts in PAPER_TABLE_5.items():
+        rater = 0
+        for score, n in enumerate(counts, start=1):
+            for _ in range(n):
+                rater += 1
+                extra = f",S{rater % 10 + 1:02d}" if with_sentence else ""
+                lines.append(f"r{rater:02d},{character},{score}{extra}")
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_paper_table_5_mos(tmp_path):
+    d = mos_from_csv(_ratings_csv(tmp_path / "ratings.csv"))
+    assert d["n_ratings"] == 120 and d["n_raters"] == 30
+    assert round(d["mos"], 3) == 4.133
+    per = {k: round(v, 3) for k, v in d["per_character"].items()}
+    assert per == {"Human": 4.333, "Tortoise": 4.267, "Shrew": 4.067, "Serpent": 3.867}
+    assert d["counts"]["Shrew"] == PAPER_TABLE_5["Shrew"]
+    assert "4.133" in format_mos(d)
+    json.dumps(d)  # the --json output
+
+
+def test_mos_optional_sentence_column(tmp_path):
+    d = mos_from_csv(_ratings_csv(tmp_path / "r.csv", with_sentence=True))
+    assert round(d["mos"], 3) == 4.133
+    assert len(d["per_sentence"]) == 10
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("", "empty file"),
+        ("rater,score\nr1,3\n", "expected a header"),
+        ("rater,character,score\n", "no ratings"),
+        ("rater,character,score\nr1,Human\n", "line 2: 2 fields"),
+        ("rater,character,score\nr1,Human,4\nr2,Human,6\n", "line 3: score '6'"),
+        ("rater,character,score\nr1,Human,good\n", "not a number"),
+        ("rater,character,score\nr1,Human,3.5\n", "not an integer"),
+        ("rater,character,score\nr1,,3\n", "empty 'character'"),
+    ],
+)
+def test_mos_csv_errors(tmp_path, text, needle):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(InputError, match=needle) as info:
+        mos_from_csv(path)
+    assert info.value.file == str(path)
+
+
+@pytest.mark.parametrize(
+    ("text", "needle"),
+    [
+        ("", "empty file"),
+        ("name,0,1\na,0,1\n", "expected a header"),
+        ("feature_point,0,2\na,0,1\n", "frame numbers 0..1"),
+        ("feature_point,0,1\n", "no feature point rows"),
+        ("feature_point,0,1\na,0,1\nb,0\n", "line 3: 2 fields, expected 3"),
+        ("feature_point,0,1\na,0,x\n", "line 2: frame 1 of 'a': 'x' is not a number"),
+        ("feature_point,0,1\na,0,-0.5\n", "negative"),
+        ("feature_point,0,1\na,0,nan\n", "not finite"),
+        ("feature_point,0,1\na,0,1\na,0,2\n", "appears twice"),
+    ],
+)
+def test_table_csv_errors(tmp_path, text, needle):
+    path = tmp_path / "bad.csv"
+    path.write_text(text)
+    with pytest.raises(InputError, match=needle) as info:
+        stats_from_csv(path)
+    assert str(path) in str(info.value)
+
+
+def test_table_csv_tolerates_blank_lines_and_spaces(tmp_path):
+    path = tmp_path / "t.csv"
+    path.write_text("feature_point, 0, 1\n\na, 0, 3\nb, 0, 1\n\n")
+    d = stats_from_csv(path)
+    assert d["max"] == 3.0 and d["n_values"] == 4
+    assert d["std"] == pytest.approx(np.std([0, 3, 0, 1], ddof=1))
+
+
+def test_displacement_table_is_magnitude_transposed():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(5, 4, 3))
+    t = stats.displacement_table(d)
+    assert t.shape == (4, 5)
+    assert t[2, 3] == pytest.approx(np.sqrt(np.sum(d[3, 2] ** 2)))
+    with pytest.raises(ValueError, match=r"\(F, K, 3\)"):
+        stats.displacement_table(d[..., :2])
+
+
+def test_region_stats_on_small_known_table():
+    table = np.array([[0.0, 1.0, 2.0], [0.0, 3.0, 0.0], [1.0, 1.0, 1.0]])
+    regions = stats.feature_regions(
+        np.array([0, 2, 3]), np.array([0, -1, 1, 1]), ["lips", "jaw"]
+    )
+    assert regions == ["lips", "jaw", "jaw"]
+    r = stats.region_stats(table, regions)
+    assert list(r) == ["jaw", "lips"]
+    assert r["lips"]["std"] == pytest.approx(1.0)  # std of 0, 1, 2
+    assert r["lips"]["max"] == 2.0
+    assert r["jaw"]["std"] == pytest.approx(np.std([0, 3, 0, 1, 1, 1], ddof=1))
+    assert r["jaw"]["max"] == 3.0 and r["jaw"]["n_feature_points"] == 2
+    assert stats.feature_regions(np.array([1]), np.array([0, -1]), ["lips"]) == ["unassigned"]
+
+
+def test_ratio_is_scale_free():
+    rng = np.random.default_rng(1)
+    actor = rng.normal(size=(20, 6, 3))
+    rest_actor = rng.normal(size=(6, 3)) * 30.0
+    # A character that is the actor scaled by 0.01 moves the same in its own size: ratio 1.
+    s_a = stats.table_stats(stats.displacement_table(actor), list("abcdef")).std
+    s_c = stats.table_stats(stats.displacement_table(actor * 0.01), list("abcdef")).std
+    r = stats.ratio(s_c, stats.rest_size(rest_actor * 0.01), s_a, stats.rest_size(rest_actor))
+    assert r == pytest.approx(1.0)
+    # Twice the motion on the same size amplifies by two.
+    assert stats.ratio(2 * s_a, 5.0, s_a, 5.0) == pytest.approx(2.0)
+    assert stats.ratio(1.0, 1.0, 0.0, 1.0) is None
+    assert stats.ratio(None, 1.0, 1.0, 1.0) is None
+
+
+def _make_item(tmp_path: Path, *, with_clip: bool = True) -> ItemContext:
+    rng = np.random.default_rng(2)
+    F, K = 12, 4
+    names = ["lip_up", "lip_lo", "corner_l", "chin"]
+    markers = ["LIP_UP_MID", "LIP_LO_MID", "MOUTH_CORNER_L", "CHIN"]
+    actor = rng.normal(size=(F, K, 3))
+    actor[0] = 0.0
+    disp = actor * 0.02  # the character moves the actor's motion scaled to its size
+    rest_actor = rng.normal(size=(K, 3)) * 20.0
+    rest_char = rest_actor * 0.01  # half as big as 0.02: the character amplifies by two
+    ret_dir, rig_dir, clip_dir, clean_dir = (tmp_path / n for n in ("ret", "rig", "clip", "clean"))
+    for d in (ret_dir, rig_dir, clip_dir, clean_dir):
+        d.mkdir()
+    save_npz(
+        ret_dir / "retarget.npz",
+        {"fps": 30.0, "feature_names": names, "rbf": {"condition_number": 1e4,
+                                                       "ill_conditioned": False}},
+        displacements=disp, actor_displacements=actor, mapped=rest_char + disp,
+    )
+    save_npz(
+        rig_dir / "rig.npz",
+        {"feature_names": names, "feature_markers": markers, "regions": ["lips", "jaw"],
+         "units": "cm"},
+        rest_vertices=np.vstack([rest_char, [[9.0, 9, 9]]]), feature_points=rest_char,
+        feature_vertex=np.arange(K), vertex_region=np.array([0, 0, 0, 1, -1], dtype=np.int8),
+    )
+    if with_clip:
+        labels = ["CHIN", "LIP_UP_MID", "X", "LIP_LO_MID", "MOUTH_CORNER_L"]
+        neutral = np.zeros((5, 3))
+        for k, m in enumerate(markers):
+            neutral[labels.index(m)] = rest_actor[k]
+        status = np.zeros((F, 5), dtype=np.uint8)
+        status[:3, 0] = 1  # 3 of 60 samples filled
+        save_npz(clip_dir / "S0001.npz", {"labels": labels, "fps": 30.0},
+                 neutral_face=neutral, status=status)
+        save_json(clip_dir / "alignment.json", {"offset_ms": 12.5, "confidence": 0.9})
+        save_json(clean_dir / "report.json", {"gap_share_before": {"CHIN": 0.1, "X": 0.3}})
+    out = tmp_path / "out"
+    out.mkdir()
+    return ItemContext(
+        item="stats/tortoise/S0001", stage="stats",
+        partition={"character": "tortoise", "sentence": "S0001"}, params={},
+        inputs={"retarget": ret_dir, "rig": rig_dir, "clip": clip_dir, "clean": clean_dir},
+        out_dir=out, sentence={"id": "S0001", "text": "saya"}, take={"id": "T001"},
+        character={"name": "tortoise"},
+    )
+
+
+def test_run_item_writes_table_and_stats(tmp_path):
+    ctx = _make_item(tmp_path)
+    summary = stats.run_item(ctx)
+    csv_path = ctx.out_dir / "displacement.csv"
+    d = stats_from_csv(csv_path)
+    s = json.loads((ctx.out_dir / "stats.json").read_text())
+    assert d["std"] == s["std"] == summary["std"]
+    assert list(d["per_feature_point"]) == ["lip_up", "lip_lo", "corner_l", "chin"]
+    # The CSV round-trips the magnitudes exactly.
+    disp = np.load(ctx.inputs["retarget"] / "retarget.npz")["displacements"]
+    rows = [line.split(",")[1:] for line in csv_path.read_text().splitlines()[1:]]
+    assert np.array_equal(np.array(rows, dtype=float), stats.displacement_table(disp))
+    assert s["ratio"]["std"] == pytest.approx(2.0)
+    assert s["ratio"]["max"] == pytest.approx(2.0)
+    assert s["ratio"]["per_region"]["lips"] == pytest.approx(2.0)
+    assert set(s["per_region"]) == {"lips", "jaw"}
+    assert s["actor"]["std"] == pytest.approx(s["std"] / 0.02)
+    assert s["alignment"] == {"offset_ms": 12.5, "confidence": 0.9, "flags": []}
+    assert s["cleaning"]["gap_share_before"] == pytest.approx(0.2)
+    assert s["cleaning"]["gap_share_after"] is None
+    assert s["cleaning"]["filled_share"] == pytest.approx(3 / 60)
+    assert s["rbf"] == {"condition_number": 1e4, "ill_conditioned": False}
+
+
+def test_run_item_is_byte_identical_on_rerun(tmp_path):
+    ctx = _make_item(tmp_path)
+    stats.run_item(ctx)
+    first = {p.name: p.read_bytes() for p in ctx.out_dir.iterdir()}
+    for p in ctx.out_dir.iterdir():
+        p.unlink()
+    stats.run_item(ctx)
+    assert {p.name: p.read_bytes() for p in ctx.out_dir.iterdir()} == first
+
+
+def test_run_item_tolerates_missing_reports(tmp_path):
+    ctx = _make_item(tmp_path, with_clip=False)
+    stats.run_item(ctx)
+    s = json.loads((ctx.out_dir / "stats.json").read_text())
+    assert s["alignment"]["confidence"] is None
+    assert s["cleaning"]["filled_share"] is None
+    assert s["actor"]["rest_size_mm"] is None and s["ratio"]["std"] is None
+    assert s["std"] is not None
+
+
+def test_run_item_rejects_mismatched_feature_names(tmp_path):
+    ctx = _make_item(tmp_path)
+    save_npz(ctx.inputs["rig"] / "rig.npz", {"feature_names": ["a", "b"]},
+             feature_points=np.zeros((2, 3)))
+    with pytest.raises(InputError, match="feature points"):
+        stats.run_item(ctx)
+
+
+def test_cleaning_figures_layouts():
+    assert stats.cleaning_figures(None) == {
+        "gap_share_before": None, "gap_share_after": None, "filled_share": None}
+    per_marker = {"per_marker": {"A": {"gap_share_before": 0.2, "gap_share_after": 0.0},
+                                 "B": {"gap_share_before": 0.4, "gap_share_after": 0.1}}}
+    f = stats.cleaning_figures(per_marker)
+    assert f["gap_share_before"] == pytest.approx(0.3)
+    assert f["gap_share_after"] == pytest.approx(0.05)
+    f = stats.cleaning_figures({"fills": {"spline": 30, "pca": 10}, "frames": 100, "n_markers": 4})
+    assert f["filled_share"] == pytest.approx(0.1)
