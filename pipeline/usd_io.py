@@ -1,0 +1,499 @@
+"""USD layers of the corpus: the one module that writes (and reads back) ``pxr`` data.
+
+Layout of one character's published tree (all asset paths inside layers are relative)::
+
+    <character>/usd/rig.usdc                  rig layer: SkelRoot, Skeleton, skinned Mesh
+    <character>/usd/sentences/<S>.anim.usdc   animation layer: SkelAnimation, head xform, audio
+    <character>/usd/sentences/<S>.usda        sentence stage: sublayers <S>.anim.usdc, ../rig.usdc
+    <character>/usd/sentences/<S>.wav         the sentence's audio clip
+    <character>/usd/index.usda                corpus index: one payload per sentence stage
+
+Prim paths (identical in the rig and animation layers, so the sentence stage composes them by
+sublayering)::
+
+    /<Char>            SkelRoot (kind component); head motion as time-sampled xformOp:transform
+    /<Char>/Skel       Skeleton: one root joint per feature point, bind = rest = translate(p_k)
+    /<Char>/Mesh       Mesh bound to /<Char>/Skel (jointIndices / jointWeights primvars)
+    /<Char>/Anim       SkelAnimation: translations time-sampled, rotations / scales constant
+    /<Char>/Audio      SpatialAudio (nonSpatial, onceFromStartToEnd)
+    /<Char>/Baked      optional Mesh with time-sampled points, for consumers without UsdSkel
+
+Why this reproduces the pipeline's deformation ``v_f = v_0 + W d_f``: with a flat skeleton whose
+joint k sits at ``p_k`` at bind time and at ``p_k + d_fk`` at frame f, the skinning transform
+``M_fk = B_k^-1 T_fk`` is a pure translation by ``d_fk``, so linear blend skinning gives
+``sum_k w_vk (v_0 + d_fk) = v_0 + sum_k w_vk d_fk`` for rows of ``W`` that sum to one.
+
+Shapes: ``points (V, 3)`` float32, ``faces (T, 3)`` int, ``joint_indices / joint_weights (V, E)``
+(E influences per vertex), ``joint_translations (F, K, 3)`` float32, ``head_pose (F, 4, 4)``
+float64 in the column-vector convention (``x_world = head_pose @ x``; USD's row-vector matrices
+are its transpose).
+"""
+
+from __future__ import annotations
+
+import os
+import uuid
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from pxr import Gf, Kind, Sdf, Tf, Usd, UsdGeom, UsdMedia, UsdSkel, UsdValidation, Vt
+
+__all__ = [
+    "FORMATS",
+    "AnimLayer",
+    "IndexEntry",
+    "IndexStage",
+    "RigLayer",
+    "SentenceStage",
+    "joint_tokens",
+    "mesh_points",
+    "prim_name",
+    "skinned_points",
+    "sparse_weights",
+    "validate",
+    "write_anim_layer",
+    "write_index_stage",
+    "write_rig_layer",
+    "write_sentence_stage",
+]
+
+FORMATS = frozenset({"usdc", "usda"})
+_UP_AXES = frozenset({"Y", "Z"})
+
+SKEL = "Skel"
+MESH = "Mesh"
+ANIM = "Anim"
+AUDIO = "Audio"
+BAKED = "Baked"
+
+
+# ----------------------------------------------------------------------------------- names
+
+def prim_name(name: str) -> str:
+    """A valid USD prim / joint name for ``name`` (``Tf.MakeValidIdentifier``)."""
+    return Tf.MakeValidIdentifier(str(name))
+
+
+def joint_tokens(feature_names: Sequence[str]) -> tuple[str, ...]:
+    """Unique, valid joint names for the feature points, in order (``(K,)``)."""
+    out: list[str] = []
+    seen: set[str] = set()
+    for name in feature_names:
+        base = prim_name(name)
+        token, n = base, 1
+        while token in seen:
+            token, n = f"{base}_{n}", n + 1
+        seen.add(token)
+        out.append(token)
+    return tuple(out)
+
+
+def sparse_weights(
+    weights: np.ndarray, *, max_influences: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Dense ``(V, K)`` weights to UsdSkel's ``(V, E)`` joint indices and weights.
+
+    Parameters
+    ----------
+    weights : (V, K) ndarray
+        Rows sum to one.
+    max_influences : int, optional
+        Keep the ``E`` largest weights per vertex and renormalise the rows. ``None`` keeps every
+        nonzero weight (``E`` = the largest number of nonzeros in a row), which is lossless.
+
+    Returns
+    -------
+    indices : (V, E) int32
+        Joint index per influence, sorted by decreasing weight; padding uses index 0, weight 0.
+    values : (V, E) float32
+    """
+    weights = np.asarray(weights)
+    if weights.ndim != 2 or weights.shape[1] < 1:
+        raise ValueError(f"`weights` must have shape (V, K), got {weights.shape}")
+    if max_influences is not None and max_influences < 1:
+        raise ValueError(f"`max_influences` must be >= 1 or None, got {max_influences}")
+    nonzero = int((weights != 0).sum(axis=1).max(initial=1))
+    e = max(1, nonzero if max_influences is None else min(max_influences, nonzero))
+    # stable sort on -w keeps ties in joint order, so the result does not depend on the platform
+    order = np.argsort(-weights, axis=1, kind="stable")[:, :e]
+    values = np.take_along_axis(weights, order, axis=1).astype(np.float64)
+    values[values < 0] = 0.0
+    if e < nonzero:
+        sums = values.sum(axis=1, keepdims=True)
+        values = np.divide(values, sums, out=np.zeros_like(values), where=sums > 0)
+    indices = np.where(values > 0, order, 0).astype(np.int32)
+    return indices, values.astype(np.float32)
+
+
+# ------------------------------------------------------------------------------ layer specs
+
+@dataclass(frozen=True)
+class RigLayer:
+    """Everything the rig layer holds (see the module docstring for prim paths)."""
+
+    character: str                      # root prim name (valid identifier)
+    points: np.ndarray                  # (V, 3) float32 rest vertices
+    faces: np.ndarray                   # (T, 3) int32
+    joints: tuple[str, ...]             # (K,) joint tokens
+    joint_positions: np.ndarray         # (K, 3) float64 feature points at rest
+    joint_indices: np.ndarray           # (V, E) int32
+    joint_weights: np.ndarray           # (V, E) float32
+    display_color: tuple[float, float, float] = (0.8, 0.7, 0.6)
+    up_axis: str = "Y"
+    meters_per_unit: float = 0.01
+    metadata: Mapping[str, Any] = field(default_factory=dict)   # customLayerData
+
+
+@dataclass(frozen=True)
+class AnimLayer:
+    """One sentence on one character: joint motion, head motion, audio, sentence metadata."""
+
+    character: str
+    fps: float
+    joints: tuple[str, ...]             # (K,) same tokens as the rig's skeleton
+    joint_translations: np.ndarray      # (F, K, 3) float32: p_k + d_fk
+    head_pose: np.ndarray | None        # (F, 4, 4) float64, column-vector convention
+    audio_path: str | None              # relative to this layer, e.g. "./S0001.wav"
+    audio_end: float                    # time code where the clip ends (starts at 0)
+    sentence: str
+    text: str
+    up_axis: str = "Y"
+    meters_per_unit: float = 0.01
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+    baked_points: np.ndarray | None = None   # (F, V, 3) float32
+    faces: np.ndarray | None = None          # (T, 3) int32, needed with baked_points
+
+
+@dataclass(frozen=True)
+class SentenceStage:
+    """The small stage that plays one sentence: sublayers (strongest first) and timing."""
+
+    character: str
+    fps: float
+    n_frames: int
+    sublayers: tuple[str, ...]          # relative asset paths, strongest first
+    up_axis: str = "Y"
+    meters_per_unit: float = 0.01
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class IndexEntry:
+    name: str                           # prim name (valid identifier)
+    asset: str                          # relative path of the sentence stage
+    text: str
+    data: Mapping[str, Any] = field(default_factory=dict)   # prim customData
+
+
+@dataclass(frozen=True)
+class IndexStage:
+    root: str
+    fps: float
+    end_time: float
+    entries: tuple[IndexEntry, ...]
+    up_axis: str = "Y"
+    meters_per_unit: float = 0.01
+    metadata: Mapping[str, Any] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------------------------- writers
+
+def write_rig_layer(path: str | Path, rig: RigLayer) -> Path:
+    """Write the rig layer to ``path`` (format from the extension: .usdc or .usda)."""
+    v = _check_points(rig.points, "rig.points")
+    k = len(rig.joints)
+    faces = np.asarray(rig.faces)
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"`rig.faces` must have shape (T, 3), got {faces.shape}")
+    pos = np.asarray(rig.joint_positions, dtype=np.float64)
+    if pos.shape != (k, 3):
+        raise ValueError(f"`rig.joint_positions` must have shape ({k}, 3), got {pos.shape}")
+    idx, wts = np.asarray(rig.joint_indices), np.asarray(rig.joint_weights)
+    if idx.ndim != 2 or idx.shape[0] != v or wts.shape != idx.shape:
+        raise ValueError(
+            f"`rig.joint_indices` and `rig.joint_weights` must both have shape ({v}, E), "
+            f"got {idx.shape} and {wts.shape}"
+        )
+
+    def author(stage: Usd.Stage) -> None:
+        _stage_metadata(stage, rig.character, rig.up_axis, rig.meters_per_unit, rig.metadata)
+        root = UsdSkel.Root.Define(stage, f"/{rig.character}")
+        Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.component)
+
+        skel = UsdSkel.Skeleton.Define(stage, f"/{rig.character}/{SKEL}")
+        skel.CreateJointsAttr(Vt.TokenArray(list(rig.joints)))
+        xforms = Vt.Matrix4dArray([_translate(p) for p in pos])
+        skel.CreateBindTransformsAttr(xforms)
+        skel.CreateRestTransformsAttr(xforms)
+
+        mesh = UsdGeom.Mesh.Define(stage, f"/{rig.character}/{MESH}")
+        points = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(rig.points, dtype=np.float32))
+        mesh.CreatePointsAttr(points)
+        mesh.CreateExtentAttr(UsdGeom.PointBased.ComputeExtent(points))
+        mesh.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32)))
+        mesh.CreateFaceVertexIndicesAttr(
+            Vt.IntArray.FromNumpy(np.ascontiguousarray(faces, dtype=np.int32).ravel())
+        )
+        mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        mesh.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(
+            Vt.Vec3fArray([Gf.Vec3f(*map(float, rig.display_color))])
+        )
+        binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+        binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+        e = idx.shape[1]
+        binding.CreateJointIndicesPrimvar(False, e).Set(
+            Vt.IntArray.FromNumpy(np.ascontiguousarray(idx, dtype=np.int32).ravel())
+        )
+        binding.CreateJointWeightsPrimvar(False, e).Set(
+            Vt.FloatArray.FromNumpy(np.ascontiguousarray(wts, dtype=np.float32).ravel())
+        )
+        binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+
+    return _write_layer(path, author)
+
+
+def write_anim_layer(path: str | Path, anim: AnimLayer) -> Path:
+    """Write one sentence's animation layer (overs on the rig's prims plus new prims)."""
+    k = len(anim.joints)
+    tr = np.asarray(anim.joint_translations)
+    if tr.ndim != 3 or tr.shape[1:] != (k, 3) or tr.shape[0] < 1:
+        raise ValueError(f"`anim.joint_translations` must have shape (F, {k}, 3), got {tr.shape}")
+    n = tr.shape[0]
+    if anim.head_pose is not None and np.shape(anim.head_pose) != (n, 4, 4):
+        raise ValueError(
+            f"`anim.head_pose` must have shape ({n}, 4, 4), got {np.shape(anim.head_pose)}"
+        )
+    if anim.fps <= 0:
+        raise ValueError(f"`anim.fps` must be > 0, got {anim.fps}")
+    baked = None
+    if anim.baked_points is not None:
+        baked = np.asarray(anim.baked_points, dtype=np.float32)
+        if baked.ndim != 3 or baked.shape[0] != n or baked.shape[2] != 3:
+            raise ValueError(
+                f"`anim.baked_points` must have shape ({n}, V, 3), got {baked.shape}"
+            )
+        if anim.faces is None:
+            raise ValueError("`anim.faces` (T, 3) is required with `anim.baked_points`")
+    root_path = f"/{anim.character}"
+    data = {"sentence": anim.sentence, "text": anim.text, **anim.metadata}
+
+    def author(stage: Usd.Stage) -> None:
+        _stage_metadata(stage, anim.character, anim.up_axis, anim.meters_per_unit, data)
+        _stage_timing(stage, anim.fps, n)
+        root = stage.OverridePrim(root_path)
+        if anim.head_pose is not None:
+            op = UsdGeom.Xformable(root).AddTransformOp()
+            for f, m in enumerate(np.asarray(anim.head_pose, dtype=np.float64)):
+                op.Set(Gf.Matrix4d(m.T.tolist()), float(f))
+
+        skel = stage.OverridePrim(f"{root_path}/{SKEL}")
+        UsdSkel.BindingAPI.Apply(skel).CreateAnimationSourceRel().SetTargets(
+            [Sdf.Path(f"{root_path}/{ANIM}")]
+        )
+
+        sa = UsdSkel.Animation.Define(stage, f"{root_path}/{ANIM}")
+        sa.GetPrim().SetCustomData({"sentence": anim.sentence, "text": anim.text})
+        sa.CreateJointsAttr(Vt.TokenArray(list(anim.joints)))
+        sa.CreateRotationsAttr(Vt.QuatfArray([Gf.Quatf(1.0)] * k))
+        sa.CreateScalesAttr(Vt.Vec3hArray([Gf.Vec3h(1.0, 1.0, 1.0)] * k))
+        attr = sa.CreateTranslationsAttr()
+        tr32 = np.ascontiguousarray(tr, dtype=np.float32)
+        for f in range(n):
+            attr.Set(Vt.Vec3fArray.FromNumpy(tr32[f]), float(f))
+
+        if anim.audio_path is not None:
+            audio = UsdMedia.SpatialAudio.Define(stage, f"{root_path}/{AUDIO}")
+            audio.CreateFilePathAttr(Sdf.AssetPath(anim.audio_path))
+            audio.CreateAuralModeAttr(UsdMedia.Tokens.nonSpatial)
+            audio.CreatePlaybackModeAttr(UsdMedia.Tokens.onceFromStartToEnd)
+            audio.CreateStartTimeAttr(Sdf.TimeCode(0.0))
+            audio.CreateEndTimeAttr(Sdf.TimeCode(float(anim.audio_end)))
+            audio.CreateMediaOffsetAttr(0.0)
+
+        if baked is not None:
+            faces = np.ascontiguousarray(anim.faces, dtype=np.int32)
+            mesh = UsdGeom.Mesh.Define(stage, f"{root_path}/{BAKED}")
+            mesh.CreateFaceVertexCountsAttr(
+                Vt.IntArray.FromNumpy(np.full(len(faces), 3, np.int32))
+            )
+            mesh.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(faces.ravel()))
+            mesh.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+            pts, ext = mesh.CreatePointsAttr(), mesh.CreateExtentAttr()
+            for f in range(n):
+                p = Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(baked[f]))
+                pts.Set(p, float(f))
+                ext.Set(UsdGeom.PointBased.ComputeExtent(p), float(f))
+
+    return _write_layer(path, author)
+
+
+def write_sentence_stage(path: str | Path, spec: SentenceStage) -> Path:
+    """Write the small stage that sublayers the animation layer over the rig layer."""
+    if spec.n_frames < 1:
+        raise ValueError(f"`spec.n_frames` must be >= 1, got {spec.n_frames}")
+
+    def author(stage: Usd.Stage) -> None:
+        _stage_metadata(stage, spec.character, spec.up_axis, spec.meters_per_unit, spec.metadata)
+        _stage_timing(stage, spec.fps, spec.n_frames)
+        stage.GetRootLayer().subLayerPaths = list(spec.sublayers)
+
+    return _write_layer(path, author)
+
+
+def write_index_stage(path: str | Path, spec: IndexStage) -> Path:
+    """Write the corpus index: ``/<root>/<entry>`` payloads the sentence stages."""
+
+    def author(stage: Usd.Stage) -> None:
+        _stage_metadata(stage, spec.root, spec.up_axis, spec.meters_per_unit, spec.metadata)
+        layer = stage.GetRootLayer()
+        layer.timeCodesPerSecond = float(spec.fps)
+        layer.framesPerSecond = float(spec.fps)
+        layer.startTimeCode = 0.0
+        layer.endTimeCode = float(spec.end_time)
+        root = UsdGeom.Xform.Define(stage, f"/{spec.root}")
+        Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.assembly)
+        for entry in spec.entries:
+            prim = stage.DefinePrim(f"/{spec.root}/{entry.name}")
+            prim.GetPayloads().AddPayload(entry.asset)
+            prim.SetDocumentation(entry.text)
+            prim.SetCustomData({"text": entry.text, **entry.data})
+
+    return _write_layer(path, author)
+
+
+# ---------------------------------------------------------------------------------- readers
+
+def validate(path: str | Path) -> list[dict[str, str]]:
+    """Run every registered ``UsdValidation`` validator on the stage at ``path``.
+
+    Returns findings (``type``, ``name``, ``message``), errors and warnings alike; an empty
+    list means the stage passes. Composition errors are reported by the validators too.
+    """
+    stage = Usd.Stage.Open(str(path))
+    validators = UsdValidation.ValidationRegistry().GetOrLoadAllValidators()
+    errors = UsdValidation.ValidationContext(validators).Validate(stage)
+    return [
+        {
+            "type": str(e.GetType()).rsplit(".", 1)[-1],
+            "name": str(e.GetName()),
+            "message": e.GetMessage(),
+        }
+        for e in errors
+        if not e.HasNoError()
+    ]
+
+
+def skinned_points(path: str | Path, mesh_path: str, *, times: Sequence[float]) -> np.ndarray:
+    """Points of ``mesh_path`` skinned by UsdSkel at each time: ``(len(times), V, 3)`` float32.
+
+    Uses ``UsdSkel.Cache`` and the mesh's skinning query. Points come out in the mesh's local
+    space (the mesh and the skeleton share a parent with an identity transform in our layout).
+    """
+    stage = Usd.Stage.Open(str(path))
+    mesh = stage.GetPrimAtPath(mesh_path)
+    if not mesh:
+        raise ValueError(f"`mesh_path` {mesh_path!r} is not a prim of {path}")
+    root = UsdSkel.Root.Find(mesh)
+    cache = UsdSkel.Cache()
+    cache.Populate(root, Usd.PrimDefaultPredicate)
+    out = []
+    for binding in cache.ComputeSkelBindings(root, Usd.PrimDefaultPredicate):
+        skel_query = cache.GetSkelQuery(binding.GetSkeleton())
+        for query in binding.GetSkinningTargets():
+            if query.GetPrim().GetPath() != mesh.GetPath():
+                continue
+            points_attr = UsdGeom.Mesh(mesh).GetPointsAttr()
+            for t in times:
+                xforms = skel_query.ComputeSkinningTransforms(t)
+                points = points_attr.Get(t)
+                if not query.ComputeSkinnedPoints(xforms, points, t):
+                    raise RuntimeError(f"UsdSkel could not skin {mesh_path} at time {t}")
+                out.append(np.array(points, dtype=np.float32))
+            return np.stack(out)
+    raise ValueError(f"{mesh_path} in {path} is not skinned by any skeleton")
+
+
+def mesh_points(path: str | Path, mesh_path: str, *, times: Sequence[float]) -> np.ndarray:
+    """The authored points of ``mesh_path`` at each time, ``(len(times), V, 3)`` float32."""
+    stage = Usd.Stage.Open(str(path))
+    attr = UsdGeom.Mesh(stage.GetPrimAtPath(mesh_path)).GetPointsAttr()
+    return np.stack([np.array(attr.Get(t), dtype=np.float32) for t in times])
+
+
+# --------------------------------------------------------------------------------- helpers
+
+def _check_points(points: np.ndarray, name: str) -> int:
+    shape = np.shape(points)
+    if len(shape) != 2 or shape[1] != 3:
+        raise ValueError(f"`{name}` must have shape (V, 3), got {shape}")
+    return int(shape[0])
+
+
+def _translate(p: np.ndarray) -> Gf.Matrix4d:
+    m = Gf.Matrix4d(1.0)
+    m.SetTranslateOnly(Gf.Vec3d(*map(float, p)))
+    return m
+
+
+def _stage_metadata(
+    stage: Usd.Stage,
+    default_prim: str,
+    up_axis: str,
+    meters_per_unit: float,
+    metadata: Mapping[str, Any],
+) -> None:
+    if up_axis not in _UP_AXES:
+        raise ValueError(f"`up_axis` must be one of {sorted(_UP_AXES)}, got {up_axis!r}")
+    if not meters_per_unit > 0:
+        raise ValueError(f"`meters_per_unit` must be > 0, got {meters_per_unit}")
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up_axis == "Y" else UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, float(meters_per_unit))
+    layer = stage.GetRootLayer()
+    layer.defaultPrim = default_prim
+    if metadata:
+        layer.customLayerData = {str(k): v for k, v in metadata.items()}
+
+
+def _stage_timing(stage: Usd.Stage, fps: float, n_frames: int) -> None:
+    layer = stage.GetRootLayer()
+    layer.timeCodesPerSecond = float(fps)
+    layer.framesPerSecond = float(fps)
+    layer.startTimeCode = 0.0
+    layer.endTimeCode = float(n_frames - 1)
+
+
+def _write_layer(path: str | Path, author: Any) -> Path:
+    """Author a new layer through a stage, save it beside ``path``, rename it into place.
+
+    The temporary name keeps the extension, because USD picks the file format from it.
+    """
+    path = Path(path)
+    fmt = path.suffix.lstrip(".")
+    if fmt not in FORMATS:
+        raise ValueError(f"`path` must end in one of {sorted(FORMATS)}, got {path.name!r}")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.stem}.{uuid.uuid4().hex}.part{path.suffix}")
+    try:
+        layer = Sdf.Layer.CreateNew(str(tmp))
+        if layer is None:
+            raise OSError(f"USD could not create {tmp}")
+        stage = Usd.Stage.Open(layer, Usd.Stage.LoadNone)
+        stage.SetEditTarget(layer)
+        author(stage)
+        with Tf.DiagnosticTrap() as trap:
+            saved = layer.Save()
+            # SpatialAudio's timecode-valued start / end need crate 0.9; USD upgrades the file
+            # and says so once per file. Expected, so not worth a line in every worker's log.
+            trap.EraseMatching(lambda d: "Upgrading crate file" in d.commentary)
+        if not saved:
+            raise OSError(f"USD could not save {tmp}")
+        del stage, layer
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
