@@ -1,0 +1,151 @@
+"""Zero-phase low-pass filtering of marker trajectories with missing samples, in (F, M, 3) form.
+
+Each contiguous run of finite samples of a marker is filtered on its own with a Butterworth
+low-pass in second-order sections run forward and backward (``scipy.signal.sosfiltfilt``), so a
+missing sample never spreads NaN into its neighbours. Runs too short for the default padding
+are padded as far as they allow; runs shorter than ``_MIN_RUN`` samples are left as they are.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from scipy import signal
+
+__all__ = ["CUTOFF_METHODS", "choose_cutoff", "lowpass", "valid_runs"]
+
+CUTOFF_METHODS = frozenset({"autocorr", "residual"})
+_MIN_RUN = 4
+
+
+def valid_runs(ok: np.ndarray) -> list[tuple[int, int]]:
+    """Contiguous ``True`` runs of a (F,) mask as ``(start, stop)`` pairs (stop exclusive)."""
+    ok = np.asarray(ok, dtype=bool)
+    edges = np.diff(np.concatenate(([0], ok.view(np.int8), [0])))
+    starts = np.flatnonzero(edges == 1)
+    stops = np.flatnonzero(edges == -1)
+    return list(zip(starts.tolist(), stops.tolist(), strict=True))
+
+
+def _sos(cutoff_hz: float, rate: float, order: int) -> np.ndarray:
+    nyquist = 0.5 * rate
+    if not 0 < cutoff_hz < nyquist:
+        raise ValueError(f"cutoff_hz must be in (0, {nyquist}) for rate {rate}, got {cutoff_hz}")
+    return signal.butter(order, cutoff_hz, btype="low", fs=rate, output="sos")
+
+
+def _filt(x: np.ndarray, sos: np.ndarray) -> np.ndarray:
+    """sosfiltfilt along axis 0 with padding shortened for short runs."""
+    n = x.shape[0]
+    default_pad = 3 * (2 * len(sos) + 1 - min((sos[:, 2] == 0).sum(), (sos[:, 5] == 0).sum()))
+    return signal.sosfiltfilt(sos, x, axis=0, padtype="odd", padlen=min(default_pad, n - 1))
+
+
+def lowpass(markers: np.ndarray, rate: float, cutoff_hz: float, *, order: int = 4) -> np.ndarray:
+    """Zero-phase Butterworth low-pass of every finite run of every marker.
+
+    Parameters
+    ----------
+    markers : (F, M, 3) ndarray
+        Positions, NaN where missing.
+    rate : float
+        Sample rate in Hz.
+    cutoff_hz : float
+        -3 dB cut-off of the single pass (the forward-backward pass is -6 dB there).
+    order : int
+        Butterworth order of the single pass.
+
+    Returns
+    -------
+    (F, M, 3) ndarray
+        Filtered positions, NaN exactly where ``markers`` was NaN.
+    """
+    markers = np.asarray(markers, dtype=float)
+    if markers.ndim != 3 or markers.shape[2] != 3:
+        raise ValueError(f"markers must have shape (F, M, 3), got {markers.shape}")
+    sos = _sos(cutoff_hz, rate, order)
+    out = markers.copy()
+    ok = np.isfinite(markers).all(axis=2)
+    full = ok.all(axis=0)
+    if full.any() and markers.shape[0] >= _MIN_RUN:
+        # markers with no gap at all go through one vectorised call
+        out[:, full] = _filt(markers[:, full], sos)
+    for m in np.flatnonzero(~full):
+        for start, stop in valid_runs(ok[:, m]):
+            if stop - start >= _MIN_RUN:
+                out[start:stop, m] = _filt(markers[start:stop, m], sos)
+    out[~ok] = np.nan
+    return out
+
+
+def _longest_block(markers: np.ndarray, max_frames: int) -> np.ndarray:
+    """The longest stretch of frames where the most markers are complete, as (N, 3K)."""
+    ok = np.isfinite(markers).all(axis=2)
+    best = np.zeros((0, 0))
+    for m in range(markers.shape[1]):
+        for start, stop in valid_runs(ok[:, m]):
+            if stop - start > best.shape[0]:
+                cols = ok[start:stop].all(axis=0)
+                best = markers[start:stop, cols].reshape(stop - start, -1)
+    if best.shape[0] > max_frames:
+        mid = best.shape[0] // 2
+        best = best[mid - max_frames // 2 : mid - max_frames // 2 + max_frames]
+    return best
+
+
+def choose_cutoff(
+    markers: np.ndarray,
+    rate: float,
+    *,
+    order: int = 4,
+    method: str = "autocorr",
+    min_hz: float = 2.0,
+    max_hz: float = 20.0,
+    step_hz: float = 0.5,
+    max_lag: int = 10,
+    max_frames: int = 4000,
+) -> float:
+    """Choose a low-pass cut-off for a take from its data.
+
+    ``"autocorr"`` (after Challis 1999): the cut-off whose residual ``x - lowpass(x)`` is closest
+    to white noise, judged by the sum of squared normalised autocorrelations at lags
+    1..``max_lag``, pooled over all coordinates. ``"residual"`` (Winter's residual analysis):
+    the lowest cut-off where the RMS residual falls to the noise level, estimated by the
+    intercept of a line fitted to the residual over the upper third of the candidates.
+
+    Parameters
+    ----------
+    markers : (F, M, 3) ndarray
+        Positions, NaN where missing; the longest complete stretch is analysed.
+    rate : float
+        Sample rate in Hz.
+
+    Returns
+    -------
+    float
+        The chosen cut-off in Hz (``max_hz`` clipped below Nyquist when the take is too short).
+    """
+    if method not in CUTOFF_METHODS:
+        raise ValueError(f"method must be one of {sorted(CUTOFF_METHODS)}, got {method!r}")
+    max_hz = min(max_hz, 0.45 * rate)
+    block = _longest_block(np.asarray(markers, dtype=float), max_frames)
+    if block.shape[0] < 4 * max_lag or block.shape[1] == 0 or max_hz <= min_hz:
+        return float(max_hz)
+    block = block - block.mean(axis=0)
+    candidates = np.arange(min_hz, max_hz + 1e-9, step_hz)
+    scores = np.empty(candidates.size)
+    for k, fc in enumerate(candidates):
+        res = block - _filt(block, _sos(fc, rate, order))
+        if method == "residual":
+            scores[k] = np.sqrt(np.mean(res**2))
+            continue
+        res = res - res.mean(axis=0)
+        var = (res**2).sum(axis=0)
+        var[var == 0] = np.inf
+        acf = np.stack([(res[lag:] * res[:-lag]).sum(axis=0) / var for lag in range(1, max_lag + 1)])
+        scores[k] = np.mean(np.sum(acf**2, axis=0))
+    if method == "autocorr":
+        return float(candidates[int(np.argmin(scores))])
+    tail = candidates >= candidates[0] + 2 * (candidates[-1] - candidates[0]) / 3
+    slope, intercept = np.polyfit(candidates[tail], scores[tail], 1)
+    below = np.flatnonzero(scores <= max(intercept, 0.0))
+    return float(candidates[below[0]] if below.size else candidates[-1])
