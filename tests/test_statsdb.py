@@ -1,0 +1,151 @@
+"""The statistics database: appends across runs, migrations, transactions."""
+
+from __future__ import annotations
+
+import sqlite3
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from pipeline import statsdb
+
+
+def _row(sentence: str, character: str = "tortoise", std: float = 0.03, **extra) -> dict:
+    return {"sentence": sentence, "character": character, "std": std, "max": 0.09,
+            "input_digest": f"d-{sentence}", "details": {"per_region": {"lips": {"std": std}}},
+            **extra}
+
+
+def _run(run_id: str, started_at: str) -> dict:
+    return {"run_id": run_id, "started_at": started_at, "command": "make corpus",
+            "manifest_digest": "m1", "code_version": "0.1.0"}
+
+
+def test_append_across_two_runs_keeps_both(tmp_path):
+    db = tmp_path / "qa" / "stats.sqlite"
+    statsdb.append_run(db, _run("r1", "2026-01-01T00:00:00Z"), [_row("S1"), _row("S2")])
+    statsdb.append_run(db, _run("r2", "2026-01-02T00:00:00Z"), [_row("S1", std=0.04)])
+    assert [r["run_id"] for r in statsdb.read_runs(db)] == ["r1", "r2"]
+    assert [r["n_takes"] for r in statsdb.read_runs(db)] == [2, 1]
+    rows = statsdb.read_take_stats(db)
+    assert [(r["run_id"], r["sentence"]) for r in rows] == [("r1", "S1"), ("r1", "S2"), ("r2", "S1")]
+    assert statsdb.read_take_stats(db, "r2")[0]["std"] == 0.04
+    assert rows[0]["details"] == {"per_region": {"lips": {"std": 0.03}}}
+
+
+def test_same_run_id_replaces_only_that_run(tmp_path):
+    db = tmp_path / "stats.sqlite"
+    statsdb.append_run(db, _run("r1", "2026-01-01"), [_row("S1")])
+    statsdb.append_run(db, _run("r2", "2026-01-02"), [_row("S1"), _row("S2")],
+                       [{"check": "regression", "severity": "error", "message": "m"}])
+    statsdb.append_run(db, _run("r2", "2026-01-02"), [_row("S3")])  # the QA item retried
+    assert [r["sentence"] for r in statsdb.read_take_stats(db, "r2")] == ["S3"]
+    assert [r["sentence"] for r in statsdb.read_take_stats(db, "r1")] == ["S1"]
+    assert statsdb.read_flags(db, "r2") == []
+
+
+def test_schema_version_and_wal(tmp_path):
+    db = tmp_path / "stats.sqlite"
+    statsdb.connect(db).close()
+    conn = sqlite3.connect(db)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == statsdb.SCHEMA_VERSION == 2
+    assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+    conn.close()
+
+
+def test_migration_from_version_1_keeps_rows(tmp_path):
+    db = tmp_path / "stats.sqlite"
+    conn = statsdb.connect(db, target_version=1)
+    conn.execute("INSERT INTO runs (run_id, started_at) VALUES ('old', '2025-12-31')")
+    conn.execute("INSERT INTO take_stats (run_id, sentence, character, std) "
+                 "VALUES ('old', 'S1', 'human', 0.5)")
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 1
+    assert "qa_flags" not in {r[0] for r in conn.execute("SELECT name FROM sqlite_master")}
+    conn.close()
+
+    statsdb.append_run(db, _run("new", "2026-01-01"), [_row("S1", missing_share=0.1)],
+                       [{"check": "sync_confidence", "severity": "warning", "message": "low",
+                         "sentence": "S1", "character": "tortoise", "value": 0.2, "limit": 0.5}])
+    conn = sqlite3.connect(db)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+    conn.close()
+    old = statsdb.read_take_stats(db, "old")
+    assert old[0]["std"] == 0.5 and old[0]["missing_share"] is None
+    assert statsdb.read_take_stats(db, "new")[0]["missing_share"] == 0.1
+    assert statsdb.read_flags(db, "new")[0]["limit_value"] == 0.5
+
+
+def test_newer_schema_is_refused(tmp_path):
+    db = tmp_path / "stats.sqlite"
+    conn = sqlite3.connect(db)
+    conn.execute("PRAGMA user_version = 99")
+    conn.close()
+    with pytest.raises(ValueError, match="schema version 99 is newer"):
+        statsdb.connect(db)
+
+
+def test_exception_mid_insert_leaves_no_rows_of_that_run(tmp_path):
+    db = tmp_path / "stats.sqlite"
+    statsdb.append_run(db, _run("r1", "2026-01-01"), [_row("S1")])
+    bad = [_row("S1"), _row("S2"), {"character": "tortoise", "std": 1.0}]  # no sentence
+    with pytest.raises(ValueError, match="'sentence' and 'character'"):
+        statsdb.append_run(db, _run("r2", "2026-01-02"), bad)
+    assert [r["run_id"] for r in statsdb.read_runs(db)] == ["r1"]
+    assert [r["run_id"] for r in statsdb.read_take_stats(db)] == ["r1"]
+    # A bad flag after all rows were inserted rolls the rows back too.
+    with pytest.raises(ValueError, match="flag"):
+        statsdb.append_run(db, _run("r2", "2026-01-02"), [_row("S1")], [{"check": "x"}])
+    assert statsdb.read_take_stats(db, "r2") == []
+
+
+def test_killed_process_mid_insert_leaves_no_rows(tmp_path):
+    db = tmp_path / "stats.sqlite"
+    statsdb.append_run(db, _run("r1", "2026-01-01"), [_row("S1")])
+    script = textwrap.dedent(f"""
+        import os
+        from collections.abc import Mapping
+        from pipeline import statsdb
+
+        class Dies(Mapping):
+            def __getitem__(self, key):
+                os._exit(9)  # the process is killed while the transaction is open
+            def __iter__(self):
+                return iter(["sentence"])
+            def __len__(self):
+                return 1
+
+        rows = [{{"sentence": f"S{{i}}", "character": "c", "std": 1.0}} for i in range(50)]
+        statsdb.append_run({str(db)!r}, {{"run_id": "killed"}}, [*rows, Dies()])
+    """)
+    root = Path(__file__).resolve().parents[1]
+    proc = subprocess.run([sys.executable, "-c", script], cwd=root, check=False)
+    assert proc.returncode == 9
+    assert [r["run_id"] for r in statsdb.read_runs(db)] == ["r1"]
+    assert len(statsdb.read_take_stats(db)) == 1
+
+
+def test_previous_row_matches_input_digest(tmp_path):
+    db = tmp_path / "stats.sqlite"
+    statsdb.append_run(db, _run("r1", "2026-01-01"), [_row("S1", std=0.1)])
+    statsdb.append_run(db, _run("r2", "2026-01-02"), [_row("S1", std=0.2, input_digest="other")])
+    statsdb.append_run(db, _run("r3", "2026-01-03"), [_row("S1", std=0.3)])
+    conn = statsdb.connect(db)
+    try:
+        prev = statsdb.previous_row(conn, sentence="S1", character="tortoise",
+                                    input_digest="d-S1", exclude_run="r4")
+        assert prev["run_id"] == "r3" and prev["std"] == 0.3
+        prev = statsdb.previous_row(conn, sentence="S1", character="tortoise",
+                                    input_digest="d-S1", exclude_run="r3")
+        assert prev["run_id"] == "r1"
+        assert statsdb.previous_row(conn, sentence="S9", character="tortoise",
+                                    input_digest="d-S1") is None
+    finally:
+        conn.close()
+
+
+def test_run_without_id_is_refused(tmp_path):
+    with pytest.raises(ValueError, match="run_id"):
+        statsdb.append_run(tmp_path / "s.sqlite", {}, [])
