@@ -1,0 +1,295 @@
+"""Command line: ``python -m pipeline <command>``.
+
+Corpus commands (``run``, ``plan``, ``validate``, ``nightly``) take the selectors CHARACTER,
+SENTENCES, STAGE, ITEMS and FORCE as options. Single-item commands (``inspect``, ``clean``,
+``align``, ``stats``, ``mos``, ``character check``, ``character init``) print a human report, or
+one JSON object with ``--json``; on failure they print the cause (``{"error": ...}`` with
+``--json``) and exit non-zero.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import PipelineError
+from pipeline.manifests import PROJECT_ROOT
+
+__all__ = ["main"]
+
+
+def _split(value: str | None) -> list[str] | None:
+    if value is None or not value.strip():
+        return None
+    return [v.strip() for v in value.split(",") if v.strip()]
+
+
+def _add_corpus_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--corpus", type=Path, default=Path(os.environ.get("CORPUS") or PROJECT_ROOT / "manifests" / "corpus.yaml"),
+                   help="corpus manifest (default manifests/corpus.yaml, the embedded sample)")
+    p.add_argument("--stages-dir", type=Path, default=None, help="stage manifests folder (default manifests/stages)")
+    p.add_argument("--build", type=Path, default=PROJECT_ROOT / "build", help="cache and run records (default build/)")
+    p.add_argument("--out", type=Path, default=None, help="deliverables folder (default: the manifest's, else out/)")
+    p.add_argument("--character", default=None, help="only these characters (comma-separated)")
+    p.add_argument("--sentences", default=None, help="only these sentences: ids or ranges, e.g. S0001-S0005,S0009 or 1-5")
+    p.add_argument("--stage", default=None, help="only these stages (and what they need upstream)")
+    p.add_argument("--items", default=None, help="only these items (and their dependents), e.g. clean/T003")
+    p.add_argument("--force", action="store_true", help="rerun the selected items even when cached")
+
+
+def _options(args: argparse.Namespace, argv: list[str]):
+    from pipeline.planner import Selection, parse_sentence_selector
+    from pipeline.runner import RunOptions
+
+    sentences = None
+    if args.sentences:
+        from pipeline.manifests import load_yaml
+
+        doc = load_yaml(args.corpus.resolve())
+        known = [s["id"] for s in (doc.get("sentences") or [])] if isinstance(doc, dict) else []
+        sentences = parse_sentence_selector(args.sentences, known)
+    selection = Selection(
+        characters=_split(args.character), sentences=sentences, stages=_split(args.stage),
+        items=_split(args.items), force=bool(args.force),
+    )
+    return RunOptions(
+        corpus=args.corpus.resolve(), stages_dir=args.stages_dir, build_dir=args.build.resolve(),
+        output_dir=args.out.resolve() if args.out else None, selection=selection,
+        scheduler=getattr(args, "scheduler", "local"), workers=getattr(args, "workers", None),
+        wait_for_lock=getattr(args, "wait", False), argv=argv,
+    )
+
+
+def _cmd_run(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline.runner import run_corpus
+
+    return run_corpus(_options(args, argv))
+
+
+def _cmd_nightly(args: argparse.Namespace, argv: list[str]) -> int:
+    args.character = None
+    return _cmd_run(args, argv)
+
+
+def _cmd_plan(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline.runner import plan_corpus
+
+    plan, _corpus = plan_corpus(_options(args, argv))
+    rows = [{"item": i.item, "state": "cached" if i.cached else "to-run", "reason": i.reason or "cached", "key": i.key}
+            for i in plan.items.values()]
+    if args.json:
+        print(json.dumps({"items": rows, "notes": plan.notes}, indent=1))
+        return 0
+    for note in plan.notes:
+        print(f"note: {note}")
+    width = max((len(r["item"]) for r in rows), default=10)
+    for r in rows:
+        print(f"{r['item']:<{width}}  {r['state']:<7}  {'' if r['state'] == 'cached' else r['reason']}")
+    to_run = sum(r["state"] == "to-run" for r in rows)
+    print(f"{len(rows)} items: {len(rows) - to_run} cached, {to_run} to run")
+    return 0
+
+
+def _cmd_validate(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline.manifests import load_corpus, load_stages
+    from pipeline.planner import _load_character
+    from pipeline.runner import ensure_sample
+
+    ensure_sample(args.corpus.resolve())
+    corpus = load_corpus(args.corpus, check_files=True)
+    stages = load_stages(args.stages_dir)
+    problems = []
+    for name, path in corpus.characters.items():
+        _doc, error = _load_character(name, path)
+        if error is not None:
+            problems.append(error["message"])
+    result = {"corpus": str(corpus.file), "sentences": len(corpus.sentences), "takes": len(corpus.takes),
+              "characters": list(corpus.characters), "stages": list(stages), "errors": problems}
+    if args.json:
+        print(json.dumps(result, indent=1))
+    else:
+        print(f"{corpus.file}: {len(corpus.sentences)} sentences, {len(corpus.takes)} takes, "
+              f"characters {', '.join(corpus.characters)}; {len(stages)} stages: {', '.join(stages)}")
+        for p in problems:
+            print(f"error: {p}")
+        print("all manifests valid" if not problems else f"{len(problems)} manifest error(s)")
+    return 1 if problems else 0
+
+
+def _single(args: argparse.Namespace, compute: Callable[[], dict[str, Any]],
+            fmt: Callable[[dict[str, Any]], str]) -> int:
+    """Run a single-item command: JSON or human output; errors are reported, never raised."""
+    try:
+        result = compute()
+    except (PipelineError, OSError, ValueError) as exc:
+        error = {"error": str(exc), "type": type(exc).__name__, "file": getattr(exc, "file", None) or getattr(exc, "filename", None)}
+        if args.json:
+            print(json.dumps(error))
+        else:
+            print(f"error: {exc}", file=sys.stderr)
+        return 1
+    if args.json:
+        print(json.dumps(result, indent=1, sort_keys=True, default=_json_default))
+    else:
+        print(fmt(result))
+    return 1 if isinstance(result, dict) and result.get("error") else 0
+
+
+def _json_default(obj: Any) -> Any:
+    import numpy as np
+
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    return str(obj)
+
+
+def _pretty(d: dict[str, Any]) -> str:
+    return json.dumps(d, indent=1, sort_keys=True, default=_json_default)
+
+
+def _cmd_inspect(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline import inspect as insp
+
+    fmt = getattr(insp, "format_inspection", _pretty)
+    return _single(args, lambda: insp.inspect_path(args.path), fmt)
+
+
+def _cmd_clean(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline import clean_cli
+
+    params = json.loads(args.params) if args.params else None
+    head = _split(args.head_labels)
+    return _single(args, lambda: clean_cli.clean_file(args.input, args.output, params, head_labels=head),
+                   getattr(clean_cli, "format_report", _pretty))
+
+
+def _cmd_align(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline import align_cli
+
+    params = json.loads(args.params) if args.params else None
+    return _single(args, lambda: align_cli.align_files(args.c3d, args.wav, params, sentences=_split(args.sentences)),
+                   getattr(align_cli, "format_alignment", _pretty))
+
+
+def _cmd_stats(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline import stats_cli
+
+    return _single(args, lambda: stats_cli.stats_from_csv(args.table), getattr(stats_cli, "format_stats", _pretty))
+
+
+def _cmd_mos(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline import stats_cli
+
+    return _single(args, lambda: stats_cli.mos_from_csv(args.ratings), getattr(stats_cli, "format_mos", _pretty))
+
+
+def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline import characters
+
+    if args.action == "check":
+        return _single(args, lambda: characters.check_character(args.path),
+                       getattr(characters, "format_check", _pretty))
+    out = args.out or Path(args.path).with_suffix(".yaml")
+    return _single(args, lambda: {"manifest": str(characters.init_character(args.path, out, name=args.name))},
+                   lambda d: f"wrote {d['manifest']}")
+
+
+def _cmd_sample(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline import sample_corpus
+
+    manifest = sample_corpus.generate_corpus(args.out_dir, n_sentences=args.sentences, seed=args.seed,
+                                             drift_ppm=args.drift_ppm)
+    print(f"corpus manifest: {manifest}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m pipeline", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    for name, helptext in (("run", "run the corpus: plan, schedule, publish to out/"),
+                           ("nightly", "run every character, recomputing only what changed")):
+        p = sub.add_parser(name, help=helptext)
+        _add_corpus_options(p)
+        p.add_argument("--scheduler", default=os.environ.get("SCHEDULER") or "local",
+                       help="local (default: a LocalCluster, one process per core), sync, or tcp://host:8786")
+        p.add_argument("--workers", type=int, default=None, help="worker processes of the local cluster")
+        p.add_argument("--wait", action="store_true", help="wait for another run's lock instead of refusing")
+        p.set_defaults(func=_cmd_run if name == "run" else _cmd_nightly)
+
+    p = sub.add_parser("plan", help="dry run: every item as cached or to-run, with the reason")
+    _add_corpus_options(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_plan)
+
+    p = sub.add_parser("validate", help="validate every manifest against its schema, and the files they name")
+    _add_corpus_options(p)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_validate)
+
+    p = sub.add_parser("inspect", help="what ingest reads from a C3D or WAV file")
+    p.add_argument("path", type=Path)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_inspect)
+
+    p = sub.add_parser("clean", help="clean one C3D take outside a corpus")
+    p.add_argument("input", type=Path)
+    p.add_argument("output", type=Path)
+    p.add_argument("--head-labels", default=None, help="comma-separated head marker labels (enables stabilisation)")
+    p.add_argument("--params", default=None, help="JSON object of clean parameters (defaults: manifests/stages/clean.yaml)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_clean)
+
+    p = sub.add_parser("align", help="offset, drift, confidence and segments of a take and its WAV")
+    p.add_argument("c3d", type=Path)
+    p.add_argument("wav", type=Path)
+    p.add_argument("--sentences", default=None, help="comma-separated sentence ids spoken in the take")
+    p.add_argument("--params", default=None, help="JSON object of align parameters")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_align)
+
+    p = sub.add_parser("stats", help="statistics of a displacement table (CSV)")
+    p.add_argument("table", type=Path)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_stats)
+
+    p = sub.add_parser("mos", help="mean opinion score from reviewers' ratings (CSV)")
+    p.add_argument("ratings", type=Path)
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_mos)
+
+    p = sub.add_parser("character", help="check a character manifest, or make one for any mesh")
+    p.add_argument("action", choices=("check", "init"))
+    p.add_argument("path", type=Path, help="character manifest (check) or mesh file (init)")
+    p.add_argument("--out", type=Path, default=None, help="init: manifest to write")
+    p.add_argument("--name", default=None, help="init: character name")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_character)
+
+    p = sub.add_parser("sample", help="generate a synthetic corpus (the sample, or larger for benchmarks)")
+    p.add_argument("out_dir", type=Path)
+    p.add_argument("--sentences", type=int, default=10)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--drift-ppm", type=float, default=0.0)
+    p.set_defaults(func=_cmd_sample)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser().parse_args(argv)
+    try:
+        return int(args.func(args, ["python -m pipeline", *argv]) or 0)
+    except PipelineError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1

@@ -1,0 +1,266 @@
+"""Reading and validating manifests: the corpus, the stages and the characters it names.
+
+Every manifest is validated against its JSON Schema in ``schemas/`` before anything runs; an
+error names the file, the key path and what was expected (:class:`~pipeline.errors.ManifestError`).
+Paths inside manifests are relative to the manifest's own folder and are resolved here, once.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import cache
+from pathlib import Path
+from typing import Any
+
+import jsonschema
+import yaml
+
+from pipeline import markerset
+from pipeline.errors import ManifestError
+
+__all__ = [
+    "PROJECT_ROOT",
+    "Corpus",
+    "StageSpec",
+    "load_corpus",
+    "load_stages",
+    "load_yaml",
+    "resolve_character_path",
+    "validate",
+]
+
+PROJECT_ROOT = Path(__file__).resolve().parents[1]
+SCHEMAS_DIR = PROJECT_ROOT / "schemas"
+DEFAULT_STAGES_DIR = PROJECT_ROOT / "manifests" / "stages"
+DEFAULT_CHARACTERS_DIR = PROJECT_ROOT / "manifests" / "characters"
+
+
+@dataclass(frozen=True)
+class StageSpec:
+    """One stage manifest, validated."""
+
+    name: str
+    version: int
+    implementation: str
+    partition: str
+    inputs: dict[str, dict[str, Any]]
+    parameters: dict[str, Any]
+    outputs: tuple[str, ...]
+    publish: dict[str, str]
+    cache: bool
+    file: Path
+    description: str = ""
+
+    def upstream(self) -> list[str]:
+        return [spec["stage"] for spec in self.inputs.values() if "stage" in spec]
+
+
+@dataclass(frozen=True)
+class Corpus:
+    """The corpus manifest, validated, with every path made absolute."""
+
+    file: Path
+    name: str
+    sentences: dict[str, dict[str, Any]]          # id -> {"id", "text"}, in manifest order
+    takes: dict[str, dict[str, Any]]              # id -> take entry (paths absolute)
+    sentence_take: dict[str, str]                 # sentence id -> take id
+    markerset: dict[str, Any]
+    characters: dict[str, Path]                   # name -> character manifest path
+    output_dir: Path
+    output: dict[str, Any]
+    stage_parameters: dict[str, dict[str, Any]]
+    sample: dict[str, Any] | None = None
+    raw: dict[str, Any] = field(default_factory=dict)
+
+
+def load_yaml(path: Path) -> Any:
+    """Parse a YAML file; a syntax error becomes a ManifestError naming the line."""
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ManifestError(path, "", f"cannot read manifest: {exc.strerror or exc}") from exc
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ManifestError(path, where, f"invalid YAML: {problem}") from exc
+
+
+@cache
+def _schema(name: str) -> dict[str, Any]:
+    return json.loads((SCHEMAS_DIR / name).read_text())
+
+
+def _key_path(parts: Any) -> str:
+    out = ""
+    for part in parts:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out or "(top level)"
+
+
+def validate(document: Any, schema_name: str, file: Path) -> None:
+    """Validate ``document`` against ``schemas/<schema_name>``; raise on the first error.
+
+    The error reported is jsonschema's most relevant one, with the key path in dotted form
+    (``takes[3].c3d``) and what the schema expected.
+    """
+    validator = jsonschema.Draft202012Validator(_schema(schema_name))
+    errors = sorted(validator.iter_errors(document), key=lambda e: list(e.absolute_path))
+    if not errors:
+        return
+    error = jsonschema.exceptions.best_match(errors)
+    path = list(error.absolute_path)
+    if error.validator == "additionalProperties":
+        allowed = sorted(error.schema.get("properties", {}))
+        extra = sorted(set(error.instance) - set(allowed)) if isinstance(error.instance, dict) else []
+        reason = f"unknown key {', '.join(map(repr, extra))}; expected one of {', '.join(allowed)}"
+        if extra:
+            path = [*path, extra[0]]
+    elif error.validator == "required":
+        reason = f"missing required key: {error.message.split(' ')[0]}"
+    elif error.validator == "type":
+        reason = f"expected {error.validator_value}, got {type(error.instance).__name__} {error.instance!r}"
+    else:
+        reason = error.message
+    raise ManifestError(file, _key_path(path), reason)
+
+
+def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
+    """Every ``*.yaml`` in the stages folder, validated and checked for consistency."""
+    stages_dir = Path(stages_dir or DEFAULT_STAGES_DIR)
+    specs: dict[str, StageSpec] = {}
+    for file in sorted(stages_dir.glob("*.yaml")):
+        doc = load_yaml(file)
+        validate(doc, "stage.schema.json", file)
+        if doc["name"] != file.stem:
+            raise ManifestError(file, "name", f"stage name {doc['name']!r} must equal the file name {file.stem!r}")
+        specs[doc["name"]] = StageSpec(
+            name=doc["name"],
+            version=doc["version"],
+            implementation=doc["implementation"],
+            partition=doc["partition"],
+            inputs=doc.get("inputs") or {},
+            parameters=doc.get("parameters") or {},
+            outputs=tuple(doc["outputs"]),
+            publish=doc.get("publish") or {},
+            cache=doc.get("cache", True),
+            file=file,
+            description=doc.get("description", ""),
+        )
+    for spec in specs.values():
+        for name, source in spec.inputs.items():
+            upstream = source.get("stage")
+            if upstream is not None and upstream not in specs:
+                raise ManifestError(spec.file, f"inputs.{name}.stage", f"unknown stage {upstream!r}; known: {', '.join(sorted(specs))}")
+            if upstream is not None and specs[upstream].partition == "corpus" and spec.partition != "corpus":
+                raise ManifestError(spec.file, f"inputs.{name}.stage", "only corpus stages may depend on a corpus stage")
+    return specs
+
+
+def resolve_character_path(entry: str, base: Path, characters_dir: Path | None = None) -> Path:
+    """A character given by name (``serpent``) or by a manifest path relative to ``base``."""
+    if entry.endswith((".yaml", ".yml")) or "/" in entry:
+        return (base / entry).resolve()
+    return (Path(characters_dir or DEFAULT_CHARACTERS_DIR) / f"{entry}.yaml").resolve()
+
+
+def load_corpus(
+    path: Path,
+    *,
+    check_files: bool = True,
+    characters_dir: Path | None = None,
+    output_dir: Path | None = None,
+) -> Corpus:
+    """Load and validate the corpus manifest at ``path``.
+
+    Checks beyond the schema, each naming its key path: sentence and take ids are unique, every
+    sentence a take lists exists and is spoken in exactly one take, ``ranges`` has one entry per
+    sentence, every named character has a manifest, and (with ``check_files``) every C3D and WAV
+    file exists.
+    """
+    path = Path(path).resolve()
+    doc = load_yaml(path)
+    validate(doc, "corpus.schema.json", path)
+    base = path.parent
+
+    sentences: dict[str, dict[str, Any]] = {}
+    for i, sentence in enumerate(doc["sentences"]):
+        if sentence["id"] in sentences:
+            raise ManifestError(path, f"sentences[{i}].id", f"duplicate sentence id {sentence['id']!r}")
+        sentences[sentence["id"]] = {"id": sentence["id"], "text": sentence["text"]}
+
+    takes: dict[str, dict[str, Any]] = {}
+    sentence_take: dict[str, str] = {}
+    for i, take in enumerate(doc["takes"]):
+        where = f"takes[{i}]"
+        if take["id"] in takes:
+            raise ManifestError(path, f"{where}.id", f"duplicate take id {take['id']!r}")
+        for j, sid in enumerate(take["sentences"]):
+            if sid not in sentences:
+                raise ManifestError(path, f"{where}.sentences[{j}]", f"unknown sentence id {sid!r}")
+            if sid in sentence_take:
+                raise ManifestError(path, f"{where}.sentences[{j}]", f"sentence {sid!r} is already in take {sentence_take[sid]!r}")
+            sentence_take[sid] = take["id"]
+        ranges = take.get("ranges")
+        if ranges is not None and len(ranges) != len(take["sentences"]):
+            raise ManifestError(path, f"{where}.ranges", f"expected {len(take['sentences'])} ranges (one per sentence), got {len(ranges)}")
+        entry = {
+            "id": take["id"],
+            "c3d": str((base / take["c3d"]).resolve()),
+            "wav": str((base / take["wav"]).resolve()),
+            "sentences": list(take["sentences"]),
+            "ranges": ranges,
+            "offset_ms": take.get("offset_ms"),
+            "neutral_frame": take.get("neutral_frame"),
+        }
+        if check_files:
+            for key in ("c3d", "wav"):
+                if not Path(entry[key]).is_file():
+                    raise ManifestError(path, f"{where}.{key}", f"file not found: {entry[key]}")
+        takes[take["id"]] = entry
+
+    ms = doc.get("markerset") or {}
+    labels = list(ms.get("labels", markerset.LABELS))
+    head = list(ms.get("head", [h for h in markerset.HEAD if h in labels]))
+    for j, label in enumerate(head):
+        if label not in labels:
+            raise ManifestError(path, f"markerset.head[{j}]", f"head marker {label!r} is not in markerset.labels")
+    groups = dict(ms.get("groups") or {})
+    groups.setdefault("lips", [m for m in markerset.LIPS if m in labels])
+    groups.setdefault("mouth13", [m for m in markerset.MOUTH13 if m in labels])
+    marker_info = {"labels": labels, "head": head, "groups": groups}
+
+    characters: dict[str, Path] = {}
+    for i, entry_name in enumerate(doc.get("characters") or []):
+        char_path = resolve_character_path(entry_name, base, characters_dir)
+        if not char_path.is_file():
+            raise ManifestError(path, f"characters[{i}]", f"no character manifest for {entry_name!r} (looked for {char_path})")
+        characters[char_path.stem] = char_path
+
+    output = dict(doc.get("output") or {})
+    if output_dir is None:
+        output_dir = (base / output["dir"]).resolve() if "dir" in output else PROJECT_ROOT / "out"
+    output.setdefault("fps", 25)
+    output.setdefault("audio_rate", 16000)
+
+    sample = doc.get("sample")
+    if sample is not None:
+        sample = {**sample, "dir": str((base / sample["dir"]).resolve())}
+
+    return Corpus(
+        file=path,
+        name=doc["corpus"],
+        sentences=sentences,
+        takes=takes,
+        sentence_take=sentence_take,
+        markerset=marker_info,
+        characters=characters,
+        output_dir=Path(output_dir).resolve(),
+        output=output,
+        stage_parameters=dict(doc.get("stage_parameters") or {}),
+        sample=sample,
+        raw=doc,
+    )

@@ -1,0 +1,399 @@
+"""Expanding manifests into work items, with cache keys and the reason each item must run.
+
+An item is one stage on one partition, named ``<stage>/<partition path>``: ``clean/T003``,
+``rig/serpent``, ``retarget/serpent/S0042``, ``qa/corpus``. Its cache key is the sha256 of
+canonical JSON over the stage name and version, its resolved parameters, the partition and its
+manifest entry, the digests of its inputs (content hashes of source files, keys of upstream items)
+and the versions of the key libraries. Items exchange paths and small metadata only.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.metadata
+import json
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pipeline.errors import InputError, ManifestError, PipelineError
+from pipeline.manifests import Corpus, StageSpec, load_yaml, validate
+from pipeline.state import StateDB
+
+__all__ = ["Item", "Plan", "Selection", "library_versions", "make_plan", "parse_sentence_selector"]
+
+KEY_LIBRARIES = ("numpy", "scipy", "ezc3d", "usd-core", "OpenEXR")
+PARTITIONS = frozenset({"take", "character", "sentence_character", "corpus"})
+
+
+@dataclass
+class Item:
+    """One work item: everything a worker needs, as plain data (picklable, small)."""
+
+    item: str
+    stage: str
+    implementation: str
+    partition_kind: str
+    partition: dict[str, str]
+    params: dict[str, Any]
+    inputs: dict[str, Any]          # name -> {"path": str} | {"item": id} | {"items": [ids]}
+    upstream: list[str]
+    key: str
+    parts: dict[str, Any]
+    artifact: str
+    outputs: list[str]
+    publish: dict[str, str]
+    output_dir: str
+    context: dict[str, Any]
+    cache: bool = True
+    reason: str = ""                # why it must run; "" when cached
+    cached: bool = False
+    plan_error: dict[str, Any] | None = None
+
+    def spec(self) -> dict[str, Any]:
+        """The part a worker needs."""
+        return {
+            "item": self.item, "stage": self.stage, "implementation": self.implementation,
+            "partition": self.partition, "params": self.params, "inputs": self.inputs,
+            "key": self.key, "parts": self.parts, "artifact": self.artifact, "outputs": self.outputs,
+            "publish": self.publish, "output_dir": self.output_dir, "context": self.context,
+            "cache": self.cache, "force": self.reason in ("forced", "upstream forced"),
+        }
+
+
+@dataclass
+class Selection:
+    characters: list[str] | None = None
+    sentences: list[str] | None = None
+    stages: list[str] | None = None
+    items: list[str] | None = None
+    force: bool = False
+
+
+@dataclass
+class Plan:
+    items: dict[str, Item] = field(default_factory=dict)   # in dependency order
+    notes: list[str] = field(default_factory=list)
+
+    def to_run(self) -> list[Item]:
+        return [it for it in self.items.values() if not it.cached]
+
+
+def library_versions() -> dict[str, str]:
+    versions = {}
+    for name in KEY_LIBRARIES:
+        try:
+            versions[name] = importlib.metadata.version(name)
+        except importlib.metadata.PackageNotFoundError:
+            versions[name] = "absent"
+    return versions
+
+
+def _digest(obj: Any) -> str:
+    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
+
+
+def parse_sentence_selector(text: str, known: list[str]) -> list[str]:
+    """``S0001,S0003`` or ranges ``S0001-S0005`` or ``1-5`` (1-based positions in the corpus)."""
+    chosen: list[str] = []
+    index = {sid: i for i, sid in enumerate(known)}
+    for token in filter(None, (t.strip() for t in text.split(","))):
+        match = re.fullmatch(r"(\S+?)-(\S+)", token)
+        if match and token not in index:
+            lo, hi = match.groups()
+            if lo.isdigit() and hi.isdigit():
+                a, b = int(lo) - 1, int(hi) - 1
+            elif lo in index and hi in index:
+                a, b = index[lo], index[hi]
+            else:
+                raise ValueError(f"SENTENCES: unknown range {token!r}")
+            chosen.extend(known[a : b + 1])
+        elif token.isdigit() and token not in index:
+            chosen.append(known[int(token) - 1])
+        elif token in index:
+            chosen.append(token)
+        else:
+            raise ValueError(f"SENTENCES: unknown sentence {token!r}")
+    return list(dict.fromkeys(chosen))
+
+
+def _stage_order(stages: dict[str, StageSpec]) -> list[str]:
+    order: list[str] = []
+    state: dict[str, int] = {}
+
+    def visit(name: str, chain: list[str]) -> None:
+        if state.get(name) == 2:
+            return
+        if state.get(name) == 1:
+            raise ManifestError(stages[name].file, "inputs", f"dependency cycle: {' -> '.join([*chain, name])}")
+        state[name] = 1
+        for up in stages[name].upstream():
+            visit(up, [*chain, name])
+        state[name] = 2
+        order.append(name)
+
+    for name in sorted(stages):
+        visit(name, [])
+    return order
+
+
+def _load_character(name: str, path: Path) -> tuple[dict[str, Any], dict[str, Any] | None]:
+    """The character manifest as a dict with paths resolved, or a plan-time error."""
+    try:
+        doc = load_yaml(path)
+        schema = Path(__file__).resolve().parents[1] / "schemas" / "character.schema.json"
+        if schema.is_file():
+            validate(doc, "character.schema.json", path)
+        if not isinstance(doc, dict) or not isinstance(doc.get("mesh"), str):
+            raise ManifestError(path, "mesh", "expected the mesh file name (a string)")
+        mesh = (path.parent / doc["mesh"]).resolve()
+        return {**doc, "name": name, "manifest": str(path), "mesh": str(mesh)}, None
+    except PipelineError as exc:
+        return {"name": name, "manifest": str(path)}, exc.to_dict()
+
+
+def make_plan(
+    corpus: Corpus,
+    stages: dict[str, StageSpec],
+    state: StateDB,
+    *,
+    build_dir: Path,
+    selection: Selection | None = None,
+    run_id: str = "",
+) -> Plan:
+    """Expand the manifests into items in dependency order, with keys and run reasons."""
+    sel = selection or Selection()
+    plan = Plan()
+    libs = library_versions()
+    previous = state.items()
+
+    sentence_ids = [sid for sid in corpus.sentences if sid in corpus.sentence_take]
+    unrecorded = [sid for sid in corpus.sentences if sid not in corpus.sentence_take]
+    if unrecorded:
+        plan.notes.append(f"{len(unrecorded)} sentence(s) are in no take and are skipped: {', '.join(unrecorded[:5])}")
+    if sel.sentences is not None:
+        sentence_ids = [sid for sid in sentence_ids if sid in set(sel.sentences)]
+    take_ids = [tid for tid in corpus.takes if any(corpus.sentence_take.get(s) == tid for s in sentence_ids)]
+    if sel.sentences is None:
+        take_ids = list(corpus.takes)
+
+    character_names = list(corpus.characters)
+    if sel.characters is not None:
+        unknown = [c for c in sel.characters if c not in corpus.characters]
+        if unknown:
+            raise ManifestError(corpus.file, "characters", f"CHARACTER {', '.join(unknown)} is not in this corpus; known: {', '.join(character_names)}")
+        character_names = [c for c in character_names if c in sel.characters]
+
+    characters: dict[str, dict[str, Any]] = {}
+    character_errors: dict[str, dict[str, Any]] = {}
+    for name in character_names:
+        characters[name], error = _load_character(name, corpus.characters[name])
+        if error is not None:
+            character_errors[name] = error
+
+    wanted_stages = set(stages)
+    if sel.stages is not None:
+        unknown = [s for s in sel.stages if s not in stages]
+        if unknown:
+            raise ManifestError(corpus.file, "", f"STAGE {', '.join(unknown)} unknown; stages: {', '.join(sorted(stages))}")
+        wanted_stages = set()
+        todo = list(sel.stages)
+        while todo:
+            name = todo.pop()
+            if name not in wanted_stages:
+                wanted_stages.add(name)
+                todo.extend(stages[name].upstream())
+
+    def partitions(kind: str) -> list[dict[str, str]]:
+        if kind == "take":
+            return [{"take": t} for t in take_ids]
+        if kind == "character":
+            return [{"character": c} for c in character_names]
+        if kind == "sentence_character":
+            return [{"character": c, "sentence": s, "take": corpus.sentence_take[s]}
+                    for c in character_names for s in sentence_ids]
+        return [{}]
+
+    def partition_path(kind: str, part: dict[str, str]) -> str:
+        if kind == "take":
+            return part["take"]
+        if kind == "character":
+            return part["character"]
+        if kind == "sentence_character":
+            return f"{part['character']}/{part['sentence']}"
+        return "corpus"
+
+    by_stage: dict[str, list[Item]] = {}
+    corpus_context = {
+        "run_id": run_id,
+        "output_dir": str(corpus.output_dir),
+        "corpus": corpus.name,
+        "manifest": str(corpus.file),
+        "sentences": [corpus.sentences[s] for s in sentence_ids],
+        "takes": [corpus.takes[t] for t in take_ids],
+        "characters": character_names,
+        "output": corpus.output,
+    }
+
+    for stage_name in _stage_order(stages):
+        if stage_name not in wanted_stages:
+            continue
+        spec = stages[stage_name]
+        items_here: list[Item] = []
+        for part in partitions(spec.partition):
+            pid = f"{stage_name}/{partition_path(spec.partition, part)}"
+            params = {**spec.parameters, **corpus.stage_parameters.get(stage_name, {})}
+            context: dict[str, Any] = {"markerset": corpus.markerset, "output": corpus.output}
+            key_context: dict[str, Any] = {}
+            plan_error: dict[str, Any] | None = None
+            if "take" in part:
+                take = corpus.takes[part["take"]]
+                context["take"] = take
+                key_context["take"] = {k: v for k, v in take.items() if k not in ("c3d", "wav")}
+            if "sentence" in part:
+                context["sentence"] = corpus.sentences[part["sentence"]]
+                key_context["sentence"] = context["sentence"]
+            if "character" in part:
+                character = characters[part["character"]]
+                context["character"] = character
+                overrides = (character.get("parameters") or {}).get(stage_name, {})
+                params = {**params, **overrides}
+                if part["character"] in character_errors:
+                    plan_error = character_errors[part["character"]]
+            if spec.partition == "corpus":
+                context["corpus"] = corpus_context
+                key_context["corpus"] = {k: corpus_context[k] for k in ("sentences", "takes", "characters")}
+                key_context["corpus"]["takes"] = [{k: v for k, v in t.items() if k not in ("c3d", "wav")} for t in corpus_context["takes"]]
+            else:
+                key_context["output"] = corpus.output
+
+            inputs: dict[str, Any] = {}
+            input_digests: dict[str, Any] = {}
+            upstream: list[str] = []
+            for name, source in spec.inputs.items():
+                if "source" in source:
+                    owner, _, field_name = source["source"].partition(".")
+                    path = None
+                    if owner == "take" and "take" in part:
+                        path = corpus.takes[part["take"]][field_name]
+                    elif owner == "character" and "character" in part:
+                        ch = characters[part["character"]]
+                        path = ch.get("manifest" if field_name == "manifest" else "mesh")
+                    if path is None:
+                        raise ManifestError(spec.file, f"inputs.{name}.source", f"{source['source']} is not available to a {spec.partition} stage")
+                    inputs[name] = {"path": str(path)}
+                    try:
+                        input_digests[name] = state.file_digest(path)
+                    except FileNotFoundError:
+                        input_digests[name] = "missing"
+                        plan_error = plan_error or InputError(path, "file not found", take=part.get("take")).to_dict()
+                    except OSError as exc:
+                        input_digests[name] = "unreadable"
+                        plan_error = plan_error or InputError(path, f"cannot read: {exc.strerror or exc}").to_dict()
+                    continue
+                up_spec = stages[source["stage"]]
+                candidates = by_stage.get(source["stage"], [])
+                if source.get("all"):
+                    matched = [u for u in candidates if all(u.partition.get(k) == v for k, v in part.items() if k in u.partition and k != "take")]
+                    inputs[name] = {"items": [u.item for u in matched]}
+                    input_digests[name] = [u.key for u in matched]
+                    upstream.extend(u.item for u in matched)
+                    continue
+                wanted = {k: part[k] for k in up_spec_keys(up_spec.partition) if k in part}
+                matched = [u for u in candidates if all(u.partition.get(k) == v for k, v in wanted.items())]
+                if len(matched) != 1:
+                    if source.get("optional"):
+                        continue
+                    raise ManifestError(spec.file, f"inputs.{name}", f"{pid} needs exactly one {source['stage']} item, found {len(matched)}")
+                inputs[name] = {"item": matched[0].item}
+                input_digests[name] = matched[0].key
+                upstream.append(matched[0].item)
+
+            parts = {
+                "stage": stage_name,
+                "version": spec.version,
+                "params": params,
+                "partition": part,
+                "context": _digest(key_context),
+                "inputs": input_digests,
+                "libs": libs,
+            }
+            key = _digest(parts)[:24]
+            artifact = build_dir / "artifacts" / stage_name / partition_path(spec.partition, part) / key
+            item = Item(
+                item=pid, stage=stage_name, implementation=spec.implementation,
+                partition_kind=spec.partition, partition=part, params=params, inputs=inputs,
+                upstream=list(dict.fromkeys(upstream)), key=key, parts=parts, artifact=str(artifact),
+                outputs=list(spec.outputs), publish=spec.publish, output_dir=str(corpus.output_dir),
+                context=context, cache=spec.cache, plan_error=plan_error,
+            )
+            item.cached, item.reason = _reason(item, previous.get(pid), sel)
+            items_here.append(item)
+            plan.items[pid] = item
+        by_stage[stage_name] = items_here
+
+    if sel.items is not None:
+        _restrict_to_items(plan, sel.items)
+    # An item downstream of one that runs must run too (its upstream key already changed, unless
+    # the rerun is forced with identical inputs): propagate so plan and run agree.
+    for item in plan.items.values():
+        if item.cached and any(not plan.items[u].cached for u in item.upstream if u in plan.items):
+            if sel.force:
+                item.cached, item.reason = False, "upstream forced"
+    return plan
+
+
+def up_spec_keys(kind: str) -> tuple[str, ...]:
+    return {"take": ("take",), "character": ("character",),
+            "sentence_character": ("character", "sentence"), "corpus": ()}[kind]
+
+
+def _reason(item: Item, prev: dict[str, Any] | None, sel: Selection) -> tuple[bool, str]:
+    """(cached, reason to run)."""
+    if item.plan_error is not None:
+        return False, f"cannot run: {item.plan_error['message']}"
+    forced = sel.force and (sel.stages is None or item.stage in sel.stages)
+    if forced:
+        return False, "forced"
+    if not item.cache:
+        return False, "runs every time"
+    if (Path(item.artifact) / "_meta.json").is_file():
+        return True, ""
+    if prev is None:
+        return False, "new"
+    if prev["key"] == item.key:
+        return False, "failed last time" if prev["status"] != "ok" else "output missing"
+    old = prev["parts"]
+    if old.get("version") != item.parts["version"]:
+        return False, f"version changed ({old.get('version')} -> {item.parts['version']})"
+    if old.get("params") != item.parts["params"]:
+        names = sorted(k for k in set(old.get("params", {})) | set(item.params)
+                       if old.get("params", {}).get(k) != item.params.get(k))
+        return False, f"parameter changed ({', '.join(names)})"
+    if old.get("inputs") != item.parts["inputs"]:
+        names = sorted(k for k in set(old.get("inputs", {})) | set(item.parts["inputs"])
+                       if old.get("inputs", {}).get(k) != item.parts["inputs"].get(k))
+        return False, f"input changed ({', '.join(names)})"
+    if old.get("libs") != item.parts["libs"]:
+        return False, "library version changed"
+    if old.get("context") != item.parts["context"]:
+        return False, "manifest entry changed"
+    return False, "key changed"
+
+
+def _restrict_to_items(plan: Plan, wanted: list[str]) -> None:
+    """Keep the named items, everything downstream of them, and what they need upstream."""
+    unknown = [w for w in wanted if w not in plan.items]
+    if unknown:
+        raise ValueError(f"ITEMS: unknown item(s) {', '.join(unknown)}")
+    keep = set(wanted)
+    for item in plan.items.values():            # dependency order: downstream follows
+        if any(u in keep for u in item.upstream):
+            keep.add(item.item)
+    for name in reversed(list(plan.items)):     # upstream of kept items, as they are
+        if name in keep:
+            keep.update(plan.items[name].upstream)
+    for name in list(plan.items):
+        if name not in keep:
+            del plan.items[name]

@@ -1,0 +1,320 @@
+"""A corpus run from start to end: lock, plan, schedule, record, summarise.
+
+Run records go to ``build/runs/<run-id>/``: ``run.json`` (command, selectors, manifest digests,
+counts) and ``events.jsonl`` (one line per item state change: planned, cached, running, ok,
+failed, upstream-failed, with duration and, for failures, error type, message and file);
+``build/runs/latest`` points at the newest. Exit codes: 0 all items succeeded, 2 some failed,
+1 the engine itself could not run.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import datetime as dt
+import fcntl
+import json
+import os
+import shlex
+import sys
+import threading
+import time
+from collections import Counter, defaultdict
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, TextIO
+
+from pipeline.executor import publish_item, sweep_temporaries
+from pipeline.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
+from pipeline.planner import Plan, Selection, make_plan
+from pipeline.state import StateDB, sha256_file
+
+__all__ = ["RunOptions", "ensure_sample", "lock", "plan_corpus", "run_corpus"]
+
+EXIT_OK, EXIT_ENGINE, EXIT_FAILED = 0, 1, 2
+
+
+@dataclass
+class RunOptions:
+    corpus: Path = PROJECT_ROOT / "manifests" / "corpus.yaml"
+    stages_dir: Path | None = None
+    build_dir: Path = PROJECT_ROOT / "build"
+    output_dir: Path | None = None
+    selection: Selection = field(default_factory=Selection)
+    scheduler: str = "local"
+    workers: int | None = None
+    wait_for_lock: bool = False
+    keep_runs: int = 30
+    argv: list[str] = field(default_factory=list)
+
+
+class LockHeld(RuntimeError):
+    pass
+
+
+@contextlib.contextmanager
+def lock(path: Path, *, wait: bool = False) -> Iterator[None]:
+    """An exclusive lock on ``path`` (flock): a second run on the same tree waits or refuses."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fh = open(path, "a+")
+    try:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | (0 if wait else fcntl.LOCK_NB))
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "another run"
+            raise LockHeld(f"{path} is held by {holder}; wait for it to finish (or pass --wait)") from None
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"pid {os.getpid()} since {dt.datetime.now().isoformat(timespec='seconds')}\n")
+        fh.flush()
+        yield
+    finally:
+        fh.close()
+
+
+def ensure_sample(corpus_path: Path, out: TextIO = sys.stdout) -> None:
+    """Generate the embedded sample corpus on first use (the manifest's ``sample:`` section)."""
+    from pipeline.manifests import load_yaml
+
+    doc = load_yaml(corpus_path)
+    sample = doc.get("sample") if isinstance(doc, dict) else None
+    if not sample:
+        return
+    from pipeline import sample_corpus
+
+    target = (corpus_path.parent / sample["dir"]).resolve()
+    marker = target / ".complete"
+    if not marker.exists():
+        print(f"generating the sample corpus into {target} (first use) ...", file=out, flush=True)
+    sample_corpus.generate_corpus(target, n_sentences=sample.get("sentences", 10), seed=sample.get("seed", 0))
+
+
+def _load(options: RunOptions, *, check_files: bool = False) -> tuple[Corpus, dict]:
+    ensure_sample(Path(options.corpus).resolve())
+    corpus = load_corpus(options.corpus, check_files=check_files, output_dir=options.output_dir)
+    stages = load_stages(options.stages_dir)
+    return corpus, stages
+
+
+def plan_corpus(options: RunOptions) -> tuple[Plan, Corpus]:
+    corpus, stages = _load(options)
+    state = StateDB(Path(options.build_dir) / "state.sqlite")
+    try:
+        plan = make_plan(corpus, stages, state, build_dir=Path(options.build_dir), selection=options.selection)
+        state.commit()
+    finally:
+        state.close()
+    return plan, corpus
+
+
+class _EventLog:
+    def __init__(self, path: Path):
+        self._fh = open(path, "a", buffering=1)
+        self._lock = threading.Lock()
+
+    def write(self, event: dict[str, Any]) -> None:
+        event = {"t": round(time.time(), 3), **event}
+        with self._lock:
+            self._fh.write(json.dumps(event, sort_keys=True, default=str) + "\n")
+
+    def close(self) -> None:
+        self._fh.close()
+
+
+class _Progress:
+    """Items done per stage, failures and rate, printed at most every few seconds."""
+
+    def __init__(self, totals: Counter, out: TextIO, every_s: float = 5.0):
+        self.totals, self.out, self.every_s = totals, out, every_s
+        self.done: Counter = Counter()
+        self.failed = 0
+        self.started = time.time()
+        self.last = 0.0
+
+    def update(self, stage: str, ok: bool) -> None:
+        self.done[stage] += 1
+        self.failed += 0 if ok else 1
+        now = time.time()
+        finished = sum(self.done.values()) == sum(self.totals.values())
+        if now - self.last >= self.every_s or finished:
+            self.last = now
+            rate = sum(self.done.values()) / max(now - self.started, 1e-9)
+            stages = ", ".join(f"{s} {self.done[s]}/{n}" for s, n in self.totals.items())
+            print(f"  [{time.strftime('%H:%M:%S')}] {stages}; failed {self.failed}; {rate:.1f} items/s",
+                  file=self.out, flush=True)
+
+
+def run_corpus(options: RunOptions, out: TextIO = sys.stdout) -> int:
+    """Run the corpus; return the exit code (0 ok, 2 some items failed, 1 engine could not run)."""
+    build = Path(options.build_dir)
+    try:
+        with lock(build / ".lock", wait=options.wait_for_lock):
+            corpus, stages = _load(options)
+            out_lock = corpus.output_dir / ".lock"
+            with lock(out_lock, wait=options.wait_for_lock):
+                return _run_locked(options, corpus, stages, out)
+    except LockHeld as exc:
+        print(f"error: {exc}", file=out)
+        return EXIT_ENGINE
+
+
+def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) -> int:
+    build = Path(options.build_dir)
+    started = time.time()
+    run_id = dt.datetime.now().strftime("%Y%m%dT%H%M%S.%f") + f"-{os.getpid()}"
+    run_dir = build / "runs" / run_id
+    run_dir.mkdir(parents=True, exist_ok=True)
+    swept = sweep_temporaries(build / "artifacts")
+
+    state = StateDB(build / "state.sqlite")
+    events = _EventLog(run_dir / "events.jsonl")
+    try:
+        plan = make_plan(corpus, stages, state, build_dir=build, selection=options.selection, run_id=run_id)
+        state.commit()
+        counts: dict[str, Counter] = defaultdict(Counter)
+        results: dict[str, dict[str, Any]] = {}
+        failures: list[dict[str, Any]] = []
+        for note in plan.notes:
+            print(f"note: {note}", file=out)
+        if swept:
+            print(f"note: removed {swept} temporary folder(s) left by an interrupted run", file=out)
+
+        to_run = []
+        for item in plan.items.values():
+            events.write({"event": "planned", "item": item.item, "key": item.key, "reason": item.reason or "cached"})
+            if item.cached:
+                publish_item(item.spec())
+                result = {"item": item.item, "status": "ok", "cached": True, "artifact": item.artifact}
+                results[item.item] = result
+                counts[item.stage]["cached"] += 1
+                events.write({"event": "cached", "item": item.item})
+            elif item.plan_error is not None:
+                result = {"item": item.item, "status": "failed", "error": item.plan_error}
+                _record(result, item, state, run_id, counts, failures, events)
+                results[item.item] = result
+            else:
+                to_run.append(item)
+
+        print(f"run {run_id}: {len(plan.items)} items, {len(plan.items) - len(to_run)} cached or decided, "
+              f"{len(to_run)} to run on {options.scheduler}", file=out, flush=True)
+        progress = _Progress(Counter(i.stage for i in to_run), out)
+        by_id = plan.items
+
+        def on_result(result: dict[str, Any]) -> None:
+            item = by_id[result["item"]]
+            results[item.item] = result
+            _record(result, item, state, run_id, counts, failures, events)
+            progress.update(item.stage, result["status"] == "ok")
+
+        from pipeline.scheduler import run_items
+
+        # Items whose upstream already failed at plan time are decided here, not on a worker.
+        runnable = []
+        for item in to_run:
+            bad = [u for u in item.upstream if results.get(u, {}).get("status") in ("failed", "upstream-failed")]
+            if bad and all(u in results for u in item.upstream):
+                on_result({"item": item.item, "status": "upstream-failed", "upstream": bad})
+            else:
+                runnable.append(item)
+        run_items(runnable, results, scheduler=options.scheduler, workers=options.workers,
+                  on_result=on_result, on_event=events.write)
+        state.commit()
+
+        exit_code = EXIT_FAILED if failures else EXIT_OK
+        summary = _summary(counts, failures, options, time.time() - started)
+        print(summary, file=out, flush=True)
+        run_record = {
+            "run_id": run_id,
+            "command": options.argv or sys.argv,
+            "cwd": os.getcwd(),
+            "corpus": str(corpus.file),
+            "output_dir": str(corpus.output_dir),
+            "scheduler": options.scheduler,
+            "selection": vars(options.selection),
+            "manifest_digests": _manifest_digests(corpus, stages),
+            "counts": {stage: dict(c) for stage, c in counts.items()},
+            "failures": failures,
+            "started": started,
+            "duration_s": time.time() - started,
+            "exit_code": exit_code,
+            "rerun_failures": _rerun_command(failures, options),
+        }
+        (run_dir / "run.json").write_text(json.dumps(run_record, indent=2, sort_keys=True, default=str))
+        (run_dir / "summary.txt").write_text(summary + "\n")
+        _point_latest(build / "runs", run_id)
+        _prune_runs(build / "runs", options.keep_runs)
+        return exit_code
+    finally:
+        events.close()
+        state.close()
+
+
+def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, failures, events) -> None:
+    status = result["status"]
+    cached = result.get("cached")
+    counts[item.stage]["cached" if cached else status] += 1
+    event = {"event": "cached" if cached else status, "item": item.item}
+    if "duration_s" in result:
+        event["duration_s"] = round(result["duration_s"], 4)
+    if status == "failed":
+        error = result.get("error") or {}
+        event.update({"error_type": error.get("type"), "message": error.get("message"), "file": error.get("file")})
+        failures.append({"item": item.item, "type": error.get("type"), "message": error.get("message"),
+                         "file": error.get("file")})
+    elif status == "upstream-failed":
+        event["upstream"] = result.get("upstream")
+    events.write(event)
+    state.record_item(item.item, item.key, item.parts, "ok" if status == "ok" else status, run_id,
+                      None if status == "ok" else json.dumps(result.get("error")))
+
+
+def _summary(counts, failures, options: RunOptions, duration: float) -> str:
+    lines = ["", f"summary ({duration:.1f} s):", f"  {'stage':<14}{'ok':>7}{'cached':>8}{'failed':>8}{'upstream-failed':>17}"]
+    for stage, c in counts.items():
+        lines.append(f"  {stage:<14}{c['ok']:>7}{c['cached']:>8}{c['failed']:>8}{c['upstream-failed']:>17}")
+    if failures:
+        lines.append(f"  {len(failures)} item(s) failed:")
+        for f in failures[:50]:
+            lines.append(f"    {f['item']}: {f['type']}: {f['message']}")
+        if len(failures) > 50:
+            lines.append(f"    ... and {len(failures) - 50} more (see run.json)")
+        lines.append("  rerun only the failures with:")
+        lines.append(f"    {_rerun_command(failures, options)}")
+    else:
+        lines.append("  all items succeeded")
+    return "\n".join(lines)
+
+
+def _rerun_command(failures, options: RunOptions) -> str | None:
+    if not failures:
+        return None
+    items = ",".join(f["item"] for f in failures)
+    parts = [sys.executable, "-m", "pipeline", "run", "--corpus", str(options.corpus), "--items", items]
+    if options.output_dir is not None:
+        parts += ["--out", str(options.output_dir)]
+    if options.scheduler != "local":
+        parts += ["--scheduler", options.scheduler]
+    return shlex.join(parts)
+
+
+def _manifest_digests(corpus: Corpus, stages: dict) -> dict[str, str]:
+    files = [corpus.file, *corpus.characters.values(), *(s.file for s in stages.values())]
+    return {str(f): sha256_file(f) for f in files if Path(f).is_file()}
+
+
+def _point_latest(runs: Path, run_id: str) -> None:
+    link = runs / "latest"
+    tmp = runs / f".latest-{os.getpid()}"
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    tmp.symlink_to(run_id)
+    os.replace(tmp, link)
+
+
+def _prune_runs(runs: Path, keep: int) -> None:
+    import shutil
+
+    records = sorted(p for p in runs.iterdir() if p.is_dir() and not p.is_symlink())
+    for old in records[:-keep] if keep > 0 else []:
+        shutil.rmtree(old, ignore_errors=True)

@@ -1,0 +1,48 @@
+"""Tiny real stages for the engine tests: text files in, JSON out, with failure switches.
+
+- a take whose C3D text contains ``BROKEN`` fails with an InputError naming the file;
+- ``FX_KILL_ITEM=<item>`` in the environment kills the process (SIGKILL) in the middle of that
+  item, after it has written half of its output.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+from pathlib import Path
+
+from pipeline.errors import InputError
+
+
+def read_take(ctx):
+    path = ctx.inputs["c3d"]
+    text = Path(path).read_text()
+    if "BROKEN" in text:
+        raise InputError(path, "the take is broken (fixture)", take=ctx.take["id"])
+    (ctx.out_dir / "data.json").write_text(json.dumps({"text": text, "scale": ctx.params["scale"]}))
+    return {"chars": len(text)}
+
+
+def rig(ctx):
+    mesh = Path(ctx.character["mesh"]).read_text()
+    (ctx.out_dir / "rig.json").write_text(json.dumps({"mesh": mesh, "character": ctx.character["name"]}))
+    return {}
+
+
+def retarget(ctx):
+    data = json.loads((ctx.inputs["clip"] / "data.json").read_text())
+    rig_data = json.loads((ctx.inputs["rig"] / "rig.json").read_text())
+    out = ctx.out_dir / "result.json"
+    if os.environ.get("FX_KILL_ITEM") == ctx.item:
+        out.write_text('{"half": ')
+        os.kill(os.getpid(), signal.SIGKILL)
+    out.write_text(json.dumps({"sentence": ctx.sentence["id"], "text": data["text"], "rig": rig_data,
+                               "gain": ctx.params["gain"]}, sort_keys=True))
+    return {"ok": True}
+
+
+def qa(ctx):
+    names = sorted(Path(p).parent.name for p in ctx.inputs["results"])
+    (ctx.out_dir / "summary.json").write_text(json.dumps({"n": len(names), "run": ctx.corpus["run_id"]}))
+    return {"n": len(names)}

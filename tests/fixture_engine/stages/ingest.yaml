@@ -1,0 +1,9 @@
+name: ingest
+version: 1
+implementation: tests.fixture_engine.stage_ingest
+partition: take
+inputs:
+  c3d: {source: take.c3d}
+  wav: {source: take.wav}
+parameters: {scale: 1.0}
+outputs: [data.json]
