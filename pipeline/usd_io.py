@@ -52,6 +52,7 @@ __all__ = [
     "joint_tokens",
     "mesh_points",
     "prim_name",
+    "read_rig_layer",
     "skinned_points",
     "sparse_weights",
     "validate",
@@ -63,6 +64,7 @@ __all__ = [
 
 FORMATS = frozenset({"usdc", "usda"})
 _UP_AXES = frozenset({"Y", "Z"})
+_ARCS = frozenset({"payload", "reference"})
 
 SKEL = "Skel"
 MESH = "Mesh"
@@ -195,6 +197,7 @@ class IndexStage:
     fps: float
     end_time: float
     entries: tuple[IndexEntry, ...]
+    arc: str = "payload"                # "payload" (load on demand) or "reference"
     up_axis: str = "Y"
     meters_per_unit: float = 0.01
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -345,7 +348,9 @@ def write_sentence_stage(path: str | Path, spec: SentenceStage) -> Path:
 
 
 def write_index_stage(path: str | Path, spec: IndexStage) -> Path:
-    """Write the corpus index: ``/<root>/<entry>`` payloads the sentence stages."""
+    """Write the corpus index: ``/<root>/<entry>`` payloads (or references) a sentence stage."""
+    if spec.arc not in _ARCS:
+        raise ValueError(f"`spec.arc` must be one of {sorted(_ARCS)}, got {spec.arc!r}")
 
     def author(stage: Usd.Stage) -> None:
         _stage_metadata(stage, spec.root, spec.up_axis, spec.meters_per_unit, spec.metadata)
@@ -358,7 +363,10 @@ def write_index_stage(path: str | Path, spec: IndexStage) -> Path:
         Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.assembly)
         for entry in spec.entries:
             prim = stage.DefinePrim(f"/{spec.root}/{entry.name}")
-            prim.GetPayloads().AddPayload(entry.asset)
+            if spec.arc == "payload":
+                prim.GetPayloads().AddPayload(entry.asset)
+            else:
+                prim.GetReferences().AddReference(entry.asset)
             prim.SetDocumentation(entry.text)
             prim.SetCustomData({"text": entry.text, **entry.data})
 
@@ -366,6 +374,38 @@ def write_index_stage(path: str | Path, spec: IndexStage) -> Path:
 
 
 # ---------------------------------------------------------------------------------- readers
+
+def read_rig_layer(path: str | Path) -> RigLayer:
+    """Read back a layer written by :func:`write_rig_layer` (the inverse, up to dtypes)."""
+    layer = Sdf.Layer.FindOrOpen(str(path))
+    if layer is None:
+        raise OSError(f"USD could not open {path}")
+    stage = Usd.Stage.Open(layer, Usd.Stage.LoadNone)
+    character = layer.defaultPrim
+    skel = UsdSkel.Skeleton.Get(stage, f"/{character}/{SKEL}")
+    mesh = UsdGeom.Mesh.Get(stage, f"/{character}/{MESH}")
+    if not skel or not mesh:
+        raise ValueError(f"{path} is not a rig layer: no /{character}/{SKEL} and /{character}/{MESH}")
+    joints = tuple(str(j) for j in skel.GetJointsAttr().Get())
+    bind = np.array(skel.GetBindTransformsAttr().Get(), dtype=np.float64).reshape(-1, 4, 4)
+    binding = UsdSkel.BindingAPI(mesh.GetPrim())
+    idx_pv, wts_pv = binding.GetJointIndicesPrimvar(), binding.GetJointWeightsPrimvar()
+    e = idx_pv.GetElementSize()
+    color = mesh.GetDisplayColorPrimvar().Get()
+    return RigLayer(
+        character=character,
+        points=np.array(mesh.GetPointsAttr().Get(), dtype=np.float32),
+        faces=np.array(mesh.GetFaceVertexIndicesAttr().Get(), dtype=np.int32).reshape(-1, 3),
+        joints=joints,
+        joint_positions=bind[:, 3, :3].copy(),
+        joint_indices=np.array(idx_pv.Get(), dtype=np.int32).reshape(-1, e),
+        joint_weights=np.array(wts_pv.Get(), dtype=np.float32).reshape(-1, e),
+        display_color=tuple(float(c) for c in color[0]) if color else (0.8, 0.7, 0.6),
+        up_axis=str(UsdGeom.GetStageUpAxis(stage)),
+        meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
+        metadata=dict(layer.customLayerData),
+    )
+
 
 def validate(path: str | Path) -> list[dict[str, str]]:
     """Run every registered ``UsdValidation`` validator on the stage at ``path``.

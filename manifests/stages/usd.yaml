@@ -1,0 +1,18 @@
+name: usd
+version: 1
+implementation: stages.usd
+partition: sentence_character
+description: USD animation layer (SkelAnimation, head motion, audio) and a small stage that plays one sentence on one character
+inputs:
+  usd_rig: {stage: usd_rig}
+  retarget: {stage: retarget}
+  clip: {stage: align}
+parameters:
+  format: usdc                  # usdc | usda (the animation layer; the sentence stage is always .usda)
+  bake_points: false            # also write time-sampled mesh points for consumers without UsdSkel
+outputs: ["anim.usd[ac]", stage.usda, audio.wav, sentence.json]
+publish:
+  anim.usdc: "{character}/usd/sentences/{sentence}.anim.usdc"
+  anim.usda: "{character}/usd/sentences/{sentence}.anim.usda"
+  stage.usda: "{character}/usd/sentences/{sentence}.usda"
+  audio.wav: "{character}/usd/sentences/{sentence}.wav"

@@ -1,0 +1,12 @@
+name: usd_index
+version: 1
+implementation: stages.usd_index
+partition: character
+description: corpus index stage of a character, one payload per sentence stage with its text
+inputs:
+  usd: {stage: usd, all: true}
+parameters:
+  arc: payload                  # payload | reference
+outputs: [index.usda]
+publish:
+  index.usda: "{character}/usd/index.usda"
