@@ -1,4 +1,4 @@
-"""Functions behind ``python -m pipeline stats TABLE.csv`` and ``python -m pipeline mos RATINGS.csv``.
+"""Functions behind ``python -m pipeline stats TABLE.csv`` and ``python -m pipeline mos R.csv``.
 
 - A displacement table CSV has a header ``feature_point,0,1,2,...`` (frame numbers 0..F-1 in
   order), then one row per feature point: its name and one non-negative displacement per frame
@@ -58,7 +58,8 @@ def read_table_csv(path: str | Path) -> tuple[list[str], np.ndarray]:
     line, header = rows[0]
     if header[0] != "feature_point" or len(header) < 2:
         raise InputError(
-            path, f"line {line}: expected a header 'feature_point,0,1,...', got {','.join(header)!r}"
+            path,
+            f"line {line}: expected a header 'feature_point,0,1,...', got {','.join(header)!r}",
         )
     expected = [str(i) for i in range(len(header) - 1)]
     if header[1:] != expected:
@@ -87,7 +88,9 @@ def read_table_csv(path: str | Path) -> tuple[list[str], np.ndarray]:
                     path, f"line {line}: frame {frame} of {name!r}: {cell!r} is not a number"
                 ) from None
             if not math.isfinite(v):
-                raise InputError(path, f"line {line}: frame {frame} of {name!r}: {cell!r} is not finite")
+                raise InputError(
+                    path, f"line {line}: frame {frame} of {name!r}: {cell!r} is not finite"
+                )
             if v < 0:
                 raise InputError(
                     path, f"line {line}: frame {frame} of {name!r}: {cell} is negative, "

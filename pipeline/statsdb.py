@@ -260,7 +260,7 @@ def read_runs(path: str | Path) -> list[dict[str, Any]]:
 
 
 def read_take_stats(path: str | Path, run_id: str | None = None) -> list[dict[str, Any]]:
-    """Take rows (``details`` decoded), of one run or of all, in (run, sentence, character) order."""
+    """Take rows (``details`` decoded) of one run or of all, by (run, sentence, character)."""
     conn = connect(path)
     try:
         if run_id is None:

@@ -17,7 +17,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeGuard
 
 import numpy as np
 
@@ -86,7 +86,7 @@ class CheckContext:
         return self.params.get(key, DEFAULTS[key])
 
 
-def _finite(v: Any) -> bool:
+def _finite(v: Any) -> TypeGuard[float]:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
@@ -169,7 +169,7 @@ class FilledShare:
 
 class IllConditionedRbf:
     name = "ill_conditioned_rbf"
-    description = "the RBF map of the character was flagged ill-conditioned or its condition is huge"
+    description = "the character's RBF map is flagged ill-conditioned or its condition number huge"
 
     def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
         limit = float(ctx.param("max_condition_number"))
@@ -200,7 +200,9 @@ class DisplacementLimit:
             if limit is None:
                 continue
             per_fp = (r.get("details") or {}).get("per_feature_point") or {}
-            over = sorted(n for n, s in per_fp.items() if _finite(s.get("max")) and s["max"] > limit)
+            over = sorted(
+                n for n, s in per_fp.items() if _finite(s.get("max")) and s["max"] > limit
+            )
             if over or (_finite(r.get("max")) and r["max"] > limit):
                 out.append(Finding(
                     self.name, "warning", r["sentence"], r["character"],

@@ -31,9 +31,9 @@ from pipeline.errors import InputError
 
 __all__ = [
     "TableStats",
+    "cleaning_figures",
     "displacement_table",
     "feature_regions",
-    "cleaning_figures",
     "format_table_csv",
     "mean_opinion_score",
     "ratio",
@@ -323,12 +323,12 @@ def _num(value: Any) -> float | None:
 def _share(value: Any) -> float | None:
     """A share given as a number, or a per-marker dict / list of numbers (averaged)."""
     if isinstance(value, Mapping):
-        nums = [_num(v) for v in value.values()]
+        raw = [_num(v) for v in value.values()]
     elif isinstance(value, (list, tuple)):
-        nums = [_num(v) for v in value]
+        raw = [_num(v) for v in value]
     else:
         return _num(value)
-    nums = [v for v in nums if v is not None]
+    nums = [v for v in raw if v is not None]
     return float(np.mean(nums)) if nums else None
 
 

@@ -31,7 +31,8 @@ def test_append_across_two_runs_keeps_both(tmp_path):
     assert [r["run_id"] for r in statsdb.read_runs(db)] == ["r1", "r2"]
     assert [r["n_takes"] for r in statsdb.read_runs(db)] == [2, 1]
     rows = statsdb.read_take_stats(db)
-    assert [(r["run_id"], r["sentence"]) for r in rows] == [("r1", "S1"), ("r1", "S2"), ("r2", "S1")]
+    keys = [(r["run_id"], r["sentence"]) for r in rows]
+    assert keys == [("r1", "S1"), ("r1", "S2"), ("r2", "S1")]
     assert statsdb.read_take_stats(db, "r2")[0]["std"] == 0.04
     assert rows[0]["details"] == {"per_region": {"lips": {"std": 0.03}}}
 

@@ -1,0 +1,182 @@
+"""QA checks: each fires on a crafted take and is quiet on normal ones; the qa stage end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from pipeline import statsdb
+from pipeline.artifact_io import save_json
+from pipeline.item import ItemContext
+from stages import qa
+
+
+def _normal(sentence: str, character: str = "tortoise", std: float = 0.03) -> dict:
+    return {
+        "sentence": sentence, "character": character, "take": "T001", "input_digest": sentence,
+        "std": std, "mean": 0.04, "max": 0.09, "rest_size": 1.0, "actor_std": 1.5,
+        "ratio_std": 1.1, "sync_confidence": 0.9, "filled_share": 0.02,
+        "rbf_condition_number": 1e5, "rbf_ill_conditioned": 0,
+        "details": {"per_feature_point": {"lip_up": {"max": 0.09}, "chin": {"max": 0.05}}},
+    }
+
+
+def _corpus(n: int = 10) -> list[dict]:
+    # A normal spread: stds 0.028 .. 0.032 (|robust z| <= 1.35).
+    return [_normal(f"S{i:04d}", std=0.03 + 0.001 * (i % 5 - 2)) for i in range(n)]
+
+
+def _names(findings) -> list[tuple[str, str]]:
+    return [(f.check, f.sentence) for f in findings]
+
+
+def test_quiet_on_a_normal_corpus():
+    assert qa.run_checks(_corpus(), qa.CheckContext()) == []
+
+
+def test_every_check_has_a_name_and_one_line_description():
+    names = [c.name for c in qa.CHECKS]
+    assert len(set(names)) == len(names) == 6
+    assert all(c.description and "\n" not in c.description for c in qa.CHECKS)
+
+
+def test_robust_z():
+    z = qa.robust_z([1.0, 1.0, 2.0, 3.0, 100.0])
+    assert z[-1] > 3.5 and abs(z[2]) < 1e-12
+    assert qa.robust_z([2.0, 2.0, 2.0]).tolist() == [0.0, 0.0, 0.0]
+
+
+def test_std_outlier_fires():
+    rows = _corpus()
+    rows[4]["std"] = 0.3
+    found = qa.StdOutlier().run(rows, qa.CheckContext())
+    assert _names(found) == [("std_outlier", "S0004")]
+    assert found[0].value > 3.5
+    # Other characters are judged against their own median.
+    other = [_normal(f"S{i:04d}", "serpent", std=0.3 + 0.01 * i) for i in range(6)]
+    assert qa.StdOutlier().run(_corpus() + other, qa.CheckContext()) == []
+
+
+def test_std_outlier_needs_enough_takes():
+    rows = _corpus(4)
+    rows[0]["std"] = 10.0
+    assert qa.StdOutlier().run(rows, qa.CheckContext()) == []
+
+
+def test_sync_confidence_fires():
+    rows = _corpus()
+    rows[2]["sync_confidence"] = 0.1
+    rows[3]["sync_confidence"] = None  # unknown: no judgement
+    assert _names(qa.SyncConfidence().run(rows, qa.CheckContext())) == [
+        ("sync_confidence", "S0002")]
+
+
+def test_filled_share_fires():
+    rows = _corpus()
+    rows[7]["filled_share"] = 0.45
+    found = qa.FilledShare().run(rows, qa.CheckContext())
+    assert _names(found) == [("filled_share", "S0007")]
+    assert "45.0%" in found[0].message
+
+
+def test_ill_conditioned_rbf_fires():
+    rows = _corpus()
+    rows[1]["rbf_ill_conditioned"] = 1
+    rows[5]["rbf_condition_number"] = 1e15
+    rows[6]["rbf_ill_conditioned"] = None
+    found = qa.IllConditionedRbf().run(rows, qa.CheckContext())
+    assert _names(found) == [("ill_conditioned_rbf", "S0001"), ("ill_conditioned_rbf", "S0005")]
+    assert all(f.severity == "error" for f in found)
+
+
+def test_displacement_limit_fires_on_relative_and_absolute_limits():
+    rows = _corpus()
+    rows[3]["max"] = 1.5
+    rows[3]["details"]["per_feature_point"]["chin"]["max"] = 1.5
+    found = qa.DisplacementLimit().run(rows, qa.CheckContext())
+    assert _names(found) == [("displacement_limit", "S0003")]
+    assert "chin" in found[0].message and "lip_up" not in found[0].message
+    ctx = qa.CheckContext(params={"displacement_limits": {"tortoise": 0.08}})
+    assert len(qa.DisplacementLimit().run(_corpus(), ctx)) == 10
+    ctx = qa.CheckContext(params={"displacement_limits": {"tortoise": 0.1}})
+    assert qa.DisplacementLimit().run(_corpus(), ctx) == []
+
+
+def test_regression_fires_only_on_a_changed_figure():
+    rows = _corpus(3)
+    previous = {(r["sentence"], r["character"]): {**r, "run_id": "r0"} for r in rows}
+    assert qa.RegressionAgainstPrevious().run(rows, qa.CheckContext(previous=previous)) == []
+    rows[1] = {**rows[1], "std": rows[1]["std"] * 1.05}
+    found = qa.RegressionAgainstPrevious().run(rows, qa.CheckContext(previous=previous))
+    assert _names(found) == [("regression", "S0001")]
+    assert "run r0" in found[0].message and found[0].value == pytest.approx(0.05)
+    # A change below the set share is not a regression.
+    rows[1] = {**rows[1], "std": previous[("S0001", "tortoise")]["std"] * 1.001}
+    assert qa.RegressionAgainstPrevious().run(rows, qa.CheckContext(previous=previous)) == []
+
+
+def test_finding_severity_is_checked():
+    with pytest.raises(ValueError, match="severity"):
+        qa.Finding("x", "fatal", "S1", "c", "m")
+
+
+# ------------------------------------------------------------------------- the stage end to end
+
+def _stats_json(folder: Path, sentence: str, std: float, digest: str) -> Path:
+    folder.mkdir(parents=True)
+    save_json(folder / "stats.json", {
+        "sentence": sentence, "character": "tortoise", "take": "T001", "n_frames": 7,
+        "n_feature_points": 13, "fps": 30.0, "std": std, "mean": 0.04, "max": 0.09,
+        "rest_size": 1.0, "per_feature_point": {"fp1": {"std": 0.02, "mean": 0.03, "max": 0.09}},
+        "per_region": {"lips": {"std": std, "mean": 0.04, "max": 0.09, "n_feature_points": 13}},
+        "actor": {"std": 1.2, "mean": 2.0, "max": 4.0, "rest_size_mm": 25.0},
+        "ratio": {"std": 1.1, "max": 1.0, "per_region": {"lips": 1.1}},
+        "rbf": {"condition_number": 1e4, "ill_conditioned": False},
+        "alignment": {"offset_ms": 5.0, "confidence": 0.95, "flags": []},
+        "cleaning": {"gap_share_before": 0.1, "gap_share_after": 0.0, "filled_share": 0.05},
+        "input_digest": digest,
+    })
+    return folder
+
+
+def _qa_ctx(tmp_path: Path, run_id: str, stds: list[float]) -> ItemContext:
+    folders = [_stats_json(tmp_path / run_id / f"S{i:04d}", f"S{i:04d}", s, f"dig{i}")
+               for i, s in enumerate(stds)]
+    out = tmp_path / run_id / "_out"
+    out.mkdir()
+    return ItemContext(
+        item="qa/corpus", stage="qa", partition={}, params={}, inputs={"stats": folders},
+        out_dir=out, corpus={"run_id": run_id, "output_dir": str(tmp_path / "out"),
+                             "started_at": f"2026-01-0{run_id[-1]}T00:00:00Z",
+                             "command": "make corpus", "manifest_digest": "m"},
+    )
+
+
+def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
+    stds = [0.030, 0.031, 0.029, 0.030, 0.032, 0.028]
+    ctx1 = _qa_ctx(tmp_path, "run1", stds)
+    summary = qa.run_item(ctx1)
+    assert summary == {"n_takes": 6, "n_findings": 0,
+                       "database": str(tmp_path / "out" / "qa" / "stats.sqlite")}
+    flags = json.loads((ctx1.out_dir / "flags.json").read_text())
+    assert flags["findings"] == [] and len(flags["checks"]) == 6
+
+    changed = list(stds)
+    changed[2] = 0.029 * 1.2  # same inputs (digests), different figure: a code regression
+    ctx2 = _qa_ctx(tmp_path, "run2", changed)
+    assert qa.run_item(ctx2)["n_findings"] == 1
+    flags = json.loads((ctx2.out_dir / "flags.json").read_text())
+    assert [(f["check"], f["sentence"]) for f in flags["findings"]] == [("regression", "S0002")]
+    s2 = json.loads((ctx2.out_dir / "summary.json").read_text())
+    assert s2["n_previous_compared"] == 6
+    assert s2["per_character"]["tortoise"]["n_takes"] == 6
+
+    db = tmp_path / "out" / "qa" / "stats.sqlite"
+    assert [r["run_id"] for r in statsdb.read_runs(db)] == ["run1", "run2"]
+    assert len(statsdb.read_take_stats(db)) == 12
+    row = statsdb.read_take_stats(db, "run1")[0]
+    assert row["sync_confidence"] == 0.95 and row["actor_rest_size_mm"] == 25.0
+    assert row["details"]["ratio_per_region"] == {"lips": 1.1}
+    assert [f["check_name"] for f in statsdb.read_flags(db, "run2")] == ["regression"]
