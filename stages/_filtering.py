@@ -100,9 +100,9 @@ def choose_cutoff(
     method: str = "autocorr",
     min_hz: float = 2.0,
     max_hz: float = 20.0,
-    step_hz: float = 0.5,
+    step_hz: float = 1.0,
     max_lag: int = 10,
-    max_frames: int = 4000,
+    max_frames: int = 2000,
 ) -> float:
     """Choose a low-pass cut-off for a take from its data.
 

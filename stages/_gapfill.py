@@ -306,10 +306,15 @@ def _fit(
     x = src[rows][:, donors].reshape(rows.size, -1)
     y = src[rows, target]
     mean_x, mean_y = x.mean(axis=0), y.mean(axis=0)
-    u, s, vt = np.linalg.svd(x - mean_x, full_matrices=False)
-    energy = np.cumsum(s**2) / max(np.sum(s**2), 1e-300)
+    xc, yc = x - mean_x, y - mean_y
+    # principal components of the donors from their covariance (cheaper than an SVD of x)
+    evals, evecs = np.linalg.eigh(xc.T @ xc)
+    evals, evecs = evals[::-1], evecs[:, ::-1]
+    evals = np.clip(evals, 0.0, None)
+    energy = np.cumsum(evals) / max(float(evals.sum()), 1e-300)
     rank = int(np.searchsorted(energy, variance) + 1)
-    rank = min(rank, int(np.sum(s > s[0] * 1e-10)), rows.size - 1)
-    coef = vt[:rank].T @ ((u[:, :rank].T @ (y - mean_y)) / s[:rank, None])
-    rms = float(np.sqrt(np.mean(np.sum((y - mean_y - (x - mean_x) @ coef) ** 2, axis=1))))
+    rank = min(rank, int(np.sum(evals > evals[0] * 1e-12)), rows.size - 1)
+    v = evecs[:, :rank]
+    coef = v @ ((v.T @ (xc.T @ yc)) / evals[:rank, None])
+    rms = float(np.sqrt(np.mean(np.sum((yc - xc @ coef) ** 2, axis=1))))
     return mean_x, mean_y, coef, rms

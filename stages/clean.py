@@ -249,7 +249,13 @@ def _last_before(ok: np.ndarray, x: np.ndarray, t: int, m: int, window: int) -> 
 def find_spikes(
     markers: np.ndarray, *, k: float = 8.0, min_mm: float = 2.0, window: int = 7
 ) -> np.ndarray:
-    """Samples farther from a running median than ``k`` robust sigmas (and ``min_mm``).
+    """Samples that jump implausibly away from their neighbours.
+
+    Candidates are samples farther from a running median (``window`` frames) than ``k`` robust
+    sigmas (1.4826 MAD of that distance, per marker) and ``min_mm``. A candidate is confirmed
+    when it is also that far from a cubic fitted to its non-candidate neighbours (``window``
+    frames each side, at least two on each side), which spares the extremes of fast smooth
+    motion where a median lags behind.
 
     Parameters
     ----------
@@ -275,7 +281,28 @@ def find_spikes(
     med = ndimage.median_filter(bridged, size=(window, 1, 1), mode="nearest")
     resid = np.where(ok, np.linalg.norm(x - med, axis=2), np.nan)
     thr = _robust_threshold(resid, k, min_mm)
-    return np.nan_to_num(resid) > thr
+    cand = np.nan_to_num(resid) > thr
+    ct, cm = np.nonzero(cand)
+    if ct.size == 0:
+        return cand
+    half = max(window // 2, 2)
+    offsets = np.concatenate([np.arange(-half, 0), np.arange(1, half + 1)])
+    rows = ct[:, None] + offsets
+    inside = (rows >= 0) & (rows < n_frames)
+    rows_c = np.clip(rows, 0, n_frames - 1)
+    cols = np.broadcast_to(cm[:, None], rows.shape)
+    use = inside & ok[rows_c, cols] & ~cand[rows_c, cols]
+    enough = ((use & (offsets < 0)).sum(axis=1) >= 2) & ((use & (offsets > 0)).sum(axis=1) >= 2)
+    design = np.vander(offsets / half, 4, increasing=True)
+    w = use.astype(float)
+    y = np.where(use[..., None], x[rows_c, cols], 0.0)
+    normal = np.einsum("ck,ki,kj->cij", w, design, design) + 1e-9 * np.eye(4)
+    rhs = np.einsum("ck,ki,ckd->cid", w, design, y)
+    coef = np.linalg.solve(normal, rhs)
+    dist = np.linalg.norm(x[ct, cm] - coef[:, 0], axis=1)
+    spikes = np.zeros_like(cand)
+    spikes[ct, cm] = enough & (dist > thr[cm])
+    return spikes
 
 
 # ---------------------------------------------------------------------------------------------
