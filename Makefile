@@ -1,0 +1,74 @@
+# Talking-head corpus pipeline. `make help` lists the targets.
+# Every target does its own set-up: a virtual environment in .venv with the project installed.
+
+SHELL := /bin/bash
+PYTHON ?= python3
+VENV := .venv
+PY := $(VENV)/bin/python
+STAMP := $(VENV)/.installed
+
+CORPUS ?= manifests/corpus.yaml
+CHARACTER ?=
+SENTENCES ?=
+STAGE ?=
+ITEMS ?=
+FORCE ?=
+OUT ?=
+SCHEDULER ?= local
+PYTEST_ARGS ?=
+
+SELECT = --corpus $(CORPUS) \
+	$(if $(CHARACTER),--character $(CHARACTER)) \
+	$(if $(SENTENCES),--sentences $(SENTENCES)) \
+	$(if $(STAGE),--stage $(STAGE)) \
+	$(if $(ITEMS),--items $(ITEMS)) \
+	$(if $(filter 1 yes true,$(FORCE)),--force) \
+	$(if $(OUT),--out $(OUT))
+
+.PHONY: help setup system-packages corpus plan validate nightly test test-fast bench lint serve clean-cache
+
+help: ## List the targets
+	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-16s %s\n", $$1, $$2}'
+	@echo "  selectors: CHARACTER=serpent SENTENCES=S0001-S0005 STAGE=clean ITEMS=clean/T003 FORCE=1 OUT=dir SCHEDULER=sync|local|tcp://host:8786"
+
+setup: $(STAMP) ## Create .venv and install the project with its test tools
+
+$(STAMP): pyproject.toml
+	@test -x $(PY) || $(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install --quiet --upgrade pip
+	$(PY) -m pip install --quiet -e '.[test]'
+	@touch $@
+
+system-packages: ## Install the Debian packages the renderer and browser tests need (when missing)
+	@bash .ci/system-packages.sh
+
+corpus: setup system-packages ## Run the corpus (CHARACTER=serpent for one character) and print the summary
+	$(PY) -m pipeline run $(SELECT) --scheduler $(SCHEDULER)
+
+plan: setup ## Dry run: every item as cached or to-run, with the reason
+	$(PY) -m pipeline plan $(SELECT)
+
+validate: setup ## Validate every manifest against its JSON Schema (and the files they name)
+	$(PY) -m pipeline validate --corpus $(CORPUS)
+
+nightly: setup system-packages ## All characters, recomputing only what changed (exit 0 ok, 2 some failed, 1 could not run)
+	$(PY) -m pipeline nightly $(SELECT) --scheduler $(SCHEDULER)
+
+test: setup system-packages ## Run every test (slow ones included)
+	$(PY) -m pytest $(PYTEST_ARGS)
+
+test-fast: setup ## Run the tests not marked slow
+	$(PY) -m pytest -m "not slow" $(PYTEST_ARGS)
+
+bench: setup ## Run the benchmarks (each prints a table)
+	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+lint: setup ## ruff and mypy
+	$(PY) -m ruff check pipeline stages tests benchmarks
+	$(PY) -m mypy
+
+serve: setup ## Serve the output folder (QA dashboard at http://127.0.0.1:8000/qa/)
+	$(PY) -m http.server --directory $(or $(OUT),out) --bind 127.0.0.1 8000
+
+clean-cache: ## Remove build/ (cache, run records, generated sample); out/ is kept
+	rm -rf build
