@@ -34,7 +34,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import signal
+from scipy import ndimage, signal
 from scipy.interpolate import make_interp_spline
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -78,7 +78,7 @@ class AlignParams:
     padding_s: float = 0.2             # added before and after each detected sentence
     max_offset_ms: float = 1000.0      # search range of the offset, +-
     analysis_rate: float = 1000.0      # rate of the envelopes being correlated (Hz)
-    envelope_cutoff_hz: float = 30.0   # low-pass of the speech envelope
+    envelope_smooth_ms: float = 5.0    # Gaussian smoothing of the speech envelope (std)
     av_lag_ms: float = 0.0             # known lag of the acoustics behind the mouth, subtracted
     drift_min_duration_s: float = 60.0  # takes shorter than this get no drift estimate
     drift_window_s: float = 20.0
@@ -86,8 +86,8 @@ class AlignParams:
     drift_search_ms: float = 40.0      # local search around the global offset in each window
     drift_min_windows: int = 3
     max_drift_ppm: float = 500.0       # larger estimates are flagged and not applied
-    vad_high: float = 0.45             # speech onset: fraction of the dB range above the floor
-    vad_low: float = 0.25              # region edges: fraction of the dB range above the floor
+    vad_high: float = 0.55             # speech onset: fraction of the dB range above the floor
+    vad_low: float = 0.4               # region edges: fraction of the dB range above the floor
     min_snr_db: float = 15.0           # dB range below which no speech is found
     min_speech_s: float = 0.08         # shorter regions are dropped (clicks)
     merge_gap_s: float = 0.3           # pauses shorter than this never split a sentence
@@ -248,8 +248,9 @@ def mouth_signal(face: np.ndarray, labels: list[str] | tuple[str, ...]) -> np.nd
 
 
 def speech_envelope(audio: np.ndarray, rate: float, *, env_rate: float = 1000.0,
-                    cutoff_hz: float = 30.0) -> np.ndarray:
-    """Amplitude envelope of speech: band-limited RMS, low-passed, sampled at ``env_rate``.
+                    smooth_ms: float = 5.0) -> np.ndarray:
+    """Amplitude envelope of speech: RMS of the 80-4000 Hz band, sampled at ``env_rate`` and
+    smoothed by a Gaussian of ``smooth_ms`` standard deviation.
 
     Parameters
     ----------
@@ -274,10 +275,13 @@ def speech_envelope(audio: np.ndarray, rate: float, *, env_rate: float = 1000.0,
     if hi > lo * 1.5:
         x = signal.sosfiltfilt(signal.butter(4, [lo, hi], "bandpass", fs=rate, output="sos"), x)
     power = x * x
-    cut = min(cutoff_hz, 0.45 * env_rate)
-    power = signal.sosfiltfilt(signal.butter(4, cut, fs=rate, output="sos"), power)
-    t = np.arange(n_out) / env_rate
-    env = np.interp(t * rate, np.arange(power.size), power)
+    # mean power per analysis sample, then a Gaussian (no ringing: the level of a pause stays
+    # at the room noise instead of an IIR filter's overshoot)
+    step = rate / env_rate
+    edges = np.minimum(np.round(np.arange(n_out + 1) * step).astype(int), power.size)
+    csum = np.concatenate([[0.0], np.cumsum(power)])
+    env = (csum[edges[1:]] - csum[edges[:-1]]) / np.maximum(edges[1:] - edges[:-1], 1)
+    env = ndimage.gaussian_filter1d(env, smooth_ms * env_rate / 1000.0, mode="nearest")
     return np.sqrt(np.clip(env, 0.0, None))
 
 
@@ -764,7 +768,7 @@ def align_take(face: np.ndarray, head_pose: np.ndarray, status: np.ndarray,
                          f"{take_s:.2f} s", take=take)
     out_audio = resample_to_rate(mono, int(audio_rate), p.audio_rate)
     fs = p.analysis_rate
-    env = speech_envelope(out_audio, p.audio_rate, env_rate=fs, cutoff_hz=p.envelope_cutoff_hz)
+    env = speech_envelope(out_audio, p.audio_rate, env_rate=fs, smooth_ms=p.envelope_smooth_ms)
     n_ref = int(math.floor(take_s * fs))
 
     mouth = None
@@ -854,7 +858,7 @@ def _sync_offset(analogs, analog_labels, analog_rate, env, fs, p: AlignParams, f
         ch = analogs[i]
         if np.isfinite(ch).all() and np.ptp(ch) > 0:
             ref = speech_envelope(ch, analog_rate, env_rate=min(fs, analog_rate),
-                                  cutoff_hz=p.envelope_cutoff_hz)
+                                  smooth_ms=p.envelope_smooth_ms)
             if min(fs, analog_rate) != fs:
                 ref = _to_rate(ref, analog_rate, fs, int(ref.size * fs / analog_rate))
             est = estimate_offset(ref, env, fs, max_offset_ms=p.max_offset_ms)
