@@ -12,6 +12,7 @@ append-only across runs, so this stage writes it in place, in one transaction pe
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -355,7 +356,7 @@ def run_item(ctx: Any) -> dict:
         "started_at": corpus.get("started_at")
         or datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "command": corpus.get("command"),
-        "manifest_digest": corpus.get("manifest_digest"),
+        "manifest_digest": corpus.get("manifest_digest") or _file_sha256(corpus.get("manifest")),
         "code_version": corpus.get("code_version") or _code_version(),
     }
     statsdb.append_run(db_path, run, rows, [asdict(f) for f in findings])
@@ -393,6 +394,12 @@ def run_item(ctx: Any) -> dict:
     save_json(Path(ctx.out_dir) / "flags.json", flags)
     save_json(Path(ctx.out_dir) / "summary.json", summary)
     return {"n_takes": len(rows), "n_findings": len(findings), "database": str(db_path)}
+
+
+def _file_sha256(path: Any) -> str | None:
+    if not path or not Path(path).is_file():
+        return None
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 def _code_version() -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -146,11 +147,13 @@ def _qa_ctx(tmp_path: Path, run_id: str, stds: list[float]) -> ItemContext:
                for i, s in enumerate(stds)]
     out = tmp_path / run_id / "_out"
     out.mkdir()
+    manifest = tmp_path / "corpus.yaml"
+    manifest.write_text("name: sample\n")
     return ItemContext(
         item="qa/corpus", stage="qa", partition={}, params={}, inputs={"stats": folders},
         out_dir=out, corpus={"run_id": run_id, "output_dir": str(tmp_path / "out"),
                              "started_at": f"2026-01-0{run_id[-1]}T00:00:00Z",
-                             "command": "make corpus", "manifest_digest": "m"},
+                             "command": "make corpus", "manifest": str(manifest)},
     )
 
 
@@ -174,7 +177,9 @@ def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     assert s2["per_character"]["tortoise"]["n_takes"] == 6
 
     db = tmp_path / "out" / "qa" / "stats.sqlite"
-    assert [r["run_id"] for r in statsdb.read_runs(db)] == ["run1", "run2"]
+    runs = statsdb.read_runs(db)
+    assert [r["run_id"] for r in runs] == ["run1", "run2"]
+    assert runs[0]["manifest_digest"] == hashlib.sha256(b"name: sample\n").hexdigest()
     assert len(statsdb.read_take_stats(db)) == 12
     row = statsdb.read_take_stats(db, "run1")[0]
     assert row["sync_confidence"] == 0.95 and row["actor_rest_size_mm"] == 25.0

@@ -2,6 +2,7 @@ name: qa
 version: 1
 implementation: stages.qa
 partition: corpus
+cache: false                    # appends this run to the database on every run
 description: QA findings per take from the displacement statistics; appends the run to out/qa/stats.sqlite (written in place, append-only)
 inputs:
   stats: {stage: stats, all: true}
