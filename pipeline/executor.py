@@ -27,7 +27,7 @@ from typing import Any
 from pipeline.errors import PipelineError
 from pipeline.item import ItemContext
 
-__all__ = ["execute_item", "publish_item", "sweep_temporaries"]
+__all__ = ["execute_item", "publish_item", "required_upstream", "sweep_temporaries"]
 
 Emit = Callable[[dict[str, Any]], None]
 
@@ -39,9 +39,10 @@ def _noop(_event: dict[str, Any]) -> None:
 def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emit = _noop) -> dict[str, Any]:
     """Run the item described by ``spec`` (from :meth:`pipeline.planner.Item.spec`)."""
     item = spec["item"]
-    failed_up = [u["item"] for u in upstream if u.get("status") != "ok"]
+    failed_up = [u["item"] for u in upstream if u.get("status") != "ok" and u["item"] in required_upstream(spec)]
     if failed_up:
         return {"item": item, "status": "upstream-failed", "upstream": failed_up}
+    upstream = [u for u in upstream if u.get("status") == "ok"]
     artifact = Path(spec["artifact"])
     if spec.get("cache", True) and not spec.get("force") and (artifact / "_meta.json").is_file():
         publish_item(spec)
@@ -75,6 +76,15 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def required_upstream(spec: dict[str, Any]) -> set[str]:
+    """Upstream items whose failure fails this item.
+
+    An ``all: true`` input (``{"items": [...]}``) is not among them: a corpus or index item runs
+    on the upstream items that succeeded, so one bad take never stops the QA of the rest.
+    """
+    return {source["item"] for source in spec["inputs"].values() if "item" in source}
+
+
 def _error_dict(exc: BaseException) -> dict[str, Any]:
     if isinstance(exc, PipelineError):
         error = exc.to_dict()
@@ -94,7 +104,7 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
         elif "item" in source:
             inputs[name] = artifacts[source["item"]]
         else:
-            inputs[name] = [artifacts[i] for i in source["items"]]
+            inputs[name] = [artifacts[i] for i in source["items"] if i in artifacts]
     context = spec["context"]
     return ItemContext(
         item=spec["item"], stage=spec["stage"], partition=dict(spec["partition"]),

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from pipeline.executor import publish_item, sweep_temporaries
+from pipeline.executor import publish_item, required_upstream, sweep_temporaries
 from pipeline.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
 from pipeline.planner import Plan, Selection, make_plan
 from pipeline.state import StateDB, sha256_file
@@ -212,8 +212,9 @@ def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) 
         # Items whose upstream already failed at plan time are decided here, not on a worker.
         runnable = []
         for item in to_run:
-            bad = [u for u in item.upstream if results.get(u, {}).get("status") in ("failed", "upstream-failed")]
-            if bad and all(u in results for u in item.upstream):
+            required = required_upstream(item.spec())
+            bad = [u for u in required if results.get(u, {}).get("status") in ("failed", "upstream-failed")]
+            if bad:
                 on_result({"item": item.item, "status": "upstream-failed", "upstream": bad})
             else:
                 runnable.append(item)

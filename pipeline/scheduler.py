@@ -106,7 +106,7 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
         for future in as_completed(list(futures.values())):
             item = owner[future.key]
             if future.status == "error":
-                bad_up = [u for u in item.upstream if u in failed]
+                bad_up = [u for u in item.upstream if u in failed] or [u for u in item.upstream if u in known and known[u]["status"] != "ok"]
                 if bad_up:
                     result = {"item": item.item, "status": "upstream-failed", "upstream": bad_up}
                 else:

@@ -150,7 +150,9 @@ def test_failure_isolation_with_one_broken_take(tmp_path: Path) -> None:
     assert "broken" in final["ingest/T002"]["message"]
     assert final["retarget/alpha/S0003"]["event"] == "upstream-failed"
     assert final["retarget/alpha/S0005"]["event"] == "ok"
-    assert final["qa/corpus"]["event"] == "upstream-failed"
+    assert final["qa/corpus"]["event"] == "ok"          # QA of the rest goes on
+    qa = json.loads((tmp_path / "out" / "qa" / "summary.json").read_text())
+    assert qa["n"] == 8                                  # 2 characters x 4 good sentences
     record = json.loads((tmp_path / "build" / "runs" / "latest" / "run.json").read_text())
     assert record["exit_code"] == 2
     assert "--items ingest/T002" in record["rerun_failures"]
