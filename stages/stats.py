@@ -418,6 +418,12 @@ def run_item(ctx: Any) -> dict:
             take=take_id,
         )
     table = displacement_table(disp)
+    if not np.all(np.isfinite(table)):
+        bad = np.argwhere(~np.isfinite(table))
+        raise InputError(
+            retarget_path, f"{len(bad)} displacement values are NaN or inf (first: feature point "
+            f"{names[bad[0][0]]!r}, frame {bad[0][1]})", take=take_id,
+        )
     char = table_stats(table, names)
 
     regions_of_fp = [UNASSIGNED_REGION] * len(names)

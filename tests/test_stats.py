@@ -282,6 +282,16 @@ def test_run_item_rejects_mismatched_feature_names(tmp_path):
         stats.run_item(ctx)
 
 
+def test_run_item_rejects_nan_displacements(tmp_path):
+    ctx = _make_item(tmp_path)
+    path = ctx.inputs["retarget"] / "retarget.npz"
+    disp = np.load(path)["displacements"]
+    disp[5, 2, 1] = np.nan
+    save_npz(path, {"feature_names": ["a", "b", "c", "d"]}, displacements=disp)
+    with pytest.raises(InputError, match="frame 5"):
+        stats.run_item(ctx)
+
+
 def test_cleaning_figures_layouts():
     assert stats.cleaning_figures(None) == {
         "gap_share_before": None, "gap_share_after": None, "filled_share": None}
