@@ -1,0 +1,247 @@
+"""Skinning weights and deformation: properties on a face-like grid with a mouth slit, UsdSkel oracle."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from stages.retarget import deform
+from stages.rig import build_rig, feature_sides, skinning_weights, surface_distances
+
+
+@dataclass(frozen=True)
+class SlitFace:
+    vertices: np.ndarray
+    faces: np.ndarray
+    feature_vertex: np.ndarray
+    feature_markers: tuple[str, ...]
+    regions: dict[str, np.ndarray]
+
+
+def slit_face(nx: int = 25, ny: int = 25) -> SlitFace:
+    """A unit grid in the x-y plane (z bulged) with a horizontal mouth slit in the middle row.
+
+    Slit vertices are duplicated: the originals belong to the upper lip, the copies to the lower
+    lip; the slit's two end vertices (mouth corners) are shared. The top three rows are the
+    rigid skull.
+    """
+    xs, ys = np.linspace(-1, 1, nx), np.linspace(-1, 1, ny)
+    gx, gy = np.meshgrid(xs, ys)  # gy rows
+    verts = np.c_[gx.ravel(), gy.ravel(), 0.3 * (1 - gx.ravel() ** 2)]
+    vid = np.arange(nx * ny).reshape(ny, nx)  # vid[row, col]
+    j0 = ny // 2
+    i0, i1 = nx // 4, nx - 1 - nx // 4           # corners at columns i0 and i1
+    slit_cols = np.arange(i0 + 1, i1)
+    lower_copy = np.arange(len(verts), len(verts) + len(slit_cols))
+    verts = np.vstack([verts, verts[vid[j0, slit_cols]]])
+    lower_vid = vid.copy()
+    lower_vid[j0, slit_cols] = lower_copy          # row j0 as seen from the cells below
+    tris = []
+    for j in range(ny - 1):
+        for i in range(nx - 1):
+            ids = lower_vid if j == j0 - 1 else vid     # cells between rows j0-1 and j0 use copies
+            a, b, c, d = ids[j, i], ids[j, i + 1], ids[j + 1, i + 1], ids[j + 1, i]
+            tris += [(a, b, c), (a, c, d)]
+    faces = np.array(tris, dtype=np.int64)
+    mid = nx // 2
+    fv = {
+        "MOUTH_CORNER_L": vid[j0, i0], "MOUTH_CORNER_R": vid[j0, i1],
+        "LIP_UP_MID": vid[j0, mid], "LIP_LO_MID": lower_vid[j0, mid],
+        "LIP_UP_L": vid[j0, (i0 + mid) // 2], "LIP_LO_L": lower_vid[j0, (i0 + mid) // 2],
+        "LIP_UP_R": vid[j0, (mid + i1) // 2], "LIP_LO_R": lower_vid[j0, (mid + i1) // 2],
+        "NOSE_TIP": vid[j0 + 4, mid], "CHIN": vid[j0 - 5, mid],
+        "JAW_L": vid[2, 2], "JAW_R": vid[2, nx - 3],
+        "PUFF_L": vid[j0 + 1, 2], "PUFF_R": vid[j0 + 1, nx - 3],
+    }
+    upper = np.unique(np.r_[vid[j0, slit_cols], vid[j0 + 1, i0:i1 + 1]])
+    lower = np.unique(np.r_[lower_copy, vid[j0 - 1, i0:i1 + 1]])
+    jaw = vid[: j0 - 1].ravel()
+    regions = {
+        "upper_lip": upper,
+        "lower_lip": lower,
+        "jaw": jaw,
+        "rigid_skull": vid[ny - 3:].ravel(),
+    }
+    return SlitFace(verts, faces, np.array(list(fv.values())), tuple(fv), regions)
+
+
+@pytest.fixture(scope="module")
+def face() -> SlitFace:
+    return slit_face()
+
+
+@pytest.fixture(scope="module")
+def weights(face: SlitFace) -> np.ndarray:
+    return skinning_weights(
+        face.vertices, face.faces, face.feature_vertex,
+        feature_side=feature_sides(face.feature_markers), regions=face.regions, k=4,
+    )
+
+
+def test_slit_separates_the_surface(face: SlitFace) -> None:
+    up = face.feature_markers.index("LIP_UP_MID")
+    lo = face.feature_markers.index("LIP_LO_MID")
+    d = surface_distances(face.vertices, face.faces, face.feature_vertex[[up]])[0]
+    straight = np.linalg.norm(face.vertices[face.feature_vertex[lo]] - face.vertices[face.feature_vertex[up]])
+    assert straight == 0.0                      # the two lips touch in space ...
+    assert d[face.feature_vertex[lo]] > 0.5     # ... but are far apart over the surface
+
+
+def test_weights_in_unit_interval_and_sum_to_one(face: SlitFace, weights: np.ndarray) -> None:
+    assert weights.shape == (len(face.vertices), len(face.feature_vertex))
+    assert weights.min() >= 0.0 and weights.max() <= 1.0 + 1e-12
+    total = weights.sum(axis=1)
+    assert total.max() <= 1.0 + 1e-12
+    rigid = face.regions["rigid_skull"]
+    np.testing.assert_allclose(total[rigid], 0.0)   # all weight on the static skull joint
+    # Far from the skull (lower half of the face) every row sums to 1 exactly.
+    lower_half = face.vertices[:, 1] < 0.0
+    np.testing.assert_allclose(total[lower_half], 1.0, atol=1e-12)
+    assert ((weights > 0).sum(axis=1) <= 4).all()
+
+
+def test_feature_vertex_follows_its_feature_point(face: SlitFace, weights: np.ndarray) -> None:
+    for i, v in enumerate(face.feature_vertex):
+        assert weights[v, i] == pytest.approx(1.0)
+
+
+def test_rigid_region_does_not_move(face: SlitFace, weights: np.ndarray) -> None:
+    rng = np.random.default_rng(0)
+    disp = rng.normal(size=(5, len(face.feature_vertex), 3))
+    v = deform(face.vertices, weights, disp)
+    rigid = face.regions["rigid_skull"]
+    np.testing.assert_array_equal(v[:, rigid], np.broadcast_to(face.vertices[rigid].astype(np.float32), v[:, rigid].shape))
+
+
+def test_lower_lip_moves_no_upper_lip_vertex(face: SlitFace, weights: np.ndarray) -> None:
+    sides = feature_sides(face.feature_markers)
+    disp = np.zeros((3, len(face.feature_vertex), 3))
+    disp[:, sides < 0, 1] = -0.2 * np.arange(1, 4)[:, None]   # open the jaw
+    v = deform(face.vertices, weights, disp)
+    upper = face.regions["upper_lip"]
+    lower = face.regions["lower_lip"]
+    np.testing.assert_array_equal(v[:, upper], np.broadcast_to(face.vertices[upper].astype(np.float32), v[:, upper].shape))
+    drop = face.vertices[lower, 1] - v[-1, lower, 1]
+    assert (drop > 0.0).all()                  # every lower-lip vertex follows the jaw ...
+    assert np.median(drop) > 0.5 * 0.6         # ... most of the way (corners are shared)
+    # and the other way round
+    disp = np.zeros_like(disp)
+    disp[:, sides > 0, 1] = 0.2
+    v = deform(face.vertices, weights, disp)
+    np.testing.assert_array_equal(v[:, lower], np.broadcast_to(face.vertices[lower].astype(np.float32), v[:, lower].shape))
+
+
+def test_weights_are_smooth_across_clusters(face: SlitFace, weights: np.ndarray) -> None:
+    # Neighbouring vertices (one grid step) never jump from one cluster to another: the largest
+    # change of any weight across an edge stays well below the hard clusters' jump of 1.
+    e = np.concatenate([face.faces[:, [0, 1]], face.faces[:, [1, 2]]])
+    jump = np.abs(weights[e[:, 0]] - weights[e[:, 1]]).max()
+    hard = skinning_weights(face.vertices, face.faces, face.feature_vertex, falloff="nearest")
+    assert np.abs(hard[e[:, 0]] - hard[e[:, 1]]).max() == 1.0
+    assert jump < 0.75
+
+
+def test_nearest_is_the_clustering_papers_partition(face: SlitFace) -> None:
+    hard = skinning_weights(face.vertices, face.faces, face.feature_vertex, falloff="nearest")
+    d = surface_distances(face.vertices, face.faces, face.feature_vertex)  # (K, V)
+    ok = (hard.sum(axis=1) == 1.0) & (hard.max(axis=1) == 1.0)             # no ties
+    np.testing.assert_array_equal(hard[ok].argmax(axis=1), d[:, ok].argmin(axis=0))
+
+
+def test_deform_is_eq4(face: SlitFace, weights: np.ndarray) -> None:
+    rng = np.random.default_rng(1)
+    disp = rng.normal(size=(7, len(face.feature_vertex), 3))
+    got = deform(face.vertices, weights, disp)
+    want = face.vertices[None] + np.einsum("vk,fkc->fvc", weights, disp)
+    assert got.dtype == np.float32 and got.shape == want.shape
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    out = np.empty_like(got)
+    assert deform(face.vertices, weights, disp, out=out) is out
+    np.testing.assert_array_equal(out, got)
+
+
+def test_deform_bad_shapes(face: SlitFace, weights: np.ndarray) -> None:
+    with pytest.raises(ValueError, match="displacements"):
+        deform(face.vertices, weights, np.zeros((2, 3, 3)))
+    with pytest.raises(ValueError, match="weights"):
+        deform(face.vertices, weights[:5], np.zeros((2, weights.shape[1], 3)))
+    with pytest.raises(ValueError, match="falloff"):
+        skinning_weights(face.vertices, face.faces, face.feature_vertex, falloff="cubic")
+
+
+def test_build_rig_regions_and_static_weight(face: SlitFace) -> None:
+    pts = face.vertices[face.feature_vertex]
+    rig = build_rig(face.vertices, face.faces, pts, face.feature_vertex, face.feature_markers,
+                    regions=face.regions)
+    assert rig.weights.dtype == np.float32 and rig.faces.dtype == np.int32
+    np.testing.assert_allclose(rig.weights.sum(axis=1) + rig.static_weight, 1.0, atol=1e-6)
+    assert rig.region_names == tuple(face.regions)
+    skull = rig.region_names.index("rigid_skull")
+    np.testing.assert_array_equal(np.flatnonzero(rig.vertex_region == skull), np.sort(face.regions["rigid_skull"]))
+
+
+def _usd_skinned(rest: np.ndarray, faces: np.ndarray, joints_rest: np.ndarray,
+                 w_full: np.ndarray, disp_full: np.ndarray) -> np.ndarray:
+    """UsdSkel LBS: one translating joint per column of ``w_full (V, J)``, ``disp_full (F, J, 3)``."""
+    from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
+
+    n_joints = w_full.shape[1]
+    stage = Usd.Stage.CreateInMemory()
+    root = UsdSkel.Root.Define(stage, "/Root")
+    skel = UsdSkel.Skeleton.Define(stage, "/Root/Skel")
+    names = [f"j{i}" for i in range(n_joints)]
+    skel.CreateJointsAttr(names)
+    rest_x = [Gf.Matrix4d(1.0).SetTranslate(Gf.Vec3d(*map(float, p))) for p in joints_rest]
+    skel.CreateBindTransformsAttr(Vt.Matrix4dArray(rest_x))
+    skel.CreateRestTransformsAttr(Vt.Matrix4dArray(rest_x))
+    anim = UsdSkel.Animation.Define(stage, "/Root/Skel/Anim")
+    anim.CreateJointsAttr(names)
+    t_attr = anim.CreateTranslationsAttr()
+    anim.CreateRotationsAttr().Set(Vt.QuatfArray([Gf.Quatf(1.0)] * n_joints))
+    anim.CreateScalesAttr().Set(Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * n_joints))
+    for f in range(disp_full.shape[0]):
+        t_attr.Set(Vt.Vec3fArray.FromNumpy((joints_rest + disp_full[f]).astype(np.float32)), float(f))
+    UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
+
+    mesh = UsdGeom.Mesh.Define(stage, "/Root/Mesh")
+    mesh.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(rest.astype(np.float32)))
+    mesh.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(faces)))
+    mesh.CreateFaceVertexIndicesAttr(Vt.IntArray(faces.ravel().tolist()))
+    n_inf = int((w_full > 0).sum(axis=1).max())
+    order = np.argsort(-w_full, axis=1, kind="stable")[:, :n_inf]
+    vals = np.take_along_axis(w_full, order, axis=1)
+    binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
+    binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
+    binding.CreateJointIndicesPrimvar(False, n_inf).Set(Vt.IntArray(order.ravel().tolist()))
+    binding.CreateJointWeightsPrimvar(False, n_inf).Set(Vt.FloatArray(vals.astype(np.float32).ravel().tolist()))
+    binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+
+    cache = UsdSkel.Cache()
+    skel_root = UsdSkel.Root(root.GetPrim())
+    cache.Populate(skel_root, Usd.TraverseInstanceProxies())
+    skel_query = cache.GetSkelQuery(skel)
+    skinning = cache.GetSkinningQuery(mesh.GetPrim())
+    out = []
+    for f in range(disp_full.shape[0]):
+        xforms = skel_query.ComputeSkinningTransforms(float(f))
+        pts = Vt.Vec3fArray.FromNumpy(rest.astype(np.float32))
+        assert skinning.ComputeSkinnedPoints(xforms, pts, float(f))
+        out.append(np.array(pts))
+    return np.stack(out)
+
+
+def test_deform_equals_usdskel_lbs(face: SlitFace, weights: np.ndarray) -> None:
+    pytest.importorskip("pxr")
+    rng = np.random.default_rng(2)
+    n_feat = len(face.feature_vertex)
+    disp = rng.normal(scale=0.1, size=(4, n_feat, 3))
+    ours = deform(face.vertices, weights, disp)
+    # The static skull joint made explicit: its weight 1 - sum(W), its displacement 0.
+    static = np.clip(1.0 - weights.sum(axis=1), 0.0, 1.0)
+    w_full = np.hstack([weights, static[:, None]])
+    joints_rest = np.vstack([face.vertices[face.feature_vertex], [[0.0, 1.0, 0.0]]])
+    disp_full = np.concatenate([disp, np.zeros((len(disp), 1, 3))], axis=1)
+    usd = _usd_skinned(face.vertices, face.faces, joints_rest, w_full, disp_full)
+    np.testing.assert_allclose(ours, usd, atol=1e-5)
