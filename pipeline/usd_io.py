@@ -39,7 +39,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-
 from pxr import Gf, Kind, Sdf, Tf, Usd, UsdGeom, UsdMedia, UsdSkel, UsdValidation, Vt
 
 __all__ = [
@@ -385,7 +384,7 @@ def read_rig_layer(path: str | Path) -> RigLayer:
     skel = UsdSkel.Skeleton.Get(stage, f"/{character}/{SKEL}")
     mesh = UsdGeom.Mesh.Get(stage, f"/{character}/{MESH}")
     if not skel or not mesh:
-        raise ValueError(f"{path} is not a rig layer: no /{character}/{SKEL} and /{character}/{MESH}")
+        raise ValueError(f"{path} is not a rig layer: no /{character}/{SKEL} or {MESH}")
     joints = tuple(str(j) for j in skel.GetJointsAttr().Get())
     bind = np.array(skel.GetBindTransformsAttr().Get(), dtype=np.float64).reshape(-1, 4, 4)
     binding = UsdSkel.BindingAPI(mesh.GetPrim())

@@ -132,7 +132,7 @@ def run_item(ctx: Any) -> dict:
     take = (ctx.take or {}).get("id")
 
     rig_dir = Path(ctx.inputs["usd_rig"])
-    rig_files = [rig_dir / f"rig.{f}" for f in sorted(usd_io.FORMATS) if (rig_dir / f"rig.{f}").exists()]
+    rig_files = [p for f in sorted(usd_io.FORMATS) if (p := rig_dir / f"rig.{f}").exists()]
     if not rig_files:
         raise InputError(rig_dir / "rig.usdc", "no rig layer (rig.usdc or rig.usda)", take=take)
     try:

@@ -1,0 +1,397 @@
+"""USD stages: validators, UsdSkel as the skinning oracle, byte-identical reruns, movable output.
+
+The inputs are built here: a curved 14 x 12 grid in centimetres, 6 feature points with sparse
+Gaussian weights, smooth displacements, a known rigid head motion and a sine WAV. The pipeline's
+deformation oracle is ``v_f = v_0 + W d_f`` (stages.retarget.deform once it lands).
+"""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import soundfile as sf
+import yaml
+from pxr import Sdf, Usd, UsdGeom, UsdMedia, UsdSkel, UsdUtils
+
+from pipeline import usd_io
+from pipeline.artifact_io import save_npz
+from pipeline.errors import InputError
+from pipeline.executor import publish_item
+from pipeline.item import ItemContext
+from stages import usd as usd_stage
+from stages import usd_index, usd_rig
+
+ROOT = Path(__file__).resolve().parents[1]
+CHAR = "serpent"
+FPS = 25.0
+SENTENCES = {"S0001": ("the quick brown fox", 14), "S0002": ("jumps over the lazy dog", 9)}
+SR = 16000
+
+
+def _deform(rest, weights, displacements):
+    """The pipeline's deformation, v_f = v_0 + W d_f."""
+    w = weights.astype(np.float64)
+    return (rest[None] + np.einsum("vk,fkc->fvc", w, displacements)).astype(np.float32)
+
+
+# ------------------------------------------------------------------------------ test inputs
+
+def _rig_arrays():
+    nx, ny = 14, 12
+    x, y = np.meshgrid(np.linspace(-8, 8, nx), np.linspace(-10, 10, ny))
+    z = 6.0 - 0.05 * (x**2 + 0.5 * y**2)
+    # head-sized and near the origin, like the real meshes: USD points are float32, so the
+    # 1e-5 agreement holds for coordinates up to ~50 units (float32 spacing 4e-6 there)
+    verts = np.stack([x.ravel(), y.ravel() + 5.0, z.ravel()], axis=1)
+    quads = [(j * nx + i, j * nx + i + 1, (j + 1) * nx + i + 1, (j + 1) * nx + i)
+             for j in range(ny - 1) for i in range(nx - 1)]
+    faces = np.array([t for a, b, c, d in quads for t in ((a, b, c), (a, c, d))], dtype=np.int32)
+    fv = np.array([15, 24, 60, 75, 130, 150])
+    fp = verts[fv]
+    dist2 = ((verts[:, None, :] - fp[None]) ** 2).sum(-1)
+    w = np.exp(-dist2 / 20.0)
+    w[w < 0.05] = 0.0                                   # sparse: most vertices see 1-3 joints
+    w[w.sum(1) == 0, 0] = 1.0
+    w = (w / w.sum(1, keepdims=True)).astype(np.float32)
+    return verts, faces, fp, fv, w
+
+
+def _displacements(n, k, seed):
+    t = np.arange(n)[:, None, None] / FPS
+    rng = np.random.default_rng(seed)
+    amp, freq = rng.uniform(0.2, 1.5, (1, k, 3)), rng.uniform(1, 4, (1, k, 3))
+    d = amp * np.sin(2 * np.pi * freq * t)
+    d[0] = 0.0
+    return d
+
+
+def _head_pose(n):
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    for f in range(n):
+        a = 0.03 * f
+        poses[f, :3, :3] = [[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]]
+        poses[f, :3, 3] = [0.1 * f, -0.05 * f, 0.2]
+    return poses
+
+
+def _write_inputs(root: Path):
+    verts, faces, fp, fv, w = _rig_arrays()
+    names = [f"lip {i}" for i in range(len(fp) - 1)] + ["1jaw"]      # names USD must sanitise
+    rig_dir = root / "rig"
+    rig_dir.mkdir(parents=True)
+    save_npz(rig_dir / "rig.npz",
+             {"character": CHAR, "feature_names": names, "units": "cm", "meters_per_unit": 0.01,
+              "up_axis": "Y"},
+             rest_vertices=verts, faces=faces, feature_points=fp, weights=w,
+             feature_vertex=fv.astype(np.int64), vertex_region=np.full(len(verts), -1, np.int8))
+    retargets = {}
+    for i, (sid, (_, n)) in enumerate(SENTENCES.items()):
+        d = _displacements(n, len(fp), seed=i)
+        ret_dir = root / "retarget" / sid
+        ret_dir.mkdir(parents=True)
+        save_npz(ret_dir / "retarget.npz",
+                 {"fps": FPS, "sentence": sid, "take": "T001", "character": CHAR,
+                  "feature_names": names},
+                 displacements=d, mapped=fp[None] + d, head_pose=_head_pose(n),
+                 actor_displacements=d * 10)
+        retargets[sid] = ret_dir
+        clip = root / "align"
+        clip.mkdir(exist_ok=True)
+        s = np.arange(int(SR * n / FPS))
+        tone = (0.2 * np.sin(2 * np.pi * 220 * s / SR)).astype(np.float32)
+        sf.write(clip / f"{sid}.wav", tone, SR)
+    return {"rig": rig_dir, "retarget": retargets, "align": root / "align",
+            "arrays": {"verts": verts, "faces": faces, "fp": fp, "w": w}}
+
+
+def _publish(stage: str, artifact: Path, partition: dict, out: Path):
+    manifest = yaml.safe_load((ROOT / "manifests" / "stages" / f"{stage}.yaml").read_text())
+    publish_item({"artifact": str(artifact), "output_dir": str(out), "partition": partition,
+                  "publish": manifest["publish"]})
+
+
+def _params(stage: str, **over):
+    manifest = yaml.safe_load((ROOT / "manifests" / "stages" / f"{stage}.yaml").read_text())
+    return {**manifest["parameters"], **over}
+
+
+def _build(root: Path, *, fmt="usdc", bake=False, max_influences=None):
+    """Run the three stages on the test inputs and publish them into root/out."""
+    src = _write_inputs(root / "in")
+    out = root / "out"
+    art = root / "artifacts"
+    rig_art = art / "usd_rig"
+    rig_art.mkdir(parents=True)
+    usd_rig.run_item(ItemContext(
+        item=f"usd_rig/{CHAR}", stage="usd_rig", partition={"character": CHAR},
+        params=_params("usd_rig", format=fmt, max_influences=max_influences),
+        inputs={"rig": src["rig"]}, out_dir=rig_art, character={"name": CHAR}))
+    _publish("usd_rig", rig_art, {"character": CHAR}, out)
+    usd_dirs = []
+    for sid, (text, _) in SENTENCES.items():
+        d = art / "usd" / sid
+        d.mkdir(parents=True)
+        part = {"character": CHAR, "sentence": sid}
+        usd_stage.run_item(ItemContext(
+            item=f"usd/{CHAR}/{sid}", stage="usd", partition=part,
+            params=_params("usd", format=fmt, bake_points=bake),
+            inputs={"usd_rig": rig_art, "retarget": src["retarget"][sid], "clip": src["align"]},
+            out_dir=d, sentence={"id": sid, "text": text}, take={"id": "T001"},
+            character={"name": CHAR}))
+        _publish("usd", d, part, out)
+        usd_dirs.append(d)
+    idx_art = art / "usd_index"
+    idx_art.mkdir()
+    usd_index.run_item(ItemContext(
+        item=f"usd_index/{CHAR}", stage="usd_index", partition={"character": CHAR},
+        params=_params("usd_index"), inputs={"usd": usd_dirs}, out_dir=idx_art,
+        character={"name": CHAR}))
+    _publish("usd_index", idx_art, {"character": CHAR}, out)
+    return out, src
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory):
+    root = tmp_path_factory.mktemp("usd")
+    out, src = _build(root)
+    return out, src
+
+
+def _layers(out: Path) -> list[Path]:
+    return sorted(p for p in out.rglob("*") if p.suffix in {".usdc", ".usda"})
+
+
+# -------------------------------------------------------------------------------------- tests
+
+def test_published_layout(built):
+    out, _ = built
+    base = out / CHAR / "usd"
+    expected = {"rig.usdc", "index.usda"} | {
+        f"sentences/{s}{ext}" for s in SENTENCES for ext in (".anim.usdc", ".usda", ".wav")
+    }
+    assert {str(p.relative_to(base)) for p in base.rglob("*") if p.is_file()} == expected
+    assert (base / "rig.usdc").read_bytes()[:8] == b"PXR-USDC"
+
+
+def test_every_layer_passes_usd_validators(built):
+    out, _ = built
+    layers = _layers(out)
+    assert len(layers) == 2 + 2 * len(SENTENCES)
+    for path in layers:
+        assert usd_io.validate(path) == [], path.name
+
+
+def test_validators_catch_a_broken_stage(built, tmp_path):
+    # the check above can fail: a sentence stage whose rig layer is gone does not pass
+    out, _ = built
+    moved = tmp_path / "out"
+    shutil.copytree(out, moved)
+    (moved / CHAR / "usd" / "rig.usdc").unlink()
+    findings = usd_io.validate(moved / CHAR / "usd" / "sentences" / "S0001.usda")
+    assert any(f["type"] == "Error" for f in findings)
+
+
+def test_compliance_checker_if_available(built):
+    if not hasattr(UsdUtils, "ComplianceChecker"):
+        pytest.skip("UsdUtils.ComplianceChecker is gone from usd-core 26 (see UsdValidation)")
+    out, _ = built
+    for path in _layers(out):
+        checker = UsdUtils.ComplianceChecker()
+        checker.CheckCompliance(str(path))
+        assert checker.GetErrors() == [], path.name
+
+
+@pytest.mark.parametrize("sid", list(SENTENCES))
+def test_usdskel_skinning_equals_pipeline_deformation(built, sid):
+    out, src = built
+    a = src["arrays"]
+    n = SENTENCES[sid][1]
+    stage = out / CHAR / "usd" / "sentences" / f"{sid}.usda"
+    points = usd_io.skinned_points(stage, f"/{CHAR}/Mesh", times=range(n))
+    d = _displacements(n, len(a["fp"]), seed=list(SENTENCES).index(sid))
+    expected = _deform(a["verts"], a["w"], d)
+    assert points.shape == expected.shape == (n, len(a["verts"]), 3)
+    np.testing.assert_allclose(points, expected, rtol=0, atol=1e-5)
+    # and the motion is real: the check would fail on a still mesh
+    assert np.abs(expected[1:] - expected[0]).max() > 0.1
+
+
+def test_index_composes_every_sentence(built):
+    out, src = built
+    index = out / CHAR / "usd" / "index.usda"
+    stage = Usd.Stage.Open(str(index))
+    root = stage.GetDefaultPrim()
+    assert [c.GetName() for c in root.GetChildren()] == sorted(SENTENCES)
+    for sid, (text, _) in SENTENCES.items():
+        prim = root.GetChild(sid)
+        assert prim.GetDocumentation() == text
+        assert prim.GetCustomDataByKey("sentence") == sid
+        assert prim.GetTypeName() == "SkelRoot"
+    a = src["arrays"]
+    n = SENTENCES["S0002"][1]
+    points = usd_io.skinned_points(index, f"{root.GetPath()}/S0002/Mesh", times=range(n))
+    expected = _deform(a["verts"], a["w"], _displacements(n, len(a["fp"]), seed=1))
+    np.testing.assert_allclose(points, expected, rtol=0, atol=1e-5)
+
+
+def test_head_motion_timing_audio_and_metadata(built):
+    out, _ = built
+    sid, (text, n) = "S0001", SENTENCES["S0001"]
+    stage = Usd.Stage.Open(str(out / CHAR / "usd" / "sentences" / f"{sid}.usda"))
+    assert stage.GetTimeCodesPerSecond() == FPS
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (0, n - 1)
+    assert UsdGeom.GetStageUpAxis(stage) == "Y"
+    assert UsdGeom.GetStageMetersPerUnit(stage) == 0.01
+    assert stage.GetDefaultPrim().GetName() == CHAR
+    data = stage.GetRootLayer().customLayerData
+    assert (data["sentence"], data["text"], data["take"]) == (sid, text, "T001")
+
+    mesh = UsdGeom.Xformable(stage.GetPrimAtPath(f"/{CHAR}/Mesh"))
+    poses = _head_pose(n)
+    for f in range(n):
+        world = np.array(mesh.ComputeLocalToWorldTransform(f))
+        np.testing.assert_allclose(world.T, poses[f], atol=1e-12)
+
+    anim = stage.GetPrimAtPath(f"/{CHAR}/Anim")
+    assert anim.GetCustomDataByKey("text") == text
+    assert len(UsdSkel.Animation(anim).GetTranslationsAttr().GetTimeSamples()) == n
+
+    audio = UsdMedia.SpatialAudio(stage.GetPrimAtPath(f"/{CHAR}/Audio"))
+    assert audio.GetStartTimeAttr().Get().GetValue() == 0.0
+    assert audio.GetEndTimeAttr().Get().GetValue() == pytest.approx(n)   # the clip lasts n frames
+    assert audio.GetAuralModeAttr().Get() == UsdMedia.Tokens.nonSpatial
+    assert audio.GetFilePathAttr().Get().path == f"./{sid}.wav"
+
+
+def test_sentence_stage_moves_with_the_folder(built, tmp_path):
+    out, src = built
+    moved = tmp_path / "elsewhere" / "deliverables"
+    shutil.copytree(out, moved)
+    path = moved / CHAR / "usd" / "sentences" / "S0001.usda"
+    stage = Usd.Stage.Open(str(path))
+    used = [Path(layer.realPath) for layer in stage.GetUsedLayers() if layer.realPath]
+    assert all(moved in p.parents for p in used), used
+    assert Path(moved / CHAR / "usd" / "rig.usdc") in used
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath(f"/{CHAR}/Mesh"))
+    assert len(mesh.GetPointsAttr().Get()) == len(src["arrays"]["verts"])
+    audio = UsdMedia.SpatialAudio(stage.GetPrimAtPath(f"/{CHAR}/Audio"))
+    resolved = Path(audio.GetFilePathAttr().Get().resolvedPath)
+    assert resolved == moved / CHAR / "usd" / "sentences" / "S0001.wav"
+    assert sf.info(str(resolved)).samplerate == SR
+    assert usd_io.validate(path) == []
+
+
+def test_rerun_is_byte_identical(built, tmp_path):
+    out, _ = built
+    again, _ = _build(tmp_path)
+    first = {p.relative_to(out): p.read_bytes() for p in out.rglob("*") if p.is_file()}
+    second = {p.relative_to(again): p.read_bytes() for p in again.rglob("*") if p.is_file()}
+    assert first.keys() == second.keys()
+    for rel, data in first.items():
+        assert data == second[rel], rel
+
+
+def test_usda_format_and_baked_points(tmp_path):
+    out, src = _build(tmp_path, fmt="usda", bake=True)
+    base = out / CHAR / "usd"
+    assert (base / "rig.usda").read_text().startswith("#usda 1.0")
+    assert not (base / "rig.usdc").exists()
+    stage_path = base / "sentences" / "S0001.usda"
+    assert "@../rig.usda@" in stage_path.read_text()
+    for path in _layers(out):
+        assert usd_io.validate(path) == [], path.name
+    a, n = src["arrays"], SENTENCES["S0001"][1]
+    expected = _deform(a["verts"], a["w"], _displacements(n, len(a["fp"]), seed=0))
+    baked = usd_io.mesh_points(stage_path, f"/{CHAR}/Baked", times=range(n))
+    np.testing.assert_allclose(baked, expected, rtol=0, atol=1e-5)
+    skinned = usd_io.skinned_points(stage_path, f"/{CHAR}/Mesh", times=range(n))
+    np.testing.assert_allclose(skinned, expected, rtol=0, atol=1e-5)
+
+
+def test_truncated_weights_are_the_ones_usdskel_uses(tmp_path):
+    out, src = _build(tmp_path, max_influences=1)
+    a, n = src["arrays"], SENTENCES["S0001"][1]
+    rig = usd_io.read_rig_layer(out / CHAR / "usd" / "rig.usdc")
+    assert rig.joint_indices.shape == (len(a["verts"]), 1)
+    stored = usd_rig.stored_weights(rig)
+    assert np.abs(stored - a["w"]).max() > 0.1                  # truncation did change them
+    d = _displacements(n, len(a["fp"]), seed=0)
+    skinned = usd_io.skinned_points(out / CHAR / "usd" / "sentences" / "S0001.usda",
+                                    f"/{CHAR}/Mesh", times=range(n))
+    np.testing.assert_allclose(skinned, _deform(a["verts"], stored, d), rtol=0, atol=1e-5)
+    np.testing.assert_allclose(usd_stage.deform_stored(rig, d), _deform(a["verts"], stored, d),
+                               rtol=0, atol=1e-5)
+
+
+def test_sparse_weights_lossless_and_truncated():
+    w = np.array([[0.5, 0.0, 0.3, 0.2], [0.0, 1.0, 0.0, 0.0], [0.25, 0.25, 0.25, 0.25]],
+                 dtype=np.float32)
+    idx, val = usd_io.sparse_weights(w)
+    assert idx.shape == val.shape == (3, 4)
+    dense = np.zeros_like(w)
+    np.add.at(dense, (np.repeat(np.arange(3), 4), idx.ravel()), val.ravel())
+    np.testing.assert_array_equal(dense, w)
+    idx2, val2 = usd_io.sparse_weights(w, max_influences=2)
+    np.testing.assert_array_equal(idx2, [[0, 2], [1, 0], [0, 1]])
+    np.testing.assert_allclose(val2, [[0.625, 0.375], [1.0, 0.0], [0.5, 0.5]])
+    with pytest.raises(ValueError, match="weights"):
+        usd_io.sparse_weights(np.ones(4))
+
+
+def test_joint_names_are_valid_and_unique():
+    tokens = usd_io.joint_tokens(["lip 1", "lip_1", "1jaw", "lip 1"])
+    assert tokens == ("lip_1", "lip_1_1", "_jaw", "lip_1_2")
+    assert all(Sdf.Path.IsValidIdentifier(t) for t in tokens)
+
+
+def test_bad_inputs_raise_named_errors(built, tmp_path):
+    _, src = built
+    verts, faces, fp, w = (src["arrays"][k] for k in ("verts", "faces", "fp", "w"))
+    rig = usd_rig.rig_layer(verts, faces, fp, w, character=CHAR,
+                            feature_names=[f"f{i}" for i in range(len(fp))])
+    with pytest.raises(ValueError, match=r"displacements.*\(F, 6, 3\)"):
+        usd_stage.anim_layer(rig, np.zeros((5, 4, 3)), None, fps=FPS, sentence="S", text="",
+                             audio_path=None)
+    with pytest.raises(ValueError, match="weights"):
+        usd_rig.rig_layer(verts, faces, fp, w[:, :3], character=CHAR,
+                          feature_names=["a", "b", "c"])
+    with pytest.raises(ValueError, match="path"):
+        usd_io.write_rig_layer(tmp_path / "rig.usd", rig)
+    rig_art = tmp_path / "rig_art"
+    usd_io.write_rig_layer(rig_art / "rig.usdc", rig)
+    with pytest.raises(InputError, match="audio clip"):
+        usd_stage.run_item(ItemContext(
+            item="usd/x/S9", stage="usd", partition={"character": CHAR, "sentence": "S9"},
+            params={}, inputs={"usd_rig": rig_art, "retarget": src["retarget"]["S0001"],
+                               "clip": tmp_path}, out_dir=tmp_path / "o",
+            sentence={"id": "S9", "text": ""}))
+
+
+def test_real_mesh_skinning_equals_pipeline_deformation(tmp_path):
+    mesh_file = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes" / "goathead.obj"
+    if not mesh_file.exists():
+        pytest.skip(f"real mesh not found: {mesh_file}")
+    trimesh = pytest.importorskip("trimesh")
+    mesh = trimesh.load(mesh_file, force="mesh", process=False)
+    verts, faces = np.asarray(mesh.vertices, dtype=np.float64), np.asarray(mesh.faces)
+    rng = np.random.default_rng(7)
+    fv = rng.choice(len(verts), size=33, replace=False)
+    dist2 = ((verts[:, None, :] - verts[fv][None]) ** 2).sum(-1)
+    w = np.exp(-dist2 / 4.0)
+    w = (w / w.sum(1, keepdims=True)).astype(np.float32)         # dense: all 33 influences
+    rig = usd_rig.rig_layer(verts, faces, verts[fv], w, character="goat",
+                            feature_names=[f"fp{i}" for i in range(33)])
+    n = 20
+    d = _displacements(n, 33, seed=3)
+    anim = usd_stage.anim_layer(rig, d, _head_pose(n), fps=FPS, sentence="S1", text="baa",
+                                audio_path=None)
+    usd_io.write_rig_layer(tmp_path / "rig.usdc", rig)
+    usd_io.write_anim_layer(tmp_path / "s" / "S1.anim.usdc", anim)
+    usd_io.write_sentence_stage(tmp_path / "s" / "S1.usda", usd_stage.sentence_stage(
+        anim, anim_file="./S1.anim.usdc", rig_file="../rig.usdc"))
+    assert usd_io.validate(tmp_path / "s" / "S1.usda") == []
+    points = usd_io.skinned_points(tmp_path / "s" / "S1.usda", "/goat/Mesh", times=range(n))
+    np.testing.assert_allclose(points, _deform(verts, w, d), rtol=0, atol=1e-5)
