@@ -29,7 +29,6 @@ import struct
 import subprocess
 import sys
 import tempfile
-import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -271,8 +270,221 @@ def _rle_decode(runs: np.ndarray, n_frames: int, n_points: int) -> np.ndarray:
     return flat.reshape(n_points, n_frames).T.copy()
 
 
+# --------------------------------------------------------------------------------------------
+# the parameter section, walked by hand (ARENA quirks, MIPS byte order, corrupt sections)
+
+
+@dataclass
+class _Record:
+    """One parameter-section record; ``group_id`` < 0 for a group definition."""
+
+    name: bytes
+    group_id: int
+    locked: bool
+    description: bytes = b""
+    dtype: int = 0  # -1 char, 1 byte, 2 int16, 4 float
+    dims: tuple[int, ...] = ()
+    data: bytes = b""
+
+
+def _param_start(data: bytes) -> int:
+    return (data[0] - 1) * 512
+
+
+def _walk_parameters(data: bytes, *, endian: str = "<") -> tuple[list[_Record], list[str]]:
+    """Parse the parameter section of a whole C3D file's bytes, tolerating ARENA's quirks.
+
+    Raises ValueError with the cause when the section cannot be made sense of.
+    """
+    start = _param_start(data)
+    if start < 512 or start + 4 > len(data):
+        raise ValueError(f"parameter section pointer (block {data[0]}) lies outside the file")
+    n_blocks = data[start + 2]
+    end = min(len(data), start + max(n_blocks, 1) * 512)
+    section = data[start:end]
+    records: list[_Record] = []
+    notes: list[str] = []
+    pos = 4
+    while pos + 2 <= len(section):
+        name_len = struct.unpack_from("b", section, pos)[0]
+        if name_len == 0:
+            break
+        group_id = struct.unpack_from("b", section, pos + 1)[0]
+        n = abs(name_len)
+        name = bytes(section[pos + 2 : pos + 2 + n])
+        off_pos = pos + 2 + n
+        if off_pos + 2 > len(section):
+            raise ValueError(f"record {name!r} runs past the end of the parameter section")
+        if not all(32 <= ch < 127 for ch in name):
+            raise ValueError(f"record name {name!r} at byte {pos} is not a name")
+        offset = struct.unpack_from(endian + "h", section, off_pos)[0]
+        nxt = off_pos + offset if offset > 0 else None
+        if offset < 0:
+            raise ValueError(f"record {name.decode()} has a negative offset to the next record")
+        body = off_pos + 2
+        rec = _Record(name=name, group_id=group_id, locked=name_len < 0)
+        if group_id < 0:
+            if body < len(section):
+                d_len = section[body]
+                rec.description = bytes(section[body + 1 : body + 1 + d_len])
+        else:
+            if body + 2 > len(section):
+                raise ValueError(f"parameter {name.decode()} runs past the parameter section")
+            dtype = struct.unpack_from("b", section, body)[0]
+            if dtype not in (-1, 1, 2, 4):
+                raise ValueError(f"parameter {name.decode()} has unknown data type {dtype}")
+            n_dims = section[body + 1]
+            dims = tuple(section[body + 2 : body + 2 + n_dims])
+            size = abs(dtype) * int(np.prod(dims)) if n_dims else abs(dtype)
+            data_end = body + 2 + n_dims + size
+            if data_end > len(section) or (nxt is not None and nxt < data_end):
+                raise ValueError(
+                    f"parameter {name.decode()} claims {size} bytes of data that overlap the "
+                    "next record or run past the section"
+                )
+            rec.dtype, rec.dims = dtype, dims
+            rec.data = bytes(section[body + 2 + n_dims : data_end])
+            if nxt is not None and nxt == data_end:
+                notes.append(
+                    f"parameter {name.decode()} has no description-length byte "
+                    "(OptiTrack ARENA layout); inserted one"
+                )
+            elif data_end < len(section):
+                d_len = section[data_end]
+                rec.description = bytes(section[data_end + 1 : data_end + 1 + d_len])
+        records.append(rec)
+        if nxt is None:
+            break
+        pos = nxt
+    _check_groups(records)
+    return records, notes
+
+
+def _check_groups(records: list[_Record]) -> None:
+    groups = {-r.group_id for r in records if r.group_id < 0}
+    orphans = sorted({r.group_id for r in records if r.group_id > 0} - groups)
+    if orphans:
+        raise ValueError(f"parameters refer to group ids {orphans} that are never defined")
+    if not records:
+        raise ValueError("the parameter section holds no records")
+
+
+def _find(records: list[_Record], group: str, name: str) -> _Record | None:
+    gid = next((-r.group_id for r in records if r.group_id < 0 and r.name.upper() == group.encode()), None)
+    if gid is None:
+        return None
+    return next((r for r in records if r.group_id == gid and r.name.upper() == name.encode()), None)
+
+
+def _encode_records(
+    records: list[_Record], *, endian: str = "<", omit_description: frozenset[bytes] = frozenset()
+) -> bytes:
+    """Serialise records in the standard layout; names in ``omit_description`` (b"GROUP:NAME")
+    get ARENA's layout without the description-length byte."""
+    names = {-r.group_id: r.name.upper() for r in records if r.group_id < 0}
+    out = bytearray()
+    for rec in records:
+        if rec.group_id < 0:
+            body = bytes([len(rec.description)]) + rec.description
+        else:
+            body = struct.pack("bB", rec.dtype, len(rec.dims)) + bytes(rec.dims) + rec.data
+            if names.get(rec.group_id, b"") + b":" + rec.name.upper() not in omit_description:
+                body += bytes([len(rec.description)]) + rec.description
+        n = len(rec.name)
+        out += struct.pack("bb", -n if rec.locked else n, rec.group_id) + rec.name
+        out += struct.pack(endian + "h", 2 + len(body)) + body
+    out += b"\x00\x00"  # a zero name length ends the section
+    return bytes(out)
+
+
+def _rebuild_file(
+    data: bytes,
+    records: list[_Record],
+    *,
+    processor: int = _INTEL,
+    omit_description: frozenset[bytes] = frozenset(),
+) -> bytes:
+    """A whole file with a re-serialised parameter section, the data blocks moved to follow it,
+    and the header's and POINT:DATA_START's data-start pointers updated."""
+    start = _param_start(data)
+    old_blocks = data[start + 2]
+    old_data_start = (struct.unpack_from("<h", data, 16)[0] - 1) * 512
+    body = _encode_records(records, omit_description=omit_description)
+    n_blocks = -(-(len(body) + 4) // 512)
+    new_data_block = start // 512 + 1 + n_blocks
+    data_start = _find(records, "POINT", "DATA_START")
+    if data_start is not None and data_start.dtype == 2 and len(data_start.data) >= 2:
+        data_start.data = struct.pack("<h", new_data_block) + data_start.data[2:]
+        body = _encode_records(records, omit_description=omit_description)
+    section = data[start : start + 2] + bytes([n_blocks, processor]) + body
+    section += bytes(n_blocks * 512 - len(section))
+    header = bytearray(data[:start])
+    struct.pack_into("<h", header, 16, new_data_block)
+    if old_data_start < start + old_blocks * 512:
+        old_data_start = start + old_blocks * 512
+    return bytes(header) + section + data[old_data_start:]
+
+
+def repair_parameter_section(data: bytes) -> tuple[bytes, list[str]]:
+    """Mend a C3D file's parameter section in memory so that ezc3d accepts it.
+
+    Handles OptiTrack ARENA's layout: a parameter record without its description-length byte
+    (the byte is inserted and the offsets recomputed), zero-sized parameters (given a minimal
+    valid size), and missing groups ezc3d requires (ANALOG and FORCE_PLATFORM with USED = 0).
+    Block counts and the data-start pointers follow the new section size.
+
+    Parameters
+    ----------
+    data : bytes
+        the whole file (Intel or DEC processor type).
+
+    Returns
+    -------
+    repaired : bytes
+    notes : list of str
+        what was changed, one line each.
+
+    Raises
+    ------
+    ValueError
+        when the section cannot be parsed (the message says where).
+    """
+    if len(data) < 1024 or data[1] != 0x50:
+        raise ValueError("not a C3D file (header byte 2 is not 0x50)")
+    processor = data[_param_start(data) + 3]
+    if processor not in (_INTEL, _DEC):
+        raise ValueError(f"processor type {processor} cannot be repaired (Intel or DEC only)")
+    records, notes = _walk_parameters(data)
+    for rec in records:
+        if rec.group_id > 0 and rec.dims and 0 in rec.dims:
+            name = rec.name.decode()
+            if rec.dtype == -1:
+                rec.dims, rec.data = (1, 1), b" "
+            else:
+                rec.dims, rec.data = (1,), bytes(abs(rec.dtype))
+            notes.append(f"zero-sized parameter {name} given one empty element")
+    group_names = {r.name.upper() for r in records if r.group_id < 0}
+    next_id = max(-r.group_id for r in records if r.group_id < 0) + 1
+    for group in (b"ANALOG", b"FORCE_PLATFORM"):
+        if group not in group_names:
+            records.append(_Record(name=group, group_id=-next_id, locked=False))
+            records.append(
+                _Record(name=b"USED", group_id=next_id, locked=False, dtype=2, data=b"\x00\x00")
+            )
+            notes.append(f"added missing group {group.decode()} with USED = 0")
+            next_id += 1
+    return _rebuild_file(data, records, processor=processor), notes
+
+
 def _make_arena_quirks(data: bytes) -> bytes:
-    raise NotImplementedError("arena_quirks writing comes with the parameter-section walker")
+    """Turn an ezc3d-written file into the layout OptiTrack ARENA writes."""
+    records, _ = _walk_parameters(data)
+    point_id = next(-r.group_id for r in records if r.group_id < 0 and r.name == b"POINT")
+    kept = [r for r in records if r.group_id in (point_id, -point_id)]
+    for rec in kept:
+        if rec.name == b"DESCRIPTIONS":
+            rec.dtype, rec.dims, rec.data = -1, (0, 0), b""
+    return _rebuild_file(data, kept, omit_description=frozenset({b"POINT:LABELS"}))
 
 
 # --------------------------------------------------------------------------------------------
@@ -280,12 +492,392 @@ def _make_arena_quirks(data: bytes) -> bytes:
 
 
 def read_c3d(path: str | Path) -> C3DData:
-    raise NotImplementedError
+    """Read a C3D file into pipeline layout (see :class:`C3DData`).
+
+    ezc3d reads the file; files it refuses (OptiTrack ARENA's layout) are repaired in memory
+    first (:func:`repair_parameter_section`). Conventions worked around are listed in
+    ``warnings``:
+
+    - every residual negative while coordinates exist (golf.c3d): residuals are ignored, samples
+      with finite, non-(0, 0, 0) coordinates count as measured;
+    - POINT:UNITS converted to mm; when the 99th percentile of ``|coordinate|`` is below 10 mm the
+      data is taken to be metres whatever UNITS says (no capture volume fits in 1 cm).
+
+    This runs ezc3d in the calling process; a corrupt file can crash it (SIGSEGV). Use
+    :func:`read_c3d_isolated` for files you do not trust.
+
+    Raises
+    ------
+    InputError
+        the file is missing, empty, not a C3D, big-endian (SGI/MIPS), has a corrupt parameter
+        section, truncated data, no frames or no points.
+    """
+    import ezc3d
+
+    path = Path(path)
+    data = _read_bytes(path)
+    header = _check_header(path, data)
+    warnings: list[str] = []
+    try:
+        c3d = ezc3d.c3d(str(path))
+    except Exception as exc:  # ezc3d raises OSError/RuntimeError with iostream messages
+        try:
+            repaired, notes = repair_parameter_section(data)
+        except ValueError as why:
+            raise InputError(
+                path, f"corrupt parameter section: {why} (ezc3d: {_short(exc)})"
+            ) from exc
+        c3d = _load_bytes(path, repaired, exc)
+        warnings.append(
+            "ezc3d refused the parameter section; repaired in memory: " + "; ".join(notes)
+        )
+
+    params = c3d["parameters"]
+    pts = np.asarray(c3d["data"]["points"], dtype=np.float64)
+    n_points, n_frames = pts.shape[1], pts.shape[2]
+    if n_points == 0:
+        raise InputError(path, "no points: the file holds no 3-D marker data (POINT:USED = 0)")
+    if n_frames == 0:
+        raise InputError(path, "no frames: the file holds no samples")
+    _check_size(path, data, header, n_frames, n_points)
+    markers = np.ascontiguousarray(np.transpose(pts[:3], (2, 1, 0)))  # (F, M, 3)
+    residuals = np.asarray(c3d["data"]["meta_points"]["residuals"], dtype=np.float64)
+    valid = np.isfinite(markers).all(axis=2)
+    if residuals.size:
+        res = residuals[0].T  # (F, M)
+        raw = _raw_points(data, {**header, "frames": n_frames}) if (res < 0).all() else None
+        if raw is not None and (np.isfinite(raw) & (raw != 0)).any():
+            markers = raw
+            valid = np.isfinite(raw).all(axis=2) & (raw != 0).any(axis=2)
+            warnings.append(
+                "every residual is negative (marked missing) although coordinates exist: "
+                "residuals ignored, samples with non-zero coordinates treated as measured"
+            )
+        else:
+            valid &= res >= 0
+    markers[~valid] = np.nan
+
+    file_units = _first_string(params["POINT"].get("UNITS", {}).get("value", []))
+    unit = file_units.strip().lower()
+    if unit not in _UNITS_TO_MM:
+        warnings.append(
+            f"POINT:UNITS is {file_units!r}, not one of {sorted(_UNITS)}: assuming mm"
+            if unit
+            else "POINT:UNITS is missing: assuming mm"
+        )
+        unit = "mm"
+    markers *= _UNITS_TO_MM[unit]
+    if valid.any():
+        size = float(np.percentile(np.abs(markers[valid]), 99))
+        if size < 10.0:
+            markers *= 1000.0
+            warnings.append(
+                f"coordinates span only {size:.3g} mm although the units are taken as {unit}: "
+                "the data looks like metres and was scaled by 1000"
+            )
+
+    original = _all_labels(params["POINT"])[:n_points]
+    if len(original) < n_points:
+        warnings.append(f"POINT:LABELS has {len(original)} labels for {n_points} points")
+        original += [f"POINT{i + 1}" for i in range(len(original), n_points)]
+    labels = _unique([normalise_label(x) for x in original], warnings)
+
+    analogs = np.asarray(c3d["data"]["analogs"], dtype=np.float64)
+    analogs = analogs[0] if analogs.ndim == 3 else analogs.reshape(0, 0)
+    if analogs.shape[0] == 0:
+        analogs, analog_labels, analog_rate = np.zeros((0, 0)), [], 0.0
+    else:
+        analog_rate = _round_rate(c3d["header"]["analogs"]["frame_rate"])
+        analog_labels = _all_labels(params.get("ANALOG", {}))[: analogs.shape[0]]
+        analog_labels += [f"A{i + 1}" for i in range(len(analog_labels), analogs.shape[0])]
+
+    return C3DData(
+        markers=markers,
+        valid=valid,
+        labels=labels,
+        original_labels=original,
+        rate=_round_rate(c3d["header"]["points"]["frame_rate"]),
+        first_frame=int(c3d["header"]["points"]["first_frame"]) + 1,
+        units="mm",
+        file_units=file_units,
+        analogs=np.ascontiguousarray(analogs),
+        analog_labels=analog_labels,
+        analog_rate=analog_rate,
+        status=_read_status(path, params, n_frames, n_points),
+        warnings=warnings,
+    )
+
+
+def _read_bytes(path: Path) -> bytes:
+    if not path.exists():
+        raise InputError(path, "file not found")
+    if path.is_dir():
+        raise InputError(path, "is a folder, not a C3D file")
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(path, f"cannot be read: {exc.strerror or exc}") from exc
+    if not data:
+        raise InputError(path, "empty file (0 bytes)")
+    return data
+
+
+def _check_header(path: Path, data: bytes) -> dict:
+    """Check what ezc3d takes on trust: the magic byte, the processor type, the data size."""
+    if len(data) < 512 or data[1] != 0x50:
+        what = f"header byte 2 is 0x{data[1]:02x}" if len(data) > 1 else "1 byte long"
+        if len(data) < 512 and len(data) > 1 and data[1] == 0x50:
+            what = f"{len(data)} bytes, shorter than the 512-byte header"
+        raise InputError(path, f"not a C3D file ({what}; a C3D header has 0x50 in byte 2)")
+    start = _param_start(data)
+    if start < 512 or start + 4 > len(data):
+        raise InputError(
+            path, f"not a C3D file (parameter section pointer {data[0]} lies outside the file)"
+        )
+    processor = data[start + 3]
+    if processor == _MIPS:
+        raise InputError(
+            path,
+            "big-endian SGI/MIPS C3D files are not supported by ezc3d; convert the file to "
+            "Intel byte order first (e.g. with Mokka or the c3d package)",
+        )
+    if processor not in (_INTEL, _DEC):
+        raise InputError(path, f"not a C3D file (unknown processor type {processor})")
+    n_points, n_analog, first, last = struct.unpack_from("<hhHH", data, 2)
+    data_block = struct.unpack_from("<h", data, 16)[0]
+    if processor == _INTEL:
+        scale = struct.unpack_from("<f", data, 12)[0]
+    else:
+        scale = -1.0 if data[13] & 0x80 else 1.0  # DEC: the sign is bit 15 of the first word
+    word = 4 if scale < 0 else 2
+    n_frames = last - first + 1 if last >= first else 0
+    header = {
+        "points": n_points,
+        "analog_per_frame": n_analog,
+        "frames": n_frames,
+        "word": word,
+        "data_offset": (data_block - 1) * 512,
+        "processor": processor,
+        "scale": scale,
+    }
+    try:
+        _walk_parameters(data)
+    except ValueError as why:
+        # ezc3d spends tens of seconds refusing such sections (or crashes when told to ignore)
+        raise InputError(path, f"corrupt parameter section: {why}") from why
+    return header
+
+
+def _check_size(path: Path, data: bytes, header: dict, n_frames: int, n_points: int) -> None:
+    """ezc3d reads a truncated file without complaint (padding with garbage): check the size."""
+    per_frame = 4 * n_points + max(header["analog_per_frame"], 0)
+    need = header["data_offset"] + n_frames * per_frame * header["word"]
+    if header["data_offset"] >= 0 and need > len(data):
+        have = (len(data) - header["data_offset"]) // max(per_frame * header["word"], 1)
+        raise InputError(
+            path,
+            f"truncated: {n_frames} frames need {need} bytes but the file has {len(data)} "
+            f"(about {max(have, 0)} whole frames)",
+        )
+
+
+def _raw_points(data: bytes, header: dict) -> np.ndarray | None:
+    """Point coordinates straight from the data section, ignoring residuals: (F, M, 3) or None.
+
+    Intel byte order only; used when a file marks every sample missing (golf.c3d).
+    """
+    if header["processor"] != _INTEL or header["points"] <= 0 or header["frames"] <= 0:
+        return None
+    per_frame = 4 * header["points"] + header["analog_per_frame"]
+    dtype = "<f4" if header["word"] == 4 else "<i2"
+    count = header["frames"] * per_frame
+    block = np.frombuffer(data, dtype=dtype, count=count, offset=header["data_offset"])
+    block = block.reshape(header["frames"], per_frame)[:, : 4 * header["points"]]
+    xyz = block.reshape(header["frames"], header["points"], 4)[:, :, :3].astype(np.float64)
+    if header["word"] == 2:
+        xyz *= abs(header["scale"])
+    return xyz
+
+
+def _load_bytes(path: Path, data: bytes, first_error: Exception):
+    """ezc3d reads only from a path: load repaired bytes through a temporary file."""
+    import ezc3d
+
+    fd, tmp = tempfile.mkstemp(suffix=".c3d")
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        return ezc3d.c3d(tmp)
+    except Exception as exc:
+        raise InputError(
+            path,
+            f"corrupt parameter section: ezc3d refuses it even after repair "
+            f"({_short(exc)}; before repair: {_short(first_error)})",
+        ) from exc
+    finally:
+        os.unlink(tmp)
+
+
+def _short(exc: BaseException) -> str:
+    return str(exc).replace(": iostream error", "").strip() or type(exc).__name__
+
+
+def _round_rate(rate: float) -> float:
+    """C3D stores rates as float32: 119.88 reads as 119.87999725; keep 7 significant digits."""
+    return float(f"{float(rate):.7g}")
+
+
+def _first_string(value) -> str:
+    for item in list(value):
+        if str(item).strip():
+            return str(item).strip()
+    return ""
+
+
+def _all_labels(group) -> list[str]:
+    labels: list[str] = []
+    if "LABELS" in group:
+        labels += [str(x) for x in group["LABELS"]["value"]]
+    i = 2
+    while f"LABELS{i}" in group:
+        labels += [str(x) for x in group[f"LABELS{i}"]["value"]]
+        i += 1
+    return labels
+
+
+def _unique(labels: list[str], warnings: list[str]) -> list[str]:
+    seen: dict[str, int] = {}
+    out = []
+    for label in labels:
+        if label in seen:
+            seen[label] += 1
+            new = f"{label}_{seen[label]}"
+            warnings.append(f"label {label!r} occurs more than once after normalising: {new!r}")
+            out.append(new)
+        else:
+            seen[label] = 1
+            out.append(label)
+    return out
+
+
+def _read_status(path: Path, params, n_frames: int, n_points: int) -> np.ndarray | None:
+    if _PROVENANCE not in params:
+        return None
+    group = params[_PROVENANCE]
+    try:
+        shape = [int(round(x)) for x in np.ravel(group["SHAPE"]["value"])]
+        chunks = int(round(float(np.ravel(group["CHUNKS"]["value"])[0])))
+        if shape != [n_frames, n_points]:
+            raise ValueError(f"PROVENANCE:SHAPE {shape} does not match {n_frames}x{n_points}")
+        if chunks == 0 or n_frames * n_points == 0:
+            return np.zeros((n_frames, n_points), dtype=np.uint8)
+        runs = np.concatenate(
+            [
+                np.ravel(np.asarray(group[f"STATUS{i + 1}"]["value"], dtype=np.float64))
+                for i in range(chunks)
+            ]
+        )
+        return _rle_decode(runs, n_frames, n_points)
+    except (KeyError, ValueError, IndexError) as exc:
+        raise InputError(path, f"corrupt PROVENANCE group: {exc}") from exc
+
+
+_CHILD_INPUT_ERROR = 3
 
 
 def read_c3d_isolated(path: str | Path, *, timeout_s: float = 120) -> C3DData:
-    raise NotImplementedError
+    """:func:`read_c3d` in a child process, so that an ezc3d crash cannot take the caller down.
+
+    Uses ``subprocess`` (not multiprocessing: daemonic dask workers cannot have children). The
+    child writes the arrays to a temporary ``.npz`` that is read back here.
+
+    Raises
+    ------
+    InputError
+        as :func:`read_c3d`, plus "ezc3d crashed (SIGSEGV) while reading ..." when the child dies
+        of a signal, and a timeout after ``timeout_s`` seconds.
+    """
+    from pipeline.artifact_io import load_npz
+
+    path = Path(path).absolute()
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    with tempfile.TemporaryDirectory(prefix="c3d_read_") as tmp:
+        out = Path(tmp) / "c3d.npz"
+        try:
+            proc = subprocess.run(
+                [sys.executable, "-m", "pipeline.c3d_io", "--to-npz", str(out), str(path)],
+                capture_output=True,
+                text=True,
+                timeout=timeout_s,
+                env=env,
+                cwd=root,
+                check=False,
+            )
+        except subprocess.TimeoutExpired as exc:
+            raise InputError(path, f"reading took longer than {timeout_s} s; gave up") from exc
+        if proc.returncode < 0:
+            raise InputError(
+                path,
+                f"ezc3d crashed ({_signal_name(-proc.returncode)}) while reading the file; "
+                "the file is most likely corrupt",
+            )
+        lines = proc.stderr.strip().splitlines()
+        if proc.returncode == _CHILD_INPUT_ERROR:
+            raise InputError(path, lines[-1] if lines else "unreadable")
+        if proc.returncode != 0 or not out.exists():
+            tail = lines[-1] if lines else "no message"
+            raise InputError(path, f"the C3D reader failed (exit {proc.returncode}): {tail}")
+        arrays, meta = load_npz(out)
+    return C3DData(
+        markers=arrays["markers"],
+        valid=arrays["valid"],
+        analogs=arrays["analogs"],
+        status=arrays.get("status"),
+        **meta,
+    )
 
 
-def repair_parameter_section(data: bytes) -> tuple[bytes, list[str]]:
-    raise NotImplementedError
+def _signal_name(number: int) -> str:
+    import signal
+
+    try:
+        return signal.Signals(number).name
+    except ValueError:
+        return f"signal {number}"
+
+
+def _main(argv: list[str] | None = None) -> int:
+    """Child side of :func:`read_c3d_isolated`."""
+    from pipeline.artifact_io import save_npz
+
+    parser = argparse.ArgumentParser(prog="python -m pipeline.c3d_io")
+    parser.add_argument("--to-npz", required=True, help="where to write the arrays")
+    parser.add_argument("path")
+    args = parser.parse_args(argv)
+    try:
+        c3d = read_c3d(args.path)
+    except InputError as exc:
+        sys.stderr.write(exc.reason.replace("\n", " ") + "\n")
+        return _CHILD_INPUT_ERROR
+    arrays = {"markers": c3d.markers, "valid": c3d.valid, "analogs": c3d.analogs}
+    if c3d.status is not None:
+        arrays["status"] = c3d.status
+    meta = {
+        "labels": c3d.labels,
+        "original_labels": c3d.original_labels,
+        "rate": c3d.rate,
+        "first_frame": c3d.first_frame,
+        "units": c3d.units,
+        "file_units": c3d.file_units,
+        "analog_labels": c3d.analog_labels,
+        "analog_rate": c3d.analog_rate,
+        "warnings": c3d.warnings,
+    }
+    save_npz(args.to_npz, meta, **arrays)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_main())
