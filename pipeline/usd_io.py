@@ -399,7 +399,9 @@ def read_rig_layer(path: str | Path) -> RigLayer:
         joint_positions=bind[:, 3, :3].copy(),
         joint_indices=np.array(idx_pv.Get(), dtype=np.int32).reshape(-1, e),
         joint_weights=np.array(wts_pv.Get(), dtype=np.float32).reshape(-1, e),
-        display_color=tuple(float(c) for c in color[0]) if color else (0.8, 0.7, 0.6),
+        display_color=(float(color[0][0]), float(color[0][1]), float(color[0][2]))
+        if color
+        else (0.8, 0.7, 0.6),
         up_axis=str(UsdGeom.GetStageUpAxis(stage)),
         meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
         metadata=dict(layer.customLayerData),
