@@ -116,17 +116,43 @@ _IDX = {label: i for i, label in enumerate(_LABELS)}
 _JAW_PIVOT = np.array([0.0, -10.0, 5.0])  # near the temporomandibular joints
 _JAW_MAX_RAD = math.radians(9.0)
 _JAW_WEIGHT = {
-    "CHIN": 1.0, "JAW_L": 1.0, "JAW_R": 1.0, "LIP_LO_MID": 0.9, "LIP_LO_L": 0.85,
-    "LIP_LO_R": 0.85, "MOUTH_CORNER_L": 0.45, "MOUTH_CORNER_R": 0.45, "PUFF_L": 0.3,
-    "PUFF_R": 0.3, "LIP_UP_MID": 0.05, "LIP_UP_L": 0.05, "LIP_UP_R": 0.05,
+    "CHIN": 1.0,
+    "JAW_L": 1.0,
+    "JAW_R": 1.0,
+    "LIP_LO_MID": 0.9,
+    "LIP_LO_L": 0.85,
+    "LIP_LO_R": 0.85,
+    "MOUTH_CORNER_L": 0.45,
+    "MOUTH_CORNER_R": 0.45,
+    "PUFF_L": 0.3,
+    "PUFF_R": 0.3,
+    "LIP_UP_MID": 0.05,
+    "LIP_UP_L": 0.05,
+    "LIP_UP_R": 0.05,
 }
 
 # ------------------------------------------------------------------------------------------
 # sentences
 
 _SUBJECTS = (
-    "saya", "aku", "kami", "kita", "dia", "mereka", "ibu", "ayah", "adik", "kakak", "nenek",
-    "kakek", "paman", "bibi", "teman saya", "guru kami", "anak itu", "tetangga kami",
+    "saya",
+    "aku",
+    "kami",
+    "kita",
+    "dia",
+    "mereka",
+    "ibu",
+    "ayah",
+    "adik",
+    "kakak",
+    "nenek",
+    "kakek",
+    "paman",
+    "bibi",
+    "teman saya",
+    "guru kami",
+    "anak itu",
+    "tetangga kami",
 )
 _VERBS_OBJ = (
     ("makan", ("nasi", "roti", "ikan", "sayur", "buah", "kue")),
@@ -142,12 +168,30 @@ _VERBS_OBJ = (
 )
 _VERBS_INTRANS = ("pergi", "pulang", "tidur", "bekerja", "belajar", "bermain", "duduk", "datang")
 _PLACES = (
-    "di rumah", "di pasar", "di sekolah", "di kantor", "di taman", "di dapur", "ke pasar",
-    "ke sekolah", "ke kota", "ke rumah nenek", "di halaman", "ke kantor",
+    "di rumah",
+    "di pasar",
+    "di sekolah",
+    "di kantor",
+    "di taman",
+    "di dapur",
+    "ke pasar",
+    "ke sekolah",
+    "ke kota",
+    "ke rumah nenek",
+    "di halaman",
+    "ke kantor",
 )
 _TIMES = (
-    "pagi ini", "besok", "kemarin", "setiap hari", "nanti malam", "sore ini", "minggu depan",
-    "tadi pagi", "setiap sore", "hari ini",
+    "pagi ini",
+    "besok",
+    "kemarin",
+    "setiap hari",
+    "nanti malam",
+    "sore ini",
+    "minggu depan",
+    "tadi pagi",
+    "setiap sore",
+    "hari ini",
 )
 _TAILS = ("bersama ibu", "dengan cepat", "sekali lagi", "bersama teman", "sendiri", "lagi")
 
@@ -204,7 +248,8 @@ def _group_takes(n: int, sentences_per_take: int | Sequence[int] | None) -> list
         pattern = [int(k) for k in sentences_per_take]
     if not pattern or min(pattern) < 1:
         raise ValueError(
-            f"`sentences_per_take` must be a positive int or a sequence of them, got {sentences_per_take!r}"
+            "`sentences_per_take` must be a positive int or a sequence of them, "
+            f"got {sentences_per_take!r}"
         )
     counts: list[int] = []
     left = n
@@ -258,7 +303,11 @@ def _matmul33(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     out = np.empty(np.broadcast_shapes(a.shape, b.shape))
     for i in range(3):
         for j in range(3):
-            out[..., i, j] = a[..., i, 0] * b[..., 0, j] + a[..., i, 1] * b[..., 1, j] + a[..., i, 2] * b[..., 2, j]
+            out[..., i, j] = (
+                a[..., i, 0] * b[..., 0, j]
+                + a[..., i, 1] * b[..., 1, j]
+                + a[..., i, 2] * b[..., 2, j]
+            )
     return out
 
 
@@ -317,8 +366,12 @@ def _face_motion(controls: np.ndarray, blink: np.ndarray, brow: np.ndarray) -> n
         x_corner = NEUTRAL[f"MOUTH_CORNER_{side}"][0]
         x_lip = NEUTRAL[f"LIP_UP_{side}"][0]
         # rounding narrows and protrudes, spreading widens and pulls back
-        add(f"MOUTH_CORNER_{side}", -0.22 * x_corner * rnd + sign * 4.0 * spread,
-            1.0 * spread, 3.0 * rnd - 2.0 * spread)
+        add(
+            f"MOUTH_CORNER_{side}",
+            -0.22 * x_corner * rnd + sign * 4.0 * spread,
+            1.0 * spread,
+            3.0 * rnd - 2.0 * spread,
+        )
         for lip in (f"LIP_UP_{side}", f"LIP_LO_{side}"):
             add(lip, -0.25 * x_lip * rnd + sign * 1.5 * spread, 0.0, 5.0 * rnd - 0.8 * spread)
         add(f"PUFF_{side}", -1.0 * sign * rnd + 0.6 * sign * close, 1.0 * spread)
@@ -347,7 +400,9 @@ def _blinks(t: np.ndarray, rng: np.random.Generator, start_s: float) -> np.ndarr
     out = np.zeros_like(t)
     tb = start_s + float(rng.uniform(0.3, 2.0))
     while tb < t[-1] - 0.3:
-        close_s, hold_s, open_s = (float(rng.uniform(a, b)) for a, b in ((0.06, 0.09), (0.02, 0.05), (0.12, 0.18)))
+        close_s, hold_s, open_s = (
+            float(rng.uniform(a, b)) for a, b in ((0.06, 0.09), (0.02, 0.05), (0.12, 0.18))
+        )
         down = _smoothstep((t - tb) / close_s)
         up = 1.0 - _smoothstep((t - tb - close_s - hold_s) / open_s)
         out = np.maximum(out, np.minimum(down, up))
@@ -355,13 +410,19 @@ def _blinks(t: np.ndarray, rng: np.random.Generator, start_s: float) -> np.ndarr
     return out
 
 
-def _brows(t: np.ndarray, rng: np.random.Generator, bounds: list[tuple[float, float]]) -> np.ndarray:
+def _brows(
+    t: np.ndarray, rng: np.random.Generator, bounds: list[tuple[float, float]]
+) -> np.ndarray:
     out = np.zeros_like(t)
     for t0, t1 in bounds:
         if rng.random() < 0.7:
-            out += float(rng.uniform(0.3, 0.9)) * _bump(t, t0 + float(rng.uniform(0.0, 0.4)), float(rng.uniform(0.4, 0.8)))
+            out += float(rng.uniform(0.3, 0.9)) * _bump(
+                t, t0 + float(rng.uniform(0.0, 0.4)), float(rng.uniform(0.4, 0.8))
+            )
         for _ in range(int(rng.integers(0, 2))):
-            out += float(rng.uniform(0.2, 0.5)) * _bump(t, float(rng.uniform(t0, t1)), float(rng.uniform(0.3, 0.6)))
+            out += float(rng.uniform(0.2, 0.5)) * _bump(
+                t, float(rng.uniform(t0, t1)), float(rng.uniform(0.3, 0.6))
+            )
     return np.clip(out, 0.0, 1.0)
 
 
@@ -375,11 +436,15 @@ def _head_pose(t: np.ndarray, rng: np.random.Generator, still_s: float) -> np.nd
         for a in amplitudes:
             f = float(rng.uniform(0.08, 0.5))
             ph = float(rng.uniform(0.0, 2.0 * math.pi))
-            out += a * float(rng.uniform(0.5, 1.0)) * (_sin(2.0 * math.pi * f * t + ph) - math.sin(ph))
+            out += (
+                a * float(rng.uniform(0.5, 1.0)) * (_sin(2.0 * math.pi * f * t + ph) - math.sin(ph))
+            )
         return out * env
 
     deg = math.pi / 180.0
-    rot = _euler(wobble((1.5, 0.8, 0.4)) * deg, wobble((1.8, 0.8, 0.4)) * deg, wobble((0.8, 0.4)) * deg)
+    rot = _euler(
+        wobble((1.5, 0.8, 0.4)) * deg, wobble((1.8, 0.8, 0.4)) * deg, wobble((0.8, 0.4)) * deg
+    )
     base = _euler(*(np.array([float(rng.uniform(-lim, lim))]) * deg for lim in (3.0, 8.0, 2.0)))
     pose = np.zeros((len(t), 4, 4))
     pose[:, :3, :3] = _matmul33(base, rot)
@@ -394,13 +459,13 @@ def _gaps(n_frames: int, rng: np.random.Generator, *, long_gap: bool, rate: floa
     """(F, M) bool: a few short face gaps (0.05-0.3 s), sometimes a long one (0.5-1.0 s) on the
     face, lips included, and sometimes a short gap on one head marker (never two at once)."""
     mask = np.zeros((n_frames, len(_LABELS)), dtype=bool)
-    first = int(round(0.3 * rate))  # keep the neutral start complete
+    first = round(0.3 * rate)  # keep the neutral start complete
     lips = [_IDX[label] for label in markerset.LIPS]
     face = [_IDX[label] for label in markerset.FACE]
     head = [_IDX[label] for label in markerset.HEAD]
 
     def place(markers: list[int], lo_s: float, hi_s: float) -> tuple[int, int, int] | None:
-        length = int(round(float(rng.uniform(lo_s, hi_s)) * rate))
+        length = round(float(rng.uniform(lo_s, hi_s)) * rate)
         if n_frames - first - length < 2:
             return None
         start = int(rng.integers(first, n_frames - length))
@@ -455,7 +520,9 @@ def make_take(
     if audio_rate < 8000:
         raise ValueError(f"`audio_rate` must be >= 8000 Hz, got {audio_rate!r}")
     root = np.random.SeedSequence([int(seed), int(take_index)])
-    r_time, r_face, r_head, r_noise, r_gap, r_audio = (np.random.default_rng(s) for s in root.spawn(6))
+    r_time, r_face, r_head, r_noise, r_gap, r_audio = (
+        np.random.default_rng(s) for s in root.spawn(6)
+    )
     offset_s = float(offset_ms) / 1000.0
     stretch = 1.0 + float(drift_ppm) * 1e-6
 
@@ -468,12 +535,14 @@ def make_take(
     for k, text in enumerate(texts):
         if k:
             t += float(r_time.uniform(0.6, 1.0))
-        tl = speech.time_phonemes(text, rng=r_time, start_s=t, rate_scale=float(r_time.uniform(0.95, 1.08)))
+        tl = speech.time_phonemes(
+            text, rng=r_time, start_s=t, rate_scale=float(r_time.uniform(0.95, 1.08))
+        )
         phonemes += tl
         bounds.append((tl[0][1], tl[-1][2]))
         t = tl[-1][2]
     end = t + float(r_time.uniform(0.4, 0.7))
-    n_frames = int(math.ceil(end * rate))
+    n_frames = math.ceil(end * rate)
     times = np.arange(n_frames) / rate
 
     controls = speech.viseme_tracks(phonemes, times)
@@ -529,7 +598,9 @@ def _write_c3d_ezc3d(path: Path, markers: np.ndarray, labels: Sequence[str], rat
         c.write(str(tmp))
 
 
-def _write_c3d(path: Path, markers: np.ndarray, rate: float, *, arena_quirks: bool) -> tuple[str, bool]:
+def _write_c3d(
+    path: Path, markers: np.ndarray, rate: float, *, arena_quirks: bool
+) -> tuple[str, bool]:
     """Write with ``pipeline.c3d_io.write_c3d`` when present; returns (writer, quirks used)."""
     try:
         from pipeline.c3d_io import write_c3d
@@ -556,7 +627,9 @@ def _write_wav(path: Path, pcm: np.ndarray, rate: int) -> None:
         sf.write(str(tmp), pcm, int(rate), subtype="PCM_16", format="WAV")
 
 
-def _normalise_offsets(offsets_ms: float | Sequence[float] | None, n_takes: int, seed: int) -> list[float]:
+def _normalise_offsets(
+    offsets_ms: float | Sequence[float] | None, n_takes: int, seed: int
+) -> list[float]:
     if offsets_ms is None:
         return _default_offsets(n_takes, seed)
     if isinstance(offsets_ms, (int, float)):
@@ -616,9 +689,14 @@ def generate_corpus(
     if not math.isfinite(float(drift_ppm)) or abs(float(drift_ppm)) > 1e4:
         raise ValueError(f"`drift_ppm` must be a finite number within +-10000, got {drift_ppm!r}")
     settings = {
-        "version": GENERATOR_VERSION, "n_sentences": len(sentences), "seed": int(seed),
-        "takes": counts, "offsets_ms": offsets, "drift_ppm": float(drift_ppm),
-        "audio_rate": int(audio_rate), "arena_quirks": bool(arena_quirks),
+        "version": GENERATOR_VERSION,
+        "n_sentences": len(sentences),
+        "seed": int(seed),
+        "takes": counts,
+        "offsets_ms": offsets,
+        "drift_ppm": float(drift_ppm),
+        "audio_rate": int(audio_rate),
+        "arena_quirks": bool(arena_quirks),
     }
     manifest_path = out_dir / "corpus.yaml"
     complete = out_dir / ".complete"
@@ -640,32 +718,58 @@ def generate_corpus(
         items = sentences[pos : pos + count]
         pos += count
         take = make_take(
-            [text for _, text in items], seed=seed, take_index=k, offset_ms=offsets[k],
-            drift_ppm=drift_ppm, audio_rate=audio_rate, long_gap=(k == 0),
+            [text for _, text in items],
+            seed=seed,
+            take_index=k,
+            offset_ms=offsets[k],
+            drift_ppm=drift_ppm,
+            audio_rate=audio_rate,
+            long_gap=(k == 0),
         )
-        writer, quirks = _write_c3d(takes_dir / f"{take_id}.c3d", take["markers"], RATE, arena_quirks=quirks)
+        writer, quirks = _write_c3d(
+            takes_dir / f"{take_id}.c3d", take["markers"], RATE, arena_quirks=quirks
+        )
         _write_wav(takes_dir / f"{take_id}.wav", take["audio"], audio_rate)
         meta = {
-            "take": take_id, "offset_ms": offsets[k], "drift_ppm": float(drift_ppm), "rate": RATE,
-            "audio_rate": int(audio_rate), "labels": list(_LABELS), "units": "mm",
-            "sentences": [sid for sid, _ in items], "texts": [text for _, text in items],
-            "sentence_bounds": take["sentence_bounds"], "phonemes": take["phonemes"],
-            "neutral_frame": 0, "frames": int(take["markers"].shape[0]),
-            "audio_samples": int(take["audio"].shape[0]), "noise_mm": NOISE_MM,
+            "take": take_id,
+            "offset_ms": offsets[k],
+            "drift_ppm": float(drift_ppm),
+            "rate": RATE,
+            "audio_rate": int(audio_rate),
+            "labels": list(_LABELS),
+            "units": "mm",
+            "sentences": [sid for sid, _ in items],
+            "texts": [text for _, text in items],
+            "sentence_bounds": take["sentence_bounds"],
+            "phonemes": take["phonemes"],
+            "neutral_frame": 0,
+            "frames": int(take["markers"].shape[0]),
+            "audio_samples": int(take["audio"].shape[0]),
+            "noise_mm": NOISE_MM,
             "audio_time": "t_wav = (t_c3d - offset_ms / 1000) * (1 + drift_ppm * 1e-6)",
             "head_frame": "origin between the ears, +x actor's left, +y up, +z forward",
-            "seed": int(seed), "generator_version": GENERATOR_VERSION,
-            "c3d_writer": writer, "arena_quirks": quirks,
+            "seed": int(seed),
+            "generator_version": GENERATOR_VERSION,
+            "c3d_writer": writer,
+            "arena_quirks": quirks,
         }
         save_npz(
-            takes_dir / f"{take_id}.truth.npz", meta,
-            clean_markers=take["clean_markers"], gap_mask=take["gap_mask"],
-            head_pose=take["head_pose"], face_clean=take["face_clean"], controls=take["controls"],
+            takes_dir / f"{take_id}.truth.npz",
+            meta,
+            clean_markers=take["clean_markers"],
+            gap_mask=take["gap_mask"],
+            head_pose=take["head_pose"],
+            face_clean=take["face_clean"],
+            controls=take["controls"],
         )
-        take_entries.append({
-            "id": take_id, "c3d": f"takes/{take_id}.c3d", "wav": f"takes/{take_id}.wav",
-            "sentences": [sid for sid, _ in items],
-        })
+        take_entries.append(
+            {
+                "id": take_id,
+                "c3d": f"takes/{take_id}.c3d",
+                "wav": f"takes/{take_id}.wav",
+                "sentences": [sid for sid, _ in items],
+            }
+        )
         for suffix in (".c3d", ".wav", ".truth.npz"):
             _publish(takes_dir / f"{take_id}{suffix}")
 
@@ -684,7 +788,9 @@ def generate_corpus(
         "characters": list(CHARACTERS),
     }
     with atomic_path(manifest_path) as tmp:
-        tmp.write_text(yaml.safe_dump(manifest, sort_keys=False, default_flow_style=None, width=100))
+        tmp.write_text(
+            yaml.safe_dump(manifest, sort_keys=False, default_flow_style=None, width=100)
+        )
     with atomic_path(complete) as tmp:
         tmp.write_text(json.dumps(settings, sort_keys=True))
     _publish(manifest_path)
@@ -696,7 +802,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """``python -m pipeline.sample_corpus OUT_DIR [--sentences N] [--seed S] [--drift-ppm X]``."""
     parser = argparse.ArgumentParser(
         prog="python -m pipeline.sample_corpus",
-        description="Write the deterministic sample corpus (C3D + WAV + ground truth + corpus.yaml).",
+        description="Write the deterministic sample corpus (C3D, WAV, ground truth, corpus.yaml).",
     )
     parser.add_argument("out_dir", type=Path)
     parser.add_argument("--sentences", type=int, default=10, help="1..1529 (default 10)")
@@ -708,8 +814,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         path = generate_corpus(
-            args.out_dir, n_sentences=args.sentences, seed=args.seed, drift_ppm=args.drift_ppm,
-            audio_rate=args.audio_rate, sentences_per_take=args.sentences_per_take,
+            args.out_dir,
+            n_sentences=args.sentences,
+            seed=args.seed,
+            drift_ppm=args.drift_ppm,
+            audio_rate=args.audio_rate,
+            sentences_per_take=args.sentences_per_take,
             arena_quirks=not args.no_arena_quirks,
         )
     except ValueError as exc:

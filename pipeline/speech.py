@@ -40,7 +40,9 @@ __all__ = [
 Timeline = list[tuple[str, float, float]]
 
 CONTROLS: tuple[str, ...] = ("jaw", "round", "close", "spread")
-_KINDS = frozenset({"vowel", "nasal", "stop", "fricative", "affricate", "liquid", "glide", "glottal"})
+_KINDS = frozenset(
+    {"vowel", "nasal", "stop", "fricative", "affricate", "liquid", "glide", "glottal"}
+)
 _NOISES = ("s", "sh", "f", "h", "burst")
 
 
@@ -68,7 +70,9 @@ class Phone:
     noise: str | None = None
 
 
-def _p(kind: str, voiced: bool, dur: float, f: tuple[float, float, float], noise: str | None = None):
+def _p(
+    kind: str, voiced: bool, dur: float, f: tuple[float, float, float], noise: str | None = None
+):
     assert kind in _KINDS
     return Phone(kind, voiced, dur, f, noise)
 
@@ -148,9 +152,31 @@ assert set(PHONES) | {"sil"} == set(VISEMES)
 
 _DIGRAPHS = ("ng", "ny", "sy", "kh")
 _LETTERS = {
-    "a": "a", "b": "b", "c": "c", "d": "d", "e": "e", "f": "f", "g": "g", "h": "h", "i": "i",
-    "j": "j", "k": "k", "l": "l", "m": "m", "n": "n", "o": "o", "p": "p", "q": "k", "r": "r",
-    "s": "s", "t": "t", "u": "u", "v": "f", "w": "w", "y": "y", "z": "z",
+    "a": "a",
+    "b": "b",
+    "c": "c",
+    "d": "d",
+    "e": "e",
+    "f": "f",
+    "g": "g",
+    "h": "h",
+    "i": "i",
+    "j": "j",
+    "k": "k",
+    "l": "l",
+    "m": "m",
+    "n": "n",
+    "o": "o",
+    "p": "p",
+    "q": "k",
+    "r": "r",
+    "s": "s",
+    "t": "t",
+    "u": "u",
+    "v": "f",
+    "w": "w",
+    "y": "y",
+    "z": "z",
 }
 
 
@@ -289,8 +315,13 @@ def viseme_tracks(timeline: Sequence[tuple[str, float, float]], times: np.ndarra
 
 def _noise_filters(rate: int) -> dict[str, np.ndarray]:
     nyq = 0.5 * rate
-    bands = {"s": (3800.0, 7600.0), "sh": (2200.0, 6000.0), "f": (1200.0, 7600.0),
-             "h": (500.0, 4000.0), "burst": (800.0, 6500.0)}
+    bands = {
+        "s": (3800.0, 7600.0),
+        "sh": (2200.0, 6000.0),
+        "f": (1200.0, 7600.0),
+        "h": (500.0, 4000.0),
+        "burst": (800.0, 6500.0),
+    }
     out = {}
     for name, (lo, hi) in bands.items():
         hi = min(hi, 0.92 * nyq)
@@ -311,7 +342,9 @@ def _smooth(x: np.ndarray, n: int) -> np.ndarray:
     """Centred moving average over ``n`` samples along axis 0 (edge-padded)."""
     if n <= 1:
         return x
-    pad = np.concatenate([np.repeat(x[:1], n // 2, axis=0), x, np.repeat(x[-1:], n - 1 - n // 2, axis=0)])
+    pad = np.concatenate(
+        [np.repeat(x[:1], n // 2, axis=0), x, np.repeat(x[-1:], n - 1 - n // 2, axis=0)]
+    )
     c = np.cumsum(pad, axis=0)
     c = np.concatenate([np.zeros_like(c[:1]), c])
     return (c[n:] - c[:-n]) / n
@@ -355,7 +388,7 @@ def synthesize(
     """
     if rate < 8000:
         raise ValueError(f"`rate` must be >= 8000 Hz, got {rate!r}")
-    n = int(round(duration_s * rate))
+    n = round(duration_s * rate)
     if n <= 0:
         raise ValueError(f"`duration_s` must be positive, got {duration_s!r}")
     block = rate // 200
@@ -395,7 +428,9 @@ def synthesize(
         elif spec.kind == "glottal":
             av[lo:hi] = 0.0
         elif spec.kind == "affricate":
-            av[lo:hi] = np.where(u < 0.4, 0.12 if spec.voiced else 0.0, 0.35 if spec.voiced else 0.0)
+            av[lo:hi] = np.where(
+                u < 0.4, 0.12 if spec.voiced else 0.0, 0.35 if spec.voiced else 0.0
+            )
             an["burst"][lo:hi] = np.where((u >= 0.4) & (u < 0.5), 0.6, 0.0)
             an["sh"][lo:hi] = np.where(u >= 0.4, 0.7, 0.0)
         else:  # fricative
@@ -419,7 +454,9 @@ def synthesize(
     open_q, close_q = 0.45, 0.6
     x = phase / open_q
     y = (phase - open_q) / (close_q - open_q)
-    pulse = np.where(phase < open_q, x * x * (3.0 - 2.0 * x), np.where(phase < close_q, 1.0 - y * y, 0.0))
+    pulse = np.where(
+        phase < open_q, x * x * (3.0 - 2.0 * x), np.where(phase < close_q, 1.0 - y * y, 0.0)
+    )
     source = np.diff(pulse, prepend=pulse[0]) * 8.0
     source += 0.02 * rng.standard_normal(n)  # breathiness
     source *= np.interp(t_s, tb, av)

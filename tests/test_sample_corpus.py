@@ -1,4 +1,4 @@
-"""The sample corpus generator: files read back with ezc3d / soundfile agree with the ground truth."""
+"""The sample corpus generator: files read back with ezc3d / soundfile agree with the truth."""
 
 from __future__ import annotations
 
@@ -83,7 +83,7 @@ def test_visemes_close_lips_on_bilabials_and_open_jaw_on_a():
     jaw, close = controls[:, 0], controls[:, 2]
     at = {ph: [] for ph in "ma"}
     for ph, t0, t1 in timeline:
-        at[ph].append(int(round(50 * (t0 + t1))))
+        at[ph].append(round(50 * (t0 + t1)))
     assert min(close[at["m"]]) > 0.8 and max(close[at["a"]]) < 0.3
     assert min(jaw[at["a"]]) > 0.6 and max(jaw[at["m"]]) < 0.35
     assert np.abs(controls[:20]).max() < 0.05  # neutral in the leading silence
@@ -191,7 +191,7 @@ def test_mouth_opens_on_open_vowels_and_closes_on_bilabials(corpus):
         mid = {ph: [] for ph in ("a", "m", "b", "p")}
         for ph, t0, t1 in meta["phonemes"]:
             if ph in mid:
-                mid[ph].append(aperture[int(round(50 * (t0 + t1)))])
+                mid[ph].append(aperture[round(50 * (t0 + t1))])
         open_vowels = np.array(mid["a"])
         bilabials = np.array(mid["m"] + mid["b"] + mid["p"])
         assert open_vowels.size and bilabials.size
@@ -209,7 +209,9 @@ def test_head_markers_move_rigidly_and_the_truth_is_consistent(corpus):
         # actor = head_pose @ head frame
         actor = np.einsum("fij,fmj->fmi", pose[:, :3, :3], face) + pose[:, None, :3, 3]
         np.testing.assert_allclose(actor, arrays["clean_markers"], atol=1e-9)
-        np.testing.assert_allclose(face[:, HEAD], np.broadcast_to(face[:1, HEAD], face[:, HEAD].shape))
+        np.testing.assert_allclose(
+            face[:, HEAD], np.broadcast_to(face[:1, HEAD], face[:, HEAD].shape)
+        )
         # the head moves (a few degrees, a few mm) ...
         assert np.ptp(pose[:, :3, 3], axis=0).max() > 1.0
         assert np.abs(pose[:, :3, :3] - pose[:1, :3, :3]).max() > 0.01
@@ -229,10 +231,15 @@ def test_same_call_twice_gives_identical_bytes(corpus, tmp_path):
 
 
 def test_generation_is_idempotent_and_settings_matter(tmp_path):
-    manifest = generate_corpus(tmp_path, n_sentences=1, seed=3, offsets_ms=120.0, arena_quirks=False)
+    manifest = generate_corpus(
+        tmp_path, n_sentences=1, seed=3, offsets_ms=120.0, arena_quirks=False
+    )
     wav = tmp_path / "takes" / "T001.wav"
     stamp = wav.stat().st_mtime_ns
-    assert generate_corpus(tmp_path, n_sentences=1, seed=3, offsets_ms=120.0, arena_quirks=False) == manifest
+    assert (
+        generate_corpus(tmp_path, n_sentences=1, seed=3, offsets_ms=120.0, arena_quirks=False)
+        == manifest
+    )
     assert wav.stat().st_mtime_ns == stamp
     _, meta = load_npz(tmp_path / "takes" / "T001.truth.npz")
     assert meta["offset_ms"] == 120.0
@@ -261,7 +268,7 @@ def test_arena_quirks_files_read_back_through_c3d_io(tmp_path):
         data = c3d_io.read_c3d(tmp_path / "takes" / "T001.c3d")
     except NotImplementedError:
         pytest.skip("pipeline.c3d_io does not read or write ARENA files yet")
-    arrays, meta = load_npz(tmp_path / "takes" / "T001.truth.npz")
+    arrays, _meta = load_npz(tmp_path / "takes" / "T001.truth.npz")
     assert manifest.is_file() and data.labels == LABELS and data.rate == pytest.approx(100.0)
     np.testing.assert_array_equal(~data.valid, arrays["gap_mask"])
     np.testing.assert_allclose(
