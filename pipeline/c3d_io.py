@@ -243,6 +243,7 @@ def write_c3d(
     os.close(fd)
     try:
         c3d.write(tmp)
+        os.chmod(tmp, 0o644)  # mkstemp makes 0600; a written C3D is an ordinary file
         if arena_quirks:
             data = Path(tmp).read_bytes()
             Path(tmp).write_bytes(_make_arena_quirks(data))
@@ -266,7 +267,9 @@ def _rle_decode(runs: np.ndarray, n_frames: int, n_points: int) -> np.ndarray:
     pairs = np.asarray(runs, dtype=np.float64).reshape(-1, 2)
     flat = np.repeat(pairs[:, 0].astype(np.uint8), pairs[:, 1].astype(np.int64))
     if flat.size != n_frames * n_points:
-        raise ValueError(f"PROVENANCE status holds {flat.size} samples, expected {n_frames}x{n_points}")
+        raise ValueError(
+            f"PROVENANCE status holds {flat.size} samples, expected {n_frames}x{n_points}"
+        )
     return flat.reshape(n_points, n_frames).T.copy()
 
 
@@ -370,7 +373,10 @@ def _check_groups(records: list[_Record]) -> None:
 
 
 def _find(records: list[_Record], group: str, name: str) -> _Record | None:
-    gid = next((-r.group_id for r in records if r.group_id < 0 and r.name.upper() == group.encode()), None)
+    gid = next(
+        (-r.group_id for r in records if r.group_id < 0 and r.name.upper() == group.encode()),
+        None,
+    )
     if gid is None:
         return None
     return next((r for r in records if r.group_id == gid and r.name.upper() == name.encode()), None)
@@ -476,6 +482,51 @@ def repair_parameter_section(data: bytes) -> tuple[bytes, list[str]]:
     return _rebuild_file(data, records, processor=processor), notes
 
 
+def _mips_to_intel(data: bytes) -> bytes:
+    """Convert a big-endian (SGI/MIPS) C3D file to Intel byte order, in memory.
+
+    Header words and parameter values are swapped by type, the data section word by word
+    (4-byte floats or 2-byte integers, as the header's scale sign says).
+    """
+    header = bytearray(data[:512])
+    floats = {6, 10, *range(152, 188, 2)}  # 0-based word indices of float32 fields
+    word = 1  # word 0 is two bytes: parameter block and 0x50
+    while word < 188:  # words 189.. are event flags (bytes) and labels (chars): left alone
+        if word in floats:
+            header[2 * word : 2 * word + 4] = header[2 * word : 2 * word + 4][::-1]
+            word += 2
+        else:
+            header[2 * word : 2 * word + 2] = header[2 * word : 2 * word + 2][::-1]
+            word += 1
+    head = bytes(header) + data[512:]
+    records, _ = _walk_parameters(head, endian=">")
+    for rec in records:
+        if rec.group_id > 0 and rec.dtype in (2, 4):
+            rec.data = np.frombuffer(rec.data, dtype=f">i{rec.dtype}").byteswap().tobytes()
+    out = bytearray(_rebuild_file(head, records, processor=_INTEL))
+    n_points, n_analog, first, last = struct.unpack_from("<hhHH", out, 2)
+    scale = struct.unpack_from("<f", out, 12)[0]
+    size = 4 if scale < 0 else 2
+    start = (struct.unpack_from("<h", out, 16)[0] - 1) * 512
+    frames = _point_frames(records, default=last - first + 1, endian="<")
+    count = min(frames * (4 * n_points + n_analog), (len(out) - start) // size)
+    block = np.frombuffer(bytes(out[start : start + count * size]), dtype=f">i{size}")
+    out[start : start + count * size] = block.byteswap().tobytes()
+    return bytes(out)
+
+
+def _point_frames(records: list[_Record], *, default: int, endian: str) -> int:
+    """POINT:FRAMES when the file carries it (int16 or float), else ``default``."""
+    rec = _find(records, "POINT", "FRAMES")
+    if rec is None or not rec.data:
+        return default
+    if rec.dtype == 2:
+        return int(struct.unpack_from(endian + "H", rec.data)[0])
+    if rec.dtype == 4:
+        return int(struct.unpack_from(endian + "f", rec.data)[0])
+    return default
+
+
 def _make_arena_quirks(data: bytes) -> bytes:
     """Turn an ezc3d-written file into the layout OptiTrack ARENA writes."""
     records, _ = _walk_parameters(data)
@@ -516,10 +567,23 @@ def read_c3d(path: str | Path) -> C3DData:
 
     path = Path(path)
     data = _read_bytes(path)
-    header = _check_header(path, data)
     warnings: list[str] = []
+    if len(data) >= 512 and data[1] == 0x50 and _is_mips(data):
+        try:
+            data = _mips_to_intel(data)
+        except (ValueError, struct.error) as why:
+            raise InputError(
+                path, f"big-endian SGI/MIPS C3D file that could not be converted: {why}"
+            ) from why
+        warnings.append("big-endian SGI/MIPS file: converted to Intel byte order in memory")
+    header = _check_header(path, data)
     try:
-        c3d = ezc3d.c3d(str(path))
+        if warnings:  # converted bytes: ezc3d does not read MIPS files itself
+            c3d = _load_bytes(path, data, None)
+        else:
+            c3d = ezc3d.c3d(str(path))
+    except InputError:
+        raise
     except Exception as exc:  # ezc3d raises OSError/RuntimeError with iostream messages
         try:
             repaired, notes = repair_parameter_section(data)
@@ -608,6 +672,11 @@ def read_c3d(path: str | Path) -> C3DData:
     )
 
 
+def _is_mips(data: bytes) -> bool:
+    start = _param_start(data)
+    return 512 <= start < len(data) - 4 and data[start + 3] == _MIPS
+
+
 def _read_bytes(path: Path) -> bytes:
     if not path.exists():
         raise InputError(path, "file not found")
@@ -635,12 +704,6 @@ def _check_header(path: Path, data: bytes) -> dict:
             path, f"not a C3D file (parameter section pointer {data[0]} lies outside the file)"
         )
     processor = data[start + 3]
-    if processor == _MIPS:
-        raise InputError(
-            path,
-            "big-endian SGI/MIPS C3D files are not supported by ezc3d; convert the file to "
-            "Intel byte order first (e.g. with Mokka or the c3d package)",
-        )
     if processor not in (_INTEL, _DEC):
         raise InputError(path, f"not a C3D file (unknown processor type {processor})")
     n_points, n_analog, first, last = struct.unpack_from("<hhHH", data, 2)
@@ -699,7 +762,7 @@ def _raw_points(data: bytes, header: dict) -> np.ndarray | None:
     return xyz
 
 
-def _load_bytes(path: Path, data: bytes, first_error: Exception):
+def _load_bytes(path: Path, data: bytes, first_error: Exception | None):
     """ezc3d reads only from a path: load repaired bytes through a temporary file."""
     import ezc3d
 
@@ -711,8 +774,9 @@ def _load_bytes(path: Path, data: bytes, first_error: Exception):
     except Exception as exc:
         raise InputError(
             path,
-            f"corrupt parameter section: ezc3d refuses it even after repair "
-            f"({_short(exc)}; before repair: {_short(first_error)})",
+            f"corrupt parameter section: ezc3d refuses it even after repair or conversion "
+            f"({_short(exc)}"
+            + (f"; before: {_short(first_error)})" if first_error is not None else ")"),
         ) from exc
     finally:
         os.unlink(tmp)
@@ -765,8 +829,8 @@ def _read_status(path: Path, params, n_frames: int, n_points: int) -> np.ndarray
         return None
     group = params[_PROVENANCE]
     try:
-        shape = [int(round(x)) for x in np.ravel(group["SHAPE"]["value"])]
-        chunks = int(round(float(np.ravel(group["CHUNKS"]["value"])[0])))
+        shape = [round(float(x)) for x in np.ravel(group["SHAPE"]["value"])]
+        chunks = round(float(np.ravel(group["CHUNKS"]["value"])[0]))
         if shape != [n_frames, n_points]:
             raise ValueError(f"PROVENANCE:SHAPE {shape} does not match {n_frames}x{n_points}")
         if chunks == 0 or n_frames * n_points == 0:
