@@ -1,0 +1,364 @@
+"""CLEAN stage: fill methods on known answers, repairs, filtering, head stabilisation, C3D I/O."""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from pipeline.artifact_io import load_json, load_npz, save_npz
+from pipeline.item import ItemContext
+from pipeline.markerset import HEAD, LABELS
+from stages import _filtering, _gapfill
+from stages import clean as cl
+
+RATE = 100.0
+
+
+def _rigid_motion(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Smooth known rotations (n, 3, 3) up to ~10 degrees and translations (n, 3) mm."""
+    t = np.arange(n) / RATE
+    rng = np.random.default_rng(seed)
+    phase = rng.uniform(0, 2 * np.pi, 6)
+    rotvec = np.deg2rad(8) * np.stack([np.sin(2 * np.pi * 0.3 * t + phase[k]) for k in range(3)], 1)
+    trans = 20 * np.stack([np.sin(2 * np.pi * 0.2 * t + phase[3 + k]) for k in range(3)], 1)
+    return Rotation.from_rotvec(rotvec).as_matrix(), trans
+
+
+def _face(n: int = 1200, seed: int = 0, noise: float = 0.0, head_motion: bool = True):
+    """A 37-marker talking face: 4 rigid head markers, 33 face markers driven by 3 smooth
+    latent factors (jaw rotation and two expression modes). Returns (truth, measured, head_frame)."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n) / RATE
+    base = rng.normal(size=(37, 3)) * np.array([40.0, 50.0, 25.0])
+    base[:4] = np.array([[-60, 110, -20], [60, 110, -20], [-55, 120, -110], [55, 120, -110.0]])
+    freqs = np.array([[1.3, 2.9, 4.1], [0.7, 1.9, 3.3], [1.1, 2.3, 3.7]])
+    lat = np.stack([sum(np.sin(2 * np.pi * f * t + k) for k, f in enumerate(row)) / 3 for row in freqs], 1)
+    modes = rng.normal(size=(2, 37, 3)) * 2.0
+    modes[:, :4] = 0
+    ang = np.deg2rad(6) * (1 + lat[:, 0])
+    face = np.repeat(base[None], n, axis=0)
+    low = np.arange(20, 37)
+    rel = base[low] - np.array([0, 0, -60.0])
+    c, s = np.cos(ang)[:, None], np.sin(ang)[:, None]
+    face[:, low, 1] = rel[:, 1] * c - rel[:, 2] * s
+    face[:, low, 2] = rel[:, 1] * s + rel[:, 2] * c - 60
+    face += lat[:, 1, None, None] * modes[0] + lat[:, 2, None, None] * modes[1]
+    if head_motion:
+        rot, trans = _rigid_motion(n, seed)
+    else:
+        rot, trans = np.tile(np.eye(3), (n, 1, 1)), np.zeros((n, 3))
+    truth = np.einsum("fij,fmj->fmi", rot, face) + trans[:, None]
+    meas = truth + rng.normal(size=truth.shape) * noise
+    return truth, meas, face
+
+
+def _rms(a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(np.sum((a - b) ** 2, axis=-1))))
+
+
+# --- fill methods -------------------------------------------------------------------------------
+
+
+def test_spline_fill_recovers_a_smooth_curve():
+    t = np.arange(300) / RATE
+    x = np.stack([np.sin(2 * np.pi * 1.0 * t), np.cos(2 * np.pi * 0.5 * t), t**2], 1)[:, None] * 10
+    holed = x.copy()
+    holed[100:115] = np.nan
+    out, filled = _gapfill.spline_fill(holed, 20)
+    assert filled[100:115, 0].all() and filled.sum() == 15
+    assert np.abs(out[100:115] - x[100:115]).max() < 0.03  # cubic error bound h^4 f''''/384
+    np.testing.assert_array_equal(out[~filled], x[~filled])
+    out5, _ = _gapfill.spline_fill(holed, 20, degree=5)
+    assert np.abs(out5[100:115] - x[100:115]).max() < 0.03
+
+
+def test_spline_fill_leaves_long_and_edge_gaps():
+    x = np.repeat(np.arange(100.0)[:, None, None], 3, axis=2)
+    x[:5] = np.nan
+    x[40:80] = np.nan
+    out, filled = _gapfill.spline_fill(x, 10)
+    assert not filled.any() and np.isnan(out[:5]).all() and np.isnan(out[40:80]).all()
+
+
+def test_pca_fill_beats_the_spline_on_a_long_gap():
+    truth, meas, face = _face(noise=0.05, head_motion=False)
+    holed = meas.copy()
+    target, gap = 25, slice(500, 570)  # 0.7 s through several mouth openings
+    holed[gap, target] = np.nan
+    pca, filled, resid, left = _gapfill.pca_fill(holed, range(4, 37), range(4, 37), min_len=5,
+                                                 max_len=100)
+    assert not left and filled[gap, target].all() and filled.sum() == 70
+    spline, _ = _gapfill.spline_fill(holed, 100)
+    err_pca = _rms(pca[gap, target], truth[gap, target])
+    err_spline = _rms(spline[gap, target], truth[gap, target])
+    assert err_pca < 0.3, err_pca
+    assert err_pca < 0.2 * err_spline, (err_pca, err_spline)
+    assert np.isfinite(resid[gap, target]).all()
+
+
+def test_pca_fill_needs_donors():
+    truth, meas, _ = _face(n=400, head_motion=False)
+    holed = meas.copy()
+    holed[100:150, 10] = np.nan
+    holed[90:160, 5:9] = np.nan
+    out, filled, _, left = _gapfill.pca_fill(holed, [10], [5, 6, 7, 8, 9, 10], min_len=5,
+                                             max_len=100, min_donors=2)
+    assert not filled.any() and len(left) == 1 and "donors" in left[0].reason
+    assert np.isnan(out[100:150, 10]).all()
+
+
+def test_rigid_fill_is_exact_under_known_rigid_motion():
+    n = 300
+    rot, trans = _rigid_motion(n, seed=3)
+    shape = np.array([[-60, 110, -20], [60, 110, -20], [-55, 120, -110], [55, 125, -105.0]])
+    truth = np.einsum("fij,kj->fki", rot, shape) + trans[:, None]
+    holed = truth.copy()
+    holed[50:250, 2] = np.nan
+    ref = _gapfill.rigid_reference(holed)
+    out, filled, rms = _gapfill.rigid_fill(holed, range(4), ref)
+    assert filled[50:250, 2].all() and filled.sum() == 200
+    assert np.abs(out - truth).max() < 1e-8
+    assert np.nanmax(rms) < 1e-8
+
+
+def test_kabsch_matches_scipy_align_vectors():
+    rng = np.random.default_rng(1)
+    ref = rng.normal(size=(5, 3)) * 50
+    rot = Rotation.random(4, random_state=2)
+    pts = np.einsum("fij,kj->fki", rot.as_matrix(), ref) + rng.normal(size=(4, 1, 3)) * 10
+    pts += rng.normal(size=pts.shape) * 0.5
+    got, _, _ = _gapfill.kabsch(ref, pts, np.ones((4, 5)))
+    for f in range(4):
+        centred = pts[f] - pts[f].mean(0)
+        oracle, _ = Rotation.align_vectors(centred, ref - ref.mean(0))
+        np.testing.assert_allclose(got[f], oracle.as_matrix(), atol=1e-9)
+
+
+# --- the stage on a take -----------------------------------------------------------------------
+
+
+def test_long_gap_beyond_max_stays_missing():
+    truth, meas, _ = _face(noise=0.05)
+    valid = np.ones(meas.shape[:2], dtype=bool)
+    valid[300:450, 20] = False  # 1.5 s > max_gap_s
+    valid[600:640, 22] = False  # 0.4 s: PCA
+    valid[700:710, 23] = False  # 0.1 s: spline
+    res = cl.clean_take(meas, valid, LABELS, RATE, head_labels=HEAD)
+    assert (res.status[300:450, 20] == cl.MISSING).all()
+    assert np.isnan(res.markers[300:450, 20]).all() and np.isnan(res.face[300:450, 20]).all()
+    assert (res.confidence[300:450, 20] == 0).all()
+    assert (res.status[600:640, 22] == cl.FILLED_PCA).all()
+    assert (res.status[700:710, 23] == cl.FILLED_SPLINE).all()
+    assert res.left_missing[0]["label"] == LABELS[20] and "max_gap" in res.left_missing[0]["reason"]
+    rep = cl.report(valid, res)
+    assert rep["per_marker"][LABELS[20]]["gap_share_after"] == pytest.approx(150 / 1200)
+    assert rep["per_marker"][LABELS[20]]["longest_gap_before_s"] == pytest.approx(1.5)
+    assert rep["samples_by_status"]["filled_pca"] == 40
+    assert _rms(res.markers[600:640, 22], truth[600:640, 22]) < 0.5
+
+
+def test_spikes_are_removed_and_refilled():
+    truth, meas, _ = _face(noise=0.05)
+    spiked = meas.copy()
+    rng = np.random.default_rng(5)
+    frames = rng.choice(np.arange(20, 1180), 30, replace=False)
+    markers = rng.integers(4, 37, 30)
+    spiked[frames, markers] += rng.choice([-1, 1], (30, 3)) * rng.uniform(4, 10, (30, 3))
+    found = cl.find_spikes(spiked)
+    assert found[frames, markers].all() and found.sum() == 30
+    assert not cl.find_spikes(meas).any()
+    res = cl.clean_take(spiked, np.ones(spiked.shape[:2], bool), LABELS, RATE, head_labels=HEAD)
+    assert res.n_spikes == 30
+    assert (res.status[frames, markers] == cl.REPAIRED_SPIKE).all()
+    assert np.linalg.norm(res.markers[frames, markers] - truth[frames, markers], axis=1).max() < 1.0
+
+
+def test_swap_is_detected_and_undone():
+    truth, meas, _ = _face(noise=0.05)
+    swapped = meas.copy()
+    i, j = 10, 11
+    swapped[400:700, [i, j]] = swapped[400:700, [j, i]]
+    fixed, mask, n = cl.fix_swaps(swapped)
+    assert n == 2
+    np.testing.assert_array_equal(fixed, meas)
+    assert mask[400:700, [i, j]].all() and mask.sum() == 600
+    res = cl.clean_take(swapped, np.ones(meas.shape[:2], bool), LABELS, RATE, head_labels=HEAD)
+    assert res.n_swaps == 2 and (res.status[400:700, [i, j]] == cl.REPAIRED_SWAP).all()
+    assert _rms(res.markers[:, i], truth[:, i]) < 0.1
+    assert not cl.fix_swaps(meas)[1].any()
+
+
+# --- filtering ---------------------------------------------------------------------------------
+
+
+def test_lowpass_does_not_spread_nan_and_keeps_a_slow_sine():
+    t = np.arange(2000) / RATE
+    sine = 5 * np.sin(2 * np.pi * 1.5 * t)
+    rng = np.random.default_rng(0)
+    x = np.stack([sine, sine, sine], 1)[:, None] + rng.normal(size=(2000, 1, 3)) * 0.3
+    x = np.concatenate([x, x], axis=1)
+    x[500:520, 0] = np.nan
+    x[1995:, 0] = np.nan
+    x[700:702, 1] = np.nan  # a 2-sample run between gaps: left as is
+    x[703:705, 1] = np.nan
+    y = _filtering.lowpass(x, RATE, 6.0)
+    np.testing.assert_array_equal(np.isnan(y), np.isnan(x))
+    ok = np.isfinite(y[:, 0, 0])
+    inner = ok & (np.arange(2000) > 50) & (np.arange(2000) < 1950)
+    assert np.sqrt(np.mean((y[inner, 0, 0] - sine[inner]) ** 2)) < 0.1
+    assert np.std(y[inner, 0, 0] - sine[inner]) < 0.4 * np.std(x[inner, 0, 0] - sine[inner])
+    y_full = _filtering.lowpass(x[:, 1:], RATE, 6.0)
+    np.testing.assert_allclose(y_full[:600], y[:600, 1:], atol=1e-9)
+
+
+def test_choose_cutoff_separates_signal_from_noise():
+    t = np.arange(3000) / RATE
+    rng = np.random.default_rng(2)
+    signal = np.stack([np.sin(2 * np.pi * f * t) for f in (0.8, 1.7, 2.6)], 1) * 10
+    x = (signal + rng.normal(size=signal.shape) * 0.2)[:, None]
+    for method in sorted(_filtering.CUTOFF_METHODS):
+        fc = _filtering.choose_cutoff(x, RATE, method=method)
+        assert 3.0 <= fc <= 15.0, (method, fc)
+    with pytest.raises(ValueError, match="method"):
+        _filtering.choose_cutoff(x, RATE, method="guess")
+
+
+# --- head stabilisation --------------------------------------------------------------------------
+
+
+def test_head_stabilisation_recovers_a_known_rigid_motion():
+    n = 600
+    rot, trans = _rigid_motion(n, seed=4)
+    rng = np.random.default_rng(4)
+    shape = rng.normal(size=(37, 3)) * 50
+    actor = np.einsum("fij,kj->fki", rot, shape) + trans[:, None]
+    res = cl.clean_take(actor, np.ones((n, 37), bool), LABELS, RATE,
+                        params={"cutoff_hz": 10.0}, head_labels=HEAD, neutral_frame=100)
+    assert res.neutral_frame == 100
+    # the face is constant in the head frame and equals the neutral frame's actor positions
+    # (to 5 um: filtering each marker is linear, so a filtered rotation is not quite rigid)
+    np.testing.assert_allclose(res.face, np.broadcast_to(actor[100], res.face.shape), atol=5e-3)
+    np.testing.assert_allclose(res.head_pose[100], np.eye(4), atol=1e-9)
+    expect = np.einsum("fij,jk->fik", rot, rot[100].T)
+    np.testing.assert_allclose(res.head_pose[:, :3, :3], expect, atol=1e-4)
+    back = np.einsum("fij,fmj->fmi", res.head_pose[:, :3, :3], res.face) + res.head_pose[:, None, :3, 3]
+    np.testing.assert_allclose(back, res.markers, atol=1e-9)
+    assert np.nanmax(res.head_rms_mm) < 5e-3
+
+
+def test_auto_neutral_frame_is_still_and_early():
+    truth, meas, _ = _face(n=600, noise=0.05)
+    still = meas.copy()
+    still[30:60] = still[30]  # a still stretch near the start
+    res = cl.clean_take(still, np.ones(still.shape[:2], bool), LABELS, RATE, head_labels=HEAD)
+    assert 30 <= res.neutral_frame < 60
+
+
+def test_without_head_labels_face_equals_markers():
+    _, meas, _ = _face(n=300, noise=0.05)
+    res = cl.clean_take(meas, np.ones(meas.shape[:2], bool), LABELS, RATE)
+    np.testing.assert_array_equal(res.face, res.markers)
+    np.testing.assert_array_equal(res.head_pose, np.tile(np.eye(4), (300, 1, 1)))
+
+
+def test_params_are_checked():
+    with pytest.raises(ValueError, match="unknown"):
+        cl.CleanParams.from_dict({"max_gap": 1})
+    with pytest.raises(ValueError, match="cutoff_method"):
+        cl.CleanParams.from_dict({"cutoff_method": "eyeball"})
+    with pytest.raises(ValueError, match="valid must have shape"):
+        cl.clean_take(np.zeros((5, 2, 3)), np.ones((5, 3), bool), ["A", "B"], RATE)
+    with pytest.raises(ValueError, match="head_labels"):
+        cl.clean_take(np.zeros((5, 2, 3)), np.ones((5, 2), bool), ["A", "B"], RATE,
+                      head_labels=["X", "Y", "Z"])
+
+
+def test_manifest_parameters_are_the_clean_params():
+    import yaml
+
+    path = Path(__file__).resolve().parents[1] / "manifests" / "stages" / "clean.yaml"
+    manifest = yaml.safe_load(path.read_text())
+    import dataclasses
+
+    assert set(manifest["parameters"]) == {f.name for f in dataclasses.fields(cl.CleanParams)}
+    assert cl.CleanParams.from_dict(manifest["parameters"]) == cl.CleanParams()
+
+
+# --- I/O -----------------------------------------------------------------------------------------
+
+
+def _read_back(path: Path):
+    import c3d as c3dpkg
+    import ezc3d
+
+    ez = ezc3d.c3d(str(path))
+    ez_points = ez["data"]["points"][:3].transpose(2, 1, 0)
+    ez_labels = [s.strip() for s in ez["parameters"]["POINT"]["LABELS"]["value"]]
+    ez_rate = float(ez["parameters"]["POINT"]["RATE"]["value"][0])
+    with open(path, "rb") as fh, warnings.catch_warnings():
+        # the c3d package warns that a marker-only file has no analog data: true and harmless
+        warnings.filterwarnings("ignore", message="No analog data found", category=UserWarning)
+        reader = c3dpkg.Reader(fh)
+        frames = [points.copy() for _, points, _ in reader.read_frames()]
+        pk_labels = [s.strip() for s in reader.point_labels]
+        pk_rate = float(reader.point_rate)
+    pk = np.stack(frames)
+    pk_points = np.where(pk[:, :, 3:4] < 0, np.nan, pk[:, :, :3])
+    return ez_points, ez_labels, ez_rate, pk_points, pk_labels, pk_rate
+
+
+def test_run_item_writes_the_interface_and_a_c3d_both_readers_agree_on(tmp_path):
+    from pipeline import c3d_io
+
+    _, meas, _ = _face(n=400, noise=0.05)
+    valid = np.ones(meas.shape[:2], bool)
+    valid[100:110, 20] = False
+    valid[150:350, 21] = False  # 2 s: stays missing
+    raw = tmp_path / "raw"
+    save_npz(raw / "raw.npz", {"labels": list(LABELS), "rate": RATE, "units": "mm"},
+             markers=np.where(valid[..., None], meas, np.nan), valid=valid)
+    out = tmp_path / "out"
+    out.mkdir()
+    ctx = ItemContext(item="clean/T001", stage="clean", partition={"take": "T001"},
+                      params={"cutoff_hz": None}, inputs={"raw": raw}, out_dir=out,
+                      markerset={"labels": list(LABELS), "head": list(HEAD)},
+                      take={"id": "T001", "neutral_frame": 5})
+    summary = cl.run_item(ctx)
+    assert summary["frames"] == 400
+    arrays, meta = load_npz(out / "clean.npz")
+    assert set(arrays) == {"markers", "face", "head_pose", "status", "confidence"}
+    assert arrays["status"].dtype == np.uint8 and arrays["confidence"].dtype == np.float32
+    assert arrays["head_pose"].shape == (400, 4, 4)
+    assert meta["neutral_frame"] == 5 and meta["head_labels"] == list(HEAD)
+    assert meta["labels"] == list(LABELS) and meta["rate"] == RATE and meta["cutoff_hz"] > 0
+    rep = load_json(out / "report.json")
+    assert rep["take"] == "T001" and rep["left_missing_count"] == 1
+    ez, ez_labels, ez_rate, pk, pk_labels, pk_rate = _read_back(out / "clean.c3d")
+    for points, labels, rate in ((ez, ez_labels, ez_rate), (pk, pk_labels, pk_rate)):
+        assert labels == list(LABELS) and rate == RATE
+        np.testing.assert_array_equal(np.isnan(points).any(axis=2), arrays["status"] == 255)
+        np.testing.assert_allclose(points, arrays["markers"], atol=1e-3, equal_nan=True)
+    back = c3d_io.read_c3d(out / "clean.c3d")
+    np.testing.assert_array_equal(back.status, arrays["status"])
+
+
+def _shared_data() -> Path:
+    return Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def test_clean_file_on_a_real_c3d(tmp_path):
+    src = _shared_data() / "c3d" / "Vicon.c3d"
+    if not src.exists():
+        pytest.skip(f"real C3D not available at {src}")
+    from pipeline.clean_cli import clean_file
+
+    rep = clean_file(src, tmp_path / "clean.c3d")
+    assert rep["gap_share_after"] <= rep["gap_share_before"]
+    assert rep["head_labels"] == [] and rep["head_fit_rms_mm"]["mean"] is None
+    ez, ez_labels, ez_rate, pk, pk_labels, pk_rate = _read_back(tmp_path / "clean.c3d")
+    assert ez_rate == pk_rate == rep["rate"] and ez_labels == pk_labels
+    np.testing.assert_allclose(ez, pk, atol=1e-3, equal_nan=True)
