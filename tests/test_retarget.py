@@ -1,0 +1,218 @@
+"""Retargeting: self-retarget known answers, head pose conjugation, run_item round trips, real meshes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.artifact_io import load_npz, save_npz
+from pipeline.item import ItemContext
+from pipeline.markerset import LABELS, MOUTH13
+from stages import retarget as retarget_stage
+from stages.retarget import actor_to_character_similarity, deform, retarget_clip
+from stages.rig import build_rig
+
+MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes"
+_LOWER = ("LIP_LO", "CHIN", "JAW")
+
+
+def actor_neutral(seed: int = 0) -> np.ndarray:
+    """(37, 3) head-frame neutral markers in mm: a bumpy half-ellipsoid face, deterministic."""
+    rng = np.random.default_rng(seed)
+    theta = rng.uniform(-1.2, 1.2, len(LABELS))
+    y = rng.uniform(-70.0, 60.0, len(LABELS))
+    pts = np.c_[70.0 * np.sin(theta), y, 80.0 * np.cos(theta)]
+    for i, label in enumerate(LABELS):
+        if label.startswith(("LIP", "MOUTH")):
+            pts[i, 1] = -45.0 + rng.uniform(-6.0, 6.0)
+    return pts
+
+
+def sentence_face(neutral: np.ndarray, n_frames: int = 60, seed: int = 1) -> np.ndarray:
+    """(F, 37, 3): the jaw opens and closes twice, lips round a little, small noise."""
+    rng = np.random.default_rng(seed)
+    t = np.linspace(0.0, 1.0, n_frames)
+    face = np.repeat(neutral[None], n_frames, axis=0)
+    opening = 8.0 * np.sin(2 * np.pi * t) ** 2
+    for i, label in enumerate(LABELS):
+        if label.startswith(_LOWER):
+            face[:, i, 1] -= opening
+        if label.startswith("MOUTH_CORNER"):
+            face[:, i, 0] *= 1.0 - 0.05 * np.sin(2 * np.pi * t) ** 2
+    face[1:] += rng.normal(scale=0.2, size=face[1:].shape)
+    return face
+
+
+def test_self_retarget_with_polynomial_reproduces_every_frame() -> None:
+    neutral = actor_neutral()
+    face = sentence_face(neutral)
+    drive = [LABELS.index(m) for m in MOUTH13]
+    res = retarget_clip(face, neutral, LABELS, neutral[drive], MOUTH13, polynomial=True)
+    np.testing.assert_allclose(res.mapped, face[:, drive], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.displacements, res.actor_displacements, rtol=0, atol=1e-9)
+    assert res.scale == pytest.approx(1.0)
+
+
+def test_self_retarget_without_polynomial(record_property) -> None:
+    neutral = actor_neutral()
+    face = sentence_face(neutral)
+    face[0] = neutral
+    drive = [LABELS.index(m) for m in MOUTH13]
+    res = retarget_clip(face, neutral, LABELS, neutral[drive], MOUTH13, polynomial=False)
+    np.testing.assert_allclose(res.mapped[0], neutral[drive], rtol=0, atol=1e-9)  # rest frame exact
+    err = np.linalg.norm(res.mapped - face[:, drive], axis=2)
+    motion = np.linalg.norm(res.actor_displacements, axis=2)
+    # Recorded, not hidden: without the linear term the map only approximates the identity away
+    # from the neutral (max error relative to the motion, in mm).
+    record_property("self_retarget_no_poly_max_err_mm", float(err.max()))
+    record_property("self_retarget_no_poly_rel_err", float(err.max() / motion.max()))
+    assert 0.0 < err.max() < motion.max()
+
+
+def test_head_pose_is_conjugated_into_character_space() -> None:
+    neutral = actor_neutral()
+    face = sentence_face(neutral, n_frames=5)
+    drive = [LABELS.index(m) for m in MOUTH13]
+    q0, _ = np.linalg.qr(np.random.default_rng(3).normal(size=(3, 3)))
+    q0 *= np.sign(np.linalg.det(q0))
+    s0, b0 = 0.02, np.array([1.0, 5.0, -2.0])       # mm -> a 2 % sized character, rotated
+    feature_points = s0 * neutral[drive] @ q0.T + b0
+    angles = np.linspace(0.0, 0.3, 5)
+    pose = np.tile(np.eye(4), (5, 1, 1))
+    pose[:, 0, 0] = pose[:, 1, 1] = np.cos(angles)
+    pose[:, 0, 1], pose[:, 1, 0] = -np.sin(angles), np.sin(angles)
+    pose[:, :3, 3] = np.c_[angles * 10.0, 0.0 * angles, -angles * 5.0]
+    res = retarget_clip(face, neutral, LABELS, feature_points, MOUTH13, head_pose=pose)
+    s, q, b = actor_to_character_similarity(neutral[drive], feature_points)
+    assert s == pytest.approx(s0) and np.allclose(q, q0) and np.allclose(b, b0)
+    np.testing.assert_allclose(res.head_pose[0], np.eye(4), atol=1e-12)
+    # Moving a point with the actor's head then mapping it equals mapping then moving it.
+    x = neutral[drive]
+    lab = x @ pose[:, :3, :3].transpose(0, 2, 1) + pose[:, None, :3, 3]
+    char_of_lab = s * lab @ q.T + b
+    char = s * x @ q.T + b
+    moved = char @ res.head_pose[:, :3, :3].transpose(0, 2, 1) + res.head_pose[:, None, :3, 3]
+    np.testing.assert_allclose(moved, char_of_lab, atol=1e-9)
+
+
+def test_nan_samples_are_held_at_neutral_and_counted() -> None:
+    neutral = actor_neutral()
+    face = sentence_face(neutral, n_frames=10)
+    drive = [LABELS.index(m) for m in MOUTH13]
+    face[3, drive[2]] = np.nan
+    res = retarget_clip(face, neutral, LABELS, neutral[drive], MOUTH13)
+    assert res.filled == 1 and np.isfinite(res.displacements).all()
+
+
+def test_bad_inputs() -> None:
+    neutral = actor_neutral()
+    face = sentence_face(neutral, n_frames=4)
+    drive = [LABELS.index(m) for m in MOUTH13]
+    with pytest.raises(ValueError, match="driving markers"):
+        retarget_clip(face, neutral, LABELS, neutral[drive], (*MOUTH13[:-1], "NOPE"))
+    with pytest.raises(ValueError, match="distinct"):
+        retarget_clip(face, neutral, LABELS, neutral[drive], (*MOUTH13[:-1], MOUTH13[0]))
+    with pytest.raises(ValueError, match="neutral_face"):
+        retarget_clip(face, neutral[:5], LABELS, neutral[drive], MOUTH13)
+
+
+# ---- real meshes ---------------------------------------------------------------------------
+
+def _read_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Positions and fan-triangulated faces of an OBJ (the test needs no materials)."""
+    verts, faces = [], []
+    for line in path.read_text().splitlines():
+        if line.startswith("v "):
+            verts.append([float(x) for x in line.split()[1:4]])
+        elif line.startswith("f "):
+            ids = [int(tok.split("/")[0]) - 1 for tok in line.split()[1:]]
+            faces += [(ids[0], ids[i], ids[i + 1]) for i in range(1, len(ids) - 1)]
+    return np.array(verts), np.array(faces, dtype=np.int64)
+
+
+def _pick_features(vertices: np.ndarray, n: int) -> np.ndarray:
+    """Farthest-point sampling from the vertex nearest the centroid: deterministic, well spread."""
+    chosen = [int(np.argmin(np.linalg.norm(vertices - vertices.mean(axis=0), axis=1)))]
+    d = np.linalg.norm(vertices - vertices[chosen[0]], axis=1)
+    for _ in range(n - 1):
+        chosen.append(int(np.argmax(d)))
+        d = np.minimum(d, np.linalg.norm(vertices - vertices[chosen[-1]], axis=1))
+    return np.array(chosen)
+
+
+def _write_inputs(root: Path, vertices, faces, feature_vertex, regions) -> dict[str, Path]:
+    rig = build_rig(vertices, faces, vertices[feature_vertex], feature_vertex, MOUTH13,
+                    regions=regions)
+    rig_dir, clip_dir = root / "rig", root / "clip"
+    save_npz(
+        rig_dir / "rig.npz",
+        {"character": "test", "feature_names": list(MOUTH13), "feature_markers": list(MOUTH13)},
+        rest_vertices=rig.rest_vertices, faces=rig.faces, feature_points=rig.feature_points,
+        weights=rig.weights, static_weight=rig.static_weight, feature_vertex=rig.feature_vertex,
+        vertex_region=rig.vertex_region,
+    )
+    neutral = actor_neutral()
+    face = sentence_face(neutral, n_frames=40)
+    save_npz(
+        clip_dir / "S0001.npz",
+        {"fps": 25.0, "labels": list(LABELS), "sentence": "S0001", "take": "T001"},
+        face=face, head_pose=np.tile(np.eye(4), (len(face), 1, 1)),
+        status=np.zeros(face.shape[:2], np.uint8), neutral_face=neutral,
+    )
+    return {"rig": rig_dir, "clip": clip_dir}
+
+
+def _ctx(inputs: dict[str, Path], out: Path, **params) -> ItemContext:
+    out.mkdir(parents=True, exist_ok=True)
+    return ItemContext(
+        item="retarget/test/S0001", stage="retarget",
+        partition={"character": "test", "sentence": "S0001"},
+        params={"kernel": "multiquadric", "epsilon": None, "polynomial": True, **params},
+        inputs=inputs, out_dir=out, sentence={"id": "S0001", "text": ""},
+        take={"id": "T001"}, character={"name": "test"},
+    )
+
+
+@pytest.mark.parametrize(
+    "mesh", ["demosthenes-low-res.obj", "goathead.obj", "penguin.obj", "spot.obj",
+             "mediapipe_canonical_face_model.obj"],
+)
+def test_retarget_run_item_on_real_meshes(tmp_path: Path, mesh: str) -> None:
+    path = MESHES / mesh
+    if not path.exists():
+        pytest.skip(f"{path} not present")
+    vertices, faces = _read_obj(path)
+    feature_vertex = _pick_features(vertices, len(MOUTH13))
+    up = vertices[:, 1]
+    regions = {"rigid_skull": np.flatnonzero(up > np.quantile(up, 0.9))}
+    regions["rigid_skull"] = np.setdiff1d(regions["rigid_skull"], feature_vertex)
+    inputs = _write_inputs(tmp_path, vertices, faces, feature_vertex, regions)
+    summary = retarget_stage.run_item(_ctx(inputs, tmp_path / "out"))
+    arrays, meta = load_npz(tmp_path / "out" / "retarget.npz")
+    f, k = 40, len(MOUTH13)
+    for name in ("displacements", "mapped", "actor_displacements"):
+        assert arrays[name].shape == (f, k, 3) and np.isfinite(arrays[name]).all()
+    assert arrays["head_pose"].shape == (f, 4, 4)
+    assert meta["rbf"]["kernel"] == "multiquadric" and meta["rbf"]["polynomial"] is True
+    assert summary["max_displacement"] > 0.0 and np.isfinite(summary["condition_number"])
+    rig, _ = load_npz(inputs["rig"] / "rig.npz")
+    verts = deform(rig["rest_vertices"], rig["weights"], arrays["displacements"])
+    assert verts.shape == (f, len(vertices), 3) and np.isfinite(verts).all()
+    np.testing.assert_array_equal(verts[:, regions["rigid_skull"]],
+                                  np.broadcast_to(vertices[regions["rigid_skull"]].astype(np.float32),
+                                                  verts[:, regions["rigid_skull"]].shape))
+
+
+def test_run_item_records_ill_conditioning_without_raising(tmp_path: Path) -> None:
+    path = MESHES / "goathead.obj"
+    if not path.exists():
+        pytest.skip(f"{path} not present")
+    vertices, faces = _read_obj(path)
+    inputs = _write_inputs(tmp_path, vertices, faces, _pick_features(vertices, 13), {})
+    summary = retarget_stage.run_item(_ctx(inputs, tmp_path / "out", epsilon=1e-6))
+    assert summary["ill_conditioned"] is True
+    _, meta = load_npz(tmp_path / "out" / "retarget.npz")
+    assert meta["rbf"]["ill_conditioned"] is True
+    assert meta["rbf"]["condition_number"] > 1e12
