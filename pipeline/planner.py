@@ -161,6 +161,7 @@ def make_plan(
     build_dir: Path,
     selection: Selection | None = None,
     run_id: str = "",
+    run_info: dict[str, Any] | None = None,
 ) -> Plan:
     """Expand the manifests into items in dependency order, with keys and run reasons."""
     sel = selection or Selection()
@@ -234,6 +235,7 @@ def make_plan(
         "takes": [corpus.takes[t] for t in take_ids],
         "characters": character_names,
         "output": corpus.output,
+        **(run_info or {}),
     }
 
     for stage_name in _stage_order(stages):

@@ -170,7 +170,14 @@ def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) 
     state = StateDB(build / "state.sqlite")
     events = _EventLog(run_dir / "events.jsonl")
     try:
-        plan = make_plan(corpus, stages, state, build_dir=build, selection=options.selection, run_id=run_id)
+        run_info = {
+            "started_at": dt.datetime.fromtimestamp(started, dt.timezone.utc).isoformat(timespec="seconds"),
+            "command": shlex.join(options.argv or sys.argv),
+            "code_version": _code_version(),
+            "manifest_digest": sha256_file(corpus.file),
+        }
+        plan = make_plan(corpus, stages, state, build_dir=build, selection=options.selection,
+                         run_id=run_id, run_info=run_info)
         state.commit()
         counts: dict[str, Counter] = defaultdict(Counter)
         results: dict[str, dict[str, Any]] = {}
@@ -302,6 +309,22 @@ def _rerun_command(failures, options: RunOptions) -> str | None:
 def _manifest_digests(corpus: Corpus, stages: dict) -> dict[str, str]:
     files = [corpus.file, *corpus.characters.values(), *(s.file for s in stages.values())]
     return {str(f): sha256_file(f) for f in files if Path(f).is_file()}
+
+
+def _code_version() -> str:
+    """``git describe`` of the checkout when it is one, else the package version."""
+    import subprocess
+
+    from pipeline import __version__
+
+    try:
+        proc = subprocess.run(["git", "describe", "--always", "--dirty", "--tags"], cwd=PROJECT_ROOT,
+                              capture_output=True, text=True, timeout=10)
+        if proc.returncode == 0 and proc.stdout.strip():
+            return f"{__version__}+{proc.stdout.strip()}"
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return __version__
 
 
 def _point_latest(runs: Path, run_id: str) -> None:
