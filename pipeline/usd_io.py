@@ -222,7 +222,8 @@ def write_rig_layer(path: str | Path, rig: RigLayer) -> Path:
         )
 
     def author(stage: Usd.Stage) -> None:
-        _stage_metadata(stage, rig.character, rig.up_axis, rig.meters_per_unit, rig.metadata)
+        layer = stage.GetRootLayer()
+        _layer_metadata(layer, rig.character, rig.up_axis, rig.meters_per_unit, rig.metadata)
         root = UsdSkel.Root.Define(stage, f"/{rig.character}")
         Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.component)
 
@@ -284,8 +285,9 @@ def write_anim_layer(path: str | Path, anim: AnimLayer) -> Path:
     data = {"sentence": anim.sentence, "text": anim.text, **anim.metadata}
 
     def author(stage: Usd.Stage) -> None:
-        _stage_metadata(stage, anim.character, anim.up_axis, anim.meters_per_unit, data)
-        _stage_timing(stage, anim.fps, n)
+        layer = stage.GetRootLayer()
+        _layer_metadata(layer, anim.character, anim.up_axis, anim.meters_per_unit, data)
+        _layer_timing(layer, anim.fps, n - 1)
         root = stage.OverridePrim(root_path)
         if anim.head_pose is not None:
             op = UsdGeom.Xformable(root).AddTransformOp()
@@ -338,12 +340,14 @@ def write_sentence_stage(path: str | Path, spec: SentenceStage) -> Path:
     if spec.n_frames < 1:
         raise ValueError(f"`spec.n_frames` must be >= 1, got {spec.n_frames}")
 
-    def author(stage: Usd.Stage) -> None:
-        _stage_metadata(stage, spec.character, spec.up_axis, spec.meters_per_unit, spec.metadata)
-        _stage_timing(stage, spec.fps, spec.n_frames)
-        stage.GetRootLayer().subLayerPaths = list(spec.sublayers)
+    # Sdf only: a stage on this layer would compose (open) the sublayers, which are not beside
+    # it until the tree is published, and would read the whole rig for nothing
+    def author(layer: Sdf.Layer) -> None:
+        _layer_metadata(layer, spec.character, spec.up_axis, spec.meters_per_unit, spec.metadata)
+        _layer_timing(layer, spec.fps, spec.n_frames - 1)
+        layer.subLayerPaths = list(spec.sublayers)
 
-    return _write_layer(path, author)
+    return _write_layer(path, author, compose=False)
 
 
 def write_index_stage(path: str | Path, spec: IndexStage) -> Path:
@@ -352,12 +356,9 @@ def write_index_stage(path: str | Path, spec: IndexStage) -> Path:
         raise ValueError(f"`spec.arc` must be one of {sorted(_ARCS)}, got {spec.arc!r}")
 
     def author(stage: Usd.Stage) -> None:
-        _stage_metadata(stage, spec.root, spec.up_axis, spec.meters_per_unit, spec.metadata)
         layer = stage.GetRootLayer()
-        layer.timeCodesPerSecond = float(spec.fps)
-        layer.framesPerSecond = float(spec.fps)
-        layer.startTimeCode = 0.0
-        layer.endTimeCode = float(spec.end_time)
+        _layer_metadata(layer, spec.root, spec.up_axis, spec.meters_per_unit, spec.metadata)
+        _layer_timing(layer, spec.fps, spec.end_time)
         root = UsdGeom.Xform.Define(stage, f"/{spec.root}")
         Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.assembly)
         for entry in spec.entries:
@@ -480,8 +481,8 @@ def _translate(p: np.ndarray) -> Gf.Matrix4d:
     return m
 
 
-def _stage_metadata(
-    stage: Usd.Stage,
+def _layer_metadata(
+    layer: Sdf.Layer,
     default_prim: str,
     up_axis: str,
     meters_per_unit: float,
@@ -491,26 +492,25 @@ def _stage_metadata(
         raise ValueError(f"`up_axis` must be one of {sorted(_UP_AXES)}, got {up_axis!r}")
     if not meters_per_unit > 0:
         raise ValueError(f"`meters_per_unit` must be > 0, got {meters_per_unit}")
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up_axis == "Y" else UsdGeom.Tokens.z)
-    UsdGeom.SetStageMetersPerUnit(stage, float(meters_per_unit))
-    layer = stage.GetRootLayer()
+    layer.pseudoRoot.SetInfo(UsdGeom.Tokens.upAxis, up_axis)
+    layer.pseudoRoot.SetInfo(UsdGeom.Tokens.metersPerUnit, float(meters_per_unit))
     layer.defaultPrim = default_prim
     if metadata:
         layer.customLayerData = {str(k): v for k, v in metadata.items()}
 
 
-def _stage_timing(stage: Usd.Stage, fps: float, n_frames: int) -> None:
-    layer = stage.GetRootLayer()
+def _layer_timing(layer: Sdf.Layer, fps: float, end_time: float) -> None:
     layer.timeCodesPerSecond = float(fps)
     layer.framesPerSecond = float(fps)
     layer.startTimeCode = 0.0
-    layer.endTimeCode = float(n_frames - 1)
+    layer.endTimeCode = float(end_time)
 
 
-def _write_layer(path: str | Path, author: Any) -> Path:
-    """Author a new layer through a stage, save it beside ``path``, rename it into place.
+def _write_layer(path: str | Path, author: Any, *, compose: bool = True) -> Path:
+    """Author a new layer, save it beside ``path``, rename it into place.
 
-    The temporary name keeps the extension, because USD picks the file format from it.
+    ``author`` gets a stage on the layer (payloads unloaded), or with ``compose=False`` the bare
+    ``Sdf.Layer``. The temporary name keeps the extension: USD picks the file format from it.
     """
     path = Path(path)
     fmt = path.suffix.lstrip(".")
@@ -522,9 +522,8 @@ def _write_layer(path: str | Path, author: Any) -> Path:
         layer = Sdf.Layer.CreateNew(str(tmp))
         if layer is None:
             raise OSError(f"USD could not create {tmp}")
-        stage = Usd.Stage.Open(layer, Usd.Stage.LoadNone)
-        stage.SetEditTarget(layer)
-        author(stage)
+        stage = Usd.Stage.Open(layer, Usd.Stage.LoadNone) if compose else None
+        author(stage if compose else layer)
         with Tf.DiagnosticTrap() as trap:
             saved = layer.Save()
             # SpatialAudio's timecode-valued start / end need crate 0.9; USD upgrades the file
