@@ -1,0 +1,132 @@
+"""WAV files in and out through soundfile: ``audio (S,)`` mono or ``(S, C)`` float32.
+
+The one place where soundfile's layout meets ours. Samples are float32 in [-1, 1] whatever the
+file's subtype; the subtype (``PCM_16``, ``FLOAT``, ...) is kept for reports.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from pipeline.errors import InputError
+
+__all__ = ["WavData", "read_wav", "write_wav"]
+
+_SUBTYPES = frozenset({"PCM_16", "PCM_24", "PCM_32", "FLOAT", "DOUBLE"})
+
+
+@dataclass(frozen=True)
+class WavData:
+    """One audio file.
+
+    Attributes
+    ----------
+    audio : (S,) or (S, C) ndarray
+        float32 samples in [-1, 1]; one dimension for mono files.
+    rate : int
+        samples per second.
+    channels : int
+    frames : int
+        S, samples per channel.
+    subtype : str
+        soundfile's subtype name, e.g. ``"PCM_16"``.
+    """
+
+    audio: np.ndarray
+    rate: int
+    channels: int
+    frames: int
+    subtype: str
+
+    @property
+    def duration_s(self) -> float:
+        return self.frames / self.rate if self.rate else 0.0
+
+
+def read_wav(path: str | Path) -> WavData:
+    """Read an audio file (WAV, or anything libsndfile reads) as float32.
+
+    Raises
+    ------
+    InputError
+        the file is missing, empty (0 bytes), not audio soundfile can read, or has no samples.
+    """
+    import soundfile as sf
+
+    path = Path(path)
+    if not path.exists():
+        raise InputError(path, "file not found")
+    if path.is_dir():
+        raise InputError(path, "is a folder, not an audio file")
+    if path.stat().st_size == 0:
+        raise InputError(path, "empty file (0 bytes)")
+    try:
+        info = sf.info(str(path))
+        audio, rate = sf.read(str(path), dtype="float32", always_2d=False)
+    except (sf.LibsndfileError, RuntimeError, OSError) as exc:
+        raise InputError(path, f"not a readable audio file ({_short(exc)})") from exc
+    audio = np.ascontiguousarray(audio, dtype=np.float32)
+    frames = int(audio.shape[0])
+    if frames == 0:
+        raise InputError(path, "the audio file holds no samples (zero length)")
+    if rate <= 0:
+        raise InputError(path, f"the audio file claims a sample rate of {rate} Hz")
+    return WavData(
+        audio=audio,
+        rate=int(rate),
+        channels=int(info.channels),
+        frames=frames,
+        subtype=str(info.subtype),
+    )
+
+
+def write_wav(
+    path: str | Path, audio: np.ndarray, rate: int, *, subtype: str = "PCM_16"
+) -> None:
+    """Write ``audio`` to a WAV file atomically (temporary file renamed into place).
+
+    Parameters
+    ----------
+    audio : (S,) or (S, C) ndarray
+        float samples in [-1, 1] (clipped on integer subtypes by libsndfile).
+    rate : int
+        samples per second.
+    subtype : {"PCM_16", "PCM_24", "PCM_32", "FLOAT", "DOUBLE"}
+
+    Raises
+    ------
+    ValueError
+        on a bad shape, rate or subtype.
+    """
+    import soundfile as sf
+
+    audio = np.asarray(audio)
+    if audio.ndim not in (1, 2) or audio.shape[0] == 0:
+        raise ValueError(f"`audio` must have shape (S,) or (S, C) with S > 0, got {audio.shape}")
+    if int(rate) != rate or rate <= 0:
+        raise ValueError(f"`rate` must be a positive integer, got {rate!r}")
+    if subtype not in _SUBTYPES:
+        raise ValueError(f"`subtype` must be one of {sorted(_SUBTYPES)}, got {subtype!r}")
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".wav", dir=path.parent)
+    os.close(fd)
+    try:
+        sf.write(tmp, audio, int(rate), subtype=subtype, format="WAV")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _short(exc: BaseException) -> str:
+    text = str(exc).strip()
+    if text.startswith("Error opening"):
+        return text.split(": ", 1)[-1]
+    return text or type(exc).__name__
