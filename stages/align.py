@@ -504,8 +504,8 @@ def pulse_offset_ms(pulse: np.ndarray, rate: float) -> float | None:
 # --------------------------------------------------------------------------------------------
 # Speech regions and sentences
 
-def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.45,
-                  vad_low: float = 0.25, min_snr_db: float = 15.0, min_speech_s: float = 0.08,
+def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.55,
+                  vad_low: float = 0.4, min_snr_db: float = 15.0, min_speech_s: float = 0.08,
                   merge_gap_s: float = 0.3) -> np.ndarray:
     """Speech regions of an envelope by hysteresis on its level in dB.
 
@@ -632,15 +632,17 @@ def resample_motion(x: np.ndarray, rate: float, fps: float, *, start_frame: int 
     ud = _rational(ratio)
     if ud is not None:
         up, down = ud
-        context = 40  # input frames of context on each side, so filter edges stay outside
-        m = min(int(math.ceil(context / down)), start_frame // down)
-        lo = start_frame - m * down
-        need = int(math.ceil(n_out * down / up)) + context
-        hi = min(n_frames, start_frame + need)
-        y = signal.resample_poly(flat[lo:hi], up, down, axis=0, padtype="line")
+        # context on both sides keeps the filter's edges outside the output; before the take's
+        # start and after its end the series is continued by odd reflection (smooth, no step)
+        context = 40
+        m = int(math.ceil(context / down))
+        lo = start_frame - m * down  # aligned so that output sample m * up is start_frame
+        hi = start_frame + int(math.ceil(n_out * down / up)) + context
+        pad_lo, pad_hi = max(0, -lo), max(0, hi - n_frames)
+        padded = np.pad(flat, ((pad_lo, pad_hi), (0, 0)), mode="reflect", reflect_type="odd")
+        y = signal.resample_poly(padded[lo + pad_lo:hi + pad_lo], up, down, axis=0,
+                                 padtype="line")
         y = y[m * up:m * up + n_out]
-        if y.shape[0] < n_out:
-            y = np.concatenate([y, np.repeat(y[-1:], n_out - y.shape[0], axis=0)], axis=0)
     else:
         if fps < rate:
             sos = signal.butter(8, 0.45 * fps, fs=rate, output="sos")

@@ -85,3 +85,366 @@ def run_align(take: dict, *, sentences=None, n=None, **kw):
     return al.align_take(take["face"], take["head_pose"], take["status"], take["labels"],
                          take["rate"], take["audio"], take["audio_rate"], sentences=sentences,
                          params=params, source="T.wav", take="T", **kw)
+
+
+# --------------------------------------------------------------------------------------------
+# offset
+
+@pytest.mark.parametrize("offset_ms", [-437.3, -3.3, 6.7, 251.7, 498.1])
+def test_offset_recovered_to_sub_frame(offset_ms):
+    take = synth_take(offset_ms=offset_ms, seed=3)
+    alignment, _ = run_align(take)
+    assert alignment.method == "xcorr"
+    assert abs(alignment.offset_ms - offset_ms) < 5.0  # half a capture frame at 100 fps
+    assert alignment.confidence > 0.5
+    assert alignment.drift_ppm == 0.0  # short take: no drift estimate
+    assert "low_confidence" not in alignment.flags
+
+
+def test_offset_sign_audio_later_is_positive():
+    # the same take heard 200 ms later: the offset grows by 200 ms
+    a, _ = run_align(synth_take(offset_ms=0.0, seed=4))
+    b, _ = run_align(synth_take(offset_ms=200.0, seed=4))
+    assert abs((b.offset_ms - a.offset_ms) - 200.0) < 2.0
+
+
+def test_estimate_offset_of_shifted_copy_is_exact():
+    rng = np.random.default_rng(0)
+    x = np.convolve(rng.normal(size=6000), np.hanning(41), mode="same")
+    shift = 123  # samples at 1 kHz: reference at t + 123 ms matches the envelope at t
+    est = al.estimate_offset(x[shift:], x[: 6000 - shift], 1000.0)
+    assert est.offset_ms == pytest.approx(-123.0, abs=0.2)
+    est = al.estimate_offset(x[: 6000 - shift], x[shift:], 1000.0)
+    assert est.offset_ms == pytest.approx(123.0, abs=0.2)
+    assert est.confidence > 0.99
+
+
+def test_manual_offset_overrides_estimate():
+    take = synth_take(offset_ms=150.0, seed=2)
+    alignment, _ = run_align(take, manual_offset_ms=-42.5)
+    assert alignment.method == "manual"
+    assert alignment.offset_ms == -42.5
+    # the segments follow the manual offset: speech appears 192.5 ms earlier than the truth
+    starts = np.array([s.speech_s[0] for s in alignment.segments])
+    assert np.allclose(starts - take["bounds"][:, 0], -0.1925, atol=0.06)
+
+
+def test_sync_pulse_channel_gives_offset():
+    take = synth_take(offset_ms=312.7, seed=1)
+    analog_rate = 1000.0
+    n = int(take["face"].shape[0] / take["rate"] * analog_rate)
+    t = np.arange(n) / analog_rate
+    pulse = np.where(t >= 0.3127, 5.0, 0.0)
+    analogs = np.stack([np.sin(t), pulse])
+    alignment, _ = run_align(take, analogs=analogs, analog_labels=("FORCE1", "SYNC_IN"),
+                             analog_rate=analog_rate)
+    assert alignment.method == "sync_pulse"
+    assert alignment.offset_ms == pytest.approx(312.7, abs=1.0)
+
+
+def test_sync_audio_channel_gives_offset():
+    take = synth_take(offset_ms=-87.0, seed=6)
+    analog_rate = 4000.0
+    # the microphone on the capture's A/D, in C3D time: the WAV moved back by the offset
+    audio_t = np.arange(take["audio"].size) / take["audio_rate"] + take["offset_ms"] / 1000
+    n = int(take["face"].shape[0] / take["rate"] * analog_rate)
+    mic = np.interp(np.arange(n) / analog_rate, audio_t, take["audio"].astype(float))
+    alignment, _ = run_align(take, analogs=mic[None], analog_labels=("Mic",),
+                             analog_rate=analog_rate)
+    assert alignment.method == "sync_audio"
+    assert alignment.offset_ms == pytest.approx(-87.0, abs=1.0)
+    assert alignment.confidence > 0.9
+
+
+def test_pulse_offset_without_edge_is_none():
+    assert al.pulse_offset_ms(np.zeros(100), 1000.0) is None
+    assert al.pulse_offset_ms(np.ones(100) * 5, 1000.0) is None
+
+
+# --------------------------------------------------------------------------------------------
+# drift
+
+def test_drift_estimated_on_long_take():
+    take = synth_take(offset_ms=-250.0, drift_ppm=80.0, seed=5, min_duration_s=130)
+    alignment, _ = run_align(take)
+    assert alignment.drift_ppm == pytest.approx(80.0, abs=20.0)
+    assert abs(alignment.offset_ms + 250.0) < 5.0
+    # the last sentence is placed right although the clocks drifted ~10 ms apart by then
+    last = alignment.segments[-1].speech_s
+    assert abs(last[1] - take["bounds"][-1, 1]) < 0.06
+
+
+def test_estimate_drift_line_fit_on_stretched_copy():
+    rng = np.random.default_rng(1)
+    fs, d = 1000.0, 200e-6
+    t = np.arange(int(120 * fs)) / fs
+    base = np.convolve(rng.normal(size=t.size + 200), np.hanning(61), mode="same")
+    ref = np.interp(t, np.arange(base.size) / fs, base)
+    # envelope in audio time t_a = (t_c - 0.05) (1 + d)
+    env = np.interp(np.arange(t.size) / fs / (1 + d) + 0.05, np.arange(base.size) / fs, base)
+    ppm, off, info = al.estimate_drift(ref, env, fs, offset_ms=50.0)
+    assert ppm == pytest.approx(200.0, abs=5.0)
+    assert off == pytest.approx(50.0, abs=0.5)
+    assert info["fit_rms_ms"] < 0.5
+
+
+# --------------------------------------------------------------------------------------------
+# segmentation
+
+def test_segmentation_matches_sentences():
+    take = synth_take(n_sentences=4, offset_ms=60.0, seed=7)
+    names = ["S0001", "S0002", "S0003", "S0004"]
+    alignment, _ = run_align(take, sentences=names)
+    assert [s.sentence for s in alignment.segments] == names
+    speech_s = np.array([s.speech_s for s in alignment.segments])
+    err = np.abs(speech_s - take["bounds"])
+    assert err.max() < 0.06 and np.median(err) < 0.03
+    rate = take["rate"]
+    for seg, (t0, t1) in zip(alignment.segments, take["bounds"], strict=True):
+        assert seg.frame_start <= t0 * rate and seg.frame_end >= t1 * rate
+        assert seg.frame_start == pytest.approx((t0 - 0.2) * rate, abs=7)
+        assert seg.audio_start_s == pytest.approx(seg.frame_start / rate
+                                                  - alignment.offset_ms / 1000, abs=1e-9)
+
+
+@pytest.mark.parametrize("n", [2, 4])
+def test_wrong_number_of_sentences_is_input_error(n):
+    take = synth_take(n_sentences=3, seed=8)
+    with pytest.raises(InputError, match=r"T\.wav.*cannot be matched to"):
+        run_align(take, sentences=[f"S{i}" for i in range(n)])
+
+
+def test_assign_sentences_merges_short_pauses():
+    regions = np.array([[0.0, 1.0], [1.3, 2.0], [3.0, 4.0], [4.2, 5.0]])
+    out = al.assign_sentences(regions, 2, sentence_gap_s=0.5)
+    np.testing.assert_allclose(out, [[0.0, 2.0], [3.0, 5.0]])
+    # 0.6 s pauses inside sentences: the 1.0 s pause still stands out clearly (>= 2x)? no: ambiguous
+    regions = np.array([[0.0, 1.0], [1.6, 2.0], [3.0, 4.0]])
+    assert al.assign_sentences(regions, 2, sentence_gap_s=0.5) is None
+    # clear two-level structure below the fixed threshold: accepted
+    regions = np.array([[0.0, 1.0], [1.1, 2.0], [2.45, 3.0]])
+    np.testing.assert_allclose(al.assign_sentences(regions, 2, sentence_gap_s=0.5),
+                               [[0.0, 2.0], [2.45, 3.0]])
+
+
+def test_ranges_from_manifest_replace_detection():
+    take = synth_take(n_sentences=2, seed=9)
+    ranges = [[0.5, 2.0], [2.5, 3.0]]
+    alignment, _ = run_align(take, ranges=ranges)
+    assert [(s.frame_start, s.frame_end) for s in alignment.segments] == [(50, 200), (250, 300)]
+    with pytest.raises(InputError, match="ranges"):
+        run_align(take, ranges=ranges[:1])
+
+
+# --------------------------------------------------------------------------------------------
+# resampling
+
+@pytest.mark.parametrize("fps", [25, 30, 60])
+def test_resampled_sine_stays_a_2hz_sine(fps):
+    rate = 100.0
+    t = np.arange(1000) / rate
+    x = np.stack([np.sin(2 * np.pi * 2 * t), np.cos(2 * np.pi * 2 * t)], axis=1)
+    y = al.resample_motion(x, rate, fps, start_frame=7, n_out=200)
+    t_out = 0.07 + np.arange(200) / fps
+    expected = np.stack([np.sin(2 * np.pi * 2 * t_out), np.cos(2 * np.pi * 2 * t_out)], axis=1)
+    np.testing.assert_allclose(y, expected, atol=3e-3)  # 7 frames from the take start
+    spectrum = np.abs(np.fft.rfft(y[:, 0] * np.hanning(200)))
+    assert np.fft.rfftfreq(200, 1 / fps)[np.argmax(spectrum)] == pytest.approx(2.0, abs=fps / 200)
+
+
+@pytest.mark.parametrize("rate", [119.88, 100.0 + np.pi * 1e-3])
+def test_resample_non_integer_capture_rate(rate):
+    t = np.arange(1200) / rate
+    x = np.sin(2 * np.pi * 2 * t)
+    y = al.resample_motion(x, rate, 30, start_frame=100, n_out=250)
+    t_out = 100 / rate + np.arange(250) / 30
+    np.testing.assert_allclose(y, np.sin(2 * np.pi * 2 * t_out), atol=5e-3)
+
+
+def test_resample_does_not_alias():
+    # 20 Hz at 100 fps is above 25 fps' Nyquist: it must vanish, not fold to 5 Hz
+    t = np.arange(1000) / 100.0
+    y = al.resample_motion(np.sin(2 * np.pi * 20 * t), 100.0, 25)
+    assert np.abs(y[20:-20]).max() < 0.05
+
+
+def test_resample_audio_rate():
+    t = np.arange(48000) / 48000
+    y = al.resample_to_rate(np.sin(2 * np.pi * 440 * t), 48000, 16000)
+    assert y.size == 16000
+    t16 = np.arange(16000) / 16000
+    np.testing.assert_allclose(y[200:-200], np.sin(2 * np.pi * 440 * t16)[200:-200], atol=2e-3)
+
+
+def test_clip_audio_applies_offset_and_drift():
+    rate = 16000
+    ta = np.arange(10 * rate) / rate
+    audio = np.sin(2 * np.pi * 3.0 * ta)  # a slow tone: cubic interpolation is exact enough
+    clip, outside = al.clip_audio(audio, rate, t0_c=2.0, n_samples=rate, offset_ms=250.0,
+                                  drift_ppm=100.0)
+    t_c = 2.0 + np.arange(rate) / rate
+    expected = np.sin(2 * np.pi * 3.0 * (t_c - 0.25) * (1 + 100e-6))
+    np.testing.assert_allclose(clip, expected, atol=1e-5)
+    assert outside == 0.0
+    clip, outside = al.clip_audio(audio, rate, t0_c=0.0, n_samples=rate, offset_ms=500.0,
+                                  drift_ppm=0.0)
+    assert outside == pytest.approx(0.5, abs=1e-3) and not clip[: rate // 2 - 1].any()
+
+
+# --------------------------------------------------------------------------------------------
+# bad inputs
+
+def test_silent_wav_is_input_error():
+    take = synth_take(seed=1)
+    take["audio"] = np.zeros_like(take["audio"])
+    with pytest.raises(InputError, match=r"T\.wav: WAV is silent"):
+        run_align(take)
+
+
+def test_short_wav_is_input_error():
+    take = synth_take(seed=1)
+    take["audio"] = take["audio"][: take["audio"].size // 3]
+    with pytest.raises(InputError, match="much shorter than the take"):
+        run_align(take)
+
+
+def test_too_many_channels_is_input_error():
+    take = synth_take(seed=1)
+    take["audio"] = np.stack([take["audio"]] * 3, axis=1)
+    with pytest.raises(InputError, match="3 channels"):
+        run_align(take)
+
+
+def test_stereo_is_mixed_down():
+    take = synth_take(seed=1, offset_ms=20.0)
+    take["audio"] = np.stack([take["audio"], 0.5 * take["audio"]], axis=1)
+    alignment, audio = run_align(take)
+    assert audio.ndim == 1 and abs(alignment.offset_ms - 20.0) < 5.0
+
+
+def test_no_speech_is_input_error():
+    take = synth_take(seed=1)
+    rng = np.random.default_rng(0)
+    take["audio"] = (0.1 * rng.normal(size=take["audio"].size)).astype(np.float32)
+    with pytest.raises(InputError, match="no speech found"):
+        run_align(take)
+
+
+def test_empty_wav_is_input_error():
+    take = synth_take(seed=1)
+    take["audio"] = np.zeros(0, np.float32)
+    with pytest.raises(InputError, match="no samples"):
+        run_align(take)
+
+
+def test_missing_mouth_markers():
+    take = synth_take(seed=1, offset_ms=30.0)
+    take["labels"] = [f"X{i}" for i in range(len(LABELS))]
+    with pytest.raises(InputError, match="no usable mouth markers"):
+        run_align(take)
+    alignment, _ = run_align(take, manual_offset_ms=30.0)  # a manual offset needs no mouth
+    assert alignment.method == "manual" and len(alignment.segments) == 2
+
+
+def test_mouth_signal_falls_back_to_side_lip_markers():
+    take = synth_take(seed=1)
+    labels = [label if label not in ("LIP_UP_MID", "LIP_LO_MID", "CHIN") else label + "_"
+              for label in LABELS]
+    face = take["face"].copy()
+    idx = {label: i for i, label in enumerate(LABELS)}
+    for side in ("L", "R"):
+        face[:, idx[f"LIP_UP_{side}"]] = take["face"][:, idx["LIP_UP_MID"]]
+        face[:, idx[f"LIP_LO_{side}"]] = take["face"][:, idx["LIP_LO_MID"]]
+    full = al.mouth_signal(take["face"], LABELS)
+    side = al.mouth_signal(face, labels)
+    assert np.corrcoef(full, side)[0, 1] > 0.9
+    with pytest.raises(ValueError, match="no usable mouth markers"):
+        al.mouth_signal(face[:, :4], labels[:4])
+
+
+def test_params_checked():
+    with pytest.raises(ValueError, match="unknown keys"):
+        al.AlignParams.from_dict({"fsp": 25})
+    with pytest.raises(ValueError, match="fps"):
+        al.AlignParams.from_dict({"fps": 24})
+    assert al.AlignParams.from_dict({"fps": 60.0}).fps == 60
+
+
+# --------------------------------------------------------------------------------------------
+# the engine's entry point
+
+def _write_inputs(tmp_path: Path, take: dict, *, audio=None) -> dict:
+    raw = tmp_path / "raw"
+    clean = tmp_path / "clean"
+    audio = take["audio"] if audio is None else audio
+    save_npz(raw / "raw.npz", {"labels": list(LABELS), "rate": take["rate"],
+                               "audio_rate": take["audio_rate"], "analog_rate": 0.0,
+                               "analog_labels": [], "wav": "/data/T001.wav"},
+             markers=take["face"], valid=np.ones(take["face"].shape[:2], bool),
+             analogs=np.zeros((0, 0)), audio=audio)
+    save_npz(clean / "clean.npz", {"labels": list(LABELS), "rate": take["rate"],
+                                   "neutral_frame": 3},
+             markers=take["face"], face=take["face"], head_pose=take["head_pose"],
+             status=take["status"])
+    return {"raw": raw, "clean": clean}
+
+
+def _ctx(tmp_path, inputs, *, sentences, offset_ms=None, params=None):
+    out = tmp_path / "out"
+    out.mkdir()
+    return ItemContext(item="align/T001", stage="align", partition={"take": "T001"},
+                       params=params or {}, inputs=inputs, out_dir=out,
+                       take={"id": "T001", "c3d": "/data/T001.c3d", "wav": "/data/T001.wav",
+                             "sentences": sentences, "ranges": None, "offset_ms": offset_ms})
+
+
+def test_run_item_writes_alignment_and_clips(tmp_path):
+    take = synth_take(n_sentences=2, offset_ms=-120.0, seed=11)
+    inputs = _write_inputs(tmp_path, take)
+    ctx = _ctx(tmp_path, inputs, sentences=["S0001", "S0002"], params={"fps": 30})
+    summary = al.run_item(ctx)
+    assert summary["sentences"] == 2 and abs(summary["offset_ms"] + 120.0) < 5.0
+    record = json.loads((ctx.out_dir / "alignment.json").read_text())
+    for key in ("offset_ms", "drift_ppm", "confidence", "method", "segments", "flags"):
+        assert key in record
+    assert [s["sentence"] for s in record["segments"]] == ["S0001", "S0002"]
+    for seg in record["segments"]:
+        arrays, meta = load_npz(ctx.out_dir / f"{seg['sentence']}.npz")
+        n = arrays["face"].shape[0]
+        assert n == meta["n_frames"] == round((seg["frame_end"] - seg["frame_start"]) / 100 * 30)
+        assert arrays["face"].shape == (n, len(LABELS), 3)
+        assert arrays["head_pose"].shape == (n, 4, 4)
+        assert arrays["status"].shape == (n, len(LABELS)) and arrays["status"].dtype == np.uint8
+        np.testing.assert_allclose(arrays["neutral_face"], take["face"][3])
+        assert meta["fps"] == 30 and meta["frame_range"] == [seg["frame_start"], seg["frame_end"]]
+        audio, sr = sf.read(ctx.out_dir / f"{seg['sentence']}.wav")
+        info = sf.info(ctx.out_dir / f"{seg['sentence']}.wav")
+        assert sr == 16000 and audio.ndim == 1 and info.subtype == "PCM_16"
+        assert audio.size == round(n / 30 * 16000)
+        # the clip's first frame's motion matches the capture at the segment's start
+        np.testing.assert_allclose(arrays["face"][5], take["face"][seg["frame_start"]
+                                   + round(5 / 30 * 100)], atol=1.5)
+
+
+def test_run_item_clip_audio_matches_mouth(tmp_path):
+    # the per-sentence WAV and motion line up: correlation peaks at zero lag
+    take = synth_take(n_sentences=1, offset_ms=333.0, seed=12)
+    inputs = _write_inputs(tmp_path, take)
+    ctx = _ctx(tmp_path, inputs, sentences=["S0001"], params={"fps": 100})
+    al.run_item(ctx)
+    arrays, _ = load_npz(ctx.out_dir / "S0001.npz")
+    audio, sr = sf.read(ctx.out_dir / "S0001.wav")
+    env = al.speech_envelope(audio, sr)
+    mouth = al.mouth_signal(arrays["face"], LABELS)
+    ref = al._to_rate(mouth, 100.0, 1000.0, env.size)
+    assert abs(al.estimate_offset(ref, env, 1000.0, max_offset_ms=300).offset_ms) < 5.0
+
+
+def test_run_item_manual_offset_and_missing_audio(tmp_path):
+    take = synth_take(n_sentences=1, seed=13)
+    inputs = _write_inputs(tmp_path, take)
+    summary = al.run_item(_ctx(tmp_path, inputs, sentences=["S0001"], offset_ms=12.5))
+    assert summary["method"] == "manual" and summary["offset_ms"] == 12.5
+    empty = _write_inputs(tmp_path / "e", take, audio=np.zeros(0, np.float32))
+    with pytest.raises(InputError, match=r"T001\.wav"):
+        al.run_item(_ctx(tmp_path / "e", empty, sentences=["S0001"]))
