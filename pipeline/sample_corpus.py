@@ -167,20 +167,19 @@ _VERBS_OBJ = (
     ("mencari", ("kunci", "kucing", "buku", "jalan")),
 )
 _VERBS_INTRANS = ("pergi", "pulang", "tidur", "bekerja", "belajar", "bermain", "duduk", "datang")
-_PLACES = (
+_VERBS_MOTION = frozenset({"pergi", "pulang", "datang"})
+_PLACES_AT = (
     "di rumah",
     "di pasar",
     "di sekolah",
     "di kantor",
     "di taman",
     "di dapur",
-    "ke pasar",
-    "ke sekolah",
-    "ke kota",
-    "ke rumah nenek",
     "di halaman",
-    "ke kantor",
+    "di rumah nenek",
+    "di kota",
 )
+_PLACES_TO = ("ke pasar", "ke sekolah", "ke kota", "ke rumah nenek", "ke kantor", "ke taman")
 _TIMES = (
     "pagi ini",
     "besok",
@@ -196,24 +195,31 @@ _TIMES = (
 _TAILS = ("bersama ibu", "dengan cepat", "sekali lagi", "bersama teman", "sendiri", "lagi")
 
 
-def _generated_sentence(index: int) -> str:
-    """Sentence number ``index`` (0-based, beyond the paper's ten), 4-9 words, deterministic."""
-    rng = np.random.default_rng([0x1D0, index])
+def _generated_sentence(index: int, attempt: int = 0) -> str:
+    """Sentence number ``index`` (0-based, beyond the paper's ten), 5-9 words, deterministic.
+
+    Subject, verb (with an object for transitive verbs), then optional place (``ke`` only after
+    verbs of motion), time and manner phrases.
+    """
+    rng = np.random.default_rng([0x1D0, index, attempt])
     for _ in range(50):
         parts = [str(rng.choice(_SUBJECTS))]
         if rng.random() < 0.7:
             verb, objects = _VERBS_OBJ[int(rng.integers(len(_VERBS_OBJ)))]
             parts += [verb, str(rng.choice(objects))]
+            places = _PLACES_AT
         else:
-            parts.append(str(rng.choice(_VERBS_INTRANS)))
+            verb = str(rng.choice(_VERBS_INTRANS))
+            parts.append(verb)
+            places = _PLACES_TO + _PLACES_AT if verb in _VERBS_MOTION else _PLACES_AT
+        if rng.random() < 0.8:
+            parts.append(str(rng.choice(places)))
         if rng.random() < 0.7:
-            parts.append(str(rng.choice(_PLACES)))
-        if rng.random() < 0.6:
             parts.append(str(rng.choice(_TIMES)))
-        if rng.random() < 0.3:
+        if rng.random() < 0.4:
             parts.append(str(rng.choice(_TAILS)))
         text = " ".join(parts)
-        if 4 <= len(text.split()) <= 9:
+        if 5 <= len(text.split()) <= 9:
             return text
     return "saya pergi ke pasar besok pagi"
 
@@ -221,8 +227,8 @@ def _generated_sentence(index: int) -> str:
 def sample_sentences(n: int) -> list[tuple[str, str]]:
     """The first ``n`` sentences of the sample corpus as ``(id, text)``.
 
-    The paper's ten test sentences come first (S0001..S0010), then generated sentences of 4-9
-    common Indonesian words. ``sample_sentences(n)[:k] == sample_sentences(k)``.
+    The paper's ten test sentences come first (S0001..S0010), then distinct generated sentences of
+    5-9 common Indonesian words. ``sample_sentences(n)[:k] == sample_sentences(k)``.
 
     Raises
     ------
@@ -231,10 +237,16 @@ def sample_sentences(n: int) -> list[tuple[str, str]]:
     """
     if not (1 <= int(n) <= MAX_SENTENCES):
         raise ValueError(f"`n` must be in 1..{MAX_SENTENCES} sentences, got {n!r}")
-    texts = [
-        PAPER_SENTENCES[i] if i < len(PAPER_SENTENCES) else _generated_sentence(i)
-        for i in range(int(n))
-    ]
+    texts = list(PAPER_SENTENCES[: int(n)])
+    seen = set(texts)
+    for i in range(len(texts), int(n)):
+        attempt = 0
+        text = _generated_sentence(i)
+        while text in seen:  # every sentence once
+            attempt += 1
+            text = _generated_sentence(i, attempt)
+        seen.add(text)
+        texts.append(text)
     return [(f"S{i + 1:04d}", text) for i, text in enumerate(texts)]
 
 
