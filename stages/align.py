@@ -80,9 +80,9 @@ class AlignParams:
     analysis_rate: float = 1000.0      # rate of the envelopes being correlated (Hz)
     envelope_smooth_ms: float = 5.0    # Gaussian smoothing of the speech envelope (std)
     av_lag_ms: float = 0.0             # known lag of the acoustics behind the mouth, subtracted
-    drift_min_duration_s: float = 60.0  # takes shorter than this get no drift estimate
-    drift_window_s: float = 20.0
-    drift_hop_s: float = 10.0
+    drift_min_duration_s: float = 40.0  # takes shorter than this get no drift estimate
+    drift_window_s: float = 15.0
+    drift_hop_s: float = 7.5
     drift_search_ms: float = 40.0      # local search around the global offset in each window
     drift_min_windows: int = 3
     max_drift_ppm: float = 500.0       # larger estimates are flagged and not applied
@@ -397,7 +397,7 @@ def estimate_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *,
 
 
 def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, offset_ms: float,
-                   window_s: float = 20.0, hop_s: float = 10.0, search_ms: float = 40.0,
+                   window_s: float = 15.0, hop_s: float = 7.5, search_ms: float = 40.0,
                    min_confidence: float = 0.3, min_windows: int = 3,
                    fixed_offset: bool = False) -> tuple[float, float, dict[str, Any]]:
     """Clock drift (ppm) from local offsets in windows along the take.
