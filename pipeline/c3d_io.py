@@ -319,7 +319,9 @@ def _walk_parameters(data: bytes, *, endian: str = "<") -> tuple[list[_Record], 
         if off_pos + 2 > len(section):
             raise ValueError(f"record {name!r} runs past the end of the parameter section")
         if not all(32 <= ch < 127 for ch in name):
-            raise ValueError(f"record name {name!r} at byte {pos} is not a name")
+            raise ValueError(
+                f"the record at byte {pos} has no readable name (bytes {name[:8].hex(' ')})"
+            )
         offset = struct.unpack_from(endian + "h", section, off_pos)[0]
         nxt = off_pos + offset if offset > 0 else None
         if offset < 0:
