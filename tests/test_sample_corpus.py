@@ -89,6 +89,30 @@ def test_visemes_close_lips_on_bilabials_and_open_jaw_on_a():
     assert np.abs(controls[:20]).max() < 0.05  # neutral in the leading silence
 
 
+def test_synthesizer_puts_formants_and_frication_where_phonetics_says():
+    timeline = [("a", 0.2, 0.5), ("s", 0.5, 0.8), ("i", 0.8, 1.1), ("m", 1.1, 1.3)]
+    audio = speech.synthesize(timeline, 1.8, rate=16000, rng=np.random.default_rng(0))
+    assert audio.dtype == np.float32 and audio.shape == (28800,)
+    again = speech.synthesize(timeline, 1.8, rate=16000, rng=np.random.default_rng(0))
+    np.testing.assert_array_equal(audio, again)
+    freqs = np.fft.rfftfreq(2048, 1 / 16000)
+
+    def spectrum(t0: float) -> np.ndarray:
+        seg = audio[int(t0 * 16000) : int(t0 * 16000) + 2048].astype(np.float64)
+        power = np.abs(np.fft.rfft(seg * np.hanning(seg.size))) ** 2
+        return np.convolve(power, np.ones(31), "same")
+
+    a, s, i = spectrum(0.3), spectrum(0.6), spectrum(0.9)
+    assert 600 < freqs[np.argmax(a)] < 900  # F1 of /a/ ~750 Hz
+    assert 200 < freqs[np.argmax(i)] < 400  # F1 of /i/ ~300 Hz
+    band = (freqs > 1900) & (freqs < 2600)  # F2 of /i/ ~2250 Hz stands out of the valley
+    valley = (freqs > 1200) & (freqs < 1700)
+    assert i[band].max() > 4 * i[valley].max()
+    assert s[freqs > 3500].sum() > 0.8 * s.sum()  # /s/ is high-frequency noise
+    quiet = audio[int(1.4 * 16000) :].astype(np.float64)
+    assert np.sqrt((quiet**2).mean()) < 1e-3  # silence after the last phoneme
+
+
 # ------------------------------------------------------------------------------------------
 # the written corpus
 
