@@ -48,6 +48,7 @@ __all__ = [
     "IndexStage",
     "RigLayer",
     "SentenceStage",
+    "dense_weights",
     "joint_tokens",
     "mesh_points",
     "prim_name",
@@ -128,6 +129,20 @@ def sparse_weights(
         values = np.divide(values, sums, out=np.zeros_like(values), where=sums > 0)
     indices = np.where(values > 0, order, 0).astype(np.int32)
     return indices, values.astype(np.float32)
+
+
+def dense_weights(indices: np.ndarray, values: np.ndarray, n_joints: int) -> np.ndarray:
+    """The inverse of :func:`sparse_weights`: ``(V, E)`` indices and weights to ``(V, K)``."""
+    indices, values = np.asarray(indices), np.asarray(values)
+    if indices.ndim != 2 or values.shape != indices.shape:
+        raise ValueError(
+            f"`indices` and `values` must both have shape (V, E), got {indices.shape} and "
+            f"{values.shape}"
+        )
+    v, e = indices.shape
+    dense = np.zeros((v, n_joints), dtype=np.float32)
+    np.add.at(dense, (np.repeat(np.arange(v), e), indices.ravel()), values.ravel())
+    return dense
 
 
 # ------------------------------------------------------------------------------ layer specs

@@ -41,11 +41,10 @@ def deform_stored(rig: usd_io.RigLayer, displacements: np.ndarray) -> np.ndarray
     """
     d = _check_displacements(displacements, len(rig.joints))
     rest = np.asarray(rig.points, dtype=np.float64)
-    w = np.asarray(rig.joint_weights, dtype=np.float64)            # (V, E)
-    out = np.empty((d.shape[0], *rest.shape), dtype=np.float32)
-    for f in range(d.shape[0]):
-        out[f] = rest + np.einsum("ve,vec->vc", w, d[f][rig.joint_indices])
-    return out
+    w = usd_io.dense_weights(rig.joint_indices, rig.joint_weights, len(rig.joints))
+    f, k = d.shape[:2]
+    moved = w.astype(np.float64) @ d.transpose(1, 0, 2).reshape(k, f * 3)    # (V, F*3)
+    return (rest[None] + moved.reshape(-1, f, 3).transpose(1, 0, 2)).astype(np.float32)
 
 
 def anim_layer(

@@ -101,11 +101,7 @@ def rig_layer(
 
 def stored_weights(rig: usd_io.RigLayer) -> np.ndarray:
     """The dense ``(V, K)`` float32 weights the rig layer actually stores."""
-    v, k = rig.joint_indices.shape[0], len(rig.joints)
-    dense = np.zeros((v, k), dtype=np.float32)
-    rows = np.repeat(np.arange(v), rig.joint_indices.shape[1])
-    np.add.at(dense, (rows, rig.joint_indices.ravel()), rig.joint_weights.ravel())
-    return dense
+    return usd_io.dense_weights(rig.joint_indices, rig.joint_weights, len(rig.joints))
 
 
 def run_item(ctx: Any) -> dict:

@@ -8,6 +8,8 @@ deformation oracle is ``v_f = v_0 + W d_f`` (stages.retarget.deform once it land
 from __future__ import annotations
 
 import shutil
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -395,3 +397,44 @@ def test_real_mesh_skinning_equals_pipeline_deformation(tmp_path):
     assert usd_io.validate(tmp_path / "s" / "S1.usda") == []
     points = usd_io.skinned_points(tmp_path / "s" / "S1.usda", "/goat/Mesh", times=range(n))
     np.testing.assert_allclose(points, _deform(verts, w, d), rtol=0, atol=1e-5)
+
+
+def test_index_with_references_composes_too(built, tmp_path):
+    out, _ = built
+    rows = [{"sentence": sid, "text": text, "fps": FPS, "n_frames": n, "stage": f"{sid}.usda"}
+            for sid, (text, n) in SENTENCES.items()]
+    spec = usd_index.index_stage(rows, character=CHAR, arc="reference")
+    path = out / CHAR / "usd" / "index_refs.usda"
+    try:
+        usd_io.write_index_stage(path, spec)
+        assert "references = @./sentences/S0001.usda@" in path.read_text()
+        assert usd_io.validate(path) == []
+        stage = Usd.Stage.Open(str(path), Usd.Stage.LoadNone)        # references ignore loading
+        assert stage.GetPrimAtPath(f"/{spec.root}/S0002/Mesh").IsValid()
+    finally:
+        path.unlink()
+    with pytest.raises(ValueError, match="arc"):
+        usd_index.index_stage(rows, character=CHAR, arc="inherit")
+    with pytest.raises(ValueError, match="fps"):
+        usd_index.index_stage([rows[0], {**rows[1], "fps": 30.0}], character=CHAR)
+
+
+def test_usdc_bytes_do_not_depend_on_the_process(built, tmp_path):
+    # a fresh interpreter writes the same rig layer byte for byte (no time stamps, no hash order)
+    _, src = built
+    a = src["arrays"]
+    np.savez(tmp_path / "a.npz", **a)
+    script = (
+        "import sys, numpy as np\n"
+        "from stages import usd_rig\nfrom pipeline import usd_io\n"
+        "a = np.load(sys.argv[1])\n"
+        "rig = usd_rig.rig_layer(a['verts'], a['faces'], a['fp'], a['w'], character='c',"
+        " feature_names=[f'f{i}' for i in range(len(a['fp']))])\n"
+        "usd_io.write_rig_layer(sys.argv[2], rig)\n"
+    )
+    subprocess.run([sys.executable, "-c", script, str(tmp_path / "a.npz"),
+                    str(tmp_path / "other.usdc")], check=True, cwd=ROOT)
+    rig = usd_rig.rig_layer(a["verts"], a["faces"], a["fp"], a["w"], character="c",
+                            feature_names=[f"f{i}" for i in range(len(a["fp"]))])
+    usd_io.write_rig_layer(tmp_path / "here.usdc", rig)
+    assert (tmp_path / "here.usdc").read_bytes() == (tmp_path / "other.usdc").read_bytes()
