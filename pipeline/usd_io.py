@@ -303,6 +303,9 @@ def write_anim_layer(path: str | Path, anim: AnimLayer) -> Path:
         layer = stage.GetRootLayer()
         _layer_metadata(layer, anim.character, anim.up_axis, anim.meters_per_unit, data)
         _layer_timing(layer, anim.fps, n - 1)
+        # Defining the children below makes the root a typeless ``def`` in this layer; the rig
+        # layer's ``def SkelRoot`` gives it its type once composed. Kept so, the layer opened
+        # alone still shows (and the validators still check) its animation and audio prims.
         root = stage.OverridePrim(root_path)
         if anim.head_pose is not None:
             op = UsdGeom.Xformable(root).AddTransformOp()
