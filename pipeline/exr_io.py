@@ -1,0 +1,154 @@
+"""Multi-channel scanline OpenEXR files: the only module that imports ``OpenEXR``.
+
+Channels are ``(H, W)`` arrays keyed by EXR channel name (``"R"``, ``"N.X"``, ``"motion.Y"``,
+``"Z"``, ``"id"``); the pixel type follows the dtype: ``float16`` -> HALF, ``float32`` -> FLOAT,
+``uint32`` -> UINT. Row 0 is the top of the image (EXR's increasing-y line order).
+
+Header attributes are plain values: ``str`` -> string, ``int`` -> int, ``float`` -> float,
+``(4, 4) float32`` ndarray -> M44f, ``(4, 4) float64`` ndarray -> M44d. Files are written to a
+temporary name and renamed into place.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import OpenEXR
+
+from pipeline.artifact_io import atomic_path
+
+__all__ = ["COMPRESSIONS", "read_exr", "read_exr_header", "write_exr"]
+
+COMPRESSIONS = frozenset({"NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"})
+
+_COMPRESSION = {
+    "NONE": OpenEXR.NO_COMPRESSION,
+    "RLE": OpenEXR.RLE_COMPRESSION,
+    "ZIP": OpenEXR.ZIP_COMPRESSION,
+    "PIZ": OpenEXR.PIZ_COMPRESSION,
+    "PXR24": OpenEXR.PXR24_COMPRESSION,
+    "DWAA": OpenEXR.DWAA_COMPRESSION,
+    "DWAB": OpenEXR.DWAB_COMPRESSION,
+}
+_PIXEL_DTYPES = (np.dtype(np.float16), np.dtype(np.float32), np.dtype(np.uint32))
+# Attributes OpenEXR writes itself; the caller's attributes must not shadow them.
+_RESERVED = frozenset({
+    "channels", "compression", "dataWindow", "displayWindow", "lineOrder", "pixelAspectRatio",
+    "screenWindowCenter", "screenWindowWidth", "type", "tiles", "chunkCount", "name", "version",
+})
+
+
+def write_exr(
+    path: str | Path,
+    channels: Mapping[str, np.ndarray],
+    *,
+    attributes: Mapping[str, Any] | None = None,
+    compression: str = "ZIP",
+) -> Path:
+    """Write one scanline EXR image.
+
+    Parameters
+    ----------
+    path : str or Path
+    channels : mapping of str to (H, W) ndarray
+        float16, float32 or uint32, all the same shape.
+    attributes : mapping of str to str, int, float or (4, 4) float32/float64 ndarray, optional
+        Extra header attributes.
+    compression : {"NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"}
+
+    Returns
+    -------
+    Path
+        ``path``.
+
+    Raises
+    ------
+    ValueError
+        Unknown compression, no channels, a channel of the wrong shape or dtype, or an attribute
+        of an unsupported type or a reserved name.
+    """
+    if compression not in COMPRESSIONS:
+        raise ValueError(f"`compression` must be one of {sorted(COMPRESSIONS)}, got {compression!r}")
+    if not channels:
+        raise ValueError("`channels` must hold at least one (H, W) array")
+    shape = None
+    pixels: dict[str, np.ndarray] = {}
+    for name, array in channels.items():
+        a = np.asarray(array)
+        if a.ndim != 2 or a.dtype not in _PIXEL_DTYPES:
+            raise ValueError(
+                f"channel {name!r} must be an (H, W) float16, float32 or uint32 array, "
+                f"got shape {a.shape} dtype {a.dtype}"
+            )
+        if shape is None:
+            shape = a.shape
+        elif a.shape != shape:
+            raise ValueError(f"channel {name!r} has shape {a.shape}, the others {shape}")
+        pixels[name] = np.ascontiguousarray(a)
+    header: dict[str, Any] = {
+        "compression": _COMPRESSION[compression],
+        "type": OpenEXR.scanlineimage,
+    }
+    for key, value in (attributes or {}).items():
+        header[key] = _check_attribute(key, value)
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        with OpenEXR.File(header, pixels) as exr:
+            exr.write(str(tmp))
+    return path
+
+
+def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+    """Read an EXR file: ``(channels, header)``.
+
+    Returns
+    -------
+    channels : dict of str to (H, W) ndarray
+        float16 / float32 / uint32 as stored.
+    header : dict
+        Every header attribute (OpenEXR's own included; ``compression`` as its name, e.g. "ZIP").
+    """
+    with OpenEXR.File(str(path), separate_channels=True) as exr:
+        header = dict(exr.header())
+        channels = {name: np.array(ch.pixels) for name, ch in exr.channels().items()}
+    header["compression"] = _compression_name(header.get("compression"))
+    return channels, header
+
+
+def read_exr_header(path: str | Path) -> dict[str, Any]:
+    """The header attributes only (no pixel data is decoded)."""
+    with OpenEXR.File(str(path), header_only=True) as exr:
+        header = dict(exr.header())
+    header["compression"] = _compression_name(header.get("compression"))
+    return header
+
+
+def _check_attribute(key: str, value: Any) -> Any:
+    if key in _RESERVED:
+        raise ValueError(f"attribute {key!r} is written by OpenEXR itself")
+    if isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"attribute {key!r}: booleans have no EXR type; use an int")
+    if isinstance(value, str):
+        return value
+    if isinstance(value, (int, np.integer)):
+        return int(value)
+    if isinstance(value, (float, np.floating)):
+        return float(value)
+    if isinstance(value, np.ndarray) and value.shape == (4, 4) and value.dtype in (
+        np.float32, np.float64
+    ):
+        return np.ascontiguousarray(value)
+    raise ValueError(
+        f"attribute {key!r} must be str, int, float or a (4, 4) float32/float64 array, "
+        f"got {type(value).__name__}"
+    )
+
+
+def _compression_name(value: Any) -> str | None:
+    for name, code in _COMPRESSION.items():
+        if value == code:
+            return name
+    return None if value is None else str(value)
