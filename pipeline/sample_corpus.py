@@ -28,6 +28,7 @@ import json
 import math
 import re
 import sys
+import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -610,23 +611,33 @@ def _write_c3d_ezc3d(path: Path, markers: np.ndarray, labels: Sequence[str], rat
         c.write(str(tmp))
 
 
-def _write_c3d(
-    path: Path, markers: np.ndarray, rate: float, *, arena_quirks: bool
-) -> tuple[str, bool]:
-    """Write with ``pipeline.c3d_io.write_c3d`` when present; returns (writer, quirks used)."""
+def _c3d_writer(arena_quirks: bool) -> tuple[str, bool]:
+    """Which writer will be used and whether it can write ARENA quirks: ``(writer, quirks)``.
+
+    ``pipeline.c3d_io.write_c3d`` when importable (probed with a one-frame file, since it may
+    not support ``arena_quirks`` yet), else the ezc3d fallback without quirks.
+    """
     try:
         from pipeline.c3d_io import write_c3d
     except ImportError:
-        _write_c3d_ezc3d(path, markers, _LABELS, rate)
         return "ezc3d", False
-    if arena_quirks:
+    if not arena_quirks:
+        return "c3d_io", False
+    with tempfile.TemporaryDirectory() as tmp:
         try:
-            write_c3d(path, markers, list(_LABELS), rate, units="mm", arena_quirks=True)
-            return "c3d_io", True
+            write_c3d(Path(tmp) / "probe.c3d", np.zeros((1, 1, 3)), ["P"], RATE, arena_quirks=True)
         except NotImplementedError:
-            pass
-    write_c3d(path, markers, list(_LABELS), rate, units="mm", arena_quirks=False)
-    return "c3d_io", False
+            return "c3d_io", False
+    return "c3d_io", True
+
+
+def _write_c3d(path: Path, markers: np.ndarray, rate: float, *, writer: str, quirks: bool) -> None:
+    if writer == "ezc3d":
+        _write_c3d_ezc3d(path, markers, _LABELS, rate)
+        return
+    from pipeline.c3d_io import write_c3d
+
+    write_c3d(path, markers, list(_LABELS), rate, units="mm", arena_quirks=quirks)
 
 
 def _publish(path: Path) -> None:
@@ -682,7 +693,8 @@ def generate_corpus(
     audio_rate : int
         WAV sample rate, Hz.
     arena_quirks : bool
-        write C3D files the way OptiTrack ARENA does when :mod:`pipeline.c3d_io` supports it.
+        write C3D files the way OptiTrack ARENA does when :mod:`pipeline.c3d_io` supports it
+        (the truth's meta says whether it did). Plain files otherwise.
 
     Returns
     -------
@@ -700,6 +712,7 @@ def generate_corpus(
     offsets = _normalise_offsets(offsets_ms, len(counts), seed)
     if not math.isfinite(float(drift_ppm)) or abs(float(drift_ppm)) > 1e4:
         raise ValueError(f"`drift_ppm` must be a finite number within +-10000, got {drift_ppm!r}")
+    writer, quirks = _c3d_writer(bool(arena_quirks))
     settings = {
         "version": GENERATOR_VERSION,
         "n_sentences": len(sentences),
@@ -708,7 +721,8 @@ def generate_corpus(
         "offsets_ms": offsets,
         "drift_ppm": float(drift_ppm),
         "audio_rate": int(audio_rate),
-        "arena_quirks": bool(arena_quirks),
+        "arena_quirks": quirks,
+        "c3d_writer": writer,
     }
     manifest_path = out_dir / "corpus.yaml"
     complete = out_dir / ".complete"
@@ -723,7 +737,6 @@ def generate_corpus(
     takes_dir.mkdir(parents=True, exist_ok=True)
 
     take_entries = []
-    quirks = bool(arena_quirks)
     pos = 0
     for k, count in enumerate(counts):
         take_id = f"T{k + 1:03d}"
@@ -738,8 +751,8 @@ def generate_corpus(
             audio_rate=audio_rate,
             long_gap=(k == 0),
         )
-        writer, quirks = _write_c3d(
-            takes_dir / f"{take_id}.c3d", take["markers"], RATE, arena_quirks=quirks
+        _write_c3d(
+            takes_dir / f"{take_id}.c3d", take["markers"], RATE, writer=writer, quirks=quirks
         )
         _write_wav(takes_dir / f"{take_id}.wav", take["audio"], audio_rate)
         meta = {
