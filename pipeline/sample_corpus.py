@@ -26,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import re
 import sys
 import tempfile
@@ -607,8 +608,16 @@ def _write_c3d_ezc3d(path: Path, markers: np.ndarray, labels: Sequence[str], rat
     residuals = np.zeros((1, n_points, n_frames))
     residuals[0, missing.T] = -1.0
     c["data"]["meta_points"] = {"residuals": residuals}
-    with atomic_path(path) as tmp:
-        c.write(str(tmp))
+    # ezc3d appends ".c3d" to any other file name, so the temporary name must end with it
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".c3d", dir=path.parent)
+    os.close(fd)
+    try:
+        c.write(tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
 
 
 def _c3d_writer(arena_quirks: bool) -> tuple[str, bool]:
