@@ -130,7 +130,9 @@ def fit_rbf(
     source = _check_points(source, "source")
     target = np.asarray(target, dtype=np.float64)
     if target.shape != source.shape:
-        raise ValueError(f"`target` must have shape {source.shape} like `source`, got {target.shape}")
+        raise ValueError(
+            f"`target` must have shape {source.shape} like `source`, got {target.shape}"
+        )
     if not np.all(np.isfinite(target)):
         raise ValueError("`target` contains NaN or inf")
     n = source.shape[0]

@@ -36,9 +36,9 @@ from stages.rbf import KERNELS, IllConditionedWarning, RBFMap, apply_rbf, fit_rb
 
 __all__ = ["Retargeted", "actor_to_character_similarity", "deform", "retarget_clip", "run_item"]
 
-# Frames per block in deform: the block's (3, Fb, V) product stays in cache while it is
-# interleaved into the (F, V, 3) output.
-_DEFORM_BLOCK_BYTES = 1 << 18
+# Bytes of one block's product in deform: small enough to stay in L2 while it is interleaved
+# into the (F, V, 3) output (16 frames of a 10,000-vertex mesh).
+_DEFORM_BLOCK_BYTES = 2 << 20
 
 
 @dataclass(frozen=True)
@@ -118,12 +118,16 @@ def retarget_clip(
         raise ValueError(f"`face` must have shape (F, M, 3), got {face.shape}")
     n_frames, n_markers = face.shape[:2]
     if neutral_face.shape != (n_markers, 3):
-        raise ValueError(f"`neutral_face` must have shape ({n_markers}, 3), got {neutral_face.shape}")
+        raise ValueError(
+            f"`neutral_face` must have shape ({n_markers}, 3), got {neutral_face.shape}"
+        )
     if len(labels) != n_markers:
         raise ValueError(f"`labels` must have {n_markers} entries, got {len(labels)}")
     n_feat = len(feature_markers)
     if feature_points.shape != (n_feat, 3):
-        raise ValueError(f"`feature_points` must have shape ({n_feat}, 3), got {feature_points.shape}")
+        raise ValueError(
+            f"`feature_points` must have shape ({n_feat}, 3), got {feature_points.shape}"
+        )
     index = {label: i for i, label in enumerate(labels)}
     missing = [m for m in feature_markers if m not in index]
     if missing:
@@ -187,8 +191,10 @@ def deform(
 ) -> np.ndarray:
     """Linear blend skinning by translation: ``v_f = v_0 + sum_i W_i d_if`` for every frame.
 
-    One BLAS product per block of frames (``(3 Fb, K) @ (K, V)``), interleaved into the output;
-    no Python loop per frame.
+    One BLAS product ``[W | v0] (V, K+3) @ [d ; I] (K+3, 3 Fb)`` per block of Fb frames (Fb ~ 16
+    for V = 10,000), interleaved into the output; no Python loop per frame. Dense weights on
+    purpose: for K ~ 33 one BLAS product beats scipy's sparse top-k product several times over
+    (benchmarks/bench_retarget.py).
 
     Parameters
     ----------
@@ -216,19 +222,26 @@ def deform(
     n_frames = d.shape[0]
     if out is None:
         out = np.empty((n_frames, n_vert, 3), np.float32)
-    elif out.shape != (n_frames, n_vert, 3) or out.dtype != np.float32 or not out.flags.c_contiguous:
+    elif (out.shape != (n_frames, n_vert, 3) or out.dtype != np.float32
+          or not out.flags.c_contiguous):
         raise ValueError(
             f"`out` must be a C-contiguous float32 array of shape {(n_frames, n_vert, 3)}"
         )
-    d_t = np.ascontiguousarray(d.transpose(0, 2, 1))         # (F, 3, K)
-    w_t = np.ascontiguousarray(w.T)                          # (K, V)
-    rest_t = np.ascontiguousarray(rest.T)                    # (3, V)
+    # Rest positions folded into the product: [W | v0] (V, K+3) times [d_f ; I3] per frame.
+    w_aug = np.ascontiguousarray(np.hstack([w, rest]))                     # (V, K + 3)
+    d_aug = np.empty((n_feat + 3, n_frames, 3), np.float32)                # columns (f, c)
+    d_aug[:n_feat] = d.transpose(1, 0, 2)
+    d_aug[n_feat:] = np.eye(3, dtype=np.float32)[:, None, :]
+    d_aug = d_aug.reshape(n_feat + 3, n_frames * 3)
+    # A block's product is (V, Fb, 3); it is interleaved into (Fb, V, 3) as a 2-D transpose of
+    # 12-byte (x, y, z) items while it is still in cache.
+    out_xyz = out.view(np.dtype((np.void, 12)))[..., 0]                     # (F, V)
     block = max(1, _DEFORM_BLOCK_BYTES // max(1, 12 * n_vert))
     for f0 in range(0, n_frames, block):
         f1 = min(n_frames, f0 + block)
-        prod = (d_t[f0:f1].reshape(-1, n_feat) @ w_t).reshape(f1 - f0, 3, n_vert)
-        for c in range(3):
-            np.add(prod[:, c, :], rest_t[c], out=out[f0:f1, :, c])
+        prod = w_aug @ d_aug[:, 3 * f0:3 * f1]                             # (V, 3 (f1 - f0))
+        prod_xyz = prod.reshape(n_vert, f1 - f0, 3).view(np.dtype((np.void, 12)))[..., 0]
+        np.copyto(out_xyz[f0:f1], prod_xyz.T)
     return out
 
 

@@ -170,7 +170,8 @@ def skinning_weights(
     if lost.any():
         euclid = cdist(vertices[lost], vertices[feature_vertex])
         if rigid.size:
-            euclid = np.hstack([euclid, cdist(vertices[lost], vertices[rigid]).min(axis=1)[:, None]])
+            skull = cdist(vertices[lost], vertices[rigid]).min(axis=1)
+            euclid = np.hstack([euclid, skull[:, None]])
         dist[lost] = euclid
 
     if feature_side is not None:
@@ -212,7 +213,9 @@ def build_rig(
     feature_vertex = _check_ids(feature_vertex, vertices.shape[0], "feature_vertex")
     n_feat = feature_vertex.shape[0]
     if feature_points.shape != (n_feat, 3):
-        raise ValueError(f"`feature_points` must have shape ({n_feat}, 3), got {feature_points.shape}")
+        raise ValueError(
+            f"`feature_points` must have shape ({n_feat}, 3), got {feature_points.shape}"
+        )
     if len(feature_markers) != n_feat:
         raise ValueError(f"`feature_markers` must have {n_feat} labels, got {len(feature_markers)}")
     regions = dict(regions or {})
@@ -252,7 +255,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     params = ctx.params
     rig = build_rig(
         char.vertices, char.faces, char.feature_points, char.feature_vertex, char.feature_markers,
-        regions=char.regions, k=int(params.get("k", 4)), falloff=str(params.get("falloff", "shepard")),
+        regions=char.regions, k=int(params.get("k", 4)),
+        falloff=str(params.get("falloff", "shepard")),
         lip_seam=bool(params.get("lip_seam", True)),
     )
     meta = {

@@ -1,4 +1,4 @@
-"""Retargeting: self-retarget known answers, head pose conjugation, run_item round trips, real meshes."""
+"""Retargeting: self-retarget known answers, head pose, run_item round trips on real meshes."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Skinning weights and deformation: properties on a face-like grid with a mouth slit, UsdSkel oracle."""
+"""Skinning weights and deformation: a face-like grid with a mouth slit; UsdSkel as the oracle."""
 
 from __future__ import annotations
 
@@ -67,6 +67,12 @@ def slit_face(nx: int = 25, ny: int = 25) -> SlitFace:
     return SlitFace(verts, faces, np.array(list(fv.values())), tuple(fv), regions)
 
 
+def _assert_still(v: np.ndarray, rest: np.ndarray, ids: np.ndarray) -> None:
+    """Every frame of ``v (F, V, 3)`` has vertices ``ids`` exactly at rest."""
+    np.testing.assert_array_equal(v[:, ids], np.broadcast_to(rest[ids].astype(np.float32),
+                                                             v[:, ids].shape))
+
+
 @pytest.fixture(scope="module")
 def face() -> SlitFace:
     return slit_face()
@@ -84,7 +90,8 @@ def test_slit_separates_the_surface(face: SlitFace) -> None:
     up = face.feature_markers.index("LIP_UP_MID")
     lo = face.feature_markers.index("LIP_LO_MID")
     d = surface_distances(face.vertices, face.faces, face.feature_vertex[[up]])[0]
-    straight = np.linalg.norm(face.vertices[face.feature_vertex[lo]] - face.vertices[face.feature_vertex[up]])
+    p = face.vertices[face.feature_vertex]
+    straight = np.linalg.norm(p[lo] - p[up])
     assert straight == 0.0                      # the two lips touch in space ...
     assert d[face.feature_vertex[lo]] > 0.5     # ... but are far apart over the surface
 
@@ -112,7 +119,7 @@ def test_rigid_region_does_not_move(face: SlitFace, weights: np.ndarray) -> None
     disp = rng.normal(size=(5, len(face.feature_vertex), 3))
     v = deform(face.vertices, weights, disp)
     rigid = face.regions["rigid_skull"]
-    np.testing.assert_array_equal(v[:, rigid], np.broadcast_to(face.vertices[rigid].astype(np.float32), v[:, rigid].shape))
+    _assert_still(v, face.vertices, rigid)
 
 
 def test_lower_lip_moves_no_upper_lip_vertex(face: SlitFace, weights: np.ndarray) -> None:
@@ -122,7 +129,7 @@ def test_lower_lip_moves_no_upper_lip_vertex(face: SlitFace, weights: np.ndarray
     v = deform(face.vertices, weights, disp)
     upper = face.regions["upper_lip"]
     lower = face.regions["lower_lip"]
-    np.testing.assert_array_equal(v[:, upper], np.broadcast_to(face.vertices[upper].astype(np.float32), v[:, upper].shape))
+    _assert_still(v, face.vertices, upper)
     drop = face.vertices[lower, 1] - v[-1, lower, 1]
     assert (drop > 0.0).all()                  # every lower-lip vertex follows the jaw ...
     assert np.median(drop) > 0.5 * 0.6         # ... most of the way (corners are shared)
@@ -130,7 +137,7 @@ def test_lower_lip_moves_no_upper_lip_vertex(face: SlitFace, weights: np.ndarray
     disp = np.zeros_like(disp)
     disp[:, sides > 0, 1] = 0.2
     v = deform(face.vertices, weights, disp)
-    np.testing.assert_array_equal(v[:, lower], np.broadcast_to(face.vertices[lower].astype(np.float32), v[:, lower].shape))
+    _assert_still(v, face.vertices, lower)
 
 
 def test_weights_are_smooth_across_clusters(face: SlitFace, weights: np.ndarray) -> None:
@@ -179,12 +186,13 @@ def test_build_rig_regions_and_static_weight(face: SlitFace) -> None:
     np.testing.assert_allclose(rig.weights.sum(axis=1) + rig.static_weight, 1.0, atol=1e-6)
     assert rig.region_names == tuple(face.regions)
     skull = rig.region_names.index("rigid_skull")
-    np.testing.assert_array_equal(np.flatnonzero(rig.vertex_region == skull), np.sort(face.regions["rigid_skull"]))
+    np.testing.assert_array_equal(np.flatnonzero(rig.vertex_region == skull),
+                                  np.sort(face.regions["rigid_skull"]))
 
 
 def _usd_skinned(rest: np.ndarray, faces: np.ndarray, joints_rest: np.ndarray,
                  w_full: np.ndarray, disp_full: np.ndarray) -> np.ndarray:
-    """UsdSkel LBS: one translating joint per column of ``w_full (V, J)``, ``disp_full (F, J, 3)``."""
+    """UsdSkel LBS: a translating joint per column of ``w_full (V, J)``; ``disp_full (F, J, 3)``."""
     from pxr import Gf, Usd, UsdGeom, UsdSkel, Vt
 
     n_joints = w_full.shape[1]
@@ -202,7 +210,8 @@ def _usd_skinned(rest: np.ndarray, faces: np.ndarray, joints_rest: np.ndarray,
     anim.CreateRotationsAttr().Set(Vt.QuatfArray([Gf.Quatf(1.0)] * n_joints))
     anim.CreateScalesAttr().Set(Vt.Vec3hArray([Gf.Vec3h(1, 1, 1)] * n_joints))
     for f in range(disp_full.shape[0]):
-        t_attr.Set(Vt.Vec3fArray.FromNumpy((joints_rest + disp_full[f]).astype(np.float32)), float(f))
+        moved = (joints_rest + disp_full[f]).astype(np.float32)
+        t_attr.Set(Vt.Vec3fArray.FromNumpy(moved), float(f))
     UsdSkel.BindingAPI.Apply(skel.GetPrim()).CreateAnimationSourceRel().SetTargets([anim.GetPath()])
 
     mesh = UsdGeom.Mesh.Define(stage, "/Root/Mesh")
@@ -215,7 +224,8 @@ def _usd_skinned(rest: np.ndarray, faces: np.ndarray, joints_rest: np.ndarray,
     binding = UsdSkel.BindingAPI.Apply(mesh.GetPrim())
     binding.CreateSkeletonRel().SetTargets([skel.GetPath()])
     binding.CreateJointIndicesPrimvar(False, n_inf).Set(Vt.IntArray(order.ravel().tolist()))
-    binding.CreateJointWeightsPrimvar(False, n_inf).Set(Vt.FloatArray(vals.astype(np.float32).ravel().tolist()))
+    flat = vals.astype(np.float32).ravel().tolist()
+    binding.CreateJointWeightsPrimvar(False, n_inf).Set(Vt.FloatArray(flat))
     binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
 
     cache = UsdSkel.Cache()
