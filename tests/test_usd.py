@@ -2,7 +2,7 @@
 
 The inputs are built here: a curved 14 x 12 grid in centimetres, 6 feature points with sparse
 Gaussian weights, smooth displacements, a known rigid head motion and a sine WAV. The pipeline's
-deformation oracle is ``v_f = v_0 + W d_f`` (stages.retarget.deform once it lands).
+deformation oracle is its own ``stages.retarget.deform`` (``v_f = v_0 + W d_f``).
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ from pipeline.artifact_io import save_npz
 from pipeline.errors import InputError
 from pipeline.executor import publish_item
 from pipeline.item import ItemContext
+from stages import retarget, usd_index, usd_rig
 from stages import usd as usd_stage
-from stages import usd_index, usd_rig
 
 ROOT = Path(__file__).resolve().parents[1]
 CHAR = "serpent"
@@ -34,9 +34,8 @@ SR = 16000
 
 
 def _deform(rest, weights, displacements):
-    """The pipeline's deformation, v_f = v_0 + W d_f."""
-    w = weights.astype(np.float64)
-    return (rest[None] + np.einsum("vk,fkc->fvc", w, displacements)).astype(np.float32)
+    """The pipeline's own deformation, v_f = v_0 + W d_f (stages.retarget.deform)."""
+    return retarget.deform(rest, weights, displacements)
 
 
 # ------------------------------------------------------------------------------ test inputs
