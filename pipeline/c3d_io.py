@@ -544,7 +544,7 @@ def _make_arena_quirks(data: bytes) -> bytes:
 # reading
 
 
-def read_c3d(path: str | Path) -> C3DData:
+def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DData:
     """Read a C3D file into pipeline layout (see :class:`C3DData`).
 
     ezc3d reads the file; files it refuses (OptiTrack ARENA's layout) are repaired in memory
@@ -558,6 +558,13 @@ def read_c3d(path: str | Path) -> C3DData:
 
     This runs ezc3d in the calling process; a corrupt file can crash it (SIGSEGV). Use
     :func:`read_c3d_isolated` for files you do not trust.
+
+    Parameters
+    ----------
+    path : str or Path
+    ignore_bad_formatting : bool
+        skip our parameter-section check and use ezc3d's lenient mode. ezc3d may crash the
+        process on corrupt files in this mode: use it through :func:`read_c3d_isolated` only.
 
     Raises
     ------
@@ -578,9 +585,11 @@ def read_c3d(path: str | Path) -> C3DData:
                 path, f"big-endian SGI/MIPS C3D file that could not be converted: {why}"
             ) from why
         warnings.append("big-endian SGI/MIPS file: converted to Intel byte order in memory")
-    header = _check_header(path, data)
+    header = _check_header(path, data, check_parameters=not ignore_bad_formatting)
     try:
-        if warnings:  # converted bytes: ezc3d does not read MIPS files itself
+        if ignore_bad_formatting:
+            c3d = ezc3d.c3d(str(path), ignore_bad_formatting=True)
+        elif warnings:  # converted bytes: ezc3d does not read MIPS files itself
             c3d = _load_bytes(path, data, None)
         else:
             c3d = ezc3d.c3d(str(path))
@@ -693,7 +702,7 @@ def _read_bytes(path: Path) -> bytes:
     return data
 
 
-def _check_header(path: Path, data: bytes) -> dict:
+def _check_header(path: Path, data: bytes, *, check_parameters: bool = True) -> dict:
     """Check what ezc3d takes on trust: the magic byte, the processor type, the data size."""
     if len(data) < 512 or data[1] != 0x50:
         what = f"header byte 2 is 0x{data[1]:02x}" if len(data) > 1 else "1 byte long"
@@ -726,7 +735,8 @@ def _check_header(path: Path, data: bytes) -> dict:
         "scale": scale,
     }
     try:
-        _walk_parameters(data)
+        if check_parameters:
+            _walk_parameters(data)
     except ValueError as why:
         # ezc3d spends tens of seconds refusing such sections (or crashes when told to ignore)
         raise InputError(path, f"corrupt parameter section: {why}") from why
@@ -851,7 +861,9 @@ def _read_status(path: Path, params, n_frames: int, n_points: int) -> np.ndarray
 _CHILD_INPUT_ERROR = 3
 
 
-def read_c3d_isolated(path: str | Path, *, timeout_s: float = 120) -> C3DData:
+def read_c3d_isolated(
+    path: str | Path, *, timeout_s: float = 120, ignore_bad_formatting: bool = False
+) -> C3DData:
     """:func:`read_c3d` in a child process, so that an ezc3d crash cannot take the caller down.
 
     Uses ``subprocess`` (not multiprocessing: daemonic dask workers cannot have children). The
@@ -862,6 +874,12 @@ def read_c3d_isolated(path: str | Path, *, timeout_s: float = 120) -> C3DData:
     InputError
         as :func:`read_c3d`, plus "ezc3d crashed (SIGSEGV) while reading ..." when the child dies
         of a signal, and a timeout after ``timeout_s`` seconds.
+
+    Examples
+    --------
+    >>> read_c3d_isolated("bad_parameter_section.c3d", ignore_bad_formatting=True)
+    Traceback (most recent call last):
+    pipeline.errors.InputError: bad_parameter_section.c3d: ezc3d crashed (SIGSEGV) while ...
     """
     from pipeline.artifact_io import load_npz
 
@@ -873,7 +891,10 @@ def read_c3d_isolated(path: str | Path, *, timeout_s: float = 120) -> C3DData:
         out = Path(tmp) / "c3d.npz"
         try:
             proc = subprocess.run(
-                [sys.executable, "-m", "pipeline.c3d_io", "--to-npz", str(out), str(path)],
+                [
+                    sys.executable, "-m", "pipeline.c3d_io", "--to-npz", str(out), str(path),
+                    *(["--ignore-bad-formatting"] if ignore_bad_formatting else []),
+                ],
                 capture_output=True,
                 text=True,
                 timeout=timeout_s,
@@ -921,9 +942,10 @@ def _main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m pipeline.c3d_io")
     parser.add_argument("--to-npz", required=True, help="where to write the arrays")
     parser.add_argument("path")
+    parser.add_argument("--ignore-bad-formatting", action="store_true")
     args = parser.parse_args(argv)
     try:
-        c3d = read_c3d(args.path)
+        c3d = read_c3d(args.path, ignore_bad_formatting=args.ignore_bad_formatting)
     except InputError as exc:
         sys.stderr.write(exc.reason.replace("\n", " ") + "\n")
         return _CHILD_INPUT_ERROR
