@@ -193,7 +193,10 @@ class SentenceClip:
 # Signals
 
 def mouth_signal(face: np.ndarray, labels: list[str] | tuple[str, ...]) -> np.ndarray:
-    """Mouth opening per frame: the mean of z-scored lip aperture and jaw opening.
+    """Mouth opening per frame: z-scored jaw opening and lip aperture, weighted 0.85 : 0.15.
+
+    The jaw leads because its opening follows the sound's loudness (sonority); the lips close
+    on bilabial nasals that still sound, which biases a correlation led by them.
 
     Parameters
     ----------
@@ -205,7 +208,8 @@ def mouth_signal(face: np.ndarray, labels: list[str] | tuple[str, ...]) -> np.nd
 
     Returns
     -------
-    (F,) ndarray, zero mean, unit variance; NaN gaps filled by linear interpolation.
+    (F,) ndarray, zero mean, unit variance; NaN gaps filled by linear interpolation. With only
+    one of the two features, that feature alone.
 
     Raises
     ------
@@ -222,28 +226,28 @@ def mouth_signal(face: np.ndarray, labels: list[str] | tuple[str, ...]) -> np.nd
             return None
         return np.mean([face[:, index[n]] for n in names], axis=0)
 
-    features = []
+    features = []  # (weight, signal)
     pairs = [
         (point("LIP_UP_MID"), point("LIP_LO_MID")),
         (point("LIP_UP_L", "LIP_UP_R"), point("LIP_LO_L", "LIP_LO_R")),
     ]
     for up, lo in pairs:
         if up is not None and lo is not None:
-            features.append(np.linalg.norm(up - lo, axis=1))
+            features.append((0.15, np.linalg.norm(up - lo, axis=1)))
             break
     chin = point("CHIN")
     for ref in (point("NOSE_BRIDGE"), point("NOSE_TIP"), point("JAW_L", "JAW_R")):
         if chin is not None and ref is not None:
-            features.append(np.linalg.norm(chin - ref, axis=1))
+            features.append((0.85, np.linalg.norm(chin - ref, axis=1)))
             break
     usable = []
-    for x in features:
+    for w, x in features:
         x = _fill_nan(x)
         if x is not None and np.std(x) > 1e-9:
-            usable.append((x - x.mean()) / x.std())
+            usable.append((w, (x - x.mean()) / x.std()))
     if not usable:
         raise ValueError("face: no usable mouth markers (LIP_UP_MID/LIP_LO_MID, CHIN, ...)")
-    out = np.mean(usable, axis=0)
+    out = sum(w * x for w, x in usable) / sum(w for w, _ in usable)
     return (out - out.mean()) / max(out.std(), 1e-12)
 
 
