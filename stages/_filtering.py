@@ -9,9 +9,9 @@ are padded as far as they allow; runs shorter than ``_MIN_RUN`` samples are left
 from __future__ import annotations
 
 import numpy as np
-from scipy import signal
+from scipy import ndimage, signal
 
-__all__ = ["CUTOFF_METHODS", "choose_cutoff", "lowpass", "valid_runs"]
+__all__ = ["CUTOFF_METHODS", "choose_cutoff", "lowpass", "still_blend", "valid_runs"]
 
 CUTOFF_METHODS = frozenset({"autocorr", "residual"})
 _MIN_RUN = 4
@@ -149,3 +149,39 @@ def choose_cutoff(
     slope, intercept = np.polyfit(candidates[tail], scores[tail], 1)
     below = np.flatnonzero(scores <= max(intercept, 0.0))
     return float(candidates[below[0]] if below.size else candidates[-1])
+
+
+def still_blend(
+    filtered: np.ndarray,
+    smooth: np.ndarray,
+    rate: float,
+    *,
+    speed_lo: float = 3.0,
+    speed_hi: float = 6.0,
+    hold_s: float = 0.1,
+) -> np.ndarray:
+    """Use the more strongly smoothed trajectory where a marker is still.
+
+    The weight of ``filtered`` rises from 0 to 1 as the speed of ``smooth`` goes from
+    ``speed_lo`` to ``speed_hi`` (mm/s); it is then held at its local maximum for ``hold_s``
+    either side, so a movement and its onset always get the ordinary filter.
+
+    Parameters
+    ----------
+    filtered, smooth : (F, M, 3) ndarray
+        The ordinary low-pass and a lower-cut-off low-pass of the same samples (NaN alike).
+    rate : float
+        Sample rate in Hz.
+
+    Returns
+    -------
+    (F, M, 3) ndarray
+    """
+    if smooth.shape[0] < 3:
+        return filtered
+    speed = np.linalg.norm(np.gradient(smooth, axis=0), axis=2) * rate
+    weight = np.clip((np.nan_to_num(speed, nan=np.inf) - speed_lo) / (speed_hi - speed_lo), 0, 1)
+    hold = max(round(hold_s * rate), 1)
+    weight = ndimage.maximum_filter1d(weight, 2 * hold + 1, axis=0, mode="nearest")
+    weight = ndimage.uniform_filter1d(weight, hold, axis=0, mode="nearest")
+    return smooth + weight[..., None] * (filtered - smooth)

@@ -56,6 +56,8 @@ FILLED_RIGID = 3
 REPAIRED_SPIKE = 4
 REPAIRED_SWAP = 5
 MISSING = 255
+SHORT_GAP_METHODS = frozenset({"auto", "pca", "spline"})
+_POSE_SMOOTH_HZ = 5.0  # head markers' low-pass for the provisional pose used while filling
 STATUS_NAMES = {
     MEASURED: "measured",
     FILLED_SPLINE: "filled_spline",
@@ -75,6 +77,8 @@ class CleanParams:
     max_gap_s: float = 1.0              # longer gaps stay missing (spline and PCA)
     rigid_max_gap_s: float | None = None  # head markers: None = any length while 3 others seen
     spline_degree: int = 3              # 3 cubic or 5 quintic
+    short_gap_method: str = "auto"      # pca: donors first, spline where donors lack | spline |
+                                        # auto: pca with head stabilisation, spline without
     min_donors: int = 6                 # PCA fill needs this many donor markers over the gap
     pca_variance: float = 0.999         # share of donor variance kept in the regression
     pca_max_train: int = 3000           # training frames (evenly subsampled)
@@ -90,6 +94,8 @@ class CleanParams:
     cutoff_min_hz: float = 3.0
     cutoff_max_hz: float = 20.0
     filter_order: int = 4
+    still_cutoff_hz: float | None = 3.0  # still markers get this cut-off (None: off)
+    still_speed_mm_s: tuple[float, float] = (3.0, 6.0)  # still below, moving above (blend between)
     neutral_frame: int | None = None    # None: ctx.take["neutral_frame"] or automatic
     neutral_search_s: float = 2.0       # automatic neutral frame: lowest motion in this window
     head_labels: tuple[str, ...] | None = None  # None: the markerset's head labels
@@ -101,6 +107,8 @@ class CleanParams:
         unknown = sorted(set(params) - names)
         if unknown:
             raise ValueError(f"params: unknown clean parameters {unknown}; known: {sorted(names)}")
+        if "still_speed_mm_s" in params:
+            params["still_speed_mm_s"] = tuple(params["still_speed_mm_s"])
         if params.get("head_labels") is not None:
             params["head_labels"] = tuple(params["head_labels"])
         out = cls(**params)
@@ -109,6 +117,15 @@ class CleanParams:
                 f"params.cutoff_method must be one of {sorted(_filtering.CUTOFF_METHODS)}, "
                 f"got {out.cutoff_method!r}"
             )
+        if out.short_gap_method not in SHORT_GAP_METHODS:
+            raise ValueError(
+                f"params.short_gap_method must be one of {sorted(SHORT_GAP_METHODS)}, "
+                f"got {out.short_gap_method!r}"
+            )
+        lo, hi = out.still_speed_mm_s
+        if not 0 <= lo < hi:
+            raise ValueError(f"params.still_speed_mm_s must be [lo, hi] with 0 <= lo < hi, "
+                             f"got {list(out.still_speed_mm_s)}")
         if out.spline_degree not in (3, 5):
             raise ValueError(f"params.spline_degree must be 3 or 5, got {out.spline_degree}")
         if not 0 < out.max_spline_gap_s <= out.max_gap_s:
@@ -467,9 +484,15 @@ def clean_take(
         method[filled] = FILLED_SPLINE
         conf[filled] = _spline_confidence(filled, spline_len)[filled]
 
-    # 4. provisional pose (reference: the rigid shape placed at the neutral frame)
+    # 4. provisional pose (reference: the rigid shape placed at the neutral frame). It is only
+    # the frame the gaps are filled in, so it comes from smoothed head markers: a pose jittering
+    # with the marker noise would put a lever-arm jitter on the face and spoil the fills.
     if head:
-        pose0, _ = head_poses(x, head, head_ref)
+        head_smooth = x.copy()
+        head_smooth[:, head] = _filtering.lowpass(
+            x[:, head], rate, min(_POSE_SMOOTH_HZ, 0.4 * rate), order=2
+        )
+        pose0, _ = head_poses(head_smooth, head, head_ref)
         stable = _to_head(x, pose0)
     else:
         pose0 = np.tile(np.eye(4), (n_frames, 1, 1))
@@ -484,20 +507,37 @@ def clean_take(
                 raise ValueError("no frame has 3 head markers: cannot stabilise the head")
             neutral_frame = int(ok_pose[np.argmin(np.abs(ok_pose - neutral_frame))])
         ref = (head_ref @ pose0[neutral_frame, :3, :3].T) + pose0[neutral_frame, :3, 3]
-        pose0, _ = head_poses(x, head, ref)
+        pose0, _ = head_poses(head_smooth, head, ref)
         stable = _to_head(x, pose0)
 
     # 5. face markers in the head frame
     left: list[_gapfill.GapInfo] = []
     if face_idx:
+        pca_kw = dict(
+            max_len=max_len, min_donors=p.min_donors, variance=p.pca_variance,
+            max_train=p.pca_max_train, min_train=p.pca_min_train,
+        )
+        by_pca = np.zeros((n_frames, n_markers), dtype=bool)
+        resid = np.full((n_frames, n_markers), np.nan)
+        short = p.short_gap_method
+        if short == "auto":
+            # in the head frame the other face markers predict a gap far better than the
+            # marker's own past (benchmarks/bench_clean.py); in actor space of whole-body takes
+            # the spline wins on short gaps
+            short = "pca" if head else "spline"
+        if short == "pca":
+            # donors first for every gap; the spline only where donors are lacking
+            stable, by_pca, resid, _ = _gapfill.pca_fill(stable, face_idx, face_idx, min_len=0,
+                                                        **pca_kw)
         stable, by_spline = _gapfill.spline_fill(
             stable, spline_len, degree=p.spline_degree, columns=face_idx
         )
-        stable, by_pca, resid, left = _gapfill.pca_fill(
-            stable, face_idx, face_idx, min_len=spline_len, max_len=max_len,
-            min_donors=p.min_donors, variance=p.pca_variance, max_train=p.pca_max_train,
-            min_train=p.pca_min_train,
-        )
+        if short == "spline":
+            stable, by_pca, resid, left = _gapfill.pca_fill(
+                stable, face_idx, face_idx, min_len=spline_len, **pca_kw
+            )
+        else:
+            left = _pca_left_after_spline(stable, face_idx, spline_len, max_len, p.min_donors)
         back = _to_actor(stable, pose0)
         # frames without a head pose cannot be filled in the head frame
         usable = ~np.isfinite(x).all(axis=2) & np.isfinite(back).all(axis=2)
@@ -516,7 +556,15 @@ def clean_take(
             x, rate, order=p.filter_order, method=p.cutoff_method,
             min_hz=p.cutoff_min_hz, max_hz=p.cutoff_max_hz,
         )
-    x = _filtering.lowpass(x, rate, cutoff, order=p.filter_order) if n_frames else x
+    if n_frames:
+        filtered = _filtering.lowpass(x, rate, cutoff, order=p.filter_order)
+        if p.still_cutoff_hz is not None and p.still_cutoff_hz < cutoff:
+            smooth = _filtering.lowpass(x, rate, p.still_cutoff_hz, order=p.filter_order)
+            filtered = _filtering.still_blend(
+                filtered, smooth, rate, speed_lo=p.still_speed_mm_s[0],
+                speed_hi=p.still_speed_mm_s[1],
+            )
+        x = filtered
 
     # 7. final pose and face
     if head:
@@ -558,6 +606,22 @@ def clean_take(
         n_spikes=int(spikes.sum()),
         left_missing=left_missing,
     )
+
+
+def _pca_left_after_spline(
+    stable: np.ndarray, face_idx: list[int], spline_len: int, max_len: int, min_donors: int
+) -> list[_gapfill.GapInfo]:
+    """Reasons for face gaps still open after PCA-then-spline (for the report)."""
+    ok = np.isfinite(stable).all(axis=2)
+    left = []
+    for m in face_idx:
+        for s, e in _gapfill.gaps(ok[:, m]):
+            if e - s <= max_len:
+                donors = sum(ok[s:e, d].all() for d in face_idx if d != m)
+                why = (f"{donors} donors < min_donors {min_donors}" if donors < min_donors
+                       else "too few training frames for the PCA fill")
+                left.append(_gapfill.GapInfo(m, s, e, why))
+    return left
 
 
 def _spline_confidence(filled: np.ndarray, max_len: int) -> np.ndarray:

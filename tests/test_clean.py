@@ -152,13 +152,27 @@ def test_long_gap_beyond_max_stays_missing():
     assert np.isnan(res.markers[300:450, 20]).all() and np.isnan(res.face[300:450, 20]).all()
     assert (res.confidence[300:450, 20] == 0).all()
     assert (res.status[600:640, 22] == cl.FILLED_PCA).all()
-    assert (res.status[700:710, 23] == cl.FILLED_SPLINE).all()
+    assert (res.status[700:710, 23] == cl.FILLED_PCA).all()  # donors first, by default
     assert res.left_missing[0]["label"] == LABELS[20] and "max_gap" in res.left_missing[0]["reason"]
     rep = cl.report(valid, res)
     assert rep["per_marker"][LABELS[20]]["gap_share_after"] == pytest.approx(150 / 1200)
     assert rep["per_marker"][LABELS[20]]["longest_gap_before_s"] == pytest.approx(1.5)
-    assert rep["samples_by_status"]["filled_pca"] == 40
+    assert rep["samples_by_status"]["filled_pca"] == 50
     assert _rms(res.markers[600:640, 22], truth[600:640, 22]) < 0.5
+
+
+def test_short_gaps_use_the_spline_when_asked_or_when_donors_lack():
+    truth, meas, _ = _face(n=600, noise=0.05)
+    valid = np.ones(meas.shape[:2], dtype=bool)
+    valid[300:310, 23] = False
+    valid[400:440, 24] = False
+    for params in ({"short_gap_method": "spline"}, {"min_donors": 40}):
+        res = cl.clean_take(meas, valid, LABELS, RATE, params=params, head_labels=HEAD)
+        assert (res.status[300:310, 23] == cl.FILLED_SPLINE).all()
+        assert _rms(res.markers[300:310, 23], truth[300:310, 23]) < 1.0
+    # a 0.4 s gap without donors is not bridged by a spline: it stays missing, with the reason
+    assert (res.status[400:440, 24] == cl.MISSING).all()
+    assert "donors" in res.left_missing[0]["reason"]
 
 
 def test_spikes_are_removed_and_refilled():
