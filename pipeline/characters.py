@@ -630,20 +630,26 @@ _AXES = {"+X": (1, 0, 0), "-X": (-1, 0, 0), "+Y": (0, 1, 0), "-Y": (0, -1, 0),
          "+Z": (0, 0, 1), "-Z": (0, 0, -1)}
 
 
-def _guess_facing(vertices: np.ndarray, up: np.ndarray) -> str:
-    """Guess the axis a head looks along, for a mesh whose up axis is known.
+def _guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray) -> str:
+    """Guess the axis a head looks along, for a mesh whose up axis is known (a heuristic).
 
-    Of the four axes across ``up``, the face looks along one whose perpendicular horizontal
-    axis is a mirror axis (heads are left-right symmetric), towards the side where the top
-    half of the mesh reaches farthest past its own centroid (the nose, snout or beak).
+    An open surface (a face mask) looks along its area-weighted mean normal. Otherwise, of the
+    four axes across ``up`` whose lateral axis is a mirror axis of the mesh (heads are left-right
+    symmetric), the face looks where the upper half of the mesh ends in the thinnest tip (the
+    fewest vertices near the extreme: a nose, snout or beak rather than the back of a skull).
     """
     from scipy.spatial import cKDTree
 
-    c = vertices.mean(0)
-    centred = vertices - c
+    candidates = [k for k, a in _AXES.items() if abs(np.dot(a, up)) < 0.5]
+    tri = vertices[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
+    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    if np.linalg.norm(normal) > 0.2 * 2.0 * area:
+        return max(candidates, key=lambda k: float(np.dot(normal, _AXES[k])))
+
+    centred = vertices - vertices.mean(0)
     diag = float(np.linalg.norm(np.ptp(vertices, axis=0)))
     tree = cKDTree(centred)
-    candidates = [k for k, a in _AXES.items() if abs(np.dot(a, up)) < 0.5]
     symmetry = {}
     for k in candidates:
         lateral = np.cross(up, _AXES[k])
@@ -651,14 +657,13 @@ def _guess_facing(vertices: np.ndarray, up: np.ndarray) -> str:
         symmetry[k] = float(np.median(tree.query(mirrored)[0])) / diag
     heights = centred @ up
     top = centred[heights >= np.median(heights)]
-    score = {}
+    tip = {}
     for k in candidates:
-        a = np.asarray(_AXES[k], float)
-        reach = top @ a
-        score[k] = float(reach.max() - reach.mean())
-    best_sym = min(symmetry.values())
-    plausible = [k for k in candidates if symmetry[k] <= 1.5 * best_sym + 1e-3]
-    return max(plausible, key=lambda k: score[k])
+        reach = top @ np.asarray(_AXES[k], float)
+        tip[k] = float(np.mean(reach >= reach.max() - 0.1 * np.ptp(reach)))
+    best = min(symmetry.values())
+    plausible = [k for k in candidates if symmetry[k] <= 1.5 * best + 1e-3]
+    return min(plausible, key=lambda k: tip[k])
 
 
 def _ray_snap(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
@@ -718,7 +723,7 @@ def init_character(mesh_path: str | Path, out_yaml: str | Path, *, name: str | N
     out_yaml = Path(out_yaml).resolve()
     vertices, faces = load_mesh(mesh_path)
     u = np.asarray(_AXES[up], float)
-    facing = facing or _guess_facing(vertices, u)
+    facing = facing or _guess_facing(vertices, faces, u)
     f = np.asarray(_AXES[facing], float)
     left = np.cross(u, f)
     basis = np.stack([left, u, f])                        # template X, Y, Z in mesh coordinates
