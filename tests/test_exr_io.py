@@ -1,0 +1,113 @@
+"""EXR round trips: pixel types, every compression, header attributes, and an independent reader."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from pipeline import exr_io
+
+LOSSLESS = ("NONE", "RLE", "ZIP", "PIZ")
+
+
+def _channels(h: int = 24, w: int = 40) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(3)
+    z = rng.uniform(1.0, 9.0, (h, w)).astype(np.float32)
+    z[:4] = np.inf
+    return {
+        "R": rng.uniform(0, 1, (h, w)).astype(np.float16),
+        "N.X": rng.uniform(-1, 1, (h, w)).astype(np.float16),
+        "Z": z,
+        "id": rng.integers(0, 2**24, (h, w)).astype(np.uint32),
+    }
+
+
+def _attributes() -> dict:
+    return {
+        "sentence": "S0042",
+        "frame": 17,
+        "fps": 25.0,
+        "view": np.arange(16, dtype=np.float32).reshape(4, 4),
+        "viewd": np.arange(16, dtype=np.float64).reshape(4, 4) / 3,
+    }
+
+
+@pytest.mark.parametrize("compression", LOSSLESS)
+def test_lossless_round_trip(tmp_path, compression):
+    channels = _channels()
+    path = exr_io.write_exr(tmp_path / "a.exr", channels, attributes=_attributes(),
+                            compression=compression)
+    back, header = exr_io.read_exr(path)
+    assert set(back) == set(channels)
+    for name, a in channels.items():
+        assert back[name].dtype == a.dtype
+        np.testing.assert_array_equal(back[name], a)
+    assert header["compression"] == compression
+    assert header["sentence"] == "S0042" and header["frame"] == 17 and header["fps"] == 25.0
+    assert header["view"].dtype == np.float32
+    np.testing.assert_array_equal(header["view"], _attributes()["view"])
+    np.testing.assert_array_equal(header["viewd"], _attributes()["viewd"])
+    assert [p.name for p in tmp_path.iterdir()] == ["a.exr"]       # no temporary left
+
+
+@pytest.mark.parametrize("compression", ["PXR24", "DWAA", "DWAB"])
+def test_lossy_compressions_read_back_close(tmp_path, compression):
+    channels = _channels()
+    exr_io.write_exr(tmp_path / "a.exr", channels, compression=compression)
+    back, header = exr_io.read_exr(tmp_path / "a.exr")
+    assert header["compression"] == compression
+    np.testing.assert_array_equal(back["id"], channels["id"])          # integers never lossy
+    finite = np.isfinite(channels["Z"])
+    np.testing.assert_array_equal(np.isfinite(back["Z"]), finite)
+    np.testing.assert_allclose(back["Z"][finite], channels["Z"][finite], rtol=1e-4)
+    np.testing.assert_allclose(back["N.X"].astype(np.float32), channels["N.X"].astype(np.float32),
+                               atol=0.1)
+
+
+def test_header_only_read(tmp_path):
+    exr_io.write_exr(tmp_path / "a.exr", _channels(), attributes=_attributes(), compression="PIZ")
+    header = exr_io.read_exr_header(tmp_path / "a.exr")
+    assert header["compression"] == "PIZ" and header["sentence"] == "S0042"
+    assert [c.name for c in header["channels"]] == ["N.X", "R", "Z", "id"]
+
+
+def test_openimageio_reads_the_same_pixels_and_attributes(tmp_path):
+    oiio = pytest.importorskip("OpenImageIO")
+    channels = _channels()
+    exr_io.write_exr(tmp_path / "a.exr", channels, attributes=_attributes())
+    inp = oiio.ImageInput.open(str(tmp_path / "a.exr"))
+    assert inp is not None, oiio.geterror()
+    try:
+        spec = inp.spec()
+        names = list(spec.channelnames)
+        assert sorted(names) == sorted(channels)
+        formats = {n: str(f) for n, f in zip(names, spec.channelformats, strict=True)}
+        assert formats == {"N.X": "half", "R": "half", "Z": "float", "id": "uint"}
+        assert spec.getattribute("sentence") == "S0042"
+        assert spec.getattribute("frame") == 17
+        np.testing.assert_array_equal(np.reshape(spec.getattribute("view"), (4, 4)),
+                                      _attributes()["view"])
+        for i, name in enumerate(names):
+            pixels = inp.read_image(0, 0, i, i + 1, formats[name])
+            np.testing.assert_array_equal(np.squeeze(pixels, -1), channels[name])
+    finally:
+        inp.close()
+
+
+@pytest.mark.parametrize(
+    ("channels", "kwargs", "match"),
+    [
+        ({}, {}, "at least one"),
+        ({"R": np.zeros((2, 2, 1), np.float16)}, {}, r"\(H, W\)"),
+        ({"R": np.zeros((2, 2), np.float64)}, {}, "float16, float32 or uint32"),
+        ({"R": np.zeros((2, 2), np.float16), "G": np.zeros((2, 3), np.float16)}, {}, "shape"),
+        ({"R": np.zeros((2, 2), np.float16)}, {"compression": "B44"}, "compression"),
+        ({"R": np.zeros((2, 2), np.float16)}, {"attributes": {"compression": "x"}}, "OpenEXR"),
+        ({"R": np.zeros((2, 2), np.float16)}, {"attributes": {"ok": True}}, "booleans"),
+        ({"R": np.zeros((2, 2), np.float16)}, {"attributes": {"m": np.eye(3)}}, "4, 4"),
+    ],
+)
+def test_bad_arguments_are_named(tmp_path, channels, kwargs, match):
+    with pytest.raises(ValueError, match=match):
+        exr_io.write_exr(tmp_path / "a.exr", channels, **kwargs)
+    assert not list(tmp_path.iterdir())
