@@ -365,7 +365,8 @@ def build_regions(vertices: np.ndarray, faces: np.ndarray, feature_vertex: dict[
       every other feature point.
     - ``brows``: within ``0.35 s`` of the brow points, nearer to them than to the eyelid points.
     - ``eyelids``: within ``max(0.15 s, 0.6 * lid opening)`` of the eyelid points.
-    - ``rigid_skull``: farther than ``1.5 s`` (Euclidean) from every face feature point.
+    - ``rigid_skull``: farther than ``1.5 s`` (Euclidean) from every face feature point; on a
+      mesh with no such vertex (a face mask) the 10% of vertices farthest from them.
     """
     rules = dict(rules or {})
     graph = _graph(vertices, faces)
@@ -403,7 +404,11 @@ def build_regions(vertices: np.ndarray, faces: np.ndarray, feature_vertex: dict[
         out["eyelids"] = np.flatnonzero(_geodesic(graph, lids, r) <= r)
     if "rigid_skull" in automatic:
         face = ids(tuple(label for label in markerset.FACE))
-        out["rigid_skull"] = np.flatnonzero(_euclidean(vertices, vertices[face]) > 1.5 * s)
+        d = _euclidean(vertices, vertices[face])
+        skull = np.flatnonzero(d > 1.5 * s)
+        if len(skull) == 0:       # a face mask has no skull: anchor its outer rim instead
+            skull = np.flatnonzero(d >= np.quantile(d, 0.9))
+        out["rigid_skull"] = skull
 
     for name, rule in rules.items():
         if rule == "automatic":
