@@ -175,6 +175,8 @@ def write_c3d(
     if markers.ndim != 3 or markers.shape[2] != 3:
         raise ValueError(f"`markers` must have shape (F, M, 3), got {markers.shape}")
     n_frames, n_points, _ = markers.shape
+    if n_frames == 0:
+        raise ValueError("`markers` must have at least one frame (ezc3d cannot write none)")
     labels = [str(label) for label in labels]
     if len(labels) != n_points:
         raise ValueError(f"`labels` must have {n_points} entries (markers' M), got {len(labels)}")
@@ -232,8 +234,10 @@ def write_c3d(
         chunks = [runs[i : i + _RLE_CHUNK] for i in range(0, max(runs.size, 1), _RLE_CHUNK)]
         c3d.add_parameter(_PROVENANCE, "CHUNKS", np.array([float(len(chunks))]))
         for i, chunk in enumerate(chunks):
+            # C3D dimensions are single bytes: rows of 100; (0, 0) pairs pad (length 0 runs)
+            chunk = np.r_[chunk, np.zeros(-chunk.size % 100 or (100 if chunk.size == 0 else 0))]
             c3d.add_parameter(
-                _PROVENANCE, f"STATUS{i + 1}", chunk.astype(np.float64),
+                _PROVENANCE, f"STATUS{i + 1}", chunk.reshape(-1, 100).astype(np.float64),
                 "status runs (value, length), markers major" if i == 0 else "",
             )
 
@@ -614,6 +618,21 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
         raise InputError(path, "no points: the file holds no 3-D marker data (POINT:USED = 0)")
     if n_frames == 0:
         raise InputError(path, "no frames: the file holds no samples")
+    announced = header.get("announced", 0)  # from the file; ezc3d rewrites POINT:FRAMES
+    if n_frames < announced:
+        frame_bytes = (4 * n_points + max(header["analog_per_frame"], 0)) * header["word"]
+        tail = (len(data) - header["data_offset"]) % max(frame_bytes, 1)
+        if tail:
+            raise InputError(
+                path,
+                f"truncated: {announced} frames announced but the file ends inside frame "
+                f"{n_frames + 1}",
+            )
+        # whole frames, fewer than announced: a wrong header more likely than a cut file
+        warnings.append(
+            f"the header announces {announced} frames but the file holds {n_frames} whole "
+            "frames: read those"
+        )
     _check_size(path, data, header, n_frames, n_points)
     markers = np.ascontiguousarray(np.transpose(pts[:3], (2, 1, 0)))  # (F, M, 3)
     residuals = np.asarray(c3d["data"]["meta_points"]["residuals"], dtype=np.float64)
@@ -736,7 +755,11 @@ def _check_header(path: Path, data: bytes, *, check_parameters: bool = True) -> 
     }
     try:
         if check_parameters:
-            _walk_parameters(data)
+            records, _ = _walk_parameters(data)
+            frames = _point_frames(records, default=n_frames, endian="<")
+            header["announced"] = frames
+            if frames == 0 and n_frames == 0:
+                raise InputError(path, "no frames: the file holds no samples")
     except ValueError as why:
         # ezc3d spends tens of seconds refusing such sections (or crashes when told to ignore)
         raise InputError(path, f"corrupt parameter section: {why}") from why
