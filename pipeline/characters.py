@@ -47,28 +47,32 @@ __all__ = [
 @dataclass(frozen=True)
 class Character:
     name: str
-    vertices: np.ndarray                 # (V, 3) float64, character units
-    faces: np.ndarray                    # (T, 3) int64
-    feature_names: tuple[str, ...]       # (K,)
-    feature_points: np.ndarray           # (K, 3) float64, on the surface
-    feature_vertex: np.ndarray           # (K,) int64, nearest vertex of each feature point
-    feature_markers: tuple[str, ...]     # (K,) actor marker label driving each feature point
+    vertices: np.ndarray  # (V, 3) float64, character units
+    faces: np.ndarray  # (T, 3) int64
+    feature_names: tuple[str, ...]  # (K,)
+    feature_points: np.ndarray  # (K, 3) float64, on the surface
+    feature_vertex: np.ndarray  # (K,) int64, nearest vertex of each feature point
+    feature_markers: tuple[str, ...]  # (K,) actor marker label driving each feature point
     regions: dict[str, np.ndarray] = field(default_factory=dict)  # name -> vertex ids
     camera: dict[str, Any] = field(default_factory=dict)
     units: str = "cm"
     meters_per_unit: float = 0.01
     up_axis: str = "Y"
-    manifest: str = ""                   # absolute path of the manifest
-    mesh_path: str = ""                  # absolute path of the mesh file
-    facing: str = "+Z"                   # axis the face looks along
-    snap_distance: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) manifest point to surface
+    manifest: str = ""  # absolute path of the manifest
+    mesh_path: str = ""  # absolute path of the mesh file
+    facing: str = "+Z"  # axis the face looks along
+    snap_distance: np.ndarray = field(
+        default_factory=lambda: np.zeros(0)
+    )  # (K,) manifest point to surface
 
 
 REGION_NAMES: tuple[str, ...] = ("upper_lip", "lower_lip", "jaw", "brows", "eyelids", "rigid_skull")
-MESH_SUFFIXES = frozenset({".obj", ".ply", ".glb", ".gltf", ".stl", ".off", ".usd", ".usda", ".usdc"})
+MESH_SUFFIXES = frozenset(
+    {".obj", ".ply", ".glb", ".gltf", ".stl", ".off", ".usd", ".usda", ".usdc"}
+)
 FACINGS = frozenset({"+X", "-X", "+Y", "-Y", "+Z", "-Z"})
 _USD_SUFFIXES = frozenset({".usd", ".usda", ".usdc"})
-_SURFACE_TOLERANCE = 0.005   # feature point to surface, as a fraction of the bounding-box diagonal
+_SURFACE_TOLERANCE = 0.005  # feature point to surface, as a fraction of the bounding-box diagonal
 
 _UPPER_LIP = ("LIP_UP_MID", "LIP_UP_L", "LIP_UP_R")
 _LOWER_LIP = ("LIP_LO_MID", "LIP_LO_L", "LIP_LO_R")
@@ -81,23 +85,42 @@ _LIDS = markerset.AREAS["eyelids"]
 # Y up, Z forward (out of the face); origin between the ear canals. Built from average
 # anthropometric distances (nasion 95 mm in front of the tragion, mouth width 50 mm, ...).
 NEUTRAL_FACE_MM: dict[str, tuple[float, float, float]] = {
-    "HEAD_FL": (45.0, 85.0, 70.0), "HEAD_FR": (-45.0, 85.0, 70.0),
-    "HEAD_BL": (55.0, 80.0, -60.0), "HEAD_BR": (-55.0, 80.0, -60.0),
-    "BROW_L_IN": (15.0, 40.0, 97.0), "BROW_L_MID": (33.0, 45.0, 91.0), "BROW_L_OUT": (50.0, 39.0, 76.0),
-    "BROW_R_IN": (-15.0, 40.0, 97.0), "BROW_R_MID": (-33.0, 45.0, 91.0), "BROW_R_OUT": (-50.0, 39.0, 76.0),
-    "ORB_UP_L": (33.0, 32.0, 88.0), "ORB_UP_R": (-33.0, 32.0, 88.0),
-    "LID_UP_L": (32.0, 22.0, 89.0), "LID_LO_L": (32.0, 13.0, 88.0),
-    "LID_UP_R": (-32.0, 22.0, 89.0), "LID_LO_R": (-32.0, 13.0, 88.0),
-    "EAR_L": (72.0, 0.0, 5.0), "EAR_R": (-72.0, 0.0, 5.0),
-    "ORB_LO_L": (35.0, 2.0, 86.0), "ORB_LO_R": (-35.0, 2.0, 86.0),
-    "NOSTRIL_L": (14.0, -27.0, 106.0), "NOSTRIL_R": (-14.0, -27.0, 106.0),
-    "PUFF_L": (47.0, -35.0, 82.0), "PUFF_R": (-47.0, -35.0, 82.0),
-    "MOUTH_CORNER_L": (25.0, -50.0, 93.0), "MOUTH_CORNER_R": (-25.0, -50.0, 93.0),
-    "LIP_UP_L": (12.0, -45.0, 103.0), "LIP_UP_R": (-12.0, -45.0, 103.0),
-    "LIP_LO_L": (12.0, -56.0, 101.0), "LIP_LO_R": (-12.0, -56.0, 101.0),
-    "JAW_L": (52.0, -70.0, 55.0), "JAW_R": (-52.0, -70.0, 55.0),
-    "NOSE_BRIDGE": (0.0, 25.0, 97.0), "NOSE_TIP": (0.0, -12.0, 122.0),
-    "LIP_UP_MID": (0.0, -44.0, 107.0), "LIP_LO_MID": (0.0, -57.0, 104.0),
+    "HEAD_FL": (45.0, 85.0, 70.0),
+    "HEAD_FR": (-45.0, 85.0, 70.0),
+    "HEAD_BL": (55.0, 80.0, -60.0),
+    "HEAD_BR": (-55.0, 80.0, -60.0),
+    "BROW_L_IN": (15.0, 40.0, 97.0),
+    "BROW_L_MID": (33.0, 45.0, 91.0),
+    "BROW_L_OUT": (50.0, 39.0, 76.0),
+    "BROW_R_IN": (-15.0, 40.0, 97.0),
+    "BROW_R_MID": (-33.0, 45.0, 91.0),
+    "BROW_R_OUT": (-50.0, 39.0, 76.0),
+    "ORB_UP_L": (33.0, 32.0, 88.0),
+    "ORB_UP_R": (-33.0, 32.0, 88.0),
+    "LID_UP_L": (32.0, 22.0, 89.0),
+    "LID_LO_L": (32.0, 13.0, 88.0),
+    "LID_UP_R": (-32.0, 22.0, 89.0),
+    "LID_LO_R": (-32.0, 13.0, 88.0),
+    "EAR_L": (72.0, 0.0, 5.0),
+    "EAR_R": (-72.0, 0.0, 5.0),
+    "ORB_LO_L": (35.0, 2.0, 86.0),
+    "ORB_LO_R": (-35.0, 2.0, 86.0),
+    "NOSTRIL_L": (14.0, -27.0, 106.0),
+    "NOSTRIL_R": (-14.0, -27.0, 106.0),
+    "PUFF_L": (47.0, -35.0, 82.0),
+    "PUFF_R": (-47.0, -35.0, 82.0),
+    "MOUTH_CORNER_L": (25.0, -50.0, 93.0),
+    "MOUTH_CORNER_R": (-25.0, -50.0, 93.0),
+    "LIP_UP_L": (12.0, -45.0, 103.0),
+    "LIP_UP_R": (-12.0, -45.0, 103.0),
+    "LIP_LO_L": (12.0, -56.0, 101.0),
+    "LIP_LO_R": (-12.0, -56.0, 101.0),
+    "JAW_L": (52.0, -70.0, 55.0),
+    "JAW_R": (-52.0, -70.0, 55.0),
+    "NOSE_BRIDGE": (0.0, 25.0, 97.0),
+    "NOSE_TIP": (0.0, -12.0, 122.0),
+    "LIP_UP_MID": (0.0, -44.0, 107.0),
+    "LIP_LO_MID": (0.0, -57.0, 104.0),
     "CHIN": (0.0, -88.0, 96.0),
 }
 assert tuple(NEUTRAL_FACE_MM) == markerset.LABELS
@@ -105,6 +128,7 @@ assert tuple(NEUTRAL_FACE_MM) == markerset.LABELS
 
 # --------------------------------------------------------------------------------------------
 # Mesh I/O (the one place that talks to trimesh's and pxr's layouts)
+
 
 def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     """Read a triangle mesh, keeping the file's vertex order.
@@ -127,7 +151,9 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
-        raise InputError(path, f"unsupported mesh format {suffix!r}; expected one of {sorted(MESH_SUFFIXES)}")
+        raise InputError(
+            path, f"unsupported mesh format {suffix!r}; expected one of {sorted(MESH_SUFFIXES)}"
+        )
     if not path.is_file():
         raise InputError(path, "mesh file not found")
     try:
@@ -160,8 +186,9 @@ def _load_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
     import trimesh
 
     with open(path, "rb") as fh:
-        kwargs = trimesh.exchange.obj.load_obj(fh, skip_materials=True, maintain_order=True,
-                                              group_material=False)
+        kwargs = trimesh.exchange.obj.load_obj(
+            fh, skip_materials=True, maintain_order=True, group_material=False
+        )
     vertices, faces, offset = [], [], 0
     for geometry in kwargs["geometry"].values():
         v = np.asarray(geometry["vertices"], dtype=np.float64)
@@ -189,11 +216,16 @@ def _load_usd(path: Path) -> tuple[np.ndarray, np.ndarray]:
         indices = np.asarray(mesh.GetFaceVertexIndicesAttr().Get() or [], dtype=np.int64)
         if len(points) == 0 or len(counts) == 0:
             continue
-        xf = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
-        points = points @ xf[:3, :3] + xf[3, :3]          # USD matrices act on row vectors
+        xf = np.asarray(
+            UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default())
+        )
+        points = points @ xf[:3, :3] + xf[3, :3]  # USD matrices act on row vectors
         starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        tris = [indices[[s, s + k, s + k + 1]] for s, n in zip(starts, counts, strict=True)
-                for k in range(1, n - 1)]
+        tris = [
+            indices[[s, s + k, s + k + 1]]
+            for s, n in zip(starts, counts, strict=True)
+            for k in range(1, n - 1)
+        ]
         vertices.append(points)
         faces.append(np.asarray(tris, dtype=np.int64).reshape(-1, 3) + offset)
         offset += len(points)
@@ -204,6 +236,7 @@ def _load_usd(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 # --------------------------------------------------------------------------------------------
 # Manifest reading
+
 
 def read_character_manifest(path: str | Path) -> dict[str, Any]:
     """Read and validate a character manifest; return it as a dict with paths made absolute.
@@ -226,19 +259,29 @@ def read_character_manifest(path: str | Path) -> dict[str, Any]:
     mesh = Path(doc["mesh"])
     mesh = (mesh if mesh.is_absolute() else path.parent / mesh).resolve()
     if mesh.suffix.lower() not in MESH_SUFFIXES:
-        raise ManifestError(path, "mesh", f"unsupported mesh format {mesh.suffix!r}; expected one of "
-                                          f"{', '.join(sorted(MESH_SUFFIXES))}")
+        raise ManifestError(
+            path,
+            "mesh",
+            f"unsupported mesh format {mesh.suffix!r}; expected one of "
+            f"{', '.join(sorted(MESH_SUFFIXES))}",
+        )
     if not mesh.is_file():
         raise ManifestError(path, "mesh", f"mesh file not found: {mesh}")
     features = doc["feature_points"]
     for label, feature in doc["markers"].items():
         if label not in markerset.LABELS:
-            raise ManifestError(path, f"markers.{label}",
-                                f"unknown marker label {label!r}; expected one of the 37 labels of "
-                                "pipeline/markerset.py (e.g. LIP_UP_MID, MOUTH_CORNER_L)")
+            raise ManifestError(
+                path,
+                f"markers.{label}",
+                f"unknown marker label {label!r}; expected one of the 37 labels of "
+                "pipeline/markerset.py (e.g. LIP_UP_MID, MOUTH_CORNER_L)",
+            )
         if feature not in features:
-            raise ManifestError(path, f"markers.{label}",
-                                f"feature point {feature!r} is not defined under feature_points")
+            raise ManifestError(
+                path,
+                f"markers.{label}",
+                f"feature point {feature!r} is not defined under feature_points",
+            )
     for region, rule in doc.get("regions", {}).items():
         if not isinstance(rule, dict):
             continue
@@ -248,8 +291,11 @@ def read_character_manifest(path: str | Path) -> dict[str, Any]:
                 continue
             for i, name in enumerate(names):
                 if name not in features:
-                    raise ManifestError(path, f"regions.{region}.{key}[{i}]",
-                                        f"feature point {name!r} is not defined under feature_points")
+                    raise ManifestError(
+                        path,
+                        f"regions.{region}.{key}[{i}]",
+                        f"feature point {name!r} is not defined under feature_points",
+                    )
     out = dict(doc)
     out["manifest"] = str(path)
     out["mesh"] = str(mesh)
@@ -258,6 +304,7 @@ def read_character_manifest(path: str | Path) -> dict[str, Any]:
 
 # --------------------------------------------------------------------------------------------
 # Geometry helpers
+
 
 def _edges(faces: np.ndarray) -> np.ndarray:
     e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
@@ -271,12 +318,15 @@ def _graph(vertices: np.ndarray, faces: np.ndarray) -> scipy.sparse.csr_matrix:
     return scipy.sparse.coo_matrix((length, (e[:, 0], e[:, 1])), shape=(n, n)).tocsr()
 
 
-def _geodesic(graph: scipy.sparse.csr_matrix, seeds: np.ndarray, limit: float = np.inf) -> np.ndarray:
+def _geodesic(
+    graph: scipy.sparse.csr_matrix, seeds: np.ndarray, limit: float = np.inf
+) -> np.ndarray:
     """(V,) edge-path distance to the nearest seed (inf beyond ``limit`` or unreachable)."""
     if len(seeds) == 0:
         return np.full(graph.shape[0], np.inf)
-    return scipy.sparse.csgraph.dijkstra(graph, directed=False, indices=np.unique(seeds),
-                                         min_only=True, limit=limit)
+    return scipy.sparse.csgraph.dijkstra(
+        graph, directed=False, indices=np.unique(seeds), min_only=True, limit=limit
+    )
 
 
 def _euclidean(vertices: np.ndarray, points: np.ndarray) -> np.ndarray:
@@ -294,9 +344,15 @@ def _neighbours(vertices: int, faces: np.ndarray) -> scipy.sparse.csr_matrix:
     return (adj + adj.T).tocsr()
 
 
-def _split_lips(vertices: np.ndarray, faces: np.ndarray, graph: scipy.sparse.csr_matrix,
-                upper: np.ndarray, lower: np.ndarray, corners: np.ndarray,
-                radius: float) -> tuple[np.ndarray, np.ndarray]:
+def _split_lips(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    graph: scipy.sparse.csr_matrix,
+    upper: np.ndarray,
+    lower: np.ndarray,
+    corners: np.ndarray,
+    radius: float,
+) -> tuple[np.ndarray, np.ndarray]:
     """Upper and lower lip vertex ids, disjoint and (where the mesh allows) not edge-joined."""
     d_up = _geodesic(graph, upper, 3 * radius)
     d_lo = _geodesic(graph, lower, 3 * radius)
@@ -333,9 +389,14 @@ def _mouth_scale(points: dict[str, np.ndarray], vertices: np.ndarray) -> float:
     return s if s > 0 else 0.05 * float(np.linalg.norm(np.ptp(vertices, axis=0)))
 
 
-def build_regions(vertices: np.ndarray, faces: np.ndarray, feature_vertex: dict[str, int],
-                  *, rules: dict[str, Any] | None = None,
-                  feature_labels: dict[str, str] | None = None) -> dict[str, np.ndarray]:
+def build_regions(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    feature_vertex: dict[str, int],
+    *,
+    rules: dict[str, Any] | None = None,
+    feature_labels: dict[str, str] | None = None,
+) -> dict[str, np.ndarray]:
     """Resolve deformation regions to vertex id arrays.
 
     Parameters
@@ -381,16 +442,23 @@ def build_regions(vertices: np.ndarray, faces: np.ndarray, feature_vertex: dict[
     out: dict[str, np.ndarray] = {}
     automatic = [r for r in REGION_NAMES if rules.get(r, "automatic") == "automatic"]
     if "upper_lip" in automatic or "lower_lip" in automatic:
-        up, lo = _split_lips(vertices, faces, graph, ids(_UPPER_LIP), ids(_LOWER_LIP), ids(_CORNERS),
-                             0.35 * s)
+        up, lo = _split_lips(
+            vertices, faces, graph, ids(_UPPER_LIP), ids(_LOWER_LIP), ids(_CORNERS), 0.35 * s
+        )
         out["upper_lip"], out["lower_lip"] = up, lo
     if "jaw" in automatic:
         jaw = ids(_JAW)
-        others = np.array([v for label, v in by_label.items() if label not in _JAW
-                           and label in markerset.FACE], dtype=np.int64)
+        others = np.array(
+            [v for label, v in by_label.items() if label not in _JAW and label in markerset.FACE],
+            dtype=np.int64,
+        )
         d_jaw = _geodesic(graph, jaw, 1.2 * s)
         d_other = _geodesic(graph, others, 3.0 * s)
-        out["jaw"] = np.flatnonzero((d_jaw <= 1.2 * s) & (d_jaw < d_other)) if len(jaw) else np.zeros(0, np.int64)
+        out["jaw"] = (
+            np.flatnonzero((d_jaw <= 1.2 * s) & (d_jaw < d_other))
+            if len(jaw)
+            else np.zeros(0, np.int64)
+        )
     if "brows" in automatic:
         d_b = _geodesic(graph, ids(_BROWS), 0.35 * s)
         d_l = _geodesic(graph, ids(_LIDS), 0.7 * s)
@@ -406,7 +474,7 @@ def build_regions(vertices: np.ndarray, faces: np.ndarray, feature_vertex: dict[
         face = ids(tuple(label for label in markerset.FACE))
         d = _euclidean(vertices, vertices[face])
         skull = np.flatnonzero(d > 1.5 * s)
-        if len(skull) == 0:       # a face mask has no skull: anchor its outer rim instead
+        if len(skull) == 0:  # a face mask has no skull: anchor its outer rim instead
             skull = np.flatnonzero(d >= np.quantile(d, 0.9))
         out["rigid_skull"] = skull
 
@@ -421,30 +489,44 @@ def build_regions(vertices: np.ndarray, faces: np.ndarray, feature_vertex: dict[
         metric = rule.get("metric", "geodesic" if "within" in rule else "euclidean")
         if "within" in rule:
             r = float(rule["within"])
-            d = _geodesic(graph, seeds, r) if metric == "geodesic" else _euclidean(vertices, vertices[seeds])
+            d = (
+                _geodesic(graph, seeds, r)
+                if metric == "geodesic"
+                else _euclidean(vertices, vertices[seeds])
+            )
             keep = d <= r
             if rule.get("closer_than"):
                 rival = np.array([feature_vertex[n] for n in rule["closer_than"]], dtype=np.int64)
-                d_rival = (_geodesic(graph, rival, 3 * r) if metric == "geodesic"
-                           else _euclidean(vertices, vertices[rival]))
+                d_rival = (
+                    _geodesic(graph, rival, 3 * r)
+                    if metric == "geodesic"
+                    else _euclidean(vertices, vertices[rival])
+                )
                 keep &= d < d_rival
             out[name] = np.flatnonzero(keep)
         else:
             r = float(rule["beyond"])
-            d = _geodesic(graph, seeds) if metric == "geodesic" else _euclidean(vertices, vertices[seeds])
+            d = (
+                _geodesic(graph, seeds)
+                if metric == "geodesic"
+                else _euclidean(vertices, vertices[seeds])
+            )
             out[name] = np.flatnonzero(d > r)
-    return {name: np.unique(np.asarray(out.get(name, []), dtype=np.int64)) for name in
-            (*REGION_NAMES, *sorted(set(out) - set(REGION_NAMES)))}
+    return {
+        name: np.unique(np.asarray(out.get(name, []), dtype=np.int64))
+        for name in (*REGION_NAMES, *sorted(set(out) - set(REGION_NAMES)))
+    }
 
 
-def _snap(vertices: np.ndarray, faces: np.ndarray,
-          points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Closest surface points (K, 3), their distance (K,) and nearest vertex of the hit triangle (K,)."""
+def _snap(
+    vertices: np.ndarray, faces: np.ndarray, points: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest surface points (K, 3), distances (K,), nearest vertex of the hit triangle (K,)."""
     import trimesh
 
     mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
     closest, distance, tri = trimesh.proximity.closest_point(mesh, points)
-    corners = faces[tri]                                           # (K, 3)
+    corners = faces[tri]  # (K, 3)
     d = np.linalg.norm(vertices[corners] - closest[:, None, :], axis=2)
     nearest = corners[np.arange(len(points)), np.argmin(d, axis=1)]
     return np.asarray(closest), np.asarray(distance), nearest.astype(np.int64)
@@ -452,6 +534,7 @@ def _snap(vertices: np.ndarray, faces: np.ndarray,
 
 # --------------------------------------------------------------------------------------------
 # Loading
+
 
 def load_character(path: str | Path) -> Character:
     """Validate a character manifest, load its mesh and resolve feature points and regions.
@@ -473,11 +556,17 @@ def load_character(path: str | Path) -> Character:
     vertices, faces = load_mesh(doc["mesh"])
     features: dict[str, Any] = doc["feature_points"]
     label_of = {feature: label for label, feature in doc["markers"].items()}
-    driven = [feature for label in markerset.LABELS for feature in [doc["markers"].get(label)]
-              if feature is not None]
+    driven = [
+        feature
+        for label in markerset.LABELS
+        for feature in [doc["markers"].get(label)]
+        if feature is not None
+    ]
     if len(set(driven)) != len(driven):
         twice = sorted({f for f in driven if driven.count(f) > 1})
-        raise ManifestError(file, f"markers", f"feature point(s) {twice} driven by more than one marker")
+        raise ManifestError(
+            file, "markers", f"feature point(s) {twice} driven by more than one marker"
+        )
 
     points = np.zeros((len(driven), 3))
     vertex = np.zeros(len(driven), dtype=np.int64)
@@ -487,8 +576,11 @@ def load_character(path: str | Path) -> Character:
         value = features[f]
         if isinstance(value, int):
             if not 0 <= value < len(vertices):
-                raise ManifestError(file, f"feature_points.{f}",
-                                    f"vertex id {value} out of range; the mesh has {len(vertices)} vertices")
+                raise ManifestError(
+                    file,
+                    f"feature_points.{f}",
+                    f"vertex id {value} out of range; the mesh has {len(vertices)} vertices",
+                )
             vertex[i] = value
             points[i] = vertices[value]
     if coord:
@@ -497,12 +589,20 @@ def load_character(path: str | Path) -> Character:
         points[coord], snap[coord], vertex[coord] = closest, distance, nearest
 
     all_vertex = {f: int(vertex[i]) for i, f in enumerate(driven)}
-    regions = build_regions(vertices, faces, all_vertex, rules=doc.get("regions", {}),
-                            feature_labels={f: label_of[f] for f in driven})
+    regions = build_regions(
+        vertices,
+        faces,
+        all_vertex,
+        rules=doc.get("regions", {}),
+        feature_labels={f: label_of[f] for f in driven},
+    )
     for name, ids in regions.items():
         if len(ids) and (ids.min() < 0 or ids.max() >= len(vertices)):
-            raise ManifestError(file, f"regions.{name}",
-                                f"vertex ids must be in 0..{len(vertices) - 1}, got {int(ids.max())}")
+            raise ManifestError(
+                file,
+                f"regions.{name}",
+                f"vertex ids must be in 0..{len(vertices) - 1}, got {int(ids.max())}",
+            )
     return Character(
         name=doc["name"],
         vertices=vertices,
@@ -525,6 +625,7 @@ def load_character(path: str | Path) -> Character:
 
 # --------------------------------------------------------------------------------------------
 # Checking
+
 
 def _has_slit(faces: np.ndarray, upper: np.ndarray, lower: np.ndarray) -> bool:
     """Upper and lower lip are disjoint and no edge joins them."""
@@ -562,19 +663,29 @@ def check_character(path: str | Path) -> dict[str, Any]:
     tol = _SURFACE_TOLERANCE * diag
     for name, d in zip(character.feature_names, character.snap_distance, strict=True):
         if d > tol:
-            errors.append(f"feature point {name!r} is {d:.4g} {character.units} off the surface "
-                          f"(tolerance {tol:.3g})")
+            errors.append(
+                f"feature point {name!r} is {d:.4g} {character.units} off the surface "
+                f"(tolerance {tol:.3g})"
+            )
     regions = character.regions
-    up, lo = regions.get("upper_lip", np.zeros(0, np.int64)), regions.get("lower_lip", np.zeros(0, np.int64))
+    up, lo = (
+        regions.get("upper_lip", np.zeros(0, np.int64)),
+        regions.get("lower_lip", np.zeros(0, np.int64)),
+    )
     lips = set(up.tolist()) | set(lo.tolist())
-    for name, label, vid in zip(character.feature_names, character.feature_markers,
-                                character.feature_vertex, strict=True):
+    for name, label, vid in zip(
+        character.feature_names, character.feature_markers, character.feature_vertex, strict=True
+    ):
         if label in markerset.LIPS and int(vid) not in lips:
-            errors.append(f"lip feature point {name!r} ({label}) vertex {int(vid)} is in neither "
-                          "upper_lip nor lower_lip")
+            errors.append(
+                f"lip feature point {name!r} ({label}) vertex {int(vid)} is in neither "
+                "upper_lip nor lower_lip"
+            )
     shared = np.intersect1d(up, lo)
     if len(shared):
-        errors.append(f"upper_lip and lower_lip share {len(shared)} vertices (e.g. {int(shared[0])})")
+        errors.append(
+            f"upper_lip and lower_lip share {len(shared)} vertices (e.g. {int(shared[0])})"
+        )
     seen: dict[int, str] = {}
     for name, vid in zip(character.feature_names, character.feature_vertex, strict=True):
         if int(vid) in seen:
@@ -588,40 +699,56 @@ def check_character(path: str | Path) -> dict[str, Any]:
         warnings.append(f"{13 - len(missing)} of the 13 mouth markers mapped; missing {missing}")
     groups = {"brows": _BROWS, "eyelids": _LIDS, "jaw": _JAW}
     for region, labels in groups.items():
-        if any(x in character.feature_markers for x in labels) and len(regions.get(region, [])) == 0:
+        if (
+            any(x in character.feature_markers for x in labels)
+            and len(regions.get(region, [])) == 0
+        ):
             warnings.append(f"region {region!r} is empty although its feature points are mapped")
     slit = _has_slit(character.faces, up, lo)
     if not slit:
-        warnings.append("no mouth slit: upper and lower lip regions are joined by edges, "
-                        "so the lips cannot part cleanly")
+        warnings.append(
+            "no mouth slit: upper and lower lip regions are joined by edges, "
+            "so the lips cannot part cleanly"
+        )
 
-    summary.update({
-        "name": character.name,
-        "mesh": character.mesh_path,
-        "vertices": int(len(v)),
-        "faces": int(len(character.faces)),
-        "feature_points": len(character.feature_names),
-        "mouth_markers": 13 - len(missing),
-        "regions": {k: int(len(x)) for k, x in regions.items()},
-        "extent": [round(float(x), 4) for x in np.ptp(v, axis=0)],
-        "units": character.units,
-        "meters_per_unit": character.meters_per_unit,
-        "max_snap_distance": float(character.snap_distance.max()) if len(character.snap_distance) else 0.0,
-        "surface_tolerance": tol,
-        "mouth_slit": slit,
-    })
+    summary.update(
+        {
+            "name": character.name,
+            "mesh": character.mesh_path,
+            "vertices": len(v),
+            "faces": len(character.faces),
+            "feature_points": len(character.feature_names),
+            "mouth_markers": 13 - len(missing),
+            "regions": {k: len(x) for k, x in regions.items()},
+            "extent": [round(float(x), 4) for x in np.ptp(v, axis=0)],
+            "units": character.units,
+            "meters_per_unit": character.meters_per_unit,
+            "max_snap_distance": float(character.snap_distance.max())
+            if len(character.snap_distance)
+            else 0.0,
+            "surface_tolerance": tol,
+            "mouth_slit": slit,
+        }
+    )
     return {"ok": not errors, "errors": errors, "warnings": warnings, "summary": summary}
 
 
 def format_check(d: dict[str, Any]) -> str:
     """Human-readable form of a :func:`check_character` result."""
     s = d.get("summary", {})
-    lines = [f"character {s.get('name', '?')}: {'OK' if d['ok'] else 'FAILED'}  ({s.get('manifest', '')})"]
+    lines = [
+        f"character {s.get('name', '?')}: {'OK' if d['ok'] else 'FAILED'}"
+        f"  ({s.get('manifest', '')})"
+    ]
     if "vertices" in s:
-        lines.append(f"  mesh {s['mesh']}: {s['vertices']} vertices, {s['faces']} triangles, "
-                     f"extent {s['extent']} {s['units']}")
-        lines.append(f"  {s['feature_points']} feature points ({s['mouth_markers']}/13 mouth markers), "
-                     f"mouth slit: {'yes' if s['mouth_slit'] else 'no'}")
+        lines.append(
+            f"  mesh {s['mesh']}: {s['vertices']} vertices, {s['faces']} triangles, "
+            f"extent {s['extent']} {s['units']}"
+        )
+        lines.append(
+            f"  {s['feature_points']} feature points ({s['mouth_markers']}/13 mouth markers), "
+            f"mouth slit: {'yes' if s['mouth_slit'] else 'no'}"
+        )
         lines.append("  regions: " + ", ".join(f"{k} {n}" for k, n in s["regions"].items()))
     lines += [f"  error: {e}" for e in d["errors"]]
     lines += [f"  warning: {w}" for w in d["warnings"]]
@@ -631,8 +758,14 @@ def format_check(d: dict[str, Any]) -> str:
 # --------------------------------------------------------------------------------------------
 # Bring your own mesh
 
-_AXES = {"+X": (1, 0, 0), "-X": (-1, 0, 0), "+Y": (0, 1, 0), "-Y": (0, -1, 0),
-         "+Z": (0, 0, 1), "-Z": (0, 0, -1)}
+_AXES = {
+    "+X": (1, 0, 0),
+    "-X": (-1, 0, 0),
+    "+Y": (0, 1, 0),
+    "-Y": (0, -1, 0),
+    "+Z": (0, 0, 1),
+    "-Z": (0, 0, -1),
+}
 
 
 def _guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray) -> str:
@@ -648,7 +781,9 @@ def _guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray) -> st
     candidates = [k for k, a in _AXES.items() if abs(np.dot(a, up)) < 0.5]
     tri = vertices[faces]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    area = (
+        0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
+    )
     if np.linalg.norm(normal) > 0.2 * 2.0 * area:
         return max(candidates, key=lambda k: float(np.dot(normal, _AXES[k])))
 
@@ -671,15 +806,22 @@ def _guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray) -> st
     return min(plausible, key=lambda k: tip[k])
 
 
-def _ray_snap(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
-              directions: np.ndarray, reach: float) -> np.ndarray:
-    """Surface points hit by rays cast inwards onto ``points`` (outermost hit; closest point if none)."""
+def _ray_snap(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    points: np.ndarray,
+    directions: np.ndarray,
+    reach: float,
+) -> np.ndarray:
+    """Surface points hit by rays cast inwards onto ``points`` (outermost hit, else closest)."""
     import trimesh
 
     mesh = trimesh.Trimesh(vertices, faces, process=False, validate=False)
     origins = points + reach * directions
     intersector = trimesh.ray.ray_triangle.RayMeshIntersector(mesh)
-    locations, ray_index, _ = intersector.intersects_location(origins, -directions, multiple_hits=True)
+    locations, ray_index, _ = intersector.intersects_location(
+        origins, -directions, multiple_hits=True
+    )
     out, _, _ = _snap(vertices, faces, points)
     for k in range(len(points)):
         hits = locations[ray_index == k]
@@ -693,8 +835,14 @@ def _ray_snap(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray,
     return out
 
 
-def init_character(mesh_path: str | Path, out_yaml: str | Path, *, name: str | None = None,
-                   facing: str | None = None, up: str = "+Y") -> Path:
+def init_character(
+    mesh_path: str | Path,
+    out_yaml: str | Path,
+    *,
+    name: str | None = None,
+    facing: str | None = None,
+    up: str = "+Y",
+) -> Path:
     """Write a character manifest for any mesh, placing the 33 face feature points automatically.
 
     The neutral face template (:data:`NEUTRAL_FACE_MM`) is turned to the mesh's axes (``facing``
@@ -731,9 +879,9 @@ def init_character(mesh_path: str | Path, out_yaml: str | Path, *, name: str | N
     facing = facing or _guess_facing(vertices, faces, u)
     f = np.asarray(_AXES[facing], float)
     left = np.cross(u, f)
-    basis = np.stack([left, u, f])                        # template X, Y, Z in mesh coordinates
+    basis = np.stack([left, u, f])  # template X, Y, Z in mesh coordinates
 
-    local = (vertices - vertices.mean(0)) @ basis.T       # (V, 3) in left, up, forward
+    local = (vertices - vertices.mean(0)) @ basis.T  # (V, 3) in left, up, forward
     height = local[:, 1]
     upper_half = np.flatnonzero(height >= np.median(height))
     tip = upper_half[np.argmax(local[upper_half, 2])]
@@ -741,17 +889,20 @@ def init_character(mesh_path: str | Path, out_yaml: str | Path, *, name: str | N
     extent = np.ptp(local, axis=0)
     slab = np.abs(height - tip_up) < 0.08 * extent[1]
     width = float(np.ptp(local[slab, 0])) if slab.sum() > 2 else float(extent[0])
-    for _ in range(3):   # keep the slab to the head: not deeper behind the tip than a head is long
+    for _ in range(3):  # keep the slab to the head: not deeper behind the tip than a head is long
         near = slab & (local[:, 2] > tip_fwd - 1.1 * width)
         if near.sum() > 2:
             width = float(np.ptp(local[near, 0]))
-    lateral_centre = float(np.median(local[slab & (local[:, 2] > tip_fwd - 1.1 * width), 0])) \
-        if (slab & (local[:, 2] > tip_fwd - 1.1 * width)).sum() else 0.0
+    lateral_centre = (
+        float(np.median(local[slab & (local[:, 2] > tip_fwd - 1.1 * width), 0]))
+        if (slab & (local[:, 2] > tip_fwd - 1.1 * width)).sum()
+        else 0.0
+    )
     template_width = 2.0 * NEUTRAL_FACE_MM["EAR_L"][0] + 10.0
-    scale = width / template_width                        # mesh units per mm
+    scale = width / template_width  # mesh units per mm
 
     face_labels = markerset.FACE
-    q = np.array([NEUTRAL_FACE_MM[label] for label in face_labels])       # (33, 3) mm
+    q = np.array([NEUTRAL_FACE_MM[label] for label in face_labels])  # (33, 3) mm
     q = q - np.array(NEUTRAL_FACE_MM["NOSE_TIP"])
     centre_mm = np.array([0.0, 0.0, 20.0]) - np.array(NEUTRAL_FACE_MM["NOSE_TIP"])
     anchor = np.array([lateral_centre, tip_up, tip_fwd])
@@ -759,7 +910,7 @@ def init_character(mesh_path: str | Path, out_yaml: str | Path, *, name: str | N
     points = vertices.mean(0) + target_local @ basis
     outward = q - centre_mm
     outward /= np.linalg.norm(outward, axis=1, keepdims=True)
-    outward[:, 2] += 0.3           # lean towards the face: markers sit on its front
+    outward[:, 2] += 0.3  # lean towards the face: markers sit on its front
     outward /= np.linalg.norm(outward, axis=1, keepdims=True)
     directions = outward @ basis
     snapped = _ray_snap(vertices, faces, points, directions, reach=0.5 * width)
@@ -797,11 +948,11 @@ def init_character(mesh_path: str | Path, out_yaml: str | Path, *, name: str | N
     }
     try:
         mesh_ref = os.path.relpath(mesh_path, out_yaml.parent)
-    except ValueError:   # another drive on Windows
+    except ValueError:  # another drive on Windows
         mesh_ref = str(mesh_path)
     doc = {
         "name": name or _slug(mesh_path.stem),
-        "description": f"Bring-your-own mesh {mesh_path.name}, feature points placed by init_character.",
+        "description": f"Bring-your-own mesh {mesh_path.name}, feature points by init_character.",
         "source": str(mesh_path.name),
         "mesh": mesh_ref,
         "units": units,
@@ -815,8 +966,10 @@ def init_character(mesh_path: str | Path, out_yaml: str | Path, *, name: str | N
     }
     out_yaml.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_yaml.with_name(out_yaml.name + ".tmp")
-    tmp.write_text(f"# Written by pipeline.characters.init_character from {mesh_path.name}.\n"
-                   + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100))
+    tmp.write_text(
+        f"# Written by pipeline.characters.init_character from {mesh_path.name}.\n"
+        + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100)
+    )
     tmp.replace(out_yaml)
     return out_yaml
 

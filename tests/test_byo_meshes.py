@@ -34,7 +34,9 @@ KNOWN = {
 def _meshes():
     if not MESHES.is_dir():
         return []
-    return sorted(p.name for p in MESHES.iterdir() if p.suffix.lower() in {".obj", ".ply", ".glb", ".usd"})
+    return sorted(
+        p.name for p in MESHES.iterdir() if p.suffix.lower() in {".obj", ".ply", ".glb", ".usd"}
+    )
 
 
 needs_data = pytest.mark.skipif(not MESHES.is_dir(), reason=f"shared meshes not found at {MESHES}")
@@ -49,7 +51,7 @@ def test_every_shared_mesh_is_covered():
 @pytest.mark.parametrize("mesh", _meshes() or ["none"])
 def test_init_character_gives_a_character_that_checks(tmp_path, mesh):
     out = init_character(MESHES / mesh, tmp_path / "byo.yaml", facing=KNOWN.get(mesh))
-    doc = read_character_manifest(out)                 # validates against the schema
+    doc = read_character_manifest(out)  # validates against the schema
     assert Path(doc["mesh"]) == (MESHES / mesh).resolve()
     assert set(doc["markers"]) == set(markerset.FACE)
     assert all(isinstance(v, int) for v in doc["feature_points"].values())
@@ -65,7 +67,10 @@ def test_init_character_gives_a_character_that_checks(tmp_path, mesh):
     # the face is laid out as a face: brows above lids above nose tip above lips above chin
     up = np.zeros(3)
     up["XYZ".index(character.up_axis)] = 1.0
-    h = {label: float(p @ up) for label, p in zip(character.feature_markers, character.feature_points, strict=True)}
+    h = {
+        label: float(p @ up)
+        for label, p in zip(character.feature_markers, character.feature_points, strict=True)
+    }
     assert h["BROW_L_MID"] > h["LID_LO_L"] > h["LIP_LO_MID"] > h["CHIN"]
     assert h["LIP_UP_MID"] > h["CHIN"]
 
@@ -78,7 +83,9 @@ def test_facing_of_a_face_mask_is_guessed():
 
 @needs_data
 def test_units_of_the_mediapipe_face_are_recognised(tmp_path):
-    out = init_character(MESHES / "mediapipe_canonical_face_model.obj", tmp_path / "mp.yaml", name="mp")
+    out = init_character(
+        MESHES / "mediapipe_canonical_face_model.obj", tmp_path / "mp.yaml", name="mp"
+    )
     doc = yaml.safe_load(out.read_text())
     assert doc["name"] == "mp"
     assert doc["units"] == "cm" and doc["meters_per_unit"] == 0.01

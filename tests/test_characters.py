@@ -9,7 +9,12 @@ import pytest
 import yaml
 
 from pipeline import markerset
-from pipeline.character_meshes import CHARACTER_NAMES, build_character, character_manifest, write_characters
+from pipeline.character_meshes import (
+    CHARACTER_NAMES,
+    build_character,
+    character_manifest,
+    write_characters,
+)
 from pipeline.characters import check_character, load_character, load_mesh, read_character_manifest
 from pipeline.errors import ManifestError
 
@@ -47,7 +52,9 @@ def test_mouth_slit_separates_the_lips(loaded, name):
     assert len(up) > 10 and len(lo) > 10
     assert len(np.intersect1d(up, lo)) == 0
     e = np.concatenate([c.faces[:, [0, 1]], c.faces[:, [1, 2]], c.faces[:, [2, 0]]])
-    across = (np.isin(e[:, 0], up) & np.isin(e[:, 1], lo)) | (np.isin(e[:, 0], lo) & np.isin(e[:, 1], up))
+    across = (np.isin(e[:, 0], up) & np.isin(e[:, 1], lo)) | (
+        np.isin(e[:, 0], lo) & np.isin(e[:, 1], up)
+    )
     assert not across.any()
     # the lip feature points sit on their own side
     for label, vid in zip(c.feature_markers, c.feature_vertex, strict=True):
@@ -62,7 +69,12 @@ def test_slit_is_open_in_the_mesh(name):
     g = build_character(name)
     # the two edges of the slit are distinct vertices except at the two corners
     assert len(np.intersect1d(g.upper_slit, g.lower_slit)) == 2
-    e = {tuple(sorted(x)) for x in np.concatenate([g.faces[:, [0, 1]], g.faces[:, [1, 2]], g.faces[:, [2, 0]]]).tolist()}
+    e = {
+        tuple(sorted(x))
+        for x in np.concatenate(
+            [g.faces[:, [0, 1]], g.faces[:, [1, 2]], g.faces[:, [2, 0]]]
+        ).tolist()
+    }
     inner_up, inner_lo = g.upper_slit[1:-1], g.lower_slit[1:-1]
     assert not any((min(a, b), max(a, b)) in e for a in inner_up for b in inner_lo)
     # moving the lower sheet down opens a hole: the mesh has boundary edges only along the slit
@@ -102,12 +114,12 @@ def test_faces_differ_as_specified(loaded):
     r = {name: _ratios(c) for name, c in loaded.items()}
     mouth = {k: v[0] for k, v in r.items()}
     snout = {k: v[1] for k, v in r.items()}
-    assert mouth["serpent"] > 2.5 * mouth["human"]          # a serpent's wide mouth
+    assert mouth["serpent"] > 2.5 * mouth["human"]  # a serpent's wide mouth
     assert mouth["serpent"] == max(mouth.values())
-    assert mouth["shrew"] < 0.5 * mouth["serpent"]          # a shrew's small mouth ...
-    assert snout["shrew"] > 3.0 * snout["human"]            # ... under a long snout
+    assert mouth["shrew"] < 0.5 * mouth["serpent"]  # a shrew's small mouth ...
+    assert snout["shrew"] > 3.0 * snout["human"]  # ... under a long snout
     assert snout["serpent"] > 3.0 * snout["human"]
-    assert snout["goose"] > 3.0 * snout["human"]            # the bill
+    assert snout["goose"] > 3.0 * snout["human"]  # the bill
     # tortoise: beak-like mouth hooked down at the middle, small nose
     t = loaded["tortoise"]
     assert _point(t, "LIP_UP_MID")[1] < _point(t, "MOUTH_CORNER_L")[1] - 0.5
@@ -115,9 +127,11 @@ def test_faces_differ_as_specified(loaded):
     g = loaded["goose"]
     tip = g.vertices[g.vertices[:, 2] > g.vertices[:, 2].max() - 2.0]
     assert np.ptp(tip[:, 1]) < 0.6 * np.ptp(tip[:, 0])
+
     # ape: the muzzle protrudes past the brow line, a human's mouth sits behind its nose bridge
     def muzzle(c):
         return float(_point(c, "LIP_UP_MID")[2] - _point(c, "NOSE_BRIDGE")[2])
+
     assert muzzle(loaded["ape"]) > 2.0
     assert muzzle(loaded["human"]) < 0.0
 
@@ -145,6 +159,7 @@ def test_regeneration_is_deterministic(tmp_path):
 
 # ---- the schema rejects typical mistakes, naming the key path
 
+
 def _variant(tmp_path, edit, name="human"):
     doc = yaml.safe_load((CHARACTERS / f"{name}.yaml").read_text())
     doc["mesh"] = str(CHARACTERS / doc["mesh"])
@@ -161,11 +176,19 @@ def _variant(tmp_path, edit, name="human"):
         (lambda d: d.update(meters_per_unit="cm"), "meters_per_unit", "number"),
         (lambda d: d["camera"].pop("fov_deg"), "camera", "fov_deg"),
         (lambda d: d.update(mesh="meshes/nothing_here.ply"), "mesh", "not found"),
-        (lambda d: d["markers"].update(LIP_UPPER="lip_up_mid"), "markers.LIP_UPPER", "unknown marker label"),
+        (
+            lambda d: d["markers"].update(LIP_UPPER="lip_up_mid"),
+            "markers.LIP_UPPER",
+            "unknown marker label",
+        ),
         (lambda d: d["markers"].update(CHIN="chin_point"), "markers.CHIN", "not defined"),
         (lambda d: d["feature_points"].update(chin=10**7), "feature_points.chin", "out of range"),
         (lambda d: d["regions"].update(lips="automatic"), "regions.lips", "unknown key"),
-        (lambda d: d["regions"]["brows"].update(of=["brow_l_in", "nose_hair"]), "regions.brows.of[1]", "not defined"),
+        (
+            lambda d: d["regions"]["brows"].update(of=["brow_l_in", "nose_hair"]),
+            "regions.brows.of[1]",
+            "not defined",
+        ),
     ],
 )
 def test_manifest_mistakes_raise_manifest_error(tmp_path, edit, key_path, words):
@@ -182,6 +205,7 @@ def test_manifest_mistakes_raise_manifest_error(tmp_path, edit, key_path, words)
 def test_check_names_a_feature_point_off_the_surface(tmp_path):
     def lift(d):
         d["feature_points"]["brow_l_in"][2] += 3.0
+
     result = check_character(_variant(tmp_path, lift))
     assert not result["ok"]
     assert any("'brow_l_in'" in e and "off the surface" in e for e in result["errors"])
@@ -189,8 +213,12 @@ def test_check_names_a_feature_point_off_the_surface(tmp_path):
 
 def test_check_flags_lips_sharing_vertices(tmp_path):
     def overlap(d):
-        d["regions"]["upper_lip"] = [d["feature_points"]["lip_up_mid"], d["feature_points"]["lip_lo_mid"]]
+        d["regions"]["upper_lip"] = [
+            d["feature_points"]["lip_up_mid"],
+            d["feature_points"]["lip_lo_mid"],
+        ]
         d["regions"]["lower_lip"] = [d["feature_points"]["lip_lo_mid"]]
+
     result = check_character(_variant(tmp_path, overlap))
     assert not result["ok"]
     assert any("share" in e for e in result["errors"])
@@ -218,6 +246,6 @@ def test_usd_mesh_loads_like_the_ply(tmp_path):
     stage.GetRootLayer().Save()
     path = _variant(tmp_path, lambda d: d.update(mesh=str(tmp_path / "shrew.usda")), name="shrew")
     c = load_character(path)
-    np.testing.assert_allclose(c.vertices, v + [1.0, 2.0, 3.0], atol=1e-5)
+    np.testing.assert_allclose(c.vertices, v + np.array([1.0, 2.0, 3.0]), atol=1e-5)
     np.testing.assert_array_equal(c.faces, f)
     assert check_character(path)["ok"]
