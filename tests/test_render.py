@@ -1,0 +1,328 @@
+"""Render stage: every pass checked against the geometry, determinism, read-back by two readers.
+
+Small icospheres at 64x64 on the headless EGL context (llvmpipe here).
+"""
+
+from __future__ import annotations
+
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+import trimesh
+import trimesh.ray.ray_triangle
+
+from pipeline import exr_io, gl_render
+from pipeline.artifact_io import save_npz
+from pipeline.errors import StageError
+from pipeline.item import ItemContext
+from stages import render
+
+W = H = 64
+
+
+def _sphere(subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
+    m = trimesh.creation.icosphere(subdivisions)
+    return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int32)
+
+
+def _camera(vertices: np.ndarray, width: int = W, height: int = H) -> gl_render.Camera:
+    cam = gl_render.framing_camera(vertices)
+    cam.update(position=[0.8, 0.5, 4.0], fov_deg=40.0)   # off-axis: x and y both matter
+    return gl_render.camera_from_dict(cam, width=width, height=height)
+
+
+N = 65                  # odd: the image centre is a pixel centre
+
+
+def _camera_on(point: np.ndarray, *, distance: float) -> gl_render.Camera:
+    """A camera on the ray from the origin through ``point``, looking at it, N x N pixels."""
+    direction = point / np.linalg.norm(point)
+    up = [0.0, 0.0, 1.0] if abs(direction[1]) > 0.9 else [0.0, 1.0, 0.0]
+    return gl_render.camera_from_dict(
+        {"position": (point + distance * direction).tolist(), "target": point.tolist(), "up": up,
+         "fov_deg": 40.0, "near": 0.5, "far": 10.0}, width=N, height=N)
+
+
+def _render(vertices, faces, camera, previous=None, object_id=5):
+    with gl_render.Renderer(faces, len(vertices), width=camera.width,
+                            height=camera.height) as r:
+        return r.render(vertices, camera, previous=previous, object_id=object_id)
+
+
+def _pixel_rays(camera: gl_render.Camera) -> tuple[np.ndarray, np.ndarray]:
+    """World-space unit rays through every pixel centre, row-major from the top-left."""
+    y, x = np.mgrid[0:camera.height, 0:camera.width] + 0.5
+    ndc_x = 2 * x / camera.width - 1
+    ndc_y = 1 - 2 * y / camera.height
+    d_cam = np.stack([ndc_x / camera.projection[0, 0], ndc_y / camera.projection[1, 1],
+                      -np.ones_like(ndc_x)], -1).reshape(-1, 3)
+    d = d_cam @ camera.view[:3, :3]              # R^T d for each row
+    return np.broadcast_to(camera.position, d.shape), d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
+def _visible_vertices(vertices, camera, min_facing=0.5):
+    to_cam = camera.position - vertices
+    normals = vertices / np.linalg.norm(vertices, axis=1, keepdims=True)
+    facing = np.sum(normals * to_cam, 1) / np.linalg.norm(to_cam, axis=1)
+    return np.flatnonzero(facing > min_facing)
+
+
+def test_depth_matches_ray_casting_and_vertex_distance():
+    v, f = _sphere()
+    cam = _camera(v)
+    ch = _render(v, f, cam)
+    z = ch["Z"]
+    origins, dirs = _pixel_rays(cam)
+    hits, ray, _ = trimesh.ray.ray_triangle.RayMeshIntersector(
+        trimesh.Trimesh(v, f, process=False)).intersects_location(origins, dirs,
+                                                                  multiple_hits=False)
+    expected = np.full(W * H, np.inf)
+    expected[ray] = np.linalg.norm(hits - cam.position, axis=1)
+    expected = expected.reshape(H, W)
+    both = np.isfinite(expected) & np.isfinite(z)
+    # Coverage differs at most on a few silhouette pixels whose centre grazes an edge.
+    assert np.sum(np.isfinite(expected) != np.isfinite(z)) <= 0.02 * both.sum()
+    np.testing.assert_allclose(z[both], expected[both], rtol=1e-5)
+
+
+
+@pytest.mark.parametrize("vertex", [0, 7, 40, 101])
+def test_depth_at_the_pixel_under_a_vertex_is_its_camera_distance(vertex):
+    v, f = _sphere()
+    cam = _camera_on(v[vertex], distance=2.5)
+    ch = _render(v, f, cam)
+    xy, dist = gl_render.project(v[[vertex]], cam)
+    np.testing.assert_allclose(xy[0], [N // 2 + 0.5, N // 2 + 0.5], atol=1e-9)
+    assert dist[0] == pytest.approx(2.5)
+    assert ch["Z"][N // 2, N // 2] == pytest.approx(2.5, abs=2e-6)
+
+
+def test_normals_are_unit_camera_space_and_match_the_sphere():
+    v, f = _sphere(4)
+    cam = _camera(v)
+    ch = _render(v, f, cam)
+    covered = np.isfinite(ch["Z"])
+    n = np.stack([ch[c].astype(np.float32) for c in ("N.X", "N.Y", "N.Z")], -1)
+    np.testing.assert_allclose(np.linalg.norm(n[covered], axis=1), 1.0, atol=2e-3)
+    assert not n[~covered].any()
+    # The surface point of each pixel (camera + Z * ray) on a unit sphere has normal = point.
+    origins, dirs = _pixel_rays(cam)
+    points = (origins + ch["Z"].reshape(-1, 1) * dirs).reshape(H, W, 3)[covered]
+    expected = points / np.linalg.norm(points, axis=1, keepdims=True) @ cam.view[:3, :3].T
+    cos = np.sum(n[covered] * expected, 1)
+    assert cos.min() > np.cos(np.radians(3.0))
+    assert np.all(n[covered][:, 2] > -0.05)      # camera space: the visible side faces +Z
+
+
+def test_motion_vectors_match_projected_vertex_displacement():
+    v, f = _sphere()
+    rng = np.random.default_rng(4)
+    prev = v - rng.normal(0, 0.03, v.shape)          # every vertex moved its own way
+    for vertex in (3, 50, 120):
+        cam = _camera_on(v[vertex], distance=2.5)
+        ch = _render(v, f, cam, previous=prev)
+        xy, _ = gl_render.project(v[[vertex]], cam)
+        xy_prev, _ = gl_render.project(prev[[vertex]], cam)
+        want = xy[0] - xy_prev[0]
+        assert np.abs(want).max() > 0.3
+        got = [ch["motion.X"][N // 2, N // 2], ch["motion.Y"][N // 2, N // 2]]
+        np.testing.assert_allclose(np.asarray(got, np.float64), want, rtol=2e-3, atol=2e-3)
+    # A rigid shift: every visible vertex's pixel carries about its own projected displacement.
+    cam = _camera(v)
+    prev = v - np.array([0.08, -0.05, 0.1])
+    ch = _render(v, f, cam, previous=prev)
+    xy, _ = gl_render.project(v, cam)
+    xy_prev, _ = gl_render.project(prev, cam)
+    for i in _visible_vertices(v, cam):
+        px, py = np.floor(xy[i]).astype(int)
+        got = np.array([ch["motion.X"][py, px], ch["motion.Y"][py, px]], np.float64)
+        np.testing.assert_allclose(got, xy[i] - xy_prev[i], atol=0.03)
+    empty = ~np.isfinite(ch["Z"])
+    assert not ch["motion.X"][empty].any() and not ch["motion.Y"][empty].any()
+    still = _render(v, f, cam)
+    assert not still["motion.X"].any() and not still["motion.Y"].any()
+
+
+def test_id_covers_exactly_the_silhouette():
+    v, f = _sphere()
+    ch = _render(v, f, _camera(v), object_id=123457)
+    finite = np.isfinite(ch["Z"])
+    assert 0.1 * W * H < finite.sum() < 0.9 * W * H
+    np.testing.assert_array_equal(ch["id"] > 0, finite)
+    assert set(np.unique(ch["id"][finite])) == {123457}
+    np.testing.assert_array_equal(ch["A"] == 1, finite)
+    assert not ch["R"][~finite].any()
+    assert ch["R"][finite].max() > 0.5                 # lit side
+    assert ch["id"].dtype == np.uint32 and ch["Z"].dtype == np.float32
+    assert ch["R"].dtype == np.float16
+
+
+def test_posed_vertices_apply_deformation_then_head_pose():
+    v, _ = _sphere(1)
+    rng = np.random.default_rng(0)
+    w = rng.uniform(0, 1, (len(v), 3)).astype(np.float32)
+    w /= w.sum(1, keepdims=True)
+    d = rng.normal(0, 0.1, (4, 3, 3))
+    angle = np.radians(20)
+    h = np.tile(np.eye(4), (4, 1, 1))
+    h[2, :3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
+    h[2, :3, 3] = [0.1, 0.2, -0.3]
+    got = render.posed_vertices(v, w, d, h)
+    deformed = v[None] + np.einsum("vk,fkc->fvc", w, d)
+    want = np.einsum("fij,fvj->fvi", h[:, :3, :3], deformed) + h[:, None, :3, 3]
+    assert got.shape == (4, len(v), 3) and got.dtype == np.float32
+    np.testing.assert_allclose(got, want, atol=1e-5)
+    np.testing.assert_allclose(render.posed_vertices(v, w, d), deformed, atol=1e-5)
+
+
+def test_resample_motion():
+    d = np.arange(11, dtype=np.float64)[:, None, None] * np.ones((1, 2, 3))
+    same, none = render.resample_motion(d, None, source_fps=25, fps=25)
+    np.testing.assert_array_equal(same, d)
+    assert none is None
+    half, _ = render.resample_motion(d, None, source_fps=50, fps=25)
+    np.testing.assert_allclose(half[:, 0, 0], np.arange(0, 11, 2))
+    h = np.tile(np.eye(4), (2, 1, 1))
+    h[1, :3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]       # 90 degrees about z
+    h[1, :3, 3] = [2, 0, 0]
+    d2, h2 = render.resample_motion(d[:2], h, source_fps=1, fps=2)
+    assert len(d2) == 3 and h2 is not None
+    c = np.cos(np.radians(45))
+    np.testing.assert_allclose(h2[1, :3, :3], [[c, -c, 0], [c, c, 0], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(h2[1, :3, 3], [1, 0, 0])
+    np.testing.assert_allclose(h2[2], h[1], atol=1e-12)
+
+
+def test_png_and_contact_sheet_read_back():
+    oiio = pytest.importorskip("OpenImageIO")
+    rng = np.random.default_rng(1)
+    tiles = [rng.integers(0, 256, (6, 8, 3)).astype(np.uint8) for _ in range(5)]
+    sheet = render.contact_sheet(tiles, columns=2, gap=1)
+    assert sheet.shape == (3 * 7 + 1, 2 * 9 + 1, 3)
+    np.testing.assert_array_equal(sheet[8:14, 10:18], tiles[3])
+    buf = oiio.ImageBuf()
+    data = render.encode_png(sheet)
+    assert zlib.crc32(data) == zlib.crc32(render.encode_png(sheet))
+    path = Path(__import__("tempfile").mkdtemp()) / "s.png"
+    path.write_bytes(data)
+    buf = oiio.ImageBuf(str(path))
+    np.testing.assert_array_equal(buf.get_pixels(oiio.UINT8), sheet)
+
+
+# ---------------------------------------------------------------- run_item
+
+def _inputs(root: Path, *, n_frames: int = 6, camera: bool = True) -> dict[str, Path]:
+    v, f = _sphere(2)
+    rig_meta = {"character": "ball", "units": "cm", "up_axis": "Y"}
+    if camera:
+        rig_meta["camera"] = {"position": [0.5, 0.3, 3.5], "target": [0, 0, 0], "up": [0, 1, 0],
+                              "fov_deg": 40.0, "near": 0.5, "far": 10.0}
+    weights = np.zeros((len(v), 2), np.float32)
+    upper = v[:, 1] > 0
+    weights[upper, 0], weights[~upper, 1] = 1, 1
+    save_npz(root / "rig" / "rig.npz", rig_meta, rest_vertices=v, faces=f, weights=weights,
+             feature_points=np.array([[0, 1.0, 0], [0, -1.0, 0]]))
+    d = np.zeros((n_frames, 2, 3))
+    d[:, 1, 1] = -0.1 * np.arange(n_frames)                 # the jaw drops
+    h = np.tile(np.eye(4), (n_frames, 1, 1))
+    h[:, 0, 3] = 0.05 * np.arange(n_frames)                 # the head moves right
+    save_npz(root / "ret" / "retarget.npz", {"fps": 25.0, "character": "ball"},
+             displacements=d, head_pose=h)
+    return {"rig": root / "rig", "retarget": root / "ret"}
+
+
+def _ctx(inputs, out: Path, **params) -> ItemContext:
+    out.mkdir(parents=True)
+    return ItemContext(
+        item="render/ball/S0007", stage="render",
+        partition={"character": "ball", "sentence": "S0007"},
+        params={"width": W, "height": H, "contact_tile_width": 32, **params}, inputs=inputs,
+        out_dir=out, sentence={"id": "S0007", "text": "a ball speaks"}, character={"name": "ball"},
+    )
+
+
+def test_run_item_writes_frames_contact_sheet_and_is_byte_identical(tmp_path):
+    inputs = _inputs(tmp_path)
+    a = render.run_item(_ctx(inputs, tmp_path / "a"))
+    render.run_item(_ctx(inputs, tmp_path / "b"))
+    names = sorted(p.name for p in (tmp_path / "a" / "frames").iterdir())
+    assert names == [f"S0007.{i:04d}.exr" for i in range(6)]
+    assert a["n_rendered"] == 6 and a["compression"] == "ZIP"
+    for rel in [*(f"frames/{n}" for n in names), "contact.png", "render.json"]:
+        assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
+    channels, header = exr_io.read_exr(tmp_path / "a" / "frames" / names[3])
+    assert set(channels) == set(gl_render.CHANNELS)
+    assert header["compression"] == "ZIP"
+    assert (header["sentence"], header["character"], header["frame"]) == ("S0007", "ball", 3)
+    assert header["fps"] == 25.0 and header["characterId"] == render.character_id("ball")
+    assert header["view"].dtype == np.float32 and header["projection"].shape == (4, 4)
+    np.testing.assert_allclose(header["worldToNDC"].T, header["projection"] @ header["view"],
+                               rtol=1e-5, atol=1e-6)
+    assert (tmp_path / "a" / "contact.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_run_item_frames_follow_the_head_and_the_camera_in_the_header(tmp_path):
+    inputs = _inputs(tmp_path)
+    render.run_item(_ctx(inputs, tmp_path / "a"))
+    render.run_item(_ctx(inputs, tmp_path / "still", head_motion=False))
+    ch, header = exr_io.read_exr(tmp_path / "a" / "frames" / "S0007.0005.exr")
+    still, _ = exr_io.read_exr(tmp_path / "still" / "frames" / "S0007.0005.exr")
+    cam = gl_render.Camera(view=header["view"].astype(np.float64),
+                           projection=header["projection"].astype(np.float64), width=W, height=H)
+    # The top vertex is moved by the head only (x += 0.25): its pixel and distance agree.
+    top = np.array([[0.25, 1.0, 0.0]])
+    (x, y), = gl_render.project(top, cam)[0]
+    cols = np.flatnonzero(np.isfinite(ch["Z"][int(y) + 1]))
+    still_cols = np.flatnonzero(np.isfinite(still["Z"][int(y) + 1]))
+    assert cols.mean() > still_cols.mean() + 1
+    # Frame 0 has no motion; later frames move right (head) and, below, down (jaw).
+    first, _ = exr_io.read_exr(tmp_path / "a" / "frames" / "S0007.0000.exr")
+    assert not first["motion.X"].any() and not first["motion.Y"].any()
+    covered = np.isfinite(ch["Z"])
+    assert np.median(ch["motion.X"][covered].astype(np.float32)) > 0.3
+
+
+def test_run_item_stride_and_oiio_reader_agree(tmp_path):
+    oiio = pytest.importorskip("OpenImageIO")
+    inputs = _inputs(tmp_path)
+    render.run_item(_ctx(inputs, tmp_path / "all"))
+    render.run_item(_ctx(inputs, tmp_path / "odd", stride=2, compression="PIZ"))
+    names = sorted(p.name for p in (tmp_path / "odd" / "frames").iterdir())
+    assert names == ["S0007.0000.exr", "S0007.0002.exr", "S0007.0004.exr"]
+    full, _ = exr_io.read_exr(tmp_path / "all" / "frames" / "S0007.0002.exr")
+    sparse, header = exr_io.read_exr(tmp_path / "odd" / "frames" / "S0007.0002.exr")
+    assert header["compression"] == "PIZ" and header["frameStride"] == 2
+    for name in gl_render.CHANNELS:                 # motion still refers to frame 1
+        np.testing.assert_array_equal(sparse[name], full[name])
+    inp = oiio.ImageInput.open(str(tmp_path / "odd" / "frames" / "S0007.0002.exr"))
+    try:
+        spec = inp.spec()
+        assert sorted(spec.channelnames) == sorted(gl_render.CHANNELS)
+        assert spec.getattribute("sentence") == "S0007" and spec.getattribute("frame") == 2
+        formats = [str(f) for f in spec.channelformats]
+        for i, name in enumerate(spec.channelnames):
+            pixels = np.squeeze(inp.read_image(0, 0, i, i + 1, formats[i]), -1)
+            np.testing.assert_array_equal(pixels, sparse[name])
+    finally:
+        inp.close()
+
+
+def test_run_item_frames_a_mesh_without_a_manifest_camera(tmp_path):
+    inputs = _inputs(tmp_path, n_frames=2, camera=False)
+    render.run_item(_ctx(inputs, tmp_path / "a"))
+    ch, _ = exr_io.read_exr(tmp_path / "a" / "frames" / "S0007.0000.exr")
+    rows, cols = np.nonzero(np.isfinite(ch["Z"]))
+    assert rows.min() > 0 and cols.min() > 0 and rows.max() < H - 1 and cols.max() < W - 1
+    assert len(rows) > 0.3 * W * H                   # the head fills the frame
+
+
+def test_run_item_rejects_an_unknown_compression(tmp_path):
+    with pytest.raises(StageError, match="compression"):
+        render.run_item(_ctx(_inputs(tmp_path), tmp_path / "a", compression="B44"))
+
+
+def test_context_is_made_once_per_process():
+    assert gl_render.get_context() is gl_render.get_context()
+    assert "renderer" in gl_render.context_info()
