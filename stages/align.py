@@ -78,7 +78,7 @@ class AlignParams:
     padding_s: float = 0.2             # added before and after each detected sentence
     max_offset_ms: float = 1000.0      # search range of the offset, +-
     analysis_rate: float = 1000.0      # rate of the envelopes being correlated (Hz)
-    envelope_smooth_ms: float = 5.0    # Gaussian smoothing of the speech envelope (std)
+    envelope_smooth_ms: float = 3.0    # Gaussian smoothing of the speech envelope (std)
     av_lag_ms: float = 0.0             # known lag of the acoustics behind the mouth, subtracted
     drift_min_duration_s: float = 40.0  # takes shorter than this get no drift estimate
     drift_window_s: float = 15.0
@@ -86,8 +86,8 @@ class AlignParams:
     drift_search_ms: float = 40.0      # local search around the global offset in each window
     drift_min_windows: int = 3
     max_drift_ppm: float = 500.0       # larger estimates are flagged and not applied
-    vad_high: float = 0.55             # speech onset: fraction of the dB range above the floor
-    vad_low: float = 0.4               # region edges: fraction of the dB range above the floor
+    vad_high: float = 0.6              # speech onset: fraction of the dB range above the floor
+    vad_low: float = 0.5               # region edges: fraction of the dB range above the floor
     min_snr_db: float = 15.0           # dB range below which no speech is found
     min_speech_s: float = 0.08         # shorter regions are dropped (clicks)
     merge_gap_s: float = 0.3           # pauses shorter than this never split a sentence
@@ -252,7 +252,7 @@ def mouth_signal(face: np.ndarray, labels: list[str] | tuple[str, ...]) -> np.nd
 
 
 def speech_envelope(audio: np.ndarray, rate: float, *, env_rate: float = 1000.0,
-                    smooth_ms: float = 5.0) -> np.ndarray:
+                    smooth_ms: float = 3.0) -> np.ndarray:
     """Amplitude envelope of speech: RMS of the 80-4000 Hz band, sampled at ``env_rate`` and
     smoothed by a Gaussian of ``smooth_ms`` standard deviation.
 
@@ -508,8 +508,8 @@ def pulse_offset_ms(pulse: np.ndarray, rate: float) -> float | None:
 # --------------------------------------------------------------------------------------------
 # Speech regions and sentences
 
-def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.55,
-                  vad_low: float = 0.4, min_snr_db: float = 15.0, min_speech_s: float = 0.08,
+def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
+                  vad_low: float = 0.5, min_snr_db: float = 15.0, min_speech_s: float = 0.08,
                   merge_gap_s: float = 0.3) -> np.ndarray:
     """Speech regions of an envelope by hysteresis on its level in dB.
 

@@ -12,7 +12,7 @@ parameters:
   padding_s: 0.2              # added before and after each detected sentence (not to manifest ranges)
   max_offset_ms: 1000.0       # offset search range, +-
   analysis_rate: 1000.0       # rate of the correlated envelopes (Hz)
-  envelope_smooth_ms: 5.0     # Gaussian smoothing (std) of the speech envelope
+  envelope_smooth_ms: 3.0     # Gaussian smoothing (std) of the speech envelope
   av_lag_ms: 0.0              # known lag of the sound behind the mouth, subtracted from the estimate
   drift_min_duration_s: 40.0  # shorter takes get no drift estimate
   drift_window_s: 15.0        # windows whose local offsets give the drift
@@ -20,8 +20,8 @@ parameters:
   drift_search_ms: 40.0       # local search around the global offset
   drift_min_windows: 3
   max_drift_ppm: 500.0        # larger estimates are flagged and not applied
-  vad_high: 0.55              # speech onset: share of the take's dB range above its noise floor
-  vad_low: 0.4                # region edges: share of the dB range above the floor
+  vad_high: 0.6               # speech onset: share of the take's dB range above its noise floor
+  vad_low: 0.5                # region edges: share of the dB range above the floor
   min_snr_db: 15.0            # dB range below which the WAV holds no speech
   min_speech_s: 0.08          # shorter regions dropped (clicks)
   merge_gap_s: 0.3            # shorter pauses never split a sentence
