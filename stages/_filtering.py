@@ -34,10 +34,30 @@ def _sos(cutoff_hz: float, rate: float, order: int) -> np.ndarray:
 
 
 def _filt(x: np.ndarray, sos: np.ndarray) -> np.ndarray:
-    """sosfiltfilt along axis 0 with padding shortened for short runs."""
+    """sosfiltfilt along axis 0 with odd padding about a line fitted to each end.
+
+    scipy's odd padding reflects about the end sample itself, which pins the filtered end to
+    that (noisy) sample; reflecting about a least-squares line through the end samples keeps
+    the end's slope without keeping its noise. Short runs get proportionally short padding.
+    """
     n = x.shape[0]
-    default_pad = 3 * (2 * len(sos) + 1 - min((sos[:, 2] == 0).sum(), (sos[:, 5] == 0).sum()))
-    return signal.sosfiltfilt(sos, x, axis=0, padtype="odd", padlen=min(default_pad, n - 1))
+    pad = min(3 * (2 * len(sos) + 1), n - 1)
+    if pad < 1:
+        return x.copy()
+    fit = min(n, max(pad, 10))
+    t = np.arange(fit, dtype=float)
+    design = np.stack([np.ones(fit), t - t.mean()], axis=1)
+    pinv = np.linalg.pinv(design)
+    flat = x.reshape(n, -1)
+    head = pinv @ flat[:fit]
+    tail = pinv @ flat[n - fit :]
+    start = head[0] - head[1] * t.mean()
+    stop = tail[0] + tail[1] * (fit - 1 - t.mean())
+    left = 2 * start - flat[pad:0:-1]
+    right = 2 * stop - flat[n - 2 : n - 2 - pad : -1]
+    ext = np.concatenate([left, flat, right])
+    out = signal.sosfiltfilt(sos, ext, axis=0, padtype=None)
+    return out[pad : pad + n].reshape(x.shape)
 
 
 def lowpass(markers: np.ndarray, rate: float, cutoff_hz: float, *, order: int = 4) -> np.ndarray:
