@@ -346,7 +346,7 @@ def _lens(theta: np.ndarray, half: float) -> np.ndarray:
     return np.sqrt(np.clip(1.0 - (theta / half) ** 2, 0.0, 1.0))
 
 
-def _surface(spec: HeadSpec, theta: np.ndarray, phi: np.ndarray) -> np.ndarray:
+def _surface(spec: HeadSpec, theta: np.ndarray | float, phi: np.ndarray | float) -> np.ndarray:
     """Head surface at parameters ``theta, phi`` (broadcast), shape ``(..., 3)`` cm."""
     theta, phi = np.broadcast_arrays(np.asarray(theta, float), np.asarray(phi, float))
     ax, ay, az = spec.axes

@@ -165,7 +165,8 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
             import trimesh
 
             loaded = trimesh.load(str(path), process=False, force="mesh")
-            vertices, faces = np.asarray(loaded.vertices), np.asarray(loaded.faces)
+            vertices = np.asarray(loaded.vertices)  # type: ignore[attr-defined]
+            faces = np.asarray(loaded.faces)  # type: ignore[attr-defined]
     except InputError:
         raise
     except Exception as exc:  # any parser failure is a bad input file
