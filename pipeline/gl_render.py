@@ -30,6 +30,7 @@ from typing import Any
 
 import numpy as np
 import scipy.sparse
+from numpy.typing import ArrayLike
 
 __all__ = [
     "CHANNELS",
@@ -114,7 +115,7 @@ class Camera:
         return -r.T @ t
 
 
-def look_at(position: Sequence[float], target: Sequence[float], up: Sequence[float]) -> np.ndarray:
+def look_at(position: ArrayLike, target: ArrayLike, up: ArrayLike) -> np.ndarray:
     """(4, 4) view matrix of a camera at ``position`` looking at ``target`` (OpenGL: -Z forward)."""
     eye = np.asarray(position, dtype=np.float64)
     forward = np.asarray(target, dtype=np.float64) - eye
@@ -254,7 +255,7 @@ def get_context() -> Any:
     if ctx is None:
         import moderngl
 
-        ctx = moderngl.create_context(standalone=True, backend="egl", require=330)
+        ctx = moderngl.create_context(standalone=True, backend="egl", require=330)  # type: ignore[arg-type]
         _CONTEXTS.clear()           # contexts inherited through fork are not ours to use
         _CONTEXTS[pid] = ctx
     return ctx
@@ -394,7 +395,7 @@ class Renderer:
             "N.X": normal[..., 0], "N.Y": normal[..., 1], "N.Z": normal[..., 2],
             "motion.X": aux[..., 0], "motion.Y": aux[..., 1],
         }
-        channels = {name: a.astype(np.float16) for name, a in out.items()}
+        channels: dict[str, np.ndarray] = {name: a.astype(np.float16) for name, a in out.items()}
         channels["Z"] = z
         channels["id"] = aux[..., 2].astype(np.uint32)
         return {name: channels[name] for name in CHANNELS}

@@ -126,7 +126,7 @@ def resample_motion(
         raise ValueError(f"`head_pose` must have shape ({len(d)}, 4, 4), got {np.shape(head_pose)}")
     if math.isclose(source_fps, fps, rel_tol=1e-9):
         return d, None if head_pose is None else np.asarray(head_pose, dtype=np.float64)
-    n_out = int(math.floor((len(d) - 1) * fps / source_fps + 1e-9)) + 1
+    n_out = math.floor((len(d) - 1) * fps / source_fps + 1e-9) + 1
     t = np.arange(n_out) * (source_fps / fps)          # in source frames
     i0 = np.minimum(np.floor(t).astype(np.int64), len(d) - 1)
     i1 = np.minimum(i0 + 1, len(d) - 1)

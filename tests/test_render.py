@@ -277,6 +277,7 @@ def test_run_item_frames_follow_the_head_and_the_camera_in_the_header(tmp_path):
     cols = np.flatnonzero(np.isfinite(ch["Z"][int(y) + 1]))
     still_cols = np.flatnonzero(np.isfinite(still["Z"][int(y) + 1]))
     assert cols.mean() > still_cols.mean() + 1
+    assert cols.min() <= x <= cols.max() + 1
     # Frame 0 has no motion; later frames move right (head) and, below, down (jaw).
     first, _ = exr_io.read_exr(tmp_path / "a" / "frames" / "S0007.0000.exr")
     assert not first["motion.X"].any() and not first["motion.Y"].any()
