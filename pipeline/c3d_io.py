@@ -308,6 +308,9 @@ def _walk_parameters(data: bytes, *, endian: str = "<") -> tuple[list[_Record], 
         raise ValueError(f"parameter section pointer (block {data[0]}) lies outside the file")
     n_blocks = data[start + 2]
     end = min(len(data), start + max(n_blocks, 1) * 512)
+    data_start = (struct.unpack_from("<h", data, 16)[0] - 1) * 512  # header already Intel
+    if start < data_start < end:  # read_NOTworking2.c3d claims more blocks than it has
+        end = data_start
     section = data[start:end]
     records: list[_Record] = []
     notes: list[str] = []
@@ -419,7 +422,6 @@ def _rebuild_file(
     """A whole file with a re-serialised parameter section, the data blocks moved to follow it,
     and the header's and POINT:DATA_START's data-start pointers updated."""
     start = _param_start(data)
-    old_blocks = data[start + 2]
     old_data_start = (struct.unpack_from("<h", data, 16)[0] - 1) * 512
     body = _encode_records(records, omit_description=omit_description)
     n_blocks = -(-(len(body) + 4) // 512)
@@ -432,8 +434,6 @@ def _rebuild_file(
     section += bytes(n_blocks * 512 - len(section))
     header = bytearray(data[:start])
     struct.pack_into("<h", header, 16, new_data_block)
-    if old_data_start < start + old_blocks * 512:
-        old_data_start = start + old_blocks * 512
     return bytes(header) + section + data[old_data_start:]
 
 

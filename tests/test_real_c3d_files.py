@@ -1,0 +1,185 @@
+"""Every real C3D file in ``shared/data/c3d`` loads with the right figures or fails clearly.
+
+Figures come from ``shared/data/README.md``; the ``c3d`` package is an independent oracle where
+it reads the file. All reads go through :func:`read_c3d_isolated`, so that a crashing file cannot
+take the test process down.
+"""
+
+from __future__ import annotations
+
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline import c3d_io
+from pipeline.c3d_io import normalise_label, read_c3d_isolated
+from pipeline.errors import InputError
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "c3d"
+
+# file -> (frames, points, rate, gap share, analog channels, analog rate)
+LOADS = {
+    "Vicon.c3d": (580, 51, 100.0, 0.0103, 38, 2000.0),
+    "Qualisys.c3d": (340, 55, 200.0, 0.0, 69, 2000.0),
+    "BTS.c3d": (675, 22, 100.0, 0.5159, 44, 1000.0),
+    "Optotrak.c3d": (29, 54, 30.0, 0.0377, 0, 0.0),
+    "read_NOTworking2.c3d": (670, 23, 25.0, 0.0, 0, 0.0),
+    "Eb015pi.c3d": (450, 26, 50.0, 0.0193, 16, 200.0),
+    "Eb015vr.c3d": (450, 26, 50.0, 0.0193, 16, 200.0),
+    "sgi_real.c3d": (89, 36, 50.0, 0.0712, 16, 200.0),
+    "golf.c3d": (137, 21, 200.0, 0.0, 0, 0.0),
+    "bigparlove.c3d": (323, 205, 200.0, 0.0174, 30, 1000.0),
+    "128analogchannels.c3d": (4038, 10, 160.0, 0.0, 128, 160.0),
+    "MyCube.c3d": (1, 14, 50.0, 0.0, 0, 0.0),
+}
+FAILS = {
+    "bad_parameter_section.c3d": "corrupt parameter section",
+    "Empty.c3d": "empty file (0 bytes)",
+}
+# files the c3d package reads (bigparlove: "Parameter already exists with key MARKERDIAMETER")
+ORACLE = sorted(set(LOADS) - {"bigparlove.c3d"})
+
+pytestmark = pytest.mark.skipif(not DATA.is_dir(), reason=f"real C3D files not found at {DATA}")
+
+
+def test_every_file_in_the_folder_is_covered():
+    assert sorted(p.name for p in DATA.glob("*.c3d")) == sorted({*LOADS, *FAILS})
+
+
+@pytest.fixture(scope="module")
+def loaded():
+    cache: dict[str, c3d_io.C3DData] = {}
+
+    def get(name: str) -> c3d_io.C3DData:
+        if name not in cache:
+            cache[name] = read_c3d_isolated(DATA / name)
+        return cache[name]
+
+    return get
+
+
+@pytest.mark.parametrize("name", sorted(LOADS))
+def test_file_loads_with_the_known_figures(loaded, name):
+    frames, points, rate, gap, channels, analog_rate = LOADS[name]
+    data = loaded(name)
+    assert data.markers.shape == (frames, points, 3)
+    assert data.valid.shape == (frames, points)
+    assert data.rate == rate
+    assert data.gap_share == pytest.approx(gap, abs=1e-3)
+    assert data.analogs.shape[0] == channels
+    assert data.analog_rate == analog_rate
+    assert len(data.labels) == len(data.original_labels) == points
+    assert len(set(data.labels)) == points
+    assert np.isnan(data.markers[~data.valid]).all()
+    assert np.isfinite(data.markers[data.valid]).all()
+    assert data.units == "mm"
+
+
+@pytest.mark.parametrize("name", sorted(FAILS))
+def test_file_fails_with_a_clear_message(name):
+    with pytest.raises(InputError) as info:
+        read_c3d_isolated(DATA / name)
+    assert FAILS[name] in info.value.reason
+    assert info.value.file == str(DATA / name)
+
+
+def _oracle(name: str) -> tuple[np.ndarray, np.ndarray, list[str], float, np.ndarray]:
+    c3d = pytest.importorskip("c3d")
+    with open(DATA / name, "rb") as fh, warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "No analog data found in file."
+        reader = c3d.Reader(fh)
+        frames = list(reader.read_frames())
+        labels = [str(x) for x in reader.point_labels]
+        rate = float(reader.point_rate)
+        offsets = reader.get("ANALOG").get("OFFSET") if reader.get("ANALOG") else None
+        offsets = offsets.int16_array if offsets is not None else np.zeros(0)
+    points = np.array([p for _, p, _ in frames])
+    has_analogs = frames and np.ndim(frames[0][2]) == 2 and np.size(frames[0][2])
+    analogs = np.concatenate([a for _, _, a in frames], axis=1) if has_analogs else np.zeros((0, 0))
+    return points, analogs, labels, rate, np.asarray(offsets)
+
+
+@pytest.mark.parametrize("name", ORACLE)
+def test_values_labels_and_rate_agree_with_the_c3d_package(loaded, name):
+    points, analogs, labels, rate, offsets = _oracle(name)
+    data = loaded(name)
+    xyz = points[:, :, :3].copy()
+    if name == "golf.c3d":
+        # every residual is -1: the c3d package calls all missing; we take the coordinates,
+        # which are metres although the file says mm
+        np.testing.assert_allclose(data.markers, xyz * 1000.0, rtol=1e-6)
+    else:
+        xyz[points[:, :, 3] < 0] = np.nan
+        np.testing.assert_array_equal(data.valid, ~np.isnan(xyz[:, :, 0]))
+        # integer files: the two readers round the scaled value differently (< 1e-3 mm)
+        np.testing.assert_allclose(data.markers, xyz, rtol=0, atol=1e-3, equal_nan=True)
+    n = data.markers.shape[1]
+    assert data.labels == [normalise_label(x) for x in labels[:n]]
+    assert data.rate == rate
+    if data.analogs.size:
+        keep = np.ones(analogs.shape[0], bool)
+        if name == "128analogchannels.c3d":
+            # ANALOG:FORMAT UNSIGNED with negative OFFSET entries: ezc3d and the c3d package
+            # disagree on those channels (int16 vs uint16 offsets); compare the others
+            keep = offsets[: analogs.shape[0]] >= 0
+        np.testing.assert_allclose(data.analogs[keep], analogs[keep], rtol=1e-6, atol=1e-9)
+
+
+def test_subject_prefixes_and_spaces_are_normalised(loaded):
+    vicon = loaded("Vicon.c3d")
+    assert vicon.original_labels[0] == "boite:gauche_ext" and vicon.labels[0] == "GAUCHE_EXT"
+    bts = loaded("BTS.c3d")
+    assert "r should" in bts.original_labels and "R_SHOULD" in bts.labels
+
+
+def test_intel_integer_and_dec_real_files_hold_the_same_recording(loaded):
+    pi, vr = loaded("Eb015pi.c3d"), loaded("Eb015vr.c3d")
+    np.testing.assert_array_equal(pi.valid, vr.valid)
+    np.testing.assert_allclose(pi.markers, vr.markers, atol=1e-3, equal_nan=True)
+    np.testing.assert_allclose(pi.analogs, vr.analogs, atol=1e-9)
+
+
+def test_golf_conventions_are_reported(loaded):
+    golf = loaded("golf.c3d")
+    text = " | ".join(golf.warnings)
+    assert "every residual is negative" in text
+    assert "looks like metres" in text
+    assert golf.valid.all()
+
+
+def test_sgi_file_is_converted_and_reported(loaded):
+    sgi = loaded("sgi_real.c3d")
+    assert any("SGI/MIPS" in w for w in sgi.warnings)
+    assert sgi.labels[:3] == ["RFT1", "RFT2", "RFT3"]
+
+
+def test_header_overstating_frames_is_reported(loaded):
+    assert any("announces 1149 frames" in w for w in loaded("Optotrak.c3d").warnings)
+
+
+def test_qualisys_first_frame_is_the_header_s(loaded):
+    assert loaded("Qualisys.c3d").first_frame == 705
+
+
+@pytest.mark.parametrize("name", sorted(set(LOADS) - {"sgi_real.c3d"}))
+def test_rebuilding_the_parameter_section_keeps_every_value(tmp_path, loaded, name):
+    data = (DATA / name).read_bytes()
+    records, notes = c3d_io._walk_parameters(data)
+    assert notes == []
+    path = tmp_path / name
+    path.write_bytes(c3d_io._rebuild_file(data, records, processor=data[(data[0] - 1) * 512 + 3]))
+    again, original = read_c3d_isolated(path), loaded(name)
+    np.testing.assert_array_equal(again.markers, original.markers)
+    np.testing.assert_array_equal(again.analogs, original.analogs)
+    assert again.labels == original.labels
+
+
+@pytest.mark.slow
+def test_ezc3d_crash_is_contained_and_named():
+    # ezc3d's lenient mode dies with SIGSEGV on this file (after about a minute)
+    with pytest.raises(InputError, match=r"ezc3d crashed \(SIGSEGV\)"):
+        read_c3d_isolated(
+            DATA / "bad_parameter_section.c3d", ignore_bad_formatting=True, timeout_s=600
+        )
