@@ -1,0 +1,194 @@
+"""stages.ingest and pipeline.inspect: marker matching, raw.npz as INTERFACES.md says, errors."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pipeline.artifact_io import load_npz
+from pipeline.c3d_io import read_c3d, write_c3d
+from pipeline.errors import InputError
+from pipeline.inspect import format_inspection, inspect_path
+from pipeline.item import ItemContext
+from pipeline.markerset import LABELS
+from pipeline.wav_io import read_wav, write_wav
+from stages.ingest import RawTake, ingest_take, run_item
+
+RATE = 100.0
+AUDIO_RATE = 16000
+
+
+def _markers(frames: int, labels: list[str], seed: int = 0) -> np.ndarray:
+    """Each marker's x coordinate encodes its index in ``labels``: easy to check an order."""
+    rng = np.random.default_rng(seed)
+    out = rng.normal(scale=2.0, size=(frames, len(labels), 3)) + 500.0
+    out[:, :, 0] = 1000.0 + 10.0 * np.arange(len(labels))[None, :]
+    return out
+
+
+def _files(tmp_path: Path, file_labels: list[str], *, frames: int = 50, gaps: bool = True):
+    markers = _markers(frames, file_labels)
+    if gaps:
+        markers[5:9, 2] = np.nan
+    c3d = tmp_path / "take.c3d"
+    write_c3d(c3d, markers, file_labels, RATE)
+    wav = tmp_path / "take.wav"
+    t = np.arange(int(frames / RATE * AUDIO_RATE)) / AUDIO_RATE
+    write_wav(wav, 0.3 * np.sin(2 * np.pi * 220 * t), AUDIO_RATE)
+    return c3d, wav, markers
+
+
+def test_markers_are_reordered_into_the_marker_set_order(tmp_path):
+    canon = list(LABELS)
+    shuffled = [canon[i] for i in np.random.default_rng(1).permutation(len(canon))]
+    file_labels = [f"actor01:{x}" for x in shuffled]
+    c3d, wav, markers = _files(tmp_path, file_labels)
+    raw = ingest_take(read_c3d(c3d), read_wav(wav), labels=canon)
+    assert isinstance(raw, RawTake)
+    assert raw.labels == tuple(canon)
+    for i, label in enumerate(canon):
+        j = shuffled.index(label)
+        np.testing.assert_allclose(raw.markers[:, i], markers[:, j], atol=1e-3, equal_nan=True)
+    assert raw.file_labels == tuple(f"actor01:{x}" for x in canon)
+    assert raw.gap_share == pytest.approx(4 / (50 * 37))
+    assert raw.audio.dtype == np.float32 and raw.audio_rate == AUDIO_RATE
+
+
+def test_missing_markers_are_named(tmp_path):
+    labels = ["HEAD_FL", "HEAD_FR", "CHIN", "NOSE_TIP"]
+    c3d, wav, _ = _files(tmp_path, ["HEAD_FL", "CHIN", "NOSE_TIP"])
+    with pytest.raises(InputError, match=r"missing markers \[HEAD_FR\]") as info:
+        ingest_take(read_c3d(c3d), read_wav(wav), labels=labels, c3d_file=c3d, take="T007")
+    assert info.value.take == "T007" and info.value.file == str(c3d)
+
+
+def test_unexpected_markers_are_an_error_unless_allowed(tmp_path):
+    labels = ["HEAD_FL", "CHIN", "NOSE_TIP"]
+    c3d, wav, markers = _files(tmp_path, ["HEAD_FL", "CHIN", "Wand:Tip", "NOSE_TIP"])
+    data, audio = read_c3d(c3d), read_wav(wav)
+    with pytest.raises(InputError, match=r"unexpected markers \[Wand:Tip\]"):
+        ingest_take(data, audio, labels=labels)
+    raw = ingest_take(data, audio, labels=labels, allow_extra_markers=True)
+    np.testing.assert_allclose(raw.markers[:, 2], markers[:, 3], atol=1e-3)
+    assert any("Wand:Tip" in w for w in raw.warnings)
+
+
+def test_label_map_renames_file_labels(tmp_path):
+    labels = ["HEAD_FL", "CHIN", "NOSE_TIP"]
+    c3d, wav, markers = _files(tmp_path, ["Head FL", "chin", "Nose"], gaps=False)
+    raw = ingest_take(read_c3d(c3d), read_wav(wav), labels=labels, label_map={"Nose": "NOSE_TIP"})
+    np.testing.assert_allclose(raw.markers, markers, atol=1e-3)
+
+
+def test_two_markers_mapped_to_one_label_are_an_error(tmp_path):
+    c3d, wav, _ = _files(tmp_path, ["A", "B", "C"])
+    with pytest.raises(InputError, match="more than once"):
+        ingest_take(read_c3d(c3d), read_wav(wav), labels=["A", "C"], label_map={"B": "A"})
+
+
+def test_bad_labels_argument_is_a_value_error(tmp_path):
+    c3d, wav, _ = _files(tmp_path, ["A", "B", "C"])
+    with pytest.raises(ValueError, match="`labels`"):
+        ingest_take(read_c3d(c3d), read_wav(wav), labels=["A", "A"])
+
+
+def _ctx(tmp_path: Path, c3d: Path, wav: Path, **params) -> ItemContext:
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    return ItemContext(
+        item="ingest/T001",
+        stage="ingest",
+        partition={"take": "T001"},
+        params={"allow_extra_markers": False, "label_map": {}, "isolate": True, **params},
+        inputs={"c3d": c3d, "wav": wav},
+        out_dir=out,
+        markerset={"labels": list(LABELS)},
+        take={"id": "T001", "c3d": str(c3d), "wav": str(wav), "sentences": ["S0001"]},
+    )
+
+
+@pytest.mark.parametrize("isolate", [True, False])
+def test_run_item_writes_raw_npz_as_the_interfaces_say(tmp_path, isolate):
+    c3d, wav, markers = _files(tmp_path, list(LABELS))
+    summary = run_item(_ctx(tmp_path, c3d, wav, isolate=isolate))
+    arrays, meta = load_npz(tmp_path / "out" / "raw.npz")
+    assert set(arrays) == {"markers", "valid", "analogs", "audio"}
+    assert arrays["markers"].shape == (50, 37, 3) and arrays["markers"].dtype == np.float64
+    assert arrays["valid"].dtype == bool and arrays["valid"].shape == (50, 37)
+    assert arrays["analogs"].shape == (0, 0)
+    assert arrays["audio"].dtype == np.float32 and arrays["audio"].ndim == 1
+    np.testing.assert_allclose(arrays["markers"], markers, atol=1e-3, equal_nan=True)
+    required = {"labels", "rate", "units", "frames", "analog_rate", "analog_labels",
+                "audio_rate", "audio_channels", "c3d", "wav", "first_frame"}
+    assert required <= set(meta)
+    assert meta["labels"] == list(LABELS) and meta["units"] == "mm" and meta["rate"] == RATE
+    assert meta["frames"] == 50 and meta["audio_rate"] == AUDIO_RATE
+    assert meta["audio_channels"] == 1 and meta["c3d"] == str(c3d) and meta["first_frame"] == 1
+    assert summary["frames"] == 50 and summary["rate"] == RATE
+    assert summary["duration_s"] == pytest.approx(0.5)
+    assert summary["audio_duration_s"] == pytest.approx(0.5)
+    assert summary["gap_share"] == pytest.approx(4 / (50 * 37))
+
+
+def test_run_item_errors_name_the_take_and_the_file(tmp_path):
+    c3d, _, _ = _files(tmp_path, list(LABELS))
+    empty = tmp_path / "empty.wav"
+    empty.write_bytes(b"")
+    with pytest.raises(InputError, match="empty file") as info:
+        run_item(_ctx(tmp_path, c3d, empty))
+    assert info.value.take == "T001" and info.value.file == str(empty)
+    broken = tmp_path / "broken.c3d"
+    broken.write_bytes(b"not a c3d at all" * 64)
+    with pytest.raises(InputError, match="not a C3D file") as info:
+        run_item(_ctx(tmp_path, broken, tmp_path / "take.wav"))
+    assert info.value.take == "T001" and info.value.file == str(broken)
+
+
+# --- wav_io ------------------------------------------------------------------------------------
+
+
+def test_wav_round_trip_and_errors(tmp_path):
+    stereo = np.stack([np.linspace(-0.5, 0.5, 800), np.zeros(800)], axis=1)
+    path = tmp_path / "a.wav"
+    write_wav(path, stereo, 8000, subtype="FLOAT")
+    wav = read_wav(path)
+    assert wav.audio.shape == (800, 2) and wav.channels == 2 and wav.subtype == "FLOAT"
+    np.testing.assert_allclose(wav.audio, stereo, atol=1e-7)
+    assert wav.duration_s == pytest.approx(0.1)
+    (tmp_path / "e.wav").write_bytes(b"")
+    (tmp_path / "g.wav").write_bytes(b"RIFF" + bytes(100))
+    import soundfile as sf
+
+    sf.write(tmp_path / "z.wav", np.zeros(0), 8000)
+    for name, message in [("e.wav", "empty file"), ("g.wav", "not a readable audio file"),
+                          ("z.wav", "no samples"), ("missing.wav", "file not found")]:
+        with pytest.raises(InputError, match=message):
+            read_wav(tmp_path / name)
+    with pytest.raises(ValueError, match="`subtype`"):
+        write_wav(path, stereo, 8000, subtype="MP3")
+
+
+# --- inspect -----------------------------------------------------------------------------------
+
+
+def test_inspect_c3d_wav_and_a_broken_file(tmp_path):
+    c3d, wav, _ = _files(tmp_path, ["s:A", "B", "C"])
+    info = inspect_path(c3d)
+    assert info["kind"] == "c3d" and info["labels"] == ["A", "B", "C"]
+    assert info["frames"] == 50 and info["rate"] == RATE and info["points"] == 3
+    assert info["gap_share_per_marker"]["C"] == pytest.approx(4 / 50)
+    assert info["analog_channels"] == 0 and info["first_frame"] == 1
+    text = format_inspection(info)
+    assert "3 markers, 50 frames at 100 Hz" in text and "C 8%" in text
+
+    audio = inspect_path(wav)
+    assert audio["kind"] == "audio" and audio["rate"] == AUDIO_RATE and audio["channels"] == 1
+    assert audio["duration_s"] == pytest.approx(0.5)
+    assert "16000 Hz" in format_inspection(audio)
+
+    bad = tmp_path / "bad.c3d"
+    bad.write_bytes(b"")
+    assert inspect_path(bad) == {"error": "empty file (0 bytes)", "file": str(bad)}
+    assert "cannot be used: empty file" in format_inspection(inspect_path(bad))
