@@ -25,6 +25,7 @@ import soundfile as sf
 from pipeline import usd_io
 from pipeline.artifact_io import load_npz, save_json
 from pipeline.errors import InputError
+from stages.usd_rig import STATIC_JOINT
 
 __all__ = ["anim_layer", "deform_stored", "run_item", "sentence_stage"]
 
@@ -143,6 +144,9 @@ def run_item(ctx: Any) -> dict:
     try:
         arrays, meta = load_npz(retarget_path)
         displacements = arrays["displacements"]
+        if len(rig.joints) == displacements.shape[1] + 1 and rig.joints[-1] == STATIC_JOINT:
+            # The rig layer carries the static skull joint: it stays at rest.
+            displacements = np.concatenate([displacements, np.zeros_like(displacements[:, :1])], axis=1)
     except (OSError, ValueError, KeyError) as exc:
         raise InputError(retarget_path, f"cannot read: {exc}", take=take) from exc
     fps = float(meta.get("fps", ctx.params.get("fps", 25.0)))

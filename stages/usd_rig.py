@@ -23,7 +23,9 @@ from pipeline import usd_io
 from pipeline.artifact_io import load_npz
 from pipeline.errors import InputError
 
-__all__ = ["rig_layer", "run_item", "stored_weights"]
+__all__ = ["STATIC_JOINT", "rig_layer", "run_item", "stored_weights"]
+
+STATIC_JOINT = "static_skull"   # the joint of the rig's rigid region: never moves
 
 
 def rig_layer(
@@ -117,6 +119,16 @@ def run_item(ctx: Any) -> dict:
     missing = {"rest_vertices", "faces", "feature_points", "weights"} - set(arrays)
     if missing:
         raise InputError(rig_path, f"missing arrays {sorted(missing)}")
+    weights, feature_points = arrays["weights"], arrays["feature_points"]
+    feature_names = list(meta.get("feature_names") or [f"fp{i:02d}" for i in range(len(feature_points))])
+    static = arrays.get("static_weight")
+    if static is not None and float(np.max(static, initial=0.0)) > 0.0:
+        # The rig's rigid skull is an implicit static joint (rows of ``weights`` sum to 1 minus
+        # ``static_weight``). UsdSkel does not renormalise, so it becomes a real joint that never
+        # moves: the animation layer keeps it at rest.
+        weights = np.concatenate([weights, static[:, None].astype(weights.dtype)], axis=1)
+        feature_points = np.concatenate([feature_points, arrays["rest_vertices"].mean(axis=0)[None]])
+        feature_names.append(STATIC_JOINT)
     character = meta.get("character") or ctx.partition.get("character")
     color = (ctx.character or {}).get("display_color") or ctx.params.get(
         "display_color", (0.8, 0.7, 0.6)
@@ -124,10 +136,9 @@ def run_item(ctx: Any) -> dict:
     max_inf = ctx.params.get("max_influences")
     try:
         rig = rig_layer(
-            arrays["rest_vertices"], arrays["faces"], arrays["feature_points"],
-            arrays["weights"], character=character,
-            feature_names=meta.get("feature_names")
-            or [f"fp{i:02d}" for i in range(len(arrays["feature_points"]))],
+            arrays["rest_vertices"], arrays["faces"], feature_points,
+            weights, character=character,
+            feature_names=feature_names,
             up_axis=str(meta.get("up_axis", "Y")).upper(),
             meters_per_unit=float(meta.get("meters_per_unit", 0.01)),
             max_influences=None if max_inf is None else int(max_inf),
@@ -137,7 +148,7 @@ def run_item(ctx: Any) -> dict:
     except ValueError as exc:
         raise InputError(rig_path, str(exc)) from exc
     out = usd_io.write_rig_layer(Path(ctx.out_dir) / f"rig.{fmt}", rig)
-    weight_error = float(np.abs(stored_weights(rig) - arrays["weights"]).sum(axis=1).max())
+    weight_error = float(np.abs(stored_weights(rig) - weights).sum(axis=1).max())
     findings = usd_io.validate(out)
     return {
         "file": out.name,
