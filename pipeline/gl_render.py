@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import math
 import os
+import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -82,19 +83,19 @@ in vec3 v_cam;
 in vec3 v_normal;
 in vec4 v_clip;
 in vec4 v_prev_clip;
-layout(location = 0) out vec4 o_color;
-layout(location = 1) out vec4 o_normal;
-layout(location = 2) out vec4 o_aux;
+layout(location = 0) out vec4 o_color;    // RGBA16F: R, G, B, A
+layout(location = 1) out vec4 o_normal;   // RGBA16F: N.X, N.Y, N.Z, motion.X
+layout(location = 2) out vec4 o_aux;      // RGBA32F: distance, id, motion.Y, 1
 void main() {
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;
     float lambert = max(dot(n, light_dir), 0.0);
     o_color = vec4(albedo * (ambient + (1.0 - ambient) * lambert), 1.0);
-    o_normal = vec4(n, length(v_cam));
     vec2 cur = v_clip.xy / v_clip.w;
     vec2 prev = v_prev_clip.xy / v_prev_clip.w;
     vec2 motion = 0.5 * (cur - prev) * viewport;
-    o_aux = vec4(motion.x, -motion.y, object_id, 1.0);
+    o_normal = vec4(n, motion.x);
+    o_aux = vec4(length(v_cam), object_id, -motion.y, 1.0);
 }
 """
 
@@ -267,6 +268,20 @@ def context_info() -> dict[str, str]:
     return {k.split("_", 1)[1].lower(): str(info[k]) for k in ("GL_VENDOR", "GL_RENDERER", "GL_VERSION")}
 
 
+class _Clock:
+    """Adds the seconds since the previous call to ``timings[name]`` (no-op without a dict)."""
+
+    def __init__(self, timings: dict[str, float] | None):
+        self.timings = timings
+        self.last = time.perf_counter()
+
+    def __call__(self, name: str) -> None:
+        if self.timings is not None:
+            now = time.perf_counter()
+            self.timings[name] = self.timings.get(name, 0.0) + now - self.last
+            self.last = now
+
+
 class Renderer:
     """Renders one mesh topology at one resolution; reuse it for every frame of a sentence.
 
@@ -324,10 +339,13 @@ class Renderer:
             index_buffer=self._ibo,
             index_element_size=4,
         )
-        self._targets = [ctx.texture((width, height), 4, dtype="f4") for _ in range(3)]
+        # Half-float targets for the half channels: the driver converts while it writes, and
+        # the readback moves half the bytes.
+        self._dtypes = ("f2", "f2", "f4")
+        self._targets = [ctx.texture((width, height), 4, dtype=dt) for dt in self._dtypes]
         self._depth = ctx.depth_renderbuffer((width, height))
         self._fbo = ctx.framebuffer(color_attachments=self._targets, depth_attachment=self._depth)
-        self._read = [np.empty((height, width, 4), np.float32) for _ in range(3)]
+        self._read = [np.empty((height, width, 4), np.dtype(dt)) for dt in self._dtypes]
         self._moderngl = moderngl
 
     def render(
@@ -337,6 +355,7 @@ class Renderer:
         *,
         previous: np.ndarray | None = None,
         object_id: int = 1,
+        timings: dict[str, float] | None = None,
     ) -> dict[str, np.ndarray]:
         """Every channel of one frame (see the module docstring).
 
@@ -350,6 +369,8 @@ class Renderer:
             The previous frame's positions; None (frame 0): no motion.
         object_id : int
             In ``[1, 2**24)`` (exact as a float32 on the GPU).
+        timings : dict, optional
+            Accumulates seconds under ``normals``, ``upload``, ``draw_readback``, ``convert``.
 
         Returns
         -------
@@ -368,37 +389,42 @@ class Renderer:
             )
         if not 1 <= int(object_id) < 2**24:
             raise ValueError(f"`object_id` must be in [1, 2**24), got {object_id}")
+        clock = _Clock(timings)
+        normals = self._normals(v)
+        clock("normals")
         self._vbo_pos.write(v.tobytes())
         self._vbo_prev.write(p.tobytes())
-        self._vbo_normal.write(self._normals(v).tobytes())
+        self._vbo_normal.write(normals.tobytes())
         self._prog["view"].write(camera.view.T.astype(np.float32).tobytes())
         self._prog["proj"].write(camera.projection.T.astype(np.float32).tobytes())
         self._prog["object_id"].value = float(object_id)
 
+        clock("upload")
         ctx = self._ctx
         self._fbo.use()
         ctx.viewport = (0, 0, self.width, self.height)
         ctx.enable_only(self._moderngl.DEPTH_TEST)
         self._fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
         self._vao.render(self._moderngl.TRIANGLES)
-        for i, buf in enumerate(self._read):
-            self._fbo.read_into(buf, components=4, attachment=i, dtype="f4")
-        return self._channels()
+        for i, (buf, dt) in enumerate(zip(self._read, self._dtypes, strict=True)):
+            self._fbo.read_into(buf, components=4, attachment=i, dtype=dt)
+        clock("draw_readback")
+        channels = self._channels()
+        clock("convert")
+        return channels
 
     def _channels(self) -> dict[str, np.ndarray]:
         # GL's row 0 is the bottom: flip while splitting the interleaved targets.
         color, normal, aux = (buf[::-1] for buf in self._read)
         covered = color[..., 3] > 0
-        z = np.where(covered, normal[..., 3], np.float32(np.inf)).astype(np.float32)
-        out = {
+        split = {
             "R": color[..., 0], "G": color[..., 1], "B": color[..., 2], "A": color[..., 3],
+            "Z": np.where(covered, aux[..., 0], np.float32(np.inf)).astype(np.float32),
             "N.X": normal[..., 0], "N.Y": normal[..., 1], "N.Z": normal[..., 2],
-            "motion.X": aux[..., 0], "motion.Y": aux[..., 1],
+            "motion.X": normal[..., 3], "motion.Y": aux[..., 2].astype(np.float16),
+            "id": aux[..., 1].astype(np.uint32),
         }
-        channels: dict[str, np.ndarray] = {name: a.astype(np.float16) for name, a in out.items()}
-        channels["Z"] = z
-        channels["id"] = aux[..., 2].astype(np.uint32)
-        return {name: channels[name] for name in CHANNELS}
+        return {name: np.ascontiguousarray(split[name]) for name in CHANNELS}
 
     def release(self) -> None:
         """Free the GL objects (the context stays for the next renderer)."""

@@ -172,7 +172,7 @@ def render_frames(
         Increasing frame indices into ``displacements``; default every frame.
     object_id : int
     timings : dict, optional
-        Accumulates seconds under ``"deform"`` and ``"render"``.
+        Accumulates seconds under ``"deform"`` and ``"render"`` (and the renderer's parts).
     """
     import time
 
@@ -198,7 +198,7 @@ def render_frames(
                 prev = posed[row[int(f) - 1]] if f > 0 else None
                 t1 = time.perf_counter()
                 channels = renderer.render(posed[row[int(f)]], camera, previous=prev,
-                                           object_id=object_id)
+                                           object_id=object_id, timings=t)
                 t["render"] = t.get("render", 0.0) + time.perf_counter() - t1
                 yield int(f), channels
 
