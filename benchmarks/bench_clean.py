@@ -88,7 +88,7 @@ def _errors(out, truth, events, length):
 
 def bench_sample(n_takes: int, rng: np.random.Generator):
     table: dict[tuple[str, float, str], list[np.ndarray]] = {}
-    jitter, head_rms, frames, seconds, cutoffs = [], [], 0, 0.0, []
+    jitter, face_jitter, head_rms, frames, seconds, cutoffs = [], [], [], 0, 0.0, []
     for k in range(n_takes):
         texts = [PAPER_SENTENCES[(k + j) % 10] for j in range(1 + k % 3)]
         take = make_take(texts, seed=0, take_index=k, offset_ms=0.0)
@@ -110,9 +110,14 @@ def bench_sample(n_takes: int, rng: np.random.Generator):
                     still = _still(truth, rate)
                     dev = (res.markers - truth)[still & ~gaps]
                     jitter.append(dev.reshape(-1, 3))
+                    face_truth = take["face_clean"]
+                    face = _align_face(res.face, face_truth)
+                    fstill = _still(face_truth, rate) & ~gaps
+                    face_jitter.append((face - face_truth)[fstill].reshape(-1, 3))
                 for name, e in _errors(out, truth, events, length).items():
                     table.setdefault((method, gap_s, name), []).extend(e)
     jit = np.concatenate(jitter)
+    fjit = np.concatenate(face_jitter)
     raw_jit = 0.15
     return table, {
         "frames_per_s": frames / seconds,
@@ -120,8 +125,19 @@ def bench_sample(n_takes: int, rng: np.random.Generator):
         "jitter_rms_mm_per_axis": float(np.sqrt(np.mean(jit**2))),
         "jitter_raw_mm_per_axis": raw_jit,
         "still_samples": int(jit.shape[0]),
+        "face_jitter_rms_mm_per_axis": float(np.sqrt(np.mean(fjit**2))),
+        "face_still_samples": int(fjit.shape[0]),
         "head_rms_mm": float(np.sqrt(np.mean(np.concatenate(head_rms) ** 2))),
     }
+
+
+def _align_face(face, face_truth):
+    """Our head frame (the neutral pose) onto the generator's (between the ears): one rigid fit
+    over every finite sample of the take."""
+    ok = np.isfinite(face).all(axis=2)
+    a, b = face[ok], face_truth[ok]
+    rot, trans, _ = _gapfill.kabsch(a, b[None], np.ones((1, a.shape[0])))
+    return face @ rot[0].T + trans[0]
 
 
 def _still(truth, rate, speed_mm_s=2.0, min_s=0.2):
@@ -191,9 +207,14 @@ def main() -> None:
     print(f"chosen cut-off Hz: min {lo} median {med} max {hi}")
     print(f"jitter on still segments (per axis RMS vs truth, {figures['still_samples']} samples): "
           f"{figures['jitter_rms_mm_per_axis']:.4f} mm (raw noise {figures['jitter_raw_mm_per_axis']} mm)")
+    print(f"jitter of the head-stabilised face where it is still (per axis RMS vs truth, "
+          f"{figures['face_still_samples']} samples): {figures['face_jitter_rms_mm_per_axis']:.4f} mm")
     print(f"head-fit residual RMS: {figures['head_rms_mm']:.4f} mm")
     verdicts.append(("jitter <= 0.05 mm", figures["jitter_rms_mm_per_axis"] <= 0.05,
                      f"{figures['jitter_rms_mm_per_axis']:.4f} mm"))
+    verdicts.append(("face jitter (head frame) <= 0.05 mm",
+                     figures["face_jitter_rms_mm_per_axis"] <= 0.05,
+                     f"{figures['face_jitter_rms_mm_per_axis']:.4f} mm"))
     verdicts.append(("head residual <= 0.2 mm", figures["head_rms_mm"] <= 0.2,
                      f"{figures['head_rms_mm']:.4f} mm"))
     real = bench_real(rng)

@@ -94,6 +94,7 @@ class CleanParams:
     cutoff_min_hz: float = 3.0
     cutoff_max_hz: float = 20.0
     filter_order: int = 4
+    head_cutoff_hz: float = 3.0         # head markers' low-pass for the head pose
     still_cutoff_hz: float | None = 3.0  # still markers get this cut-off (None: off)
     still_speed_mm_s: tuple[float, float] = (3.0, 6.0)  # still below, moving above (blend between)
     neutral_frame: int | None = None    # None: ctx.take["neutral_frame"] or automatic
@@ -549,32 +550,40 @@ def clean_take(
         method[by_pca] = FILLED_PCA
         conf[by_pca] = (0.9 * np.exp(-np.nan_to_num(resid, nan=1.0) / 2.0))[by_pca]
 
-    # 6. filter
-    cutoff = p.cutoff_hz
-    if cutoff is None:
-        cutoff = _filtering.choose_cutoff(
-            x, rate, order=p.filter_order, method=p.cutoff_method,
-            min_hz=p.cutoff_min_hz, max_hz=p.cutoff_max_hz,
-        )
-    if n_frames:
-        filtered = _filtering.lowpass(x, rate, cutoff, order=p.filter_order)
-        if p.still_cutoff_hz is not None and p.still_cutoff_hz < cutoff:
-            smooth = _filtering.lowpass(x, rate, p.still_cutoff_hz, order=p.filter_order)
-            filtered = _filtering.still_blend(
-                filtered, smooth, rate, speed_lo=p.still_speed_mm_s[0],
-                speed_hi=p.still_speed_mm_s[1],
-            )
-        x = filtered
-
-    # 7. final pose and face
-    if head:
-        ref = np.where(np.isfinite(x[neutral_frame, head]), x[neutral_frame, head], ref)
-        pose, head_rms = head_poses(x, head, ref)
-        face = _to_head(x, pose)
+    # 6. head pose from the head markers low-passed at head_cutoff_hz: the head is one rigid
+    # body moving slowly, and pose noise reaches the face multiplied by the lever arm
+    if head and n_frames:
+        head_cut = p.head_cutoff_hz
+        head_x = _filtering.lowpass(x[:, head], rate, min(head_cut, 0.45 * rate),
+                                    order=p.filter_order)
+        ref = np.where(np.isfinite(head_x[neutral_frame]), head_x[neutral_frame], ref)
+        cluster = np.full_like(x, np.nan)
+        cluster[:, head] = head_x
+        pose, head_rms = head_poses(cluster, head, ref)
+        work = _to_head(x, pose)
     else:
         pose = np.tile(np.eye(4), (n_frames, 1, 1))
         head_rms = np.full(n_frames, np.nan)
-        face = x.copy()
+        work = x
+
+    # 7. zero-phase low-pass of the face in the head frame (of everything without head markers)
+    cutoff = p.cutoff_hz
+    if cutoff is None:
+        cutoff = _filtering.choose_cutoff(
+            work[:, face_idx] if face_idx else work, rate, order=p.filter_order,
+            method=p.cutoff_method, min_hz=p.cutoff_min_hz, max_hz=p.cutoff_max_hz,
+        )
+    face = _smooth(work, rate, cutoff, p) if n_frames else work.copy()
+    if head and n_frames:
+        face[:, head] = _to_head(cluster, pose)[:, head]
+        actor = _to_actor(face, pose)
+        no_pose = ~np.isfinite(pose).all(axis=(1, 2))
+        if no_pose.any():
+            # frames without a head pose keep their markers, filtered in actor space
+            actor[no_pose] = _smooth(x, rate, cutoff, p)[no_pose]
+        x = actor
+    else:
+        x = face.copy()
 
     # provenance
     status = method.copy()
@@ -622,6 +631,17 @@ def _pca_left_after_spline(
                        else "too few training frames for the PCA fill")
                 left.append(_gapfill.GapInfo(m, s, e, why))
     return left
+
+
+def _smooth(x: np.ndarray, rate: float, cutoff: float, p: CleanParams) -> np.ndarray:
+    """Butterworth low-pass, with the lower still cut-off blended in where markers rest."""
+    filtered = _filtering.lowpass(x, rate, cutoff, order=p.filter_order)
+    if p.still_cutoff_hz is not None and p.still_cutoff_hz < cutoff:
+        smooth = _filtering.lowpass(x, rate, p.still_cutoff_hz, order=p.filter_order)
+        filtered = _filtering.still_blend(
+            filtered, smooth, rate, speed_lo=p.still_speed_mm_s[0], speed_hi=p.still_speed_mm_s[1]
+        )
+    return filtered
 
 
 def _spline_confidence(filled: np.ndarray, max_len: int) -> np.ndarray:

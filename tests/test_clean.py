@@ -251,15 +251,16 @@ def test_head_stabilisation_recovers_a_known_rigid_motion():
     shape = rng.normal(size=(37, 3)) * 50
     actor = np.einsum("fij,kj->fki", rot, shape) + trans[:, None]
     res = cl.clean_take(actor, np.ones((n, 37), bool), LABELS, RATE,
-                        params={"cutoff_hz": 10.0}, head_labels=HEAD, neutral_frame=100)
+                        params={"cutoff_hz": 10.0, "head_cutoff_hz": 10.0, "still_cutoff_hz": None},
+                        head_labels=HEAD, neutral_frame=100)
     assert res.neutral_frame == 100
     # the face is constant in the head frame and equals the neutral frame's actor positions
     # (to 5 um: filtering each marker is linear, so a filtered rotation is not quite rigid;
-    # 50 um in the first and last 20 frames, where the filter's end padding bends curved motion)
+    # 0.1 mm in the first and last 20 frames, where the end padding bends curved motion)
     inner = slice(20, n - 20)
     np.testing.assert_allclose(res.face[inner], np.broadcast_to(actor[100], res.face[inner].shape),
                                atol=5e-3)
-    np.testing.assert_allclose(res.face, np.broadcast_to(actor[100], res.face.shape), atol=5e-2)
+    np.testing.assert_allclose(res.face, np.broadcast_to(actor[100], res.face.shape), atol=0.1)
     np.testing.assert_allclose(res.head_pose[100], np.eye(4), atol=1e-9)
     expect = np.einsum("fij,jk->fik", rot, rot[100].T)
     np.testing.assert_allclose(res.head_pose[inner, :3, :3], expect[inner], atol=1e-4)

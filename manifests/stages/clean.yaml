@@ -28,6 +28,7 @@ parameters:
   cutoff_min_hz: 3.0
   cutoff_max_hz: 20.0
   filter_order: 4            # Butterworth order of one pass (run forward and backward)
+  head_cutoff_hz: 3.0        # head markers are low-passed here before the head pose is fitted
   still_cutoff_hz: 3.0       # markers at rest get this lower cut-off (null: off)
   still_speed_mm_s: [3.0, 6.0]  # at rest below, moving above; blended in between
   neutral_frame: null        # null: the take's neutral_frame from the corpus, else automatic
