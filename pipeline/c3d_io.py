@@ -636,13 +636,13 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
     _check_size(path, data, header, n_frames, n_points)
     markers = np.ascontiguousarray(np.transpose(pts[:3], (2, 1, 0)))  # (F, M, 3)
     residuals = np.asarray(c3d["data"]["meta_points"]["residuals"], dtype=np.float64)
-    valid = np.isfinite(markers).all(axis=2)
+    valid = np.asarray(np.isfinite(markers).all(axis=2))
     if residuals.size:
         res = residuals[0].T  # (F, M)
         raw = _raw_points(data, {**header, "frames": n_frames}) if (res < 0).all() else None
         if raw is not None and (np.isfinite(raw) & (raw != 0)).any():
             markers = raw
-            valid = np.isfinite(raw).all(axis=2) & (raw != 0).any(axis=2)
+            valid = np.asarray(np.isfinite(raw).all(axis=2) & (raw != 0).any(axis=2))
             warnings.append(
                 "every residual is negative (marked missing) although coordinates exist: "
                 "residuals ignored, samples with non-zero coordinates treated as measured"
