@@ -8,6 +8,7 @@ A procedural 20k-triangle character (trimesh icosphere(5): 10242 vertices, 20480
     .venv/bin/python benchmarks/bench_render.py [--frames 60]
 """
 
+# ruff: noqa: T201  (a benchmark prints its table)
 from __future__ import annotations
 
 import argparse
@@ -21,8 +22,8 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline import exr_io, gl_render  # noqa: E402
-from stages import render  # noqa: E402
+from pipeline import exr_io, gl_render
+from stages import render
 
 
 def character(n_features: int = 30, k: int = 4):
