@@ -270,7 +270,7 @@ def speech_envelope(audio: np.ndarray, rate: float, *, env_rate: float = 1000.0,
         raise ValueError(f"audio: expected (S,), got {audio.shape}")
     if rate <= 0 or env_rate <= 0 or env_rate > rate:
         raise ValueError(f"rate, env_rate: expected 0 < env_rate <= rate, got {env_rate}, {rate}")
-    n_out = int(math.floor(audio.size * env_rate / rate))
+    n_out = math.floor(audio.size * env_rate / rate)
     if audio.size < 32 or n_out < 2:
         return np.zeros(max(n_out, 0))
     nyq = rate / 2
@@ -376,17 +376,17 @@ def estimate_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *,
     if a.ndim != 1 or b.ndim != 1:
         raise ValueError(f"reference, envelope: expected 1-D, got {a.shape}, {b.shape}")
     min_overlap = int(min(min_overlap_s * rate, 0.5 * min(a.size, b.size)))
-    step = max(1, int(round(rate / 100.0)))
-    lo = int(math.floor((center_ms - max_offset_ms) * rate / 1000))
-    hi = int(math.ceil((center_ms + max_offset_ms) * rate / 1000))
+    step = max(1, round(rate / 100.0))
+    lo = math.floor((center_ms - max_offset_ms) * rate / 1000)
+    hi = math.ceil((center_ms + max_offset_ms) * rate / 1000)
     if step > 1:
         n_a, n_b = a.size // step, b.size // step
         ac = a[:n_a * step].reshape(n_a, step).mean(axis=1)
         bc = b[:n_b * step].reshape(n_b, step).mean(axis=1)
-        coarse = np.arange(int(math.floor(lo / step)), int(math.ceil(hi / step)) + 1)
+        coarse = np.arange(math.floor(lo / step), math.ceil(hi / step) + 1)
         rc = _pearson_lags(ac, bc, coarse, min_overlap=max(2, min_overlap // step))
         lag_c, _, margin, at_limit_c = _peak(coarse, rc, rate / step, exclude=int(0.1 * rate / step))
-        near = int(round(lag_c * step))
+        near = round(lag_c * step)
         fine = np.arange(max(lo, near - 2 * step), min(hi, near + 2 * step) + 1)
     else:
         fine = np.arange(lo, hi + 1)
@@ -426,19 +426,19 @@ def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, 
     """
     a = np.asarray(reference, dtype=float)
     b = np.asarray(envelope, dtype=float)
-    win = int(round(window_s * rate))
-    hop = max(1, int(round(hop_s * rate)))
+    win = round(window_s * rate)
+    hop = max(1, round(hop_s * rate))
     centers, offsets, confs = [], [], []
     start = 0
     while start + win <= a.size:
         # the audio samples that can match this window, for lags within the search range
-        lag0 = int(round(offset_ms * rate / 1000))
+        lag0 = round(offset_ms * rate / 1000)
         seg_a = a[start:start + win]
         j0 = start - lag0
         if j0 >= 0 and j0 + win <= b.size:
             seg_b = b[j0:j0 + win]
             # seg_b[n] = b[j0 + n]; the lag between seg_a and seg_b is L - lag0
-            search = int(math.ceil(search_ms * rate / 1000))
+            search = math.ceil(search_ms * rate / 1000)
             lags = np.arange(-search, search + 1)
             r = _pearson_lags(seg_a, seg_b, lags, min_overlap=int(0.8 * win))
             lag, peak, _, at_limit = _peak(lags, r, rate, exclude=int(0.1 * rate))
@@ -470,7 +470,11 @@ def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, 
         d = float(d)
         fit = intercept - d * t
         new_offset = float(intercept / (1 + d) * 1000.0)
-    info["fit_rms_ms"] = round(float(np.sqrt(np.mean((y - fit) ** 2))) * 1000, 4)
+    rms = float(np.sqrt(np.mean((y - fit) ** 2)))
+    info["fit_rms_ms"] = round(rms * 1000, 4)
+    # standard error of the slope: window offsets scatter by ~1 ms with the speech content
+    spread = float(np.std(t)) * math.sqrt(len(t) - (1 if fixed_offset else 2))
+    info["drift_se_ppm"] = round(rms / spread * 1e6, 2) if spread > 0 else None
     return d * 1e6, new_offset, info
 
 
@@ -625,7 +629,7 @@ def resample_motion(x: np.ndarray, rate: float, fps: float, *, start_frame: int 
     if not 0 <= start_frame < n_frames:
         raise ValueError(f"start_frame: expected in [0, {n_frames}), got {start_frame}")
     if n_out is None:
-        n_out = int(math.floor((n_frames - start_frame) * fps / rate))
+        n_out = math.floor((n_frames - start_frame) * fps / rate)
     n_out = max(int(n_out), 0)
     if n_frames == 1 or n_out == 0:
         return np.repeat(x[start_frame:start_frame + 1], n_out, axis=0)
@@ -639,9 +643,9 @@ def resample_motion(x: np.ndarray, rate: float, fps: float, *, start_frame: int 
         # context on both sides keeps the filter's edges outside the output; before the take's
         # start and after its end the series is continued by odd reflection (smooth, no step)
         context = 40
-        m = int(math.ceil(context / down))
+        m = math.ceil(context / down)
         lo = start_frame - m * down  # aligned so that output sample m * up is start_frame
-        hi = start_frame + int(math.ceil(n_out * down / up)) + context
+        hi = start_frame + math.ceil(n_out * down / up) + context
         pad_lo, pad_hi = max(0, -lo), max(0, hi - n_frames)
         padded = np.pad(flat, ((pad_lo, pad_hi), (0, 0)), mode="reflect", reflect_type="odd")
         y = signal.resample_poly(padded[lo + pad_lo:hi + pad_lo], up, down, axis=0,
@@ -686,8 +690,8 @@ def clip_audio(audio: np.ndarray, rate: int, *, t0_c: float, n_samples: int, off
     inside = (pos >= 0) & (pos <= audio.size - 1)
     out = np.zeros(n_samples)
     if inside.any() and audio.size >= 4:
-        i0 = max(int(math.floor(pos[inside].min())) - 4, 0)
-        i1 = min(int(math.ceil(pos[inside].max())) + 5, audio.size)
+        i0 = max(math.floor(pos[inside].min()) - 4, 0)
+        i1 = min(math.ceil(pos[inside].max()) + 5, audio.size)
         spline = make_interp_spline(np.arange(i0, i1, dtype=float), audio[i0:i1], k=3)
         out[inside] = spline(pos[inside])
     return out.astype(np.float32), float(1.0 - inside.mean()) if n_samples else 0.0
@@ -775,7 +779,7 @@ def align_take(face: np.ndarray, head_pose: np.ndarray, status: np.ndarray,
     out_audio = resample_to_rate(mono, int(audio_rate), p.audio_rate)
     fs = p.analysis_rate
     env = speech_envelope(out_audio, p.audio_rate, env_rate=fs, smooth_ms=p.envelope_smooth_ms)
-    n_ref = int(math.floor(take_s * fs))
+    n_ref = math.floor(take_s * fs)
 
     mouth = None
     try:
@@ -915,7 +919,7 @@ def cut_clips(alignment: Alignment, face: np.ndarray, head_pose: np.ndarray, sta
     p = params
     clips = []
     for seg in alignment.segments:
-        n_out = max(1, int(round((seg.frame_end - seg.frame_start) / rate * p.fps)))
+        n_out = max(1, round((seg.frame_end - seg.frame_start) / rate * p.fps))
         f = resample_motion(face, rate, p.fps, start_frame=seg.frame_start, n_out=n_out)
         t_src = seg.frame_start / rate + np.arange(n_out) / p.fps
         nearest = np.clip(np.round(t_src * rate).astype(int), 0, face.shape[0] - 1)
@@ -923,7 +927,7 @@ def cut_clips(alignment: Alignment, face: np.ndarray, head_pose: np.ndarray, sta
         missing = (st == _MISSING) | ~np.isfinite(face[nearest]).all(axis=2)
         f[missing] = np.nan
         hp = _resample_pose(head_pose, rate, p.fps, seg.frame_start, n_out)
-        n_samples = int(round(n_out / p.fps * p.audio_rate))
+        n_samples = round(n_out / p.fps * p.audio_rate)
         clip, _ = clip_audio(audio, p.audio_rate, t0_c=seg.frame_start / rate,
                              n_samples=n_samples, offset_ms=alignment.offset_ms,
                              drift_ppm=alignment.drift_ppm)

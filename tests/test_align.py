@@ -12,15 +12,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 import soundfile as sf
-from scipy import signal
 
+from pipeline import speech
 from pipeline.artifact_io import load_npz, save_npz
 from pipeline.errors import InputError
 from pipeline.item import ItemContext
-from pipeline import speech
 from pipeline.markerset import LABELS
 from stages import align as al
-
 
 _SYLLABLES = ("ka", "sa", "ya", "ma", "pa", "ba", "ta", "di", "ru", "mu", "lo", "ne", "ngi",
               "ja", "ci", "ha", "wa", "gu", "bu", "ri", "se", "to", "nya", "an", "ar", "em")
