@@ -593,23 +593,24 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
     try:
         if ignore_bad_formatting:
             c3d = ezc3d.c3d(str(path), ignore_bad_formatting=True)
+        elif header.get("layout_notes"):
+            # our walker already saw the ARENA layout: ezc3d would refuse it, repair directly
+            raise _NonStandard("; ".join(header["layout_notes"]))
         elif warnings:  # converted bytes: ezc3d does not read MIPS files itself
             c3d = _load_bytes(path, data, None)
         else:
             c3d = ezc3d.c3d(str(path))
     except InputError:
         raise
-    except Exception as exc:  # ezc3d raises OSError/RuntimeError with iostream messages
+    except Exception as exc:  # _NonStandard, or ezc3d's OSError/RuntimeError (iostream errors)
         try:
             repaired, notes = repair_parameter_section(data)
         except ValueError as why:
             raise InputError(
-                path, f"corrupt parameter section: {why} (ezc3d: {_short(exc)})"
+                path, f"corrupt parameter section: {why} (before repair: {_short(exc)})"
             ) from exc
         c3d = _load_bytes(path, repaired, exc)
-        warnings.append(
-            "ezc3d refused the parameter section; repaired in memory: " + "; ".join(notes)
-        )
+        warnings.append("non-standard parameter section repaired in memory: " + "; ".join(notes))
 
     params = c3d["parameters"]
     pts = np.asarray(c3d["data"]["points"], dtype=np.float64)
@@ -702,6 +703,10 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
     )
 
 
+class _NonStandard(Exception):
+    """The parameter section breaks the standard in a way ezc3d refuses."""
+
+
 def _is_mips(data: bytes) -> bool:
     start = _param_start(data)
     return 512 <= start < len(data) - 4 and data[start + 3] == _MIPS
@@ -755,9 +760,10 @@ def _check_header(path: Path, data: bytes, *, check_parameters: bool = True) -> 
     }
     try:
         if check_parameters:
-            records, _ = _walk_parameters(data)
+            records, notes = _walk_parameters(data)
             frames = _point_frames(records, default=n_frames, endian="<")
             header["announced"] = frames
+            header["layout_notes"] = notes
             if frames == 0 and n_frames == 0:
                 raise InputError(path, "no frames: the file holds no samples")
     except ValueError as why:
