@@ -1,0 +1,496 @@
+"""QA dashboard: the site built from real stats/qa stage outputs, published by the engine's own
+publish_item, checked as XML (links, tables, plots against the CSV, trend against the database,
+media only where present, determinism). The real-browser test is test_dashboard_browser.py."""
+
+from __future__ import annotations
+
+import re
+import struct
+import xml.etree.ElementTree as ET
+import zlib
+from pathlib import Path
+from urllib.parse import unquote, urlsplit
+
+import numpy as np
+import pytest
+import soundfile
+
+from pipeline import dashboard_html as dh
+from pipeline import statsdb
+from pipeline.artifact_io import save_json, save_npz
+from pipeline.errors import InputError
+from pipeline.executor import publish_item
+from pipeline.item import ItemContext
+from pipeline.manifests import load_stages
+from stages import dashboard, qa, stats
+
+NS = {"h": "http://www.w3.org/1999/xhtml", "s": "http://www.w3.org/2000/svg"}
+CHARACTERS = ("tortoise", "serpent")
+SENTENCES = tuple(f"S{i:04d}" for i in range(1, 7))
+NAMES = ["lip_up", "lip_lo", "corner_l", "corner_r", "chin"]
+F = 30
+OUTLIER = ("S0004", "tortoise")      # std x 6: a std_outlier warning
+CHANGED = ("S0002", "tortoise")      # run 1 had another std with the same inputs: regression
+WITH_MEDIA = ("S0001", "tortoise")   # contact sheet, audio, PNG and EXR frames published
+
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    """A minimal 8-bit RGB PNG (filter 0 rows), for fake contact sheets and frames."""
+    h, w, _ = rgb.shape
+    raw = b"".join(b"\x00" + row.tobytes() for row in np.asarray(rgb, dtype=np.uint8))
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + tag + data
+                + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2,
+                                                                        0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+
+
+def _displacements(sentence: str, character: str) -> np.ndarray:
+    """(F, K, 3) smooth mouth-like motion, zero at frame 0, a size per character."""
+    k = np.arange(len(NAMES))
+    t = np.arange(F)[:, None]
+    seed = int(sentence[1:]) + 10 * CHARACTERS.index(character)
+    amp = (0.5 + 0.1 * k) * (1.0 if character == "tortoise" else 3.0) * (1 + 0.03 * (seed % 5))
+    if (sentence, character) == OUTLIER:
+        amp = amp * 6.0
+    mag = amp[None, :] * np.sin(np.pi * t / (F - 1) * (1 + k[None, :] % 3)) ** 2
+    d = np.zeros((F, len(NAMES), 3))
+    d[:, :, 1] = -mag * 0.8
+    d[:, :, 2] = mag * 0.6
+    return d
+
+
+def _stats_item(root: Path, sentence: str, character: str) -> Path:
+    """Run the real stats stage on a synthetic retarget/rig/clip/clean set; its artifact folder."""
+    base = root / "artifacts" / character / sentence
+    ret, rig, clip, clean, out = (base / n for n in ("ret", "rig", "clip", "clean", "stats"))
+    for d in (ret, rig, clip, clean, out):
+        d.mkdir(parents=True)
+    disp = _displacements(sentence, character)
+    rest = 10.0 * np.array([[0.0, 1, 0], [0, -1, 0], [1, 0, 0], [-1, 0, 0], [0, -2, 0]])
+    save_npz(ret / "retarget.npz", {"fps": 30.0, "feature_names": NAMES,
+                                    "rbf": {"condition_number": 1e4, "ill_conditioned": False}},
+             displacements=disp, actor_displacements=disp * 40.0, mapped=rest + disp)
+    save_npz(rig / "rig.npz", {"feature_names": NAMES, "feature_markers": NAMES,
+                               "regions": ["lips", "jaw"], "units": "cm"},
+             rest_vertices=rest, feature_points=rest, feature_vertex=np.arange(5),
+             vertex_region=np.array([0, 0, 0, 0, 1], dtype=np.int8))
+    status = np.zeros((F, 5), dtype=np.uint8)
+    status[:2, 1] = 1
+    save_npz(clip / f"{sentence}.npz", {"labels": NAMES, "fps": 30.0},
+             neutral_face=rest * 30.0, status=status)
+    save_json(clip / "alignment.json", {"offset_ms": 12.5 + int(sentence[1:]), "confidence": 0.9,
+                                        "drift_ppm": 3.0, "method": "xcorr", "segments": []})
+    save_json(clean / "report.json", {"gap_share_before": 0.04, "gap_share_after": 0.0})
+    ctx = ItemContext(
+        item=f"stats/{character}/{sentence}", stage="stats",
+        partition={"character": character, "sentence": sentence}, params={},
+        inputs={"retarget": ret, "rig": rig, "clip": clip, "clean": clean}, out_dir=out,
+        sentence={"id": sentence, "text": f"kalimat {sentence}"}, take={"id": "T001"},
+        character={"name": character},
+    )
+    stats.run_item(ctx)
+    return out
+
+
+def _publish_media(out: Path) -> None:
+    sentence, character = WITH_MEDIA
+    renders = out / character / "renders"
+    sheet = np.zeros((60, 120, 3), dtype=np.uint8)
+    sheet[:, :, 0] = np.linspace(0, 255, 120, dtype=np.uint8)[None, :]
+    sheet[10:50, 20:100, 1] = 200
+    write_png(renders / f"{sentence}.contact.png", sheet)
+    for i in range(3):
+        frame = np.full((40, 40, 3), 40 * i, dtype=np.uint8)
+        frame[10:30, 10:30, 2] = 255
+        write_png(renders / sentence / f"frame.{i:04d}.png", frame)
+        (renders / sentence / f"frame.{i:04d}.exr").write_bytes(b"not read by the dashboard")
+    rate = 16000
+    t = np.arange(rate) / rate
+    wav = out / character / "usd" / "sentences" / f"{sentence}.wav"
+    wav.parent.mkdir(parents=True)
+    soundfile.write(wav, (0.2 * np.sin(2 * np.pi * 220 * t)).astype(np.float32), rate)
+
+
+def corpus_context(out: Path, run_id: str = "run-2") -> dict:
+    return {
+        "run_id": run_id, "started_at": "2026-02-02T03:00:00+00:00", "output_dir": str(out),
+        "corpus": "fixture", "characters": list(CHARACTERS),
+        "sentences": [{"id": s, "text": f"kalimat <{s}> & co"} for s in SENTENCES],
+        "takes": [{"id": "T001", "sentences": list(SENTENCES)}],
+    }
+
+
+def build_inputs(root: Path) -> dict:
+    """Stats artifacts, a database with two runs and the qa stage's outputs of the second run.
+
+    Returns a dict with ``out`` (output folder), ``stats`` (artifact folders), ``qa`` (qa
+    artifact folder), ``db``.
+    """
+    out = root / "out"
+    folders = [_stats_item(root, s, c) for c in CHARACTERS for s in SENTENCES]
+    db = out / "qa" / "stats.sqlite"
+    rows = []
+    for folder in folders:
+        row = qa.take_row(stats.load_json(folder / "stats.json"))
+        if (row["sentence"], row["character"]) == CHANGED:
+            row["std"] *= 0.9
+        rows.append(row)
+    statsdb.append_run(db, {"run_id": "run-1", "started_at": "2026-02-01T03:00:00+00:00"}, rows)
+    qa_out = root / "artifacts" / "qa"
+    qa_out.mkdir(parents=True)
+    qa.run_item(ItemContext(item="qa/corpus", stage="qa", partition={}, params={},
+                            inputs={"stats": folders}, out_dir=qa_out,
+                            corpus=corpus_context(out)))
+    _publish_media(out)
+    return {"out": out, "stats": folders, "qa": qa_out, "db": db}
+
+
+def build_site(root: Path, inputs: dict, *, run_id: str = "run-2", name: str = "dash") -> Path:
+    """Run the dashboard stage into a fresh artifact folder and publish it like the engine."""
+    art = root / "artifacts" / name
+    art.mkdir(parents=True)
+    ctx = ItemContext(item="dashboard/corpus", stage="dashboard", partition={}, params={},
+                      inputs={"stats": inputs["stats"], "qa": inputs["qa"]}, out_dir=art,
+                      corpus=corpus_context(inputs["out"], run_id))
+    dashboard.run_item(ctx)
+    spec = load_stages()["dashboard"]
+    for pattern in spec.outputs:
+        assert list(art.glob(pattern)), pattern
+    publish_item({"artifact": str(art), "output_dir": str(inputs["out"]), "partition": {},
+                  "publish": spec.publish})
+    return art
+
+
+def build_published_site(root: Path) -> Path:
+    """Everything: inputs, a built and published site. Returns the output folder."""
+    inputs = build_inputs(root)
+    build_site(root, inputs)
+    return inputs["out"]
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("dash")
+    inputs = build_inputs(root)
+    art = build_site(root, inputs)
+    return {**inputs, "art": art, "root": root}
+
+
+def _xml(path: Path) -> ET.Element:
+    return ET.fromstring(path.read_text(encoding="utf-8"))
+
+
+def _text(el: ET.Element) -> str:
+    return "".join(el.itertext()).strip()
+
+
+def _takes_table(index: ET.Element, character: str) -> ET.Element:
+    section = index.find(f".//h:section[@id='char-{character}']", NS)
+    assert section is not None
+    tab = section.find(".//h:table[@class='takes']", NS)
+    assert tab is not None
+    return tab
+
+
+# ---------------------------------------------------------------- the published site
+
+def test_every_page_is_published_and_well_formed(site):
+    qa_dir = site["out"] / "qa"
+    pages = sorted(p.name for p in (qa_dir / "takes").glob("*.html"))
+    assert pages == sorted(f"{c}_{s}.html" for c in CHARACTERS for s in SENTENCES)
+    assert (qa_dir / "index.html").is_file()
+    assert sorted(p.name for p in (qa_dir / "assets").iterdir()) == ["dashboard.css",
+                                                                    "dashboard.js"]
+    for path in [qa_dir / "index.html", *(qa_dir / "takes").glob("*.html")]:
+        root = _xml(path)  # raises on malformed markup
+        assert root.tag == "{http://www.w3.org/1999/xhtml}html"
+
+
+def test_no_reference_leaves_the_output_folder_and_every_link_resolves(site):
+    out = site["out"].resolve()
+    qa_dir = out / "qa"
+    for path in [qa_dir / "index.html", *(qa_dir / "takes").glob("*.html")]:
+        text = path.read_text()
+        assert "http://" not in text.replace('xmlns="http://www.w3.org/', "") \
+            and "https://" not in text and "//cdn" not in text
+        ids = {el.get("id") for el in _xml(path).iter() if el.get("id")}
+        for el in _xml(path).iter():
+            for key in ("href", "src"):
+                ref = el.get(key)
+                if not ref or ref.startswith("data:"):
+                    continue
+                parts = urlsplit(ref)
+                assert not parts.scheme and not parts.netloc, ref
+                if not parts.path:
+                    assert parts.fragment in ids, ref
+                    continue
+                target = (path.parent / unquote(parts.path)).resolve()
+                assert target.is_relative_to(out), ref
+                assert target.exists(), f"{path.name}: {ref}"
+                if parts.fragment and target.suffix == ".html":
+                    assert f'id="{parts.fragment}"' in target.read_text(), ref
+
+
+def test_summary_counts(site):
+    index = _xml(site["out"] / "qa" / "index.html")
+    flags = stats.load_json(site["qa"] / "flags.json")
+
+    def by_id(i: str) -> str:
+        el = index.find(f".//*[@id='{i}']")
+        assert el is not None, i
+        return _text(el)
+
+    assert by_id("run-id") == "run-2"
+    assert by_id("n-takes") == str(len(CHARACTERS) * len(SENTENCES))
+    assert by_id("n-characters") == "2" and by_id("n-sentences") == "6"
+    assert by_id("n-capture-takes") == "1" and by_id("n-runs") == "2"
+    assert by_id("n-findings") == str(len(flags["findings"]))
+    assert "2026-02-02T03:00:00+00:00" in ET.tostring(index, encoding="unicode")
+
+
+def test_take_tables_hold_the_stats_figures_and_flags(site):
+    index = _xml(site["out"] / "qa" / "index.html")
+    flags = stats.load_json(site["qa"] / "flags.json")["findings"]
+    flagged = {(f["sentence"], f["character"]): f["check"] for f in flags}
+    assert flagged == {OUTLIER: "std_outlier", CHANGED: "regression"}
+    for character in CHARACTERS:
+        tab = _takes_table(index, character)
+        headers = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)]
+        std_col = headers.index("std")
+        assert tab.findall(".//h:thead//h:th", NS)[std_col].get("data-sort") == "number"
+        rows = tab.findall(".//h:tbody/h:tr", NS)
+        assert [_text(r.findall("h:td", NS)[0]) for r in rows] == list(SENTENCES)
+        for r in rows:
+            cells = r.findall("h:td", NS)
+            sentence = _text(cells[0])
+            s = stats.load_json(next(p for p in site["stats"]
+                                     if p.parts[-2:] == (sentence, "stats")
+                                     and p.parts[-3] == character) / "stats.json")
+            assert float(cells[std_col].get("data-value")) == s["std"]  # exact repr
+            badge = _text(cells[headers.index("findings")])
+            assert badge == flagged.get((sentence, character), "–")
+            assert (r.get("class") or "") == {"regression": "error", "std_outlier": "flagged"}.get(
+                flagged.get((sentence, character)), "")
+
+
+def test_distribution_plot_per_character(site):
+    index = _xml(site["out"] / "qa" / "index.html")
+    for character in CHARACTERS:
+        section = index.find(f".//h:section[@id='char-{character}']", NS)
+        svg = section.find(".//s:svg[@class='plot box-strip']", NS)
+        dots = svg.findall(".//s:circle", NS)
+        assert len(dots) == len(SENTENCES)
+        n_flagged = sum(1 for d in dots if "flagged" in d.get("class"))
+        assert n_flagged == (2 if character == "tortoise" else 0)
+        median = float(svg.find(".//s:line[@class='median']", NS).get("data-value"))
+        tab = _takes_table(index, character)
+        std_col = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)].index("std")
+        stds = [float(r.findall("h:td", NS)[std_col].get("data-value"))
+                for r in tab.findall(".//h:tbody/h:tr", NS)]
+        assert median == pytest.approx(np.median(stds), rel=1e-12)
+
+
+def _points(polyline: ET.Element) -> np.ndarray:
+    return np.array([[float(v) for v in p.split(",")] for p in polyline.get("points").split()])
+
+
+def test_displacement_plot_draws_the_csv_one_line_per_feature_point(site):
+    sentence, character = "S0003", "serpent"
+    folder = next(p for p in site["stats"] if p.parts[-3:-1] == (character, sentence))
+    names, tab = dashboard.parse_table_csv((folder / "displacement.csv").read_text())
+    root = _xml(site["out"] / "qa" / "takes" / f"{character}_{sentence}.html")
+    svg = root.find(".//s:svg[@class='plot line-plot displacement']", NS)
+    groups = svg.findall("s:g[@class='series']", NS)
+    assert [g.get("data-name") for g in groups] == names == NAMES
+    xs, ys, values = [], [], []
+    for g, row in zip(groups, tab, strict=True):
+        (line,) = g.findall("s:polyline", NS)
+        pts = _points(line)
+        assert pts.shape == (F, 2)
+        xs.append(pts[:, 0])
+        ys.append(pts[:, 1])
+        values.append(row)
+    # Pixel coordinates are one affine map of (frame, |d|) for every line (y pointing down).
+    xs, ys, values = np.concatenate(xs), np.concatenate(ys), np.concatenate(values)
+    frames = np.tile(np.arange(F), len(NAMES))
+    ax, bx = np.polyfit(frames, xs, 1)
+    ay, by = np.polyfit(values, ys, 1)
+    assert ax > 0 and ay < 0
+    assert np.abs(ax * frames + bx - xs).max() < 0.006
+    assert np.abs(ay * values + by - ys).max() < 0.006
+    # The page's table shows the CSV values.
+    cells = root.findall(".//h:table[@class='displacement-table']/h:tbody/h:tr", NS)
+    assert [_text(r.find("h:th", NS)) for r in cells] == names
+    shown = np.array([[float(_text(td)) for td in r.findall("h:td", NS)] for r in cells])
+    assert np.allclose(shown, tab, rtol=1e-3, atol=0)
+
+
+def test_take_page_cleaning_sync_and_trend_from_the_database(site):
+    sentence, character = CHANGED
+    root = _xml(site["out"] / "qa" / "takes" / f"{character}_{sentence}.html")
+    s = stats.load_json(next(p for p in site["stats"]
+                             if p.parts[-3:-1] == (character, sentence)) / "stats.json")
+    dl = root.find(".//h:dl[@id='cleaning-sync']", NS)
+    figures = dict(zip([_text(x) for x in dl.findall("h:dt", NS)],
+                       [_text(x) for x in dl.findall("h:dd", NS)], strict=True))
+    assert figures["audio offset (ms)"] == dh.fmt(s["alignment"]["offset_ms"]) == "14.5"
+    assert figures["sync confidence"] == "0.9"
+    assert figures["gaps before cleaning (take)"] == "4%"
+    assert figures["filled (sentence)"] == dh.fmt(2 / (F * 5), percent=True)
+    history = [r for r in statsdb.read_take_stats(site["db"])
+               if (r["sentence"], r["character"]) == CHANGED]
+    runs = root.findall(".//h:table[@class='runs']/h:tbody/h:tr", NS)
+    assert [_text(r.find("h:td", NS)) for r in runs] == ["run-1", "run-2"]
+    assert [float(_text(r.findall("h:td", NS)[2])) for r in runs] == pytest.approx(
+        [h["std"] for h in history], rel=1e-5)
+    trend = root.find(".//s:svg[@class='plot line-plot trend']", NS)
+    pts = _points(trend.find(".//s:polyline", NS))
+    assert pts.shape == (2, 2) and pts[1, 1] < pts[0, 1]  # std went up: higher on screen
+    assert "regression" in _text(root.find(".//*[@id='take-findings']"))
+    # The index row's sparkline has one point per run.
+    index = _xml(site["out"] / "qa" / "index.html")
+    row = next(r for r in _takes_table(index, character).findall(".//h:tbody/h:tr", NS)
+               if _text(r.find("h:td", NS)) == sentence)
+    assert len(row.findall(".//s:svg[@class='sparkline']/s:circle", NS)) == 2
+
+
+def test_media_shown_only_where_published(site):
+    sentence, character = WITH_MEDIA
+    root = _xml(site["out"] / "qa" / "takes" / f"{character}_{sentence}.html")
+    audio = root.find(".//h:audio", NS)
+    assert audio.get("src") == f"../../{character}/usd/sentences/{sentence}.wav"
+    sheet = root.find(".//h:img[@class='contact-sheet']", NS)
+    assert sheet.get("src") == f"../../{character}/renders/{sentence}.contact.png"
+    player = root.find(".//h:figure[@class='frame-player']", NS)
+    assert len(__import__("json").loads(player.get("data-frames"))) == 3
+    assert player.get("data-fps") == "30"
+    exr = root.find(".//h:a[@class='exr']", NS)
+    assert exr.get("href") == f"../../{character}/renders/{sentence}/" and "3 EXR" in _text(exr)
+    other = _xml(site["out"] / "qa" / "takes" / f"serpent_{sentence}.html")
+    assert other.find(".//h:audio", NS) is None and other.find(".//h:img", NS) is None
+    assert "No renders" in _text(other.find(".//h:section[@id='preview']", NS))
+
+
+def test_sentence_text_is_escaped(site):
+    path = site["out"] / "qa" / "takes" / "tortoise_S0001.html"
+    text = path.read_text()
+    assert "kalimat &lt;S0001&gt; &amp; co" in text and "<S0001>" not in text
+    assert _text(_xml(path).find(".//h:p[@class='sentence-text']", NS)) == "kalimat <S0001> & co"
+
+
+def test_two_builds_are_identical_apart_from_the_run_id(site, tmp_path):
+    first = {p.relative_to(site["art"]): p.read_bytes() for p in site["art"].rglob("*")
+             if p.is_file()}
+    again = build_site(site["root"], site, name="again")
+    second = {p.relative_to(again): p.read_bytes() for p in again.rglob("*") if p.is_file()}
+    assert first == second
+    other = build_site(site["root"], site, run_id="run-zz9", name="other")
+    third = {p.relative_to(other): p.read_bytes() for p in other.rglob("*") if p.is_file()}
+    assert third.keys() == first.keys()
+    assert third != first
+    assert {k: v.replace(b"run-zz9", b"run-2") for k, v in third.items()} == first
+    # Publishing the same site again leaves the output untouched and complete.
+    publish_item({"artifact": str(again), "output_dir": str(site["out"]), "partition": {},
+                  "publish": load_stages()["dashboard"].publish})
+    assert (site["out"] / "qa" / "index.html").read_bytes() == first[Path("site/index.html")]
+
+
+def test_missing_qa_outputs_are_an_input_error(site, tmp_path):
+    empty = tmp_path / "qa"
+    empty.mkdir()
+    ctx = ItemContext(item="dashboard/corpus", stage="dashboard", partition={}, params={},
+                      inputs={"stats": site["stats"], "qa": empty}, out_dir=tmp_path / "o",
+                      corpus=corpus_context(site["out"]))
+    with pytest.raises(InputError, match="flags"):
+        dashboard.run_item(ctx)
+
+
+def test_stage_without_database_or_stats_still_builds(tmp_path):
+    qa_dir = tmp_path / "qa"
+    save_json(qa_dir / "flags.json", {"run_id": "r", "checks": [], "findings": []})
+    save_json(qa_dir / "summary.json", {"run_id": "r", "database": str(tmp_path / "no.sqlite")})
+    out_dir = tmp_path / "art"
+    out_dir.mkdir()
+    summary = dashboard.run_item(ItemContext(
+        item="dashboard/corpus", stage="dashboard", partition={}, params={},
+        inputs={"stats": [], "qa": qa_dir}, out_dir=out_dir,
+        corpus={"run_id": "r", "output_dir": str(tmp_path / "out"), "characters": ["ape"]}))
+    assert summary == {"pages": 1, "n_takes": 0, "n_runs": 0, "n_findings": 0}
+    assert not (tmp_path / "no.sqlite").exists()
+    assert "No statistics for this character" in (out_dir / "site" / "index.html").read_text()
+
+
+# ---------------------------------------------------------------- pure helpers
+
+def test_parse_table_csv_inverts_format_table_csv():
+    rng = np.random.default_rng(3)
+    tab = rng.random((4, 7)) * 1e-3
+    names, back = dashboard.parse_table_csv(stats.format_table_csv(tab, ["a", "b", "c", "d"]))
+    assert names == ["a", "b", "c", "d"] and np.array_equal(back, tab)
+    with pytest.raises(ValueError, match="header"):
+        dashboard.parse_table_csv("x,0\n")
+    with pytest.raises(ValueError, match="line 3"):
+        dashboard.parse_table_csv("feature_point,0,1\na,1,2\nb,1\n")
+
+
+def test_take_history_orders_by_run():
+    runs = [{"run_id": "b", "started_at": "1"}, {"run_id": "a", "started_at": "2"}]
+    rows = [{"run_id": "a", "sentence": "S1", "character": "c", "std": 2.0},
+            {"run_id": "b", "sentence": "S1", "character": "c", "std": 1.0},
+            {"run_id": "a", "sentence": "S2", "character": "c", "std": None}]
+    h = dashboard.take_history(runs, rows)
+    assert [x["value"] for x in h[("S1", "c")]] == [1.0, 2.0]
+    assert h[("S2", "c")] == [{"run_id": "a", "started_at": "2", "value": None}]
+
+
+@pytest.mark.parametrize("lo,hi", [(0.0, 1.0), (0.0213, 0.0987), (-3.0, 250.0), (1e-6, 3e-6)])
+def test_nice_ticks_cover_the_range_in_round_steps(lo, hi):
+    ticks = dh.nice_ticks(lo, hi)
+    assert ticks[0] <= lo and ticks[-1] >= hi and 3 <= len(ticks) <= 11
+    steps = np.diff(ticks)
+    assert np.allclose(steps, steps[0])
+    mantissa = steps[0] / 10 ** np.floor(np.log10(steps[0]))
+    assert any(np.isclose(mantissa, m) for m in (1.0, 2.0, 2.5, 5.0))
+
+
+def test_box_strip_plot_median_and_dots():
+    values = [3.0, 1.0, 2.0, float("nan"), 10.0]
+    svg = ET.fromstring(dh.box_strip_plot(values, title="t", x_label="x", flagged=[4]))
+    dots = svg.findall("s:circle", NS)
+    assert len(dots) == 4 and [d.get("class") for d in dots].count("dot flagged") == 1
+    med = svg.find("s:line[@class='median']", NS)
+    assert float(med.get("data-value")) == 2.5
+    # The median line sits between the dots of 2 and 3.
+    x = {float(d.find("s:title", NS).text): float(d.get("cx")) for d in dots}
+    assert x[2.0] < float(med.get("x1")) < x[3.0]
+    assert float(med.get("x1")) == pytest.approx((x[2.0] + x[3.0]) / 2, abs=0.01)
+
+
+def test_line_plot_breaks_at_nan_and_checks_shapes():
+    svg = ET.fromstring(dh.line_plot([("a", [0, 1, 2, 3], [1.0, float("nan"), 2.0, 3.0])],
+                                     title="t", x_label="x", y_label="y"))
+    assert [len(_points(p)) for p in svg.findall(".//s:polyline", NS)] == [1, 2]
+    with pytest.raises(ValueError, match="same"):
+        dh.line_plot([("a", [0, 1], [1.0])], title="t", x_label="x", y_label="y")
+    with pytest.raises(ValueError, match="at least one"):
+        dh.line_plot([], title="t", x_label="x", y_label="y")
+
+
+def test_table_checks_its_arguments():
+    with pytest.raises(ValueError, match="2 cells"):
+        dh.table(["a", "b"], [["1"]])
+    with pytest.raises(ValueError, match="sort_keys"):
+        dh.table(["a", "b"], [["1", "2"]], sort_keys=["text"])
+    html = dh.table(["a", "b"], [["x", "1"]], sort_keys=["text", "number"],
+                    sort_values=[["x", 1]])
+    assert 'data-value="1.0"' in html and re.search(r'data-sort="number"', html)
+
+
+def test_fmt():
+    assert dh.fmt(0.0282611) == "0.02826" and dh.fmt(None) == "–" and dh.fmt(float("nan")) == "–"
+    assert dh.fmt(0.051, percent=True) == "5.1%" and dh.fmt(np.int64(7)) == "7"
