@@ -33,18 +33,20 @@ def _sos(cutoff_hz: float, rate: float, order: int) -> np.ndarray:
     return signal.butter(order, cutoff_hz, btype="low", fs=rate, output="sos")
 
 
-def _filt(x: np.ndarray, sos: np.ndarray) -> np.ndarray:
+def _filt(x: np.ndarray, sos: np.ndarray, memory: int = 0) -> np.ndarray:
     """sosfiltfilt along axis 0 with odd padding about a line fitted to each end.
 
     scipy's odd padding reflects about the end sample itself, which pins the filtered end to
     that (noisy) sample; reflecting about a least-squares line through the end samples keeps
-    the end's slope without keeping its noise. Short runs get proportionally short padding.
+    the end's slope without keeping its noise. The padding covers the filter's ``memory``
+    (samples, about rate / cut-off) so that its start-up transient dies out before the data;
+    short runs get what they have.
     """
     n = x.shape[0]
-    pad = min(3 * (2 * len(sos) + 1), n - 1)
+    pad = min(max(3 * (2 * len(sos) + 1), memory), n - 1)
     if pad < 1:
         return x.copy()
-    fit = min(n, max(pad, 10))
+    fit = min(n, 3 * (2 * len(sos) + 1))
     t = np.arange(fit, dtype=float)
     design = np.stack([np.ones(fit), t - t.mean()], axis=1)
     pinv = np.linalg.pinv(design)
@@ -83,16 +85,17 @@ def lowpass(markers: np.ndarray, rate: float, cutoff_hz: float, *, order: int = 
     if markers.ndim != 3 or markers.shape[2] != 3:
         raise ValueError(f"markers must have shape (F, M, 3), got {markers.shape}")
     sos = _sos(cutoff_hz, rate, order)
+    memory = round(2.0 * rate / cutoff_hz)
     out = markers.copy()
     ok = np.isfinite(markers).all(axis=2)
     full = ok.all(axis=0)
     if full.any() and markers.shape[0] >= _MIN_RUN:
         # markers with no gap at all go through one vectorised call
-        out[:, full] = _filt(markers[:, full], sos)
+        out[:, full] = _filt(markers[:, full], sos, memory)
     for m in np.flatnonzero(~full):
         for start, stop in valid_runs(ok[:, m]):
             if stop - start >= _MIN_RUN:
-                out[start:stop, m] = _filt(markers[start:stop, m], sos)
+                out[start:stop, m] = _filt(markers[start:stop, m], sos, memory)
     out[~ok] = np.nan
     return out
 
