@@ -1,3 +1,4 @@
+# ruff: noqa: T201, E402  (a script that prints its table; BLAS threads set before numpy loads)
 """Accuracy and speed of the CLEAN stage: gap filling against a plain cubic spline, jitter after
 filtering, head-stabilisation residual, frames per second.
 
@@ -42,9 +43,9 @@ METHODS = {
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "c3d"
 
 
-def _cut(n_frames, groups, length, rng, spans, per_take=6, n_markers=len(LABELS)):
+def _cut(n_frames, groups, length, rng, spans, per_take=6, n_markers=None):
     """(F, M) bool gaps: ``per_take`` events of ``length`` frames, non-overlapping in time."""
-    gaps = np.zeros((n_frames, n_markers), dtype=bool)
+    gaps = np.zeros((n_frames, n_markers or len(LABELS)), dtype=bool)
     events = []
     starts = []
     for k in range(per_take * 20):
@@ -170,7 +171,7 @@ def bench_real(rng: np.random.Generator):
             length = round(gap_s * rate)
             if length * 1.5 > truth.shape[0]:
                 continue
-            for rep in range(3):
+            for _ in range(3):
                 gaps, events = _cut(truth.shape[0], groups, length, rng,
                                     [(10, truth.shape[0] - 10)], per_take=1,
                                     n_markers=truth.shape[1])

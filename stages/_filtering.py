@@ -39,7 +39,7 @@ def _filt(x: np.ndarray, sos: np.ndarray, memory: int = 0) -> np.ndarray:
     scipy's odd padding reflects about the end sample itself, which pins the filtered end to
     that (noisy) sample; reflecting about a least-squares line through the end samples keeps
     the end's slope without keeping its noise. The padding covers the filter's ``memory``
-    (samples, about rate / cut-off) so that its start-up transient dies out before the data;
+    (samples, 4 rate / cut-off) so that its start-up transient dies out before the data;
     short runs get what they have.
     """
     n = x.shape[0]
@@ -85,7 +85,7 @@ def lowpass(markers: np.ndarray, rate: float, cutoff_hz: float, *, order: int = 
     if markers.ndim != 3 or markers.shape[2] != 3:
         raise ValueError(f"markers must have shape (F, M, 3), got {markers.shape}")
     sos = _sos(cutoff_hz, rate, order)
-    memory = round(2.0 * rate / cutoff_hz)
+    memory = round(4.0 * rate / cutoff_hz)
     out = markers.copy()
     ok = np.isfinite(markers).all(axis=2)
     full = ok.all(axis=0)
@@ -169,7 +169,7 @@ def choose_cutoff(
     if method == "autocorr":
         return float(candidates[int(np.argmin(scores))])
     tail = candidates >= candidates[0] + 2 * (candidates[-1] - candidates[0]) / 3
-    slope, intercept = np.polyfit(candidates[tail], scores[tail], 1)
+    _, intercept = np.polyfit(candidates[tail], scores[tail], 1)
     below = np.flatnonzero(scores <= max(intercept, 0.0))
     return float(candidates[below[0]] if below.size else candidates[-1])
 

@@ -4,13 +4,18 @@ Works in (F, M, 3) float64 millimetres with NaN where missing and a (F, M) bool 
 Order of operations in :func:`clean_take`:
 
 1. label swaps detected from jumps that two markers explain by trading places, un-swapped;
-2. spikes (distance to a running median beyond ``spike_k`` robust sigmas) removed;
+2. spikes (far from a running median and from a cubic through their neighbours) removed;
 3. head markers: rigid-body fill from the other head markers, then short spline fill;
-4. head pose from the head markers (Kabsch); the face markers go into the head frame;
-5. face markers, in the head frame: short gaps by spline, long gaps by PCA regression on the
-   other face markers (see :mod:`stages._gapfill`);
-6. zero-phase Butterworth low-pass (cut-off from the parameters or chosen from the data);
-7. final head pose of the filtered head markers against the neutral frame, ``face`` in its frame.
+4. a provisional head pose from smoothed head markers (Kabsch against the neutral frame); the
+   face markers go into the head frame;
+5. face gaps, in the head frame: by default every gap up to ``max_gap_s`` from the other face
+   markers (PCA regression, :mod:`stages._gapfill`), the marker's own spline for gaps up to
+   ``max_spline_gap_s`` where donors are lacking (``short_gap_method``); without head markers
+   short gaps go to the spline first;
+6. the head pose of the head markers low-passed at ``head_cutoff_hz``;
+7. zero-phase Butterworth low-pass of the face in the head frame (cut-off from the parameters or
+   chosen from the data), with a lower cut-off blended in where a marker rests; the cleaned
+   actor-space markers are ``head_pose @ face``.
 
 Every sample carries a status code (the module constants below) and a confidence in [0, 1].
 """
@@ -230,7 +235,7 @@ def fix_swaps(
     for t in candidates:
         # re-evaluate on the current (partly un-swapped) data
         ok_t = np.isfinite(x[t]).all(axis=1)
-        lastv = np.array([_last_before(ok, x, t, m, window) for m in range(n_markers)])
+        lastv = np.array([_last_before(ok, x, int(t), m, window) for m in range(n_markers)])
         have = ok_t & (lastv >= 0)
         if have.sum() < 2:
             continue
@@ -488,7 +493,7 @@ def clean_take(
     # 4. provisional pose (reference: the rigid shape placed at the neutral frame). It is only
     # the frame the gaps are filled in, so it comes from smoothed head markers: a pose jittering
     # with the marker noise would put a lever-arm jitter on the face and spoil the fills.
-    if head:
+    if head and head_ref is not None:
         head_smooth = x.copy()
         head_smooth[:, head] = _filtering.lowpass(
             x[:, head], rate, min(_POSE_SMOOTH_HZ, 0.4 * rate), order=2
@@ -514,7 +519,7 @@ def clean_take(
     # 5. face markers in the head frame
     left: list[_gapfill.GapInfo] = []
     if face_idx:
-        pca_kw = dict(
+        pca_kw: dict[str, Any] = dict(
             max_len=max_len, min_donors=p.min_donors, variance=p.pca_variance,
             max_train=p.pca_max_train, min_train=p.pca_min_train,
         )
@@ -595,7 +600,7 @@ def clean_take(
     spike_fixed = spikes & (status != MISSING)
     status[spike_fixed] = REPAIRED_SPIKE
     conf[spike_fixed] = np.minimum(conf[spike_fixed], 0.8)
-    still = ~np.isfinite(x).all(axis=2)
+    still = np.asarray(~np.isfinite(x).all(axis=2))
     status[still] = MISSING
     conf[still] = 0.0
     left_missing = _left_missing(still, left, labels, spline_len, max_len, set(head))
@@ -664,7 +669,7 @@ def _left_missing(
     reasons = {(g.marker, g.start, g.stop): g.reason for g in pca_left}
     n_frames = still.shape[0]
     out = []
-    for m in np.flatnonzero(still.any(axis=0)):
+    for m in map(int, np.flatnonzero(still.any(axis=0))):
         for s, e in _filtering.valid_runs(still[:, m]):
             length = e - s
             if (m, s, e) in reasons:

@@ -85,7 +85,7 @@ def test_spline_fill_leaves_long_and_edge_gaps():
 
 
 def test_pca_fill_beats_the_spline_on_a_long_gap():
-    truth, meas, face = _face(noise=0.05, head_motion=False)
+    truth, meas, _ = _face(noise=0.05, head_motion=False)
     holed = meas.copy()
     target, gap = 25, slice(500, 570)  # 0.7 s through several mouth openings
     holed[gap, target] = np.nan
@@ -101,7 +101,7 @@ def test_pca_fill_beats_the_spline_on_a_long_gap():
 
 
 def test_pca_fill_needs_donors():
-    truth, meas, _ = _face(n=400, head_motion=False)
+    _, meas, _ = _face(n=400, head_motion=False)
     holed = meas.copy()
     holed[100:150, 10] = np.nan
     holed[90:160, 5:9] = np.nan
@@ -229,6 +229,30 @@ def test_lowpass_does_not_spread_nan_and_keeps_a_slow_sine():
     np.testing.assert_allclose(y_full[:600], y[:600, 1:], atol=1e-9)
 
 
+def test_lowpass_keeps_a_ramp_to_the_ends_and_does_not_pin_end_noise():
+    t = np.arange(400, dtype=float)
+    ramp = np.stack([0.5 * t, -0.2 * t + 3, np.full_like(t, 7.0)], 1)[:, None]
+    np.testing.assert_allclose(_filtering.lowpass(ramp, RATE, 5.0), ramp, atol=1e-3)
+    rng = np.random.default_rng(7)
+    noise = rng.normal(size=(400, 200, 3))
+    ends = _filtering.lowpass(noise, RATE, 5.0)[[0, 1, 2, -3, -2, -1]]
+    # scipy's own odd padding keeps the end sample's noise (RMS ~1); ours averages it down
+    assert np.sqrt(np.mean(ends**2)) < 0.6
+
+
+def test_still_blend_smooths_rest_and_keeps_motion():
+    t = np.arange(1000) / RATE
+    rng = np.random.default_rng(8)
+    moving = np.where(t[:, None] < 5, 0.0, 10 * np.sin(2 * np.pi * 2.0 * (t[:, None] - 5)))
+    x = np.repeat(moving[:, None], 3, axis=2) + rng.normal(size=(1000, 1, 3)) * 0.15
+    plain = _filtering.lowpass(x, RATE, 12.0)
+    smooth = _filtering.lowpass(x, RATE, 3.0)
+    blended = _filtering.still_blend(plain, smooth, RATE)
+    rest, motion = slice(50, 450), slice(600, 950)
+    assert np.std(blended[rest]) < 0.6 * np.std(plain[rest])
+    np.testing.assert_allclose(blended[motion], plain[motion], atol=1e-12)
+
+
 def test_choose_cutoff_separates_signal_from_noise():
     t = np.arange(3000) / RATE
     rng = np.random.default_rng(2)
@@ -270,7 +294,7 @@ def test_head_stabilisation_recovers_a_known_rigid_motion():
 
 
 def test_auto_neutral_frame_is_still_and_early():
-    truth, meas, _ = _face(n=600, noise=0.05)
+    _, meas, _ = _face(n=600, noise=0.05)
     still = meas.copy()
     still[30:60] = still[30]  # a still stretch near the start
     res = cl.clean_take(still, np.ones(still.shape[:2], bool), LABELS, RATE, head_labels=HEAD)
