@@ -1,0 +1,288 @@
+"""The QA dashboard in a real browser: headless Chromium driven by Selenium through the system
+chromedriver (never selenium-manager), over http://127.0.0.1 (as `make serve`) and file://.
+
+Needs the Debian packages chromium and chromium-driver and the PyPI package selenium; skipped
+with a reason when they are absent.
+"""
+
+from __future__ import annotations
+
+import functools
+import http.server
+import os
+import shutil
+import struct
+import threading
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from tests.test_dashboard import WITH_MEDIA, build_published_site
+
+CHROMIUM = next((p for p in ("/usr/lib/chromium/chromium", shutil.which("chromium") or "",
+                             shutil.which("chromium-browser") or "") if p and Path(p).is_file()),
+                None)
+CHROMEDRIVER = Path("/usr/bin/chromedriver")
+
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None or not CHROMEDRIVER.is_file(),
+    reason="needs Chromium and chromedriver (apt-get install -y chromium chromium-driver)",
+)
+webdriver = pytest.importorskip("selenium.webdriver", reason="needs selenium (pip install selenium)")
+from selenium.webdriver.chrome.service import Service  # noqa: E402
+from selenium.webdriver.common.by import By  # noqa: E402
+from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
+
+# Expected order of the tortoise takes by std (known from the fixture's amplitudes: S0001 and
+# S0006 are equal, so they keep their table order both ways; S0004 is the outlier).
+ASCENDING = ["S0005", "S0001", "S0006", "S0002", "S0003", "S0004"]
+DESCENDING = ["S0004", "S0003", "S0002", "S0001", "S0006", "S0005"]
+
+
+def decode_png(data: bytes) -> np.ndarray:
+    """(H, W, C) uint8 pixels of a non-interlaced 8-bit PNG (grey, RGB or RGBA)."""
+    if data[:8] != b"\x89PNG\r\n\x1a\n":
+        raise ValueError("Expected PNG data")
+    pos, idat, header = 8, [], None
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos:pos + 4])
+        tag, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + length]
+        pos += 12 + length
+        if tag == b"IHDR":
+            header = struct.unpack(">IIBBBBB", body)
+        elif tag == b"IDAT":
+            idat.append(body)
+        elif tag == b"IEND":
+            break
+    assert header is not None
+    w, h, depth, colour, _, _, interlace = header
+    channels = {0: 1, 2: 3, 4: 2, 6: 4}[colour]
+    if depth != 8 or interlace:
+        raise ValueError(f"Expected 8-bit non-interlaced PNG, got depth {depth}")
+    raw = np.frombuffer(zlib.decompress(b"".join(idat)), dtype=np.uint8).reshape(h, 1 + w * channels)
+    out = np.zeros((h, w * channels), dtype=np.uint8)
+    prev = np.zeros(w * channels, dtype=np.int64)
+    c = channels
+    for y in range(h):
+        kind, line = raw[y, 0], raw[y, 1:].astype(np.int64)
+        if kind == 0:
+            cur = line
+        elif kind == 2:
+            cur = (line + prev) % 256
+        elif kind == 1:  # Sub: a running sum per channel
+            cur = np.cumsum(line.reshape(w, c), axis=0).reshape(-1) % 256
+        else:
+            cur = np.zeros_like(line)
+            lst, p = line.tolist(), prev.tolist()
+            res = [0] * len(lst)
+            for i, v in enumerate(lst):
+                a = res[i - c] if i >= c else 0
+                b = p[i]
+                if kind == 3:
+                    res[i] = (v + (a + b) // 2) & 255
+                else:
+                    cc = p[i - c] if i >= c else 0
+                    pa, pb, pc = abs(b - cc), abs(a - cc), abs(a + b - 2 * cc)
+                    pred = a if pa <= pb and pa <= pc else b if pb <= pc else cc
+                    res[i] = (v + pred) & 255
+            cur = np.array(res, dtype=np.int64)
+        out[y] = cur
+        prev = cur
+    return out.reshape(h, w, c)
+
+
+class _QuietHandler(http.server.SimpleHTTPRequestHandler):
+    def log_message(self, format, *args):  # noqa: A002 - the base class's signature
+        pass
+
+
+@pytest.fixture(scope="module")
+def out_dir(tmp_path_factory) -> Path:
+    return build_published_site(tmp_path_factory.mktemp("browser"))
+
+
+@pytest.fixture(scope="module")
+def base_url(out_dir):
+    handler = functools.partial(_QuietHandler, directory=str(out_dir))
+    server = http.server.ThreadingHTTPServer(("127.0.0.1", 0), handler)
+    thread = threading.Thread(target=server.serve_forever, daemon=True)
+    thread.start()
+    yield f"http://127.0.0.1:{server.server_address[1]}"
+    server.shutdown()
+    server.server_close()
+    thread.join(timeout=10)
+
+
+@pytest.fixture(scope="module")
+def driver(tmp_path_factory):
+    os.environ["SE_OFFLINE"] = "true"  # never let selenium-manager look for a driver online
+    options = webdriver.ChromeOptions()
+    options.binary_location = str(CHROMIUM)
+    for flag in ("--headless", "--no-sandbox", "--disable-gpu", "--disable-quic",
+                 "--no-first-run", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--window-size=1200,900",
+                 "--autoplay-policy=no-user-gesture-required", "--mute-audio",
+                 f"--user-data-dir={tmp_path_factory.mktemp('chromium-profile')}"):
+        options.add_argument(flag)
+    options.set_capability("goog:loggingPrefs", {"browser": "ALL"})
+    drv = webdriver.Chrome(service=Service(executable_path=str(CHROMEDRIVER)), options=options)
+    drv.set_page_load_timeout(30)
+    yield drv
+    drv.quit()
+
+
+def _load(driver, url: str) -> None:
+    driver.get(url)
+    WebDriverWait(driver, 15).until(
+        lambda d: d.execute_script("return document.readyState") == "complete")
+
+
+def _console_errors(driver) -> list[dict]:
+    return [e for e in driver.get_log("browser") if e.get("level") in ("SEVERE", "ERROR")]
+
+
+def _foreign_requests(driver, base: str) -> list[str]:
+    names = driver.execute_script(
+        "return performance.getEntriesByType('resource').map(e => e.name)"
+        ".concat([location.href])")
+    return [n for n in names if not n.startswith(base)]
+
+
+def _std_order(driver, character: str) -> tuple[list[str], list[float]]:
+    rows = driver.find_elements(By.CSS_SELECTOR, f"#char-{character} table.takes tbody tr")
+    sentences = [r.find_element(By.CSS_SELECTOR, "td a").text for r in rows]
+    headers = [th.text.strip(" ▲▼") for th in driver.find_elements(
+        By.CSS_SELECTOR, f"#char-{character} table.takes thead th")]
+    col = headers.index("std") + 1
+    values = [float(r.find_element(By.CSS_SELECTOR, f"td:nth-child({col})")
+                    .get_attribute("data-value")) for r in rows]
+    return sentences, values
+
+
+def _click_std(driver, character: str) -> str:
+    th = next(th for th in driver.find_elements(
+        By.CSS_SELECTOR, f"#char-{character} table.takes thead th[data-sort]")
+        if th.text.strip(" ▲▼") == "std")
+    th.find_element(By.TAG_NAME, "button").click()
+    return th.get_attribute("aria-sort")
+
+
+def _check_dashboard(driver, index_url: str, base: str, out_dir: Path, shot: Path) -> None:
+    _load(driver, index_url)
+    assert driver.title == "QA dashboard"
+    # Take tables and plots.
+    tables = driver.find_elements(By.CSS_SELECTOR, "section.character table.takes")
+    assert len(tables) == 2
+    assert len(driver.find_elements(By.CSS_SELECTOR, "section.character svg.box-strip")) == 2
+    assert len(driver.find_elements(By.CSS_SELECTOR, "section.character svg.trend")) == 2
+    assert len(driver.find_elements(By.CSS_SELECTOR, "table.takes svg.sparkline")) == 12
+    box = driver.find_element(By.CSS_SELECTOR, "#char-tortoise svg.box-strip")
+    assert box.size["width"] > 300 and box.size["height"] > 50  # laid out, not collapsed
+    driver.save_screenshot(str(shot))  # before any click scrolls the page
+    # Without a click the table is in sentence order; clicking the std header sorts it.
+    sentences, _ = _std_order(driver, "tortoise")
+    assert sentences == sorted(sentences)
+    assert _click_std(driver, "tortoise") == "ascending"
+    sentences, values = _std_order(driver, "tortoise")
+    assert sentences == ASCENDING and values == sorted(values)
+    assert _click_std(driver, "tortoise") == "descending"
+    sentences, values = _std_order(driver, "tortoise")
+    assert sentences == DESCENDING and values == sorted(values, reverse=True)
+    # The other character's table is left alone.
+    assert _std_order(driver, "serpent")[0] == sorted(_std_order(driver, "serpent")[0])
+
+    assert _console_errors(driver) == []
+    assert _foreign_requests(driver, base) == []
+
+    # Follow a link to the take with renders and audio.
+    sentence, character = WITH_MEDIA
+    link = driver.find_element(By.CSS_SELECTOR, f"#char-{character} table.takes tbody a"
+                                                f"[href='takes/{character}_{sentence}.html']")
+    link.click()
+    WebDriverWait(driver, 15).until(
+        lambda d: d.current_url.endswith(f"takes/{character}_{sentence}.html")
+        and d.execute_script("return document.readyState") == "complete")
+    assert driver.find_element(By.TAG_NAME, "h1").text == f"{sentence} on {character}"
+    series = driver.find_elements(By.CSS_SELECTOR, "svg.displacement g.series")
+    assert len(series) == 5
+    assert len(driver.find_elements(By.CSS_SELECTOR, "table.displacement-table tbody tr")) == 5
+    # The relative links into the output folder load: images decode, the WAV has its length.
+    WebDriverWait(driver, 15).until(lambda d: d.execute_script(
+        "const a = document.querySelector('audio'); return a.readyState >= 1 && "
+        "isFinite(a.duration)"))
+    duration = driver.execute_script("return document.querySelector('audio').duration")
+    assert duration == pytest.approx(1.0, abs=0.01)
+    widths = driver.execute_script(
+        "return [document.querySelector('img.contact-sheet').naturalWidth,"
+        " document.querySelector('img.frame').naturalWidth]")
+    assert widths == [120, 40]
+    # The player's button plays the audio and the frames follow it to the last one (3 frames
+    # at 30 fps). Playing, not seeking: python's http.server answers no Range requests.
+    driver.find_element(By.CSS_SELECTOR, ".frame-player button.play").click()
+    WebDriverWait(driver, 10).until(lambda d: d.execute_script(
+        "return document.querySelector('img.frame').dataset.shown") == "2")
+    assert driver.find_element(By.CSS_SELECTOR, "img.frame").get_attribute(
+        "src").endswith("frame.0002.png")
+    assert _console_errors(driver) == []
+    assert _foreign_requests(driver, base) == []
+    # Back to the dashboard through the page's own link.
+    driver.find_element(By.LINK_TEXT, "← dashboard").click()
+    WebDriverWait(driver, 15).until(lambda d: d.current_url.endswith("qa/index.html"))
+
+
+def _assert_not_blank(path: Path) -> None:
+    pixels = decode_png(path.read_bytes())[:, :, :3]
+    assert pixels.shape[0] > 100 and pixels.shape[1] > 100
+    flat = pixels.reshape(-1, 3)
+    colours, counts = np.unique(flat, axis=0, return_counts=True)
+    assert len(colours) > 10
+    background_share = counts.max() / counts.sum()
+    assert background_share < 0.95, f"{background_share:.1%} of the screenshot is one colour"
+    # The page's header band (#20344c) is where the stylesheet puts it.
+    assert pixels[5, 5].tolist() == [0x20, 0x34, 0x4C]
+
+
+def test_dashboard_over_http(driver, base_url, out_dir, tmp_path):
+    shot = tmp_path / "dashboard_http.png"
+    _check_dashboard(driver, f"{base_url}/qa/index.html", base_url, out_dir, shot)
+    _assert_not_blank(shot)
+
+
+def test_dashboard_from_file_url(driver, out_dir, tmp_path):
+    base = out_dir.resolve().as_uri()
+    shot = tmp_path / "dashboard_file.png"
+    _check_dashboard(driver, f"{base}/qa/index.html", base, out_dir, shot)
+    _assert_not_blank(shot)
+
+
+def _paeth(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    pa, pb, pc = np.abs(b - c), np.abs(a - c), np.abs(a + b - 2 * c)
+    return np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
+
+
+def test_decode_png_reads_every_filter_type(tmp_path):
+    # Encode each row with another PNG filter (0 none .. 4 Paeth), as a browser's encoder may.
+    rng = np.random.default_rng(5)
+    h, w, c = 10, 9, 4
+    img = rng.integers(0, 256, size=(h, w, c)).astype(np.int64)
+    rows = img.reshape(h, w * c)
+    raw = b""
+    prev = np.zeros(w * c, dtype=np.int64)
+    for y in range(h):
+        line = rows[y]
+        left = np.concatenate([np.zeros(c, dtype=np.int64), line[:-c]])
+        upleft = np.concatenate([np.zeros(c, dtype=np.int64), prev[:-c]])
+        kind = y % 5
+        pred = [0 * line, left, prev, (left + prev) // 2, _paeth(left, prev, upleft)][kind]
+        raw += bytes([kind]) + ((line - pred) % 256).astype(np.uint8).tobytes()
+        prev = line
+
+    def chunk(tag: bytes, data: bytes) -> bytes:
+        return (struct.pack(">I", len(data)) + tag + data
+                + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
+
+    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 6, 0, 0, 0))
+           + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
+    assert np.array_equal(decode_png(png), img.astype(np.uint8))
