@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -741,7 +742,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     """Engine entry point: ``raw/raw.npz`` -> ``clean.npz``, ``clean.c3d``, ``report.json``."""
     from pipeline import c3d_io
 
-    raw_path = ctx.inputs["raw"] / "raw.npz"
+    raw_path = Path(ctx.inputs["raw"]) / "raw.npz"
     take_id = (ctx.take or {}).get("id")
     try:
         arrays, meta = load_npz(raw_path)
