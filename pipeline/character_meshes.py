@@ -508,13 +508,17 @@ def build_character(name: str) -> GeneratedCharacter:
 
 
 def _camera(vertices: np.ndarray) -> dict[str, Any]:
-    """A three-quarter view from the front-left that frames the whole head."""
+    """A slight three-quarter view from the front-left that frames the head.
+
+    The bounding sphere of the box is loose for elongated heads, so the head is framed by its
+    half extent across the view (with a margin) rather than by that sphere.
+    """
     lo, hi = vertices.min(0), vertices.max(0)
     target = 0.5 * (lo + hi)
-    radius = 0.5 * float(np.linalg.norm(hi - lo))
+    radius = 0.55 * float(max(hi[0] - lo[0], hi[1] - lo[1]))   # across the view, 10% margin
     fov = 30.0
-    distance = 1.15 * radius / math.sin(math.radians(fov / 2))
-    direction = np.array([0.45, 0.15, 1.0])
+    distance = radius / math.tan(math.radians(fov / 2)) + 0.5 * float(hi[2] - lo[2])
+    direction = np.array([0.35, 0.12, 1.0])
     direction /= np.linalg.norm(direction)
     position = target + distance * direction
     return {

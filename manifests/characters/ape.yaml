@@ -23,9 +23,9 @@ markers: {BROW_L_IN: brow_l_in, BROW_L_MID: brow_l_mid, BROW_L_OUT: brow_l_out, 
 regions: {upper_lip: automatic, lower_lip: automatic, jaw: automatic, brows: automatic, eyelids: automatic,
   rigid_skull: automatic}
 camera:
-  position: [29.836, 9.945, 68.502]
+  position: [15.968, 5.475, 47.825]
   target: [0.0, 0.0, 2.201]
   up: [0.0, 1.0, 0.0]
   fov_deg: 30.0
-  near: 3.669
-  far: 293.529
+  near: 2.432
+  far: 194.586

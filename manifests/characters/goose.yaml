@@ -19,9 +19,9 @@ markers: {ORB_UP_L: orb_up_l, ORB_UP_R: orb_up_r, LID_UP_L: lid_up_l, LID_LO_L: 
 regions: {upper_lip: automatic, lower_lip: automatic, jaw: automatic, brows: automatic, eyelids: automatic,
   rigid_skull: automatic}
 camera:
-  position: [18.646, 6.215, 44.63]
+  position: [9.362, 3.21, 29.946]
   target: [0.0, 0.0, 3.196]
   up: [0.0, 1.0, 0.0]
   fov_deg: 30.0
-  near: 2.293
-  far: 183.438
+  near: 1.426
+  far: 114.089

@@ -62,9 +62,9 @@ regions:
     10145, 10268, 10269, 10270, 10271, 10272, 10302, 10303, 10304, 10305, 10306]
   rigid_skull: {beyond: 6.0, of: all, metric: euclidean}
 camera:
-  position: [31.138, 10.379, 70.214]
+  position: [17.536, 6.012, 51.123]
   target: [0.0, -0.0, 1.019]
   up: [0.0, 1.0, 0.0]
   fov_deg: 30.0
-  near: 3.829
-  far: 306.338
+  near: 2.671
+  far: 213.693

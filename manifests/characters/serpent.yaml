@@ -19,9 +19,9 @@ markers: {ORB_UP_L: orb_up_l, ORB_UP_R: orb_up_r, LID_UP_L: lid_up_l, LID_LO_L: 
 regions: {upper_lip: automatic, lower_lip: automatic, jaw: automatic, brows: automatic, eyelids: automatic,
   rigid_skull: automatic}
 camera:
-  position: [21.368, 7.123, 51.1]
+  position: [10.496, 3.599, 33.604]
   target: [0.0, 0.0, 3.615]
   up: [0.0, 1.0, 0.0]
   fov_deg: 30.0
-  near: 2.628
-  far: 210.224
+  near: 1.599
+  far: 127.904

@@ -23,9 +23,9 @@ markers: {BROW_L_IN: brow_l_in, BROW_L_MID: brow_l_mid, BROW_L_OUT: brow_l_out, 
 regions: {upper_lip: automatic, lower_lip: automatic, jaw: automatic, brows: automatic, eyelids: automatic,
   rigid_skull: automatic}
 camera:
-  position: [21.12, 7.04, 51.123]
+  position: [9.936, 3.406, 32.576]
   target: [0.0, 0.0, 4.189]
   up: [0.0, 1.0, 0.0]
   fov_deg: 30.0
-  near: 2.597
-  far: 207.786
+  near: 1.513
+  far: 121.072

@@ -22,9 +22,9 @@ markers: {BROW_L_IN: brow_l_in, BROW_L_MID: brow_l_mid, BROW_L_OUT: brow_l_out, 
 regions: {upper_lip: automatic, lower_lip: automatic, jaw: automatic, brows: automatic, eyelids: automatic,
   rigid_skull: automatic}
 camera:
-  position: [19.868, 6.623, 45.327]
+  position: [10.097, 3.462, 30.023]
   target: [0.0, -0.0, 1.175]
   up: [0.0, 1.0, 0.0]
   fov_deg: 30.0
-  near: 2.443
-  far: 195.466
+  near: 1.538
+  far: 123.037
