@@ -1,10 +1,16 @@
 """Running one item: a fresh temporary folder, the stage's ``run_item``, then rename into the cache.
 
-The stage writes into ``<artifact>.tmp-<pid>-<nonce>/``; the executor checks the declared outputs,
-writes ``_meta.json`` last and renames the folder onto ``build/artifacts/<stage>/<partition>/<key>/``.
-A folder without ``_meta.json`` never counts as done, so a crash or a kill at any moment leaves
-either nothing or a temporary folder that the next run sweeps away. Deliverables are then
-published into the output folder by the same write-then-rename rule.
+The stage writes into ``build/artifacts/.tmp/<stage>.<key>.tmp-<pid>-<nonce>/``; the executor
+checks the declared outputs, writes ``_meta.json`` last and renames the folder onto
+``build/artifacts/<stage>/<partition>/<key>/``. A folder without ``_meta.json`` never counts as
+done, so a crash or a kill at any moment leaves either nothing or a temporary folder in the one
+``.tmp`` folder, which the runner sweeps (one directory listing, however large the cache).
+Deliverables are then published into the output folder by the same write-then-rename rule, their
+temporary names in ``<out>/.partial/``.
+
+Every result carries ``peak_rss_mb``: the worker process's peak resident memory during the item
+(Linux: the high-water mark is reset before the item through ``/proc/self/clear_refs``; elsewhere
+the process's lifetime peak), and ``child_peak_rss_mb`` for child processes the item waited for.
 
 This function never raises: it returns a small result dict with ``status`` ok, failed or
 upstream-failed, which is what travels between dask tasks.
@@ -12,11 +18,13 @@ upstream-failed, which is what travels between dask tasks.
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import importlib
 import json
 import os
 import shutil
+import sys
 import time
 import traceback
 import uuid
@@ -27,7 +35,11 @@ from typing import Any
 from pipeline.errors import PipelineError
 from pipeline.item import ItemContext
 
-__all__ = ["execute_item", "publish_item", "required_upstream", "sweep_temporaries"]
+__all__ = ["TMP_DIR", "PARTIAL_DIR", "execute_item", "peak_rss_mb", "publish_item", "required_upstream",
+           "sweep_outputs", "sweep_temporaries"]
+
+TMP_DIR = ".tmp"          # under build/artifacts/: every item's folder while it is written
+PARTIAL_DIR = ".partial"  # under the output folder: files being published
 
 Emit = Callable[[dict[str, Any]], None]
 
@@ -50,9 +62,13 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
 
     emit({"event": "running", "item": item, "pid": os.getpid(), "host": os.uname().nodename})
     started = time.time()
-    tmp = artifact.parent / f"{artifact.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
+    _reset_peak_rss()
+    tmp_root = _artifacts_root(artifact) / TMP_DIR
+    tmp = tmp_root / f"{spec['stage']}.{artifact.name}.tmp-{os.getpid()}-{uuid.uuid4().hex[:8]}"
     try:
-        tmp.mkdir(parents=True)
+        artifact.parent.mkdir(parents=True, exist_ok=True)
+        tmp_root.mkdir(parents=True, exist_ok=True)
+        tmp.mkdir()
         ctx = _context(spec, upstream, tmp)
         module = importlib.import_module(spec["implementation"])
         summary = module.run_item(ctx) or {}
@@ -67,13 +83,53 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
         _rename_into_place(tmp, artifact)
         publish_item(spec)
         return {"item": item, "status": "ok", "artifact": str(artifact), "summary": summary,
-                "duration_s": time.time() - started}
+                "duration_s": time.time() - started, **_memory()}
     except (Exception, SystemExit) as exc:  # a stage failure must never escape into dask
         return {"item": item, "status": "failed", "duration_s": time.time() - started,
-                "error": _error_dict(exc)}
+                "error": _error_dict(exc), **_memory()}
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _artifacts_root(artifact: Path) -> Path:
+    """``build/artifacts`` from ``build/artifacts/<stage>/<partition...>/<key>``."""
+    for parent in artifact.parents:
+        if parent.name == "artifacts":
+            return parent
+    return artifact.parent
+
+
+def _reset_peak_rss() -> None:
+    """Reset this process's resident-memory high-water mark (Linux >= 4.0), so the next reading is the item's."""
+    try:
+        with open("/proc/self/clear_refs", "w") as fh:
+            fh.write("5")
+    except OSError:
+        pass
+
+
+def peak_rss_mb() -> float:
+    """Peak resident memory of this process since the last reset (MB): VmHWM, else ru_maxrss."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return round(int(line.split()[1]) / 1024, 1)
+    except OSError:
+        pass
+    import resource
+
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return round(rss / (1 << 20 if sys.platform == "darwin" else 1024), 1)
+
+
+def _memory() -> dict[str, float]:
+    import resource
+
+    child = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss
+    return {"peak_rss_mb": peak_rss_mb(),
+            "child_peak_rss_mb": round(child / (1 << 20 if sys.platform == "darwin" else 1024), 1)}
 
 
 def required_upstream(spec: dict[str, Any]) -> set[str]:
@@ -119,7 +175,7 @@ def _rename_into_place(tmp: Path, final: Path) -> None:
     """Atomic for readers: the final folder appears whole, or not at all."""
     if final.exists():
         # A forced rerun, or a concurrent worker finished first: move the old one aside first.
-        old = final.parent / f"{final.name}.old-{uuid.uuid4().hex[:8]}"
+        old = tmp.parent / f"{tmp.name}.old-{uuid.uuid4().hex[:8]}"
         os.rename(final, old)
         os.rename(tmp, final)
         shutil.rmtree(old, ignore_errors=True)
@@ -135,46 +191,75 @@ def publish_item(spec: dict[str, Any]) -> list[str]:
     every matched file under its own name. Each file is hard-linked (or copied) to a temporary
     name and renamed into place; an up-to-date file is left alone.
     """
-    artifact = Path(spec["artifact"])
-    out_root = Path(spec["output_dir"])
-    fields = {k: v for k, v in spec["partition"].items()}
+    artifact = spec["artifact"]
+    out_root = spec["output_dir"]
+    fields = spec["partition"]
     written = []
     for pattern, template in spec.get("publish", {}).items():
         target = template.format(**fields)
-        for src in sorted(glob.glob(str(artifact / pattern))):
-            src_path = Path(src)
-            dest = out_root / target / src_path.name if target.endswith("/") else out_root / target
-            if _same_file(src_path, dest):
-                continue
-            dest.parent.mkdir(parents=True, exist_ok=True)
-            tmp = dest.parent / f".{dest.name}.{uuid.uuid4().hex[:8]}.part"
+        if glob.has_magic(pattern):
+            sources = sorted(glob.glob(os.path.join(artifact, pattern)))
+        else:
+            sources = [os.path.join(artifact, pattern)]
+        for src in sources:
+            dest = os.path.join(out_root, target, os.path.basename(src)) if target.endswith("/") \
+                else os.path.join(out_root, target)
             try:
-                os.link(src_path, tmp)
+                src_stat = os.stat(src)
+            except FileNotFoundError:
+                continue                   # an optional output (``anim.usd[ac]``) this item did not write
+            if _same_file(src_stat, dest):
+                continue
+            os.makedirs(os.path.dirname(dest), exist_ok=True)
+            partial = os.path.join(out_root, PARTIAL_DIR)
+            os.makedirs(partial, exist_ok=True)
+            tmp = os.path.join(partial, f"{os.path.basename(dest)}.{uuid.uuid4().hex[:8]}.part")
+            try:
+                os.link(src, tmp)
             except OSError:
-                shutil.copyfile(src_path, tmp)
+                shutil.copyfile(src, tmp)
             os.replace(tmp, dest)
-            written.append(str(dest))
+            written.append(dest)
     return written
 
 
-def _same_file(src: Path, dest: Path) -> bool:
+def _same_file(src_stat: os.stat_result, dest: str) -> bool:
     try:
-        return os.path.samefile(src, dest)
+        st = os.stat(dest)
     except OSError:
         return False
+    return st.st_ino == src_stat.st_ino and st.st_dev == src_stat.st_dev
 
 
 def sweep_temporaries(artifacts_root: Path) -> int:
-    """Remove temporary folders left by a crashed or killed earlier run. Returns how many."""
+    """Remove the temporary item folders left by a crashed or killed run. Returns how many.
+
+    Call it only while holding the build lock and with no item of this tree running: every
+    folder in ``artifacts/.tmp`` then belongs to an item that will never finish.
+    """
+    tmp_root = Path(artifacts_root) / TMP_DIR
     count = 0
-    if not artifacts_root.is_dir():
-        return 0
-    for path in artifacts_root.glob("*/**/*.tmp-*"):
-        if path.is_dir():
-            shutil.rmtree(path, ignore_errors=True)
+    if tmp_root.is_dir():
+        for path in tmp_root.iterdir():
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
             count += 1
-    for path in artifacts_root.glob("*/**/*.old-*"):
-        if path.is_dir():
-            shutil.rmtree(path, ignore_errors=True)
+    return count
+
+
+def sweep_outputs(output_dir: Path) -> int:
+    """Remove half-published files (``<out>/.partial/*.part``) left by a killed run. Returns how many."""
+    partial = Path(output_dir) / PARTIAL_DIR
+    count = 0
+    if partial.is_dir():
+        for path in partial.iterdir():
+            if path.is_dir():
+                shutil.rmtree(path, ignore_errors=True)
+            else:
+                path.unlink(missing_ok=True)
             count += 1
+        with contextlib.suppress(OSError):
+            partial.rmdir()
     return count

@@ -12,6 +12,7 @@ from __future__ import annotations
 import hashlib
 import importlib.metadata
 import json
+import os
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -167,7 +168,6 @@ def make_plan(
     sel = selection or Selection()
     plan = Plan()
     libs = library_versions()
-    previous = state.items()
 
     sentence_ids = [sid for sid in corpus.sentences if sid in corpus.sentence_take]
     unrecorded = [sid for sid in corpus.sentences if sid not in corpus.sentence_take]
@@ -226,6 +226,17 @@ def make_plan(
         return "corpus"
 
     by_stage: dict[str, list[Item]] = {}
+    indexes: dict[tuple[str, tuple[str, ...]], dict[tuple[str, ...], list[Item]]] = {}
+
+    def lookup(stage: str, keys: tuple[str, ...], values: tuple[str, ...]) -> list[Item]:
+        """Items of ``stage`` whose partition has ``values`` at ``keys`` (an index, built once)."""
+        index = indexes.get((stage, keys))
+        if index is None:
+            index = {}
+            for u in by_stage.get(stage, []):
+                index.setdefault(tuple(u.partition.get(k) for k in keys), []).append(u)
+            indexes[stage, keys] = index
+        return index.get(values, [])
     corpus_context = {
         "run_id": run_id,
         "output_dir": str(corpus.output_dir),
@@ -282,6 +293,10 @@ def make_plan(
                     elif owner == "character" and "character" in part:
                         ch = characters[part["character"]]
                         path = ch.get("manifest" if field_name == "manifest" else "mesh")
+                    if path is None and owner == "character" and part.get("character") in character_errors:
+                        inputs[name] = {"path": None}          # the item fails with the manifest's error
+                        input_digests[name] = "unavailable"
+                        continue
                     if path is None:
                         raise ManifestError(spec.file, f"inputs.{name}.source", f"{source['source']} is not available to a {spec.partition} stage")
                     inputs[name] = {"path": str(path)}
@@ -295,15 +310,16 @@ def make_plan(
                         plan_error = plan_error or InputError(path, f"cannot read: {exc.strerror or exc}").to_dict()
                     continue
                 up_spec = stages[source["stage"]]
-                candidates = by_stage.get(source["stage"], [])
+                up_keys = up_spec_keys(up_spec.partition)
                 if source.get("all"):
-                    matched = [u for u in candidates if all(u.partition.get(k) == v for k, v in part.items() if k in u.partition and k != "take")]
+                    keys = tuple(k for k in part if k in up_keys and k != "take")
+                    matched = lookup(source["stage"], keys, tuple(part[k] for k in keys))
                     inputs[name] = {"items": [u.item for u in matched]}
                     input_digests[name] = [u.key for u in matched]
                     upstream.extend(u.item for u in matched)
                     continue
-                wanted = {k: part[k] for k in up_spec_keys(up_spec.partition) if k in part}
-                matched = [u for u in candidates if all(u.partition.get(k) == v for k, v in wanted.items())]
+                keys = tuple(k for k in up_keys if k in part)
+                matched = lookup(source["stage"], keys, tuple(part[k] for k in keys))
                 if len(matched) != 1:
                     if source.get("optional"):
                         continue
@@ -330,7 +346,7 @@ def make_plan(
                 outputs=list(spec.outputs), publish=spec.publish, output_dir=str(corpus.output_dir),
                 context=context, cache=spec.cache, plan_error=plan_error,
             )
-            item.cached, item.reason = _reason(item, previous.get(pid), sel)
+            item.cached, item.reason = _reason(item, state, sel)
             items_here.append(item)
             plan.items[pid] = item
         by_stage[stage_name] = items_here
@@ -351,8 +367,8 @@ def up_spec_keys(kind: str) -> tuple[str, ...]:
             "sentence_character": ("character", "sentence"), "corpus": ()}[kind]
 
 
-def _reason(item: Item, prev: dict[str, Any] | None, sel: Selection) -> tuple[bool, str]:
-    """(cached, reason to run)."""
+def _reason(item: Item, state: StateDB, sel: Selection) -> tuple[bool, str]:
+    """(cached, reason to run). The state database is read only for items that must run."""
     if item.plan_error is not None:
         return False, f"cannot run: {item.plan_error['message']}"
     forced = sel.force and (sel.stages is None or item.stage in sel.stages)
@@ -360,8 +376,9 @@ def _reason(item: Item, prev: dict[str, Any] | None, sel: Selection) -> tuple[bo
         return False, "forced"
     if not item.cache:
         return False, "runs every time"
-    if (Path(item.artifact) / "_meta.json").is_file():
+    if os.path.isfile(os.path.join(item.artifact, "_meta.json")):
         return True, ""
+    prev = state.item(item.item)
     if prev is None:
         return False, "new"
     if prev["key"] == item.key:

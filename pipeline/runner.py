@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from pipeline.executor import publish_item, required_upstream, sweep_temporaries
+from pipeline.executor import publish_item, required_upstream, sweep_outputs, sweep_temporaries
 from pipeline.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
 from pipeline.planner import Plan, Selection, make_plan
 from pipeline.state import StateDB, sha256_file
@@ -165,7 +165,7 @@ def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) 
     run_id = dt.datetime.now().strftime("%Y%m%dT%H%M%S.%f") + f"-{os.getpid()}"
     run_dir = build / "runs" / run_id
     run_dir.mkdir(parents=True, exist_ok=True)
-    swept = sweep_temporaries(build / "artifacts")
+    swept = sweep_temporaries(build / "artifacts") + sweep_outputs(corpus.output_dir)
 
     state = StateDB(build / "state.sqlite")
     events = _EventLog(run_dir / "events.jsonl")
@@ -225,9 +225,14 @@ def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) 
                 on_result({"item": item.item, "status": "upstream-failed", "upstream": bad})
             else:
                 runnable.append(item)
-        run_items(runnable, results, scheduler=options.scheduler, workers=options.workers,
-                  on_result=on_result, on_event=events.write)
-        state.commit()
+        try:
+            run_items(runnable, results, scheduler=options.scheduler, workers=options.workers,
+                      on_result=on_result, on_event=events.write)
+        finally:
+            state.commit()
+            # Items whose worker died mid-way (and was retried elsewhere) left their folders.
+            sweep_temporaries(build / "artifacts")
+            sweep_outputs(corpus.output_dir)
 
         exit_code = EXIT_FAILED if failures else EXIT_OK
         summary = _summary(counts, failures, options, time.time() - started)
@@ -265,6 +270,9 @@ def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, f
     event = {"event": "cached" if cached else status, "item": item.item}
     if "duration_s" in result:
         event["duration_s"] = round(result["duration_s"], 4)
+    for name in ("peak_rss_mb", "child_peak_rss_mb"):
+        if name in result:
+            event[name] = result[name]
     if status == "failed":
         error = result.get("error") or {}
         event.update({"error_type": error.get("type"), "message": error.get("message"), "file": error.get("file")})

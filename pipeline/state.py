@@ -80,6 +80,14 @@ class StateDB:
             for item, key, parts, status, error in rows
         }
 
+    def item(self, item: str) -> dict[str, Any] | None:
+        """The last record of one item (key, parts, status, error), or None."""
+        row = self._db.execute("SELECT key, parts, status, error FROM item WHERE item = ?", (item,)).fetchone()
+        if row is None:
+            return None
+        key, parts, status, error = row
+        return {"key": key, "parts": json.loads(parts), "status": status, "error": error}
+
     def record_item(self, item: str, key: str, parts: dict[str, Any], status: str,
                     run_id: str, error: str | None = None) -> None:
         self._db.execute(

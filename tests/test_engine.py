@@ -29,9 +29,12 @@ def make_corpus(tmp: Path, *, n_takes: int = 3, broken: str | None = None) -> Pa
         (tmp / "takes" / f"{tid}.c3d").write_text(f"motion of {tid}" + (" BROKEN" if tid == broken else ""))
         (tmp / "takes" / f"{tid}.wav").write_text(f"audio of {tid}")
         takes.append({"id": tid, "c3d": f"takes/{tid}.c3d", "wav": f"takes/{tid}.wav", "sentences": sids})
+    template = yaml.safe_load((ROOT / "manifests" / "characters" / "serpent.yaml").read_text())
     for name in ("alpha", "beta"):
         (tmp / "chars" / f"{name}.mesh").write_text(f"mesh of {name}")
-        (tmp / "chars" / f"{name}.yaml").write_text(yaml.safe_dump({"mesh": f"{name}.mesh"}))
+        # a schema-valid character manifest (the fixture stages read only its mesh file)
+        doc = {**template, "name": name, "mesh": f"{name}.mesh"}
+        (tmp / "chars" / f"{name}.yaml").write_text(yaml.safe_dump(doc))
     manifest = {"corpus": "fixture", "sentences": sentences, "takes": takes,
                 "characters": ["chars/alpha.yaml", "chars/beta.yaml"], "output": {"dir": "out"}}
     path = tmp / "corpus.yaml"
