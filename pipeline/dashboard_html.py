@@ -20,6 +20,7 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "MISSING",
     "PALETTE",
     "attr",
     "box_strip_plot",
@@ -36,6 +37,7 @@ PALETTE = (
     "#0072b2", "#e69f00", "#009e73", "#d55e00", "#cc79a7", "#56b4e9", "#f0e442", "#000000",
     "#4e79a7", "#f28e2b", "#59a14f", "#e15759", "#b07aa1", "#9c755f", "#76b7b2", "#bab0ac",
 )
+MISSING = "\N{EN DASH}"  # shown for an absent figure
 _ALIGN = frozenset({"left", "right"})
 
 
@@ -45,15 +47,15 @@ def attr(value: Any) -> str:
 
 
 def fmt(value: Any, *, digits: int = 4, percent: bool = False) -> str:
-    """A figure for display: ``digits`` significant digits, ``"–"`` for None/NaN, ``%`` optional.
+    """A figure for display: ``digits`` significant digits, an en dash for None/NaN, ``%`` optional.
 
     Examples
     --------
     >>> fmt(0.0282611), fmt(None), fmt(0.05, percent=True), fmt(3)
-    ('0.02826', '–', '5%', '3')
+    ('0.02826', '\u2013', '5%', '3')
     """
     if value is None or isinstance(value, bool):
-        return "–" if value is None else str(value)
+        return MISSING if value is None else str(value)
     if isinstance(value, (int, np.integer)):
         return str(int(value))
     try:
@@ -61,7 +63,7 @@ def fmt(value: Any, *, digits: int = 4, percent: bool = False) -> str:
     except (TypeError, ValueError):
         return str(value)
     if not math.isfinite(v):
-        return "–"
+        return MISSING
     if percent:
         return f"{100 * v:.{max(digits - 2, 1)}g}%"
     return f"{v:.{digits}g}"
@@ -74,8 +76,9 @@ def nice_ticks(lo: float, hi: float, *, n: int = 5) -> list[float]:
     --------
     >>> nice_ticks(0.0, 1.0)
     [0.0, 0.2, 0.4, 0.6000000000000001, 0.8, 1.0]
-    >>> nice_ticks(3.0, 3.0)
-    [2.5, 3.0, 3.5]
+    >>> t = nice_ticks(3.0, 3.0)  # a single value: a round range around it
+    >>> t[0] < 3.0 < t[-1]
+    True
     """
     if not (math.isfinite(lo) and math.isfinite(hi)):
         raise ValueError(f"Expected finite `lo` and `hi`, got {lo}, {hi}")
@@ -85,8 +88,7 @@ def nice_ticks(lo: float, hi: float, *, n: int = 5) -> list[float]:
         lo, hi = hi, lo
     if hi == lo:
         half = abs(lo) * 0.1 if lo else 1.0
-        step = _nice_step(half)
-        return [lo - step, lo, lo + step]
+        lo, hi = lo - half, hi + half
     step = _nice_step((hi - lo) / n)
     first = math.floor(lo / step + 1e-9)
     last = math.ceil(hi / step - 1e-9)
@@ -147,8 +149,12 @@ class _Frame:
                 label = xtick_labels[i] if xtick_labels is not None else _tick_label(v, xstep)
                 out.append(f'<line class="tickmark" x1="{px:.2f}" x2="{px:.2f}" '
                            f'y1="{self.y0}" y2="{self.y0 + 4}"/>')
+                # Edge labels of a named axis grow inwards, so they are never clipped.
+                anchor = "middle"
+                if xtick_labels is not None and len(xticks) > 1:
+                    anchor = "start" if i == 0 else "end" if i == len(xticks) - 1 else "middle"
                 out.append(f'<text class="tick" x="{px:.2f}" y="{self.y0 + 15}" '
-                           f'text-anchor="middle">{attr(label)}</text>')
+                           f'text-anchor="{anchor}">{attr(label)}</text>')
         out.append(f'<text class="label" x="{(self.x0 + self.x1) / 2:.1f}" y="{self.h - 6}" '
                    f'text-anchor="middle">{attr(x_label)}</text>')
         cy = (self.y0 + self.y1) / 2
@@ -197,6 +203,7 @@ def line_plot(
     height: int = 300,
     markers: bool = False,
     xtick_labels: Sequence[str] | None = None,
+    series_classes: Sequence[str] | None = None,
     css_class: str = "line-plot",
 ) -> str:
     """Inline SVG with one polyline per series (the paper's Figure 13 layout when ys are |d|).
@@ -207,6 +214,7 @@ def line_plot(
         NaN in ``ys`` breaks the line. Each series becomes ``<g class="series"
         data-name=...>`` holding its polyline(s) (and circles when ``markers``).
     xtick_labels : optional labels for integer xs 0..N-1 (e.g. run ids); replaces numeric ticks.
+    series_classes : optional CSS class per series added to ``series`` (e.g. ``"median"``).
 
     Returns
     -------
@@ -224,6 +232,8 @@ def line_plot(
                 f"{x.shape} and {y.shape}"
             )
         arrays.append((str(name), x, y))
+    if series_classes is not None and len(series_classes) != len(arrays):
+        raise ValueError(f"Expected {len(arrays)} `series_classes`, got {len(series_classes)}")
     all_x = np.concatenate([a[1] for a in arrays])
     all_y = np.concatenate([a[2] for a in arrays])
     ylo, yhi = _limits(all_y, include_zero=not markers)
@@ -240,7 +250,8 @@ def line_plot(
            frame.axes(xticks, yticks, x_label, y_label, xtick_labels=xtick_labels)]
     for i, (name, x, y) in enumerate(arrays):
         colour = PALETTE[i % len(PALETTE)]
-        out.append(f'<g class="series" data-name="{attr(name)}" stroke="{colour}" '
+        extra = f" {attr(series_classes[i])}" if series_classes and series_classes[i] else ""
+        out.append(f'<g class="series{extra}" data-name="{attr(name)}" stroke="{colour}" '
                    f'fill="{colour}"><title>{attr(name)}</title>')
         for pts in _path_points(frame, x, y):
             out.append(f'<polyline fill="none" points="{pts}"/>')
@@ -304,7 +315,7 @@ def box_strip_plot(
     for i in np.flatnonzero(finite):
         jitter = 0.25 + 0.5 * ((i * 0.6180339887498949) % 1.0)
         cls = "dot flagged" if int(i) in flagged_set else "dot"
-        tip = f"{labels[i]}: {fmt(v[i])}" if labels is not None else fmt(v[i])
+        tip = f"{labels[int(i)]}: {fmt(v[i])}" if labels is not None else fmt(v[i])
         out.append(f'<circle class="{cls}" cx="{frame.x(v[i]):.2f}" cy="{frame.y(jitter):.2f}" '
                    f'r="3.5"><title>{attr(tip)}</title></circle>')
     out.append("</svg>")

@@ -34,6 +34,7 @@ import numpy as np
 from pipeline import statsdb
 from pipeline.artifact_io import load_json
 from pipeline.dashboard_html import (
+    MISSING,
     PALETTE,
     attr,
     box_strip_plot,
@@ -51,9 +52,9 @@ __all__ = [
     "build_site",
     "find_media",
     "parse_table_csv",
+    "run_item",
     "take_history",
     "take_page_name",
-    "run_item",
 ]
 
 ASSETS_DIR = Path(__file__).resolve().parents[1] / "pipeline" / "dashboard_assets"
@@ -166,8 +167,10 @@ def find_media(output_dir: str | Path, character: str, sentence: str) -> dict[st
 
 # ---------------------------------------------------------------- page building (pure)
 
-def _findings_by_take(findings: Sequence[Mapping[str, Any]]) -> dict[tuple[str, str], list]:
-    out: dict[tuple[str, str], list] = {}
+def _findings_by_take(
+    findings: Sequence[Mapping[str, Any]],
+) -> dict[tuple[str, str], list[Mapping[str, Any]]]:
+    out: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
     for f in findings:
         out.setdefault((str(f.get("sentence")), str(f.get("character"))), []).append(f)
     return out
@@ -197,24 +200,30 @@ def _trend_labels(history: Sequence[Mapping[str, Any]]) -> list[str]:
 
 def _summary_section(run: Mapping[str, Any], takes: Sequence[TakeView],
                      findings: Sequence[Mapping[str, Any]], n_runs: int) -> str:
-    severities = {}
+    severities: dict[str, int] = {}
     for f in findings:
-        severities[f.get("severity")] = severities.get(f.get("severity"), 0) + 1
+        sev = str(f.get("severity"))
+        severities[sev] = severities.get(sev, 0) + 1
     sev_text = ", ".join(f"{severities[s]} {s}" for s in sorted(severities, key=lambda s:
                          (_SEVERITY_ORDER.get(s, 9), str(s)))) or "none"
     characters = list(run.get("characters") or sorted({t.character for t in takes}))
     rows = [
         ("Run", f'<code id="run-id">{attr(run.get("run_id"))}</code>'),
-        ("Started", attr(run.get("started_at") or "–")),
-        ("Corpus", attr(run.get("corpus") or "–")),
+        ("Started", attr(run.get("started_at") or MISSING)),
+        ("Corpus", attr(run.get("corpus") or MISSING)),
         ("Characters", f'<span id="n-characters">{len(characters)}</span> '
                        f'({attr(", ".join(characters))})'),
-        ("Sentences", f'<span id="n-sentences">{run.get("n_sentences", "–")}</span>'),
-        ("Capture takes", f'<span id="n-capture-takes">{run.get("n_capture_takes", "–")}</span>'),
-        ("Sentence × character takes with statistics", f'<span id="n-takes">{len(takes)}</span>'),
+        ("Sentences", f'<span id="n-sentences">{fmt(run.get("n_sentences"))}</span>'),
+        ("Capture takes",
+         f'<span id="n-capture-takes">{fmt(run.get("n_capture_takes"))}</span>'),
+        ("Sentence \u00d7 character takes with statistics",
+         f'<span id="n-takes">{len(takes)}</span>'),
         ("Findings", f'<span id="n-findings">{len(findings)}</span> ({attr(sev_text)})'),
         ("Runs in the database", f'<span id="n-runs">{n_runs}</span>'),
     ]
+    files = [f for f in run.get("data_files") or []]
+    if files:
+        rows.append(("Data", " ".join(f'<a href="{attr(f)}">{attr(f)}</a>' for f in files)))
     body = "\n".join(f"<tr><td>{attr(k)}</td><td>{v}</td></tr>" for k, v in rows)
     return f'<section id="summary"><h2>Summary</h2>\n<table class="summary">\n{body}\n</table>' \
            f"</section>"
@@ -236,7 +245,7 @@ def _findings_section(findings: Sequence[Mapping[str, Any]], pages: set[str]) ->
     if not findings:
         return '<section id="findings"><h2>Findings</h2><p>No findings in this run.</p></section>'
     ordered = sorted(findings, key=lambda f: (
-        _SEVERITY_ORDER.get(f.get("severity"), 9), str(f.get("character")),
+        _SEVERITY_ORDER.get(str(f.get("severity")), 9), str(f.get("character")),
         str(f.get("sentence")), str(f.get("check"))))
     rows = []
     for f in ordered:
@@ -253,8 +262,8 @@ def _findings_section(findings: Sequence[Mapping[str, Any]], pages: set[str]) ->
 
 
 def _character_section(character: str, takes: Sequence[TakeView],
-                       by_take: Mapping[tuple[str, str], list],
-                       history: Mapping[tuple[str, str], list],
+                       by_take: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
+                       history: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
                        runs: Sequence[Mapping[str, Any]]) -> str:
     cid = f"char-{character}"
     head = f'<section class="character" id="{attr(cid)}" data-character="{attr(character)}">' \
@@ -297,8 +306,9 @@ def _character_section(character: str, takes: Sequence[TakeView],
         parts.append("<h3>Trend across runs</h3>")
         parts.append(line_plot(
             [("median of the takes", list(range(len(run_ids))), medians), *series],
-            title=f"{character}: standard deviation per run (bold: median)",
+            title=f"{character}: standard deviation per run (bold: median of the takes)",
             x_label="run", y_label=f"std of |d|{unit_text}", markers=True, height=240,
+            series_classes=["median", *(["take"] * len(series))],
             xtick_labels=_trend_labels([{"run_id": r["run_id"],
                                          "started_at": r.get("started_at")} for r in runs]),
             css_class="line-plot trend",
@@ -314,23 +324,23 @@ def _character_section(character: str, takes: Sequence[TakeView],
     for t in takes:
         s = t.stats
         al, cl, ra = s.get("alignment") or {}, s.get("cleaning") or {}, s.get("ratio") or {}
-        f = by_take.get((t.sentence, t.character), [])
-        hist = history.get((t.sentence, t.character), [])
-        spark = sparkline([h["value"] if h["value"] is not None else math.nan for h in hist],
-                          titles=[f"{h['run_id']}: {fmt(h['value'])}" for h in hist]) \
-            if hist else ""
+        found = by_take.get((t.sentence, t.character), [])
+        past = history.get((t.sentence, t.character), [])
+        spark = sparkline([h["value"] if h["value"] is not None else math.nan for h in past],
+                          titles=[f"{h['run_id']}: {fmt(h['value'])}" for h in past]) \
+            if past else ""
         figures = [s.get("n_frames"), s.get("std"), s.get("mean"), s.get("max"), ra.get("std"),
                    al.get("confidence"), al.get("offset_ms"), cl.get("filled_share")]
         name = take_page_name(t.character, t.sentence)
         rows.append([
-            f'<a href="takes/{attr(name)}">{attr(t.sentence)}</a>', attr(s.get("take") or "–"),
+            f'<a href="takes/{attr(name)}">{attr(t.sentence)}</a>', attr(s.get("take") or MISSING),
             *(attr(fmt(v, percent=(i == 7))) for i, v in enumerate(figures)),
-            _badges(f) or '<span class="muted">–</span>', spark,
+            _badges(found) or f'<span class="muted">{MISSING}</span>', spark,
         ])
-        values.append([t.sentence, s.get("take") or "", *(_num(v) for v in figures), len(f),
+        values.append([t.sentence, s.get("take") or "", *(_num(v) for v in figures), len(found),
                        None])
-        sev = {x.get("severity") for x in f}
-        classes.append("error" if "error" in sev else "flagged" if f else "")
+        sev = {x.get("severity") for x in found}
+        classes.append("error" if "error" in sev else "flagged" if found else "")
     parts.append("<h3>Takes</h3>")
     parts.append('<div class="scroll">' + table(
         headers, rows, css_class="takes", sort_keys=sort_keys, sort_values=values, align=align,
@@ -341,7 +351,7 @@ def _character_section(character: str, takes: Sequence[TakeView],
 
 def _index_page(takes: Sequence[TakeView], run: Mapping[str, Any],
                 findings: Sequence[Mapping[str, Any]], checks: Sequence[Mapping[str, Any]],
-                history: Mapping[tuple[str, str], list],
+                history: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
                 runs: Sequence[Mapping[str, Any]]) -> str:
     by_take = _findings_by_take(findings)
     characters = list(run.get("characters") or [])
@@ -407,7 +417,7 @@ def _take_page(t: TakeView, *, text: str | None, findings: Sequence[Mapping[str,
     al, cl, rbf = s.get("alignment") or {}, s.get("cleaning") or {}, s.get("rbf") or {}
     body = []
     body.append(f'<p class="sentence-text">{attr(text or "")}</p>' if text else "")
-    body.append(f"<p>Take <b>{attr(s.get('take') or '–')}</b>, character "
+    body.append(f"<p>Take <b>{attr(s.get('take') or MISSING)}</b>, character "
                 f"<b>{attr(t.character)}</b>, {attr(fmt(s.get('n_frames')))} frames at "
                 f"{attr(fmt(s.get('fps')))} fps, {len(t.feature_names)} feature points.</p>")
     if findings:
@@ -461,7 +471,7 @@ def _take_page(t: TakeView, *, text: str | None, findings: Sequence[Mapping[str,
     for n in t.feature_names:
         d = per_fp.get(n) or {}
         fig = [d.get("std"), d.get("mean"), d.get("max")]
-        fp_rows.append([attr(n), attr(regions.get(n, "–")), *(attr(fmt(v)) for v in fig)])
+        fp_rows.append([attr(n), attr(regions.get(n, MISSING)), *(attr(fmt(v)) for v in fig)])
         fp_values.append([n, regions.get(n, ""), *(_num(v) for v in fig)])
     body.append("<h3>Per feature point</h3>")
     body.append(table(["Feature point", "Region", "std", "mean", "max"], fp_rows,
@@ -478,7 +488,7 @@ def _take_page(t: TakeView, *, text: str | None, findings: Sequence[Mapping[str,
               attr(fmt(v.get("mean"))), attr(fmt(v.get("max"))),
               attr(fmt(ratio_reg.get(r)))] for r, v in sorted(reg.items())],
             css_class="regions", align=["left", "right", "right", "right", "right", "right"]))
-    body.append("<h3>Displacement table |d| (feature points × frames)</h3>")
+    body.append("<h3>Displacement table |d| (feature points \u00d7 frames)</h3>")
     head = "".join(f"<th class=\"right\">{f}</th>" for f in frames)
     rows = "\n".join(
         f"<tr><th>{attr(n)}</th>" + "".join(f'<td class="right">{fmt(v)}</td>' for v in row)
@@ -498,7 +508,7 @@ def _take_page(t: TakeView, *, text: str | None, findings: Sequence[Mapping[str,
         ))
         body.append(table(
             ["Run", "Started", "std"],
-            [[f"<code>{attr(h['run_id'])}</code>", attr(h.get("started_at") or "–"),
+            [[f"<code>{attr(h['run_id'])}</code>", attr(h.get("started_at") or MISSING),
               attr(fmt(h["value"], digits=6))] for h in history],
             css_class="runs", align=["left", "left", "right"]))
     else:
@@ -527,7 +537,7 @@ def build_site(
     ----------
     takes : the takes with statistics
     run : ``run_id``, ``started_at``, ``corpus``, ``characters`` (ordered), ``n_sentences``,
-        ``n_capture_takes``
+        ``n_capture_takes``, ``data_files`` (names beside ``index.html`` to link, optional)
     findings : the qa stage's findings (``flags.json`` ``findings``)
     checks : the qa stage's checks (name, description)
     runs : the database's runs, oldest first; history : :func:`take_history`
@@ -604,6 +614,9 @@ def run_item(ctx: Any) -> dict:
         "characters": list(corpus.get("characters") or []),
         "n_sentences": len(sentences),
         "n_capture_takes": len(corpus.get("takes") or []),
+        # The qa stage's published files beside index.html (it ran first).
+        "data_files": [n for n in ("flags.json", "summary.json", "stats.sqlite")
+                       if (output_dir / "qa" / n).is_file()],
     }
     texts = {str(s["id"]): str(s.get("text") or "") for s in sentences if isinstance(s, Mapping)}
     pages = build_site(takes, run=run, findings=flags.get("findings") or [],

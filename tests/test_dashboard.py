@@ -273,7 +273,7 @@ def test_take_tables_hold_the_stats_figures_and_flags(site):
                                      and p.parts[-3] == character) / "stats.json")
             assert float(cells[std_col].get("data-value")) == s["std"]  # exact repr
             badge = _text(cells[headers.index("findings")])
-            assert badge == flagged.get((sentence, character), "–")
+            assert badge == flagged.get((sentence, character), "\u2013")
             assert (r.get("class") or "") == {"regression": "error", "std_outlier": "flagged"}.get(
                 flagged.get((sentence, character)), "")
 
@@ -492,5 +492,5 @@ def test_table_checks_its_arguments():
 
 
 def test_fmt():
-    assert dh.fmt(0.0282611) == "0.02826" and dh.fmt(None) == "–" and dh.fmt(float("nan")) == "–"
+    assert dh.fmt(0.0282611) == "0.02826" and dh.fmt(None) == "\u2013" and dh.fmt(float("nan")) == "\u2013"
     assert dh.fmt(0.051, percent=True) == "5.1%" and dh.fmt(np.int64(7)) == "7"
