@@ -140,15 +140,27 @@ def take_history(
     return out
 
 
-def find_media(output_dir: str | Path, character: str, sentence: str) -> dict[str, Any]:
-    """Published renders and audio of one take, as paths relative to the output folder.
+def find_media(
+    output_dir: str | Path, character: str, sentence: str, *, take: str | None = None
+) -> dict[str, Any]:
+    """Published renders, audio and files of one take, as paths relative to the output folder.
 
     Looks for ``<character>/renders/<sentence>.contact.png``, PNG and EXR frames under
-    ``<character>/renders/<sentence>/`` and ``<character>/usd/sentences/<sentence>.wav``.
+    ``<character>/renders/<sentence>/``, ``<character>/usd/sentences/<sentence>.wav``, and
+    under ``files`` (label -> path) the displacement CSV, the USD stage and the capture take's
+    alignment and cleaning reports where they are published.
     """
     root = Path(output_dir)
     out: dict[str, Any] = {"contact_sheet": None, "audio": None, "frames": [], "exr_dir": None,
-                           "n_exr": 0}
+                           "n_exr": 0, "files": {}}
+    candidates = {
+        "displacement table (CSV)": f"{character}/stats/{sentence}.displacement.csv",
+        "USD stage": f"{character}/usd/sentences/{sentence}.usda",
+    }
+    if take:
+        candidates[f"{take} alignment"] = f"takes/{take}.alignment.json"
+        candidates[f"{take} cleaning report"] = f"takes/{take}.clean.json"
+    out["files"] = {k: v for k, v in candidates.items() if (root / v).is_file()}
     contact = f"{character}/renders/{sentence}.contact.png"
     if (root / contact).is_file():
         out["contact_sheet"] = contact
@@ -452,6 +464,11 @@ def _take_page(t: TakeView, *, text: str | None, findings: Sequence[Mapping[str,
         ("RBF ill-conditioned", fmt(rbf.get("ill_conditioned"))),
     ], "cleaning-sync"))
     body.append(_media_section(t.media, _num(s.get("fps")), "../../"))
+    files = t.media.get("files") or {}
+    if files:
+        body.append('<p id="files">Published files: ' + ", ".join(
+            f'<a href="../../{attr(path)}">{attr(label)}</a>' for label, path in files.items())
+            + "</p>")
 
     tab = np.asarray(t.table, dtype=np.float64)
     frames = list(range(tab.shape[1]))
@@ -578,7 +595,8 @@ def _load_take(folder: Path, output_dir: Path) -> TakeView:
         raise InputError(stats_path, "no sentence or character")
     return TakeView(sentence=str(sentence), character=str(character), stats=stats,
                     feature_names=names, table=tab,
-                    media=find_media(output_dir, str(character), str(sentence)))
+                    media=find_media(output_dir, str(character), str(sentence),
+                                     take=stats.get("take")))
 
 
 def run_item(ctx: Any) -> dict:

@@ -109,6 +109,10 @@ def _publish_media(out: Path) -> None:
         frame[10:30, 10:30, 2] = 255
         write_png(renders / sentence / f"frame.{i:04d}.png", frame)
         (renders / sentence / f"frame.{i:04d}.exr").write_bytes(b"not read by the dashboard")
+    (out / character / "stats").mkdir(parents=True)
+    (out / character / "stats" / f"{sentence}.displacement.csv").write_text("feature_point,0\n")
+    (out / "takes").mkdir()
+    (out / "takes" / "T001.alignment.json").write_text("{}")
     rate = 16000
     t = np.arange(rate) / rate
     wav = out / character / "usd" / "sentences" / f"{sentence}.wav"
@@ -371,9 +375,15 @@ def test_media_shown_only_where_published(site):
     assert player.get("data-fps") == "30"
     exr = root.find(".//h:a[@class='exr']", NS)
     assert exr.get("href") == f"../../{character}/renders/{sentence}/" and "3 EXR" in _text(exr)
+    files = {_text(a): a.get("href") for a in root.findall(".//h:p[@id='files']/h:a", NS)}
+    assert files == {
+        "displacement table (CSV)": f"../../{character}/stats/{sentence}.displacement.csv",
+        "T001 alignment": "../../takes/T001.alignment.json",
+    }
     other = _xml(site["out"] / "qa" / "takes" / f"serpent_{sentence}.html")
     assert other.find(".//h:audio", NS) is None and other.find(".//h:img", NS) is None
     assert "No renders" in _text(other.find(".//h:section[@id='preview']", NS))
+    assert [_text(a) for a in other.findall(".//h:p[@id='files']/h:a", NS)] == ["T001 alignment"]
 
 
 def test_sentence_text_is_escaped(site):
