@@ -399,6 +399,8 @@ def test_two_builds_are_identical_apart_from_the_run_id(site, tmp_path):
     again = build_site(site["root"], site, name="again")
     second = {p.relative_to(again): p.read_bytes() for p in again.rglob("*") if p.is_file()}
     assert first == second
+    # No absolute path of the build machine leaks into a page.
+    assert not any(str(site["root"]).encode() in v for v in first.values())
     other = build_site(site["root"], site, run_id="run-zz9", name="other")
     third = {p.relative_to(other): p.read_bytes() for p in other.rglob("*") if p.is_file()}
     assert third.keys() == first.keys()
