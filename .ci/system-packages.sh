@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # Debian packages the project needs at run and test time, installed only when missing.
 # Renders: headless EGL with Mesa's llvmpipe (libegl1, libgl1-mesa-dri, libegl-mesa0).
+# Dashboard browser test: headless Chromium and its driver (chromium, chromium-driver).
 set -euo pipefail
-packages=(libegl1 libgl1-mesa-dri libegl-mesa0)
+packages=(libegl1 libgl1-mesa-dri libegl-mesa0 chromium chromium-driver)
 missing=()
 for p in "${packages[@]}"; do
   dpkg-query -W -f='${Status}' "$p" 2>/dev/null | grep -q "install ok installed" || missing+=("$p")

@@ -7,6 +7,8 @@ description: static QA dashboard (out/qa/index.html, one page per take) from the
 inputs:
   stats: {stage: stats, all: true}
   qa: {stage: qa}                # after qa: the database holds this run
+  renders: {stage: render, all: true}   # after the renders and USD: previews link to what is published
+  usd: {stage: usd, all: true}
 parameters:
   db_path: qa/stats.sqlite       # relative to the output dir; used only if qa's summary.json names none
 outputs: [site/index.html, site/assets/dashboard.css, site/assets/dashboard.js]
