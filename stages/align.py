@@ -58,6 +58,7 @@ __all__ = [
     "find_sync_channel",
     "mouth_signal",
     "pulse_offset_ms",
+    "refine_offset",
     "resample_motion",
     "resample_to_rate",
     "run_item",
@@ -80,6 +81,7 @@ class AlignParams:
     analysis_rate: float = 1000.0      # rate of the envelopes being correlated (Hz)
     envelope_smooth_ms: float = 3.0    # Gaussian smoothing of the speech envelope (std)
     av_lag_ms: float = 0.0             # known lag of the acoustics behind the mouth, subtracted
+    refine_ms: float = 20.0            # derivative-correlation refinement range (+-), 0: off
     drift_min_duration_s: float = 40.0  # takes shorter than this get no drift estimate
     drift_window_s: float = 15.0
     drift_hop_s: float = 7.5
@@ -281,8 +283,9 @@ def speech_envelope(audio: np.ndarray, rate: float, *, env_rate: float = 1000.0,
     power = x * x
     # mean power per analysis sample, then a Gaussian (no ringing: the level of a pause stays
     # at the room noise instead of an IIR filter's overshoot)
+    # bin n spans [n - 1/2, n + 1/2) analysis samples, so that its value belongs to time n / env_rate
     step = rate / env_rate
-    edges = np.minimum(np.round(np.arange(n_out + 1) * step).astype(int), power.size)
+    edges = np.clip(np.round((np.arange(n_out + 1) - 0.5) * step).astype(int), 0, power.size)
     csum = np.concatenate([[0.0], np.cumsum(power)])
     env = (csum[edges[1:]] - csum[edges[:-1]]) / np.maximum(edges[1:] - edges[:-1], 1)
     env = ndimage.gaussian_filter1d(env, smooth_ms * env_rate / 1000.0, mode="nearest")
@@ -398,6 +401,48 @@ def estimate_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *,
     at_edge = at_limit_c or (at_limit and (fine[0] == lo or fine[-1] == hi))
     return OffsetEstimate(offset_ms=lag / rate * 1000.0, confidence=float(max(peak, 0.0)),
                           margin=float(max(margin, 0.0)), at_limit=bool(at_edge))
+
+
+def refine_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *, offset_ms: float,
+                  search_ms: float = 20.0, min_overlap_s: float = 2.0) -> OffsetEstimate:
+    """Refine an offset by correlating the signals' time derivatives near ``offset_ms``.
+
+    The levels of mouth opening and loudness differ from phoneme to phoneme (a nasal is loud with
+    the jaw nearly closed), which pulls a level correlation by a few ms depending on what is said.
+    Their rates of change agree on *when* things happen: the sound swells as the mouth opens and
+    fades as it closes. Correlating the derivatives weights those transitions and halves the
+    content-dependent scatter. The derivative correlation has many side peaks (one per syllable),
+    so it is only searched ``+- search_ms`` around a level correlation's estimate.
+
+    Parameters
+    ----------
+    reference : (N,) ndarray
+        Mouth opening in C3D time, sampled at ``rate``.
+    envelope : (K,) ndarray
+        Speech envelope in audio time, sampled at ``rate``.
+    offset_ms : float
+        Starting estimate (e.g. :func:`estimate_offset`).
+
+    Returns
+    -------
+    OffsetEstimate
+        ``confidence`` is the derivatives' Pearson r at the refined peak; ``at_limit`` when the
+        peak lies on the search range's edge (then ``offset_ms`` is returned unchanged).
+    """
+    a = np.gradient(np.asarray(reference, dtype=float))
+    b = np.gradient(np.asarray(envelope, dtype=float))
+    if a.ndim != 1 or b.ndim != 1:
+        raise ValueError(f"reference, envelope: expected 1-D, got {a.shape}, {b.shape}")
+    min_overlap = int(min(min_overlap_s * rate, 0.5 * min(a.size, b.size)))
+    center = round(offset_ms * rate / 1000)
+    search = max(1, math.ceil(search_ms * rate / 1000))
+    lags = np.arange(center - search, center + search + 1)
+    r = _pearson_lags(a, b, lags, min_overlap=min_overlap)
+    lag, peak, margin, at_limit = _peak(lags, r, rate, exclude=int(0.1 * rate))
+    if at_limit or not np.isfinite(peak):
+        return OffsetEstimate(offset_ms=float(offset_ms), confidence=0.0, margin=0.0, at_limit=True)
+    return OffsetEstimate(offset_ms=lag / rate * 1000.0, confidence=float(max(peak, 0.0)),
+                          margin=float(max(margin, 0.0)), at_limit=False)
 
 
 def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, offset_ms: float,
@@ -812,6 +857,12 @@ def align_take(face: np.ndarray, head_pose: np.ndarray, status: np.ndarray,
         details["peak_margin"] = round(est.margin, 4)
         if est.at_limit:
             flags.append("offset_at_search_limit")
+        elif p.refine_ms > 0:
+            fine = refine_offset(mouth, env, fs, offset_ms=est.offset_ms, search_ms=p.refine_ms)
+            details["level_offset_ms"] = round(offset_ms, 4)
+            details["derivative_r"] = round(fine.confidence, 4)
+            if not fine.at_limit:
+                offset_ms = fine.offset_ms - p.av_lag_ms
 
     # --- drift
     drift_ppm = 0.0
