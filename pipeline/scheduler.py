@@ -79,6 +79,9 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
         path = os.environ.get("PYTHONPATH", "")
         if str(PROJECT_ROOT) not in path.split(os.pathsep):
             os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(PROJECT_ROOT), path) if p)
+        # One process per core: the software GL rasteriser (llvmpipe) gets one thread too, as
+        # dask already does for the BLAS libraries.
+        os.environ.setdefault("LP_NUM_THREADS", "1")
         cluster = LocalCluster(
             n_workers=workers or os.cpu_count() or 1,
             threads_per_worker=1,

@@ -252,6 +252,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         char = load_character(path)
     except (OSError, ValueError, KeyError) as exc:
         raise InputError(path, f"cannot load character: {exc}") from exc
+    _check_on_surface(char, path)
     params = ctx.params
     rig = build_rig(
         char.vertices, char.faces, char.feature_points, char.feature_vertex, char.feature_markers,
@@ -291,6 +292,19 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         "max_influences": int(nnz.max()),
         "rigid_vertices": int((rig.static_weight >= 1.0).sum()),
     }
+
+
+def _check_on_surface(char: Any, path: Any) -> None:
+    """Feature points given as coordinates must lie on the mesh (as ``character check`` demands)."""
+    from pipeline.characters import _SURFACE_TOLERANCE
+
+    diag = float(np.linalg.norm(np.ptp(char.vertices, axis=0)))
+    tol = _SURFACE_TOLERANCE * diag
+    off = [f"{name!r} ({d:.4g} {char.units})" for name, d in zip(char.feature_names, char.snap_distance, strict=True)
+           if d > tol]
+    if off:
+        raise InputError(path, f"feature point(s) off the mesh surface (tolerance {tol:.3g} {char.units}): "
+                               + ", ".join(off[:5]) + (f" and {len(off) - 5} more" if len(off) > 5 else ""))
 
 
 def _falloff_weights(dist: np.ndarray, k: int, falloff: str) -> np.ndarray:
