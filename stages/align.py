@@ -84,10 +84,13 @@ class AlignParams:
     refine_ms: float = 20.0            # derivative-correlation refinement range (+-), 0: off
     drift_min_duration_s: float = 40.0  # takes shorter than this get no drift estimate
     drift_window_s: float = 15.0
-    drift_hop_s: float = 7.5
+    drift_hop_s: float = 2.5            # overlapping windows: more local offsets to fit
     drift_search_ms: float = 40.0      # local search around the global offset in each window
     drift_min_windows: int = 3
     max_drift_ppm: float = 500.0       # larger estimates are flagged and not applied
+    refine_bounds: bool = True         # half-height acoustic edges, silent phonemes from motion
+    motion_fraction: float = 0.33      # articulation edge: share of the way from rest to the pose
+    silent_tail_s: float = 0.045       # motion outlasting the sound by more: a silent last phoneme
     vad_high: float = 0.6              # speech onset: fraction of the dB range above the floor
     vad_low: float = 0.5               # region edges: fraction of the dB range above the floor
     min_snr_db: float = 15.0           # dB range below which no speech is found
@@ -448,7 +451,8 @@ def refine_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *, o
 def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, offset_ms: float,
                    window_s: float = 15.0, hop_s: float = 7.5, search_ms: float = 40.0,
                    min_confidence: float = 0.3, min_windows: int = 3,
-                   fixed_offset: bool = False) -> tuple[float, float, dict[str, Any]]:
+                   fixed_offset: bool = False, prior_ppm: float = 0.0,
+                   derivative: bool = False) -> tuple[float, float, dict[str, Any]]:
     """Clock drift (ppm) from local offsets in windows along the take.
 
     With the time model ``t_a = (t_c - offset) (1 + d)`` the local offset at C3D time t is
@@ -463,6 +467,12 @@ def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, 
         Global offset; each window searches ``+- search_ms`` around it.
     fixed_offset : bool
         Keep ``offset_ms`` (a manual or sync offset) and fit the slope only.
+    prior_ppm : float
+        A first drift estimate: each window searches around the local offset it predicts
+        (a second, finer pass after a first one).
+    derivative : bool
+        Correlate the signals' time derivatives (sharper peaks, less content-dependent; see
+        :func:`refine_offset`); use a small ``search_ms`` around a good prior.
 
     Returns
     -------
@@ -471,13 +481,17 @@ def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, 
     """
     a = np.asarray(reference, dtype=float)
     b = np.asarray(envelope, dtype=float)
+    if derivative:
+        a, b = np.gradient(a), np.gradient(b)
     win = round(window_s * rate)
     hop = max(1, round(hop_s * rate))
     centers, offsets, confs = [], [], []
     start = 0
+    d0 = prior_ppm * 1e-6
     while start + win <= a.size:
         # the audio samples that can match this window, for lags within the search range
-        lag0 = round(offset_ms * rate / 1000)
+        t_mid = (start + win / 2) / rate
+        lag0 = round((offset_ms * (1 + d0) - d0 * t_mid * 1000) * rate / 1000)
         seg_a = a[start:start + win]
         j0 = start - lag0
         if j0 >= 0 and j0 + win <= b.size:
@@ -488,8 +502,8 @@ def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, 
             r = _pearson_lags(seg_a, seg_b, lags, min_overlap=int(0.8 * win))
             lag, peak, _, at_limit = _peak(lags, r, rate, exclude=int(0.1 * rate))
             if not at_limit and peak >= min_confidence:
-                centers.append((start + win / 2) / rate)
-                offsets.append(offset_ms + lag / rate * 1000)
+                centers.append(t_mid)
+                offsets.append((lag0 + lag) / rate * 1000)
                 confs.append(peak)
         start += hop
     info: dict[str, Any] = {"window_centers_s": [round(c, 3) for c in centers],
@@ -518,7 +532,9 @@ def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, 
     rms = float(np.sqrt(np.mean((y - fit) ** 2)))
     info["fit_rms_ms"] = round(rms * 1000, 4)
     # standard error of the slope: window offsets scatter by ~1 ms with the speech content
-    spread = float(np.std(t)) * math.sqrt(len(t) - (1 if fixed_offset else 2))
+    # overlapping windows share their speech: count independent ones only
+    n_eff = max(len(t) * min(1.0, hop_s / window_s), 3.0)
+    spread = float(np.std(t)) * math.sqrt(n_eff - (1 if fixed_offset else 2))
     info["drift_se_ppm"] = round(rms / spread * 1e6, 2) if spread > 0 else None
     return d * 1e6, new_offset, info
 
@@ -871,6 +887,17 @@ def align_take(face: np.ndarray, head_pose: np.ndarray, status: np.ndarray,
             reference, env, fs, offset_ms=offset_ms + lag_ms, window_s=p.drift_window_s,
             hop_s=p.drift_hop_s, search_ms=p.drift_search_ms, min_confidence=p.min_confidence,
             min_windows=p.drift_min_windows, fixed_offset=fixed)
+        if "reason" not in info and abs(d_ppm) <= p.max_drift_ppm and p.refine_ms > 0:
+            # second pass: derivatives, each window searched near the first pass's line
+            d2, off2, info2 = estimate_drift(
+                reference, env, fs, offset_ms=new_off, window_s=p.drift_window_s,
+                hop_s=p.drift_hop_s, search_ms=0.5 * p.refine_ms,
+                min_confidence=0.5 * p.min_confidence, min_windows=p.drift_min_windows,
+                fixed_offset=fixed, prior_ppm=d_ppm, derivative=True)
+            if "reason" not in info2:
+                info2["level_pass"] = {k: info[k] for k in ("fit_rms_ms", "drift_se_ppm")}
+                info2["level_pass"]["drift_ppm"] = round(d_ppm, 3)
+                d_ppm, new_off, info = d2, off2, info2
         details["drift"] = info
         if abs(d_ppm) > p.max_drift_ppm:
             flags.append("drift_out_of_range")
@@ -883,6 +910,11 @@ def align_take(face: np.ndarray, head_pose: np.ndarray, status: np.ndarray,
 
     # --- segments
     speech = _sentence_times(env, fs, sentences, ranges, p, offset_ms, drift_ppm, source, take)
+    if ranges is None and p.refine_bounds:
+        speech, notes = _refine_bounds(speech, env, fs, out_audio, p.audio_rate, face, labels,
+                                       rate, offset_ms, drift_ppm, p)
+        if any(notes):
+            details["bounds"] = notes
     names = list(sentences) if sentences else [f"s{i + 1:02d}" for i in range(len(speech))]
     segments = []
     for name, (s0, s1) in zip(names, speech, strict=True):
@@ -954,6 +986,163 @@ def _sentence_times(env, fs, sentences, ranges, p: AlignParams, offset_ms, drift
                          take=take)
     # audio time -> C3D time
     return grouped / (1 + drift_ppm * 1e-6) + offset_ms / 1000.0
+
+
+_MOUTH_LABELS = ("LIP_UP_MID", "LIP_LO_MID", "LIP_UP_L", "LIP_UP_R", "LIP_LO_L", "LIP_LO_R",
+                 "MOUTH_CORNER_L", "MOUTH_CORNER_R", "CHIN", "JAW_L", "JAW_R")
+
+
+def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float, *,
+                       fraction: float = 0.5, reach_s: float = 0.03) -> tuple[float, float]:
+    """Onset and offset of one speech region at ``fraction`` of the level next to each edge.
+
+    The detector's hysteresis thresholds sit far below speech level, so its edges fall early on
+    a rising ramp and late on a falling one. A phoneme's acoustic boundary is the middle of its
+    amplitude ramp: the first (last) time the envelope reaches ``fraction`` of its peak within
+    ``reach_s`` after the start (before the end), linearly interpolated.
+    """
+    n = env.size
+    i0 = int(np.clip(round(start_s * fs), 0, n - 1))
+    i1 = int(np.clip(round(end_s * fs), i0 + 1, n))
+    reach = max(1, round(reach_s * fs))
+    on = start_s
+    level = env[i0:min(i0 + reach, i1)].max()
+    above = np.flatnonzero(env[i0:i1] >= fraction * level)
+    if above.size:
+        j = i0 + int(above[0])
+        x0, x1 = (env[j - 1], env[j]) if j > 0 else (env[j], env[j])
+        frac = (fraction * level - x0) / (x1 - x0) if x1 > x0 else 1.0
+        on = (j - 1 + float(np.clip(frac, 0.0, 1.0))) / fs
+    off = end_s
+    level = env[max(i1 - reach, i0):i1].max()
+    above = np.flatnonzero(env[i0:i1] >= fraction * level)
+    if above.size:
+        j = i0 + int(above[-1])
+        x0, x1 = (env[j], env[j + 1]) if j + 1 < n else (env[j], env[j])
+        frac = (x0 - fraction * level) / (x0 - x1) if x0 > x1 else 1.0
+        off = (j + float(np.clip(frac, 0.0, 1.0))) / fs
+    return float(on), float(off)
+
+
+def _voiceless_onset(audio: np.ndarray, rate: float, t_s: float, *, frame_s: float = 0.015,
+                     low_hz: float = 900.0, max_low_share: float = 0.3) -> bool:
+    """Whether the sound starting at ``t_s`` (audio seconds) is voiceless (a release or friction).
+
+    Voiced sound (vowels, nasals, liquids, the voice bar of a voiced stop) carries most of its
+    energy in F0 and F1, below ~900 Hz; a stop burst, aspiration and frication are noise above
+    it. Judged on the ``frame_s`` after the onset, from 80 Hz up (below is room rumble).
+    """
+    i0 = max(0, round(t_s * rate))
+    x = np.asarray(audio[i0:i0 + max(8, round(frame_s * rate))], dtype=float)
+    if x.size < 8:
+        return False
+    x = (x - x.mean()) * np.hanning(x.size)
+    spec = np.abs(np.fft.rfft(x, n=max(512, x.size))) ** 2
+    freq = np.fft.rfftfreq(max(512, x.size), 1 / rate)
+    total = spec[freq >= 80].sum()
+    if total <= 0:
+        return False
+    return bool(spec[(freq >= 80) & (freq < low_hz)].sum() / total < max_low_share)
+
+
+def _mouth_departure(face: np.ndarray, labels, rate: float, t_edge: float, rest: tuple[float, float],
+                     *, direction: int, fraction: float, reach_s: float,
+                     ref_s: float = 0.0) -> float | None:
+    """C3D time where the mouth is ``fraction`` of the way from rest to its pose at ``t_edge``.
+
+    ``rest`` is a C3D time range with the mouth at rest (the pause next to the sentence);
+    ``direction`` -1 searches back from ``t_edge`` (articulation start), +1 forward (end).
+    With ``ref_s`` the pose is the farthest one within ``ref_s`` on the inner side of the edge
+    (the last open vowel before a silent closing phoneme, not the closing itself).
+    The mouth's departure is the distance of its markers from their rest positions. None when
+    the markers are missing or the mouth does not move.
+    """
+    index = {label: i for i, label in enumerate(labels)}
+    cols = [index[label] for label in _MOUTH_LABELS if label in index]
+    n = face.shape[0]
+    r0, r1 = (int(np.clip(round(t * rate), 0, n)) for t in rest)
+    if not cols or r1 - r0 < 3:
+        return None
+    pts = face[:, cols]
+    base = np.nanmedian(pts[r0:r1], axis=0)
+    if not np.isfinite(base).all():
+        return None
+    dep = np.sqrt(np.sum((pts - base) ** 2, axis=(1, 2)))
+    x_edge = t_edge * rate
+    k = int(np.floor(x_edge))
+    if not 0 <= k < n - 1 or not np.isfinite(dep[k:k + 2]).all():
+        return None
+    at_edge = dep[k] + (x_edge - k) * (dep[k + 1] - dep[k])
+    if ref_s > 0:
+        inner = dep[max(0, k - round(ref_s * rate)):k + 1] if direction > 0 else \
+            dep[k:k + 1 + round(ref_s * rate)]
+        at_edge = max(at_edge, float(np.nanmax(inner)))
+    noise = float(np.nanstd(dep[r0:r1]))
+    level = fraction * at_edge
+    if not np.isfinite(at_edge) or level <= 3 * noise:
+        return None
+    steps = round(reach_s * rate)
+    j = k + 1 if direction < 0 else k
+    for _ in range(steps):
+        j_next = j + direction
+        if not 0 <= j_next < n or not np.isfinite(dep[j_next]):
+            return None
+        if dep[j_next] <= level:
+            frac = (dep[j] - level) / (dep[j] - dep[j_next])
+            return float((j + direction * frac) / rate)
+        j = j_next
+    return None
+
+
+def _refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.ndarray,
+                   audio_rate: float, face: np.ndarray | None, labels, rate: float,
+                   offset_ms: float, drift_ppm: float, p: AlignParams) -> tuple[np.ndarray, list]:
+    """Sentence bounds (C3D s) as the first phoneme's start and the last one's end.
+
+    Acoustic edges at half height (:func:`_half_height_edges`). Where a sentence opens with a
+    voiceless release (a stop's burst: its closure is silent) the articulation started earlier,
+    when the mouth moved into the closure: the start is then the time the mouth was
+    ``motion_fraction`` of the way to its pose at the release, if that is earlier. Likewise where
+    the mouth keeps articulating after the sound stops (a final glottal stop is silent), the end
+    is where the mouth is back within ``motion_fraction`` of rest, if that is more than
+    ``silent_tail_s`` after the sound's end.
+    """
+    k = 1 + drift_ppm * 1e-6
+    off = offset_ms / 1000.0
+    to_audio = lambda t: (t - off) * k  # noqa: E731
+    to_c3d = lambda t: t / k + off  # noqa: E731
+    out = speech.copy()
+    notes = []
+    for i, (s0, s1) in enumerate(speech):
+        a0, a1 = _half_height_edges(env, fs, to_audio(s0), to_audio(s1), fraction=0.5)
+        # a release: the sound opens voiceless and voicing follows within ~30 ms (a fricative
+        # stays voiceless longer and is audible from its start)
+        release = (_voiceless_onset(audio, audio_rate, to_audio(s0))
+                   and not _voiceless_onset(audio, audio_rate, to_audio(s0) + 0.03))
+        if release:  # the burst itself is the acoustic onset, not the louder vowel after it
+            a0 = to_audio(s0)
+        c0, c1 = to_c3d(a0), to_c3d(a1)
+        note = {}
+        if face is not None:
+            prev_end = out[i - 1, 1] if i else -np.inf
+            next_start = speech[i + 1, 0] if i + 1 < len(speech) else np.inf
+            if release:
+                rest = (max(c0 - 0.35, prev_end + 0.15, 0.0), c0 - 0.15)
+                m0 = _mouth_departure(face, labels, rate, c0, rest, direction=-1,
+                                      fraction=p.motion_fraction, reach_s=0.2)
+                note["release_onset"] = True
+                if m0 is not None and m0 < c0:
+                    note["start_from_motion_ms"] = round((c0 - m0) * 1000, 1)
+                    c0 = m0
+            rest = (c1 + 0.15, min(c1 + 0.35, next_start - 0.15))
+            m1 = _mouth_departure(face, labels, rate, c1, rest, direction=+1,
+                                  fraction=p.motion_fraction, reach_s=0.25, ref_s=0.06)
+            if m1 is not None and m1 - c1 > p.silent_tail_s:
+                note["end_from_motion_ms"] = round((m1 - c1) * 1000, 1)
+                c1 = m1
+        out[i] = (c0, c1)
+        notes.append(note)
+    return out, notes
 
 
 def cut_clips(alignment: Alignment, face: np.ndarray, head_pose: np.ndarray, status: np.ndarray,
