@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import soundfile as sf
 import yaml
-from pxr import Sdf, Usd, UsdGeom, UsdMedia, UsdSkel, UsdUtils
+from pxr import Sdf, Usd, UsdGeom, UsdMedia, UsdSkel
 
 from pipeline import usd_io
 from pipeline.artifact_io import save_npz
@@ -193,16 +193,6 @@ def test_validators_catch_a_broken_stage(built, tmp_path):
     (moved / CHAR / "usd" / "rig.usdc").unlink()
     findings = usd_io.validate(moved / CHAR / "usd" / "sentences" / "S0001.usda")
     assert any(f["type"] == "Error" for f in findings)
-
-
-def test_compliance_checker_if_available(built):
-    if not hasattr(UsdUtils, "ComplianceChecker"):
-        pytest.skip("UsdUtils.ComplianceChecker is gone from usd-core 26 (see UsdValidation)")
-    out, _ = built
-    for path in _layers(out):
-        checker = UsdUtils.ComplianceChecker()
-        checker.CheckCompliance(str(path))
-        assert checker.GetErrors() == [], path.name
 
 
 @pytest.mark.parametrize("sid", list(SENTENCES))
