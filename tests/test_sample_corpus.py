@@ -11,7 +11,7 @@ import pytest
 import soundfile as sf
 import yaml
 
-from pipeline import markerset, speech
+from pipeline import c3d_io, markerset, speech
 from pipeline.artifact_io import load_npz
 from pipeline.sample_corpus import (
     PAPER_SENTENCES,
@@ -286,12 +286,8 @@ def test_drift_stretches_the_audio_clock():
 
 
 def test_arena_quirks_files_read_back_through_c3d_io(tmp_path):
-    c3d_io = pytest.importorskip("pipeline.c3d_io")
-    try:
-        manifest = generate_corpus(tmp_path, n_sentences=1, seed=0)
-        data = c3d_io.read_c3d(tmp_path / "takes" / "T001.c3d")
-    except NotImplementedError:
-        pytest.skip("pipeline.c3d_io does not read or write ARENA files yet")
+    manifest = generate_corpus(tmp_path, n_sentences=1, seed=0)
+    data = c3d_io.read_c3d(tmp_path / "takes" / "T001.c3d")
     arrays, _meta = load_npz(tmp_path / "takes" / "T001.truth.npz")
     assert manifest.is_file() and data.labels == LABELS and data.rate == pytest.approx(100.0)
     np.testing.assert_array_equal(~data.valid, arrays["gap_mask"])
