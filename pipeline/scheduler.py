@@ -18,7 +18,7 @@ import os
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from pipeline.executor import execute_item
+from pipeline.executor import execute_item, required_upstream
 from pipeline.manifests import PROJECT_ROOT
 from pipeline.planner import Item
 
@@ -94,22 +94,48 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
         client = Client(scheduler, timeout="30s")
     try:
         client.subscribe_topic(EVENT_TOPIC, lambda event: on_event(event[1]))
-        futures = {}
-        owner = {}
-        for item in items:
-            deps = [futures[u] for u in item.upstream if u in futures]
-            done = [known[u] for u in item.upstream if u not in futures and u in known]
-            future = client.submit(
-                _run_on_worker, item.spec(), done, *deps,
-                key=f"{item.item}@{item.key}", pure=False,
-            )
+        results = dict(known)
+        futures: dict[str, Any] = {}
+        owner: dict[str, Item] = {}
+        pending = as_completed()
+        in_run = {item.item for item in items}
+
+        def submit(item: Item) -> None:
+            deps = [futures[u] for u in item.upstream if u in futures and u not in results]
+            done = [results[u] for u in item.upstream if u in results]
+            future = client.submit(_run_on_worker, item.spec(), done, *deps,
+                                   key=f"{item.item}@{item.key}", pure=False)
             futures[item.item] = future
             owner[future.key] = item
-        failed: set[str] = set()
-        for future in as_completed(list(futures.values())):
+            pending.add(future)
+
+        # An item with an ``all: true`` input (a corpus or index item) must run on whatever of
+        # its upstream succeeded; dask would err it with any upstream task that erred (a killed
+        # worker). So it, and what depends on it, is held here and submitted once its upstream
+        # results are all in, as plain data.
+        held: list[Item] = []
+        held_ids: set[str] = set()
+        for item in items:
+            optional = set(item.upstream) - required_upstream(item.spec())
+            if any(u in in_run for u in optional) or any(u in held_ids for u in item.upstream):
+                held.append(item)
+                held_ids.add(item.item)
+            else:
+                submit(item)
+
+        def release_held() -> None:
+            for item in list(held):
+                if all(u in results for u in item.upstream if u in in_run):
+                    held.remove(item)
+                    submit(item)
+
+        release_held()
+        for future in pending:
             item = owner[future.key]
             if future.status == "error":
-                bad_up = [u for u in item.upstream if u in failed] or [u for u in item.upstream if u in known and known[u]["status"] != "ok"]
+                bad_up = [u for u in item.upstream
+                          if (u in futures and futures[u].status == "error")
+                          or results.get(u, {}).get("status") in ("failed", "upstream-failed")]
                 if bad_up:
                     result = {"item": item.item, "status": "upstream-failed", "upstream": bad_up}
                 else:
@@ -120,10 +146,11 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
                         "file": None}}
             else:
                 result = future.result()
-            if result["status"] != "ok":
-                failed.add(item.item)
+            results[item.item] = result
             on_result(result)
             future.release()
+            if held:
+                release_held()
     finally:
         client.close()
         if cluster is not None:

@@ -165,7 +165,7 @@ def test_worker_killed_every_time_fails_only_that_item(tmp_path: Path) -> None:
     assert events[victim]["event"] == "failed"
     assert "worker" in events[victim]["message"]
     others = [e for i, e in events.items() if i != victim]
-    assert {e["event"] for e in others} == {"ok"}
+    assert {e["event"] for e in others} <= {"ok", "cached"}   # results lost with the worker are re-read
     assert f"--items {victim}" in proc.stdout
     assert leftovers(tmp_path / "out", tmp_path / "build" / "artifacts") == []
 
