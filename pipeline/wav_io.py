@@ -1,7 +1,11 @@
 """WAV files in and out through soundfile: ``audio (S,)`` mono or ``(S, C)`` float32.
 
 The one place where soundfile's layout meets ours. Samples are float32 in [-1, 1] whatever the
-file's subtype; the subtype (``PCM_16``, ``FLOAT``, ...) is kept for reports.
+file's subtype; the subtype (``PCM_16``, ``FLOAT``, ...) is kept for reports. Any sample rate is
+read as it is (align resamples). Compressed subtypes (u-law, ADPCM, GSM, MP3, Vorbis, ...) and WAV
+files cut short (the header announces more audio than the file holds) are bad inputs: libsndfile
+would decode them silently, lossy or padded to a codec block or shorter than recorded, and the
+alignment would measure that clock instead of the recording's.
 """
 
 from __future__ import annotations
@@ -18,6 +22,8 @@ from pipeline.errors import InputError
 __all__ = ["WavData", "read_wav", "write_wav"]
 
 _SUBTYPES = frozenset({"PCM_16", "PCM_24", "PCM_32", "FLOAT", "DOUBLE"})
+# what read_wav accepts: uncompressed integer PCM and float, in any container libsndfile reads
+_READ_SUBTYPES = _SUBTYPES | {"PCM_S8", "PCM_U8"}
 
 
 @dataclass(frozen=True)
@@ -54,7 +60,9 @@ def read_wav(path: str | Path) -> WavData:
     Raises
     ------
     InputError
-        the file is missing, empty (0 bytes), not audio soundfile can read, or has no samples.
+        the file is missing, empty (0 bytes), not audio soundfile can read, compressed (a subtype
+        other than uncompressed PCM or float), truncated (a WAV whose ``data`` chunk announces
+        more bytes than the file holds), or has no samples.
     """
     import soundfile as sf
 
@@ -67,6 +75,23 @@ def read_wav(path: str | Path) -> WavData:
         raise InputError(path, "empty file (0 bytes)")
     try:
         info = sf.info(str(path))
+    except (sf.LibsndfileError, RuntimeError, OSError) as exc:
+        raise InputError(path, f"not a readable audio file ({_short(exc)})") from exc
+    if info.subtype not in _READ_SUBTYPES:
+        raise InputError(
+            path,
+            f"compressed audio ({info.subtype}: {info.subtype_info}); ingest takes uncompressed "
+            f"PCM or float audio, re-export the recording as PCM WAV",
+        )
+    shortfall = _riff_data_shortfall(path)
+    if shortfall is not None:
+        declared, present = shortfall
+        raise InputError(
+            path,
+            f"truncated WAV: the header announces {declared} bytes of audio data but the file "
+            f"holds {present} ({1.0 - present / declared:.0%} missing); copy or export it again",
+        )
+    try:
         audio, rate = sf.read(str(path), dtype="float32", always_2d=False)
     except (sf.LibsndfileError, RuntimeError, OSError) as exc:
         raise InputError(path, f"not a readable audio file ({_short(exc)})") from exc
@@ -123,6 +148,31 @@ def write_wav(
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _riff_data_shortfall(path: Path) -> tuple[int, int] | None:
+    """``(declared, present)`` bytes of a RIFF WAVE ``data`` chunk cut short, else None.
+
+    Only little-endian RIFF WAVE files are walked; a size of 0 or 0xFFFFFFFF is a streaming
+    writer's placeholder, not a claim, and is left to libsndfile.
+    """
+    size = path.stat().st_size
+    with open(path, "rb") as fh:
+        head = fh.read(12)
+        if len(head) < 12 or head[:4] != b"RIFF" or head[8:12] != b"WAVE":
+            return None
+        pos = 12
+        while pos + 8 <= size:
+            fh.seek(pos)
+            chunk = fh.read(8)
+            n = int.from_bytes(chunk[4:8], "little")
+            if chunk[:4] == b"data":
+                present = size - (pos + 8)
+                if n in (0, 0xFFFFFFFF) or n <= present:
+                    return None
+                return n, present
+            pos += 8 + n + (n & 1)
+    return None
 
 
 def _short(exc: BaseException) -> str:

@@ -170,6 +170,68 @@ def test_wav_round_trip_and_errors(tmp_path):
         write_wav(path, stereo, 8000, subtype="MP3")
 
 
+def test_a_truncated_wav_is_an_input_error_naming_the_file(tmp_path):
+    # the header announces 16000 samples; the file is cut in the middle of its data chunk
+    whole = tmp_path / "whole.wav"
+    write_wav(whole, 0.3 * np.sin(np.arange(16000) / 10.0), AUDIO_RATE)
+    data = whole.read_bytes()
+    cut = tmp_path / "cut.wav"
+    cut.write_bytes(data[: len(data) // 2])
+    with pytest.raises(InputError, match="truncated WAV: the header announces 32000 bytes") as info:
+        read_wav(cut)
+    assert info.value.file == str(cut)
+    assert read_wav(whole).frames == 16000  # the check does not fire on a whole file
+
+
+def test_a_truncated_wav_fails_the_ingest_item_with_the_take_and_the_file(tmp_path):
+    c3d, wav, _ = _files(tmp_path, list(LABELS))
+    data = wav.read_bytes()
+    cut = tmp_path / "cut.wav"
+    cut.write_bytes(data[:-100])
+    with pytest.raises(InputError, match="truncated WAV") as info:
+        run_item(_ctx(tmp_path, c3d, cut, isolate=False))
+    assert info.value.take == "T001" and info.value.file == str(cut)
+    assert not (tmp_path / "out" / "raw.npz").exists()
+
+
+@pytest.mark.parametrize("rate", [8000, 22050, 44100, 48000])
+def test_ingest_takes_any_audio_rate_as_it_is(tmp_path, rate):
+    # ingest does not resample (align does): the rate is the file's, the samples all there
+    c3d, _, _ = _files(tmp_path, list(LABELS))
+    wav = tmp_path / f"r{rate}.wav"
+    samples = int(0.5 * rate)
+    write_wav(wav, 0.3 * np.sin(2 * np.pi * 220 * np.arange(samples) / rate), rate)
+    summary = run_item(_ctx(tmp_path, c3d, wav, isolate=False))
+    arrays, meta = load_npz(tmp_path / "out" / "raw.npz")
+    assert meta["audio_rate"] == rate and arrays["audio"].shape == (samples,)
+    assert summary["audio_duration_s"] == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("subtype", ["FLOAT", "DOUBLE", "PCM_24", "PCM_U8"])
+def test_uncompressed_subtypes_are_read_as_float32(tmp_path, subtype):
+    import soundfile as sf
+
+    path = tmp_path / f"{subtype}.wav"
+    samples = 0.5 * np.sin(np.arange(800) / 7.0)
+    sf.write(path, samples, 8000, subtype=subtype)
+    wav = read_wav(path)
+    assert wav.subtype == subtype and wav.audio.dtype == np.float32 and wav.frames == 800
+    np.testing.assert_allclose(wav.audio, samples, atol=1.0 / 100)  # PCM_U8 steps are 1/128
+
+
+@pytest.mark.parametrize("subtype", ["ULAW", "IMA_ADPCM", "GSM610"])
+def test_compressed_subtypes_are_an_input_error_naming_the_file(tmp_path, subtype):
+    # libsndfile decodes these silently, lossy and (ADPCM, GSM) padded to the codec's block
+    import soundfile as sf
+
+    path = tmp_path / f"{subtype}.wav"
+    sf.write(path, 0.5 * np.sin(np.arange(8000) / 7.0), 8000, subtype=subtype)
+    with pytest.raises(InputError, match=f"compressed audio \\({subtype}") as info:
+        read_wav(path)
+    assert info.value.file == str(path)
+    assert "re-export the recording as PCM WAV" in info.value.reason
+
+
 # --- inspect -----------------------------------------------------------------------------------
 
 
