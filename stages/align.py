@@ -89,7 +89,7 @@ class AlignParams:
     drift_min_windows: int = 3
     max_drift_ppm: float = 500.0       # larger estimates are flagged and not applied
     refine_bounds: bool = True         # half-height acoustic edges, silent phonemes from motion
-    motion_fraction: float = 0.33      # articulation edge: share of the way from rest to the pose
+    motion_fraction: float = 0.4       # articulation edge: share of the way from rest to the pose
     silent_tail_s: float = 0.045       # motion outlasting the sound by more: a silent last phoneme
     vad_high: float = 0.6              # speech onset: fraction of the dB range above the floor
     vad_low: float = 0.5               # region edges: fraction of the dB range above the floor

@@ -1,5 +1,5 @@
 name: align
-version: 1
+version: 2
 implementation: stages.align
 partition: take
 description: audio offset (sync channel, timecode, manual, or speech-envelope x mouth correlation), clock drift, sentence segments, per-sentence clips at the output fps and audio rate
@@ -14,12 +14,16 @@ parameters:
   analysis_rate: 1000.0       # rate of the correlated envelopes (Hz)
   envelope_smooth_ms: 3.0     # Gaussian smoothing (std) of the speech envelope
   av_lag_ms: 0.0              # known lag of the sound behind the mouth, subtracted from the estimate
+  refine_ms: 20.0             # +- range of the derivative-correlation refinement of the offset (0: off)
   drift_min_duration_s: 40.0  # shorter takes get no drift estimate
   drift_window_s: 15.0        # windows whose local offsets give the drift
-  drift_hop_s: 7.5
+  drift_hop_s: 2.5            # overlapping windows (the standard error counts independent ones)
   drift_search_ms: 40.0       # local search around the global offset
   drift_min_windows: 3
   max_drift_ppm: 500.0        # larger estimates are flagged and not applied
+  refine_bounds: true         # half-height acoustic edges; silent first/last phonemes from the mouth motion
+  motion_fraction: 0.4        # articulation edge: share of the way from rest to the pose at the sound's edge
+  silent_tail_s: 0.045        # the mouth articulating this long after the sound: a silent last phoneme
   vad_high: 0.6               # speech onset: share of the take's dB range above its noise floor
   vad_low: 0.5                # region edges: share of the dB range above the floor
   min_snr_db: 15.0            # dB range below which the WAV holds no speech
