@@ -7,6 +7,7 @@ take the test process down.
 
 from __future__ import annotations
 
+import functools
 import warnings
 from pathlib import Path
 
@@ -19,20 +20,20 @@ from pipeline.errors import InputError
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "c3d"
 
-# file -> (frames, points, rate, gap share, analog channels, analog rate)
+# file -> (frames, points, rate, analog channels, analog rate); gap shares come from oracles below
 LOADS = {
-    "Vicon.c3d": (580, 51, 100.0, 0.0103, 38, 2000.0),
-    "Qualisys.c3d": (340, 55, 200.0, 0.0, 69, 2000.0),
-    "BTS.c3d": (675, 22, 100.0, 0.5159, 44, 1000.0),
-    "Optotrak.c3d": (29, 54, 30.0, 0.0377, 0, 0.0),
-    "read_NOTworking2.c3d": (670, 23, 25.0, 0.0, 0, 0.0),
-    "Eb015pi.c3d": (450, 26, 50.0, 0.0193, 16, 200.0),
-    "Eb015vr.c3d": (450, 26, 50.0, 0.0193, 16, 200.0),
-    "sgi_real.c3d": (89, 36, 50.0, 0.0712, 16, 200.0),
-    "golf.c3d": (137, 21, 200.0, 0.0, 0, 0.0),
-    "bigparlove.c3d": (323, 205, 200.0, 0.0174, 30, 1000.0),
-    "128analogchannels.c3d": (4038, 10, 160.0, 0.0, 128, 160.0),
-    "MyCube.c3d": (1, 14, 50.0, 0.0, 0, 0.0),
+    "Vicon.c3d": (580, 51, 100.0, 38, 2000.0),
+    "Qualisys.c3d": (340, 55, 200.0, 69, 2000.0),
+    "BTS.c3d": (675, 22, 100.0, 44, 1000.0),
+    "Optotrak.c3d": (29, 54, 30.0, 0, 0.0),
+    "read_NOTworking2.c3d": (670, 23, 25.0, 0, 0.0),
+    "Eb015pi.c3d": (450, 26, 50.0, 16, 200.0),
+    "Eb015vr.c3d": (450, 26, 50.0, 16, 200.0),
+    "sgi_real.c3d": (89, 36, 50.0, 16, 200.0),
+    "golf.c3d": (137, 21, 200.0, 0, 0.0),
+    "bigparlove.c3d": (323, 205, 200.0, 30, 1000.0),
+    "128analogchannels.c3d": (4038, 10, 160.0, 128, 160.0),
+    "MyCube.c3d": (1, 14, 50.0, 0, 0.0),
 }
 FAILS = {
     "bad_parameter_section.c3d": "corrupt parameter section",
@@ -62,12 +63,11 @@ def loaded():
 
 @pytest.mark.parametrize("name", sorted(LOADS))
 def test_file_loads_with_the_known_figures(loaded, name):
-    frames, points, rate, gap, channels, analog_rate = LOADS[name]
+    frames, points, rate, channels, analog_rate = LOADS[name]
     data = loaded(name)
     assert data.markers.shape == (frames, points, 3)
     assert data.valid.shape == (frames, points)
     assert data.rate == rate
-    assert data.gap_share == pytest.approx(gap, abs=1e-3)
     assert data.analogs.shape[0] == channels
     assert data.analog_rate == analog_rate
     assert len(data.labels) == len(data.original_labels) == points
@@ -85,7 +85,10 @@ def test_file_fails_with_a_clear_message(name):
     assert info.value.file == str(DATA / name)
 
 
+@functools.cache
 def _oracle(name: str) -> tuple[np.ndarray, np.ndarray, list[str], float, np.ndarray]:
+    """The ``c3d`` package's reading: points (F, M, 5) (x, y, z, residual, cameras), analogs
+    (A, N), labels, point rate and ANALOG:OFFSET."""
     c3d = pytest.importorskip("c3d")
     with open(DATA / name, "rb") as fh, warnings.catch_warnings():
         warnings.simplefilter("ignore")  # "No analog data found in file."
@@ -125,6 +128,38 @@ def test_values_labels_and_rate_agree_with_the_c3d_package(loaded, name):
             # disagree on those channels (int16 vs uint16 offsets); compare the others
             keep = offsets[: analogs.shape[0]] >= 0
         np.testing.assert_allclose(data.analogs[keep], analogs[keep], rtol=1e-6, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", sorted(set(ORACLE) - {"golf.c3d"}))
+def test_gap_share_is_the_c3d_package_s_missing_share(loaded, name):
+    points = _oracle(name)[0]
+    missing = (points[:, :, 3] < 0) | np.isnan(points[:, :, :3]).any(axis=2)
+    assert loaded(name).gap_share == pytest.approx(missing.mean(), abs=1e-12)
+
+
+def test_golf_gap_share_follows_the_documented_residual_rule(loaded):
+    # every residual is -1 (the c3d package calls every sample missing); read_c3d ignores such
+    # residuals and calls a sample missing only where its coordinates are all zero
+    points = _oracle("golf.c3d")[0]
+    assert (points[:, :, 3] < 0).all()
+    missing = (points[:, :, :3] == 0).all(axis=2) | np.isnan(points[:, :, :3]).any(axis=2)
+    assert loaded("golf.c3d").gap_share == pytest.approx(missing.mean(), abs=1e-12)
+
+
+def test_bigparlove_gap_share_is_ezc3d_s_nan_share(loaded):
+    # the c3d package refuses this file and the README gives no gap figure for it: the oracle
+    # is ezc3d's own array (NaN in any coordinate), read here without pipeline.c3d_io
+    ezc3d = pytest.importorskip("ezc3d")
+    points = ezc3d.c3d(str(DATA / "bigparlove.c3d"))["data"]["points"]
+    share = np.isnan(points[:3]).any(axis=0).mean()
+    assert 0.0 < share < 0.1
+    assert loaded("bigparlove.c3d").gap_share == pytest.approx(share, abs=1e-12)
+
+
+@pytest.mark.parametrize(("name", "share"), [("Vicon.c3d", 0.01), ("BTS.c3d", 0.52)])
+def test_gap_share_matches_the_data_readme(loaded, name, share):
+    # shared/data/README.md gives these to the percent
+    assert loaded(name).gap_share == pytest.approx(share, abs=0.005)
 
 
 def test_subject_prefixes_and_spaces_are_normalised(loaded):
