@@ -17,6 +17,10 @@ import pytest
 from pipeline import c3d_io
 from pipeline.c3d_io import normalise_label, read_c3d_isolated
 from pipeline.errors import InputError
+from pipeline.item import ItemContext
+from pipeline.markerset import LABELS
+from pipeline.wav_io import write_wav
+from stages import ingest
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "c3d"
 
@@ -209,6 +213,40 @@ def test_rebuilding_the_parameter_section_keeps_every_value(tmp_path, loaded, na
     np.testing.assert_array_equal(again.markers, original.markers)
     np.testing.assert_array_equal(again.analogs, original.analogs)
     assert again.labels == original.labels
+
+
+@pytest.mark.parametrize("name", sorted(p.name for p in DATA.glob("*.c3d")))
+def test_ingest_of_every_real_file_fails_typed_and_named(tmp_path, loaded, name):
+    # none of these files carries the project's 37-marker set: the ingest item must fail with an
+    # InputError naming the take and the file, listing what is missing (or why it does not load)
+    wav = tmp_path / "take.wav"
+    write_wav(wav, np.zeros(1600), 16000)
+    out = tmp_path / "out"
+    out.mkdir()
+    path = DATA / name
+    ctx = ItemContext(
+        item="ingest/T001",
+        stage="ingest",
+        partition={"take": "T001"},
+        params={"allow_extra_markers": False, "label_map": {}, "isolate": True},
+        inputs={"c3d": path, "wav": wav},
+        out_dir=out,
+        markerset={"labels": list(LABELS)},
+        take={"id": "T001", "c3d": str(path), "wav": str(wav), "sentences": ["S0001"]},
+    )
+    with pytest.raises(InputError) as info:
+        ingest.run_item(ctx)
+    assert info.value.take == "T001" and info.value.file == str(path)
+    assert str(info.value).startswith(f"take T001: {path}: ")
+    if name in FAILS:
+        assert FAILS[name] in info.value.reason
+    else:
+        present = set(loaded(name).labels)
+        missing = [x for x in LABELS if normalise_label(x) not in present]
+        assert missing, f"{name} unexpectedly holds every marker of the set"
+        assert info.value.reason.startswith(f"missing markers [{', '.join(missing[:3])}")
+        assert f"({len(missing)})" in info.value.reason
+    assert list(out.iterdir()) == []
 
 
 @pytest.mark.slow
