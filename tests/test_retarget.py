@@ -101,9 +101,21 @@ def test_nan_samples_are_held_at_neutral_and_counted() -> None:
     neutral = actor_neutral()
     face = sentence_face(neutral, n_frames=10)
     drive = [LABELS.index(m) for m in MOUTH13]
+    # a character unlike the actor (scaled, shifted, one axis squashed), so "rest" is not "actor"
+    feature_points = 0.02 * neutral[drive] * np.array([1.0, 0.7, 1.0]) + [1.0, 5.0, -2.0]
+    whole = retarget_clip(face, neutral, LABELS, feature_points, MOUTH13)
     face[3, drive[2]] = np.nan
-    res = retarget_clip(face, neutral, LABELS, neutral[drive], MOUTH13)
-    assert res.filled == 1 and np.isfinite(res.displacements).all()
+    res = retarget_clip(face, neutral, LABELS, feature_points, MOUTH13)
+    assert res.filled == 1 and whole.filled == 0 and np.isfinite(res.displacements).all()
+    # held at neutral: the actor sample does not move and its feature point sits at rest
+    np.testing.assert_array_equal(res.actor_displacements[3, 2], 0.0)
+    assert np.abs(whole.actor_displacements[3, 2]).max() > 0.1  # it moved before the NaN
+    np.testing.assert_allclose(res.mapped[3, 2], feature_points[2], rtol=0, atol=1e-9)
+    np.testing.assert_allclose(res.displacements[3, 2], 0.0, rtol=0, atol=1e-9)
+    # and nothing else changes: each marker is mapped on its own
+    keep = np.ones(res.mapped.shape[:2], bool)
+    keep[3, 2] = False
+    np.testing.assert_allclose(res.mapped[keep], whole.mapped[keep], rtol=0, atol=1e-12)
 
 
 def test_bad_inputs() -> None:
