@@ -11,13 +11,12 @@ import functools
 import http.server
 import os
 import shutil
-import struct
 import threading
-import zlib
 from pathlib import Path
 
 import numpy as np
 import pytest
+from PIL import Image
 
 from tests.test_dashboard import WITH_MEDIA, build_published_site
 
@@ -39,58 +38,6 @@ from selenium.webdriver.support.ui import WebDriverWait  # noqa: E402
 # S0006 are equal, so they keep their table order both ways; S0004 is the outlier).
 ASCENDING = ["S0005", "S0001", "S0006", "S0002", "S0003", "S0004"]
 DESCENDING = ["S0004", "S0003", "S0002", "S0001", "S0006", "S0005"]
-
-
-def decode_png(data: bytes) -> np.ndarray:
-    """(H, W, C) uint8 pixels of a non-interlaced 8-bit PNG (grey, RGB or RGBA)."""
-    if data[:8] != b"\x89PNG\r\n\x1a\n":
-        raise ValueError("Expected PNG data")
-    pos, idat, header = 8, [], None
-    while pos < len(data):
-        (length,) = struct.unpack(">I", data[pos:pos + 4])
-        tag, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + length]
-        pos += 12 + length
-        if tag == b"IHDR":
-            header = struct.unpack(">IIBBBBB", body)
-        elif tag == b"IDAT":
-            idat.append(body)
-        elif tag == b"IEND":
-            break
-    assert header is not None
-    w, h, depth, colour, _, _, interlace = header
-    channels = {0: 1, 2: 3, 4: 2, 6: 4}[colour]
-    if depth != 8 or interlace:
-        raise ValueError(f"Expected 8-bit non-interlaced PNG, got depth {depth}")
-    raw = np.frombuffer(zlib.decompress(b"".join(idat)), dtype=np.uint8).reshape(h, 1 + w * channels)
-    out = np.zeros((h, w * channels), dtype=np.uint8)
-    prev = np.zeros(w * channels, dtype=np.int64)
-    c = channels
-    for y in range(h):
-        kind, line = raw[y, 0], raw[y, 1:].astype(np.int64)
-        if kind == 0:
-            cur = line
-        elif kind == 2:
-            cur = (line + prev) % 256
-        elif kind == 1:  # Sub: a running sum per channel
-            cur = np.cumsum(line.reshape(w, c), axis=0).reshape(-1) % 256
-        else:
-            cur = np.zeros_like(line)
-            lst, p = line.tolist(), prev.tolist()
-            res = [0] * len(lst)
-            for i, v in enumerate(lst):
-                a = res[i - c] if i >= c else 0
-                b = p[i]
-                if kind == 3:
-                    res[i] = (v + (a + b) // 2) & 255
-                else:
-                    cc = p[i - c] if i >= c else 0
-                    pa, pb, pc = abs(b - cc), abs(a - cc), abs(a + b - 2 * cc)
-                    pred = a if pa <= pb and pa <= pc else b if pb <= pc else cc
-                    res[i] = (v + pred) & 255
-            cur = np.array(res, dtype=np.int64)
-        out[y] = cur
-        prev = cur
-    return out.reshape(h, w, c)
 
 
 class _QuietHandler(http.server.SimpleHTTPRequestHandler):
@@ -233,7 +180,8 @@ def _check_dashboard(driver, index_url: str, base: str, out_dir: Path, shot: Pat
 
 
 def _assert_not_blank(path: Path) -> None:
-    pixels = decode_png(path.read_bytes())[:, :, :3]
+    with Image.open(path) as image:
+        pixels = np.asarray(image.convert("RGB"))
     assert pixels.shape[0] > 100 and pixels.shape[1] > 100
     flat = pixels.reshape(-1, 3)
     colours, counts = np.unique(flat, axis=0, return_counts=True)
@@ -255,34 +203,3 @@ def test_dashboard_from_file_url(driver, out_dir, tmp_path):
     shot = tmp_path / "dashboard_file.png"
     _check_dashboard(driver, f"{base}/qa/index.html", base, out_dir, shot)
     _assert_not_blank(shot)
-
-
-def _paeth(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
-    pa, pb, pc = np.abs(b - c), np.abs(a - c), np.abs(a + b - 2 * c)
-    return np.where((pa <= pb) & (pa <= pc), a, np.where(pb <= pc, b, c))
-
-
-def test_decode_png_reads_every_filter_type(tmp_path):
-    # Encode each row with another PNG filter (0 none .. 4 Paeth), as a browser's encoder may.
-    rng = np.random.default_rng(5)
-    h, w, c = 10, 9, 4
-    img = rng.integers(0, 256, size=(h, w, c)).astype(np.int64)
-    rows = img.reshape(h, w * c)
-    raw = b""
-    prev = np.zeros(w * c, dtype=np.int64)
-    for y in range(h):
-        line = rows[y]
-        left = np.concatenate([np.zeros(c, dtype=np.int64), line[:-c]])
-        upleft = np.concatenate([np.zeros(c, dtype=np.int64), prev[:-c]])
-        kind = y % 5
-        pred = [0 * line, left, prev, (left + prev) // 2, _paeth(left, prev, upleft)][kind]
-        raw += bytes([kind]) + ((line - pred) % 256).astype(np.uint8).tobytes()
-        prev = line
-
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return (struct.pack(">I", len(data)) + tag + data
-                + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
-
-    png = (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 6, 0, 0, 0))
-           + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
-    assert np.array_equal(decode_png(png), img.astype(np.uint8))
