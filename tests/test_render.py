@@ -195,17 +195,16 @@ def test_resample_motion():
     np.testing.assert_allclose(h2[2], h[1], atol=1e-12)
 
 
-def test_png_and_contact_sheet_read_back():
+def test_png_and_contact_sheet_read_back(tmp_path):
     oiio = pytest.importorskip("OpenImageIO")
     rng = np.random.default_rng(1)
     tiles = [rng.integers(0, 256, (6, 8, 3)).astype(np.uint8) for _ in range(5)]
     sheet = render.contact_sheet(tiles, columns=2, gap=1)
     assert sheet.shape == (3 * 7 + 1, 2 * 9 + 1, 3)
     np.testing.assert_array_equal(sheet[8:14, 10:18], tiles[3])
-    buf = oiio.ImageBuf()
     data = render.encode_png(sheet)
     assert zlib.crc32(data) == zlib.crc32(render.encode_png(sheet))
-    path = Path(__import__("tempfile").mkdtemp()) / "s.png"
+    path = tmp_path / "s.png"
     path.write_bytes(data)
     buf = oiio.ImageBuf(str(path))
     np.testing.assert_array_equal(buf.get_pixels(oiio.UINT8), sheet)

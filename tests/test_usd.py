@@ -389,19 +389,19 @@ def test_real_mesh_skinning_equals_pipeline_deformation(tmp_path):
 
 
 def test_index_with_references_composes_too(built, tmp_path):
+    # written into a copy: other tests compare the module's `built` tree byte for byte
     out, _ = built
+    copy = tmp_path / "out"
+    shutil.copytree(out, copy)
     rows = [{"sentence": sid, "text": text, "fps": FPS, "n_frames": n, "stage": f"{sid}.usda"}
             for sid, (text, n) in SENTENCES.items()]
     spec = usd_index.index_stage(rows, character=CHAR, arc="reference")
-    path = out / CHAR / "usd" / "index_refs.usda"
-    try:
-        usd_io.write_index_stage(path, spec)
-        assert "references = @./sentences/S0001.usda@" in path.read_text()
-        assert usd_io.validate(path) == []
-        stage = Usd.Stage.Open(str(path), Usd.Stage.LoadNone)        # references ignore loading
-        assert stage.GetPrimAtPath(f"/{spec.root}/S0002/Mesh").IsValid()
-    finally:
-        path.unlink()
+    path = copy / CHAR / "usd" / "index_refs.usda"
+    usd_io.write_index_stage(path, spec)
+    assert "references = @./sentences/S0001.usda@" in path.read_text()
+    assert usd_io.validate(path) == []
+    stage = Usd.Stage.Open(str(path), Usd.Stage.LoadNone)        # references ignore loading
+    assert stage.GetPrimAtPath(f"/{spec.root}/S0002/Mesh").IsValid()
     with pytest.raises(ValueError, match="arc"):
         usd_index.index_stage(rows, character=CHAR, arc="inherit")
     with pytest.raises(ValueError, match="fps"):
