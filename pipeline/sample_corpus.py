@@ -26,10 +26,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
 import re
 import sys
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -40,6 +38,7 @@ import yaml
 
 from pipeline import markerset, speech
 from pipeline.artifact_io import atomic_path, save_npz
+from pipeline.c3d_io import write_c3d
 
 __all__ = [
     "CHARACTERS",
@@ -592,61 +591,8 @@ def make_take(
 
 
 def _write_c3d_ezc3d(path: Path, markers: np.ndarray, labels: Sequence[str], rate: float) -> None:
-    """Fallback C3D writer (ezc3d directly) for when :mod:`pipeline.c3d_io` is absent."""
-    import ezc3d
-
-    n_frames, n_points, _ = markers.shape
-    c = ezc3d.c3d()
-    c["parameters"]["POINT"]["RATE"]["value"] = [float(rate)]
-    c["parameters"]["POINT"]["LABELS"]["value"] = list(labels)
-    c["parameters"]["POINT"]["UNITS"]["value"] = ["mm"]
-    missing = np.isnan(markers).any(axis=2)
-    pts = np.ones((4, n_points, n_frames))
-    pts[:3] = np.transpose(markers, (2, 1, 0))
-    pts[:3, missing.T] = np.nan
-    c["data"]["points"] = pts
-    residuals = np.zeros((1, n_points, n_frames))
-    residuals[0, missing.T] = -1.0
-    c["data"]["meta_points"] = {"residuals": residuals}
-    # ezc3d appends ".c3d" to any other file name, so the temporary name must end with it
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".c3d", dir=path.parent)
-    os.close(fd)
-    try:
-        c.write(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-
-
-def _c3d_writer(arena_quirks: bool) -> tuple[str, bool]:
-    """Which writer will be used and whether it can write ARENA quirks: ``(writer, quirks)``.
-
-    ``pipeline.c3d_io.write_c3d`` when importable (probed with a one-frame file, since it may
-    not support ``arena_quirks`` yet), else the ezc3d fallback without quirks.
-    """
-    try:
-        from pipeline.c3d_io import write_c3d
-    except ImportError:
-        return "ezc3d", False
-    if not arena_quirks:
-        return "c3d_io", False
-    with tempfile.TemporaryDirectory() as tmp:
-        try:
-            write_c3d(Path(tmp) / "probe.c3d", np.zeros((1, 1, 3)), ["P"], RATE, arena_quirks=True)
-        except NotImplementedError:
-            return "c3d_io", False
-    return "c3d_io", True
-
-
-def _write_c3d(path: Path, markers: np.ndarray, rate: float, *, writer: str, quirks: bool) -> None:
-    if writer == "ezc3d":
-        _write_c3d_ezc3d(path, markers, _LABELS, rate)
-        return
-    from pipeline.c3d_io import write_c3d
-
-    write_c3d(path, markers, list(_LABELS), rate, units="mm", arena_quirks=quirks)
+    """Kept only for ``tests/test_bad_inputs.py``, which imports it: call ``write_c3d`` instead."""
+    write_c3d(path, markers, list(labels), rate)
 
 
 def _publish(path: Path) -> None:
@@ -702,8 +648,8 @@ def generate_corpus(
     audio_rate : int
         WAV sample rate, Hz.
     arena_quirks : bool
-        write C3D files the way OptiTrack ARENA does when :mod:`pipeline.c3d_io` supports it
-        (the truth's meta says whether it did). Plain files otherwise.
+        write C3D files the way OptiTrack ARENA does (:func:`pipeline.c3d_io.write_c3d` with
+        ``arena_quirks``); plain files otherwise. The truth's meta records which.
 
     Returns
     -------
@@ -721,7 +667,7 @@ def generate_corpus(
     offsets = _normalise_offsets(offsets_ms, len(counts), seed)
     if not math.isfinite(float(drift_ppm)) or abs(float(drift_ppm)) > 1e4:
         raise ValueError(f"`drift_ppm` must be a finite number within +-10000, got {drift_ppm!r}")
-    writer, quirks = _c3d_writer(bool(arena_quirks))
+    quirks = bool(arena_quirks)
     settings = {
         "version": GENERATOR_VERSION,
         "n_sentences": len(sentences),
@@ -731,7 +677,6 @@ def generate_corpus(
         "drift_ppm": float(drift_ppm),
         "audio_rate": int(audio_rate),
         "arena_quirks": quirks,
-        "c3d_writer": writer,
     }
     manifest_path = out_dir / "corpus.yaml"
     complete = out_dir / ".complete"
@@ -760,8 +705,9 @@ def generate_corpus(
             audio_rate=audio_rate,
             long_gap=(k == 0),
         )
-        _write_c3d(
-            takes_dir / f"{take_id}.c3d", take["markers"], RATE, writer=writer, quirks=quirks
+        write_c3d(
+            takes_dir / f"{take_id}.c3d", take["markers"], list(_LABELS), RATE, units="mm",
+            arena_quirks=quirks,
         )
         _write_wav(takes_dir / f"{take_id}.wav", take["audio"], audio_rate)
         meta = {
@@ -784,7 +730,6 @@ def generate_corpus(
             "head_frame": "origin between the ears, +x actor's left, +y up, +z forward",
             "seed": int(seed),
             "generator_version": GENERATOR_VERSION,
-            "c3d_writer": writer,
             "arena_quirks": quirks,
         }
         save_npz(

@@ -300,16 +300,3 @@ def test_cli_writes_a_corpus(tmp_path, capsys):
     assert main([str(tmp_path / "c"), "--sentences", "1", "--seed", "2", "--no-arena-quirks"]) == 0
     assert capsys.readouterr().out.strip() == str(tmp_path / "c" / "corpus.yaml")
     assert (tmp_path / "c" / ".complete").is_file()
-
-
-def test_fallback_ezc3d_writer_round_trips_gaps(tmp_path):
-    from pipeline.sample_corpus import _write_c3d_ezc3d
-
-    markers = np.arange(5 * 37 * 3, dtype=np.float64).reshape(5, 37, 3)
-    markers[2, 4] = np.nan
-    _write_c3d_ezc3d(tmp_path / "x.c3d", markers, LABELS, 100.0)
-    points, c = _read_points(tmp_path / "x.c3d")
-    assert c["parameters"]["POINT"]["LABELS"]["value"] == LABELS
-    np.testing.assert_array_equal(np.isnan(points).any(axis=2), np.isnan(markers).any(axis=2))
-    np.testing.assert_allclose(points[~np.isnan(points)], markers[~np.isnan(markers)])
-    assert c["data"]["meta_points"]["residuals"][0, 4, 2] < 0
