@@ -208,7 +208,7 @@ def _generated_sentence(index: int, attempt: int = 0) -> str:
         if rng.random() < 0.7:
             verb, objects = _VERBS_OBJ[int(rng.integers(len(_VERBS_OBJ)))]
             parts += [verb, str(rng.choice(objects))]
-            places = _PLACES_AT
+            places: tuple[str, ...] = _PLACES_AT
         else:
             verb = str(rng.choice(_VERBS_INTRANS))
             parts.append(verb)
