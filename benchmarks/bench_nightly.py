@@ -1,3 +1,4 @@
+# ruff: noqa: T201  (a benchmark prints its table)
 """The nightly no-change rerun: every character of the full corpus, planning and cache checks only.
 
 Builds (once) the cache of the full generated corpus (1529 sentences) for all six characters,
@@ -28,7 +29,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from bench_scale import DEFAULT_ROOT, full_corpus, run_cli, sized_manifest  # noqa: E402
+from bench_scale import DEFAULT_ROOT, full_corpus, run_cli, sized_manifest
 
 CHARACTERS = ["human", "tortoise", "shrew", "serpent", "goose", "ape"]
 

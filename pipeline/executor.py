@@ -51,7 +51,8 @@ def _noop(_event: dict[str, Any]) -> None:
 def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emit = _noop) -> dict[str, Any]:
     """Run the item described by ``spec`` (from :meth:`pipeline.planner.Item.spec`)."""
     item = spec["item"]
-    failed_up = [u["item"] for u in upstream if u.get("status") != "ok" and u["item"] in required_upstream(spec)]
+    required = required_upstream(spec)
+    failed_up = [u["item"] for u in upstream if u.get("status") != "ok" and u["item"] in required]
     if failed_up:
         return {"item": item, "status": "upstream-failed", "upstream": failed_up}
     upstream = [u for u in upstream if u.get("status") == "ok"]

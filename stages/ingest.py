@@ -150,6 +150,10 @@ def ingest_take(
     markers = np.ascontiguousarray(c3d.markers[:, order])
     valid = np.ascontiguousarray(c3d.valid[:, order])
     markers[~valid] = np.nan
+    if not valid.any():
+        raise InputError(
+            c3d_file, f"no marker data: every marker is missing in all {valid.shape[0]} frames", take=take
+        )
     return RawTake(
         markers=markers,
         valid=valid,

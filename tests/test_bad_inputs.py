@@ -62,26 +62,26 @@ def break_inputs(corpus: Path) -> dict[str, tuple[str, str]]:
 
     data = c3d("T002").read_bytes()                                   # truncated C3D
     c3d("T002").write_bytes(data[: len(data) // 3])
-    expected["ingest/T002"] = ("T002.c3d", "")
+    expected["ingest/T002"] = ("T002.c3d", "truncated")
     c3d("T003").write_bytes(b"\x02P" + bytes(range(256)) * 40)       # corrupt C3D
-    expected["ingest/T003"] = ("T003.c3d", "")
+    expected["ingest/T003"] = ("T003.c3d", "not a C3D file")
     c3d("T004").write_bytes(b"")                                      # empty C3D
     expected["ingest/T004"] = ("T004.c3d", "empty")
     markers, labels = truth_markers(corpus, "T005")                   # wrong marker set
     write_c3d(c3d("T005"), markers, [f"M{i:02d}" for i in range(len(labels))])
-    expected["ingest/T005"] = ("T005.c3d", "marker")
+    expected["ingest/T005"] = ("T005.c3d", "missing markers")
     markers, labels = truth_markers(corpus, "T006")                   # every marker missing
     write_c3d(c3d("T006"), np.full_like(markers, np.nan), labels)
-    expected["ingest/T006"] = ("T006.c3d", "missing")
+    expected["ingest/T006"] = ("T006.c3d", "every marker is missing")
     wav("T007").unlink()                                              # missing WAV
     expected["ingest/T007"] = ("T007.wav", "not found")
     wav("T008").write_bytes(b"RIFF\x00\x00\x00\x00WAVEjunkjunkjunk")   # unreadable WAV
-    expected["ingest/T008"] = ("T008.wav", "")
+    expected["ingest/T008"] = ("T008.wav", "not a readable audio file")
     write_wav(wav("T009"), np.zeros(16000 * 4))                       # silent WAV
     expected["align/T009"] = ("T009.wav", "silent")
     data = wav("T010").read_bytes()                                   # truncated WAV (header says more)
     wav("T010").write_bytes(data[: 44 + (len(data) - 44) // 5])
-    expected["align/T010"] = ("T010.wav", "")
+    expected["ingest/T010"] = ("T010.wav", "truncated")
     # a character whose feature points are off the surface
     doc = yaml.safe_load((CHARS / "tortoise.yaml").read_text())
     first = sorted(doc["feature_points"])[0]
@@ -114,11 +114,12 @@ def runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
     good = run_cli(corpus, "--scheduler", "sync", "--stage", STAGES, timeout=900)
     assert good.returncode == 0, good.stdout + good.stderr
     before = {str(p): hashlib.sha256(p.read_bytes()).hexdigest()
-              for p in sorted((tmp / "out").rglob("*")) if p.is_file() and "qa" not in p.parts}
+              for p in sorted((tmp / "out").rglob("*")) if p.is_file() and "qa" not in p.parts and p.name != ".lock"}
     expected = break_inputs(corpus)
     bad = run_cli(corpus, "--scheduler", "sync", "--stage", STAGES, timeout=900)
     lines = (tmp / "build" / "runs" / "latest" / "events.jsonl").read_text().splitlines()
-    final = {e["item"]: e for e in map(json.loads, lines) if e["event"] in ("ok", "cached", "failed", "upstream-failed")}
+    final = {e["item"]: e for e in map(json.loads, lines)
+             if e["event"] in ("ok", "cached", "failed", "upstream-failed")}
     return {"tmp": tmp, "corpus": corpus, "bad": bad, "final": final, "expected": expected, "before": before}
 
 
