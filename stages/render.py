@@ -32,6 +32,7 @@ import numpy as np
 from pipeline import exr_io, gl_render
 from pipeline.artifact_io import load_npz, save_json
 from pipeline.errors import InputError, StageError
+from stages.retarget import deform
 
 __all__ = [
     "DEFAULTS",
@@ -85,7 +86,7 @@ def posed_vertices(
     -------
     (F, V, 3) float32 ndarray
     """
-    vertices = _deform(rest_vertices, weights, displacements)
+    vertices = deform(rest_vertices, weights, displacements)
     if head_pose is None:
         return vertices
     h = np.asarray(head_pose, dtype=np.float32)
@@ -391,14 +392,3 @@ def _load(path: Any, name: str, take: str | None) -> tuple[dict[str, np.ndarray]
         return load_npz(file)
     except (OSError, ValueError) as exc:
         raise InputError(file, f"cannot read: {exc}", take=take) from exc
-
-
-def _deform(rest_vertices: np.ndarray, weights: np.ndarray, displacements: np.ndarray) -> np.ndarray:
-    try:
-        from stages.retarget import deform
-    except ImportError:
-        rest = np.asarray(rest_vertices, dtype=np.float32)
-        w = np.asarray(weights, dtype=np.float32)
-        d = np.asarray(displacements, dtype=np.float32)
-        return rest[None] + np.einsum("vk,fkc->fvc", w, d)
-    return deform(rest_vertices, weights, displacements)

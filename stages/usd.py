@@ -25,6 +25,7 @@ import soundfile as sf
 from pipeline import usd_io
 from pipeline.artifact_io import load_npz, save_json
 from pipeline.errors import InputError
+from stages.retarget import deform
 from stages.usd_rig import STATIC_JOINT
 
 __all__ = ["anim_layer", "deform_stored", "run_item", "sentence_stage"]
@@ -41,11 +42,8 @@ def deform_stored(rig: usd_io.RigLayer, displacements: np.ndarray) -> np.ndarray
     displacements : (F, K, 3) ndarray
     """
     d = _check_displacements(displacements, len(rig.joints))
-    rest = np.asarray(rig.points, dtype=np.float64)
     w = usd_io.dense_weights(rig.joint_indices, rig.joint_weights, len(rig.joints))
-    f, k = d.shape[:2]
-    moved = w.astype(np.float64) @ d.transpose(1, 0, 2).reshape(k, f * 3)    # (V, F*3)
-    return (rest[None] + moved.reshape(-1, f, 3).transpose(1, 0, 2)).astype(np.float32)
+    return deform(rig.points, w, d)
 
 
 def anim_layer(
