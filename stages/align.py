@@ -90,7 +90,8 @@ class AlignParams:
     max_drift_ppm: float = 500.0       # larger estimates are flagged and not applied
     refine_bounds: bool = True         # half-height acoustic edges, silent phonemes from motion
     motion_fraction: float = 0.4       # articulation edge: share of the way from rest to the pose
-    silent_tail_s: float = 0.045       # motion outlasting the sound by more: a silent last phoneme
+    silent_tail_s: float = 0.06        # this long after the sound stops the mouth is
+    hold_fraction: float = 0.25        # still this far from rest: a silent last phoneme
     vad_high: float = 0.6              # speech onset: fraction of the dB range above the floor
     vad_low: float = 0.5               # region edges: fraction of the dB range above the floor
     min_snr_db: float = 15.0           # dB range below which no speech is found
@@ -318,19 +319,43 @@ def _to_rate(x: np.ndarray, rate: float, out_rate: float, n_out: int) -> np.ndar
 # Offset and drift
 
 def _pearson_lags(a: np.ndarray, b: np.ndarray, lags: np.ndarray, *, min_overlap: int) -> np.ndarray:
-    """Pearson r between a[n + L] and b[n] over their overlap, for every integer lag L."""
+    """Pearson r between a[n + L] and b[n] over their overlap, for every integer lag L.
+
+    The lagged products come from one FFT cross-correlation and the overlaps' sums from
+    cumulative sums, so the cost does not grow with the number of lags.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    lags = np.asarray(lags, dtype=int)
     r = np.full(lags.size, np.nan)
-    for i, lag in enumerate(lags):
-        n0 = max(0, -lag)
-        n1 = min(b.size, a.size - lag)
-        if n1 - n0 < min_overlap:
-            continue
-        x = a[n0 + lag:n1 + lag]
-        y = b[n0:n1]
-        x = x - x.mean()
-        y = y - y.mean()
-        den = math.sqrt(float(x @ x) * float(y @ y))
-        r[i] = float(x @ y) / den if den > 0 else np.nan
+    if a.size == 0 or b.size == 0 or lags.size == 0:
+        return r
+    a = a - a.mean()  # Pearson r does not change; the sums below lose less to cancellation
+    b = b - b.mean()
+    nfft = 1 << int(math.ceil(math.log2(a.size + b.size)))
+    cross = np.fft.irfft(np.fft.rfft(a, nfft) * np.conj(np.fft.rfft(b, nfft)), nfft)
+    sxy = cross[lags % nfft]
+    ca = np.concatenate([[0.0], np.cumsum(a)])
+    ca2 = np.concatenate([[0.0], np.cumsum(a * a)])
+    cb = np.concatenate([[0.0], np.cumsum(b)])
+    cb2 = np.concatenate([[0.0], np.cumsum(b * b)])
+    n0 = np.maximum(0, -lags)
+    n1 = np.minimum(b.size, a.size - lags)
+    n = n1 - n0
+    ok = (n >= max(min_overlap, 2)) & (n > 0)
+    if not ok.any():
+        return r
+    n0, n1, lg, nn = n0[ok], n1[ok], lags[ok], n[ok].astype(float)
+    sx = ca[n1 + lg] - ca[n0 + lg]
+    sxx = ca2[n1 + lg] - ca2[n0 + lg]
+    sy = cb[n1] - cb[n0]
+    syy = cb2[n1] - cb2[n0]
+    cov = sxy[ok] - sx * sy / nn
+    vx = sxx - sx * sx / nn
+    vy = syy - sy * sy / nn
+    den = np.sqrt(np.clip(vx, 0.0, None) * np.clip(vy, 0.0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r[ok] = np.where(den > 0, cov / np.where(den > 0, den, 1.0), np.nan)
     return r
 
 
@@ -1045,17 +1070,13 @@ def _voiceless_onset(audio: np.ndarray, rate: float, t_s: float, *, frame_s: flo
     return bool(spec[(freq >= 80) & (freq < low_hz)].sum() / total < max_low_share)
 
 
-def _mouth_departure(face: np.ndarray, labels, rate: float, t_edge: float, rest: tuple[float, float],
-                     *, direction: int, fraction: float, reach_s: float,
-                     ref_s: float = 0.0) -> float | None:
-    """C3D time where the mouth is ``fraction`` of the way from rest to its pose at ``t_edge``.
+def _mouth_departure(face: np.ndarray, labels, rate: float,
+                     rest: tuple[float, float]) -> tuple[np.ndarray, float] | None:
+    """Distance (mm) of the mouth's markers from their rest pose, per frame: ``(dep (F,), noise)``.
 
-    ``rest`` is a C3D time range with the mouth at rest (the pause next to the sentence);
-    ``direction`` -1 searches back from ``t_edge`` (articulation start), +1 forward (end).
-    With ``ref_s`` the pose is the farthest one within ``ref_s`` on the inner side of the edge
-    (the last open vowel before a silent closing phoneme, not the closing itself).
-    The mouth's departure is the distance of its markers from their rest positions. None when
-    the markers are missing or the mouth does not move.
+    ``rest`` is a C3D time range with the mouth at rest (the pause next to a sentence); the rest
+    pose is the markers' median there and ``noise`` the departure's spread in it. None when the
+    mouth markers are missing or the range is too short.
     """
     index = {label: i for i, label in enumerate(labels)}
     cols = [index[label] for label in _MOUTH_LABELS if label in index]
@@ -1064,31 +1085,36 @@ def _mouth_departure(face: np.ndarray, labels, rate: float, t_edge: float, rest:
     if not cols or r1 - r0 < 3:
         return None
     pts = face[:, cols]
-    base = np.nanmedian(pts[r0:r1], axis=0)
+    with np.errstate(all="ignore"):
+        base = np.nanmedian(pts[r0:r1], axis=0)
     if not np.isfinite(base).all():
         return None
     dep = np.sqrt(np.sum((pts - base) ** 2, axis=(1, 2)))
-    x_edge = t_edge * rate
-    k = int(np.floor(x_edge))
-    if not 0 <= k < n - 1 or not np.isfinite(dep[k:k + 2]).all():
-        return None
-    at_edge = dep[k] + (x_edge - k) * (dep[k + 1] - dep[k])
-    if ref_s > 0:
-        inner = dep[max(0, k - round(ref_s * rate)):k + 1] if direction > 0 else \
-            dep[k:k + 1 + round(ref_s * rate)]
-        at_edge = max(at_edge, float(np.nanmax(inner)))
-    noise = float(np.nanstd(dep[r0:r1]))
-    level = fraction * at_edge
-    if not np.isfinite(at_edge) or level <= 3 * noise:
-        return None
-    steps = round(reach_s * rate)
+    return dep, float(np.nanstd(dep[r0:r1]))
+
+
+def _value_at(x: np.ndarray, rate: float, t: float) -> float:
+    """Linear interpolation of a per-frame series at C3D time ``t`` (NaN outside)."""
+    pos = t * rate
+    k = int(np.floor(pos))
+    if not 0 <= k < x.size - 1:
+        return float("nan")
+    return float(x[k] + (pos - k) * (x[k + 1] - x[k]))
+
+
+def _crossing(x: np.ndarray, rate: float, t_from: float, level: float, *, direction: int,
+              reach_s: float) -> float | None:
+    """First time from ``t_from`` (backwards for ``direction`` -1) where ``x`` falls to ``level``."""
+    k = int(np.floor(t_from * rate))
     j = k + 1 if direction < 0 else k
-    for _ in range(steps):
+    if not 0 <= j < x.size or not np.isfinite(x[j]):
+        return None
+    for _ in range(round(reach_s * rate)):
         j_next = j + direction
-        if not 0 <= j_next < n or not np.isfinite(dep[j_next]):
+        if not 0 <= j_next < x.size or not np.isfinite(x[j_next]):
             return None
-        if dep[j_next] <= level:
-            frac = (dep[j] - level) / (dep[j] - dep[j_next])
+        if x[j_next] <= level:
+            frac = (x[j] - level) / (x[j] - x[j_next]) if x[j] > x[j_next] else 0.0
             return float((j + direction * frac) / rate)
         j = j_next
     return None
@@ -1099,13 +1125,20 @@ def _refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.nda
                    offset_ms: float, drift_ppm: float, p: AlignParams) -> tuple[np.ndarray, list]:
     """Sentence bounds (C3D s) as the first phoneme's start and the last one's end.
 
-    Acoustic edges at half height (:func:`_half_height_edges`). Where a sentence opens with a
-    voiceless release (a stop's burst: its closure is silent) the articulation started earlier,
-    when the mouth moved into the closure: the start is then the time the mouth was
-    ``motion_fraction`` of the way to its pose at the release, if that is earlier. Likewise where
-    the mouth keeps articulating after the sound stops (a final glottal stop is silent), the end
-    is where the mouth is back within ``motion_fraction`` of rest, if that is more than
-    ``silent_tail_s`` after the sound's end.
+    This is how the truth of a generated take defines them (``sample_corpus``: first phoneme's
+    t0, last phoneme's t1, a stop's closure included), and how a phonetic segmentation would.
+
+    - Acoustic edges at half height (:func:`_half_height_edges`): the synthesizer's (and the
+      vocal tract's) amplitude ramps are centred on the phoneme boundary.
+    - A sentence that opens with a voiceless release (voiceless sound, voiced within 30 ms: a
+      stop's burst) began with a silent closure. The mouth moved into it: the start is where
+      the mouth was ``motion_fraction`` of the way from rest to its pose at the burst.
+    - A sentence whose mouth is still ``hold_fraction`` of the way from rest ``silent_tail_s``
+      after the sound stopped ends in a silent phoneme (a final glottal stop): it ends where
+      the mouth has gone ``1 - motion_fraction`` of the way from that held pose to rest.
+
+    ``speech`` (n, 2) are the detector's regions in C3D seconds; returns the refined (n, 2)
+    bounds and one dict of notes per sentence (what the motion changed, in ms).
     """
     k = 1 + drift_ppm * 1e-6
     off = offset_ms / 1000.0
@@ -1127,19 +1160,34 @@ def _refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.nda
             prev_end = out[i - 1, 1] if i else -np.inf
             next_start = speech[i + 1, 0] if i + 1 < len(speech) else np.inf
             if release:
-                rest = (max(c0 - 0.35, prev_end + 0.15, 0.0), c0 - 0.15)
-                m0 = _mouth_departure(face, labels, rate, c0, rest, direction=-1,
-                                      fraction=p.motion_fraction, reach_s=0.2)
+                dep = _mouth_departure(face, labels, rate,
+                                       (max(c0 - 0.35, prev_end + 0.15, 0.0), c0 - 0.15))
                 note["release_onset"] = True
-                if m0 is not None and m0 < c0:
-                    note["start_from_motion_ms"] = round((c0 - m0) * 1000, 1)
-                    c0 = m0
-            rest = (c1 + 0.15, min(c1 + 0.35, next_start - 0.15))
-            m1 = _mouth_departure(face, labels, rate, c1, rest, direction=+1,
-                                  fraction=p.motion_fraction, reach_s=0.25, ref_s=0.06)
-            if m1 is not None and m1 - c1 > p.silent_tail_s:
-                note["end_from_motion_ms"] = round((m1 - c1) * 1000, 1)
-                c1 = m1
+                if dep is not None:
+                    x, noise = dep
+                    level = p.motion_fraction * _value_at(x, rate, c0)
+                    m0 = _crossing(x, rate, c0, level, direction=-1, reach_s=0.2) \
+                        if level > 3 * noise else None
+                    if m0 is not None and m0 < c0:
+                        note["start_from_motion_ms"] = round((c0 - m0) * 1000, 1)
+                        c0 = m0
+            dep = _mouth_departure(face, labels, rate,
+                                   (c1 + 0.15, min(c1 + 0.35, next_start - 0.15)))
+            if dep is not None:
+                # the mouth's pose at the sound's end: its most open one in the last 60 ms
+                x, noise = dep
+                k1 = int(np.clip(round(c1 * rate), 0, x.size - 1))
+                edge = float(np.nanmax(x[max(0, k1 - round(0.06 * rate)):k1 + 1]))
+                t_hold = c1 + p.silent_tail_s
+                hold = _value_at(x, rate, t_hold)
+                # still far from rest well after the sound stopped: a silent last phoneme holds
+                # the mouth; it ends when the mouth leaves that pose for rest
+                if hold > p.hold_fraction * edge and hold > 3 * noise:
+                    m1 = _crossing(x, rate, t_hold, p.motion_fraction * hold, direction=+1,
+                                   reach_s=0.25)
+                    if m1 is not None:
+                        note["end_from_motion_ms"] = round((m1 - c1) * 1000, 1)
+                        c1 = m1
         out[i] = (c0, c1)
         notes.append(note)
     return out, notes

@@ -446,3 +446,88 @@ def test_run_item_manual_offset_and_missing_audio(tmp_path):
     empty = _write_inputs(tmp_path / "e", take, audio=np.zeros(0, np.float32))
     with pytest.raises(InputError, match=r"T001\.wav"):
         al.run_item(_ctx(tmp_path / "e", empty, sentences=["S0001"]))
+
+
+# --------------------------------------------------------------------------------------------
+# refinements: derivative correlation, half-height edges, silent phonemes from the motion
+
+def test_refine_offset_recovers_shift_from_a_rough_start():
+    rng = np.random.default_rng(2)
+    x = np.convolve(rng.normal(size=8000), np.hanning(61), mode="same")
+    shift = 87
+    for start in (80.0, 95.0):  # within the +-20 ms search
+        est = al.refine_offset(x[: 8000 - shift], x[shift:], 1000.0, offset_ms=start)
+        assert est.offset_ms == pytest.approx(87.0, abs=0.2) and not est.at_limit
+    est = al.refine_offset(x[: 8000 - shift], x[shift:], 1000.0, offset_ms=40.0, search_ms=10.0)
+    assert est.at_limit and est.offset_ms == 40.0  # true peak outside: the start is kept
+
+
+def test_estimate_drift_derivative_pass_with_prior():
+    rng = np.random.default_rng(1)
+    fs, d = 1000.0, -150e-6
+    t = np.arange(int(90 * fs)) / fs
+    base = np.convolve(rng.normal(size=t.size + 200), np.hanning(61), mode="same")
+    ref = np.interp(t, np.arange(base.size) / fs, base)
+    env = np.interp(np.arange(t.size) / fs / (1 + d) + 0.02, np.arange(base.size) / fs, base)
+    ppm, off, info = al.estimate_drift(ref, env, fs, offset_ms=20.0, search_ms=5.0,
+                                       prior_ppm=-120.0, derivative=True)
+    assert ppm == pytest.approx(-150.0, abs=5.0)
+    assert off == pytest.approx(20.0, abs=0.5)
+    assert info["drift_se_ppm"] is not None
+
+
+def test_half_height_edges_at_ramp_middles():
+    fs = 1000.0
+    env = np.full(1000, 1e-3)
+    env[300:320] = np.linspace(0.0, 1.0, 20)  # rises through 0.5 at 309.5 ms
+    env[320:600] = 1.0
+    env[600:620] = np.linspace(1.0, 0.0, 20)  # falls through 0.5 at 609.5 ms
+    on, off = al._half_height_edges(env, fs, 0.301, 0.619)  # a low threshold's edges
+    assert on == pytest.approx(0.3095, abs=1e-3)
+    assert off == pytest.approx(0.6095, abs=1e-3)
+    # the level is the one next to each edge: a quiet ending after a loud vowel keeps its edge
+    env[500:600] = 0.2
+    _, off = al._half_height_edges(env, fs, 0.301, 0.619)
+    assert off == pytest.approx(0.6095, abs=1e-3)
+
+
+def _generated(texts, offset_ms, seed=3):
+    from pipeline.sample_corpus import make_take
+
+    take = make_take(texts, seed=seed, take_index=0, offset_ms=offset_ms)
+    face = take["face_clean"]
+    n = face.shape[0]
+    phon = take["phonemes"]
+    return {"face": face, "labels": LABELS, "rate": 100.0,
+            "audio": take["audio"].astype(np.float32) / 32767.0, "audio_rate": 16000,
+            "bounds": np.asarray(take["sentence_bounds"]), "offset_ms": offset_ms,
+            "head_pose": np.tile(np.eye(4), (n, 1, 1)),
+            "status": np.zeros(face.shape[:2], np.uint8), "phonemes": phon}
+
+
+def test_sentence_bounds_include_silent_stop_closure_and_final_glottal_stop():
+    # "kakak ..." opens with a /k/ closure (silent: only the burst is heard); "... enak" ends
+    # in a glottal stop (silent). The truth's bounds are the first phoneme's start and the
+    # last one's end, so both edges must come from the mouth's motion.
+    take = _generated(["kakak pergi ke pasar", "masakan nenek paling enak"], offset_ms=-213.7)
+    assert take["phonemes"][0][0] == "k" and take["phonemes"][-1][0] == "?"
+    alignment, _ = run_align(take)
+    assert abs(alignment.offset_ms + 213.7) < 5.0
+    speech_s = np.array([s.speech_s for s in alignment.segments])
+    err_ms = (speech_s - take["bounds"]) * 1000
+    assert np.abs(err_ms).max() < 30.0, err_ms
+    notes = alignment.details["bounds"]
+    assert notes[0].get("release_onset") and "start_from_motion_ms" in notes[0]
+    assert "end_from_motion_ms" in notes[1]
+    # without the refinement the /k/ start is late by about its closure and the end early
+    plain, _ = run_align(take, params={"refine_bounds": False})
+    plain_ms = (np.array([s.speech_s for s in plain.segments]) - take["bounds"]) * 1000
+    assert plain_ms[0, 0] > 30.0 and plain_ms[1, 1] < -30.0
+
+
+def test_voiced_sentence_edges_stay_acoustic():
+    take = _generated(["saya suka baju", "ibu membeli buku"], offset_ms=77.0, seed=4)
+    alignment, _ = run_align(take)
+    err_ms = (np.array([s.speech_s for s in alignment.segments]) - take["bounds"]) * 1000
+    assert np.abs(err_ms).max() < 15.0, err_ms
+    assert not any(n.get("start_from_motion_ms") for n in alignment.details.get("bounds", []))

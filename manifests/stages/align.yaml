@@ -23,7 +23,8 @@ parameters:
   max_drift_ppm: 500.0        # larger estimates are flagged and not applied
   refine_bounds: true         # half-height acoustic edges; silent first/last phonemes from the mouth motion
   motion_fraction: 0.4        # articulation edge: share of the way from rest to the pose at the sound's edge
-  silent_tail_s: 0.045        # the mouth articulating this long after the sound: a silent last phoneme
+  silent_tail_s: 0.06         # this long after the sound stops the mouth is still
+  hold_fraction: 0.25         # this share of the way from rest: a silent last phoneme (glottal stop)
   vad_high: 0.6               # speech onset: share of the take's dB range above its noise floor
   vad_low: 0.5                # region edges: share of the dB range above the floor
   min_snr_db: 15.0            # dB range below which the WAV holds no speech
