@@ -218,6 +218,14 @@ def build_rig(
         )
     if len(feature_markers) != n_feat:
         raise ValueError(f"`feature_markers` must have {n_feat} labels, got {len(feature_markers)}")
+    ids, counts = np.unique(feature_vertex, return_counts=True)
+    if (counts > 1).any():
+        # two joints on one vertex would share one weight column: neither moves it alone
+        shared = int(ids[counts > 1][0])
+        who = [str(feature_markers[i]) for i in np.flatnonzero(feature_vertex == shared)]
+        raise ValueError(
+            f"`feature_vertex` must be distinct: feature points {who} share vertex {shared}"
+        )
     regions = dict(regions or {})
     w = skinning_weights(
         vertices, faces, feature_vertex,
@@ -242,8 +250,17 @@ def build_rig(
 
 
 def run_item(ctx: ItemContext) -> dict[str, Any]:
-    """Character partition: load the character, write rig.npz."""
-    from pipeline.characters import load_character  # written in parallel; imported on use
+    """Character partition: load the character, write rig.npz.
+
+    Raises
+    ------
+    InputError
+        the manifest does not load, a feature point is off the surface, or the mesh cannot be
+        rigged (face indices out of range, two feature points on one vertex): names the file.
+    StageError
+        a bad ``k`` or ``falloff`` parameter.
+    """
+    from pipeline.characters import load_character
 
     if ctx.character is None:
         raise StageError("rig", ctx.item, "no character in the item context")
@@ -254,12 +271,21 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         raise InputError(path, f"cannot load character: {exc}") from exc
     _check_on_surface(char, path)
     params = ctx.params
-    rig = build_rig(
-        char.vertices, char.faces, char.feature_points, char.feature_vertex, char.feature_markers,
-        regions=char.regions, k=int(params.get("k", 4)),
-        falloff=str(params.get("falloff", "shepard")),
-        lip_seam=bool(params.get("lip_seam", True)),
-    )
+    falloff = str(params.get("falloff", "shepard"))
+    if falloff not in FALLOFFS:
+        raise StageError("rig", ctx.item, f"parameter falloff must be one of {sorted(FALLOFFS)}")
+    if int(params.get("k", 4)) < 1:
+        raise StageError("rig", ctx.item, f"parameter k must be >= 1, got {params.get('k')}")
+    try:
+        rig = build_rig(
+            char.vertices, char.faces, char.feature_points, char.feature_vertex,
+            char.feature_markers, regions=char.regions, k=int(params.get("k", 4)),
+            falloff=falloff, lip_seam=bool(params.get("lip_seam", True)),
+        )
+    except ValueError as exc:
+        # the parameters are checked above: what is left is the character's mesh or its points
+        mesh = char.mesh_path or path
+        raise InputError(mesh, f"cannot rig the character {char.name!r}: {exc}") from exc
     meta = {
         "character": char.name,
         "feature_names": list(char.feature_names),

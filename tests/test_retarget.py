@@ -228,3 +228,59 @@ def test_run_item_records_ill_conditioning_without_raising(tmp_path: Path) -> No
     _, meta = load_npz(tmp_path / "out" / "retarget.npz")
     assert meta["rbf"]["ill_conditioned"] is True
     assert meta["rbf"]["condition_number"] > 1e12
+
+
+# ---- rig stage errors ----------------------------------------------------------------------
+
+CHARACTERS = Path(__file__).resolve().parents[1] / "manifests" / "characters"
+
+
+def _rig_ctx(tmp_path: Path, doc: dict, **params) -> ItemContext:
+    import yaml
+
+    manifest = tmp_path / f"{doc['name']}.yaml"
+    manifest.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "out"
+    out.mkdir()
+    return ItemContext(
+        item=f"rig/{doc['name']}", stage="rig", partition={"character": doc["name"]},
+        params=params, inputs={"manifest": manifest}, out_dir=out,
+        character={"name": doc["name"], "manifest": str(manifest), "mesh": doc["mesh"]},
+    )
+
+
+def _tortoise() -> dict:
+    import yaml
+
+    doc = yaml.safe_load((CHARACTERS / "tortoise.yaml").read_text())
+    doc["mesh"] = str((CHARACTERS / doc["mesh"]).resolve())
+    return doc
+
+
+def test_rig_run_item_names_the_mesh_when_two_feature_points_share_a_vertex(tmp_path) -> None:
+    from pipeline.errors import InputError
+    from stages import rig as rig_stage
+
+    doc = _tortoise()
+    doc["feature_points"]["lip_up_l"] = doc["feature_points"]["lip_up_mid"]
+    with pytest.raises(InputError, match=r"share vertex \d+") as info:
+        rig_stage.run_item(_rig_ctx(tmp_path, doc))
+    assert info.value.file == doc["mesh"]
+    assert "LIP_UP_L" in info.value.reason and "LIP_UP_MID" in info.value.reason
+    assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_build_rig_rejects_shared_feature_vertices_and_bad_faces() -> None:
+    vertices, faces = np.eye(3), np.array([[0, 1, 2]])
+    with pytest.raises(ValueError, match="`feature_vertex` must be distinct"):
+        build_rig(vertices, faces, vertices[[0, 0]], [0, 0], ["CHIN", "JAW_L"])
+    with pytest.raises(ValueError, match="`faces` must index vertices"):
+        build_rig(vertices, faces + 1, vertices[[0, 1]], [0, 1], ["CHIN", "JAW_L"])
+
+
+def test_rig_run_item_bad_parameters_are_a_stage_error(tmp_path) -> None:
+    from pipeline.errors import StageError
+    from stages import rig as rig_stage
+
+    with pytest.raises(StageError, match="falloff"):
+        rig_stage.run_item(_rig_ctx(tmp_path, _tortoise(), falloff="cubic"))
