@@ -744,12 +744,16 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
 
     raw_path = Path(ctx.inputs["raw"]) / "raw.npz"
     take_id = (ctx.take or {}).get("id")
+    # errors name the take's C3D (the file a user can open), and raw.npz in the message
+    source = (ctx.take or {}).get("c3d") or raw_path
     try:
         arrays, meta = load_npz(raw_path)
         markers, valid = arrays["markers"], arrays["valid"]
         labels, rate = list(meta["labels"]), float(meta["rate"])
     except (OSError, KeyError, ValueError) as exc:
-        raise InputError(raw_path, f"cannot read raw take: {exc}", take=take_id) from exc
+        raise InputError(
+            source, f"cannot read the ingested take {raw_path}: {exc}", take=take_id
+        ) from exc
     params = dict(ctx.params)
     head_labels = params.pop("head_labels", None)
     if head_labels is None:
@@ -762,7 +766,9 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     try:
         result = clean_take(markers, valid, labels, rate, params=params, head_labels=head_labels)
     except ValueError as exc:
-        raise StageError(ctx.stage, ctx.item, str(exc), file=raw_path) from exc
+        raise StageError(
+            ctx.stage, ctx.item, f"cleaning {raw_path}: {exc}", file=source
+        ) from exc
     rep = report(np.asarray(valid, dtype=bool), result)
     if take_id:
         rep["take"] = take_id

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import warnings
 from pathlib import Path
 
@@ -387,6 +388,32 @@ def test_run_item_writes_the_interface_and_a_c3d_both_readers_agree_on(tmp_path)
         np.testing.assert_allclose(points, arrays["markers"], atol=1e-3, equal_nan=True)
     back = c3d_io.read_c3d(out / "clean.c3d")
     np.testing.assert_array_equal(back.status, arrays["status"])
+
+
+def test_run_item_errors_name_the_take_s_c3d_and_raw_npz(tmp_path):
+    from pipeline.errors import InputError, StageError
+
+    c3d = tmp_path / "T001.c3d"
+    raw = tmp_path / "raw"
+    raw.mkdir()
+    (raw / "raw.npz").write_bytes(b"not an npz")
+    out = tmp_path / "out"
+    out.mkdir()
+    ctx = ItemContext(item="clean/T001", stage="clean", partition={"take": "T001"},
+                      params={}, inputs={"raw": raw}, out_dir=out,
+                      markerset={"labels": list(LABELS), "head": list(HEAD)},
+                      take={"id": "T001", "c3d": str(c3d)})
+    with pytest.raises(InputError, match=r"raw\.npz") as info:
+        cl.run_item(ctx)
+    assert info.value.file == str(c3d) and info.value.take == "T001"
+    # a take the cleaner cannot use (neutral frame past the end): a StageError on the same file
+    _, meas, _ = _face(n=50, noise=0.05)
+    save_npz(raw / "raw.npz", {"labels": list(LABELS), "rate": RATE, "units": "mm"},
+             markers=meas, valid=np.ones(meas.shape[:2], bool))
+    with pytest.raises(StageError, match=r"raw\.npz: neutral_frame") as info:
+        cl.run_item(dataclasses.replace(ctx, take={**ctx.take, "neutral_frame": 99}))
+    assert info.value.file == str(c3d)
+    assert list(out.iterdir()) == []
 
 
 def _shared_data() -> Path:
