@@ -174,9 +174,11 @@ def make_plan(
     if unrecorded:
         plan.notes.append(f"{len(unrecorded)} sentence(s) are in no take and are skipped: {', '.join(unrecorded[:5])}")
     if sel.sentences is not None:
-        sentence_ids = [sid for sid in sentence_ids if sid in set(sel.sentences)]
-    take_ids = [tid for tid in corpus.takes if any(corpus.sentence_take.get(s) == tid for s in sentence_ids)]
-    if sel.sentences is None:
+        chosen = set(sel.sentences)
+        sentence_ids = [sid for sid in sentence_ids if sid in chosen]
+        spoken = {corpus.sentence_take[s] for s in sentence_ids}
+        take_ids = [tid for tid in corpus.takes if tid in spoken]
+    else:
         take_ids = list(corpus.takes)
 
     character_names = list(corpus.characters)
@@ -226,7 +228,19 @@ def make_plan(
         return "corpus"
 
     by_stage: dict[str, list[Item]] = {}
+    artifacts_root = os.path.join(str(build_dir), "artifacts")
     indexes: dict[tuple[str, tuple[str, ...]], dict[tuple[str, ...], list[Item]]] = {}
+
+    context_digests: dict[str, str] = {}
+
+    def context_digest(key_context: dict[str, Any], part: dict[str, str], kind: str) -> str:
+        """The digest of an item's manifest context: the same for every stage and character on one
+        take and sentence, so it is computed once per (take, sentence)."""
+        memo = f"{kind == 'corpus'}/{part.get('take')}/{part.get('sentence')}"
+        digest = context_digests.get(memo)
+        if digest is None:
+            digest = context_digests[memo] = _digest(key_context)
+        return digest
 
     def lookup(stage: str, keys: tuple[str, ...], values: tuple[str, ...]) -> list[Item]:
         """Items of ``stage`` whose partition has ``values`` at ``keys`` (an index, built once)."""
@@ -333,12 +347,12 @@ def make_plan(
                 "version": spec.version,
                 "params": params,
                 "partition": part,
-                "context": _digest(key_context),
+                "context": context_digest(key_context, part, spec.partition),
                 "inputs": input_digests,
                 "libs": libs,
             }
             key = _digest(parts)[:24]
-            artifact = build_dir / "artifacts" / stage_name / partition_path(spec.partition, part) / key
+            artifact = os.path.join(artifacts_root, stage_name, partition_path(spec.partition, part), key)
             item = Item(
                 item=pid, stage=stage_name, implementation=spec.implementation,
                 partition_kind=spec.partition, partition=part, params=params, inputs=inputs,

@@ -110,13 +110,20 @@ def plan_corpus(options: RunOptions) -> tuple[Plan, Corpus]:
 
 class _EventLog:
     def __init__(self, path: Path):
-        self._fh = open(path, "a", buffering=1)
+        self._fh = open(path, "a", buffering=1 << 16)
         self._lock = threading.Lock()
 
-    def write(self, event: dict[str, Any]) -> None:
+    def write(self, event: dict[str, Any], *, flush: bool = True) -> None:
+        """Append one event; ``flush=False`` for the many plan-time events, flushed together."""
         event = {"t": round(time.time(), 3), **event}
         with self._lock:
             self._fh.write(json.dumps(event, sort_keys=True, default=str) + "\n")
+            if flush:
+                self._fh.flush()
+
+    def flush(self) -> None:
+        with self._lock:
+            self._fh.flush()
 
     def close(self) -> None:
         self._fh.close()
@@ -189,13 +196,14 @@ def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) 
 
         to_run = []
         for item in plan.items.values():
-            events.write({"event": "planned", "item": item.item, "key": item.key, "reason": item.reason or "cached"})
+            events.write({"event": "planned", "item": item.item, "key": item.key, "reason": item.reason or "cached"},
+                         flush=False)
             if item.cached:
                 publish_item(item.spec())
                 result = {"item": item.item, "status": "ok", "cached": True, "artifact": item.artifact}
                 results[item.item] = result
                 counts[item.stage]["cached"] += 1
-                events.write({"event": "cached", "item": item.item})
+                events.write({"event": "cached", "item": item.item}, flush=False)
             elif item.plan_error is not None:
                 result = {"item": item.item, "status": "failed", "error": item.plan_error}
                 _record(result, item, state, run_id, counts, failures, events)
@@ -203,6 +211,7 @@ def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) 
             else:
                 to_run.append(item)
 
+        events.flush()
         print(f"run {run_id}: {len(plan.items)} items, {len(plan.items) - len(to_run)} cached or decided, "
               f"{len(to_run)} to run on {options.scheduler}", file=out, flush=True)
         progress = _Progress(Counter(i.stage for i in to_run), out)
