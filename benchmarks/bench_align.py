@@ -1,3 +1,4 @@
+# ruff: noqa: T201  (a benchmark prints its table)
 """Accuracy of the align stage on generated takes (pipeline.sample_corpus).
 
 Two corpora with known truth: short takes (1-3 sentences) with offsets spread over -500..+500 ms
@@ -5,7 +6,8 @@ and no drift, and long takes (16 sentences, about a minute) with clock drift. Ev
 whole way: C3D and WAV files -> read_c3d -> clean_take -> align_take (pipeline.align_cli).
 
 Prints per corpus: offset error (ms), drift error (ppm), sentence boundary error (ms, speech
-start and end against the first and last phoneme), the share of offsets within 5 ms and of
+start and end against the truth's sentence bounds: the first phoneme's start, a stop's silent
+closure included, and the last phoneme's end, a final glottal stop included), the share of offsets within 5 ms and of
 boundaries within 30 ms, wrongly assigned sentences and failed takes.
 
     .venv/bin/python benchmarks/bench_align.py [--quick] [--out DIR]
@@ -74,14 +76,16 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="fewer takes")
     parser.add_argument("--out", type=Path, default=None, help="keep the corpora here")
+    parser.add_argument("--seed-offset", type=int, default=0,
+                        help="added to every corpus seed (held-out takes)")
     args = parser.parse_args(argv)
     base = args.out or Path(tempfile.mkdtemp(prefix="bench_align_"))
     short_n, long_takes = (24, 2) if args.quick else (90, 6)
     corpora = [
-        ("short takes, no drift", dict(n_sentences=short_n, seed=11)),
-        ("long takes, +100 ppm", dict(n_sentences=16 * (long_takes // 2), seed=12,
+        ("short takes, no drift", dict(n_sentences=short_n, seed=args.seed_offset + 11)),
+        ("long takes, +100 ppm", dict(n_sentences=16 * (long_takes // 2), seed=args.seed_offset + 12,
                                       sentences_per_take=16, drift_ppm=100.0)),
-        ("long takes, -60 ppm", dict(n_sentences=16 * (long_takes // 2), seed=13,
+        ("long takes, -60 ppm", dict(n_sentences=16 * (long_takes // 2), seed=args.seed_offset + 13,
                                      sentences_per_take=16, drift_ppm=-60.0)),
     ]
     all_off, all_bounds, all_wrong, all_failed = [], [], 0, 0
@@ -94,6 +98,8 @@ def main(argv: list[str] | None = None) -> int:
         print(_row("offset error", r["offset"], "ms"))
         print(_row("drift error", r["drift"], "ppm"))
         print(_row("boundary error", r["bounds"], "ms"))
+        print(_row("  starts", r["bounds"][0::2], "ms"))
+        print(_row("  ends", r["bounds"][1::2], "ms"))
         within5 = np.mean(np.abs(r["offset"]) <= 5) if r["offset"].size else float("nan")
         within30 = np.mean(np.abs(r["bounds"]) <= 30) if r["bounds"].size else float("nan")
         print(f"  offsets within 5 ms {within5:6.1%}   boundaries within 30 ms {within30:6.1%}   "

@@ -5,10 +5,14 @@ at a slightly different rate, and one take may hold several sentences. This stag
 
 - the **offset** (ms): positive when the audio starts later than the motion. From a sync signal
   when the capture carries one (timecode, an analog audio channel, a sync pulse on the audio
-  recorder's start), otherwise by cross-correlating the speech envelope with the mouth's motion;
+  recorder's start), otherwise by cross-correlating the speech envelope with the mouth's motion
+  and refining on their time derivatives (:func:`refine_offset`);
   a manual offset in the take's manifest entry overrides both;
 - the **drift** (ppm): the audio clock's rate mismatch, from offsets in windows along long takes;
-- the **segments**: speech regions assigned in order to the take's sentence ids;
+- the **segments**: speech regions assigned in order to the take's sentence ids, each bounded
+  like a phonetic segmentation: from the first phoneme's start (a voiceless stop's silent
+  closure included, seen in the mouth's motion) to the last one's end (a silent final glottal
+  stop included);
 
 and cuts per-sentence clips at the output frame rate and audio rate.
 
@@ -332,7 +336,7 @@ def _pearson_lags(a: np.ndarray, b: np.ndarray, lags: np.ndarray, *, min_overlap
         return r
     a = a - a.mean()  # Pearson r does not change; the sums below lose less to cancellation
     b = b - b.mean()
-    nfft = 1 << int(math.ceil(math.log2(a.size + b.size)))
+    nfft = 1 << math.ceil(math.log2(a.size + b.size))
     cross = np.fft.irfft(np.fft.rfft(a, nfft) * np.conj(np.fft.rfft(b, nfft)), nfft)
     sxy = cross[lags % nfft]
     ca = np.concatenate([[0.0], np.cumsum(a)])
@@ -1169,7 +1173,7 @@ def _refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.nda
                     m0 = _crossing(x, rate, c0, level, direction=-1, reach_s=0.2) \
                         if level > 3 * noise else None
                     if m0 is not None and m0 < c0:
-                        note["start_from_motion_ms"] = round((c0 - m0) * 1000, 1)
+                        note["start_from_motion_ms"] = round(float(c0 - m0) * 1000, 1)
                         c0 = m0
             dep = _mouth_departure(face, labels, rate,
                                    (c1 + 0.15, min(c1 + 0.35, next_start - 0.15)))
@@ -1186,7 +1190,7 @@ def _refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.nda
                     m1 = _crossing(x, rate, t_hold, p.motion_fraction * hold, direction=+1,
                                    reach_s=0.25)
                     if m1 is not None:
-                        note["end_from_motion_ms"] = round((m1 - c1) * 1000, 1)
+                        note["end_from_motion_ms"] = round(float(m1 - c1) * 1000, 1)
                         c1 = m1
         out[i] = (c0, c1)
         notes.append(note)
