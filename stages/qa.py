@@ -36,6 +36,7 @@ __all__ = [
     "RegressionAgainstPrevious",
     "StdOutlier",
     "SyncConfidence",
+    "ThresholdCheck",
     "robust_z",
     "run_checks",
     "run_item",
@@ -138,34 +139,59 @@ class StdOutlier:
         return out
 
 
-class SyncConfidence:
+_FLAG_WHEN = frozenset({"below", "above"})
+
+
+class ThresholdCheck:
+    """A check that compares one figure of each row with one limit parameter.
+
+    A subclass sets ``field`` (the row's key), ``param`` (the limit's key in
+    :data:`DEFAULTS`), ``flag_when`` (``"below"`` or ``"above"`` the limit) and ``message``, a
+    format string over ``value``, ``limit``, ``value_pct`` and ``limit_pct`` (percentages).
+    Rows without a finite value are not judged.
+    """
+
+    name: str
+    description: str
+    field: str
+    param: str
+    flag_when: str
+    message: str
+    severity = "warning"
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.flag_when not in _FLAG_WHEN:
+            raise ValueError(f"Expected `flag_when` in {sorted(_FLAG_WHEN)}, got {cls.flag_when!r}")
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        limit = float(ctx.param(self.param))
+        out = []
+        for r in rows:
+            value = r.get(self.field)
+            if not _finite(value):
+                continue
+            if (value < limit) if self.flag_when == "below" else (value > limit):
+                text = self.message.format(
+                    value=value, limit=limit, value_pct=100 * value, limit_pct=100 * limit
+                )
+                out.append(Finding(self.name, self.severity, r["sentence"], r["character"], text,
+                                   float(value), limit))
+        return out
+
+
+class SyncConfidence(ThresholdCheck):
     name = "sync_confidence"
     description = "audio/motion sync confidence below the minimum"
-
-    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
-        limit = float(ctx.param("min_sync_confidence"))
-        return [
-            Finding(self.name, "warning", r["sentence"], r["character"],
-                    f"sync confidence {r['sync_confidence']:.3g} < {limit:g}",
-                    float(r["sync_confidence"]), limit)
-            for r in rows
-            if _finite(r.get("sync_confidence")) and r["sync_confidence"] < limit
-        ]
+    field, param, flag_when = "sync_confidence", "min_sync_confidence", "below"
+    message = "sync confidence {value:.3g} < {limit:g}"
 
 
-class FilledShare:
+class FilledShare(ThresholdCheck):
     name = "filled_share"
     description = "too large a share of the take's marker samples filled by cleaning"
-
-    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
-        limit = float(ctx.param("max_filled_share"))
-        return [
-            Finding(self.name, "warning", r["sentence"], r["character"],
-                    f"{100 * r['filled_share']:.1f}% of samples filled (limit {100 * limit:g}%)",
-                    float(r["filled_share"]), limit)
-            for r in rows
-            if _finite(r.get("filled_share")) and r["filled_share"] > limit
-        ]
+    field, param, flag_when = "filled_share", "max_filled_share", "above"
+    message = "{value_pct:.1f}% of samples filled (limit {limit_pct:g}%)"
 
 
 class IllConditionedRbf:

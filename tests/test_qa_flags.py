@@ -82,6 +82,28 @@ def test_filled_share_fires():
     assert "45.0%" in found[0].message
 
 
+def test_threshold_checks_keep_their_messages_and_spare_the_limit_itself():
+    rows = _corpus()
+    rows[1]["sync_confidence"] = 0.5    # at the limit: not below it
+    rows[2]["sync_confidence"] = 0.125
+    rows[4]["filled_share"] = 0.2       # at the limit: not above it
+    ctx = qa.CheckContext()
+    (sync,) = qa.SyncConfidence().run(rows, ctx)
+    assert (sync.sentence, sync.message, sync.value, sync.limit) == (
+        "S0002", "sync confidence 0.125 < 0.5", 0.125, 0.5)
+    assert qa.FilledShare().run(rows, ctx) == []
+    loose = qa.CheckContext(params={**qa.DEFAULTS, "max_filled_share": 0.01})
+    found = qa.FilledShare().run(rows, loose)
+    assert len(found) == len(rows) and found[0].message == "2.0% of samples filled (limit 1%)"
+
+
+def test_a_threshold_check_with_an_unknown_comparison_is_refused():
+    with pytest.raises(ValueError, match="flag_when"):
+        class _Sideways(qa.ThresholdCheck):
+            name, description, field, param = "x", "x", "std", "std_z_max"
+            flag_when, message = "beside", "{value}"
+
+
 def test_ill_conditioned_rbf_fires():
     rows = _corpus()
     rows[1]["rbf_ill_conditioned"] = 1
