@@ -30,13 +30,15 @@ def _split(value: str | None) -> list[str] | None:
 
 
 def _add_corpus_options(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--corpus", type=Path, default=Path(os.environ.get("CORPUS") or PROJECT_ROOT / "manifests" / "corpus.yaml"),
+    default_corpus = Path(os.environ.get("CORPUS") or PROJECT_ROOT / "manifests" / "corpus.yaml")
+    p.add_argument("--corpus", type=Path, default=default_corpus,
                    help="corpus manifest (default manifests/corpus.yaml, the embedded sample)")
     p.add_argument("--stages-dir", type=Path, default=None, help="stage manifests folder (default manifests/stages)")
     p.add_argument("--build", type=Path, default=PROJECT_ROOT / "build", help="cache and run records (default build/)")
     p.add_argument("--out", type=Path, default=None, help="deliverables folder (default: the manifest's, else out/)")
     p.add_argument("--character", default=None, help="only these characters (comma-separated)")
-    p.add_argument("--sentences", default=None, help="only these sentences: ids or ranges, e.g. S0001-S0005,S0009 or 1-5")
+    p.add_argument("--sentences", default=None,
+                   help="only these sentences: ids or ranges, e.g. S0001-S0005,S0009 or 1-5")
     p.add_argument("--stage", default=None, help="only these stages (and what they need upstream)")
     p.add_argument("--items", default=None, help="only these items (and their dependents), e.g. clean/T003")
     p.add_argument("--force", action="store_true", help="rerun the selected items even when cached")
@@ -127,7 +129,8 @@ def _single(args: argparse.Namespace, compute: Callable[[], dict[str, Any]],
     try:
         result = compute()
     except (PipelineError, OSError, ValueError) as exc:
-        error = {"error": str(exc), "type": type(exc).__name__, "file": getattr(exc, "file", None) or getattr(exc, "filename", None)}
+        file = getattr(exc, "file", None) or getattr(exc, "filename", None)
+        error = {"error": str(exc), "type": type(exc).__name__, "file": file}
         if args.json:
             print(json.dumps(error))
         else:
@@ -243,7 +246,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", type=Path)
     p.add_argument("output", type=Path)
     p.add_argument("--head-labels", default=None, help="comma-separated head marker labels (enables stabilisation)")
-    p.add_argument("--params", default=None, help="JSON object of clean parameters (defaults: manifests/stages/clean.yaml)")
+    p.add_argument("--params", default=None,
+                   help="JSON object of clean parameters (defaults: manifests/stages/clean.yaml)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_clean)
 

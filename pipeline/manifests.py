@@ -154,9 +154,11 @@ def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
         for name, source in spec.inputs.items():
             upstream = source.get("stage")
             if upstream is not None and upstream not in specs:
-                raise ManifestError(spec.file, f"inputs.{name}.stage", f"unknown stage {upstream!r}; known: {', '.join(sorted(specs))}")
+                raise ManifestError(spec.file, f"inputs.{name}.stage",
+                                    f"unknown stage {upstream!r}; known: {', '.join(sorted(specs))}")
             if upstream is not None and specs[upstream].partition == "corpus" and spec.partition != "corpus":
-                raise ManifestError(spec.file, f"inputs.{name}.stage", "only corpus stages may depend on a corpus stage")
+                raise ManifestError(spec.file, f"inputs.{name}.stage",
+                                    "only corpus stages may depend on a corpus stage")
     return specs
 
 
@@ -202,11 +204,13 @@ def load_corpus(
             if sid not in sentences:
                 raise ManifestError(path, f"{where}.sentences[{j}]", f"unknown sentence id {sid!r}")
             if sid in sentence_take:
-                raise ManifestError(path, f"{where}.sentences[{j}]", f"sentence {sid!r} is already in take {sentence_take[sid]!r}")
+                raise ManifestError(path, f"{where}.sentences[{j}]",
+                                    f"sentence {sid!r} is already in take {sentence_take[sid]!r}")
             sentence_take[sid] = take["id"]
         ranges = take.get("ranges")
         if ranges is not None and len(ranges) != len(take["sentences"]):
-            raise ManifestError(path, f"{where}.ranges", f"expected {len(take['sentences'])} ranges (one per sentence), got {len(ranges)}")
+            raise ManifestError(path, f"{where}.ranges",
+                                f"expected {len(take['sentences'])} ranges (one per sentence), got {len(ranges)}")
         entry = {
             "id": take["id"],
             "c3d": str((base / take["c3d"]).resolve()),
@@ -237,7 +241,8 @@ def load_corpus(
     for i, entry_name in enumerate(doc.get("characters") or []):
         char_path = resolve_character_path(entry_name, base, characters_dir)
         if not char_path.is_file():
-            raise ManifestError(path, f"characters[{i}]", f"no character manifest for {entry_name!r} (looked for {char_path})")
+            raise ManifestError(path, f"characters[{i}]",
+                                f"no character manifest for {entry_name!r} (looked for {char_path})")
         characters[char_path.stem] = char_path
 
     output = dict(doc.get("output") or {})

@@ -90,7 +90,7 @@ def test_usdskel_plays_what_the_pipeline_deforms(sample_run: dict) -> None:
     rig_dir = next((build / "artifacts" / "rig" / CHARACTER).iterdir())
     ret_dir = next((build / "artifacts" / "retarget" / CHARACTER / sid).iterdir())
     rig, _ = load_npz(rig_dir / "rig.npz")
-    ret, meta = load_npz(ret_dir / "retarget.npz")
+    ret, _ = load_npz(ret_dir / "retarget.npz")
     ours = deform(rig["rest_vertices"], rig["weights"], ret["displacements"])
     stage_path = out / CHARACTER / "usd" / "sentences" / f"{sid}.usda"
     stage = Usd.Stage.Open(str(stage_path))
