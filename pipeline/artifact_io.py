@@ -39,7 +39,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 def save_npz(path: str | Path, meta: dict[str, Any] | None = None, **arrays: np.ndarray) -> None:
     """Write arrays (uncompressed, deterministic) plus a JSON ``meta`` dict to ``path``."""
-    payload = {name: np.asarray(value) for name, value in arrays.items()}
+    payload: dict[str, Any] = {name: np.asarray(value) for name, value in arrays.items()}
     payload[_META_KEY] = np.frombuffer(
         json.dumps(meta or {}, sort_keys=True).encode(), dtype=np.uint8
     )

@@ -291,6 +291,10 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return int(args.func(args, ["python -m pipeline", *argv]) or 0)
+    except BrokenPipeError:
+        # The reader went away (``... | head``): not an error of ours, and nothing more to say.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except PipelineError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
