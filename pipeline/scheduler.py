@@ -145,7 +145,13 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
                         "message": f"the dask worker running this item failed: {exc}",
                         "file": None}}
             else:
-                result = future.result()
+                try:
+                    result = future.result()
+                except Exception as exc:      # lost between finishing and being fetched
+                    result = {"item": item.item, "status": "failed", "error": {
+                        "type": type(exc).__name__,
+                        "message": f"the result of this item was lost with its dask worker: {exc}",
+                        "file": None}}
             results[item.item] = result
             on_result(result)
             future.release()
