@@ -1,4 +1,3 @@
-# ruff: noqa: T201  (a benchmark prints its table)
 """The nightly no-change rerun: every character of the full corpus, planning and cache checks only.
 
 Builds (once) the cache of the full generated corpus (1529 sentences) for all six characters,

@@ -1,4 +1,3 @@
-# ruff: noqa: T201  (a benchmark prints its table)
 """Corpus cost at scale: wall time and peak memory per stage at 10, 100 and 1529 sentences.
 
 Generates the full synthetic corpus once (``python -m pipeline sample``, 1529 sentences, 3-4 s

@@ -35,8 +35,16 @@ from typing import Any
 from pipeline.errors import PipelineError
 from pipeline.item import ItemContext
 
-__all__ = ["TMP_DIR", "PARTIAL_DIR", "execute_item", "peak_rss_mb", "publish_item", "required_upstream",
-           "sweep_outputs", "sweep_temporaries"]
+__all__ = [
+    "PARTIAL_DIR",
+    "TMP_DIR",
+    "execute_item",
+    "peak_rss_mb",
+    "publish_item",
+    "required_upstream",
+    "sweep_outputs",
+    "sweep_temporaries",
+]
 
 TMP_DIR = ".tmp"          # under build/artifacts/: every item's folder while it is written
 PARTIAL_DIR = ".partial"  # under the output folder: files being published

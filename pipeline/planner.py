@@ -248,7 +248,7 @@ def make_plan(
         if index is None:
             index = {}
             for u in by_stage.get(stage, []):
-                index.setdefault(tuple(u.partition.get(k) for k in keys), []).append(u)
+                index.setdefault(tuple(u.partition.get(k, "") for k in keys), []).append(u)
             indexes[stage, keys] = index
         return index.get(values, [])
     corpus_context = {

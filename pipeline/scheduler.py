@@ -96,7 +96,7 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
         client.subscribe_topic(EVENT_TOPIC, lambda event: on_event(event[1]))
         results = dict(known)
         futures: dict[str, Any] = {}
-        owner: dict[str, Item] = {}
+        owner: dict[Any, Item] = {}
         pending = as_completed()
         in_run = {item.item for item in items}
 
@@ -132,6 +132,7 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
         release_held()
         for future in pending:
             item = owner[future.key]
+            result: dict[str, Any]
             if future.status == "error":
                 bad_up = [u for u in item.upstream
                           if (u in futures and futures[u].status == "error")
