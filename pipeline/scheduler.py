@@ -1,7 +1,8 @@
 """The one module that talks to dask.
 
-It submits one future per item with the upstream futures as arguments, consumes them with
-``as_completed`` and hands every result to the caller. Workers report ``running`` through dask's
+It submits one future per item as soon as the item's upstream results are in (a bounded window
+of tasks in flight, upstream results passed as plain data), consumes them with ``as_completed``
+and hands every result to the caller. Workers report ``running`` through dask's
 event topics. ``sync`` runs everything in this process, in dependency order, for debugging.
 
 Schedulers:
@@ -69,9 +70,71 @@ def _run_sync(items: list[Item], known: dict[str, dict[str, Any]], on_result: On
         on_result(result)
 
 
+def _stream(client: Any, items: list[Item], known: dict[str, dict[str, Any]], *, window: int,
+            on_result: OnResult) -> None:
+    """Submit items as their upstream finish, at most ``window`` at a time, deepest first.
+
+    Every task gets its upstream results as plain data (never futures): the scheduler holds only
+    the window, not the corpus; a task whose worker died fails alone (dask does not err its
+    dependents: they are decided here, upstream-failed or run on what succeeded, as in ``sync``);
+    and preferring the latest items in plan order finishes a take's chain before starting new takes.
+    """
+    import heapq
+
+    from distributed import as_completed
+
+    results = dict(known)
+    order = {item.item: i for i, item in enumerate(items)}
+    by_id = {item.item: item for item in items}
+    waiting = {item.item: {u for u in item.upstream if u in by_id} for item in items}
+    dependents: dict[str, list[str]] = {}
+    for item in items:
+        for u in waiting[item.item]:
+            dependents.setdefault(u, []).append(item.item)
+    ready = [(-order[i], i) for i, w in waiting.items() if not w]
+    heapq.heapify(ready)
+    pending = as_completed()
+    owner: dict[Any, Item] = {}
+
+    def finish(item: Item, result: dict[str, Any]) -> None:
+        results[item.item] = result
+        on_result(result)
+        for d in dependents.get(item.item, ()):
+            waiting[d].discard(item.item)
+            if not waiting[d]:
+                heapq.heappush(ready, (-order[d], d))
+
+    def fill() -> None:
+        while ready and len(owner) < window:
+            item = by_id[heapq.heappop(ready)[1]]
+            bad = [u for u in required_upstream(item.spec())
+                   if results.get(u, {}).get("status") in ("failed", "upstream-failed")]
+            if bad:
+                finish(item, {"item": item.item, "status": "upstream-failed", "upstream": bad})
+                continue
+            done = [results[u] for u in item.upstream if u in results]
+            future = client.submit(_run_on_worker, item.spec(), done, key=f"{item.item}@{item.key}", pure=False)
+            owner[future.key] = item
+            pending.add(future)
+
+    fill()
+    for future in pending:
+        item = owner.pop(future.key)
+        result: dict[str, Any]
+        try:
+            result = future.result()
+        except Exception as exc:  # the worker died running it (KilledWorker) or the result was lost
+            result = {"item": item.item, "status": "failed", "error": {
+                "type": type(exc).__name__,
+                "message": f"the dask worker running this item failed: {exc}", "file": None}}
+        future.release()
+        finish(item, result)
+        fill()
+
+
 def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: str,
               workers: int | None, on_result: OnResult, on_event: OnEvent) -> None:
-    from distributed import Client, LocalCluster, as_completed
+    from distributed import Client, LocalCluster
 
     cluster = None
     if scheduler == "local":
@@ -94,70 +157,8 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
         client = Client(scheduler, timeout="30s")
     try:
         client.subscribe_topic(EVENT_TOPIC, lambda event: on_event(event[1]))
-        results = dict(known)
-        futures: dict[str, Any] = {}
-        owner: dict[Any, Item] = {}
-        pending = as_completed()
-        in_run = {item.item for item in items}
-
-        def submit(item: Item) -> None:
-            deps = [futures[u] for u in item.upstream if u in futures and u not in results]
-            done = [results[u] for u in item.upstream if u in results]
-            future = client.submit(_run_on_worker, item.spec(), done, *deps,
-                                   key=f"{item.item}@{item.key}", pure=False)
-            futures[item.item] = future
-            owner[future.key] = item
-            pending.add(future)
-
-        # An item with an ``all: true`` input (a corpus or index item) must run on whatever of
-        # its upstream succeeded; dask would err it with any upstream task that erred (a killed
-        # worker). So it, and what depends on it, is held here and submitted once its upstream
-        # results are all in, as plain data.
-        held: list[Item] = []
-        held_ids: set[str] = set()
-        for item in items:
-            optional = set(item.upstream) - required_upstream(item.spec())
-            if any(u in in_run for u in optional) or any(u in held_ids for u in item.upstream):
-                held.append(item)
-                held_ids.add(item.item)
-            else:
-                submit(item)
-
-        def release_held() -> None:
-            for item in list(held):
-                if all(u in results for u in item.upstream if u in in_run):
-                    held.remove(item)
-                    submit(item)
-
-        release_held()
-        for future in pending:
-            item = owner[future.key]
-            result: dict[str, Any]
-            if future.status == "error":
-                bad_up = [u for u in item.upstream
-                          if (u in futures and futures[u].status == "error")
-                          or results.get(u, {}).get("status") in ("failed", "upstream-failed")]
-                if bad_up:
-                    result = {"item": item.item, "status": "upstream-failed", "upstream": bad_up}
-                else:
-                    exc = future.exception()
-                    result = {"item": item.item, "status": "failed", "error": {
-                        "type": type(exc).__name__,
-                        "message": f"the dask worker running this item failed: {exc}",
-                        "file": None}}
-            else:
-                try:
-                    result = future.result()
-                except Exception as exc:      # lost between finishing and being fetched
-                    result = {"item": item.item, "status": "failed", "error": {
-                        "type": type(exc).__name__,
-                        "message": f"the result of this item was lost with its dask worker: {exc}",
-                        "file": None}}
-            results[item.item] = result
-            on_result(result)
-            future.release()
-            if held:
-                release_held()
+        n_workers = workers or len(client.scheduler_info().get("workers", {})) or os.cpu_count() or 1
+        _stream(client, items, known, window=max(16, 4 * n_workers), on_result=on_result)
     finally:
         client.close()
         if cluster is not None:
