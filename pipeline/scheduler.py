@@ -149,7 +149,7 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
             n_workers=workers or os.cpu_count() or 1,
             threads_per_worker=1,
             processes=True,
-            dashboard_address=None,
+            dashboard_address="127.0.0.1:0",   # no fixed port: runs side by side never collide
             silence_logs=logging.ERROR,
         )
         client = Client(cluster)
