@@ -2,7 +2,7 @@
 
 Builds (once) the cache of the full generated corpus (1529 sentences) for all six characters,
 then times a second ``python -m pipeline nightly`` with nothing changed, and a ``plan`` alone.
-The stage selection defaults to everything but the renders (``--stage usd_index,stats,qa,dashboard``)
+The stage selection defaults to everything but the renders (``--stage usd_index,stats,qa``; the dashboard needs the renders)
 so that the cache can be built on a small machine; pass ``--stages all`` when a full cache exists.
 
     .venv/bin/python benchmarks/bench_nightly.py [--sentences 1529] [--build DIR] [--profile]
@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sentences", type=int, default=1529)
     ap.add_argument("--root", type=Path, default=DEFAULT_ROOT)
     ap.add_argument("--build", type=Path, default=None, help="cache folder (default ROOT/nightly/build)")
-    ap.add_argument("--stages", default="usd_index,stats,qa,dashboard", help="stage selection, or 'all'")
+    ap.add_argument("--stages", default="usd_index,stats,qa", help="stage selection, or 'all'")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--profile", action="store_true")
     args = ap.parse_args(argv)
