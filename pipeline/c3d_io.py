@@ -29,6 +29,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+from typing import Any
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,6 +44,7 @@ __all__ = [
     "read_c3d_isolated",
     "repair_parameter_section",
     "write_c3d",
+    "write_c3d_isolated",
 ]
 
 _UNITS_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.0, "in": 25.4}
@@ -955,6 +957,48 @@ def read_c3d_isolated(
     )
 
 
+def write_c3d_isolated(
+    path: str | Path,
+    markers: np.ndarray,
+    labels: list[str] | tuple[str, ...],
+    rate: float,
+    *,
+    timeout_s: float = 120,
+    **options: Any,
+) -> None:
+    """:func:`write_c3d` in a child process.
+
+    ezc3d 1.7's writer keeps about 1.5 MB of memory per file written, for good: a long-lived
+    worker that writes a cleaned C3D per take would grow with the corpus. The child takes the
+    leak with it. Options are those of :func:`write_c3d`.
+    """
+    from pipeline.artifact_io import save_npz
+
+    arrays = {"markers": np.asarray(markers, dtype=np.float64)}
+    for name in ("analogs", "status"):
+        if options.get(name) is not None:
+            arrays[name] = np.asarray(options.pop(name))
+    options.pop("analogs", None)
+    options.pop("status", None)
+    root = str(Path(__file__).resolve().parents[1])
+    env = dict(os.environ)
+    env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
+    with tempfile.TemporaryDirectory(prefix="c3d_write_") as tmp:
+        request = Path(tmp) / "request.npz"
+        save_npz(request, {"labels": list(labels), "rate": float(rate), "options": options}, **arrays)
+        try:
+            proc = subprocess.run(
+                [sys.executable, "-m", "pipeline.c3d_io", "--from-npz", str(request), str(Path(path).absolute())],
+                capture_output=True, text=True, timeout=timeout_s, env=env, cwd=root, check=False,
+            )
+        except subprocess.TimeoutExpired as exc:
+            raise OSError(f"writing {path} took longer than {timeout_s} s; gave up") from exc
+    if proc.returncode != 0:
+        lines = proc.stderr.strip().splitlines()
+        raise OSError(f"writing {path} failed in the C3D writer (exit {proc.returncode}): "
+                      f"{lines[-1] if lines else 'no message'}")
+
+
 def _signal_name(number: int) -> str:
     import signal
 
@@ -965,14 +1009,24 @@ def _signal_name(number: int) -> str:
 
 
 def _main(argv: list[str] | None = None) -> int:
-    """Child side of :func:`read_c3d_isolated`."""
+    """Child side of :func:`read_c3d_isolated` and :func:`write_c3d_isolated`."""
     from pipeline.artifact_io import save_npz
 
     parser = argparse.ArgumentParser(prog="python -m pipeline.c3d_io")
-    parser.add_argument("--to-npz", required=True, help="where to write the arrays")
+    parser.add_argument("--to-npz", help="read PATH; write its arrays here")
+    parser.add_argument("--from-npz", help="write PATH from the arrays and options here")
     parser.add_argument("path")
     parser.add_argument("--ignore-bad-formatting", action="store_true")
     args = parser.parse_args(argv)
+    if args.from_npz:
+        from pipeline.artifact_io import load_npz
+
+        arrays, meta = load_npz(args.from_npz)
+        write_c3d(args.path, arrays["markers"], meta["labels"], meta["rate"], analogs=arrays.get("analogs"),
+                  status=arrays.get("status"), **meta["options"])
+        return 0
+    if not args.to_npz:
+        parser.error("one of --to-npz or --from-npz is required")
     try:
         c3d = read_c3d(args.path, ignore_bad_formatting=args.ignore_bad_formatting)
     except InputError as exc:

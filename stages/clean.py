@@ -774,7 +774,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         rep["take"] = take_id
     out = ctx.out_dir
     save_npz(out / "clean.npz", _npz_meta(result), **_npz_arrays(result))
-    c3d_io.write_c3d(
+    # In a child process: ezc3d's writer leaks ~1.5 MB per file, and a worker cleans many takes.
+    c3d_io.write_c3d_isolated(
         out / "clean.c3d", result.markers, list(result.labels), result.rate, units="mm",
         status=result.status,
     )

@@ -356,3 +356,22 @@ def test_isolated_read_passes_the_child_s_input_error(tmp_path):
     with pytest.raises(InputError, match="empty file") as info:
         read_c3d_isolated(path)
     assert info.value.file == str(path)
+
+
+def test_isolated_writer_writes_the_same_bytes(tmp_path):
+    """write_c3d_isolated (a child process, so ezc3d's per-file leak dies with it) = write_c3d."""
+    from pipeline.c3d_io import write_c3d_isolated
+
+    rng = np.random.default_rng(3)
+    markers = rng.normal(size=(120, 5, 3)) * 50
+    markers[10:30, 2] = np.nan
+    status = np.zeros((120, 5), np.uint8)
+    status[10:30, 2] = 255
+    labels = ["A", "B", "C", "D", "E"]
+    write_c3d(tmp_path / "in.c3d", markers, labels, 119.88, status=status)
+    write_c3d_isolated(tmp_path / "child.c3d", markers, labels, 119.88, status=status)
+    assert (tmp_path / "in.c3d").read_bytes() == (tmp_path / "child.c3d").read_bytes()
+    back = read_c3d(tmp_path / "child.c3d")
+    np.testing.assert_array_equal(back.status, status)
+    with pytest.raises(OSError, match="C3D writer"):
+        write_c3d_isolated(tmp_path / "bad.c3d", markers, labels[:2], 100.0)
