@@ -1,4 +1,4 @@
-# ruff: noqa: T201  (a benchmark prints its table)
+
 """Accuracy of the align stage on generated takes (pipeline.sample_corpus).
 
 Two corpora with known truth: short takes (1-3 sentences) with offsets spread over -500..+500 ms

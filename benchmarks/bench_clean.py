@@ -1,4 +1,4 @@
-# ruff: noqa: T201, E402  (a script that prints its table; BLAS threads set before numpy loads)
+# ruff: noqa: E402  (a script that prints its table; BLAS threads set before numpy loads)
 """Accuracy and speed of the CLEAN stage: gap filling against a plain cubic spline, jitter after
 filtering, head-stabilisation residual, frames per second.
 

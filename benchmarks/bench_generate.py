@@ -54,10 +54,10 @@ def main(n: int = 100) -> None:
         (f"generate_corpus ({n} sentences, {n_takes} takes)", t_total, t_total / n),
         ("generate_corpus again (skipped)", t_again, t_again / n),
     ]
-    print(f"{'step':<46} {'total s':>9} {'s/sentence':>11}")  # noqa: T201
+    print(f"{'step':<46} {'total s':>9} {'s/sentence':>11}")
     for name, total, per in rows:
-        print(f"{name:<46} {total:9.3f} {per:11.4f}")  # noqa: T201
-    print(  # noqa: T201
+        print(f"{name:<46} {total:9.3f} {per:11.4f}")
+    print(
         f"\naudio synthesised: {audio_s / 20:.2f} s per sentence, "
         f"{audio_s / t_synth:.0f}x real time\n"
         f"written: {size_mb:.1f} MB for {n} sentences ({size_mb / n:.2f} MB/sentence)\n"

@@ -2,7 +2,8 @@
 
 Builds (once) the cache of the full generated corpus (1529 sentences) for all six characters,
 then times a second ``python -m pipeline nightly`` with nothing changed, and a ``plan`` alone.
-The stage selection defaults to everything but the renders (``--stage usd_index,stats,qa``; the dashboard needs the renders)
+The stage selection defaults to everything but the renders (``--stage usd_index,stats,qa``; the dashboard needs
+the renders)
 so that the cache can be built on a small machine; pass ``--stages all`` when a full cache exists.
 
     .venv/bin/python benchmarks/bench_nightly.py [--sentences 1529] [--build DIR] [--profile]

@@ -8,7 +8,7 @@ A procedural 20k-triangle character (trimesh icosphere(5): 10242 vertices, 20480
     .venv/bin/python benchmarks/bench_render.py [--frames 60]
 """
 
-# ruff: noqa: T201  (a benchmark prints its table)
+
 from __future__ import annotations
 
 import argparse

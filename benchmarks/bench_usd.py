@@ -17,12 +17,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline import usd_io  # noqa: E402
-from stages import usd as usd_stage  # noqa: E402
-from stages import usd_index, usd_rig  # noqa: E402
+from pipeline import usd_io
+from stages import usd as usd_stage
+from stages import usd_index, usd_rig
 
 V, K, FPS, SECONDS = 10_000, 33, 25.0, 3.5
-N_FRAMES = int(round(SECONDS * FPS))
+N_FRAMES = round(SECONDS * FPS)
 
 
 def _rig(rng: np.random.Generator) -> usd_io.RigLayer:

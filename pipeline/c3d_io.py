@@ -29,9 +29,9 @@ import struct
 import subprocess
 import sys
 import tempfile
-from typing import Any
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 

@@ -645,7 +645,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     names = tuple(args.only) if args.only else CHARACTER_NAMES
     for path in write_characters(args.out_dir, manifests_dir=args.manifests, names=names):
-        print(path)  # noqa: T201
+        print(path)
     return 0
 
 

@@ -185,7 +185,8 @@ def make_plan(
     if sel.characters is not None:
         unknown = [c for c in sel.characters if c not in corpus.characters]
         if unknown:
-            raise ManifestError(corpus.file, "characters", f"CHARACTER {', '.join(unknown)} is not in this corpus; known: {', '.join(character_names)}")
+            raise ManifestError(corpus.file, "characters", f"CHARACTER {', '.join(unknown)} is not in this corpus; "
+                                f"known: {', '.join(character_names)}")
         character_names = [c for c in character_names if c in sel.characters]
 
     characters: dict[str, dict[str, Any]] = {}
@@ -199,7 +200,8 @@ def make_plan(
     if sel.stages is not None:
         unknown = [s for s in sel.stages if s not in stages]
         if unknown:
-            raise ManifestError(corpus.file, "", f"STAGE {', '.join(unknown)} unknown; stages: {', '.join(sorted(stages))}")
+            raise ManifestError(corpus.file, "",
+                                f"STAGE {', '.join(unknown)} unknown; stages: {', '.join(sorted(stages))}")
         wanted_stages = set()
         todo = list(sel.stages)
         while todo:
@@ -291,7 +293,8 @@ def make_plan(
             if spec.partition == "corpus":
                 context["corpus"] = corpus_context
                 key_context["corpus"] = {k: corpus_context[k] for k in ("sentences", "takes", "characters")}
-                key_context["corpus"]["takes"] = [{k: v for k, v in t.items() if k not in ("c3d", "wav")} for t in corpus_context["takes"]]
+                key_context["corpus"]["takes"] = [{k: v for k, v in t.items() if k not in ("c3d", "wav")}
+                                                  for t in corpus_context["takes"]]
             else:
                 key_context["output"] = corpus.output
 
@@ -312,7 +315,8 @@ def make_plan(
                         input_digests[name] = "unavailable"
                         continue
                     if path is None:
-                        raise ManifestError(spec.file, f"inputs.{name}.source", f"{source['source']} is not available to a {spec.partition} stage")
+                        raise ManifestError(spec.file, f"inputs.{name}.source",
+                                            f"{source['source']} is not available to a {spec.partition} stage")
                     inputs[name] = {"path": str(path)}
                     try:
                         input_digests[name] = state.file_digest(path)
@@ -337,7 +341,8 @@ def make_plan(
                 if len(matched) != 1:
                     if source.get("optional"):
                         continue
-                    raise ManifestError(spec.file, f"inputs.{name}", f"{pid} needs exactly one {source['stage']} item, found {len(matched)}")
+                    raise ManifestError(spec.file, f"inputs.{name}",
+                                        f"{pid} needs exactly one {source['stage']} item, found {len(matched)}")
                 inputs[name] = {"item": matched[0].item}
                 input_digests[name] = matched[0].key
                 upstream.append(matched[0].item)

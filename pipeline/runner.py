@@ -295,7 +295,8 @@ def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, f
 
 
 def _summary(counts, failures, options: RunOptions, duration: float) -> str:
-    lines = ["", f"summary ({duration:.1f} s):", f"  {'stage':<14}{'ok':>7}{'cached':>8}{'failed':>8}{'upstream-failed':>17}"]
+    header = f"  {'stage':<14}{'ok':>7}{'cached':>8}{'failed':>8}{'upstream-failed':>17}"
+    lines = ["", f"summary ({duration:.1f} s):", header]
     for stage, c in counts.items():
         lines.append(f"  {stage:<14}{c['ok']:>7}{c['cached']:>8}{c['failed']:>8}{c['upstream-failed']:>17}")
     if failures:

@@ -631,7 +631,7 @@ def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
     # runs of `low` that contain at least one `high` sample
     edges = np.diff(np.concatenate([[0], low.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    regions = [(s, e) for s, e in zip(starts, ends, strict=True) if high[s:e].any()]
+    regions = [(int(s), int(e)) for s, e in zip(starts, ends, strict=True) if high[s:e].any()]
     merged: list[list[int]] = []
     for s, e in regions:
         if merged and (s - merged[-1][1]) / rate < merge_gap_s:
@@ -724,8 +724,12 @@ def resample_motion(x: np.ndarray, rate: float, fps: float, *, start_frame: int 
     if n_frames == 1 or n_out == 0:
         return np.repeat(x[start_frame:start_frame + 1], n_out, axis=0)
     flat = x.reshape(n_frames, -1)
-    flat = np.stack([_fill_nan(c, max_missing=1.0 - 1.0 / n_frames) if np.isfinite(c).any()
-                     else np.zeros(n_frames) for c in flat.T], axis=1)
+    def filled(c: np.ndarray) -> np.ndarray:
+        # one finite sample is enough at this max_missing, so _fill_nan never gives None here
+        out = _fill_nan(c, max_missing=1.0 - 1.0 / n_frames) if np.isfinite(c).any() else None
+        return np.zeros(n_frames) if out is None else out
+
+    flat = np.stack([filled(c) for c in flat.T], axis=1)
     ratio = fps / rate
     ud = _rational(ratio)
     if ud is not None:
@@ -1159,7 +1163,7 @@ def _refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.nda
         if release:  # the burst itself is the acoustic onset, not the louder vowel after it
             a0 = to_audio(s0)
         c0, c1 = to_c3d(a0), to_c3d(a1)
-        note = {}
+        note: dict[str, Any] = {}
         if face is not None:
             prev_end = out[i - 1, 1] if i else -np.inf
             next_start = speech[i + 1, 0] if i + 1 < len(speech) else np.inf
