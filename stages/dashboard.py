@@ -24,7 +24,7 @@ from __future__ import annotations
 import json
 import math
 import shutil
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -51,6 +51,7 @@ __all__ = [
     "TakeView",
     "build_site",
     "find_media",
+    "iter_site",
     "parse_table_csv",
     "run_item",
     "take_history",
@@ -563,19 +564,34 @@ def build_site(
     The assets (``assets/dashboard.css``, ``assets/dashboard.js``) are not included: they are
     files in :data:`ASSETS_DIR`.
     """
+    return dict(iter_site(takes, run=run, findings=findings, checks=checks, runs=runs,
+                          history=history, sentence_texts=sentence_texts))
+
+
+def iter_site(
+    takes: Sequence[TakeView],
+    *,
+    run: Mapping[str, Any],
+    findings: Sequence[Mapping[str, Any]] = (),
+    checks: Sequence[Mapping[str, Any]] = (),
+    runs: Sequence[Mapping[str, Any]] = (),
+    history: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]] | None = None,
+    sentence_texts: Mapping[str, str] | None = None,
+) -> Iterator[tuple[str, str]]:
+    """The pages of :func:`build_site` one at a time, so a 1529-sentence corpus's pages are
+    written as they are made instead of being held in memory together."""
     keys = [(t.character, t.sentence) for t in takes]
     if len(set(keys)) != len(keys):
         raise ValueError("Expected each (character, sentence) once in `takes`")
     history = history or {}
     texts = sentence_texts or {}
     by_take = _findings_by_take(findings)
-    pages = {"index.html": _index_page(takes, run, findings, checks, history, runs)}
+    yield "index.html", _index_page(takes, run, findings, checks, history, runs)
     for t in sorted(takes, key=lambda t: (t.character, t.sentence)):
-        pages[f"takes/{take_page_name(t.character, t.sentence)}"] = _take_page(
+        yield f"takes/{take_page_name(t.character, t.sentence)}", _take_page(
             t, text=texts.get(t.sentence), findings=by_take.get((t.sentence, t.character), []),
             history=list(history.get((t.sentence, t.character), [])),
         )
-    return pages
 
 
 # ---------------------------------------------------------------- run_item and its I/O
@@ -637,18 +653,20 @@ def run_item(ctx: Any) -> dict:
                        if (output_dir / "qa" / n).is_file()],
     }
     texts = {str(s["id"]): str(s.get("text") or "") for s in sentences if isinstance(s, Mapping)}
-    pages = build_site(takes, run=run, findings=flags.get("findings") or [],
-                       checks=flags.get("checks") or [], runs=runs, history=history,
-                       sentence_texts=texts)
+    pages = iter_site(takes, run=run, findings=flags.get("findings") or [],
+                      checks=flags.get("checks") or [], runs=runs, history=history,
+                      sentence_texts=texts)
     site = Path(ctx.out_dir) / "site"
-    for rel, text in pages.items():
+    n_pages = 0
+    for rel, text in pages:
         path = site / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         # ctx.out_dir is the item's temporary folder, renamed whole: plain writes suffice.
         path.write_text(text, encoding="utf-8")
+        n_pages += 1
     (site / "assets").mkdir(parents=True, exist_ok=True)
     for asset in sorted(ASSETS_DIR.iterdir()):
         if asset.is_file() and asset.suffix in (".css", ".js"):
             shutil.copyfile(asset, site / "assets" / asset.name)
-    return {"pages": len(pages), "n_takes": len(takes), "n_runs": len(runs),
+    return {"pages": n_pages, "n_takes": len(takes), "n_runs": len(runs),
             "n_findings": len(flags.get("findings") or [])}
