@@ -61,6 +61,12 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
     item = spec["item"]
     required = required_upstream(spec)
     failed_up = [u["item"] for u in upstream if u.get("status") != "ok" and u["item"] in required]
+    ok = {u["item"] for u in upstream if u.get("status") == "ok"}
+    for source in spec["inputs"].values():
+        # An ``all: true`` input whose every item failed leaves nothing to work on: that is
+        # the upstream's failure (a character whose rig failed has no sentences to index).
+        if source.get("items") and not ok.intersection(source["items"]):
+            failed_up.extend(source["items"])
     if failed_up:
         return {"item": item, "status": "upstream-failed", "upstream": failed_up}
     upstream = [u for u in upstream if u.get("status") == "ok"]

@@ -232,3 +232,12 @@ def test_local_dask_cluster_gives_the_same_outputs(tmp_path: Path) -> None:
             assert (tmp_path / "a" / "out" / rel).read_bytes() == (tmp_path / "b" / "out" / rel).read_bytes()
     running = [e for e in latest_events(b) if e["event"] == "running"]
     assert len({e["pid"] for e in running}) >= 1 and len(running) == 18
+
+
+def test_an_all_input_whose_every_item_failed_is_upstream_failed(tmp_path: Path) -> None:
+    """qa runs on the good sentences; with no good sentence at all it is upstream-failed."""
+    corpus = make_corpus(tmp_path, n_takes=1, broken="T001")
+    assert run(corpus) == 2
+    final = {e["item"]: e for e in latest_events(corpus) if e["event"] in ("ok", "failed", "upstream-failed")}
+    assert final["qa/corpus"]["event"] == "upstream-failed"
+    assert "retarget/alpha/S0001" in final["qa/corpus"]["upstream"]
