@@ -539,33 +539,12 @@ def _take_page(t: TakeView, *, text: str | None, findings: Sequence[Mapping[str,
     )
 
 
-def build_site(
-    takes: Sequence[TakeView],
-    *,
-    run: Mapping[str, Any],
-    findings: Sequence[Mapping[str, Any]] = (),
-    checks: Sequence[Mapping[str, Any]] = (),
-    runs: Sequence[Mapping[str, Any]] = (),
-    history: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]] | None = None,
-    sentence_texts: Mapping[str, str] | None = None,
-) -> dict[str, str]:
+def build_site(takes: Sequence[TakeView], **options: Any) -> dict[str, str]:
     """Every page of the site: relative path (``index.html``, ``takes/<c>_<s>.html``) -> HTML.
 
-    Parameters
-    ----------
-    takes : the takes with statistics
-    run : ``run_id``, ``started_at``, ``corpus``, ``characters`` (ordered), ``n_sentences``,
-        ``n_capture_takes``, ``data_files`` (names beside ``index.html`` to link, optional)
-    findings : the qa stage's findings (``flags.json`` ``findings``)
-    checks : the qa stage's checks (name, description)
-    runs : the database's runs, oldest first; history : :func:`take_history`
-    sentence_texts : sentence id -> text
-
-    The assets (``assets/dashboard.css``, ``assets/dashboard.js``) are not included: they are
-    files in :data:`ASSETS_DIR`.
+    The options are those of :func:`iter_site`, which makes the same pages one at a time.
     """
-    return dict(iter_site(takes, run=run, findings=findings, checks=checks, runs=runs,
-                          history=history, sentence_texts=sentence_texts))
+    return dict(iter_site(takes, **options))
 
 
 def iter_site(
@@ -578,8 +557,22 @@ def iter_site(
     history: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]] | None = None,
     sentence_texts: Mapping[str, str] | None = None,
 ) -> Iterator[tuple[str, str]]:
-    """The pages of :func:`build_site` one at a time, so a 1529-sentence corpus's pages are
-    written as they are made instead of being held in memory together."""
+    """The pages of the site one at a time, so a 1529-sentence corpus's pages are written as
+    they are made instead of being held in memory together.
+
+    Parameters
+    ----------
+    takes : the takes with statistics
+    run : ``run_id``, ``started_at``, ``corpus``, ``characters`` (ordered), ``n_sentences``,
+        ``n_capture_takes``, ``data_files`` (names beside ``index.html`` to link, optional)
+    findings : the qa stage's findings (``flags.json`` ``findings``)
+    checks : the qa stage's checks (name, description)
+    runs : the database's runs, oldest first; history : :func:`take_history`
+    sentence_texts : sentence id -> text
+
+    Yields ``(relative path, HTML)``. The assets (``assets/dashboard.css``,
+    ``assets/dashboard.js``) are not included: they are files in :data:`ASSETS_DIR`.
+    """
     keys = [(t.character, t.sentence) for t in takes]
     if len(set(keys)) != len(keys):
         raise ValueError("Expected each (character, sentence) once in `takes`")
