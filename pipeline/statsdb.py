@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import json
 import sqlite3
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -33,6 +33,7 @@ __all__ = [
     "append_run",
     "connect",
     "previous_row",
+    "read_figure",
     "read_flags",
     "read_runs",
     "read_take_stats",
@@ -270,6 +271,27 @@ def read_take_stats(path: str | Path, run_id: str | None = None) -> list[dict[st
                 "SELECT * FROM take_stats WHERE run_id = ? ORDER BY sentence, character", (run_id,)
             )
         return [_row_dict(r) for r in cur.fetchall()]
+    finally:
+        conn.close()
+
+
+def read_figure(path: str | Path, column: str, *, run_ids: Sequence[str] | None = None) -> list[dict[str, Any]]:
+    """One figure of every take: ``{"run_id", "sentence", "character", column}`` rows.
+
+    The light read for trends: no ``details`` and no other column, so a database of many
+    nightly runs of a large corpus reads in little memory. ``run_ids`` limits it to those runs.
+    """
+    if column not in TAKE_COLUMNS:
+        raise ValueError(f"`column` must be one of the take_stats columns {sorted(TAKE_COLUMNS)}, got {column!r}")
+    conn = connect(path)
+    try:
+        sql = f"SELECT run_id, sentence, character, {column} FROM take_stats"
+        args: tuple[str, ...] = ()
+        if run_ids is not None:
+            sql += f" WHERE run_id IN ({', '.join('?' * len(run_ids))})"
+            args = tuple(run_ids)
+        cur = conn.execute(sql + " ORDER BY run_id, sentence, character", args)
+        return [dict(r) for r in cur.fetchall()]
     finally:
         conn.close()
 

@@ -628,7 +628,9 @@ def run_item(ctx: Any) -> dict:
     runs: list[dict[str, Any]] = []
     rows: list[dict[str, Any]] = []
     if db.is_file():  # statsdb.connect would create an empty file otherwise
-        runs, rows = statsdb.read_runs(db), statsdb.read_take_stats(db)
+        # Trends show the last runs only, and read one column: the database grows every night.
+        runs = statsdb.read_runs(db)[-int(ctx.params.get("trend_runs", 60)):]
+        rows = statsdb.read_figure(db, "std", run_ids=[r["run_id"] for r in runs])
     history = take_history(runs, rows)
     run_id = corpus.get("run_id") or flags.get("run_id")
     started = corpus.get("started_at") or next(

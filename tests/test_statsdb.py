@@ -150,3 +150,16 @@ def test_previous_row_matches_input_digest(tmp_path):
 def test_run_without_id_is_refused(tmp_path):
     with pytest.raises(ValueError, match="run_id"):
         statsdb.append_run(tmp_path / "s.sqlite", {}, [])
+
+
+def test_read_figure_reads_one_column_of_the_chosen_runs(tmp_path):
+    db = tmp_path / "qa" / "stats.sqlite"
+    statsdb.append_run(db, _run("r1", "2026-01-01T00:00:00Z"), [_row("S1", std=0.01), _row("S2", std=0.02)])
+    statsdb.append_run(db, _run("r2", "2026-01-02T00:00:00Z"), [_row("S1", std=0.04)])
+    rows = statsdb.read_figure(db, "std")
+    assert [(r["run_id"], r["sentence"], r["std"]) for r in rows] == [
+        ("r1", "S1", 0.01), ("r1", "S2", 0.02), ("r2", "S1", 0.04)]
+    assert set(rows[0]) == {"run_id", "sentence", "character", "std"}       # no details
+    assert [r["std"] for r in statsdb.read_figure(db, "std", run_ids=["r2"])] == [0.04]
+    with pytest.raises(ValueError, match="take_stats columns"):
+        statsdb.read_figure(db, "std; DROP TABLE runs")

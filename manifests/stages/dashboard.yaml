@@ -10,6 +10,7 @@ inputs:
   renders: {stage: render, all: true}   # after the renders and USD: previews link to what is published
   usd: {stage: usd, all: true}
 parameters:
+  trend_runs: 60                 # trends show this many latest runs
   db_path: qa/stats.sqlite       # relative to the output dir; used only if qa's summary.json names none
 outputs: [site/index.html, site/assets/dashboard.css, site/assets/dashboard.js]
 publish:
