@@ -81,49 +81,7 @@ _JAW = (*_LOWER_LIP, "CHIN", "JAW_L", "JAW_R")
 _BROWS = markerset.AREAS["eyebrow"]
 _LIDS = markerset.AREAS["eyelids"]
 
-# A plausible neutral adult face in the actor's head frame, millimetres: X to the actor's left,
-# Y up, Z forward (out of the face); origin between the ear canals. Built from average
-# anthropometric distances (nasion 95 mm in front of the tragion, mouth width 50 mm, ...).
-NEUTRAL_FACE_MM: dict[str, tuple[float, float, float]] = {
-    "HEAD_FL": (45.0, 85.0, 70.0),
-    "HEAD_FR": (-45.0, 85.0, 70.0),
-    "HEAD_BL": (55.0, 80.0, -60.0),
-    "HEAD_BR": (-55.0, 80.0, -60.0),
-    "BROW_L_IN": (15.0, 40.0, 97.0),
-    "BROW_L_MID": (33.0, 45.0, 91.0),
-    "BROW_L_OUT": (50.0, 39.0, 76.0),
-    "BROW_R_IN": (-15.0, 40.0, 97.0),
-    "BROW_R_MID": (-33.0, 45.0, 91.0),
-    "BROW_R_OUT": (-50.0, 39.0, 76.0),
-    "ORB_UP_L": (33.0, 32.0, 88.0),
-    "ORB_UP_R": (-33.0, 32.0, 88.0),
-    "LID_UP_L": (32.0, 22.0, 89.0),
-    "LID_LO_L": (32.0, 13.0, 88.0),
-    "LID_UP_R": (-32.0, 22.0, 89.0),
-    "LID_LO_R": (-32.0, 13.0, 88.0),
-    "EAR_L": (72.0, 0.0, 5.0),
-    "EAR_R": (-72.0, 0.0, 5.0),
-    "ORB_LO_L": (35.0, 2.0, 86.0),
-    "ORB_LO_R": (-35.0, 2.0, 86.0),
-    "NOSTRIL_L": (14.0, -27.0, 106.0),
-    "NOSTRIL_R": (-14.0, -27.0, 106.0),
-    "PUFF_L": (47.0, -35.0, 82.0),
-    "PUFF_R": (-47.0, -35.0, 82.0),
-    "MOUTH_CORNER_L": (25.0, -50.0, 93.0),
-    "MOUTH_CORNER_R": (-25.0, -50.0, 93.0),
-    "LIP_UP_L": (12.0, -45.0, 103.0),
-    "LIP_UP_R": (-12.0, -45.0, 103.0),
-    "LIP_LO_L": (12.0, -56.0, 101.0),
-    "LIP_LO_R": (-12.0, -56.0, 101.0),
-    "JAW_L": (52.0, -70.0, 55.0),
-    "JAW_R": (-52.0, -70.0, 55.0),
-    "NOSE_BRIDGE": (0.0, 25.0, 97.0),
-    "NOSE_TIP": (0.0, -12.0, 122.0),
-    "LIP_UP_MID": (0.0, -44.0, 107.0),
-    "LIP_LO_MID": (0.0, -57.0, 104.0),
-    "CHIN": (0.0, -88.0, 96.0),
-}
-assert tuple(NEUTRAL_FACE_MM) == markerset.LABELS
+NEUTRAL_FACE_MM = markerset.NEUTRAL_FACE_MM   # the actor's neutral face (pipeline/markerset.py)
 
 
 # --------------------------------------------------------------------------------------------

@@ -5,7 +5,7 @@ Labels are the canonical names used everywhere in the pipeline (manifests, array
 
 from __future__ import annotations
 
-__all__ = ["AREAS", "FACE", "HEAD", "LABELS", "LIPS", "MOUTH13"]
+__all__ = ["AREAS", "FACE", "HEAD", "LABELS", "LIPS", "MOUTH13", "NEUTRAL_FACE_MM"]
 
 # Table 1 area -> labels, in the order of the table. Left/right are the actor's.
 AREAS: dict[str, tuple[str, ...]] = {
@@ -41,3 +41,48 @@ MOUTH13: tuple[str, ...] = (
 )
 
 assert len(LABELS) == 37 and len(FACE) == 33 and len(MOUTH13) == 13
+
+# The actor's neutral face in the head frame, millimetres: X to the actor's left, Y up, Z forward
+# (out of the face), origin between the ears. Headband markers asymmetric (as a rigid-body
+# definition needs), about 13 cm above the ear line. The sample generator's actor wears it, and
+# ``character init`` fits it to any mesh.
+NEUTRAL_FACE_MM: dict[str, tuple[float, float, float]] = {
+    "HEAD_FL": (38.0, 135.0, 55.0),
+    "HEAD_FR": (-42.0, 131.0, 47.0),
+    "HEAD_BL": (50.0, 127.0, -45.0),
+    "HEAD_BR": (-46.0, 139.0, -62.0),
+    "BROW_L_IN": (14.0, 31.0, 93.0),
+    "BROW_L_MID": (32.0, 35.0, 89.0),
+    "BROW_L_OUT": (50.0, 30.0, 78.0),
+    "BROW_R_IN": (-14.0, 31.0, 93.0),
+    "BROW_R_MID": (-32.0, 35.0, 89.0),
+    "BROW_R_OUT": (-50.0, 30.0, 78.0),
+    "ORB_UP_L": (36.0, 21.0, 86.0),
+    "ORB_UP_R": (-36.0, 21.0, 86.0),
+    "LID_UP_L": (32.0, 11.0, 89.0),
+    "LID_LO_L": (32.0, 0.0, 87.0),
+    "LID_UP_R": (-32.0, 11.0, 89.0),
+    "LID_LO_R": (-32.0, 0.0, 87.0),
+    "EAR_L": (72.0, -4.0, 6.0),
+    "EAR_R": (-72.0, -4.0, 6.0),
+    "ORB_LO_L": (35.0, -13.0, 85.0),
+    "ORB_LO_R": (-35.0, -13.0, 85.0),
+    "NOSTRIL_L": (13.0, -34.0, 104.0),
+    "NOSTRIL_R": (-13.0, -34.0, 104.0),
+    "PUFF_L": (46.0, -45.0, 80.0),
+    "PUFF_R": (-46.0, -45.0, 80.0),
+    "MOUTH_CORNER_L": (25.0, -61.0, 93.0),
+    "MOUTH_CORNER_R": (-25.0, -61.0, 93.0),
+    "LIP_UP_L": (12.0, -55.0, 104.0),
+    "LIP_UP_R": (-12.0, -55.0, 104.0),
+    "LIP_LO_L": (12.0, -67.0, 102.0),
+    "LIP_LO_R": (-12.0, -67.0, 102.0),
+    "JAW_L": (55.0, -72.0, 25.0),
+    "JAW_R": (-55.0, -72.0, 25.0),
+    "NOSE_BRIDGE": (0.0, 14.0, 96.0),
+    "NOSE_TIP": (0.0, -24.0, 118.0),
+    "LIP_UP_MID": (0.0, -54.0, 108.0),
+    "LIP_LO_MID": (0.0, -68.0, 106.0),
+    "CHIN": (0.0, -93.0, 98.0),
+}
+assert tuple(NEUTRAL_FACE_MM) == LABELS

@@ -69,48 +69,7 @@ PAPER_SENTENCES: tuple[str, ...] = (
     "masakan nenek paling enak di rumah kami",
 )
 
-# Neutral marker positions in the head frame (mm) of an adult face; headband markers asymmetric
-# (as a rigid-body definition needs) and ~13 cm above the ear line.
-NEUTRAL: dict[str, tuple[float, float, float]] = {
-    "HEAD_FL": (38.0, 135.0, 55.0),
-    "HEAD_FR": (-42.0, 131.0, 47.0),
-    "HEAD_BL": (50.0, 127.0, -45.0),
-    "HEAD_BR": (-46.0, 139.0, -62.0),
-    "BROW_L_IN": (14.0, 31.0, 93.0),
-    "BROW_L_MID": (32.0, 35.0, 89.0),
-    "BROW_L_OUT": (50.0, 30.0, 78.0),
-    "BROW_R_IN": (-14.0, 31.0, 93.0),
-    "BROW_R_MID": (-32.0, 35.0, 89.0),
-    "BROW_R_OUT": (-50.0, 30.0, 78.0),
-    "ORB_UP_L": (36.0, 21.0, 86.0),
-    "ORB_UP_R": (-36.0, 21.0, 86.0),
-    "LID_UP_L": (32.0, 11.0, 89.0),
-    "LID_LO_L": (32.0, 0.0, 87.0),
-    "LID_UP_R": (-32.0, 11.0, 89.0),
-    "LID_LO_R": (-32.0, 0.0, 87.0),
-    "EAR_L": (72.0, -4.0, 6.0),
-    "EAR_R": (-72.0, -4.0, 6.0),
-    "ORB_LO_L": (35.0, -13.0, 85.0),
-    "ORB_LO_R": (-35.0, -13.0, 85.0),
-    "NOSTRIL_L": (13.0, -34.0, 104.0),
-    "NOSTRIL_R": (-13.0, -34.0, 104.0),
-    "PUFF_L": (46.0, -45.0, 80.0),
-    "PUFF_R": (-46.0, -45.0, 80.0),
-    "MOUTH_CORNER_L": (25.0, -61.0, 93.0),
-    "MOUTH_CORNER_R": (-25.0, -61.0, 93.0),
-    "LIP_UP_L": (12.0, -55.0, 104.0),
-    "LIP_UP_R": (-12.0, -55.0, 104.0),
-    "LIP_LO_L": (12.0, -67.0, 102.0),
-    "LIP_LO_R": (-12.0, -67.0, 102.0),
-    "JAW_L": (55.0, -72.0, 25.0),
-    "JAW_R": (-55.0, -72.0, 25.0),
-    "NOSE_BRIDGE": (0.0, 14.0, 96.0),
-    "NOSE_TIP": (0.0, -24.0, 118.0),
-    "LIP_UP_MID": (0.0, -54.0, 108.0),
-    "LIP_LO_MID": (0.0, -68.0, 106.0),
-    "CHIN": (0.0, -93.0, 98.0),
-}
-assert tuple(NEUTRAL) == markerset.LABELS
+NEUTRAL = markerset.NEUTRAL_FACE_MM   # the actor's neutral face, shared with init_character
 
 _LABELS = markerset.LABELS
 _IDX = {label: i for i, label in enumerate(_LABELS)}
@@ -589,10 +548,6 @@ def make_take(
 # ------------------------------------------------------------------------------------------
 # files
 
-
-def _write_c3d_ezc3d(path: Path, markers: np.ndarray, labels: Sequence[str], rate: float) -> None:
-    """Kept only for ``tests/test_bad_inputs.py``, which imports it: call ``write_c3d`` instead."""
-    write_c3d(path, markers, list(labels), rate)
 
 
 def _publish(path: Path) -> None:

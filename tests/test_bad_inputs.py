@@ -30,9 +30,10 @@ def take_file(corpus: Path, take: str, kind: str) -> Path:
 
 
 def write_c3d(path: Path, markers: np.ndarray, labels: list[str]) -> None:
-    from pipeline.sample_corpus import RATE, _write_c3d_ezc3d
+    from pipeline import c3d_io
+    from pipeline.sample_corpus import RATE
 
-    _write_c3d_ezc3d(path, markers, labels, RATE)
+    c3d_io.write_c3d(path, markers, labels, RATE)
 
 
 def truth_markers(corpus: Path, take: str) -> tuple[np.ndarray, list[str]]:
