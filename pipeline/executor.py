@@ -183,6 +183,7 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
         markerset=context.get("markerset", {}), take=context.get("take"),
         sentence=context.get("sentence"), character=context.get("character"),
         corpus=context.get("corpus"),
+        source_digests=dict(context.get("source_digests") or {}),
     )
 
 

@@ -39,3 +39,6 @@ class ItemContext:
     sentence: dict[str, Any] | None = None
     character: dict[str, Any] | None = None
     corpus: dict[str, Any] | None = None
+    # content digests of the source files behind the item (take.c3d, take.wav,
+    # character.manifest, character.mesh), as the planner hashed them: no stage re-reads them
+    source_digests: dict[str, str] = field(default_factory=dict)

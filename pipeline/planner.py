@@ -265,6 +265,7 @@ def make_plan(
         **(run_info or {}),
     }
 
+    sources_of: dict[str, dict[str, str]] = {}   # item -> content digests of its source files
     for stage_name in _stage_order(stages):
         if stage_name not in wanted_stages:
             continue
@@ -301,6 +302,7 @@ def make_plan(
             inputs: dict[str, Any] = {}
             input_digests: dict[str, Any] = {}
             upstream: list[str] = []
+            sources: dict[str, str] = {}       # the source files behind this item, by role
             for name, source in spec.inputs.items():
                 if "source" in source:
                     owner, _, field_name = source["source"].partition(".")
@@ -319,7 +321,7 @@ def make_plan(
                                             f"{source['source']} is not available to a {spec.partition} stage")
                     inputs[name] = {"path": str(path)}
                     try:
-                        input_digests[name] = state.file_digest(path)
+                        input_digests[name] = sources[source["source"]] = state.file_digest(path)
                     except FileNotFoundError:
                         input_digests[name] = "missing"
                         plan_error = plan_error or InputError(path, "file not found", take=part.get("take")).to_dict()
@@ -346,6 +348,7 @@ def make_plan(
                 inputs[name] = {"item": matched[0].item}
                 input_digests[name] = matched[0].key
                 upstream.append(matched[0].item)
+                sources.update(sources_of[matched[0].item])
 
             parts = {
                 "stage": stage_name,
@@ -365,6 +368,10 @@ def make_plan(
                 outputs=list(spec.outputs), publish=spec.publish, output_dir=str(corpus.output_dir),
                 context=context, cache=spec.cache, plan_error=plan_error,
             )
+            if sources:
+                context["source_digests"] = sources_of[pid] = sources
+            else:
+                sources_of[pid] = sources
             item.cached, item.reason = _reason(item, state, sel)
             items_here.append(item)
             plan.items[pid] = item

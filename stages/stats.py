@@ -269,41 +269,24 @@ def format_table_csv(table: np.ndarray, feature_names: Sequence[str]) -> str:
 
 # ---------------------------------------------------------------- run_item and its I/O helpers
 
-_DIGEST_MEMO: dict[tuple[str, int, int], str] = {}
-
-
-def _file_digest(path: str | Path) -> str | None:
-    """sha256 of a file's content, remembered by (path, size, mtime) within the process."""
-    p = Path(path)
-    try:
-        st = p.stat()
-    except OSError:
-        return None
-    key = (str(p.resolve()), st.st_size, st.st_mtime_ns)
-    if key not in _DIGEST_MEMO:
-        h = hashlib.sha256()
-        with open(p, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                h.update(chunk)
-        _DIGEST_MEMO[key] = h.hexdigest()
-    return _DIGEST_MEMO[key]
-
 
 def _input_digest(ctx: Any) -> str | None:
     """Digest of the sources behind this item: C3D, WAV, character manifest and mesh contents,
     plus the take's manual overrides. Two runs with the same digest had the same inputs, so a
     change in their figures comes from the code (the QA regression check)."""
     take, character, sentence = ctx.take or {}, ctx.character or {}, ctx.sentence or {}
+    sources = getattr(ctx, "source_digests", None) or {}
     if not take and not character:
         return None
     parts = {
         "sentence": sentence.get("id", ctx.partition.get("sentence")),
         "character": character.get("name", ctx.partition.get("character")),
         "take": take.get("id"),
-        "c3d": _file_digest(take["c3d"]) if take.get("c3d") else None,
-        "wav": _file_digest(take["wav"]) if take.get("wav") else None,
-        "manifest": _file_digest(character["manifest"]) if character.get("manifest") else None,
-        "mesh": _file_digest(character["mesh"]) if character.get("mesh") else None,
+        # as the engine hashed them when planning (ctx.source_digests): never re-read here
+        "c3d": sources.get("take.c3d"),
+        "wav": sources.get("take.wav"),
+        "manifest": sources.get("character.manifest"),
+        "mesh": sources.get("character.mesh"),
         "overrides": {k: take.get(k) for k in ("ranges", "offset_ms", "neutral_frame")},
     }
     text = json.dumps(parts, sort_keys=True, default=str)

@@ -241,3 +241,19 @@ def test_an_all_input_whose_every_item_failed_is_upstream_failed(tmp_path: Path)
     final = {e["item"]: e for e in latest_events(corpus) if e["event"] in ("ok", "failed", "upstream-failed")}
     assert final["qa/corpus"]["event"] == "upstream-failed"
     assert "retarget/alpha/S0001" in final["qa/corpus"]["upstream"]
+
+
+def test_items_carry_the_digests_of_the_sources_behind_them(corpus: Path) -> None:
+    """Stages get the planner's content digests (no stage re-reads source files to hash them)."""
+    from pipeline.state import sha256_file
+
+    plan, _ = plan_corpus(options(corpus))
+    digests = plan.items["retarget/beta/S0003"].context["source_digests"]
+    tmp = corpus.parent
+    assert digests == {
+        "take.c3d": sha256_file(tmp / "takes" / "T002.c3d"),
+        "take.wav": sha256_file(tmp / "takes" / "T002.wav"),
+        "character.manifest": sha256_file(tmp / "chars" / "beta.yaml"),
+        "character.mesh": sha256_file(tmp / "chars" / "beta.mesh"),
+    }
+    assert "source_digests" not in plan.items["qa/corpus"].context
