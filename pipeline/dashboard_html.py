@@ -24,6 +24,7 @@ __all__ = [
     "PALETTE",
     "attr",
     "box_strip_plot",
+    "finite_or_none",
     "fmt",
     "line_plot",
     "nice_ticks",
@@ -67,6 +68,13 @@ def fmt(value: Any, *, digits: int = 4, percent: bool = False) -> str:
     if percent:
         return f"{100 * v:.{max(digits - 2, 1)}g}%"
     return f"{v:.{digits}g}"
+
+
+def finite_or_none(value: Any) -> float | None:
+    """``value`` as a float if it is a finite number (not a bool), else None."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        return None
+    return float(value) if math.isfinite(value) else None
 
 
 def nice_ticks(lo: float, hi: float, *, n: int = 5) -> list[float]:

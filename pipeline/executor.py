@@ -5,6 +5,9 @@ checks the declared outputs, writes ``_meta.json`` last and renames the folder o
 ``build/artifacts/<stage>/<partition>/<key>/``. A folder without ``_meta.json`` never counts as
 done, so a crash or a kill at any moment leaves either nothing or a temporary folder in the one
 ``.tmp`` folder, which the runner sweeps (one directory listing, however large the cache).
+An item made while one of its ``optional`` upstream items had failed is renamed into place with
+``_partial.json`` instead of ``_meta.json``: its outputs are published and readable, but it is not
+a cache hit, so it is made again once that upstream item succeeds (whose key does not change).
 Deliverables are then published into the output folder by the same write-then-rename rule, their
 temporary names in ``<out>/.partial/``.
 
@@ -37,6 +40,7 @@ from pipeline.item import ItemContext
 
 __all__ = [
     "PARTIAL_DIR",
+    "PARTIAL_META",
     "TMP_DIR",
     "execute_item",
     "peak_rss_mb",
@@ -48,6 +52,7 @@ __all__ = [
 
 TMP_DIR = ".tmp"          # under build/artifacts/: every item's folder while it is written
 PARTIAL_DIR = ".partial"  # under the output folder: files being published
+PARTIAL_META = "_partial.json"  # instead of _meta.json: made without a failed optional upstream
 
 Emit = Callable[[dict[str, Any]], None]
 
@@ -64,11 +69,14 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
     ok = {u["item"] for u in upstream if u.get("status") == "ok"}
     for source in spec["inputs"].values():
         # An ``all: true`` input whose every item failed leaves nothing to work on: that is
-        # the upstream's failure (a character whose rig failed has no sentences to index).
-        if source.get("items") and not ok.intersection(source["items"]):
+        # the upstream's failure (a character whose rig failed has no sentences to index),
+        # unless the input is optional (the dashboard without any take page).
+        if source.get("items") and not source.get("optional") and not ok.intersection(source["items"]):
             failed_up.extend(source["items"])
     if failed_up:
         return {"item": item, "status": "upstream-failed", "upstream": failed_up}
+    without = sorted(name for name, source in spec["inputs"].items()
+                     if source.get("optional") and "item" in source and source["item"] not in ok)
     upstream = [u for u in upstream if u.get("status") == "ok"]
     artifact = Path(spec["artifact"])
     if spec.get("cache", True) and not spec.get("force") and (artifact / "_meta.json").is_file():
@@ -94,11 +102,15 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
             "item": item, "key": spec["key"], "parts": spec["parts"], "summary": summary,
             "started": started, "duration_s": time.time() - started,
         }
-        (tmp / "_meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True, default=str))
+        if without:
+            meta["without"] = without
+        (tmp / (PARTIAL_META if without else "_meta.json")).write_text(
+            json.dumps(meta, indent=1, sort_keys=True, default=str))
         _rename_into_place(tmp, artifact)
         publish_item(spec)
         return {"item": item, "status": "ok", "artifact": str(artifact), "summary": summary,
-                "duration_s": time.time() - started, **_memory()}
+                "duration_s": time.time() - started, **({"without": without} if without else {}),
+                **_memory()}
     except (Exception, SystemExit) as exc:  # a stage failure must never escape into dask
         return {"item": item, "status": "failed", "duration_s": time.time() - started,
                 "error": _error_dict(exc), **_memory()}
@@ -151,9 +163,11 @@ def required_upstream(spec: dict[str, Any]) -> set[str]:
     """Upstream items whose failure fails this item.
 
     An ``all: true`` input (``{"items": [...]}``) is not among them: a corpus or index item runs
-    on the upstream items that succeeded, so one bad take never stops the QA of the rest.
+    on the upstream items that succeeded, so one bad take never stops the QA of the rest. Nor is
+    an ``optional`` input: the item runs after it and gets ``None`` for it if it failed.
     """
-    return {source["item"] for source in spec["inputs"].values() if "item" in source}
+    return {source["item"] for source in spec["inputs"].values()
+            if "item" in source and not source.get("optional")}
 
 
 def _error_dict(exc: BaseException) -> dict[str, Any]:
@@ -173,7 +187,7 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
         if "path" in source:
             inputs[name] = Path(source["path"])
         elif "item" in source:
-            inputs[name] = artifacts[source["item"]]
+            inputs[name] = artifacts.get(source["item"])   # None: a failed optional upstream
         else:
             inputs[name] = [artifacts[i] for i in source["items"] if i in artifacts]
     context = spec["context"]
@@ -184,6 +198,7 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
         sentence=context.get("sentence"), character=context.get("character"),
         corpus=context.get("corpus"),
         source_digests=dict(context.get("source_digests") or {}),
+        output_dir=Path(spec["output_dir"]) if spec.get("output_dir") else None,
     )
 
 

@@ -42,3 +42,6 @@ class ItemContext:
     # content digests of the source files behind the item (take.c3d, take.wav,
     # character.manifest, character.mesh), as the planner hashed them: no stage re-reads them
     source_digests: dict[str, str] = field(default_factory=dict)
+    # the corpus's output folder, where the engine publishes deliverables (a stage that links to
+    # what upstream items published, like the take pages, looks there; it never writes there)
+    output_dir: Path | None = None

@@ -19,6 +19,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.errors import InputError, ManifestError, PipelineError
+from pipeline.executor import PARTIAL_META
 from pipeline.manifests import Corpus, StageSpec, load_yaml, validate
 from pipeline.state import StateDB
 
@@ -334,7 +335,8 @@ def make_plan(
                 if source.get("all"):
                     keys = tuple(k for k in part if k in up_keys and k != "take")
                     matched = lookup(source["stage"], keys, tuple(part[k] for k in keys))
-                    inputs[name] = {"items": [u.item for u in matched]}
+                    inputs[name] = {"items": [u.item for u in matched],
+                                    **({"optional": True} if source.get("optional") else {})}
                     input_digests[name] = [u.key for u in matched]
                     upstream.extend(u.item for u in matched)
                     continue
@@ -345,7 +347,7 @@ def make_plan(
                         continue
                     raise ManifestError(spec.file, f"inputs.{name}",
                                         f"{pid} needs exactly one {source['stage']} item, found {len(matched)}")
-                inputs[name] = {"item": matched[0].item}
+                inputs[name] = {"item": matched[0].item, **({"optional": True} if source.get("optional") else {})}
                 input_digests[name] = matched[0].key
                 upstream.append(matched[0].item)
                 sources.update(sources_of[matched[0].item])
@@ -408,7 +410,14 @@ def _reason(item: Item, state: StateDB, sel: Selection) -> tuple[bool, str]:
     if prev is None:
         return False, "new"
     if prev["key"] == item.key:
-        return False, "failed last time" if prev["status"] != "ok" else "output missing"
+        if prev["status"] != "ok":
+            return False, "failed last time"
+        try:
+            with open(os.path.join(item.artifact, PARTIAL_META)) as fh:
+                without = json.load(fh).get("without") or []
+            return False, f"made without {', '.join(without)} last time"
+        except (OSError, ValueError):
+            return False, "output missing"
     old = prev["parts"]
     if old.get("version") != item.parts["version"]:
         return False, f"version changed ({old.get('version')} -> {item.parts['version']})"

@@ -1,22 +1,20 @@
 """The QA dashboard: a static site over the corpus's statistics, findings and renders.
 
-Corpus partition, run after the qa stage (so the statistics database already holds this run).
-The site is plain files that work from ``file://`` and from ``python -m http.server`` on the
-output folder; nothing is fetched from the network (inline SVG plots, one shipped stylesheet and
-one small script from ``pipeline/dashboard_assets/``). Layout, published under ``out/qa/``::
+Corpus partition, run every run after the qa stage (so the statistics database already holds this
+run) and after the take pages (:mod:`stages.take_page`, one cached item per take). The site is
+plain files that work from ``file://`` and from ``python -m http.server`` on the output folder;
+nothing is fetched from the network (inline SVG plots, one shipped stylesheet and one small script
+from ``pipeline/dashboard_assets/``). Layout, published under ``out/qa/``::
 
     index.html                         summary, findings, per character: distribution, trend, table
-    takes/<character>_<sentence>.html  one take: displacement-versus-frame plot (one line per
-                                       feature point, the paper's Figure 13), the table, cleaning
-                                       and sync figures, trend across runs, renders and audio
+    takes/<character>_<sentence>.html  one take (the take_page stage)
+    data/<character>.js                this run's findings and each take's standard deviation
+                                       across runs, which dashboard.js draws on the take pages
     assets/dashboard.css, dashboard.js
 
-Links to renders and audio are relative paths into the output folder
-(``../<character>/renders/<sentence>.contact.png`` from ``qa/``) and appear only where the file
-exists when the site is built. Output is deterministic apart from the run id and time.
-
-Shapes: ``table (K, F)`` float, the displacement magnitudes of one take as in ``displacement.csv``
-(feature points in rows, frames in columns; see :mod:`stages.stats`).
+This stage reads each take's ``stats.json`` only (not its displacement table) and writes the index
+page and one data file per character, so a nightly run with nothing changed costs a fraction of a
+second per thousand takes here. Output is deterministic apart from the run id and time.
 """
 
 from __future__ import annotations
@@ -25,7 +23,7 @@ import json
 import math
 import shutil
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -35,9 +33,9 @@ from pipeline import statsdb
 from pipeline.artifact_io import load_json
 from pipeline.dashboard_html import (
     MISSING,
-    PALETTE,
     attr,
     box_strip_plot,
+    finite_or_none,
     fmt,
     line_plot,
     page,
@@ -45,136 +43,57 @@ from pipeline.dashboard_html import (
     table,
 )
 from pipeline.errors import InputError
+from stages.take_page import data_file_name, take_page_name
 
 __all__ = [
     "ASSETS_DIR",
-    "TakeView",
+    "DATA_PREFIX",
+    "TakeStats",
     "build_site",
-    "find_media",
+    "character_data",
     "iter_site",
-    "parse_table_csv",
     "run_item",
     "take_history",
-    "take_page_name",
 ]
 
 ASSETS_DIR = Path(__file__).resolve().parents[1] / "pipeline" / "dashboard_assets"
+DATA_PREFIX = "window.QA_DATA = "   # data/<character>.js is this, one JSON object, then ";"
 _SEVERITY_ORDER = {"error": 0, "warning": 1, "info": 2}
 _MAX_TREND_LABELS = 8
 
 
 @dataclass(frozen=True)
-class TakeView:
-    """What the dashboard shows of one sentence on one character.
-
-    ``stats`` is the stats stage's ``stats.json``; ``table (K, F)`` and ``feature_names`` (K)
-    come from its ``displacement.csv``; ``media`` from :func:`find_media` (paths relative to the
-    output folder, posix).
-    """
+class TakeStats:
+    """One sentence on one character as the index shows it: the stats stage's ``stats.json``."""
 
     sentence: str
     character: str
     stats: Mapping[str, Any]
-    feature_names: Sequence[str]
-    table: np.ndarray
-    media: Mapping[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        t = np.asarray(self.table)
-        if t.ndim != 2 or t.shape[0] != len(self.feature_names):
-            raise ValueError(
-                f"Expected `table` of shape (K, F) with K = {len(self.feature_names)} feature "
-                f"names, got {t.shape}"
-            )
-
-
-def take_page_name(character: str, sentence: str) -> str:
-    """File name of a take's page under ``takes/``."""
-    return f"{character}_{sentence}.html"
-
-
-def parse_table_csv(text: str) -> tuple[list[str], np.ndarray]:
-    """Feature names (K) and the ``(K, F)`` table of a ``displacement.csv`` text.
-
-    The inverse of :func:`stages.stats.format_table_csv` (exact: values are round-trip reprs).
-    """
-    lines = [ln for ln in text.splitlines() if ln.strip()]
-    if not lines or not lines[0].startswith("feature_point"):
-        raise ValueError("Expected `text` to start with a 'feature_point,0,1,...' header")
-    n_frames = len(lines[0].split(",")) - 1
-    names, rows = [], []
-    for i, line in enumerate(lines[1:], start=2):
-        parts = line.split(",")
-        if len(parts) != n_frames + 1:
-            raise ValueError(f"Expected {n_frames + 1} fields on line {i} of `text`, got "
-                             f"{len(parts)}")
-        names.append(parts[0].strip())
-        rows.append([float(p) for p in parts[1:]])
-    return names, np.array(rows, dtype=np.float64).reshape(len(names), n_frames)
 
 
 def take_history(
     runs: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any]], *, key: str = "std"
-) -> dict[tuple[str, str], list[dict[str, Any]]]:
-    """Each take's figure across runs, oldest run first (the database's run order).
+) -> dict[tuple[str, str], list[float | None]]:
+    """Each take's figure across ``runs``, aligned with them (None where the run lacks the take).
 
     Parameters
     ----------
     runs : :func:`pipeline.statsdb.read_runs` rows (oldest first)
-    rows : :func:`pipeline.statsdb.read_take_stats` rows of all runs
+    rows : :func:`pipeline.statsdb.read_take_stats` (or ``read_figure``) rows of those runs
 
     Returns
     -------
-    dict (sentence, character) -> list of {"run_id", "started_at", "value"}, one per run that
-    has the take.
+    dict (sentence, character) -> list of len(runs) floats or None. Rows of other runs are
+    ignored.
     """
     order = {r["run_id"]: i for i, r in enumerate(runs)}
-    started = {r["run_id"]: r.get("started_at") for r in runs}
-    out: dict[tuple[str, str], list[dict[str, Any]]] = {}
-    for row in sorted(rows, key=lambda r: (order.get(r["run_id"], len(order)), r["run_id"])):
-        value = row.get(key)
-        out.setdefault((row["sentence"], row["character"]), []).append({
-            "run_id": row["run_id"],
-            "started_at": started.get(row["run_id"]),
-            "value": float(value) if isinstance(value, (int, float)) else None,
-        })
-    return out
-
-
-def find_media(
-    output_dir: str | Path, character: str, sentence: str, *, take: str | None = None
-) -> dict[str, Any]:
-    """Published renders, audio and files of one take, as paths relative to the output folder.
-
-    Looks for ``<character>/renders/<sentence>.contact.png``, PNG and EXR frames under
-    ``<character>/renders/<sentence>/``, ``<character>/usd/sentences/<sentence>.wav``, and
-    under ``files`` (label -> path) the displacement CSV, the USD stage and the capture take's
-    alignment and cleaning reports where they are published.
-    """
-    root = Path(output_dir)
-    out: dict[str, Any] = {"contact_sheet": None, "audio": None, "frames": [], "exr_dir": None,
-                           "n_exr": 0, "files": {}}
-    candidates = {
-        "displacement table (CSV)": f"{character}/stats/{sentence}.displacement.csv",
-        "USD stage": f"{character}/usd/sentences/{sentence}.usda",
-    }
-    if take:
-        candidates[f"{take} alignment"] = f"takes/{take}.alignment.json"
-        candidates[f"{take} cleaning report"] = f"takes/{take}.clean.json"
-    out["files"] = {k: v for k, v in candidates.items() if (root / v).is_file()}
-    contact = f"{character}/renders/{sentence}.contact.png"
-    if (root / contact).is_file():
-        out["contact_sheet"] = contact
-    audio = f"{character}/usd/sentences/{sentence}.wav"
-    if (root / audio).is_file():
-        out["audio"] = audio
-    frames_dir = root / character / "renders" / sentence
-    if frames_dir.is_dir():
-        rel = f"{character}/renders/{sentence}"
-        out["frames"] = [f"{rel}/{p.name}" for p in sorted(frames_dir.glob("*.png"))]
-        n_exr = len(list(frames_dir.glob("*.exr")))
-        if n_exr:
-            out["exr_dir"], out["n_exr"] = rel + "/", n_exr
+    out: dict[tuple[str, str], list[float | None]] = {}
+    for row in rows:
+        i = order.get(row["run_id"])
+        if i is None:
+            continue
+        values = out.setdefault((row["sentence"], row["character"]), [None] * len(runs))
+        values[i] = finite_or_none(row.get(key))
     return out
 
 
@@ -196,22 +115,16 @@ def _badges(findings: Sequence[Mapping[str, Any]]) -> str:
     )
 
 
-def _num(v: Any) -> float | None:
-    if isinstance(v, bool) or not isinstance(v, (int, float)):
-        return None
-    return float(v) if math.isfinite(v) else None
-
-
-def _trend_labels(history: Sequence[Mapping[str, Any]]) -> list[str]:
-    every = max(1, math.ceil(len(history) / _MAX_TREND_LABELS))
+def _trend_labels(runs: Sequence[Mapping[str, Any]]) -> list[str]:
+    every = max(1, math.ceil(len(runs) / _MAX_TREND_LABELS))
     labels = []
-    for i, h in enumerate(history):
+    for i, h in enumerate(runs):
         text = str(h.get("started_at") or h["run_id"])[:16].replace("T", " ")
-        labels.append(text if i % every == 0 or i == len(history) - 1 else "")
+        labels.append(text if i % every == 0 or i == len(runs) - 1 else "")
     return labels
 
 
-def _summary_section(run: Mapping[str, Any], takes: Sequence[TakeView],
+def _summary_section(run: Mapping[str, Any], takes: Sequence[TakeStats],
                      findings: Sequence[Mapping[str, Any]], n_runs: int) -> str:
     severities: dict[str, int] = {}
     for f in findings:
@@ -274,10 +187,10 @@ def _findings_section(findings: Sequence[Mapping[str, Any]], pages: set[str]) ->
             + "</section>")
 
 
-def _character_section(character: str, takes: Sequence[TakeView],
+def _character_section(character: str, takes: Sequence[TakeStats],
                        by_take: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
-                       history: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
-                       runs: Sequence[Mapping[str, Any]]) -> str:
+                       history: Mapping[tuple[str, str], Sequence[float | None]],
+                       runs: Sequence[Mapping[str, Any]], pages: set[str]) -> str:
     cid = f"char-{character}"
     head = f'<section class="character" id="{attr(cid)}" data-character="{attr(character)}">' \
            f"<h2>{attr(character)}</h2>"
@@ -286,7 +199,7 @@ def _character_section(character: str, takes: Sequence[TakeView],
                       "</section>"
     units = next((t.stats.get("units") for t in takes if t.stats.get("units")), None)
     unit_text = f" ({units})" if units else ""
-    stds = [_num(t.stats.get("std")) for t in takes]
+    stds = [finite_or_none(t.stats.get("std")) for t in takes]
     finite = [s for s in stds if s is not None]
     median = float(np.median(finite)) if finite else None
     flagged_idx = [i for i, t in enumerate(takes) if by_take.get((t.sentence, t.character))]
@@ -304,26 +217,21 @@ def _character_section(character: str, takes: Sequence[TakeView],
     # Trend: the character's median std per run, and each take's line.
     run_ids = [r["run_id"] for r in runs]
     if len(run_ids) >= 1:
-        per_run: dict[str, list[float]] = {rid: [] for rid in run_ids}
-        series = []
-        for t in takes:
-            hist = {h["run_id"]: h["value"] for h in history.get((t.sentence, t.character), [])}
-            ys = [hist.get(rid) for rid in run_ids]
-            for rid, y in zip(run_ids, ys, strict=True):
-                if y is not None:
-                    per_run[rid].append(y)
-            series.append((t.sentence, list(range(len(run_ids))),
-                           [math.nan if y is None else y for y in ys]))
-        medians = [float(np.median(per_run[rid])) if per_run[rid] else math.nan
-                   for rid in run_ids]
+        values = np.array([[math.nan if y is None else y
+                            for y in history.get((t.sentence, t.character)) or [None] * len(runs)]
+                           for t in takes], dtype=np.float64).reshape(len(takes), len(runs))
+        series = [(t.sentence, list(range(len(run_ids))), row)
+                  for t, row in zip(takes, values, strict=True)]
+        present = ~np.isnan(values)
+        medians = [float(np.median(values[present[:, j], j])) if present[:, j].any() else math.nan
+                   for j in range(len(run_ids))]
         parts.append("<h3>Trend across runs</h3>")
         parts.append(line_plot(
             [("median of the takes", list(range(len(run_ids))), medians), *series],
             title=f"{character}: standard deviation per run (bold: median of the takes)",
             x_label="run", y_label=f"std of |d|{unit_text}", markers=True, height=240,
             series_classes=["median", *(["take"] * len(series))],
-            xtick_labels=_trend_labels([{"run_id": r["run_id"],
-                                         "started_at": r.get("started_at")} for r in runs]),
+            xtick_labels=_trend_labels(runs),
             css_class="line-plot trend",
         ))
 
@@ -338,19 +246,21 @@ def _character_section(character: str, takes: Sequence[TakeView],
         s = t.stats
         al, cl, ra = s.get("alignment") or {}, s.get("cleaning") or {}, s.get("ratio") or {}
         found = by_take.get((t.sentence, t.character), [])
-        past = history.get((t.sentence, t.character), [])
-        spark = sparkline([h["value"] if h["value"] is not None else math.nan for h in past],
-                          titles=[f"{h['run_id']}: {fmt(h['value'])}" for h in past]) \
+        past = [(r["run_id"], v) for r, v in zip(
+            runs, history.get((t.sentence, t.character)) or [], strict=False) if v is not None]
+        spark = sparkline([v for _, v in past], titles=[f"{rid}: {fmt(v)}" for rid, v in past]) \
             if past else ""
         figures = [s.get("n_frames"), s.get("std"), s.get("mean"), s.get("max"), ra.get("std"),
                    al.get("confidence"), al.get("offset_ms"), cl.get("filled_share")]
         name = take_page_name(t.character, t.sentence)
+        link = f'<a href="takes/{attr(name)}">{attr(t.sentence)}</a>' if name in pages \
+            else attr(t.sentence)
         rows.append([
-            f'<a href="takes/{attr(name)}">{attr(t.sentence)}</a>', attr(s.get("take") or MISSING),
+            link, attr(s.get("take") or MISSING),
             *(attr(fmt(v, percent=(i == 7))) for i, v in enumerate(figures)),
             _badges(found) or f'<span class="muted">{MISSING}</span>', spark,
         ])
-        values.append([t.sentence, s.get("take") or "", *(_num(v) for v in figures), len(found),
+        values.append([t.sentence, s.get("take") or "", *(finite_or_none(v) for v in figures), len(found),
                        None])
         sev = {x.get("severity") for x in found}
         classes.append("error" if "error" in sev else "flagged" if found else "")
@@ -362,203 +272,72 @@ def _character_section(character: str, takes: Sequence[TakeView],
     return "\n".join(parts)
 
 
-def _index_page(takes: Sequence[TakeView], run: Mapping[str, Any],
+def _index_page(takes: Sequence[TakeStats], run: Mapping[str, Any],
                 findings: Sequence[Mapping[str, Any]], checks: Sequence[Mapping[str, Any]],
-                history: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
-                runs: Sequence[Mapping[str, Any]]) -> str:
+                history: Mapping[tuple[str, str], Sequence[float | None]],
+                runs: Sequence[Mapping[str, Any]], pages: set[str]) -> str:
     by_take = _findings_by_take(findings)
     characters = list(run.get("characters") or [])
     for t in takes:
         if t.character not in characters:
             characters.append(t.character)
-    pages = {take_page_name(t.character, t.sentence) for t in takes}
     body = [_summary_section(run, takes, findings, len(runs)), _checks_section(checks, findings)]
     body.append('<nav class="characters"><h2>Characters</h2><ul>' + "".join(
         f'<li><a href="#char-{attr(c)}">{attr(c)}</a></li>' for c in characters) + "</ul></nav>")
     for c in characters:
         mine = sorted((t for t in takes if t.character == c), key=lambda t: t.sentence)
-        body.append(_character_section(c, mine, by_take, history, runs))
+        body.append(_character_section(c, mine, by_take, history, runs, pages))
     body.append(_findings_section(findings, pages))
     return page("QA dashboard", "\n".join(body), assets="assets/")
 
 
-def _dl(items: Sequence[tuple[str, str]], css_id: str) -> str:
-    return f'<dl class="figures" id="{attr(css_id)}">' + "".join(
-        f"<dt>{attr(k)}</dt><dd>{attr(v)}</dd>" for k, v in items) + "</dl>"
+def character_data(
+    character: str,
+    takes: Sequence[TakeStats],
+    *,
+    run: Mapping[str, Any],
+    findings: Sequence[Mapping[str, Any]] = (),
+    runs: Sequence[Mapping[str, Any]] = (),
+    history: Mapping[tuple[str, str], Sequence[float | None]] | None = None,
+) -> dict[str, Any]:
+    """What the take pages of ``character`` draw from ``data/<character>.js``.
 
-
-def _media_section(media: Mapping[str, Any], fps: float | None, up: str) -> str:
-    contact, audio, frames = media.get("contact_sheet"), media.get("audio"), media.get("frames")
-    parts = ['<section id="preview"><h2>Preview</h2>']
-    if not (contact or audio or frames or media.get("exr_dir")):
-        parts.append('<p class="muted">No renders or audio published for this take yet.</p>'
-                     "</section>")
-        return "\n".join(parts)
-    parts.append('<div class="media">')
-    audio_el = (f'<audio controls="controls" preload="metadata" src="{attr(up + audio)}">'
-                "</audio>") if audio else ""
-    if frames:
-        frame_urls = json.dumps([up + f for f in frames])
-        parts.append(
-            f'<figure class="frame-player" data-fps="{attr(fmt(fps or 30.0, digits=6))}" '
-            f'data-frames="{attr(frame_urls)}"><img class="frame" alt="rendered frame" '
-            f'src="{attr(up + frames[0])}"/><figcaption><button class="play" type="button" '
-            f'hidden="hidden">play</button> {len(frames)} frames {audio_el}</figcaption></figure>'
-        )
-        audio_el = ""
-    if contact:
-        parts.append(f'<figure><img class="contact-sheet" alt="contact sheet" '
-                     f'src="{attr(up + contact)}"/><figcaption>Contact sheet {audio_el}'
-                     f"</figcaption></figure>")
-        audio_el = ""
-    if audio_el:
-        parts.append(f"<figure><figcaption>Audio</figcaption>{audio_el}</figure>")
-    parts.append("</div>")
-    if media.get("exr_dir"):
-        parts.append(f'<p><a class="exr" href="{attr(up + media["exr_dir"])}">'
-                     f'{int(media.get("n_exr", 0))} EXR frames</a></p>')
-    parts.append("</section>")
-    return "\n".join(parts)
-
-
-def _take_page(t: TakeView, *, text: str | None, findings: Sequence[Mapping[str, Any]],
-               history: Sequence[Mapping[str, Any]]) -> str:
-    s = t.stats
-    units = s.get("units")
-    u = f" ({units})" if units else ""
-    actor, ratio_ = s.get("actor") or {}, s.get("ratio") or {}
-    al, cl, rbf = s.get("alignment") or {}, s.get("cleaning") or {}, s.get("rbf") or {}
-    body = []
-    body.append(f'<p class="sentence-text">{attr(text or "")}</p>' if text else "")
-    body.append(f"<p>Take <b>{attr(s.get('take') or MISSING)}</b>, character "
-                f"<b>{attr(t.character)}</b>, {attr(fmt(s.get('n_frames')))} frames at "
-                f"{attr(fmt(s.get('fps')))} fps, {len(t.feature_names)} feature points.</p>")
-    if findings:
-        body.append('<section id="take-findings"><h2>Findings</h2><ul>' + "".join(
-            f'<li><span class="badge {attr(f.get("severity"))}">{attr(f.get("check"))}</span> '
-            f'{attr(f.get("message"))}</li>' for f in findings) + "</ul></section>")
-    else:
-        body.append('<p id="take-findings" class="muted">No findings.</p>')
-    body.append("<h2>Figures</h2>")
-    body.append(_dl([
-        (f"std of |d|{u}", fmt(s.get("std"), digits=6)),
-        (f"mean{u}", fmt(s.get("mean"), digits=6)),
-        (f"max{u}", fmt(s.get("max"), digits=6)),
-        ("values", fmt(s.get("n_values"))),
-        (f"rest size{u}", fmt(s.get("rest_size"))),
-        ("actor std (mm)", fmt(actor.get("std"))),
-        ("actor rest size (mm)", fmt(actor.get("rest_size_mm"))),
-        ("ratio std", fmt(ratio_.get("std"))),
-        ("ratio max", fmt(ratio_.get("max"))),
-    ], "figures"))
-    body.append("<h2>Cleaning and sync</h2>")
-    body.append(_dl([
-        ("gaps before cleaning (take)", fmt(cl.get("gap_share_before"), percent=True)),
-        ("gaps after cleaning (take)", fmt(cl.get("gap_share_after"), percent=True)),
-        ("filled (take)", fmt(cl.get("take_filled_share"), percent=True)),
-        ("filled (sentence)", fmt(cl.get("filled_share"), percent=True)),
-        ("missing (sentence)", fmt(cl.get("missing_share"), percent=True)),
-        ("audio offset (ms)", fmt(al.get("offset_ms"))),
-        ("sync confidence", fmt(al.get("confidence"))),
-        ("alignment flags", ", ".join(str(x) for x in al.get("flags") or []) or "none"),
-        ("RBF condition number", fmt(rbf.get("condition_number"))),
-        ("RBF ill-conditioned", fmt(rbf.get("ill_conditioned"))),
-    ], "cleaning-sync"))
-    body.append(_media_section(t.media, _num(s.get("fps")), "../../"))
-    files = t.media.get("files") or {}
-    if files:
-        body.append('<p id="files">Published files: ' + ", ".join(
-            f'<a href="../../{attr(path)}">{attr(label)}</a>' for label, path in files.items())
-            + "</p>")
-
-    tab = np.asarray(t.table, dtype=np.float64)
-    frames = list(range(tab.shape[1]))
-    body.append('<section id="displacement"><h2>Displacement versus frame</h2>')
-    if tab.shape[1]:
-        body.append(line_plot(
-            [(n, frames, row) for n, row in zip(t.feature_names, tab, strict=True)],
-            title=f"{t.sentence} on {t.character}: |d| per feature point",
-            x_label="frame", y_label=f"|d|{u}", css_class="line-plot displacement",
-        ))
-    body.append('<ul class="legend">' + "".join(
-        f'<li><span style="background:{PALETTE[i % len(PALETTE)]}"></span>{attr(n)}</li>'
-        for i, n in enumerate(t.feature_names)) + "</ul>")
-    per_fp = s.get("per_feature_point") or {}
-    regions = s.get("feature_regions") or {}
-    fp_rows, fp_values = [], []
-    for n in t.feature_names:
-        d = per_fp.get(n) or {}
-        fig = [d.get("std"), d.get("mean"), d.get("max")]
-        fp_rows.append([attr(n), attr(regions.get(n, MISSING)), *(attr(fmt(v)) for v in fig)])
-        fp_values.append([n, regions.get(n, ""), *(_num(v) for v in fig)])
-    body.append("<h3>Per feature point</h3>")
-    body.append(table(["Feature point", "Region", "std", "mean", "max"], fp_rows,
-                      css_class="feature-points", sort_keys=["text", "text", "number", "number",
-                                                             "number"],
-                      sort_values=fp_values, align=["left", "left", "right", "right", "right"]))
-    reg = s.get("per_region") or {}
-    if reg:
-        ratio_reg = ratio_.get("per_region") or {}
-        body.append("<h3>Per region</h3>")
-        body.append(table(
-            ["Region", "feature points", "std", "mean", "max", "ratio std"],
-            [[attr(r), attr(fmt(v.get("n_feature_points"))), attr(fmt(v.get("std"))),
-              attr(fmt(v.get("mean"))), attr(fmt(v.get("max"))),
-              attr(fmt(ratio_reg.get(r)))] for r, v in sorted(reg.items())],
-            css_class="regions", align=["left", "right", "right", "right", "right", "right"]))
-    body.append("<h3>Displacement table |d| (feature points \u00d7 frames)</h3>")
-    head = "".join(f"<th class=\"right\">{f}</th>" for f in frames)
-    rows = "\n".join(
-        f"<tr><th>{attr(n)}</th>" + "".join(f'<td class="right">{fmt(v)}</td>' for v in row)
-        + "</tr>" for n, row in zip(t.feature_names, tab, strict=True))
-    body.append(f'<div class="scroll"><table class="displacement-table"><thead><tr>'
-                f"<th>feature point</th>{head}</tr></thead><tbody>\n{rows}\n</tbody></table>"
-                "</div></section>")
-
-    body.append('<section id="trend"><h2>Standard deviation across runs</h2>')
-    if history:
-        body.append(line_plot(
-            [("std", list(range(len(history))),
-              [h["value"] if h["value"] is not None else math.nan for h in history])],
-            title=f"{t.sentence} on {t.character}: std per run", x_label="run",
-            y_label=f"std of |d|{u}", markers=True, height=220,
-            xtick_labels=_trend_labels(history), css_class="line-plot trend",
-        ))
-        body.append(table(
-            ["Run", "Started", "std"],
-            [[f"<code>{attr(h['run_id'])}</code>", attr(h.get("started_at") or MISSING),
-              attr(fmt(h["value"], digits=6))] for h in history],
-            css_class="runs", align=["left", "left", "right"]))
-    else:
-        body.append('<p class="muted">No runs in the statistics database.</p>')
-    body.append("</section>")
-    return page(
-        f"{t.sentence} on {t.character}", "\n".join(b for b in body if b), assets="../assets/",
-        nav={"← dashboard": "../index.html",
-             f"{t.character}": f"../index.html#char-{t.character}"},
-    )
-
-
-def build_site(takes: Sequence[TakeView], **options: Any) -> dict[str, str]:
-    """Every page of the site: relative path (``index.html``, ``takes/<c>_<s>.html``) -> HTML.
-
-    The options are those of :func:`iter_site`, which makes the same pages one at a time.
+    ``{"character", "run_id", "units", "runs": [{"run_id", "started_at"}], "takes": {sentence:
+    {"std": [one value or None per run], "findings": [{"severity", "check", "message"}]}}}``
     """
+    history = history or {}
+    by_take = _findings_by_take(findings)
+    mine = sorted((t for t in takes if t.character == character), key=lambda t: t.sentence)
+    units = next((t.stats.get("units") for t in mine if t.stats.get("units")), None)
+    return {
+        "character": character,
+        "run_id": run.get("run_id"),
+        "units": units,
+        "runs": [{"run_id": r["run_id"], "started_at": r.get("started_at")} for r in runs],
+        "takes": {t.sentence: {
+            "std": list(history.get((t.sentence, character)) or [None] * len(runs)),
+            "findings": [{k: f.get(k) for k in ("severity", "check", "message")}
+                         for f in by_take.get((t.sentence, character), [])],
+        } for t in mine},
+    }
+
+
+def build_site(takes: Sequence[TakeStats], **options: Any) -> dict[str, str]:
+    """Every file :func:`iter_site` makes: relative path -> text."""
     return dict(iter_site(takes, **options))
 
 
 def iter_site(
-    takes: Sequence[TakeView],
+    takes: Sequence[TakeStats],
     *,
     run: Mapping[str, Any],
     findings: Sequence[Mapping[str, Any]] = (),
     checks: Sequence[Mapping[str, Any]] = (),
     runs: Sequence[Mapping[str, Any]] = (),
-    history: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]] | None = None,
-    sentence_texts: Mapping[str, str] | None = None,
+    history: Mapping[tuple[str, str], Sequence[float | None]] | None = None,
+    pages: set[str] | None = None,
 ) -> Iterator[tuple[str, str]]:
-    """The pages of the site one at a time, so a 1529-sentence corpus's pages are written as
-    they are made instead of being held in memory together.
+    """The index page, then one data file per character, one at a time.
 
     Parameters
     ----------
@@ -567,45 +346,40 @@ def iter_site(
         ``n_capture_takes``, ``data_files`` (names beside ``index.html`` to link, optional)
     findings : the qa stage's findings (``flags.json`` ``findings``)
     checks : the qa stage's checks (name, description)
-    runs : the database's runs, oldest first; history : :func:`take_history`
-    sentence_texts : sentence id -> text
+    runs : the database's runs, oldest first; history : :func:`take_history` of them
+    pages : names of the take pages that exist (``<character>_<sentence>.html``); the index
+        links only those. Default: every take's.
 
-    Yields ``(relative path, HTML)``. The assets (``assets/dashboard.css``,
-    ``assets/dashboard.js``) are not included: they are files in :data:`ASSETS_DIR`.
+    Yields ``(relative path, text)``: ``index.html``, ``data/<character>.js``. The assets
+    (``assets/dashboard.css``, ``assets/dashboard.js``) are files in :data:`ASSETS_DIR`.
     """
     keys = [(t.character, t.sentence) for t in takes]
     if len(set(keys)) != len(keys):
         raise ValueError("Expected each (character, sentence) once in `takes`")
     history = history or {}
-    texts = sentence_texts or {}
-    by_take = _findings_by_take(findings)
-    yield "index.html", _index_page(takes, run, findings, checks, history, runs)
-    for t in sorted(takes, key=lambda t: (t.character, t.sentence)):
-        yield f"takes/{take_page_name(t.character, t.sentence)}", _take_page(
-            t, text=texts.get(t.sentence), findings=by_take.get((t.sentence, t.character), []),
-            history=list(history.get((t.sentence, t.character), [])),
-        )
+    if pages is None:
+        pages = {take_page_name(t.character, t.sentence) for t in takes}
+    yield "index.html", _index_page(takes, run, findings, checks, history, runs, pages)
+    characters = list(dict.fromkeys([*(run.get("characters") or []), *(t.character for t in takes)]))
+    for c in characters:
+        data = character_data(c, takes, run=run, findings=findings, runs=runs, history=history)
+        # </ never appears in the JSON text unescaped, so it cannot close a script element.
+        text = json.dumps(data, sort_keys=True, separators=(",", ":")).replace("</", "<\\/")
+        yield f"data/{data_file_name(c)}", f"{DATA_PREFIX}{text};\n"
 
 
 # ---------------------------------------------------------------- run_item and its I/O
 
-def _load_take(folder: Path, output_dir: Path) -> TakeView:
-    stats_path, csv_path = folder / "stats.json", folder / "displacement.csv"
+def _load_stats(folder: Path) -> TakeStats:
+    path = folder / "stats.json"
     try:
-        stats = load_json(stats_path)
+        stats = load_json(path)
     except (OSError, ValueError) as exc:
-        raise InputError(stats_path, f"cannot read stats: {exc}") from exc
-    try:
-        names, tab = parse_table_csv(csv_path.read_text())
-    except (OSError, ValueError) as exc:
-        raise InputError(csv_path, f"cannot read the displacement table: {exc}") from exc
+        raise InputError(path, f"cannot read stats: {exc}") from exc
     sentence, character = stats.get("sentence"), stats.get("character")
     if not sentence or not character:
-        raise InputError(stats_path, "no sentence or character")
-    return TakeView(sentence=str(sentence), character=str(character), stats=stats,
-                    feature_names=names, table=tab,
-                    media=find_media(output_dir, str(character), str(sentence),
-                                     take=stats.get("take")))
+        raise InputError(path, "no sentence or character")
+    return TakeStats(sentence=str(sentence), character=str(character), stats=stats)
 
 
 def run_item(ctx: Any) -> dict:
@@ -620,7 +394,7 @@ def run_item(ctx: Any) -> dict:
         summary = load_json(qa_dir / "summary.json")
     except (OSError, ValueError) as exc:
         raise InputError(qa_dir, f"cannot read the qa stage's flags/summary: {exc}") from exc
-    takes = [_load_take(Path(p), output_dir) for p in sorted(ctx.inputs.get("stats") or [])]
+    takes = [_load_stats(Path(p)) for p in sorted(ctx.inputs.get("stats") or [])]
     takes.sort(key=lambda t: (t.character, t.sentence))
 
     db = summary.get("database") or (output_dir / ctx.params.get("db_path", "qa/stats.sqlite"))
@@ -632,6 +406,7 @@ def run_item(ctx: Any) -> dict:
         runs = statsdb.read_runs(db)[-int(ctx.params.get("trend_runs", 60)):]
         rows = statsdb.read_figure(db, "std", run_ids=[r["run_id"] for r in runs])
     history = take_history(runs, rows)
+    del rows
     run_id = corpus.get("run_id") or flags.get("run_id")
     started = corpus.get("started_at") or next(
         (r.get("started_at") for r in runs if r["run_id"] == run_id), None)
@@ -647,21 +422,23 @@ def run_item(ctx: Any) -> dict:
         "data_files": [n for n in ("flags.json", "summary.json", "stats.sqlite")
                        if (output_dir / "qa" / n).is_file()],
     }
-    texts = {str(s["id"]): str(s.get("text") or "") for s in sentences if isinstance(s, Mapping)}
-    pages = iter_site(takes, run=run, findings=flags.get("findings") or [],
-                      checks=flags.get("checks") or [], runs=runs, history=history,
-                      sentence_texts=texts)
+    # The take pages published by the take_page items, which ran first.
+    takes_dir = output_dir / "qa" / "takes"
+    pages = {p.name for p in takes_dir.iterdir()} if takes_dir.is_dir() else set()
     site = Path(ctx.out_dir) / "site"
-    n_pages = 0
-    for rel, text in pages:
+    n_files = 0
+    for rel, text in iter_site(takes, run=run, findings=flags.get("findings") or [],
+                               checks=flags.get("checks") or [], runs=runs, history=history,
+                               pages=pages):
         path = site / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         # ctx.out_dir is the item's temporary folder, renamed whole: plain writes suffice.
         path.write_text(text, encoding="utf-8")
-        n_pages += 1
+        n_files += 1
     (site / "assets").mkdir(parents=True, exist_ok=True)
     for asset in sorted(ASSETS_DIR.iterdir()):
         if asset.is_file() and asset.suffix in (".css", ".js"):
             shutil.copyfile(asset, site / "assets" / asset.name)
-    return {"pages": n_pages, "n_takes": len(takes), "n_runs": len(runs),
+    return {"files": n_files, "n_takes": len(takes), "n_runs": len(runs),
+            "n_take_pages": sum(take_page_name(t.character, t.sentence) in pages for t in takes),
             "n_findings": len(flags.get("findings") or [])}

@@ -1,9 +1,12 @@
-"""QA dashboard: the site built from real stats/qa stage outputs, published by the engine's own
-publish_item, checked as XML (links, tables, plots against the CSV, trend against the database,
-media only where present, determinism). The real-browser test is test_dashboard_browser.py."""
+"""QA dashboard: the take pages (take_page stage) and the index and data files (dashboard stage)
+built from real stats/qa stage outputs, published by the engine's own publish_item, checked as XML
+(links, tables, plots against the CSV, trend against the database, media only where present,
+determinism). The real-browser test, which also checks what dashboard.js draws from the data
+files, is test_dashboard_browser.py."""
 
 from __future__ import annotations
 
+import json
 import re
 import struct
 import xml.etree.ElementTree as ET
@@ -22,7 +25,7 @@ from pipeline.errors import InputError
 from pipeline.executor import publish_item
 from pipeline.item import ItemContext
 from pipeline.manifests import load_stages
-from stages import dashboard, qa, stats
+from stages import dashboard, qa, stats, take_page
 
 NS = {"h": "http://www.w3.org/1999/xhtml", "s": "http://www.w3.org/2000/svg"}
 CHARACTERS = ("tortoise", "serpent")
@@ -154,12 +157,35 @@ def build_inputs(root: Path) -> dict:
     return {"out": out, "stats": folders, "qa": qa_out, "db": db}
 
 
+def build_take_pages(root: Path, inputs: dict, *, name: str = "pages") -> list[Path]:
+    """Run the take_page stage for every stats item and publish each page like the engine."""
+    spec = load_stages()["take_page"]
+    corpus = corpus_context(inputs["out"])
+    texts = {s["id"]: s for s in corpus["sentences"]}
+    folders = []
+    for folder in inputs["stats"]:
+        character, sentence = folder.parts[-3], folder.parts[-2]
+        art = root / "artifacts" / name / character / sentence
+        art.mkdir(parents=True)
+        partition = {"character": character, "sentence": sentence}
+        take_page.run_item(ItemContext(
+            item=f"take_page/{character}/{sentence}", stage="take_page", partition=partition,
+            params={}, inputs={"stats": folder, "renders": None, "usd": None}, out_dir=art,
+            sentence=texts[sentence], output_dir=inputs["out"]))
+        assert [p.name for p in art.iterdir()] == list(spec.outputs)
+        publish_item({"artifact": str(art), "output_dir": str(inputs["out"]),
+                      "partition": partition, "publish": spec.publish})
+        folders.append(art)
+    return folders
+
+
 def build_site(root: Path, inputs: dict, *, run_id: str = "run-2", name: str = "dash") -> Path:
     """Run the dashboard stage into a fresh artifact folder and publish it like the engine."""
     art = root / "artifacts" / name
     art.mkdir(parents=True)
     ctx = ItemContext(item="dashboard/corpus", stage="dashboard", partition={}, params={},
-                      inputs={"stats": inputs["stats"], "qa": inputs["qa"]}, out_dir=art,
+                      inputs={"stats": inputs["stats"], "qa": inputs["qa"],
+                              "pages": inputs.get("pages", [])}, out_dir=art,
                       corpus=corpus_context(inputs["out"], run_id))
     dashboard.run_item(ctx)
     spec = load_stages()["dashboard"]
@@ -173,6 +199,7 @@ def build_site(root: Path, inputs: dict, *, run_id: str = "run-2", name: str = "
 def build_published_site(root: Path) -> Path:
     """Everything: inputs, a built and published site. Returns the output folder."""
     inputs = build_inputs(root)
+    inputs["pages"] = build_take_pages(root, inputs)
     build_site(root, inputs)
     return inputs["out"]
 
@@ -181,8 +208,16 @@ def build_published_site(root: Path) -> Path:
 def site(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("dash")
     inputs = build_inputs(root)
+    inputs["pages"] = build_take_pages(root, inputs)
     art = build_site(root, inputs)
     return {**inputs, "art": art, "root": root}
+
+
+def read_data(path: Path) -> dict:
+    """The JSON object of a ``data/<character>.js`` file."""
+    text = path.read_text(encoding="utf-8")
+    assert text.startswith(dashboard.DATA_PREFIX) and text.endswith(";\n")
+    return json.loads(text[len(dashboard.DATA_PREFIX):-2])
 
 
 def _xml(path: Path) -> ET.Element:
@@ -210,6 +245,8 @@ def test_every_page_is_published_and_well_formed(site):
     assert (qa_dir / "index.html").is_file()
     assert sorted(p.name for p in (qa_dir / "assets").iterdir()) == ["dashboard.css",
                                                                     "dashboard.js"]
+    assert sorted(p.name for p in (qa_dir / "data").iterdir()) == sorted(
+        f"{c}.js" for c in CHARACTERS)
     for path in [qa_dir / "index.html", *(qa_dir / "takes").glob("*.html")]:
         root = _xml(path)  # raises on malformed markup
         assert root.tag == "{http://www.w3.org/1999/xhtml}html"
@@ -306,7 +343,7 @@ def _points(polyline: ET.Element) -> np.ndarray:
 def test_displacement_plot_draws_the_csv_one_line_per_feature_point(site):
     sentence, character = "S0003", "serpent"
     folder = next(p for p in site["stats"] if p.parts[-3:-1] == (character, sentence))
-    names, tab = dashboard.parse_table_csv((folder / "displacement.csv").read_text())
+    names, tab = take_page.parse_table_csv((folder / "displacement.csv").read_text())
     root = _xml(site["out"] / "qa" / "takes" / f"{character}_{sentence}.html")
     svg = root.find(".//s:svg[@class='plot line-plot displacement']", NS)
     groups = svg.findall("s:g[@class='series']", NS)
@@ -346,16 +383,22 @@ def test_take_page_cleaning_sync_and_trend_from_the_database(site):
     assert figures["sync confidence"] == "0.9"
     assert figures["gaps before cleaning (take)"] == "4%"
     assert figures["filled (sentence)"] == dh.fmt(2 / (F * 5), percent=True)
+    # The findings and the trend are drawn by dashboard.js from this run's data file (the page
+    # itself is cached): the page names the take and loads the file.
+    assert root.find(".//*[@id='take-findings']").get("data-live-take") == sentence
+    assert [el.get("src") for el in root.iter("{http://www.w3.org/1999/xhtml}script")] == [
+        "../assets/dashboard.js", f"../data/{character}.js"]
     history = [r for r in statsdb.read_take_stats(site["db"])
                if (r["sentence"], r["character"]) == CHANGED]
-    runs = root.findall(".//h:table[@class='runs']/h:tbody/h:tr", NS)
-    assert [_text(r.find("h:td", NS)) for r in runs] == ["run-1", "run-2"]
-    assert [float(_text(r.findall("h:td", NS)[2])) for r in runs] == pytest.approx(
-        [h["std"] for h in history], rel=1e-5)
-    trend = root.find(".//s:svg[@class='plot line-plot trend']", NS)
-    pts = _points(trend.find(".//s:polyline", NS))
-    assert pts.shape == (2, 2) and pts[1, 1] < pts[0, 1]  # std went up: higher on screen
-    assert "regression" in _text(root.find(".//*[@id='take-findings']"))
+    data = read_data(site["out"] / "qa" / "data" / f"{character}.js")
+    assert data["run_id"] == "run-2" and data["character"] == character and data["units"] == "cm"
+    assert [r["run_id"] for r in data["runs"]] == ["run-1", "run-2"]
+    assert data["takes"][sentence]["std"] == [h["std"] for h in history]  # exact
+    assert data["takes"][sentence]["std"][0] < data["takes"][sentence]["std"][1]
+    assert [f["check"] for f in data["takes"][sentence]["findings"]] == ["regression"]
+    assert sorted(data["takes"]) == list(SENTENCES)
+    assert {s: [f["check"] for f in t["findings"]] for s, t in data["takes"].items()
+            if t["findings"]} == {CHANGED[0]: ["regression"], OUTLIER[0]: ["std_outlier"]}
     # The index row's sparkline has one point per run.
     index = _xml(site["out"] / "qa" / "index.html")
     row = next(r for r in _takes_table(index, character).findall(".//h:tbody/h:tr", NS)
@@ -391,6 +434,14 @@ def test_sentence_text_is_escaped(site):
     text = path.read_text()
     assert "kalimat &lt;S0001&gt; &amp; co" in text and "<S0001>" not in text
     assert _text(_xml(path).find(".//h:p[@class='sentence-text']", NS)) == "kalimat <S0001> & co"
+
+
+def test_take_pages_do_not_depend_on_the_run(site):
+    """A take page is cached across runs, so nothing of the run may be on it."""
+    again = build_take_pages(site["root"], site, name="pages-again")
+    for first, second in zip(site["pages"], again, strict=True):
+        assert (first / "page.html").read_bytes() == (second / "page.html").read_bytes()
+        assert b"run-2" not in (first / "page.html").read_bytes()
 
 
 def test_two_builds_are_identical_apart_from_the_run_id(site, tmp_path):
@@ -432,7 +483,7 @@ def test_stage_without_database_or_stats_still_builds(tmp_path):
         item="dashboard/corpus", stage="dashboard", partition={}, params={},
         inputs={"stats": [], "qa": qa_dir}, out_dir=out_dir,
         corpus={"run_id": "r", "output_dir": str(tmp_path / "out"), "characters": ["ape"]}))
-    assert summary == {"pages": 1, "n_takes": 0, "n_runs": 0, "n_findings": 0}
+    assert summary == {"files": 2, "n_takes": 0, "n_runs": 0, "n_take_pages": 0, "n_findings": 0}
     assert not (tmp_path / "no.sqlite").exists()
     assert "No statistics for this character" in (out_dir / "site" / "index.html").read_text()
 
@@ -442,12 +493,12 @@ def test_stage_without_database_or_stats_still_builds(tmp_path):
 def test_parse_table_csv_inverts_format_table_csv():
     rng = np.random.default_rng(3)
     tab = rng.random((4, 7)) * 1e-3
-    names, back = dashboard.parse_table_csv(stats.format_table_csv(tab, ["a", "b", "c", "d"]))
+    names, back = take_page.parse_table_csv(stats.format_table_csv(tab, ["a", "b", "c", "d"]))
     assert names == ["a", "b", "c", "d"] and np.array_equal(back, tab)
     with pytest.raises(ValueError, match="header"):
-        dashboard.parse_table_csv("x,0\n")
+        take_page.parse_table_csv("x,0\n")
     with pytest.raises(ValueError, match="line 3"):
-        dashboard.parse_table_csv("feature_point,0,1\na,1,2\nb,1\n")
+        take_page.parse_table_csv("feature_point,0,1\na,1,2\nb,1\n")
 
 
 def test_take_history_orders_by_run():
@@ -455,9 +506,9 @@ def test_take_history_orders_by_run():
     rows = [{"run_id": "a", "sentence": "S1", "character": "c", "std": 2.0},
             {"run_id": "b", "sentence": "S1", "character": "c", "std": 1.0},
             {"run_id": "a", "sentence": "S2", "character": "c", "std": None}]
+    rows.append({"run_id": "gone", "sentence": "S1", "character": "c", "std": 9.0})
     h = dashboard.take_history(runs, rows)
-    assert [x["value"] for x in h[("S1", "c")]] == [1.0, 2.0]
-    assert h[("S2", "c")] == [{"run_id": "a", "started_at": "2", "value": None}]
+    assert h == {("S1", "c"): [1.0, 2.0], ("S2", "c"): [None, None]}
 
 
 @pytest.mark.parametrize("lo,hi", [(0.0, 1.0), (0.0213, 0.0987), (-3.0, 250.0), (1e-6, 3e-6)])

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.test_dashboard import WITH_MEDIA, build_published_site
+from tests.test_dashboard import CHANGED, WITH_MEDIA, build_published_site
 
 CHROMIUM = next((p for p in ("/usr/lib/chromium/chromium", shutil.which("chromium") or "",
                              shutil.which("chromium-browser") or "") if p and Path(p).is_file()),
@@ -172,8 +172,24 @@ def _check_dashboard(driver, index_url: str, base: str, out_dir: Path, shot: Pat
         "return document.querySelector('img.frame').dataset.shown") == "2")
     assert driver.find_element(By.CSS_SELECTOR, "img.frame").get_attribute(
         "src").endswith("frame.0002.png")
+    # The findings and the trend across runs, drawn from data/<character>.js by dashboard.js.
+    assert driver.find_elements(By.CSS_SELECTOR, "#take-findings .live") == []
+    assert driver.find_element(By.CSS_SELECTOR, "#take-findings p").text == "No findings in run run-2."
+    assert len(driver.find_elements(By.CSS_SELECTOR, "#trend svg.trend g.series circle")) == 2
+    assert [r.text.split()[0] for r in driver.find_elements(
+        By.CSS_SELECTOR, "#trend table.runs tbody tr")] == ["run-1", "run-2"]
     assert _console_errors(driver) == []
     assert _foreign_requests(driver, base) == []
+    # A take with a finding shows it, and its std going up is drawn going up.
+    _load(driver, index_url.replace("index.html", f"takes/{CHANGED[1]}_{CHANGED[0]}.html"))
+    badge = driver.find_element(By.CSS_SELECTOR, "#take-findings li .badge")
+    assert badge.text == "regression" and "error" in badge.get_attribute("class")
+    ys = [float(c.get_attribute("cy")) for c in driver.find_elements(
+        By.CSS_SELECTOR, "#trend svg.trend g.series circle")]
+    assert len(ys) == 2 and ys[1] < ys[0]
+    box = driver.find_element(By.CSS_SELECTOR, "#trend svg.trend")
+    assert box.size["width"] > 300 and box.size["height"] > 100
+    assert _console_errors(driver) == []
     # Back to the dashboard through the page's own link.
     driver.find_element(By.LINK_TEXT, "← dashboard").click()
     WebDriverWait(driver, 15).until(lambda d: d.current_url.endswith("qa/index.html"))

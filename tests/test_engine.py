@@ -257,3 +257,48 @@ def test_items_carry_the_digests_of_the_sources_behind_them(corpus: Path) -> Non
         "character.mesh": sha256_file(tmp / "chars" / "beta.mesh"),
     }
     assert "source_digests" not in plan.items["qa/corpus"].context
+
+
+REPORT_STAGE = """\
+name: report
+version: 1
+implementation: tests.fixture_engine.stage_report
+partition: sentence_character
+inputs:
+  rig: {stage: rig}
+  result: {stage: retarget, optional: true}
+outputs: [report.json]
+publish:
+  report.json: "{character}/{sentence}.report.json"
+"""
+
+
+def test_an_optional_input_that_failed_is_run_without_and_not_cached(tmp_path: Path, monkeypatch) -> None:
+    """The take page's rule: an item runs after an optional upstream item even when it failed,
+    publishes what it made without it, and is made again once that upstream item succeeds (its
+    key is the same, so only the missing cache entry can say so)."""
+    corpus = make_corpus(tmp_path)
+    stages_dir = tmp_path / "stages"
+    stages_dir.mkdir()
+    for f in FIXTURE_STAGES.glob("*.yaml"):
+        (stages_dir / f.name).write_text(f.read_text())
+    (stages_dir / "report.yaml").write_text(REPORT_STAGE)
+    monkeypatch.setenv("FX_FAIL_ITEM", "retarget/alpha/S0003")
+    assert run(corpus, stages_dir) == 2
+    final = {e["item"]: e for e in latest_events(corpus) if e["event"] in ("ok", "failed", "upstream-failed")}
+    assert final["retarget/alpha/S0003"]["event"] == "failed"
+    assert final["report/alpha/S0003"]["event"] == "ok"
+    out = tmp_path / "out" / "alpha"
+    assert json.loads((out / "S0003.report.json").read_text()) == {"text": None}
+    assert json.loads((out / "S0001.report.json").read_text()) == {"text": "motion of T001"}
+    reasons = plan_reasons(corpus, stages_dir)
+    assert reasons["report/alpha/S0003"] == "made without result last time"
+    assert reasons["retarget/alpha/S0003"] == "failed last time"
+    assert reasons["report/alpha/S0001"] == "cached"
+    # The failure goes away: the retarget item (same key) and the report are made again.
+    monkeypatch.delenv("FX_FAIL_ITEM")
+    assert run(corpus, stages_dir) == 0
+    ran = {e["item"] for e in latest_events(corpus) if e["event"] == "ok"}
+    assert {"retarget/alpha/S0003", "report/alpha/S0003"} <= ran and "report/alpha/S0001" not in ran
+    assert json.loads((out / "S0003.report.json").read_text()) == {"text": "motion of T002"}
+    assert plan_reasons(corpus, stages_dir)["report/alpha/S0003"] == "cached"

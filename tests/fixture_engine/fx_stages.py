@@ -2,7 +2,8 @@
 
 - a take whose C3D text contains ``BROKEN`` fails with an InputError naming the file;
 - ``FX_KILL_ITEM=<item>`` in the environment kills the process (SIGKILL) in the middle of that
-  item, after it has written half of its output.
+  item, after it has written half of its output;
+- ``FX_FAIL_ITEM=<item>`` makes that retarget item fail (a transient failure: same key after).
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ def retarget(ctx):
     data = json.loads((ctx.inputs["clip"] / "data.json").read_text())
     rig_data = json.loads((ctx.inputs["rig"] / "rig.json").read_text())
     out = ctx.out_dir / "result.json"
+    if os.environ.get("FX_FAIL_ITEM") == ctx.item:
+        raise RuntimeError(f"{ctx.item} failed (fixture)")
     if os.environ.get("FX_KILL_ITEM") == ctx.item:
         out.write_text('{"half": ')
         os.kill(os.getpid(), signal.SIGKILL)
@@ -46,3 +49,11 @@ def qa(ctx):
     names = sorted(Path(p).parent.name for p in ctx.inputs["results"])
     (ctx.out_dir / "summary.json").write_text(json.dumps({"n": len(names), "run": ctx.corpus["run_id"]}))
     return {"n": len(names)}
+
+
+def report(ctx):
+    """After an optional retarget item: its text, or a note that it failed."""
+    result = ctx.inputs["result"]
+    text = json.loads((result / "result.json").read_text())["text"] if result is not None else None
+    (ctx.out_dir / "report.json").write_text(json.dumps({"text": text}))
+    return {"with_result": result is not None}

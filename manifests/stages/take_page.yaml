@@ -1,0 +1,15 @@
+name: take_page
+version: 1
+implementation: stages.take_page
+partition: sentence_character
+description: the dashboard's page of one take (out/qa/takes/<character>_<sentence>.html), cached like any item; its findings and trend come from the dashboard's data/<character>.js
+inputs:
+  stats: {stage: stats}
+  # After the renders and the USD layer, so the page shows what they published. Optional: a
+  # failed render leaves the page without renders, and the page is made again once it succeeds.
+  renders: {stage: render, optional: true}
+  usd: {stage: usd, optional: true}
+parameters: {}
+outputs: [page.html]
+publish:
+  page.html: "qa/takes/{character}_{sentence}.html"
