@@ -2,9 +2,9 @@
 
 Builds (once) the cache of the full generated corpus (1529 sentences) for all six characters,
 then times a second ``python -m pipeline nightly`` with nothing changed, and a ``plan`` alone.
-The stage selection defaults to everything but the renders (``--stage usd_index,stats,qa``; the dashboard needs
-the renders)
-so that the cache can be built on a small machine; pass ``--stages all`` when a full cache exists.
+Every stage by default, renders included (at the reduced setting of ``bench_scale``): building
+that cache the first time takes about an hour on 2 cores. ``--stages usd_index,stats,qa`` measures
+a smaller cache (no renders, take pages or dashboard).
 
     .venv/bin/python benchmarks/bench_nightly.py [--sentences 1529] [--build DIR] [--profile]
 
@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sentences", type=int, default=1529)
     ap.add_argument("--root", type=Path, default=DEFAULT_ROOT)
     ap.add_argument("--build", type=Path, default=None, help="cache folder (default ROOT/nightly/build)")
-    ap.add_argument("--stages", default="usd_index,stats,qa", help="stage selection, or 'all'")
+    ap.add_argument("--stages", default="all", help="stage selection, or 'all'")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--profile", action="store_true")
     args = ap.parse_args(argv)

@@ -332,7 +332,11 @@ def box_strip_plot(
 
 def sparkline(values: Sequence[float], *, titles: Sequence[str] | None = None,
               width: int = 96, height: int = 22) -> str:
-    """A small inline trend line (one point per run, oldest first); the last point is marked."""
+    """A small inline trend line (one point per run, oldest first); the last point is marked.
+
+    Only the last point is a circle (``titles[-1]`` its tooltip): the whole series is in the
+    tooltip of the plot, which keeps a table of 1529 rows x 60 runs small.
+    """
     v = np.asarray(values, dtype=np.float64)
     if v.ndim != 1:
         raise ValueError(f"Expected `values` of shape (N,), got {v.shape}")
@@ -357,12 +361,13 @@ def sparkline(values: Sequence[float], *, titles: Sequence[str] | None = None,
     pts = [f"{px(i):.2f},{py(y):.2f}" for i, y in enumerate(v) if math.isfinite(y)]
     if len(pts) > 1:
         out.append(f'<polyline fill="none" points="{" ".join(pts)}"/>')
-    for i, y in enumerate(v):
-        if math.isfinite(y):
-            cls = "last" if i == v.size - 1 else "run"
-            tip = titles[i] if titles is not None else fmt(y)
-            out.append(f'<circle class="{cls}" cx="{px(i):.2f}" cy="{py(y):.2f}" r="2">'
-                       f'<title>{attr(tip)}</title></circle>')
+    finite = [i for i, y in enumerate(v) if math.isfinite(y)]
+    if len(pts) == 1 or (finite and finite[-1] == v.size - 1):
+        i = finite[-1]
+        tip = titles[i] if titles is not None else fmt(v[i])
+        cls = "last" if i == v.size - 1 else "run"
+        out.append(f'<circle class="{cls}" cx="{px(i):.2f}" cy="{py(v[i]):.2f}" r="2">'
+                   f'<title>{attr(tip)}</title></circle>')
     out.append("</svg>")
     return "".join(out)
 

@@ -113,7 +113,9 @@ def _stream(client: Any, items: list[Item], known: dict[str, dict[str, Any]], *,
                 finish(item, {"item": item.item, "status": "upstream-failed", "upstream": bad})
                 continue
             done = [results[u] for u in item.upstream if u in results]
-            future = client.submit(_run_on_worker, item.spec(), done, key=f"{item.item}@{item.key}", pure=False)
+            # "<stage>-<cache key>": dask groups tasks by the key's prefix (the stage) and keeps
+            # metrics per prefix for good, so a prefix per item grew every process by ~20 KB an item.
+            future = client.submit(_run_on_worker, item.spec(), done, key=f"{item.stage}-{item.key}", pure=False)
             owner[future.key] = item
             pending.add(future)
 

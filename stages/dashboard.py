@@ -60,6 +60,8 @@ ASSETS_DIR = Path(__file__).resolve().parents[1] / "pipeline" / "dashboard_asset
 DATA_PREFIX = "window.QA_DATA = "   # data/<character>.js is this, one JSON object, then ";"
 _SEVERITY_ORDER = {"error": 0, "warning": 1, "info": 2}
 _MAX_TREND_LABELS = 8
+_MAX_TREND_TAKES = 40       # more takes than this: the index trend draws quartiles, not every take
+_MAX_TREND_MARKERS = 2000   # a marker per point up to this many points
 
 
 @dataclass(frozen=True)
@@ -220,17 +222,33 @@ def _character_section(character: str, takes: Sequence[TakeStats],
         values = np.array([[math.nan if y is None else y
                             for y in history.get((t.sentence, t.character)) or [None] * len(runs)]
                            for t in takes], dtype=np.float64).reshape(len(takes), len(runs))
-        series = [(t.sentence, list(range(len(run_ids))), row)
-                  for t, row in zip(takes, values, strict=True)]
+        xs = list(range(len(run_ids)))
         present = ~np.isnan(values)
-        medians = [float(np.median(values[present[:, j], j])) if present[:, j].any() else math.nan
-                   for j in range(len(run_ids))]
+
+        def quantile(q: float) -> list[float]:
+            return [float(np.quantile(values[present[:, j], j], q)) if present[:, j].any()
+                    else math.nan for j in range(len(run_ids))]
+
+        # A line per take while they can be told apart; past that the quartiles of the takes and
+        # the lines of the takes with findings (the page must stay small for 1529 takes x 60 runs).
+        if len(takes) <= _MAX_TREND_TAKES:
+            shown = list(range(len(takes)))
+            extra: list[tuple[str, list[int], Any]] = []
+            note = "bold: median of the takes"
+        else:
+            shown = flagged_idx[:_MAX_TREND_TAKES]
+            extra = [("upper quartile of the takes", xs, quantile(0.75)),
+                     ("lower quartile of the takes", xs, quantile(0.25))]
+            note = "bold: median of the takes; thin dark: quartiles; grey: the takes with findings"
+        series = [(takes[i].sentence, xs, values[i]) for i in shown]
+        all_series = [("median of the takes", xs, quantile(0.5)), *extra, *series]
         parts.append("<h3>Trend across runs</h3>")
         parts.append(line_plot(
-            [("median of the takes", list(range(len(run_ids))), medians), *series],
-            title=f"{character}: standard deviation per run (bold: median of the takes)",
-            x_label="run", y_label=f"std of |d|{unit_text}", markers=True, height=240,
-            series_classes=["median", *(["take"] * len(series))],
+            all_series,
+            title=f"{character}: standard deviation per run ({note})",
+            x_label="run", y_label=f"std of |d|{unit_text}",
+            markers=len(all_series) * len(run_ids) <= _MAX_TREND_MARKERS, height=240,
+            series_classes=["median", *(["quartile"] * len(extra)), *(["take"] * len(series))],
             xtick_labels=_trend_labels(runs),
             css_class="line-plot trend",
         ))

@@ -399,11 +399,13 @@ def test_take_page_cleaning_sync_and_trend_from_the_database(site):
     assert sorted(data["takes"]) == list(SENTENCES)
     assert {s: [f["check"] for f in t["findings"]] for s, t in data["takes"].items()
             if t["findings"]} == {CHANGED[0]: ["regression"], OUTLIER[0]: ["std_outlier"]}
-    # The index row's sparkline has one point per run.
+    # The index row's sparkline has one point per run, the last one marked.
     index = _xml(site["out"] / "qa" / "index.html")
     row = next(r for r in _takes_table(index, character).findall(".//h:tbody/h:tr", NS)
                if _text(r.find("h:td", NS)) == sentence)
-    assert len(row.findall(".//s:svg[@class='sparkline']/s:circle", NS)) == 2
+    spark = row.find(".//s:svg[@class='sparkline']", NS)
+    assert _points(spark.find("s:polyline", NS)).shape == (2, 2)
+    assert [c.get("class") for c in spark.findall("s:circle", NS)] == ["last"]
 
 
 def test_media_shown_only_where_published(site):
@@ -557,3 +559,38 @@ def test_table_checks_its_arguments():
 def test_fmt():
     assert dh.fmt(0.0282611) == "0.02826" and dh.fmt(None) == "\u2013" and dh.fmt(float("nan")) == "\u2013"
     assert dh.fmt(0.051, percent=True) == "5.1%" and dh.fmt(np.int64(7)) == "7"
+
+
+def test_index_trend_of_many_takes_draws_quartiles_and_the_flagged_takes():
+    """Past 40 takes a line per take is unreadable and heavy (1529 takes x 60 runs): the index
+    draws the median and quartiles of the takes per run, and the lines of the flagged takes."""
+    rng = np.random.default_rng(7)
+    runs = [{"run_id": f"r{i}", "started_at": f"2026-01-0{i + 1}T00:00:00"} for i in range(3)]
+    stds = rng.random((50, 3)) + 1.0
+    takes = [dashboard.TakeStats(sentence=f"S{i:04d}", character="ape",
+                                 stats={"sentence": f"S{i:04d}", "character": "ape",
+                                        "std": float(stds[i, -1]), "units": "cm"})
+             for i in range(50)]
+    history = {(t.sentence, "ape"): [float(v) for v in stds[i]] for i, t in enumerate(takes)}
+    findings = [{"sentence": "S0007", "character": "ape", "severity": "warning",
+                 "check": "std_outlier", "message": "far"}]
+    site = dashboard.build_site(takes, run={"run_id": "r2", "characters": ["ape"]},
+                                findings=findings, runs=runs, history=history)
+    index = ET.fromstring(site["index.html"])
+    trend = index.find(".//s:svg[@class='plot line-plot trend']", NS)
+    groups = {g.get("data-name"): g for g in trend.findall("s:g", NS)}
+    assert sorted(groups) == ["S0007", "lower quartile of the takes", "median of the takes",
+                              "upper quartile of the takes"]
+    # Pixel y is one affine map of the value for every series: check the quartiles against numpy.
+    values = {name: np.quantile(stds, q, axis=0) for name, q in (
+        ("lower quartile of the takes", 0.25), ("median of the takes", 0.5),
+        ("upper quartile of the takes", 0.75))} | {"S0007": stds[7]}
+    ys = {n: _points(g.find("s:polyline", NS))[:, 1] for n, g in groups.items()}
+    v = np.concatenate([values[n] for n in groups])
+    y = np.concatenate([ys[n] for n in groups])
+    a, b = np.polyfit(v, y, 1)
+    assert a < 0 and np.abs(a * v + b - y).max() < 0.006
+    data = dashboard.character_data("ape", takes, run={"run_id": "r2"}, findings=findings,
+                                    runs=runs, history=history)
+    assert data["takes"]["S0007"]["std"] == history[("S0007", "ape")]
+    assert [f["check"] for f in data["takes"]["S0007"]["findings"]] == ["std_outlier"]

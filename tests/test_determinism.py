@@ -19,7 +19,8 @@ import yaml
 ROOT = Path(__file__).resolve().parents[1]
 CHARACTER = "serpent"
 RENDER = {"width": 64, "height": 64, "stride": 5}
-# qa/ holds the run's id, time and the append-only database: different by design on every run.
+# qa/ holds the run's id, time and the append-only database: different by design on every run;
+# except qa/takes/, the take pages, which are cached across runs and so must not differ.
 RUN_SPECIFIC = ("qa",)
 DELIVERABLE_SUFFIXES = (".usda", ".usdc", ".exr", ".csv", ".c3d", ".wav", ".json", ".png")
 
@@ -63,7 +64,8 @@ def tree_digests(out: Path, *, skip: tuple[str, ...] = RUN_SPECIFIC) -> dict[str
     digests = {}
     for path in sorted(out.rglob("*")):
         rel = path.relative_to(out)
-        if path.is_file() and rel.parts[0] not in skip and not rel.name.startswith(".lock"):
+        run_specific = rel.parts[0] in skip and rel.parts[:2] != ("qa", "takes")
+        if path.is_file() and not run_specific and not rel.name.startswith(".lock"):
             digests[str(rel)] = hashlib.sha256(path.read_bytes()).hexdigest()
     return digests
 
@@ -100,7 +102,7 @@ def two_runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
 @pytest.mark.slow
 def test_two_clean_runs_are_byte_identical(two_runs: dict[str, Path]) -> None:
     a, b = tree_digests(two_runs["a"]), tree_digests(two_runs["b"])
-    assert {".usda", ".usdc", ".exr", ".csv"} <= kinds(a)
+    assert {".usda", ".usdc", ".exr", ".csv", ".html"} <= kinds(a)
     assert sorted(a) == sorted(b)
     different = [p for p in a if a[p] != b[p]]
     assert different == []
