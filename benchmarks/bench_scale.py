@@ -12,7 +12,8 @@ worker processes at one size, in the same invocation.
 
 Per stage: items, item-seconds (sum of item durations over all workers), seconds per item, and the
 largest per-item peak RSS of a worker process (MB; child processes such as ingest's isolated C3D
-reader separately). ``wall`` is the whole command, planning and cluster start included.
+reader separately). ``wall`` is the whole command, planning and cluster start included. The drift
+line compares the median per-item worker RSS early and late in the run (growth with the corpus).
 """
 
 from __future__ import annotations
@@ -104,7 +105,19 @@ def measure(full: Path, n: int, workers: int, root: Path, character: str) -> dic
     code, wall, main_rss = run_cli(["run", "--corpus", str(manifest), "--build", str(build), "--out", str(out),
                                     "--character", character, "--workers", str(workers)], work / "run.log")
     return {"n": count, "workers": workers, "code": code, "wall": wall, "main_rss": main_rss,
-            "stages": stage_table(build), "log": str(work / "run.log")}
+            "stages": stage_table(build), "drift": rss_drift(build), "log": str(work / "run.log")}
+
+
+def rss_drift(build: Path) -> tuple[float, float]:
+    """Median per-item worker peak RSS (MB) over the first and over the last eighth of the
+    sentence items in completion order: equal when a worker's memory does not grow with the corpus."""
+    events = (build / "runs" / "latest" / "events.jsonl").read_text().splitlines()
+    rss = [e["peak_rss_mb"] for e in map(json.loads, events)
+           if e["event"] == "ok" and "peak_rss_mb" in e and e["item"].count("/") == 2]
+    if len(rss) < 16:
+        return (float("nan"), float("nan"))
+    q = len(rss) // 8
+    return (sorted(rss[:q])[q // 2], sorted(rss[-q:])[q // 2])
 
 
 def _item_s(r: dict) -> float:
@@ -122,6 +135,8 @@ def print_run(r: dict) -> None:
         print(f"  {stage:<11}{row['items']:>7}{row['seconds']:>10.1f}{row['seconds'] / max(row['items'], 1):>9.3f}"
               f"{row['rss']:>13.0f}{row['child']:>10.0f}{row['failed']:>8}")
     print(f"  {'total':<11}{sum(x['items'] for x in r['stages'].values()):>7}{total_s:>10.1f}{'':>9}{total_rss:>13.0f}")
+    first, last = r["drift"]
+    print(f"  worker RSS per sentence item, median of the first / last eighth of the run: {first:.0f} / {last:.0f} MB")
 
 
 def _spin(n: int) -> float:

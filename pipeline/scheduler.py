@@ -136,10 +136,16 @@ def _stream(client: Any, items: list[Item], known: dict[str, dict[str, Any]], *,
 
 def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: str,
               workers: int | None, on_result: OnResult, on_event: OnEvent) -> None:
+    import dask
     from distributed import Client, LocalCluster
 
     cluster = None
     if scheduler == "local":
+        # Dask's statistical profiler keeps a profile of every second for the last 1000 s in
+        # every worker: on a long run that is most of a worker's memory growth (and it samples
+        # stacks every 10 ms). Its per-task logs are capped at 1000 entries. External workers
+        # take the same setting from DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED=False.
+        dask.config.set({"distributed.worker.profile.enabled": False})
         # Workers are fresh processes: make sure they import this checkout's pipeline and stages.
         path = os.environ.get("PYTHONPATH", "")
         if str(PROJECT_ROOT) not in path.split(os.pathsep):
