@@ -16,6 +16,9 @@ Published layout::
 
     <character>/renders/<S>/<S>.0000.exr ...
     <character>/renders/<S>.contact.png      every n-th beauty frame, sRGB, in a grid
+    <character>/renders/<S>.preview.jpg      every rendered beauty frame, small, in rows of
+                                             ``preview_columns``: the dashboard plays it with
+                                             the sentence's audio (geometry in render.json)
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ __all__ = [
     "DEFAULTS",
     "character_id",
     "contact_sheet",
+    "encode_jpeg",
     "encode_png",
     "frame_attributes",
     "posed_vertices",
@@ -57,6 +61,9 @@ DEFAULTS: dict[str, Any] = {
     "contact_tiles": 16,    # at most this many frames on the contact sheet
     "contact_columns": 4,
     "contact_tile_width": 128,
+    "preview_tile_width": 128,   # about this wide, each frame of preview.jpg
+    "preview_columns": 10,
+    "preview_quality": 85,       # JPEG quality
 }
 _CHUNK = 32                 # frames deformed at once
 
@@ -292,8 +299,24 @@ def encode_png(rgb: np.ndarray) -> bytes:
             + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
 
 
+def encode_jpeg(rgb: np.ndarray, *, quality: int = 85) -> bytes:
+    """A baseline JPEG of an ``(H, W, 3) uint8`` image (Pillow's libjpeg; the same bytes for the
+    same pixels and settings)."""
+    import io
+
+    from PIL import Image
+
+    a = np.asarray(rgb)
+    if a.ndim != 3 or a.shape[2] != 3 or a.dtype != np.uint8:
+        raise ValueError(f"`rgb` must be an (H, W, 3) uint8 array, got {a.shape} {a.dtype}")
+    buf = io.BytesIO()
+    Image.fromarray(a, mode="RGB").save(buf, format="JPEG", quality=int(quality))
+    return buf.getvalue()
+
+
 def run_item(ctx: Any) -> dict[str, Any]:
-    """Write ``frames/<S>.<ffff>.exr``, ``contact.png`` and ``render.json`` for one sentence.
+    """Write ``frames/<S>.<ffff>.exr``, ``contact.png``, ``preview.jpg`` and ``render.json`` for
+    one sentence.
 
     Inputs: ``rig`` (folder with ``rig.npz``), ``retarget`` (folder with ``retarget.npz``).
     """
@@ -340,7 +363,7 @@ def run_item(ctx: Any) -> dict[str, Any]:
     frames = np.arange(0, len(displacements), stride)
     every = max(1, -(-len(frames) // max(1, int(p["contact_tiles"]))))
     timings: dict[str, float] = {}
-    tiles, sizes, names = [], [], []
+    tiles, previews, sizes, names = [], [], [], []
     oid = character_id(character)
     try:
         stream = render_frames(rest, faces, weights, displacements, camera, head_pose=head_pose,
@@ -355,6 +378,7 @@ def run_item(ctx: Any) -> dict[str, Any]:
             timings["exr"] = timings.get("exr", 0.0) + time.perf_counter() - t0
             sizes.append((out / "frames" / name).stat().st_size)
             names.append(name)
+            previews.append(thumbnail(channels, width=int(p["preview_tile_width"])))
             if k % every == 0:
                 tiles.append(thumbnail(channels, width=int(p["contact_tile_width"])))
     except ValueError as exc:
@@ -362,6 +386,9 @@ def run_item(ctx: Any) -> dict[str, Any]:
     except RuntimeError as exc:      # no EGL display / context, shader or driver failure
         raise StageError("render", ctx.item, f"GL rendering failed: {exc}") from exc
     (out / "contact.png").write_bytes(encode_png(contact_sheet(tiles, columns=int(p["contact_columns"]))))
+    preview_columns = max(1, min(int(p["preview_columns"]), len(previews)))
+    (out / "preview.jpg").write_bytes(encode_jpeg(
+        contact_sheet(previews, columns=preview_columns, gap=0), quality=int(p["preview_quality"])))
     gl = gl_render.context_info()
     summary = {
         "sentence": sentence,
@@ -375,6 +402,11 @@ def run_item(ctx: Any) -> dict[str, Any]:
         "n_frames": len(displacements),
         "frames": names,
         "contact_every": every,
+        # preview.jpg: frame i of the rendered frames (at fps / stride) is the tile in row
+        # i // columns, column i % columns
+        "preview": {"file": "preview.jpg", "count": len(previews), "columns": preview_columns,
+                    "tile_width": int(previews[0].shape[1]), "tile_height": int(previews[0].shape[0]),
+                    "fps": fps / stride},
         "bytes": int(sum(sizes)),
         "camera": {"view": camera.view.tolist(), "projection": camera.projection.tolist()},
         "gl_renderer": gl["renderer"],

@@ -20,7 +20,6 @@ Shapes: ``table (K, F)`` float, the displacement magnitudes of one take as in ``
 
 from __future__ import annotations
 
-import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -105,18 +104,21 @@ def data_file_name(character: str) -> str:
 
 
 def find_media(
-    output_dir: str | Path, character: str, sentence: str, *, take: str | None = None
+    output_dir: str | Path, character: str, sentence: str, *, take: str | None = None,
+    preview: Mapping[str, Any] | None = None,
 ) -> dict[str, Any]:
     """Published renders, audio and files of one take, as paths relative to the output folder.
 
-    Looks for ``<character>/renders/<sentence>.contact.png``, PNG and EXR frames under
+    Looks for ``<character>/renders/<sentence>.contact.png``, the EXR frames under
     ``<character>/renders/<sentence>/``, ``<character>/usd/sentences/<sentence>.wav``, and
     under ``files`` (label -> path) the displacement CSV, the USD stage and the capture take's
-    alignment and cleaning reports where they are published.
+    alignment and cleaning reports where they are published. ``preview`` is the render stage's
+    ``render.json`` ``preview`` entry (frame count, columns, tile size, fps); with it, and
+    ``<character>/renders/<sentence>.preview.jpg`` published, ``preview`` is that plus ``src``.
     """
     root = Path(output_dir)
-    out: dict[str, Any] = {"contact_sheet": None, "audio": None, "frames": [], "exr_dir": None,
-                           "n_exr": 0, "files": {}}
+    out: dict[str, Any] = {"contact_sheet": None, "audio": None, "preview": None,
+                           "exr_dir": None, "n_exr": 0, "files": {}}
     candidates = {
         "displacement table (CSV)": f"{character}/stats/{sentence}.displacement.csv",
         "USD stage": f"{character}/usd/sentences/{sentence}.usda",
@@ -131,13 +133,15 @@ def find_media(
     audio = f"{character}/usd/sentences/{sentence}.wav"
     if (root / audio).is_file():
         out["audio"] = audio
+    sprite = f"{character}/renders/{sentence}.preview.jpg"
+    if preview and (root / sprite).is_file():
+        out["preview"] = {"src": sprite, **{k: preview[k] for k in (
+            "count", "columns", "tile_width", "tile_height", "fps")}}
     frames_dir = root / character / "renders" / sentence
     if frames_dir.is_dir():
-        rel = f"{character}/renders/{sentence}"
-        out["frames"] = [f"{rel}/{p.name}" for p in sorted(frames_dir.glob("*.png"))]
-        n_exr = len(list(frames_dir.glob("*.exr")))
+        n_exr = sum(1 for _ in frames_dir.glob("*.exr"))
         if n_exr:
-            out["exr_dir"], out["n_exr"] = rel + "/", n_exr
+            out["exr_dir"], out["n_exr"] = f"{character}/renders/{sentence}/", n_exr
     return out
 
 
@@ -146,23 +150,28 @@ def _dl(items: Sequence[tuple[str, str]], css_id: str) -> str:
         f"<dt>{attr(k)}</dt><dd>{attr(v)}</dd>" for k, v in items) + "</dl>"
 
 
-def _media_section(media: Mapping[str, Any], fps: float | None, up: str) -> str:
-    contact, audio, frames = media.get("contact_sheet"), media.get("audio"), media.get("frames")
+def _media_section(media: Mapping[str, Any], up: str) -> str:
+    contact, audio, preview = media.get("contact_sheet"), media.get("audio"), media.get("preview")
     parts = ['<section id="preview"><h2>Preview</h2>']
-    if not (contact or audio or frames or media.get("exr_dir")):
+    if not (contact or audio or preview or media.get("exr_dir")):
         parts.append('<p class="muted">No renders or audio published for this take yet.</p>'
                      "</section>")
         return "\n".join(parts)
     parts.append('<div class="media">')
     audio_el = (f'<audio controls="controls" preload="metadata" src="{attr(up + audio)}">'
                 "</audio>") if audio else ""
-    if frames:
-        frame_urls = json.dumps([up + f for f in frames])
+    if preview:
+        # Every rendered frame is a tile of preview.jpg; dashboard.js shows one tile at a time,
+        # following the audio. Without the script the first frame shows.
+        tw, th = int(preview["tile_width"]), int(preview["tile_height"])
+        data = " ".join(f'data-{k.replace("_", "-")}="{attr(fmt(preview[k], digits=6))}"'
+                        for k in ("count", "columns", "tile_width", "tile_height", "fps"))
         parts.append(
-            f'<figure class="frame-player" data-fps="{attr(fmt(fps or 30.0, digits=6))}" '
-            f'data-frames="{attr(frame_urls)}"><img class="frame" alt="rendered frame" '
-            f'src="{attr(up + frames[0])}"/><figcaption><button class="play" type="button" '
-            f'hidden="hidden">play</button> {len(frames)} frames {audio_el}</figcaption></figure>'
+            f'<figure class="frame-player" {data}><div class="sprite" style="width:{tw}px;'
+            f'height:{th}px"><img class="frame" alt="rendered frames" src="{attr(up + preview["src"])}"'
+            f'/></div><figcaption><button class="play" type="button" hidden="hidden">play</button> '
+            f'{int(preview["count"])} frames at {attr(fmt(preview["fps"]))} fps {audio_el}'
+            "</figcaption></figure>"
         )
         audio_el = ""
     if contact:
@@ -224,7 +233,7 @@ def take_page_html(t: TakeView, *, text: str | None = None) -> str:
         ("RBF condition number", fmt(rbf.get("condition_number"))),
         ("RBF ill-conditioned", fmt(rbf.get("ill_conditioned"))),
     ], "cleaning-sync"))
-    body.append(_media_section(t.media, finite_or_none(s.get("fps")), "../../"))
+    body.append(_media_section(t.media, "../../"))
     files = t.media.get("files") or {}
     if files:
         body.append('<p id="files">Published files: ' + ", ".join(
@@ -286,9 +295,16 @@ def take_page_html(t: TakeView, *, text: str | None = None) -> str:
     )
 
 
-def load_take(folder: Path, output_dir: Path) -> TakeView:
+def load_take(folder: Path, output_dir: Path, *, render: Path | None = None) -> TakeView:
     """The :class:`TakeView` of a stats item's artifact folder, with the media published under
-    ``output_dir``. Raises InputError naming the file that cannot be read."""
+    ``output_dir`` (``render``: the render item's artifact folder, for the preview's geometry).
+    Raises InputError naming the file that cannot be read."""
+    preview = None
+    if render is not None:
+        try:
+            preview = load_json(Path(render) / "render.json").get("preview")
+        except (OSError, ValueError) as exc:
+            raise InputError(Path(render) / "render.json", f"cannot read: {exc}") from exc
     stats_path, csv_path = folder / "stats.json", folder / "displacement.csv"
     try:
         stats = load_json(stats_path)
@@ -304,17 +320,20 @@ def load_take(folder: Path, output_dir: Path) -> TakeView:
     return TakeView(sentence=str(sentence), character=str(character), stats=stats,
                     feature_names=names, table=tab,
                     media=find_media(output_dir, str(character), str(sentence),
-                                     take=stats.get("take")))
+                                     take=stats.get("take"), preview=preview))
 
 
 def run_item(ctx: Any) -> dict:
     """Write ``page.html`` for the item's take from its stats item and the published media."""
     if ctx.output_dir is None:
         raise InputError("ctx.output_dir", "no output folder to find the published media in")
-    take = load_take(Path(ctx.inputs["stats"]), Path(ctx.output_dir))
+    render = ctx.inputs.get("renders")
+    take = load_take(Path(ctx.inputs["stats"]), Path(ctx.output_dir),
+                     render=Path(render) if render is not None else None)
     text = (ctx.sentence or {}).get("text")
     html = take_page_html(take, text=str(text) if text else None)
     (Path(ctx.out_dir) / "page.html").write_text(html, encoding="utf-8")
     media = take.media
-    return {"frames": len(media.get("frames") or []), "audio": bool(media.get("audio")),
+    return {"preview_frames": int((media.get("preview") or {}).get("count") or 0),
+            "audio": bool(media.get("audio")),
             "contact_sheet": bool(media.get("contact_sheet"))}

@@ -25,7 +25,7 @@ from pipeline.errors import InputError
 from pipeline.executor import publish_item
 from pipeline.item import ItemContext
 from pipeline.manifests import load_stages
-from stages import dashboard, qa, stats, take_page
+from stages import dashboard, qa, render, stats, take_page
 
 NS = {"h": "http://www.w3.org/1999/xhtml", "s": "http://www.w3.org/2000/svg"}
 CHARACTERS = ("tortoise", "serpent")
@@ -107,11 +107,19 @@ def _publish_media(out: Path) -> None:
     sheet[:, :, 0] = np.linspace(0, 255, 120, dtype=np.uint8)[None, :]
     sheet[10:50, 20:100, 1] = 200
     write_png(renders / f"{sentence}.contact.png", sheet)
+    tiles = []
     for i in range(3):
         frame = np.full((40, 40, 3), 40 * i, dtype=np.uint8)
         frame[10:30, 10:30, 2] = 255
-        write_png(renders / sentence / f"frame.{i:04d}.png", frame)
+        tiles.append(frame)
+        (renders / sentence).mkdir(parents=True, exist_ok=True)
         (renders / sentence / f"frame.{i:04d}.exr").write_bytes(b"not read by the dashboard")
+    # The render stage's preview: the 3 frames in rows of 2, and its geometry in render.json.
+    (renders / f"{sentence}.preview.jpg").write_bytes(
+        render.encode_jpeg(render.contact_sheet(tiles, columns=2, gap=0)))
+    save_json(out.parent / "artifacts" / "render" / "render.json", {"preview": {
+        "file": "preview.jpg", "count": 3, "columns": 2, "tile_width": 40, "tile_height": 40,
+        "fps": 30.0}})
     (out / character / "stats").mkdir(parents=True)
     (out / character / "stats" / f"{sentence}.displacement.csv").write_text("feature_point,0\n")
     (out / "takes").mkdir()
@@ -170,7 +178,9 @@ def build_take_pages(root: Path, inputs: dict, *, name: str = "pages") -> list[P
         partition = {"character": character, "sentence": sentence}
         take_page.run_item(ItemContext(
             item=f"take_page/{character}/{sentence}", stage="take_page", partition=partition,
-            params={}, inputs={"stats": folder, "renders": None, "usd": None}, out_dir=art,
+            params={}, inputs={"stats": folder, "usd": None, "renders": (
+                root / "artifacts" / "render" if (sentence, character) == WITH_MEDIA else None)},
+            out_dir=art,
             sentence=texts[sentence], output_dir=inputs["out"]))
         assert [p.name for p in art.iterdir()] == list(spec.outputs)
         publish_item({"artifact": str(art), "output_dir": str(inputs["out"]),
@@ -416,8 +426,12 @@ def test_media_shown_only_where_published(site):
     sheet = root.find(".//h:img[@class='contact-sheet']", NS)
     assert sheet.get("src") == f"../../{character}/renders/{sentence}.contact.png"
     player = root.find(".//h:figure[@class='frame-player']", NS)
-    assert len(__import__("json").loads(player.get("data-frames"))) == 3
-    assert player.get("data-fps") == "30"
+    assert {k: player.get(f"data-{k}") for k in ("count", "columns", "tile-width", "tile-height",
+                                                  "fps")} == {"count": "3", "columns": "2",
+                                                              "tile-width": "40",
+                                                              "tile-height": "40", "fps": "30"}
+    assert player.find(".//h:img[@class='frame']", NS).get("src") == \
+        f"../../{character}/renders/{sentence}.preview.jpg"
     exr = root.find(".//h:a[@class='exr']", NS)
     assert exr.get("href") == f"../../{character}/renders/{sentence}/" and "3 EXR" in _text(exr)
     files = {_text(a): a.get("href") for a in root.findall(".//h:p[@id='files']/h:a", NS)}

@@ -164,14 +164,17 @@ def _check_dashboard(driver, index_url: str, base: str, out_dir: Path, shot: Pat
     widths = driver.execute_script(
         "return [document.querySelector('img.contact-sheet').naturalWidth,"
         " document.querySelector('img.frame').naturalWidth]")
-    assert widths == [120, 40]
+    assert widths == [120, 80]          # the preview: 3 frames of 40 px in rows of 2
+    window = driver.find_element(By.CSS_SELECTOR, ".frame-player .sprite")
+    assert window.size == {"width": 42, "height": 42}   # one 40 px frame and its border
     # The player's button plays the audio and the frames follow it to the last one (3 frames
-    # at 30 fps). Playing, not seeking: python's http.server answers no Range requests.
+    # at 30 fps): the third tile, first column of the second row. Playing, not seeking:
+    # python's http.server answers no Range requests.
     driver.find_element(By.CSS_SELECTOR, ".frame-player button.play").click()
     WebDriverWait(driver, 10).until(lambda d: d.execute_script(
         "return document.querySelector('img.frame').dataset.shown") == "2")
-    assert driver.find_element(By.CSS_SELECTOR, "img.frame").get_attribute(
-        "src").endswith("frame.0002.png")
+    assert driver.execute_script("const s = document.querySelector('img.frame').style; "
+                                 "return [s.left, s.top]") == ["0px", "-40px"]
     # The findings and the trend across runs, drawn from data/<character>.js by dashboard.js.
     assert driver.find_elements(By.CSS_SELECTOR, "#take-findings .live") == []
     assert driver.find_element(By.CSS_SELECTOR, "#take-findings p").text == "No findings in run run-2."

@@ -6,6 +6,7 @@ Small icospheres at 64x64 on the headless EGL context (llvmpipe here).
 from __future__ import annotations
 
 import zlib
+import json
 from pathlib import Path
 
 import numpy as np
@@ -249,7 +250,7 @@ def test_run_item_writes_frames_contact_sheet_and_is_byte_identical(tmp_path):
     names = sorted(p.name for p in (tmp_path / "a" / "frames").iterdir())
     assert names == [f"S0007.{i:04d}.exr" for i in range(6)]
     assert a["n_rendered"] == 6 and a["compression"] == "ZIP"
-    for rel in [*(f"frames/{n}" for n in names), "contact.png", "render.json"]:
+    for rel in [*(f"frames/{n}" for n in names), "contact.png", "preview.jpg", "render.json"]:
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
     channels, header = exr_io.read_exr(tmp_path / "a" / "frames" / names[3])
     assert set(channels) == set(gl_render.CHANNELS)
@@ -326,3 +327,27 @@ def test_run_item_rejects_an_unknown_compression(tmp_path):
 def test_context_is_made_once_per_process():
     assert gl_render.get_context() is gl_render.get_context()
     assert "renderer" in gl_render.context_info()
+
+
+def test_run_item_preview_holds_every_rendered_frame_in_order(tmp_path):
+    """preview.jpg (decoded by OpenImageIO) has the beauty of rendered frame i as tile i, in rows
+    of ``preview_columns``, as render.json says; the dashboard plays it with the audio."""
+    oiio = pytest.importorskip("OpenImageIO")
+    inputs = _inputs(tmp_path, n_frames=7)
+    render.run_item(_ctx(inputs, tmp_path / "a", stride=2, preview_columns=3,
+                         preview_tile_width=W // 2))
+    meta = json.loads((tmp_path / "a" / "render.json").read_text())["preview"]
+    assert meta == {"file": "preview.jpg", "count": 4, "columns": 3, "tile_width": W // 2,
+                    "tile_height": H // 2, "fps": 12.5}
+    sheet = oiio.ImageBuf(str(tmp_path / "a" / "preview.jpg")).get_pixels(oiio.UINT8)
+    assert sheet.shape == (2 * (H // 2), 3 * (W // 2), 3)
+    for i, f in enumerate((0, 2, 4, 6)):
+        channels, _ = exr_io.read_exr(tmp_path / "a" / "frames" / f"S0007.{f:04d}.exr")
+        want = render.thumbnail(channels, width=W // 2).astype(np.float64)
+        r, c = divmod(i, 3)
+        tile = sheet[r * (H // 2):(r + 1) * (H // 2), c * (W // 2):(c + 1) * (W // 2)]
+        assert np.abs(tile - want).mean() < 3.0       # JPEG at quality 85
+    # The frames differ (the jaw drops, the head moves), so the order is checked too.
+    first = sheet[:H // 2, :W // 2].astype(np.float64)
+    last = sheet[H // 2:, :W // 2].astype(np.float64)
+    assert np.abs(first - last).mean() > 3.0

@@ -43,20 +43,26 @@ function initTables() {
 }
 
 function initPlayers() {
+  // preview.jpg holds every rendered frame as a tile (data-columns per row): show the tile of
+  // the audio's current time, or of the elapsed time when there is no audio.
   document.querySelectorAll(".frame-player").forEach(player => {
-    const frames = JSON.parse(player.dataset.frames || "[]");
-    const fps = parseFloat(player.dataset.fps) || 30;
+    const count = parseInt(player.dataset.count, 10) || 0;
+    const columns = parseInt(player.dataset.columns, 10) || 1;
+    const tw = parseFloat(player.dataset.tileWidth), th = parseFloat(player.dataset.tileHeight);
+    const fps = parseFloat(player.dataset.fps) || 25;
     const img = player.querySelector("img.frame");
     const audio = player.querySelector("audio");
     const button = player.querySelector("button.play");
-    if (!frames.length || !img) return;
+    if (!count || !img) return;
     const show = t => {
-      const i = Math.min(frames.length - 1, Math.max(0, Math.floor(t * fps)));
+      const i = Math.min(count - 1, Math.max(0, Math.floor(t * fps)));
       if (img.dataset.shown !== String(i)) {
-        img.src = frames[i];
+        img.style.left = `${-(i % columns) * tw}px`;
+        img.style.top = `${-Math.floor(i / columns) * th}px`;
         img.dataset.shown = String(i);
       }
     };
+    show(0);
     let start = null, running = false;
     const tick = now => {
       if (!running) return;
@@ -67,7 +73,7 @@ function initPlayers() {
         if (start === null) start = now;
         const t = (now - start) / 1000;
         show(t);
-        if (t * fps >= frames.length) { running = false; return; }
+        if (t * fps >= count) { running = false; return; }
       }
       requestAnimationFrame(tick);
     };
