@@ -356,8 +356,8 @@ def sparkline(values: Sequence[float], *, titles: Sequence[str] | None = None,
 
     text = ", ".join(fmt(x) for x in v)
     out = [f'<svg xmlns="http://www.w3.org/2000/svg" class="sparkline" width="{width}" '
-           f'height="{height}" viewBox="0 0 {width} {height}" role="img" '
-           f'aria-label="{attr(text)}"><title>{attr(text)}</title>']
+           f'height="{height}" viewBox="0 0 {width} {height}" role="img">'
+           f"<title>{attr(text)}</title>"]     # the title is the accessible name too
     pts = [f"{px(i):.2f},{py(y):.2f}" for i, y in enumerate(v) if math.isfinite(y)]
     if len(pts) > 1:
         out.append(f'<polyline fill="none" points="{" ".join(pts)}"/>')

@@ -60,6 +60,10 @@ ASSETS_DIR = Path(__file__).resolve().parents[1] / "pipeline" / "dashboard_asset
 DATA_PREFIX = "window.QA_DATA = "   # data/<character>.js is this, one JSON object, then ";"
 _SEVERITY_ORDER = {"error": 0, "warning": 1, "info": 2}
 _MAX_TREND_LABELS = 8
+_INDEX_FIGURES = ("sentence", "character", "take", "units", "n_frames", "std", "mean", "max")
+_INDEX_GROUPS = {"alignment": ("confidence", "offset_ms"), "cleaning": ("filled_share",),
+                 "ratio": ("std",)}
+_SPARKLINE_RUNS = 20        # the index table's sparkline: this many latest runs
 _MAX_TREND_TAKES = 40       # more takes than this: the index trend draws quartiles, not every take
 _MAX_TREND_MARKERS = 2000   # a marker per point up to this many points
 
@@ -265,7 +269,8 @@ def _character_section(character: str, takes: Sequence[TakeStats],
         al, cl, ra = s.get("alignment") or {}, s.get("cleaning") or {}, s.get("ratio") or {}
         found = by_take.get((t.sentence, t.character), [])
         past = [(r["run_id"], v) for r, v in zip(
-            runs, history.get((t.sentence, t.character)) or [], strict=False) if v is not None]
+            runs, history.get((t.sentence, t.character)) or [], strict=False)
+            if v is not None][-_SPARKLINE_RUNS:]
         spark = sparkline([v for _, v in past], titles=[f"{rid}: {fmt(v)}" for rid, v in past]) \
             if past else ""
         figures = [s.get("n_frames"), s.get("std"), s.get("mean"), s.get("max"), ra.get("std"),
@@ -397,7 +402,12 @@ def _load_stats(folder: Path) -> TakeStats:
     sentence, character = stats.get("sentence"), stats.get("character")
     if not sentence or not character:
         raise InputError(path, "no sentence or character")
-    return TakeStats(sentence=str(sentence), character=str(character), stats=stats)
+    # Only what the index shows: the per-feature-point figures of 9174 takes would be most of
+    # this item's memory.
+    kept = {k: stats.get(k) for k in _INDEX_FIGURES}
+    for group, names in _INDEX_GROUPS.items():
+        kept[group] = {n: (stats.get(group) or {}).get(n) for n in names}
+    return TakeStats(sentence=str(sentence), character=str(character), stats=kept)
 
 
 def run_item(ctx: Any) -> dict:

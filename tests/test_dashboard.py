@@ -608,3 +608,16 @@ def test_index_trend_of_many_takes_draws_quartiles_and_the_flagged_takes():
                                     runs=runs, history=history)
     assert data["takes"]["S0007"]["std"] == history[("S0007", "ape")]
     assert [f["check"] for f in data["takes"]["S0007"]["findings"]] == ["std_outlier"]
+
+
+def test_index_sparkline_shows_the_last_20_runs():
+    runs = [{"run_id": f"r{i:02d}", "started_at": None} for i in range(25)]
+    values = [1.0 + 0.01 * i for i in range(25)]
+    take = dashboard.TakeStats(sentence="S0001", character="ape",
+                               stats={"std": values[-1], "sentence": "S0001", "character": "ape"})
+    index = ET.fromstring(dashboard.build_site([take], run={"run_id": "r24"}, runs=runs,
+                                               history={("S0001", "ape"): values})["index.html"])
+    spark = index.find(".//h:table[@class='takes']//s:svg[@class='sparkline']", NS)
+    assert _points(spark.find("s:polyline", NS)).shape == (20, 2)
+    assert spark.find("s:title", NS).text == ", ".join(dh.fmt(v) for v in values[-20:])
+    assert spark.find("s:circle/s:title", NS).text == f"r24: {dh.fmt(values[-1])}"

@@ -5,8 +5,8 @@ Small icospheres at 64x64 on the headless EGL context (llvmpipe here).
 
 from __future__ import annotations
 
-import zlib
 import json
+import zlib
 from pathlib import Path
 
 import numpy as np

@@ -1,8 +1,8 @@
 name: render
-version: 1
+version: 2
 implementation: stages.render
 partition: sentence_character
-description: multi-pass EXR frames (beauty, distance Z, camera-space normals, motion vectors, object id) rendered headless with moderngl/EGL, and a contact sheet
+description: multi-pass EXR frames (beauty, distance Z, camera-space normals, motion vectors, object id) rendered headless with moderngl/EGL, a contact sheet and a preview of every frame for the dashboard
 inputs:
   rig: {stage: rig}
   retarget: {stage: retarget}
@@ -16,7 +16,11 @@ parameters:
   contact_tiles: 16       # at most this many frames on the contact sheet (every n-th)
   contact_columns: 4
   contact_tile_width: 128
-outputs: ["frames/*.exr", contact.png, render.json]
+  preview_tile_width: 128 # preview.jpg: every rendered frame, about this wide, played by the dashboard
+  preview_columns: 10
+  preview_quality: 85     # JPEG quality
+outputs: ["frames/*.exr", contact.png, preview.jpg, render.json]
 publish:
   "frames/*.exr": "{character}/renders/{sentence}/"
   contact.png: "{character}/renders/{sentence}.contact.png"
+  preview.jpg: "{character}/renders/{sentence}.preview.jpg"
