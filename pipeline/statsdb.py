@@ -5,8 +5,14 @@ Tables (schema version in ``PRAGMA user_version``, see :data:`SCHEMA_VERSION`):
 - ``runs``: one row per run (``run_id`` primary key, ``started_at``, ``command``,
   ``manifest_digest``, ``code_version``, ``written_at``, ``n_takes``);
 - ``take_stats``: one row per (``run_id``, ``sentence``, ``character``) with the displacement,
-  actor, ratio, cleaning, alignment and RBF figures (columns in :data:`TAKE_COLUMNS`) and a
-  ``details`` JSON text (per feature point and per region);
+  actor, ratio, cleaning, alignment and RBF figures (columns in :data:`TAKE_COLUMNS`) and
+  ``details_digest``, the key of its details in ``take_details`` (its own ``details`` column is
+  NULL since version 3);
+- ``take_details`` (since version 3): ``digest`` -> ``details`` JSON text (per feature point and
+  per region). A nightly run whose takes did not change adds no details, only the small rows:
+  for 1529 sentences x 6 characters the details were 75 MB a night;
+- ``take_stats_full`` (a view, since version 3): ``take_stats`` with its ``details`` JSON, as the
+  table was up to version 2;
 - ``qa_flags`` (since version 2): one row per QA finding.
 
 Writes: :func:`append_run` writes one run in a single ``BEGIN IMMEDIATE`` ... ``COMMIT``
@@ -21,9 +27,10 @@ applies the missing ones in one transaction and refuses a file newer than this c
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sqlite3
-from collections.abc import Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -67,9 +74,25 @@ TAKE_COLUMNS: dict[str, str] = {
 }
 _V1_COLUMNS = [c for c in TAKE_COLUMNS if c != "missing_share"]
 
-_MIGRATIONS: list[str] = [
+def _move_details(conn: sqlite3.Connection) -> None:
+    """2 -> 3: move each row's details JSON into take_details, once per distinct content."""
+    rows = conn.execute("SELECT rowid, details FROM take_stats WHERE details IS NOT NULL").fetchall()
+    for rowid, details in rows:
+        digest = _digest(details)
+        conn.execute("INSERT OR IGNORE INTO take_details (digest, details) VALUES (?, ?)",
+                     (digest, details))
+        conn.execute("UPDATE take_stats SET details_digest = ?, details = NULL WHERE rowid = ?",
+                     (digest, rowid))
+
+
+def _digest(details: str) -> str:
+    return hashlib.sha256(details.encode("utf-8")).hexdigest()[:32]
+
+
+# Version v -> v + 1 is _MIGRATIONS[v]: SQL scripts and Python steps, in order, in one transaction.
+_MIGRATIONS: list[list[str | Callable[[sqlite3.Connection], None]]] = [
     # 0 -> 1: runs and take_stats.
-    """
+    ["""
     CREATE TABLE runs (
         run_id TEXT PRIMARY KEY,
         started_at TEXT,
@@ -90,9 +113,9 @@ _MIGRATIONS: list[str] = [
         PRIMARY KEY (run_id, sentence, character)
     );
     CREATE INDEX take_stats_lookup ON take_stats (sentence, character, input_digest);
-    """,
+    """],
     # 1 -> 2: QA findings, and the sentence's share of missing samples.
-    """
+    ["""
     ALTER TABLE take_stats ADD COLUMN missing_share REAL;
     CREATE TABLE qa_flags (
         run_id TEXT NOT NULL REFERENCES runs(run_id) ON DELETE CASCADE,
@@ -105,7 +128,18 @@ _MIGRATIONS: list[str] = [
         limit_value REAL
     );
     CREATE INDEX qa_flags_run ON qa_flags (run_id, check_name);
-    """,
+    """],
+    # 2 -> 3: details stored once per distinct content, and the view with them joined back.
+    ["""
+    CREATE TABLE take_details (digest TEXT PRIMARY KEY, details TEXT NOT NULL);
+    ALTER TABLE take_stats ADD COLUMN details_digest TEXT;
+    CREATE VIEW take_stats_full AS SELECT t.run_id, t.sentence, t.character,
+    """
+    + "".join(f"    t.{c},\n" for c in TAKE_COLUMNS)
+    + """
+        COALESCE(d.details, t.details) AS details
+        FROM take_stats t LEFT JOIN take_details d ON d.digest = t.details_digest;
+    """, _move_details],
 ]
 SCHEMA_VERSION = len(_MIGRATIONS)
 _RUN_COLUMNS = ("run_id", "started_at", "command", "manifest_digest", "code_version", "n_takes")
@@ -149,9 +183,13 @@ def _migrate(conn: sqlite3.Connection, path: Path, target_version: int) -> None:
                 f"{path}: schema version {version} is newer than this code's {target_version}"
             )
         for v in range(version, target_version):
-            for statement in _MIGRATIONS[v].split(";"):
-                if statement.strip():
-                    conn.execute(statement)
+            for step in _MIGRATIONS[v]:
+                if callable(step):
+                    step(conn)
+                    continue
+                for statement in step.split(";"):
+                    if statement.strip():
+                        conn.execute(statement)
         conn.execute(f"PRAGMA user_version = {int(target_version)}")
         conn.execute("COMMIT")
     except BaseException:
@@ -197,11 +235,16 @@ def append_run(
                 f"VALUES ({', '.join('?' * len(_RUN_COLUMNS))})",
                 [run_values[c] for c in _RUN_COLUMNS],
             )
-            columns = ["run_id", "sentence", "character", *TAKE_COLUMNS, "details"]
+            columns = ["run_id", "sentence", "character", *TAKE_COLUMNS, "details_digest"]
             sql = (f"INSERT INTO take_stats ({', '.join(columns)}) "
                    f"VALUES ({', '.join('?' * len(columns))})")
+            details_sql = "INSERT OR IGNORE INTO take_details (digest, details) VALUES (?, ?)"
             for row in rows:
-                conn.execute(sql, _take_values(run_id, row))
+                values = _take_values(run_id, row)
+                details = values[-1]
+                values[-1] = _digest(details)
+                conn.execute(details_sql, (values[-1], details))
+                conn.execute(sql, values)
             flag_sql = (f"INSERT INTO qa_flags (run_id, {', '.join(_FLAG_COLUMNS)}) "
                         f"VALUES ({', '.join('?' * (len(_FLAG_COLUMNS) + 1))})")
             for flag in flags:
@@ -265,11 +308,11 @@ def read_take_stats(path: str | Path, run_id: str | None = None) -> list[dict[st
     conn = connect(path)
     try:
         if run_id is None:
-            cur = conn.execute("SELECT * FROM take_stats ORDER BY run_id, sentence, character")
+            cur = conn.execute("SELECT * FROM take_stats_full ORDER BY run_id, sentence, character")
         else:
             cur = conn.execute(
-                "SELECT * FROM take_stats WHERE run_id = ? ORDER BY sentence, character", (run_id,)
-            )
+                "SELECT * FROM take_stats_full WHERE run_id = ? ORDER BY sentence, character",
+                (run_id,))
         return [_row_dict(r) for r in cur.fetchall()]
     finally:
         conn.close()
@@ -312,7 +355,7 @@ def previous_row(
     """The latest earlier row of (sentence, character) with the same input digest, or None."""
     row = conn.execute(
         """
-        SELECT t.* FROM take_stats t JOIN runs r ON r.run_id = t.run_id
+        SELECT t.* FROM take_stats_full t JOIN runs r ON r.run_id = t.run_id
         WHERE t.sentence = ? AND t.character = ? AND t.input_digest = ? AND t.run_id IS NOT ?
         ORDER BY r.started_at DESC, r.rowid DESC LIMIT 1
         """,

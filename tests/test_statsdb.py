@@ -52,7 +52,7 @@ def test_schema_version_and_wal(tmp_path):
     db = tmp_path / "stats.sqlite"
     statsdb.connect(db).close()
     conn = sqlite3.connect(db)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == statsdb.SCHEMA_VERSION == 2
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == statsdb.SCHEMA_VERSION == 3
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     conn.close()
 
@@ -71,7 +71,7 @@ def test_migration_from_version_1_keeps_rows(tmp_path):
                        [{"check": "sync_confidence", "severity": "warning", "message": "low",
                          "sentence": "S1", "character": "tortoise", "value": 0.2, "limit": 0.5}])
     conn = sqlite3.connect(db)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 2
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 3
     conn.close()
     old = statsdb.read_take_stats(db, "old")
     assert old[0]["std"] == 0.5 and old[0]["missing_share"] is None
@@ -163,3 +163,39 @@ def test_read_figure_reads_one_column_of_the_chosen_runs(tmp_path):
     assert [r["std"] for r in statsdb.read_figure(db, "std", run_ids=["r2"])] == [0.04]
     with pytest.raises(ValueError, match="take_stats columns"):
         statsdb.read_figure(db, "std; DROP TABLE runs")
+
+
+def test_migration_from_version_2_moves_details_once_per_content(tmp_path):
+    db = tmp_path / "stats.sqlite"
+    conn = statsdb.connect(db, target_version=2)
+    conn.execute("INSERT INTO runs (run_id, started_at) VALUES ('a', '2026-01-01'), "
+                 "('b', '2026-01-02')")
+    same = '{"per_region": {"lips": {"std": 0.5}}}'
+    for run, sentence, details in (("a", "S1", same), ("b", "S1", same),
+                                   ("b", "S2", '{"per_region": {}}'), ("b", "S3", None)):
+        conn.execute("INSERT INTO take_stats (run_id, sentence, character, std, details) "
+                     "VALUES (?, ?, 'ape', 0.5, ?)", (run, sentence, details))
+    conn.close()
+    rows = {(r["run_id"], r["sentence"]): r["details"] for r in statsdb.read_take_stats(db)}
+    assert rows == {("a", "S1"): {"per_region": {"lips": {"std": 0.5}}},
+                    ("b", "S1"): {"per_region": {"lips": {"std": 0.5}}},
+                    ("b", "S2"): {"per_region": {}}, ("b", "S3"): None}
+    conn = sqlite3.connect(db)
+    assert conn.execute("SELECT count(*) FROM take_details").fetchone()[0] == 2
+    assert conn.execute("SELECT count(*) FROM take_stats WHERE details IS NOT NULL").fetchone()[0] == 0
+    conn.close()
+
+
+def test_unchanged_takes_add_no_details(tmp_path):
+    """A no-change nightly appends only the small rows: each distinct details text is kept once."""
+    db = tmp_path / "stats.sqlite"
+    for i in range(3):
+        statsdb.append_run(db, _run(f"r{i}", f"2026-01-0{i + 1}"), [_row("S1"), _row("S2", std=0.05)])
+    statsdb.append_run(db, _run("r3", "2026-01-04"), [_row("S1", std=0.07), _row("S2", std=0.05)])
+    conn = sqlite3.connect(db)
+    assert conn.execute("SELECT count(*) FROM take_details").fetchone()[0] == 3
+    assert conn.execute("SELECT count(*) FROM take_stats").fetchone()[0] == 8
+    conn.close()
+    latest = statsdb.read_take_stats(db, "r3")
+    assert [r["details"] for r in latest] == [{"per_region": {"lips": {"std": 0.07}}},
+                                              {"per_region": {"lips": {"std": 0.05}}}]
