@@ -51,6 +51,7 @@ class StageSpec:
     cache: bool
     file: Path
     description: str = ""
+    resources: dict[str, float] = field(default_factory=dict)   # dask worker resources per item
 
     def upstream(self) -> list[str]:
         return [spec["stage"] for spec in self.inputs.values() if "stage" in spec]
@@ -149,6 +150,7 @@ def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
             cache=doc.get("cache", True),
             file=file,
             description=doc.get("description", ""),
+            resources=dict(doc.get("resources") or {}),
         )
     for spec in specs.values():
         for name, source in spec.inputs.items():

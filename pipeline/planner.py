@@ -49,6 +49,7 @@ class Item:
     output_dir: str
     context: dict[str, Any]
     cache: bool = True
+    resources: dict[str, float] = field(default_factory=dict)   # dask worker resources it holds
     reason: str = ""                # why it must run; "" when cached
     cached: bool = False
     plan_error: dict[str, Any] | None = None
@@ -368,7 +369,7 @@ def make_plan(
                 partition_kind=spec.partition, partition=part, params=params, inputs=inputs,
                 upstream=list(dict.fromkeys(upstream)), key=key, parts=parts, artifact=str(artifact),
                 outputs=list(spec.outputs), publish=spec.publish, output_dir=str(corpus.output_dir),
-                context=context, cache=spec.cache, plan_error=plan_error,
+                context=context, cache=spec.cache, resources=dict(spec.resources), plan_error=plan_error,
             )
             if sources:
                 context["source_digests"] = sources_of[pid] = sources

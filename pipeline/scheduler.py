@@ -10,12 +10,16 @@ Schedulers:
 - ``local`` (default): a ``LocalCluster`` with one process per core and one thread each;
 - ``sync``: in-process, no dask;
 - ``tcp://host:8786``: an existing dask scheduler (its workers must see the same files).
+
+A stage's ``resources`` (``render: {render: 1}``) become dask worker resources on a cluster whose
+workers offer them, so renders go to the workers started with ``--resources render=1``.
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import sys
 from collections.abc import Callable, Iterable
 from typing import Any
 
@@ -23,7 +27,7 @@ from pipeline.executor import execute_item, required_upstream
 from pipeline.manifests import PROJECT_ROOT
 from pipeline.planner import Item
 
-__all__ = ["EVENT_TOPIC", "run_items"]
+__all__ = ["EVENT_TOPIC", "run_items", "worker_resources"]
 
 EVENT_TOPIC = "talkinghead-pipeline"
 
@@ -70,8 +74,28 @@ def _run_sync(items: list[Item], known: dict[str, dict[str, Any]], on_result: On
         on_result(result)
 
 
+def worker_resources(items: list[Item], offered: set[str]) -> tuple[dict[str, dict[str, float]], list[str]]:
+    """The dask resources each stage's items are submitted with, and warnings.
+
+    A stage's ``resources`` (its manifest) are used when the cluster's workers offer every one
+    of them; otherwise its items run on any worker (and a warning says so) rather than waiting
+    for a worker that may never come.
+    """
+    by_stage: dict[str, dict[str, float]] = {}
+    warnings = []
+    for stage, wanted in {i.stage: i.resources for i in items if i.resources}.items():
+        missing = sorted(set(wanted) - offered)
+        if missing:
+            warnings.append(f"stage {stage} asks for worker resource(s) {', '.join(missing)}, which no "
+                            f"worker offers (dask worker --resources \"{missing[0]}=1\"): its items run on "
+                            "any worker")
+        else:
+            by_stage[stage] = dict(wanted)
+    return by_stage, warnings
+
+
 def _stream(client: Any, items: list[Item], known: dict[str, dict[str, Any]], *, window: int,
-            on_result: OnResult) -> None:
+            on_result: OnResult, resources: dict[str, dict[str, float]] | None = None) -> None:
     """Submit items as their upstream finish, at most ``window`` at a time, deepest first.
 
     Every task gets its upstream results as plain data (never futures): the scheduler holds only
@@ -115,7 +139,8 @@ def _stream(client: Any, items: list[Item], known: dict[str, dict[str, Any]], *,
             done = [results[u] for u in item.upstream if u in results]
             # "<stage>-<cache key>": dask groups tasks by the key's prefix (the stage) and keeps
             # metrics per prefix for good, so a prefix per item grew every process by ~20 KB an item.
-            future = client.submit(_run_on_worker, item.spec(), done, key=f"{item.stage}-{item.key}", pure=False)
+            future = client.submit(_run_on_worker, item.spec(), done, key=f"{item.stage}-{item.key}", pure=False,
+                                   resources=(resources or {}).get(item.stage))
             owner[future.key] = item
             pending.add(future)
 
@@ -165,8 +190,18 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
         client = Client(scheduler, timeout="30s")
     try:
         client.subscribe_topic(EVENT_TOPIC, lambda event: on_event(event[1]))
-        n_workers = workers or len(client.scheduler_info().get("workers", {})) or os.cpu_count() or 1
-        _stream(client, items, known, window=max(16, 4 * n_workers), on_result=on_result)
+        info = client.scheduler_info().get("workers", {})
+        n_workers = workers or len(info) or os.cpu_count() or 1
+        resources: dict[str, dict[str, float]] = {}
+        warnings: list[str] = []
+        if cluster is None:          # the local cluster's workers are all alike
+            offered = {name for w in info.values() for name in (w.get("resources") or {})}
+            resources, warnings = worker_resources(items, offered)
+        for text in warnings:
+            sys.stderr.write(f"warning: {text}\n")
+            on_event({"event": "warning", "message": text})
+        _stream(client, items, known, window=max(16, 4 * n_workers), on_result=on_result,
+                resources=resources)
     finally:
         client.close()
         if cluster is not None:

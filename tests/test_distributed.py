@@ -33,6 +33,16 @@ def wait_for(predicate, timeout: float, what: str):
 
 @pytest.fixture
 def cluster(tmp_path: Path):
+    yield from _cluster(tmp_path, [[], []])
+
+
+@pytest.fixture
+def render_cluster(tmp_path: Path):
+    """Two workers; only the second offers the ``render`` resource."""
+    yield from _cluster(tmp_path, [[], ["--resources", "render=1"]])
+
+
+def _cluster(tmp_path: Path, worker_args: list[list[str]]):
     if not DASK.exists():
         pytest.skip(f"{DASK} is not installed")
     scheduler_file = tmp_path / "scheduler.json"
@@ -50,14 +60,15 @@ def cluster(tmp_path: Path):
               "--scheduler-file", str(scheduler_file))
         info = wait_for(lambda: scheduler_file.exists() and scheduler_file.read_text().strip()
                         and json.loads(scheduler_file.read_text()), 60, "the scheduler file")
-        for i in range(2):
+        for i, extra in enumerate(worker_args):
             spawn(f"worker{i}", "worker", "--scheduler-file", str(scheduler_file), "--nthreads", "1",
-                  "--no-dashboard", "--name", f"w{i}")
+                  "--no-dashboard", "--name", f"w{i}", *extra)
 
         from distributed import Client
 
         with Client(info["address"], timeout="30s") as client:
-            wait_for(lambda: len(client.scheduler_info()["workers"]) == 2, 60, "two workers")
+            wait_for(lambda: len(client.scheduler_info()["workers"]) == len(worker_args), 60,
+                     f"{len(worker_args)} workers")
         yield info["address"]
     finally:
         for proc in procs:
@@ -87,3 +98,49 @@ def test_tcp_cluster_run_equals_a_local_run(tmp_path: Path, cluster: str) -> Non
     assert len(pids) == 2 and os.getpid() not in pids          # both workers took items, none ran here
     assert all("peak_rss_mb" in e for e in events if e["event"] == "ok")
     assert leftovers(remote.parent / "out", remote.parent / "build" / "artifacts") == []
+
+
+def _worker_pids(address: str) -> dict[str, int]:
+    """Worker name -> pid of its worker process."""
+    from distributed import Client
+
+    with Client(address, timeout="30s") as client:
+        names = {a: w["name"] for a, w in client.scheduler_info()["workers"].items()}
+        return {names[a]: pid for a, pid in client.run(os.getpid).items()}
+
+
+@pytest.mark.slow
+def test_renders_run_on_the_workers_that_offer_the_render_resource(tmp_path: Path,
+                                                                    render_cluster: str) -> None:
+    """The render stage declares resources {render: 1}: on a cluster where one worker offers
+    it, every render item runs there, and the other stages use both workers."""
+    corpus = small_corpus(tmp_path / "run", takes=tmp_path / "takes")
+    proc = run_cli(corpus, "--scheduler", render_cluster, timeout=600)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    assert "warning" not in proc.stderr
+    pids = _worker_pids(render_cluster)
+    events = [json.loads(line) for line in
+              (corpus.parent / "build" / "runs" / "latest" / "events.jsonl").read_text().splitlines()]
+    running = [e for e in events if e["event"] == "running"]
+    renders = {e["pid"] for e in running if e["item"].startswith("render/")}
+    assert len([e for e in running if e["item"].startswith("render/")]) == 3
+    assert renders == {pids["w1"]}
+    assert {e["pid"] for e in running} == set(pids.values())
+
+
+def test_a_resource_no_worker_offers_is_not_waited_for() -> None:
+    from pipeline.planner import Item
+
+    def item(stage: str, resources: dict) -> Item:
+        return Item(item=f"{stage}/x", stage=stage, implementation="m", partition_kind="corpus",
+                    partition={}, params={}, inputs={}, upstream=[], key="k", parts={},
+                    artifact="a", outputs=[], publish={}, output_dir="o", context={},
+                    resources=resources)
+
+    from pipeline.scheduler import worker_resources
+
+    items = [item("render", {"render": 1}), item("stats", {})]
+    assert worker_resources(items, {"render", "GPU"}) == ({"render": {"render": 1}}, [])
+    by_stage, warnings = worker_resources(items, set())
+    assert by_stage == {} and len(warnings) == 1
+    assert "stage render" in warnings[0] and "--resources \"render=1\"" in warnings[0]

@@ -19,6 +19,7 @@ parameters:
   preview_tile_width: 128 # preview.jpg: every rendered frame, about this wide, played by the dashboard
   preview_columns: 10
   preview_quality: 85     # JPEG quality
+resources: {render: 1}    # on a cluster whose workers offer it (dask worker --resources render=1), renders run only there
 outputs: ["frames/*.exr", contact.png, preview.jpg, render.json]
 publish:
   "frames/*.exr": "{character}/renders/{sentence}/"
