@@ -138,7 +138,7 @@ def _stream(client: Any, items: list[Item], known: dict[str, dict[str, Any]], *,
                 continue
             done = [results[u] for u in item.upstream if u in results]
             # "<stage>-<cache key>": dask groups tasks by the key's prefix (the stage) and keeps
-            # metrics per prefix for good, so a prefix per item grew every process by ~20 KB an item.
+            # metrics per prefix for good; a prefix per item grew a worker by ~1 KB an item.
             future = client.submit(_run_on_worker, item.spec(), done, key=f"{item.stage}-{item.key}", pure=False,
                                    resources=(resources or {}).get(item.stage))
             owner[future.key] = item
