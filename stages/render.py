@@ -379,8 +379,9 @@ def run_item(ctx: Any) -> dict[str, Any]:
             sizes.append((out / "frames" / name).stat().st_size)
             names.append(name)
             previews.append(thumbnail(channels, width=int(p["preview_tile_width"])))
-            if k % every == 0:
-                tiles.append(thumbnail(channels, width=int(p["contact_tile_width"])))
+            if k % every == 0:      # the same tile when both widths agree (the defaults)
+                tiles.append(previews[-1] if p["contact_tile_width"] == p["preview_tile_width"]
+                             else thumbnail(channels, width=int(p["contact_tile_width"])))
     except ValueError as exc:
         raise InputError(Path(ctx.inputs["rig"]), str(exc), take=take) from exc
     except RuntimeError as exc:      # no EGL display / context, shader or driver failure
