@@ -240,11 +240,10 @@ def append_run(
                    f"VALUES ({', '.join('?' * len(columns))})")
             details_sql = "INSERT OR IGNORE INTO take_details (digest, details) VALUES (?, ?)"
             for row in rows:
-                values = _take_values(run_id, row)
-                details = values[-1]
-                values[-1] = _digest(details)
-                conn.execute(details_sql, (values[-1], details))
-                conn.execute(sql, values)
+                values, details = _take_values(run_id, row)
+                digest = _digest(details)
+                conn.execute(details_sql, (digest, details))
+                conn.execute(sql, [*values, digest])
             flag_sql = (f"INSERT INTO qa_flags (run_id, {', '.join(_FLAG_COLUMNS)}) "
                         f"VALUES ({', '.join('?' * (len(_FLAG_COLUMNS) + 1))})")
             for flag in flags:
@@ -258,7 +257,8 @@ def append_run(
     return len(rows)
 
 
-def _take_values(run_id: str, row: Mapping[str, Any]) -> list[Any]:
+def _take_values(run_id: str, row: Mapping[str, Any]) -> tuple[list[Any], str]:
+    """The row's key and TAKE_COLUMNS values, and its details as JSON text."""
     if not row.get("sentence") or not row.get("character"):
         raise ValueError(f"Expected each row to have 'sentence' and 'character', got {dict(row)}")
     details = row.get("details")
@@ -273,8 +273,7 @@ def _take_values(run_id: str, row: Mapping[str, Any]) -> list[Any]:
         elif v is not None and kind == "REAL":
             v = float(v)
         values.append(v)
-    values.append(json.dumps(details, sort_keys=True, default=str))
-    return values
+    return values, json.dumps(details, sort_keys=True, default=str)
 
 
 def _flag_values(run_id: str, flag: Mapping[str, Any]) -> list[Any]:
