@@ -38,6 +38,7 @@ LOADS = {
     "bigparlove.c3d": (323, 205, 200.0, 30, 1000.0),
     "128analogchannels.c3d": (4038, 10, 160.0, 128, 160.0),
     "MyCube.c3d": (1, 14, 50.0, 0, 0.0),
+    "arena-facial-sing-first-half.c3d": (1500, 38, 100.0, 0, 0.0),
 }
 FAILS = {
     "bad_parameter_section.c3d": "corrupt parameter section",
