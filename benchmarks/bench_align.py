@@ -1,9 +1,9 @@
 
-"""Accuracy of the align stage on generated takes (pipeline.sample_corpus).
+"""Accuracy of the align stage on generated takes (pipeline.synthetic.corpus).
 
 Two corpora with known truth: short takes (1-3 sentences) with offsets spread over -500..+500 ms
 and no drift, and long takes (16 sentences, about a minute) with clock drift. Every take goes the
-whole way: C3D and WAV files -> read_c3d -> clean_take -> align_take (pipeline.align_cli).
+whole way: C3D and WAV files -> read_c3d -> clean_take -> align_take (pipeline.cli.align).
 
 Prints per corpus: offset error (ms), drift error (ppm), sentence boundary error (ms, speech
 start and end against the truth's sentence bounds: the first phoneme's start, a stop's silent
@@ -26,10 +26,10 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from pipeline.align_cli import align_files  # noqa: E402
-from pipeline.artifact_io import load_npz  # noqa: E402
+from pipeline.cli.align import align_files  # noqa: E402
 from pipeline.errors import InputError  # noqa: E402
-from pipeline.sample_corpus import generate_corpus  # noqa: E402
+from pipeline.formats.artifacts import load_npz  # noqa: E402
+from pipeline.synthetic.corpus import generate_corpus  # noqa: E402
 
 
 def _evaluate(corpus_dir: Path) -> dict:

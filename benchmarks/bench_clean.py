@@ -2,7 +2,7 @@
 """Accuracy and speed of the CLEAN stage: gap filling against a plain cubic spline, jitter after
 filtering, head-stabilisation residual, frames per second.
 
-Sample corpus: takes from ``pipeline.sample_corpus.make_take`` (ground truth ``clean_markers``),
+Sample corpus: takes from ``pipeline.synthetic.corpus.make_take`` (ground truth ``clean_markers``),
 measured = truth + the generator's 0.15 mm noise, no gaps of its own. Real takes: Vicon.c3d and
 Qualisys.c3d from ../shared/data/c3d, markers that are never missing, measured data as truth.
 Gaps of 0.1, 0.5 and 1.0 s are cut into 1 to 3 markers at once (head: one marker, so that three
@@ -24,9 +24,9 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.markerset import FACE, HEAD, LABELS, LIPS
-from pipeline.sample_corpus import PAPER_SENTENCES, make_take
-from stages import _gapfill
+from pipeline.mocap import gapfill as _gapfill
+from pipeline.mocap.markerset import FACE, HEAD, LABELS, LIPS
+from pipeline.synthetic.corpus import PAPER_SENTENCES, make_take
 from stages import clean as cl
 
 GAPS_S = (0.1, 0.5, 1.0)
@@ -155,7 +155,7 @@ def _still(truth, rate, speed_mm_s=2.0, min_s=0.2):
 
 
 def bench_real(rng: np.random.Generator):
-    from pipeline.c3d_io import read_c3d
+    from pipeline.formats.c3d import read_c3d
 
     table: dict[tuple[str, str, float], list[np.ndarray]] = {}
     for name in ("Vicon.c3d", "Qualisys.c3d"):

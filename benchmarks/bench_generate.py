@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline import sample_corpus, speech
+from pipeline.synthetic import corpus as sample_corpus
+from pipeline.synthetic import speech
 
 
 def main(n: int = 100) -> None:

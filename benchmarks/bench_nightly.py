@@ -84,9 +84,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"plan alone: exit {code}, {wall:.1f} s ({tail})")
 
     if args.profile:
-        from pipeline.manifests import load_corpus, load_stages
-        from pipeline.planner import Selection, make_plan
-        from pipeline.state import StateDB
+        from pipeline.engine.manifests import load_corpus, load_stages
+        from pipeline.engine.planner import Selection, make_plan
+        from pipeline.engine.state import StateDB
 
         corpus = load_corpus(manifest, output_dir=out)
         specs = load_stages()

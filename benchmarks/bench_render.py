@@ -3,7 +3,7 @@
 A procedural 20k-triangle character (trimesh icosphere(5): 10242 vertices, 20480 faces) with
 30 feature points, top-4 weights, smooth random displacements and a swaying head, rendered at
 256x256 and 512x512 with the stage's own code path (``stages.render.render_frames`` and
-``pipeline.exr_io.write_exr``). Then one 512x512 frame written with every compression.
+``pipeline.formats.exr.write_exr``). Then one 512x512 frame written with every compression.
 
     .venv/bin/python benchmarks/bench_render.py [--frames 60]
 """
@@ -22,7 +22,8 @@ import trimesh
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline import exr_io, gl_render
+from pipeline.formats import exr as exr_io
+from pipeline.rendering import gl as gl_render
 from stages import render
 
 

@@ -38,7 +38,7 @@ RENDER = {"width": 128, "height": 128, "stride": 5}
 
 def full_corpus(root: Path, n: int = 1529) -> Path:
     """The generated corpus of ``n`` sentences under ``root/full`` (idempotent)."""
-    from pipeline import sample_corpus
+    from pipeline.synthetic import corpus as sample_corpus
 
     return sample_corpus.generate_corpus(root / "full", n_sentences=n)
 

@@ -17,7 +17,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline import usd_io
+from pipeline.formats import usd as usd_io
 from stages import usd as usd_stage
 from stages import usd_index, usd_rig
 

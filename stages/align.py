@@ -1260,7 +1260,7 @@ def run_item(ctx: Any) -> dict[str, Any]:
     """Align one take: read raw.npz and clean.npz, write alignment.json and per-sentence clips."""
     import soundfile as sf
 
-    from pipeline.artifact_io import atomic_path, load_npz, save_json, save_npz
+    from pipeline.formats.artifacts import atomic_path, load_npz, save_json, save_npz
 
     params = AlignParams.from_dict(ctx.params)
     take = ctx.take or {}

@@ -9,7 +9,7 @@ Order of operations in :func:`clean_take`:
 4. a provisional head pose from smoothed head markers (Kabsch against the neutral frame); the
    face markers go into the head frame;
 5. face gaps, in the head frame: by default every gap up to ``max_gap_s`` from the other face
-   markers (PCA regression, :mod:`stages._gapfill`), the marker's own spline for gaps up to
+   markers (PCA regression, :mod:`pipeline.mocap.gapfill`), the marker's own spline for gaps up to
    ``max_spline_gap_s`` where donors are lacking (``short_gap_method``); without head markers
    short gaps go to the spline first;
 6. the head pose of the head markers low-passed at ``head_cutoff_hz``;
@@ -31,10 +31,11 @@ from typing import Any
 import numpy as np
 from scipy import ndimage
 
-from pipeline.artifact_io import load_npz, save_json, save_npz
+from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError, StageError
-from pipeline.item import ItemContext
-from stages import _filtering, _gapfill
+from pipeline.formats.artifacts import load_npz, save_json, save_npz
+from pipeline.mocap import filtering as _filtering
+from pipeline.mocap import gapfill as _gapfill
 
 __all__ = [
     "FILLED_PCA",
@@ -740,7 +741,7 @@ def report(raw_valid: np.ndarray, take: CleanTake) -> dict[str, Any]:
 
 def run_item(ctx: ItemContext) -> dict[str, Any]:
     """Engine entry point: ``raw/raw.npz`` -> ``clean.npz``, ``clean.c3d``, ``report.json``."""
-    from pipeline import c3d_io
+    from pipeline.formats import c3d as c3d_io
 
     raw_path = Path(ctx.inputs["raw"]) / "raw.npz"
     take_id = (ctx.take or {}).get("id")

@@ -4,7 +4,7 @@ Corpus partition, run every run after the qa stage (so the statistics database a
 run) and after the take pages (:mod:`stages.take_page`, one cached item per take). The site is
 plain files that work from ``file://`` and from ``python -m http.server`` on the output folder;
 nothing is fetched from the network (inline SVG plots, one shipped stylesheet and one small script
-from ``pipeline/dashboard_assets/``). Layout, published under ``out/qa/``::
+from ``pipeline/dashboard/assets/``). Layout, published under ``out/qa/``::
 
     index.html                         summary, findings, per character: distribution, trend, table
     takes/<character>_<sentence>.html  one take (the take_page stage)
@@ -29,9 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import statsdb
-from pipeline.artifact_io import load_json
-from pipeline.dashboard_html import (
+from pipeline.dashboard.html import (
     MISSING,
     attr,
     box_strip_plot,
@@ -43,6 +41,8 @@ from pipeline.dashboard_html import (
     table,
 )
 from pipeline.errors import InputError
+from pipeline.formats import statsdb
+from pipeline.formats.artifacts import load_json
 from stages.take_page import data_file_name, take_page_name
 
 __all__ = [
@@ -56,7 +56,7 @@ __all__ = [
     "take_history",
 ]
 
-ASSETS_DIR = Path(__file__).resolve().parents[1] / "pipeline" / "dashboard_assets"
+ASSETS_DIR = Path(__file__).resolve().parents[1] / "pipeline" / "dashboard" / "assets"
 DATA_PREFIX = "window.QA_DATA = "   # data/<character>.js is this, one JSON object, then ";"
 _SEVERITY_ORDER = {"error": 0, "warning": 1, "info": 2}
 _MAX_TREND_LABELS = 8
@@ -84,8 +84,8 @@ def take_history(
 
     Parameters
     ----------
-    runs : :func:`pipeline.statsdb.read_runs` rows (oldest first)
-    rows : :func:`pipeline.statsdb.read_take_stats` (or ``read_figure``) rows of those runs
+    runs : :func:`pipeline.formats.statsdb.read_runs` rows (oldest first)
+    rows : :func:`pipeline.formats.statsdb.read_take_stats` (or ``read_figure``) rows of those runs
 
     Returns
     -------

@@ -2,7 +2,7 @@
 
 Works in ``markers (F, M, 3)`` float64 millimetres (NaN where missing), ``valid (F, M)`` bool,
 ``analogs (A, N)`` and ``audio (S,) or (S, C)`` float32. File reading lives in
-:mod:`pipeline.c3d_io` and :mod:`pipeline.wav_io`; this module only checks and reorders.
+:mod:`pipeline.formats.c3d` and :mod:`pipeline.formats.wav`; this module only checks and reorders.
 """
 
 from __future__ import annotations
@@ -14,10 +14,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.c3d_io import C3DData, normalise_label, read_c3d, read_c3d_isolated
+from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
-from pipeline.item import ItemContext
-from pipeline.wav_io import WavData, read_wav
+from pipeline.formats.c3d import C3DData, normalise_label, read_c3d, read_c3d_isolated
+from pipeline.formats.wav import WavData, read_wav
 
 __all__ = ["RawTake", "ingest_take", "run_item"]
 
@@ -90,7 +90,7 @@ def ingest_take(
     """Match the C3D's markers to the marker set and reorder them into its order.
 
     A file label matches a canonical label when their normalised forms
-    (:func:`pipeline.c3d_io.normalise_label`) are equal, after ``label_map`` renames it.
+    (:func:`pipeline.formats.c3d.normalise_label`) are equal, after ``label_map`` renames it.
 
     Parameters
     ----------
@@ -182,8 +182,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     ``isolate`` (bool, default True: read the C3D in a child process so an ezc3d crash fails
     this item only), ``timeout_s``.
     """
-    from pipeline.artifact_io import save_npz
-    from pipeline.markerset import LABELS
+    from pipeline.formats.artifacts import save_npz
+    from pipeline.mocap.markerset import LABELS
 
     take_id = (ctx.take or {}).get("id")
     c3d_path = Path(ctx.inputs["c3d"])

@@ -4,7 +4,7 @@ Each check is a small class with a ``name``, a one-line ``description`` and ``ru
 returning findings; checks collect, they never raise (like OpenUSD's compliance checker). A *row*
 is the flat record of one (sentence, character) built by :func:`take_row` from ``stats.json``.
 
-The database (``<output_dir>/qa/stats.sqlite``, see :mod:`pipeline.statsdb`) is the one output
+The database (``<output_dir>/qa/stats.sqlite``, see :mod:`pipeline.formats.statsdb`) is the one output
 that is not an artifact: the engine publishes artifacts by write-then-rename, but the database is
 append-only across runs, so this stage writes it in place, in one transaction per run.
 ``flags.json`` and ``summary.json`` go into ``ctx.out_dir`` as usual.
@@ -22,9 +22,10 @@ from typing import Any, TypeGuard
 
 import numpy as np
 
-from pipeline import statsdb
-from pipeline.artifact_io import load_json, save_json
 from pipeline.errors import InputError
+from pipeline.formats import statsdb
+from pipeline.formats.artifacts import load_json, save_json
+from pipeline.version import code_version
 
 __all__ = [
     "CHECKS",
@@ -383,7 +384,7 @@ def run_item(ctx: Any) -> dict:
         or datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "command": corpus.get("command"),
         "manifest_digest": corpus.get("manifest_digest") or _file_sha256(corpus.get("manifest")),
-        "code_version": corpus.get("code_version") or _code_version(),
+        "code_version": corpus.get("code_version") or code_version(),
     }
     statsdb.append_run(db_path, run, rows, [asdict(f) for f in findings])
 
@@ -426,9 +427,3 @@ def _file_sha256(path: Any) -> str | None:
     if not path or not Path(path).is_file():
         return None
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
-
-
-def _code_version() -> str:
-    from pipeline import __version__
-
-    return __version__

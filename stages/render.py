@@ -3,7 +3,7 @@
 Shapes: ``rest_vertices (V, 3)``, ``faces (T, 3)`` int, ``weights (V, K)``, ``displacements
 (F, K, 3)`` (character units, output fps), ``head_pose (F, 4, 4)`` (column-vector convention,
 ``x_world = head_pose @ x``), ``vertices (F, V, 3)`` float32 posed (deformed, then moved by the head
-pose). Channels and pixel conventions are in :mod:`pipeline.gl_render`.
+pose). Channels and pixel conventions are in :mod:`pipeline.rendering.gl`.
 
 Each rendered frame ``f`` (every ``stride``-th frame at ``fps``) is ``frames/<S>.<ffff>.exr`` with
 header attributes ``sentence``, ``text``, ``character``, ``characterId``, ``frame``, ``fps``,
@@ -32,9 +32,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import exr_io, gl_render
-from pipeline.artifact_io import load_npz, save_json
 from pipeline.errors import InputError, StageError
+from pipeline.formats import exr as exr_io
+from pipeline.formats.artifacts import load_npz, save_json
+from pipeline.rendering import gl as gl_render
 from stages.retarget import deform
 
 __all__ = [

@@ -4,7 +4,7 @@ Shapes: ``face (F, M, 3)`` head-frame markers (mm), ``neutral_face (M, 3)``, ``f
 (K, 3)`` character units, ``displacements (F, K, 3)``, ``weights (V, K)``, deformed
 ``vertices (F, V, 3)`` float32.
 
-Per (take neutral, character) the RBF map (:mod:`stages.rbf`) is fitted from the neutral positions
+Per (take neutral, character) the RBF map (:mod:`pipeline.characters.rbf`) is fitted from the neutral positions
 of the markers that drive the feature points (``feature_markers``) onto the feature points; every
 frame's driving markers go through the map in one evaluation; ``d_if = mapped - feature_points``.
 The mesh follows by ``v_f = v_0 + sum_i W_i d_if`` (lab paper ``000_*`` eq. 4): :func:`deform`.
@@ -29,10 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifact_io import load_npz, save_npz
+from pipeline.characters.rbf import KERNELS, IllConditionedWarning, RBFMap, apply_rbf, fit_rbf
+from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError, StageError
-from pipeline.item import ItemContext
-from stages.rbf import KERNELS, IllConditionedWarning, RBFMap, apply_rbf, fit_rbf
+from pipeline.formats.artifacts import load_npz, save_npz
 
 __all__ = ["Retargeted", "actor_to_character_similarity", "deform", "retarget_clip", "run_item"]
 
@@ -105,7 +105,7 @@ def retarget_clip(
         Head pose the result is relative to; default identity (clean's head frame is the
         neutral frame's pose).
     kernel, epsilon, polynomial, max_condition
-        See :func:`stages.rbf.fit_rbf`.
+        See :func:`pipeline.characters.rbf.fit_rbf`.
 
     Returns
     -------

@@ -37,9 +37,9 @@ import scipy.sparse
 from scipy.sparse.csgraph import dijkstra
 from scipy.spatial.distance import cdist
 
-from pipeline.artifact_io import save_npz
+from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError, StageError
-from pipeline.item import ItemContext
+from pipeline.formats.artifacts import save_npz
 
 __all__ = [
     "FALLOFFS",
@@ -260,7 +260,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     StageError
         a bad ``k`` or ``falloff`` parameter.
     """
-    from pipeline.characters import load_character
+    from pipeline.characters.manifest import load_character
 
     if ctx.character is None:
         raise StageError("rig", ctx.item, "no character in the item context")
@@ -322,7 +322,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
 
 def _check_on_surface(char: Any, path: Any) -> None:
     """Feature points given as coordinates must lie on the mesh (as ``character check`` demands)."""
-    from pipeline.characters import _SURFACE_TOLERANCE
+    from pipeline.characters.manifest import _SURFACE_TOLERANCE
 
     diag = float(np.linalg.norm(np.ptp(char.vertices, axis=0)))
     tol = _SURFACE_TOLERANCE * diag

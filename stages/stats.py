@@ -26,8 +26,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifact_io import atomic_path, load_json, load_npz, save_json
 from pipeline.errors import InputError
+from pipeline.formats.artifacts import atomic_path, load_json, load_npz, save_json
 
 __all__ = [
     "TableStats",

@@ -27,9 +27,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifact_io import load_json
-from pipeline.dashboard_html import MISSING, PALETTE, attr, finite_or_none, fmt, line_plot, page, table
+from pipeline.dashboard.html import MISSING, PALETTE, attr, finite_or_none, fmt, line_plot, page, table
 from pipeline.errors import InputError
+from pipeline.formats.artifacts import load_json
 
 __all__ = [
     "TakeView",

@@ -2,7 +2,7 @@
 
 Shapes: ``displacements (F, K, 3)`` feature-point displacements (character units, output fps),
 ``head_pose (F, 4, 4)`` rigid head motion (column-vector convention), ``vertices (F, V, 3)``
-float32 deformed points (only with ``bake_points``). Prim paths are in :mod:`pipeline.usd_io`.
+float32 deformed points (only with ``bake_points``). Prim paths are in :mod:`pipeline.formats.usd`.
 
 Published layout (relative paths inside the layers are valid there)::
 
@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 import soundfile as sf
 
-from pipeline import usd_io
-from pipeline.artifact_io import load_npz, save_json
 from pipeline.errors import InputError
+from pipeline.formats import usd as usd_io
+from pipeline.formats.artifacts import load_npz, save_json
 from stages.retarget import deform
 from stages.usd_rig import STATIC_JOINT
 

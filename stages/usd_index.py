@@ -12,9 +12,9 @@ from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from pipeline import usd_io
-from pipeline.artifact_io import load_json
 from pipeline.errors import InputError, StageError
+from pipeline.formats import usd as usd_io
+from pipeline.formats.artifacts import load_json
 
 __all__ = ["ARCS", "index_stage", "run_item"]
 

@@ -2,7 +2,7 @@
 
 Shapes: ``rest_vertices (V, 3)``, ``faces (T, 3)``, ``feature_points (K, 3)``, ``weights (V, K)``
 (rows sum to one), stored as ``joint_indices / joint_weights (V, E)``. The layer layout is in
-:mod:`pipeline.usd_io`.
+:mod:`pipeline.formats.usd`.
 
 By default every nonzero weight is stored (``E`` = the largest number of nonzero weights of a
 vertex), so UsdSkel deforms exactly like the pipeline's ``v_f = v_0 + W d_f``. With
@@ -19,9 +19,9 @@ from typing import Any
 
 import numpy as np
 
-from pipeline import usd_io
-from pipeline.artifact_io import load_npz
 from pipeline.errors import InputError
+from pipeline.formats import usd as usd_io
+from pipeline.formats.artifacts import load_npz
 
 __all__ = ["STATIC_JOINT", "rig_layer", "run_item", "stored_weights"]
 

@@ -13,11 +13,11 @@ import numpy as np
 import pytest
 import soundfile as sf
 
-from pipeline import speech
-from pipeline.artifact_io import load_npz, save_npz
+from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
-from pipeline.item import ItemContext
-from pipeline.markerset import LABELS
+from pipeline.formats.artifacts import load_npz, save_npz
+from pipeline.mocap.markerset import LABELS
+from pipeline.synthetic import speech
 from stages import align as al
 
 _SYLLABLES = ("ka", "sa", "ya", "ma", "pa", "ba", "ta", "di", "ru", "mu", "lo", "ne", "ngi",
@@ -28,7 +28,7 @@ def synth_take(*, n_sentences: int = 2, offset_ms: float = 0.0, drift_ppm: float
                rate: float = 100.0, audio_rate: int = 16000, seed: int = 0,
                sentence_gap: tuple[float, float] = (0.7, 1.3), min_duration_s: float = 0.0,
                lead_s: float = 0.8) -> dict:
-    """A take with known alignment from one phoneme timeline (pipeline.speech).
+    """A take with known alignment from one phoneme timeline (pipeline.synthetic.speech).
 
     The timeline drives the mouth (viseme controls -> lip, jaw and corner markers at the capture
     rate) and the formant synthesizer; the audio is rendered on its own clock,
@@ -492,7 +492,7 @@ def test_half_height_edges_at_ramp_middles():
 
 
 def _generated(texts, offset_ms, seed=3):
-    from pipeline.sample_corpus import make_take
+    from pipeline.synthetic.corpus import make_take
 
     take = make_take(texts, seed=seed, take_index=0, offset_ms=offset_ms)
     face = take["face_clean"]

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.manifests import PROJECT_ROOT
+from pipeline.engine.manifests import PROJECT_ROOT
 from tests.test_determinism import run_cli
 
 STAGES = "usd_index,stats,qa"
@@ -30,14 +30,14 @@ def take_file(corpus: Path, take: str, kind: str) -> Path:
 
 
 def write_c3d(path: Path, markers: np.ndarray, labels: list[str]) -> None:
-    from pipeline import c3d_io
-    from pipeline.sample_corpus import RATE
+    from pipeline.formats import c3d as c3d_io
+    from pipeline.synthetic.corpus import RATE
 
     c3d_io.write_c3d(path, markers, labels, RATE)
 
 
 def truth_markers(corpus: Path, take: str) -> tuple[np.ndarray, list[str]]:
-    from pipeline.artifact_io import load_npz
+    from pipeline.formats.artifacts import load_npz
 
     arrays, meta = load_npz(take_file(corpus, take, "truth.npz"))
     return arrays["clean_markers"], list(meta["labels"])
@@ -95,7 +95,7 @@ def break_inputs(corpus: Path) -> dict[str, tuple[str, str]]:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    from pipeline import sample_corpus
+    from pipeline.synthetic import corpus as sample_corpus
 
     tmp = tmp_path_factory.mktemp("bad")
     generated = sample_corpus.generate_corpus(tmp / "sample", n_sentences=10, sentences_per_take=1)

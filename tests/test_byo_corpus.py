@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.artifact_io import load_npz
-from pipeline.characters import init_character
-from pipeline.planner import Selection
-from pipeline.runner import RunOptions, run_corpus
+from pipeline.characters.manifest import init_character
+from pipeline.engine.planner import Selection
+from pipeline.engine.runner import RunOptions, run_corpus
+from pipeline.formats.artifacts import load_npz
 from tests.test_byo_meshes import KNOWN, MESHES
 from tests.test_corpus_run import sample_corpus_in
 

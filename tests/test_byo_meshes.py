@@ -8,9 +8,7 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import markerset
-from pipeline.character_meshes import build_character
-from pipeline.characters import (
+from pipeline.characters.manifest import (
     _guess_facing,
     check_character,
     init_character,
@@ -18,6 +16,8 @@ from pipeline.characters import (
     load_mesh,
     read_character_manifest,
 )
+from pipeline.mocap import markerset
+from pipeline.synthetic.character_meshes import build_character
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes"

@@ -1,4 +1,4 @@
-"""pipeline.c3d_io: round trips through ezc3d, ARENA quirks, provenance, broken files.
+"""pipeline.formats.c3d: round trips through ezc3d, ARENA quirks, provenance, broken files.
 
 Oracles: ezc3d itself (what plain ezc3d refuses) and the ``c3d`` package (an independent reader).
 """
@@ -12,15 +12,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import c3d_io
-from pipeline.c3d_io import (
+from pipeline.errors import InputError
+from pipeline.formats import c3d as c3d_io
+from pipeline.formats.c3d import (
     normalise_label,
     read_c3d,
     read_c3d_isolated,
     repair_parameter_section,
     write_c3d,
 )
-from pipeline.errors import InputError
 
 ezc3d = pytest.importorskip("ezc3d")
 
@@ -360,7 +360,7 @@ def test_isolated_read_passes_the_child_s_input_error(tmp_path):
 
 def test_isolated_writer_writes_the_same_bytes(tmp_path):
     """write_c3d_isolated (a child process, so ezc3d's per-file leak dies with it) = write_c3d."""
-    from pipeline.c3d_io import write_c3d_isolated
+    from pipeline.formats.c3d import write_c3d_isolated
 
     rng = np.random.default_rng(3)
     markers = rng.normal(size=(120, 5, 3)) * 50

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline import markerset
-from pipeline.character_meshes import (
+from pipeline.characters.manifest import check_character, load_character, load_mesh, read_character_manifest
+from pipeline.errors import ManifestError
+from pipeline.mocap import markerset
+from pipeline.synthetic.character_meshes import (
     CHARACTER_NAMES,
     build_character,
     character_manifest,
     write_characters,
 )
-from pipeline.characters import check_character, load_character, load_mesh, read_character_manifest
-from pipeline.errors import ManifestError
 
 ROOT = Path(__file__).resolve().parents[1]
 CHARACTERS = ROOT / "manifests" / "characters"

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from pipeline.artifact_io import load_json, load_npz, save_npz
-from pipeline.item import ItemContext
-from pipeline.markerset import HEAD, LABELS
-from stages import _filtering, _gapfill
+from pipeline.engine.item import ItemContext
+from pipeline.formats.artifacts import load_json, load_npz, save_npz
+from pipeline.mocap import filtering as _filtering
+from pipeline.mocap import gapfill as _gapfill
+from pipeline.mocap.markerset import HEAD, LABELS
 from stages import clean as cl
 
 RATE = 100.0
@@ -356,7 +357,7 @@ def _read_back(path: Path):
 
 
 def test_run_item_writes_the_interface_and_a_c3d_both_readers_agree_on(tmp_path):
-    from pipeline import c3d_io
+    from pipeline.formats import c3d as c3d_io
 
     _, meas, _ = _face(n=400, noise=0.05)
     valid = np.ones(meas.shape[:2], bool)
@@ -424,7 +425,7 @@ def test_clean_file_on_a_real_c3d(tmp_path):
     src = _shared_data() / "c3d" / "Vicon.c3d"
     if not src.exists():
         pytest.skip(f"real C3D not available at {src}")
-    from pipeline.clean_cli import clean_file
+    from pipeline.cli.clean import clean_file
 
     rep = clean_file(src, tmp_path / "clean.c3d")
     assert rep["gap_share_after"] <= rep["gap_share_before"]

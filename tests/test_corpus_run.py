@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.artifact_io import load_npz
-from pipeline.manifests import PROJECT_ROOT
-from pipeline.planner import Selection
-from pipeline.runner import RunOptions, run_corpus
+from pipeline.engine.manifests import PROJECT_ROOT
+from pipeline.engine.planner import Selection
+from pipeline.engine.runner import RunOptions, run_corpus
+from pipeline.formats.artifacts import load_npz
 
 CHARACTER = "serpent"
 STAGES = ["usd_index", "stats", "qa"]
@@ -82,7 +82,7 @@ def test_usdskel_plays_what_the_pipeline_deforms(sample_run: dict) -> None:
     """UsdSkel's skinning of the published rig + animation equals the pipeline's own deformation."""
     from pxr import Usd, UsdGeom
 
-    from pipeline import usd_io
+    from pipeline.formats import usd as usd_io
     from stages.retarget import deform
 
     build, out = sample_run["tmp"] / "build", sample_run["tmp"] / "out"
@@ -104,7 +104,7 @@ def test_usdskel_plays_what_the_pipeline_deforms(sample_run: dict) -> None:
 
 
 def test_published_usd_passes_usd_validators(sample_run: dict) -> None:
-    from pipeline import usd_io
+    from pipeline.formats import usd as usd_io
 
     usd_dir = sample_run["tmp"] / "out" / CHARACTER / "usd"
     for path in [usd_dir / "rig.usdc", usd_dir / "index.usda", *sorted((usd_dir / "sentences").glob("*.usd*"))]:

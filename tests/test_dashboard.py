@@ -18,13 +18,13 @@ import numpy as np
 import pytest
 import soundfile
 
-from pipeline import dashboard_html as dh
-from pipeline import statsdb
-from pipeline.artifact_io import save_json, save_npz
+from pipeline.dashboard import html as dh
+from pipeline.engine.executor import publish_item
+from pipeline.engine.item import ItemContext
+from pipeline.engine.manifests import load_stages
 from pipeline.errors import InputError
-from pipeline.executor import publish_item
-from pipeline.item import ItemContext
-from pipeline.manifests import load_stages
+from pipeline.formats import statsdb
+from pipeline.formats.artifacts import save_json, save_npz
 from stages import dashboard, qa, render, stats, take_page
 
 NS = {"h": "http://www.w3.org/1999/xhtml", "s": "http://www.w3.org/2000/svg"}

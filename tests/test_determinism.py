@@ -27,7 +27,7 @@ DELIVERABLE_SUFFIXES = (".usda", ".usdc", ".exr", ".csv", ".c3d", ".wav", ".json
 
 def small_corpus(tmp: Path, *, n_sentences: int = 3, takes: Path | None = None, **extra) -> Path:
     """A generated corpus of ``n_sentences`` (takes under ``takes`` or ``tmp/sample``), one character."""
-    from pipeline import sample_corpus
+    from pipeline.synthetic import corpus as sample_corpus
 
     sample = takes or (tmp / "sample")
     generated = sample_corpus.generate_corpus(sample, n_sentences=n_sentences)

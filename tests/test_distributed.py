@@ -129,7 +129,7 @@ def test_renders_run_on_the_workers_that_offer_the_render_resource(tmp_path: Pat
 
 
 def test_a_resource_no_worker_offers_is_not_waited_for() -> None:
-    from pipeline.planner import Item
+    from pipeline.engine.planner import Item
 
     def item(stage: str, resources: dict) -> Item:
         return Item(item=f"{stage}/x", stage=stage, implementation="m", partition_kind="corpus",
@@ -137,7 +137,7 @@ def test_a_resource_no_worker_offers_is_not_waited_for() -> None:
                     artifact="a", outputs=[], publish={}, output_dir="o", context={},
                     resources=resources)
 
-    from pipeline.scheduler import worker_resources
+    from pipeline.engine.scheduler import worker_resources
 
     items = [item("render", {"render": 1}), item("stats", {})]
     assert worker_resources(items, {"render", "GPU"}) == ({"render": {"render": 1}}, [])

@@ -11,8 +11,8 @@ from pathlib import Path
 import pytest
 import yaml
 
-from pipeline.planner import Selection
-from pipeline.runner import RunOptions, lock, plan_corpus, run_corpus
+from pipeline.engine.planner import Selection
+from pipeline.engine.runner import RunOptions, lock, plan_corpus, run_corpus
 
 ROOT = Path(__file__).resolve().parents[1]
 FIXTURE_STAGES = ROOT / "tests" / "fixture_engine" / "stages"
@@ -245,7 +245,7 @@ def test_an_all_input_whose_every_item_failed_is_upstream_failed(tmp_path: Path)
 
 def test_items_carry_the_digests_of_the_sources_behind_them(corpus: Path) -> None:
     """Stages get the planner's content digests (no stage re-reads source files to hash them)."""
-    from pipeline.state import sha256_file
+    from pipeline.engine.state import sha256_file
 
     plan, _ = plan_corpus(options(corpus))
     digests = plan.items["retarget/beta/S0003"].context["source_digests"]

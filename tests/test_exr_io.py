@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline import exr_io
+from pipeline.formats import exr as exr_io
 
 LOSSLESS = ("NONE", "RLE", "ZIP", "PIZ")
 

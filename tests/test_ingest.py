@@ -1,4 +1,4 @@
-"""stages.ingest and pipeline.inspect: marker matching, raw.npz as INTERFACES.md says, errors."""
+"""stages.ingest and pipeline.cli.inspect: marker matching, raw.npz as INTERFACES.md says, errors."""
 
 from __future__ import annotations
 
@@ -7,13 +7,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.artifact_io import load_npz
-from pipeline.c3d_io import read_c3d, write_c3d
+from pipeline.cli.inspect import format_inspection, inspect_path
+from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
-from pipeline.inspect import format_inspection, inspect_path
-from pipeline.item import ItemContext
-from pipeline.markerset import LABELS
-from pipeline.wav_io import read_wav, write_wav
+from pipeline.formats.artifacts import load_npz
+from pipeline.formats.c3d import read_c3d, write_c3d
+from pipeline.formats.wav import read_wav, write_wav
+from pipeline.mocap.markerset import LABELS
 from stages.ingest import RawTake, ingest_take, run_item
 
 RATE = 100.0

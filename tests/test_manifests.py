@@ -7,8 +7,8 @@ from pathlib import Path
 import pytest
 import yaml
 
+from pipeline.engine.manifests import PROJECT_ROOT, load_corpus, load_stages, load_yaml, validate
 from pipeline.errors import ManifestError
-from pipeline.manifests import PROJECT_ROOT, load_corpus, load_stages, load_yaml, validate
 
 STAGES = PROJECT_ROOT / "manifests" / "stages"
 CHARACTERS = PROJECT_ROOT / "manifests" / "characters"

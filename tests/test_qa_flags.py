@@ -8,9 +8,9 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import statsdb
-from pipeline.artifact_io import save_json
-from pipeline.item import ItemContext
+from pipeline.engine.item import ItemContext
+from pipeline.formats import statsdb
+from pipeline.formats.artifacts import save_json
 from stages import qa
 
 

@@ -9,7 +9,7 @@ import pytest
 from scipy.interpolate import RBFInterpolator
 from scipy.spatial.distance import pdist
 
-from stages.rbf import IllConditionedWarning, apply_rbf, default_epsilon, fit_rbf
+from pipeline.characters.rbf import IllConditionedWarning, apply_rbf, default_epsilon, fit_rbf
 
 
 def _markers(n: int = 13, seed: int = 0) -> np.ndarray:

@@ -14,12 +14,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline import c3d_io
-from pipeline.c3d_io import normalise_label, read_c3d_isolated
+from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
-from pipeline.item import ItemContext
-from pipeline.markerset import LABELS
-from pipeline.wav_io import write_wav
+from pipeline.formats import c3d as c3d_io
+from pipeline.formats.c3d import normalise_label, read_c3d_isolated
+from pipeline.formats.wav import write_wav
+from pipeline.mocap.markerset import LABELS
 from stages import ingest
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "c3d"
@@ -153,7 +153,7 @@ def test_golf_gap_share_follows_the_documented_residual_rule(loaded):
 
 def test_bigparlove_gap_share_is_ezc3d_s_nan_share(loaded):
     # the c3d package refuses this file and the README gives no gap figure for it: the oracle
-    # is ezc3d's own array (NaN in any coordinate), read here without pipeline.c3d_io
+    # is ezc3d's own array (NaN in any coordinate), read here without pipeline.formats.c3d
     ezc3d = pytest.importorskip("ezc3d")
     points = ezc3d.c3d(str(DATA / "bigparlove.c3d"))["data"]["points"]
     share = np.isnan(points[:3]).any(axis=0).mean()

@@ -14,10 +14,11 @@ import pytest
 import trimesh
 import trimesh.ray.ray_triangle
 
-from pipeline import exr_io, gl_render
-from pipeline.artifact_io import save_npz
+from pipeline.engine.item import ItemContext
 from pipeline.errors import StageError
-from pipeline.item import ItemContext
+from pipeline.formats import exr as exr_io
+from pipeline.formats.artifacts import save_npz
+from pipeline.rendering import gl as gl_render
 from stages import render
 
 W = H = 64

@@ -7,9 +7,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.artifact_io import load_npz, save_npz
-from pipeline.item import ItemContext
-from pipeline.markerset import LABELS, MOUTH13
+from pipeline.engine.item import ItemContext
+from pipeline.formats.artifacts import load_npz, save_npz
+from pipeline.mocap.markerset import LABELS, MOUTH13
 from stages import retarget as retarget_stage
 from stages.retarget import actor_to_character_similarity, deform, retarget_clip
 from stages.rig import build_rig

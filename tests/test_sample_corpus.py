@@ -11,9 +11,11 @@ import pytest
 import soundfile as sf
 import yaml
 
-from pipeline import c3d_io, markerset, speech
-from pipeline.artifact_io import load_npz
-from pipeline.sample_corpus import (
+from pipeline.formats import c3d as c3d_io
+from pipeline.formats.artifacts import load_npz
+from pipeline.mocap import markerset
+from pipeline.synthetic import speech
+from pipeline.synthetic.corpus import (
     PAPER_SENTENCES,
     generate_corpus,
     main,

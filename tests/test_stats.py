@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from pipeline.artifact_io import save_json, save_npz
+from pipeline.cli.stats import format_mos, format_stats, mos_from_csv, stats_from_csv
+from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
-from pipeline.item import ItemContext
-from pipeline.stats_cli import format_mos, format_stats, mos_from_csv, stats_from_csv
+from pipeline.formats.artifacts import save_json, save_npz
 from stages import stats
 
 # Table 2 of the lab paper (000_*.txt): displacement of the 13 feature points of the tortoise

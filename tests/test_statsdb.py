@@ -10,7 +10,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline import statsdb
+from pipeline.formats import statsdb
 
 
 def _row(sentence: str, character: str = "tortoise", std: float = 0.03, **extra) -> dict:
@@ -108,7 +108,7 @@ def test_killed_process_mid_insert_leaves_no_rows(tmp_path):
     script = textwrap.dedent(f"""
         import os
         from collections.abc import Mapping
-        from pipeline import statsdb
+        from pipeline.formats import statsdb
 
         class Dies(Mapping):
             def __getitem__(self, key):

@@ -18,11 +18,11 @@ import soundfile as sf
 import yaml
 from pxr import Sdf, Usd, UsdGeom, UsdMedia, UsdSkel
 
-from pipeline import usd_io
-from pipeline.artifact_io import save_npz
+from pipeline.engine.executor import publish_item
+from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
-from pipeline.executor import publish_item
-from pipeline.item import ItemContext
+from pipeline.formats import usd as usd_io
+from pipeline.formats.artifacts import save_npz
 from stages import retarget, usd_index, usd_rig
 from stages import usd as usd_stage
 
@@ -415,7 +415,7 @@ def test_usdc_bytes_do_not_depend_on_the_process(built, tmp_path):
     np.savez(tmp_path / "a.npz", **a)
     script = (
         "import sys, numpy as np\n"
-        "from stages import usd_rig\nfrom pipeline import usd_io\n"
+        "from stages import usd_rig\nfrom pipeline.formats import usd as usd_io\n"
         "a = np.load(sys.argv[1])\n"
         "rig = usd_rig.rig_layer(a['verts'], a['faces'], a['fp'], a['w'], character='c',"
         " feature_names=[f'f{i}' for i in range(len(a['fp']))])\n"

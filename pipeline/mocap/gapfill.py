@@ -21,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import interpolate
 
-from stages._filtering import valid_runs
+from pipeline.mocap.filtering import valid_runs
 
 __all__ = ["GapInfo", "gaps", "kabsch", "pca_fill", "rigid_fill", "rigid_reference", "spline_fill"]
 

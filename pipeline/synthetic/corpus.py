@@ -1,12 +1,12 @@
 """A deterministic sample corpus: a synthetic actor "records" Indonesian sentences as C3D + WAV.
 
-The actor wears the lab's 37 markers (:mod:`pipeline.markerset`: 4 on a headband, 33 on the face)
+The actor wears the lab's 37 markers (:mod:`pipeline.mocap.markerset`: 4 on a headband, 33 on the face)
 and speaks the paper's 10 test sentences (Table 3 of the lab paper), then, for larger corpora,
 generated Indonesian-looking sentences. Every take is written as
 
 - ``takes/T###.c3d``: markers (F, M, 3) in millimetres at 100 fps, with speech-driven jaw and lip
   motion, blinks, brow raises, rigid head motion, 0.15 mm noise and occlusion gaps (NaN);
-- ``takes/T###.wav``: 16-bit mono speech from :mod:`pipeline.speech` on the same phoneme timeline,
+- ``takes/T###.wav``: 16-bit mono speech from :mod:`pipeline.synthetic.speech` on the same phoneme timeline,
   started ``offset_ms`` after the motion (positive = audio starts later), optionally drifting;
 - ``takes/T###.truth.npz``: the ground truth (clean markers, gap mask, head pose, head-frame face,
   offset, drift, sentence boundaries and phoneme timings in C3D time).
@@ -36,9 +36,10 @@ import numpy as np
 import soundfile as sf
 import yaml
 
-from pipeline import markerset, speech
-from pipeline.artifact_io import atomic_path, save_npz
-from pipeline.c3d_io import write_c3d
+from pipeline.formats.artifacts import atomic_path, save_npz
+from pipeline.formats.c3d import write_c3d
+from pipeline.mocap import markerset
+from pipeline.synthetic import speech
 
 __all__ = [
     "CHARACTERS",
@@ -603,7 +604,7 @@ def generate_corpus(
     audio_rate : int
         WAV sample rate, Hz.
     arena_quirks : bool
-        write C3D files the way OptiTrack ARENA does (:func:`pipeline.c3d_io.write_c3d` with
+        write C3D files the way OptiTrack ARENA does (:func:`pipeline.formats.c3d.write_c3d` with
         ``arena_quirks``); plain files otherwise. The truth's meta records which.
 
     Returns
@@ -733,9 +734,9 @@ def generate_corpus(
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """``python -m pipeline.sample_corpus OUT_DIR [--sentences N] [--seed S] [--drift-ppm X]``."""
+    """``python -m pipeline.synthetic.corpus OUT_DIR [--sentences N] [--seed S] [--drift-ppm X]``."""
     parser = argparse.ArgumentParser(
-        prog="python -m pipeline.sample_corpus",
+        prog="python -m pipeline.synthetic.corpus",
         description="Write the deterministic sample corpus (C3D, WAV, ground truth, corpus.yaml).",
     )
     parser.add_argument("out_dir", type=Path)

@@ -31,7 +31,7 @@ class ItemContext:
     item: str                      # e.g. "retarget/serpent/S0042"
     stage: str
     partition: dict[str, str]      # e.g. {"character": "serpent", "sentence": "S0042"}
-    params: dict[str, Any]
+    params: Any                    # the stage's typed ``Params`` (pipeline.params), or a dict
     inputs: dict[str, Any]         # name -> Path (or list of Paths for corpus partitions)
     out_dir: Path
     markerset: dict[str, Any] = field(default_factory=dict)  # labels, head, groups
@@ -45,3 +45,5 @@ class ItemContext:
     # the corpus's output folder, where the engine publishes deliverables (a stage that links to
     # what upstream items published, like the take pages, looks there; it never writes there)
     output_dir: Path | None = None
+    # the item's cache key: the identity of everything it was made from (QA compares runs by it)
+    key: str = ""

@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 import OpenEXR
 
-from pipeline.artifact_io import atomic_path
+from pipeline.formats.artifacts import atomic_path
 
 __all__ = ["COMPRESSIONS", "read_exr", "read_exr_header", "write_exr"]
 

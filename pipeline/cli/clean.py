@@ -12,8 +12,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from pipeline.c3d_io import read_c3d, write_c3d
 from pipeline.errors import InputError
+from pipeline.formats.c3d import read_c3d, write_c3d
 from stages.clean import clean_take, report
 
 __all__ = ["clean_file"]
@@ -34,7 +34,7 @@ def clean_file(
     params : dict, optional
         :class:`stages.clean.CleanParams` fields (defaults for the rest).
     head_labels : sequence of str, optional
-        Head markers (normalised labels, see :func:`pipeline.c3d_io.normalise_label`); without
+        Head markers (normalised labels, see :func:`pipeline.formats.c3d.normalise_label`); without
         them no head stabilisation is done.
 
     Raises

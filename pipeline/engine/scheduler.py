@@ -23,9 +23,9 @@ import sys
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from pipeline.executor import execute_item, required_upstream
-from pipeline.manifests import PROJECT_ROOT
-from pipeline.planner import Item
+from pipeline.engine.executor import execute_item, required_upstream
+from pipeline.engine.manifests import PROJECT_ROOT
+from pipeline.engine.planner import Item
 
 __all__ = ["EVENT_TOPIC", "run_items", "worker_resources"]
 

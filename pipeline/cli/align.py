@@ -1,8 +1,8 @@
 """``python -m pipeline align TAKE.c3d TAKE.wav [--json]``: align one take outside the engine.
 
-Reads the C3D (:func:`pipeline.c3d_io.read_c3d`), cleans it (:func:`stages.clean.clean_take`,
+Reads the C3D (:func:`pipeline.formats.c3d.read_c3d`), cleans it (:func:`stages.clean.clean_take`,
 head-stabilised with the markerset's head labels), reads the WAV
-(:func:`pipeline.wav_io.read_wav`) and runs :func:`stages.align.align_take`. Nothing is written.
+(:func:`pipeline.formats.wav.read_wav`) and runs :func:`stages.align.align_take`. Nothing is written.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pipeline import markerset
 from pipeline.errors import InputError
+from pipeline.mocap import markerset
 
 __all__ = ["align_files", "format_alignment"]
 
@@ -40,8 +40,8 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: dict | None 
         Unreadable C3D or WAV, silent or short WAV, too many channels, no speech, or speech
         regions that do not match ``sentences``.
     """
-    from pipeline.c3d_io import read_c3d
-    from pipeline.wav_io import read_wav
+    from pipeline.formats.c3d import read_c3d
+    from pipeline.formats.wav import read_wav
     from stages.align import AlignParams, align_take
     from stages.clean import clean_take
 

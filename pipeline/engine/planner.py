@@ -18,12 +18,14 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.engine.executor import PARTIAL_META
+from pipeline.engine.manifests import Corpus, StageSpec, load_yaml, validate
+from pipeline.engine.state import StateDB
 from pipeline.errors import InputError, ManifestError, PipelineError
-from pipeline.executor import PARTIAL_META
-from pipeline.manifests import Corpus, StageSpec, load_yaml, validate
-from pipeline.state import StateDB
+from pipeline.params import StageParams
 
-__all__ = ["Item", "Plan", "Selection", "library_versions", "make_plan", "parse_sentence_selector"]
+__all__ = ["Item", "Plan", "Selection", "corpus_stage_params", "library_versions", "make_plan", "params_class",
+           "parse_sentence_selector", "resolve_params"]
 
 KEY_LIBRARIES = ("numpy", "scipy", "ezc3d", "usd-core", "OpenEXR")
 PARTITIONS = frozenset({"take", "character", "sentence_character", "corpus"})
@@ -145,7 +147,7 @@ def _load_character(name: str, path: Path) -> tuple[dict[str, Any], dict[str, An
     """The character manifest as a dict with paths resolved, or a plan-time error."""
     try:
         doc = load_yaml(path)
-        schema = Path(__file__).resolve().parents[1] / "schemas" / "character.schema.json"
+        schema = Path(__file__).resolve().parents[2] / "schemas" / "character.schema.json"
         if schema.is_file():
             validate(doc, "character.schema.json", path)
         if not isinstance(doc, dict) or not isinstance(doc.get("mesh"), str):
@@ -275,7 +277,8 @@ def make_plan(
         items_here: list[Item] = []
         for part in partitions(spec.partition):
             pid = f"{stage_name}/{partition_path(spec.partition, part)}"
-            params = {**spec.parameters, **corpus.stage_parameters.get(stage_name, {})}
+            layers = [(spec.file, "parameters", spec.parameters),
+                      (corpus.file, f"stage_parameters.{stage_name}", corpus.stage_parameters.get(stage_name, {}))]
             context: dict[str, Any] = {"markerset": corpus.markerset, "output": corpus.output}
             key_context: dict[str, Any] = {}
             plan_error: dict[str, Any] | None = None
@@ -290,7 +293,8 @@ def make_plan(
                 character = characters[part["character"]]
                 context["character"] = character
                 overrides = (character.get("parameters") or {}).get(stage_name, {})
-                params = {**params, **overrides}
+                if overrides:
+                    layers.append((character.get("manifest", ""), f"parameters.{stage_name}", overrides))
                 if part["character"] in character_errors:
                     plan_error = character_errors[part["character"]]
             if spec.partition == "corpus":
@@ -301,6 +305,7 @@ def make_plan(
             else:
                 key_context["output"] = corpus.output
 
+            params = resolve_params(spec, layers)
             inputs: dict[str, Any] = {}
             input_digests: dict[str, Any] = {}
             upstream: list[str] = []
@@ -389,6 +394,49 @@ def make_plan(
             if sel.force:
                 item.cached, item.reason = False, "upstream forced"
     return plan
+
+
+def params_class(spec: StageSpec) -> type[StageParams] | None:
+    """The stage module's ``Params`` class (the one home of its parameters), if it declares one."""
+    cls = getattr(importlib.import_module(spec.implementation), "Params", None)
+    return cls if isinstance(cls, type) and issubclass(cls, StageParams) else None
+
+
+def resolve_params(spec: StageSpec, layers: list[tuple[Any, str, dict[str, Any]]]) -> dict[str, Any]:
+    """The stage's parameters: its class's defaults, overridden layer by layer (file, key path,
+    values), each layer checked against the class so an error names its file and key."""
+    memo = (spec.name, spec.implementation, json.dumps(layers, sort_keys=True, default=str))
+    if memo not in _RESOLVED:
+        _RESOLVED[memo] = _resolve_params(spec, layers)
+    return dict(_RESOLVED[memo])
+
+
+_RESOLVED: dict[tuple[str, str, str], dict[str, Any]] = {}
+
+
+def _resolve_params(spec: StageSpec, layers: list[tuple[Any, str, dict[str, Any]]]) -> dict[str, Any]:
+    cls = params_class(spec)
+    merged: dict[str, Any] = {}
+    for file, key, values in layers:
+        if cls is not None and values:
+            cls.from_mapping(values, file=file, key=key)
+        merged.update(values or {})
+    if cls is None:
+        return merged
+    return cls.from_mapping(merged, file=spec.file, key="parameters").to_dict()
+
+
+def corpus_stage_params(corpus: Corpus, stages: dict[str, StageSpec], stage: str) -> Any:
+    """The typed parameters a corpus run gives ``stage`` (before any character's overrides): what
+    the single-item commands (``align --corpus``, ``clean --corpus``) use."""
+    if stage not in stages:
+        raise ManifestError(corpus.file, "", f"no stage {stage!r}; stages: {', '.join(sorted(stages))}")
+    spec = stages[stage]
+    layers = [(spec.file, "parameters", spec.parameters),
+              (corpus.file, f"stage_parameters.{stage}", corpus.stage_parameters.get(stage, {}))]
+    resolved = resolve_params(spec, layers)
+    cls = params_class(spec)
+    return cls.from_mapping(resolved, file=spec.file) if cls is not None else resolved
 
 
 def up_spec_keys(kind: str) -> tuple[str, ...]:

@@ -16,8 +16,8 @@ from typing import Any
 import jsonschema
 import yaml
 
-from pipeline import markerset
 from pipeline.errors import ManifestError
+from pipeline.mocap import markerset
 
 __all__ = [
     "PROJECT_ROOT",
@@ -30,7 +30,7 @@ __all__ = [
     "validate",
 ]
 
-PROJECT_ROOT = Path(__file__).resolve().parents[1]
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
 SCHEMAS_DIR = PROJECT_ROOT / "schemas"
 DEFAULT_STAGES_DIR = PROJECT_ROOT / "manifests" / "stages"
 DEFAULT_CHARACTERS_DIR = PROJECT_ROOT / "manifests" / "characters"

@@ -4,7 +4,7 @@ Everything here is pure and deterministic: the same data gives the same bytes (c
 written with fixed precision, nothing depends on time, randomness or dict order the caller did
 not choose). Pages are well-formed XML as well as HTML (polyglot markup), so tests can parse
 them with :mod:`xml.etree.ElementTree`. Nothing refers to the network: styles and scripts are
-files shipped beside the pages (``pipeline/dashboard_assets/``), plots are inline SVG.
+files shipped beside the pages (``pipeline/dashboard/assets/``), plots are inline SVG.
 
 Shapes: a *series* is ``(name, xs (N,), ys (N,))``; ``ys`` may hold NaN for a missing value
 (the line breaks there).

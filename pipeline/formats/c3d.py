@@ -912,10 +912,10 @@ def read_c3d_isolated(
     Traceback (most recent call last):
     pipeline.errors.InputError: bad_parameter_section.c3d: ezc3d crashed (SIGSEGV) while ...
     """
-    from pipeline.artifact_io import load_npz
+    from pipeline.formats.artifacts import load_npz
 
     path = Path(path).absolute()
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])
     env = dict(os.environ)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     with tempfile.TemporaryDirectory(prefix="c3d_read_") as tmp:
@@ -923,7 +923,7 @@ def read_c3d_isolated(
         try:
             proc = subprocess.run(
                 [
-                    sys.executable, "-m", "pipeline.c3d_io", "--to-npz", str(out), str(path),
+                    sys.executable, "-m", "pipeline.formats.c3d", "--to-npz", str(out), str(path),
                     *(["--ignore-bad-formatting"] if ignore_bad_formatting else []),
                 ],
                 capture_output=True,
@@ -972,7 +972,7 @@ def write_c3d_isolated(
     worker that writes a cleaned C3D per take would grow with the corpus. The child takes the
     leak with it. Options are those of :func:`write_c3d`.
     """
-    from pipeline.artifact_io import save_npz
+    from pipeline.formats.artifacts import save_npz
 
     arrays = {"markers": np.asarray(markers, dtype=np.float64)}
     for name in ("analogs", "status"):
@@ -980,7 +980,7 @@ def write_c3d_isolated(
             arrays[name] = np.asarray(options.pop(name))
     options.pop("analogs", None)
     options.pop("status", None)
-    root = str(Path(__file__).resolve().parents[1])
+    root = str(Path(__file__).resolve().parents[2])
     env = dict(os.environ)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
     with tempfile.TemporaryDirectory(prefix="c3d_write_") as tmp:
@@ -988,7 +988,7 @@ def write_c3d_isolated(
         save_npz(request, {"labels": list(labels), "rate": float(rate), "options": options}, **arrays)
         try:
             proc = subprocess.run(
-                [sys.executable, "-m", "pipeline.c3d_io", "--from-npz", str(request), str(Path(path).absolute())],
+                [sys.executable, "-m", "pipeline.formats.c3d", "--from-npz", str(request), str(Path(path).absolute())],
                 capture_output=True, text=True, timeout=timeout_s, env=env, cwd=root, check=False,
             )
         except subprocess.TimeoutExpired as exc:
@@ -1010,16 +1010,16 @@ def _signal_name(number: int) -> str:
 
 def _main(argv: list[str] | None = None) -> int:
     """Child side of :func:`read_c3d_isolated` and :func:`write_c3d_isolated`."""
-    from pipeline.artifact_io import save_npz
+    from pipeline.formats.artifacts import save_npz
 
-    parser = argparse.ArgumentParser(prog="python -m pipeline.c3d_io")
+    parser = argparse.ArgumentParser(prog="python -m pipeline.formats.c3d")
     parser.add_argument("--to-npz", help="read PATH; write its arrays here")
     parser.add_argument("--from-npz", help="write PATH from the arrays and options here")
     parser.add_argument("path")
     parser.add_argument("--ignore-bad-formatting", action="store_true")
     args = parser.parse_args(argv)
     if args.from_npz:
-        from pipeline.artifact_io import load_npz
+        from pipeline.formats.artifacts import load_npz
 
         arrays, meta = load_npz(args.from_npz)
         write_c3d(args.path, arrays["markers"], meta["labels"], meta["rate"], analogs=arrays.get("analogs"),

@@ -25,8 +25,8 @@ import scipy.sparse
 import scipy.sparse.csgraph
 import yaml
 
-from pipeline import markerset
 from pipeline.errors import InputError, ManifestError
+from pipeline.mocap import markerset
 
 __all__ = [
     "FACINGS",
@@ -202,7 +202,7 @@ def read_character_manifest(path: str | Path) -> dict[str, Any]:
 
     The dict is the manifest plus ``manifest`` (absolute path of the file) and ``mesh``
     (absolute path of the mesh). Checks beyond the schema: the mesh file exists and has a known
-    suffix, every ``markers`` key is a label of :mod:`pipeline.markerset` and every value names
+    suffix, every ``markers`` key is a label of :mod:`pipeline.mocap.markerset` and every value names
     a feature point, and every feature point named by a region rule exists.
 
     Raises
@@ -210,7 +210,7 @@ def read_character_manifest(path: str | Path) -> dict[str, Any]:
     ManifestError
         Naming the file, the key path and what was expected.
     """
-    from pipeline.manifests import load_yaml, validate
+    from pipeline.engine.manifests import load_yaml, validate
 
     path = Path(path).resolve()
     doc = load_yaml(path)
@@ -500,7 +500,7 @@ def load_character(path: str | Path) -> Character:
 
     Coordinate feature points are snapped to the closest surface point (``snap_distance`` keeps
     how far they were); ``feature_vertex`` is the nearest vertex of the triangle they land on.
-    Feature points are ordered as the driving markers are in :data:`pipeline.markerset.LABELS`;
+    Feature points are ordered as the driving markers are in :data:`pipeline.mocap.markerset.LABELS`;
     feature points that no marker drives are left out.
 
     Raises
@@ -926,7 +926,7 @@ def init_character(
     out_yaml.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_yaml.with_name(out_yaml.name + ".tmp")
     tmp.write_text(
-        f"# Written by pipeline.characters.init_character from {mesh_path.name}.\n"
+        f"# Written by pipeline.characters.manifest.init_character from {mesh_path.name}.\n"
         + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100)
     )
     tmp.replace(out_yaml)

@@ -35,8 +35,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from pipeline.engine.item import ItemContext
 from pipeline.errors import PipelineError
-from pipeline.item import ItemContext
+from pipeline.params import StageParams
 
 __all__ = [
     "PARTIAL_DIR",
@@ -62,7 +63,7 @@ def _noop(_event: dict[str, Any]) -> None:
 
 
 def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emit = _noop) -> dict[str, Any]:
-    """Run the item described by ``spec`` (from :meth:`pipeline.planner.Item.spec`)."""
+    """Run the item described by ``spec`` (from :meth:`pipeline.engine.planner.Item.spec`)."""
     item = spec["item"]
     required = required_upstream(spec)
     failed_up = [u["item"] for u in upstream if u.get("status") != "ok" and u["item"] in required]
@@ -92,8 +93,8 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
         artifact.parent.mkdir(parents=True, exist_ok=True)
         tmp_root.mkdir(parents=True, exist_ok=True)
         tmp.mkdir()
-        ctx = _context(spec, upstream, tmp)
         module = importlib.import_module(spec["implementation"])
+        ctx = _context(spec, upstream, tmp, getattr(module, "Params", None))
         summary = module.run_item(ctx) or {}
         missing = [pattern for pattern in spec["outputs"] if not glob.glob(str(tmp / pattern))]
         if missing:
@@ -180,7 +181,8 @@ def _error_dict(exc: BaseException) -> dict[str, Any]:
     return error
 
 
-def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path) -> ItemContext:
+def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path,
+             params_cls: Any = None) -> ItemContext:
     artifacts = {u["item"]: Path(u["artifact"]) for u in upstream}
     inputs: dict[str, Any] = {}
     for name, source in spec["inputs"].items():
@@ -193,7 +195,9 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
     context = spec["context"]
     return ItemContext(
         item=spec["item"], stage=spec["stage"], partition=dict(spec["partition"]),
-        params=dict(spec["params"]), inputs=inputs, out_dir=out_dir,
+        params=(params_cls.from_mapping(spec["params"], key=f"{spec['stage']} parameters")
+                if isinstance(params_cls, type) and issubclass(params_cls, StageParams) else dict(spec["params"])),
+        inputs=inputs, out_dir=out_dir, key=spec["key"],
         markerset=context.get("markerset", {}), take=context.get("take"),
         sentence=context.get("sentence"), character=context.get("character"),
         corpus=context.get("corpus"),

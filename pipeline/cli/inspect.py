@@ -26,8 +26,8 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
     analog_rate, has_status, warnings``. Audio: ``kind, file, rate, channels, frames, duration_s,
     subtype, peak``. The C3D is read in a child process, so a crashing file reports an error.
     """
-    from pipeline.c3d_io import read_c3d_isolated
-    from pipeline.wav_io import read_wav
+    from pipeline.formats.c3d import read_c3d_isolated
+    from pipeline.formats.wav import read_wav
 
     path = Path(path)
     is_audio = path.suffix.lower() in _WAV_SUFFIXES or (

@@ -24,10 +24,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from pipeline.executor import publish_item, required_upstream, sweep_outputs, sweep_temporaries
-from pipeline.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
-from pipeline.planner import Plan, Selection, make_plan
-from pipeline.state import StateDB, sha256_file
+from pipeline.engine.executor import publish_item, required_upstream, sweep_outputs, sweep_temporaries
+from pipeline.engine.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
+from pipeline.engine.planner import Plan, Selection, make_plan
+from pipeline.engine.state import StateDB, sha256_file
+from pipeline.version import code_version
 
 __all__ = ["RunOptions", "ensure_sample", "lock", "plan_corpus", "run_corpus"]
 
@@ -75,13 +76,13 @@ def lock(path: Path, *, wait: bool = False) -> Iterator[None]:
 
 def ensure_sample(corpus_path: Path, out: TextIO = sys.stdout) -> None:
     """Generate the embedded sample corpus on first use (the manifest's ``sample:`` section)."""
-    from pipeline.manifests import load_yaml
+    from pipeline.engine.manifests import load_yaml
 
     doc = load_yaml(corpus_path)
     sample = doc.get("sample") if isinstance(doc, dict) else None
     if not sample:
         return
-    from pipeline import sample_corpus
+    from pipeline.synthetic import corpus as sample_corpus
 
     target = (corpus_path.parent / sample["dir"]).resolve()
     marker = target / ".complete"
@@ -180,7 +181,7 @@ def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) 
         run_info = {
             "started_at": dt.datetime.fromtimestamp(started, dt.timezone.utc).isoformat(timespec="seconds"),
             "command": shlex.join(options.argv or sys.argv),
-            "code_version": _code_version(),
+            "code_version": code_version(),
             "manifest_digest": sha256_file(corpus.file),
         }
         plan = make_plan(corpus, stages, state, build_dir=build, selection=options.selection,
@@ -223,7 +224,7 @@ def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) 
             _record(result, item, state, run_id, counts, failures, events)
             progress.update(item.stage, result["status"] == "ok")
 
-        from pipeline.scheduler import run_items
+        from pipeline.engine.scheduler import run_items
 
         # Items whose upstream already failed at plan time are decided here, not on a worker.
         runnable = []
@@ -327,22 +328,6 @@ def _rerun_command(failures, options: RunOptions) -> str | None:
 def _manifest_digests(corpus: Corpus, stages: dict) -> dict[str, str]:
     files = [corpus.file, *corpus.characters.values(), *(s.file for s in stages.values())]
     return {str(f): sha256_file(f) for f in files if Path(f).is_file()}
-
-
-def _code_version() -> str:
-    """``git describe`` of the checkout when it is one, else the package version."""
-    import subprocess
-
-    from pipeline import __version__
-
-    try:
-        proc = subprocess.run(["git", "describe", "--always", "--dirty", "--tags"], cwd=PROJECT_ROOT,
-                              capture_output=True, text=True, timeout=10)
-        if proc.returncode == 0 and proc.stdout.strip():
-            return f"{__version__}+{proc.stdout.strip()}"
-    except (OSError, subprocess.SubprocessError):
-        pass
-    return __version__
 
 
 def _point_latest(runs: Path, run_id: str) -> None:

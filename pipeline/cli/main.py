@@ -17,8 +17,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from pipeline.engine.manifests import PROJECT_ROOT
 from pipeline.errors import PipelineError
-from pipeline.manifests import PROJECT_ROOT
 
 __all__ = ["main"]
 
@@ -45,12 +45,12 @@ def _add_corpus_options(p: argparse.ArgumentParser) -> None:
 
 
 def _options(args: argparse.Namespace, argv: list[str]):
-    from pipeline.planner import Selection, parse_sentence_selector
-    from pipeline.runner import RunOptions
+    from pipeline.engine.planner import Selection, parse_sentence_selector
+    from pipeline.engine.runner import RunOptions
 
     sentences = None
     if args.sentences:
-        from pipeline.manifests import load_yaml
+        from pipeline.engine.manifests import load_yaml
 
         doc = load_yaml(args.corpus.resolve())
         known = [s["id"] for s in (doc.get("sentences") or [])] if isinstance(doc, dict) else []
@@ -68,7 +68,7 @@ def _options(args: argparse.Namespace, argv: list[str]):
 
 
 def _cmd_run(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline.runner import run_corpus
+    from pipeline.engine.runner import run_corpus
 
     return run_corpus(_options(args, argv))
 
@@ -79,7 +79,7 @@ def _cmd_nightly(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline.runner import plan_corpus
+    from pipeline.engine.runner import plan_corpus
 
     plan, _corpus = plan_corpus(_options(args, argv))
     rows = [{"item": i.item, "state": "cached" if i.cached else "to-run", "reason": i.reason or "cached", "key": i.key}
@@ -98,9 +98,9 @@ def _cmd_plan(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _cmd_validate(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline.manifests import load_corpus, load_stages
-    from pipeline.planner import _load_character
-    from pipeline.runner import ensure_sample
+    from pipeline.engine.manifests import load_corpus, load_stages
+    from pipeline.engine.planner import _load_character
+    from pipeline.engine.runner import ensure_sample
 
     ensure_sample(args.corpus.resolve())
     corpus = load_corpus(args.corpus, check_files=True)
@@ -158,14 +158,14 @@ def _pretty(d: dict[str, Any]) -> str:
 
 
 def _cmd_inspect(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline import inspect as insp
+    from pipeline.cli import inspect as insp
 
     fmt = getattr(insp, "format_inspection", _pretty)
     return _single(args, lambda: insp.inspect_path(args.path), fmt)
 
 
 def _cmd_clean(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline import clean_cli
+    from pipeline.cli import clean as clean_cli
 
     params = json.loads(args.params) if args.params else None
     head = _split(args.head_labels)
@@ -174,7 +174,7 @@ def _cmd_clean(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _cmd_align(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline import align_cli
+    from pipeline.cli import align as align_cli
 
     params = json.loads(args.params) if args.params else None
     return _single(args, lambda: align_cli.align_files(args.c3d, args.wav, params, sentences=_split(args.sentences)),
@@ -182,19 +182,19 @@ def _cmd_align(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _cmd_stats(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline import stats_cli
+    from pipeline.cli import stats as stats_cli
 
     return _single(args, lambda: stats_cli.stats_from_csv(args.table), getattr(stats_cli, "format_stats", _pretty))
 
 
 def _cmd_mos(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline import stats_cli
+    from pipeline.cli import stats as stats_cli
 
     return _single(args, lambda: stats_cli.mos_from_csv(args.ratings), getattr(stats_cli, "format_mos", _pretty))
 
 
 def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline import characters
+    from pipeline.characters import manifest as characters
 
     if args.action == "check":
         return _single(args, lambda: characters.check_character(args.path),
@@ -205,7 +205,7 @@ def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _cmd_sample(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline import sample_corpus
+    from pipeline.synthetic import corpus as sample_corpus
 
     manifest = sample_corpus.generate_corpus(args.out_dir, n_sentences=args.sentences, seed=args.seed,
                                              drift_ppm=args.drift_ppm)

@@ -1,0 +1,1 @@
+"""Characters: manifests (loading, checking, placing on a mesh) and the RBF map."""

@@ -1,0 +1,1 @@
+"""The command line: ``python -m pipeline <command>`` and the single-item commands behind it."""

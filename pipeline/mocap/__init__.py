@@ -1,0 +1,1 @@
+"""Motion-capture domain code over numpy/scipy: marker sets, gap filling, filtering."""

@@ -1,0 +1,1 @@
+"""Rendering: the headless multi-pass rasteriser."""

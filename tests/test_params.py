@@ -1,0 +1,68 @@
+"""pipeline.params: typed stage parameters, checked with the file and key path in the error."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import pytest
+
+from pipeline.errors import ManifestError
+from pipeline.params import StageParams, describe, param
+
+
+@dataclass(frozen=True)
+class Params(StageParams):
+    k: int = param(4, help="neighbours", min=1)
+    falloff: str = param("shepard", choices=frozenset({"shepard", "linear"}))
+    cutoff_hz: float | None = param(None, above=0.0)
+    labels: tuple[str, ...] = param(("A", "B"))
+    speeds: tuple[float, float] = param((3.0, 6.0))
+    limits: dict[str, float] = param({})
+    fps: int = param(25, corpus="fps")
+
+    def check(self) -> None:
+        if self.speeds[0] > self.speeds[1]:
+            raise ValueError("speeds: expected low <= high")
+
+
+def test_defaults_and_overrides_are_typed():
+    p = Params.from_mapping({"k": 2.0, "cutoff_hz": 6, "labels": ["X"], "limits": {"a": 1}})
+    assert p.k == 2 and isinstance(p.k, int)
+    assert p.cutoff_hz == 6.0 and isinstance(p.cutoff_hz, float)
+    assert p.labels == ("X",)
+    assert p.limits == {"a": 1.0}
+    assert Params.from_mapping(None) == Params()
+    assert Params().to_dict()["labels"] == ["A", "B"]
+
+
+@pytest.mark.parametrize(("values", "key", "words"), [
+    ({"kk": 1}, "stage_parameters.rig.kk", "unknown parameter"),
+    ({"k": "4"}, "stage_parameters.rig.k", "expected an integer"),
+    ({"k": True}, "stage_parameters.rig.k", "expected an integer"),
+    ({"k": 0}, "stage_parameters.rig.k", ">= 1"),
+    ({"cutoff_hz": 0}, "stage_parameters.rig.cutoff_hz", "> 0.0"),
+    ({"falloff": "cubic"}, "stage_parameters.rig.falloff", "one of linear, shepard"),
+    ({"speeds": [1.0]}, "stage_parameters.rig.speeds", "expected a list"),
+    ({"speeds": [7.0, 6.0]}, "stage_parameters.rig", "low <= high"),
+    ({"cutoff_hz": float("nan")}, "stage_parameters.rig.cutoff_hz", "expected a number or null"),
+])
+def test_bad_values_name_file_and_key(values, key, words):
+    with pytest.raises(ManifestError) as info:
+        Params.from_mapping(values, file="corpus.yaml", key="stage_parameters.rig")
+    assert info.value.file == "corpus.yaml"
+    assert info.value.key_path == key
+    assert words in info.value.reason
+
+
+def test_describe_lists_every_parameter():
+    rows = {r["name"]: r for r in describe(Params)}
+    assert list(rows) == ["k", "falloff", "cutoff_hz", "labels", "speeds", "limits", "fps"]
+    assert rows["k"]["limits"] == ">= 1" and rows["k"]["help"] == "neighbours"
+    assert rows["fps"]["corpus"] == "fps"
+    assert Params.corpus_fields() == {"fps": "fps"}
+
+
+def test_mutable_defaults_are_not_shared():
+    a, b = Params(), Params()
+    a.limits["x"] = 1.0
+    assert b.limits == {}
