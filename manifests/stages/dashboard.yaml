@@ -8,9 +8,6 @@ inputs:
   stats: {stage: stats, all: true}
   qa: {stage: qa}                # after qa: the database holds this run
   pages: {stage: take_page, all: true, optional: true}   # after the take pages: the index links those published
-parameters:
-  trend_runs: 60                 # trends show this many latest runs
-  db_path: qa/stats.sqlite       # relative to the output dir; used only if qa's summary.json names none
 outputs: [site/index.html, site/assets/dashboard.css, site/assets/dashboard.js]
 publish:
   "site/*.html": "qa/"

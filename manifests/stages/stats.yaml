@@ -1,5 +1,5 @@
 name: stats
-version: 1
+version: 2                      # 2: input_digest is the item's cache key
 implementation: stages.stats
 partition: sentence_character
 description: displacement table (paper Table 2) and its statistics per sentence and character, with the actor's for comparison
@@ -8,7 +8,6 @@ inputs:
   rig: {stage: rig}
   clip: {stage: align}
   clean: {stage: clean}
-parameters: {}
 outputs: [displacement.csv, stats.json]
 publish:
   displacement.csv: "{character}/stats/{sentence}.displacement.csv"

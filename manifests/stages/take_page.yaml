@@ -9,7 +9,6 @@ inputs:
   # failed render leaves the page without renders, and the page is made again once it succeeds.
   renders: {stage: render, optional: true}
   usd: {stage: usd, optional: true}
-parameters: {}
 outputs: [page.html]
 publish:
   page.html: "qa/takes/{character}_{sentence}.html"

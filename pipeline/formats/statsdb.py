@@ -4,10 +4,11 @@ Tables (schema version in ``PRAGMA user_version``, see :data:`SCHEMA_VERSION`):
 
 - ``runs``: one row per run (``run_id`` primary key, ``started_at``, ``command``,
   ``manifest_digest``, ``code_version``, ``written_at``, ``n_takes``);
-- ``take_stats``: one row per (``run_id``, ``sentence``, ``character``) with the displacement,
-  actor, ratio, cleaning, alignment and RBF figures (columns in :data:`TAKE_COLUMNS`) and
-  ``details_digest``, the key of its details in ``take_details`` (its own ``details`` column is
-  NULL since version 3);
+- ``take_stats``: one row per (``run_id``, ``sentence``, ``character``) with ``input_digest``
+  (the stats item's cache key: it covers everything the figures were made from, so two rows with
+  the same one were made from the same inputs), the displacement, actor, ratio, cleaning,
+  alignment and RBF figures (columns in :data:`TAKE_COLUMNS`) and ``details_digest``, the key
+  of its details in ``take_details`` (its own ``details`` column is NULL since version 3);
 - ``take_details`` (since version 3): ``digest`` -> ``details`` JSON text (per feature point and
   per region). A nightly run whose takes did not change adds no details, only the small rows:
   for 1529 sentences x 6 characters the details were 75 MB a night;
@@ -49,7 +50,7 @@ __all__ = [
 # Column -> SQL type of take_stats besides the key (run_id, sentence, character) and details.
 TAKE_COLUMNS: dict[str, str] = {
     "take": "TEXT",
-    "input_digest": "TEXT",
+    "input_digest": "TEXT",         # the stats item's cache key (the name is schema 1's)
     "n_frames": "INTEGER",
     "n_feature_points": "INTEGER",
     "fps": "REAL",
@@ -351,7 +352,11 @@ def previous_row(
     conn: sqlite3.Connection, *, sentence: str, character: str, input_digest: str,
     exclude_run: str | None = None,
 ) -> dict[str, Any] | None:
-    """The latest earlier row of (sentence, character) with the same input digest, or None."""
+    """The latest earlier row of (sentence, character) with the same input digest, or None.
+
+    ``input_digest`` is the stats item's cache key: a row with the same one was made from the
+    same inputs (parameters, upstream artifacts, code versions), which is what the QA regression
+    check compares against."""
     row = conn.execute(
         """
         SELECT t.* FROM take_stats_full t JOIN runs r ON r.run_id = t.run_id

@@ -1,0 +1,414 @@
+"""The QA dashboard's index page and per-character data files, pure HTML and JSON.
+
+The index (``qa/index.html``) shows the run's summary, the checks and their findings, and per
+character the distribution of the takes' standard deviations, their trend across runs and a
+sortable table of the takes; ``qa/data/<character>.js`` holds this run's findings and each take's
+standard deviation across runs, which ``assets/dashboard.js`` draws on the take pages
+(:mod:`pipeline.dashboard.take_page`). File names are :mod:`pipeline.dashboard.layout`'s.
+
+The index reads one :class:`TakeSummary` per take (a few figures of its
+:class:`~pipeline.artifacts.TakeStats`, so 9174 takes stay small in memory), the qa stage's
+findings and checks, and the statistics database's runs and ``std`` column. Output is
+deterministic apart from the run id and time.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from pipeline.artifacts import TakeStats
+from pipeline.dashboard.html import (
+    MISSING,
+    attr,
+    box_strip_plot,
+    finite_or_none,
+    fmt,
+    line_plot,
+    page,
+    sparkline,
+    table,
+)
+from pipeline.dashboard.layout import DATA_PREFIX, data_file_name, take_page_name
+from pipeline.params import StageParams, param
+
+__all__ = [
+    "DashboardParams",
+    "TakeSummary",
+    "build_site",
+    "character_data",
+    "iter_site",
+    "take_history",
+]
+
+_SEVERITY_ORDER = {"error": 0, "warning": 1, "info": 2}
+_MAX_TREND_LABELS = 8
+_SPARKLINE_RUNS = 20        # the index table's sparkline: this many latest runs
+_MAX_TREND_TAKES = 40       # more takes than this: the index trend draws quartiles, not every take
+_MAX_TREND_MARKERS = 2000   # a marker per point up to this many points
+
+
+@dataclass(frozen=True)
+class DashboardParams(StageParams):
+    """The dashboard stage's parameters."""
+
+    trend_runs: int = param(60, min=1, help="trends show this many latest runs")
+    db_path: str = param("qa/stats.sqlite", help="the statistics database, relative to the output dir; "
+                                                 "used only if the qa stage's summary.json names none")
+
+
+@dataclass(frozen=True)
+class TakeSummary:
+    """One sentence on one character as the index shows it: a few figures of its statistics."""
+
+    sentence: str
+    character: str
+    take: str | None = None
+    units: str | None = None
+    n_frames: int | None = None
+    std: float | None = None
+    mean: float | None = None
+    max: float | None = None
+    ratio_std: float | None = None
+    sync_confidence: float | None = None
+    offset_ms: float | None = None
+    filled_share: float | None = None       # the sentence's share of filled marker samples
+
+    @classmethod
+    def from_stats(cls, s: TakeStats) -> TakeSummary:
+        """The summary of a take's statistics."""
+        return cls(sentence=s.sentence, character=s.character, take=s.take, units=s.units,
+                   n_frames=s.n_frames, std=s.std, mean=s.mean, max=s.max,
+                   ratio_std=(s.ratio or {}).get("std"),
+                   sync_confidence=(s.alignment or {}).get("confidence"),
+                   offset_ms=(s.alignment or {}).get("offset_ms"),
+                   filled_share=(s.cleaning or {}).get("filled_share"))
+
+
+def take_history(
+    runs: Sequence[Mapping[str, Any]], rows: Sequence[Mapping[str, Any]], *, key: str = "std"
+) -> dict[tuple[str, str], list[float | None]]:
+    """Each take's figure across ``runs``, aligned with them (None where the run lacks the take).
+
+    Parameters
+    ----------
+    runs : :func:`pipeline.formats.statsdb.read_runs` rows (oldest first)
+    rows : :func:`pipeline.formats.statsdb.read_take_stats` (or ``read_figure``) rows of those runs
+
+    Returns
+    -------
+    dict (sentence, character) -> list of len(runs) floats or None. Rows of other runs are
+    ignored.
+    """
+    order = {r["run_id"]: i for i, r in enumerate(runs)}
+    out: dict[tuple[str, str], list[float | None]] = {}
+    for row in rows:
+        i = order.get(row["run_id"])
+        if i is None:
+            continue
+        values = out.setdefault((row["sentence"], row["character"]), [None] * len(runs))
+        values[i] = finite_or_none(row.get(key))
+    return out
+
+
+# ---------------------------------------------------------------- page building (pure)
+
+def _findings_by_take(
+    findings: Sequence[Mapping[str, Any]],
+) -> dict[tuple[str, str], list[Mapping[str, Any]]]:
+    out: dict[tuple[str, str], list[Mapping[str, Any]]] = {}
+    for f in findings:
+        out.setdefault((str(f.get("sentence")), str(f.get("character"))), []).append(f)
+    return out
+
+
+def _badges(findings: Sequence[Mapping[str, Any]]) -> str:
+    return " ".join(
+        f'<span class="badge {attr(f.get("severity", ""))}" title="{attr(f.get("message", ""))}">'
+        f'{attr(f.get("check", ""))}</span>' for f in findings
+    )
+
+
+def _trend_labels(runs: Sequence[Mapping[str, Any]]) -> list[str]:
+    every = max(1, math.ceil(len(runs) / _MAX_TREND_LABELS))
+    labels = []
+    for i, h in enumerate(runs):
+        text = str(h.get("started_at") or h["run_id"])[:16].replace("T", " ")
+        labels.append(text if i % every == 0 or i == len(runs) - 1 else "")
+    return labels
+
+
+def _summary_section(run: Mapping[str, Any], takes: Sequence[TakeSummary],
+                     findings: Sequence[Mapping[str, Any]], n_runs: int) -> str:
+    severities: dict[str, int] = {}
+    for f in findings:
+        sev = str(f.get("severity"))
+        severities[sev] = severities.get(sev, 0) + 1
+    sev_text = ", ".join(f"{severities[s]} {s}" for s in sorted(severities, key=lambda s:
+                         (_SEVERITY_ORDER.get(s, 9), str(s)))) or "none"
+    characters = list(run.get("characters") or sorted({t.character for t in takes}))
+    rows = [
+        ("Run", f'<code id="run-id">{attr(run.get("run_id"))}</code>'),
+        ("Started", attr(run.get("started_at") or MISSING)),
+        ("Corpus", attr(run.get("corpus") or MISSING)),
+        ("Characters", f'<span id="n-characters">{len(characters)}</span> '
+                       f'({attr(", ".join(characters))})'),
+        ("Sentences", f'<span id="n-sentences">{fmt(run.get("n_sentences"))}</span>'),
+        ("Capture takes",
+         f'<span id="n-capture-takes">{fmt(run.get("n_capture_takes"))}</span>'),
+        ("Sentence \u00d7 character takes with statistics",
+         f'<span id="n-takes">{len(takes)}</span>'),
+        ("Findings", f'<span id="n-findings">{len(findings)}</span> ({attr(sev_text)})'),
+        ("Runs in the database", f'<span id="n-runs">{n_runs}</span>'),
+    ]
+    files = [f for f in run.get("data_files") or []]
+    if files:
+        rows.append(("Data", " ".join(f'<a href="{attr(f)}">{attr(f)}</a>' for f in files)))
+    body = "\n".join(f"<tr><td>{attr(k)}</td><td>{v}</td></tr>" for k, v in rows)
+    return f'<section id="summary"><h2>Summary</h2>\n<table class="summary">\n{body}\n</table>' \
+           f"</section>"
+
+
+def _checks_section(checks: Sequence[Mapping[str, Any]],
+                    findings: Sequence[Mapping[str, Any]]) -> str:
+    counts: dict[str, int] = {}
+    for f in findings:
+        counts[str(f.get("check"))] = counts.get(str(f.get("check")), 0) + 1
+    rows = [[attr(c.get("name")), attr(c.get("description", "")), str(counts.get(c["name"], 0))]
+            for c in checks]
+    return ('<section id="checks"><h2>Checks</h2>\n'
+            + table(["Check", "Description", "Findings"], rows, css_class="checks",
+                    align=["left", "left", "right"]) + "</section>")
+
+
+def _findings_section(findings: Sequence[Mapping[str, Any]], pages: set[str]) -> str:
+    if not findings:
+        return '<section id="findings"><h2>Findings</h2><p>No findings in this run.</p></section>'
+    ordered = sorted(findings, key=lambda f: (
+        _SEVERITY_ORDER.get(str(f.get("severity")), 9), str(f.get("character")),
+        str(f.get("sentence")), str(f.get("check"))))
+    rows = []
+    for f in ordered:
+        name = take_page_name(str(f.get("character")), str(f.get("sentence")))
+        sentence = attr(f.get("sentence"))
+        link = f'<a href="takes/{attr(name)}">{sentence}</a>' if name in pages else sentence
+        rows.append([f'<span class="badge {attr(f.get("severity"))}">{attr(f.get("severity"))}'
+                     "</span>", attr(f.get("character")), link, attr(f.get("check")),
+                     attr(f.get("message"))])
+    return ('<section id="findings"><h2>Findings</h2>\n'
+            + table(["Severity", "Character", "Sentence", "Check", "Message"], rows,
+                    css_class="findings", sort_keys=["text", "text", "text", "text", None])
+            + "</section>")
+
+
+def _trend_plot(character: str, takes: Sequence[TakeSummary], flagged_idx: Sequence[int],
+                history: Mapping[tuple[str, str], Sequence[float | None]],
+                runs: Sequence[Mapping[str, Any]], unit_text: str) -> list[str]:
+    """The character's median std per run, and each take's line (or quartiles past 40 takes)."""
+    run_ids = [r["run_id"] for r in runs]
+    if not run_ids:
+        return []
+    values = np.array([[math.nan if y is None else y
+                        for y in history.get((t.sentence, t.character)) or [None] * len(runs)]
+                       for t in takes], dtype=np.float64).reshape(len(takes), len(runs))
+    xs = list(range(len(run_ids)))
+    present = ~np.isnan(values)
+
+    def quantile(q: float) -> list[float]:
+        return [float(np.quantile(values[present[:, j], j], q)) if present[:, j].any()
+                else math.nan for j in range(len(run_ids))]
+
+    # A line per take while they can be told apart; past that the quartiles of the takes and
+    # the lines of the takes with findings (the page must stay small for 1529 takes x 60 runs).
+    if len(takes) <= _MAX_TREND_TAKES:
+        shown = list(range(len(takes)))
+        extra: list[tuple[str, list[int], Any]] = []
+        note = "bold: median of the takes"
+    else:
+        shown = list(flagged_idx[:_MAX_TREND_TAKES])
+        extra = [("upper quartile of the takes", xs, quantile(0.75)),
+                 ("lower quartile of the takes", xs, quantile(0.25))]
+        note = "bold: median of the takes; thin dark: quartiles; grey: the takes with findings"
+    series = [(takes[i].sentence, xs, values[i]) for i in shown]
+    all_series = [("median of the takes", xs, quantile(0.5)), *extra, *series]
+    return ["<h3>Trend across runs</h3>", line_plot(
+        all_series,
+        title=f"{character}: standard deviation per run ({note})",
+        x_label="run", y_label=f"std of |d|{unit_text}",
+        markers=len(all_series) * len(run_ids) <= _MAX_TREND_MARKERS, height=240,
+        series_classes=["median", *(["quartile"] * len(extra)), *(["take"] * len(series))],
+        xtick_labels=_trend_labels(runs),
+        css_class="line-plot trend",
+    )]
+
+
+_TAKE_HEADERS = ["Sentence", "Take", "Frames", "std", "mean", "max", "ratio std",
+                 "sync conf.", "offset ms", "filled", "findings", "std per run"]
+_TAKE_SORT_KEYS = ["text", "text", "number", "number", "number", "number", "number", "number",
+                   "number", "number", "number", None]
+_TAKE_ALIGN = ["left", "left", "right", "right", "right", "right", "right", "right", "right",
+               "right", "left", "left"]
+
+
+def _takes_table(takes: Sequence[TakeSummary],
+                 by_take: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
+                 history: Mapping[tuple[str, str], Sequence[float | None]],
+                 runs: Sequence[Mapping[str, Any]], pages: set[str]) -> list[str]:
+    """The sortable table of the character's takes, with findings and a sparkline of std."""
+    rows, values, classes = [], [], []
+    for t in takes:
+        found = by_take.get((t.sentence, t.character), [])
+        past = [(r["run_id"], v) for r, v in zip(
+            runs, history.get((t.sentence, t.character)) or [], strict=False)
+            if v is not None][-_SPARKLINE_RUNS:]
+        spark = sparkline([v for _, v in past], titles=[f"{rid}: {fmt(v)}" for rid, v in past]) \
+            if past else ""
+        figures = [t.n_frames, t.std, t.mean, t.max, t.ratio_std, t.sync_confidence, t.offset_ms,
+                   t.filled_share]
+        name = take_page_name(t.character, t.sentence)
+        link = f'<a href="takes/{attr(name)}">{attr(t.sentence)}</a>' if name in pages \
+            else attr(t.sentence)
+        rows.append([
+            link, attr(t.take or MISSING),
+            *(attr(fmt(v, percent=(i == 7))) for i, v in enumerate(figures)),
+            _badges(found) or f'<span class="muted">{MISSING}</span>', spark,
+        ])
+        values.append([t.sentence, t.take or "", *(finite_or_none(v) for v in figures), len(found), None])
+        sev = {x.get("severity") for x in found}
+        classes.append("error" if "error" in sev else "flagged" if found else "")
+    return ["<h3>Takes</h3>", '<div class="scroll">' + table(
+        _TAKE_HEADERS, rows, css_class="takes", sort_keys=_TAKE_SORT_KEYS, sort_values=values,
+        align=_TAKE_ALIGN, row_classes=classes) + "</div>"]
+
+
+def _character_section(character: str, takes: Sequence[TakeSummary],
+                       by_take: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
+                       history: Mapping[tuple[str, str], Sequence[float | None]],
+                       runs: Sequence[Mapping[str, Any]], pages: set[str]) -> str:
+    cid = f"char-{character}"
+    head = f'<section class="character" id="{attr(cid)}" data-character="{attr(character)}">' \
+           f"<h2>{attr(character)}</h2>"
+    if not takes:
+        return head + '<p class="muted">No statistics for this character in this run.</p>' \
+                      "</section>"
+    units = next((t.units for t in takes if t.units), None)
+    unit_text = f" ({units})" if units else ""
+    stds = [finite_or_none(t.std) for t in takes]
+    finite = [s for s in stds if s is not None]
+    median = float(np.median(finite)) if finite else None
+    flagged_idx = [i for i, t in enumerate(takes) if by_take.get((t.sentence, t.character))]
+    parts = [head, f'<p>{len(takes)} takes; median standard deviation {attr(fmt(median))}'
+                   f"{attr(unit_text)}; {len(flagged_idx)} with findings.</p>"]
+    parts.append("<h3>Distribution of the standard deviation</h3>")
+    parts.append(box_strip_plot(
+        [s if s is not None else math.nan for s in stds],
+        title=f"{character}: standard deviation of |d| per take",
+        x_label=f"standard deviation of |d|{unit_text}",
+        labels=[t.sentence for t in takes], flagged=flagged_idx,
+    ))
+    parts.extend(_trend_plot(character, takes, flagged_idx, history, runs, unit_text))
+    parts.extend(_takes_table(takes, by_take, history, runs, pages))
+    parts.append("</section>")
+    return "\n".join(parts)
+
+
+def _index_page(takes: Sequence[TakeSummary], run: Mapping[str, Any],
+                findings: Sequence[Mapping[str, Any]], checks: Sequence[Mapping[str, Any]],
+                history: Mapping[tuple[str, str], Sequence[float | None]],
+                runs: Sequence[Mapping[str, Any]], pages: set[str]) -> str:
+    by_take = _findings_by_take(findings)
+    characters = list(run.get("characters") or [])
+    for t in takes:
+        if t.character not in characters:
+            characters.append(t.character)
+    body = [_summary_section(run, takes, findings, len(runs)), _checks_section(checks, findings)]
+    body.append('<nav class="characters"><h2>Characters</h2><ul>' + "".join(
+        f'<li><a href="#char-{attr(c)}">{attr(c)}</a></li>' for c in characters) + "</ul></nav>")
+    for c in characters:
+        mine = sorted((t for t in takes if t.character == c), key=lambda t: t.sentence)
+        body.append(_character_section(c, mine, by_take, history, runs, pages))
+    body.append(_findings_section(findings, pages))
+    return page("QA dashboard", "\n".join(body), assets="assets/")
+
+
+def character_data(
+    character: str,
+    takes: Sequence[TakeSummary],
+    *,
+    run: Mapping[str, Any],
+    findings: Sequence[Mapping[str, Any]] = (),
+    runs: Sequence[Mapping[str, Any]] = (),
+    history: Mapping[tuple[str, str], Sequence[float | None]] | None = None,
+) -> dict[str, Any]:
+    """What the take pages of ``character`` draw from ``data/<character>.js``.
+
+    ``{"character", "run_id", "units", "runs": [{"run_id", "started_at"}], "takes": {sentence:
+    {"std": [one value or None per run], "findings": [{"severity", "check", "message"}]}}}``
+    """
+    history = history or {}
+    by_take = _findings_by_take(findings)
+    mine = sorted((t for t in takes if t.character == character), key=lambda t: t.sentence)
+    units = next((t.units for t in mine if t.units), None)
+    return {
+        "character": character,
+        "run_id": run.get("run_id"),
+        "units": units,
+        "runs": [{"run_id": r["run_id"], "started_at": r.get("started_at")} for r in runs],
+        "takes": {t.sentence: {
+            "std": list(history.get((t.sentence, character)) or [None] * len(runs)),
+            "findings": [{k: f.get(k) for k in ("severity", "check", "message")}
+                         for f in by_take.get((t.sentence, character), [])],
+        } for t in mine},
+    }
+
+
+def build_site(takes: Sequence[TakeSummary], **options: Any) -> dict[str, str]:
+    """Every file :func:`iter_site` makes: relative path -> text."""
+    return dict(iter_site(takes, **options))
+
+
+def iter_site(
+    takes: Sequence[TakeSummary],
+    *,
+    run: Mapping[str, Any],
+    findings: Sequence[Mapping[str, Any]] = (),
+    checks: Sequence[Mapping[str, Any]] = (),
+    runs: Sequence[Mapping[str, Any]] = (),
+    history: Mapping[tuple[str, str], Sequence[float | None]] | None = None,
+    pages: set[str] | None = None,
+) -> Iterator[tuple[str, str]]:
+    """The index page, then one data file per character, one at a time.
+
+    Parameters
+    ----------
+    takes : the takes with statistics
+    run : ``run_id``, ``started_at``, ``corpus``, ``characters`` (ordered), ``n_sentences``,
+        ``n_capture_takes``, ``data_files`` (names beside ``index.html`` to link, optional)
+    findings : the qa stage's findings (``flags.json`` ``findings``)
+    checks : the qa stage's checks (name, description)
+    runs : the database's runs, oldest first; history : :func:`take_history` of them
+    pages : names of the take pages that exist (:func:`~pipeline.dashboard.layout.take_page_name`);
+        the index links only those. Default: every take's.
+
+    Yields ``(relative path, text)``: ``index.html``, ``data/<character>.js``. The assets
+    (``assets/dashboard.css``, ``assets/dashboard.js``) are the files of
+    :data:`pipeline.dashboard.layout.ASSETS_DIR`.
+    """
+    keys = [(t.character, t.sentence) for t in takes]
+    if len(set(keys)) != len(keys):
+        raise ValueError("Expected each (character, sentence) once in `takes`")
+    history = history or {}
+    if pages is None:
+        pages = {take_page_name(t.character, t.sentence) for t in takes}
+    yield "index.html", _index_page(takes, run, findings, checks, history, runs, pages)
+    characters = list(dict.fromkeys([*(run.get("characters") or []), *(t.character for t in takes)]))
+    for c in characters:
+        data = character_data(c, takes, run=run, findings=findings, runs=runs, history=history)
+        # </ never appears in the JSON text unescaped, so it cannot close a script element.
+        text = json.dumps(data, sort_keys=True, separators=(",", ":")).replace("</", "<\\/")
+        yield f"data/{data_file_name(c)}", f"{DATA_PREFIX}{text};\n"

@@ -1,0 +1,316 @@
+"""QA checks over the takes of a run: each check a small class that collects findings.
+
+Each check has a ``name``, a one-line ``description`` and ``run(rows, context)`` returning
+:class:`Finding` objects; checks collect, they never raise (like OpenUSD's compliance checker). A
+*row* is the flat record of one (sentence, character), :func:`pipeline.qa.report.take_row` of its
+:class:`~pipeline.artifacts.TakeStats`; :class:`CheckContext` carries the :class:`QaParams` and the
+earlier rows the regression check compares with.
+
+To add a check: a class with ``name``, ``description`` and ``run`` here (or a
+:class:`ThresholdCheck` subclass for one figure against one limit, its limit a :class:`QaParams`
+field), then add an instance to :data:`CHECKS`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol, TypeGuard
+
+import numpy as np
+
+from pipeline.params import StageParams, param
+
+__all__ = [
+    "CHECKS",
+    "SEVERITIES",
+    "Check",
+    "CheckContext",
+    "DisplacementLimit",
+    "FilledShare",
+    "Finding",
+    "IllConditionedRbf",
+    "QaParams",
+    "RegressionAgainstPrevious",
+    "StdOutlier",
+    "SyncConfidence",
+    "ThresholdCheck",
+    "robust_z",
+    "run_checks",
+]
+
+SEVERITIES = frozenset({"info", "warning", "error"})
+
+
+@dataclass(frozen=True)
+class QaParams(StageParams):
+    """The qa stage's parameters: the checks' limits and where the database lives."""
+
+    std_z_max: float = param(3.5, above=0.0, help="|robust z| of a take's std among its character's takes "
+                             "above this: an outlier (Iglewicz & Hoaglin)")
+    std_min_takes: int = param(5, min=1, help="fewer takes of a character: no outlier judgement")
+    min_sync_confidence: float = param(0.5, min=0.0, max=1.0, help="audio/motion sync confidence below "
+                                       "this: a finding")
+    max_filled_share: float = param(0.2, min=0.0, max=1.0, help="share of the sentence's marker samples "
+                                    "filled by cleaning above this: a finding")
+    max_condition_number: float = param(1e12, above=0.0, help="RBF condition number above this: "
+                                        "ill-conditioned")
+    max_relative_displacement: float | None = param(1.0, above=0.0, help="displacement limit in units of "
+                                                    "the character's rest size, unless displacement_limits "
+                                                    "names the character (null: no relative limit)")
+    displacement_limits: dict[str, float] = param({}, help="character -> absolute displacement limit in "
+                                                  "character units")
+    max_change_share: float = param(0.01, min=0.0, help="regression: relative change of std, mean, max, "
+                                    "actor_std or ratio_std between two runs of the same inputs")
+    db_path: str = param("qa/stats.sqlite", help="the statistics database, relative to the output dir")
+
+
+_QA_FIELDS = frozenset(f.name for f in dataclasses.fields(QaParams))
+_REGRESSION_FIELDS = ("std", "mean", "max", "actor_std", "ratio_std")
+
+
+@dataclass(frozen=True)
+class Finding:
+    """One QA finding on one take (sentence on a character)."""
+
+    check: str
+    severity: str
+    sentence: str
+    character: str
+    message: str
+    value: float | None = None
+    limit: float | None = None
+
+    def __post_init__(self) -> None:
+        if self.severity not in SEVERITIES:
+            raise ValueError(f"Expected `severity` in {sorted(SEVERITIES)}, got {self.severity!r}")
+
+
+@dataclass(frozen=True)
+class CheckContext:
+    """What checks may know besides the rows: parameters and the previous rows by take."""
+
+    params: QaParams = field(default_factory=QaParams)
+    # (sentence, character) -> the latest earlier row whose input_digest (the stats item's cache
+    # key) equals this run's: the same inputs made again
+    previous: Mapping[tuple[str, str], Mapping[str, Any]] = field(default_factory=dict)
+
+
+class Check(Protocol):
+    """What a check is: a name, a one-line description, and findings from the rows."""
+
+    name: str
+    description: str
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]: ...
+
+
+def _finite(v: Any) -> TypeGuard[float]:
+    return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+
+
+def robust_z(values: Sequence[float]) -> np.ndarray:
+    """Modified z-score ``0.6745 (x - median) / MAD``; zeros when the MAD is 0.
+
+    Parameters
+    ----------
+    values : (N,) sequence of float
+
+    Examples
+    --------
+    >>> robust_z([1.0, 2.0, 3.0]).round(4).tolist()
+    [-0.6745, 0.0, 0.6745]
+    """
+    x = np.asarray(values, dtype=np.float64)
+    if x.ndim != 1:
+        raise ValueError(f"Expected 1-D `values`, got shape {x.shape}")
+    if x.size == 0:
+        return x
+    med = np.median(x)
+    mad = np.median(np.abs(x - med))
+    if mad == 0:
+        return np.zeros_like(x)
+    return 0.6745 * (x - med) / mad
+
+
+class StdOutlier:
+    name = "std_outlier"
+    description = "take's displacement std far from its character's median (robust z via MAD)"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        z_max, min_takes = ctx.params.std_z_max, ctx.params.std_min_takes
+        out = []
+        for character in sorted({r["character"] for r in rows}):
+            group = [r for r in rows if r["character"] == character and _finite(r.get("std"))]
+            if len(group) < min_takes:
+                continue
+            z = robust_z([r["std"] for r in group])
+            median = float(np.median([r["std"] for r in group]))
+            for r, zi in zip(group, z, strict=True):
+                if abs(zi) > z_max:
+                    out.append(Finding(
+                        self.name, "warning", r["sentence"], character,
+                        f"std {r['std']:.6g} vs the character's median {median:.6g} "
+                        f"(robust z {zi:+.1f})", float(zi), z_max,
+                    ))
+        return out
+
+
+_FLAG_WHEN = frozenset({"below", "above"})
+
+
+class ThresholdCheck:
+    """A check that compares one figure of each row with one limit parameter.
+
+    A subclass sets ``field`` (the row's key), ``param`` (the limit's field of
+    :class:`QaParams`), ``flag_when`` (``"below"`` or ``"above"`` the limit) and ``message``, a
+    format string over ``value``, ``limit``, ``value_pct`` and ``limit_pct`` (percentages).
+    Rows without a finite value are not judged.
+    """
+
+    name: str
+    description: str
+    field: str
+    param: str
+    flag_when: str
+    message: str
+    severity = "warning"
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.flag_when not in _FLAG_WHEN:
+            raise ValueError(f"Expected `flag_when` in {sorted(_FLAG_WHEN)}, got {cls.flag_when!r}")
+        if cls.param not in _QA_FIELDS:
+            raise ValueError(f"Expected `param` to be a QaParams field, got {cls.param!r}")
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        limit = float(getattr(ctx.params, self.param))
+        out = []
+        for r in rows:
+            value = r.get(self.field)
+            if not _finite(value):
+                continue
+            if (value < limit) if self.flag_when == "below" else (value > limit):
+                text = self.message.format(
+                    value=value, limit=limit, value_pct=100 * value, limit_pct=100 * limit
+                )
+                out.append(Finding(self.name, self.severity, r["sentence"], r["character"], text,
+                                   float(value), limit))
+        return out
+
+
+class SyncConfidence(ThresholdCheck):
+    name = "sync_confidence"
+    description = "audio/motion sync confidence below the minimum"
+    field, param, flag_when = "sync_confidence", "min_sync_confidence", "below"
+    message = "sync confidence {value:.3g} < {limit:g}"
+
+
+class FilledShare(ThresholdCheck):
+    name = "filled_share"
+    description = "too large a share of the take's marker samples filled by cleaning"
+    field, param, flag_when = "filled_share", "max_filled_share", "above"
+    message = "{value_pct:.1f}% of samples filled (limit {limit_pct:g}%)"
+
+
+class IllConditionedRbf:
+    name = "ill_conditioned_rbf"
+    description = "the character's RBF map is flagged ill-conditioned or its condition number huge"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        limit = ctx.params.max_condition_number
+        out = []
+        for r in rows:
+            cond = r.get("rbf_condition_number")
+            big = _finite(cond) and cond > limit
+            if r.get("rbf_ill_conditioned") or big:
+                text = f"{cond:.3g}" if _finite(cond) else "unknown"
+                out.append(Finding(self.name, "error", r["sentence"], r["character"],
+                                   f"RBF ill-conditioned (condition number {text})",
+                                   float(cond) if _finite(cond) else None, limit))
+        return out
+
+
+class DisplacementLimit:
+    name = "displacement_limit"
+    description = "a feature point moves farther than the character's limit"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        limits: Mapping[str, float] = ctx.params.displacement_limits
+        relative = ctx.params.max_relative_displacement
+        out = []
+        for r in rows:
+            limit = limits.get(r["character"])
+            if limit is None and _finite(relative) and _finite(r.get("rest_size")):
+                limit = float(relative) * float(r["rest_size"])
+            if limit is None:
+                continue
+            per_fp = (r.get("details") or {}).get("per_feature_point") or {}
+            over = sorted(
+                n for n, s in per_fp.items() if _finite(s.get("max")) and s["max"] > limit
+            )
+            if over or (_finite(r.get("max")) and r["max"] > limit):
+                out.append(Finding(
+                    self.name, "warning", r["sentence"], r["character"],
+                    f"max displacement {r['max']:.4g} > limit {limit:.4g}"
+                    + (f" at {', '.join(over)}" if over else ""),
+                    float(r["max"]), float(limit),
+                ))
+        return out
+
+
+class RegressionAgainstPrevious:
+    """Figures that differ from an earlier run's row with the same ``input_digest``.
+
+    The digest is the stats item's cache key, which covers everything upstream of it (parameters,
+    inputs, code versions): equal keys mean the same inputs were made again (a forced rerun, a
+    cleared cache, code changed without a version bump), so different figures are a regression.
+    A parameter or input change gives a new key and is never compared.
+    """
+
+    name = "regression"
+    description = "figures changed against the previous run although the inputs did not"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        share = ctx.params.max_change_share
+        out = []
+        for r in rows:
+            prev = ctx.previous.get((r["sentence"], r["character"]))
+            if prev is None:
+                continue
+            changes = []
+            worst = 0.0
+            for key in _REGRESSION_FIELDS:
+                new, old = r.get(key), prev.get(key)
+                if not (_finite(new) and _finite(old)):
+                    continue
+                rel = abs(new - old) / max(abs(old), 1e-12)
+                if rel > share:
+                    changes.append(f"{key} {old:.6g} -> {new:.6g}")
+                    worst = max(worst, rel)
+            if changes:
+                out.append(Finding(
+                    self.name, "error", r["sentence"], r["character"],
+                    f"same inputs as run {prev.get('run_id')}, but " + "; ".join(changes),
+                    worst, share,
+                ))
+        return out
+
+
+CHECKS: tuple[Check, ...] = (
+    StdOutlier(), SyncConfidence(), FilledShare(), IllConditionedRbf(), DisplacementLimit(),
+    RegressionAgainstPrevious(),
+)
+
+
+def run_checks(
+    rows: Sequence[Mapping[str, Any]], ctx: CheckContext, *, checks: Sequence[Check] = CHECKS
+) -> list[Finding]:
+    """Every check's findings, in check order then (sentence, character) order."""
+    findings: list[Finding] = []
+    for check in checks:
+        found = check.run(rows, ctx)
+        findings.extend(sorted(found, key=lambda f: (f.sentence, f.character)))
+    return findings

@@ -1,0 +1,39 @@
+"""Statistics of the corpus, numpy only: the paper's displacement table and its figures
+(:mod:`~pipeline.statistics.displacement`), the figures of one take
+(:mod:`~pipeline.statistics.take`) and the mean opinion score (:mod:`~pipeline.statistics.mos`)."""
+
+from pipeline.statistics.displacement import (
+    UNASSIGNED_REGION,
+    TableStats,
+    displacement_table,
+    feature_regions,
+    ratio,
+    region_stats,
+    rest_size,
+    table_stats,
+)
+from pipeline.statistics.mos import mean_opinion_score
+from pipeline.statistics.take import (
+    checked_table,
+    cleaning_figures,
+    feature_names,
+    status_figures,
+    take_statistics,
+)
+
+__all__ = [
+    "UNASSIGNED_REGION",
+    "TableStats",
+    "checked_table",
+    "cleaning_figures",
+    "displacement_table",
+    "feature_names",
+    "feature_regions",
+    "mean_opinion_score",
+    "ratio",
+    "region_stats",
+    "rest_size",
+    "status_figures",
+    "table_stats",
+    "take_statistics",
+]
