@@ -1,17 +1,26 @@
-"""QA checks: each fires on a crafted take and is quiet on normal ones; the qa stage end to end."""
+"""QA checks: each fires on a crafted take and is quiet on normal ones; the qa stage end to end;
+the regression check's identity on the real sample corpus."""
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import io
 import json
 from pathlib import Path
 
 import pytest
+import yaml
 
+import stages.stats
 from pipeline.engine.item import ItemContext
+from pipeline.engine.planner import Selection
+from pipeline.engine.runner import RunOptions, run_corpus
+from pipeline.errors import ManifestError
 from pipeline.formats import statsdb
 from pipeline.formats.artifacts import save_json
-from stages import qa
+from pipeline.qa import checks as qa
+from stages import qa as qa_stage
 
 
 def _normal(sentence: str, character: str = "tortoise", std: float = 0.03) -> dict:
@@ -92,7 +101,7 @@ def test_threshold_checks_keep_their_messages_and_spare_the_limit_itself():
     assert (sync.sentence, sync.message, sync.value, sync.limit) == (
         "S0002", "sync confidence 0.125 < 0.5", 0.125, 0.5)
     assert qa.FilledShare().run(rows, ctx) == []
-    loose = qa.CheckContext(params={**qa.DEFAULTS, "max_filled_share": 0.01})
+    loose = qa.CheckContext(params=qa.QaParams(max_filled_share=0.01))
     found = qa.FilledShare().run(rows, loose)
     assert len(found) == len(rows) and found[0].message == "2.0% of samples filled (limit 1%)"
 
@@ -121,9 +130,9 @@ def test_displacement_limit_fires_on_relative_and_absolute_limits():
     found = qa.DisplacementLimit().run(rows, qa.CheckContext())
     assert _names(found) == [("displacement_limit", "S0003")]
     assert "chin" in found[0].message and "lip_up" not in found[0].message
-    ctx = qa.CheckContext(params={"displacement_limits": {"tortoise": 0.08}})
+    ctx = qa.CheckContext(params=qa.QaParams(displacement_limits={"tortoise": 0.08}))
     assert len(qa.DisplacementLimit().run(_corpus(), ctx)) == 10
-    ctx = qa.CheckContext(params={"displacement_limits": {"tortoise": 0.1}})
+    ctx = qa.CheckContext(params=qa.QaParams(displacement_limits={"tortoise": 0.1}))
     assert qa.DisplacementLimit().run(_corpus(), ctx) == []
 
 
@@ -172,7 +181,7 @@ def _qa_ctx(tmp_path: Path, run_id: str, stds: list[float]) -> ItemContext:
     manifest = tmp_path / "corpus.yaml"
     manifest.write_text("name: sample\n")
     return ItemContext(
-        item="qa/corpus", stage="qa", partition={}, params={}, inputs={"stats": folders},
+        item="qa/corpus", stage="qa", partition={}, params=qa_stage.Params(), inputs={"stats": folders},
         out_dir=out, corpus={"run_id": run_id, "output_dir": str(tmp_path / "out"),
                              "started_at": f"2026-01-0{run_id[-1]}T00:00:00Z",
                              "command": "make corpus", "manifest": str(manifest)},
@@ -182,7 +191,7 @@ def _qa_ctx(tmp_path: Path, run_id: str, stds: list[float]) -> ItemContext:
 def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     stds = [0.030, 0.031, 0.029, 0.030, 0.032, 0.028]
     ctx1 = _qa_ctx(tmp_path, "run1", stds)
-    summary = qa.run_item(ctx1)
+    summary = qa_stage.run_item(ctx1)
     assert summary == {"n_takes": 6, "n_findings": 0,
                        "database": str(tmp_path / "out" / "qa" / "stats.sqlite")}
     flags = json.loads((ctx1.out_dir / "flags.json").read_text())
@@ -191,7 +200,7 @@ def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     changed = list(stds)
     changed[2] = 0.029 * 1.2  # same inputs (digests), different figure: a code regression
     ctx2 = _qa_ctx(tmp_path, "run2", changed)
-    assert qa.run_item(ctx2)["n_findings"] == 1
+    assert qa_stage.run_item(ctx2)["n_findings"] == 1
     flags = json.loads((ctx2.out_dir / "flags.json").read_text())
     assert [(f["check"], f["sentence"]) for f in flags["findings"]] == [("regression", "S0002")]
     s2 = json.loads((ctx2.out_dir / "summary.json").read_text())
@@ -207,3 +216,70 @@ def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     assert row["sync_confidence"] == 0.95 and row["actor_rest_size_mm"] == 25.0
     assert row["details"]["ratio_per_region"] == {"lips": 1.1}
     assert [f["check_name"] for f in statsdb.read_flags(db, "run2")] == ["regression"]
+
+
+def test_qa_parameters_are_typed_and_checked_before_anything_runs():
+    assert qa_stage.Params is qa.QaParams
+    assert qa_stage.Params().max_change_share == 0.01 and qa_stage.Params().db_path == "qa/stats.sqlite"
+    with pytest.raises(ManifestError) as info:
+        qa_stage.Params.from_mapping({"max_filled_share": 1.5}, file="corpus.yaml", key="stage_parameters.qa")
+    assert info.value.key_path == "stage_parameters.qa.max_filled_share"
+    with pytest.raises(ManifestError, match="unknown parameter"):
+        qa_stage.Params.from_mapping({"std_z": 3.0}, file="corpus.yaml", key="stage_parameters.qa")
+    with pytest.raises(ValueError, match="QaParams field"):
+        class _Unknown(qa.ThresholdCheck):
+            name, description, field, param = "x", "x", "std", "std_limit"
+            flag_when, message = "above", "{value}"
+
+
+# ------------------------------------------------- the regression check's identity, end to end
+
+def _sample_run(corpus: Path, build: Path, *, stages: tuple[str, ...] = ("qa",), force: bool = False) -> tuple[dict, dict]:
+    out = io.StringIO()
+    options = RunOptions(corpus=corpus, build_dir=build, scheduler="sync", selection=Selection(
+        characters=["serpent"], sentences=["S0001"], stages=list(stages), force=force))
+    assert run_corpus(options, out=out) == 0, out.getvalue()
+    qa_dir = corpus.parent / "out" / "qa"
+    return (json.loads((qa_dir / "flags.json").read_text()),
+            json.loads((qa_dir / "summary.json").read_text()))
+
+
+def _regressions(flags: dict) -> list[tuple[str, str]]:
+    return [(f["sentence"], f["character"]) for f in flags["findings"] if f["check"] == "regression"]
+
+
+@pytest.mark.slow
+def test_a_parameter_change_is_not_a_regression_but_new_figures_for_the_same_key_are(tmp_path, monkeypatch):
+    """On the sample corpus: a retarget parameter changed between two runs changes the figures of
+    unchanged capture inputs, which is not a regression (the stats item's key changed with it);
+    the same key made again with other figures (code changed without a version bump) is."""
+    from tests.test_corpus_run import sample_corpus_in
+
+    corpus = sample_corpus_in(tmp_path)
+    build, db = tmp_path / "build", tmp_path / "out" / "qa" / "stats.sqlite"
+    flags, summary = _sample_run(corpus, build)
+    assert summary["n_takes"] == 1 and summary["n_previous_compared"] == 0
+
+    doc = yaml.safe_load(corpus.read_text())
+    doc["stage_parameters"] = {"retarget": {"kernel": "multiquadric_c"}}
+    corpus.write_text(yaml.safe_dump(doc, sort_keys=False))
+    flags, summary = _sample_run(corpus, build)
+    runs = statsdb.read_runs(db)
+    first, second = (statsdb.read_take_stats(db, r["run_id"])[0] for r in runs)
+    assert first["input_digest"] != second["input_digest"]
+    assert abs(second["std"] - first["std"]) > 0.01 * first["std"]     # the figures did change
+    assert _regressions(flags) == [] and summary["n_previous_compared"] == 0
+
+    # The same inputs made again (a forced rerun) with other figures: a regression.
+    original = stages.stats.take_statistics
+
+    def drifted(*args, **kwargs):
+        s = original(*args, **kwargs)
+        return dataclasses.replace(s, std=s.std * 1.05)
+
+    monkeypatch.setattr(stages.stats, "take_statistics", drifted)
+    flags, summary = _sample_run(corpus, build, stages=("stats", "qa"), force=True)
+    assert summary["n_previous_compared"] == 1
+    assert _regressions(flags) == [("S0001", "serpent")]
+    third = statsdb.read_take_stats(db, statsdb.read_runs(db)[-1]["run_id"])[0]
+    assert third["input_digest"] == second["input_digest"]

@@ -1,18 +1,23 @@
-"""Displacement statistics and MOS: the paper's published figures, CSV parsing, the stats stage."""
+"""Displacement statistics and MOS: the paper's published figures, the CSV tables, the stats stage."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from pipeline import statistics as stats
+from pipeline.artifacts import Retargeted, Rig, SentenceClip, TakeStats
 from pipeline.cli.stats import format_mos, format_stats, mos_from_csv, stats_from_csv
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
-from pipeline.formats.artifacts import save_json, save_npz
-from stages import stats
+from pipeline.formats.artifacts import save_json
+from pipeline.formats.table import format_table, read_table, write_table
+from pipeline.mocap.status import Status
+from stages import stats as stats_stage
 
 # Table 2 of the lab paper (000_*.txt): displacement of the 13 feature points of the tortoise
 # face, frames 0..6 (the clean copy of the table, not the OCR'd duplicates after it).
@@ -43,8 +48,7 @@ PAPER_TABLE_5 = {
 def _write_table(path: Path, table, names=None) -> Path:
     table = np.asarray(table, dtype=float)
     names = names or [f"fp{k + 1}" for k in range(table.shape[0])]
-    path.write_text(stats.format_table_csv(table, names))
-    return path
+    return write_table(path, table, names)
 
 
 def test_paper_table_2_std_is_0_028261(tmp_path):
@@ -185,8 +189,8 @@ def test_ratio_is_scale_free():
 def _make_item(tmp_path: Path, *, with_clip: bool = True) -> ItemContext:
     rng = np.random.default_rng(2)
     F, K = 12, 4
-    names = ["lip_up", "lip_lo", "corner_l", "chin"]
-    markers = ["LIP_UP_MID", "LIP_LO_MID", "MOUTH_CORNER_L", "CHIN"]
+    names = ("lip_up", "lip_lo", "corner_l", "chin")
+    markers = ("LIP_UP_MID", "LIP_LO_MID", "MOUTH_CORNER_L", "CHIN")
     actor = rng.normal(size=(F, K, 3))
     actor[0] = 0.0
     disp = actor * 0.02  # the character moves the actor's motion scaled to its size
@@ -195,44 +199,42 @@ def _make_item(tmp_path: Path, *, with_clip: bool = True) -> ItemContext:
     ret_dir, rig_dir, clip_dir, clean_dir = (tmp_path / n for n in ("ret", "rig", "clip", "clean"))
     for d in (ret_dir, rig_dir, clip_dir, clean_dir):
         d.mkdir()
-    save_npz(
-        ret_dir / "retarget.npz",
-        {"fps": 30.0, "feature_names": names, "rbf": {"condition_number": 1e4,
-                                                       "ill_conditioned": False}},
-        displacements=disp, actor_displacements=actor, mapped=rest_char + disp,
-    )
-    save_npz(
-        rig_dir / "rig.npz",
-        {"feature_names": names, "feature_markers": markers, "regions": ["lips", "jaw"],
-         "units": "cm"},
-        rest_vertices=np.vstack([rest_char, [[9.0, 9, 9]]]), feature_points=rest_char,
+    Retargeted(displacements=disp, mapped=rest_char + disp, head_pose=np.tile(np.eye(4), (F, 1, 1)),
+               actor_displacements=actor, fps=30, feature_names=names,
+               rbf={"condition_number": 1e4, "ill_conditioned": False}).save(ret_dir)
+    rest_vertices = np.vstack([rest_char, [[9.0, 9, 9]]])
+    weights = np.zeros((5, K), np.float32)
+    weights[np.arange(K), np.arange(K)] = 1
+    Rig(rest_vertices=rest_vertices, faces=np.array([[0, 1, 2]], np.int32), feature_points=rest_char,
+        weights=weights, static_weight=np.array([0, 0, 0, 0, 1], np.float32),
         feature_vertex=np.arange(K), vertex_region=np.array([0, 0, 0, 1, -1], dtype=np.int8),
-    )
+        feature_names=names, feature_markers=markers, regions=("lips", "jaw"), units="cm").save(rig_dir)
     if with_clip:
-        labels = ["CHIN", "LIP_UP_MID", "X", "LIP_LO_MID", "MOUTH_CORNER_L"]
+        labels = ("CHIN", "LIP_UP_MID", "X", "LIP_LO_MID", "MOUTH_CORNER_L")
         neutral = np.zeros((5, 3))
         for k, m in enumerate(markers):
             neutral[labels.index(m)] = rest_actor[k]
         status = np.zeros((F, 5), dtype=np.uint8)
-        status[:3, 0] = 1  # 3 of 60 samples filled
-        save_npz(clip_dir / "S0001.npz", {"labels": labels, "fps": 30.0},
-                 neutral_face=neutral, status=status)
+        status[:3, 0] = Status.FILLED_SPLINE  # 3 of 60 samples filled
+        SentenceClip(face=np.zeros((F, 5, 3)), head_pose=np.tile(np.eye(4), (F, 1, 1)), status=status,
+                     neutral_face=neutral, sentence="S0001", labels=labels, fps=30,
+                     n_frames=F).save(clip_dir, name="S0001.npz")
         save_json(clip_dir / "alignment.json", {"offset_ms": 12.5, "confidence": 0.9})
         save_json(clean_dir / "report.json", {"gap_share_before": {"CHIN": 0.1, "X": 0.3}})
     out = tmp_path / "out"
     out.mkdir()
     return ItemContext(
         item="stats/tortoise/S0001", stage="stats",
-        partition={"character": "tortoise", "sentence": "S0001"}, params={},
+        partition={"character": "tortoise", "sentence": "S0001"}, params=stats_stage.Params(),
         inputs={"retarget": ret_dir, "rig": rig_dir, "clip": clip_dir, "clean": clean_dir},
         out_dir=out, sentence={"id": "S0001", "text": "saya"}, take={"id": "T001"},
-        character={"name": "tortoise"},
+        character={"name": "tortoise"}, key="k" * 64,
     )
 
 
 def test_run_item_writes_table_and_stats(tmp_path):
     ctx = _make_item(tmp_path)
-    summary = stats.run_item(ctx)
+    summary = stats_stage.run_item(ctx)
     csv_path = ctx.out_dir / "displacement.csv"
     d = stats_from_csv(csv_path)
     s = json.loads((ctx.out_dir / "stats.json").read_text())
@@ -256,17 +258,17 @@ def test_run_item_writes_table_and_stats(tmp_path):
 
 def test_run_item_is_byte_identical_on_rerun(tmp_path):
     ctx = _make_item(tmp_path)
-    stats.run_item(ctx)
+    stats_stage.run_item(ctx)
     first = {p.name: p.read_bytes() for p in ctx.out_dir.iterdir()}
     for p in ctx.out_dir.iterdir():
         p.unlink()
-    stats.run_item(ctx)
+    stats_stage.run_item(ctx)
     assert {p.name: p.read_bytes() for p in ctx.out_dir.iterdir()} == first
 
 
 def test_run_item_tolerates_missing_reports(tmp_path):
     ctx = _make_item(tmp_path, with_clip=False)
-    stats.run_item(ctx)
+    stats_stage.run_item(ctx)
     s = json.loads((ctx.out_dir / "stats.json").read_text())
     assert s["alignment"]["confidence"] is None
     assert s["cleaning"]["filled_share"] is None
@@ -276,20 +278,21 @@ def test_run_item_tolerates_missing_reports(tmp_path):
 
 def test_run_item_rejects_mismatched_feature_names(tmp_path):
     ctx = _make_item(tmp_path)
-    save_npz(ctx.inputs["rig"] / "rig.npz", {"feature_names": ["a", "b"]},
-             feature_points=np.zeros((2, 3)))
-    with pytest.raises(InputError, match="feature points"):
-        stats.run_item(ctx)
+    rig = Rig.load(ctx.inputs["rig"])
+    dataclasses.replace(rig, feature_names=("a", "b")).save(ctx.inputs["rig"])
+    with pytest.raises(InputError, match="feature points") as info:
+        stats_stage.run_item(ctx)
+    assert info.value.file == str(ctx.inputs["retarget"] / "retarget.npz")
 
 
 def test_run_item_rejects_nan_displacements(tmp_path):
     ctx = _make_item(tmp_path)
-    path = ctx.inputs["retarget"] / "retarget.npz"
-    disp = np.load(path)["displacements"]
+    ret = Retargeted.load(ctx.inputs["retarget"])
+    disp = ret.displacements.copy()
     disp[5, 2, 1] = np.nan
-    save_npz(path, {"feature_names": ["a", "b", "c", "d"]}, displacements=disp)
-    with pytest.raises(InputError, match="frame 5"):
-        stats.run_item(ctx)
+    dataclasses.replace(ret, displacements=disp).save(ctx.inputs["retarget"])
+    with pytest.raises(InputError, match="'corner_l', frame 5"):
+        stats_stage.run_item(ctx)
 
 
 def test_cleaning_figures_layouts():
@@ -302,3 +305,68 @@ def test_cleaning_figures_layouts():
     assert f["gap_share_after"] == pytest.approx(0.05)
     f = stats.cleaning_figures({"fills": {"spline": 30, "pca": 10}, "frames": 100, "n_markers": 4})
     assert f["filled_share"] == pytest.approx(0.1)
+
+
+def test_run_item_records_its_cache_key_as_the_input_digest(tmp_path):
+    """The regression check's identity is the engine's: the stats item's own key (it covers the
+    parameters and inputs upstream), not a digest of hand-picked manifest fields."""
+    ctx = _make_item(tmp_path)
+    stats_stage.run_item(ctx)
+    saved = TakeStats.load(ctx.out_dir)
+    assert saved.input_digest == ctx.key == "k" * 64
+    # An item without a key (made outside the engine) records none rather than a made-up one.
+    for p in ctx.out_dir.iterdir():
+        p.unlink()
+    stats_stage.run_item(dataclasses.replace(ctx, key=""))
+    assert TakeStats.load(ctx.out_dir).input_digest is None
+
+
+def test_sentence_shares_follow_the_status_enum():
+    """Filled means spline, PCA or rigid fill; repaired samples are measured ones; 255 missing."""
+    status = np.array([[Status.MEASURED, Status.FILLED_SPLINE, Status.FILLED_PCA, Status.FILLED_RIGID],
+                       [Status.REPAIRED_SPIKE, Status.REPAIRED_SWAP, Status.MISSING, Status.MEASURED]],
+                      dtype=np.uint8)
+    assert stats.status_figures(status) == {"filled_share": 3 / 8, "missing_share": 1 / 8}
+    assert stats.status_figures(None) == {"filled_share": None, "missing_share": None}
+
+
+# ---------------------------------------------------------------- the CSV tables
+
+def test_table_csv_bytes_are_the_shortest_round_trip_reprs(tmp_path):
+    table = np.array([[0.0, 0.1, 1 / 3], [0.0, 2.5e-7, 12.0]])
+    path = write_table(tmp_path / "t.csv", table, ["lip_up", "chin"])
+    assert path.read_bytes() == (b"feature_point,0,1,2\n"
+                                 b"lip_up,0.0,0.1,0.3333333333333333\n"
+                                 b"chin,0.0,2.5e-07,12.0\n")
+    assert format_table(table, ["lip_up", "chin"]) == path.read_text()
+    with pytest.raises(ValueError, match="commas"):
+        format_table(table, ["a,b", "c"])
+
+
+def test_table_csv_round_trips_exactly(tmp_path):
+    rng = np.random.default_rng(3)
+    tab = rng.random((4, 7)) * 1e-3
+    names, back = read_table(write_table(tmp_path / "t.csv", tab, ["a", "b", "c", "d"]))
+    assert names == ["a", "b", "c", "d"] and np.array_equal(back, tab)
+    assert back.dtype == np.float64 and back.shape == (4, 7)
+
+
+def test_stats_stage_writes_what_the_table_reader_reads(tmp_path):
+    ctx = _make_item(tmp_path)
+    stats_stage.run_item(ctx)
+    names, table = read_table(ctx.out_dir / "displacement.csv")
+    ret = Retargeted.load(ctx.inputs["retarget"])
+    assert names == ["lip_up", "lip_lo", "corner_l", "chin"]
+    assert np.array_equal(table, stats.displacement_table(ret.displacements))
+
+
+def test_table_reader_errors_name_the_file(tmp_path):
+    missing = tmp_path / "missing.csv"
+    with pytest.raises(InputError, match="cannot read") as info:
+        read_table(missing)
+    assert info.value.file == str(missing)
+    bad = tmp_path / "bad.csv"
+    bad.write_bytes(b"feature_point,0\n\xff,1\n")
+    with pytest.raises(InputError, match="not UTF-8") as info:
+        read_table(bad)
+    assert info.value.file == str(bad)
