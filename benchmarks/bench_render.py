@@ -2,7 +2,7 @@
 
 A procedural 20k-triangle character (trimesh icosphere(5): 10242 vertices, 20480 faces) with
 30 feature points, top-4 weights, smooth random displacements and a swaying head, rendered at
-256x256 and 512x512 with the stage's own code path (``stages.render.render_frames`` and
+256x256 and 512x512 with the stage's own code path (``pipeline.rendering.frames.render_frames`` and
 ``pipeline.formats.exr.write_exr``). Then one 512x512 frame written with every compression.
 
     .venv/bin/python benchmarks/bench_render.py [--frames 60]
@@ -24,7 +24,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.formats import exr as exr_io
 from pipeline.rendering import gl as gl_render
-from stages import render
+from pipeline.rendering.camera import camera_from_dict, framing_camera
+from pipeline.rendering.frames import frame_attributes, render_frames
 
 
 def character(n_features: int = 30, k: int = 4):
@@ -55,16 +56,16 @@ def motion(n_frames: int, n_features: int):
 def run(size: int, n_frames: int, out: Path, compression: str = "ZIP") -> dict[str, float]:
     v, f, w = character()
     d, h = motion(n_frames, w.shape[1])
-    cam = gl_render.camera_from_dict(gl_render.framing_camera(v), width=size, height=size)
+    cam = camera_from_dict(framing_camera(v), width=size, height=size)
     t: dict[str, float] = {}
     # One warm-up frame (shader compile, first allocation) outside the measurement.
-    for _ in render.render_frames(v, f, w, d[:1], cam, head_pose=h[:1]):
+    for _ in render_frames(v, f, w, d[:1], cam, head_pose=h[:1]):
         pass
     start = time.perf_counter()
-    for frame, ch in render.render_frames(v, f, w, d, cam, head_pose=h, timings=t):
+    for frame, ch in render_frames(v, f, w, d, cam, head_pose=h, timings=t):
         t0 = time.perf_counter()
-        attrs = render.frame_attributes(cam, sentence="S0001", text="", character="bench",
-                                        frame=frame, fps=25.0, stride=1)
+        attrs = frame_attributes(cam, sentence="S0001", text="", character="bench",
+                                 frame=frame, fps=25.0, stride=1)
         exr_io.write_exr(out / f"S0001.{frame:04d}.exr", ch, attributes=attrs,
                          compression=compression)
         t["exr"] = t.get("exr", 0.0) + time.perf_counter() - t0
@@ -76,8 +77,8 @@ def run(size: int, n_frames: int, out: Path, compression: str = "ZIP") -> dict[s
 def compressions(size: int, out: Path) -> list[tuple[str, float, float, float]]:
     v, f, w = character()
     d, h = motion(2, w.shape[1])
-    cam = gl_render.camera_from_dict(gl_render.framing_camera(v), width=size, height=size)
-    frames = list(render.render_frames(v, f, w, d, cam, head_pose=h))
+    cam = camera_from_dict(framing_camera(v), width=size, height=size)
+    frames = list(render_frames(v, f, w, d, cam, head_pose=h))
     ch = frames[1][1]
     rows = []
     for comp in ["NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"]:

@@ -234,7 +234,8 @@ def test_qa_parameters_are_typed_and_checked_before_anything_runs():
 
 # ------------------------------------------------- the regression check's identity, end to end
 
-def _sample_run(corpus: Path, build: Path, *, stages: tuple[str, ...] = ("qa",), force: bool = False) -> tuple[dict, dict]:
+def _sample_run(corpus: Path, build: Path, *, stages: tuple[str, ...] = ("qa",),
+                force: bool = False) -> tuple[dict, dict]:
     out = io.StringIO()
     options = RunOptions(corpus=corpus, build_dir=build, scheduler="sync", selection=Selection(
         characters=["serpent"], sentences=["S0001"], stages=list(stages), force=force))

@@ -6,6 +6,7 @@ Small icospheres at 64x64 on the headless EGL context (llvmpipe here).
 from __future__ import annotations
 
 import json
+import struct
 import zlib
 from pathlib import Path
 
@@ -13,12 +14,17 @@ import numpy as np
 import pytest
 import trimesh
 import trimesh.ray.ray_triangle
+from PIL import Image
 
+from pipeline.artifacts import RenderRecord, Retargeted, Rig
 from pipeline.engine.item import ItemContext
-from pipeline.errors import StageError
+from pipeline.errors import ManifestError
 from pipeline.formats import exr as exr_io
-from pipeline.formats.artifacts import save_npz
+from pipeline.formats import image as image_io
+from pipeline.rendering import camera as camera_mod
+from pipeline.rendering import frames as frames_mod
 from pipeline.rendering import gl as gl_render
+from pipeline.rendering import posing, sheets
 from stages import render
 
 W = H = 64
@@ -29,20 +35,20 @@ def _sphere(subdivisions: int = 3) -> tuple[np.ndarray, np.ndarray]:
     return np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int32)
 
 
-def _camera(vertices: np.ndarray, width: int = W, height: int = H) -> gl_render.Camera:
-    cam = gl_render.framing_camera(vertices)
+def _camera(vertices: np.ndarray, width: int = W, height: int = H) -> camera_mod.Camera:
+    cam = camera_mod.framing_camera(vertices)
     cam.update(position=[0.8, 0.5, 4.0], fov_deg=40.0)   # off-axis: x and y both matter
-    return gl_render.camera_from_dict(cam, width=width, height=height)
+    return camera_mod.camera_from_dict(cam, width=width, height=height)
 
 
 N = 65                  # odd: the image centre is a pixel centre
 
 
-def _camera_on(point: np.ndarray, *, distance: float) -> gl_render.Camera:
+def _camera_on(point: np.ndarray, *, distance: float) -> camera_mod.Camera:
     """A camera on the ray from the origin through ``point``, looking at it, N x N pixels."""
     direction = point / np.linalg.norm(point)
     up = [0.0, 0.0, 1.0] if abs(direction[1]) > 0.9 else [0.0, 1.0, 0.0]
-    return gl_render.camera_from_dict(
+    return camera_mod.camera_from_dict(
         {"position": (point + distance * direction).tolist(), "target": point.tolist(), "up": up,
          "fov_deg": 40.0, "near": 0.5, "far": 10.0}, width=N, height=N)
 
@@ -53,7 +59,7 @@ def _render(vertices, faces, camera, previous=None, object_id=5):
         return r.render(vertices, camera, previous=previous, object_id=object_id)
 
 
-def _pixel_rays(camera: gl_render.Camera) -> tuple[np.ndarray, np.ndarray]:
+def _pixel_rays(camera: camera_mod.Camera) -> tuple[np.ndarray, np.ndarray]:
     """World-space unit rays through every pixel centre, row-major from the top-left."""
     y, x = np.mgrid[0:camera.height, 0:camera.width] + 0.5
     ndc_x = 2 * x / camera.width - 1
@@ -95,7 +101,7 @@ def test_depth_at_the_pixel_under_a_vertex_is_its_camera_distance(vertex):
     v, f = _sphere()
     cam = _camera_on(v[vertex], distance=2.5)
     ch = _render(v, f, cam)
-    xy, dist = gl_render.project(v[[vertex]], cam)
+    xy, dist = camera_mod.project(v[[vertex]], cam)
     np.testing.assert_allclose(xy[0], [N // 2 + 0.5, N // 2 + 0.5], atol=1e-9)
     assert dist[0] == pytest.approx(2.5)
     assert ch["Z"][N // 2, N // 2] == pytest.approx(2.5, abs=2e-6)
@@ -125,8 +131,8 @@ def test_motion_vectors_match_projected_vertex_displacement():
     for vertex in (3, 50, 120):
         cam = _camera_on(v[vertex], distance=2.5)
         ch = _render(v, f, cam, previous=prev)
-        xy, _ = gl_render.project(v[[vertex]], cam)
-        xy_prev, _ = gl_render.project(prev[[vertex]], cam)
+        xy, _ = camera_mod.project(v[[vertex]], cam)
+        xy_prev, _ = camera_mod.project(prev[[vertex]], cam)
         want = xy[0] - xy_prev[0]
         assert np.abs(want).max() > 0.3
         got = [ch["motion.X"][N // 2, N // 2], ch["motion.Y"][N // 2, N // 2]]
@@ -135,8 +141,8 @@ def test_motion_vectors_match_projected_vertex_displacement():
     cam = _camera(v)
     prev = v - np.array([0.08, -0.05, 0.1])
     ch = _render(v, f, cam, previous=prev)
-    xy, _ = gl_render.project(v, cam)
-    xy_prev, _ = gl_render.project(prev, cam)
+    xy, _ = camera_mod.project(v, cam)
+    xy_prev, _ = camera_mod.project(prev, cam)
     for i in _visible_vertices(v, cam):
         px, py = np.floor(xy[i]).astype(int)
         got = np.array([ch["motion.X"][py, px], ch["motion.Y"][py, px]], np.float64)
@@ -171,25 +177,25 @@ def test_posed_vertices_apply_deformation_then_head_pose():
     h = np.tile(np.eye(4), (4, 1, 1))
     h[2, :3, :3] = [[np.cos(angle), 0, np.sin(angle)], [0, 1, 0], [-np.sin(angle), 0, np.cos(angle)]]
     h[2, :3, 3] = [0.1, 0.2, -0.3]
-    got = render.posed_vertices(v, w, d, h)
+    got = posing.posed_vertices(v, w, d, h)
     deformed = v[None] + np.einsum("vk,fkc->fvc", w, d)
     want = np.einsum("fij,fvj->fvi", h[:, :3, :3], deformed) + h[:, None, :3, 3]
     assert got.shape == (4, len(v), 3) and got.dtype == np.float32
     np.testing.assert_allclose(got, want, atol=1e-5)
-    np.testing.assert_allclose(render.posed_vertices(v, w, d), deformed, atol=1e-5)
+    np.testing.assert_allclose(posing.posed_vertices(v, w, d), deformed, atol=1e-5)
 
 
 def test_resample_motion():
     d = np.arange(11, dtype=np.float64)[:, None, None] * np.ones((1, 2, 3))
-    same, none = render.resample_motion(d, None, source_fps=25, fps=25)
+    same, none = posing.resample_motion(d, None, source_fps=25, fps=25)
     np.testing.assert_array_equal(same, d)
     assert none is None
-    half, _ = render.resample_motion(d, None, source_fps=50, fps=25)
+    half, _ = posing.resample_motion(d, None, source_fps=50, fps=25)
     np.testing.assert_allclose(half[:, 0, 0], np.arange(0, 11, 2))
     h = np.tile(np.eye(4), (2, 1, 1))
     h[1, :3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]       # 90 degrees about z
     h[1, :3, 3] = [2, 0, 0]
-    d2, h2 = render.resample_motion(d[:2], h, source_fps=1, fps=2)
+    d2, h2 = posing.resample_motion(d[:2], h, source_fps=1, fps=2)
     assert len(d2) == 3 and h2 is not None
     c = np.cos(np.radians(45))
     np.testing.assert_allclose(h2[1, :3, :3], [[c, -c, 0], [c, c, 0], [0, 0, 1]], atol=1e-12)
@@ -201,36 +207,76 @@ def test_png_and_contact_sheet_read_back(tmp_path):
     oiio = pytest.importorskip("OpenImageIO")
     rng = np.random.default_rng(1)
     tiles = [rng.integers(0, 256, (6, 8, 3)).astype(np.uint8) for _ in range(5)]
-    sheet = render.contact_sheet(tiles, columns=2, gap=1)
+    sheet = sheets.contact_sheet(tiles, columns=2, gap=1)
     assert sheet.shape == (3 * 7 + 1, 2 * 9 + 1, 3)
     np.testing.assert_array_equal(sheet[8:14, 10:18], tiles[3])
-    data = render.encode_png(sheet)
-    assert zlib.crc32(data) == zlib.crc32(render.encode_png(sheet))
-    path = tmp_path / "s.png"
-    path.write_bytes(data)
+    data = image_io.encode_png(sheet)
+    assert zlib.crc32(data) == zlib.crc32(image_io.encode_png(sheet))
+    path = image_io.write_png(tmp_path / "s.png", sheet)
+    assert path.read_bytes() == data
     buf = oiio.ImageBuf(str(path))
     np.testing.assert_array_equal(buf.get_pixels(oiio.UINT8), sheet)
+    np.testing.assert_array_equal(image_io.read_image(path), sheet)
+
+
+def _old_encode_png(rgb: np.ndarray) -> bytes:
+    """The hand-written encoder the render stage used before Pillow (kept here only to compare)."""
+    h, w = rgb.shape[:2]
+    raw = np.concatenate([np.zeros((h, 1), np.uint8), rgb.reshape(h, 3 * w)], axis=1).tobytes()
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(
+            ">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
+    return (b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr)
+            + chunk(b"IDAT", zlib.compress(raw, 6)) + chunk(b"IEND", b""))
+
+
+@pytest.mark.parametrize("shape", [(1, 1), (7, 13), (40, 31)])
+def test_pillow_png_has_the_pixels_the_old_encoder_wrote(tmp_path, shape):
+    """The contact sheets changed bytes, not pixels: both decode (with Pillow) to the same image."""
+    rng = np.random.default_rng(sum(shape))
+    rgb = rng.integers(0, 256, (*shape, 3)).astype(np.uint8)
+    rgb[: shape[0] // 2] = 40                      # flat areas, as on a contact sheet's ground
+    old, new = tmp_path / "old.png", image_io.write_png(tmp_path / "new.png", rgb)
+    old.write_bytes(_old_encode_png(rgb))
+    with Image.open(old) as a, Image.open(new) as b:
+        assert a.mode == b.mode == "RGB" and a.size == b.size == (shape[1], shape[0])
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(image_io.read_image(new), rgb)
+
+
+def test_image_encoders_refuse_what_is_not_rgb8():
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8"):
+        image_io.encode_png(np.zeros((4, 4), np.uint8))
+    with pytest.raises(ValueError, match=r"\(H, W, 3\) uint8"):
+        image_io.encode_jpeg(np.zeros((4, 4, 3), np.float32))
+    with pytest.raises(ValueError, match="quality"):
+        image_io.encode_jpeg(np.zeros((4, 4, 3), np.uint8), quality=0)
 
 
 # ---------------------------------------------------------------- run_item
 
 def _inputs(root: Path, *, n_frames: int = 6, camera: bool = True) -> dict[str, Path]:
     v, f = _sphere(2)
-    rig_meta = {"character": "ball", "units": "cm", "up_axis": "Y"}
+    cam = {}
     if camera:
-        rig_meta["camera"] = {"position": [0.5, 0.3, 3.5], "target": [0, 0, 0], "up": [0, 1, 0],
-                              "fov_deg": 40.0, "near": 0.5, "far": 10.0}
+        cam = {"position": [0.5, 0.3, 3.5], "target": [0, 0, 0], "up": [0, 1, 0],
+               "fov_deg": 40.0, "near": 0.5, "far": 10.0}
     weights = np.zeros((len(v), 2), np.float32)
     upper = v[:, 1] > 0
     weights[upper, 0], weights[~upper, 1] = 1, 1
-    save_npz(root / "rig" / "rig.npz", rig_meta, rest_vertices=v, faces=f, weights=weights,
-             feature_points=np.array([[0, 1.0, 0], [0, -1.0, 0]]))
+    Rig(rest_vertices=v, faces=f, feature_points=np.array([[0, 1.0, 0], [0, -1.0, 0]]), weights=weights,
+        static_weight=np.zeros(len(v), np.float32), feature_vertex=np.array([0, 1]),
+        vertex_region=np.full(len(v), -1, np.int8), character="ball", units="cm", up_axis="Y",
+        camera=cam).save(root / "rig")
     d = np.zeros((n_frames, 2, 3))
     d[:, 1, 1] = -0.1 * np.arange(n_frames)                 # the jaw drops
     h = np.tile(np.eye(4), (n_frames, 1, 1))
     h[:, 0, 3] = 0.05 * np.arange(n_frames)                 # the head moves right
-    save_npz(root / "ret" / "retarget.npz", {"fps": 25.0, "character": "ball"},
-             displacements=d, head_pose=h)
+    Retargeted(displacements=d, mapped=np.zeros_like(d), head_pose=h, actor_displacements=np.zeros_like(d),
+               fps=25, character="ball").save(root / "ret")
     return {"rig": root / "rig", "retarget": root / "ret"}
 
 
@@ -239,8 +285,9 @@ def _ctx(inputs, out: Path, **params) -> ItemContext:
     return ItemContext(
         item="render/ball/S0007", stage="render",
         partition={"character": "ball", "sentence": "S0007"},
-        params={"width": W, "height": H, "contact_tile_width": 32, **params}, inputs=inputs,
-        out_dir=out, sentence={"id": "S0007", "text": "a ball speaks"}, character={"name": "ball"},
+        params=render.Params.from_mapping({"width": W, "height": H, "contact_tile_width": 32, **params}),
+        inputs=inputs, out_dir=out, sentence={"id": "S0007", "text": "a ball speaks"},
+        character={"name": "ball"},
     )
 
 
@@ -257,7 +304,7 @@ def test_run_item_writes_frames_contact_sheet_and_is_byte_identical(tmp_path):
     assert set(channels) == set(gl_render.CHANNELS)
     assert header["compression"] == "ZIP"
     assert (header["sentence"], header["character"], header["frame"]) == ("S0007", "ball", 3)
-    assert header["fps"] == 25.0 and header["characterId"] == render.character_id("ball")
+    assert header["fps"] == 25.0 and header["characterId"] == frames_mod.character_id("ball")
     assert header["view"].dtype == np.float32 and header["projection"].shape == (4, 4)
     np.testing.assert_allclose(header["worldToNDC"].T, header["projection"] @ header["view"],
                                rtol=1e-5, atol=1e-6)
@@ -270,11 +317,11 @@ def test_run_item_frames_follow_the_head_and_the_camera_in_the_header(tmp_path):
     render.run_item(_ctx(inputs, tmp_path / "still", head_motion=False))
     ch, header = exr_io.read_exr(tmp_path / "a" / "frames" / "S0007.0005.exr")
     still, _ = exr_io.read_exr(tmp_path / "still" / "frames" / "S0007.0005.exr")
-    cam = gl_render.Camera(view=header["view"].astype(np.float64),
+    cam = camera_mod.Camera(view=header["view"].astype(np.float64),
                            projection=header["projection"].astype(np.float64), width=W, height=H)
     # The top vertex is moved by the head only (x += 0.25): its pixel and distance agree.
     top = np.array([[0.25, 1.0, 0.0]])
-    (x, y), = gl_render.project(top, cam)[0]
+    (x, y), = camera_mod.project(top, cam)[0]
     cols = np.flatnonzero(np.isfinite(ch["Z"][int(y) + 1]))
     still_cols = np.flatnonzero(np.isfinite(still["Z"][int(y) + 1]))
     assert cols.mean() > still_cols.mean() + 1
@@ -320,9 +367,21 @@ def test_run_item_frames_a_mesh_without_a_manifest_camera(tmp_path):
     assert len(rows) > 0.3 * W * H                   # the head fills the frame
 
 
-def test_run_item_rejects_an_unknown_compression(tmp_path):
-    with pytest.raises(StageError, match="compression"):
-        render.run_item(_ctx(_inputs(tmp_path), tmp_path / "a", compression="B44"))
+def test_parameters_are_checked_before_anything_runs():
+    """An unknown compression or a size out of range is a manifest error naming the key (the
+    stage used to find out only when the item ran)."""
+    with pytest.raises(ManifestError, match="one of DWAA") as info:
+        render.Params.from_mapping({"compression": "B44"}, file="corpus.yaml", key="stage_parameters.render")
+    assert info.value.key_path == "stage_parameters.render.compression"
+    for key, value in (("width", 0), ("stride", 0), ("preview_quality", 101), ("fps", 0.0)):
+        with pytest.raises(ManifestError) as info:
+            render.Params.from_mapping({key: value}, file="corpus.yaml", key="stage_parameters.render")
+        assert info.value.key_path == f"stage_parameters.render.{key}"
+    assert render.Params.corpus_fields() == {"fps": "fps"}
+    assert render.Params().to_dict() == {
+        "width": 512, "height": 512, "fps": 25.0, "stride": 1, "compression": "ZIP", "head_motion": True,
+        "contact_tiles": 16, "contact_columns": 4, "contact_tile_width": 128, "preview_tile_width": 128,
+        "preview_columns": 10, "preview_quality": 85}
 
 
 def test_context_is_made_once_per_process():
@@ -337,14 +396,17 @@ def test_run_item_preview_holds_every_rendered_frame_in_order(tmp_path):
     inputs = _inputs(tmp_path, n_frames=7)
     render.run_item(_ctx(inputs, tmp_path / "a", stride=2, preview_columns=3,
                          preview_tile_width=W // 2))
+    record = RenderRecord.load(tmp_path / "a")
+    assert record.frames == tuple(f"S0007.{f:04d}.exr" for f in (0, 2, 4, 6)) and record.stride == 2
     meta = json.loads((tmp_path / "a" / "render.json").read_text())["preview"]
+    assert record.preview == meta
     assert meta == {"file": "preview.jpg", "count": 4, "columns": 3, "tile_width": W // 2,
                     "tile_height": H // 2, "fps": 12.5}
     sheet = oiio.ImageBuf(str(tmp_path / "a" / "preview.jpg")).get_pixels(oiio.UINT8)
     assert sheet.shape == (2 * (H // 2), 3 * (W // 2), 3)
     for i, f in enumerate((0, 2, 4, 6)):
         channels, _ = exr_io.read_exr(tmp_path / "a" / "frames" / f"S0007.{f:04d}.exr")
-        want = render.thumbnail(channels, width=W // 2).astype(np.float64)
+        want = sheets.thumbnail(channels, width=W // 2).astype(np.float64)
         r, c = divmod(i, 3)
         tile = sheet[r * (H // 2):(r + 1) * (H // 2), c * (W // 2):(c + 1) * (W // 2)]
         assert np.abs(tile - want).mean() < 3.0       # JPEG at quality 85
@@ -352,3 +414,22 @@ def test_run_item_preview_holds_every_rendered_frame_in_order(tmp_path):
     first = sheet[:H // 2, :W // 2].astype(np.float64)
     last = sheet[H // 2:, :W // 2].astype(np.float64)
     assert np.abs(first - last).mean() > 3.0
+
+
+def test_sheet_builder_takes_every_nth_frame_for_the_contact_sheet_and_every_frame_for_the_preview():
+    frames = [{c: np.full((8, 8), i / 10, np.float16) for c in ("R", "G", "B")} for i in range(7)]
+    sb = sheets.SheetBuilder(len(frames), contact_tiles=3, contact_columns=2, contact_tile_width=4,
+                             preview_columns=5, preview_tile_width=2)
+    for ch in frames:
+        sb.add(ch)
+    assert sb.every == 3 and len(sb.tiles) == 3 and len(sb.previews) == 7
+    for tile, i in zip(sb.tiles, (0, 3, 6), strict=True):
+        np.testing.assert_array_equal(tile, sheets.thumbnail(frames[i], width=4))
+    assert sb.contact_sheet().shape == (2 * (4 + 2) + 2, 2 * (4 + 2) + 2, 3)
+    assert sb.preview().shape == (2 * 2, 5 * 2, 3)
+    assert sb.preview_geometry(file="p.jpg", fps=12.5) == {
+        "file": "p.jpg", "count": 7, "columns": 5, "tile_width": 2, "tile_height": 2, "fps": 12.5}
+    short = sheets.SheetBuilder(2, preview_columns=10)
+    short.add(frames[0])
+    short.add(frames[1])
+    assert short.columns == 2 and short.tiles[0] is short.previews[0]   # same widths: one thumbnail
