@@ -8,24 +8,32 @@ from __future__ import annotations
 
 import json
 import re
-import struct
 import xml.etree.ElementTree as ET
-import zlib
 from pathlib import Path
 from urllib.parse import unquote, urlsplit
 
 import numpy as np
 import pytest
-import soundfile
 
+from pipeline.artifacts import RenderRecord, Retargeted, Rig, SentenceClip, TakeStats
 from pipeline.dashboard import html as dh
+from pipeline.dashboard import index as dashboard
+from pipeline.dashboard import layout
 from pipeline.engine.executor import publish_item
 from pipeline.engine.item import ItemContext
 from pipeline.engine.manifests import load_stages
 from pipeline.errors import InputError
+from pipeline.formats import image as image_io
 from pipeline.formats import statsdb
-from pipeline.formats.artifacts import save_json, save_npz
-from stages import dashboard, qa, render, stats, take_page
+from pipeline.formats.artifacts import load_json, save_json
+from pipeline.formats.table import read_table
+from pipeline.formats.wav import write_wav
+from pipeline.qa import take_row
+from pipeline.rendering.sheets import contact_sheet
+from stages import dashboard as dashboard_stage
+from stages import qa as qa_stage
+from stages import stats as stats_stage
+from stages import take_page as take_page_stage
 
 NS = {"h": "http://www.w3.org/1999/xhtml", "s": "http://www.w3.org/2000/svg"}
 CHARACTERS = ("tortoise", "serpent")
@@ -35,21 +43,6 @@ F = 30
 OUTLIER = ("S0004", "tortoise")      # std x 6: a std_outlier warning
 CHANGED = ("S0002", "tortoise")      # run 1 had another std with the same inputs: regression
 WITH_MEDIA = ("S0001", "tortoise")   # contact sheet, audio, PNG and EXR frames published
-
-
-def write_png(path: Path, rgb: np.ndarray) -> None:
-    """A minimal 8-bit RGB PNG (filter 0 rows), for fake contact sheets and frames."""
-    h, w, _ = rgb.shape
-    raw = b"".join(b"\x00" + row.tobytes() for row in np.asarray(rgb, dtype=np.uint8))
-
-    def chunk(tag: bytes, data: bytes) -> bytes:
-        return (struct.pack(">I", len(data)) + tag + data
-                + struct.pack(">I", zlib.crc32(tag + data) & 0xFFFFFFFF))
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", w, h, 8, 2,
-                                                                        0, 0, 0))
-                     + chunk(b"IDAT", zlib.compress(raw)) + chunk(b"IEND", b""))
 
 
 def _displacements(sentence: str, character: str) -> np.ndarray:
@@ -75,28 +68,30 @@ def _stats_item(root: Path, sentence: str, character: str) -> Path:
         d.mkdir(parents=True)
     disp = _displacements(sentence, character)
     rest = 10.0 * np.array([[0.0, 1, 0], [0, -1, 0], [1, 0, 0], [-1, 0, 0], [0, -2, 0]])
-    save_npz(ret / "retarget.npz", {"fps": 30.0, "feature_names": NAMES,
-                                    "rbf": {"condition_number": 1e4, "ill_conditioned": False}},
-             displacements=disp, actor_displacements=disp * 40.0, mapped=rest + disp)
-    save_npz(rig / "rig.npz", {"feature_names": NAMES, "feature_markers": NAMES,
-                               "regions": ["lips", "jaw"], "units": "cm"},
-             rest_vertices=rest, feature_points=rest, feature_vertex=np.arange(5),
-             vertex_region=np.array([0, 0, 0, 0, 1], dtype=np.int8))
+    poses = np.tile(np.eye(4), (F, 1, 1))
+    Retargeted(displacements=disp, mapped=rest + disp, head_pose=poses, actor_displacements=disp * 40.0,
+               fps=30, feature_names=tuple(NAMES),
+               rbf={"condition_number": 1e4, "ill_conditioned": False}).save(ret)
+    Rig(rest_vertices=rest, faces=np.array([[0, 1, 2]], np.int32), feature_points=rest,
+        weights=np.eye(5, dtype=np.float32), static_weight=np.zeros(5, np.float32),
+        feature_vertex=np.arange(5), vertex_region=np.array([0, 0, 0, 0, 1], dtype=np.int8),
+        feature_names=tuple(NAMES), feature_markers=tuple(NAMES), regions=("lips", "jaw"),
+        units="cm").save(rig)
     status = np.zeros((F, 5), dtype=np.uint8)
     status[:2, 1] = 1
-    save_npz(clip / f"{sentence}.npz", {"labels": NAMES, "fps": 30.0},
-             neutral_face=rest * 30.0, status=status)
+    SentenceClip(face=np.zeros((F, 5, 3)), head_pose=poses, status=status, neutral_face=rest * 30.0,
+                 sentence=sentence, labels=tuple(NAMES), fps=30, n_frames=F).save(clip, name=f"{sentence}.npz")
     save_json(clip / "alignment.json", {"offset_ms": 12.5 + int(sentence[1:]), "confidence": 0.9,
                                         "drift_ppm": 3.0, "method": "xcorr", "segments": []})
     save_json(clean / "report.json", {"gap_share_before": 0.04, "gap_share_after": 0.0})
     ctx = ItemContext(
         item=f"stats/{character}/{sentence}", stage="stats",
-        partition={"character": character, "sentence": sentence}, params={},
+        partition={"character": character, "sentence": sentence}, params=stats_stage.Params(),
         inputs={"retarget": ret, "rig": rig, "clip": clip, "clean": clean}, out_dir=out,
         sentence={"id": sentence, "text": f"kalimat {sentence}"}, take={"id": "T001"},
-        character={"name": character},
+        character={"name": character}, key=f"key-{character}-{sentence}",
     )
-    stats.run_item(ctx)
+    stats_stage.run_item(ctx)
     return out
 
 
@@ -106,7 +101,7 @@ def _publish_media(out: Path) -> None:
     sheet = np.zeros((60, 120, 3), dtype=np.uint8)
     sheet[:, :, 0] = np.linspace(0, 255, 120, dtype=np.uint8)[None, :]
     sheet[10:50, 20:100, 1] = 200
-    write_png(renders / f"{sentence}.contact.png", sheet)
+    image_io.write_png(renders / f"{sentence}.contact.png", sheet)
     tiles = []
     for i in range(3):
         frame = np.full((40, 40, 3), 40 * i, dtype=np.uint8)
@@ -115,11 +110,10 @@ def _publish_media(out: Path) -> None:
         (renders / sentence).mkdir(parents=True, exist_ok=True)
         (renders / sentence / f"frame.{i:04d}.exr").write_bytes(b"not read by the dashboard")
     # The render stage's preview: the 3 frames in rows of 2, and its geometry in render.json.
-    (renders / f"{sentence}.preview.jpg").write_bytes(
-        render.encode_jpeg(render.contact_sheet(tiles, columns=2, gap=0)))
-    save_json(out.parent / "artifacts" / "render" / "render.json", {"preview": {
+    image_io.write_jpeg(renders / f"{sentence}.preview.jpg", contact_sheet(tiles, columns=2, gap=0))
+    RenderRecord(sentence=sentence, character=character, fps=30.0, preview={
         "file": "preview.jpg", "count": 3, "columns": 2, "tile_width": 40, "tile_height": 40,
-        "fps": 30.0}})
+        "fps": 30.0}).save(out.parent / "artifacts" / "render")
     (out / character / "stats").mkdir(parents=True)
     (out / character / "stats" / f"{sentence}.displacement.csv").write_text("feature_point,0\n")
     (out / "takes").mkdir()
@@ -128,7 +122,7 @@ def _publish_media(out: Path) -> None:
     t = np.arange(rate) / rate
     wav = out / character / "usd" / "sentences" / f"{sentence}.wav"
     wav.parent.mkdir(parents=True)
-    soundfile.write(wav, (0.2 * np.sin(2 * np.pi * 220 * t)).astype(np.float32), rate)
+    write_wav(wav, (0.2 * np.sin(2 * np.pi * 220 * t)).astype(np.float32), rate)
 
 
 def corpus_context(out: Path, run_id: str = "run-2") -> dict:
@@ -151,14 +145,14 @@ def build_inputs(root: Path) -> dict:
     db = out / "qa" / "stats.sqlite"
     rows = []
     for folder in folders:
-        row = qa.take_row(stats.load_json(folder / "stats.json"))
+        row = take_row(TakeStats.load(folder))
         if (row["sentence"], row["character"]) == CHANGED:
             row["std"] *= 0.9
         rows.append(row)
     statsdb.append_run(db, {"run_id": "run-1", "started_at": "2026-02-01T03:00:00+00:00"}, rows)
     qa_out = root / "artifacts" / "qa"
     qa_out.mkdir(parents=True)
-    qa.run_item(ItemContext(item="qa/corpus", stage="qa", partition={}, params={},
+    qa_stage.run_item(ItemContext(item="qa/corpus", stage="qa", partition={}, params=qa_stage.Params(),
                             inputs={"stats": folders}, out_dir=qa_out,
                             corpus=corpus_context(out)))
     _publish_media(out)
@@ -176,9 +170,9 @@ def build_take_pages(root: Path, inputs: dict, *, name: str = "pages") -> list[P
         art = root / "artifacts" / name / character / sentence
         art.mkdir(parents=True)
         partition = {"character": character, "sentence": sentence}
-        take_page.run_item(ItemContext(
+        take_page_stage.run_item(ItemContext(
             item=f"take_page/{character}/{sentence}", stage="take_page", partition=partition,
-            params={}, inputs={"stats": folder, "usd": None, "renders": (
+            params=take_page_stage.Params(), inputs={"stats": folder, "usd": None, "renders": (
                 root / "artifacts" / "render" if (sentence, character) == WITH_MEDIA else None)},
             out_dir=art,
             sentence=texts[sentence], output_dir=inputs["out"]))
@@ -193,11 +187,12 @@ def build_site(root: Path, inputs: dict, *, run_id: str = "run-2", name: str = "
     """Run the dashboard stage into a fresh artifact folder and publish it like the engine."""
     art = root / "artifacts" / name
     art.mkdir(parents=True)
-    ctx = ItemContext(item="dashboard/corpus", stage="dashboard", partition={}, params={},
+    ctx = ItemContext(item="dashboard/corpus", stage="dashboard", partition={},
+                      params=dashboard_stage.Params(),
                       inputs={"stats": inputs["stats"], "qa": inputs["qa"],
                               "pages": inputs.get("pages", [])}, out_dir=art,
                       corpus=corpus_context(inputs["out"], run_id))
-    dashboard.run_item(ctx)
+    dashboard_stage.run_item(ctx)
     spec = load_stages()["dashboard"]
     for pattern in spec.outputs:
         assert list(art.glob(pattern)), pattern
@@ -226,8 +221,8 @@ def site(tmp_path_factory) -> dict:
 def read_data(path: Path) -> dict:
     """The JSON object of a ``data/<character>.js`` file."""
     text = path.read_text(encoding="utf-8")
-    assert text.startswith(dashboard.DATA_PREFIX) and text.endswith(";\n")
-    return json.loads(text[len(dashboard.DATA_PREFIX):-2])
+    assert text.startswith(layout.DATA_PREFIX) and text.endswith(";\n")
+    return json.loads(text[len(layout.DATA_PREFIX):-2])
 
 
 def _xml(path: Path) -> ET.Element:
@@ -289,7 +284,7 @@ def test_no_reference_leaves_the_output_folder_and_every_link_resolves(site):
 
 def test_summary_counts(site):
     index = _xml(site["out"] / "qa" / "index.html")
-    flags = stats.load_json(site["qa"] / "flags.json")
+    flags = load_json(site["qa"] / "flags.json")
 
     def by_id(i: str) -> str:
         el = index.find(f".//*[@id='{i}']")
@@ -306,7 +301,7 @@ def test_summary_counts(site):
 
 def test_take_tables_hold_the_stats_figures_and_flags(site):
     index = _xml(site["out"] / "qa" / "index.html")
-    flags = stats.load_json(site["qa"] / "flags.json")["findings"]
+    flags = load_json(site["qa"] / "flags.json")["findings"]
     flagged = {(f["sentence"], f["character"]): f["check"] for f in flags}
     assert flagged == {OUTLIER: "std_outlier", CHANGED: "regression"}
     for character in CHARACTERS:
@@ -319,7 +314,7 @@ def test_take_tables_hold_the_stats_figures_and_flags(site):
         for r in rows:
             cells = r.findall("h:td", NS)
             sentence = _text(cells[0])
-            s = stats.load_json(next(p for p in site["stats"]
+            s = load_json(next(p for p in site["stats"]
                                      if p.parts[-2:] == (sentence, "stats")
                                      and p.parts[-3] == character) / "stats.json")
             assert float(cells[std_col].get("data-value")) == s["std"]  # exact repr
@@ -353,7 +348,7 @@ def _points(polyline: ET.Element) -> np.ndarray:
 def test_displacement_plot_draws_the_csv_one_line_per_feature_point(site):
     sentence, character = "S0003", "serpent"
     folder = next(p for p in site["stats"] if p.parts[-3:-1] == (character, sentence))
-    names, tab = take_page.parse_table_csv((folder / "displacement.csv").read_text())
+    names, tab = read_table(folder / "displacement.csv")
     root = _xml(site["out"] / "qa" / "takes" / f"{character}_{sentence}.html")
     svg = root.find(".//s:svg[@class='plot line-plot displacement']", NS)
     groups = svg.findall("s:g[@class='series']", NS)
@@ -384,7 +379,7 @@ def test_displacement_plot_draws_the_csv_one_line_per_feature_point(site):
 def test_take_page_cleaning_sync_and_trend_from_the_database(site):
     sentence, character = CHANGED
     root = _xml(site["out"] / "qa" / "takes" / f"{character}_{sentence}.html")
-    s = stats.load_json(next(p for p in site["stats"]
+    s = load_json(next(p for p in site["stats"]
                              if p.parts[-3:-1] == (character, sentence)) / "stats.json")
     dl = root.find(".//h:dl[@id='cleaning-sync']", NS)
     figures = dict(zip([_text(x) for x in dl.findall("h:dt", NS)],
@@ -482,11 +477,12 @@ def test_two_builds_are_identical_apart_from_the_run_id(site, tmp_path):
 def test_missing_qa_outputs_are_an_input_error(site, tmp_path):
     empty = tmp_path / "qa"
     empty.mkdir()
-    ctx = ItemContext(item="dashboard/corpus", stage="dashboard", partition={}, params={},
+    ctx = ItemContext(item="dashboard/corpus", stage="dashboard", partition={},
+                      params=dashboard_stage.Params(),
                       inputs={"stats": site["stats"], "qa": empty}, out_dir=tmp_path / "o",
                       corpus=corpus_context(site["out"]))
     with pytest.raises(InputError, match="flags"):
-        dashboard.run_item(ctx)
+        dashboard_stage.run_item(ctx)
 
 
 def test_stage_without_database_or_stats_still_builds(tmp_path):
@@ -495,8 +491,8 @@ def test_stage_without_database_or_stats_still_builds(tmp_path):
     save_json(qa_dir / "summary.json", {"run_id": "r", "database": str(tmp_path / "no.sqlite")})
     out_dir = tmp_path / "art"
     out_dir.mkdir()
-    summary = dashboard.run_item(ItemContext(
-        item="dashboard/corpus", stage="dashboard", partition={}, params={},
+    summary = dashboard_stage.run_item(ItemContext(
+        item="dashboard/corpus", stage="dashboard", partition={}, params=dashboard_stage.Params(),
         inputs={"stats": [], "qa": qa_dir}, out_dir=out_dir,
         corpus={"run_id": "r", "output_dir": str(tmp_path / "out"), "characters": ["ape"]}))
     assert summary == {"files": 2, "n_takes": 0, "n_runs": 0, "n_take_pages": 0, "n_findings": 0}
@@ -506,15 +502,21 @@ def test_stage_without_database_or_stats_still_builds(tmp_path):
 
 # ---------------------------------------------------------------- pure helpers
 
-def test_parse_table_csv_inverts_format_table_csv():
-    rng = np.random.default_rng(3)
-    tab = rng.random((4, 7)) * 1e-3
-    names, back = take_page.parse_table_csv(stats.format_table_csv(tab, ["a", "b", "c", "d"]))
-    assert names == ["a", "b", "c", "d"] and np.array_equal(back, tab)
-    with pytest.raises(ValueError, match="header"):
-        take_page.parse_table_csv("x,0\n")
-    with pytest.raises(ValueError, match="line 3"):
-        take_page.parse_table_csv("feature_point,0,1\na,1,2\nb,1\n")
+def test_take_page_reads_the_table_with_the_one_reader_and_names_a_bad_file(site, tmp_path):
+    """The page's table is the stats stage's CSV read back exactly by pipeline.formats.table (the
+    take page used to parse it with its own code); a malformed file fails naming it."""
+    folder = site["stats"][0]
+    view = take_page_stage.load_take(folder, site["out"])
+    names, tab = read_table(folder / "displacement.csv")
+    assert list(view.feature_names) == names == NAMES and np.array_equal(view.table, tab)
+    assert isinstance(view.stats, TakeStats) and view.stats.std == load_json(folder / "stats.json")["std"]
+    broken = tmp_path / "stats"
+    broken.mkdir()
+    (broken / "stats.json").write_bytes((folder / "stats.json").read_bytes())
+    (broken / "displacement.csv").write_text("feature_point,0,1\na,1,2\nb,1\n")
+    with pytest.raises(InputError, match="line 3") as info:
+        take_page_stage.load_take(broken, site["out"])
+    assert info.value.file == str(broken / "displacement.csv")
 
 
 def test_take_history_orders_by_run():
@@ -581,9 +583,8 @@ def test_index_trend_of_many_takes_draws_quartiles_and_the_flagged_takes():
     rng = np.random.default_rng(7)
     runs = [{"run_id": f"r{i}", "started_at": f"2026-01-0{i + 1}T00:00:00"} for i in range(3)]
     stds = rng.random((50, 3)) + 1.0
-    takes = [dashboard.TakeStats(sentence=f"S{i:04d}", character="ape",
-                                 stats={"sentence": f"S{i:04d}", "character": "ape",
-                                        "std": float(stds[i, -1]), "units": "cm"})
+    takes = [dashboard.TakeSummary(sentence=f"S{i:04d}", character="ape", std=float(stds[i, -1]),
+                                   units="cm")
              for i in range(50)]
     history = {(t.sentence, "ape"): [float(v) for v in stds[i]] for i, t in enumerate(takes)}
     findings = [{"sentence": "S0007", "character": "ape", "severity": "warning",
@@ -613,11 +614,24 @@ def test_index_trend_of_many_takes_draws_quartiles_and_the_flagged_takes():
 def test_index_sparkline_shows_the_last_20_runs():
     runs = [{"run_id": f"r{i:02d}", "started_at": None} for i in range(25)]
     values = [1.0 + 0.01 * i for i in range(25)]
-    take = dashboard.TakeStats(sentence="S0001", character="ape",
-                               stats={"std": values[-1], "sentence": "S0001", "character": "ape"})
+    take = dashboard.TakeSummary(sentence="S0001", character="ape", std=values[-1])
     index = ET.fromstring(dashboard.build_site([take], run={"run_id": "r24"}, runs=runs,
                                                history={("S0001", "ape"): values})["index.html"])
     spark = index.find(".//h:table[@class='takes']//s:svg[@class='sparkline']", NS)
     assert _points(spark.find("s:polyline", NS)).shape == (20, 2)
     assert spark.find("s:title", NS).text == ", ".join(dh.fmt(v) for v in values[-20:])
     assert spark.find("s:circle/s:title", NS).text == f"r24: {dh.fmt(values[-1])}"
+
+
+def test_output_stages_import_no_other_stage_and_no_image_library():
+    """The dashboard stage used to import the take_page stage, and the render stage encoded PNGs
+    itself: shared names live in pipeline.dashboard, images in pipeline.formats.image."""
+    import ast
+
+    root = Path(__file__).resolve().parents[1]
+    for name in ("render", "stats", "qa", "take_page", "dashboard"):
+        tree = ast.parse((root / "stages" / f"{name}.py").read_text())
+        imported = {a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names}
+        imported |= {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
+        assert not {m for m in imported if m == "stages" or m.startswith("stages.")}, name
+        assert not {m for m in imported if m.split(".")[0] in ("PIL", "OpenEXR", "zlib", "struct")}, name
