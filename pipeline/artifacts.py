@@ -308,7 +308,11 @@ class Retargeted(Artifact):
 
 @dataclass(frozen=True)
 class RenderRecord(Artifact):
-    """What one sentence's render wrote (``render``): frames, sizes, camera, preview geometry."""
+    """What one sentence's render wrote (``render``): frames, sizes, camera, preview geometry.
+
+    ``preview`` is :meth:`pipeline.rendering.sheets.SheetBuilder.preview_geometry` (``file``,
+    ``count``, ``columns``, ``tile_width``, ``tile_height``, ``fps``); ``camera`` holds the
+    ``view`` and ``projection`` matrices as nested lists."""
 
     FILE = "render.json"
     sentence: str = ""
@@ -330,7 +334,8 @@ class RenderRecord(Artifact):
 
 @dataclass(frozen=True)
 class TakeStats(Artifact):
-    """The displacement statistics of one sentence on one character (``stats``)."""
+    """The displacement statistics of one sentence on one character (``stats``), made by
+    :func:`pipeline.statistics.take_statistics`; ``displacement.csv`` beside it holds the table."""
 
     FILE = "stats.json"
     sentence: str = ""
@@ -353,4 +358,6 @@ class TakeStats(Artifact):
     rbf: dict[str, Any] = dataclasses.field(default_factory=dict)
     alignment: dict[str, Any] = dataclasses.field(default_factory=dict)
     cleaning: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # The stats item's cache key (everything upstream: parameters, inputs, code versions); the
+    # QA regression check compares only rows whose key is equal, i.e. the same inputs made again.
     input_digest: str | None = None
