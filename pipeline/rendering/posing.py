@@ -13,8 +13,9 @@ import math
 import numpy as np
 from scipy.spatial.transform import Rotation, Slerp
 
-# The one skinning function lives with the retarget stage on this branch; at merge it is
-# pipeline.characters.skinning.deform (the characters engineer's move).
+# Two temporary homes on this branch, switched at merge: the one skinning function lives with the
+# retarget stage here (pipeline.characters.skinning.deform after the characters move), and
+# resample_motion below is the render's own (pipeline.mocap.resample's after the mocap move).
 from stages.retarget import deform
 
 __all__ = ["posed_vertices", "resample_motion"]
