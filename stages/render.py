@@ -32,11 +32,11 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.characters.skinning import deform
 from pipeline.errors import InputError, StageError
 from pipeline.formats import exr as exr_io
 from pipeline.formats.artifacts import load_npz, save_json
 from pipeline.rendering import gl as gl_render
-from stages.retarget import deform
 
 __all__ = [
     "DEFAULTS",

@@ -82,8 +82,8 @@ def test_usdskel_plays_what_the_pipeline_deforms(sample_run: dict) -> None:
     """UsdSkel's skinning of the published rig + animation equals the pipeline's own deformation."""
     from pxr import Usd, UsdGeom
 
+    from pipeline.characters.skinning import deform
     from pipeline.formats import usd as usd_io
-    from stages.retarget import deform
 
     build, out = sample_run["tmp"] / "build", sample_run["tmp"] / "out"
     sid = "S0003"

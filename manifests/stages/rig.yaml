@@ -6,8 +6,4 @@ description: skinning weights of the character mesh to its feature points (surfa
 inputs:
   manifest: {source: character.manifest}
   mesh: {source: character.mesh}
-parameters:
-  k: 4                  # feature points blended per vertex (top-k; weights are 0 beyond)
-  falloff: shepard      # shepard | linear | nearest (nearest = the clustering paper's hard clusters)
-  lip_seam: true        # upper-lip vertices never follow lower-side feature points, and back
 outputs: [rig.npz]

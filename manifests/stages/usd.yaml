@@ -7,9 +7,6 @@ inputs:
   usd_rig: {stage: usd_rig}
   retarget: {stage: retarget}
   clip: {stage: align}
-parameters:
-  format: usdc                  # usdc | usda (the animation layer; the sentence stage is always .usda)
-  bake_points: false            # also write time-sampled mesh points for consumers without UsdSkel
 outputs: ["anim.usd[ac]", stage.usda, audio.wav, sentence.json]
 publish:
   anim.usdc: "{character}/usd/sentences/{sentence}.anim.usdc"

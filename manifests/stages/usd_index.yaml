@@ -5,8 +5,6 @@ partition: character
 description: corpus index stage of a character, one payload per sentence stage with its text
 inputs:
   usd: {stage: usd, all: true}
-parameters:
-  arc: payload                  # payload | reference
 outputs: [index.usda]
 publish:
   index.usda: "{character}/usd/index.usda"

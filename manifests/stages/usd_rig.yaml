@@ -5,10 +5,6 @@ partition: character
 description: UsdSkel rig layer of a character (one joint per feature point, skinned mesh with the deformation weights)
 inputs:
   rig: {stage: rig}
-parameters:
-  format: usdc                  # usdc | usda
-  max_influences: null          # null: every nonzero weight (lossless); an int truncates and renormalises
-  display_color: [0.8, 0.7, 0.6]   # a character manifest's display_color wins
 outputs: ["rig.usd[ac]"]
 publish:
   rig.usdc: "{character}/usd/rig.usdc"

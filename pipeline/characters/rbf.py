@@ -125,6 +125,36 @@ def fit_rbf(
     IllConditionedWarning
         When the condition number exceeds ``max_condition`` or the system is singular.
     """
+    source, target, epsilon, kernel_scale = _fit_inputs(source, target, kernel, epsilon, polynomial)
+    n = source.shape[0]
+    a, rhs, shift, scale = _system(source, target, epsilon, kernel_scale, polynomial)
+    sol, condition, ill = _solve(a, rhs, max_condition)
+    if ill:
+        warnings.warn(
+            f"RBF system is ill-conditioned (condition number {condition:.3g} > "
+            f"{max_condition:.3g}, kernel={kernel}, epsilon={epsilon:.6g}, N={n}): the weights "
+            "are unreliable; try a larger epsilon or fewer, better spread points",
+            IllConditionedWarning,
+            stacklevel=2,
+        )
+    return RBFMap(
+        kernel=kernel,
+        epsilon=epsilon,
+        kernel_scale=kernel_scale,
+        centers=source.copy(),
+        weights=np.ascontiguousarray(sol[:n]),
+        poly_coeffs=np.ascontiguousarray(sol[n:]) if polynomial else np.zeros((0, 3)),
+        poly_shift=shift,
+        poly_scale=scale,
+        condition_number=condition,
+        ill_conditioned=ill,
+    )
+
+
+def _fit_inputs(
+    source: np.ndarray, target: np.ndarray, kernel: str, epsilon: float | None, polynomial: bool
+) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """Checked ``(source, target, epsilon, kernel_scale)`` of :func:`fit_rbf` (defaults resolved)."""
     if kernel not in KERNELS:
         raise ValueError(f"`kernel` must be one of {sorted(KERNELS)}, got {kernel!r}")
     source = _check_points(source, "source")
@@ -148,21 +178,31 @@ def fit_rbf(
     if not np.isfinite(epsilon) or epsilon <= 0.0:
         raise ValueError(f"`epsilon` must be a positive finite number, got {epsilon}")
     kernel_scale = 1.0 / epsilon if kernel == "multiquadric_c" else 1.0
+    return source, target, epsilon, kernel_scale
 
+
+def _system(
+    source: np.ndarray, target: np.ndarray, epsilon: float, kernel_scale: float, polynomial: bool
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``(A, rhs, poly_shift, poly_scale)``: ``H`` (N, N), bordered by the polynomial block."""
+    n = source.shape[0]
     h = _phi(cdist(source, source), epsilon, kernel_scale)
     shift, scale = _poly_frame(source)
-    if polynomial:
-        p = _poly_matrix(source, shift, scale)
-        m = p.shape[1]
-        a = np.zeros((n + m, n + m))
-        a[:n, :n] = h
-        a[:n, n:] = p
-        a[n:, :n] = p.T
-        rhs = np.zeros((n + m, 3))
-        rhs[:n] = target
-    else:
-        a, rhs = h, target
+    if not polynomial:
+        return h, target, shift, scale
+    p = _poly_matrix(source, shift, scale)
+    m = p.shape[1]
+    a = np.zeros((n + m, n + m))
+    a[:n, :n] = h
+    a[:n, n:] = p
+    a[n:, :n] = p.T
+    rhs = np.zeros((n + m, 3))
+    rhs[:n] = target
+    return a, rhs, shift, scale
 
+
+def _solve(a: np.ndarray, rhs: np.ndarray, max_condition: float) -> tuple[np.ndarray, float, bool]:
+    """``(solution, 2-norm condition number, ill-conditioned)`` of ``A x = rhs``."""
     condition = float(np.linalg.cond(a))
     ill = not np.isfinite(condition) or condition > max_condition
     with warnings.catch_warnings():
@@ -173,26 +213,7 @@ def fit_rbf(
         except np.linalg.LinAlgError:
             sol = scipy.linalg.lstsq(a, rhs)[0]
             ill = True
-    if ill:
-        warnings.warn(
-            f"RBF system is ill-conditioned (condition number {condition:.3g} > "
-            f"{max_condition:.3g}, kernel={kernel}, epsilon={epsilon:.6g}, N={n}): the weights "
-            "are unreliable; try a larger epsilon or fewer, better spread points",
-            IllConditionedWarning,
-            stacklevel=2,
-        )
-    return RBFMap(
-        kernel=kernel,
-        epsilon=epsilon,
-        kernel_scale=kernel_scale,
-        centers=source.copy(),
-        weights=np.ascontiguousarray(sol[:n]),
-        poly_coeffs=np.ascontiguousarray(sol[n:]) if polynomial else np.zeros((0, 3)),
-        poly_shift=shift,
-        poly_scale=scale,
-        condition_number=condition,
-        ill_conditioned=ill,
-    )
+    return sol, condition, ill
 
 
 def apply_rbf(rbf_map: RBFMap, points: np.ndarray) -> np.ndarray:

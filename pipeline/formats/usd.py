@@ -42,19 +42,28 @@ import numpy as np
 from pxr import Gf, Kind, Sdf, Tf, Usd, UsdGeom, UsdMedia, UsdSkel, UsdValidation, Vt
 
 __all__ = [
+    "ARCS",
     "FORMATS",
+    "RIG_DIR",
+    "SENTENCES_DIR",
     "AnimLayer",
     "IndexEntry",
     "IndexStage",
     "RigLayer",
     "SentenceStage",
+    "anim_layer",
+    "check_displacements",
     "dense_weights",
+    "index_stage",
     "joint_tokens",
     "mesh_points",
     "prim_name",
     "read_rig_layer",
+    "rig_layer",
+    "sentence_stage",
     "skinned_points",
     "sparse_weights",
+    "stored_weights",
     "validate",
     "write_anim_layer",
     "write_index_stage",
@@ -63,8 +72,11 @@ __all__ = [
 ]
 
 FORMATS = frozenset({"usdc", "usda"})
+ARCS = frozenset({"payload", "reference"})   # how the index composes a sentence stage
 _UP_AXES = frozenset({"Y", "Z"})
-_ARCS = frozenset({"payload", "reference"})
+
+RIG_DIR = ".."                 # the rig layer's folder, seen from the sentences folder
+SENTENCES_DIR = "./sentences"  # the sentences folder, seen from the index
 
 SKEL = "Skel"
 MESH = "Mesh"
@@ -215,6 +227,228 @@ class IndexStage:
     up_axis: str = "Y"
     meters_per_unit: float = 0.01
     metadata: Mapping[str, Any] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------- layer content from our arrays
+
+def rig_layer(
+    rest_vertices: np.ndarray,
+    faces: np.ndarray,
+    joint_positions: np.ndarray,
+    weights: np.ndarray,
+    *,
+    character: str,
+    joint_names: Sequence[str],
+    up_axis: str = "Y",
+    meters_per_unit: float = 0.01,
+    max_influences: int | None = None,
+    display_color: Sequence[float] = (0.8, 0.7, 0.6),
+    metadata: Mapping[str, Any] | None = None,
+) -> RigLayer:
+    """The rig layer's content from a rig's arrays (every joint explicit).
+
+    By default every nonzero weight is stored (``E`` = the largest number of nonzero weights of a
+    vertex), so UsdSkel deforms exactly like the pipeline's ``v_f = v_0 + W d_f``. With
+    ``max_influences`` set lower, the rows are truncated and renormalised; consumers that must
+    agree with the layer deform with :func:`stored_weights`.
+
+    Parameters
+    ----------
+    rest_vertices : (V, 3) ndarray
+    faces : (T, 3) int ndarray
+    joint_positions : (K, 3) ndarray
+        Joint positions at bind and rest time (the feature points, and the static joint if any).
+    weights : (V, K) ndarray
+        Deformation weights, rows summing to one.
+    character : str
+        Root prim name (made a valid identifier).
+    joint_names : sequence of str, length K
+        Joint names (made valid and unique).
+    max_influences : int, optional
+        Keep this many weights per vertex (``None``: all nonzero ones, lossless).
+
+    Raises
+    ------
+    ValueError
+        On inconsistent shapes.
+    """
+    rest_vertices = np.asarray(rest_vertices, dtype=np.float64)
+    joint_positions = np.asarray(joint_positions, dtype=np.float64)
+    weights = np.asarray(weights)
+    faces = np.asarray(faces)
+    v = _check_points(rest_vertices, "rest_vertices")
+    if faces.ndim != 2 or faces.shape[1] != 3:
+        raise ValueError(f"`faces` must have shape (T, 3), got {faces.shape}")
+    if faces.size and (faces.min() < 0 or faces.max() >= v):
+        raise ValueError(f"`faces` must index the {v} vertices, got range [{faces.min()}, {faces.max()}]")
+    if joint_positions.ndim != 2 or joint_positions.shape[1] != 3:
+        raise ValueError(f"`joint_positions` must have shape (K, 3), got {joint_positions.shape}")
+    k = joint_positions.shape[0]
+    if weights.shape != (v, k):
+        raise ValueError(f"`weights` must have shape ({v}, {k}), got {weights.shape}")
+    if len(joint_names) != k:
+        raise ValueError(f"`joint_names` must have length {k}, got {len(joint_names)}")
+    if len(display_color) != 3:
+        raise ValueError(f"`display_color` must have 3 components, got {len(display_color)}")
+    indices, values = sparse_weights(weights, max_influences=max_influences)
+    return RigLayer(
+        character=prim_name(character),
+        points=rest_vertices.astype(np.float32),
+        faces=faces.astype(np.int32),
+        joints=joint_tokens(joint_names),
+        joint_positions=joint_positions,
+        joint_indices=indices,
+        joint_weights=values,
+        display_color=(float(display_color[0]), float(display_color[1]), float(display_color[2])),
+        up_axis=up_axis,
+        meters_per_unit=float(meters_per_unit),
+        metadata=dict(metadata or {}),
+    )
+
+
+def stored_weights(rig: RigLayer) -> np.ndarray:
+    """The dense ``(V, K)`` float32 weights the rig layer actually stores."""
+    return dense_weights(rig.joint_indices, rig.joint_weights, len(rig.joints))
+
+
+def anim_layer(
+    rig: RigLayer,
+    displacements: np.ndarray,
+    head_pose: np.ndarray | None,
+    *,
+    fps: float,
+    sentence: str,
+    text: str,
+    audio_path: str | None,
+    audio_duration_s: float = 0.0,
+    baked_points: np.ndarray | None = None,
+    metadata: Mapping[str, Any] | None = None,
+) -> AnimLayer:
+    """The animation layer's content for one sentence.
+
+    Parameters
+    ----------
+    rig : RigLayer
+        The character's rig layer (joints, joint rest positions, stored weights).
+    displacements : (F, K, 3) ndarray
+        Joint k at frame f sits at ``rig.joint_positions[k] + displacements[f, k]``.
+    head_pose : (F, 4, 4) ndarray or None
+        Rigid head motion, put on the character's root prim.
+    audio_path : str or None
+        The WAV clip relative to the layer (e.g. ``"./S0001.wav"``); it starts at frame 0.
+    audio_duration_s : float
+        Clip length; the SpatialAudio prim ends at ``audio_duration_s * fps``.
+    baked_points : (F, V, 3) ndarray, optional
+        Also write these deformed points, time-sampled, on a plain mesh (for consumers without
+        UsdSkel: deform with :func:`stored_weights` so they agree with the skinned mesh).
+
+    Raises
+    ------
+    ValueError
+        On inconsistent shapes or a non-positive ``fps``.
+    """
+    d = check_displacements(displacements, len(rig.joints))
+    n = d.shape[0]
+    if head_pose is not None and np.shape(head_pose) != (n, 4, 4):
+        raise ValueError(f"`head_pose` must have shape ({n}, 4, 4), got {np.shape(head_pose)}")
+    if not fps > 0:
+        raise ValueError(f"`fps` must be > 0, got {fps}")
+    translations = (np.asarray(rig.joint_positions, dtype=np.float64)[None] + d).astype(np.float32)
+    return AnimLayer(
+        character=rig.character,
+        fps=float(fps),
+        joints=rig.joints,
+        joint_translations=translations,
+        head_pose=None if head_pose is None else np.asarray(head_pose, dtype=np.float64),
+        audio_path=audio_path,
+        audio_end=float(audio_duration_s) * float(fps),
+        sentence=str(sentence),
+        text=str(text),
+        up_axis=rig.up_axis,
+        meters_per_unit=rig.meters_per_unit,
+        metadata=dict(metadata or {}),
+        baked_points=baked_points,
+        faces=rig.faces if baked_points is not None else None,
+    )
+
+
+def check_displacements(displacements: np.ndarray, k: int) -> np.ndarray:
+    """``displacements`` as float64, or ValueError unless it has shape ``(F, k, 3)``, F >= 1."""
+    d = np.asarray(displacements, dtype=np.float64)
+    if d.ndim != 3 or d.shape[1:] != (k, 3) or d.shape[0] < 1:
+        raise ValueError(f"`displacements` must have shape (F, {k}, 3), got {d.shape}")
+    return d
+
+
+def sentence_stage(anim: AnimLayer, *, anim_file: str, rig_file: str) -> SentenceStage:
+    """The stage that composes ``anim_file`` (stronger) over ``rig_file``, both relative."""
+    return SentenceStage(
+        character=anim.character,
+        fps=anim.fps,
+        n_frames=int(anim.joint_translations.shape[0]),
+        sublayers=(anim_file, rig_file),
+        up_axis=anim.up_axis,
+        meters_per_unit=anim.meters_per_unit,
+        metadata={"sentence": anim.sentence, "text": anim.text, **anim.metadata},
+    )
+
+
+def index_stage(
+    sentences: Sequence[Mapping[str, Any]],
+    *,
+    character: str,
+    arc: str = "payload",
+    up_axis: str = "Y",
+    meters_per_unit: float = 0.01,
+) -> IndexStage:
+    """The index stage's content: one prim per sentence, sorted by sentence id.
+
+    Parameters
+    ----------
+    sentences : sequence of mappings
+        One per sentence, with ``sentence``, ``text``, ``fps``, ``n_frames`` and ``stage`` (the
+        sentence stage's file name in the sentences folder); ``take`` if known.
+    character : str
+    arc : {"payload", "reference"}
+        Payloads let a DCC list the corpus without loading every sentence.
+
+    Raises
+    ------
+    ValueError
+        If there are no sentences, a sentence is listed twice, or the frame rates differ (a
+        stage has a single timeCodesPerSecond).
+    """
+    if arc not in ARCS:
+        raise ValueError(f"`arc` must be one of {sorted(ARCS)}, got {arc!r}")
+    if not sentences:
+        raise ValueError("`sentences` must hold at least one sentence, got none")
+    rows = sorted(sentences, key=lambda s: str(s["sentence"]))
+    ids = [str(s["sentence"]) for s in rows]
+    names = [prim_name(i) for i in ids]
+    if len(set(names)) != len(names):
+        raise ValueError(f"`sentences` lists a sentence twice: {sorted(ids)}")
+    rates = {float(s["fps"]) for s in rows}
+    if len(rates) != 1:
+        raise ValueError(f"`sentences` must share one fps, got {sorted(rates)}")
+    entries = tuple(
+        IndexEntry(
+            name=name,
+            asset=f"{SENTENCES_DIR}/{s['stage']}",
+            text=str(s.get("text", "")),
+            data={"sentence": str(s["sentence"]), "take": str(s.get("take") or ""), "frames": int(s["n_frames"])},
+        )
+        for name, s in zip(names, rows, strict=True)
+    )
+    return IndexStage(
+        root=prim_name(f"{character}_corpus"),
+        fps=rates.pop(),
+        end_time=float(max(int(s["n_frames"]) for s in rows) - 1),
+        entries=entries,
+        arc=arc,
+        up_axis=up_axis,
+        meters_per_unit=float(meters_per_unit),
+        metadata={"character": character, "sentences": len(entries)},
+    )
 
 
 # ---------------------------------------------------------------------------------- writers
@@ -370,8 +604,8 @@ def write_sentence_stage(path: str | Path, spec: SentenceStage) -> Path:
 
 def write_index_stage(path: str | Path, spec: IndexStage) -> Path:
     """Write the corpus index: ``/<root>/<entry>`` payloads (or references) a sentence stage."""
-    if spec.arc not in _ARCS:
-        raise ValueError(f"`spec.arc` must be one of {sorted(_ARCS)}, got {spec.arc!r}")
+    if spec.arc not in ARCS:
+        raise ValueError(f"`spec.arc` must be one of {sorted(ARCS)}, got {spec.arc!r}")
 
     def author(stage: Usd.Stage) -> None:
         layer = stage.GetRootLayer()

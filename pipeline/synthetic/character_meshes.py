@@ -32,6 +32,8 @@ from typing import Any
 import numpy as np
 import yaml
 
+from pipeline.formats.mesh import write_ply
+
 __all__ = [
     "CHARACTER_NAMES",
     "GeneratedCharacter",
@@ -585,16 +587,6 @@ class _NoAliasDumper(yaml.SafeDumper):
         return True
 
 
-def _write_ply(path: Path, vertices: np.ndarray, faces: np.ndarray) -> None:
-    import trimesh
-
-    mesh = trimesh.Trimesh(vertices, faces, process=False)
-    data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", include_attributes=False)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_bytes(data)
-    tmp.replace(path)
-
-
 def write_characters(
     out_dir: Path, *, manifests_dir: Path | None = None, names: tuple[str, ...] = CHARACTER_NAMES
 ) -> list[Path]:
@@ -607,7 +599,7 @@ def write_characters(
     for name in names:
         character = build_character(name)
         mesh_path = out_dir / f"{name}.ply"
-        _write_ply(mesh_path, character.vertices, character.faces)
+        write_ply(mesh_path, character.vertices, character.faces)
         written.append(mesh_path)
         if manifests_dir is not None:
             manifests_dir = Path(manifests_dir)
