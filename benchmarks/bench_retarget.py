@@ -27,9 +27,8 @@ from scipy.interpolate import RBFInterpolator  # noqa: E402
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.characters.rbf import apply_rbf, default_epsilon, fit_rbf  # noqa: E402
+from pipeline.characters.skinning import deform, skinning_weights  # noqa: E402
 from pipeline.mocap.markerset import FACE  # noqa: E402
-from stages.retarget import deform  # noqa: E402
-from stages.rig import skinning_weights  # noqa: E402
 
 
 def grid_mesh(n: int = 100) -> tuple[np.ndarray, np.ndarray]:

@@ -17,9 +17,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipeline.characters.skinning import deform
 from pipeline.formats import usd as usd_io
-from stages import usd as usd_stage
-from stages import usd_index, usd_rig
 
 V, K, FPS, SECONDS = 10_000, 33, 25.0, 3.5
 N_FRAMES = round(SECONDS * FPS)
@@ -38,8 +37,8 @@ def _rig(rng: np.random.Generator) -> usd_io.RigLayer:
     w[w < 1e-3] = 0
     w[w.sum(1) == 0, 0] = 1
     w = (w / w.sum(1, keepdims=True)).astype(np.float32)
-    return usd_rig.rig_layer(verts, faces, fp, w, character="bench",
-                             feature_names=[f"fp{i:02d}" for i in range(K)])
+    return usd_io.rig_layer(verts, faces, fp, w, character="bench",
+                            joint_names=[f"fp{i:02d}" for i in range(K)])
 
 
 def _sentence(rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
@@ -57,18 +56,19 @@ def _run(rig: usd_io.RigLayer, n: int, folder: Path, *, fmt: str, bake: bool) ->
     start = time.perf_counter()
     for i, (d, head) in enumerate(inputs):
         sid = f"S{i + 1:04d}"
-        anim = usd_stage.anim_layer(rig, d, head, fps=FPS, sentence=sid, text="synthetic",
-                                    audio_path=f"./{sid}.wav", audio_duration_s=SECONDS,
-                                    bake_points=bake)
+        baked = deform(rig.points, usd_io.stored_weights(rig), d) if bake else None
+        anim = usd_io.anim_layer(rig, d, head, fps=FPS, sentence=sid, text="synthetic",
+                                 audio_path=f"./{sid}.wav", audio_duration_s=SECONDS,
+                                 baked_points=baked)
         usd_io.write_anim_layer(folder / f"{sid}.anim.{fmt}", anim)
-        usd_io.write_sentence_stage(folder / f"{sid}.usda", usd_stage.sentence_stage(
+        usd_io.write_sentence_stage(folder / f"{sid}.usda", usd_io.sentence_stage(
             anim, anim_file=f"./{sid}.anim.{fmt}", rig_file="../rig.usdc"))
         rows.append({"sentence": sid, "text": "synthetic", "fps": FPS, "n_frames": N_FRAMES,
                      "stage": f"{sid}.usda"})
     elapsed = time.perf_counter() - start
     t0 = time.perf_counter()
     usd_io.write_index_stage(folder.parent / "index.usda",
-                             usd_index.index_stage(rows, character="bench"))
+                             usd_io.index_stage(rows, character="bench"))
     index_s = time.perf_counter() - t0
     size = sum(p.stat().st_size for p in folder.iterdir())
     return {"elapsed": elapsed, "index": index_s, "bytes": size}

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 import yaml
 
+from pipeline.artifacts import Retargeted, Rig
 from pipeline.characters.manifest import init_character
 from pipeline.engine.planner import Selection
 from pipeline.engine.runner import RunOptions, run_corpus
-from pipeline.formats.artifacts import load_npz
 from tests.test_byo_meshes import KNOWN, MESHES
 from tests.test_corpus_run import sample_corpus_in
 
@@ -55,17 +55,17 @@ def test_every_real_mesh_gets_the_sentence(byo_run: dict) -> None:
 def test_the_mouth_moves_and_the_skull_stays(byo_run: dict, mesh: str) -> None:
     name = Path(mesh).stem.replace("-", "_")
     build = byo_run["tmp"] / "build" / "artifacts"
-    rig, rig_meta = load_npz(next((build / "rig" / name).iterdir()) / "rig.npz")
-    ret, _ = load_npz(next((build / "retarget" / name / "S0002").iterdir()) / "retarget.npz")
-    d = ret["displacements"]
-    assert np.isfinite(d).all() and d.shape[1:] == (len(rig_meta["feature_names"]), 3)
-    names = rig_meta["feature_names"]
+    rig = Rig.load(next((build / "rig" / name).iterdir()))
+    ret = Retargeted.load(next((build / "retarget" / name / "S0002").iterdir()))
+    d = ret.displacements
+    assert np.isfinite(d).all() and d.shape[1:] == (len(rig.feature_names), 3)
+    names = rig.feature_names
     mouth = [i for i, n in enumerate(names) if n.lower() in ("lip_lo_mid", "chin")]
     brow = [i for i, n in enumerate(names) if n.lower().startswith("brow")]
     motion = np.linalg.norm(d, axis=2).max(axis=0)          # per feature point, over the sentence
-    size = np.linalg.norm(rig["rest_vertices"].max(0) - rig["rest_vertices"].min(0))
+    size = np.linalg.norm(rig.rest_vertices.max(0) - rig.rest_vertices.min(0))
     assert motion[mouth].max() > 1e-3 * size                 # speech moves the jaw and lower lip
     if brow:
         assert motion[brow].max() < motion[mouth].max()      # more than it moves the brows
-    rows = rig["weights"].sum(axis=1) + rig["static_weight"]
+    rows = rig.weights.sum(axis=1) + rig.static_weight
     np.testing.assert_allclose(rows, 1.0, atol=1e-5)

@@ -8,14 +8,9 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.characters.manifest import (
-    _guess_facing,
-    check_character,
-    init_character,
-    load_character,
-    load_mesh,
-    read_character_manifest,
-)
+from pipeline.characters.manifest import check_character, init_character, load_character, read_character_manifest
+from pipeline.characters.placement import guess_facing
+from pipeline.formats.mesh import load_mesh
 from pipeline.mocap import markerset
 from pipeline.synthetic.character_meshes import build_character
 
@@ -78,7 +73,7 @@ def test_init_character_gives_a_character_that_checks(tmp_path, mesh):
 @needs_data
 def test_facing_of_a_face_mask_is_guessed():
     v, f = load_mesh(MESHES / "mediapipe_canonical_face_model.obj")
-    assert _guess_facing(v, f, np.array([0.0, 1.0, 0.0])) == "+Z"
+    assert guess_facing(v, f, np.array([0.0, 1.0, 0.0])) == "+Z"
 
 
 @needs_data

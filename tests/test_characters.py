@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 import yaml
 
-from pipeline.characters.manifest import check_character, load_character, load_mesh, read_character_manifest
+from pipeline.characters.manifest import check_character, load_character, read_character_manifest
 from pipeline.errors import ManifestError
+from pipeline.formats.mesh import load_mesh
 from pipeline.mocap import markerset
 from pipeline.synthetic.character_meshes import (
     CHARACTER_NAMES,

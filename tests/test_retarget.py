@@ -1,4 +1,5 @@
-"""Retargeting: self-retarget known answers, head pose, run_item round trips on real meshes."""
+"""Retargeting: self-retarget known answers, head pose, run_item round trips on real meshes, typed
+artifacts refused when their arrays are wrong."""
 
 from __future__ import annotations
 
@@ -7,12 +8,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.artifacts import ArtifactError, Retargeted, Rig, SentenceClip
+from pipeline.characters.model import Character
+from pipeline.characters.retargeting import RetargetParams, actor_to_character_similarity, retarget_clip
+from pipeline.characters.skinning import RigParams, build_rig, deform
 from pipeline.engine.item import ItemContext
+from pipeline.errors import ManifestError
 from pipeline.formats.artifacts import load_npz, save_npz
 from pipeline.mocap.markerset import LABELS, MOUTH13
 from stages import retarget as retarget_stage
-from stages.retarget import actor_to_character_similarity, deform, retarget_clip
-from stages.rig import build_rig
 
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes"
 _LOWER = ("LIP_LO", "CHIN", "JAW")
@@ -52,7 +56,7 @@ def test_self_retarget_with_polynomial_reproduces_every_frame() -> None:
     res = retarget_clip(face, neutral, LABELS, neutral[drive], MOUTH13, polynomial=True)
     np.testing.assert_allclose(res.mapped, face[:, drive], rtol=0, atol=1e-9)
     np.testing.assert_allclose(res.displacements, res.actor_displacements, rtol=0, atol=1e-9)
-    assert res.scale == pytest.approx(1.0)
+    assert res.scale_actor_to_character == pytest.approx(1.0)
 
 
 def test_self_retarget_without_polynomial(record_property) -> None:
@@ -106,7 +110,7 @@ def test_nan_samples_are_held_at_neutral_and_counted() -> None:
     whole = retarget_clip(face, neutral, LABELS, feature_points, MOUTH13)
     face[3, drive[2]] = np.nan
     res = retarget_clip(face, neutral, LABELS, feature_points, MOUTH13)
-    assert res.filled == 1 and whole.filled == 0 and np.isfinite(res.displacements).all()
+    assert res.filled_samples == 1 and whole.filled_samples == 0 and np.isfinite(res.displacements).all()
     # held at neutral: the actor sample does not move and its feature point sits at rest
     np.testing.assert_array_equal(res.actor_displacements[3, 2], 0.0)
     assert np.abs(whole.actor_displacements[3, 2]).max() > 0.1  # it moved before the NaN
@@ -155,24 +159,16 @@ def _pick_features(vertices: np.ndarray, n: int) -> np.ndarray:
 
 
 def _write_inputs(root: Path, vertices, faces, feature_vertex, regions) -> dict[str, Path]:
-    rig = build_rig(vertices, faces, vertices[feature_vertex], feature_vertex, MOUTH13,
-                    regions=regions)
+    character = Character(name="test", vertices=vertices, faces=faces, feature_names=MOUTH13,
+                          feature_points=vertices[feature_vertex], feature_vertex=feature_vertex,
+                          feature_markers=MOUTH13, regions=regions)
     rig_dir, clip_dir = root / "rig", root / "clip"
-    save_npz(
-        rig_dir / "rig.npz",
-        {"character": "test", "feature_names": list(MOUTH13), "feature_markers": list(MOUTH13)},
-        rest_vertices=rig.rest_vertices, faces=rig.faces, feature_points=rig.feature_points,
-        weights=rig.weights, static_weight=rig.static_weight, feature_vertex=rig.feature_vertex,
-        vertex_region=rig.vertex_region,
-    )
+    build_rig(character).save(rig_dir)
     neutral = actor_neutral()
     face = sentence_face(neutral, n_frames=40)
-    save_npz(
-        clip_dir / "S0001.npz",
-        {"fps": 25.0, "labels": list(LABELS), "sentence": "S0001", "take": "T001"},
-        face=face, head_pose=np.tile(np.eye(4), (len(face), 1, 1)),
-        status=np.zeros(face.shape[:2], np.uint8), neutral_face=neutral,
-    )
+    SentenceClip(face=face, head_pose=np.tile(np.eye(4), (len(face), 1, 1)),
+                 status=np.zeros(face.shape[:2], np.uint8), neutral_face=neutral, sentence="S0001",
+                 take="T001", labels=LABELS, fps=25, n_frames=len(face)).save(clip_dir, name="S0001.npz")
     return {"rig": rig_dir, "clip": clip_dir}
 
 
@@ -181,8 +177,7 @@ def _ctx(inputs: dict[str, Path], out: Path, **params) -> ItemContext:
     return ItemContext(
         item="retarget/test/S0001", stage="retarget",
         partition={"character": "test", "sentence": "S0001"},
-        params={"kernel": "multiquadric", "epsilon": None, "polynomial": True, **params},
-        inputs=inputs, out_dir=out, sentence={"id": "S0001", "text": ""},
+        params=RetargetParams(**params), inputs=inputs, out_dir=out, sentence={"id": "S0001", "text": ""},
         take={"id": "T001"}, character={"name": "test"},
     )
 
@@ -202,15 +197,17 @@ def test_retarget_run_item_on_real_meshes(tmp_path: Path, mesh: str) -> None:
     regions["rigid_skull"] = np.setdiff1d(regions["rigid_skull"], feature_vertex)
     inputs = _write_inputs(tmp_path, vertices, faces, feature_vertex, regions)
     summary = retarget_stage.run_item(_ctx(inputs, tmp_path / "out"))
-    arrays, meta = load_npz(tmp_path / "out" / "retarget.npz")
+    ret = Retargeted.load(tmp_path / "out")
     f, k = 40, len(MOUTH13)
     for name in ("displacements", "mapped", "actor_displacements"):
-        assert arrays[name].shape == (f, k, 3) and np.isfinite(arrays[name]).all()
-    assert arrays["head_pose"].shape == (f, 4, 4)
-    assert meta["rbf"]["kernel"] == "multiquadric" and meta["rbf"]["polynomial"] is True
+        assert getattr(ret, name).shape == (f, k, 3) and np.isfinite(getattr(ret, name)).all()
+    assert ret.head_pose.shape == (f, 4, 4)
+    assert ret.rbf["kernel"] == "multiquadric" and ret.rbf["polynomial"] is True
+    assert (ret.sentence, ret.take, ret.character, ret.fps) == ("S0001", "T001", "test", 25)
+    assert ret.feature_markers == MOUTH13
     assert summary["max_displacement"] > 0.0 and np.isfinite(summary["condition_number"])
-    rig, _ = load_npz(inputs["rig"] / "rig.npz")
-    verts = deform(rig["rest_vertices"], rig["weights"], arrays["displacements"])
+    rig = Rig.load(inputs["rig"])
+    verts = deform(rig.rest_vertices, rig.weights, ret.displacements)
     assert verts.shape == (f, len(vertices), 3) and np.isfinite(verts).all()
     np.testing.assert_array_equal(verts[:, regions["rigid_skull"]],
                                   np.broadcast_to(vertices[regions["rigid_skull"]].astype(np.float32),
@@ -225,9 +222,9 @@ def test_run_item_records_ill_conditioning_without_raising(tmp_path: Path) -> No
     inputs = _write_inputs(tmp_path, vertices, faces, _pick_features(vertices, 13), {})
     summary = retarget_stage.run_item(_ctx(inputs, tmp_path / "out", epsilon=1e-6))
     assert summary["ill_conditioned"] is True
-    _, meta = load_npz(tmp_path / "out" / "retarget.npz")
-    assert meta["rbf"]["ill_conditioned"] is True
-    assert meta["rbf"]["condition_number"] > 1e12
+    ret = Retargeted.load(tmp_path / "out" / "retarget.npz")
+    assert ret.rbf["ill_conditioned"] is True
+    assert ret.rbf["condition_number"] > 1e12
 
 
 # ---- rig stage errors ----------------------------------------------------------------------
@@ -244,7 +241,7 @@ def _rig_ctx(tmp_path: Path, doc: dict, **params) -> ItemContext:
     out.mkdir()
     return ItemContext(
         item=f"rig/{doc['name']}", stage="rig", partition={"character": doc["name"]},
-        params=params, inputs={"manifest": manifest}, out_dir=out,
+        params=RigParams(**params), inputs={"manifest": manifest}, out_dir=out,
         character={"name": doc["name"], "manifest": str(manifest), "mesh": doc["mesh"]},
     )
 
@@ -270,17 +267,104 @@ def test_rig_run_item_names_the_mesh_when_two_feature_points_share_a_vertex(tmp_
     assert list((tmp_path / "out").iterdir()) == []
 
 
+def _tiny(vertices, faces, feature_vertex, markers) -> Character:
+    feature_vertex = np.asarray(feature_vertex)
+    return Character(name="tiny", vertices=vertices, faces=faces, feature_names=tuple(m.lower() for m in markers),
+                     feature_points=vertices[feature_vertex], feature_vertex=feature_vertex,
+                     feature_markers=tuple(markers))
+
+
 def test_build_rig_rejects_shared_feature_vertices_and_bad_faces() -> None:
     vertices, faces = np.eye(3), np.array([[0, 1, 2]])
     with pytest.raises(ValueError, match="`feature_vertex` must be distinct"):
-        build_rig(vertices, faces, vertices[[0, 0]], [0, 0], ["CHIN", "JAW_L"])
+        build_rig(_tiny(vertices, faces, [0, 0], ["CHIN", "JAW_L"]))
     with pytest.raises(ValueError, match="`faces` must index vertices"):
-        build_rig(vertices, faces + 1, vertices[[0, 1]], [0, 1], ["CHIN", "JAW_L"])
+        build_rig(_tiny(vertices, faces + 1, [0, 1], ["CHIN", "JAW_L"]))
 
 
-def test_rig_run_item_bad_parameters_are_a_stage_error(tmp_path) -> None:
-    from pipeline.errors import StageError
-    from stages import rig as rig_stage
+@pytest.mark.parametrize(("values", "key", "words"), [
+    ({"falloff": "cubic"}, "falloff", "expected one of linear, nearest, shepard"),
+    ({"k": 0}, "k", ">= 1"),
+    ({"k": 2.5}, "k", "an integer"),
+    ({"lip_seem": False}, "lip_seem", "unknown parameter"),
+])
+def test_rig_bad_parameters_are_refused_naming_file_and_key(values, key, words) -> None:
+    # checked when the plan is made (the planner resolves every layer through the class), so
+    # the stage never runs with them
+    with pytest.raises(ManifestError) as info:
+        RigParams.from_mapping(values, file="corpus.yaml", key="stage_parameters.rig")
+    assert info.value.file == "corpus.yaml"
+    assert info.value.key_path == f"stage_parameters.rig.{key}"
+    assert words in info.value.reason
 
-    with pytest.raises(StageError, match="falloff"):
-        rig_stage.run_item(_rig_ctx(tmp_path, _tortoise(), falloff="cubic"))
+
+@pytest.mark.parametrize(("values", "key"), [
+    ({"kernel": "gaussian"}, "kernel"), ({"epsilon": 0.0}, "epsilon"), ({"epsilon": "auto"}, "epsilon"),
+    ({"max_condition": -1.0}, "max_condition"), ({"kernal": "multiquadric"}, "kernal"),
+])
+def test_retarget_bad_parameters_are_refused_naming_the_key(values, key) -> None:
+    with pytest.raises(ManifestError) as info:
+        RetargetParams.from_mapping(values, file="serpent.yaml", key="parameters.retarget")
+    assert info.value.key_path == f"parameters.retarget.{key}"
+
+
+def test_parameter_defaults_are_todays() -> None:
+    assert RigParams().to_dict() == {"k": 4, "falloff": "shepard", "lip_seam": True}
+    assert RetargetParams().to_dict() == {"kernel": "multiquadric", "epsilon": None, "polynomial": True,
+                                          "max_condition": 1e12}
+
+
+# ---- typed artifacts: a wrong rig.npz is refused, naming the file ---------------------------
+
+
+def _wrong_dtype_rig(tmp_path: Path) -> dict[str, Path]:
+    vertices, faces = _grid()
+    inputs = _write_inputs(tmp_path, vertices, faces, _pick_features(vertices, len(MOUTH13)), {})
+    arrays, meta = load_npz(inputs["rig"] / "rig.npz")
+    arrays["weights"] = arrays["weights"].astype(np.float64)          # float32 expected
+    save_npz(inputs["rig"] / "rig.npz", meta, **arrays)
+    return inputs
+
+
+def _grid(n: int = 12) -> tuple[np.ndarray, np.ndarray]:
+    g = np.linspace(-1.0, 1.0, n)
+    x, y = np.meshgrid(g, g)
+    verts = np.c_[x.ravel(), y.ravel(), 0.3 * (1.0 - x.ravel() ** 2)]
+    ids = np.arange(n * n).reshape(n, n)
+    a, b, c, d = ids[:-1, :-1], ids[:-1, 1:], ids[1:, 1:], ids[1:, :-1]
+    faces = np.concatenate([np.c_[a.ravel(), b.ravel(), c.ravel()], np.c_[a.ravel(), c.ravel(), d.ravel()]])
+    return verts, faces
+
+
+def test_retarget_refuses_a_rig_with_the_wrong_dtype(tmp_path: Path) -> None:
+    inputs = _wrong_dtype_rig(tmp_path)
+    with pytest.raises(ArtifactError) as info:
+        retarget_stage.run_item(_ctx(inputs, tmp_path / "out"))
+    assert info.value.file == str(inputs["rig"] / "rig.npz")
+    assert "weights has dtype float64, expected float32" in str(info.value)
+    assert list((tmp_path / "out").iterdir()) == []
+
+
+def test_usd_rig_refuses_a_rig_with_the_wrong_dtype(tmp_path: Path) -> None:
+    from stages import usd_rig
+
+    inputs = _wrong_dtype_rig(tmp_path)
+    out = tmp_path / "usd_rig"
+    out.mkdir()
+    ctx = ItemContext(item="usd_rig/test", stage="usd_rig", partition={"character": "test"},
+                      params=usd_rig.Params(), inputs={"rig": inputs["rig"]}, out_dir=out)
+    with pytest.raises(ArtifactError, match="weights has dtype float64") as info:
+        usd_rig.run_item(ctx)
+    assert info.value.file == str(inputs["rig"] / "rig.npz")
+    assert list(out.iterdir()) == []
+
+
+def test_retarget_refuses_a_clip_missing_an_array(tmp_path: Path) -> None:
+    vertices, faces = _grid()
+    inputs = _write_inputs(tmp_path, vertices, faces, _pick_features(vertices, len(MOUTH13)), {})
+    arrays, meta = load_npz(inputs["clip"] / "S0001.npz")
+    del arrays["neutral_face"]
+    save_npz(inputs["clip"] / "S0001.npz", meta, **arrays)
+    with pytest.raises(ArtifactError, match="array 'neutral_face' missing") as info:
+        retarget_stage.run_item(_ctx(inputs, tmp_path / "out"))
+    assert info.value.file == str(inputs["clip"] / "S0001.npz")

@@ -1,4 +1,5 @@
-"""Skinning weights and deformation: a face-like grid with a mouth slit; UsdSkel as the oracle."""
+"""Skinning weights, deformation and the one mesh graph: a face-like grid with a mouth slit; UsdSkel
+as the oracle."""
 
 from __future__ import annotations
 
@@ -7,8 +8,10 @@ from dataclasses import dataclass
 import numpy as np
 import pytest
 
-from stages.retarget import deform
-from stages.rig import build_rig, feature_sides, skinning_weights, surface_distances
+from pipeline.characters.meshgraph import edge_graph, edges, surface_distances
+from pipeline.characters.model import Character
+from pipeline.characters.regions import build_regions
+from pipeline.characters.skinning import RigParams, build_rig, deform, feature_sides, skinning_weights
 
 
 @dataclass(frozen=True)
@@ -178,16 +181,34 @@ def test_deform_bad_shapes(face: SlitFace, weights: np.ndarray) -> None:
         skinning_weights(face.vertices, face.faces, face.feature_vertex, falloff="cubic")
 
 
+def _character(face: SlitFace) -> Character:
+    return Character(name="slit", vertices=face.vertices, faces=face.faces,
+                     feature_names=tuple(m.lower() for m in face.feature_markers),
+                     feature_points=face.vertices[face.feature_vertex], feature_vertex=face.feature_vertex,
+                     feature_markers=face.feature_markers, regions=face.regions)
+
+
 def test_build_rig_regions_and_static_weight(face: SlitFace) -> None:
-    pts = face.vertices[face.feature_vertex]
-    rig = build_rig(face.vertices, face.faces, pts, face.feature_vertex, face.feature_markers,
-                    regions=face.regions)
+    rig = build_rig(_character(face))
     assert rig.weights.dtype == np.float32 and rig.faces.dtype == np.int32
     np.testing.assert_allclose(rig.weights.sum(axis=1) + rig.static_weight, 1.0, atol=1e-6)
-    assert rig.region_names == tuple(face.regions)
-    skull = rig.region_names.index("rigid_skull")
+    assert rig.regions == tuple(face.regions)
+    skull = rig.regions.index("rigid_skull")
     np.testing.assert_array_equal(np.flatnonzero(rig.vertex_region == skull),
                                   np.sort(face.regions["rigid_skull"]))
+    assert rig.character == "slit" and rig.feature_markers == face.feature_markers
+    assert rig.skinning["k"] == 4 and rig.skinning["falloff"] == "shepard"
+
+
+def test_build_rig_follows_its_parameters(face: SlitFace) -> None:
+    hard = build_rig(_character(face), RigParams(falloff="nearest", k=2))
+    want = skinning_weights(face.vertices, face.faces, face.feature_vertex,
+                            feature_side=feature_sides(face.feature_markers), regions=face.regions, falloff="nearest")
+    np.testing.assert_array_equal(hard.weights, want.astype(np.float32))
+    assert hard.skinning["falloff"] == "nearest" and hard.skinning["k"] == 2
+    no_seam = build_rig(_character(face), RigParams(lip_seam=False))
+    seam = build_rig(_character(face))
+    assert not np.array_equal(no_seam.weights, seam.weights)
 
 
 def _usd_skinned(rest: np.ndarray, faces: np.ndarray, joints_rest: np.ndarray,
@@ -255,3 +276,69 @@ def test_deform_equals_usdskel_lbs(face: SlitFace, weights: np.ndarray) -> None:
     disp_full = np.concatenate([disp, np.zeros((len(disp), 1, 3))], axis=1)
     usd = _usd_skinned(face.vertices, face.faces, joints_rest, w_full, disp_full)
     np.testing.assert_allclose(ours, usd, atol=1e-5)
+
+
+# ---- one mesh graph: regions and skinning measure the same surface distances ----------------
+
+
+def welded_strip(n: int = 6) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A flat n x n grid cut along its middle column, the two copies of that column stitched back
+    by zero-area triangles: every stitch edge has length zero (a welded seam, as exporters leave
+    it). Returns vertices, faces, and the (n,) ids of the right-hand copies."""
+    xs = np.arange(n, dtype=float) * 0.1
+    gx, gy = np.meshgrid(xs, xs)
+    verts = np.c_[gx.ravel(), gy.ravel(), np.zeros(n * n)]
+    vid = np.arange(n * n).reshape(n, n)
+    mid = n // 2
+    copies = np.arange(n * n, n * n + n)
+    verts = np.vstack([verts, verts[vid[:, mid]]])
+    right = vid.copy()
+    right[:, mid] = copies                       # cells right of the cut use the copies
+    tris = []
+    for j in range(n - 1):
+        for i in range(n - 1):
+            ids = right if i >= mid else vid
+            a, b, c, d = ids[j, i], ids[j, i + 1], ids[j + 1, i + 1], ids[j + 1, i]
+            tris += [(a, b, c), (a, c, d)]
+        a, b, a2, b2 = vid[j, mid], vid[j + 1, mid], copies[j], copies[j + 1]
+        tris += [(a, a2, b2), (a, b2, b)]        # zero-area stitch: a-a2 and b-b2 have length 0
+    return verts, np.array(tris, dtype=np.int64), copies
+
+
+def test_zero_length_edges_keep_the_surface_connected() -> None:
+    verts, faces, copies = welded_strip()
+    e = edges(faces)
+    length = np.linalg.norm(verts[e[:, 0]] - verts[e[:, 1]], axis=1)
+    assert (length == 0.0).sum() == len(copies)           # the stitches are there ...
+    graph = edge_graph(verts, faces)
+    assert graph.nnz == len(e) and graph.data.min() > 0.0  # ... and are edges of the graph
+    d = surface_distances(verts, faces, [0])[0]
+    assert np.isfinite(d).all()
+    # distances as on the uncut grid: a copy is as far as the vertex it coincides with
+    n = len(copies)
+    originals = np.arange(n) * n + n // 2
+    welded = np.where(faces >= n * n, originals[np.clip(faces - n * n, 0, n - 1)], faces)
+    uncut = surface_distances(verts[:n * n], welded[(welded[:, 0] != welded[:, 1]) & (welded[:, 1] != welded[:, 2])
+                                                    & (welded[:, 0] != welded[:, 2])], [0])[0]
+    np.testing.assert_allclose(d[:n * n], uncut, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(d[copies], uncut[originals], rtol=0, atol=1e-9)
+    assert d[n * n - 1] == pytest.approx(0.1 * np.sqrt(2) * (n - 1))
+
+
+def test_regions_and_skinning_measure_on_one_graph() -> None:
+    verts, faces, copies = welded_strip()
+    n = len(copies)
+    seeds = {"a": 0, "b": n * n - 1, "c": n - 1}
+    d = surface_distances(verts, faces, list(seeds.values()))          # (3, V)
+    # a region "within r of a" with r exactly the surface distance of a vertex across the seam
+    # holds exactly the vertices the skinning's distances put within r: no per-edge bias
+    r = float(d[0, copies[-1]])
+    rules = {name: [] for name in ("upper_lip", "lower_lip", "jaw", "brows", "eyelids", "rigid_skull")}
+    rules["probe"] = {"within": r, "of": ["a"]}
+    regions = build_regions(verts, faces, seeds, rules=rules)
+    np.testing.assert_array_equal(regions["probe"], np.flatnonzero(d[0] <= r))
+    assert copies[-1] in regions["probe"]
+    # and the skinning's hard clusters are the argmin of the same distances
+    hard = skinning_weights(verts, faces, np.array(list(seeds.values())), falloff="nearest")
+    ok = hard.max(axis=1) == 1.0
+    np.testing.assert_array_equal(hard[ok].argmax(axis=1), d[:, ok].argmin(axis=0))

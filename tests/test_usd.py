@@ -2,11 +2,12 @@
 
 The inputs are built here: a curved 14 x 12 grid in centimetres, 6 feature points with sparse
 Gaussian weights, smooth displacements, a known rigid head motion and a sine WAV. The pipeline's
-deformation oracle is its own ``stages.retarget.deform`` (``v_f = v_0 + W d_f``).
+deformation oracle is its own ``pipeline.characters.skinning.deform`` (``v_f = v_0 + W d_f``).
 """
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 import subprocess
 import sys
@@ -14,17 +15,18 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import soundfile as sf
 import yaml
 from pxr import Sdf, Usd, UsdGeom, UsdMedia, UsdSkel
 
+from pipeline.artifacts import Retargeted, Rig
+from pipeline.characters.skinning import deform
 from pipeline.engine.executor import publish_item
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
 from pipeline.formats import usd as usd_io
-from pipeline.formats.artifacts import save_npz
-from stages import retarget, usd_index, usd_rig
+from pipeline.formats.wav import read_wav, write_wav
 from stages import usd as usd_stage
+from stages import usd_index, usd_rig
 
 ROOT = Path(__file__).resolve().parents[1]
 CHAR = "serpent"
@@ -34,8 +36,8 @@ SR = 16000
 
 
 def _deform(rest, weights, displacements):
-    """The pipeline's own deformation, v_f = v_0 + W d_f (stages.retarget.deform)."""
-    return retarget.deform(rest, weights, displacements)
+    """The pipeline's own deformation, v_f = v_0 + W d_f (pipeline.characters.skinning.deform)."""
+    return deform(rest, weights, displacements)
 
 
 # ------------------------------------------------------------------------------ test inputs
@@ -82,28 +84,21 @@ def _write_inputs(root: Path):
     verts, faces, fp, fv, w = _rig_arrays()
     names = [f"lip {i}" for i in range(len(fp) - 1)] + ["1jaw"]      # names USD must sanitise
     rig_dir = root / "rig"
-    rig_dir.mkdir(parents=True)
-    save_npz(rig_dir / "rig.npz",
-             {"character": CHAR, "feature_names": names, "units": "cm", "meters_per_unit": 0.01,
-              "up_axis": "Y"},
-             rest_vertices=verts, faces=faces, feature_points=fp, weights=w,
-             feature_vertex=fv.astype(np.int64), vertex_region=np.full(len(verts), -1, np.int8))
+    # no rigid region: static_weight 0, so the rig layer has no static joint
+    Rig(rest_vertices=verts, faces=faces, feature_points=fp, weights=w, static_weight=np.zeros(len(verts)),
+        feature_vertex=fv, vertex_region=np.full(len(verts), -1, np.int8), character=CHAR,
+        feature_names=tuple(names), units="cm", meters_per_unit=0.01, up_axis="Y").save(rig_dir)
     retargets = {}
     for i, (sid, (_, n)) in enumerate(SENTENCES.items()):
         d = _displacements(n, len(fp), seed=i)
         ret_dir = root / "retarget" / sid
-        ret_dir.mkdir(parents=True)
-        save_npz(ret_dir / "retarget.npz",
-                 {"fps": FPS, "sentence": sid, "take": "T001", "character": CHAR,
-                  "feature_names": names},
-                 displacements=d, mapped=fp[None] + d, head_pose=_head_pose(n),
-                 actor_displacements=d * 10)
+        Retargeted(displacements=d, mapped=fp[None] + d, head_pose=_head_pose(n), actor_displacements=d * 10,
+                   fps=FPS, sentence=sid, take="T001", character=CHAR, feature_names=tuple(names)).save(ret_dir)
         retargets[sid] = ret_dir
         clip = root / "align"
-        clip.mkdir(exist_ok=True)
         s = np.arange(int(SR * n / FPS))
         tone = (0.2 * np.sin(2 * np.pi * 220 * s / SR)).astype(np.float32)
-        sf.write(clip / f"{sid}.wav", tone, SR)
+        write_wav(clip / f"{sid}.wav", tone, SR)
     return {"rig": rig_dir, "retarget": retargets, "align": root / "align",
             "arrays": {"verts": verts, "faces": faces, "fp": fp, "w": w}}
 
@@ -114,9 +109,9 @@ def _publish(stage: str, artifact: Path, partition: dict, out: Path):
                   "publish": manifest["publish"]})
 
 
-def _params(stage: str, **over):
-    manifest = yaml.safe_load((ROOT / "manifests" / "stages" / f"{stage}.yaml").read_text())
-    return {**manifest["parameters"], **over}
+def _params(stage, **over):
+    """The stage's typed parameters, defaults overridden as a corpus manifest would."""
+    return stage.Params.from_mapping(over, file="test", key=f"stage_parameters.{stage.__name__.split('.')[-1]}")
 
 
 def _build(root: Path, *, fmt="usdc", bake=False, max_influences=None):
@@ -128,7 +123,7 @@ def _build(root: Path, *, fmt="usdc", bake=False, max_influences=None):
     rig_art.mkdir(parents=True)
     usd_rig.run_item(ItemContext(
         item=f"usd_rig/{CHAR}", stage="usd_rig", partition={"character": CHAR},
-        params=_params("usd_rig", format=fmt, max_influences=max_influences),
+        params=_params(usd_rig, format=fmt, max_influences=max_influences),
         inputs={"rig": src["rig"]}, out_dir=rig_art, character={"name": CHAR}))
     _publish("usd_rig", rig_art, {"character": CHAR}, out)
     usd_dirs = []
@@ -138,7 +133,7 @@ def _build(root: Path, *, fmt="usdc", bake=False, max_influences=None):
         part = {"character": CHAR, "sentence": sid}
         usd_stage.run_item(ItemContext(
             item=f"usd/{CHAR}/{sid}", stage="usd", partition=part,
-            params=_params("usd", format=fmt, bake_points=bake),
+            params=_params(usd_stage, format=fmt, bake_points=bake),
             inputs={"usd_rig": rig_art, "retarget": src["retarget"][sid], "clip": src["align"]},
             out_dir=d, sentence={"id": sid, "text": text}, take={"id": "T001"},
             character={"name": CHAR}))
@@ -148,7 +143,7 @@ def _build(root: Path, *, fmt="usdc", bake=False, max_influences=None):
     idx_art.mkdir()
     usd_index.run_item(ItemContext(
         item=f"usd_index/{CHAR}", stage="usd_index", partition={"character": CHAR},
-        params=_params("usd_index"), inputs={"usd": usd_dirs}, out_dir=idx_art,
+        params=_params(usd_index), inputs={"usd": usd_dirs}, out_dir=idx_art,
         character={"name": CHAR}))
     _publish("usd_index", idx_art, {"character": CHAR}, out)
     return out, src
@@ -271,7 +266,7 @@ def test_sentence_stage_moves_with_the_folder(built, tmp_path):
     audio = UsdMedia.SpatialAudio(stage.GetPrimAtPath(f"/{CHAR}/Audio"))
     resolved = Path(audio.GetFilePathAttr().Get().resolvedPath)
     assert resolved == moved / CHAR / "usd" / "sentences" / "S0001.wav"
-    assert sf.info(str(resolved)).samplerate == SR
+    assert read_wav(resolved).rate == SR
     assert usd_io.validate(path) == []
 
 
@@ -303,17 +298,53 @@ def test_usda_format_and_baked_points(tmp_path):
 
 
 def test_truncated_weights_are_the_ones_usdskel_uses(tmp_path):
-    out, src = _build(tmp_path, max_influences=1)
+    out, src = _build(tmp_path, max_influences=1, bake=True)
     a, n = src["arrays"], SENTENCES["S0001"][1]
     rig = usd_io.read_rig_layer(out / CHAR / "usd" / "rig.usdc")
     assert rig.joint_indices.shape == (len(a["verts"]), 1)
-    stored = usd_rig.stored_weights(rig)
+    stored = usd_io.stored_weights(rig)
     assert np.abs(stored - a["w"]).max() > 0.1                  # truncation did change them
     d = _displacements(n, len(a["fp"]), seed=0)
-    skinned = usd_io.skinned_points(out / CHAR / "usd" / "sentences" / "S0001.usda",
-                                    f"/{CHAR}/Mesh", times=range(n))
+    stage = out / CHAR / "usd" / "sentences" / "S0001.usda"
+    skinned = usd_io.skinned_points(stage, f"/{CHAR}/Mesh", times=range(n))
     np.testing.assert_allclose(skinned, _deform(a["verts"], stored, d), rtol=0, atol=1e-5)
-    np.testing.assert_allclose(usd_stage.deform_stored(rig, d), _deform(a["verts"], stored, d),
+    # baked points are deformed with the weights the layer stores, so they agree with UsdSkel
+    baked = usd_io.mesh_points(stage, f"/{CHAR}/Baked", times=range(n))
+    np.testing.assert_allclose(baked, skinned, rtol=0, atol=1e-5)
+
+
+def test_static_skull_joint_stays_at_rest(tmp_path):
+    # a rig with a rigid region: the skull's weight becomes an explicit joint that never moves
+    from pipeline.characters.skinning import STATIC_JOINT
+
+    src = _write_inputs(tmp_path / "in")
+    a = src["arrays"]
+    skull = a["verts"][:, 1] > 12.0                              # the top rows
+    static = np.where(skull, 1.0, 0.0).astype(np.float32)
+    w = a["w"] * (1.0 - static)[:, None]
+    dataclasses.replace(Rig.load(src["rig"]), weights=w, static_weight=static).save(src["rig"])
+    rig_art, d_art = tmp_path / "usd_rig", tmp_path / "usd"
+    rig_art.mkdir()
+    d_art.mkdir()
+    usd_rig.run_item(ItemContext(item=f"usd_rig/{CHAR}", stage="usd_rig", partition={"character": CHAR},
+                                 params=usd_rig.Params(), inputs={"rig": src["rig"]}, out_dir=rig_art))
+    layer = usd_io.read_rig_layer(rig_art / "rig.usdc")
+    assert layer.joints[-1] == STATIC_JOINT and len(layer.joints) == len(a["fp"]) + 1
+    np.testing.assert_allclose(usd_io.stored_weights(layer)[:, -1], static)
+    sid, (text, n) = "S0001", SENTENCES["S0001"]
+    summary = usd_stage.run_item(ItemContext(
+        item=f"usd/{CHAR}/{sid}", stage="usd", partition={"character": CHAR, "sentence": sid},
+        params=usd_stage.Params(), inputs={"usd_rig": rig_art, "retarget": src["retarget"][sid], "clip": src["align"]},
+        out_dir=d_art, sentence={"id": sid, "text": text}))
+    assert summary["n_frames"] == n and summary["take"] == "T001"
+    pub = tmp_path / "out"
+    _publish("usd_rig", rig_art, {"character": CHAR}, pub)
+    _publish("usd", d_art, {"character": CHAR, "sentence": sid}, pub)
+    points = usd_io.skinned_points(pub / CHAR / "usd" / "sentences" / f"{sid}.usda", f"/{CHAR}/Mesh",
+                                   times=range(n))
+    expected = _deform(a["verts"], w, _displacements(n, len(a["fp"]), seed=0))
+    np.testing.assert_allclose(points, expected, rtol=0, atol=1e-5)
+    np.testing.assert_allclose(points[:, skull], np.broadcast_to(a["verts"][skull], points[:, skull].shape),
                                rtol=0, atol=1e-5)
 
 
@@ -341,14 +372,14 @@ def test_joint_names_are_valid_and_unique():
 def test_bad_inputs_raise_named_errors(built, tmp_path):
     _, src = built
     verts, faces, fp, w = (src["arrays"][k] for k in ("verts", "faces", "fp", "w"))
-    rig = usd_rig.rig_layer(verts, faces, fp, w, character=CHAR,
-                            feature_names=[f"f{i}" for i in range(len(fp))])
+    rig = usd_io.rig_layer(verts, faces, fp, w, character=CHAR,
+                           joint_names=[f"f{i}" for i in range(len(fp))])
     with pytest.raises(ValueError, match=r"displacements.*\(F, 6, 3\)"):
-        usd_stage.anim_layer(rig, np.zeros((5, 4, 3)), None, fps=FPS, sentence="S", text="",
-                             audio_path=None)
+        usd_io.anim_layer(rig, np.zeros((5, 4, 3)), None, fps=FPS, sentence="S", text="",
+                          audio_path=None)
     with pytest.raises(ValueError, match="weights"):
-        usd_rig.rig_layer(verts, faces, fp, w[:, :3], character=CHAR,
-                          feature_names=["a", "b", "c"])
+        usd_io.rig_layer(verts, faces, fp, w[:, :3], character=CHAR,
+                         joint_names=["a", "b", "c"])
     with pytest.raises(ValueError, match="path"):
         usd_io.write_rig_layer(tmp_path / "rig.usd", rig)
     rig_art = tmp_path / "rig_art"
@@ -356,7 +387,7 @@ def test_bad_inputs_raise_named_errors(built, tmp_path):
     with pytest.raises(InputError, match="audio clip"):
         usd_stage.run_item(ItemContext(
             item="usd/x/S9", stage="usd", partition={"character": CHAR, "sentence": "S9"},
-            params={}, inputs={"usd_rig": rig_art, "retarget": src["retarget"]["S0001"],
+            params=usd_stage.Params(), inputs={"usd_rig": rig_art, "retarget": src["retarget"]["S0001"],
                                "clip": tmp_path}, out_dir=tmp_path / "o",
             sentence={"id": "S9", "text": ""}))
 
@@ -373,15 +404,15 @@ def test_real_mesh_skinning_equals_pipeline_deformation(tmp_path):
     dist2 = ((verts[:, None, :] - verts[fv][None]) ** 2).sum(-1)
     w = np.exp(-dist2 / 4.0)
     w = (w / w.sum(1, keepdims=True)).astype(np.float32)         # dense: all 33 influences
-    rig = usd_rig.rig_layer(verts, faces, verts[fv], w, character="goat",
-                            feature_names=[f"fp{i}" for i in range(33)])
+    rig = usd_io.rig_layer(verts, faces, verts[fv], w, character="goat",
+                           joint_names=[f"fp{i}" for i in range(33)])
     n = 20
     d = _displacements(n, 33, seed=3)
-    anim = usd_stage.anim_layer(rig, d, _head_pose(n), fps=FPS, sentence="S1", text="baa",
-                                audio_path=None)
+    anim = usd_io.anim_layer(rig, d, _head_pose(n), fps=FPS, sentence="S1", text="baa",
+                             audio_path=None)
     usd_io.write_rig_layer(tmp_path / "rig.usdc", rig)
     usd_io.write_anim_layer(tmp_path / "s" / "S1.anim.usdc", anim)
-    usd_io.write_sentence_stage(tmp_path / "s" / "S1.usda", usd_stage.sentence_stage(
+    usd_io.write_sentence_stage(tmp_path / "s" / "S1.usda", usd_io.sentence_stage(
         anim, anim_file="./S1.anim.usdc", rig_file="../rig.usdc"))
     assert usd_io.validate(tmp_path / "s" / "S1.usda") == []
     points = usd_io.skinned_points(tmp_path / "s" / "S1.usda", "/goat/Mesh", times=range(n))
@@ -395,7 +426,7 @@ def test_index_with_references_composes_too(built, tmp_path):
     shutil.copytree(out, copy)
     rows = [{"sentence": sid, "text": text, "fps": FPS, "n_frames": n, "stage": f"{sid}.usda"}
             for sid, (text, n) in SENTENCES.items()]
-    spec = usd_index.index_stage(rows, character=CHAR, arc="reference")
+    spec = usd_io.index_stage(rows, character=CHAR, arc="reference")
     path = copy / CHAR / "usd" / "index_refs.usda"
     usd_io.write_index_stage(path, spec)
     assert "references = @./sentences/S0001.usda@" in path.read_text()
@@ -403,9 +434,9 @@ def test_index_with_references_composes_too(built, tmp_path):
     stage = Usd.Stage.Open(str(path), Usd.Stage.LoadNone)        # references ignore loading
     assert stage.GetPrimAtPath(f"/{spec.root}/S0002/Mesh").IsValid()
     with pytest.raises(ValueError, match="arc"):
-        usd_index.index_stage(rows, character=CHAR, arc="inherit")
+        usd_io.index_stage(rows, character=CHAR, arc="inherit")
     with pytest.raises(ValueError, match="fps"):
-        usd_index.index_stage([rows[0], {**rows[1], "fps": 30.0}], character=CHAR)
+        usd_io.index_stage([rows[0], {**rows[1], "fps": 30.0}], character=CHAR)
 
 
 def test_usdc_bytes_do_not_depend_on_the_process(built, tmp_path):
@@ -415,15 +446,15 @@ def test_usdc_bytes_do_not_depend_on_the_process(built, tmp_path):
     np.savez(tmp_path / "a.npz", **a)
     script = (
         "import sys, numpy as np\n"
-        "from stages import usd_rig\nfrom pipeline.formats import usd as usd_io\n"
+        "from pipeline.formats import usd as usd_io\n"
         "a = np.load(sys.argv[1])\n"
-        "rig = usd_rig.rig_layer(a['verts'], a['faces'], a['fp'], a['w'], character='c',"
-        " feature_names=[f'f{i}' for i in range(len(a['fp']))])\n"
+        "rig = usd_io.rig_layer(a['verts'], a['faces'], a['fp'], a['w'], character='c',"
+        " joint_names=[f'f{i}' for i in range(len(a['fp']))])\n"
         "usd_io.write_rig_layer(sys.argv[2], rig)\n"
     )
     subprocess.run([sys.executable, "-c", script, str(tmp_path / "a.npz"),
                     str(tmp_path / "other.usdc")], check=True, cwd=ROOT)
-    rig = usd_rig.rig_layer(a["verts"], a["faces"], a["fp"], a["w"], character="c",
-                            feature_names=[f"f{i}" for i in range(len(a["fp"]))])
+    rig = usd_io.rig_layer(a["verts"], a["faces"], a["fp"], a["w"], character="c",
+                           joint_names=[f"f{i}" for i in range(len(a["fp"]))])
     usd_io.write_rig_layer(tmp_path / "here.usdc", rig)
     assert (tmp_path / "here.usdc").read_bytes() == (tmp_path / "other.usdc").read_bytes()
