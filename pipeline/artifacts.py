@@ -264,7 +264,10 @@ class SentenceClip(Artifact):
 
 @dataclass(frozen=True)
 class Rig(Artifact):
-    """A character's rig (``rig``): rows of ``[weights, static_weight]`` sum to 1."""
+    """A character's rig (``rig``): rows of ``[weights, static_weight]`` sum to 1.
+
+    Made by :func:`pipeline.characters.skinning.build_rig`; ``static_weight`` is the weight of the
+    rigid skull's static joint (0 everywhere without a rigid region)."""
 
     FILE = "rig.npz"
     rest_vertices: np.ndarray = array(("V", 3), np.float64)
@@ -288,7 +291,9 @@ class Rig(Artifact):
 
 @dataclass(frozen=True)
 class Retargeted(Artifact):
-    """One sentence on one character (``retarget``)."""
+    """One sentence on one character (``retarget``), made by
+    :func:`pipeline.characters.retargeting.retarget_sentence`; the mesh follows by
+    :func:`pipeline.characters.skinning.deform` with the :class:`Rig`'s weights."""
 
     FILE = "retarget.npz"
     displacements: np.ndarray = array(("F", "K", 3), np.float64)         # character units

@@ -27,6 +27,13 @@ Shapes: ``points (V, 3)`` float32, ``faces (T, 3)`` int, ``joint_indices / joint
 (E influences per vertex), ``joint_translations (F, K, 3)`` float32, ``head_pose (F, 4, 4)``
 float64 in the column-vector convention (``x_world = head_pose @ x``; USD's row-vector matrices
 are its transpose).
+
+Each layer is described by a frozen spec (:class:`RigLayer`, :class:`AnimLayer`,
+:class:`SentenceStage`, :class:`IndexStage`) that :func:`rig_layer`, :func:`anim_layer`,
+:func:`sentence_stage` and :func:`index_stage` make from the pipeline's arrays (sparse joint
+weights, valid and unique joint names) and the ``write_*`` functions write. A joint is a feature
+point, or the rig's static skull joint (:data:`pipeline.characters.skinning.STATIC_JOINT`), which
+the ``usd_rig`` stage adds when the rig has a rigid region.
 """
 
 from __future__ import annotations
