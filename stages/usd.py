@@ -25,7 +25,7 @@ import numpy as np
 from pipeline.artifacts import Retargeted
 from pipeline.characters.skinning import STATIC_JOINT, deform
 from pipeline.engine.item import ItemContext
-from pipeline.errors import InputError
+from pipeline.errors import InputError, StageError
 from pipeline.formats import usd as usd_io
 from pipeline.formats.artifacts import save_json
 from pipeline.formats.wav import read_wav
@@ -54,7 +54,9 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     """
     params: UsdParams = ctx.params
     sentence = ctx.partition["sentence"]
-    text = (ctx.sentence or {}).get("text", "")
+    if ctx.sentence is None:
+        raise StageError("usd", ctx.item, "no sentence in the item context")
+    text = str(ctx.sentence["text"])  # the one manifest field this stage reads
     rig_file, rig = _rig_layer(Path(ctx.inputs["usd_rig"]))
     ret = Retargeted.load(ctx.inputs["retarget"])
     take = ret.take
