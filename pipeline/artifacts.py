@@ -18,6 +18,7 @@ The kinds, in pipeline order (the README's "How the stages meet" table):
 - :class:`SentenceClip` ``align/<take>/<S>.npz``: one sentence at the output frame rate;
 - :class:`Rig` ``rig/<character>/rig.npz``: the character's mesh, feature points and weights;
 - :class:`Retargeted` ``retarget/<character>/<S>/retarget.npz``: feature-point displacements;
+- :class:`UsdSentence` ``usd/<character>/<S>/sentence.json``: what a sentence's USD layers hold;
 - :class:`RenderRecord` ``render/<character>/<S>/render.json``: what the render wrote;
 - :class:`TakeStats` ``stats/<character>/<S>/stats.json``: the take's displacement statistics.
 """
@@ -47,6 +48,7 @@ __all__ = [
     "Rig",
     "SentenceClip",
     "TakeStats",
+    "UsdSentence",
     "array",
 ]
 
@@ -309,6 +311,25 @@ class Retargeted(Artifact):
     rbf: dict[str, Any] = dataclasses.field(default_factory=dict)        # settings, condition number
     scale_actor_to_character: float = 1.0
     filled_samples: int = 0
+
+
+@dataclass(frozen=True)
+class UsdSentence(Artifact):
+    """What one sentence's USD item wrote (``usd``); the character's index (``usd_index``) lists it."""
+
+    FILE = "sentence.json"
+    sentence: str = ""
+    text: str = ""
+    take: str | None = None
+    character: str = ""
+    fps: float = 25.0
+    n_frames: int = 0
+    anim: str = ""                                 # the animation layer's file in the artifact
+    stage: str = ""                                # the sentence stage's published name, <S>.usda
+    audio_duration_s: float = 0.0
+    baked: bool = False                            # time-sampled mesh points written too
+    up_axis: str = "Y"
+    meters_per_unit: float = 0.01
 
 
 @dataclass(frozen=True)

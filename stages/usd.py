@@ -3,7 +3,8 @@
 Loads the character's rig layer (``usd_rig``), the :class:`pipeline.artifacts.Retargeted`
 (``retarget``) and the sentence's WAV clip (``align``); writes ``anim.usdc`` (joint translations,
 head motion, audio, metadata: :func:`pipeline.formats.usd.anim_layer`), ``stage.usda`` (sublayers
-the animation over the rig), ``audio.wav`` and ``sentence.json`` (what the index needs).
+the animation over the rig), ``audio.wav`` and ``sentence.json`` (a
+:class:`pipeline.artifacts.UsdSentence`: what the index needs).
 
 Published layout (relative paths inside the layers are valid there)::
 
@@ -15,6 +16,7 @@ Published layout (relative paths inside the layers are valid there)::
 
 from __future__ import annotations
 
+import dataclasses
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -22,12 +24,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifacts import Retargeted
+from pipeline.artifacts import Retargeted, UsdSentence
 from pipeline.characters.skinning import STATIC_JOINT, deform
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError, StageError
 from pipeline.formats import usd as usd_io
-from pipeline.formats.artifacts import save_json
 from pipeline.formats.wav import read_wav
 from pipeline.params import StageParams, param
 
@@ -83,22 +84,14 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
                                   rig_file=f"{usd_io.RIG_DIR}/{rig_file.name}")
     usd_io.write_sentence_stage(out / "stage.usda", stage)
     shutil.copyfile(wav, out / "audio.wav")
-    summary = {
-        "sentence": sentence,
-        "text": text,
-        "take": take,
-        "character": rig.character,
-        "fps": fps,
-        "n_frames": int(displacements.shape[0]),
-        "anim": anim_out.name,
-        "stage": f"{sentence}.usda",
-        "audio_duration_s": duration,
-        "baked": anim.baked_points is not None,
-        "up_axis": rig.up_axis,
-        "meters_per_unit": rig.meters_per_unit,
-    }
-    save_json(out / "sentence.json", summary)
-    return summary
+    record = UsdSentence(
+        sentence=sentence, text=text, take=take, character=rig.character, fps=fps,
+        n_frames=int(displacements.shape[0]), anim=anim_out.name, stage=f"{sentence}.usda",
+        audio_duration_s=duration, baked=anim.baked_points is not None, up_axis=rig.up_axis,
+        meters_per_unit=rig.meters_per_unit,
+    )
+    record.save(out)
+    return dataclasses.asdict(record)
 
 
 def _rig_layer(folder: Path) -> tuple[Path, usd_io.RigLayer]:

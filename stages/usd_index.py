@@ -4,19 +4,20 @@ Published as ``<character>/usd/index.usda`` beside ``sentences/``; opening it wi
 unloaded lists the corpus (the sentence text is each prim's documentation and customData), and
 loading a prim plays that sentence. Every sentence prim composes the whole character at the
 origin, so load one at a time (or a few, and move them apart). Reads every ``usd`` item's
-``sentence.json``; the layer's content is :func:`pipeline.formats.usd.index_stage`.
+:class:`pipeline.artifacts.UsdSentence`; the layer's content is :func:`pipeline.formats.usd.index_stage`.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from pipeline.artifacts import UsdSentence
 from pipeline.engine.item import ItemContext
-from pipeline.errors import InputError, StageError
+from pipeline.errors import StageError
 from pipeline.formats import usd as usd_io
-from pipeline.formats.artifacts import load_json
 from pipeline.params import StageParams, param
 
 __all__ = ["Params", "UsdIndexParams", "run_item"]
@@ -37,19 +38,13 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     params: UsdIndexParams = ctx.params
     folders = ctx.inputs["usd"]
     folders = [folders] if isinstance(folders, (str, Path)) else list(folders)
-    rows = []
-    for folder in folders:
-        path = Path(folder) / "sentence.json"
-        try:
-            rows.append(load_json(path))
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"cannot read: {exc}") from exc
+    rows = [UsdSentence.load(folder) for folder in folders]
     if not rows:
         raise StageError(ctx.stage, ctx.item, "no sentences to index")
     try:
         spec = usd_io.index_stage(
-            rows, character=ctx.partition["character"], arc=params.arc, up_axis=rows[0].get("up_axis", "Y"),
-            meters_per_unit=float(rows[0].get("meters_per_unit", 0.01)),
+            [dataclasses.asdict(r) for r in rows], character=ctx.partition["character"], arc=params.arc,
+            up_axis=rows[0].up_axis, meters_per_unit=float(rows[0].meters_per_unit),
         )
     except ValueError as exc:
         raise StageError(ctx.stage, ctx.item, str(exc)) from exc
