@@ -16,7 +16,7 @@ from scipy.spatial.transform import Rotation, Slerp
 # Two temporary homes on this branch, switched at merge: the one skinning function lives with the
 # retarget stage here (pipeline.characters.skinning.deform after the characters move), and
 # resample_motion below is the render's own (pipeline.mocap.resample's after the mocap move).
-from stages.retarget import deform
+from pipeline.characters.skinning import deform
 
 __all__ = ["posed_vertices", "resample_motion"]
 
