@@ -234,11 +234,15 @@ class CleanTake(Artifact):
     head_pose: np.ndarray = array(("F", 4, 4), np.float64)     # identity without head markers
     status: np.ndarray = array(("F", "M"), np.uint8)           # pipeline.mocap.status codes
     confidence: np.ndarray = array(("F", "M"), np.float32)     # in [0, 1]
+    head_rms_mm: np.ndarray | None = array(("F",), np.float64, optional=True)  # head fit, mm; NaN: no pose
     labels: tuple[str, ...] = ()
     rate: float = 0.0
     neutral_frame: int = 0
     head_labels: tuple[str, ...] = ()
     cutoff_hz: float = 0.0
+    n_swaps: int = 0                              # label swaps repaired
+    n_spikes: int = 0                             # spikes removed (and refilled where possible)
+    left_missing: tuple[dict[str, Any], ...] = ()  # gaps still open: label, start, stop, reason
 
 
 @dataclass(frozen=True)

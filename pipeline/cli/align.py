@@ -1,12 +1,19 @@
-"""``python -m pipeline align TAKE.c3d TAKE.wav [--json]``: align one take outside the engine.
+"""``python -m pipeline align TAKE.c3d TAKE.wav [--corpus CORPUS.yaml] [--json]``: align one take
+outside the engine.
 
-Reads the C3D (:func:`pipeline.formats.c3d.read_c3d`), cleans it (:func:`stages.clean.clean_take`,
-head-stabilised with the markerset's head labels), reads the WAV
-(:func:`pipeline.formats.wav.read_wav`) and runs :func:`stages.align.align_take`. Nothing is written.
+Reads the C3D (:func:`pipeline.formats.c3d.read_c3d`) and the WAV
+(:func:`pipeline.formats.wav.read_wav`), cleans the take (:func:`pipeline.mocap.cleaning.clean_take`,
+head-stabilised when the file holds at least three of the marker set's head markers) and runs
+:func:`pipeline.mocap.alignment.align_take`. Nothing is written. Parameters are the defaults of
+:class:`~pipeline.mocap.alignment.AlignParams` and :class:`~pipeline.mocap.cleaning.CleanParams`,
+or with a corpus manifest what a run of that corpus gives its ``align`` and ``clean`` stages (and
+its marker set's head markers), then ``params`` overrides of the align parameters.
 """
 
 from __future__ import annotations
 
+import dataclasses
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -16,17 +23,19 @@ from pipeline.mocap import markerset
 __all__ = ["align_files", "format_alignment"]
 
 
-def align_files(c3d_path: str | Path, wav_path: str | Path, params: dict | None = None, *,
-                sentences: list[str] | None = None) -> dict[str, Any]:
+def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str, Any] | None = None, *,
+                sentences: list[str] | None = None, corpus: str | Path | None = None) -> dict[str, Any]:
     """Offset, drift, confidence, method and sentence segments of one C3D + WAV pair.
 
     Parameters
     ----------
     c3d_path, wav_path : path
-    params : dict, optional
-        Align stage parameters (keys of ``manifests/stages/align.yaml``); defaults otherwise.
+    params : mapping, optional
+        Align parameters overriding the defaults (or the corpus's values).
     sentences : list of str, optional
         Sentence ids in order; None names every detected sentence ``s01, s02, ...``.
+    corpus : path, optional
+        A corpus manifest whose ``align`` and ``clean`` parameters and marker set to use.
 
     Returns
     -------
@@ -39,27 +48,33 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: dict | None 
     InputError
         Unreadable C3D or WAV, silent or short WAV, too many channels, no speech, or speech
         regions that do not match ``sentences``.
+    ManifestError
+        The corpus is not valid, or a parameter is unknown or has a bad value.
     """
+    from pipeline.cli.clean import corpus_params
     from pipeline.formats.c3d import read_c3d
     from pipeline.formats.wav import read_wav
-    from stages.align import AlignParams, align_take
-    from stages.clean import clean_take
+    from pipeline.mocap.alignment import AlignParams, TakeScript, align_take
+    from pipeline.mocap.cleaning import CleanParams, clean_take
+    from pipeline.mocap.matching import capture_take
 
+    p, clean_p, head_labels = AlignParams(), CleanParams(), tuple(markerset.HEAD)
+    if corpus is not None:
+        p, ms = corpus_params(corpus, "align")
+        clean_p, _ = corpus_params(corpus, "clean")
+        head_labels = tuple(ms.get("head") or ())
+    if params:
+        p = AlignParams.from_mapping({**p.to_dict(), **params}, file="--params", key="align")
     c3d_path, wav_path = Path(c3d_path), Path(wav_path)
-    p = AlignParams.from_dict(params)
     data = read_c3d(c3d_path)
     if data.frames < 2:
         raise InputError(c3d_path, f"holds {data.frames} frames, nothing to align")
-    head = tuple(label for label in markerset.HEAD if label in data.labels)
-    cleaned = clean_take(data.markers, data.valid, data.labels, data.rate,
-                         head_labels=head if len(head) >= 3 else ())
-    wav = read_wav(wav_path)
-    alignment, _ = align_take(
-        cleaned.face, cleaned.head_pose, cleaned.status, list(data.labels), data.rate,
-        wav.audio, wav.rate, sentences=sentences, params=p, analogs=data.analogs,
-        analog_labels=tuple(data.analog_labels), analog_rate=data.analog_rate or None,
-        source=str(wav_path))
-    out = alignment.to_dict()
+    chosen = clean_p.head_labels if clean_p.head_labels is not None else head_labels
+    head = tuple(label for label in chosen if label in data.labels)
+    raw = capture_take(data, read_wav(wav_path), c3d_file=c3d_path, wav_file=wav_path)
+    cleaned = clean_take(raw, dataclasses.replace(clean_p, head_labels=head if len(head) >= 3 else ()))
+    script = TakeScript(sentences=tuple(sentences) if sentences else None)
+    out = align_take(cleaned, raw, p, script=script, source=str(wav_path)).alignment.to_dict()
     out.update(c3d=str(c3d_path), wav=str(wav_path), rate=data.rate, frames=data.frames)
     return out
 

@@ -1,63 +1,97 @@
-"""Function behind ``python -m pipeline clean IN.c3d OUT.c3d [--json]``.
+"""Function behind ``python -m pipeline clean IN.c3d OUT.c3d [--corpus CORPUS.yaml] [--json]``.
 
 Cleans any C3D, whatever its marker names: gap filling, spike and swap repair and filtering
-always; head stabilisation only where head markers are named (``head_labels`` argument or
-parameter). The cleaned markers go to ``OUT.c3d`` with the per-sample status in its PROVENANCE
-group; the returned report is the stage's ``report.json`` content.
+always; head stabilisation only where head markers are named. The cleaned markers go to
+``OUT.c3d`` with the per-sample status in its PROVENANCE group; the returned report is the
+stage's ``report.json`` content.
+
+Parameters come from :class:`pipeline.mocap.cleaning.CleanParams`' defaults, or with a corpus
+manifest from what a run of that corpus gives the ``clean`` stage
+(:func:`pipeline.engine.planner.corpus_stage_params`), then from ``params`` overrides. Head
+markers: ``head_labels`` when given; else the parameters' ``head_labels``; else, with a corpus,
+its marker set's head markers (with a corpus, as in the stage, those the file lacks are left out).
 """
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import dataclasses
+from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from pipeline.errors import InputError
 from pipeline.formats.c3d import read_c3d, write_c3d
-from stages.clean import clean_take, report
+from pipeline.mocap.cleaning import CleanParams, clean_take, cleaning_report
+from pipeline.mocap.matching import capture_take
 
-__all__ = ["clean_file"]
+__all__ = ["clean_file", "corpus_params"]
+
+
+def corpus_params(corpus_path: str | Path, stage: str) -> tuple[Any, dict[str, Any]]:
+    """A corpus's resolved parameters for ``stage`` (typed) and its marker set.
+
+    Raises
+    ------
+    ManifestError
+        The corpus or a stage manifest is not valid, or its ``stage_parameters`` are not.
+    """
+    from pipeline.engine.manifests import load_corpus, load_stages
+    from pipeline.engine.planner import corpus_stage_params
+
+    corpus = load_corpus(Path(corpus_path), check_files=False)
+    return corpus_stage_params(corpus, load_stages(), stage), dict(corpus.markerset)
 
 
 def clean_file(
     in_path: str | Path,
     out_path: str | Path,
-    params: dict[str, Any] | None = None,
+    params: Mapping[str, Any] | None = None,
     *,
     head_labels: Sequence[str] | None = None,
+    corpus: str | Path | None = None,
 ) -> dict[str, Any]:
     """Clean the C3D ``in_path`` into ``out_path`` and return the cleaning report.
 
     Parameters
     ----------
     in_path, out_path : str or Path
-    params : dict, optional
-        :class:`stages.clean.CleanParams` fields (defaults for the rest).
+    params : mapping, optional
+        :class:`~pipeline.mocap.cleaning.CleanParams` fields overriding the defaults (or the
+        corpus's values), checked by :meth:`CleanParams.from_mapping`.
     head_labels : sequence of str, optional
-        Head markers (normalised labels, see :func:`pipeline.formats.c3d.normalise_label`); without
-        them no head stabilisation is done.
+        Head markers (normalised labels, see :func:`pipeline.mocap.markerset.normalise_label`).
+    corpus : str or Path, optional
+        A corpus manifest whose ``clean`` parameters and marker set to use.
 
     Raises
     ------
     InputError
         The C3D cannot be read, has no points or frames, or the parameters do not fit it.
+    ManifestError
+        The corpus is not valid, or a parameter is unknown or has a bad value.
     """
-    params = dict(params or {})
+    p, corpus_heads = CleanParams(), None
+    if corpus is not None:
+        p, markerset = corpus_params(corpus, "clean")
+        corpus_heads = tuple(markerset.get("head") or ())
+    if params:
+        p = CleanParams.from_mapping({**p.to_dict(), **params}, file="--params", key="clean")
     data = read_c3d(in_path)
     if data.frames == 0 or data.markers.shape[1] == 0:
         raise InputError(in_path, "no point data to clean")
-    heads = params.pop("head_labels", None) if head_labels is None else head_labels
-    params.pop("head_labels", None)
+    if head_labels is not None:
+        heads = tuple(head_labels)
+    elif corpus_heads is not None:   # as the stage: the parameters' or the marker set's, those present
+        chosen = p.head_labels if p.head_labels is not None else corpus_heads
+        heads = tuple(h for h in chosen if h in data.labels)
+    else:
+        heads = tuple(p.head_labels or ())
     try:
-        take = clean_take(
-            data.markers, data.valid, data.labels, data.rate, params=params,
-            head_labels=tuple(heads or ()),
-        )
+        take = clean_take(capture_take(data, c3d_file=in_path), dataclasses.replace(p, head_labels=heads))
     except ValueError as exc:
         raise InputError(in_path, str(exc)) from exc
-    write_c3d(out_path, take.markers, list(take.labels), take.rate, units="mm",
-              status=take.status)
-    rep = report(data.valid, take)
+    write_c3d(out_path, take.markers, list(take.labels), take.rate, units="mm", status=take.status)
+    rep = cleaning_report(data.valid, take)
     rep["input"] = str(in_path)
     rep["output"] = str(out_path)
     return rep

@@ -169,7 +169,8 @@ def _cmd_clean(args: argparse.Namespace, argv: list[str]) -> int:
 
     params = json.loads(args.params) if args.params else None
     head = _split(args.head_labels)
-    return _single(args, lambda: clean_cli.clean_file(args.input, args.output, params, head_labels=head),
+    return _single(args, lambda: clean_cli.clean_file(args.input, args.output, params, head_labels=head,
+                                                      corpus=args.corpus),
                    getattr(clean_cli, "format_report", _pretty))
 
 
@@ -177,7 +178,8 @@ def _cmd_align(args: argparse.Namespace, argv: list[str]) -> int:
     from pipeline.cli import align as align_cli
 
     params = json.loads(args.params) if args.params else None
-    return _single(args, lambda: align_cli.align_files(args.c3d, args.wav, params, sentences=_split(args.sentences)),
+    return _single(args, lambda: align_cli.align_files(args.c3d, args.wav, params, sentences=_split(args.sentences),
+                                                       corpus=args.corpus),
                    getattr(align_cli, "format_alignment", _pretty))
 
 
@@ -246,8 +248,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("input", type=Path)
     p.add_argument("output", type=Path)
     p.add_argument("--head-labels", default=None, help="comma-separated head marker labels (enables stabilisation)")
+    p.add_argument("--corpus", type=Path, default=None,
+                   help="use this corpus manifest's clean parameters and marker set's head labels")
     p.add_argument("--params", default=None,
-                   help="JSON object of clean parameters (defaults: manifests/stages/clean.yaml)")
+                   help="JSON object of clean parameters (over the defaults or the corpus's)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_clean)
 
@@ -255,7 +259,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("c3d", type=Path)
     p.add_argument("wav", type=Path)
     p.add_argument("--sentences", default=None, help="comma-separated sentence ids spoken in the take")
-    p.add_argument("--params", default=None, help="JSON object of align parameters")
+    p.add_argument("--corpus", type=Path, default=None,
+                   help="use this corpus manifest's align and clean parameters and marker set")
+    p.add_argument("--params", default=None,
+                   help="JSON object of align parameters (over the defaults or the corpus's)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_align)
 

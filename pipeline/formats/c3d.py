@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import re
 import struct
 import subprocess
 import sys
@@ -36,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.mocap.markerset import normalise_label  # the label rule read_c3d applies
 
 __all__ = [
     "C3DData",
@@ -109,21 +109,6 @@ class C3DData:
     def gap_share(self) -> float:
         """Share of (frame, marker) samples that are missing."""
         return float(1.0 - self.valid.mean()) if self.valid.size else 0.0
-
-
-def normalise_label(label: str) -> str:
-    """Canonical form of a C3D point label.
-
-    Drops a subject prefix (everything up to the last ``:``), strips whitespace, replaces inner
-    whitespace runs by ``_`` and upper-cases.
-
-    Examples
-    --------
-    >>> normalise_label("actor01:Lip Up Mid ")
-    'LIP_UP_MID'
-    """
-    name = label.rsplit(":", 1)[-1]
-    return re.sub(r"\s+", "_", name.strip()).upper()
 
 
 # --------------------------------------------------------------------------------------------

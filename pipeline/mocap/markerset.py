@@ -1,11 +1,30 @@
 """The lab's 37-marker layout (Table 1 of the lab paper, ``000_*``): 4 head and 33 face markers.
 
-Labels are the canonical names used everywhere in the pipeline (manifests, arrays, C3D files).
+Labels are the canonical names used everywhere in the pipeline (manifests, arrays, C3D files);
+a label from a file is compared in its :func:`normalise_label` form.
 """
 
 from __future__ import annotations
 
-__all__ = ["AREAS", "FACE", "HEAD", "LABELS", "LIPS", "MOUTH13", "NEUTRAL_FACE_MM"]
+import re
+
+__all__ = ["AREAS", "FACE", "HEAD", "LABELS", "LIPS", "MOUTH13", "NEUTRAL_FACE_MM", "normalise_label"]
+
+
+def normalise_label(label: str) -> str:
+    """Canonical form of a marker label (as a C3D file or a manifest spells it).
+
+    Drops a subject prefix (everything up to the last ``:``), strips whitespace, replaces inner
+    whitespace runs by ``_`` and upper-cases.
+
+    Examples
+    --------
+    >>> normalise_label("actor01:Lip Up Mid ")
+    'LIP_UP_MID'
+    """
+    name = label.rsplit(":", 1)[-1]
+    return re.sub(r"\s+", "_", name.strip()).upper()
+
 
 # Table 1 area -> labels, in the order of the table. Left/right are the actor's.
 AREAS: dict[str, tuple[str, ...]] = {

@@ -33,11 +33,11 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import soundfile as sf
 import yaml
 
 from pipeline.formats.artifacts import atomic_path, save_npz
 from pipeline.formats.c3d import write_c3d
+from pipeline.formats.wav import write_wav
 from pipeline.mocap import markerset
 from pipeline.synthetic import speech
 
@@ -556,11 +556,6 @@ def _publish(path: Path) -> None:
     path.chmod(0o644)
 
 
-def _write_wav(path: Path, pcm: np.ndarray, rate: int) -> None:
-    with atomic_path(path) as tmp:
-        sf.write(str(tmp), pcm, int(rate), subtype="PCM_16", format="WAV")
-
-
 def _normalise_offsets(
     offsets_ms: float | Sequence[float] | None, n_takes: int, seed: int
 ) -> list[float]:
@@ -665,7 +660,7 @@ def generate_corpus(
             takes_dir / f"{take_id}.c3d", take["markers"], list(_LABELS), RATE, units="mm",
             arena_quirks=quirks,
         )
-        _write_wav(takes_dir / f"{take_id}.wav", take["audio"], audio_rate)
+        write_wav(takes_dir / f"{take_id}.wav", take["audio"], audio_rate, subtype="PCM_16")
         meta = {
             "take": take_id,
             "offset_ms": offsets[k],

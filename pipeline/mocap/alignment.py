@@ -1,0 +1,509 @@
+"""Aligning a take: its audio's offset and drift, its sentences, and the per-sentence clips.
+
+The WAV comes from a separate recorder: it starts at another moment than the C3D, its clock runs
+at a slightly different rate, and one take may hold several sentences. :func:`align_take`
+estimates, from a :class:`pipeline.artifacts.CleanTake` and the :class:`pipeline.artifacts.RawTake`
+holding the audio,
+
+- the **offset** (ms): positive when the audio starts later than the motion. A manual offset in
+  the take's manifest entry wins; else a sync channel of the capture (a sync pulse on the audio
+  recorder's start, or an analog audio channel); otherwise the speech envelope cross-correlated
+  with the mouth's motion and refined on their time derivatives (:mod:`pipeline.mocap.sync`);
+- the **drift** (ppm): the audio clock's rate mismatch, from offsets in windows along long takes;
+- the **segments**: speech regions assigned in order to the take's sentence ids, each bounded
+  like a phonetic segmentation (:mod:`pipeline.mocap.segmentation`);
+
+and :func:`cut_clips` cuts one :class:`pipeline.artifacts.SentenceClip` per sentence at the
+output frame rate, with its audio at the output audio rate (:mod:`pipeline.mocap.resample`).
+The time model is :mod:`pipeline.mocap.sync`'s.
+
+Shapes: ``face (F, M, 3)`` head-stabilised markers in mm at the capture rate, ``head_pose
+(F, 4, 4)``, ``status (F, M) uint8``, ``audio (S,)`` or ``(S, C)`` float32, envelopes ``(N,)`` at
+the analysis rate.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from pipeline.artifacts import CleanTake, RawTake, SentenceClip
+from pipeline.errors import InputError
+from pipeline.mocap.resample import clip_audio, resample_audio, resample_motion, resample_poses, resample_signal
+from pipeline.mocap.segmentation import Segment, assign_sentences, detect_speech, refine_bounds
+from pipeline.mocap.status import Status
+from pipeline.mocap.sync import (
+    estimate_drift,
+    estimate_offset,
+    find_sync_channel,
+    mouth_signal,
+    pulse_offset_ms,
+    refine_offset,
+    speech_envelope,
+)
+from pipeline.params import StageParams, param
+
+__all__ = [
+    "OUTPUT_FPS",
+    "SYNC_METHODS",
+    "AlignParams",
+    "AlignResult",
+    "Alignment",
+    "SentenceCut",
+    "TakeScript",
+    "align_take",
+    "cut_clips",
+]
+
+OUTPUT_FPS = frozenset({25, 30, 60, 100})
+SYNC_METHODS = frozenset({"manual", "sync_pulse", "sync_audio", "xcorr"})   # Alignment.method
+
+
+@dataclass(frozen=True)
+class AlignParams(StageParams):
+    """Parameters of :func:`align_take` and :func:`cut_clips` (the ``align`` stage)."""
+
+    fps: int = param(25, help="output frame rate", choices=OUTPUT_FPS, corpus="fps")
+    audio_rate: int = param(16000, help="output WAV sample rate (Hz)", above=0, corpus="audio_rate")
+    padding_s: float = param(
+        0.2, help="added before and after each detected sentence (not to manifest ranges)", min=0.0)
+    max_offset_ms: float = param(1000.0, help="offset search range, +-", above=0.0)
+    analysis_rate: float = param(1000.0, help="rate of the correlated envelopes (Hz)", above=0.0)
+    envelope_smooth_ms: float = param(3.0, help="Gaussian smoothing (std) of the speech envelope", min=0.0)
+    av_lag_ms: float = param(
+        0.0, help="known lag of the sound behind the mouth, subtracted from the estimate")
+    refine_ms: float = param(
+        20.0, help="+- range of the derivative-correlation refinement of the offset (0: off)", min=0.0)
+    drift_min_duration_s: float = param(40.0, help="shorter takes get no drift estimate", min=0.0)
+    drift_window_s: float = param(15.0, help="windows whose local offsets give the drift", above=0.0)
+    drift_hop_s: float = param(
+        2.5, help="overlapping windows (the standard error counts independent ones)", above=0.0)
+    drift_search_ms: float = param(40.0, help="local search around the global offset", above=0.0)
+    drift_min_windows: int = param(3, help="fewer confident windows: no drift estimate", min=1)
+    max_drift_ppm: float = param(500.0, help="larger estimates are flagged and not applied", min=0.0)
+    refine_bounds: bool = param(
+        True, help="half-height acoustic edges; silent first/last phonemes from the mouth motion")
+    motion_fraction: float = param(
+        0.4, help="articulation edge: share of the way from rest to the pose at the sound's edge",
+        min=0.0, max=1.0)
+    silent_tail_s: float = param(0.06, help="this long after the sound stops the mouth is still", min=0.0)
+    hold_fraction: float = param(
+        0.25, help="this share of the way from rest: a silent last phoneme (glottal stop)", min=0.0, max=1.0)
+    vad_high: float = param(
+        0.6, help="speech onset: share of the take's dB range above its noise floor", above=0.0, max=1.0)
+    vad_low: float = param(0.5, help="region edges: share of the dB range above the floor", above=0.0, max=1.0)
+    min_snr_db: float = param(15.0, help="dB range below which the WAV holds no speech", min=0.0)
+    min_speech_s: float = param(0.08, help="shorter regions dropped (clicks)", min=0.0)
+    merge_gap_s: float = param(0.3, help="shorter pauses never split a sentence", min=0.0)
+    sentence_gap_s: float = param(0.5, help="pauses at least this long separate sentences", above=0.0)
+    gap_ratio: float = param(
+        2.0, help="else the sentence pauses must be this much longer than all others", above=0.0)
+    min_confidence: float = param(0.3, help="below: QA flag low_confidence", min=0.0, max=1.0)
+    max_audio_channels: int = param(2, help="more: InputError", min=1)
+    min_audio_fraction: float = param(
+        0.5, help="WAV shorter than this share of the take: InputError", min=0.0, max=1.0)
+    silence_dbfs: float = param(-60.0, help="WAV peak below this: InputError (silent)", max=0.0)
+    sync_audio_labels: tuple[str, ...] = param(
+        ("AUDIO", "MIC", "SOUND", "VOICE"), help="analog channels holding the audio")
+    sync_pulse_labels: tuple[str, ...] = param(
+        ("SYNC", "TRIG", "PULSE", "TTL"), help="analog channels holding the recorder's start pulse")
+    use_sync: bool = param(True, help="look for a sync channel among the C3D's analog channels")
+
+    def check(self) -> None:
+        """``vad_low <= vad_high < 1``."""
+        if not 0 < self.vad_low <= self.vad_high < 1:
+            raise ValueError(f"vad_low, vad_high: expected 0 < low <= high < 1, got "
+                             f"{self.vad_low}, {self.vad_high}")
+
+
+@dataclass(frozen=True)
+class TakeScript:
+    """What the corpus manifest says of a take's speech.
+
+    Attributes
+    ----------
+    sentences : tuple of str or None
+        The take's sentence ids in order; None names every detected sentence ``s01, s02, ...``.
+    ranges : tuple of (t0, t1) or None
+        Sentence ranges in C3D seconds; they replace speech detection.
+    offset_ms : float or None
+        A manual offset; it overrides every estimate.
+    """
+
+    sentences: tuple[str, ...] | None = None
+    ranges: tuple[tuple[float, float], ...] | None = None
+    offset_ms: float | None = None
+
+    @classmethod
+    def from_entry(cls, entry: Mapping[str, Any] | None) -> TakeScript:
+        """From a take's corpus entry (``sentences``, ``ranges``, ``offset_ms``)."""
+        entry = entry or {}
+        ranges = entry.get("ranges")
+        offset = entry.get("offset_ms")
+        return cls(
+            sentences=tuple(entry.get("sentences") or ()) or None,
+            ranges=None if ranges is None else tuple((float(a), float(b)) for a, b in ranges),
+            offset_ms=None if offset is None else float(offset),
+        )
+
+
+@dataclass(frozen=True)
+class Alignment:
+    """A take's alignment: what ``alignment.json`` holds (:meth:`to_dict`)."""
+
+    offset_ms: float
+    drift_ppm: float
+    confidence: float
+    method: str                      # one of SYNC_METHODS
+    segments: tuple[Segment, ...]
+    flags: tuple[str, ...] = ()
+    details: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "offset_ms": round(self.offset_ms, 4),
+            "drift_ppm": round(self.drift_ppm, 3),
+            "confidence": round(self.confidence, 4),
+            "method": self.method,
+            "segments": [s.to_dict() for s in self.segments],
+            "flags": list(self.flags),
+            "details": self.details,
+        }
+
+
+@dataclass(frozen=True)
+class AlignResult:
+    """:func:`align_take`'s result: the alignment, and the take's audio at the output rate.
+
+    ``audio`` is mono (S,) float64 at ``AlignParams.audio_rate`` in the recording's own time
+    (what :func:`cut_clips` cuts the sentences' audio from)."""
+
+    alignment: Alignment
+    audio: np.ndarray
+
+
+@dataclass(frozen=True)
+class SentenceCut:
+    """One sentence's clip and its audio: (S,) float32 at the output rate from frame 0's time."""
+
+    clip: SentenceClip
+    audio: np.ndarray
+
+
+@dataclass(frozen=True)
+class _Signals:
+    """The take's signals at the analysis rate ``fs``."""
+
+    audio: np.ndarray               # (S,) mono at params.audio_rate
+    envelope: np.ndarray            # (N,) speech envelope, audio time
+    mouth: np.ndarray | None        # (N,) mouth opening, C3D time; None without mouth markers
+    fs: float
+    take_s: float                   # durations
+    audio_s: float
+
+
+@dataclass(frozen=True)
+class _Offset:
+    method: str
+    offset_ms: float
+    confidence: float
+    reference: np.ndarray | None    # the signal the drift is measured against (C3D time)
+    lag_ms: float                   # known lag of the envelope behind that reference
+    fixed: bool                     # from a manual offset or a sync pulse: kept by the drift fit
+
+
+def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: TakeScript | None = None,
+               source: str | None = None, take: str | None = None) -> AlignResult:
+    """Offset, drift and sentence segments of one take.
+
+    Parameters
+    ----------
+    clean : CleanTake
+        ``face (F, M, 3)`` head-stabilised markers (mm) at ``rate``, ``head_pose``, ``status``.
+    raw : RawTake
+        ``audio (S,) or (S, C)`` at ``audio_rate``; ``analogs (A, N)`` at ``analog_rate``,
+        searched for a sync channel.
+    params : AlignParams
+    script : TakeScript, optional
+        The take's sentences, ranges and manual offset from the manifest.
+    source, take : str, optional
+        The WAV's path (default ``raw.wav``) and the take id, for error messages.
+
+    Returns
+    -------
+    AlignResult
+
+    Raises
+    ------
+    InputError
+        Silent, empty or too short WAV, too many channels, no speech, or speech regions that do
+        not match the sentences.
+    ValueError
+        On arrays whose shapes do not fit together.
+    """
+    script = script or TakeScript()
+    source = source or raw.wav or "audio"
+    face = np.asarray(clean.face, dtype=float)
+    _check_shapes(face, clean)
+    flags: list[str] = []
+    details: dict[str, Any] = {}
+    sig = _signals(face, clean, raw, params, details, source=source, take=take)
+    off = _offset(sig, raw, params, script, flags, details, source=source, take=take)
+    drift_ppm, offset_ms = _drift(sig, off, params, flags, details)
+    if off.confidence < params.min_confidence:
+        flags.append("low_confidence")
+    segments = _segments(sig, face, clean, params, script, offset_ms, drift_ppm, flags, details,
+                         source=source, take=take)
+    alignment = Alignment(offset_ms=float(offset_ms), drift_ppm=float(drift_ppm),
+                          confidence=float(off.confidence), method=off.method, segments=tuple(segments),
+                          flags=tuple(flags), details=details)
+    return AlignResult(alignment=alignment, audio=sig.audio)
+
+
+def _check_shapes(face: np.ndarray, clean: CleanTake) -> None:
+    n_frames = face.shape[0]
+    if face.ndim != 3 or face.shape[2] != 3:
+        raise ValueError(f"face: expected (F, M, 3), got {face.shape}")
+    if np.shape(clean.head_pose) != (n_frames, 4, 4):
+        raise ValueError(f"head_pose: expected ({n_frames}, 4, 4), got {np.shape(clean.head_pose)}")
+    if np.shape(clean.status) != face.shape[:2]:
+        raise ValueError(f"status: expected {face.shape[:2]}, got {np.shape(clean.status)}")
+
+
+def _mono(audio: np.ndarray, params: AlignParams, source: str, take: str | None) -> np.ndarray:
+    """The WAV mixed down to mono, checked: samples there, not too many channels, finite, not silent."""
+    audio = np.asarray(audio, dtype=float)
+    if audio.size == 0:
+        raise InputError(source, "WAV holds no samples", take=take)
+    if audio.ndim == 2:
+        if audio.shape[1] > params.max_audio_channels:
+            raise InputError(source, f"WAV has {audio.shape[1]} channels, expected at most "
+                             f"{params.max_audio_channels}", take=take)
+        audio = audio.mean(axis=1)
+    elif audio.ndim != 1:
+        raise InputError(source, f"audio array has shape {audio.shape}, expected (S,) or (S, C)",
+                         take=take)
+    if not np.isfinite(audio).all():
+        raise InputError(source, "WAV holds non-finite samples", take=take)
+    peak = float(np.max(np.abs(audio)))
+    if peak <= 10 ** (params.silence_dbfs / 20):
+        level = -np.inf if peak == 0 else 20 * math.log10(peak)
+        raise InputError(source, f"WAV is silent (peak {level:.1f} dBFS)", take=take)
+    return audio
+
+
+def _signals(face: np.ndarray, clean: CleanTake, raw: RawTake, p: AlignParams, details: dict[str, Any], *,
+             source: str, take: str | None) -> _Signals:
+    """The audio at the output rate, its envelope and the mouth's opening at the analysis rate."""
+    mono = _mono(raw.audio, p, source, take)
+    take_s = face.shape[0] / clean.rate
+    audio_s = mono.size / raw.audio_rate
+    if audio_s < p.min_audio_fraction * take_s:
+        raise InputError(source, f"WAV lasts {audio_s:.2f} s, much shorter than the take's "
+                         f"{take_s:.2f} s", take=take)
+    out_audio = resample_audio(mono, int(raw.audio_rate), p.audio_rate)
+    fs = p.analysis_rate
+    env = speech_envelope(out_audio, p.audio_rate, env_rate=fs, smooth_ms=p.envelope_smooth_ms)
+    mouth = None
+    try:
+        mouth = resample_signal(mouth_signal(face, clean.labels), clean.rate, fs, math.floor(take_s * fs))
+    except ValueError as exc:
+        details["mouth"] = str(exc)
+    return _Signals(audio=out_audio, envelope=env, mouth=mouth, fs=fs, take_s=take_s, audio_s=audio_s)
+
+
+def _offset(sig: _Signals, raw: RawTake, p: AlignParams, script: TakeScript, flags: list[str],
+            details: dict[str, Any], *, source: str, take: str | None) -> _Offset:
+    """The offset: manual > sync pulse > sync audio > the mouth's motion against the envelope."""
+    sync = _sync_offset(raw, sig.envelope, sig.fs, p, flags, details)
+    if script.offset_ms is not None:
+        return _Offset("manual", float(script.offset_ms), 1.0, sig.mouth, p.av_lag_ms, True)
+    if sync is not None:
+        method, offset_ms, confidence, sync_ref = sync
+        if method == "sync_audio":
+            return _Offset(method, offset_ms, confidence, sync_ref, 0.0, False)
+        return _Offset(method, offset_ms, confidence, sig.mouth, p.av_lag_ms, method == "sync_pulse")
+    mouth, env, fs = sig.mouth, sig.envelope, sig.fs
+    if mouth is None:
+        raise InputError(source, "no sync signal and no usable mouth markers to estimate the offset from",
+                         take=take)
+    est = estimate_offset(mouth, env, fs, max_offset_ms=p.max_offset_ms, center_ms=p.av_lag_ms)
+    offset_ms, confidence = est.offset_ms - p.av_lag_ms, est.confidence
+    details["peak_margin"] = round(est.margin, 4)
+    if est.at_limit:
+        flags.append("offset_at_search_limit")
+    elif p.refine_ms > 0:
+        fine = refine_offset(mouth, env, fs, offset_ms=est.offset_ms, search_ms=p.refine_ms)
+        details["level_offset_ms"] = round(offset_ms, 4)
+        details["derivative_r"] = round(fine.confidence, 4)
+        if not fine.at_limit:
+            offset_ms = fine.offset_ms - p.av_lag_ms
+    return _Offset("xcorr", offset_ms, confidence, mouth, p.av_lag_ms, False)
+
+
+def _sync_offset(raw: RawTake, env: np.ndarray, fs: float, p: AlignParams, flags: list[str],
+                 details: dict[str, Any]) -> tuple[str, float, float, np.ndarray | None] | None:
+    """(method, offset_ms, confidence, reference envelope) from a sync channel, or None."""
+    analog_rate = raw.analog_rate
+    if not p.use_sync or not analog_rate or np.size(raw.analogs) == 0:
+        return None
+    analogs = np.asarray(raw.analogs, dtype=float)
+    labels = list(raw.analog_labels)
+    i = find_sync_channel(labels, p.sync_pulse_labels)
+    if i is not None:
+        off = pulse_offset_ms(analogs[i], analog_rate)
+        details["sync_channel"] = labels[i]
+        if off is not None:
+            return "sync_pulse", off, 1.0, None
+        flags.append("sync_channel_unusable")
+    i = find_sync_channel(labels, p.sync_audio_labels)
+    if i is not None and analog_rate >= 2 * 100:
+        details["sync_channel"] = labels[i]
+        ch = analogs[i]
+        if np.isfinite(ch).all() and np.ptp(ch) > 0:
+            ref = speech_envelope(ch, analog_rate, env_rate=min(fs, analog_rate),
+                                  smooth_ms=p.envelope_smooth_ms)
+            if min(fs, analog_rate) != fs:
+                ref = resample_signal(ref, analog_rate, fs, int(ref.size * fs / analog_rate))
+            est = estimate_offset(ref, env, fs, max_offset_ms=p.max_offset_ms)
+            if est.confidence >= max(p.min_confidence, 0.5) and not est.at_limit:
+                return "sync_audio", est.offset_ms, est.confidence, ref
+        flags.append("sync_channel_unusable")
+    return None
+
+
+def _drift(sig: _Signals, off: _Offset, p: AlignParams, flags: list[str],
+           details: dict[str, Any]) -> tuple[float, float]:
+    """``(drift_ppm, offset_ms)``: a level pass, then a derivative pass near its line; long takes only."""
+    offset_ms = off.offset_ms
+    reference, env, fs, fixed = off.reference, sig.envelope, sig.fs, off.fixed
+    if reference is None or sig.take_s < p.drift_min_duration_s:
+        return 0.0, offset_ms
+    d_ppm, new_off, info = estimate_drift(
+        reference, env, fs, offset_ms=offset_ms + off.lag_ms, window_s=p.drift_window_s,
+        hop_s=p.drift_hop_s, search_ms=p.drift_search_ms, min_confidence=p.min_confidence,
+        min_windows=p.drift_min_windows, fixed_offset=fixed)
+    if "reason" not in info and abs(d_ppm) <= p.max_drift_ppm and p.refine_ms > 0:
+        # second pass: derivatives, each window searched near the first pass's line
+        d2, off2, info2 = estimate_drift(
+            reference, env, fs, offset_ms=new_off, window_s=p.drift_window_s,
+            hop_s=p.drift_hop_s, search_ms=0.5 * p.refine_ms,
+            min_confidence=0.5 * p.min_confidence, min_windows=p.drift_min_windows,
+            fixed_offset=fixed, prior_ppm=d_ppm, derivative=True)
+        if "reason" not in info2:
+            info2["level_pass"] = {k: info[k] for k in ("fit_rms_ms", "drift_se_ppm")}
+            info2["level_pass"]["drift_ppm"] = round(d_ppm, 3)
+            d_ppm, new_off, info = d2, off2, info2
+    details["drift"] = info
+    if abs(d_ppm) > p.max_drift_ppm:
+        flags.append("drift_out_of_range")
+        return 0.0, offset_ms
+    if "reason" in info:
+        return 0.0, offset_ms
+    return d_ppm, offset_ms if fixed else new_off - off.lag_ms
+
+
+def _segments(sig: _Signals, face: np.ndarray, clean: CleanTake, p: AlignParams, script: TakeScript,
+              offset_ms: float, drift_ppm: float, flags: list[str], details: dict[str, Any], *,
+              source: str, take: str | None) -> list[Segment]:
+    """One segment per sentence: its speech, bounded, padded and in capture frames and audio time."""
+    rate, n_frames, ranges = clean.rate, face.shape[0], script.ranges
+    speech = _sentence_times(sig.envelope, sig.fs, script, p, offset_ms, drift_ppm, source=source, take=take)
+    if ranges is None and p.refine_bounds:
+        speech, notes = refine_bounds(
+            speech, sig.envelope, sig.fs, sig.audio, p.audio_rate, face=face, labels=clean.labels, rate=rate,
+            offset_ms=offset_ms, drift_ppm=drift_ppm, motion_fraction=p.motion_fraction,
+            silent_tail_s=p.silent_tail_s, hold_fraction=p.hold_fraction)
+        if any(notes):
+            details["bounds"] = notes
+    names = list(script.sentences) if script.sentences else [f"s{i + 1:02d}" for i in range(len(speech))]
+    pad = 0.0 if ranges is not None else p.padding_s
+    segments = []
+    for name, (s0, s1) in zip(names, speech, strict=True):
+        f0 = int(np.clip(math.floor((s0 - pad) * rate), 0, n_frames - 1))
+        f1 = int(np.clip(math.ceil((s1 + pad) * rate), f0 + 1, n_frames))
+        a0 = (f0 / rate - offset_ms / 1000) * (1 + drift_ppm * 1e-6)
+        a1 = (f1 / rate - offset_ms / 1000) * (1 + drift_ppm * 1e-6)
+        if a0 < 0 or a1 > sig.audio_s:
+            flags.append(f"audio_short:{name}")
+        segments.append(Segment(name, f0, f1, float(a0), float(a1), (float(s0), float(s1))))
+    return segments
+
+
+def _sentence_times(env: np.ndarray, fs: float, script: TakeScript, p: AlignParams, offset_ms: float,
+                    drift_ppm: float, *, source: str, take: str | None) -> np.ndarray:
+    """Sentence speech ranges in C3D seconds, (n, 2): the manifest's, else detected and grouped."""
+    n = len(script.sentences) if script.sentences else None
+    if script.ranges is not None:
+        r = np.asarray(script.ranges, dtype=float).reshape(-1, 2)
+        if n is not None and r.shape[0] != n:
+            raise InputError(source, f"the manifest gives {r.shape[0]} ranges for {n} sentences", take=take)
+        return r
+    regions = detect_speech(env, fs, vad_high=p.vad_high, vad_low=p.vad_low,
+                            min_snr_db=p.min_snr_db, min_speech_s=p.min_speech_s,
+                            merge_gap_s=p.merge_gap_s)
+    if regions.shape[0] == 0:
+        raise InputError(source, "no speech found in the WAV", take=take)
+    if n is None:
+        gaps = regions[1:, 0] - regions[:-1, 1]
+        n = int(np.sum(gaps >= p.sentence_gap_s)) + 1
+    grouped = assign_sentences(regions, n, sentence_gap_s=p.sentence_gap_s, gap_ratio=p.gap_ratio)
+    if grouped is None:
+        gaps = regions[1:, 0] - regions[:-1, 1]
+        raise InputError(source, f"{regions.shape[0]} speech regions (pauses "
+                         f"{np.round(gaps, 2).tolist()} s) cannot be matched to {n} sentences",
+                         take=take)
+    # audio time -> C3D time
+    return grouped / (1 + drift_ppm * 1e-6) + offset_ms / 1000.0
+
+
+def cut_clips(result: AlignResult, clean: CleanTake, params: AlignParams, *,
+              take: str | None = None) -> list[SentenceCut]:
+    """One clip per segment at the output frame rate, with its audio at the output audio rate.
+
+    Motion by :func:`pipeline.mocap.resample.resample_motion` (samples still missing in the
+    take, or without a face, are NaN), head poses by
+    :func:`~pipeline.mocap.resample.resample_poses`, the status of the nearest capture frame, the
+    audio corrected for offset and drift; every clip carries the take's neutral face.
+
+    Raises
+    ------
+    ValueError
+        When the clean take's neutral frame lies outside it.
+    """
+    p, rate, alignment = params, clean.rate, result.alignment
+    face = np.asarray(clean.face)
+    status = np.asarray(clean.status)
+    cuts = []
+    for seg in alignment.segments:
+        n_out = max(1, round((seg.frame_end - seg.frame_start) / rate * p.fps))
+        f = resample_motion(face, rate, p.fps, start_frame=seg.frame_start, n_out=n_out)
+        t_src = seg.frame_start / rate + np.arange(n_out) / p.fps
+        nearest = np.clip(np.round(t_src * rate).astype(int), 0, face.shape[0] - 1)
+        st = status[nearest].astype(np.uint8)
+        missing = (st == Status.MISSING) | ~np.isfinite(face[nearest]).all(axis=2)
+        f[missing] = np.nan
+        hp = resample_poses(clean.head_pose, rate, p.fps, start_frame=seg.frame_start, n_out=n_out)
+        n_samples = round(n_out / p.fps * p.audio_rate)
+        audio, _ = clip_audio(result.audio, p.audio_rate, t0_c=seg.frame_start / rate, n_samples=n_samples,
+                              offset_ms=alignment.offset_ms, drift_ppm=alignment.drift_ppm)
+        cuts.append((seg, f, hp, st, audio))
+    neutral = clean.neutral_frame
+    if not 0 <= neutral < face.shape[0]:
+        raise ValueError(f"neutral_frame {neutral} outside the take")
+    neutral_face = np.asarray(face[neutral], dtype=float)
+    return [
+        SentenceCut(
+            clip=SentenceClip(
+                face=f, head_pose=hp, status=st, neutral_face=neutral_face, sentence=seg.sentence, take=take,
+                labels=tuple(clean.labels), fps=p.fps, audio_rate=p.audio_rate, n_frames=int(f.shape[0]),
+                frame_range=(seg.frame_start, seg.frame_end), audio_range_s=(seg.audio_start_s, seg.audio_end_s),
+            ),
+            audio=audio,
+        )
+        for seg, f, hp, st, audio in cuts
+    ]

@@ -1,0 +1,250 @@
+"""Ingest's marker matching: a capture's markers into the marker set's order, as a ``RawTake``.
+
+Works in ``markers (F, M, 3)`` float64 millimetres (NaN where missing), ``valid (F, M)`` bool,
+``analogs (A, N)`` and ``audio (S,) or (S, C)`` float32. File reading lives in
+:mod:`pipeline.formats.c3d` and :mod:`pipeline.formats.wav`; their ``C3DData`` and ``WavData``
+are what :func:`ingest_take` takes (any object with the same attributes will do: see
+:class:`Capture` and :class:`Audio`). A file label matches a marker-set label when their
+normalised forms (:func:`pipeline.mocap.markerset.normalise_label`) are equal, after the stage's
+``label_map`` renamed it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from pipeline.artifacts import RawTake
+from pipeline.errors import InputError
+from pipeline.mocap.markerset import normalise_label
+from pipeline.params import StageParams, param
+
+__all__ = ["Audio", "Capture", "IngestParams", "MarkerMatch", "capture_take", "ingest_take", "match_markers"]
+
+
+@dataclass(frozen=True)
+class IngestParams(StageParams):
+    """Parameters of the ``ingest`` stage: label matching, and how the C3D is read."""
+
+    allow_extra_markers: bool = param(
+        False, help="true: markers the marker set does not name are dropped, not an error")
+    label_map: dict[str, str] = param(
+        {}, help="file label -> canonical label (matched after normalising both)")
+    isolate: bool = param(
+        True, help="read the C3D in a child process: an ezc3d crash fails this take only")
+    timeout_s: float = param(120.0, help="the child process is given up after this long", above=0.0)
+
+
+class Capture(Protocol):
+    """What :func:`ingest_take` reads of a C3D (``pipeline.formats.c3d.C3DData``)."""
+
+    @property
+    def markers(self) -> np.ndarray: ...          # (F, M, 3) mm, NaN where missing
+    @property
+    def valid(self) -> np.ndarray: ...            # (F, M) bool
+    @property
+    def labels(self) -> Sequence[str]: ...        # normalised
+    @property
+    def original_labels(self) -> Sequence[str]: ...
+    @property
+    def rate(self) -> float: ...
+    @property
+    def first_frame(self) -> int: ...
+    @property
+    def analogs(self) -> np.ndarray: ...          # (A, N)
+    @property
+    def analog_labels(self) -> Sequence[str]: ...
+    @property
+    def analog_rate(self) -> float: ...
+    @property
+    def warnings(self) -> Sequence[str]: ...
+
+
+class Audio(Protocol):
+    """What :func:`ingest_take` reads of a WAV (``pipeline.formats.wav.WavData``)."""
+
+    @property
+    def audio(self) -> np.ndarray: ...            # (S,) or (S, C)
+    @property
+    def rate(self) -> int: ...
+
+
+@dataclass(frozen=True)
+class MarkerMatch:
+    """Where each marker-set label is in the file, and what the matching has to say.
+
+    Attributes
+    ----------
+    order : (M,) ndarray
+        int64, the file column of each marker-set label, in the marker set's order.
+    extra : tuple of str
+        file labels (as the file spells them) that the marker set does not name.
+    """
+
+    order: np.ndarray
+    extra: tuple[str, ...]
+
+
+def match_markers(
+    file_labels: Sequence[str],
+    labels: Sequence[str],
+    *,
+    original_labels: Sequence[str] | None = None,
+    label_map: Mapping[str, str] | None = None,
+    allow_extra_markers: bool = False,
+    source: str | Path = "<c3d>",
+    take: str | None = None,
+) -> MarkerMatch:
+    """Find every marker-set label among a file's labels.
+
+    Parameters
+    ----------
+    file_labels : sequence of str
+        the file's labels (normalised or not: they are normalised here).
+    labels : sequence of M str
+        the marker set's labels, in order.
+    original_labels : sequence of str, optional
+        the file's labels as it spells them, for messages (default ``file_labels``).
+    label_map : mapping of str to str, optional
+        file label -> canonical label; keys are matched in normalised form.
+    allow_extra_markers : bool
+        when False, a marker in the file that the marker set does not name is an error.
+    source, take : for error messages.
+
+    Raises
+    ------
+    InputError
+        naming the marker set's labels the file lacks, the file's extra labels, or labels that
+        two file markers both map to.
+    ValueError
+        on an empty or duplicated ``labels``.
+    """
+    canon = [normalise_label(x) for x in labels]
+    if not canon or len(set(canon)) != len(canon):
+        raise ValueError(f"`labels` must be non-empty and unique, got {list(labels)}")
+    spelled = list(file_labels if original_labels is None else original_labels)
+    rename = {normalise_label(k): normalise_label(v) for k, v in (label_map or {}).items()}
+    mapped = [rename.get(x, x) for x in (normalise_label(f) for f in file_labels)]
+    index: dict[str, int] = {}
+    doubles = []
+    for i, label in enumerate(mapped):
+        if label in index:
+            doubles.append(label)
+        index[label] = i
+    if doubles:
+        raise InputError(source, f"markers {sorted(set(doubles))} occur more than once in the file", take=take)
+    missing = [x for x in canon if x not in index]
+    known = set(canon)
+    extra = [spelled[i] for i, x in enumerate(mapped) if x not in known]
+    if missing:
+        hint = f"; the file has {_listing(extra)} the marker set does not name" if extra else ""
+        raise InputError(source, f"missing markers {_listing(missing)} of the marker set{hint}", take=take)
+    if extra and not allow_extra_markers:
+        raise InputError(
+            source,
+            f"unexpected markers {_listing(extra)} not in the marker set "
+            "(set allow_extra_markers or map them with label_map)",
+            take=take,
+        )
+    return MarkerMatch(order=np.array([index[x] for x in canon], dtype=np.int64), extra=tuple(extra))
+
+
+def ingest_take(
+    c3d: Capture,
+    wav: Audio,
+    *,
+    labels: Sequence[str],
+    label_map: Mapping[str, str] | None = None,
+    allow_extra_markers: bool = False,
+    c3d_file: str | Path = "<c3d>",
+    wav_file: str | Path = "",
+    take: str | None = None,
+) -> RawTake:
+    """Match the C3D's markers to the marker set and reorder them into its order.
+
+    Parameters
+    ----------
+    c3d : Capture
+        the C3D's content (``pipeline.formats.c3d.C3DData``).
+    wav : Audio
+        the WAV's content (``pipeline.formats.wav.WavData``).
+    labels : sequence of M str
+        the marker set's labels, in order.
+    label_map, allow_extra_markers
+        as for :func:`match_markers`; dropped extra markers are listed in ``warnings``.
+    c3d_file, wav_file : str or Path
+        the source files, recorded in the take and named in errors.
+    take : str, optional
+        the take id, for errors.
+
+    Returns
+    -------
+    RawTake
+        markers and validity in the marker set's order, ``labels`` as given.
+
+    Raises
+    ------
+    InputError
+        as :func:`match_markers`, and when no marker is measured in any frame.
+    ValueError
+        on an empty or duplicated ``labels``.
+    """
+    match = match_markers(c3d.labels, labels, original_labels=c3d.original_labels, label_map=label_map,
+                          allow_extra_markers=allow_extra_markers, source=c3d_file, take=take)
+    warnings = list(c3d.warnings)
+    if match.extra:
+        warnings.append(f"dropped markers not in the marker set: {_listing(list(match.extra))}")
+    raw = _raw_take(c3d, wav, match.order, labels=tuple(labels), warnings=tuple(warnings),
+                    c3d_file=c3d_file, wav_file=wav_file)
+    if not raw.valid.any():
+        raise InputError(
+            c3d_file, f"no marker data: every marker is missing in all {raw.valid.shape[0]} frames", take=take
+        )
+    return raw
+
+
+def capture_take(c3d: Capture, wav: Audio | None = None, *, c3d_file: str | Path = "",
+                 wav_file: str | Path = "") -> RawTake:
+    """A C3D's markers as they are (its own labels and order), for the single-item commands.
+
+    Without ``wav`` the take has no audio (``audio`` of shape (0,), ``audio_rate`` 0).
+    """
+    order = np.arange(len(c3d.labels), dtype=np.int64)
+    return _raw_take(c3d, wav, order, labels=tuple(c3d.labels), warnings=tuple(c3d.warnings),
+                     c3d_file=c3d_file, wav_file=wav_file)
+
+
+def _raw_take(c3d: Capture, wav: Audio | None, order: np.ndarray, *, labels: tuple[str, ...],
+              warnings: tuple[str, ...], c3d_file: str | Path, wav_file: str | Path) -> RawTake:
+    markers = np.ascontiguousarray(c3d.markers[:, order])
+    valid = np.ascontiguousarray(c3d.valid[:, order])
+    markers[~valid] = np.nan
+    audio = np.zeros(0, np.float32) if wav is None else np.asarray(wav.audio, dtype=np.float32)
+    analogs: Any = c3d.analogs if c3d.analogs.size else np.zeros((0, 0))
+    return RawTake(
+        markers=markers,
+        valid=valid,
+        analogs=analogs,
+        audio=audio,
+        labels=labels,
+        file_labels=tuple(c3d.original_labels[i] for i in order),
+        rate=float(c3d.rate),
+        frames=int(markers.shape[0]),
+        first_frame=int(c3d.first_frame),
+        analog_rate=float(c3d.analog_rate),
+        analog_labels=tuple(c3d.analog_labels),
+        audio_rate=0 if wav is None else int(wav.rate),
+        audio_channels=1 if audio.ndim == 1 else int(audio.shape[1]),
+        c3d=str(c3d_file),
+        wav=str(wav_file),
+        warnings=warnings,
+    )
+
+
+def _listing(names: Sequence[str], limit: int = 12) -> str:
+    shown = ", ".join(names[:limit])
+    return f"[{shown}{', ...' if len(names) > limit else ''}] ({len(names)})"

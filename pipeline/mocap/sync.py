@@ -1,0 +1,452 @@
+"""Audio-to-motion synchronisation: the signals compared, the offset and the clock drift.
+
+The WAV comes from a separate recorder: it starts at another moment than the C3D and its clock
+runs at a slightly different rate. Time model: ``t_c`` is C3D time (frame ``f`` at ``f / rate``),
+``t_a`` nominal audio time (sample ``s`` at ``s / audio_rate``). An event at ``t_c`` is heard at
+
+    t_a = (t_c - offset) * (1 + drift_ppm * 1e-6)
+
+so the audio's first sample is at C3D time ``offset`` (positive: the audio starts later) and a
+positive drift means the recorder's clock runs fast (more samples per real second than its
+nominal rate).
+
+- the signals: :func:`mouth_signal` (the mouth's opening, from head-stabilised markers) and
+  :func:`speech_envelope` (the speech's amplitude), both sampled at an analysis rate;
+- the offset: :func:`estimate_offset` cross-correlates them, :func:`refine_offset` refines on
+  their time derivatives; a sync channel of the capture gives it directly
+  (:func:`find_sync_channel`, :func:`pulse_offset_ms` for the recorder's start pulse);
+- the drift: :func:`estimate_drift` fits a line to local offsets in windows along a long take.
+
+Shapes: ``face (F, M, 3)`` mm, ``audio (S,)``, envelopes ``(N,)`` at the analysis rate.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from scipy import ndimage, signal
+
+from pipeline.mocap.resample import interpolate_nan
+
+__all__ = [
+    "OffsetEstimate",
+    "estimate_drift",
+    "estimate_offset",
+    "find_sync_channel",
+    "mouth_signal",
+    "pulse_offset_ms",
+    "refine_offset",
+    "speech_envelope",
+]
+
+
+@dataclass(frozen=True)
+class OffsetEstimate:
+    """Result of a correlation: offset (ms), Pearson r at the peak, and the peak's margin over
+    the best competing peak further than 100 ms away (0 = ambiguous)."""
+
+    offset_ms: float
+    confidence: float
+    margin: float
+    at_limit: bool = False
+
+
+# --------------------------------------------------------------------------------------------
+# Signals
+
+
+def mouth_signal(face: np.ndarray, labels: list[str] | tuple[str, ...]) -> np.ndarray:
+    """Mouth opening per frame: z-scored jaw opening and lip aperture, weighted 0.85 : 0.15.
+
+    The jaw leads because its opening follows the sound's loudness (sonority); the lips close
+    on bilabial nasals that still sound, which biases a correlation led by them.
+
+    Parameters
+    ----------
+    face : (F, M, 3) ndarray
+        Head-stabilised markers (mm), NaN where missing.
+    labels : M labels
+        Uses LIP_UP_MID/LIP_LO_MID (else LIP_UP_L/R, LIP_LO_L/R) for the lip aperture and the
+        distance of CHIN to NOSE_BRIDGE, NOSE_TIP or the midpoint of JAW_L/JAW_R for the jaw.
+
+    Returns
+    -------
+    (F,) ndarray, zero mean, unit variance; NaN gaps filled by linear interpolation. With only
+    one of the two features, that feature alone.
+
+    Raises
+    ------
+    ValueError
+        If ``face`` is not (F, M, 3) with M = len(labels), or no usable mouth markers exist.
+    """
+    face = np.asarray(face, dtype=float)
+    if face.ndim != 3 or face.shape[2] != 3 or face.shape[1] != len(labels):
+        raise ValueError(f"face: expected (F, {len(labels)}, 3), got {face.shape}")
+    index = {label: i for i, label in enumerate(labels)}
+
+    def point(*names: str) -> np.ndarray | None:
+        if not all(n in index for n in names):
+            return None
+        return np.mean([face[:, index[n]] for n in names], axis=0)
+
+    features = []  # (weight, signal)
+    pairs = [
+        (point("LIP_UP_MID"), point("LIP_LO_MID")),
+        (point("LIP_UP_L", "LIP_UP_R"), point("LIP_LO_L", "LIP_LO_R")),
+    ]
+    for up, lo in pairs:
+        if up is not None and lo is not None:
+            features.append((0.15, np.linalg.norm(up - lo, axis=1)))
+            break
+    chin = point("CHIN")
+    for ref in (point("NOSE_BRIDGE"), point("NOSE_TIP"), point("JAW_L", "JAW_R")):
+        if chin is not None and ref is not None:
+            features.append((0.85, np.linalg.norm(chin - ref, axis=1)))
+            break
+    usable = []
+    for w, x in features:
+        x = interpolate_nan(x)
+        if x is not None and np.std(x) > 1e-9:
+            usable.append((w, (x - x.mean()) / x.std()))
+    if not usable:
+        raise ValueError("face: no usable mouth markers (LIP_UP_MID/LIP_LO_MID, CHIN, ...)")
+    out = sum(w * x for w, x in usable) / sum(w for w, _ in usable)
+    return (out - out.mean()) / max(out.std(), 1e-12)
+
+
+def speech_envelope(audio: np.ndarray, rate: float, *, env_rate: float = 1000.0,
+                    smooth_ms: float = 3.0) -> np.ndarray:
+    """Amplitude envelope of speech: RMS of the 80-4000 Hz band, sampled at ``env_rate`` and
+    smoothed by a Gaussian of ``smooth_ms`` standard deviation.
+
+    Parameters
+    ----------
+    audio : (S,) ndarray
+        Mono samples at ``rate`` Hz.
+
+    Returns
+    -------
+    (N,) ndarray with N = floor(S * env_rate / rate); sample n is at time n / env_rate.
+    """
+    audio = np.asarray(audio, dtype=float)
+    if audio.ndim != 1:
+        raise ValueError(f"audio: expected (S,), got {audio.shape}")
+    if rate <= 0 or env_rate <= 0 or env_rate > rate:
+        raise ValueError(f"rate, env_rate: expected 0 < env_rate <= rate, got {env_rate}, {rate}")
+    n_out = math.floor(audio.size * env_rate / rate)
+    if audio.size < 32 or n_out < 2:
+        return np.zeros(max(n_out, 0))
+    nyq = rate / 2
+    lo, hi = 80.0, min(4000.0, 0.9 * nyq)
+    x = audio - audio.mean()
+    if hi > lo * 1.5:
+        x = signal.sosfiltfilt(signal.butter(4, [lo, hi], "bandpass", fs=rate, output="sos"), x)
+    power = x * x
+    # mean power per analysis sample, then a Gaussian (no ringing: the level of a pause stays
+    # at the room noise instead of an IIR filter's overshoot)
+    # bin n spans [n - 1/2, n + 1/2) analysis samples, so that its value belongs to time n / env_rate
+    step = rate / env_rate
+    edges = np.clip(np.round((np.arange(n_out + 1) - 0.5) * step).astype(int), 0, power.size)
+    csum = np.concatenate([[0.0], np.cumsum(power)])
+    env = (csum[edges[1:]] - csum[edges[:-1]]) / np.maximum(edges[1:] - edges[:-1], 1)
+    env = ndimage.gaussian_filter1d(env, smooth_ms * env_rate / 1000.0, mode="nearest")
+    return np.sqrt(np.clip(env, 0.0, None))
+
+
+# --------------------------------------------------------------------------------------------
+# Offset and drift
+
+
+def _pearson_lags(a: np.ndarray, b: np.ndarray, lags: np.ndarray, *, min_overlap: int) -> np.ndarray:
+    """Pearson r between a[n + L] and b[n] over their overlap, for every integer lag L.
+
+    The lagged products come from one FFT cross-correlation and the overlaps' sums from
+    cumulative sums, so the cost does not grow with the number of lags.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    lags = np.asarray(lags, dtype=int)
+    r = np.full(lags.size, np.nan)
+    if a.size == 0 or b.size == 0 or lags.size == 0:
+        return r
+    a = a - a.mean()  # Pearson r does not change; the sums below lose less to cancellation
+    b = b - b.mean()
+    nfft = 1 << math.ceil(math.log2(a.size + b.size))
+    cross = np.fft.irfft(np.fft.rfft(a, nfft) * np.conj(np.fft.rfft(b, nfft)), nfft)
+    sxy = cross[lags % nfft]
+    ca = np.concatenate([[0.0], np.cumsum(a)])
+    ca2 = np.concatenate([[0.0], np.cumsum(a * a)])
+    cb = np.concatenate([[0.0], np.cumsum(b)])
+    cb2 = np.concatenate([[0.0], np.cumsum(b * b)])
+    n0 = np.maximum(0, -lags)
+    n1 = np.minimum(b.size, a.size - lags)
+    n = n1 - n0
+    ok = (n >= max(min_overlap, 2)) & (n > 0)
+    if not ok.any():
+        return r
+    n0, n1, lg, nn = n0[ok], n1[ok], lags[ok], n[ok].astype(float)
+    sx = ca[n1 + lg] - ca[n0 + lg]
+    sxx = ca2[n1 + lg] - ca2[n0 + lg]
+    sy = cb[n1] - cb[n0]
+    syy = cb2[n1] - cb2[n0]
+    cov = sxy[ok] - sx * sy / nn
+    vx = sxx - sx * sx / nn
+    vy = syy - sy * sy / nn
+    den = np.sqrt(np.clip(vx, 0.0, None) * np.clip(vy, 0.0, None))
+    with np.errstate(invalid="ignore", divide="ignore"):
+        r[ok] = np.where(den > 0, cov / np.where(den > 0, den, 1.0), np.nan)
+    return r
+
+
+def _peak(lags: np.ndarray, r: np.ndarray, rate: float, *, exclude: int) -> tuple[float, float, float, bool]:
+    """Sub-sample peak of r(lag) by parabolic interpolation: (lag, r, margin, at_limit)."""
+    if not np.isfinite(r).any():
+        return 0.0, 0.0, 0.0, True
+    rr = np.where(np.isfinite(r), r, -np.inf)
+    i = int(np.argmax(rr))
+    peak = float(rr[i])
+    lag = float(lags[i])
+    at_limit = i == 0 or i == r.size - 1 or not (np.isfinite(rr[i - 1]) and np.isfinite(rr[i + 1]))
+    if not at_limit:
+        y0, y1, y2 = rr[i - 1], rr[i], rr[i + 1]
+        den = y0 - 2 * y1 + y2
+        if den < 0:
+            delta = 0.5 * (y0 - y2) / den
+            lag += float(np.clip(delta, -0.5, 0.5))
+            peak = float(y1 - 0.25 * (y0 - y2) * delta)
+    far = np.abs(lags - lags[i]) > exclude
+    second = float(rr[far].max()) if far.any() and np.isfinite(rr[far]).any() else -np.inf
+    margin = peak - second if np.isfinite(second) else peak
+    return lag, peak, float(margin), bool(at_limit)
+
+
+def estimate_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *,
+                    max_offset_ms: float = 1000.0, center_ms: float = 0.0,
+                    min_overlap_s: float = 2.0) -> OffsetEstimate:
+    """Offset of ``envelope`` (audio time) behind ``reference`` (C3D time) by cross-correlation.
+
+    Both signals are sampled at ``rate`` from their own time zero. The search covers
+    ``center_ms +- max_offset_ms``, first on a 10 ms grid, then at full rate around the best
+    coarse lag, refined to sub-sample precision by a parabola through the peak.
+
+    Parameters
+    ----------
+    reference : (N,) ndarray
+        Mouth opening (or a sync channel's envelope) in C3D time.
+    envelope : (K,) ndarray
+        Speech envelope in audio time.
+
+    Returns
+    -------
+    OffsetEstimate
+        ``offset_ms`` such that reference at t + offset matches envelope at t.
+    """
+    a = np.asarray(reference, dtype=float)
+    b = np.asarray(envelope, dtype=float)
+    if a.ndim != 1 or b.ndim != 1:
+        raise ValueError(f"reference, envelope: expected 1-D, got {a.shape}, {b.shape}")
+    min_overlap = int(min(min_overlap_s * rate, 0.5 * min(a.size, b.size)))
+    step = max(1, round(rate / 100.0))
+    lo = math.floor((center_ms - max_offset_ms) * rate / 1000)
+    hi = math.ceil((center_ms + max_offset_ms) * rate / 1000)
+    if step > 1:
+        n_a, n_b = a.size // step, b.size // step
+        ac = a[:n_a * step].reshape(n_a, step).mean(axis=1)
+        bc = b[:n_b * step].reshape(n_b, step).mean(axis=1)
+        coarse = np.arange(math.floor(lo / step), math.ceil(hi / step) + 1)
+        rc = _pearson_lags(ac, bc, coarse, min_overlap=max(2, min_overlap // step))
+        lag_c, _, margin, at_limit_c = _peak(coarse, rc, rate / step, exclude=int(0.1 * rate / step))
+        near = round(lag_c * step)
+        fine = np.arange(max(lo, near - 2 * step), min(hi, near + 2 * step) + 1)
+    else:
+        fine = np.arange(lo, hi + 1)
+        margin, at_limit_c = 0.0, False
+    rf = _pearson_lags(a, b, fine, min_overlap=min_overlap)
+    lag, peak, margin_f, at_limit = _peak(fine, rf, rate, exclude=int(0.1 * rate))
+    if step == 1:
+        margin = margin_f
+    at_edge = at_limit_c or (at_limit and (fine[0] == lo or fine[-1] == hi))
+    return OffsetEstimate(offset_ms=lag / rate * 1000.0, confidence=float(max(peak, 0.0)),
+                          margin=float(max(margin, 0.0)), at_limit=bool(at_edge))
+
+
+def refine_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *, offset_ms: float,
+                  search_ms: float = 20.0, min_overlap_s: float = 2.0) -> OffsetEstimate:
+    """Refine an offset by correlating the signals' time derivatives near ``offset_ms``.
+
+    The levels of mouth opening and loudness differ from phoneme to phoneme (a nasal is loud with
+    the jaw nearly closed), which pulls a level correlation by a few ms depending on what is said.
+    Their rates of change agree on *when* things happen: the sound swells as the mouth opens and
+    fades as it closes. Correlating the derivatives weights those transitions and halves the
+    content-dependent scatter. The derivative correlation has many side peaks (one per syllable),
+    so it is only searched ``+- search_ms`` around a level correlation's estimate.
+
+    Parameters
+    ----------
+    reference : (N,) ndarray
+        Mouth opening in C3D time, sampled at ``rate``.
+    envelope : (K,) ndarray
+        Speech envelope in audio time, sampled at ``rate``.
+    offset_ms : float
+        Starting estimate (e.g. :func:`estimate_offset`).
+
+    Returns
+    -------
+    OffsetEstimate
+        ``confidence`` is the derivatives' Pearson r at the refined peak; ``at_limit`` when the
+        peak lies on the search range's edge (then ``offset_ms`` is returned unchanged).
+    """
+    a = np.gradient(np.asarray(reference, dtype=float))
+    b = np.gradient(np.asarray(envelope, dtype=float))
+    if a.ndim != 1 or b.ndim != 1:
+        raise ValueError(f"reference, envelope: expected 1-D, got {a.shape}, {b.shape}")
+    min_overlap = int(min(min_overlap_s * rate, 0.5 * min(a.size, b.size)))
+    center = round(offset_ms * rate / 1000)
+    search = max(1, math.ceil(search_ms * rate / 1000))
+    lags = np.arange(center - search, center + search + 1)
+    r = _pearson_lags(a, b, lags, min_overlap=min_overlap)
+    lag, peak, margin, at_limit = _peak(lags, r, rate, exclude=int(0.1 * rate))
+    if at_limit or not np.isfinite(peak):
+        return OffsetEstimate(offset_ms=float(offset_ms), confidence=0.0, margin=0.0, at_limit=True)
+    return OffsetEstimate(offset_ms=lag / rate * 1000.0, confidence=float(max(peak, 0.0)),
+                          margin=float(max(margin, 0.0)), at_limit=False)
+
+
+def estimate_drift(reference: np.ndarray, envelope: np.ndarray, rate: float, *, offset_ms: float,
+                   window_s: float = 15.0, hop_s: float = 7.5, search_ms: float = 40.0,
+                   min_confidence: float = 0.3, min_windows: int = 3,
+                   fixed_offset: bool = False, prior_ppm: float = 0.0,
+                   derivative: bool = False) -> tuple[float, float, dict[str, Any]]:
+    """Clock drift (ppm) from local offsets in windows along the take.
+
+    With the time model ``t_a = (t_c - offset) (1 + d)`` the local offset at C3D time t is
+    ``offset (1 + d) - d t``: a straight line whose slope is -d. The line is fitted to the
+    confident windows, weighted by their confidence.
+
+    Parameters
+    ----------
+    reference, envelope : (N,), (K,) ndarray
+        As for :func:`estimate_offset`, sampled at ``rate``.
+    offset_ms : float
+        Global offset; each window searches ``+- search_ms`` around it.
+    fixed_offset : bool
+        Keep ``offset_ms`` (a manual or sync offset) and fit the slope only.
+    prior_ppm : float
+        A first drift estimate: each window searches around the local offset it predicts
+        (a second, finer pass after a first one).
+    derivative : bool
+        Correlate the signals' time derivatives (sharper peaks, less content-dependent; see
+        :func:`refine_offset`); use a small ``search_ms`` around a good prior.
+
+    Returns
+    -------
+    (drift_ppm, offset_ms, info): ``offset_ms`` refined by the fit (unchanged when fixed), info
+    holds the window centres (s), local offsets (ms), confidences and the fit's RMS residual (ms).
+    """
+    a = np.asarray(reference, dtype=float)
+    b = np.asarray(envelope, dtype=float)
+    if derivative:
+        a, b = np.gradient(a), np.gradient(b)
+    centers, offsets, confs = _window_offsets(a, b, rate, offset_ms=offset_ms, prior_ppm=prior_ppm,
+                                              window_s=window_s, hop_s=hop_s, search_ms=search_ms,
+                                              min_confidence=min_confidence)
+    info: dict[str, Any] = {"window_centers_s": [round(c, 3) for c in centers],
+                            "window_offsets_ms": [round(o, 3) for o in offsets],
+                            "window_confidence": [round(c, 3) for c in confs]}
+    if len(centers) < min_windows:
+        info["reason"] = f"{len(centers)} confident windows, need {min_windows}"
+        return 0.0, offset_ms, info
+    t = np.asarray(centers)
+    y = np.asarray(offsets) / 1000.0
+    w = np.asarray(confs)
+    off_s = offset_ms / 1000.0
+    if fixed_offset:
+        # y - off = -d (t - off)
+        x = -(t - off_s)
+        d = float(np.sum(w * x * (y - off_s)) / np.sum(w * x * x))
+        fit = off_s - d * (t - off_s)
+        new_offset = offset_ms
+    else:
+        design = np.stack([np.ones_like(t), -t], axis=1)
+        sw = np.sqrt(w)
+        (intercept, d), *_ = np.linalg.lstsq(design * sw[:, None], y * sw, rcond=None)
+        d = float(d)
+        fit = intercept - d * t
+        new_offset = float(intercept / (1 + d) * 1000.0)
+    rms = float(np.sqrt(np.mean((y - fit) ** 2)))
+    info["fit_rms_ms"] = round(rms * 1000, 4)
+    # standard error of the slope: window offsets scatter by ~1 ms with the speech content
+    # overlapping windows share their speech: count independent ones only
+    n_eff = max(len(t) * min(1.0, hop_s / window_s), 3.0)
+    spread = float(np.std(t)) * math.sqrt(n_eff - (1 if fixed_offset else 2))
+    info["drift_se_ppm"] = round(rms / spread * 1e6, 2) if spread > 0 else None
+    return d * 1e6, new_offset, info
+
+
+def _window_offsets(a: np.ndarray, b: np.ndarray, rate: float, *, offset_ms: float, prior_ppm: float,
+                    window_s: float, hop_s: float, search_ms: float,
+                    min_confidence: float) -> tuple[list[float], list[float], list[float]]:
+    """Confident local offsets: (window centres s, offsets ms, Pearson r) of windows along ``a``.
+
+    Each window of ``a`` is correlated with the stretch of ``b`` that the line through
+    ``offset_ms`` with slope ``-prior_ppm`` predicts, within ``+- search_ms``.
+    """
+    win = round(window_s * rate)
+    hop = max(1, round(hop_s * rate))
+    centers, offsets, confs = [], [], []
+    start = 0
+    d0 = prior_ppm * 1e-6
+    while start + win <= a.size:
+        # the audio samples that can match this window, for lags within the search range
+        t_mid = (start + win / 2) / rate
+        lag0 = round((offset_ms * (1 + d0) - d0 * t_mid * 1000) * rate / 1000)
+        seg_a = a[start:start + win]
+        j0 = start - lag0
+        if j0 >= 0 and j0 + win <= b.size:
+            seg_b = b[j0:j0 + win]
+            # seg_b[n] = b[j0 + n]; the lag between seg_a and seg_b is L - lag0
+            search = math.ceil(search_ms * rate / 1000)
+            lags = np.arange(-search, search + 1)
+            r = _pearson_lags(seg_a, seg_b, lags, min_overlap=int(0.8 * win))
+            lag, peak, _, at_limit = _peak(lags, r, rate, exclude=int(0.1 * rate))
+            if not at_limit and peak >= min_confidence:
+                centers.append(t_mid)
+                offsets.append((lag0 + lag) / rate * 1000)
+                confs.append(peak)
+        start += hop
+    return centers, offsets, confs
+
+
+def find_sync_channel(analog_labels: list[str] | tuple[str, ...], names: tuple[str, ...]) -> int | None:
+    """Index of the first analog channel whose label contains one of ``names`` (any case)."""
+    for i, label in enumerate(analog_labels):
+        up = str(label).upper()
+        if any(n.upper() in up for n in names):
+            return i
+    return None
+
+
+def pulse_offset_ms(pulse: np.ndarray, rate: float) -> float | None:
+    """C3D time (ms) of the first rising edge of a sync pulse, sub-sample by linear interpolation.
+
+    The pulse is the audio recorder's start trigger, so its edge is the audio's first sample.
+    None when the channel has no clear edge (range below 10 % of its maximum magnitude).
+    """
+    x = np.asarray(pulse, dtype=float)
+    if x.ndim != 1 or x.size < 2 or not np.isfinite(x).all():
+        return None
+    lo, hi = np.percentile(x, 1), np.percentile(x, 99)
+    if hi - lo <= 0.1 * max(abs(lo), abs(hi), 1e-12):
+        return None
+    mid = 0.5 * (lo + hi)
+    above = x >= mid
+    rising = np.flatnonzero(~above[:-1] & above[1:])
+    if above[0] or rising.size == 0:
+        return None
+    i = int(rising[0])
+    frac = (mid - x[i]) / (x[i + 1] - x[i])
+    return (i + frac) / rate * 1000.0
+
