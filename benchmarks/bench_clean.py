@@ -24,10 +24,11 @@ from pathlib import Path
 
 import numpy as np
 
+from pipeline.artifacts import RawTake
 from pipeline.mocap import gapfill as _gapfill
+from pipeline.mocap.cleaning import CleanParams, clean_take
 from pipeline.mocap.markerset import FACE, HEAD, LABELS, LIPS
 from pipeline.synthetic.corpus import PAPER_SENTENCES, make_take
-from stages import clean as cl
 
 GAPS_S = (0.1, 0.5, 1.0)
 GROUPS = {
@@ -74,8 +75,10 @@ def _run(method, measured, gaps, rate, head):
     if METHODS[method] is None:
         out, _ = _gapfill.spline_fill(x, x.shape[0])
         return out, None
-    res = cl.clean_take(x, valid, LABELS if head else [f"M{i}" for i in range(x.shape[1])], rate,
-                        params=METHODS[method], head_labels=HEAD if head else ())
+    labels = LABELS if head else tuple(f"M{i}" for i in range(x.shape[1]))
+    raw = RawTake(markers=x, valid=valid, analogs=np.zeros((0, 0)), audio=np.zeros(0, np.float32),
+                  labels=labels, rate=rate, frames=x.shape[0])
+    res = clean_take(raw, CleanParams.from_mapping(METHODS[method]), head_labels=HEAD if head else ())
     return res.markers, res
 
 

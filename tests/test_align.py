@@ -1,4 +1,5 @@
-"""Tests of stages.align: offset, drift, segmentation, resampling and bad inputs.
+"""Alignment (pipeline.mocap.alignment, sync, segmentation, resample and the align stage): offset,
+drift, segmentation, resampling, bad inputs, typed parameters and artifacts, the ``align`` command.
 
 Takes are synthesised from one random phoneme timeline that drives both the mouth (lip aperture,
 jaw) and the audio's amplitude, so the truth (offset, drift, sentence boundaries) is known.
@@ -6,19 +7,29 @@ jaw) and the audio's amplitude, so the truth (offset, drift, sentence boundaries
 
 from __future__ import annotations
 
+import inspect
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-import soundfile as sf
+import yaml
 
+from pipeline.artifacts import ArtifactError, CleanTake, RawTake, SentenceClip
 from pipeline.engine.item import ItemContext
-from pipeline.errors import InputError
+from pipeline.errors import InputError, ManifestError
 from pipeline.formats.artifacts import load_npz, save_npz
-from pipeline.mocap.markerset import LABELS
+from pipeline.formats.wav import read_wav
+from pipeline.mocap import alignment as al
+from pipeline.mocap import resample, segmentation, sync
+from pipeline.mocap.markerset import HEAD, LABELS
 from pipeline.synthetic import speech
-from stages import align as al
+from stages import align as align_stage
+
+ROOT = Path(__file__).resolve().parents[1]
 
 _SYLLABLES = ("ka", "sa", "ya", "ma", "pa", "ba", "ta", "di", "ru", "mu", "lo", "ne", "ngi",
               "ja", "ci", "ha", "wa", "gu", "bu", "ri", "se", "to", "nya", "an", "ar", "em")
@@ -76,13 +87,32 @@ def synth_take(*, n_sentences: int = 2, offset_ms: float = 0.0, drift_ppm: float
             "status": np.zeros((n_frames, len(LABELS)), np.uint8)}
 
 
-def run_align(take: dict, *, sentences=None, n=None, **kw):
+def _clean_take(take: dict, *, neutral_frame: int = 0) -> CleanTake:
+    face = take["face"]
+    return CleanTake(markers=face, face=face, head_pose=take["head_pose"], status=take["status"],
+                     confidence=np.ones(take["status"].shape, np.float32), labels=tuple(take["labels"]),
+                     rate=take["rate"], neutral_frame=neutral_frame)
+
+
+def _raw_take(take: dict, *, audio=None, analogs=None, analog_labels=(), analog_rate=0.0) -> RawTake:
+    face = take["face"]
+    return RawTake(markers=face, valid=np.isfinite(face).all(axis=2),
+                   analogs=np.zeros((0, 0)) if analogs is None else np.asarray(analogs, dtype=float),
+                   audio=take["audio"] if audio is None else audio, labels=tuple(take["labels"]),
+                   rate=take["rate"], frames=face.shape[0], analog_rate=float(analog_rate),
+                   analog_labels=tuple(analog_labels), audio_rate=take["audio_rate"], wav="/data/T001.wav")
+
+
+def run_align(take: dict, *, sentences=None, n=None, params=None, ranges=None, manual_offset_ms=None,
+              **analog):
+    """align_take on a synthetic take: (Alignment, the audio at the output rate)."""
     n = n or len(take["bounds"])
     sentences = sentences if sentences is not None else [f"S{i:04d}" for i in range(n)]
-    params = al.AlignParams.from_dict(kw.pop("params", None))
-    return al.align_take(take["face"], take["head_pose"], take["status"], take["labels"],
-                         take["rate"], take["audio"], take["audio_rate"], sentences=sentences,
-                         params=params, source="T.wav", take="T", **kw)
+    script = al.TakeScript(sentences=tuple(sentences), offset_ms=manual_offset_ms,
+                           ranges=None if ranges is None else tuple(map(tuple, ranges)))
+    result = al.align_take(_clean_take(take), _raw_take(take, **analog), al.AlignParams.from_mapping(params),
+                           script=script, source="T.wav", take="T")
+    return result.alignment, result.audio
 
 
 # --------------------------------------------------------------------------------------------
@@ -110,9 +140,9 @@ def test_estimate_offset_of_shifted_copy_is_exact():
     rng = np.random.default_rng(0)
     x = np.convolve(rng.normal(size=6000), np.hanning(41), mode="same")
     shift = 123  # samples at 1 kHz: reference at t + 123 ms matches the envelope at t
-    est = al.estimate_offset(x[shift:], x[: 6000 - shift], 1000.0)
+    est = sync.estimate_offset(x[shift:], x[: 6000 - shift], 1000.0)
     assert est.offset_ms == pytest.approx(-123.0, abs=0.2)
-    est = al.estimate_offset(x[: 6000 - shift], x[shift:], 1000.0)
+    est = sync.estimate_offset(x[: 6000 - shift], x[shift:], 1000.0)
     assert est.offset_ms == pytest.approx(123.0, abs=0.2)
     assert est.confidence > 0.99
 
@@ -155,8 +185,8 @@ def test_sync_audio_channel_gives_offset():
 
 
 def test_pulse_offset_without_edge_is_none():
-    assert al.pulse_offset_ms(np.zeros(100), 1000.0) is None
-    assert al.pulse_offset_ms(np.ones(100) * 5, 1000.0) is None
+    assert sync.pulse_offset_ms(np.zeros(100), 1000.0) is None
+    assert sync.pulse_offset_ms(np.ones(100) * 5, 1000.0) is None
 
 
 # --------------------------------------------------------------------------------------------
@@ -180,7 +210,7 @@ def test_estimate_drift_line_fit_on_stretched_copy():
     ref = np.interp(t, np.arange(base.size) / fs, base)
     # envelope in audio time t_a = (t_c - 0.05) (1 + d)
     env = np.interp(np.arange(t.size) / fs / (1 + d) + 0.05, np.arange(base.size) / fs, base)
-    ppm, off, info = al.estimate_drift(ref, env, fs, offset_ms=50.0)
+    ppm, off, info = sync.estimate_drift(ref, env, fs, offset_ms=50.0)
     assert ppm == pytest.approx(200.0, abs=5.0)
     assert off == pytest.approx(50.0, abs=0.5)
     assert info["fit_rms_ms"] < 0.5
@@ -214,14 +244,14 @@ def test_wrong_number_of_sentences_is_input_error(n):
 
 def test_assign_sentences_merges_short_pauses():
     regions = np.array([[0.0, 1.0], [1.3, 2.0], [3.0, 4.0], [4.2, 5.0]])
-    out = al.assign_sentences(regions, 2, sentence_gap_s=0.5)
+    out = segmentation.assign_sentences(regions, 2, sentence_gap_s=0.5)
     np.testing.assert_allclose(out, [[0.0, 2.0], [3.0, 5.0]])
     # 0.6 s pauses inside sentences: the 1.0 s pause still stands out clearly (>= 2x)? no: ambiguous
     regions = np.array([[0.0, 1.0], [1.6, 2.0], [3.0, 4.0]])
-    assert al.assign_sentences(regions, 2, sentence_gap_s=0.5) is None
+    assert segmentation.assign_sentences(regions, 2, sentence_gap_s=0.5) is None
     # clear two-level structure below the fixed threshold: accepted
     regions = np.array([[0.0, 1.0], [1.1, 2.0], [2.45, 3.0]])
-    np.testing.assert_allclose(al.assign_sentences(regions, 2, sentence_gap_s=0.5),
+    np.testing.assert_allclose(segmentation.assign_sentences(regions, 2, sentence_gap_s=0.5),
                                [[0.0, 2.0], [2.45, 3.0]])
 
 
@@ -242,7 +272,7 @@ def test_resampled_sine_stays_a_2hz_sine(fps):
     rate = 100.0
     t = np.arange(1000) / rate
     x = np.stack([np.sin(2 * np.pi * 2 * t), np.cos(2 * np.pi * 2 * t)], axis=1)
-    y = al.resample_motion(x, rate, fps, start_frame=7, n_out=200)
+    y = resample.resample_motion(x, rate, fps, start_frame=7, n_out=200)
     t_out = 0.07 + np.arange(200) / fps
     expected = np.stack([np.sin(2 * np.pi * 2 * t_out), np.cos(2 * np.pi * 2 * t_out)], axis=1)
     np.testing.assert_allclose(y, expected, atol=3e-3)  # 7 frames from the take start
@@ -254,7 +284,7 @@ def test_resampled_sine_stays_a_2hz_sine(fps):
 def test_resample_non_integer_capture_rate(rate):
     t = np.arange(1200) / rate
     x = np.sin(2 * np.pi * 2 * t)
-    y = al.resample_motion(x, rate, 30, start_frame=100, n_out=250)
+    y = resample.resample_motion(x, rate, 30, start_frame=100, n_out=250)
     t_out = 100 / rate + np.arange(250) / 30
     np.testing.assert_allclose(y, np.sin(2 * np.pi * 2 * t_out), atol=5e-3)
 
@@ -262,13 +292,13 @@ def test_resample_non_integer_capture_rate(rate):
 def test_resample_does_not_alias():
     # 20 Hz at 100 fps is above 25 fps' Nyquist: it must vanish, not fold to 5 Hz
     t = np.arange(1000) / 100.0
-    y = al.resample_motion(np.sin(2 * np.pi * 20 * t), 100.0, 25)
+    y = resample.resample_motion(np.sin(2 * np.pi * 20 * t), 100.0, 25)
     assert np.abs(y[20:-20]).max() < 0.05
 
 
 def test_resample_audio_rate():
     t = np.arange(48000) / 48000
-    y = al.resample_to_rate(np.sin(2 * np.pi * 440 * t), 48000, 16000)
+    y = resample.resample_audio(np.sin(2 * np.pi * 440 * t), 48000, 16000)
     assert y.size == 16000
     t16 = np.arange(16000) / 16000
     np.testing.assert_allclose(y[200:-200], np.sin(2 * np.pi * 440 * t16)[200:-200], atol=2e-3)
@@ -278,13 +308,13 @@ def test_clip_audio_applies_offset_and_drift():
     rate = 16000
     ta = np.arange(10 * rate) / rate
     audio = np.sin(2 * np.pi * 3.0 * ta)  # a slow tone: cubic interpolation is exact enough
-    clip, outside = al.clip_audio(audio, rate, t0_c=2.0, n_samples=rate, offset_ms=250.0,
+    clip, outside = resample.clip_audio(audio, rate, t0_c=2.0, n_samples=rate, offset_ms=250.0,
                                   drift_ppm=100.0)
     t_c = 2.0 + np.arange(rate) / rate
     expected = np.sin(2 * np.pi * 3.0 * (t_c - 0.25) * (1 + 100e-6))
     np.testing.assert_allclose(clip, expected, atol=1e-5)
     assert outside == 0.0
-    clip, outside = al.clip_audio(audio, rate, t0_c=0.0, n_samples=rate, offset_ms=500.0,
+    clip, outside = resample.clip_audio(audio, rate, t0_c=0.0, n_samples=rate, offset_ms=500.0,
                                   drift_ppm=0.0)
     assert outside == pytest.approx(0.5, abs=1e-3) and not clip[: rate // 2 - 1].any()
 
@@ -353,45 +383,68 @@ def test_mouth_signal_falls_back_to_side_lip_markers():
     for side in ("L", "R"):
         face[:, idx[f"LIP_UP_{side}"]] = take["face"][:, idx["LIP_UP_MID"]]
         face[:, idx[f"LIP_LO_{side}"]] = take["face"][:, idx["LIP_LO_MID"]]
-    full = al.mouth_signal(take["face"], LABELS)
-    side = al.mouth_signal(face, labels)
+    full = sync.mouth_signal(take["face"], LABELS)
+    side = sync.mouth_signal(face, labels)
     assert np.corrcoef(full, side)[0, 1] > 0.9
     with pytest.raises(ValueError, match="no usable mouth markers"):
-        al.mouth_signal(face[:, :4], labels[:4])
+        sync.mouth_signal(face[:, :4], labels[:4])
 
 
 def test_params_checked():
-    with pytest.raises(ValueError, match="unknown keys"):
-        al.AlignParams.from_dict({"fsp": 25})
-    with pytest.raises(ValueError, match="fps"):
-        al.AlignParams.from_dict({"fps": 24})
-    assert al.AlignParams.from_dict({"fps": 60.0}).fps == 60
+    with pytest.raises(ManifestError, match="unknown parameter"):
+        al.AlignParams.from_mapping({"fsp": 25})
+    with pytest.raises(ManifestError, match="fps: expected one of 100, 25, 30, 60"):
+        al.AlignParams.from_mapping({"fps": 24})
+    with pytest.raises(ManifestError, match="vad_low, vad_high: expected 0 < low <= high < 1"):
+        al.AlignParams.from_mapping({"vad_low": 0.7})
+    with pytest.raises(ManifestError) as info:
+        al.AlignParams.from_mapping({"audio_rate": 0}, file="corpus.yaml", key="stage_parameters.align")
+    assert info.value.key_path == "stage_parameters.align.audio_rate"
+    assert al.AlignParams.from_mapping({"fps": 60.0}).fps == 60
+
+
+def test_the_defaults_are_those_the_stage_manifest_had():
+    # the parameters: block of manifests/stages/align.yaml before the defaults moved to AlignParams
+    before = {
+        "fps": 25, "audio_rate": 16000, "padding_s": 0.2, "max_offset_ms": 1000.0, "analysis_rate": 1000.0,
+        "envelope_smooth_ms": 3.0, "av_lag_ms": 0.0, "refine_ms": 20.0, "drift_min_duration_s": 40.0,
+        "drift_window_s": 15.0, "drift_hop_s": 2.5, "drift_search_ms": 40.0, "drift_min_windows": 3,
+        "max_drift_ppm": 500.0, "refine_bounds": True, "motion_fraction": 0.4, "silent_tail_s": 0.06,
+        "hold_fraction": 0.25, "vad_high": 0.6, "vad_low": 0.5, "min_snr_db": 15.0, "min_speech_s": 0.08,
+        "merge_gap_s": 0.3, "sentence_gap_s": 0.5, "gap_ratio": 2.0, "min_confidence": 0.3,
+        "max_audio_channels": 2, "min_audio_fraction": 0.5, "silence_dbfs": -60.0,
+        "sync_audio_labels": ["AUDIO", "MIC", "SOUND", "VOICE"], "sync_pulse_labels": ["SYNC", "TRIG", "PULSE", "TTL"],
+        "use_sync": True,
+    }
+    assert al.AlignParams().to_dict() == before
+    assert align_stage.Params is al.AlignParams
+    assert al.AlignParams.corpus_fields() == {"fps": "fps", "audio_rate": "audio_rate"}
+    manifest = yaml.safe_load((ROOT / "manifests" / "stages" / "align.yaml").read_text())
+    assert "parameters" not in manifest and "timecode" not in manifest["description"]
+
+
+def test_the_timecode_path_is_gone():
+    # nothing wrote timecodes, so the branch that read them could never run
+    assert "timecode" not in al.SYNC_METHODS
+    assert not any("timecode" in name for name in inspect.signature(al.align_take).parameters)
+    assert not any("timecode" in f for f in al.TakeScript.__dataclass_fields__)
 
 
 # --------------------------------------------------------------------------------------------
 # the engine's entry point
 
 def _write_inputs(tmp_path: Path, take: dict, *, audio=None) -> dict:
-    raw = tmp_path / "raw"
-    clean = tmp_path / "clean"
-    audio = take["audio"] if audio is None else audio
-    save_npz(raw / "raw.npz", {"labels": list(LABELS), "rate": take["rate"],
-                               "audio_rate": take["audio_rate"], "analog_rate": 0.0,
-                               "analog_labels": [], "wav": "/data/T001.wav"},
-             markers=take["face"], valid=np.ones(take["face"].shape[:2], bool),
-             analogs=np.zeros((0, 0)), audio=audio)
-    save_npz(clean / "clean.npz", {"labels": list(LABELS), "rate": take["rate"],
-                                   "neutral_frame": 3},
-             markers=take["face"], face=take["face"], head_pose=take["head_pose"],
-             status=take["status"])
+    raw, clean = tmp_path / "raw", tmp_path / "clean"
+    _raw_take(take, audio=audio).save(raw)
+    _clean_take(take, neutral_frame=3).save(clean)
     return {"raw": raw, "clean": clean}
 
 
 def _ctx(tmp_path, inputs, *, sentences, offset_ms=None, params=None):
     out = tmp_path / "out"
-    out.mkdir()
+    out.mkdir(parents=True)
     return ItemContext(item="align/T001", stage="align", partition={"take": "T001"},
-                       params=params or {}, inputs=inputs, out_dir=out,
+                       params=al.AlignParams.from_mapping(params), inputs=inputs, out_dir=out,
                        take={"id": "T001", "c3d": "/data/T001.c3d", "wav": "/data/T001.wav",
                              "sentences": sentences, "ranges": None, "offset_ms": offset_ms})
 
@@ -400,7 +453,7 @@ def test_run_item_writes_alignment_and_clips(tmp_path):
     take = synth_take(n_sentences=2, offset_ms=-120.0, seed=11)
     inputs = _write_inputs(tmp_path, take)
     ctx = _ctx(tmp_path, inputs, sentences=["S0001", "S0002"], params={"fps": 30})
-    summary = al.run_item(ctx)
+    summary = align_stage.run_item(ctx)
     assert summary["sentences"] == 2 and abs(summary["offset_ms"] + 120.0) < 5.0
     record = json.loads((ctx.out_dir / "alignment.json").read_text())
     for key in ("offset_ms", "drift_ppm", "confidence", "method", "segments", "flags"):
@@ -415,10 +468,12 @@ def test_run_item_writes_alignment_and_clips(tmp_path):
         assert arrays["status"].shape == (n, len(LABELS)) and arrays["status"].dtype == np.uint8
         np.testing.assert_allclose(arrays["neutral_face"], take["face"][3])
         assert meta["fps"] == 30 and meta["frame_range"] == [seg["frame_start"], seg["frame_end"]]
-        audio, sr = sf.read(ctx.out_dir / f"{seg['sentence']}.wav")
-        info = sf.info(ctx.out_dir / f"{seg['sentence']}.wav")
-        assert sr == 16000 and audio.ndim == 1 and info.subtype == "PCM_16"
-        assert audio.size == round(n / 30 * 16000)
+        wav = read_wav(ctx.out_dir / f"{seg['sentence']}.wav")
+        assert wav.rate == 16000 and wav.audio.ndim == 1 and wav.subtype == "PCM_16"
+        assert wav.frames == round(n / 30 * 16000)
+        clip = SentenceClip.load(ctx.out_dir / f"{seg['sentence']}.npz")
+        assert clip.sentence == seg["sentence"] and clip.take == "T001" and clip.fps == 30
+        assert clip.frame_range == (seg["frame_start"], seg["frame_end"]) and clip.n_frames == n
         # the clip's first frame's motion matches the capture at the segment's start
         np.testing.assert_allclose(arrays["face"][5], take["face"][seg["frame_start"]
                                    + round(5 / 30 * 100)], atol=1.5)
@@ -429,23 +484,51 @@ def test_run_item_clip_audio_matches_mouth(tmp_path):
     take = synth_take(n_sentences=1, offset_ms=333.0, seed=12)
     inputs = _write_inputs(tmp_path, take)
     ctx = _ctx(tmp_path, inputs, sentences=["S0001"], params={"fps": 100})
-    al.run_item(ctx)
+    align_stage.run_item(ctx)
     arrays, _ = load_npz(ctx.out_dir / "S0001.npz")
-    audio, sr = sf.read(ctx.out_dir / "S0001.wav")
-    env = al.speech_envelope(audio, sr)
-    mouth = al.mouth_signal(arrays["face"], LABELS)
-    ref = al._to_rate(mouth, 100.0, 1000.0, env.size)
-    assert abs(al.estimate_offset(ref, env, 1000.0, max_offset_ms=300).offset_ms) < 5.0
+    wav = read_wav(ctx.out_dir / "S0001.wav")
+    env = sync.speech_envelope(wav.audio, wav.rate)
+    mouth = sync.mouth_signal(arrays["face"], LABELS)
+    ref = resample.resample_signal(mouth, 100.0, 1000.0, env.size)
+    assert abs(sync.estimate_offset(ref, env, 1000.0, max_offset_ms=300).offset_ms) < 5.0
 
 
 def test_run_item_manual_offset_and_missing_audio(tmp_path):
     take = synth_take(n_sentences=1, seed=13)
     inputs = _write_inputs(tmp_path, take)
-    summary = al.run_item(_ctx(tmp_path, inputs, sentences=["S0001"], offset_ms=12.5))
+    summary = align_stage.run_item(_ctx(tmp_path, inputs, sentences=["S0001"], offset_ms=12.5))
     assert summary["method"] == "manual" and summary["offset_ms"] == 12.5
     empty = _write_inputs(tmp_path / "e", take, audio=np.zeros(0, np.float32))
     with pytest.raises(InputError, match=r"T001\.wav"):
-        al.run_item(_ctx(tmp_path / "e", empty, sentences=["S0001"]))
+        align_stage.run_item(_ctx(tmp_path / "e", empty, sentences=["S0001"]))
+
+
+def test_sentence_clip_refuses_a_wrong_dtype(tmp_path):
+    take = synth_take(n_sentences=1, seed=13)
+    inputs = _write_inputs(tmp_path, take)
+    ctx = _ctx(tmp_path, inputs, sentences=["S0001"])
+    align_stage.run_item(ctx)
+    arrays, meta = load_npz(ctx.out_dir / "S0001.npz")
+    bad = tmp_path / "bad" / "S0001.npz"
+    save_npz(bad, meta, **{**arrays, "status": arrays["status"].astype(np.float32)})
+    with pytest.raises(ArtifactError, match=r"S0001\.npz.*status has dtype float32, expected uint8"):
+        SentenceClip.load(bad)
+    # a clean take whose face is float32 is refused by the align item, naming clean.npz
+    arrays, meta = load_npz(inputs["clean"] / "clean.npz")
+    save_npz(inputs["clean"] / "clean.npz", meta, **{**arrays, "face": arrays["face"].astype(np.float32)})
+    with pytest.raises(ArtifactError, match=r"clean\.npz.*face has dtype float32, expected float64"):
+        align_stage.run_item(_ctx(tmp_path / "again", inputs, sentences=["S0001"]))
+
+
+def test_a_neutral_frame_outside_the_take_is_a_stage_error(tmp_path):
+    from pipeline.errors import StageError
+
+    take = synth_take(n_sentences=1, seed=13)
+    raw, clean = tmp_path / "raw", tmp_path / "clean"
+    _raw_take(take).save(raw)
+    _clean_take(take, neutral_frame=take["face"].shape[0]).save(clean)
+    with pytest.raises(StageError, match=r"neutral_frame \d+ outside the take"):
+        align_stage.run_item(_ctx(tmp_path, {"raw": raw, "clean": clean}, sentences=["S0001"]))
 
 
 # --------------------------------------------------------------------------------------------
@@ -456,9 +539,9 @@ def test_refine_offset_recovers_shift_from_a_rough_start():
     x = np.convolve(rng.normal(size=8000), np.hanning(61), mode="same")
     shift = 87
     for start in (80.0, 95.0):  # within the +-20 ms search
-        est = al.refine_offset(x[: 8000 - shift], x[shift:], 1000.0, offset_ms=start)
+        est = sync.refine_offset(x[: 8000 - shift], x[shift:], 1000.0, offset_ms=start)
         assert est.offset_ms == pytest.approx(87.0, abs=0.2) and not est.at_limit
-    est = al.refine_offset(x[: 8000 - shift], x[shift:], 1000.0, offset_ms=40.0, search_ms=10.0)
+    est = sync.refine_offset(x[: 8000 - shift], x[shift:], 1000.0, offset_ms=40.0, search_ms=10.0)
     assert est.at_limit and est.offset_ms == 40.0  # true peak outside: the start is kept
 
 
@@ -469,7 +552,7 @@ def test_estimate_drift_derivative_pass_with_prior():
     base = np.convolve(rng.normal(size=t.size + 200), np.hanning(61), mode="same")
     ref = np.interp(t, np.arange(base.size) / fs, base)
     env = np.interp(np.arange(t.size) / fs / (1 + d) + 0.02, np.arange(base.size) / fs, base)
-    ppm, off, info = al.estimate_drift(ref, env, fs, offset_ms=20.0, search_ms=5.0,
+    ppm, off, info = sync.estimate_drift(ref, env, fs, offset_ms=20.0, search_ms=5.0,
                                        prior_ppm=-120.0, derivative=True)
     assert ppm == pytest.approx(-150.0, abs=5.0)
     assert off == pytest.approx(20.0, abs=0.5)
@@ -482,12 +565,12 @@ def test_half_height_edges_at_ramp_middles():
     env[300:320] = np.linspace(0.0, 1.0, 20)  # rises through 0.5 at 309.5 ms
     env[320:600] = 1.0
     env[600:620] = np.linspace(1.0, 0.0, 20)  # falls through 0.5 at 609.5 ms
-    on, off = al._half_height_edges(env, fs, 0.301, 0.619)  # a low threshold's edges
+    on, off = segmentation._half_height_edges(env, fs, 0.301, 0.619)  # a low threshold's edges
     assert on == pytest.approx(0.3095, abs=1e-3)
     assert off == pytest.approx(0.6095, abs=1e-3)
     # the level is the one next to each edge: a quiet ending after a loud vowel keeps its edge
     env[500:600] = 0.2
-    _, off = al._half_height_edges(env, fs, 0.301, 0.619)
+    _, off = segmentation._half_height_edges(env, fs, 0.301, 0.619)
     assert off == pytest.approx(0.6095, abs=1e-3)
 
 
@@ -531,3 +614,108 @@ def test_voiced_sentence_edges_stay_acoustic():
     err_ms = (np.array([s.speech_s for s in alignment.segments]) - take["bounds"]) * 1000
     assert np.abs(err_ms).max() < 15.0, err_ms
     assert not any(n.get("start_from_motion_ms") for n in alignment.details.get("bounds", []))
+
+
+# --------------------------------------------------------------------------------------------
+# one resampler
+
+def test_resample_linear_holds_the_render_s_contract():
+    d = np.arange(11, dtype=np.float64)[:, None, None] * np.ones((1, 2, 3))
+    same, none = resample.resample_linear(d, None, source_fps=25, fps=25)
+    np.testing.assert_array_equal(same, d)
+    assert none is None
+    half, _ = resample.resample_linear(d, None, source_fps=50, fps=25)
+    np.testing.assert_allclose(half[:, 0, 0], np.arange(0, 11, 2))
+    h = np.tile(np.eye(4), (2, 1, 1))
+    h[1, :3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]       # 90 degrees about z
+    h[1, :3, 3] = [2, 0, 0]
+    d2, h2 = resample.resample_linear(d[:2], h, source_fps=1, fps=2)
+    assert len(d2) == 3 and h2 is not None
+    c = np.cos(np.radians(45))
+    np.testing.assert_allclose(h2[1, :3, :3], [[c, -c, 0], [c, c, 0], [0, 0, 1]], atol=1e-12)
+    np.testing.assert_allclose(h2[1, :3, 3], [1, 0, 0])
+    np.testing.assert_allclose(h2[2], h[1], atol=1e-12)
+    with pytest.raises(ValueError, match="`head_pose` must have shape"):
+        resample.resample_linear(d, h, source_fps=1, fps=2)
+
+
+def test_resample_poses_follows_a_known_rotation_and_skips_missing_poses():
+    from scipy.spatial.transform import Rotation
+
+    rate, n = 100.0, 300
+    t = np.arange(n) / rate
+    poses = np.tile(np.eye(4), (n, 1, 1))
+    poses[:, :3, :3] = Rotation.from_rotvec(np.outer(np.deg2rad(20) * t, [0, 1, 0])).as_matrix()
+    poses[:, :3, 3] = np.stack([10 * t, np.zeros(n), np.zeros(n)], axis=1)
+    poses[100:110] = np.nan                                   # no pose there: slerp across
+    out = resample.resample_poses(poses, rate, 25, start_frame=40, n_out=50)
+    t_out = 0.4 + np.arange(50) / 25
+    want = Rotation.from_rotvec(np.outer(np.deg2rad(20) * t_out, [0, 1, 0])).as_matrix()
+    np.testing.assert_allclose(out[:, :3, :3], want, atol=1e-9)
+    np.testing.assert_allclose(out[5:-5, 0, 3], 10 * t_out[5:-5], atol=1e-3)
+    assert np.isfinite(out).all()
+    one = resample.resample_poses(poses[:1], rate, 25, n_out=3)
+    np.testing.assert_array_equal(one, np.repeat(poses[:1], 3, axis=0))
+
+
+# --------------------------------------------------------------------------------------------
+# the align command
+
+def _take_files(tmp_path: Path) -> tuple[Path, Path]:
+    from pipeline.formats.c3d import write_c3d
+    from pipeline.formats.wav import write_wav
+    from pipeline.synthetic.corpus import make_take
+
+    take = make_take(["saya suka baju yang berwarna merah tua"], seed=0, take_index=0, offset_ms=120.0)
+    c3d, wav = tmp_path / "T001.c3d", tmp_path / "T001.wav"
+    write_c3d(c3d, take["markers"], list(LABELS), 100.0)
+    write_wav(wav, take["audio"], 16000)
+    return c3d, wav
+
+
+def _corpus(tmp_path: Path, stage_parameters: dict) -> Path:
+    doc = {
+        "corpus": "cli",
+        "sentences": [{"id": "S0001", "text": "saya suka baju yang berwarna merah tua"}],
+        "takes": [{"id": "T001", "c3d": "T001.c3d", "wav": "T001.wav", "sentences": ["S0001"]}],
+        "markerset": {"labels": list(LABELS), "head": list(HEAD)},
+        "characters": ["serpent"],
+        "stage_parameters": stage_parameters,
+    }
+    path = tmp_path / "corpus.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def _pipeline(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pipeline", *map(str, args)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def test_align_command_uses_the_corpus_parameters(tmp_path):
+    c3d, wav = _take_files(tmp_path)
+    plain = _pipeline("align", c3d, wav, "--sentences", "S0001", "--json")
+    assert plain.returncode == 0, plain.stderr
+    default = json.loads(plain.stdout)
+    assert default["method"] == "xcorr" and abs(default["offset_ms"] - 120.0) < 5.0
+    corpus = _corpus(tmp_path, {"align": {"padding_s": 0.0}, "clean": {"cutoff_hz": 8.0}})
+    used = _pipeline("align", c3d, wav, "--sentences", "S0001", "--corpus", corpus, "--json")
+    assert used.returncode == 0, used.stderr
+    tight = json.loads(used.stdout)
+    (a,), (b,) = default["segments"], tight["segments"]
+    # the default pads 0.2 s (20 frames) on each side; the corpus asks for none
+    assert 19 <= b["frame_start"] - a["frame_start"] <= 21 and 19 <= a["frame_end"] - b["frame_end"] <= 21
+    text = _pipeline("align", c3d, wav, "--sentences", "S0001", "--corpus", corpus)
+    assert text.returncode == 0 and "S0001" in text.stdout and "method xcorr" in text.stdout
+
+
+def test_align_command_with_a_bad_corpus_fails_naming_file_and_key(tmp_path):
+    c3d, wav = tmp_path / "T001.c3d", tmp_path / "T001.wav"   # not read: the corpus fails first
+    corpus = _corpus(tmp_path, {"align": {"fsp": 30}})
+    proc = _pipeline("align", c3d, wav, "--corpus", corpus, "--json")
+    assert proc.returncode == 1
+    error = json.loads(proc.stdout)
+    assert "stage_parameters.align.fsp" in error["error"] and error["file"] == str(corpus)
+    corpus = _corpus(tmp_path, {"align": {"fps": 24}})
+    proc = _pipeline("align", c3d, wav, "--corpus", corpus, "--json")
+    assert proc.returncode == 1 and "stage_parameters.align.fps" in json.loads(proc.stdout)["error"]

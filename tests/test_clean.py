@@ -1,23 +1,47 @@
-"""CLEAN stage: fill methods on known answers, repairs, filtering, head stabilisation, C3D I/O."""
+"""Cleaning (pipeline.mocap.cleaning and the clean stage): fill methods on known answers, repairs,
+filtering, head stabilisation, typed parameters and artifacts, the status codes, C3D I/O and the
+``clean`` command."""
 
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
+import subprocess
+import sys
 import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
+import yaml
 from scipy.spatial.transform import Rotation
 
+from pipeline.artifacts import ArtifactError, CleanTake, RawTake
 from pipeline.engine.item import ItemContext
+from pipeline.errors import ManifestError
 from pipeline.formats.artifacts import load_json, load_npz, save_npz
+from pipeline.mocap import cleaning as cl
 from pipeline.mocap import filtering as _filtering
 from pipeline.mocap import gapfill as _gapfill
 from pipeline.mocap.markerset import HEAD, LABELS
-from stages import clean as cl
+from pipeline.mocap.status import Status
+from stages import clean as clean_stage
 
 RATE = 100.0
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _raw(markers: np.ndarray, valid: np.ndarray, labels=LABELS, rate: float = RATE) -> RawTake:
+    """A RawTake of ``markers`` (NaN where not ``valid``), without audio or analogs."""
+    markers = np.where(np.asarray(valid, bool)[..., None], markers, np.nan)
+    return RawTake(markers=markers, valid=np.asarray(valid, bool), analogs=np.zeros((0, 0)),
+                   audio=np.zeros(0, np.float32), labels=tuple(labels), rate=rate, frames=markers.shape[0])
+
+
+def _clean(markers, valid, labels=LABELS, rate=RATE, *, params=None, head_labels=(), neutral_frame=None):
+    return cl.clean_take(_raw(markers, valid, labels, rate), cl.CleanParams.from_mapping(params),
+                         head_labels=head_labels, neutral_frame=neutral_frame)
 
 
 def _rigid_motion(n: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -149,14 +173,14 @@ def test_long_gap_beyond_max_stays_missing():
     valid[300:450, 20] = False  # 1.5 s > max_gap_s
     valid[600:640, 22] = False  # 0.4 s: PCA
     valid[700:710, 23] = False  # 0.1 s: spline
-    res = cl.clean_take(meas, valid, LABELS, RATE, head_labels=HEAD)
-    assert (res.status[300:450, 20] == cl.MISSING).all()
+    res = _clean(meas, valid, head_labels=HEAD)
+    assert (res.status[300:450, 20] == Status.MISSING).all()
     assert np.isnan(res.markers[300:450, 20]).all() and np.isnan(res.face[300:450, 20]).all()
     assert (res.confidence[300:450, 20] == 0).all()
-    assert (res.status[600:640, 22] == cl.FILLED_PCA).all()
-    assert (res.status[700:710, 23] == cl.FILLED_PCA).all()  # donors first, by default
+    assert (res.status[600:640, 22] == Status.FILLED_PCA).all()
+    assert (res.status[700:710, 23] == Status.FILLED_PCA).all()  # donors first, by default
     assert res.left_missing[0]["label"] == LABELS[20] and "max_gap" in res.left_missing[0]["reason"]
-    rep = cl.report(valid, res)
+    rep = cl.cleaning_report(valid, res)
     assert rep["per_marker"][LABELS[20]]["gap_share_after"] == pytest.approx(150 / 1200)
     assert rep["per_marker"][LABELS[20]]["longest_gap_before_s"] == pytest.approx(1.5)
     assert rep["samples_by_status"]["filled_pca"] == 50
@@ -169,11 +193,11 @@ def test_short_gaps_use_the_spline_when_asked_or_when_donors_lack():
     valid[300:310, 23] = False
     valid[400:440, 24] = False
     for params in ({"short_gap_method": "spline"}, {"min_donors": 40}):
-        res = cl.clean_take(meas, valid, LABELS, RATE, params=params, head_labels=HEAD)
-        assert (res.status[300:310, 23] == cl.FILLED_SPLINE).all()
+        res = _clean(meas, valid, params=params, head_labels=HEAD)
+        assert (res.status[300:310, 23] == Status.FILLED_SPLINE).all()
         assert _rms(res.markers[300:310, 23], truth[300:310, 23]) < 1.0
     # a 0.4 s gap without donors is not bridged by a spline: it stays missing, with the reason
-    assert (res.status[400:440, 24] == cl.MISSING).all()
+    assert (res.status[400:440, 24] == Status.MISSING).all()
     assert "donors" in res.left_missing[0]["reason"]
 
 
@@ -187,9 +211,9 @@ def test_spikes_are_removed_and_refilled():
     found = cl.find_spikes(spiked)
     assert found[frames, markers].all() and found.sum() == 30
     assert not cl.find_spikes(meas).any()
-    res = cl.clean_take(spiked, np.ones(spiked.shape[:2], bool), LABELS, RATE, head_labels=HEAD)
+    res = _clean(spiked, np.ones(spiked.shape[:2], bool), head_labels=HEAD)
     assert res.n_spikes == 30
-    assert (res.status[frames, markers] == cl.REPAIRED_SPIKE).all()
+    assert (res.status[frames, markers] == Status.REPAIRED_SPIKE).all()
     assert np.linalg.norm(res.markers[frames, markers] - truth[frames, markers], axis=1).max() < 1.0
 
 
@@ -202,8 +226,8 @@ def test_swap_is_detected_and_undone():
     assert n == 2
     np.testing.assert_array_equal(fixed, meas)
     assert mask[400:700, [i, j]].all() and mask.sum() == 600
-    res = cl.clean_take(swapped, np.ones(meas.shape[:2], bool), LABELS, RATE, head_labels=HEAD)
-    assert res.n_swaps == 2 and (res.status[400:700, [i, j]] == cl.REPAIRED_SWAP).all()
+    res = _clean(swapped, np.ones(meas.shape[:2], bool), head_labels=HEAD)
+    assert res.n_swaps == 2 and (res.status[400:700, [i, j]] == Status.REPAIRED_SWAP).all()
     assert _rms(res.markers[:, i], truth[:, i]) < 0.1
     assert not cl.fix_swaps(meas)[1].any()
 
@@ -276,9 +300,9 @@ def test_head_stabilisation_recovers_a_known_rigid_motion():
     rng = np.random.default_rng(4)
     shape = rng.normal(size=(37, 3)) * 50
     actor = np.einsum("fij,kj->fki", rot, shape) + trans[:, None]
-    res = cl.clean_take(actor, np.ones((n, 37), bool), LABELS, RATE,
-                        params={"cutoff_hz": 10.0, "head_cutoff_hz": 10.0, "still_cutoff_hz": None},
-                        head_labels=HEAD, neutral_frame=100)
+    res = _clean(actor, np.ones((n, 37), bool),
+                 params={"cutoff_hz": 10.0, "head_cutoff_hz": 10.0, "still_cutoff_hz": None},
+                 head_labels=HEAD, neutral_frame=100)
     assert res.neutral_frame == 100
     # the face is constant in the head frame and equals the neutral frame's actor positions
     # (to 5 um: filtering each marker is linear, so a filtered rotation is not quite rigid;
@@ -299,38 +323,58 @@ def test_auto_neutral_frame_is_still_and_early():
     _, meas, _ = _face(n=600, noise=0.05)
     still = meas.copy()
     still[30:60] = still[30]  # a still stretch near the start
-    res = cl.clean_take(still, np.ones(still.shape[:2], bool), LABELS, RATE, head_labels=HEAD)
+    res = _clean(still, np.ones(still.shape[:2], bool), head_labels=HEAD)
     assert 30 <= res.neutral_frame < 60
 
 
 def test_without_head_labels_face_equals_markers():
     _, meas, _ = _face(n=300, noise=0.05)
-    res = cl.clean_take(meas, np.ones(meas.shape[:2], bool), LABELS, RATE)
+    res = _clean(meas, np.ones(meas.shape[:2], bool))
     np.testing.assert_array_equal(res.face, res.markers)
     np.testing.assert_array_equal(res.head_pose, np.tile(np.eye(4), (300, 1, 1)))
 
 
 def test_params_are_checked():
-    with pytest.raises(ValueError, match="unknown"):
-        cl.CleanParams.from_dict({"max_gap": 1})
-    with pytest.raises(ValueError, match="cutoff_method"):
-        cl.CleanParams.from_dict({"cutoff_method": "eyeball"})
+    with pytest.raises(ManifestError, match="unknown parameter"):
+        cl.CleanParams.from_mapping({"max_gap": 1})
+    with pytest.raises(ManifestError, match="expected one of autocorr, residual"):
+        cl.CleanParams.from_mapping({"cutoff_method": "eyeball"})
+    with pytest.raises(ManifestError, match="max_spline_gap_s <= max_gap_s"):
+        cl.CleanParams.from_mapping({"max_spline_gap_s": 2.0})
+    with pytest.raises(ManifestError, match="0 <= lo < hi"):
+        cl.CleanParams.from_mapping({"still_speed_mm_s": [6.0, 3.0]})
     with pytest.raises(ValueError, match="valid must have shape"):
-        cl.clean_take(np.zeros((5, 2, 3)), np.ones((5, 3), bool), ["A", "B"], RATE)
+        cl.clean_take(dataclasses.replace(_raw(np.zeros((5, 2, 3)), np.ones((5, 2), bool), ["A", "B"]),
+                                          valid=np.ones((5, 3), bool)), cl.CleanParams())
     with pytest.raises(ValueError, match="head_labels"):
-        cl.clean_take(np.zeros((5, 2, 3)), np.ones((5, 2), bool), ["A", "B"], RATE,
-                      head_labels=["X", "Y", "Z"])
+        _clean(np.zeros((5, 2, 3)), np.ones((5, 2), bool), ["A", "B"], head_labels=["X", "Y", "Z"])
 
 
-def test_manifest_parameters_are_the_clean_params():
-    import yaml
+def test_a_typo_in_the_corpus_clean_parameters_names_the_file_and_key():
+    with pytest.raises(ManifestError) as info:
+        cl.CleanParams.from_mapping({"max_gap": 1.0}, file="corpus.yaml", key="stage_parameters.clean")
+    assert info.value.file == "corpus.yaml" and info.value.key_path == "stage_parameters.clean.max_gap"
+    assert "unknown parameter" in info.value.reason and "max_gap_s" in info.value.reason
+    with pytest.raises(ManifestError) as info:
+        cl.CleanParams.from_mapping({"spline_degree": 4}, file="corpus.yaml", key="stage_parameters.clean")
+    assert info.value.key_path == "stage_parameters.clean.spline_degree" and "3, 5" in info.value.reason
 
-    path = Path(__file__).resolve().parents[1] / "manifests" / "stages" / "clean.yaml"
-    manifest = yaml.safe_load(path.read_text())
-    import dataclasses
 
-    assert set(manifest["parameters"]) == {f.name for f in dataclasses.fields(cl.CleanParams)}
-    assert cl.CleanParams.from_dict(manifest["parameters"]) == cl.CleanParams()
+def test_the_defaults_are_those_the_stage_manifest_had():
+    # the parameters: block of manifests/stages/clean.yaml before the defaults moved to CleanParams
+    before = {
+        "max_spline_gap_s": 0.2, "max_gap_s": 1.0, "rigid_max_gap_s": None, "spline_degree": 3,
+        "short_gap_method": "auto", "min_donors": 6, "pca_variance": 0.999, "pca_max_train": 3000,
+        "pca_min_train": 50, "spike_k": 8.0, "spike_min_mm": 2.0, "spike_window": 7, "swap_min_mm": 4.0,
+        "swap_ratio": 0.3, "swap_window": 5, "cutoff_hz": None, "cutoff_method": "autocorr",
+        "cutoff_min_hz": 3.0, "cutoff_max_hz": 20.0, "filter_order": 4, "head_cutoff_hz": 3.0,
+        "still_cutoff_hz": 3.0, "still_speed_mm_s": [3.0, 6.0], "neutral_frame": None,
+        "neutral_search_s": 2.0, "head_labels": None,
+    }
+    assert cl.CleanParams().to_dict() == before
+    assert clean_stage.Params is cl.CleanParams
+    manifest = yaml.safe_load((ROOT / "manifests" / "stages" / "clean.yaml").read_text())
+    assert "parameters" not in manifest
 
 
 # --- I/O -----------------------------------------------------------------------------------------
@@ -356,6 +400,17 @@ def _read_back(path: Path):
     return ez_points, ez_labels, ez_rate, pk_points, pk_labels, pk_rate
 
 
+def _ctx(tmp_path: Path, raw: RawTake, *, params=None, take=None) -> ItemContext:
+    raw_dir = tmp_path / "raw"
+    raw.save(raw_dir)
+    out = tmp_path / "out"
+    out.mkdir(exist_ok=True)
+    return ItemContext(item="clean/T001", stage="clean", partition={"take": "T001"},
+                       params=params if params is not None else cl.CleanParams(), inputs={"raw": raw_dir},
+                       out_dir=out, markerset={"labels": list(LABELS), "head": list(HEAD)},
+                       take=take if take is not None else {"id": "T001"})
+
+
 def test_run_item_writes_the_interface_and_a_c3d_both_readers_agree_on(tmp_path):
     from pipeline.formats import c3d as c3d_io
 
@@ -363,32 +418,96 @@ def test_run_item_writes_the_interface_and_a_c3d_both_readers_agree_on(tmp_path)
     valid = np.ones(meas.shape[:2], bool)
     valid[100:110, 20] = False
     valid[150:350, 21] = False  # 2 s: stays missing
-    raw = tmp_path / "raw"
-    save_npz(raw / "raw.npz", {"labels": list(LABELS), "rate": RATE, "units": "mm"},
-             markers=np.where(valid[..., None], meas, np.nan), valid=valid)
-    out = tmp_path / "out"
-    out.mkdir()
-    ctx = ItemContext(item="clean/T001", stage="clean", partition={"take": "T001"},
-                      params={"cutoff_hz": None}, inputs={"raw": raw}, out_dir=out,
-                      markerset={"labels": list(LABELS), "head": list(HEAD)},
-                      take={"id": "T001", "neutral_frame": 5})
-    summary = cl.run_item(ctx)
+    ctx = _ctx(tmp_path, _raw(meas, valid), take={"id": "T001", "neutral_frame": 5})
+    summary = clean_stage.run_item(ctx)
+    out = ctx.out_dir
     assert summary["frames"] == 400
     arrays, meta = load_npz(out / "clean.npz")
-    assert set(arrays) == {"markers", "face", "head_pose", "status", "confidence"}
+    assert set(arrays) == {"markers", "face", "head_pose", "status", "confidence", "head_rms_mm"}
     assert arrays["status"].dtype == np.uint8 and arrays["confidence"].dtype == np.float32
-    assert arrays["head_pose"].shape == (400, 4, 4)
+    assert arrays["head_pose"].shape == (400, 4, 4) and arrays["head_rms_mm"].shape == (400,)
     assert meta["neutral_frame"] == 5 and meta["head_labels"] == list(HEAD)
     assert meta["labels"] == list(LABELS) and meta["rate"] == RATE and meta["cutoff_hz"] > 0
+    take = CleanTake.load(out)
+    assert take.neutral_frame == 5 and take.head_labels == tuple(HEAD) and len(take.left_missing) == 1
     rep = load_json(out / "report.json")
     assert rep["take"] == "T001" and rep["left_missing_count"] == 1
+    assert rep == {**cl.cleaning_report(valid, take), "take": "T001"}
     ez, ez_labels, ez_rate, pk, pk_labels, pk_rate = _read_back(out / "clean.c3d")
     for points, labels, rate in ((ez, ez_labels, ez_rate), (pk, pk_labels, pk_rate)):
         assert labels == list(LABELS) and rate == RATE
-        np.testing.assert_array_equal(np.isnan(points).any(axis=2), arrays["status"] == 255)
+        np.testing.assert_array_equal(np.isnan(points).any(axis=2), arrays["status"] == Status.MISSING)
         np.testing.assert_allclose(points, arrays["markers"], atol=1e-3, equal_nan=True)
     back = c3d_io.read_c3d(out / "clean.c3d")
     np.testing.assert_array_equal(back.status, arrays["status"])
+
+
+def _every_status_take() -> tuple[np.ndarray, np.ndarray, dict[Status, tuple[slice, int]]]:
+    """A take that gets every status code, and where each one is (frames, marker)."""
+    _, meas, _ = _face(n=1200, noise=0.05)
+    valid = np.ones(meas.shape[:2], bool)
+    where = {
+        Status.MISSING: (slice(300, 450), 20),        # 1.5 s > max_gap_s
+        Status.FILLED_PCA: (slice(600, 640), 22),     # 0.4 s: too long for the spline
+        Status.FILLED_SPLINE: (slice(700, 710), 23),  # 0.1 s, short_gap_method spline
+        Status.FILLED_RIGID: (slice(800, 900), 1),    # a head marker, from the other three
+        Status.REPAIRED_SPIKE: (slice(1000, 1001), 30),
+        Status.REPAIRED_SWAP: (slice(400, 700), 10),  # 10 and 11 trade places
+    }
+    for status in (Status.MISSING, Status.FILLED_PCA, Status.FILLED_SPLINE, Status.FILLED_RIGID):
+        frames, marker = where[status]
+        valid[frames, marker] = False
+    meas[1000, 30] += np.array([6.0, -7.0, 5.0])
+    meas[400:700, [10, 11]] = meas[400:700, [11, 10]]
+    return meas, valid, where
+
+
+def test_every_status_survives_clean_npz_and_the_c3d_provenance(tmp_path):
+    from pipeline.formats import c3d as c3d_io
+
+    meas, valid, where = _every_status_take()
+    ctx = _ctx(tmp_path, _raw(meas, valid), params=cl.CleanParams(short_gap_method="spline"))
+    clean_stage.run_item(ctx)
+    take = CleanTake.load(ctx.out_dir)
+    for status, (frames, marker) in where.items():
+        assert (take.status[frames, marker] == status).all(), status
+    assert {Status(int(v)) for v in np.unique(take.status)} == set(Status)
+    back = c3d_io.read_c3d(ctx.out_dir / "clean.c3d")
+    assert back.status is not None and back.status.dtype == np.uint8
+    np.testing.assert_array_equal(back.status, take.status)
+    # the report counts every code under its name, and nothing else
+    counts = load_json(ctx.out_dir / "report.json")["samples_by_status"]
+    assert counts == {s.label: int((take.status == s).sum()) for s in Status}
+    assert counts["missing"] == 150 and counts["filled_rigid"] == 100 and counts["repaired_swap"] == 600
+
+
+def test_typed_artifacts_refuse_a_wrong_dtype(tmp_path):
+    _, meas, _ = _face(n=50, noise=0.05)
+    valid = np.ones(meas.shape[:2], bool)
+    take = _clean(meas, valid, head_labels=HEAD)
+    path = take.save(tmp_path / "good")
+    assert CleanTake.load(path).status.dtype == np.uint8
+    bad = tmp_path / "bad" / "clean.npz"
+    arrays, meta = load_npz(path)
+    save_npz(bad, meta, **{**arrays, "status": arrays["status"].astype(np.int64)})
+    with pytest.raises(ArtifactError, match=r"clean\.npz.*status has dtype int64, expected uint8") as info:
+        CleanTake.load(bad)
+    assert info.value.file == str(bad)
+    # a raw take whose validity is not boolean: the clean item fails naming the take's C3D and raw.npz
+    raw_dir = tmp_path / "raw"
+    save_npz(raw_dir / "raw.npz", {"labels": list(LABELS), "rate": RATE},
+             markers=meas, valid=valid.astype(np.float64), analogs=np.zeros((0, 0)),
+             audio=np.zeros(0, np.float32))
+    out = tmp_path / "out"
+    out.mkdir()
+    ctx = ItemContext(item="clean/T001", stage="clean", partition={"take": "T001"}, params=cl.CleanParams(),
+                      inputs={"raw": raw_dir}, out_dir=out, markerset={"head": list(HEAD)},
+                      take={"id": "T001", "c3d": "/data/T001.c3d"})
+    from pipeline.errors import InputError
+
+    with pytest.raises(InputError, match=r"raw\.npz.*valid has dtype float64, expected bool") as err:
+        clean_stage.run_item(ctx)
+    assert err.value.file == "/data/T001.c3d"
 
 
 def test_run_item_errors_name_the_take_s_c3d_and_raw_npz(tmp_path):
@@ -401,18 +520,17 @@ def test_run_item_errors_name_the_take_s_c3d_and_raw_npz(tmp_path):
     out = tmp_path / "out"
     out.mkdir()
     ctx = ItemContext(item="clean/T001", stage="clean", partition={"take": "T001"},
-                      params={}, inputs={"raw": raw}, out_dir=out,
+                      params=cl.CleanParams(), inputs={"raw": raw}, out_dir=out,
                       markerset={"labels": list(LABELS), "head": list(HEAD)},
                       take={"id": "T001", "c3d": str(c3d)})
     with pytest.raises(InputError, match=r"raw\.npz") as info:
-        cl.run_item(ctx)
+        clean_stage.run_item(ctx)
     assert info.value.file == str(c3d) and info.value.take == "T001"
     # a take the cleaner cannot use (neutral frame past the end): a StageError on the same file
     _, meas, _ = _face(n=50, noise=0.05)
-    save_npz(raw / "raw.npz", {"labels": list(LABELS), "rate": RATE, "units": "mm"},
-             markers=meas, valid=np.ones(meas.shape[:2], bool))
+    _raw(meas, np.ones(meas.shape[:2], bool)).save(raw)
     with pytest.raises(StageError, match=r"raw\.npz: neutral_frame") as info:
-        cl.run_item(dataclasses.replace(ctx, take={**ctx.take, "neutral_frame": 99}))
+        clean_stage.run_item(dataclasses.replace(ctx, take={**ctx.take, "neutral_frame": 99}))
     assert info.value.file == str(c3d)
     assert list(out.iterdir()) == []
 
@@ -433,3 +551,71 @@ def test_clean_file_on_a_real_c3d(tmp_path):
     ez, ez_labels, ez_rate, pk, pk_labels, pk_rate = _read_back(tmp_path / "clean.c3d")
     assert ez_rate == pk_rate == rep["rate"] and ez_labels == pk_labels
     np.testing.assert_allclose(ez, pk, atol=1e-3, equal_nan=True)
+
+
+# --- the clean command ---------------------------------------------------------------------------
+
+
+def _corpus(tmp_path: Path, stage_parameters: dict, *, head: list[str] | None = None) -> Path:
+    """A small corpus manifest (its take files need not exist for the single-item commands)."""
+    doc = {
+        "corpus": "cli",
+        "sentences": [{"id": "S0001", "text": "saya suka baju"}],
+        "takes": [{"id": "T001", "c3d": "T001.c3d", "wav": "T001.wav", "sentences": ["S0001"]}],
+        "markerset": {"labels": list(LABELS), "head": list(HEAD if head is None else head)},
+        "characters": ["serpent"],
+        "stage_parameters": stage_parameters,
+    }
+    path = tmp_path / "corpus.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def _pipeline(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "pipeline", *map(str, args)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=300, env={**os.environ, "PYTHONPATH": str(ROOT)})
+
+
+def test_clean_command_uses_the_corpus_parameters_and_head_labels(tmp_path):
+    from pipeline.formats.c3d import write_c3d
+
+    _, meas, _ = _face(n=300, noise=0.05)
+    src = tmp_path / "take.c3d"
+    write_c3d(src, meas, list(LABELS), RATE)
+    corpus = _corpus(tmp_path, {"clean": {"cutoff_hz": 7.0, "max_gap_s": 0.5}}, head=list(HEAD[:3]))
+
+    plain = _pipeline("clean", src, tmp_path / "a.c3d", "--json")
+    assert plain.returncode == 0, plain.stderr
+    rep = json.loads(plain.stdout)
+    assert rep["head_labels"] == [] and rep["cutoff_hz"] != 7.0      # defaults: chosen from the data
+
+    used = _pipeline("clean", src, tmp_path / "b.c3d", "--corpus", corpus, "--json")
+    assert used.returncode == 0, used.stderr
+    rep = json.loads(used.stdout)
+    assert rep["cutoff_hz"] == 7.0 and rep["head_labels"] == list(HEAD[:3])
+    assert (tmp_path / "b.c3d").is_file()
+
+    given = _pipeline("clean", src, tmp_path / "c.c3d", "--corpus", corpus, "--head-labels", ",".join(HEAD),
+                      "--json")
+    assert given.returncode == 0, given.stderr
+    assert json.loads(given.stdout)["head_labels"] == list(HEAD)    # --head-labels wins
+
+    text = _pipeline("clean", src, tmp_path / "d.c3d", "--corpus", corpus)
+    assert text.returncode == 0, text.stderr
+    assert '"cutoff_hz": 7.0' in text.stdout
+
+
+def test_clean_command_with_a_bad_corpus_fails_naming_file_and_key(tmp_path):
+    from pipeline.formats.c3d import write_c3d
+
+    _, meas, _ = _face(n=100, noise=0.05)
+    src = tmp_path / "take.c3d"
+    write_c3d(src, meas, list(LABELS), RATE)
+    corpus = _corpus(tmp_path, {"clean": {"max_gap": 0.5}})
+    proc = _pipeline("clean", src, tmp_path / "out.c3d", "--corpus", corpus, "--json")
+    assert proc.returncode == 1
+    error = json.loads(proc.stdout)
+    assert "stage_parameters.clean.max_gap" in error["error"] and "unknown parameter" in error["error"]
+    assert error["file"] == str(corpus) and not (tmp_path / "out.c3d").exists()
+    missing = _pipeline("clean", src, tmp_path / "out.c3d", "--corpus", tmp_path / "nope.yaml", "--json")
+    assert missing.returncode == 1 and "nope.yaml" in json.loads(missing.stdout)["error"]

@@ -1,4 +1,5 @@
-"""stages.ingest and pipeline.cli.inspect: marker matching, raw.npz as INTERFACES.md says, errors."""
+"""Ingest (pipeline.mocap.matching and the ingest stage) and pipeline.cli.inspect: marker matching,
+raw.npz as the README's "How the stages meet" says, typed parameters and artifact, errors."""
 
 from __future__ import annotations
 
@@ -7,14 +8,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pipeline.artifacts import ArtifactError, RawTake
 from pipeline.cli.inspect import format_inspection, inspect_path
 from pipeline.engine.item import ItemContext
-from pipeline.errors import InputError
-from pipeline.formats.artifacts import load_npz
+from pipeline.errors import InputError, ManifestError
+from pipeline.formats.artifacts import load_npz, save_npz
 from pipeline.formats.c3d import read_c3d, write_c3d
 from pipeline.formats.wav import read_wav, write_wav
-from pipeline.mocap.markerset import LABELS
-from stages.ingest import RawTake, ingest_take, run_item
+from pipeline.mocap.markerset import LABELS, normalise_label
+from pipeline.mocap.matching import IngestParams, capture_take, ingest_take, match_markers
+from stages import ingest as ingest_stage
+from stages.ingest import run_item
 
 RATE = 100.0
 AUDIO_RATE = 16000
@@ -101,7 +105,7 @@ def _ctx(tmp_path: Path, c3d: Path, wav: Path, **params) -> ItemContext:
         item="ingest/T001",
         stage="ingest",
         partition={"take": "T001"},
-        params={"allow_extra_markers": False, "label_map": {}, "isolate": True, **params},
+        params=IngestParams(**params),
         inputs={"c3d": c3d, "wav": wav},
         out_dir=out,
         markerset={"labels": list(LABELS)},
@@ -130,6 +134,58 @@ def test_run_item_writes_raw_npz_as_the_interfaces_say(tmp_path, isolate):
     assert summary["duration_s"] == pytest.approx(0.5)
     assert summary["audio_duration_s"] == pytest.approx(0.5)
     assert summary["gap_share"] == pytest.approx(4 / (50 * 37))
+    raw = RawTake.load(tmp_path / "out")
+    assert raw.labels == tuple(LABELS) and raw.c3d == str(c3d) and raw.wav == str(wav)
+    np.testing.assert_array_equal(raw.valid, arrays["valid"])
+
+
+def test_raw_take_refuses_a_wrong_dtype_or_a_missing_array(tmp_path):
+    c3d, wav, _ = _files(tmp_path, list(LABELS))
+    run_item(_ctx(tmp_path, c3d, wav, isolate=False))
+    arrays, meta = load_npz(tmp_path / "out" / "raw.npz")
+    bad = tmp_path / "bad" / "raw.npz"
+    save_npz(bad, meta, **{**arrays, "audio": arrays["audio"].astype(np.float64)})
+    with pytest.raises(ArtifactError, match=r"raw\.npz.*audio has dtype float64, expected float32") as info:
+        RawTake.load(bad)
+    assert info.value.file == str(bad)
+    save_npz(bad, meta, **{k: v for k, v in arrays.items() if k != "valid"})
+    with pytest.raises(ArtifactError, match="array 'valid' missing"):
+        RawTake.load(bad)
+    save_npz(bad, meta, **{**arrays, "valid": arrays["valid"][:10]})
+    with pytest.raises(ArtifactError, match="valid axis 0 is 10, but markers says F = 50"):
+        RawTake.load(bad)
+
+
+def test_ingest_params_are_typed_and_a_typo_names_the_key():
+    assert ingest_stage.Params is IngestParams
+    assert IngestParams().to_dict() == {"allow_extra_markers": False, "label_map": {}, "isolate": True,
+                                        "timeout_s": 120.0}
+    p = IngestParams.from_mapping({"label_map": {"Nose": "NOSE_TIP"}, "timeout_s": 30})
+    assert p.label_map == {"Nose": "NOSE_TIP"} and p.timeout_s == 30.0
+    with pytest.raises(ManifestError) as info:
+        IngestParams.from_mapping({"isolated": False}, file="corpus.yaml", key="stage_parameters.ingest")
+    assert info.value.key_path == "stage_parameters.ingest.isolated"
+    with pytest.raises(ManifestError, match=r"expected a value > 0\.0"):
+        IngestParams.from_mapping({"timeout_s": 0})
+
+
+def test_match_markers_and_the_label_rule():
+    assert normalise_label(" actor01:Lip  Up Mid ") == "LIP_UP_MID"
+    match = match_markers(["s:b", "A", "wand"], ["A", "B"], allow_extra_markers=True)
+    assert match.order.tolist() == [1, 0] and match.extra == ("wand",)
+    with pytest.raises(InputError, match=r"missing markers \[C\]") as info:
+        match_markers(["A", "B"], ["A", "C"], source="x.c3d", take="T9")
+    assert info.value.file == "x.c3d" and info.value.take == "T9"
+
+
+def test_capture_take_keeps_the_file_s_own_labels(tmp_path):
+    c3d, wav, markers = _files(tmp_path, ["s:A", "B", "C"])
+    raw = capture_take(read_c3d(c3d), read_wav(wav), c3d_file=c3d, wav_file=wav)
+    assert raw.labels == ("A", "B", "C") and raw.file_labels == ("s:A", "B", "C")
+    np.testing.assert_allclose(raw.markers, markers, atol=1e-3, equal_nan=True)
+    assert raw.audio_rate == AUDIO_RATE and raw.frames == 50
+    silent = capture_take(read_c3d(c3d))
+    assert silent.audio.shape == (0,) and silent.audio_rate == 0
 
 
 def test_run_item_errors_name_the_take_and_the_file(tmp_path):

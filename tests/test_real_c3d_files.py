@@ -20,6 +20,7 @@ from pipeline.formats import c3d as c3d_io
 from pipeline.formats.c3d import normalise_label, read_c3d_isolated
 from pipeline.formats.wav import write_wav
 from pipeline.mocap.markerset import LABELS
+from pipeline.mocap.matching import IngestParams
 from stages import ingest
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "c3d"
@@ -229,7 +230,7 @@ def test_ingest_of_every_real_file_fails_typed_and_named(tmp_path, loaded, name)
         item="ingest/T001",
         stage="ingest",
         partition={"take": "T001"},
-        params={"allow_extra_markers": False, "label_map": {}, "isolate": True},
+        params=IngestParams(isolate=True),
         inputs={"c3d": path, "wav": wav},
         out_dir=out,
         markerset={"labels": list(LABELS)},
