@@ -26,6 +26,7 @@ from pipeline.formats.wav import read_wav
 from pipeline.mocap import alignment as al
 from pipeline.mocap import resample, segmentation, sync
 from pipeline.mocap.markerset import HEAD, LABELS
+from pipeline.mocap.status import Status
 from pipeline.synthetic import speech
 from stages import align as align_stage
 
@@ -84,7 +85,7 @@ def synth_take(*, n_sentences: int = 2, offset_ms: float = 0.0, drift_ppm: float
     return {"face": face, "labels": LABELS, "rate": rate, "audio": audio,
             "audio_rate": audio_rate, "bounds": np.asarray(bounds), "offset_ms": offset_ms,
             "drift_ppm": drift_ppm, "head_pose": np.tile(np.eye(4), (n_frames, 1, 1)),
-            "status": np.zeros((n_frames, len(LABELS)), np.uint8)}
+            "status": np.full((n_frames, len(LABELS)), Status.MEASURED, np.uint8)}
 
 
 def _clean_take(take: dict, *, neutral_frame: int = 0) -> CleanTake:
@@ -585,7 +586,7 @@ def _generated(texts, offset_ms, seed=3):
             "audio": take["audio"].astype(np.float32) / 32767.0, "audio_rate": 16000,
             "bounds": np.asarray(take["sentence_bounds"]), "offset_ms": offset_ms,
             "head_pose": np.tile(np.eye(4), (n, 1, 1)),
-            "status": np.zeros(face.shape[:2], np.uint8), "phonemes": phon}
+            "status": np.full(face.shape[:2], Status.MEASURED, np.uint8), "phonemes": phon}
 
 
 def test_sentence_bounds_include_silent_stop_closure_and_final_glottal_stop():

@@ -619,3 +619,7 @@ def test_clean_command_with_a_bad_corpus_fails_naming_file_and_key(tmp_path):
     assert error["file"] == str(corpus) and not (tmp_path / "out.c3d").exists()
     missing = _pipeline("clean", src, tmp_path / "out.c3d", "--corpus", tmp_path / "nope.yaml", "--json")
     assert missing.returncode == 1 and "nope.yaml" in json.loads(missing.stdout)["error"]
+    typo = _pipeline("clean", src, tmp_path / "out.c3d", "--params", '{"max_gap": 1}', "--json")
+    assert typo.returncode == 1 and "--params at clean.max_gap" in json.loads(typo.stdout)["error"]
+    garbled = _pipeline("clean", src, tmp_path / "out.c3d", "--params", "{max_gap", "--json")
+    assert garbled.returncode == 1 and "error" in json.loads(garbled.stdout)

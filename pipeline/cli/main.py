@@ -164,22 +164,30 @@ def _cmd_inspect(args: argparse.Namespace, argv: list[str]) -> int:
     return _single(args, lambda: insp.inspect_path(args.path), fmt)
 
 
+def _json_object(text: str | None) -> dict[str, Any] | None:
+    """``--params`` of the single-item commands: a JSON object (a bad one is the command's error)."""
+    if not text:
+        return None
+    value = json.loads(text)
+    if not isinstance(value, dict):
+        raise ValueError(f"--params: expected a JSON object, got {text!r}")
+    return value
+
+
 def _cmd_clean(args: argparse.Namespace, argv: list[str]) -> int:
     from pipeline.cli import clean as clean_cli
 
-    params = json.loads(args.params) if args.params else None
     head = _split(args.head_labels)
-    return _single(args, lambda: clean_cli.clean_file(args.input, args.output, params, head_labels=head,
-                                                      corpus=args.corpus),
+    return _single(args, lambda: clean_cli.clean_file(args.input, args.output, _json_object(args.params),
+                                                      head_labels=head, corpus=args.corpus),
                    getattr(clean_cli, "format_report", _pretty))
 
 
 def _cmd_align(args: argparse.Namespace, argv: list[str]) -> int:
     from pipeline.cli import align as align_cli
 
-    params = json.loads(args.params) if args.params else None
-    return _single(args, lambda: align_cli.align_files(args.c3d, args.wav, params, sentences=_split(args.sentences),
-                                                       corpus=args.corpus),
+    return _single(args, lambda: align_cli.align_files(args.c3d, args.wav, _json_object(args.params),
+                                                       sentences=_split(args.sentences), corpus=args.corpus),
                    getattr(align_cli, "format_alignment", _pretty))
 
 
