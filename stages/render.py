@@ -35,11 +35,11 @@ from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError, StageError
 from pipeline.formats import exr as exr_io
 from pipeline.formats.image import write_jpeg, write_png
+from pipeline.mocap.resample import resample_linear
 from pipeline.params import StageParams, param
 from pipeline.rendering import gl as gl_render
 from pipeline.rendering.camera import rig_camera
 from pipeline.rendering.frames import character_id, frame_attributes, render_frames
-from pipeline.rendering.posing import resample_motion
 from pipeline.rendering.sheets import SheetBuilder
 
 __all__ = ["Params", "RenderParams", "run_item"]
@@ -76,7 +76,7 @@ def _motion(ret: Retargeted, params: RenderParams, path: Path,
     fps = float(params.fps or source_fps)
     head_pose = ret.head_pose if params.head_motion else None
     try:
-        displacements, head_pose = resample_motion(ret.displacements, head_pose, source_fps=source_fps, fps=fps)
+        displacements, head_pose = resample_linear(ret.displacements, head_pose, source_fps=source_fps, fps=fps)
     except ValueError as exc:
         raise InputError(path, str(exc), take=take) from exc
     return displacements, head_pose, fps

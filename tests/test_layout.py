@@ -22,14 +22,18 @@ FORMAT_LIBRARIES = frozenset({"soundfile", "trimesh", "pxr", "PIL", "OpenEXR", "
 # (module file, imported top-level name or stage module) still allowed, until its owner's
 # branch is merged
 ALLOWED: frozenset[tuple[str, str]] = frozenset({
-    ("stages/align.py", "soundfile"),
-    ("pipeline/synthetic/corpus.py", "soundfile"),
 })
 
 # domain packages: numpy, scipy, the standard library and these parts of the pipeline only
-DOMAIN_PACKAGES = {"pipeline/characters": frozenset({"manifest.py"})}   # package -> I/O modules in it
+DOMAIN_PACKAGES = {   # package -> the modules in it that do I/O (reading manifests, GL)
+    "pipeline/characters": frozenset({"manifest.py"}),
+    "pipeline/mocap": frozenset(),
+    "pipeline/statistics": frozenset(),
+    "pipeline/qa": frozenset(),
+    "pipeline/rendering": frozenset({"gl.py"}),
+}
 DOMAIN_IMPORTS = ("pipeline.errors", "pipeline.params", "pipeline.artifacts", "pipeline.characters",
-                  "pipeline.mocap")
+                  "pipeline.mocap", "pipeline.statistics", "pipeline.qa", "pipeline.rendering")
 
 
 def _imports(path: Path) -> Iterator[tuple[int, str]]:

@@ -21,6 +21,7 @@ from pipeline.engine.item import ItemContext
 from pipeline.errors import ManifestError
 from pipeline.formats import exr as exr_io
 from pipeline.formats import image as image_io
+from pipeline.mocap.resample import resample_linear
 from pipeline.rendering import camera as camera_mod
 from pipeline.rendering import frames as frames_mod
 from pipeline.rendering import gl as gl_render
@@ -185,17 +186,17 @@ def test_posed_vertices_apply_deformation_then_head_pose():
     np.testing.assert_allclose(posing.posed_vertices(v, w, d), deformed, atol=1e-5)
 
 
-def test_resample_motion():
+def test_resample_linear():
     d = np.arange(11, dtype=np.float64)[:, None, None] * np.ones((1, 2, 3))
-    same, none = posing.resample_motion(d, None, source_fps=25, fps=25)
+    same, none = resample_linear(d, None, source_fps=25, fps=25)
     np.testing.assert_array_equal(same, d)
     assert none is None
-    half, _ = posing.resample_motion(d, None, source_fps=50, fps=25)
+    half, _ = resample_linear(d, None, source_fps=50, fps=25)
     np.testing.assert_allclose(half[:, 0, 0], np.arange(0, 11, 2))
     h = np.tile(np.eye(4), (2, 1, 1))
     h[1, :3, :3] = [[0, -1, 0], [1, 0, 0], [0, 0, 1]]       # 90 degrees about z
     h[1, :3, 3] = [2, 0, 0]
-    d2, h2 = posing.resample_motion(d[:2], h, source_fps=1, fps=2)
+    d2, h2 = resample_linear(d[:2], h, source_fps=1, fps=2)
     assert len(d2) == 3 and h2 is not None
     c = np.cos(np.radians(45))
     np.testing.assert_allclose(h2[1, :3, :3], [[c, -c, 0], [c, c, 0], [0, 0, 1]], atol=1e-12)
