@@ -6,6 +6,8 @@ planner runs before anything runs (type from the annotation, range, choices). A 
 override what the class declares: the corpus's ``stage_parameters.<stage>`` and a character's
 ``parameters.<stage>``. A field declared ``corpus="fps"`` takes the corpus manifest's
 ``output.fps`` when the corpus sets it (an explicit ``stage_parameters`` value still wins).
+:meth:`StageParams.from_layers` applies such layers in order (class default < corpus ``output`` <
+corpus ``stage_parameters`` < character ``parameters``) and says which layer set each value.
 
 Examples
 --------
@@ -34,7 +36,7 @@ from typing import Any, TypeVar
 
 from pipeline.errors import ManifestError
 
-__all__ = ["StageParams", "describe", "param"]
+__all__ = ["Layer", "StageParams", "describe", "param"]
 
 P = TypeVar("P", bound="StageParams")
 _MISSING = dataclasses.MISSING
@@ -71,6 +73,27 @@ def _copy(value: Any) -> Any:
 
 
 @dataclasses.dataclass(frozen=True)
+class Layer:
+    """One source of parameter values: the mapping at ``key`` in ``file``.
+
+    ``label`` is how ``plan`` names it (``corpus output.fps``); ``keys`` gives a parameter its own
+    key path where it is not ``<key>.<name>`` (the corpus ``output`` layer: ``fps -> output.fps``).
+    """
+
+    file: str | Path
+    key: str
+    values: Mapping[str, Any]
+    label: str = ""
+    keys: Mapping[str, str] | None = None
+
+    def key_of(self, name: str) -> str:
+        """The key path of parameter ``name`` in this layer's file."""
+        if self.keys is not None and name in self.keys:
+            return self.keys[name]
+        return f"{self.key}.{name}"
+
+
+@dataclasses.dataclass(frozen=True)
 class StageParams:
     """Base of every stage's ``Params``; subclasses are frozen dataclasses of :func:`param` fields."""
 
@@ -94,6 +117,34 @@ class StageParams:
         except ValueError as exc:
             raise ManifestError(file, key, str(exc)) from None
         return out
+
+    @classmethod
+    def from_layers(cls: type[P], layers: list[Layer]) -> tuple[P, dict[str, Layer]]:
+        """Defaults overridden by each layer in turn, every value checked where it is written.
+
+        Returns the parameters and, per parameter a layer set, that layer (the last one wins).
+        A ManifestError names the file and key path of the offending value; a cross-field
+        :meth:`check` failure names the last layer that set any value.
+        """
+        fields = {f.name: f for f in dataclasses.fields(cls)}
+        hints = _hints(cls)  # type: ignore[arg-type]
+        merged: dict[str, Any] = {}
+        origin: dict[str, Layer] = {}
+        for layer in layers:
+            for name, value in (layer.values or {}).items():
+                key = layer.key_of(name)
+                if name not in fields:
+                    raise ManifestError(layer.file, key, f"unknown parameter (known: {', '.join(fields)})")
+                merged[name] = _check(value, hints[name], fields[name], file=layer.file, key=key)
+                origin[name] = layer
+        try:
+            out = cls(**merged)
+            out.check()
+        except ValueError as exc:
+            last = next((la for la in reversed(layers) if la.values), None)
+            raise ManifestError(last.file if last else "<defaults>", last.key if last else cls.__qualname__,
+                                str(exc)) from None
+        return out, origin
 
     def check(self) -> None:
         """Checks across fields; raise ValueError naming the fields."""

@@ -103,7 +103,8 @@ def test_changed_source_invalidates_only_its_take(corpus: Path) -> None:
     c3d.write_text("motion of T002, edited")
     reasons = plan_reasons(corpus)
     assert reasons["ingest/T002"] == "input changed (c3d)"
-    assert reasons["retarget/alpha/S0003"] == "input changed (clip)"
+    # keyed on what ingest/T002 makes, which only its run can tell
+    assert reasons["retarget/alpha/S0003"] == "runs if ingest/T002 changes"
     assert reasons["ingest/T001"] == "cached"
     assert reasons["retarget/alpha/S0001"] == "cached"
     assert run(corpus) == 0
@@ -119,15 +120,21 @@ def test_same_content_new_mtime_stays_cached(corpus: Path) -> None:
     assert plan_reasons(corpus)["ingest/T001"] == "cached"
 
 
+def set_corpus(corpus: Path, **changes) -> None:
+    """Rewrite the corpus manifest with top-level keys replaced (``stage_parameters={...}``)."""
+    doc = yaml.safe_load(corpus.read_text())
+    doc.update(changes)
+    corpus.write_text(yaml.safe_dump(doc, sort_keys=False))
+
+
 def test_parameter_and_version_changes(corpus: Path, stages: Path) -> None:
     assert run(corpus, stages) == 0
-    manifest = stages / "retarget.yaml"
-    doc = yaml.safe_load(manifest.read_text())
-    doc["parameters"]["gain"] = 3
-    manifest.write_text(yaml.safe_dump(doc))
+    set_corpus(corpus, stage_parameters={"retarget": {"gain": 3}})
     reasons = plan_reasons(corpus, stages)
     assert reasons["retarget/alpha/S0001"] == "parameter changed (gain)"
     assert reasons["ingest/T001"] == "cached" and reasons["rig/alpha"] == "cached"
+    manifest = stages / "retarget.yaml"
+    doc = yaml.safe_load(manifest.read_text())
     doc["version"] = 2
     manifest.write_text(yaml.safe_dump(doc))
     assert plan_reasons(corpus, stages)["retarget/beta/S0002"] == "version changed (1 -> 2)"
@@ -138,7 +145,7 @@ def test_changing_one_character_invalidates_only_that_character(corpus: Path) ->
     (corpus.parent / "chars" / "beta.mesh").write_text("a new beta mesh")
     reasons = plan_reasons(corpus)
     assert reasons["rig/beta"] == "input changed (mesh)"
-    assert all(r != "cached" for i, r in reasons.items() if "/beta" in i)
+    assert all(r == "runs if rig/beta changes" for i, r in reasons.items() if i.startswith("retarget/beta/"))
     assert all(r == "cached" for i, r in reasons.items() if "/alpha" in i or i.startswith("ingest/"))
 
 
@@ -243,11 +250,14 @@ def test_an_all_input_whose_every_item_failed_is_upstream_failed(tmp_path: Path)
     assert "retarget/alpha/S0001" in final["qa/corpus"]["upstream"]
 
 
-def test_items_carry_the_digests_of_the_sources_behind_them(corpus: Path) -> None:
-    """Stages get the planner's content digests (no stage re-reads source files to hash them)."""
+def test_items_carry_the_digests_of_the_sources_behind_them(corpus: Path, stages: Path) -> None:
+    """Stages that declare ``source_digests`` get the planner's content digests (no stage re-reads
+    source files to hash them)."""
     from pipeline.engine.state import sha256_file
 
-    plan, _ = plan_corpus(options(corpus))
+    manifest = stages / "retarget.yaml"
+    manifest.write_text(manifest.read_text() + "reads: [source_digests]\n")
+    plan, _ = plan_corpus(options(corpus, stages))
     digests = plan.items["retarget/beta/S0003"].context["source_digests"]
     tmp = corpus.parent
     assert digests == {
@@ -257,6 +267,7 @@ def test_items_carry_the_digests_of_the_sources_behind_them(corpus: Path) -> Non
         "character.mesh": sha256_file(tmp / "chars" / "beta.mesh"),
     }
     assert "source_digests" not in plan.items["qa/corpus"].context
+    assert plan.items["ingest/T001"].context["source_digests"] == {}      # ingest does not declare it
 
 
 REPORT_STAGE = """\

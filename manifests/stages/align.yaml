@@ -42,3 +42,5 @@ parameters:
 outputs: [alignment.json, "*.npz", "*.wav"]
 publish:
   alignment.json: "takes/{take}.alignment.json"
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: [take.wav, take.sentences, take.ranges, take.offset_ms]

@@ -38,3 +38,5 @@ outputs: [clean.npz, clean.c3d, report.json]
 publish:
   clean.c3d: "takes/{take}.clean.c3d"
   report.json: "takes/{take}.clean.json"
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: [take.c3d, take.neutral_frame, markerset.head]

@@ -16,3 +16,5 @@ publish:
   "site/*.html": "qa/"
   "site/data/*.js": "qa/data/"
   "site/assets/*": "qa/assets/"
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: [corpus.run_id, corpus.started_at, corpus.corpus, corpus.characters, corpus.sentences, corpus.takes, corpus.output_dir]

@@ -12,3 +12,5 @@ parameters:
   isolate: true                # read the C3D in a child process: an ezc3d crash fails this take only
   timeout_s: 120               # the child process is given up after this long
 outputs: [raw.npz]
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: [markerset.labels]

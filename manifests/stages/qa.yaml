@@ -20,3 +20,5 @@ outputs: [flags.json, summary.json]
 publish:
   flags.json: "qa/flags.json"
   summary.json: "qa/summary.json"
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: [corpus.run_id, corpus.started_at, corpus.command, corpus.code_version, corpus.manifest_digest, corpus.manifest, corpus.output_dir]

@@ -25,3 +25,5 @@ publish:
   "frames/*.exr": "{character}/renders/{sentence}/"
   contact.png: "{character}/renders/{sentence}.contact.png"
   preview.jpg: "{character}/renders/{sentence}.preview.jpg"
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: [sentence.text]

@@ -12,3 +12,5 @@ parameters:
   polynomial: true      # add the linear term: reproduces affine maps (and the identity) exactly
   max_condition: 1.0e+12  # condition number above which the map is flagged ill_conditioned
 outputs: [retarget.npz]
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: []

@@ -11,3 +11,5 @@ parameters:
   falloff: shepard      # shepard | linear | nearest (nearest = the clustering paper's hard clusters)
   lip_seam: true        # upper-lip vertices never follow lower-side feature points, and back
 outputs: [rig.npz]
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: []

@@ -13,3 +13,5 @@ parameters: {}
 outputs: [page.html]
 publish:
   page.html: "qa/takes/{character}_{sentence}.html"
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: [sentence.text]

@@ -16,3 +16,5 @@ publish:
   anim.usda: "{character}/usd/sentences/{sentence}.anim.usda"
   stage.usda: "{character}/usd/sentences/{sentence}.usda"
   audio.wav: "{character}/usd/sentences/{sentence}.wav"
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: [sentence.text]

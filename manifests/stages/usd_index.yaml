@@ -10,3 +10,5 @@ parameters:
 outputs: [index.usda]
 publish:
   index.usda: "{character}/usd/index.usda"
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: []

@@ -1,10 +1,10 @@
 """Command line: ``python -m pipeline <command>``.
 
 Corpus commands (``run``, ``plan``, ``validate``, ``nightly``) take the selectors CHARACTER,
-SENTENCES, STAGE, ITEMS and FORCE as options. Single-item commands (``inspect``, ``clean``,
-``align``, ``stats``, ``mos``, ``character check``, ``character init``) print a human report, or
-one JSON object with ``--json``; on failure they print the cause (``{"error": ...}`` with
-``--json``) and exit non-zero.
+SENTENCES, STAGE, ITEMS and FORCE as options; ``params`` lists every stage's parameters.
+Single-item commands (``inspect``, ``clean``, ``align``, ``stats``, ``mos``, ``character check``,
+``character init``) print a human report, or one JSON object with ``--json``; on failure they
+print the cause (``{"error": ...}`` with ``--json``) and exit non-zero.
 """
 
 from __future__ import annotations
@@ -82,45 +82,86 @@ def _cmd_plan(args: argparse.Namespace, argv: list[str]) -> int:
     from pipeline.engine.runner import plan_corpus
 
     plan, _corpus = plan_corpus(_options(args, argv))
-    rows = [{"item": i.item, "state": "cached" if i.cached else "to-run", "reason": i.reason or "cached", "key": i.key}
-            for i in plan.items.values()]
+    rows: list[dict[str, Any]] = [
+        {"item": i.item, "state": "cached" if i.cached else "to-run", "reason": i.reason or "cached",
+         "key": i.key or None, "waits_on": i.waits_on} for i in plan.items.values()]
     if args.json:
-        print(json.dumps({"items": rows, "notes": plan.notes}, indent=1))
+        print(json.dumps({"items": rows, "notes": plan.notes, "parameters": plan.parameters}, indent=1))
         return 0
     for note in plan.notes:
         print(f"note: {note}")
+    if plan.parameters:
+        print(f"parameters: {', '.join(plan.parameters)}")
     width = max((len(r["item"]) for r in rows), default=10)
     for r in rows:
         print(f"{r['item']:<{width}}  {r['state']:<7}  {'' if r['state'] == 'cached' else r['reason']}")
     to_run = sum(r["state"] == "to-run" for r in rows)
-    print(f"{len(rows)} items: {len(rows) - to_run} cached, {to_run} to run")
+    waiting = sum(bool(r["waits_on"]) for r in rows)
+    print(f"{len(rows)} items: {len(rows) - to_run} cached, {to_run} to run"
+          + (f" ({waiting} only if their upstream output changes)" if waiting else ""))
     return 0
 
 
 def _cmd_validate(args: argparse.Namespace, argv: list[str]) -> int:
-    from pipeline.engine.manifests import load_corpus, load_stages
-    from pipeline.engine.planner import _load_character
-    from pipeline.engine.runner import ensure_sample
+    """Every manifest against its schema, every stage's parameters for every character, and the
+    take files (unless the corpus's sample takes are still to be generated at the first run)."""
+    from pipeline.engine.manifests import check_take_files, load_corpus, load_stages, sample_pending
+    from pipeline.engine.planner import load_character_manifest
+    from pipeline.engine.settings import check_parameters
 
-    ensure_sample(args.corpus.resolve())
-    corpus = load_corpus(args.corpus, check_files=True)
+    corpus = load_corpus(args.corpus, check_files=False)
     stages = load_stages(args.stages_dir)
-    problems = []
+    notes = []
+    if sample_pending(corpus):
+        notes.append(f"the sample takes are generated into {corpus.sample['dir'] if corpus.sample else ''} "
+                     "at the first run: their files are not checked")
+    else:
+        check_take_files(corpus)
+    problems: list[str] = []
+    characters = {}
     for name, path in corpus.characters.items():
-        _doc, error = _load_character(name, path)
+        doc, error = load_character_manifest(name, path)
         if error is not None:
             problems.append(error["message"])
+        else:
+            characters[name] = doc
+    problems.extend(str(exc) for exc in check_parameters(corpus, stages, characters))
     result = {"corpus": str(corpus.file), "sentences": len(corpus.sentences), "takes": len(corpus.takes),
-              "characters": list(corpus.characters), "stages": list(stages), "errors": problems}
+              "characters": list(corpus.characters), "stages": list(stages), "errors": problems, "notes": notes}
     if args.json:
         print(json.dumps(result, indent=1))
     else:
         print(f"{corpus.file}: {len(corpus.sentences)} sentences, {len(corpus.takes)} takes, "
               f"characters {', '.join(corpus.characters)}; {len(stages)} stages: {', '.join(stages)}")
+        for note in notes:
+            print(f"note: {note}")
         for p in problems:
             print(f"error: {p}")
         print("all manifests valid" if not problems else f"{len(problems)} manifest error(s)")
     return 1 if problems else 0
+
+
+def _cmd_params(args: argparse.Namespace, argv: list[str]) -> int:
+    """Every stage's parameters: name, type, default, limits, the corpus key that overrides it, help."""
+    from pipeline.engine.manifests import load_stages
+    from pipeline.engine.settings import describe_stages
+
+    listing = describe_stages(load_stages(args.stages_dir), [args.stage] if args.stage else None)
+    if args.json:
+        print(json.dumps(listing, indent=1, default=str))
+        return 0
+    for entry in listing:
+        print(f"{entry['stage']} ({entry['implementation']}){'' if entry['typed'] else ': no Params class yet'}")
+        rows = entry["parameters"]
+        if not rows:
+            print("  (no parameters)")
+        wide = [max((len(str(r[k])) for r in rows), default=0) for k in ("name", "type", "default")]
+        for r in rows:
+            extra = "; ".join(x for x in (r["limits"], f"corpus {r['corpus']} overrides the default"
+                                          if r["corpus"] else "") if x)
+            print(f"  {r['name']:<{wide[0]}}  {r['type']:<{wide[1]}}  {json.dumps(r['default']):<{wide[2]}}  "
+                  f"{r['help']}{f' [{extra}]' if extra else ''}")
+    return 0
 
 
 def _single(args: argparse.Namespace, compute: Callable[[], dict[str, Any]],
@@ -236,6 +277,12 @@ def build_parser() -> argparse.ArgumentParser:
     _add_corpus_options(p)
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_validate)
+
+    p = sub.add_parser("params", help="every stage's parameters: type, default, limits, corpus override, help")
+    p.add_argument("stage", nargs="?", default=None, help="only this stage")
+    p.add_argument("--stages-dir", type=Path, default=None, help="stage manifests folder (default manifests/stages)")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=_cmd_params)
 
     p = sub.add_parser("inspect", help="what ingest reads from a C3D or WAV file")
     p.add_argument("path", type=Path)

@@ -5,9 +5,12 @@ checks the declared outputs, writes ``_meta.json`` last and renames the folder o
 ``build/artifacts/<stage>/<partition>/<key>/``. A folder without ``_meta.json`` never counts as
 done, so a crash or a kill at any moment leaves either nothing or a temporary folder in the one
 ``.tmp`` folder, which the runner sweeps (one directory listing, however large the cache).
+Before ``_meta.json`` the executor takes the item's output digest (a sha256 over its artifact
+files, :func:`pipeline.engine.identity.output_digest`) and records it there and in the result: the
+items below key on it (early cutoff).
 An item made while one of its ``optional`` upstream items had failed is renamed into place with
 ``_partial.json`` instead of ``_meta.json``: its outputs are published and readable, but it is not
-a cache hit, so it is made again once that upstream item succeeds (whose key does not change).
+a cache hit, so it is made again once that upstream item succeeds.
 Deliverables are then published into the output folder by the same write-then-rename rule, their
 temporary names in ``<out>/.partial/``.
 
@@ -15,8 +18,9 @@ Every result carries ``peak_rss_mb``: the worker process's peak resident memory 
 (Linux: the high-water mark is reset before the item through ``/proc/self/clear_refs``; elsewhere
 the process's lifetime peak), and ``child_peak_rss_mb`` for child processes the item waited for.
 
-This function never raises: it returns a small result dict with ``status`` ok, failed or
-upstream-failed, which is what travels between dask tasks.
+:func:`execute_item` never raises: it returns a small result dict with ``status`` ok, failed or
+upstream-failed, which is what travels between dask tasks. Whether an item is upstream-failed is
+decided by one function, :func:`upstream_failure`, for the planner, the scheduler and here.
 """
 
 from __future__ import annotations
@@ -31,29 +35,31 @@ import sys
 import time
 import traceback
 import uuid
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from pipeline.engine.item import ItemContext
+from pipeline.engine.identity import META, PARTIAL_META, meta_output_digest, output_digest
+from pipeline.engine.item import Declared, ItemContext
 from pipeline.errors import PipelineError
 from pipeline.params import StageParams
 
 __all__ = [
+    "FAILED",
     "PARTIAL_DIR",
     "PARTIAL_META",
     "TMP_DIR",
     "execute_item",
     "peak_rss_mb",
     "publish_item",
-    "required_upstream",
     "sweep_outputs",
     "sweep_temporaries",
+    "upstream_failure",
 ]
 
 TMP_DIR = ".tmp"          # under build/artifacts/: every item's folder while it is written
 PARTIAL_DIR = ".partial"  # under the output folder: files being published
-PARTIAL_META = "_partial.json"  # instead of _meta.json: made without a failed optional upstream
+FAILED = frozenset({"failed", "upstream-failed"})
 
 Emit = Callable[[dict[str, Any]], None]
 
@@ -62,28 +68,42 @@ def _noop(_event: dict[str, Any]) -> None:
     return None
 
 
+def upstream_failure(inputs: Mapping[str, dict[str, Any]], status_of: Callable[[str], str | None]) -> list[str]:
+    """The upstream items whose failure fails an item (empty: it may run). The one place this is decided.
+
+    ``status_of(item)`` is an upstream item's outcome (``ok``, ``failed``, ``upstream-failed``) or
+    None while it is not known. A named input (``{"item": ...}``) fails the item when its item
+    failed, unless it is ``optional`` (the item then runs without it). An ``all: true`` input
+    (``{"items": [...]}``) fails it only when every one of its items failed: a corpus or index
+    item runs on the upstream items that succeeded, so one bad take never stops the QA of the
+    rest, while a character whose rig failed has no sentences to index. An optional ``all`` input
+    never fails it (the dashboard without any take page).
+    """
+    bad: list[str] = []
+    for source in inputs.values():
+        if source.get("optional"):
+            continue
+        if "item" in source and status_of(source["item"]) in FAILED:
+            bad.append(source["item"])
+        elif source.get("items") and all(status_of(i) in FAILED for i in source["items"]):
+            bad.extend(source["items"])
+    return bad
+
+
 def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emit = _noop) -> dict[str, Any]:
-    """Run the item described by ``spec`` (from :meth:`pipeline.engine.planner.Item.spec`)."""
+    """Run the item described by ``spec`` (from :meth:`pipeline.engine.planner.Item.spec`, settled)."""
     item = spec["item"]
-    required = required_upstream(spec)
-    failed_up = [u["item"] for u in upstream if u.get("status") != "ok" and u["item"] in required]
-    ok = {u["item"] for u in upstream if u.get("status") == "ok"}
-    for source in spec["inputs"].values():
-        # An ``all: true`` input whose every item failed leaves nothing to work on: that is
-        # the upstream's failure (a character whose rig failed has no sentences to index),
-        # unless the input is optional (the dashboard without any take page).
-        if source.get("items") and not source.get("optional") and not ok.intersection(source["items"]):
-            failed_up.extend(source["items"])
+    status = {u["item"]: u.get("status") for u in upstream}
+    failed_up = upstream_failure(spec["inputs"], status.get)
     if failed_up:
         return {"item": item, "status": "upstream-failed", "upstream": failed_up}
-    without = sorted(name for name, source in spec["inputs"].items()
-                     if source.get("optional") and "item" in source and source["item"] not in ok)
-    upstream = [u for u in upstream if u.get("status") == "ok"]
     artifact = Path(spec["artifact"])
-    if spec.get("cache", True) and not spec.get("force") and (artifact / "_meta.json").is_file():
+    if spec.get("cache", True) and not spec.get("force") and (artifact / META).is_file():
         publish_item(spec)
-        return {"item": item, "status": "ok", "cached": True, "artifact": str(artifact)}
-
+        return {"item": item, "status": "ok", "cached": True, "artifact": str(artifact),
+                "output_digest": meta_output_digest(artifact)}
+    without = sorted(name for name, source in spec["inputs"].items()
+                     if source.get("optional") and "item" in source and status.get(source["item"]) != "ok")
     emit({"event": "running", "item": item, "pid": os.getpid(), "host": os.uname().nodename})
     started = time.time()
     _reset_peak_rss()
@@ -93,31 +113,40 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
         artifact.parent.mkdir(parents=True, exist_ok=True)
         tmp_root.mkdir(parents=True, exist_ok=True)
         tmp.mkdir()
-        module = importlib.import_module(spec["implementation"])
-        ctx = _context(spec, upstream, tmp, getattr(module, "Params", None))
-        summary = module.run_item(ctx) or {}
-        missing = [pattern for pattern in spec["outputs"] if not glob.glob(str(tmp / pattern))]
-        if missing:
-            raise RuntimeError(f"stage {spec['stage']} did not write its declared output(s): {', '.join(missing)}")
-        meta = {
-            "item": item, "key": spec["key"], "parts": spec["parts"], "summary": summary,
-            "started": started, "duration_s": time.time() - started,
-        }
-        if without:
-            meta["without"] = without
-        (tmp / (PARTIAL_META if without else "_meta.json")).write_text(
-            json.dumps(meta, indent=1, sort_keys=True, default=str))
+        ok = [u for u in upstream if u.get("status") == "ok"]
+        summary, digest = _run_stage(spec, ok, tmp, started, without)
         _rename_into_place(tmp, artifact)
         publish_item(spec)
         return {"item": item, "status": "ok", "artifact": str(artifact), "summary": summary,
-                "duration_s": time.time() - started, **({"without": without} if without else {}),
-                **_memory()}
+                "output_digest": digest, "duration_s": time.time() - started,
+                **({"without": without} if without else {}), **_memory()}
     except (Exception, SystemExit) as exc:  # a stage failure must never escape into dask
         return {"item": item, "status": "failed", "duration_s": time.time() - started,
                 "error": _error_dict(exc), **_memory()}
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _run_stage(spec: dict[str, Any], upstream: list[dict[str, Any]], tmp: Path, started: float,
+               without: list[str]) -> tuple[dict[str, Any], str]:
+    """The stage's ``run_item`` into ``tmp``, its declared outputs checked, its digest and metadata
+    written last. Returns (summary, output digest)."""
+    module = importlib.import_module(spec["implementation"])
+    ctx = _context(spec, upstream, tmp, getattr(module, "Params", None))
+    summary = module.run_item(ctx) or {}
+    missing = [pattern for pattern in spec["outputs"] if not glob.glob(str(tmp / pattern))]
+    if missing:
+        raise RuntimeError(f"stage {spec['stage']} did not write its declared output(s): {', '.join(missing)}")
+    digest = output_digest(tmp)
+    meta = {
+        "item": spec["item"], "key": spec["key"], "parts": spec["parts"], "summary": summary,
+        "output_digest": digest, "started": started, "duration_s": time.time() - started,
+    }
+    if without:
+        meta["without"] = without
+    (tmp / (PARTIAL_META if without else META)).write_text(json.dumps(meta, indent=1, sort_keys=True, default=str))
+    return summary, digest
 
 
 def _artifacts_root(artifact: Path) -> Path:
@@ -160,17 +189,6 @@ def _memory() -> dict[str, float]:
             "child_peak_rss_mb": round(child / (1 << 20 if sys.platform == "darwin" else 1024), 1)}
 
 
-def required_upstream(spec: dict[str, Any]) -> set[str]:
-    """Upstream items whose failure fails this item.
-
-    An ``all: true`` input (``{"items": [...]}``) is not among them: a corpus or index item runs
-    on the upstream items that succeeded, so one bad take never stops the QA of the rest. Nor is
-    an ``optional`` input: the item runs after it and gets ``None`` for it if it failed.
-    """
-    return {source["item"] for source in spec["inputs"].values()
-            if "item" in source and not source.get("optional")}
-
-
 def _error_dict(exc: BaseException) -> dict[str, Any]:
     if isinstance(exc, PipelineError):
         error = exc.to_dict()
@@ -192,16 +210,18 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
             inputs[name] = artifacts.get(source["item"])   # None: a failed optional upstream
         else:
             inputs[name] = [artifacts[i] for i in source["items"] if i in artifacts]
-    context = spec["context"]
+    # Only what the stage manifest declares (reads:), as the planner put it in the key: reading
+    # anything else raises UndeclaredReadError.
+    stage = spec["stage"]
+    views = {owner: Declared(owner, values, stage) for owner, values in spec["context"].items()}
     return ItemContext(
-        item=spec["item"], stage=spec["stage"], partition=dict(spec["partition"]),
-        params=(params_cls.from_mapping(spec["params"], key=f"{spec['stage']} parameters")
+        item=spec["item"], stage=stage, partition=dict(spec["partition"]),
+        params=(params_cls.from_mapping(spec["params"], key=f"{stage} parameters")
                 if isinstance(params_cls, type) and issubclass(params_cls, StageParams) else dict(spec["params"])),
         inputs=inputs, out_dir=out_dir, key=spec["key"],
-        markerset=context.get("markerset", {}), take=context.get("take"),
-        sentence=context.get("sentence"), character=context.get("character"),
-        corpus=context.get("corpus"),
-        source_digests=dict(context.get("source_digests") or {}),
+        markerset=views.get("markerset", Declared("markerset", {}, stage)), take=views.get("take"),
+        sentence=views.get("sentence"), character=views.get("character"), corpus=views.get("corpus"),
+        source_digests=views.get("source_digests", Declared("source_digests", {}, stage)),
         output_dir=Path(spec["output_dir"]) if spec.get("output_dir") else None,
     )
 

@@ -15,15 +15,69 @@ Partitions:
 
 ``ctx.inputs`` maps each declared input name to a path: a source file, or the artifact folder
 of the upstream item it names (for ``corpus`` partitions, a list of folders).
+
+``ctx.take``, ``ctx.sentence``, ``ctx.character``, ``ctx.corpus``, ``ctx.markerset`` and
+``ctx.source_digests`` hold only the fields the stage manifest declares under ``reads:``
+(:mod:`pipeline.engine.reads`), plus the partition's identity (``id``, ``name``): they are
+:class:`Declared` mappings, and reading any other field raises :class:`UndeclaredReadError`,
+``.get`` with a default included, so that nothing a stage reads is missing from its cache key.
 """
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-__all__ = ["ItemContext"]
+__all__ = ["Declared", "ItemContext", "UndeclaredReadError"]
+
+
+class UndeclaredReadError(RuntimeError):
+    """A stage read a manifest field its stage manifest does not declare under ``reads:``."""
+
+
+class Declared(Mapping[str, Any]):
+    """The declared fields of one context entry (``take``, ``markerset``, ...), read-only.
+
+    Reading an undeclared field raises :class:`UndeclaredReadError`, also through ``get`` and
+    ``in``; the mapping is true even when empty, so ``ctx.markerset or {}`` cannot slip past.
+    """
+
+    __slots__ = ("_owner", "_stage", "_values")
+
+    def __init__(self, owner: str, values: Mapping[str, Any], stage: str = "") -> None:
+        self._owner, self._values, self._stage = owner, dict(values), stage
+
+    def __getitem__(self, name: str) -> Any:
+        try:
+            return self._values[name]
+        except KeyError:
+            declared = ", ".join(f"{self._owner}.{n}" for n in self._values) or "none"
+            raise UndeclaredReadError(
+                f"stage {self._stage or '?'} read {self._owner}.{name}, which its stage manifest does not "
+                f"declare: add it to reads: (declared here: {declared})") from None
+
+    def get(self, name: str, default: Any = None) -> Any:
+        return self[name]
+
+    def __contains__(self, name: object) -> bool:
+        if not isinstance(name, str):
+            return False
+        self[name]              # an undeclared field raises
+        return True
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._values)
+
+    def __len__(self) -> int:
+        return len(self._values)
+
+    def __bool__(self) -> bool:
+        return True
+
+    def __repr__(self) -> str:
+        return f"Declared({self._owner!r}, {self._values!r})"
 
 
 @dataclass(frozen=True)
@@ -34,14 +88,14 @@ class ItemContext:
     params: Any                    # the stage's typed ``Params`` (pipeline.params), or a dict
     inputs: dict[str, Any]         # name -> Path (or list of Paths for corpus partitions)
     out_dir: Path
-    markerset: dict[str, Any] = field(default_factory=dict)  # labels, head, groups
-    take: dict[str, Any] | None = None
-    sentence: dict[str, Any] | None = None
-    character: dict[str, Any] | None = None
-    corpus: dict[str, Any] | None = None
+    markerset: Mapping[str, Any] = field(default_factory=dict)  # labels, head, groups (as declared)
+    take: Mapping[str, Any] | None = None
+    sentence: Mapping[str, Any] | None = None
+    character: Mapping[str, Any] | None = None
+    corpus: Mapping[str, Any] | None = None
     # content digests of the source files behind the item (take.c3d, take.wav,
     # character.manifest, character.mesh), as the planner hashed them: no stage re-reads them
-    source_digests: dict[str, str] = field(default_factory=dict)
+    source_digests: Mapping[str, str] = field(default_factory=dict)
     # the corpus's output folder, where the engine publishes deliverables (a stage that links to
     # what upstream items published, like the take pages, looks there; it never writes there)
     output_dir: Path | None = None

@@ -3,6 +3,11 @@
 Every manifest is validated against its JSON Schema in ``schemas/`` before anything runs; an
 error names the file, the key path and what was expected (:class:`~pipeline.errors.ManifestError`).
 Paths inside manifests are relative to the manifest's own folder and are resolved here, once.
+A stage manifest has no ``parameters:``: a stage's parameters and their defaults live in its
+module's ``Params`` class (:mod:`pipeline.params`), overridden by the corpus's
+``stage_parameters.<stage>`` and a character's ``parameters.<stage>``
+(:mod:`pipeline.engine.settings`). It declares the manifest fields its stage reads under ``reads:``
+(:mod:`pipeline.engine.reads`).
 """
 
 from __future__ import annotations
@@ -16,17 +21,21 @@ from typing import Any
 import jsonschema
 import yaml
 
+from pipeline.engine.reads import check_reads
 from pipeline.errors import ManifestError
 from pipeline.mocap import markerset
 
 __all__ = [
     "PROJECT_ROOT",
+    "UNTYPED_STAGE_MODULES",
     "Corpus",
     "StageSpec",
+    "check_take_files",
     "load_corpus",
     "load_stages",
     "load_yaml",
     "resolve_character_path",
+    "sample_pending",
     "validate",
 ]
 
@@ -34,6 +43,17 @@ PROJECT_ROOT = Path(__file__).resolve().parents[2]
 SCHEMAS_DIR = PROJECT_ROOT / "schemas"
 DEFAULT_STAGES_DIR = PROJECT_ROOT / "manifests" / "stages"
 DEFAULT_CHARACTERS_DIR = PROJECT_ROOT / "manifests" / "characters"
+
+# TRANSITIONAL (issue 13): the real stage modules that may still lack a typed ``Params`` class
+# while the stages are converted on their own branches. Only these may keep a ``parameters:``
+# block in their stage manifest (taken as untyped defaults) and run without ``Params``; for every
+# other module both are errors. Once every stage has its ``Params`` class, empty this set (and
+# drop the xfail marker of tests/test_manifests.py::test_every_real_stage_has_a_params_class).
+UNTYPED_STAGE_MODULES = frozenset({
+    "stages.align", "stages.clean", "stages.dashboard", "stages.ingest", "stages.qa", "stages.render",
+    "stages.retarget", "stages.rig", "stages.stats", "stages.take_page", "stages.usd", "stages.usd_index",
+    "stages.usd_rig",
+})
 
 
 @dataclass(frozen=True)
@@ -45,13 +65,15 @@ class StageSpec:
     implementation: str
     partition: str
     inputs: dict[str, dict[str, Any]]
-    parameters: dict[str, Any]
     outputs: tuple[str, ...]
     publish: dict[str, str]
     cache: bool
     file: Path
     description: str = ""
     resources: dict[str, float] = field(default_factory=dict)   # dask worker resources per item
+    reads: tuple[str, ...] = ()     # the manifest fields the stage reads (pipeline.engine.reads)
+    # TRANSITIONAL: the ``parameters:`` block of a module in UNTYPED_STAGE_MODULES (None: none)
+    legacy_parameters: dict[str, Any] | None = None
 
     def upstream(self) -> list[str]:
         return [spec["stage"] for spec in self.inputs.values() if "stage" in spec]
@@ -124,6 +146,8 @@ def validate(document: Any, schema_name: str, file: Path) -> None:
         reason = f"missing required key: {error.message.split(' ')[0]}"
     elif error.validator == "type":
         reason = f"expected {error.validator_value}, got {type(error.instance).__name__} {error.instance!r}"
+    elif error.validator == "not" and isinstance(error.schema, dict) and error.schema.get("description"):
+        reason = f"not allowed: {error.schema['description']}"   # a key the schema refuses, and why
     else:
         reason = error.message
     raise ManifestError(file, _key_path(path), reason)
@@ -135,22 +159,28 @@ def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
     specs: dict[str, StageSpec] = {}
     for file in sorted(stages_dir.glob("*.yaml")):
         doc = load_yaml(file)
+        legacy = None
+        if isinstance(doc, dict) and doc.get("implementation") in UNTYPED_STAGE_MODULES and "parameters" in doc:
+            doc = dict(doc)
+            legacy = dict(doc.pop("parameters") or {})
         validate(doc, "stage.schema.json", file)
         if doc["name"] != file.stem:
             raise ManifestError(file, "name", f"stage name {doc['name']!r} must equal the file name {file.stem!r}")
+        cache_it = doc.get("cache", True)
         specs[doc["name"]] = StageSpec(
             name=doc["name"],
             version=doc["version"],
             implementation=doc["implementation"],
             partition=doc["partition"],
             inputs=doc.get("inputs") or {},
-            parameters=doc.get("parameters") or {},
             outputs=tuple(doc["outputs"]),
             publish=doc.get("publish") or {},
-            cache=doc.get("cache", True),
+            cache=cache_it,
             file=file,
             description=doc.get("description", ""),
             resources=dict(doc.get("resources") or {}),
+            reads=check_reads(doc.get("reads"), partition=doc["partition"], cache=cache_it, file=file),
+            legacy_parameters=legacy,
         )
     for spec in specs.values():
         for name, source in spec.inputs.items():
@@ -183,7 +213,9 @@ def load_corpus(
     Checks beyond the schema, each naming its key path: sentence and take ids are unique, every
     sentence a take lists exists and is spoken in exactly one take, ``ranges`` has one entry per
     sentence, every named character has a manifest, and (with ``check_files``) every C3D and WAV
-    file exists.
+    file exists (:func:`check_take_files`). ``output`` is kept as written: ``output.fps`` and
+    ``output.audio_rate`` override the stage parameters declared ``corpus="fps"`` /
+    ``corpus="audio_rate"`` only when the corpus sets them (no default here).
     """
     path = Path(path).resolve()
     doc = load_yaml(path)
@@ -213,7 +245,7 @@ def load_corpus(
         if ranges is not None and len(ranges) != len(take["sentences"]):
             raise ManifestError(path, f"{where}.ranges",
                                 f"expected {len(take['sentences'])} ranges (one per sentence), got {len(ranges)}")
-        entry = {
+        takes[take["id"]] = {
             "id": take["id"],
             "c3d": str((base / take["c3d"]).resolve()),
             "wav": str((base / take["wav"]).resolve()),
@@ -222,11 +254,6 @@ def load_corpus(
             "offset_ms": take.get("offset_ms"),
             "neutral_frame": take.get("neutral_frame"),
         }
-        if check_files:
-            for key in ("c3d", "wav"):
-                if not Path(entry[key]).is_file():
-                    raise ManifestError(path, f"{where}.{key}", f"file not found: {entry[key]}")
-        takes[take["id"]] = entry
 
     ms = doc.get("markerset") or {}
     labels = list(ms.get("labels", markerset.LABELS))
@@ -250,14 +277,12 @@ def load_corpus(
     output = dict(doc.get("output") or {})
     if output_dir is None:
         output_dir = (base / output["dir"]).resolve() if "dir" in output else PROJECT_ROOT / "out"
-    output.setdefault("fps", 25)
-    output.setdefault("audio_rate", 16000)
 
     sample = doc.get("sample")
     if sample is not None:
         sample = {**sample, "dir": str((base / sample["dir"]).resolve())}
 
-    return Corpus(
+    corpus = Corpus(
         file=path,
         name=doc["corpus"],
         sentences=sentences,
@@ -271,3 +296,19 @@ def load_corpus(
         sample=sample,
         raw=doc,
     )
+    if check_files:
+        check_take_files(corpus)
+    return corpus
+
+
+def check_take_files(corpus: Corpus) -> None:
+    """Every take's C3D and WAV file exists; else a ManifestError naming ``takes[i].c3d``."""
+    for i, take in enumerate(corpus.takes.values()):
+        for key in ("c3d", "wav"):
+            if not Path(take[key]).is_file():
+                raise ManifestError(corpus.file, f"takes[{i}].{key}", f"file not found: {take[key]}")
+
+
+def sample_pending(corpus: Corpus) -> bool:
+    """True when the corpus's takes are generated at first use (``sample:``) and are not yet."""
+    return corpus.sample is not None and not (Path(corpus.sample["dir"]) / ".complete").exists()

@@ -1,34 +1,42 @@
 """Expanding manifests into work items, with cache keys and the reason each item must run.
 
 An item is one stage on one partition, named ``<stage>/<partition path>``: ``clean/T003``,
-``rig/serpent``, ``retarget/serpent/S0042``, ``qa/corpus``. Its cache key is the sha256 of
-canonical JSON over the stage name and version, its resolved parameters, the partition and its
-manifest entry, the digests of its inputs (content hashes of source files, keys of upstream items)
-and the versions of the key libraries. Items exchange paths and small metadata only.
+``rig/serpent``, ``retarget/serpent/S0042``, ``qa/corpus``. Its cache key
+(:mod:`pipeline.engine.identity`) is made from its parts: the stage name and version, its
+parameters (:mod:`pipeline.engine.settings`, checked before anything runs), the partition, the
+manifest fields the stage declares it reads (:mod:`pipeline.engine.reads`), the digests of its
+inputs and the versions of the key libraries. Items exchange paths and small metadata only.
+
+The digest of an upstream input is the *output digest* of that upstream item. It is known at plan
+time when the upstream item is cached (read in bulk from the state database); an item below one
+that must run gets its key only at run time, once that upstream item has finished
+(:func:`decide_at_run_time`), and is a cache hit then if its artifact exists: early cutoff. Such
+an item is planned as ``runs if <upstream> changes``.
 """
 
 from __future__ import annotations
 
-import hashlib
-import importlib.metadata
 import json
 import os
 import re
+from collections.abc import Callable, Collection, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.engine.executor import PARTIAL_META
+from pipeline.engine.executor import publish_item, upstream_failure
+from pipeline.engine.identity import META, PARTIAL_META, item_key, library_versions, meta_output_digest
 from pipeline.engine.manifests import Corpus, StageSpec, load_yaml, validate
+from pipeline.engine.reads import OWNERS, ReadsSelector
+from pipeline.engine.settings import Settings, corpus_stage_params, params_class
 from pipeline.engine.state import StateDB
 from pipeline.errors import InputError, ManifestError, PipelineError
-from pipeline.params import StageParams
 
-__all__ = ["Item", "Plan", "Selection", "corpus_stage_params", "library_versions", "make_plan", "params_class",
-           "parse_sentence_selector", "resolve_params"]
+__all__ = ["CUT_OFF", "Item", "Plan", "Selection", "corpus_stage_params", "decide_at_run_time", "library_versions",
+           "load_character_manifest", "make_plan", "params_class", "parse_sentence_selector"]
 
-KEY_LIBRARIES = ("numpy", "scipy", "ezc3d", "usd-core", "OpenEXR")
 PARTITIONS = frozenset({"take", "character", "sentence_character", "corpus"})
+CUT_OFF = "cut off: inputs unchanged"
 
 
 @dataclass
@@ -43,9 +51,9 @@ class Item:
     params: dict[str, Any]
     inputs: dict[str, Any]          # name -> {"path": str} | {"item": id} | {"items": [ids]}
     upstream: list[str]
-    key: str
+    key: str                        # "" until settled (its upstream items' outputs are known)
     parts: dict[str, Any]
-    artifact: str
+    artifact: str                   # "" until settled
     outputs: list[str]
     publish: dict[str, str]
     output_dir: str
@@ -55,6 +63,10 @@ class Item:
     reason: str = ""                # why it must run; "" when cached
     cached: bool = False
     plan_error: dict[str, Any] | None = None
+    artifact_dir: str = ""          # <build>/artifacts/<stage>/<partition>: the artifact's parent
+    output_digest: str | None = None  # what a cached item made (the key part of the items below)
+    waits_on: list[str] = field(default_factory=list)  # it runs only if these upstream outputs change
+    forced: bool = False
 
     def spec(self) -> dict[str, Any]:
         """The part a worker needs."""
@@ -63,8 +75,25 @@ class Item:
             "partition": self.partition, "params": self.params, "inputs": self.inputs,
             "key": self.key, "parts": self.parts, "artifact": self.artifact, "outputs": self.outputs,
             "publish": self.publish, "output_dir": self.output_dir, "context": self.context,
-            "cache": self.cache, "force": self.reason in ("forced", "upstream forced"),
+            "cache": self.cache, "force": self.forced,
         }
+
+    def settle(self, digest_of: Callable[[str], str | None]) -> None:
+        """Make the key from the output digests of the upstream items (``None``: failed optional)."""
+        self.fill_inputs(digest_of)
+        self.key = item_key(self.parts)
+        self.artifact = os.path.join(self.artifact_dir, self.key)
+
+    def fill_inputs(self, digest_of: Callable[[str], str | None], skip: Collection[str] = ()) -> None:
+        """Put the upstream items' output digests into the key parts, but for the inputs in ``skip``."""
+        digests = self.parts["inputs"]
+        for name, source in self.inputs.items():
+            if name in skip:
+                continue
+            if "item" in source:
+                digests[name] = digest_of(source["item"])
+            elif "items" in source:
+                digests[name] = [digest_of(i) for i in source["items"]]
 
 
 @dataclass
@@ -80,23 +109,10 @@ class Selection:
 class Plan:
     items: dict[str, Item] = field(default_factory=dict)   # in dependency order
     notes: list[str] = field(default_factory=list)
+    parameters: list[str] = field(default_factory=list)    # values not from a class default, and where from
 
     def to_run(self) -> list[Item]:
         return [it for it in self.items.values() if not it.cached]
-
-
-def library_versions() -> dict[str, str]:
-    versions = {}
-    for name in KEY_LIBRARIES:
-        try:
-            versions[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            versions[name] = "absent"
-    return versions
-
-
-def _digest(obj: Any) -> str:
-    return hashlib.sha256(json.dumps(obj, sort_keys=True, separators=(",", ":")).encode()).hexdigest()
 
 
 def parse_sentence_selector(text: str, known: list[str]) -> list[str]:
@@ -143,7 +159,7 @@ def _stage_order(stages: dict[str, StageSpec]) -> list[str]:
     return order
 
 
-def _load_character(name: str, path: Path) -> tuple[dict[str, Any], dict[str, Any] | None]:
+def load_character_manifest(name: str, path: Path) -> tuple[dict[str, Any], dict[str, Any] | None]:
     """The character manifest as a dict with paths resolved, or a plan-time error."""
     try:
         doc = load_yaml(path)
@@ -158,6 +174,241 @@ def _load_character(name: str, path: Path) -> tuple[dict[str, Any], dict[str, An
         return {"name": name, "manifest": str(path)}, exc.to_dict()
 
 
+# ------------------------------------------------------------------------------------------
+# What the plan covers
+
+
+@dataclass
+class _Scope:
+    """The selected sentences, takes, characters (loaded) and stages."""
+
+    sentence_ids: list[str]
+    take_ids: list[str]
+    characters: dict[str, dict[str, Any]]
+    character_errors: dict[str, dict[str, Any]]
+    stages: set[str]
+    notes: list[str]
+
+    def partitions(self, kind: str, sentence_take: Mapping[str, str]) -> list[dict[str, str]]:
+        if kind == "take":
+            return [{"take": t} for t in self.take_ids]
+        if kind == "character":
+            return [{"character": c} for c in self.characters]
+        if kind == "sentence_character":
+            return [{"character": c, "sentence": s, "take": sentence_take[s]}
+                    for c in self.characters for s in self.sentence_ids]
+        return [{}]
+
+
+def _partition_path(kind: str, part: dict[str, str]) -> str:
+    if kind == "take":
+        return part["take"]
+    if kind == "character":
+        return part["character"]
+    if kind == "sentence_character":
+        return f"{part['character']}/{part['sentence']}"
+    return "corpus"
+
+
+def _select_sentences(corpus: Corpus, sel: Selection, notes: list[str]) -> tuple[list[str], list[str]]:
+    sentence_ids = [sid for sid in corpus.sentences if sid in corpus.sentence_take]
+    unrecorded = [sid for sid in corpus.sentences if sid not in corpus.sentence_take]
+    if unrecorded:
+        notes.append(f"{len(unrecorded)} sentence(s) are in no take and are skipped: {', '.join(unrecorded[:5])}")
+    if sel.sentences is None:
+        return sentence_ids, list(corpus.takes)
+    chosen = set(sel.sentences)
+    sentence_ids = [sid for sid in sentence_ids if sid in chosen]
+    spoken = {corpus.sentence_take[s] for s in sentence_ids}
+    return sentence_ids, [tid for tid in corpus.takes if tid in spoken]
+
+
+def _select_characters(corpus: Corpus, sel: Selection) -> tuple[dict[str, dict[str, Any]], dict[str, dict[str, Any]]]:
+    names = list(corpus.characters)
+    if sel.characters is not None:
+        unknown = [c for c in sel.characters if c not in corpus.characters]
+        if unknown:
+            raise ManifestError(corpus.file, "characters", f"CHARACTER {', '.join(unknown)} is not in this corpus; "
+                                f"known: {', '.join(names)}")
+        names = [c for c in names if c in sel.characters]
+    characters, errors = {}, {}
+    for name in names:
+        characters[name], error = load_character_manifest(name, corpus.characters[name])
+        if error is not None:
+            errors[name] = error
+    return characters, errors
+
+
+def _select_stages(corpus: Corpus, stages: dict[str, StageSpec], sel: Selection) -> set[str]:
+    if sel.stages is None:
+        return set(stages)
+    unknown = [s for s in sel.stages if s not in stages]
+    if unknown:
+        raise ManifestError(corpus.file, "", f"STAGE {', '.join(unknown)} unknown; stages: {', '.join(sorted(stages))}")
+    wanted: set[str] = set()
+    todo = list(sel.stages)
+    while todo:
+        name = todo.pop()
+        if name not in wanted:
+            wanted.add(name)
+            todo.extend(stages[name].upstream())
+    return wanted
+
+
+def _scope(corpus: Corpus, stages: dict[str, StageSpec], sel: Selection) -> _Scope:
+    notes: list[str] = []
+    sentence_ids, take_ids = _select_sentences(corpus, sel, notes)
+    characters, errors = _select_characters(corpus, sel)
+    return _Scope(sentence_ids, take_ids, characters, errors, _select_stages(corpus, stages, sel), notes)
+
+
+def _corpus_context(corpus: Corpus, scope: _Scope, run_id: str, run_info: dict[str, Any] | None) -> dict[str, Any]:
+    """What a corpus item may read (``corpus.<field>``, as its stage manifest declares)."""
+    return {
+        "run_id": run_id,
+        "output_dir": str(corpus.output_dir),
+        "corpus": corpus.name,
+        "manifest": str(corpus.file),
+        "sentences": [corpus.sentences[s] for s in scope.sentence_ids],
+        "takes": [corpus.takes[t] for t in scope.take_ids],
+        "characters": list(scope.characters),
+        **(run_info or {}),
+    }
+
+
+# ------------------------------------------------------------------------------------------
+# Building the items
+
+
+class _Builder:
+    """Adds each stage's items to a plan: inputs, declared context, parameters, key parts."""
+
+    def __init__(self, corpus: Corpus, stages: dict[str, StageSpec], state: StateDB, scope: _Scope,
+                 settings: Settings, artifacts_root: str, corpus_context: dict[str, Any]) -> None:
+        self.corpus, self.stages, self.state, self.scope = corpus, stages, state, scope
+        self.settings, self.artifacts_root, self.corpus_context = settings, artifacts_root, corpus_context
+        self.libs = library_versions()
+        self.reads = ReadsSelector()
+        self.by_stage: dict[str, list[Item]] = {}
+        self.indexes: dict[tuple[str, tuple[str, ...]], dict[tuple[str, ...], list[Item]]] = {}
+        self.sources_of: dict[str, dict[str, str]] = {}   # item -> content digests of its source files
+
+    def add_stage(self, spec: StageSpec, plan: Plan) -> None:
+        items = [self._item(spec, part) for part in self.scope.partitions(spec.partition, self.corpus.sentence_take)]
+        for item in items:
+            plan.items[item.item] = item
+        self.by_stage[spec.name] = items
+
+    def _lookup(self, stage: str, keys: tuple[str, ...], values: tuple[str, ...]) -> list[Item]:
+        """Items of ``stage`` whose partition has ``values`` at ``keys`` (an index, built once)."""
+        index = self.indexes.get((stage, keys))
+        if index is None:
+            index = {}
+            for u in self.by_stage.get(stage, []):
+                index.setdefault(tuple(u.partition.get(k, "") for k in keys), []).append(u)
+            self.indexes[stage, keys] = index
+        return index.get(values, [])
+
+    def _owners(self, spec: StageSpec, part: dict[str, str], sources: dict[str, str]
+                ) -> dict[str, tuple[str, Mapping[str, Any]]]:
+        """What the item's partition can read, by owner: (identity, values)."""
+        corpus = self.corpus
+        available: dict[str, tuple[str, Mapping[str, Any]]] = {
+            "take": (part.get("take", ""), corpus.takes.get(part.get("take", ""), {})),
+            "sentence": (part.get("sentence", ""), corpus.sentences.get(part.get("sentence", ""), {})),
+            "character": (part.get("character", ""), self.scope.characters.get(part.get("character", ""), {})),
+            "corpus": ("corpus", self.corpus_context),
+            "markerset": ("markerset", corpus.markerset),
+            "source_digests": ("", sources),
+        }
+        return {owner: available[owner] for owner in OWNERS[spec.partition]}
+
+    def _item(self, spec: StageSpec, part: dict[str, str]) -> Item:
+        path = _partition_path(spec.partition, part)
+        pid = f"{spec.name}/{path}"
+        got = _Inputs(error=self.scope.character_errors.get(part.get("character", "")))
+        for name, source in spec.inputs.items():
+            if "source" in source:
+                self._source_input(spec, part, name, source, got)
+            else:
+                self._stage_input(spec, part, pid, name, source, got)
+        context, read_key = self.reads.select(spec.reads, self._owners(spec, part, got.sources))
+        params = self.settings.params(spec.name, part.get("character"))
+        parts = {"stage": spec.name, "version": spec.version, "params": params, "partition": part,
+                 "reads": read_key, "inputs": got.digests, "libs": self.libs}
+        self.sources_of[pid] = got.sources
+        return Item(
+            item=pid, stage=spec.name, implementation=spec.implementation, partition_kind=spec.partition,
+            partition=part, params=params, inputs=got.inputs, upstream=list(dict.fromkeys(got.upstream)), key="",
+            parts=parts, artifact="", outputs=list(spec.outputs), publish=spec.publish,
+            output_dir=str(self.corpus.output_dir), context=context, cache=spec.cache,
+            resources=dict(spec.resources), plan_error=got.error,
+            artifact_dir=os.path.join(self.artifacts_root, spec.name, path),
+        )
+
+    def _source_input(self, spec: StageSpec, part: dict[str, str], name: str, source: dict[str, Any],
+                      got: _Inputs) -> None:
+        """A source file input: its path and content digest (or the plan-time error it makes)."""
+        owner, _, field_name = source["source"].partition(".")
+        path = None
+        if owner == "take" and "take" in part:
+            path = self.corpus.takes[part["take"]][field_name]
+        elif owner == "character" and "character" in part:
+            path = self.scope.characters[part["character"]].get("manifest" if field_name == "manifest" else "mesh")
+        if path is None and owner == "character" and part.get("character") in self.scope.character_errors:
+            got.inputs[name], got.digests[name] = {"path": None}, "unavailable"   # fails with the manifest's error
+            return
+        if path is None:
+            raise ManifestError(spec.file, f"inputs.{name}.source",
+                                f"{source['source']} is not available to a {spec.partition} stage")
+        got.inputs[name] = {"path": str(path)}
+        try:
+            got.digests[name] = got.sources[source["source"]] = self.state.file_digest(path)
+        except FileNotFoundError:
+            got.digests[name] = "missing"
+            got.error = got.error or InputError(path, "file not found", take=part.get("take")).to_dict()
+        except OSError as exc:
+            got.digests[name] = "unreadable"
+            got.error = got.error or InputError(path, f"cannot read: {exc.strerror or exc}").to_dict()
+
+    def _stage_input(self, spec: StageSpec, part: dict[str, str], pid: str, name: str, source: dict[str, Any],
+                     got: _Inputs) -> None:
+        """An upstream input: the item(s) it names (their output digests join the key when known)."""
+        up_keys = _UP_KEYS[self.stages[source["stage"]].partition]
+        optional = {"optional": True} if source.get("optional") else {}
+        if source.get("all"):
+            keys = tuple(k for k in part if k in up_keys and k != "take")
+            matched = self._lookup(source["stage"], keys, tuple(part[k] for k in keys))
+            got.inputs[name] = {"items": [u.item for u in matched], **optional}
+            got.upstream.extend(u.item for u in matched)
+            return
+        keys = tuple(k for k in up_keys if k in part)
+        matched = self._lookup(source["stage"], keys, tuple(part[k] for k in keys))
+        if len(matched) != 1:
+            if optional:
+                return
+            raise ManifestError(spec.file, f"inputs.{name}",
+                                f"{pid} needs exactly one {source['stage']} item, found {len(matched)}")
+        got.inputs[name] = {"item": matched[0].item, **optional}
+        got.upstream.append(matched[0].item)
+        got.sources.update(self.sources_of[matched[0].item])
+
+
+@dataclass
+class _Inputs:
+    """An item's inputs as they are gathered: specs, key digests, upstream items, source digests."""
+
+    inputs: dict[str, Any] = field(default_factory=dict)
+    digests: dict[str, Any] = field(default_factory=dict)
+    upstream: list[str] = field(default_factory=list)
+    sources: dict[str, str] = field(default_factory=dict)
+    error: dict[str, Any] | None = None       # a plan-time error: the item fails without running
+
+
+_UP_KEYS = {"take": ("take",), "character": ("character",), "sentence_character": ("character", "sentence"),
+            "corpus": ()}
+
+
 def make_plan(
     corpus: Corpus,
     stages: dict[str, StageSpec],
@@ -168,321 +419,162 @@ def make_plan(
     run_id: str = "",
     run_info: dict[str, Any] | None = None,
 ) -> Plan:
-    """Expand the manifests into items in dependency order, with keys and run reasons."""
+    """Expand the manifests into items in dependency order, with keys (where known) and run reasons.
+
+    Every stage's parameters are resolved for every selected character first: a bad one raises a
+    ManifestError before any item is made.
+    """
     sel = selection or Selection()
-    plan = Plan()
-    libs = library_versions()
-
-    sentence_ids = [sid for sid in corpus.sentences if sid in corpus.sentence_take]
-    unrecorded = [sid for sid in corpus.sentences if sid not in corpus.sentence_take]
-    if unrecorded:
-        plan.notes.append(f"{len(unrecorded)} sentence(s) are in no take and are skipped: {', '.join(unrecorded[:5])}")
-    if sel.sentences is not None:
-        chosen = set(sel.sentences)
-        sentence_ids = [sid for sid in sentence_ids if sid in chosen]
-        spoken = {corpus.sentence_take[s] for s in sentence_ids}
-        take_ids = [tid for tid in corpus.takes if tid in spoken]
-    else:
-        take_ids = list(corpus.takes)
-
-    character_names = list(corpus.characters)
-    if sel.characters is not None:
-        unknown = [c for c in sel.characters if c not in corpus.characters]
-        if unknown:
-            raise ManifestError(corpus.file, "characters", f"CHARACTER {', '.join(unknown)} is not in this corpus; "
-                                f"known: {', '.join(character_names)}")
-        character_names = [c for c in character_names if c in sel.characters]
-
-    characters: dict[str, dict[str, Any]] = {}
-    character_errors: dict[str, dict[str, Any]] = {}
-    for name in character_names:
-        characters[name], error = _load_character(name, corpus.characters[name])
-        if error is not None:
-            character_errors[name] = error
-
-    wanted_stages = set(stages)
-    if sel.stages is not None:
-        unknown = [s for s in sel.stages if s not in stages]
-        if unknown:
-            raise ManifestError(corpus.file, "",
-                                f"STAGE {', '.join(unknown)} unknown; stages: {', '.join(sorted(stages))}")
-        wanted_stages = set()
-        todo = list(sel.stages)
-        while todo:
-            name = todo.pop()
-            if name not in wanted_stages:
-                wanted_stages.add(name)
-                todo.extend(stages[name].upstream())
-
-    def partitions(kind: str) -> list[dict[str, str]]:
-        if kind == "take":
-            return [{"take": t} for t in take_ids]
-        if kind == "character":
-            return [{"character": c} for c in character_names]
-        if kind == "sentence_character":
-            return [{"character": c, "sentence": s, "take": corpus.sentence_take[s]}
-                    for c in character_names for s in sentence_ids]
-        return [{}]
-
-    def partition_path(kind: str, part: dict[str, str]) -> str:
-        if kind == "take":
-            return part["take"]
-        if kind == "character":
-            return part["character"]
-        if kind == "sentence_character":
-            return f"{part['character']}/{part['sentence']}"
-        return "corpus"
-
-    by_stage: dict[str, list[Item]] = {}
-    artifacts_root = os.path.join(str(build_dir), "artifacts")
-    indexes: dict[tuple[str, tuple[str, ...]], dict[tuple[str, ...], list[Item]]] = {}
-
-    context_digests: dict[str, str] = {}
-
-    def context_digest(key_context: dict[str, Any], part: dict[str, str], kind: str) -> str:
-        """The digest of an item's manifest context: the same for every stage and character on one
-        take and sentence, so it is computed once per (take, sentence)."""
-        memo = f"{kind == 'corpus'}/{part.get('take')}/{part.get('sentence')}"
-        digest = context_digests.get(memo)
-        if digest is None:
-            digest = context_digests[memo] = _digest(key_context)
-        return digest
-
-    def lookup(stage: str, keys: tuple[str, ...], values: tuple[str, ...]) -> list[Item]:
-        """Items of ``stage`` whose partition has ``values`` at ``keys`` (an index, built once)."""
-        index = indexes.get((stage, keys))
-        if index is None:
-            index = {}
-            for u in by_stage.get(stage, []):
-                index.setdefault(tuple(u.partition.get(k, "") for k in keys), []).append(u)
-            indexes[stage, keys] = index
-        return index.get(values, [])
-    corpus_context = {
-        "run_id": run_id,
-        "output_dir": str(corpus.output_dir),
-        "corpus": corpus.name,
-        "manifest": str(corpus.file),
-        "sentences": [corpus.sentences[s] for s in sentence_ids],
-        "takes": [corpus.takes[t] for t in take_ids],
-        "characters": character_names,
-        "output": corpus.output,
-        **(run_info or {}),
-    }
-
-    sources_of: dict[str, dict[str, str]] = {}   # item -> content digests of its source files
-    for stage_name in _stage_order(stages):
-        if stage_name not in wanted_stages:
-            continue
-        spec = stages[stage_name]
-        items_here: list[Item] = []
-        for part in partitions(spec.partition):
-            pid = f"{stage_name}/{partition_path(spec.partition, part)}"
-            layers = [(spec.file, "parameters", spec.parameters),
-                      (corpus.file, f"stage_parameters.{stage_name}", corpus.stage_parameters.get(stage_name, {}))]
-            context: dict[str, Any] = {"markerset": corpus.markerset, "output": corpus.output}
-            key_context: dict[str, Any] = {}
-            plan_error: dict[str, Any] | None = None
-            if "take" in part:
-                take = corpus.takes[part["take"]]
-                context["take"] = take
-                key_context["take"] = {k: v for k, v in take.items() if k not in ("c3d", "wav")}
-            if "sentence" in part:
-                context["sentence"] = corpus.sentences[part["sentence"]]
-                key_context["sentence"] = context["sentence"]
-            if "character" in part:
-                character = characters[part["character"]]
-                context["character"] = character
-                overrides = (character.get("parameters") or {}).get(stage_name, {})
-                if overrides:
-                    layers.append((character.get("manifest", ""), f"parameters.{stage_name}", overrides))
-                if part["character"] in character_errors:
-                    plan_error = character_errors[part["character"]]
-            if spec.partition == "corpus":
-                context["corpus"] = corpus_context
-                key_context["corpus"] = {k: corpus_context[k] for k in ("sentences", "takes", "characters")}
-                key_context["corpus"]["takes"] = [{k: v for k, v in t.items() if k not in ("c3d", "wav")}
-                                                  for t in corpus_context["takes"]]
-            else:
-                key_context["output"] = corpus.output
-
-            params = resolve_params(spec, layers)
-            inputs: dict[str, Any] = {}
-            input_digests: dict[str, Any] = {}
-            upstream: list[str] = []
-            sources: dict[str, str] = {}       # the source files behind this item, by role
-            for name, source in spec.inputs.items():
-                if "source" in source:
-                    owner, _, field_name = source["source"].partition(".")
-                    path = None
-                    if owner == "take" and "take" in part:
-                        path = corpus.takes[part["take"]][field_name]
-                    elif owner == "character" and "character" in part:
-                        ch = characters[part["character"]]
-                        path = ch.get("manifest" if field_name == "manifest" else "mesh")
-                    if path is None and owner == "character" and part.get("character") in character_errors:
-                        inputs[name] = {"path": None}          # the item fails with the manifest's error
-                        input_digests[name] = "unavailable"
-                        continue
-                    if path is None:
-                        raise ManifestError(spec.file, f"inputs.{name}.source",
-                                            f"{source['source']} is not available to a {spec.partition} stage")
-                    inputs[name] = {"path": str(path)}
-                    try:
-                        input_digests[name] = sources[source["source"]] = state.file_digest(path)
-                    except FileNotFoundError:
-                        input_digests[name] = "missing"
-                        plan_error = plan_error or InputError(path, "file not found", take=part.get("take")).to_dict()
-                    except OSError as exc:
-                        input_digests[name] = "unreadable"
-                        plan_error = plan_error or InputError(path, f"cannot read: {exc.strerror or exc}").to_dict()
-                    continue
-                up_spec = stages[source["stage"]]
-                up_keys = up_spec_keys(up_spec.partition)
-                if source.get("all"):
-                    keys = tuple(k for k in part if k in up_keys and k != "take")
-                    matched = lookup(source["stage"], keys, tuple(part[k] for k in keys))
-                    inputs[name] = {"items": [u.item for u in matched],
-                                    **({"optional": True} if source.get("optional") else {})}
-                    input_digests[name] = [u.key for u in matched]
-                    upstream.extend(u.item for u in matched)
-                    continue
-                keys = tuple(k for k in up_keys if k in part)
-                matched = lookup(source["stage"], keys, tuple(part[k] for k in keys))
-                if len(matched) != 1:
-                    if source.get("optional"):
-                        continue
-                    raise ManifestError(spec.file, f"inputs.{name}",
-                                        f"{pid} needs exactly one {source['stage']} item, found {len(matched)}")
-                inputs[name] = {"item": matched[0].item, **({"optional": True} if source.get("optional") else {})}
-                input_digests[name] = matched[0].key
-                upstream.append(matched[0].item)
-                sources.update(sources_of[matched[0].item])
-
-            parts = {
-                "stage": stage_name,
-                "version": spec.version,
-                "params": params,
-                "partition": part,
-                "context": context_digest(key_context, part, spec.partition),
-                "inputs": input_digests,
-                "libs": libs,
-            }
-            key = _digest(parts)[:24]
-            artifact = os.path.join(artifacts_root, stage_name, partition_path(spec.partition, part), key)
-            item = Item(
-                item=pid, stage=stage_name, implementation=spec.implementation,
-                partition_kind=spec.partition, partition=part, params=params, inputs=inputs,
-                upstream=list(dict.fromkeys(upstream)), key=key, parts=parts, artifact=str(artifact),
-                outputs=list(spec.outputs), publish=spec.publish, output_dir=str(corpus.output_dir),
-                context=context, cache=spec.cache, resources=dict(spec.resources), plan_error=plan_error,
-            )
-            if sources:
-                context["source_digests"] = sources_of[pid] = sources
-            else:
-                sources_of[pid] = sources
-            item.cached, item.reason = _reason(item, state, sel)
-            items_here.append(item)
-            plan.items[pid] = item
-        by_stage[stage_name] = items_here
-
+    scope = _scope(corpus, stages, sel)
+    loaded = {n: c for n, c in scope.characters.items() if n not in scope.character_errors}
+    settings = Settings(corpus, stages, loaded)
+    plan = Plan(notes=list(scope.notes))
+    builder = _Builder(corpus, stages, state, scope, settings, os.path.join(str(build_dir), "artifacts"),
+                       _corpus_context(corpus, scope, run_id, run_info))
+    for name in _stage_order(stages):
+        if name in scope.stages:
+            builder.add_stage(stages[name], plan)
     if sel.items is not None:
         _restrict_to_items(plan, sel.items)
-    # An item downstream of one that runs must run too (its upstream key already changed, unless
-    # the rerun is forced with identical inputs): propagate so plan and run agree.
-    for item in plan.items.values():
-        if item.cached and any(not plan.items[u].cached for u in item.upstream if u in plan.items):
-            if sel.force:
-                item.cached, item.reason = False, "upstream forced"
+    plan.parameters = settings.overrides({i.stage for i in plan.items.values()})
+    _Decider(plan, state, sel, run_id).decide_all()
     return plan
 
 
-def params_class(spec: StageSpec) -> type[StageParams] | None:
-    """The stage module's ``Params`` class (the one home of its parameters), if it declares one."""
-    cls = getattr(importlib.import_module(spec.implementation), "Params", None)
-    return cls if isinstance(cls, type) and issubclass(cls, StageParams) else None
+# ------------------------------------------------------------------------------------------
+# Deciding: cached, to run (and why), or run only if an upstream output changes
 
 
-def resolve_params(spec: StageSpec, layers: list[tuple[Any, str, dict[str, Any]]]) -> dict[str, Any]:
-    """The stage's parameters: its class's defaults, overridden layer by layer (file, key path,
-    values), each layer checked against the class so an error names its file and key."""
-    memo = (spec.name, spec.implementation, json.dumps(layers, sort_keys=True, default=str))
-    if memo not in _RESOLVED:
-        _RESOLVED[memo] = _resolve_params(spec, layers)
-    return dict(_RESOLVED[memo])
+class _Decider:
+    """Goes through the plan in dependency order; the state database is read in bulk, once."""
+
+    def __init__(self, plan: Plan, state: StateDB, sel: Selection, run_id: str) -> None:
+        self.plan, self.state, self.sel, self.run_id = plan, state, sel, run_id
+        self.outcomes: dict[str, tuple[str, str, str | None]] | None = None
+        self.status: dict[str, str] = {}      # plan-time outcome: ok (cached), failed, upstream-failed
+
+    def decide_all(self) -> None:
+        for item in self.plan.items.values():
+            self.decide(item)
+
+    def decide(self, item: Item) -> None:
+        if item.plan_error is not None:
+            item.reason, self.status[item.item] = f"cannot run: {item.plan_error['message']}", "failed"
+            return
+        failed = upstream_failure(item.inputs, self.status.get)
+        if failed:
+            more = f" and {len(failed) - 3} more" if len(failed) > 3 else ""
+            item.reason = f"upstream cannot run ({', '.join(failed[:3])}{more})"
+            self.status[item.item] = "upstream-failed"
+            return
+        unknown = self._unknown_inputs(item)
+        if unknown:
+            item.fill_inputs(lambda u: self.plan.items[u].output_digest, skip=unknown)
+        else:
+            item.settle(lambda u: self.plan.items[u].output_digest)
+        item.forced = self.sel.force and (self.sel.stages is None or item.stage in self.sel.stages)
+        if item.forced:
+            item.reason = "forced"
+        elif not item.cache:
+            item.reason = "runs every time"
+        elif item.key and os.path.isfile(os.path.join(item.artifact, META)):
+            item.cached, item.output_digest, self.status[item.item] = True, self._cached_digest(item), "ok"
+        else:
+            item.reason = _why(item, self.state.item(item.item), unknown)
+            if not item.reason:
+                item.waits_on = [u for name in unknown for u in _items_of(item.inputs[name])
+                                 if not self.plan.items[u].cached]
+                item.reason = _runs_if(item.waits_on)
+
+    def _unknown_inputs(self, item: Item) -> set[str]:
+        """Inputs whose upstream output is not known yet (an upstream item must run first)."""
+        return {name for name, source in item.inputs.items()
+                if any(not self.plan.items[u].cached for u in _items_of(source))}
+
+    def _cached_digest(self, item: Item) -> str:
+        """A cached item's output digest: from the bulk read, else its ``_meta.json`` (recorded)."""
+        if self.outcomes is None:
+            self.outcomes = self.state.outcomes()
+        known = self.outcomes.get(item.item)
+        if known is not None and known[0] == item.key and known[1] == "ok" and known[2]:
+            return known[2]
+        found = meta_output_digest(item.artifact)
+        self.state.record_item(item.item, item.key, item.parts, "ok", self.run_id, None, found)
+        return found
 
 
-_RESOLVED: dict[tuple[str, str, str], dict[str, Any]] = {}
+def _items_of(source: dict[str, Any]) -> list[str]:
+    return [source["item"]] if "item" in source else list(source.get("items") or [])
 
 
-def _resolve_params(spec: StageSpec, layers: list[tuple[Any, str, dict[str, Any]]]) -> dict[str, Any]:
-    cls = params_class(spec)
-    merged: dict[str, Any] = {}
-    for file, key, values in layers:
-        if cls is not None and values:
-            cls.from_mapping(values, file=file, key=key)
-        merged.update(values or {})
-    if cls is None:
-        return merged
-    return cls.from_mapping(merged, file=spec.file, key="parameters").to_dict()
+def _runs_if(waits_on: list[str]) -> str:
+    names = ", ".join(waits_on[:3]) + (f" and {len(waits_on) - 3} more" if len(waits_on) > 3 else "")
+    return f"runs if {names} change{'s' if len(waits_on) == 1 else ''}"
 
 
-def corpus_stage_params(corpus: Corpus, stages: dict[str, StageSpec], stage: str) -> Any:
-    """The typed parameters a corpus run gives ``stage`` (before any character's overrides): what
-    the single-item commands (``align --corpus``, ``clean --corpus``) use."""
-    if stage not in stages:
-        raise ManifestError(corpus.file, "", f"no stage {stage!r}; stages: {', '.join(sorted(stages))}")
-    spec = stages[stage]
-    layers = [(spec.file, "parameters", spec.parameters),
-              (corpus.file, f"stage_parameters.{stage}", corpus.stage_parameters.get(stage, {}))]
-    resolved = resolve_params(spec, layers)
-    cls = params_class(spec)
-    return cls.from_mapping(resolved, file=spec.file) if cls is not None else resolved
+def _changed(old: Mapping[str, Any], new: Mapping[str, Any], skip: Collection[str] = ()) -> list[str]:
+    return sorted(k for k in set(old) | set(new) if k not in skip and old.get(k) != new.get(k))
 
 
-def up_spec_keys(kind: str) -> tuple[str, ...]:
-    return {"take": ("take",), "character": ("character",),
-            "sentence_character": ("character", "sentence"), "corpus": ()}[kind]
-
-
-def _reason(item: Item, state: StateDB, sel: Selection) -> tuple[bool, str]:
-    """(cached, reason to run). The state database is read only for items that must run."""
-    if item.plan_error is not None:
-        return False, f"cannot run: {item.plan_error['message']}"
-    forced = sel.force and (sel.stages is None or item.stage in sel.stages)
-    if forced:
-        return False, "forced"
-    if not item.cache:
-        return False, "runs every time"
-    if os.path.isfile(os.path.join(item.artifact, "_meta.json")):
-        return True, ""
-    prev = state.item(item.item)
+def _why(item: Item, prev: dict[str, Any] | None, unknown: set[str]) -> str:
+    """Why an item that is not cached must run; "" when only its upstream output can tell."""
     if prev is None:
-        return False, "new"
-    if prev["key"] == item.key:
-        if prev["status"] != "ok":
-            return False, "failed last time"
-        try:
-            with open(os.path.join(item.artifact, PARTIAL_META)) as fh:
-                without = json.load(fh).get("without") or []
-            return False, f"made without {', '.join(without)} last time"
-        except (OSError, ValueError):
-            return False, "output missing"
-    old = prev["parts"]
-    if old.get("version") != item.parts["version"]:
-        return False, f"version changed ({old.get('version')} -> {item.parts['version']})"
-    if old.get("params") != item.parts["params"]:
-        names = sorted(k for k in set(old.get("params", {})) | set(item.params)
-                       if old.get("params", {}).get(k) != item.params.get(k))
-        return False, f"parameter changed ({', '.join(names)})"
-    if old.get("inputs") != item.parts["inputs"]:
-        names = sorted(k for k in set(old.get("inputs", {})) | set(item.parts["inputs"])
-                       if old.get("inputs", {}).get(k) != item.parts["inputs"].get(k))
-        return False, f"input changed ({', '.join(names)})"
-    if old.get("libs") != item.parts["libs"]:
-        return False, "library version changed"
-    if old.get("context") != item.parts["context"]:
-        return False, "manifest entry changed"
-    return False, "key changed"
+        return "new"
+    old, parts = prev["parts"], item.parts
+    if item.key and prev["key"] == item.key:
+        return _again(item, prev) or "output missing"
+    if "reads" not in old:
+        return "cache key made before early cutoff"
+    if old.get("version") != parts["version"]:
+        return f"version changed ({old.get('version')} -> {parts['version']})"
+    if names := _changed(old.get("params", {}), parts["params"]):
+        return f"parameter changed ({', '.join(names)})"
+    if names := _changed(old.get("inputs", {}), parts["inputs"], unknown):
+        return f"input changed ({', '.join(names)})"
+    if old.get("libs") != parts["libs"]:
+        return "library version changed"
+    if names := _changed(old.get("reads", {}), parts["reads"]):
+        fields = [n for n in names if n != "source_digests"]
+        return f"manifest entry changed ({', '.join(fields)})" if fields else "source file changed"
+    if item.key:
+        return "key changed"
+    # Same as last time but for upstream outputs not made yet: if they come out unchanged, the key
+    # is the last one, so the item runs only if that did not leave a complete artifact.
+    if again := _again(item, prev):
+        return again
+    return "" if os.path.isfile(os.path.join(item.artifact_dir, prev["key"], META)) else "output missing"
+
+
+def _again(item: Item, prev: dict[str, Any]) -> str:
+    """The reason an item with its last key runs again: it failed, or was made without an input."""
+    if prev["status"] != "ok":
+        return "failed last time"
+    try:
+        with open(os.path.join(item.artifact_dir, prev["key"], PARTIAL_META)) as fh:
+            without = json.load(fh).get("without") or []
+        return f"made without {', '.join(without)} last time"
+    except (OSError, ValueError):
+        return ""
+
+
+def decide_at_run_time(item: Item, results: Mapping[str, dict[str, Any]]) -> dict[str, Any] | None:
+    """Before an item is handed to a worker, with every upstream result in: the result it gets
+    without running (upstream-failed, or cached when its inputs came out unchanged), or None.
+
+    An item whose key waited for its upstream items is settled here from their output digests
+    (``None`` for a failed optional one); if that artifact exists it is a cache hit: cut off.
+    """
+    failed = upstream_failure(item.inputs, lambda u: results.get(u, {}).get("status"))
+    if failed:
+        return {"item": item.item, "status": "upstream-failed", "upstream": failed}
+    if item.key:
+        return None
+    item.settle(lambda u: results[u].get("output_digest") if results.get(u, {}).get("status") == "ok" else None)
+    if item.cache and not item.forced and os.path.isfile(os.path.join(item.artifact, META)):
+        publish_item(item.spec())
+        return {"item": item.item, "status": "ok", "cached": True, "reason": CUT_OFF, "artifact": item.artifact,
+                "output_digest": meta_output_digest(item.artifact)}
+    return None
 
 
 def _restrict_to_items(plan: Plan, wanted: list[str]) -> None:

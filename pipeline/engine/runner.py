@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from pipeline.engine.executor import publish_item, required_upstream, sweep_outputs, sweep_temporaries
+from pipeline.engine.executor import publish_item, sweep_outputs, sweep_temporaries
 from pipeline.engine.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
 from pipeline.engine.planner import Plan, Selection, make_plan
 from pipeline.engine.state import StateDB, sha256_file
@@ -168,116 +168,140 @@ def run_corpus(options: RunOptions, out: TextIO = sys.stdout) -> int:
 
 
 def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) -> int:
-    build = Path(options.build_dir)
-    started = time.time()
-    run_id = dt.datetime.now().strftime("%Y%m%dT%H%M%S.%f") + f"-{os.getpid()}"
-    run_dir = build / "runs" / run_id
-    run_dir.mkdir(parents=True, exist_ok=True)
-    swept = sweep_temporaries(build / "artifacts") + sweep_outputs(corpus.output_dir)
-
-    state = StateDB(build / "state.sqlite")
-    events = _EventLog(run_dir / "events.jsonl")
+    run = _Run(options, corpus, stages, out)
     try:
-        run_info = {
-            "started_at": dt.datetime.fromtimestamp(started, dt.timezone.utc).isoformat(timespec="seconds"),
-            "command": shlex.join(options.argv or sys.argv),
-            "code_version": code_version(),
-            "manifest_digest": sha256_file(corpus.file),
-        }
-        plan = make_plan(corpus, stages, state, build_dir=build, selection=options.selection,
-                         run_id=run_id, run_info=run_info)
-        state.commit()
-        counts: dict[str, Counter] = defaultdict(Counter)
-        results: dict[str, dict[str, Any]] = {}
-        failures: list[dict[str, Any]] = []
-        for note in plan.notes:
-            print(f"note: {note}", file=out)
-        if swept:
-            print(f"note: removed {swept} temporary folder(s) left by an interrupted run", file=out)
+        plan = run.plan()
+        to_run = run.take_planned(plan)
+        run.execute(plan, to_run)
+        return run.finish()
+    finally:
+        run.close()
 
+
+class _Run:
+    """One run under the locks: its record folder, events, counts, and the state database."""
+
+    def __init__(self, options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) -> None:
+        self.options, self.corpus, self.stages, self.out = options, corpus, stages, out
+        self.build = Path(options.build_dir)
+        self.started = time.time()
+        self.run_id = dt.datetime.now().strftime("%Y%m%dT%H%M%S.%f") + f"-{os.getpid()}"
+        self.run_dir = self.build / "runs" / self.run_id
+        self.run_dir.mkdir(parents=True, exist_ok=True)
+        self.swept = sweep_temporaries(self.build / "artifacts") + sweep_outputs(corpus.output_dir)
+        self.state = StateDB(self.build / "state.sqlite")
+        self.events = _EventLog(self.run_dir / "events.jsonl")
+        self.counts: dict[str, Counter] = defaultdict(Counter)
+        self.results: dict[str, dict[str, Any]] = {}
+        self.failures: list[dict[str, Any]] = []
+        self.items: dict[str, Any] = {}
+
+    def close(self) -> None:
+        self.events.close()
+        self.state.close()
+
+    def plan(self) -> Plan:
+        run_info = {
+            "started_at": dt.datetime.fromtimestamp(self.started, dt.timezone.utc).isoformat(timespec="seconds"),
+            "command": shlex.join(self.options.argv or sys.argv),
+            "code_version": code_version(),
+            "manifest_digest": sha256_file(self.corpus.file),
+        }
+        plan = make_plan(self.corpus, self.stages, self.state, build_dir=self.build,
+                         selection=self.options.selection, run_id=self.run_id, run_info=run_info)
+        self.state.commit()
+        self.items = plan.items
+        for note in plan.notes:
+            print(f"note: {note}", file=self.out)
+        if plan.parameters:
+            print(f"parameters: {', '.join(plan.parameters)}", file=self.out)
+        if self.swept:
+            print(f"note: removed {self.swept} temporary folder(s) left by an interrupted run", file=self.out)
+        return plan
+
+    def take_planned(self, plan: Plan) -> list[Any]:
+        """Publish the cached items and fail those that cannot run; the rest is to run."""
         to_run = []
         for item in plan.items.values():
-            events.write({"event": "planned", "item": item.item, "key": item.key, "reason": item.reason or "cached"},
-                         flush=False)
+            self.events.write({"event": "planned", "item": item.item, "key": item.key or None,
+                               "reason": item.reason or "cached"}, flush=False)
             if item.cached:
                 publish_item(item.spec())
-                result = {"item": item.item, "status": "ok", "cached": True, "artifact": item.artifact}
-                results[item.item] = result
-                counts[item.stage]["cached"] += 1
-                events.write({"event": "cached", "item": item.item}, flush=False)
+                self.results[item.item] = {"item": item.item, "status": "ok", "cached": True,
+                                           "artifact": item.artifact, "output_digest": item.output_digest}
+                self.counts[item.stage]["cached"] += 1
+                self.events.write({"event": "cached", "item": item.item}, flush=False)
             elif item.plan_error is not None:
-                result = {"item": item.item, "status": "failed", "error": item.plan_error}
-                _record(result, item, state, run_id, counts, failures, events)
-                results[item.item] = result
+                self.on_result({"item": item.item, "status": "failed", "error": item.plan_error})
             else:
                 to_run.append(item)
+        self.events.flush()
+        waiting = sum(bool(i.waits_on) for i in to_run)
+        print(f"run {self.run_id}: {len(plan.items)} items, {len(plan.items) - len(to_run)} cached or decided, "
+              f"{len(to_run)} to run on {self.options.scheduler}"
+              + (f" ({waiting} only if their upstream output changes)" if waiting else ""), file=self.out, flush=True)
+        return to_run
 
-        events.flush()
-        print(f"run {run_id}: {len(plan.items)} items, {len(plan.items) - len(to_run)} cached or decided, "
-              f"{len(to_run)} to run on {options.scheduler}", file=out, flush=True)
-        progress = _Progress(Counter(i.stage for i in to_run), out)
-        by_id = plan.items
-
-        def on_result(result: dict[str, Any]) -> None:
-            item = by_id[result["item"]]
-            results[item.item] = result
-            _record(result, item, state, run_id, counts, failures, events)
-            progress.update(item.stage, result["status"] == "ok")
-
+    def execute(self, plan: Plan, to_run: list[Any]) -> None:
         from pipeline.engine.scheduler import run_items
 
-        # Items whose upstream already failed at plan time are decided here, not on a worker.
-        runnable = []
-        for item in to_run:
-            required = required_upstream(item.spec())
-            bad = [u for u in required if results.get(u, {}).get("status") in ("failed", "upstream-failed")]
-            if bad:
-                on_result({"item": item.item, "status": "upstream-failed", "upstream": bad})
-            else:
-                runnable.append(item)
-        try:
-            run_items(runnable, results, scheduler=options.scheduler, workers=options.workers,
-                      on_result=on_result, on_event=events.write)
-        finally:
-            state.commit()
-            # Items whose worker died mid-way (and was retried elsewhere) left their folders.
-            sweep_temporaries(build / "artifacts")
-            sweep_outputs(corpus.output_dir)
+        progress = _Progress(Counter(i.stage for i in to_run), self.out)
 
-        exit_code = EXIT_FAILED if failures else EXIT_OK
-        summary = _summary(counts, failures, options, time.time() - started)
-        print(summary, file=out, flush=True)
+        def on_result(result: dict[str, Any]) -> None:
+            self.on_result(result)
+            progress.update(plan.items[result["item"]].stage, result["status"] == "ok")
+
+        try:
+            run_items(to_run, self.results, scheduler=self.options.scheduler, workers=self.options.workers,
+                      on_result=on_result, on_event=self.events.write)
+        finally:
+            self.state.commit()
+            # Items whose worker died mid-way (and was retried elsewhere) left their folders.
+            sweep_temporaries(self.build / "artifacts")
+            sweep_outputs(self.corpus.output_dir)
+
+    def on_result(self, result: dict[str, Any]) -> None:
+        item = self.items[result["item"]]
+        self.results[item.item] = result
+        _record(result, item, self.state, self.run_id, self.counts, self.failures, self.events)
+
+    def finish(self) -> int:
+        options, corpus = self.options, self.corpus
+        exit_code = EXIT_FAILED if self.failures else EXIT_OK
+        summary = _summary(self.counts, self.failures, options, time.time() - self.started)
+        print(summary, file=self.out, flush=True)
         run_record = {
-            "run_id": run_id,
+            "run_id": self.run_id,
             "command": options.argv or sys.argv,
             "cwd": os.getcwd(),
             "corpus": str(corpus.file),
             "output_dir": str(corpus.output_dir),
             "scheduler": options.scheduler,
             "selection": vars(options.selection),
-            "manifest_digests": _manifest_digests(corpus, stages),
-            "counts": {stage: dict(c) for stage, c in counts.items()},
-            "failures": failures,
-            "started": started,
-            "duration_s": time.time() - started,
+            "manifest_digests": _manifest_digests(corpus, self.stages),
+            "counts": {stage: dict(c) for stage, c in self.counts.items()},
+            "failures": self.failures,
+            "started": self.started,
+            "duration_s": time.time() - self.started,
             "exit_code": exit_code,
-            "rerun_failures": _rerun_command(failures, options),
+            "rerun_failures": _rerun_command(self.failures, options),
         }
-        (run_dir / "run.json").write_text(json.dumps(run_record, indent=2, sort_keys=True, default=str))
-        (run_dir / "summary.txt").write_text(summary + "\n")
-        _point_latest(build / "runs", run_id)
-        _prune_runs(build / "runs", options.keep_runs)
+        (self.run_dir / "run.json").write_text(json.dumps(run_record, indent=2, sort_keys=True, default=str))
+        (self.run_dir / "summary.txt").write_text(summary + "\n")
+        _point_latest(self.build / "runs", self.run_id)
+        _prune_runs(self.build / "runs", options.keep_runs)
         return exit_code
-    finally:
-        events.close()
-        state.close()
 
 
 def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, failures, events) -> None:
+    """Count, log and remember one item's outcome (an upstream-failed item did not run: the state
+    keeps its last real outcome, which says next time whether it must run)."""
     status = result["status"]
     cached = result.get("cached")
     counts[item.stage]["cached" if cached else status] += 1
     event = {"event": "cached" if cached else status, "item": item.item}
+    if result.get("reason"):
+        event["reason"] = result["reason"]          # "cut off: inputs unchanged"
     if "duration_s" in result:
         event["duration_s"] = round(result["duration_s"], 4)
     for name in ("peak_rss_mb", "child_peak_rss_mb"):
@@ -291,8 +315,9 @@ def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, f
     elif status == "upstream-failed":
         event["upstream"] = result.get("upstream")
     events.write(event)
-    state.record_item(item.item, item.key, item.parts, "ok" if status == "ok" else status, run_id,
-                      None if status == "ok" else json.dumps(result.get("error")))
+    if status != "upstream-failed" and item.key:
+        state.record_item(item.item, item.key, item.parts, status, run_id,
+                          None if status == "ok" else json.dumps(result.get("error")), result.get("output_digest"))
 
 
 def _summary(counts, failures, options: RunOptions, duration: float) -> str:

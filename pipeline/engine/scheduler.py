@@ -5,6 +5,11 @@ of tasks in flight, upstream results passed as plain data), consumes them with `
 and hands every result to the caller. Workers report ``running`` through dask's
 event topics. ``sync`` runs everything in this process, in dependency order, for debugging.
 
+Before an item is submitted, with its upstream results in, the planner's
+:func:`~pipeline.engine.planner.decide_at_run_time` settles it: upstream-failed, or, for an item
+whose key waited for its upstream outputs, its key from their digests and a cache hit when that
+artifact exists (early cutoff: it never reaches a worker).
+
 Schedulers:
 
 - ``local`` (default): a ``LocalCluster`` with one process per core and one thread each;
@@ -17,15 +22,16 @@ workers offer them, so renders go to the workers started with ``--resources rend
 
 from __future__ import annotations
 
+import heapq
 import logging
 import os
 import sys
 from collections.abc import Callable, Iterable
 from typing import Any
 
-from pipeline.engine.executor import execute_item, required_upstream
+from pipeline.engine.executor import execute_item
 from pipeline.engine.manifests import PROJECT_ROOT
-from pipeline.engine.planner import Item
+from pipeline.engine.planner import Item, decide_at_run_time
 
 __all__ = ["EVENT_TOPIC", "run_items", "worker_resources"]
 
@@ -68,8 +74,9 @@ def run_items(
 def _run_sync(items: list[Item], known: dict[str, dict[str, Any]], on_result: OnResult, on_event: OnEvent) -> None:
     results = dict(known)
     for item in items:
-        upstream = [results[u] for u in item.upstream if u in results]
-        result = execute_item(item.spec(), upstream, on_event)
+        result = decide_at_run_time(item, results)
+        if result is None:
+            result = execute_item(item.spec(), [results[u] for u in item.upstream if u in results], on_event)
         results[item.item] = result
         on_result(result)
 
@@ -94,69 +101,70 @@ def worker_resources(items: list[Item], offered: set[str]) -> tuple[dict[str, di
     return by_stage, warnings
 
 
-def _stream(client: Any, items: list[Item], known: dict[str, dict[str, Any]], *, window: int,
-            on_result: OnResult, resources: dict[str, dict[str, float]] | None = None) -> None:
-    """Submit items as their upstream finish, at most ``window`` at a time, deepest first.
+class _Stream:
+    """Submits items as their upstream finish, at most ``window`` at a time, deepest first.
 
     Every task gets its upstream results as plain data (never futures): the scheduler holds only
     the window, not the corpus; a task whose worker died fails alone (dask does not err its
     dependents: they are decided here, upstream-failed or run on what succeeded, as in ``sync``);
     and preferring the latest items in plan order finishes a take's chain before starting new takes.
     """
-    import heapq
 
-    from distributed import as_completed
+    def __init__(self, client: Any, items: list[Item], known: dict[str, dict[str, Any]], *, window: int,
+                 on_result: OnResult, resources: dict[str, dict[str, float]] | None = None) -> None:
+        from distributed import as_completed
 
-    results = dict(known)
-    order = {item.item: i for i, item in enumerate(items)}
-    by_id = {item.item: item for item in items}
-    waiting = {item.item: {u for u in item.upstream if u in by_id} for item in items}
-    dependents: dict[str, list[str]] = {}
-    for item in items:
-        for u in waiting[item.item]:
-            dependents.setdefault(u, []).append(item.item)
-    ready = [(-order[i], i) for i, w in waiting.items() if not w]
-    heapq.heapify(ready)
-    pending = as_completed()
-    owner: dict[Any, Item] = {}
+        self.client, self.window, self.on_result, self.resources = client, window, on_result, resources or {}
+        self.results = dict(known)
+        self.order = {item.item: i for i, item in enumerate(items)}
+        self.by_id = {item.item: item for item in items}
+        self.waiting = {item.item: {u for u in item.upstream if u in self.by_id} for item in items}
+        self.dependents: dict[str, list[str]] = {}
+        for item in items:
+            for u in self.waiting[item.item]:
+                self.dependents.setdefault(u, []).append(item.item)
+        self.ready = [(-self.order[i], i) for i, w in self.waiting.items() if not w]
+        heapq.heapify(self.ready)
+        self.pending = as_completed()
+        self.owner: dict[Any, Item] = {}
 
-    def finish(item: Item, result: dict[str, Any]) -> None:
-        results[item.item] = result
-        on_result(result)
-        for d in dependents.get(item.item, ()):
-            waiting[d].discard(item.item)
-            if not waiting[d]:
-                heapq.heappush(ready, (-order[d], d))
+    def run(self) -> None:
+        self.fill()
+        for future in self.pending:
+            item = self.owner.pop(future.key)
+            result: dict[str, Any]
+            try:
+                result = future.result()
+            except Exception as exc:  # the worker died running it (KilledWorker) or the result was lost
+                result = {"item": item.item, "status": "failed", "error": {
+                    "type": type(exc).__name__,
+                    "message": f"the dask worker running this item failed: {exc}", "file": None}}
+            future.release()
+            self.finish(item, result)
+            self.fill()
 
-    def fill() -> None:
-        while ready and len(owner) < window:
-            item = by_id[heapq.heappop(ready)[1]]
-            bad = [u for u in required_upstream(item.spec())
-                   if results.get(u, {}).get("status") in ("failed", "upstream-failed")]
-            if bad:
-                finish(item, {"item": item.item, "status": "upstream-failed", "upstream": bad})
+    def finish(self, item: Item, result: dict[str, Any]) -> None:
+        self.results[item.item] = result
+        self.on_result(result)
+        for d in self.dependents.get(item.item, ()):
+            self.waiting[d].discard(item.item)
+            if not self.waiting[d]:
+                heapq.heappush(self.ready, (-self.order[d], d))
+
+    def fill(self) -> None:
+        while self.ready and len(self.owner) < self.window:
+            item = self.by_id[heapq.heappop(self.ready)[1]]
+            decided = decide_at_run_time(item, self.results)
+            if decided is not None:
+                self.finish(item, decided)
                 continue
-            done = [results[u] for u in item.upstream if u in results]
+            done = [self.results[u] for u in item.upstream if u in self.results]
             # "<stage>-<cache key>": dask groups tasks by the key's prefix (the stage) and keeps
             # metrics per prefix for good; a prefix per item grew a worker by ~1 KB an item.
-            future = client.submit(_run_on_worker, item.spec(), done, key=f"{item.stage}-{item.key}", pure=False,
-                                   resources=(resources or {}).get(item.stage))
-            owner[future.key] = item
-            pending.add(future)
-
-    fill()
-    for future in pending:
-        item = owner.pop(future.key)
-        result: dict[str, Any]
-        try:
-            result = future.result()
-        except Exception as exc:  # the worker died running it (KilledWorker) or the result was lost
-            result = {"item": item.item, "status": "failed", "error": {
-                "type": type(exc).__name__,
-                "message": f"the dask worker running this item failed: {exc}", "file": None}}
-        future.release()
-        finish(item, result)
-        fill()
+            future = self.client.submit(_run_on_worker, item.spec(), done, key=f"{item.stage}-{item.key}",
+                                        pure=False, resources=self.resources.get(item.stage))
+            self.owner[future.key] = item
+            self.pending.add(future)
 
 
 def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: str,
@@ -200,8 +208,8 @@ def _run_dask(items: list[Item], known: dict[str, dict[str, Any]], scheduler: st
         for text in warnings:
             sys.stderr.write(f"warning: {text}\n")
             on_event({"event": "warning", "message": text})
-        _stream(client, items, known, window=max(16, 4 * n_workers), on_result=on_result,
-                resources=resources)
+        _Stream(client, items, known, window=max(16, 4 * n_workers), on_result=on_result,
+                resources=resources).run()
     finally:
         client.close()
         if cluster is not None:

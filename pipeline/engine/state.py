@@ -3,7 +3,9 @@
 File digests are content hashes (sha256), remembered by (path, size, mtime) so that a nightly run
 does not re-read unchanged sources; a file whose size or mtime changed is hashed again. The cache
 key never uses mtime alone. Item records hold the last key and its parts so that ``plan`` can say
-why an item must run.
+why an item must run, and the digest of the item's output (its artifact files), from which the
+keys of the items below it are made (early cutoff): :meth:`StateDB.outcomes` reads them all in
+one query.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ CREATE TABLE IF NOT EXISTS file_digest (
 );
 CREATE TABLE IF NOT EXISTS item (
     item TEXT PRIMARY KEY, key TEXT NOT NULL, parts TEXT NOT NULL, status TEXT NOT NULL,
-    run_id TEXT, updated REAL NOT NULL, error TEXT
+    run_id TEXT, updated REAL NOT NULL, error TEXT, output_digest TEXT
 );
 """
 
@@ -46,6 +48,9 @@ class StateDB:
         self._db = sqlite3.connect(self.path, timeout=60)
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.executescript(_SCHEMA)
+        columns = {row[1] for row in self._db.execute("PRAGMA table_info(item)")}
+        if "output_digest" not in columns:      # a state database from before early cutoff
+            self._db.execute("ALTER TABLE item ADD COLUMN output_digest TEXT")
         self._db.commit()
         self._digests = {
             row[0]: (row[1], row[2], row[3])
@@ -88,9 +93,16 @@ class StateDB:
         key, parts, status, error = row
         return {"key": key, "parts": json.loads(parts), "status": status, "error": error}
 
+    def outcomes(self) -> dict[str, tuple[str, str, str | None]]:
+        """Every item's last ``(key, status, output digest)``, in one query (parts left unparsed)."""
+        rows = self._db.execute("SELECT item, key, status, output_digest FROM item")
+        return {item: (key, status, digest) for item, key, status, digest in rows}
+
     def record_item(self, item: str, key: str, parts: dict[str, Any], status: str,
-                    run_id: str, error: str | None = None) -> None:
+                    run_id: str, error: str | None = None, output_digest: str | None = None) -> None:
+        """Record an item's outcome: its key and parts, status, and the digest of what it made."""
         self._db.execute(
-            "INSERT OR REPLACE INTO item VALUES (?, ?, ?, ?, ?, ?, ?)",
-            (item, key, json.dumps(parts, sort_keys=True), status, run_id, time.time(), error),
+            "INSERT OR REPLACE INTO item (item, key, parts, status, run_id, updated, error, output_digest) "
+            "VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (item, key, json.dumps(parts, sort_keys=True), status, run_id, time.time(), error, output_digest),
         )

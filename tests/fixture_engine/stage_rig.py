@@ -1,3 +1,11 @@
+from dataclasses import dataclass
+
+from pipeline.params import StageParams
 from tests.fixture_engine.fx_stages import rig as run_item
 
-__all__ = ["run_item"]
+__all__ = ["Params", "run_item"]
+
+
+@dataclass(frozen=True)
+class Params(StageParams):
+    """No parameters."""

@@ -5,5 +5,4 @@ partition: take
 inputs:
   c3d: {source: take.c3d}
   wav: {source: take.wav}
-parameters: {scale: 1.0}
 outputs: [data.json]

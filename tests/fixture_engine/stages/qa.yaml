@@ -5,6 +5,7 @@ partition: corpus
 cache: false
 inputs:
   results: {stage: retarget, all: true}
+reads: [corpus.run_id]
 outputs: [summary.json]
 publish:
   summary.json: "qa/summary.json"

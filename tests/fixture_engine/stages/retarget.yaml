@@ -5,7 +5,6 @@ partition: sentence_character
 inputs:
   clip: {stage: ingest}
   rig: {stage: rig}
-parameters: {gain: 2}
 outputs: [result.json]
 publish:
   result.json: "{character}/{sentence}.json"
