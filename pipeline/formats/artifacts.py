@@ -10,6 +10,7 @@ import contextlib
 import json
 import os
 import tempfile
+import zipfile
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -19,6 +20,7 @@ import numpy as np
 __all__ = ["atomic_path", "load_json", "load_npz", "save_json", "save_npz"]
 
 _META_KEY = "__meta__"
+_ZIP_TIME = (1980, 1, 1, 0, 0, 0)   # the earliest a zip member can carry: no run's clock in the bytes
 
 
 @contextlib.contextmanager
@@ -38,13 +40,22 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
 
 
 def save_npz(path: str | Path, meta: dict[str, Any] | None = None, **arrays: np.ndarray) -> None:
-    """Write arrays (uncompressed, deterministic) plus a JSON ``meta`` dict to ``path``."""
+    """Write arrays (uncompressed, deterministic) plus a JSON ``meta`` dict to ``path``.
+
+    The same arrays and meta give the same bytes: ``np.savez`` stamps every member with the
+    current time, which made every rerun's artifact differ (and defeated the engine's early
+    cutoff, which compares what an item made); the members here carry a fixed 1980-01-01 stamp.
+    """
     payload: dict[str, Any] = {name: np.asarray(value) for name, value in arrays.items()}
     payload[_META_KEY] = np.frombuffer(
         json.dumps(meta or {}, sort_keys=True).encode(), dtype=np.uint8
     )
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **payload)
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w", zipfile.ZIP_STORED, allowZip64=True) as zf:
+        for name, value in payload.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=_ZIP_TIME)
+            info.external_attr = 0o600 << 16      # as np.savez writes them
+            with zf.open(info, "w", force_zip64=True) as fh:
+                np.lib.format.write_array(fh, value, allow_pickle=False)
 
 
 def load_npz(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
