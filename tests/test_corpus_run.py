@@ -117,3 +117,100 @@ def test_second_run_finds_everything_cached(sample_run: dict) -> None:
     final = [e for e in events(sample_run["tmp"] / "build") if e["event"] in ("ok", "cached", "failed")]
     ran = {e["item"] for e in final if e["event"] == "ok"}
     assert ran == {"qa/corpus"}                     # the database append runs every time
+
+
+# -- one identity on the real stages (after the complete run above) ----------------------------
+
+
+def variant(sample_run: dict, name: str, change) -> Path:
+    """A copy of the run's corpus manifest beside it (same takes, build and out), edited by ``change``."""
+    doc = yaml.safe_load(sample_run["corpus"].read_text())
+    change(doc)
+    path = sample_run["tmp"] / f"{name}.yaml"
+    path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return path
+
+
+def plan_of(corpus: Path, build: Path, **selection) -> dict[str, str]:
+    from pipeline.engine.runner import plan_corpus
+
+    plan, _ = plan_corpus(RunOptions(corpus=corpus, build_dir=build,
+                                     selection=Selection(characters=[CHARACTER], stages=STAGES, **selection)))
+    return {i.item: "cached" if i.cached else i.reason for i in plan.items.values()}
+
+
+def test_a_nightly_where_one_take_offset_changes(sample_run: dict) -> None:
+    """offset_ms is read by align (and stats) only: ingest and clean of that take stay cached, align
+    and below run, nothing of the other takes runs."""
+    build = sample_run["tmp"] / "build"
+    estimated = json.loads((sample_run["tmp"] / "out" / "takes" / "T002.alignment.json").read_text())["offset_ms"]
+
+    def set_offset(doc: dict) -> None:
+        doc["takes"][1]["offset_ms"] = round(estimated) + 100
+
+    corpus = variant(sample_run, "offset", set_offset)
+    reasons = plan_of(corpus, build)
+    assert reasons["ingest/T002"] == "cached" and reasons["clean/T002"] == "cached"
+    assert reasons["align/T002"] == "manifest entry changed (take.offset_ms)"
+    for sid in ("S0002", "S0003"):
+        assert reasons[f"retarget/{CHARACTER}/{sid}"] == "runs if align/T002 changes"
+        assert reasons[f"stats/{CHARACTER}/{sid}"] != "cached"
+        assert reasons[f"usd/{CHARACTER}/{sid}"] != "cached"
+    others = {i: r for i, r in reasons.items()
+              if not any(s in i for s in ("T002", "S0002", "S0003", "usd_index/", "qa/"))}
+    assert set(others.values()) == {"cached"}, others
+
+    code, text = run(corpus, build)
+    assert code == 0, text
+    ran = {e["item"] for e in events(build) if e["event"] == "ok"}
+    below = {f"{stage}/{CHARACTER}/{sid}" for stage in ("retarget", "stats", "usd") for sid in ("S0002", "S0003")}
+    assert ran == {"align/T002", "qa/corpus", f"usd_index/{CHARACTER}", *below}
+    alignment = json.loads((sample_run["tmp"] / "out" / "takes" / "T002.alignment.json").read_text())
+    assert alignment["method"] == "manual" and alignment["offset_ms"] == round(estimated) + 100
+
+
+def test_the_markerset_is_in_the_keys_of_the_stages_that_read_it(sample_run: dict) -> None:
+    """clean reads markerset.head, ingest markerset.labels: a change reruns the stage that reads it."""
+    build = sample_run["tmp"] / "build"
+    three = ["HEAD_FL", "HEAD_FR", "HEAD_BL"]
+    corpus = variant(sample_run, "head", lambda doc: doc["markerset"].update(head=three))
+    reasons = plan_of(corpus, build)
+    for take in range(1, 7):
+        assert reasons[f"clean/T00{take}"] == "manifest entry changed (markerset.head)"
+        assert reasons[f"ingest/T00{take}"] == "cached"          # it reads the labels, not the head
+        if take != 2:           # the offset test above left align/T002 made with an offset
+            assert reasons[f"align/T00{take}"] == f"runs if clean/T00{take} changes"
+    from pipeline.engine.runner import run_corpus
+
+    out = io.StringIO()
+    code = run_corpus(RunOptions(corpus=corpus, build_dir=build, scheduler="sync",
+                                 selection=Selection(characters=[CHARACTER], stages=["clean"], sentences=["S0001"])),
+                      out=out)
+    assert code == 0, out.getvalue()
+    clean_dir = next(p for p in (build / "artifacts" / "clean" / "T001").iterdir()
+                     if load_npz(p / "clean.npz")[1].get("head_labels") == three)
+    assert (clean_dir / "_meta.json").is_file()
+
+    reordered = variant(sample_run, "labels",
+                        lambda doc: doc["markerset"].update(labels=doc["markerset"]["labels"][::-1]))
+    assert plan_of(reordered, build)["ingest/T001"] == "manifest entry changed (markerset.labels)"
+
+
+@pytest.mark.xfail(strict=True, reason="TRANSITIONAL: align's Params class (the align branch) declares "
+                   "fps corpus='fps'; on the engine branch align has none. Remove this marker after merging.")
+def test_output_fps_changes_the_clips_frame_count(sample_run: dict) -> None:
+    build = sample_run["tmp"] / "build"
+    corpus = variant(sample_run, "fps30", lambda doc: doc["output"].update(fps=30))
+    from pipeline.engine.runner import plan_corpus, run_corpus
+
+    selection = Selection(characters=[CHARACTER], stages=["align"], sentences=["S0001"])
+    plan, _ = plan_corpus(RunOptions(corpus=corpus, build_dir=build, selection=selection))
+    assert "align.fps = 30 (corpus output.fps)" in plan.parameters
+    before = next(p for p in (build / "artifacts" / "align" / "T001").iterdir() if (p / "_meta.json").is_file())
+    out = io.StringIO()
+    assert run_corpus(RunOptions(corpus=corpus, build_dir=build, scheduler="sync", selection=selection), out=out) == 0
+    after = next(p for p in (build / "artifacts" / "align" / "T001").iterdir()
+                 if p != before and (p / "_meta.json").is_file())
+    n25 = load_npz(before / "S0001.npz")[1]["n_frames"]
+    n30 = load_npz(after / "S0001.npz")[1]["n_frames"]
+    assert abs(n30 - n25 * 30 / 25) <= 1.5, (n25, n30)

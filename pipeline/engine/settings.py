@@ -140,18 +140,29 @@ class Settings:
 
 def check_parameters(corpus: Corpus, stages: Mapping[str, StageSpec],
                      characters: Mapping[str, Mapping[str, Any]]) -> list[ManifestError]:
-    """Every parameter problem of a corpus, every stage and every character (``validate``)."""
+    """Every parameter problem of a corpus, every stage and every character (``validate``).
+
+    A character's overrides are checked over the corpus's; where the corpus's own values are
+    wrong, over the class defaults, so that one error does not hide another.
+    """
     problems = list(_unknown_stages(corpus, stages, characters))
     for spec in stages.values():
-        for character in [None, *characters.values()]:
-            if character is not None and not (character.get("parameters") or {}).get(spec.name):
+        try:
+            _resolve(spec, corpus)
+            corpus_ok = True
+        except ManifestError as exc:
+            problems.append(exc)
+            corpus_ok = False
+        for character in characters.values():
+            if not (character.get("parameters") or {}).get(spec.name):
                 continue
             try:
-                _resolve(spec, corpus, character)
+                if corpus_ok:
+                    _resolve(spec, corpus, character)
+                elif (cls := params_class(spec)) is not None:
+                    cls.from_layers(_layers(spec, cls, corpus, character)[-1:])
             except ManifestError as exc:
                 problems.append(exc)
-                if character is None:
-                    break            # the same error again for every character
     return problems
 
 
