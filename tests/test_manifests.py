@@ -136,3 +136,39 @@ def test_stage_manifest_mistakes(tmp_path: Path) -> None:
     f.write_text(yaml.safe_dump({**base, "inputs": {"raw": {"stage": "ingest"}}}))
     with pytest.raises(ManifestError, match="unknown stage 'ingest'"):
         load_stages(tmp_path)
+
+
+def test_stage_manifests_refuse_a_parameters_block(tmp_path: Path) -> None:
+    base = {"name": "peek", "version": 1, "implementation": "tests.fixture_engine.stage_peek", "partition": "take",
+            "outputs": ["peek.json"], "parameters": {"k": 1}}
+    (tmp_path / "peek.yaml").write_text(yaml.safe_dump(base))
+    with pytest.raises(ManifestError) as info:
+        load_stages(tmp_path)
+    assert info.value.key_path == "parameters"
+    assert "Params class" in info.value.reason
+    assert "stage_parameters.<stage>" in info.value.reason and "parameters.<stage>" in info.value.reason
+
+
+def test_every_shipped_stage_declares_what_it_reads() -> None:
+    stages = load_stages(STAGES)
+    assert stages["align"].reads == ("take.wav", "take.sentences", "take.ranges", "take.offset_ms")
+    assert stages["clean"].reads == ("take.c3d", "take.neutral_frame", "markerset.head")
+    assert stages["ingest"].reads == ("markerset.labels",)
+    assert stages["usd_rig"].reads == ("character.display_color",)
+
+
+@pytest.mark.xfail(strict=True, reason="TRANSITIONAL: the stages get their Params classes on the other issue-13 "
+                   "branches. When this passes, empty manifests.UNTYPED_STAGE_MODULES and drop this marker.")
+def test_every_real_stage_has_a_params_class() -> None:
+    from pipeline.engine.settings import params_class
+
+    stages = load_stages(STAGES)
+    assert [s.name for s in stages.values() if params_class(s) is None] == []
+    assert [s.name for s in stages.values() if s.legacy_parameters is not None] == []
+
+
+def test_the_shipped_corpus_sets_output_rates_only_as_written() -> None:
+    corpus = load_corpus(PROJECT_ROOT / "manifests" / "corpus.yaml", check_files=False)
+    assert corpus.output == {"fps": 25, "audio_rate": 16000}
+    doc = yaml.safe_load((PROJECT_ROOT / "manifests" / "corpus.yaml").read_text())
+    assert doc["output"] == corpus.output

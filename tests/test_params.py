@@ -66,3 +66,39 @@ def test_mutable_defaults_are_not_shared():
     a, b = Params(), Params()
     a.limits["x"] = 1.0
     assert b.limits == {}
+
+
+def test_layers_override_in_order_and_say_where_each_value_came_from():
+    from pipeline.params import Layer
+
+    output = Layer("corpus.yaml", "output", {"fps": 30}, label="corpus", keys={"fps": "output.fps"})
+    corpus = Layer("corpus.yaml", "stage_parameters.rig", {"k": 2}, label="corpus")
+    character = Layer("ape.yaml", "parameters.rig", {"k": 3, "fps": 60}, label="character ape")
+    p, origin = Params.from_layers([output, corpus, character])
+    assert (p.k, p.fps) == (3, 60)
+    assert origin == {"fps": character, "k": character}
+    p, origin = Params.from_layers([output, corpus])
+    assert (p.k, p.fps, origin["fps"].key_of("fps")) == (2, 30, "output.fps")
+    assert Params.from_layers([])[0] == Params()
+
+
+def test_a_bad_layer_value_names_its_own_file_and_key():
+    from pipeline.params import Layer
+
+    output = Layer("corpus.yaml", "output", {"fps": "30"}, keys={"fps": "output.fps"})
+    with pytest.raises(ManifestError) as info:
+        Params.from_layers([output])
+    assert (info.value.file, info.value.key_path) == ("corpus.yaml", "output.fps")
+    good = Layer("corpus.yaml", "output", {"fps": 30}, keys={"fps": "output.fps"})
+    with pytest.raises(ManifestError) as info:
+        Params.from_layers([good, Layer("ape.yaml", "parameters.rig", {"kk": 1})])
+    assert (info.value.file, info.value.key_path) == ("ape.yaml", "parameters.rig.kk")
+
+
+def test_a_cross_field_failure_names_the_last_layer():
+    from pipeline.params import Layer
+
+    with pytest.raises(ManifestError) as info:
+        Params.from_layers([Layer("corpus.yaml", "stage_parameters.rig", {"speeds": [1.0, 2.0]}),
+                            Layer("ape.yaml", "parameters.rig", {"speeds": [7.0, 6.0]})])
+    assert (info.value.file, info.value.key_path) == ("ape.yaml", "parameters.rig")
