@@ -200,7 +200,7 @@ def test_declared_views_refuse_every_undeclared_read() -> None:
     assert take["id"] == "T001" and take.get("offset_ms") is None and "offset_ms" in take
     for read in (lambda: take["ranges"], lambda: take.get("ranges"), lambda: take.get("ranges", []),
                  lambda: "ranges" in take):
-        with pytest.raises(UndeclaredReadError, match="stage align read take.ranges"):
+        with pytest.raises(UndeclaredReadError, match=r"stage align read take\.ranges"):
             read()
     empty = Declared("markerset", {}, "ingest")
     with pytest.raises(UndeclaredReadError):

@@ -131,9 +131,8 @@ def test_output_fps_unset_leaves_the_class_default(corpus: Path) -> None:
 
 
 def test_output_fps_of_the_wrong_type_names_output_fps(tmp_path: Path) -> None:
-    from tests.fixture_engine.stage_retarget import Params
-
     from pipeline.params import Layer
+    from tests.fixture_engine.stage_retarget import Params
 
     with pytest.raises(ManifestError) as info:
         Params.from_layers([Layer("corpus.yaml", "output", {"fps": "fast"}, keys={"fps": "output.fps"})])

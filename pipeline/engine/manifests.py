@@ -201,6 +201,61 @@ def resolve_character_path(entry: str, base: Path, characters_dir: Path | None =
     return (Path(characters_dir or DEFAULT_CHARACTERS_DIR) / f"{entry}.yaml").resolve()
 
 
+def _sentences(doc: dict[str, Any], path: Path) -> dict[str, dict[str, Any]]:
+    sentences: dict[str, dict[str, Any]] = {}
+    for i, sentence in enumerate(doc["sentences"]):
+        if sentence["id"] in sentences:
+            raise ManifestError(path, f"sentences[{i}].id", f"duplicate sentence id {sentence['id']!r}")
+        sentences[sentence["id"]] = {"id": sentence["id"], "text": sentence["text"]}
+    return sentences
+
+
+def _takes(doc: dict[str, Any], path: Path, sentences: dict[str, dict[str, Any]]
+           ) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
+    """Take entries (paths absolute, every optional key present) and sentence id -> take id."""
+    takes: dict[str, dict[str, Any]] = {}
+    sentence_take: dict[str, str] = {}
+    for i, take in enumerate(doc["takes"]):
+        where = f"takes[{i}]"
+        if take["id"] in takes:
+            raise ManifestError(path, f"{where}.id", f"duplicate take id {take['id']!r}")
+        for j, sid in enumerate(take["sentences"]):
+            if sid not in sentences:
+                raise ManifestError(path, f"{where}.sentences[{j}]", f"unknown sentence id {sid!r}")
+            if sid in sentence_take:
+                raise ManifestError(path, f"{where}.sentences[{j}]",
+                                    f"sentence {sid!r} is already in take {sentence_take[sid]!r}")
+            sentence_take[sid] = take["id"]
+        ranges = take.get("ranges")
+        if ranges is not None and len(ranges) != len(take["sentences"]):
+            raise ManifestError(path, f"{where}.ranges",
+                                f"expected {len(take['sentences'])} ranges (one per sentence), got {len(ranges)}")
+        takes[take["id"]] = {
+            "id": take["id"],
+            "c3d": str((path.parent / take["c3d"]).resolve()),
+            "wav": str((path.parent / take["wav"]).resolve()),
+            "sentences": list(take["sentences"]),
+            "ranges": ranges,
+            "offset_ms": take.get("offset_ms"),
+            "neutral_frame": take.get("neutral_frame"),
+        }
+    return takes, sentence_take
+
+
+def _markerset(doc: dict[str, Any], path: Path) -> dict[str, Any]:
+    """Labels, head markers and groups, defaults from Table 1 (pipeline.mocap.markerset)."""
+    ms = doc.get("markerset") or {}
+    labels = list(ms.get("labels", markerset.LABELS))
+    head = list(ms.get("head", [h for h in markerset.HEAD if h in labels]))
+    for j, label in enumerate(head):
+        if label not in labels:
+            raise ManifestError(path, f"markerset.head[{j}]", f"head marker {label!r} is not in markerset.labels")
+    groups = dict(ms.get("groups") or {})
+    groups.setdefault("lips", [m for m in markerset.LIPS if m in labels])
+    groups.setdefault("mouth13", [m for m in markerset.MOUTH13 if m in labels])
+    return {"labels": labels, "head": head, "groups": groups}
+
+
 def load_corpus(
     path: Path,
     *,
@@ -221,51 +276,9 @@ def load_corpus(
     doc = load_yaml(path)
     validate(doc, "corpus.schema.json", path)
     base = path.parent
-
-    sentences: dict[str, dict[str, Any]] = {}
-    for i, sentence in enumerate(doc["sentences"]):
-        if sentence["id"] in sentences:
-            raise ManifestError(path, f"sentences[{i}].id", f"duplicate sentence id {sentence['id']!r}")
-        sentences[sentence["id"]] = {"id": sentence["id"], "text": sentence["text"]}
-
-    takes: dict[str, dict[str, Any]] = {}
-    sentence_take: dict[str, str] = {}
-    for i, take in enumerate(doc["takes"]):
-        where = f"takes[{i}]"
-        if take["id"] in takes:
-            raise ManifestError(path, f"{where}.id", f"duplicate take id {take['id']!r}")
-        for j, sid in enumerate(take["sentences"]):
-            if sid not in sentences:
-                raise ManifestError(path, f"{where}.sentences[{j}]", f"unknown sentence id {sid!r}")
-            if sid in sentence_take:
-                raise ManifestError(path, f"{where}.sentences[{j}]",
-                                    f"sentence {sid!r} is already in take {sentence_take[sid]!r}")
-            sentence_take[sid] = take["id"]
-        ranges = take.get("ranges")
-        if ranges is not None and len(ranges) != len(take["sentences"]):
-            raise ManifestError(path, f"{where}.ranges",
-                                f"expected {len(take['sentences'])} ranges (one per sentence), got {len(ranges)}")
-        takes[take["id"]] = {
-            "id": take["id"],
-            "c3d": str((base / take["c3d"]).resolve()),
-            "wav": str((base / take["wav"]).resolve()),
-            "sentences": list(take["sentences"]),
-            "ranges": ranges,
-            "offset_ms": take.get("offset_ms"),
-            "neutral_frame": take.get("neutral_frame"),
-        }
-
-    ms = doc.get("markerset") or {}
-    labels = list(ms.get("labels", markerset.LABELS))
-    head = list(ms.get("head", [h for h in markerset.HEAD if h in labels]))
-    for j, label in enumerate(head):
-        if label not in labels:
-            raise ManifestError(path, f"markerset.head[{j}]", f"head marker {label!r} is not in markerset.labels")
-    groups = dict(ms.get("groups") or {})
-    groups.setdefault("lips", [m for m in markerset.LIPS if m in labels])
-    groups.setdefault("mouth13", [m for m in markerset.MOUTH13 if m in labels])
-    marker_info = {"labels": labels, "head": head, "groups": groups}
-
+    sentences = _sentences(doc, path)
+    takes, sentence_take = _takes(doc, path, sentences)
+    marker_info = _markerset(doc, path)
     characters: dict[str, Path] = {}
     for i, entry_name in enumerate(doc.get("characters") or []):
         char_path = resolve_character_path(entry_name, base, characters_dir)
