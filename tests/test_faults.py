@@ -21,6 +21,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from tests.fixture_engine.stage_retarget import Params
 from tests.test_determinism import (
     ROOT,
     env,
@@ -31,6 +32,8 @@ from tests.test_determinism import (
     tree_digests,
 )
 from tests.test_engine import FIXTURE_STAGES, make_corpus
+
+__all__ = ["Params", "run_item"]     # this module is the fixture retarget stage of fault_stages()
 
 
 def run_item(ctx):

@@ -206,6 +206,8 @@ def test_declared_views_refuse_every_undeclared_read() -> None:
     with pytest.raises(UndeclaredReadError):
         (empty or {}).get("labels")                     # an empty view is still true
     assert dict(take) == {"id": "T001", "offset_ms": None}
+    sources = Declared("source_digests", {"take.c3d": "d"}, "stats", whole=True)   # reads: [source_digests]
+    assert sources.get("character.mesh") is None and "take.c3d" in sources
 
 
 @pytest.mark.parametrize(("reads", "words"), [

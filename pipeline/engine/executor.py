@@ -213,7 +213,8 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
     # Only what the stage manifest declares (reads:), as the planner put it in the key: reading
     # anything else raises UndeclaredReadError.
     stage = spec["stage"]
-    views = {owner: Declared(owner, values, stage) for owner, values in spec["context"].items()}
+    whole = set(spec.get("reads") or ())
+    views = {owner: Declared(owner, values, stage, whole=owner in whole) for owner, values in spec["context"].items()}
     return ItemContext(
         item=spec["item"], stage=stage, partition=dict(spec["partition"]),
         params=(params_cls.from_mapping(spec["params"], key=f"{stage} parameters")

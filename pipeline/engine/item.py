@@ -42,28 +42,36 @@ class Declared(Mapping[str, Any]):
 
     Reading an undeclared field raises :class:`UndeclaredReadError`, also through ``get`` and
     ``in``; the mapping is true even when empty, so ``ctx.markerset or {}`` cannot slip past.
+    With ``whole`` (``reads: [source_digests]``, ``[markerset]``) every field is declared: the
+    mapping behaves as a plain dict.
     """
 
-    __slots__ = ("_owner", "_stage", "_values")
+    __slots__ = ("_owner", "_stage", "_values", "_whole")
 
-    def __init__(self, owner: str, values: Mapping[str, Any], stage: str = "") -> None:
-        self._owner, self._values, self._stage = owner, dict(values), stage
+    def __init__(self, owner: str, values: Mapping[str, Any], stage: str = "", *, whole: bool = False) -> None:
+        self._owner, self._values, self._stage, self._whole = owner, dict(values), stage, whole
 
     def __getitem__(self, name: str) -> Any:
         try:
             return self._values[name]
         except KeyError:
+            if self._whole:
+                raise
             declared = ", ".join(f"{self._owner}.{n}" for n in self._values) or "none"
             raise UndeclaredReadError(
                 f"stage {self._stage or '?'} read {self._owner}.{name}, which its stage manifest does not "
                 f"declare: add it to reads: (declared here: {declared})") from None
 
     def get(self, name: str, default: Any = None) -> Any:
-        return self[name]
+        if self._whole:
+            return self._values.get(name, default)
+        return self[name]       # an undeclared field raises, whatever the default
 
     def __contains__(self, name: object) -> bool:
         if not isinstance(name, str):
             return False
+        if self._whole:
+            return name in self._values
         self[name]              # an undeclared field raises
         return True
 

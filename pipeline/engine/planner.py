@@ -67,6 +67,7 @@ class Item:
     output_digest: str | None = None  # what a cached item made (the key part of the items below)
     waits_on: list[str] = field(default_factory=list)  # it runs only if these upstream outputs change
     forced: bool = False
+    reads: tuple[str, ...] = ()     # the manifest fields its stage declares (the context holds those)
 
     def spec(self) -> dict[str, Any]:
         """The part a worker needs."""
@@ -75,7 +76,7 @@ class Item:
             "partition": self.partition, "params": self.params, "inputs": self.inputs,
             "key": self.key, "parts": self.parts, "artifact": self.artifact, "outputs": self.outputs,
             "publish": self.publish, "output_dir": self.output_dir, "context": self.context,
-            "cache": self.cache, "force": self.forced,
+            "cache": self.cache, "force": self.forced, "reads": list(self.reads),
         }
 
     def settle(self, digest_of: Callable[[str], str | None]) -> None:
@@ -343,7 +344,7 @@ class _Builder:
             parts=parts, artifact="", outputs=list(spec.outputs), publish=spec.publish,
             output_dir=str(self.corpus.output_dir), context=context, cache=spec.cache,
             resources=dict(spec.resources), plan_error=got.error,
-            artifact_dir=os.path.join(self.artifacts_root, spec.name, path),
+            artifact_dir=os.path.join(self.artifacts_root, spec.name, path), reads=spec.reads,
         )
 
     def _source_input(self, spec: StageSpec, part: dict[str, str], name: str, source: dict[str, Any],
