@@ -7,3 +7,5 @@ inputs:
   c3d: {source: take.c3d}
   wav: {source: take.wav}
 outputs: [raw.npz]
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: [markerset.labels]

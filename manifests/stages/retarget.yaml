@@ -7,3 +7,5 @@ inputs:
   clip: {stage: align}
   rig: {stage: rig}
 outputs: [retarget.npz]
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: []

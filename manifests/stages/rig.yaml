@@ -7,3 +7,5 @@ inputs:
   manifest: {source: character.manifest}
   mesh: {source: character.mesh}
 outputs: [rig.npz]
+# the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
+reads: []
