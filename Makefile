@@ -63,7 +63,7 @@ test-fast: setup ## Run the tests not marked slow
 bench: setup ## Run the benchmarks (each prints a table)
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
 
-lint: setup ## ruff and mypy
+lint: setup ## ruff and mypy over the whole project (pipeline, stages, tests, benchmarks; CI runs it)
 	$(PY) -m ruff check pipeline stages tests benchmarks
 	$(PY) -m mypy
 

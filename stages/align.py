@@ -33,7 +33,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     take_id = take.get("id")
     raw = RawTake.load(Path(ctx.inputs["raw"]))
     clean = CleanTake.load(Path(ctx.inputs["clean"]))
-    wav = str(take.get("wav") or raw.wav or "audio")
+    wav = raw.wav or "audio"       # the take's WAV, as ingest read it (errors name it)
     if raw.audio.size == 0 or not raw.audio_rate:
         raise InputError(wav, "no audio: the WAV is missing or unreadable", take=take_id)
     result = align_take(clean, raw, p, script=TakeScript.from_entry(take), source=wav, take=take_id)

@@ -26,16 +26,16 @@ Params = CleanParams
 def run_item(ctx: ItemContext) -> dict[str, Any]:
     """Engine entry point: ``raw/raw.npz`` -> ``clean.npz``, ``clean.c3d``, ``report.json``.
 
-    Errors name the take's C3D (the file a user can open), and ``raw.npz`` in the message.
+    Errors name the take's C3D (the file a user can open; ``raw.npz`` when that cannot be read).
     """
     take_entry = ctx.take or {}
     take_id = take_entry.get("id")
     raw_path = Path(ctx.inputs["raw"]) / RawTake.FILE
-    source = take_entry.get("c3d") or raw_path
     try:
         raw = RawTake.load(raw_path)
     except ArtifactError as exc:
-        raise InputError(source, f"cannot read the ingested take {raw_path}: {exc.reason}", take=take_id) from exc
+        raise InputError(raw_path, f"cannot read the ingested take: {exc.reason}", take=take_id) from exc
+    source = raw.c3d or raw_path      # the take's C3D, as ingest read it: the file a user can open
     p = ctx.params if isinstance(ctx.params, CleanParams) else CleanParams.from_mapping(ctx.params)
     heads = p.head_labels if p.head_labels is not None else (ctx.markerset or {}).get("head", ())
     neutral = p.neutral_frame if p.neutral_frame is not None else take_entry.get("neutral_frame")

@@ -16,6 +16,7 @@ takes here.
 from __future__ import annotations
 
 import shutil
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
@@ -52,7 +53,7 @@ def _history(db: Path, trend_runs: int) -> tuple[list[dict[str, Any]], dict[tupl
     return runs, take_history(runs, rows)
 
 
-def _run_info(corpus: dict[str, Any], flags: dict[str, Any], runs: list[dict[str, Any]],
+def _run_info(corpus: Mapping[str, Any], flags: dict[str, Any], runs: list[dict[str, Any]],
               output_dir: Path) -> dict[str, Any]:
     run_id = corpus.get("run_id") or flags.get("run_id")
     started = corpus.get("started_at") or next(

@@ -12,6 +12,7 @@ database is append-only across runs, so this stage writes it in place, in one tr
 from __future__ import annotations
 
 import hashlib
+from collections.abc import Mapping
 from dataclasses import asdict
 from datetime import datetime, timezone
 from pathlib import Path
@@ -57,7 +58,7 @@ def _previous_rows(db_path: Path, rows: list[dict[str, Any]], run_id: str) -> di
     return previous
 
 
-def _db_path(params: QaParams, corpus: dict[str, Any]) -> Path:
+def _db_path(params: QaParams, corpus: Mapping[str, Any]) -> Path:
     rel = Path(params.db_path)
     if rel.is_absolute():
         return rel
@@ -66,7 +67,7 @@ def _db_path(params: QaParams, corpus: dict[str, Any]) -> Path:
     return Path(corpus["output_dir"]) / rel
 
 
-def _run_record(corpus: dict[str, Any], run_id: str) -> dict[str, Any]:
+def _run_record(corpus: Mapping[str, Any], run_id: str) -> dict[str, Any]:
     return {
         "run_id": run_id,
         "started_at": corpus.get("started_at") or datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),

@@ -50,7 +50,7 @@ def synth_take(*, n_sentences: int = 2, offset_ms: float = 0.0, drift_ppm: float
     rng = np.random.default_rng(seed)
     t = lead_s + max(offset_ms, 0) / 1000
     timeline: list[tuple[str, float, float]] = []
-    bounds = []
+    bounds: list[tuple[float, float]] = []
     while len(bounds) < n_sentences or t < min_duration_s:
         words = [''.join(rng.choice(_SYLLABLES, rng.integers(1, 4))) for _ in range(rng.integers(3, 8))]
         sent = speech.time_phonemes(' '.join(words), rng=rng, start_s=t)

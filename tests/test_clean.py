@@ -493,7 +493,7 @@ def test_typed_artifacts_refuse_a_wrong_dtype(tmp_path):
     with pytest.raises(ArtifactError, match=r"clean\.npz.*status has dtype int64, expected uint8") as info:
         CleanTake.load(bad)
     assert info.value.file == str(bad)
-    # a raw take whose validity is not boolean: the clean item fails naming the take's C3D and raw.npz
+    # a raw take whose validity is not boolean: the clean item fails naming raw.npz
     raw_dir = tmp_path / "raw"
     save_npz(raw_dir / "raw.npz", {"labels": list(LABELS), "rate": RATE},
              markers=meas, valid=valid.astype(np.float64), analogs=np.zeros((0, 0)),
@@ -507,10 +507,10 @@ def test_typed_artifacts_refuse_a_wrong_dtype(tmp_path):
 
     with pytest.raises(InputError, match=r"raw\.npz.*valid has dtype float64, expected bool") as err:
         clean_stage.run_item(ctx)
-    assert err.value.file == "/data/T001.c3d"
+    assert err.value.file == str(raw_dir / "raw.npz")     # the cached artifact that is broken, not the take
 
 
-def test_run_item_errors_name_the_take_s_c3d_and_raw_npz(tmp_path):
+def test_run_item_errors_name_raw_npz_or_the_take_s_c3d(tmp_path):
     from pipeline.errors import InputError, StageError
 
     c3d = tmp_path / "T001.c3d"
@@ -525,10 +525,11 @@ def test_run_item_errors_name_the_take_s_c3d_and_raw_npz(tmp_path):
                       take={"id": "T001", "c3d": str(c3d)})
     with pytest.raises(InputError, match=r"raw\.npz") as info:
         clean_stage.run_item(ctx)
-    assert info.value.file == str(c3d) and info.value.take == "T001"
-    # a take the cleaner cannot use (neutral frame past the end): a StageError on the same file
+    assert info.value.file == str(raw / "raw.npz") and info.value.take == "T001"   # the broken artifact
+    # a take the cleaner cannot use (neutral frame past the end): a StageError on the take's C3D,
+    # as ingest recorded it in raw.npz (clean does not read the corpus's take paths)
     _, meas, _ = _face(n=50, noise=0.05)
-    _raw(meas, np.ones(meas.shape[:2], bool)).save(raw)
+    dataclasses.replace(_raw(meas, np.ones(meas.shape[:2], bool)), c3d=str(c3d)).save(raw)
     with pytest.raises(StageError, match=r"raw\.npz: neutral_frame") as info:
         clean_stage.run_item(dataclasses.replace(ctx, take={**ctx.take, "neutral_frame": 99}))
     assert info.value.file == str(c3d)

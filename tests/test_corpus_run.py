@@ -196,8 +196,6 @@ def test_the_markerset_is_in_the_keys_of_the_stages_that_read_it(sample_run: dic
     assert plan_of(reordered, build)["ingest/T001"] == "manifest entry changed (markerset.labels)"
 
 
-@pytest.mark.xfail(strict=True, reason="TRANSITIONAL: align's Params class (the align branch) declares "
-                   "fps corpus='fps'; on the engine branch align has none. Remove this marker after merging.")
 def test_output_fps_changes_the_clips_frame_count(sample_run: dict) -> None:
     build = sample_run["tmp"] / "build"
     corpus = variant(sample_run, "fps30", lambda doc: doc["output"].update(fps=30))

@@ -342,7 +342,7 @@ def test_distribution_plot_per_character(site):
 
 
 def _points(polyline: ET.Element) -> np.ndarray:
-    return np.array([[float(v) for v in p.split(",")] for p in polyline.get("points").split()])
+    return np.array([[float(v) for v in p.split(",")] for p in (polyline.get("points") or "").split()])
 
 
 def test_displacement_plot_draws_the_csv_one_line_per_feature_point(site):

@@ -204,7 +204,7 @@ def test_declared_views_refuse_every_undeclared_read() -> None:
             read()
     empty = Declared("markerset", {}, "ingest")
     with pytest.raises(UndeclaredReadError):
-        (empty or {}).get("labels")                     # an empty view is still true
+        (empty or {}).get("labels")  # type: ignore[call-overload]  # an empty view is still true
     assert dict(take) == {"id": "T001", "offset_ms": None}
     sources = Declared("source_digests", {"take.c3d": "d"}, "stats", whole=True)   # reads: [source_digests]
     assert sources.get("character.mesh") is None and "take.c3d" in sources

@@ -151,20 +151,17 @@ def test_stage_manifests_refuse_a_parameters_block(tmp_path: Path) -> None:
 
 def test_every_shipped_stage_declares_what_it_reads() -> None:
     stages = load_stages(STAGES)
-    assert stages["align"].reads == ("take.wav", "take.sentences", "take.ranges", "take.offset_ms")
-    assert stages["clean"].reads == ("take.c3d", "take.neutral_frame", "markerset.head")
+    assert stages["align"].reads == ("take.sentences", "take.ranges", "take.offset_ms")
+    assert stages["clean"].reads == ("take.neutral_frame", "markerset.head")
     assert stages["ingest"].reads == ("markerset.labels",)
-    assert stages["usd_rig"].reads == ("character.display_color",)
+    assert stages["stats"].reads == stages["usd_rig"].reads == ()
 
 
-@pytest.mark.xfail(strict=True, reason="TRANSITIONAL: the stages get their Params classes on the other issue-13 "
-                   "branches. When this passes, empty manifests.UNTYPED_STAGE_MODULES and drop this marker.")
 def test_every_real_stage_has_a_params_class() -> None:
     from pipeline.engine.settings import params_class
 
     stages = load_stages(STAGES)
     assert [s.name for s in stages.values() if params_class(s) is None] == []
-    assert [s.name for s in stages.values() if s.legacy_parameters is not None] == []
 
 
 def test_the_shipped_corpus_sets_output_rates_only_as_written() -> None:

@@ -4,6 +4,7 @@ as the oracle."""
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import pytest
@@ -312,14 +313,14 @@ def test_zero_length_edges_keep_the_surface_connected() -> None:
     assert (length == 0.0).sum() == len(copies)           # the stitches are there ...
     graph = edge_graph(verts, faces)
     assert graph.nnz == len(e) and graph.data.min() > 0.0  # ... and are edges of the graph
-    d = surface_distances(verts, faces, [0])[0]
+    d = surface_distances(verts, faces, np.array([0]))[0]
     assert np.isfinite(d).all()
     # distances as on the uncut grid: a copy is as far as the vertex it coincides with
     n = len(copies)
     originals = np.arange(n) * n + n // 2
     welded = np.where(faces >= n * n, originals[np.clip(faces - n * n, 0, n - 1)], faces)
     uncut = surface_distances(verts[:n * n], welded[(welded[:, 0] != welded[:, 1]) & (welded[:, 1] != welded[:, 2])
-                                                    & (welded[:, 0] != welded[:, 2])], [0])[0]
+                                                    & (welded[:, 0] != welded[:, 2])], np.array([0]))[0]
     np.testing.assert_allclose(d[:n * n], uncut, rtol=0, atol=1e-9)
     np.testing.assert_allclose(d[copies], uncut[originals], rtol=0, atol=1e-9)
     assert d[n * n - 1] == pytest.approx(0.1 * np.sqrt(2) * (n - 1))
@@ -329,11 +330,11 @@ def test_regions_and_skinning_measure_on_one_graph() -> None:
     verts, faces, copies = welded_strip()
     n = len(copies)
     seeds = {"a": 0, "b": n * n - 1, "c": n - 1}
-    d = surface_distances(verts, faces, list(seeds.values()))          # (3, V)
+    d = surface_distances(verts, faces, np.array(list(seeds.values())))          # (3, V)
     # a region "within r of a" with r exactly the surface distance of a vertex across the seam
     # holds exactly the vertices the skinning's distances put within r: no per-edge bias
     r = float(d[0, copies[-1]])
-    rules = {name: [] for name in ("upper_lip", "lower_lip", "jaw", "brows", "eyelids", "rigid_skull")}
+    rules: dict[str, Any] = {name: [] for name in ("upper_lip", "lower_lip", "jaw", "brows", "eyelids", "rigid_skull")}
     rules["probe"] = {"within": r, "of": ["a"]}
     regions = build_regions(verts, faces, seeds, rules=rules)
     np.testing.assert_array_equal(regions["probe"], np.flatnonzero(d[0] <= r))

@@ -93,7 +93,7 @@ def _write_inputs(root: Path):
         d = _displacements(n, len(fp), seed=i)
         ret_dir = root / "retarget" / sid
         Retargeted(displacements=d, mapped=fp[None] + d, head_pose=_head_pose(n), actor_displacements=d * 10,
-                   fps=FPS, sentence=sid, take="T001", character=CHAR, feature_names=tuple(names)).save(ret_dir)
+                   fps=int(FPS), sentence=sid, take="T001", character=CHAR, feature_names=tuple(names)).save(ret_dir)
         retargets[sid] = ret_dir
         clip = root / "align"
         s = np.arange(int(SR * n / FPS))

@@ -10,4 +10,4 @@ outputs: [alignment.json, "*.npz", "*.wav"]
 publish:
   alignment.json: "takes/{take}.alignment.json"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
-reads: [take.wav, take.sentences, take.ranges, take.offset_ms]
+reads: [take.sentences, take.ranges, take.offset_ms]

@@ -10,4 +10,4 @@ publish:
   clean.c3d: "takes/{take}.clean.c3d"
   report.json: "takes/{take}.clean.json"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
-reads: [take.c3d, take.neutral_frame, markerset.head]
+reads: [take.neutral_frame, markerset.head]

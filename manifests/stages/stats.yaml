@@ -12,4 +12,4 @@ outputs: [displacement.csv, stats.json]
 publish:
   displacement.csv: "{character}/stats/{sentence}.displacement.csv"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
-reads: [take.ranges, take.offset_ms, take.neutral_frame, source_digests]
+reads: []

@@ -10,4 +10,4 @@ publish:
   rig.usdc: "{character}/usd/rig.usdc"
   rig.usda: "{character}/usd/rig.usda"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
-reads: [character.display_color]
+reads: []

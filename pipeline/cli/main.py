@@ -151,7 +151,7 @@ def _cmd_params(args: argparse.Namespace, argv: list[str]) -> int:
         print(json.dumps(listing, indent=1, default=str))
         return 0
     for entry in listing:
-        print(f"{entry['stage']} ({entry['implementation']}){'' if entry['typed'] else ': no Params class yet'}")
+        print(f"{entry['stage']} ({entry['implementation']})")
         rows = entry["parameters"]
         if not rows:
             print("  (no parameters)")

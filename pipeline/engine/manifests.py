@@ -27,7 +27,6 @@ from pipeline.mocap import markerset
 
 __all__ = [
     "PROJECT_ROOT",
-    "UNTYPED_STAGE_MODULES",
     "Corpus",
     "StageSpec",
     "check_take_files",
@@ -43,18 +42,6 @@ PROJECT_ROOT = Path(__file__).resolve().parents[2]
 SCHEMAS_DIR = PROJECT_ROOT / "schemas"
 DEFAULT_STAGES_DIR = PROJECT_ROOT / "manifests" / "stages"
 DEFAULT_CHARACTERS_DIR = PROJECT_ROOT / "manifests" / "characters"
-
-# TRANSITIONAL (issue 13): the real stage modules that may still lack a typed ``Params`` class
-# while the stages are converted on their own branches. Only these may keep a ``parameters:``
-# block in their stage manifest (taken as untyped defaults) and run without ``Params``; for every
-# other module both are errors. Once every stage has its ``Params`` class, empty this set (and
-# drop the xfail marker of tests/test_manifests.py::test_every_real_stage_has_a_params_class).
-UNTYPED_STAGE_MODULES = frozenset({
-    "stages.align", "stages.clean", "stages.dashboard", "stages.ingest", "stages.qa", "stages.render",
-    "stages.retarget", "stages.rig", "stages.stats", "stages.take_page", "stages.usd", "stages.usd_index",
-    "stages.usd_rig",
-})
-
 
 @dataclass(frozen=True)
 class StageSpec:
@@ -72,8 +59,6 @@ class StageSpec:
     description: str = ""
     resources: dict[str, float] = field(default_factory=dict)   # dask worker resources per item
     reads: tuple[str, ...] = ()     # the manifest fields the stage reads (pipeline.engine.reads)
-    # TRANSITIONAL: the ``parameters:`` block of a module in UNTYPED_STAGE_MODULES (None: none)
-    legacy_parameters: dict[str, Any] | None = None
 
     def upstream(self) -> list[str]:
         return [spec["stage"] for spec in self.inputs.values() if "stage" in spec]
@@ -159,10 +144,6 @@ def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
     specs: dict[str, StageSpec] = {}
     for file in sorted(stages_dir.glob("*.yaml")):
         doc = load_yaml(file)
-        legacy = None
-        if isinstance(doc, dict) and doc.get("implementation") in UNTYPED_STAGE_MODULES and "parameters" in doc:
-            doc = dict(doc)
-            legacy = dict(doc.pop("parameters") or {})
         validate(doc, "stage.schema.json", file)
         if doc["name"] != file.stem:
             raise ManifestError(file, "name", f"stage name {doc['name']!r} must equal the file name {file.stem!r}")
@@ -180,7 +161,6 @@ def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
             description=doc.get("description", ""),
             resources=dict(doc.get("resources") or {}),
             reads=check_reads(doc.get("reads"), partition=doc["partition"], cache=cache_it, file=file),
-            legacy_parameters=legacy,
         )
     for spec in specs.values():
         for name, source in spec.inputs.items():

@@ -22,7 +22,7 @@ import importlib
 from collections.abc import Iterable, Mapping
 from typing import Any
 
-from pipeline.engine.manifests import UNTYPED_STAGE_MODULES, Corpus, StageSpec
+from pipeline.engine.manifests import Corpus, StageSpec
 from pipeline.errors import ManifestError
 from pipeline.params import Layer, StageParams, describe
 
@@ -63,26 +63,16 @@ def _where(layer: Layer, name: str) -> str:
 
 
 def _resolve(spec: StageSpec, corpus: Corpus, character: Mapping[str, Any] | None = None
-             ) -> tuple[StageParams | dict[str, Any], dict[str, str]]:
-    """One stage's parameters (typed, or a dict for a transitional untyped stage) and, for each
-    value not from the class defaults, where it came from."""
+             ) -> tuple[StageParams, dict[str, str]]:
+    """One stage's typed parameters and, for each value not from the class defaults, where it
+    came from."""
     cls = params_class(spec)
-    layers = _layers(spec, cls, corpus, character)
-    if cls is not None:
-        if spec.legacy_parameters is not None:
-            raise ManifestError(spec.file, "parameters", f"not allowed: {PARAMETERS_LIVE}")
-        typed, origin = cls.from_layers(layers)
-        return typed, {name: _where(layer, name) for name, layer in origin.items()}
-    if spec.implementation not in UNTYPED_STAGE_MODULES:
+    if cls is None:
         raise ManifestError(spec.file, "implementation",
                             f"{spec.implementation} has no Params class: a stage declares its parameters as a "
                             "frozen dataclass named Params subclassing pipeline.params.StageParams")
-    values = dict(spec.legacy_parameters or {})     # TRANSITIONAL: unchecked, as before issue 13
-    where: dict[str, str] = {}
-    for layer in layers:
-        values.update(layer.values)
-        where.update({name: _where(layer, name) for name in layer.values})
-    return values, where
+    typed, origin = cls.from_layers(_layers(spec, cls, corpus, character))
+    return typed, {name: _where(layer, name) for name, layer in origin.items()}
 
 
 def _unknown_stages(corpus: Corpus, stages: Mapping[str, StageSpec],
@@ -119,7 +109,7 @@ class Settings:
 
     def _add(self, spec: StageSpec, corpus: Corpus, name: str | None, character: Mapping[str, Any] | None) -> None:
         params, origin = _resolve(spec, corpus, character)
-        values = params.to_dict() if isinstance(params, StageParams) else params
+        values = params.to_dict()
         self._values[spec.name, name] = values
         self._origin[spec.name, name] = origin
 
@@ -182,14 +172,10 @@ def describe_stages(stages: Mapping[str, StageSpec], names: Iterable[str] | None
             raise ValueError(f"no stage {name!r}; stages: {', '.join(sorted(stages))}")
         spec = stages[name]
         cls = params_class(spec)
-        if cls is not None:
-            rows = describe(cls)
-        else:       # TRANSITIONAL: the untyped defaults of a stage manifest's parameters: block
-            rows = [{"name": k, "type": type(v).__name__, "default": v, "limits": "", "corpus": None,
-                     "help": "(untyped: the stage has no Params class yet)"}
-                    for k, v in (spec.legacy_parameters or {}).items()]
+        if cls is None:
+            raise ValueError(f"stage {name!r}: {spec.implementation} has no Params class")
+        rows = describe(cls)
         for row in rows:
             row["corpus"] = f"output.{row['corpus']}" if row.get("corpus") else None
-        out.append({"stage": name, "implementation": spec.implementation, "typed": cls is not None,
-                    "parameters": rows})
+        out.append({"stage": name, "implementation": spec.implementation, "parameters": rows})
     return out
