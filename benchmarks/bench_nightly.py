@@ -127,6 +127,7 @@ def plan_in_process(manifest: Path, build: Path, out: Path, stages: str | None, 
     if profile:
         buf = io.StringIO()
         pstats.Stats(prof, stream=buf).sort_stats("cumulative").print_stats(15)
+        pstats.Stats(prof, stream=buf).sort_stats("tottime").print_stats(15)
         print(buf.getvalue())
 
 
