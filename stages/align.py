@@ -28,7 +28,7 @@ Params = AlignParams
 
 def run_item(ctx: ItemContext) -> dict[str, Any]:
     """Align one take: read raw.npz and clean.npz, write alignment.json and per-sentence clips."""
-    p = ctx.params if isinstance(ctx.params, AlignParams) else AlignParams.from_mapping(ctx.params)
+    p: AlignParams = ctx.params
     take = ctx.take or {}
     take_id = take.get("id")
     raw = RawTake.load(Path(ctx.inputs["raw"]))

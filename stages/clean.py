@@ -36,7 +36,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     except ArtifactError as exc:
         raise InputError(raw_path, f"cannot read the ingested take: {exc.reason}", take=take_id) from exc
     source = raw.c3d or raw_path      # the take's C3D, as ingest read it: the file a user can open
-    p = ctx.params if isinstance(ctx.params, CleanParams) else CleanParams.from_mapping(ctx.params)
+    p: CleanParams = ctx.params
     heads = p.head_labels if p.head_labels is not None else (ctx.markerset or {}).get("head", ())
     neutral = p.neutral_frame if p.neutral_frame is not None else take_entry.get("neutral_frame")
     p = dataclasses.replace(p, head_labels=tuple(h for h in heads if h in raw.labels), neutral_frame=neutral)

@@ -48,7 +48,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
 
 
 def _params(ctx: ItemContext) -> IngestParams:
-    return ctx.params if isinstance(ctx.params, IngestParams) else IngestParams.from_mapping(ctx.params)
+    params: IngestParams = ctx.params
+    return params
 
 
 def _read(c3d_path: Path, wav_path: Path, p: IngestParams, take_id: str | None) -> tuple[C3DData, WavData]:

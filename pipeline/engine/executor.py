@@ -133,7 +133,7 @@ def _run_stage(spec: dict[str, Any], upstream: list[dict[str, Any]], tmp: Path, 
     """The stage's ``run_item`` into ``tmp``, its declared outputs checked, its digest and metadata
     written last. Returns (summary, output digest)."""
     module = importlib.import_module(spec["implementation"])
-    ctx = _context(spec, upstream, tmp, getattr(module, "Params", None))
+    ctx = _context(spec, upstream, tmp, module.Params)   # every stage has one (checked at plan time)
     summary = module.run_item(ctx) or {}
     missing = [pattern for pattern in spec["outputs"] if not glob.glob(str(tmp / pattern))]
     if missing:
@@ -200,7 +200,7 @@ def _error_dict(exc: BaseException) -> dict[str, Any]:
 
 
 def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path,
-             params_cls: Any = None) -> ItemContext:
+             params_cls: type[StageParams]) -> ItemContext:
     artifacts = {u["item"]: Path(u["artifact"]) for u in upstream}
     inputs: dict[str, Any] = {}
     for name, source in spec["inputs"].items():
@@ -217,8 +217,7 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
     views = {owner: Declared(owner, values, stage, whole=owner in whole) for owner, values in spec["context"].items()}
     return ItemContext(
         item=spec["item"], stage=stage, partition=dict(spec["partition"]),
-        params=(params_cls.from_mapping(spec["params"], key=f"{stage} parameters")
-                if isinstance(params_cls, type) and issubclass(params_cls, StageParams) else dict(spec["params"])),
+        params=params_cls.from_mapping(spec["params"], key=f"{stage} parameters"),
         inputs=inputs, out_dir=out_dir, key=spec["key"],
         markerset=views.get("markerset", Declared("markerset", {}, stage)), take=views.get("take"),
         sentence=views.get("sentence"), character=views.get("character"), corpus=views.get("corpus"),

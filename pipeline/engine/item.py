@@ -93,7 +93,7 @@ class ItemContext:
     item: str                      # e.g. "retarget/serpent/S0042"
     stage: str
     partition: dict[str, str]      # e.g. {"character": "serpent", "sentence": "S0042"}
-    params: Any                    # the stage's typed ``Params`` (pipeline.params), or a dict
+    params: Any                    # the stage's typed ``Params`` (pipeline.params), checked
     inputs: dict[str, Any]         # name -> Path (or list of Paths for corpus partitions)
     out_dir: Path
     markerset: Mapping[str, Any] = field(default_factory=dict)  # labels, head, groups (as declared)
