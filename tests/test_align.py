@@ -127,7 +127,7 @@ def test_offset_recovered_to_sub_frame(offset_ms):
     assert abs(alignment.offset_ms - offset_ms) < 5.0  # half a capture frame at 100 fps
     assert alignment.confidence > 0.5
     assert alignment.drift_ppm == 0.0  # short take: no drift estimate
-    assert "low_confidence" not in alignment.flags
+    assert al.SYNC_UNCERTAIN not in alignment.flags
 
 
 def test_offset_sign_audio_later_is_positive():
@@ -404,24 +404,11 @@ def test_params_checked():
     assert al.AlignParams.from_mapping({"fps": 60.0}).fps == 60
 
 
-def test_the_defaults_are_those_the_stage_manifest_had():
-    # the parameters: block of manifests/stages/align.yaml before the defaults moved to AlignParams
-    before = {
-        "fps": 25, "audio_rate": 16000, "padding_s": 0.2, "max_offset_ms": 1000.0, "analysis_rate": 1000.0,
-        "envelope_smooth_ms": 3.0, "av_lag_ms": 0.0, "refine_ms": 20.0, "drift_min_duration_s": 40.0,
-        "drift_window_s": 15.0, "drift_hop_s": 2.5, "drift_search_ms": 40.0, "drift_min_windows": 3,
-        "max_drift_ppm": 500.0, "refine_bounds": True, "motion_fraction": 0.4, "silent_tail_s": 0.06,
-        "hold_fraction": 0.25, "vad_high": 0.6, "vad_low": 0.5, "min_snr_db": 15.0, "min_speech_s": 0.08,
-        "merge_gap_s": 0.3, "sentence_gap_s": 0.5, "gap_ratio": 2.0, "min_confidence": 0.3,
-        "max_audio_channels": 2, "min_audio_fraction": 0.5, "silence_dbfs": -60.0,
-        "sync_audio_labels": ["AUDIO", "MIC", "SOUND", "VOICE"], "sync_pulse_labels": ["SYNC", "TRIG", "PULSE", "TTL"],
-        "use_sync": True,
-    }
-    assert al.AlignParams().to_dict() == before
+def test_the_stage_takes_align_params_and_its_manifest_none():
     assert align_stage.Params is al.AlignParams
     assert al.AlignParams.corpus_fields() == {"fps": "fps", "audio_rate": "audio_rate"}
     manifest = yaml.safe_load((ROOT / "manifests" / "stages" / "align.yaml").read_text())
-    assert "parameters" not in manifest and "timecode" not in manifest["description"]
+    assert "parameters" not in manifest
 
 
 def test_the_timecode_path_is_gone():

@@ -48,8 +48,10 @@ from pipeline.mocap.sync import (
 from pipeline.params import StageParams, param
 
 __all__ = [
+    "ON_UNCERTAIN_SYNC",
     "OUTPUT_FPS",
     "SYNC_METHODS",
+    "SYNC_UNCERTAIN",
     "AlignParams",
     "AlignResult",
     "Alignment",
@@ -61,6 +63,8 @@ __all__ = [
 
 OUTPUT_FPS = frozenset({25, 30, 60, 100})
 SYNC_METHODS = frozenset({"manual", "sync_pulse", "sync_audio", "xcorr"})   # Alignment.method
+ON_UNCERTAIN_SYNC = frozenset({"flag", "fail", "manual"})
+SYNC_UNCERTAIN = "sync_uncertain"   # the flag of a take whose offset is not trusted
 
 
 @dataclass(frozen=True)
@@ -102,7 +106,13 @@ class AlignParams(StageParams):
     sentence_gap_s: float = param(0.5, help="pauses at least this long separate sentences", above=0.0)
     gap_ratio: float = param(
         2.0, help="else the sentence pauses must be this much longer than all others", above=0.0)
-    min_confidence: float = param(0.3, help="below: QA flag low_confidence", min=0.0, max=1.0)
+    min_confidence: float = param(0.3, help="drift windows and sync-audio channels: minimum Pearson r",
+                                  min=0.0, max=1.0)
+    sync_threshold: float = param(
+        0.5, help="calibrated sync confidence below this: the take is sync_uncertain", min=0.0, max=1.0)
+    on_uncertain_sync: str = param(
+        "flag", help="a sync_uncertain take: flag (QA finding, clips cut), fail (the take fails), "
+        "manual (the take waits for offset_ms in the manifest)", choices=ON_UNCERTAIN_SYNC)
     max_audio_channels: int = param(2, help="more: InputError", min=1)
     min_audio_fraction: float = param(
         0.5, help="WAV shorter than this share of the take: InputError", min=0.0, max=1.0)
@@ -254,8 +264,8 @@ def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: T
     sig = _signals(face, clean, raw, params, details, source=source, take=take)
     off = _offset(sig, raw, params, script, flags, details, source=source, take=take)
     drift_ppm, offset_ms = _drift(sig, off, params, flags, details)
-    if off.confidence < params.min_confidence:
-        flags.append("low_confidence")
+    if off.method == "xcorr" and off.confidence < params.sync_threshold:
+        flags.append(SYNC_UNCERTAIN)
     segments = _segments(sig, face, clean, params, script, offset_ms, drift_ppm, flags, details,
                          source=source, take=take)
     alignment = Alignment(offset_ms=float(offset_ms), drift_ppm=float(drift_ppm),
