@@ -33,12 +33,14 @@ import numpy as np
 
 from pipeline.artifacts import CleanTake, RawTake, SentenceClip
 from pipeline.errors import InputError
+from pipeline.mocap.features import FEATURE_RATE, articulator_features, speech_features
 from pipeline.mocap.resample import clip_audio, resample_audio, resample_motion, resample_poses, resample_signal
 from pipeline.mocap.segmentation import Segment, assign_sentences, detect_speech, refine_bounds
 from pipeline.mocap.status import Status
 from pipeline.mocap.sync import (
     estimate_drift,
     estimate_offset,
+    feature_offset,
     find_sync_channel,
     mouth_signal,
     pulse_offset_ms,
@@ -211,6 +213,8 @@ class _Signals:
     audio: np.ndarray               # (S,) mono at params.audio_rate
     envelope: np.ndarray            # (N,) speech envelope, audio time
     mouth: np.ndarray | None        # (N,) mouth opening, C3D time; None without mouth markers
+    motion_features: dict[str, np.ndarray]   # articulators at FEATURE_RATE, C3D time
+    speech_features: dict[str, np.ndarray]   # speech at FEATURE_RATE, audio time
     fs: float
     take_s: float                   # durations
     audio_s: float
@@ -323,7 +327,28 @@ def _signals(face: np.ndarray, clean: CleanTake, raw: RawTake, p: AlignParams, d
         mouth = resample_signal(mouth_signal(face, clean.labels), clean.rate, fs, math.floor(take_s * fs))
     except ValueError as exc:
         details["mouth"] = str(exc)
-    return _Signals(audio=out_audio, envelope=env, mouth=mouth, fs=fs, take_s=take_s, audio_s=audio_s)
+    motion = articulator_features(_measured_face(face, clean, raw), clean.labels, clean.rate,
+                                  n_out=math.floor(take_s * FEATURE_RATE))
+    speech = speech_features(out_audio, p.audio_rate, n_out=math.floor(audio_s * FEATURE_RATE))
+    return _Signals(audio=out_audio, envelope=env, mouth=mouth, motion_features=motion, speech_features=speech,
+                    fs=fs, take_s=take_s, audio_s=audio_s)
+
+
+def _measured_face(face: np.ndarray, clean: CleanTake, raw: RawTake) -> np.ndarray:
+    """The head-frame markers before the clean stage's low-pass, where they were measured.
+
+    The features band-pass the motion themselves; the clean stage's cut-off is chosen for the
+    whole face and may lie below the articulators' band (at a 30 Hz capture it can be 3 Hz).
+    Samples the clean stage filled or repaired keep its values.
+    """
+    if tuple(raw.labels) != tuple(clean.labels) or np.shape(raw.markers) != face.shape:
+        return face
+    pose = np.asarray(clean.head_pose, dtype=float)
+    rot, shift = pose[:, :3, :3], pose[:, :3, 3]
+    # markers = R @ face + t  ->  face = R^T (markers - t)
+    measured = np.einsum("fji,fmj->fmi", rot, np.asarray(raw.markers, dtype=float) - shift[:, None, :])
+    use = (np.asarray(clean.status) == Status.MEASURED) & np.isfinite(measured).all(axis=2)
+    return np.where(use[..., None], measured, face)
 
 
 def _offset(sig: _Signals, raw: RawTake, p: AlignParams, script: TakeScript, flags: list[str],
@@ -338,17 +363,25 @@ def _offset(sig: _Signals, raw: RawTake, p: AlignParams, script: TakeScript, fla
             return _Offset(method, offset_ms, confidence, sync_ref, 0.0, False)
         return _Offset(method, offset_ms, confidence, sig.mouth, p.av_lag_ms, method == "sync_pulse")
     mouth, env, fs = sig.mouth, sig.envelope, sig.fs
-    if mouth is None:
+    if mouth is None or not sig.motion_features:
         raise InputError(source, "no sync signal and no usable mouth markers to estimate the offset from",
                          take=take)
-    est = estimate_offset(mouth, env, fs, max_offset_ms=p.max_offset_ms, center_ms=p.av_lag_ms)
+    if not sig.speech_features:
+        raise InputError(source, "the WAV is too short to estimate the offset from", take=take)
+    est = feature_offset(sig.motion_features, sig.speech_features, FEATURE_RATE,
+                         max_offset_ms=p.max_offset_ms, center_ms=p.av_lag_ms)
     offset_ms, confidence = est.offset_ms - p.av_lag_ms, est.confidence
-    details["peak_margin"] = round(est.margin, 4)
+    details["sync"] = {
+        "confidence": round(confidence, 4), "threshold": p.sync_threshold, "score": round(est.score, 3),
+        "margin": round(est.margin, 3), "agreement": round(est.agreement, 3),
+        "candidates": [{"offset_ms": round(o - p.av_lag_ms, 3), "score": sc} for o, sc in est.candidates],
+        **est.details,
+    }
     if est.at_limit:
         flags.append("offset_at_search_limit")
     elif p.refine_ms > 0:
         fine = refine_offset(mouth, env, fs, offset_ms=est.offset_ms, search_ms=p.refine_ms)
-        details["level_offset_ms"] = round(offset_ms, 4)
+        details["feature_offset_ms"] = round(offset_ms, 4)
         details["derivative_r"] = round(fine.confidence, 4)
         if not fine.at_limit:
             offset_ms = fine.offset_ms - p.av_lag_ms

@@ -32,14 +32,18 @@ from scipy import ndimage, signal
 from pipeline.mocap.resample import interpolate_nan
 
 __all__ = [
+    "CONFIDENCE_MODEL",
+    "FeatureSync",
     "OffsetEstimate",
     "estimate_drift",
     "estimate_offset",
+    "feature_offset",
     "find_sync_channel",
     "mouth_signal",
     "pulse_offset_ms",
     "refine_offset",
     "speech_envelope",
+    "sync_confidence",
 ]
 
 
@@ -221,6 +225,234 @@ def _peak(lags: np.ndarray, r: np.ndarray, rate: float, *, exclude: int) -> tupl
     second = float(rr[far].max()) if far.any() and np.isfinite(rr[far]).any() else -np.inf
     margin = peak - second if np.isfinite(second) else peak
     return lag, peak, float(margin), bool(at_limit)
+
+
+# --------------------------------------------------------------------------------------------
+# Offset from articulator and speech features (pipeline.mocap.features)
+
+# The confidence's logistic model: P(offset within 20 ms) from the evidence, fitted on real speech
+# takes (benchmarks/bench_align.py --calibrate prints the fit and its table)
+CONFIDENCE_MODEL: dict[str, float] = {"bias": -6.0, "score": 0.8, "margin": 1.2, "agreement": 3.0}
+
+
+@dataclass(frozen=True)
+class FeatureSync:
+    """The offset from features, and the evidence for it.
+
+    Attributes
+    ----------
+    offset_ms : float
+        Audio time behind C3D time (the module's time model), before any articulation lead.
+    score : float
+        The combined z statistic at the peak: each pair of features gives Fisher's z of its
+        Pearson r over the overlap, times the square root of the overlap's effective sample count
+        (fewer samples, less evidence), and the pairs' curves are averaged.
+    margin : float
+        ``score`` minus the best competing peak further than 100 ms away.
+    agreement : float
+        Share of the single-feature curves whose own peak lies within 30 ms of the offset.
+    at_limit : bool
+        The peak lies on the search range's edge.
+    candidates : tuple of (offset_ms, score)
+        The best peaks, best first (at most 3, at least 100 ms apart).
+    confidence : float
+        :func:`sync_confidence` of the evidence.
+    details : dict
+        Feature weights and each curve's own peak.
+    """
+
+    offset_ms: float
+    score: float
+    margin: float
+    agreement: float
+    at_limit: bool
+    candidates: tuple[tuple[float, float], ...]
+    confidence: float
+    details: dict[str, Any]
+
+
+def sync_confidence(score: float, margin: float, agreement: float, *, at_limit: bool = False) -> float:
+    """Calibrated confidence in [0, 1] (:data:`CONFIDENCE_MODEL`); 0 at the search limit."""
+    if at_limit or not all(math.isfinite(v) for v in (score, margin, agreement)):
+        return 0.0
+    m = CONFIDENCE_MODEL
+    x = m["bias"] + m["score"] * score + m["margin"] * margin + m["agreement"] * agreement
+    return float(1.0 / (1.0 + math.exp(-min(max(x, -50.0), 50.0))))
+
+
+def _tau(a: np.ndarray, b: np.ndarray, max_lag: int) -> float:
+    """Bartlett's factor: n / tau samples of two autocorrelated series count as independent."""
+    def acf(x: np.ndarray) -> np.ndarray:
+        x = x - x.mean()
+        n = x.size
+        spec = np.abs(np.fft.rfft(x, 2 * n)) ** 2
+        c = np.fft.irfft(spec)[:max_lag + 1]
+        return c / max(float(c[0]), 1e-300)
+    k = min(max_lag, a.size - 1, b.size - 1)
+    if k < 1:
+        return 1.0
+    return max(1.0, 1.0 + 2.0 * float(np.sum(acf(a)[1:k + 1] * acf(b)[1:k + 1])))
+
+
+def _z_curve(a: np.ndarray, b: np.ndarray, lags: np.ndarray, rate: float, min_overlap: int) -> np.ndarray:
+    """Fisher z of Pearson r over the overlap at each lag, scaled by the overlap's effective size."""
+    r = _pearson_lags(a, b, lags, min_overlap=min_overlap)
+    n = np.minimum(b.size, a.size - lags) - np.maximum(0, -lags)
+    tau = _tau(a, b, round(rate))
+    with np.errstate(invalid="ignore"):
+        return np.arctanh(np.clip(r, -0.999, 0.999)) * np.sqrt(np.maximum(n / tau - 3.0, 1.0))
+
+
+def _activity(motion: dict[str, np.ndarray], rate: float) -> np.ndarray:
+    """How much the mouth moves: the summed speed of its features, smoothed over 100 ms."""
+    from scipy import ndimage
+    speed = np.sum([np.abs(np.gradient(v)) for k, v in motion.items() if k != "width"] or
+                   [np.abs(np.gradient(v)) for v in motion.values()], axis=0)
+    return ndimage.gaussian_filter1d(speed, 0.05 * rate)
+
+
+def _activity_audio(speech: dict[str, np.ndarray], rate: float) -> np.ndarray:
+    """How loud the speech is: the whole band's log energy, smoothed over 100 ms."""
+    from scipy import ndimage
+    x = speech.get("energy_raw", speech.get("energy", next(iter(speech.values()))))
+    return ndimage.gaussian_filter1d(x, 0.05 * rate)
+
+
+def _half_curve(m: np.ndarray, a: np.ndarray, mot: dict[str, np.ndarray], spe: dict[str, np.ndarray],
+                lags: np.ndarray, rate: float, h0: int, h1: int) -> np.ndarray | None:
+    """The combined curve of the motion's frames [h0, h1) alone, on the same lags."""
+    if h1 - h0 < round(0.8 * rate):
+        return None
+    sub = {k: v[h0:h1] for k, v in mot.items()}
+    shifted = lags - h0       # sample n of the part is sample n + h0 of the whole
+    min_overlap = max(4, int(0.9 * (h1 - h0)))
+    curves = [
+        _z_curve(m[h0:h1], a, shifted, rate, min_overlap),
+        _z_curve(np.gradient(m[h0:h1]), np.gradient(a), shifted, rate, min_overlap),
+        _z_curve(_activity(sub, rate), _activity_audio(spe, rate), shifted, rate, min_overlap),
+    ]
+    return np.mean(curves, axis=0)
+
+
+def _taper(x: np.ndarray, n: int) -> np.ndarray:
+    """Raised-cosine ramps of ``n`` samples at both ends (the band-pass's edges carry no evidence)."""
+    n = min(n, x.size // 4)
+    if n < 1:
+        return x
+    ramp = 0.5 - 0.5 * np.cos(np.pi * np.arange(n) / n)
+    w = np.ones(x.size)
+    w[:n], w[-n:] = ramp, ramp[::-1]
+    return x * w
+
+
+def _peaks(lags: np.ndarray, z: np.ndarray, rate: float, *, exclude_s: float = 0.1,
+           count: int = 3) -> list[tuple[float, float]]:
+    """The best ``count`` peaks of z(lag) at least ``exclude_s`` apart: (lag, value), sub-sample."""
+    zz = np.where(np.isfinite(z), z, -np.inf)
+    out: list[tuple[float, float]] = []
+    taken = np.zeros(z.size, dtype=bool)
+    ex = max(1, round(exclude_s * rate))
+    for _ in range(count):
+        cand = np.where(taken, -np.inf, zz)
+        i = int(np.argmax(cand))
+        if not np.isfinite(cand[i]):
+            break
+        lag, val = float(lags[i]), float(zz[i])
+        if 0 < i < z.size - 1 and np.isfinite(zz[i - 1]) and np.isfinite(zz[i + 1]):
+            y0, y1, y2 = zz[i - 1], zz[i], zz[i + 1]
+            den = y0 - 2 * y1 + y2
+            if den < 0:
+                delta = float(np.clip(0.5 * (y0 - y2) / den, -0.5, 0.5))
+                lag += delta
+                val = float(y1 - 0.25 * (y0 - y2) * delta)
+        out.append((lag, val))
+        taken[max(0, i - ex):i + ex + 1] = True
+    return out
+
+
+def feature_offset(motion: dict[str, np.ndarray], speech: dict[str, np.ndarray], rate: float, *,
+                   max_offset_ms: float = 1000.0, center_ms: float = 0.0,
+                   min_overlap_share: float = 0.6, taper_s: float = 0.3) -> FeatureSync:
+    """Offset of the speech (audio time) behind the articulators (C3D time) from their features.
+
+    Each side's features are combined into their leading component
+    (:func:`pipeline.mocap.features.leading_component`: weighted from the take's own data), and
+    two curves over the lags are averaged: the components' levels (opening against loudness)
+    and their time derivatives (opening and closing against rising and falling loudness). Each
+    curve is Fisher's z of Pearson r computed over the actual overlap at that lag, scaled by the
+    overlap's effective sample size, so a lag that overlaps a second of the take does not beat
+    one that overlaps all of it by luck. Lags overlapping less than ``min_overlap_share`` of the
+    shorter signal are not considered.
+
+    Parameters
+    ----------
+    motion : dict name -> (N,) ndarray
+        :func:`~pipeline.mocap.features.articulator_features`, C3D time, at ``rate``.
+    speech : dict name -> (K,) ndarray
+        :func:`~pipeline.mocap.features.speech_features`, audio time, at ``rate``.
+    max_offset_ms, center_ms : float
+        The search range, ``center_ms +- max_offset_ms``.
+
+    Returns
+    -------
+    FeatureSync
+
+    Raises
+    ------
+    ValueError
+        When either side has no features.
+    """
+    from pipeline.mocap.features import leading_component
+
+    if not motion or not speech:
+        raise ValueError("motion, speech: features needed on both sides")
+    ex = max(1, round(taper_s * rate))
+    mot = {k: _taper(v, ex) for k, v in motion.items()}
+    spe = {k: _taper(v, ex) for k, v in speech.items()}
+    m_lead = next((k for k in ("lips_mid", "lips_side", "jaw") if k in mot), None)
+    m, m_w = leading_component({k: v for k, v in mot.items() if k != "width"} or mot, sign_of=m_lead)
+    levels = {k: v for k, v in spe.items() if k != "flux"} or spe
+    a, a_w = leading_component(levels, sign_of="energy")
+    lo = math.floor((center_ms - max_offset_ms) * rate / 1000)
+    hi = math.ceil((center_ms + max_offset_ms) * rate / 1000)
+    lags = np.arange(lo, hi + 1)
+    min_overlap = max(4, int(min_overlap_share * min(m.size, a.size)))
+    curves = {
+        "level": _z_curve(m, a, lags, rate, min_overlap),
+        "derivative": _z_curve(np.gradient(m), np.gradient(a), lags, rate, min_overlap),
+        "activity": _z_curve(_activity(mot, rate), _activity_audio(spe, rate), lags, rate, min_overlap),
+    }
+    combined = np.mean(list(curves.values()), axis=0)
+    singles = {f"{mk}~{ak}": _z_curve(mot[mk], spe[ak], lags, rate, min_overlap)
+               for mk in mot for ak in ("energy", "low") if ak in spe and mk != "width"}
+    peaks = _peaks(lags, combined, rate)
+    if not peaks:
+        return FeatureSync(offset_ms=float(center_ms), score=0.0, margin=0.0, agreement=0.0, at_limit=True,
+                           candidates=(), confidence=0.0, details={})
+    lag, score = peaks[0]
+    margin = score - peaks[1][1] if len(peaks) > 1 else score
+    valid = np.flatnonzero(np.isfinite(combined))
+    at_limit = bool(round(lag) <= lags[valid[0]] or round(lag) >= lags[valid[-1]])
+    own = {}
+    for name, z in {**curves, **singles}.items():
+        if np.isfinite(z).any():
+            own[name] = float(lags[int(np.nanargmax(z))]) * 1000.0 / rate
+    # the halves of the take on their own: a peak made by luck rarely holds in both
+    half = m.size // 2
+    for k, (h0, h1) in enumerate(((0, half), (half, m.size))):
+        zh = _half_curve(m, a, mot, spe, lags, rate, h0, h1)
+        if zh is not None and np.isfinite(zh).any():
+            own[f"half{k + 1}"] = float(lags[int(np.nanargmax(zh))]) * 1000.0 / rate
+    near = [abs(v - lag * 1000.0 / rate) <= 30.0 for v in own.values()]
+    agreement = float(np.mean(near)) if near else 0.0
+    candidates = tuple((round(lg * 1000.0 / rate, 3), round(v, 4)) for lg, v in peaks)
+    return FeatureSync(
+        offset_ms=lag * 1000.0 / rate, score=float(score), margin=float(margin), agreement=agreement,
+        at_limit=at_limit, candidates=candidates,
+        confidence=sync_confidence(score, margin, agreement, at_limit=at_limit),
+        details={"motion_weights": m_w, "speech_weights": a_w,
+                 "curve_peaks_ms": {k: round(v, 1) for k, v in own.items()}},
+    )
 
 
 def estimate_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *,

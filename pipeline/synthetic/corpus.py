@@ -284,7 +284,7 @@ def _matmul33(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return out
 
 
-def _apply_pose(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
+def apply_pose(pose: np.ndarray, points: np.ndarray) -> np.ndarray:
     """(F, 4, 4) poses applied to (F, M, 3) points."""
     r = pose[:, None, :3, :3]
     t = pose[:, None, :3, 3]
@@ -310,7 +310,7 @@ def _bump(t: np.ndarray, centre: float, half_width: float) -> np.ndarray:
 # the synthetic actor
 
 
-def _face_motion(controls: np.ndarray, blink: np.ndarray, brow: np.ndarray) -> np.ndarray:
+def face_motion(controls: np.ndarray, blink: np.ndarray, brow: np.ndarray) -> np.ndarray:
     """Head-frame marker positions (F, M, 3) from mouth controls (F, 4), blink (F,), brow (F,)."""
     neutral = np.array([NEUTRAL[label] for label in _LABELS])
     n_frames = controls.shape[0]
@@ -399,7 +399,7 @@ def _brows(
     return np.clip(out, 0.0, 1.0)
 
 
-def _head_pose(t: np.ndarray, rng: np.random.Generator, still_s: float) -> np.ndarray:
+def head_pose_track(t: np.ndarray, rng: np.random.Generator, still_s: float) -> np.ndarray:
     """(F, 4, 4): a base pose at headrest height plus slow rotations (~2-3 deg) and translations
     (~2-4 mm), faded in so that the first ``still_s`` seconds hold still."""
     env = _smoothstep((t - 0.5 * still_s) / max(0.5 * still_s, 1e-3))
@@ -428,7 +428,7 @@ def _head_pose(t: np.ndarray, rng: np.random.Generator, still_s: float) -> np.nd
     return pose
 
 
-def _gaps(n_frames: int, rng: np.random.Generator, *, long_gap: bool, rate: float) -> np.ndarray:
+def marker_gaps(n_frames: int, rng: np.random.Generator, *, long_gap: bool, rate: float) -> np.ndarray:
     """(F, M) bool: a few short face gaps (0.05-0.3 s), sometimes a long one (0.5-1.0 s) on the
     face, lips included, and sometimes a short gap on one head marker (never two at once)."""
     mask = np.zeros((n_frames, len(_LABELS)), dtype=bool)
@@ -521,11 +521,11 @@ def make_take(
     controls = speech.viseme_tracks(phonemes, times)
     blink = _blinks(times, r_face, start_s=start)
     brow = _brows(times, r_face, bounds)
-    face_clean = _face_motion(controls, blink, brow)
-    head_pose = _head_pose(times, r_head, still_s=min(start, 0.5))
-    clean = _apply_pose(head_pose, face_clean)
+    face_clean = face_motion(controls, blink, brow)
+    head_pose = head_pose_track(times, r_head, still_s=min(start, 0.5))
+    clean = apply_pose(head_pose, face_clean)
     markers = clean + r_noise.normal(0.0, NOISE_MM, clean.shape)
-    gap_mask = _gaps(n_frames, r_gap, long_gap=long_gap, rate=rate)
+    gap_mask = marker_gaps(n_frames, r_gap, long_gap=long_gap, rate=rate)
     markers[gap_mask] = np.nan
 
     # audio on its own clock: t_wav = (t - offset) * (1 + drift)
