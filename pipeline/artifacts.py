@@ -220,6 +220,9 @@ class RawTake(Artifact):
     c3d: str = ""                                 # the source files
     wav: str = ""
     warnings: tuple[str, ...] = ()                # from the C3D reader and from matching
+    c3d_timecode_s: float | None = None           # first frame's time of day (s since midnight), TIMECODE group
+    wav_timecode_s: float | None = None           # first sample's time of day, the WAV's bext TimeReference
+    timecode_notes: tuple[str, ...] = ()          # why either timecode cannot be trusted (rate mismatch, ...)
 
     @property
     def gap_share(self) -> float:

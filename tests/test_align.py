@@ -24,7 +24,7 @@ from pipeline.errors import InputError, ManifestError
 from pipeline.formats.artifacts import load_npz, save_npz
 from pipeline.formats.wav import read_wav
 from pipeline.mocap import alignment as al
-from pipeline.mocap import resample, segmentation, sync
+from pipeline.mocap import resample, segmentation, sync, sync_sources
 from pipeline.mocap.markerset import HEAD, LABELS
 from pipeline.mocap.status import Status
 from pipeline.synthetic import speech
@@ -186,8 +186,8 @@ def test_sync_audio_channel_gives_offset():
 
 
 def test_pulse_offset_without_edge_is_none():
-    assert sync.pulse_offset_ms(np.zeros(100), 1000.0) is None
-    assert sync.pulse_offset_ms(np.ones(100) * 5, 1000.0) is None
+    assert sync_sources.pulse_offset_ms(np.zeros(100), 1000.0) is None
+    assert sync_sources.pulse_offset_ms(np.ones(100) * 5, 1000.0) is None
 
 
 # --------------------------------------------------------------------------------------------
@@ -411,11 +411,14 @@ def test_the_stage_takes_align_params_and_its_manifest_none():
     assert "parameters" not in manifest
 
 
-def test_the_timecode_path_is_gone():
-    # nothing wrote timecodes, so the branch that read them could never run
-    assert "timecode" not in al.SYNC_METHODS
+def test_the_timecode_path_reads_what_ingest_wrote():
+    # the timecodes come from the files (RawTake, filled by ingest), never from call arguments or
+    # the manifest: tests/test_sync_sources.py runs the real path from a C3D and a BWF
+    assert {"timecode", "clap"} <= al.SYNC_METHODS
+    assert sync_sources.SOURCE_METHODS <= al.SYNC_METHODS
     assert not any("timecode" in name for name in inspect.signature(al.align_take).parameters)
     assert not any("timecode" in f for f in al.TakeScript.__dataclass_fields__)
+    assert {"c3d_timecode_s", "wav_timecode_s"} <= set(RawTake.__dataclass_fields__)
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,8 +1,8 @@
 name: align
-version: 2
+version: 3
 implementation: stages.align
 partition: take
-description: audio offset (manual, sync channel, or speech-envelope x mouth correlation), clock drift, sentence segments, per-sentence clips at the output fps and audio rate
+description: audio offset (manual, timecode, clap or slate, sync channel, or speech-envelope x mouth correlation), clock drift, sentence segments, per-sentence clips at the output fps and audio rate
 inputs:
   raw: {stage: ingest}
   clean: {stage: clean}

@@ -1,5 +1,5 @@
 name: ingest
-version: 1
+version: 2
 implementation: stages.ingest
 partition: take
 description: C3D and WAV of a take read, checked against the marker set and reordered into raw.npz

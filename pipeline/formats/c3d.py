@@ -18,6 +18,10 @@ Conventions
   (run-length encoded, split over parameters small enough for the C3D record limits).
 - OptiTrack ARENA files (see ``shared/data/README.md``) break the parameter section in small ways
   that ezc3d refuses; :func:`repair_parameter_section` mends them in memory.
+- Timecode: a ``TIMECODE`` parameter group (Vicon writes one from the clip's SMPTE offset, the
+  timecode of the clip's frame 1) gives ``C3DData.timecode_s``, the time of day of the file's
+  first frame in seconds since midnight (see :func:`_read_timecode` for what is read and what is
+  assumed). ``TRIAL:ACTUAL_START_FIELD`` alone is a frame number, not a time, and gives none.
 """
 
 from __future__ import annotations
@@ -28,6 +32,7 @@ import struct
 import subprocess
 import sys
 import tempfile
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -85,6 +90,10 @@ class C3DData:
         uint8 provenance written by :func:`write_c3d`, or None.
     warnings : list of str
         conventions that were worked around while reading (units, residuals, repairs).
+    timecode_s : float or None
+        time of day of the first frame (seconds since midnight) from the TIMECODE group, or None.
+    timecode_notes : list of str
+        why a TIMECODE group present could not be trusted (unknown layout, rate mismatch).
     """
 
     markers: np.ndarray
@@ -100,6 +109,8 @@ class C3DData:
     analog_rate: float = 0.0
     status: np.ndarray | None = None
     warnings: list[str] = field(default_factory=list)
+    timecode_s: float | None = None
+    timecode_notes: list[str] = field(default_factory=list)
 
     @property
     def frames(self) -> int:
@@ -126,6 +137,7 @@ def write_c3d(
     analog_labels: list[str] | tuple[str, ...] | None = None,
     analog_rate: float | None = None,
     status: np.ndarray | None = None,
+    parameters: Mapping[str, Mapping[str, Any]] | None = None,
     arena_quirks: bool = False,
 ) -> None:
     """Write a C3D file (float format, Intel) atomically: a temporary file renamed into place.
@@ -147,6 +159,10 @@ def write_c3d(
         must be an integer multiple of ``rate``; default ``rate``.
     status : (F, M) uint8 ndarray, optional
         cleaning provenance, stored in the PROVENANCE group and returned by :func:`read_c3d`.
+    parameters : mapping of group -> {name: value}, optional
+        further parameters to write, such as ``{"TIMECODE": {"STANDARD": "PAL", "OFFSETS":
+        [10, 0, 0, 0]}}``: a str or list of str is a character parameter, numbers are stored as
+        floats (ezc3d's Python writer stores every number so).
     arena_quirks : bool
         write the file the way OptiTrack ARENA does (only the POINT group, zero-sized
         POINT:DESCRIPTIONS, no description-length byte after POINT:LABELS). For tests.
@@ -171,8 +187,8 @@ def write_c3d(
         raise ValueError(f"`units` must be one of {sorted(_UNITS)}, got {units!r}")
     if not (np.isfinite(rate) and rate > 0):
         raise ValueError(f"`rate` must be a positive number, got {rate!r}")
-    if arena_quirks and (analogs is not None or status is not None):
-        raise ValueError("`arena_quirks` files carry only the POINT group: no analogs or status")
+    if arena_quirks and (analogs is not None or status is not None or parameters):
+        raise ValueError("`arena_quirks` files carry only the POINT group: no analogs, status or parameters")
 
     c3d = ezc3d.c3d()
     point = c3d["parameters"]["POINT"]
@@ -212,6 +228,10 @@ def write_c3d(
         c3d["parameters"]["ANALOG"]["LABELS"]["value"] = a_labels
         c3d["data"]["analogs"] = analogs[np.newaxis]
 
+    for group, entries in (parameters or {}).items():
+        for name, value in entries.items():
+            c3d.add_parameter(str(group).upper(), str(name).upper(), _parameter_value(value))
+
     if status is not None:
         status = np.asarray(status)
         if status.shape != (n_frames, n_points):
@@ -242,6 +262,19 @@ def write_c3d(
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def _parameter_value(value: Any) -> Any:
+    """A parameter value as ezc3d's ``add_parameter`` takes it: a list of str, or of floats."""
+    if isinstance(value, str):
+        return [value]
+    items = list(np.ravel(np.asarray(value, dtype=object)))
+    if items and all(isinstance(v, str) for v in items):
+        return [str(v) for v in items]
+    try:
+        return [float(v) for v in items]
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"`parameters`: expected str or numbers, got {value!r}") from exc
 
 
 def _rle_encode(status: np.ndarray) -> np.ndarray:
@@ -658,6 +691,10 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
                 "the data looks like metres and was scaled by 1000"
             )
 
+    rate = _round_rate(c3d["header"]["points"]["frame_rate"])
+    first_frame = int(c3d["header"]["points"]["first_frame"]) + 1
+    timecode_s, timecode_notes = _read_timecode(params, rate, first_frame)
+
     original = _all_labels(params["POINT"])[:n_points]
     if len(original) < n_points:
         warnings.append(f"POINT:LABELS has {len(original)} labels for {n_points} points")
@@ -678,8 +715,8 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
         valid=valid,
         labels=labels,
         original_labels=original,
-        rate=_round_rate(c3d["header"]["points"]["frame_rate"]),
-        first_frame=int(c3d["header"]["points"]["first_frame"]) + 1,
+        rate=rate,
+        first_frame=first_frame,
         units="mm",
         file_units=file_units,
         analogs=np.ascontiguousarray(analogs),
@@ -687,6 +724,8 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
         analog_rate=analog_rate,
         status=_read_status(path, params, n_frames, n_points),
         warnings=warnings,
+        timecode_s=timecode_s,
+        timecode_notes=timecode_notes,
     )
 
 
@@ -874,6 +913,110 @@ def _read_status(path: Path, params, n_frames: int, n_points: int) -> np.ndarray
         raise InputError(path, f"corrupt PROVENANCE group: {exc}") from exc
 
 
+# timecode standards: name -> (timecode frames per timecode second, real frames per second)
+_TC_STANDARDS: dict[str, tuple[int, float]] = {
+    "FILM": (24, 24.0), "23.976": (24, 24000 / 1001), "23.98": (24, 24000 / 1001), "24": (24, 24.0),
+    "PAL": (25, 25.0), "EBU": (25, 25.0), "SECAM": (25, 25.0), "CCIR": (25, 25.0), "25": (25, 25.0),
+    "NTSC": (30, 30000 / 1001), "SMPTE": (30, 30000 / 1001), "EIA": (30, 30000 / 1001),
+    "29.97": (30, 30000 / 1001), "30": (30, 30.0), "50": (50, 50.0), "59.94": (60, 60000 / 1001),
+    "60": (60, 60.0),
+}
+_TC_GROUP = "TIMECODE"
+
+
+def _read_timecode(params: Any, rate: float, first_frame: int) -> tuple[float | None, list[str]]:
+    """The first frame's time of day from the TIMECODE group: ``(seconds since midnight, notes)``.
+
+    ``(None, [])`` without a TIMECODE group. What is read (Vicon's exporters write the group from
+    the clip's SMPTE offset, "the timecode of frame 1"; OptiTrack and Vicon count capture frames
+    within a timecode frame as subframes):
+
+    - ``STANDARD``: FILM or 24, 23.976, PAL/EBU/SECAM/CCIR or 25, NTSC/SMPTE/EIA or 29.97, 30, 50,
+      59.94, 60 (NTSC counts 30 labels a second at 30000/1001 frames per second);
+    - ``DROP_FRAMES``: non-zero for drop-frame counting (29.97 and 59.94 only);
+    - ``SUBFRAMESPERFRAME``: capture frames per timecode frame, checked against POINT:RATE;
+    - ``OFFSETS``: the timecode of frame 1, as numbers ``[HH, MM, SS, FF]`` or ``[HH, MM, SS, FF,
+      SUBFRAME]``, or as text ``"HH:MM:SS:FF"`` (``;`` before FF: drop frame; ``.N``: subframe);
+    - the file's first frame number, ``TRIAL:ACTUAL_START_FIELD`` (two 16-bit words, low first)
+      or else the header's: the first frame lies that many capture frames minus one after frame 1.
+
+    ``FIELD_NUMBERS`` is not used. The OFFSETS layout is an assumption (no file in the project's
+    real test data carries a TIMECODE group): a layout not understood, an unknown standard, a
+    timecode out of range or a SUBFRAMESPERFRAME that does not fit the rate gives a note and no
+    time, never a guess.
+    """
+    if _TC_GROUP not in params:
+        return None, []
+    group = params[_TC_GROUP]
+
+    def value(name: str) -> list[Any]:
+        entry = group.get(name)
+        return list(np.ravel(entry["value"])) if isinstance(entry, dict) and "value" in entry else []
+
+    standard = " ".join(str(v) for v in value("STANDARD")).strip().upper()
+    found = _tc_standard(standard)
+    if found is None:
+        return None, [f"TIMECODE:STANDARD {standard!r} is not a known timecode standard"]
+    nominal, tc_rate = found
+    drop_frames = value("DROP_FRAMES")
+    drop = bool(drop_frames) and round(float(drop_frames[0])) != 0
+    fields = _tc_fields(value("OFFSETS"))
+    if fields is None:
+        return None, [f"TIMECODE:OFFSETS {value('OFFSETS')!r}: not a timecode (expected HH, MM, SS, FF[, SUB])"]
+    hh, mm, ss, ff, sub, text_drop = fields
+    drop = drop or text_drop
+    if drop and nominal not in (30, 60):
+        return None, [f"TIMECODE:DROP_FRAMES set for a {standard} timecode (drop frame is 29.97 or 59.94 only)"]
+    if not (0 <= hh < 24 and 0 <= mm < 60 and 0 <= ss < 60 and 0 <= ff < nominal and sub >= 0):
+        return None, [f"TIMECODE:OFFSETS {hh:02d}:{mm:02d}:{ss:02d}:{ff:02d}.{sub} is out of range "
+                      f"for {standard} ({nominal} frames a second)"]
+    per_frame = value("SUBFRAMESPERFRAME")
+    subframes = round(float(per_frame[0])) if per_frame else round(rate / tc_rate)
+    if subframes < 1 or abs(subframes * tc_rate - rate) > 0.005 * rate:
+        return None, [f"TIMECODE:SUBFRAMESPERFRAME {subframes} x {standard} ({tc_rate:.3f} frames/s) does "
+                      f"not give the capture rate POINT:RATE {rate:g} Hz"]
+    if sub >= subframes:
+        return None, [f"TIMECODE:OFFSETS subframe {sub} is not below SUBFRAMESPERFRAME {subframes}"]
+    frames = ((hh * 60 + mm) * 60 + ss) * nominal + ff
+    if drop:  # labels ;00 and ;01 (;00 to ;03 at 60) skipped each minute but every tenth
+        minutes = hh * 60 + mm
+        frames -= (nominal // 15) * (minutes - minutes // 10)
+    trial = params["TRIAL"] if "TRIAL" in params else {}
+    start = list(np.ravel(trial["ACTUAL_START_FIELD"]["value"])) if "ACTUAL_START_FIELD" in trial else []
+    first = round(float(start[0])) + 65536 * round(float(start[1])) if len(start) >= 2 else first_frame
+    return frames / tc_rate + sub / (subframes * tc_rate) + (first - 1) / rate, []
+
+
+def _tc_standard(text: str) -> tuple[int, float] | None:
+    if text in _TC_STANDARDS:
+        return _TC_STANDARDS[text]
+    for name, found in _TC_STANDARDS.items():   # names first, then the rates ("PAL 25", "NTSC DF")
+        if name.isalpha() and name in text.split():
+            return found
+    return None
+
+
+def _tc_fields(raw: list[Any]) -> tuple[int, int, int, int, int, bool] | None:
+    """``(HH, MM, SS, FF, SUB, drop)`` from OFFSETS numbers or text, or None."""
+    if len(raw) == 1 and isinstance(raw[0], str):
+        text = raw[0].strip()
+        drop = ";" in text
+        main, _, sub = text.replace(";", ":").partition(".")
+        parts = main.split(":")
+        if len(parts) != 4 or not all(x.strip().isdigit() for x in parts) or (sub and not sub.isdigit()):
+            return None
+        hh, mm, ss, ff = (int(x) for x in parts)
+        return hh, mm, ss, ff, int(sub or 0), drop
+    try:
+        numbers = [float(v) for v in raw]
+    except (TypeError, ValueError):
+        return None
+    if len(numbers) not in (4, 5) or any(v != round(v) for v in numbers):
+        return None
+    ints = [round(v) for v in numbers] + [0]
+    return ints[0], ints[1], ints[2], ints[3], ints[4], False
+
+
 _CHILD_INPUT_ERROR = 3
 
 
@@ -1030,6 +1173,8 @@ def _main(argv: list[str] | None = None) -> int:
         "analog_labels": c3d.analog_labels,
         "analog_rate": c3d.analog_rate,
         "warnings": c3d.warnings,
+        "timecode_s": c3d.timecode_s,
+        "timecode_notes": c3d.timecode_notes,
     }
     save_npz(args.to_npz, meta, **arrays)
     return 0

@@ -6,11 +6,16 @@ read as it is (align resamples). Compressed subtypes (u-law, ADPCM, GSM, MP3, Vo
 files cut short (the header announces more audio than the file holds) are bad inputs: libsndfile
 would decode them silently, lossy or padded to a codec block or shorter than recorded, and the
 alignment would measure that clock instead of the recording's.
+
+A Broadcast Wave file's ``bext`` chunk (EBU Tech 3285) carries the recording's start as
+TimeReference, samples since midnight at the file's rate; :func:`read_wav` reads it with
+``wavinfo`` (soundfile does not expose it) into ``WavData.time_reference``.
 """
 
 from __future__ import annotations
 
 import os
+import re
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -41,6 +46,13 @@ class WavData:
         S, samples per channel.
     subtype : str
         soundfile's subtype name, e.g. ``"PCM_16"``.
+    time_reference : int or None
+        the ``bext`` chunk's TimeReference: the first sample's time as samples since midnight at
+        ``rate``; None without a bext chunk or with TimeReference 0 (writers put 0 when no
+        timecode was given).
+    timecode_notes : tuple of str
+        why the time reference cannot be trusted (its CodingHistory names another sample rate,
+        an unreadable bext chunk).
     """
 
     audio: np.ndarray
@@ -48,10 +60,17 @@ class WavData:
     channels: int
     frames: int
     subtype: str
+    time_reference: int | None = None
+    timecode_notes: tuple[str, ...] = ()
 
     @property
     def duration_s(self) -> float:
         return self.frames / self.rate if self.rate else 0.0
+
+    @property
+    def timecode_s(self) -> float | None:
+        """The first sample's time of day (seconds since midnight) from the bext chunk, or None."""
+        return None if self.time_reference is None else self.time_reference / self.rate
 
 
 def read_wav(path: str | Path) -> WavData:
@@ -101,13 +120,42 @@ def read_wav(path: str | Path) -> WavData:
         raise InputError(path, "the audio file holds no samples (zero length)")
     if rate <= 0:
         raise InputError(path, f"the audio file claims a sample rate of {rate} Hz")
+    time_reference, notes = _time_reference(path, int(rate))
     return WavData(
         audio=audio,
         rate=int(rate),
         channels=int(info.channels),
         frames=frames,
         subtype=str(info.subtype),
+        time_reference=time_reference,
+        timecode_notes=notes,
     )
+
+
+def _time_reference(path: Path, rate: int) -> tuple[int | None, tuple[str, ...]]:
+    """The bext TimeReference (samples since midnight) of a RIFF/RF64 WAVE file, and notes.
+
+    The CodingHistory's last ``F=`` (the sample rate the last process wrote) must be the file's
+    rate: else the TimeReference may count samples of another rate, a note says so.
+    """
+    from wavinfo import WavInfoReader
+
+    with open(path, "rb") as fh:
+        head = fh.read(12)
+    if head[:4] not in (b"RIFF", b"RF64") or head[8:12] != b"WAVE":
+        return None, ()
+    try:
+        bext = WavInfoReader(str(path)).bext
+    except Exception as exc:   # a damaged metadata chunk (bext, iXML, ...) must not fail the audio
+        return None, (f"metadata chunks unreadable ({type(exc).__name__}: {exc}): no time reference",)
+    if bext is None or not bext.time_reference:
+        return None, ()
+    rates = re.findall(r"F=(\d+)", bext.coding_history or "")
+    if rates and int(rates[-1]) != rate:
+        return int(bext.time_reference), (
+            f"bext CodingHistory gives F={rates[-1]} but the file's rate is {rate} Hz: the "
+            "TimeReference may count samples at another rate",)
+    return int(bext.time_reference), ()
 
 
 def write_wav(

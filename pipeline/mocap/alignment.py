@@ -6,9 +6,11 @@ estimates, from a :class:`pipeline.artifacts.CleanTake` and the :class:`pipeline
 holding the audio,
 
 - the **offset** (ms): positive when the audio starts later than the motion. A manual offset in
-  the take's manifest entry wins; else a sync channel of the capture (a sync pulse on the audio
-  recorder's start, or an analog audio channel); otherwise the speech envelope cross-correlated
-  with the mouth's motion and refined on their time derivatives (:mod:`pipeline.mocap.sync`);
+  the take's manifest entry wins; else timecode (the C3D's and the WAV's times of day), a clap or
+  slate, a sync channel of the capture (a sync pulse on the audio recorder's start, or an analog
+  audio channel), in that order (:mod:`pipeline.mocap.sync_sources`); otherwise the speech
+  envelope cross-correlated with the mouth's motion and refined on their time derivatives
+  (:mod:`pipeline.mocap.sync`);
 - the **drift** (ppm): the audio clock's rate mismatch, from offsets in windows along long takes;
 - the **segments**: speech regions assigned in order to the take's sentence ids, each bounded
   like a phonetic segmentation (:mod:`pipeline.mocap.segmentation`);
@@ -39,12 +41,11 @@ from pipeline.mocap.status import Status
 from pipeline.mocap.sync import (
     estimate_drift,
     estimate_offset,
-    find_sync_channel,
     mouth_signal,
-    pulse_offset_ms,
     refine_offset,
     speech_envelope,
 )
+from pipeline.mocap.sync_sources import external_offset
 from pipeline.params import StageParams, param
 
 __all__ = [
@@ -62,7 +63,7 @@ __all__ = [
 ]
 
 OUTPUT_FPS = frozenset({25, 30, 60, 100})
-SYNC_METHODS = frozenset({"manual", "sync_pulse", "sync_audio", "xcorr"})   # Alignment.method
+SYNC_METHODS = frozenset({"manual", "timecode", "clap", "sync_pulse", "sync_audio", "xcorr"})  # Alignment.method
 ON_UNCERTAIN_SYNC = frozenset({"flag", "fail", "manual"})
 SYNC_UNCERTAIN = "sync_uncertain"   # the flag of a take whose offset is not trusted
 
@@ -122,6 +123,21 @@ class AlignParams(StageParams):
     sync_pulse_labels: tuple[str, ...] = param(
         ("SYNC", "TRIG", "PULSE", "TTL"), help="analog channels holding the recorder's start pulse")
     use_sync: bool = param(True, help="look for a sync channel among the C3D's analog channels")
+    use_timecode: bool = param(
+        True, help="offset from the C3D's TIMECODE group and the WAV's bext TimeReference when both exist")
+    max_timecode_gap_s: float = param(
+        3600.0, help="timecodes further apart than this: flagged timecode_implausible, not used", above=0.0)
+    use_clap: bool = param(True, help="offset from one clap or slate seen in the motion and heard in the audio")
+    clap_search_s: float = param(
+        5.0, help="the clap is looked for in the first and last this many seconds of each recording",
+        above=0.0)
+    clap_min_snr_db: float = param(30.0, help="a clap's peak at least this far above the audio's floor", min=0.0)
+    clap_min_speed_mm_s: float = param(
+        500.0, help="a clap's or slate's marker peaks at least this fast (speech never does)", above=0.0)
+    clap_speed_ratio: float = param(
+        8.0, help="... and this many times its own median speed and the other markers'", above=1.0)
+    clap_labels: tuple[str, ...] = param(
+        (), help="markers searched for the clap or slate (empty: every marker of the take)")
 
     def check(self) -> None:
         """``vad_low <= vad_high < 1``."""
@@ -328,15 +344,17 @@ def _signals(face: np.ndarray, clean: CleanTake, raw: RawTake, p: AlignParams, d
 
 def _offset(sig: _Signals, raw: RawTake, p: AlignParams, script: TakeScript, flags: list[str],
             details: dict[str, Any], *, source: str, take: str | None) -> _Offset:
-    """The offset: manual > sync pulse > sync audio > the mouth's motion against the envelope."""
-    sync = _sync_offset(raw, sig.envelope, sig.fs, p, flags, details)
+    """The offset: manual > timecode > clap > sync pulse > sync audio > the mouth against the envelope."""
     if script.offset_ms is not None:
         return _Offset("manual", float(script.offset_ms), 1.0, sig.mouth, p.av_lag_ms, True)
-    if sync is not None:
-        method, offset_ms, confidence, sync_ref = sync
-        if method == "sync_audio":
-            return _Offset(method, offset_ms, confidence, sync_ref, 0.0, False)
-        return _Offset(method, offset_ms, confidence, sig.mouth, p.av_lag_ms, method == "sync_pulse")
+    found = external_offset(raw, sig.audio, p.audio_rate, sig.envelope, sig.fs, p)
+    flags.extend(found.flags)
+    details.update(found.details)
+    if found.offset is not None:
+        src = found.offset
+        if src.method == "sync_audio":
+            return _Offset(src.method, src.offset_ms, src.confidence, src.reference, 0.0, False)
+        return _Offset(src.method, src.offset_ms, src.confidence, sig.mouth, p.av_lag_ms, True)
     mouth, env, fs = sig.mouth, sig.envelope, sig.fs
     if mouth is None:
         raise InputError(source, "no sync signal and no usable mouth markers to estimate the offset from",
@@ -353,37 +371,6 @@ def _offset(sig: _Signals, raw: RawTake, p: AlignParams, script: TakeScript, fla
         if not fine.at_limit:
             offset_ms = fine.offset_ms - p.av_lag_ms
     return _Offset("xcorr", offset_ms, confidence, mouth, p.av_lag_ms, False)
-
-
-def _sync_offset(raw: RawTake, env: np.ndarray, fs: float, p: AlignParams, flags: list[str],
-                 details: dict[str, Any]) -> tuple[str, float, float, np.ndarray | None] | None:
-    """(method, offset_ms, confidence, reference envelope) from a sync channel, or None."""
-    analog_rate = raw.analog_rate
-    if not p.use_sync or not analog_rate or np.size(raw.analogs) == 0:
-        return None
-    analogs = np.asarray(raw.analogs, dtype=float)
-    labels = list(raw.analog_labels)
-    i = find_sync_channel(labels, p.sync_pulse_labels)
-    if i is not None:
-        off = pulse_offset_ms(analogs[i], analog_rate)
-        details["sync_channel"] = labels[i]
-        if off is not None:
-            return "sync_pulse", off, 1.0, None
-        flags.append("sync_channel_unusable")
-    i = find_sync_channel(labels, p.sync_audio_labels)
-    if i is not None and analog_rate >= 2 * 100:
-        details["sync_channel"] = labels[i]
-        ch = analogs[i]
-        if np.isfinite(ch).all() and np.ptp(ch) > 0:
-            ref = speech_envelope(ch, analog_rate, env_rate=min(fs, analog_rate),
-                                  smooth_ms=p.envelope_smooth_ms)
-            if min(fs, analog_rate) != fs:
-                ref = resample_signal(ref, analog_rate, fs, int(ref.size * fs / analog_rate))
-            est = estimate_offset(ref, env, fs, max_offset_ms=p.max_offset_ms)
-            if est.confidence >= max(p.min_confidence, 0.5) and not est.at_limit:
-                return "sync_audio", est.offset_ms, est.confidence, ref
-        flags.append("sync_channel_unusable")
-    return None
 
 
 def _drift(sig: _Signals, off: _Offset, p: AlignParams, flags: list[str],

@@ -4,9 +4,10 @@ Works in ``markers (F, M, 3)`` float64 millimetres (NaN where missing), ``valid 
 ``analogs (A, N)`` and ``audio (S,) or (S, C)`` float32. File reading lives in
 :mod:`pipeline.formats.c3d` and :mod:`pipeline.formats.wav`; their ``C3DData`` and ``WavData``
 are what :func:`ingest_take` takes (any object with the same attributes will do: see
-:class:`Capture` and :class:`Audio`). A file label matches a marker-set label when their
-normalised forms (:func:`pipeline.mocap.markerset.normalise_label`) are equal, after the stage's
-``label_map`` renamed it.
+:class:`Capture` and :class:`Audio`; their optional ``timecode_s`` and ``timecode_notes`` become
+the take's ``c3d_timecode_s``, ``wav_timecode_s`` and ``timecode_notes``). A file label matches a
+marker-set label when their normalised forms (:func:`pipeline.mocap.markerset.normalise_label`)
+are equal, after the stage's ``label_map`` renamed it.
 """
 
 from __future__ import annotations
@@ -224,6 +225,7 @@ def _raw_take(c3d: Capture, wav: Audio | None, order: np.ndarray, *, labels: tup
     valid = np.ascontiguousarray(c3d.valid[:, order])
     markers[~valid] = np.nan
     audio = np.zeros(0, np.float32) if wav is None else np.asarray(wav.audio, dtype=np.float32)
+    notes = (*getattr(c3d, "timecode_notes", ()), *getattr(wav, "timecode_notes", ()))
     analogs: Any = c3d.analogs if c3d.analogs.size else np.zeros((0, 0))
     return RawTake(
         markers=markers,
@@ -242,7 +244,14 @@ def _raw_take(c3d: Capture, wav: Audio | None, order: np.ndarray, *, labels: tup
         c3d=str(c3d_file),
         wav=str(wav_file),
         warnings=warnings,
+        c3d_timecode_s=_time_of_day(getattr(c3d, "timecode_s", None)),
+        wav_timecode_s=_time_of_day(getattr(wav, "timecode_s", None)),
+        timecode_notes=tuple(str(n) for n in notes),
     )
+
+
+def _time_of_day(value: Any) -> float | None:
+    return None if value is None else float(value)
 
 
 def _listing(names: Sequence[str], limit: int = 12) -> str:

@@ -13,8 +13,8 @@ nominal rate).
 - the signals: :func:`mouth_signal` (the mouth's opening, from head-stabilised markers) and
   :func:`speech_envelope` (the speech's amplitude), both sampled at an analysis rate;
 - the offset: :func:`estimate_offset` cross-correlates them, :func:`refine_offset` refines on
-  their time derivatives; a sync channel of the capture gives it directly
-  (:func:`find_sync_channel`, :func:`pulse_offset_ms` for the recorder's start pulse);
+  their time derivatives (timecode, a clap and a sync channel give it directly:
+  :mod:`pipeline.mocap.sync_sources`);
 - the drift: :func:`estimate_drift` fits a line to local offsets in windows along a long take.
 
 Shapes: ``face (F, M, 3)`` mm, ``audio (S,)``, envelopes ``(N,)`` at the analysis rate.
@@ -35,9 +35,7 @@ __all__ = [
     "OffsetEstimate",
     "estimate_drift",
     "estimate_offset",
-    "find_sync_channel",
     "mouth_signal",
-    "pulse_offset_ms",
     "refine_offset",
     "speech_envelope",
 ]
@@ -418,35 +416,3 @@ def _window_offsets(a: np.ndarray, b: np.ndarray, rate: float, *, offset_ms: flo
                 confs.append(peak)
         start += hop
     return centers, offsets, confs
-
-
-def find_sync_channel(analog_labels: list[str] | tuple[str, ...], names: tuple[str, ...]) -> int | None:
-    """Index of the first analog channel whose label contains one of ``names`` (any case)."""
-    for i, label in enumerate(analog_labels):
-        up = str(label).upper()
-        if any(n.upper() in up for n in names):
-            return i
-    return None
-
-
-def pulse_offset_ms(pulse: np.ndarray, rate: float) -> float | None:
-    """C3D time (ms) of the first rising edge of a sync pulse, sub-sample by linear interpolation.
-
-    The pulse is the audio recorder's start trigger, so its edge is the audio's first sample.
-    None when the channel has no clear edge (range below 10 % of its maximum magnitude).
-    """
-    x = np.asarray(pulse, dtype=float)
-    if x.ndim != 1 or x.size < 2 or not np.isfinite(x).all():
-        return None
-    lo, hi = np.percentile(x, 1), np.percentile(x, 99)
-    if hi - lo <= 0.1 * max(abs(lo), abs(hi), 1e-12):
-        return None
-    mid = 0.5 * (lo + hi)
-    above = x >= mid
-    rising = np.flatnonzero(~above[:-1] & above[1:])
-    if above[0] or rising.size == 0:
-        return None
-    i = int(rising[0])
-    frac = (mid - x[i]) / (x[i + 1] - x[i])
-    return (i + frac) / rate * 1000.0
-
