@@ -256,10 +256,11 @@ def audio_claps(audio: np.ndarray, rate: float, *, search_s: float = 5.0, min_sn
 
     A clap is a sharp broadband transient: in 1 ms blocks its level rises by 20 dB within 5 ms
     to a peak at least ``min_snr_db`` above the recording's floor (its 20th percentile, digital
-    silence left out) and at least the recording's 99th percentile; the 200 ms before are 25 dB
-    quieter; 50-100 ms later it has decayed by 15 dB; at the peak a quarter of the power is above
-    2 kHz. Speech does not do all of that: vowels rise slowly and last, a gated onset lasts, a
-    plosive burst is weaker than the vowels and followed by one, a fricative is long.
+    silence left out) and at least the recording's 99th percentile; the 200 ms before (at least
+    20 ms of them: the recording may start just before) are 25 dB quieter; 50-100 ms later it
+    has decayed by 15 dB; at the peak a quarter of the power is above 2 kHz. Speech does not do
+    all of that: vowels rise slowly and last, a gated onset lasts, a plosive burst is weaker than
+    the vowels and followed by one, a fricative is long.
 
     Parameters
     ----------
@@ -306,7 +307,7 @@ def audio_claps(audio: np.ndarray, rate: float, *, search_s: float = 5.0, min_sn
         pre = level[max(onset - _QUIET_MS, 0):max(onset - 5, 0)]
         post = level[i + 50:i + 100]
         near = slice(max(i - 5, 0), i + 6)
-        if (pre.size < _QUIET_MS // 2 or pre.max() > top - _QUIET_DB or post.size < 50
+        if (pre.size < 20 or pre.max() > top - _QUIET_DB or post.size < 50
                 or post.mean() > top - _DECAY_DB or power_hf[near].sum() < _HF_SHARE * power[near].sum()):
             continue
         time_s = _half_amplitude_onset(hf, rate, (onset - 2) * block, (i + 1) * block)
@@ -336,10 +337,11 @@ def motion_claps(markers: np.ndarray, labels: list[str] | tuple[str, ...], rate:
     An event is a marker's fast approach that stops abruptly (hands meeting, a slate's stick
     closing): its speed peaks at least ``min_speed_mm_s``, ``speed_ratio`` times its own median
     speed and ``speed_ratio`` times the median speed of the other markers at that frame (not a
-    head or body movement); the speed stays above half the peak for at least 20 ms and two
-    frames before it, the path up to the stop is nearly straight (not a tracking glitch that
-    jumps away and back), and within two frames after the peak the speed falls below half of it
-    and stays there for 50 ms. Speech moves no marker that fast.
+    head or body movement); the speed is above a quarter of the peak for at least 30 ms and three
+    frames up to it (an approach, not a one-frame jump of a label swap), the path up to the stop
+    is nearly straight (not a glitch that jumps away and back), and within two frames after the
+    peak the speed falls below half of it and stays there for 50 ms. Speech moves no marker that
+    fast; the capture rate should be 60 Hz or more for the approach to show.
 
     Parameters
     ----------
@@ -373,12 +375,14 @@ def motion_claps(markers: np.ndarray, labels: list[str] | tuple[str, ...], rate:
         usual = np.nanmedian(speed, axis=0)
         for m in range(n_markers):
             v = speed[:, m]
-            others = np.nanmedian(np.delete(speed, m, axis=1), axis=1) if n_markers > 1 else np.zeros(n_frames)
             filled = np.where(np.isfinite(v), v, -np.inf)
             top = (window & (v >= min_speed_mm_s) & (v >= speed_ratio * usual[m])
-                   & ~(v < speed_ratio * others) & (filled == ndimage.maximum_filter1d(filled, hold * 2 + 1)))
-            for f in np.flatnonzero(top):
-                time_s = _stop_time(x[:, m], v, int(f), rate, hold)
+                   & (filled == ndimage.maximum_filter1d(filled, hold * 2 + 1)))
+            for f in np.flatnonzero(top).tolist():
+                others = np.nanmedian(np.delete(speed[f], m)) if n_markers > 1 else 0.0
+                if v[f] < speed_ratio * others:
+                    continue                          # the others move too: the head or the body
+                time_s = _stop_time(x[:, m], v, f, rate, hold)
                 if time_s is not None:
                     events.append(Clap(time_s, str(labels[m])))
     events.sort(key=lambda e: e.time_s)
@@ -391,12 +395,12 @@ def motion_claps(markers: np.ndarray, labels: list[str] | tuple[str, ...], rate:
 
 def _stop_time(x: np.ndarray, v: np.ndarray, f: int, rate: float, hold: int) -> float | None:
     """The stop after speed peak ``f`` of one marker's track ``x (F, 3)``, or None if not a clap."""
-    half = 0.5 * v[f]
+    half, quarter = 0.5 * v[f], 0.25 * v[f]
     start = f
-    while start > 0 and v[start - 1] >= half:
+    while start > 0 and v[start - 1] >= quarter:
         start -= 1
-    if f - start + 1 < 2 or (f - start + 1) / rate < 0.02 or start == 0:
-        return None                                   # too brief: a glitch
+    if f - start + 1 < 3 or (f - start + 1) / rate < 0.03 or start == 0:
+        return None                                   # no approach: a jump (a swap, a glitch)
     stop = f + 1
     while stop < v.size and stop <= f + 2 and not v[stop] < half:
         stop += 1
