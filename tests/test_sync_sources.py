@@ -392,9 +392,11 @@ def _clap_take(offset_ms: float, *, claps_s=(0.7,), slate_s: float | None = 0.7,
 
 
 @real_speech
-@pytest.mark.parametrize("offset_ms", [-412.3, 0.0, 187.6, 655.0])
-def test_align_takes_the_offset_from_a_clap(offset_ms):
-    clean, raw = _clap_take(offset_ms)
+@pytest.mark.parametrize("offset_ms, take", [(-412.3, "1114_2_01"), (0.0, "1114_3_15"), (187.6, "1114_3_16"),
+                                             (655.0, "1114_3_16")])
+def test_align_takes_the_offset_from_a_clap(offset_ms, take):
+    # 1114_3_16's speech is loud: the clap's 1 ms peak is just below the take's 99th percentile
+    clean, raw = _clap_take(offset_ms, take=take)
     alignment = align(clean, raw)
     assert alignment.method == "clap"
     assert alignment.offset_ms == pytest.approx(offset_ms, abs=1000 / RATE)     # one capture frame

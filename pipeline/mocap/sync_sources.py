@@ -69,11 +69,12 @@ _DAY_S = 86400.0
 
 # a clap in the audio: 1 ms blocks; the rise to the peak within _RISE_MS from _RISE_DB below it;
 # _QUIET_DB below the peak over the _QUIET_MS before; _DECAY_DB down 50-100 ms after; at least
-# _HF_SHARE of the power above 2 kHz at the peak (broadband); louder than the take's 99th percentile
+# _HF_SHARE of the power above 2 kHz at the peak (broadband); about as loud as the loudest speech
 _RISE_MS, _RISE_DB = 5, 20.0
 _QUIET_MS, _QUIET_DB = 200, 25.0
 _DECAY_DB = 15.0
 _HF_SHARE = 0.25
+_LOUD_DB = 10.0                 # a clap is within this of the recording's 99th percentile level, or louder
 _MERGE_S = 0.05                  # candidates closer than this are one event (two hands, echoes)
 
 
@@ -256,7 +257,7 @@ def audio_claps(audio: np.ndarray, rate: float, *, search_s: float = 5.0, min_sn
 
     A clap is a sharp broadband transient: in 1 ms blocks its level rises by 20 dB within 5 ms
     to a peak at least ``min_snr_db`` above the recording's floor (its 20th percentile, digital
-    silence left out) and at least the recording's 99th percentile; the 200 ms before (at least
+    silence left out) and no more than 10 dB below its 99th percentile; the 200 ms before (at least
     20 ms of them: the recording may start just before) are 25 dB quieter; 50-100 ms later it
     has decayed by 15 dB; at the peak a quarter of the power is above 2 kHz. Speech does not do
     all of that: vowels rise slowly and last, a gated onset lasts, a plosive burst is weaker than
@@ -294,7 +295,7 @@ def audio_claps(audio: np.ndarray, rate: float, *, search_s: float = 5.0, min_sn
     search = max(1, int(search_s * 1000))
     window = np.zeros(n, bool)
     window[:search] = window[-search:] = True
-    peaks = np.flatnonzero(window & (level >= max(floor + min_snr_db, loud))
+    peaks = np.flatnonzero(window & (level >= max(floor + min_snr_db, loud - _LOUD_DB))
                            & (level == ndimage.maximum_filter1d(level, 41)))
     found: list[Clap] = []
     for i in peaks.tolist():
