@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["InputError", "ManifestError", "PipelineError", "StageError"]
+__all__ = ["InputError", "ManifestError", "PipelineError", "StageError", "WaitingForInput"]
 
 
 class PipelineError(Exception):
@@ -51,3 +51,27 @@ class StageError(PipelineError):
         self.reason = reason
         self.file = None if file is None else str(file)
         super().__init__(f"{item}: {reason}")
+
+
+class WaitingForInput(PipelineError):
+    """An item waits for a person to give something in a manifest: not a failure of the data or
+    the code (the engine's status ``held``, its dependents ``upstream-held``).
+
+    The stage found that it cannot decide alone (an audio offset it does not trust, when the corpus
+    asks for ``on_uncertain_sync: manual``). ``needs`` names the manifest field to set (in the
+    item's cache key, so the item runs again once it is set); ``details`` is what a person needs
+    to decide (for a sync: the estimate, its confidence and threshold, the candidate offsets).
+    """
+
+    def __init__(self, file: str | Path, reason: str, *, needs: str, take: str | None = None,
+                 details: dict | None = None):
+        self.file = str(file)
+        self.take = take
+        self.reason = reason
+        self.needs = needs
+        self.details = dict(details or {})
+        prefix = f"take {take}: " if take else ""
+        super().__init__(f"{prefix}{self.file}: {reason}")
+
+    def to_dict(self) -> dict:
+        return {**super().to_dict(), "take": self.take, "needs": self.needs, "details": self.details}

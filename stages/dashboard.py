@@ -7,7 +7,10 @@ is fetched from the network. Layout under ``out/qa/``: :mod:`pipeline.dashboard.
 
 Inputs: every ``stats`` item (:class:`~pipeline.artifacts.TakeStats`, of which the index keeps a
 :class:`~pipeline.dashboard.index.TakeSummary`), the ``qa`` item (``flags.json``,
-``summary.json``), the statistics database and the take pages published. The pages are built by
+``summary.json``), every ``align`` item that succeeded or is held (the engine gives this ``all``
+input the held items' folders too: a held take's ``alignment.json`` has ``status: held`` and
+becomes a :class:`~pipeline.dashboard.index.WaitingTake`), the statistics database and the take
+pages published. The pages are built by
 :mod:`pipeline.dashboard.index`. Output: ``site/`` (``index.html``, ``data/<character>.js``,
 ``assets/``), so a nightly run with nothing changed costs a fraction of a second per thousand
 takes here.
@@ -21,7 +24,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.artifacts import TakeStats
-from pipeline.dashboard.index import DashboardParams, TakeSummary, iter_site, take_history
+from pipeline.dashboard.index import DashboardParams, TakeSummary, WaitingTake, iter_site, take_history
 from pipeline.dashboard.layout import ASSETS_DIR, take_page_name
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
@@ -41,6 +44,20 @@ def _summary(folder: Path) -> TakeSummary:
     # Only what the index shows: the per-feature-point figures of 9174 takes would be most of
     # this item's memory.
     return TakeSummary.from_stats(stats)
+
+
+def _waiting(folders: list[Any]) -> list[WaitingTake]:
+    """The capture takes the align stage holds for a manual offset (``status: held``)."""
+    waiting = []
+    for folder in sorted(Path(p) for p in folders):
+        path = folder / "alignment.json"
+        try:
+            record = load_json(path)
+        except (OSError, ValueError) as exc:
+            raise InputError(path, f"cannot read the align stage's record: {exc}") from exc
+        if record.get("status") == "held":
+            waiting.append(WaitingTake.from_record(record))
+    return waiting
 
 
 def _history(db: Path, trend_runs: int) -> tuple[list[dict[str, Any]], dict[tuple[str, str], list[float | None]]]:
@@ -88,13 +105,14 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
                    key=lambda t: (t.character, t.sentence))
     runs, history = _history(Path(summary.get("database") or output_dir / params.db_path), params.trend_runs)
     # The take pages published by the take_page items, which ran first.
+    waiting = _waiting(ctx.inputs.get("align") or [])
     takes_dir = output_dir / "qa" / "takes"
     pages = {p.name for p in takes_dir.iterdir()} if takes_dir.is_dir() else set()
     site = Path(ctx.out_dir) / "site"
     n_files = 0
     for rel, text in iter_site(takes, run=_run_info(corpus, flags, runs, output_dir),
                                findings=flags.get("findings") or [], checks=flags.get("checks") or [],
-                               runs=runs, history=history, pages=pages):
+                               runs=runs, history=history, pages=pages, waiting=waiting):
         path = site / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         # ctx.out_dir is the item's temporary folder, renamed whole: plain writes suffice.
@@ -106,4 +124,4 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
             shutil.copyfile(asset, site / "assets" / asset.name)
     return {"files": n_files, "n_takes": len(takes), "n_runs": len(runs),
             "n_take_pages": sum(take_page_name(t.character, t.sentence) in pages for t in takes),
-            "n_findings": len(flags.get("findings") or [])}
+            "n_findings": len(flags.get("findings") or []), "n_waiting": len(waiting)}

@@ -495,7 +495,8 @@ def test_stage_without_database_or_stats_still_builds(tmp_path):
         item="dashboard/corpus", stage="dashboard", partition={}, params=dashboard_stage.Params(),
         inputs={"stats": [], "qa": qa_dir}, out_dir=out_dir,
         corpus={"run_id": "r", "output_dir": str(tmp_path / "out"), "characters": ["ape"]}))
-    assert summary == {"files": 2, "n_takes": 0, "n_runs": 0, "n_take_pages": 0, "n_findings": 0}
+    assert summary == {"files": 2, "n_takes": 0, "n_runs": 0, "n_take_pages": 0, "n_findings": 0,
+                       "n_waiting": 0}
     assert not (tmp_path / "no.sqlite").exists()
     assert "No statistics for this character" in (out_dir / "site" / "index.html").read_text()
 

@@ -75,12 +75,22 @@ def test_std_outlier_needs_enough_takes():
     assert qa.StdOutlier().run(rows, qa.CheckContext()) == []
 
 
-def test_sync_confidence_fires():
+def test_sync_uncertain_follows_the_align_flag_not_a_second_threshold():
     rows = _corpus()
-    rows[2]["sync_confidence"] = 0.1
-    rows[3]["sync_confidence"] = None  # unknown: no judgement
-    assert _names(qa.SyncConfidence().run(rows, qa.CheckContext())) == [
-        ("sync_confidence", "S0002")]
+    rows[2]["sync_confidence"] = 0.1          # low, but align did not flag it: align decides
+    rows[3]["sync_confidence"] = 0.41
+    rows[3]["offset_ms"] = 120.0
+    rows[3]["details"] = {"alignment_flags": ["sync_uncertain"], "sync_threshold": 0.55}
+    rows[5]["sync_confidence"] = None         # flagged, figures unknown: still a finding
+    rows[5]["details"] = {"alignment_flags": ["audio_short:S0005", "sync_uncertain"]}
+    found = qa.SyncUncertain().run(rows, qa.CheckContext())
+    assert _names(found) == [("sync_uncertain", "S0003"), ("sync_uncertain", "S0005")]
+    first = found[0]
+    assert (first.severity, first.value, first.limit) == ("warning", 0.41, 0.55)
+    assert first.message == ("sync uncertain: confidence 0.41 < threshold 0.55; the clips were cut at "
+                             "+120.0 ms; give offset_ms in take T001's manifest entry")
+    assert found[1].value is None and "confidence unknown" in found[1].message
+    assert "min_sync_confidence" not in {f.name for f in dataclasses.fields(qa.QaParams)}
 
 
 def test_filled_share_fires():
@@ -93,13 +103,8 @@ def test_filled_share_fires():
 
 def test_threshold_checks_keep_their_messages_and_spare_the_limit_itself():
     rows = _corpus()
-    rows[1]["sync_confidence"] = 0.5    # at the limit: not below it
-    rows[2]["sync_confidence"] = 0.125
     rows[4]["filled_share"] = 0.2       # at the limit: not above it
     ctx = qa.CheckContext()
-    (sync,) = qa.SyncConfidence().run(rows, ctx)
-    assert (sync.sentence, sync.message, sync.value, sync.limit) == (
-        "S0002", "sync confidence 0.125 < 0.5", 0.125, 0.5)
     assert qa.FilledShare().run(rows, ctx) == []
     loose = qa.CheckContext(params=qa.QaParams(max_filled_share=0.01))
     found = qa.FilledShare().run(rows, loose)

@@ -1,5 +1,5 @@
 name: align
-version: 2
+version: 3                # 3: alignment.json says status (cut, held), sync_threshold, sync_uncertain, on_uncertain_sync
 implementation: stages.align
 partition: take
 description: audio offset (manual, sync channel, or speech-envelope x mouth correlation), clock drift, sentence segments, per-sentence clips at the output fps and audio rate

@@ -1,5 +1,5 @@
 name: dashboard
-version: 2
+version: 3                      # 3: lists the takes waiting for a manual offset
 implementation: stages.dashboard
 partition: corpus
 cache: false                    # rebuilt every run: it shows the run id, this run's findings and the database's trend
@@ -8,6 +8,7 @@ inputs:
   stats: {stage: stats, all: true}
   qa: {stage: qa}                # after qa: the database holds this run
   pages: {stage: take_page, all: true, optional: true}   # after the take pages: the index links those published
+  align: {stage: align, all: true, optional: true}       # the takes held for a manual offset (status: held)
 outputs: [site/index.html, site/assets/dashboard.css, site/assets/dashboard.js]
 publish:
   "site/*.html": "qa/"

@@ -1,5 +1,5 @@
 name: stats
-version: 2                      # 2: input_digest is the item's cache key
+version: 3                      # 2: input_digest is the item's cache key; 3: alignment.threshold (the sync threshold)
 implementation: stages.stats
 partition: sentence_character
 description: displacement table (paper Table 2) and its statistics per sentence and character, with the actor's for comparison

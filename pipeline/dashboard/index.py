@@ -8,8 +8,11 @@ standard deviation across runs, which ``assets/dashboard.js`` draws on the take 
 
 The index reads one :class:`TakeSummary` per take (a few figures of its
 :class:`~pipeline.artifacts.TakeStats`, so 9174 takes stay small in memory), the qa stage's
-findings and checks, and the statistics database's runs and ``std`` column. Output is
-deterministic apart from the run id and time.
+findings and checks, the statistics database's runs and ``std`` column, and one
+:class:`WaitingTake` per capture take the align stage holds for a manual audio offset
+(``on_uncertain_sync: manual``), listed with its estimate and candidate offsets. A take whose
+offset is uncertain shows it in its row (the sync confidence marked, the ``sync_uncertain``
+finding). Output is deterministic apart from the run id and time.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ from pipeline.params import StageParams, param
 __all__ = [
     "DashboardParams",
     "TakeSummary",
+    "WaitingTake",
     "build_site",
     "character_data",
     "iter_site",
@@ -47,6 +51,7 @@ __all__ = [
 ]
 
 _SEVERITY_ORDER = {"error": 0, "warning": 1, "info": 2}
+SYNC_UNCERTAIN = "sync_uncertain"   # pipeline.mocap.alignment.SYNC_UNCERTAIN, the align stage's flag
 _MAX_TREND_LABELS = 8
 _SPARKLINE_RUNS = 20        # the index table's sparkline: this many latest runs
 _MAX_TREND_TAKES = 40       # more takes than this: the index trend draws quartiles, not every take
@@ -78,16 +83,51 @@ class TakeSummary:
     sync_confidence: float | None = None
     offset_ms: float | None = None
     filled_share: float | None = None       # the sentence's share of filled marker samples
+    sync_uncertain: bool = False            # the align stage's sync_uncertain flag
+    sync_threshold: float | None = None
 
     @classmethod
     def from_stats(cls, s: TakeStats) -> TakeSummary:
         """The summary of a take's statistics."""
+        al = s.alignment or {}
         return cls(sentence=s.sentence, character=s.character, take=s.take, units=s.units,
                    n_frames=s.n_frames, std=s.std, mean=s.mean, max=s.max,
                    ratio_std=(s.ratio or {}).get("std"),
-                   sync_confidence=(s.alignment or {}).get("confidence"),
-                   offset_ms=(s.alignment or {}).get("offset_ms"),
-                   filled_share=(s.cleaning or {}).get("filled_share"))
+                   sync_confidence=al.get("confidence"), offset_ms=al.get("offset_ms"),
+                   filled_share=(s.cleaning or {}).get("filled_share"),
+                   sync_uncertain=SYNC_UNCERTAIN in (al.get("flags") or ()),
+                   sync_threshold=al.get("threshold"))
+
+
+@dataclass(frozen=True)
+class WaitingTake:
+    """A capture take held for a person: its audio offset is uncertain and the corpus asked for a
+    manual one (``on_uncertain_sync: manual``). ``candidates`` are ``(offset_ms, score or None)``,
+    best first; ``offset_ms`` is the estimate (positive: the audio starts later than the motion)."""
+
+    take: str
+    wav: str | None = None
+    sentences: tuple[str, ...] = ()
+    offset_ms: float | None = None
+    confidence: float | None = None
+    threshold: float | None = None
+    candidates: tuple[tuple[float, float | None], ...] = ()
+
+    @classmethod
+    def from_record(cls, record: Mapping[str, Any]) -> WaitingTake:
+        """From a held take's ``alignment.json`` (its ``take`` and ``waiting`` entries)."""
+        w = record.get("waiting") or {}
+        cands = []
+        for c in w.get("candidates") or ():
+            off = finite_or_none(c.get("offset_ms")) if isinstance(c, Mapping) else None
+            if off is not None:
+                cands.append((off, finite_or_none(c.get("score"))))
+        return cls(take=str(record.get("take") or w.get("take") or MISSING), wav=w.get("wav"),
+                   sentences=tuple(str(x) for x in w.get("sentences") or ()),
+                   offset_ms=finite_or_none(w.get("offset_ms", record.get("offset_ms"))),
+                   confidence=finite_or_none(w.get("confidence", record.get("confidence"))),
+                   threshold=finite_or_none(w.get("threshold", record.get("sync_threshold"))),
+                   candidates=tuple(cands))
 
 
 def take_history(
@@ -144,7 +184,8 @@ def _trend_labels(runs: Sequence[Mapping[str, Any]]) -> list[str]:
 
 
 def _summary_section(run: Mapping[str, Any], takes: Sequence[TakeSummary],
-                     findings: Sequence[Mapping[str, Any]], n_runs: int) -> str:
+                     findings: Sequence[Mapping[str, Any]], n_runs: int,
+                     waiting: Sequence[WaitingTake] = ()) -> str:
     severities: dict[str, int] = {}
     for f in findings:
         sev = str(f.get("severity"))
@@ -164,6 +205,9 @@ def _summary_section(run: Mapping[str, Any], takes: Sequence[TakeSummary],
         ("Sentence \u00d7 character takes with statistics",
          f'<span id="n-takes">{len(takes)}</span>'),
         ("Findings", f'<span id="n-findings">{len(findings)}</span> ({attr(sev_text)})'),
+        ("Capture takes waiting for a manual offset",
+         f'<span id="n-waiting">{len(waiting)}</span>'
+         + (' (<a href="#waiting">listed below</a>)' if waiting else "")),
         ("Runs in the database", f'<span id="n-runs">{n_runs}</span>'),
     ]
     files = [f for f in run.get("data_files") or []]
@@ -184,6 +228,36 @@ def _checks_section(checks: Sequence[Mapping[str, Any]],
     return ('<section id="checks"><h2>Checks</h2>\n'
             + table(["Check", "Description", "Findings"], rows, css_class="checks",
                     align=["left", "left", "right"]) + "</section>")
+
+
+def _waiting_section(waiting: Sequence[WaitingTake]) -> str:
+    """The capture takes held for a manual audio offset, with the estimate and the candidates."""
+    if not waiting:
+        return ""
+    rows, values = [], []
+    for w in sorted(waiting, key=lambda w: w.take):
+        cands = "<br/>".join(
+            f'<span class="candidate">{attr(f"{off:+.1f}")}</span>'
+            + (f' <span class="muted">(score {attr(fmt(score, digits=2))})</span>' if score is not None else "")
+            for off, score in w.candidates) or MISSING
+        rows.append([f"<b>{attr(w.take)}</b>", f"<code>{attr(w.wav or MISSING)}</code>",
+                     attr(", ".join(w.sentences) or MISSING),
+                     attr(MISSING if w.offset_ms is None else f"{w.offset_ms:+.1f}"),
+                     attr(fmt(w.confidence)), attr(fmt(w.threshold)), cands])
+        values.append([w.take, w.wav or "", ", ".join(w.sentences), w.offset_ms, w.confidence,
+                       w.threshold, None])
+    return ('<section id="waiting"><h2>Takes waiting for a manual audio offset</h2>\n'
+            f'<p class="waiting-note">{len(waiting)} capture take(s) have an audio offset the align stage '
+            "does not trust, and the corpus holds them for a person (<code>on_uncertain_sync: "
+            "manual</code>): they have no clips and no statistics until their entry in the corpus "
+            "manifest gives <code>offset_ms</code> (ms, positive when the audio starts later than "
+            "the motion: a WAV that started 100 ms after the capture is <code>offset_ms: 100</code>); "
+            "the next run then proceeds with it.</p>\n"
+            + table(["Take", "WAV", "Sentences", "Estimate (ms)", "Confidence", "Threshold",
+                     "Candidate offsets (ms)"], rows, css_class="waiting",
+                    sort_keys=["text", "text", "text", "number", "number", "number", None],
+                    sort_values=values, align=["left", "left", "left", "right", "right", "right", "left"])
+            + "</section>")
 
 
 def _findings_section(findings: Sequence[Mapping[str, Any]], pages: set[str]) -> str:
@@ -273,9 +347,11 @@ def _takes_table(takes: Sequence[TakeSummary],
         name = take_page_name(t.character, t.sentence)
         link = f'<a href="takes/{attr(name)}">{attr(t.sentence)}</a>' if name in pages \
             else attr(t.sentence)
+        cells = [attr(fmt(v, percent=(i == 7))) for i, v in enumerate(figures)]
+        if t.sync_uncertain:
+            cells[5] = _uncertain_cell(t)
         rows.append([
-            link, attr(t.take or MISSING),
-            *(attr(fmt(v, percent=(i == 7))) for i, v in enumerate(figures)),
+            link, attr(t.take or MISSING), *cells,
             _badges(found) or f'<span class="muted">{MISSING}</span>', spark,
         ])
         values.append([t.sentence, t.take or "", *(finite_or_none(v) for v in figures), len(found), None])
@@ -284,6 +360,13 @@ def _takes_table(takes: Sequence[TakeSummary],
     return ["<h3>Takes</h3>", '<div class="scroll">' + table(
         _TAKE_HEADERS, rows, css_class="takes", sort_keys=_TAKE_SORT_KEYS, sort_values=values,
         align=_TAKE_ALIGN, row_classes=classes) + "</div>"]
+
+
+def _uncertain_cell(t: TakeSummary) -> str:
+    """The sync confidence of a take whose offset is not trusted: marked, the threshold in its title."""
+    limit = f" < threshold {fmt(t.sync_threshold)}" if t.sync_threshold is not None else ""
+    return (f'<span class="sync-uncertain" title="sync uncertain: confidence {attr(fmt(t.sync_confidence))}'
+            f'{attr(limit)}">{attr(fmt(t.sync_confidence))} \u26a0 uncertain</span>')
 
 
 def _character_section(character: str, takes: Sequence[TakeSummary],
@@ -320,13 +403,17 @@ def _character_section(character: str, takes: Sequence[TakeSummary],
 def _index_page(takes: Sequence[TakeSummary], run: Mapping[str, Any],
                 findings: Sequence[Mapping[str, Any]], checks: Sequence[Mapping[str, Any]],
                 history: Mapping[tuple[str, str], Sequence[float | None]],
-                runs: Sequence[Mapping[str, Any]], pages: set[str]) -> str:
+                runs: Sequence[Mapping[str, Any]], pages: set[str],
+                waiting: Sequence[WaitingTake] = ()) -> str:
     by_take = _findings_by_take(findings)
     characters = list(run.get("characters") or [])
     for t in takes:
         if t.character not in characters:
             characters.append(t.character)
-    body = [_summary_section(run, takes, findings, len(runs)), _checks_section(checks, findings)]
+    body = [_summary_section(run, takes, findings, len(runs), waiting)]
+    if waiting:
+        body.append(_waiting_section(waiting))
+    body.append(_checks_section(checks, findings))
     body.append('<nav class="characters"><h2>Characters</h2><ul>' + "".join(
         f'<li><a href="#char-{attr(c)}">{attr(c)}</a></li>' for c in characters) + "</ul></nav>")
     for c in characters:
@@ -381,6 +468,7 @@ def iter_site(
     runs: Sequence[Mapping[str, Any]] = (),
     history: Mapping[tuple[str, str], Sequence[float | None]] | None = None,
     pages: set[str] | None = None,
+    waiting: Sequence[WaitingTake] = (),
 ) -> Iterator[tuple[str, str]]:
     """The index page, then one data file per character, one at a time.
 
@@ -394,6 +482,7 @@ def iter_site(
     runs : the database's runs, oldest first; history : :func:`take_history` of them
     pages : names of the take pages that exist (:func:`~pipeline.dashboard.layout.take_page_name`);
         the index links only those. Default: every take's.
+    waiting : the capture takes held for a manual audio offset (listed after the summary)
 
     Yields ``(relative path, text)``: ``index.html``, ``data/<character>.js``. The assets
     (``assets/dashboard.css``, ``assets/dashboard.js``) are the files of
@@ -405,7 +494,7 @@ def iter_site(
     history = history or {}
     if pages is None:
         pages = {take_page_name(t.character, t.sentence) for t in takes}
-    yield "index.html", _index_page(takes, run, findings, checks, history, runs, pages)
+    yield "index.html", _index_page(takes, run, findings, checks, history, runs, pages, waiting)
     characters = list(dict.fromkeys([*(run.get("characters") or []), *(t.character for t in takes)]))
     for c in characters:
         data = character_data(c, takes, run=run, findings=findings, runs=runs, history=history)

@@ -32,6 +32,7 @@ __all__ = ["TakeView", "find_media", "take_page_html"]
 _LIVE_NOTE = ('<p class="muted live">Filled in from the latest run by the dashboard\'s script '
               '(<code>../data/</code>); see also <a href="../index.html">the dashboard</a>.</p>')
 _UP = "../../"       # from qa/takes/ to the output folder
+_SYNC_UNCERTAIN = "sync_uncertain"   # pipeline.mocap.alignment.SYNC_UNCERTAIN, the align stage's flag
 
 
 @dataclass(frozen=True)
@@ -181,10 +182,24 @@ def _cleaning_sync(s: TakeStats) -> list[str]:
         ("missing (sentence)", fmt(cl.get("missing_share"), percent=True)),
         ("audio offset (ms)", fmt(al.get("offset_ms"))),
         ("sync confidence", fmt(al.get("confidence"))),
+        ("sync threshold", fmt(al.get("threshold"))),
         ("alignment flags", ", ".join(str(x) for x in al.get("flags") or []) or "none"),
         ("RBF condition number", fmt(rbf.get("condition_number"))),
         ("RBF ill-conditioned", fmt(rbf.get("ill_conditioned"))),
     ], "cleaning-sync")]
+
+
+def _sync_warning(s: TakeStats) -> str:
+    """A banner on a take whose audio offset is not trusted (the align stage's flag), without JS."""
+    al = s.alignment or {}
+    if _SYNC_UNCERTAIN not in (al.get("flags") or ()):
+        return ""
+    limit = f" is below the threshold {fmt(al.get('threshold'))}" if al.get("threshold") is not None else ""
+    return (f'<p class="sync-uncertain banner" id="sync-uncertain">\u26a0 <b>Sync uncertain</b>: the '
+            f"audio offset ({attr(fmt(al.get('offset_ms')))} ms) is not trusted: its confidence "
+            f"{attr(fmt(al.get('confidence')))}{attr(limit)}. The clips were cut with it; give "
+            f"<code>offset_ms</code> in take {attr(s.take or MISSING)}'s manifest entry to set it "
+            "(positive when the audio starts later than the motion).</p>")
 
 
 def _files(media: Mapping[str, Any]) -> list[str]:
@@ -263,6 +278,7 @@ def take_page_html(t: TakeView, *, text: str | None = None) -> str:
         f"<p>Take <b>{attr(s.take or MISSING)}</b>, character "
         f"<b>{attr(t.character)}</b>, {attr(fmt(s.n_frames))} frames at "
         f"{attr(fmt(s.fps))} fps, {len(t.feature_names)} feature points.</p>",
+        _sync_warning(s),
         f'<section id="take-findings" data-live-take="{attr(t.sentence)}">'
         "<h2>Findings</h2>" + _LIVE_NOTE + "</section>",
         *_figures(t),

@@ -14,13 +14,23 @@ a cache hit, so it is made again once that upstream item succeeds.
 Deliverables are then published into the output folder by the same write-then-rename rule, their
 temporary names in ``<out>/.partial/``.
 
+An item whose stage raises :class:`~pipeline.errors.WaitingForInput` waits for a person (an audio
+offset to give in the manifest): it is ``held``, not failed. Its folder is renamed into place with
+``_held.json`` (the error: what it waits for and why) instead of ``_meta.json`` and its
+deliverables are published (the align stage's ``alignment.json`` says what the take waits for);
+it is not a cache hit, but while its key is unchanged the next run finds it held again without
+running it. Its dependents are ``upstream-held``; a corpus item with an ``all: true`` input gets
+the held items' folders with those that succeeded (the dashboard lists the waiting takes).
+
 Every result carries ``peak_rss_mb``: the worker process's peak resident memory during the item
 (Linux: the high-water mark is reset before the item through ``/proc/self/clear_refs``; elsewhere
 the process's lifetime peak), and ``child_peak_rss_mb`` for child processes the item waited for.
 
-:func:`execute_item` never raises: it returns a small result dict with ``status`` ok, failed or
-upstream-failed, which is what travels between dask tasks. Whether an item is upstream-failed is
-decided by one function, :func:`upstream_failure`, for the planner, the scheduler and here.
+:func:`execute_item` never raises: it returns a small result dict with ``status`` ok, failed,
+upstream-failed, held or upstream-held, which is what travels between dask tasks. Whether an item
+is blocked by its upstream items is decided by one function, :func:`upstream_failure`, and how
+(upstream-failed or upstream-held) by :func:`blocked_status`, for the planner, the scheduler and
+here.
 """
 
 from __future__ import annotations
@@ -39,16 +49,20 @@ from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-from pipeline.engine.identity import META, PARTIAL_META, meta_output_digest, output_digest
+from pipeline.engine.identity import HELD_META, META, PARTIAL_META, meta_output_digest, output_digest
 from pipeline.engine.item import Declared, ItemContext
-from pipeline.errors import PipelineError
+from pipeline.errors import PipelineError, WaitingForInput
 from pipeline.params import StageParams
 
 __all__ = [
+    "BLOCKING",
     "FAILED",
+    "HELD",
     "PARTIAL_DIR",
     "PARTIAL_META",
     "TMP_DIR",
+    "UPSTREAM_HELD",
+    "blocked_status",
     "execute_item",
     "peak_rss_mb",
     "publish_item",
@@ -60,6 +74,8 @@ __all__ = [
 TMP_DIR = ".tmp"          # under build/artifacts/: every item's folder while it is written
 PARTIAL_DIR = ".partial"  # under the output folder: files being published
 FAILED = frozenset({"failed", "upstream-failed"})
+HELD, UPSTREAM_HELD = "held", "upstream-held"     # waiting for a person (WaitingForInput), not failed
+BLOCKING = FAILED | {HELD, UPSTREAM_HELD}          # an upstream item in one of these blocks its dependents
 
 Emit = Callable[[dict[str, Any]], None]
 
@@ -71,23 +87,31 @@ def _noop(_event: dict[str, Any]) -> None:
 def upstream_failure(inputs: Mapping[str, dict[str, Any]], status_of: Callable[[str], str | None]) -> list[str]:
     """The upstream items whose failure fails an item (empty: it may run). The one place this is decided.
 
-    ``status_of(item)`` is an upstream item's outcome (``ok``, ``failed``, ``upstream-failed``) or
-    None while it is not known. A named input (``{"item": ...}``) fails the item when its item
-    failed, unless it is ``optional`` (the item then runs without it). An ``all: true`` input
-    (``{"items": [...]}``) fails it only when every one of its items failed: a corpus or index
-    item runs on the upstream items that succeeded, so one bad take never stops the QA of the
-    rest, while a character whose rig failed has no sentences to index. An optional ``all`` input
-    never fails it (the dashboard without any take page).
+    ``status_of(item)`` is an upstream item's outcome (``ok``, ``failed``, ``upstream-failed``,
+    ``held``, ``upstream-held``) or None while it is not known. A named input (``{"item": ...}``)
+    fails the item when its item failed or is held, unless it is ``optional`` (the item then runs
+    without it). An ``all: true`` input (``{"items": [...]}``) fails it only when every one of its
+    items failed or is held: a corpus or index item runs on the upstream items that succeeded, so
+    one bad take never stops the QA of the rest, while a character whose rig failed has no
+    sentences to index. An optional ``all`` input never fails it (the dashboard without any take
+    page).
     """
     bad: list[str] = []
     for source in inputs.values():
         if source.get("optional"):
             continue
-        if "item" in source and status_of(source["item"]) in FAILED:
+        if "item" in source and status_of(source["item"]) in BLOCKING:
             bad.append(source["item"])
-        elif source.get("items") and all(status_of(i) in FAILED for i in source["items"]):
+        elif source.get("items") and all(status_of(i) in BLOCKING for i in source["items"]):
             bad.extend(source["items"])
     return bad
+
+
+def blocked_status(blocking: list[str], status_of: Callable[[str], str | None]) -> str:
+    """``upstream-held`` when every blocking upstream item waits for a person (held or itself
+    upstream-held), else ``upstream-failed``: a take waiting for its offset is not a crash."""
+    held = {HELD, UPSTREAM_HELD}
+    return UPSTREAM_HELD if blocking and all(status_of(u) in held for u in blocking) else "upstream-failed"
 
 
 def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emit = _noop) -> dict[str, Any]:
@@ -96,12 +120,16 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
     status = {u["item"]: u.get("status") for u in upstream}
     failed_up = upstream_failure(spec["inputs"], status.get)
     if failed_up:
-        return {"item": item, "status": "upstream-failed", "upstream": failed_up}
+        return {"item": item, "status": blocked_status(failed_up, status.get), "upstream": failed_up}
     artifact = Path(spec["artifact"])
     if spec.get("cache", True) and not spec.get("force") and (artifact / META).is_file():
         publish_item(spec)
         return {"item": item, "status": "ok", "cached": True, "artifact": str(artifact),
                 "output_digest": meta_output_digest(artifact)}
+    if spec.get("cache", True) and not spec.get("force") and (artifact / HELD_META).is_file():
+        held = _held_again(spec, artifact)      # same key: it still waits for the same thing
+        if held is not None:
+            return held
     without = sorted(name for name, source in spec["inputs"].items()
                      if source.get("optional") and "item" in source and status.get(source["item"]) != "ok")
     emit({"event": "running", "item": item, "pid": os.getpid(), "host": os.uname().nodename})
@@ -113,13 +141,16 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
         artifact.parent.mkdir(parents=True, exist_ok=True)
         tmp_root.mkdir(parents=True, exist_ok=True)
         tmp.mkdir()
-        ok = [u for u in upstream if u.get("status") == "ok"]
+        # held upstream items' folders reach only ``all: true`` inputs: a named one blocks the item
+        ok = [u for u in upstream if u.get("status") in ("ok", HELD) and u.get("artifact")]
         summary, digest = _run_stage(spec, ok, tmp, started, without)
         _rename_into_place(tmp, artifact)
         publish_item(spec)
         return {"item": item, "status": "ok", "artifact": str(artifact), "summary": summary,
                 "output_digest": digest, "duration_s": time.time() - started,
                 **({"without": without} if without else {}), **_memory()}
+    except WaitingForInput as exc:
+        return _hold(spec, exc, tmp, artifact, started)
     except (Exception, SystemExit) as exc:  # a stage failure must never escape into dask
         return {"item": item, "status": "failed", "duration_s": time.time() - started,
                 "error": _error_dict(exc), **_memory()}
@@ -147,6 +178,29 @@ def _run_stage(spec: dict[str, Any], upstream: list[dict[str, Any]], tmp: Path, 
         meta["without"] = without
     (tmp / (PARTIAL_META if without else META)).write_text(json.dumps(meta, indent=1, sort_keys=True, default=str))
     return summary, digest
+
+
+def _hold(spec: dict[str, Any], exc: WaitingForInput, tmp: Path, artifact: Path, started: float) -> dict[str, Any]:
+    """A held item: what the stage wrote and ``_held.json`` renamed into place and published."""
+    error = _error_dict(exc)
+    error.pop("traceback", None)                # not a crash: what it waits for says it all
+    meta = {"item": spec["item"], "key": spec["key"], "parts": spec["parts"], "error": error,
+            "started": started, "duration_s": time.time() - started}
+    (tmp / HELD_META).write_text(json.dumps(meta, indent=1, sort_keys=True, default=str))
+    _rename_into_place(tmp, artifact)
+    publish_item(spec)
+    return {"item": spec["item"], "status": HELD, "artifact": str(artifact), "error": error,
+            "duration_s": time.time() - started, **_memory()}
+
+
+def _held_again(spec: dict[str, Any], artifact: Path) -> dict[str, Any] | None:
+    """The result of an item held under the same key before (None if its record is unreadable)."""
+    try:
+        error = json.loads((artifact / HELD_META).read_text())["error"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    publish_item(spec)
+    return {"item": spec["item"], "status": HELD, "artifact": str(artifact), "error": error, "again": True}
 
 
 def _artifacts_root(artifact: Path) -> Path:

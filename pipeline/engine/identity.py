@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "HELD_META",
     "KEY_LIBRARIES",
     "META",
     "PARTIAL_META",
@@ -33,7 +34,8 @@ __all__ = [
 KEY_LIBRARIES = ("numpy", "scipy", "ezc3d", "usd-core", "OpenEXR")
 META = "_meta.json"             # written last: the artifact folder is complete (a cache hit)
 PARTIAL_META = "_partial.json"  # instead of _meta.json: made without a failed optional upstream
-_NOT_OUTPUT = frozenset({META, PARTIAL_META})
+HELD_META = "_held.json"        # instead of _meta.json: the item waits for a person (WaitingForInput)
+_NOT_OUTPUT = frozenset({META, PARTIAL_META, HELD_META})
 
 
 def digest(obj: Any) -> str:

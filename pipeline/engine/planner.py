@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.engine.executor import publish_item, upstream_failure
+from pipeline.engine.executor import HELD, blocked_status, publish_item, upstream_failure
 from pipeline.engine.identity import META, PARTIAL_META, item_key, library_versions, meta_output_digest
 from pipeline.engine.manifests import Corpus, StageSpec, load_yaml, validate
 from pipeline.engine.reads import OWNERS, ReadsSelector
@@ -547,7 +547,10 @@ def _why(item: Item, prev: dict[str, Any] | None, unknown: set[str]) -> str:
 
 
 def _again(item: Item, prev: dict[str, Any]) -> str:
-    """The reason an item with its last key runs again: it failed, or was made without an input."""
+    """The reason an item with its last key runs again: it failed or was held, or was made
+    without an input."""
+    if prev["status"] == HELD:
+        return "held last time (waits for a manual input)"
     if prev["status"] != "ok":
         return "failed last time"
     try:
@@ -560,14 +563,18 @@ def _again(item: Item, prev: dict[str, Any]) -> str:
 
 def decide_at_run_time(item: Item, results: Mapping[str, dict[str, Any]]) -> dict[str, Any] | None:
     """Before an item is handed to a worker, with every upstream result in: the result it gets
-    without running (upstream-failed, or cached when its inputs came out unchanged), or None.
+    without running (upstream-failed or upstream-held, or cached when its inputs came out
+    unchanged), or None.
 
     An item whose key waited for its upstream items is settled here from their output digests
     (``None`` for a failed optional one); if that artifact exists it is a cache hit: cut off.
     """
-    failed = upstream_failure(item.inputs, lambda u: results.get(u, {}).get("status"))
+    def status_of(u: str) -> str | None:
+        return results.get(u, {}).get("status")
+
+    failed = upstream_failure(item.inputs, status_of)
     if failed:
-        return {"item": item.item, "status": "upstream-failed", "upstream": failed}
+        return {"item": item.item, "status": blocked_status(failed, status_of), "upstream": failed}
     if item.key:
         return None
     item.settle(lambda u: results[u].get("output_digest") if results.get(u, {}).get("status") == "ok" else None)

@@ -4,7 +4,8 @@ Run records go to ``build/runs/<run-id>/``: ``run.json`` (command, selectors, ma
 counts) and ``events.jsonl`` (one line per item state change: planned, cached, running, ok,
 failed, upstream-failed, with duration and, for failures, error type, message and file);
 ``build/runs/latest`` points at the newest. Exit codes: 0 all items succeeded, 2 some failed,
-1 the engine itself could not run.
+3 none failed but some are held (waiting for a person: a take's manual audio offset; ``run.json``
+``held`` and the summary list them with what they wait for), 1 the engine itself could not run.
 """
 
 from __future__ import annotations
@@ -19,12 +20,12 @@ import sys
 import threading
 import time
 from collections import Counter, defaultdict
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from pipeline.engine.executor import publish_item, sweep_outputs, sweep_temporaries
+from pipeline.engine.executor import FAILED, HELD, UPSTREAM_HELD, publish_item, sweep_outputs, sweep_temporaries
 from pipeline.engine.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
 from pipeline.engine.planner import Plan, Selection, make_plan
 from pipeline.engine.state import StateDB, sha256_file
@@ -32,7 +33,7 @@ from pipeline.version import code_version
 
 __all__ = ["RunOptions", "ensure_sample", "lock", "plan_corpus", "run_corpus"]
 
-EXIT_OK, EXIT_ENGINE, EXIT_FAILED = 0, 1, 2
+EXIT_OK, EXIT_ENGINE, EXIT_FAILED, EXIT_HELD = 0, 1, 2, 3
 
 
 @dataclass
@@ -194,6 +195,7 @@ class _Run:
         self.counts: dict[str, Counter] = defaultdict(Counter)
         self.results: dict[str, dict[str, Any]] = {}
         self.failures: list[dict[str, Any]] = []
+        self.held: list[dict[str, Any]] = []      # items waiting for a person (not failures)
         self.items: dict[str, Any] = {}
 
     def close(self) -> None:
@@ -249,7 +251,7 @@ class _Run:
 
         def on_result(result: dict[str, Any]) -> None:
             self.on_result(result)
-            progress.update(plan.items[result["item"]].stage, result["status"] == "ok")
+            progress.update(plan.items[result["item"]].stage, result["status"] not in FAILED)
 
         try:
             run_items(to_run, self.results, scheduler=self.options.scheduler, workers=self.options.workers,
@@ -263,12 +265,12 @@ class _Run:
     def on_result(self, result: dict[str, Any]) -> None:
         item = self.items[result["item"]]
         self.results[item.item] = result
-        _record(result, item, self.state, self.run_id, self.counts, self.failures, self.events)
+        _record(result, item, self.state, self.run_id, self.counts, self.failures, self.events, self.held)
 
     def finish(self) -> int:
         options, corpus = self.options, self.corpus
-        exit_code = EXIT_FAILED if self.failures else EXIT_OK
-        summary = _summary(self.counts, self.failures, options, time.time() - self.started)
+        exit_code = EXIT_FAILED if self.failures else EXIT_HELD if self.held else EXIT_OK
+        summary = _summary(self.counts, self.failures, options, time.time() - self.started, self.held)
         print(summary, file=self.out, flush=True)
         run_record = {
             "run_id": self.run_id,
@@ -281,6 +283,7 @@ class _Run:
             "manifest_digests": _manifest_digests(corpus, self.stages),
             "counts": {stage: dict(c) for stage, c in self.counts.items()},
             "failures": self.failures,
+            "held": self.held,
             "started": self.started,
             "duration_s": time.time() - self.started,
             "exit_code": exit_code,
@@ -293,9 +296,10 @@ class _Run:
         return exit_code
 
 
-def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, failures, events) -> None:
-    """Count, log and remember one item's outcome (an upstream-failed item did not run: the state
-    keeps its last real outcome, which says next time whether it must run)."""
+def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, failures, events,
+            held: list[dict[str, Any]]) -> None:
+    """Count, log and remember one item's outcome (an upstream-failed or upstream-held item did not
+    run: the state keeps its last real outcome, which says next time whether it must run)."""
     status = result["status"]
     cached = result.get("cached")
     counts[item.stage]["cached" if cached else status] += 1
@@ -312,19 +316,34 @@ def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, f
         event.update({"error_type": error.get("type"), "message": error.get("message"), "file": error.get("file")})
         failures.append({"item": item.item, "type": error.get("type"), "message": error.get("message"),
                          "file": error.get("file")})
-    elif status == "upstream-failed":
+    elif status == HELD:
+        error = result.get("error") or {}
+        event.update({"message": error.get("message"), "file": error.get("file"), "needs": error.get("needs")})
+        held.append({"item": item.item, "take": error.get("take"), "file": error.get("file"),
+                     "message": error.get("message"), "needs": error.get("needs"),
+                     "details": error.get("details") or {}})
+    elif status in ("upstream-failed", UPSTREAM_HELD):
         event["upstream"] = result.get("upstream")
     events.write(event)
-    if status != "upstream-failed" and item.key:
+    if status not in ("upstream-failed", UPSTREAM_HELD) and item.key:
         state.record_item(item.item, item.key, item.parts, status, run_id,
                           None if status == "ok" else json.dumps(result.get("error")), result.get("output_digest"))
 
 
-def _summary(counts, failures, options: RunOptions, duration: float) -> str:
-    header = f"  {'stage':<14}{'ok':>7}{'cached':>8}{'failed':>8}{'upstream-failed':>17}"
+def _summary(counts, failures, options: RunOptions, duration: float, held: Sequence[dict[str, Any]] = ()) -> str:
+    header = f"  {'stage':<14}{'ok':>7}{'cached':>8}{'failed':>8}{'upstream-failed':>17}{'held':>6}"
     lines = ["", f"summary ({duration:.1f} s):", header]
     for stage, c in counts.items():
-        lines.append(f"  {stage:<14}{c['ok']:>7}{c['cached']:>8}{c['failed']:>8}{c['upstream-failed']:>17}")
+        lines.append(f"  {stage:<14}{c['ok']:>7}{c['cached']:>8}{c['failed']:>8}{c['upstream-failed']:>17}"
+                     f"{c[HELD] + c[UPSTREAM_HELD]:>6}")
+    if held:
+        below = sum(c[UPSTREAM_HELD] for c in counts.values())
+        lines.append(f"  {len(held)} item(s) held, waiting for a person (not failures)"
+                     + (f"; {below} item(s) below them wait too:" if below else ":"))
+        for h in held[:50]:
+            lines.append(f"    {h['item']}: {h['message']}")
+        if len(held) > 50:
+            lines.append(f"    ... and {len(held) - 50} more (see run.json)")
     if failures:
         lines.append(f"  {len(failures)} item(s) failed:")
         for f in failures[:50]:
@@ -333,7 +352,7 @@ def _summary(counts, failures, options: RunOptions, duration: float) -> str:
             lines.append(f"    ... and {len(failures) - 50} more (see run.json)")
         lines.append("  rerun only the failures with:")
         lines.append(f"    {_rerun_command(failures, options)}")
-    else:
+    elif not held:
         lines.append("  all items succeeded")
     return "\n".join(lines)
 

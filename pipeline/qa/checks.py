@@ -35,7 +35,7 @@ __all__ = [
     "QaParams",
     "RegressionAgainstPrevious",
     "StdOutlier",
-    "SyncConfidence",
+    "SyncUncertain",
     "ThresholdCheck",
     "robust_z",
     "run_checks",
@@ -51,8 +51,6 @@ class QaParams(StageParams):
     std_z_max: float = param(3.5, above=0.0, help="|robust z| of a take's std among its character's takes "
                              "above this: an outlier (Iglewicz & Hoaglin)")
     std_min_takes: int = param(5, min=1, help="fewer takes of a character: no outlier judgement")
-    min_sync_confidence: float = param(0.5, min=0.0, max=1.0, help="audio/motion sync confidence below "
-                                       "this: a finding")
     max_filled_share: float = param(0.2, min=0.0, max=1.0, help="share of the sentence's marker samples "
                                     "filled by cleaning above this: a finding")
     max_condition_number: float = param(1e12, above=0.0, help="RBF condition number above this: "
@@ -201,11 +199,38 @@ class ThresholdCheck:
         return out
 
 
-class SyncConfidence(ThresholdCheck):
-    name = "sync_confidence"
-    description = "audio/motion sync confidence below the minimum"
-    field, param, flag_when = "sync_confidence", "min_sync_confidence", "below"
-    message = "sync confidence {value:.3g} < {limit:g}"
+SYNC_UNCERTAIN = "sync_uncertain"   # pipeline.mocap.alignment.SYNC_UNCERTAIN (qa imports numpy only)
+
+
+class SyncUncertain:
+    """The take's audio offset is not trusted: the align stage's ``sync_uncertain`` flag.
+
+    The align stage decides it (its calibrated confidence below ``align.sync_threshold``), once;
+    this check only reports it, with the confidence and the threshold, so there is one threshold
+    and one decision (a take of a corpus with ``on_uncertain_sync: flag``: the clips were cut with
+    the estimate).
+    """
+
+    name = SYNC_UNCERTAIN
+    description = "the audio offset is not trusted (align's calibrated sync confidence below its threshold)"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        out = []
+        for r in rows:
+            details = r.get("details") or {}
+            if SYNC_UNCERTAIN not in (details.get("alignment_flags") or ()):
+                continue
+            conf, limit, offset = r.get("sync_confidence"), details.get("sync_threshold"), r.get("offset_ms")
+            figures = (f"confidence {conf:.3g}" if _finite(conf) else "confidence unknown") + (
+                f" < threshold {limit:g}" if _finite(limit) else "")
+            at = f"; the clips were cut at {offset:+.1f} ms" if _finite(offset) else ""
+            out.append(Finding(
+                self.name, "warning", r["sentence"], r["character"],
+                f"sync uncertain: {figures}{at}; give offset_ms in take {r.get('take') or '?'}'s "
+                "manifest entry", float(conf) if _finite(conf) else None,
+                float(limit) if _finite(limit) else None,
+            ))
+        return out
 
 
 class FilledShare(ThresholdCheck):
@@ -300,7 +325,7 @@ class RegressionAgainstPrevious:
 
 
 CHECKS: tuple[Check, ...] = (
-    StdOutlier(), SyncConfidence(), FilledShare(), IllConditionedRbf(), DisplacementLimit(),
+    StdOutlier(), SyncUncertain(), FilledShare(), IllConditionedRbf(), DisplacementLimit(),
     RegressionAgainstPrevious(),
 )
 

@@ -62,6 +62,7 @@ def take_row(stats: TakeStats) -> dict[str, Any]:
             "actor_per_region": actor.get("per_region") or {},
             "ratio_per_region": ratio.get("per_region") or {},
             "alignment_flags": alignment.get("flags") or [],
+            "sync_threshold": alignment.get("threshold"),
             "take_filled_share": cleaning.get("take_filled_share"),
         },
     }

@@ -208,7 +208,7 @@ def take_statistics(
     retargeted, rig : the sentence's retarget result and the character's rig
     clip : the sentence's clip (its neutral face gives the actor's rest size, its status the
         sentence's filled and missing shares), optional
-    alignment : the take's ``alignment.json`` (``offset_ms``, ``confidence``, ``flags``), optional
+    alignment : the take's ``alignment.json`` (``offset_ms``, ``confidence``, ``sync_threshold``, ``flags``), optional
     cleaning_report : the take's cleaning ``report.json``, optional (see :func:`cleaning_figures`)
     sentence, character, take : what the figures are of
     input_digest : the stats item's cache key (the identity the QA regression check compares)
@@ -237,7 +237,7 @@ def take_statistics(
         rbf={"condition_number": _num(rbf.get("condition_number")),
              "ill_conditioned": bool(ill) if ill is not None else None},
         alignment={"offset_ms": _num(al.get("offset_ms")), "confidence": _num(al.get("confidence")),
-                   "flags": list(al.get("flags") or [])},
+                   "threshold": _num(al.get("sync_threshold")), "flags": list(al.get("flags") or [])},
         cleaning=_cleaning(cleaning_report, clip),
         input_digest=input_digest,
     )
