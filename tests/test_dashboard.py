@@ -43,6 +43,8 @@ F = 30
 OUTLIER = ("S0004", "tortoise")      # std x 6: a std_outlier warning
 CHANGED = ("S0002", "tortoise")      # run 1 had another std with the same inputs: regression
 WITH_MEDIA = ("S0001", "tortoise")   # contact sheet, audio, PNG and EXR frames published
+UNCERTAIN = ("S0005", "serpent")     # the align stage flagged its offset sync_uncertain
+HELD = {"take": "T009", "candidates": [(120.0, 0.41), (-880.0, 0.38), (35.0, 0.3)]}  # waits for offset_ms
 
 
 def _displacements(sentence: str, character: str) -> np.ndarray:
@@ -81,8 +83,10 @@ def _stats_item(root: Path, sentence: str, character: str) -> Path:
     status[:2, 1] = 1
     SentenceClip(face=np.zeros((F, 5, 3)), head_pose=poses, status=status, neutral_face=rest * 30.0,
                  sentence=sentence, labels=tuple(NAMES), fps=30, n_frames=F).save(clip, name=f"{sentence}.npz")
-    save_json(clip / "alignment.json", {"offset_ms": 12.5 + int(sentence[1:]), "confidence": 0.9,
-                                        "drift_ppm": 3.0, "method": "xcorr", "segments": []})
+    uncertain = (sentence, character) == UNCERTAIN
+    save_json(clip / "alignment.json", {"offset_ms": 12.5 + int(sentence[1:]), "confidence": 0.42 if uncertain else 0.9,
+                                        "drift_ppm": 3.0, "method": "xcorr", "segments": [],
+                                        "flags": ["sync_uncertain"] if uncertain else [], "sync_threshold": 0.5})
     save_json(clean / "report.json", {"gap_share_before": 0.04, "gap_share_after": 0.0})
     ctx = ItemContext(
         item=f"stats/{character}/{sentence}", stage="stats",
@@ -125,6 +129,20 @@ def _publish_media(out: Path) -> None:
     write_wav(wav, (0.2 * np.sin(2 * np.pi * 220 * t)).astype(np.float32), rate)
 
 
+def held_align_item(root: Path) -> Path:
+    """The folder of an align item held for a manual offset, as the align stage writes it."""
+    folder = root / "artifacts" / "align" / HELD["take"]
+    folder.mkdir(parents=True)
+    cands = [{"offset_ms": o, "score": sc} for o, sc in HELD["candidates"]]
+    save_json(folder / "alignment.json", {
+        "take": HELD["take"], "offset_ms": 120.0, "confidence": 0.41, "method": "xcorr", "status": "held",
+        "flags": ["sync_uncertain"], "sync_threshold": 0.5, "segments": [],
+        "waiting": {"offset_ms": 120.0, "confidence": 0.41, "threshold": 0.5, "candidates": cands,
+                    "needs": "offset_ms", "sentences": ["S0007", "S0008"], "wav": "/takes/T009.wav"}})
+    (folder / "_held.json").write_text("{}")
+    return folder
+
+
 def corpus_context(out: Path, run_id: str = "run-2") -> dict:
     return {
         "run_id": run_id, "started_at": "2026-02-02T03:00:00+00:00", "output_dir": str(out),
@@ -156,7 +174,7 @@ def build_inputs(root: Path) -> dict:
                             inputs={"stats": folders}, out_dir=qa_out,
                             corpus=corpus_context(out)))
     _publish_media(out)
-    return {"out": out, "stats": folders, "qa": qa_out, "db": db}
+    return {"out": out, "stats": folders, "qa": qa_out, "db": db, "align": [held_align_item(root)]}
 
 
 def build_take_pages(root: Path, inputs: dict, *, name: str = "pages") -> list[Path]:
@@ -190,7 +208,8 @@ def build_site(root: Path, inputs: dict, *, run_id: str = "run-2", name: str = "
     ctx = ItemContext(item="dashboard/corpus", stage="dashboard", partition={},
                       params=dashboard_stage.Params(),
                       inputs={"stats": inputs["stats"], "qa": inputs["qa"],
-                              "pages": inputs.get("pages", [])}, out_dir=art,
+                              "pages": inputs.get("pages", []), "align": inputs.get("align", [])},
+                      out_dir=art,
                       corpus=corpus_context(inputs["out"], run_id))
     dashboard_stage.run_item(ctx)
     spec = load_stages()["dashboard"]
@@ -303,7 +322,7 @@ def test_take_tables_hold_the_stats_figures_and_flags(site):
     index = _xml(site["out"] / "qa" / "index.html")
     flags = load_json(site["qa"] / "flags.json")["findings"]
     flagged = {(f["sentence"], f["character"]): f["check"] for f in flags}
-    assert flagged == {OUTLIER: "std_outlier", CHANGED: "regression"}
+    assert flagged == {OUTLIER: "std_outlier", CHANGED: "regression", UNCERTAIN: "sync_uncertain"}
     for character in CHARACTERS:
         tab = _takes_table(index, character)
         headers = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)]
@@ -320,8 +339,11 @@ def test_take_tables_hold_the_stats_figures_and_flags(site):
             assert float(cells[std_col].get("data-value")) == s["std"]  # exact repr
             badge = _text(cells[headers.index("findings")])
             assert badge == flagged.get((sentence, character), "\u2013")
-            assert (r.get("class") or "") == {"regression": "error", "std_outlier": "flagged"}.get(
+            assert (r.get("class") or "") == {"regression": "error", "std_outlier": "flagged",
+                                               "sync_uncertain": "flagged"}.get(
                 flagged.get((sentence, character)), "")
+            sync = _text(cells[headers.index("sync conf.")])
+            assert sync == ("0.42 \u26a0 uncertain" if (sentence, character) == UNCERTAIN else "0.9")
 
 
 def test_distribution_plot_per_character(site):
@@ -332,7 +354,7 @@ def test_distribution_plot_per_character(site):
         dots = svg.findall(".//s:circle", NS)
         assert len(dots) == len(SENTENCES)
         n_flagged = sum(1 for d in dots if "flagged" in d.get("class"))
-        assert n_flagged == (2 if character == "tortoise" else 0)
+        assert n_flagged == (2 if character == "tortoise" else 1)
         median = float(svg.find(".//s:line[@class='median']", NS).get("data-value"))
         tab = _takes_table(index, character)
         std_col = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)].index("std")
@@ -374,6 +396,36 @@ def test_displacement_plot_draws_the_csv_one_line_per_feature_point(site):
     assert [_text(r.find("h:th", NS)) for r in cells] == names
     shown = np.array([[float(_text(td)) for td in r.findall("h:td", NS)] for r in cells])
     assert np.allclose(shown, tab, rtol=1e-3, atol=0)
+
+
+def test_sync_uncertain_shows_in_the_index_and_on_the_take_page(site):
+    flags = load_json(site["qa"] / "flags.json")["findings"]
+    (finding,) = [f for f in flags if f["check"] == "sync_uncertain"]
+    assert (finding["sentence"], finding["character"], finding["severity"]) == (*UNCERTAIN, "warning")
+    assert (finding["value"], finding["limit"]) == (0.42, 0.5)
+    assert "confidence 0.42 < threshold 0.5" in finding["message"]
+    index = _xml(site["out"] / "qa" / "index.html")
+    cell = index.find(".//h:table[@class='takes']//h:span[@class='sync-uncertain']", NS)
+    assert cell is not None and "threshold 0.5" in cell.get("title")
+    sentence, character = UNCERTAIN
+    page = _xml(site["out"] / "qa" / "takes" / f"{character}_{sentence}.html")
+    banner = page.find(".//*[@id='sync-uncertain']", NS)
+    assert banner is not None and "Sync uncertain" in _text(banner) and "offset_ms" in _text(banner)
+    assert "confidence 0.42 is below the threshold 0.5" in _text(banner)
+    other = _xml(site["out"] / "qa" / "takes" / f"{character}_S0004.html")
+    assert other.find(".//*[@id='sync-uncertain']", NS) is None
+
+
+def test_the_takes_waiting_for_a_manual_offset_are_listed_with_their_candidates(site):
+    index = _xml(site["out"] / "qa" / "index.html")
+    assert _text(index.find(".//*[@id='n-waiting']")) == "1"
+    section = index.find(".//h:section[@id='waiting']", NS)
+    assert section is not None and "offset_ms" in _text(section)
+    (row,) = section.findall(".//h:table[@class='waiting']/h:tbody/h:tr", NS)
+    cells = [_text(td) for td in row.findall("h:td", NS)]
+    assert cells[:6] == ["T009", "/takes/T009.wav", "S0007, S0008", "+120.0", "0.41", "0.5"]
+    shown = [_text(c) for c in row.findall(".//h:span[@class='candidate']", NS)]
+    assert shown == [f"{o:+.1f}" for o, _ in HELD["candidates"]]
 
 
 def test_take_page_cleaning_sync_and_trend_from_the_database(site):

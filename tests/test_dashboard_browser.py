@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.test_dashboard import CHANGED, WITH_MEDIA, build_published_site
+from tests.test_dashboard import CHANGED, HELD, UNCERTAIN, WITH_MEDIA, build_published_site
 
 CHROMIUM = next((p for p in ("/usr/lib/chromium/chromium", shutil.which("chromium") or "",
                              shutil.which("chromium-browser") or "") if p and Path(p).is_file()),
@@ -222,3 +222,38 @@ def test_dashboard_from_file_url(driver, out_dir, tmp_path):
     shot = tmp_path / "dashboard_file.png"
     _check_dashboard(driver, f"{base}/qa/index.html", base, out_dir, shot)
     _assert_not_blank(shot)
+
+
+def test_uncertain_and_waiting_takes_are_visible(driver, base_url, tmp_path):
+    """The take whose offset is not trusted is marked in its row and on its page (banner and the
+    finding drawn by dashboard.js); the take held for a manual offset is listed near the top with
+    its candidate offsets."""
+    _load(driver, f"{base_url}/qa/index.html")
+    waiting = driver.find_element(By.ID, "waiting")
+    assert waiting.is_displayed() and waiting.size["height"] > 50
+    summary = driver.find_element(By.ID, "summary")
+    assert waiting.location["y"] > summary.location["y"]                   # right below the summary
+    assert waiting.location["y"] < driver.find_element(By.ID, "checks").location["y"]
+    row = waiting.find_element(By.CSS_SELECTOR, "table.waiting tbody tr")
+    assert row.find_element(By.CSS_SELECTOR, "td").text == HELD["take"]
+    shown = [c.text for c in row.find_elements(By.CSS_SELECTOR, ".candidate")]
+    assert shown == [f"{o:+.1f}" for o, _ in HELD["candidates"]]
+    assert driver.find_element(By.ID, "n-waiting").text == "1"
+    sentence, character = UNCERTAIN
+    mark = driver.find_element(By.CSS_SELECTOR, f"#char-{character} table.takes .sync-uncertain")
+    assert mark.is_displayed() and "uncertain" in mark.text and "threshold 0.5" in mark.get_attribute("title")
+    badge_row = mark.find_element(By.XPATH, "./ancestor::tr")
+    assert "sync_uncertain" in badge_row.text and "flagged" in badge_row.get_attribute("class")
+    colour = driver.execute_script("return getComputedStyle(arguments[0]).color", mark)
+    assert colour == "rgb(138, 59, 0)"                                     # the stylesheet's, not the body's
+    driver.execute_script("arguments[0].scrollIntoView()", waiting)
+    driver.save_screenshot(str(tmp_path / "waiting.png"))
+    assert _console_errors(driver) == []
+    _load(driver, f"{base_url}/qa/takes/{character}_{sentence}.html")
+    banner = driver.find_element(By.ID, "sync-uncertain")
+    assert banner.is_displayed() and "Sync uncertain" in banner.text
+    WebDriverWait(driver, 10).until(lambda d: d.find_elements(By.CSS_SELECTOR, "#take-findings li .badge"))
+    badges = [b.text for b in driver.find_elements(By.CSS_SELECTOR, "#take-findings li .badge")]
+    assert badges == ["sync_uncertain"]
+    driver.save_screenshot(str(tmp_path / "uncertain_take.png"))
+    assert _console_errors(driver) == []
