@@ -58,6 +58,7 @@ __all__ = [
     "BLOCKING",
     "FAILED",
     "HELD",
+    "HELD_AGAIN",
     "PARTIAL_DIR",
     "PARTIAL_META",
     "TMP_DIR",
@@ -76,6 +77,7 @@ PARTIAL_DIR = ".partial"  # under the output folder: files being published
 FAILED = frozenset({"failed", "upstream-failed"})
 HELD, UPSTREAM_HELD = "held", "upstream-held"     # waiting for a person (WaitingForInput), not failed
 BLOCKING = FAILED | {HELD, UPSTREAM_HELD}          # an upstream item in one of these blocks its dependents
+HELD_AGAIN = "still held: same key, not run again"
 
 Emit = Callable[[dict[str, Any]], None]
 
@@ -200,7 +202,7 @@ def _held_again(spec: dict[str, Any], artifact: Path) -> dict[str, Any] | None:
     except (OSError, ValueError, KeyError, TypeError):
         return None
     publish_item(spec)
-    return {"item": spec["item"], "status": HELD, "artifact": str(artifact), "error": error, "again": True}
+    return {"item": spec["item"], "status": HELD, "artifact": str(artifact), "error": error, "reason": HELD_AGAIN}
 
 
 def _artifacts_root(artifact: Path) -> Path:

@@ -73,10 +73,11 @@ class SyncVerdict:
 
     def explain(self) -> str:
         """Why the offset is not trusted, with the numbers: one line."""
-        cands = ", ".join(c.text() for c in self.candidates)
-        return (f"the audio offset is uncertain: sync confidence {self.confidence:.3f} is below the "
-                f"threshold {self.threshold:g} (align.sync_threshold); estimate {self.offset_ms:+.1f} ms; "
-                f"best candidate offsets {cands}")
+        head = (f"the audio offset is uncertain: sync confidence {self.confidence:.3f} is below the "
+                f"threshold {self.threshold:g} (align.sync_threshold); estimate {self.offset_ms:+.1f} ms")
+        if len(self.candidates) == 1 and self.candidates[0].offset_ms == self.offset_ms:
+            return f"{head} (no runner-up candidates recorded)"
+        return f"{head}; best candidate offsets {', '.join(c.text() for c in self.candidates)}"
 
     def reason(self) -> str:
         """The whole message of a failed or held take: why, and what to do."""
