@@ -51,7 +51,7 @@ plan: setup ## Dry run: every item as cached or to-run, with the reason
 validate: setup ## Validate every manifest against its JSON Schema (and the files they name)
 	$(PY) -m pipeline validate --corpus $(CORPUS)
 
-nightly: setup system-packages ## All characters, recomputing only what changed (exit 0 ok, 2 some failed, 1 could not run)
+nightly: setup system-packages ## All characters, recomputing only what changed (exit 0 ok, 2 some failed, 3 some takes held for a manual offset, 1 could not run)
 	$(PY) -m pipeline nightly $(SELECT) --scheduler $(SCHEDULER)
 
 test: setup system-packages ## Run every test (slow ones included)

@@ -10,6 +10,7 @@ import json
 import re
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import Any
 from urllib.parse import unquote, urlsplit
 
 import numpy as np
@@ -44,7 +45,8 @@ OUTLIER = ("S0004", "tortoise")      # std x 6: a std_outlier warning
 CHANGED = ("S0002", "tortoise")      # run 1 had another std with the same inputs: regression
 WITH_MEDIA = ("S0001", "tortoise")   # contact sheet, audio, PNG and EXR frames published
 UNCERTAIN = ("S0005", "serpent")     # the align stage flagged its offset sync_uncertain
-HELD = {"take": "T009", "candidates": [(120.0, 0.41), (-880.0, 0.38), (35.0, 0.3)]}  # waits for offset_ms
+# a capture take held for a manual offset, with its candidate offsets (ms, score)
+HELD: dict[str, Any] = {"take": "T009", "candidates": [(120.0, 0.41), (-880.0, 0.38), (35.0, 0.3)]}
 
 
 def _displacements(sentence: str, character: str) -> np.ndarray:

@@ -8,6 +8,7 @@
 - :mod:`~pipeline.mocap.filtering`: zero-phase low-pass, cut-off choice, the still blend;
 - :mod:`~pipeline.mocap.headframe`: head poses, to and from the head frame, the neutral frame;
 - :mod:`~pipeline.mocap.sync`: mouth and speech signals, the audio offset and clock drift;
+- :mod:`~pipeline.mocap.sync_policy`: what follows from an uncertain offset (``on_uncertain_sync``);
 - :mod:`~pipeline.mocap.segmentation`: speech regions, sentences, sentence bounds;
 - :mod:`~pipeline.mocap.resample`: resampling motion, head poses and audio in time;
 - :mod:`~pipeline.mocap.alignment`: a take's alignment and its per-sentence clips.

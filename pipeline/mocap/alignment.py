@@ -5,7 +5,10 @@ at a slightly different rate, and one take may hold several sentences. :func:`al
 estimates, from a :class:`pipeline.artifacts.CleanTake` and the :class:`pipeline.artifacts.RawTake`
 holding the audio,
 
-- the **offset** (ms): positive when the audio starts later than the motion. A manual offset in
+- the **offset** (ms): positive when the audio starts later than the motion (an event at C3D time
+  ``t_c`` is at audio time ``t_a = (t_c - offset_ms/1000) * (1 + drift_ppm*1e-6)``: a WAV whose
+  first sample was recorded 100 ms after the capture's first frame has ``offset_ms = +100``, and
+  the sound made at C3D time 1.000 s is at 0.900 s in the WAV). A manual offset in
   the take's manifest entry wins; else a sync channel of the capture (a sync pulse on the audio
   recorder's start, or an analog audio channel); otherwise the speech envelope cross-correlated
   with the mouth's motion and refined on their time derivatives (:mod:`pipeline.mocap.sync`);
@@ -13,7 +16,9 @@ holding the audio,
 - the **segments**: speech regions assigned in order to the take's sentence ids, each bounded
   like a phonetic segmentation (:mod:`pipeline.mocap.segmentation`);
 
-and :func:`cut_clips` cuts one :class:`pipeline.artifacts.SentenceClip` per sentence at the
+A data-correlation offset whose calibrated confidence is below ``sync_threshold`` gets the flag
+:data:`SYNC_UNCERTAIN`; what follows (``on_uncertain_sync``) is :mod:`pipeline.mocap.sync_policy`'s.
+:func:`cut_clips` cuts one :class:`pipeline.artifacts.SentenceClip` per sentence at the
 output frame rate, with its audio at the output audio rate (:mod:`pipeline.mocap.resample`).
 The time model is :mod:`pipeline.mocap.sync`'s.
 

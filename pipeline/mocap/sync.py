@@ -2,13 +2,17 @@
 
 The WAV comes from a separate recorder: it starts at another moment than the C3D and its clock
 runs at a slightly different rate. Time model: ``t_c`` is C3D time (frame ``f`` at ``f / rate``),
-``t_a`` nominal audio time (sample ``s`` at ``s / audio_rate``). An event at ``t_c`` is heard at
+``t_a`` nominal audio time (sample ``s`` at ``s / audio_rate``).
 
-    t_a = (t_c - offset) * (1 + drift_ppm * 1e-6)
+Sign convention: ``offset_ms`` is positive when the audio starts later than the motion; an event at
+C3D time ``t_c`` is at audio time
 
-so the audio's first sample is at C3D time ``offset`` (positive: the audio starts later) and a
-positive drift means the recorder's clock runs fast (more samples per real second than its
-nominal rate).
+    t_a = (t_c - offset_ms/1000) * (1 + drift_ppm*1e-6)
+
+Example: a WAV whose first sample was recorded 100 ms after the capture's first frame has
+``offset_ms = +100``, and the sound made at C3D time 1.000 s is at 0.900 s in the WAV. So the
+audio's first sample is at C3D time ``offset_ms/1000``, and a positive drift means the recorder's
+clock runs fast (more samples per real second than its nominal rate).
 
 - the signals: :func:`mouth_signal` (the mouth's opening, from head-stabilised markers) and
   :func:`speech_envelope` (the speech's amplitude), both sampled at an analysis rate;
