@@ -75,7 +75,5 @@ def _record(result: AlignResult, verdict: SyncVerdict, take_id: str | None, rate
     """``alignment.json`` but for ``status``: the alignment, the take, its rates, and the sync
     verdict's threshold and whether the offset is uncertain (the QA finding's figures)."""
     record = result.alignment.to_dict()
-    record.update(take=take_id, rate=rate, fps=p.fps, audio_rate=p.audio_rate,
-                  sync_threshold=verdict.threshold, sync_uncertain=verdict.uncertain,
-                  on_uncertain_sync=p.on_uncertain_sync)
+    record.update(take=take_id, rate=rate, fps=p.fps, audio_rate=p.audio_rate, **verdict.record_fields())
     return record

@@ -219,7 +219,7 @@ def _make_item(tmp_path: Path, *, with_clip: bool = True) -> ItemContext:
         SentenceClip(face=np.zeros((F, 5, 3)), head_pose=np.tile(np.eye(4), (F, 1, 1)), status=status,
                      neutral_face=neutral, sentence="S0001", labels=labels, fps=30,
                      n_frames=F).save(clip_dir, name="S0001.npz")
-        save_json(clip_dir / "alignment.json", {"offset_ms": 12.5, "confidence": 0.9})
+        save_json(clip_dir / "alignment.json", {"offset_ms": 12.5, "confidence": 0.9, "sync_threshold": 0.5})
         save_json(clean_dir / "report.json", {"gap_share_before": {"CHIN": 0.1, "X": 0.3}})
     out = tmp_path / "out"
     out.mkdir()
@@ -249,7 +249,7 @@ def test_run_item_writes_table_and_stats(tmp_path):
     assert s["ratio"]["per_region"]["lips"] == pytest.approx(2.0)
     assert set(s["per_region"]) == {"lips", "jaw"}
     assert s["actor"]["std"] == pytest.approx(s["std"] / 0.02)
-    assert s["alignment"] == {"offset_ms": 12.5, "confidence": 0.9, "flags": []}
+    assert s["alignment"] == {"offset_ms": 12.5, "confidence": 0.9, "threshold": 0.5, "flags": []}
     assert s["cleaning"]["gap_share_before"] == pytest.approx(0.2)
     assert s["cleaning"]["gap_share_after"] is None
     assert s["cleaning"]["filled_share"] == pytest.approx(3 / 60)

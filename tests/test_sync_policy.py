@@ -20,7 +20,7 @@ import yaml
 
 from pipeline.dashboard import index as dashboard_index
 from pipeline.dashboard import take_page
-from pipeline.engine.executor import HELD_AGAIN
+from pipeline.engine.executor import HELD_AGAIN, blocked_status, upstream_failure
 from pipeline.engine.planner import Selection
 from pipeline.engine.runner import RunOptions, ensure_sample, run_corpus
 from pipeline.errors import InputError, WaitingForInput
@@ -73,6 +73,19 @@ def test_the_candidates_and_threshold_come_from_the_estimator_s_details_when_it_
     bare = sync_policy.sync_verdict(_alignment(), al.AlignParams(sync_threshold=0.7))
     assert bare.threshold == 0.7 and [(c.offset_ms, c.score) for c in bare.candidates] == [(120.0, 0.3)]
     assert "estimate +120.0 ms (no runner-up candidates recorded)" in bare.explain()
+
+
+def test_a_held_upstream_holds_its_dependents_and_a_failed_one_fails_them():
+    inputs = {"clip": {"item": "align/T1"}, "rig": {"item": "rig/c"}}
+    for statuses, expected in [({"align/T1": "held", "rig/c": "ok"}, "upstream-held"),
+                               ({"align/T1": "upstream-held", "rig/c": "ok"}, "upstream-held"),
+                               ({"align/T1": "held", "rig/c": "failed"}, "upstream-failed"),
+                               ({"align/T1": "failed", "rig/c": "ok"}, "upstream-failed")]:
+        blocking = upstream_failure(inputs, statuses.get)
+        assert blocked_status(blocking, statuses.get) == expected, statuses
+    # A corpus item runs on what succeeded: a held take does not stop the QA of the others.
+    corpus_input = {"stats": {"items": ["stats/a", "stats/b"]}}
+    assert upstream_failure(corpus_input, {"stats/a": "upstream-held", "stats/b": "ok"}.get) == []
 
 
 # --------------------------------------------------------------------------------------------
@@ -231,8 +244,10 @@ def held_runs(corpus: _Corpus, failed_run: dict) -> dict:
     index = (corpus.tmp / "out" / "qa" / "index.html").read_text()
     published = load_json(corpus.tmp / "out" / "takes" / "T001.alignment.json")
     again = corpus.run("manual", offsets={"T004": corpus.truth("T004")})
+    planned = {e["item"]: e["reason"] for e in _events(corpus.build) if e["event"] == "planned"}
     return {"first": first, "final": final_first, "run_json": run_json, "index": index,
-            "published": published, "again": again, "final_again": _final(corpus.build)}
+            "published": published, "again": again, "final_again": _final(corpus.build),
+            "planned_again": planned}
 
 
 def test_manual_holds_the_take_without_a_failure(held_runs):
@@ -272,6 +287,7 @@ def test_a_held_take_stays_held_without_running_again(held_runs):
     assert code == 3, text
     assert held_runs["final_again"]["align/T001"]["event"] == "held"
     assert held_runs["final_again"]["align/T001"]["reason"] == HELD_AGAIN
+    assert held_runs["planned_again"]["align/T001"] == "held last time (waits for a manual input)"
 
 
 def test_the_held_take_proceeds_once_the_manifest_gives_offset_ms(corpus, held_runs):
@@ -302,3 +318,17 @@ def test_flag_cuts_the_clips_and_qa_reports_sync_uncertain(corpus, held_runs):
     assert index.count('class="sync-uncertain"') == 1
     page = (corpus.tmp / "out" / "qa" / "takes" / f"{CHARACTER}_S0001.html").read_text()
     assert 'id="sync-uncertain"' in page
+
+
+def test_the_align_command_says_what_a_corpus_run_would_do(corpus):
+    from pipeline.cli.align import align_files, format_alignment
+
+    takes = corpus.tmp / "sample" / "takes"
+    result = align_files(takes / "T001.c3d", takes / "T001.wav", {**FORCED, "on_uncertain_sync": "manual"},
+                         sentences=["S0001"])
+    assert result["sync_uncertain"] is True and result["sync_threshold"] == 0.999
+    assert result["sync_verdict"]["action"] == "hold" and result["sync_verdict"]["candidates"]
+    text = format_alignment(result)
+    assert "in a corpus run (on_uncertain_sync: manual) this take would be held" in text
+    clear = align_files(takes / "T001.c3d", takes / "T001.wav", sentences=["S0001"])
+    assert clear["sync_uncertain"] is False and "sync_verdict" not in clear

@@ -41,7 +41,10 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str,
     -------
     dict
         ``{"offset_ms", "drift_ppm", "confidence", "method", "segments": [...], "flags": [...],
-        "details": {...}, "c3d", "wav", "rate", "frames"}`` as in ``alignment.json``.
+        "details": {...}, "sync_threshold", "sync_uncertain", "on_uncertain_sync", "c3d", "wav",
+        "rate", "frames"}`` as in ``alignment.json``; an uncertain take also has
+        ``sync_verdict`` (:meth:`pipeline.mocap.sync_policy.SyncVerdict.to_dict` and its
+        ``reason``): what a corpus run would do with it.
 
     Raises
     ------
@@ -57,6 +60,7 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str,
     from pipeline.mocap.alignment import AlignParams, TakeScript, align_take
     from pipeline.mocap.cleaning import CleanParams, clean_take
     from pipeline.mocap.matching import capture_take
+    from pipeline.mocap.sync_policy import sync_verdict
 
     p, clean_p, head_labels = AlignParams(), CleanParams(), tuple(markerset.HEAD)
     if corpus is not None:
@@ -74,8 +78,12 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str,
     raw = capture_take(data, read_wav(wav_path), c3d_file=c3d_path, wav_file=wav_path)
     cleaned = clean_take(raw, dataclasses.replace(clean_p, head_labels=head if len(head) >= 3 else ()))
     script = TakeScript(sentences=tuple(sentences) if sentences else None)
-    out = align_take(cleaned, raw, p, script=script, source=str(wav_path)).alignment.to_dict()
-    out.update(c3d=str(c3d_path), wav=str(wav_path), rate=data.rate, frames=data.frames)
+    alignment = align_take(cleaned, raw, p, script=script, source=str(wav_path)).alignment
+    verdict = sync_verdict(alignment, p)
+    out = alignment.to_dict()
+    out.update(c3d=str(c3d_path), wav=str(wav_path), rate=data.rate, frames=data.frames, **verdict.record_fields())
+    if verdict.uncertain:
+        out["sync_verdict"] = {**verdict.to_dict(), "reason": verdict.reason()}
     return out
 
 
@@ -92,4 +100,11 @@ def format_alignment(result: dict[str, Any]) -> str:
         lines.append(f"{seg['sentence']:<12}{frames:>16}{audio:>20}")
     if result.get("flags"):
         lines.append("flags: " + ", ".join(result["flags"]))
+    verdict = result.get("sync_verdict")
+    if verdict:
+        lines.append(f"in a corpus run (on_uncertain_sync: {verdict['policy']}) this take would "
+                     f"{_WOULD[verdict['action']]}: {verdict['reason']}")
     return "\n".join(lines)
+
+
+_WOULD = {"cut": "be cut and flagged", "fail": "fail", "hold": "be held"}

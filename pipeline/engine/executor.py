@@ -152,7 +152,11 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
                 "output_digest": digest, "duration_s": time.time() - started,
                 **({"without": without} if without else {}), **_memory()}
     except WaitingForInput as exc:
-        return _hold(spec, exc, tmp, artifact, started)
+        try:
+            return _hold(spec, exc, tmp, artifact, started)
+        except Exception as hold_exc:       # the record could not be kept: a failure after all
+            return {"item": item, "status": "failed", "duration_s": time.time() - started,
+                    "error": _error_dict(hold_exc), **_memory()}
     except (Exception, SystemExit) as exc:  # a stage failure must never escape into dask
         return {"item": item, "status": "failed", "duration_s": time.time() - started,
                 "error": _error_dict(exc), **_memory()}

@@ -71,6 +71,12 @@ class SyncVerdict:
             "candidates": [{"offset_ms": round(c.offset_ms, 4), "score": c.score} for c in self.candidates],
         }
 
+    def record_fields(self) -> dict[str, Any]:
+        """What ``alignment.json`` says of the verdict: the threshold the confidence was judged
+        against, whether the take is uncertain, and the policy in force."""
+        return {"sync_threshold": self.threshold, "sync_uncertain": self.uncertain,
+                "on_uncertain_sync": self.policy}
+
     def explain(self) -> str:
         """Why the offset is not trusted, with the numbers: one line."""
         head = (f"the audio offset is uncertain: sync confidence {self.confidence:.3f} is below the "
