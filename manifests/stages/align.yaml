@@ -1,5 +1,5 @@
 name: align
-version: 3
+version: 4                # 3: timecode and clap sources; 4: alignment.json says status (cut, held), sync_threshold, sync_uncertain, on_uncertain_sync; the feature-based offset
 implementation: stages.align
 partition: take
 description: audio offset (manual, timecode, clap or slate, sync channel, or speech-envelope x mouth correlation), clock drift, sentence segments, per-sentence clips at the output fps and audio rate
