@@ -110,7 +110,8 @@ def evaluate_real(recs: list[Recording], cases: list[dict], params: AlignParams)
         rows.append(dict(case, err=a.offset_ms - case["shift"] - refs[key], failed=False,
                          flagged=SYNC_UNCERTAIN in a.flags, confidence=a.confidence,
                          score=sync.get("score", 0.0), margin=sync.get("margin", 0.0),
-                         agreement=sync.get("agreement", 0.0), at_limit="offset_at_search_limit" in a.flags))
+                         agreement=sync.get("agreement", 0.0), support=sync.get("support", 0.0),
+                         at_limit="offset_at_search_limit" in a.flags))
     return rows
 
 
@@ -134,7 +135,7 @@ def calibrate(rows: list[dict]) -> None:
     from scipy.optimize import minimize
 
     use = [r for r in rows if not r["failed"] and not r["at_limit"]]
-    x = np.array([[r["score"], r["margin"], r["agreement"]] for r in use])
+    x = np.array([[r["score"], r["margin"], r["agreement"], r["support"]] for r in use])
     e = np.abs([r["err"] for r in use])
     y = (e <= 20).astype(float)
     rec = np.array([r["rec"] for r in use])
@@ -144,15 +145,16 @@ def calibrate(rows: list[dict]) -> None:
 
         def loss(w: np.ndarray) -> float:
             z = a @ w
-            return float(np.sum(np.logaddexp(0, z) - y[mask] * z) + 0.01 * np.sum(w[1:] ** 2))
-        return minimize(loss, np.zeros(4), method="BFGS").x
+            return float(np.sum(np.logaddexp(0, z) - y[mask] * z) + np.sum(w[1:] ** 2))
+        return minimize(loss, np.zeros(5), method="BFGS").x
 
     def conf(w: np.ndarray) -> np.ndarray:
         return 1 / (1 + np.exp(-(w[0] + x @ w[1:])))
 
     w = fit(np.ones(len(use), dtype=bool))
     print("confidence model fitted on all cases: "
-          + ", ".join(f"{k}={v:.3f}" for k, v in zip(("bias", "score", "margin", "agreement"), w, strict=True)))
+          + ", ".join(f"{k}={v:.3f}" for k, v in zip(("bias", "score", "margin", "agreement", "support"), w,
+                                                     strict=True)))
     c = conf(w)
     for t in (0.5, 0.6, 0.7, 0.8, 0.9):
         ok = c >= t

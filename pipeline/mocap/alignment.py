@@ -45,6 +45,7 @@ from pipeline.mocap.resample import clip_audio, resample_audio, resample_motion,
 from pipeline.mocap.segmentation import Segment, assign_sentences, detect_speech, refine_bounds
 from pipeline.mocap.status import Status
 from pipeline.mocap.sync import (
+    SYNC_THRESHOLD,
     estimate_drift,
     feature_offset,
     mouth_signal,
@@ -116,7 +117,8 @@ class AlignParams(StageParams):
     min_confidence: float = param(0.3, help="drift windows and sync-audio channels: minimum Pearson r",
                                   min=0.0, max=1.0)
     sync_threshold: float = param(
-        0.5, help="calibrated sync confidence below this: the take is sync_uncertain", min=0.0, max=1.0)
+        SYNC_THRESHOLD, help="calibrated sync confidence below this: the take is sync_uncertain "
+        "(pipeline.mocap.sync.SYNC_THRESHOLD)", min=0.0, max=1.0)
     on_uncertain_sync: str = param(
         "flag", help="a sync_uncertain take: flag (QA finding, clips cut), fail (the take fails), "
         "manual (the take waits for offset_ms in the manifest)", choices=ON_UNCERTAIN_SYNC)
@@ -396,6 +398,7 @@ def _offset(sig: _Signals, raw: RawTake, p: AlignParams, script: TakeScript, fla
     details["sync"] = {
         "confidence": round(confidence, 4), "threshold": p.sync_threshold, "score": round(est.score, 3),
         "margin": round(est.margin, 3), "agreement": round(est.agreement, 3),
+        "support": round(est.support, 3),
         "candidates": [{"offset_ms": round(o - p.av_lag_ms, 3), "score": sc} for o, sc in est.candidates],
         **est.details,
     }

@@ -37,6 +37,7 @@ from pipeline.mocap.resample import interpolate_nan
 
 __all__ = [
     "CONFIDENCE_MODEL",
+    "SYNC_THRESHOLD",
     "FeatureSync",
     "OffsetEstimate",
     "estimate_drift",
@@ -232,9 +233,14 @@ def _peak(lags: np.ndarray, r: np.ndarray, rate: float, *, exclude: int) -> tupl
 # --------------------------------------------------------------------------------------------
 # Offset from articulator and speech features (pipeline.mocap.features)
 
-# The confidence's logistic model: P(offset within 20 ms) from the evidence, fitted on real speech
-# takes (benchmarks/bench_align.py --calibrate prints the fit and its table)
-CONFIDENCE_MODEL: dict[str, float] = {"bias": -6.0, "score": 0.8, "margin": 1.2, "agreement": 3.0}
+# The confidence's logistic model: P(offset within 20 ms) from the evidence (FeatureSync's score,
+# margin, agreement and support), fitted on one-sentence takes (2-3 s) of real speech with
+# speech-unrelated motion, at 30 and 100 Hz (benchmarks/bench_align.py --calibrate refits it and
+# prints its table). SYNC_THRESHOLD is where no case more than 40 ms off was accepted, in the
+# fitted set and in a second set of other windows and shifts.
+CONFIDENCE_MODEL: dict[str, float] = {"bias": -2.46, "score": 0.70, "margin": 1.51, "agreement": 2.45,
+                                      "support": 1.06}
+SYNC_THRESHOLD = 0.9
 
 
 @dataclass(frozen=True)
@@ -252,7 +258,11 @@ class FeatureSync:
     margin : float
         ``score`` minus the best competing peak further than 100 ms away.
     agreement : float
-        Share of the single-feature curves whose own peak lies within 30 ms of the offset.
+        Share of the views (the combined curves, each articulator against the loudness, each half of
+        the take on its own) whose own peak lies within 30 ms of the offset.
+    support : float
+        Mean over the views of how much of their own peak's height (above their median) they
+        reach within 30 ms of the offset.
     at_limit : bool
         The peak lies on the search range's edge.
     candidates : tuple of (offset_ms, score)
@@ -271,14 +281,17 @@ class FeatureSync:
     candidates: tuple[tuple[float, float], ...]
     confidence: float
     details: dict[str, Any]
+    support: float = 0.0
 
 
-def sync_confidence(score: float, margin: float, agreement: float, *, at_limit: bool = False) -> float:
+def sync_confidence(score: float, margin: float, agreement: float, support: float, *,
+                    at_limit: bool = False) -> float:
     """Calibrated confidence in [0, 1] (:data:`CONFIDENCE_MODEL`); 0 at the search limit."""
-    if at_limit or not all(math.isfinite(v) for v in (score, margin, agreement)):
+    if at_limit or not all(math.isfinite(v) for v in (score, margin, agreement, support)):
         return 0.0
     m = CONFIDENCE_MODEL
-    x = m["bias"] + m["score"] * score + m["margin"] * margin + m["agreement"] * agreement
+    x = (m["bias"] + m["score"] * score + m["margin"] * margin + m["agreement"] * agreement
+         + m["support"] * support)
     return float(1.0 / (1.0 + math.exp(-min(max(x, -50.0), 50.0))))
 
 
@@ -435,25 +448,36 @@ def feature_offset(motion: dict[str, np.ndarray], speech: dict[str, np.ndarray],
     margin = score - peaks[1][1] if len(peaks) > 1 else score
     valid = np.flatnonzero(np.isfinite(combined))
     at_limit = bool(round(lag) <= lags[valid[0]] or round(lag) >= lags[valid[-1]])
-    own = {}
-    for name, z in {**curves, **singles}.items():
-        if np.isfinite(z).any():
-            own[name] = float(lags[int(np.nanargmax(z))]) * 1000.0 / rate
+    views = {**curves, **singles}
     # the halves of the take on their own: a peak made by luck rarely holds in both
     half = m.size // 2
     for k, (h0, h1) in enumerate(((0, half), (half, m.size))):
         zh = _half_curve(m, a, mot, spe, lags, rate, h0, h1)
-        if zh is not None and np.isfinite(zh).any():
-            own[f"half{k + 1}"] = float(lags[int(np.nanargmax(zh))]) * 1000.0 / rate
+        if zh is not None:
+            views[f"half{k + 1}"] = zh
+    own, support = {}, {}
+    at = int(np.clip(round(lag) - lags[0], 0, lags.size - 1))
+    reach = max(1, round(0.03 * rate))
+    for name, z in views.items():
+        if not np.isfinite(z).any():
+            continue
+        own[name] = float(lags[int(np.nanargmax(z))]) * 1000.0 / rate
+        # how much of the view's own peak height (above its median) it has at the offset
+        base, top = float(np.nanmedian(z)), float(np.nanmax(z))
+        here = float(np.nanmax(z[max(0, at - reach):at + reach + 1]))
+        support[name] = float(np.clip((here - base) / max(top - base, 1e-9), 0.0, 1.0)) if np.isfinite(here) else 0.0
     near = [abs(v - lag * 1000.0 / rate) <= 30.0 for v in own.values()]
     agreement = float(np.mean(near)) if near else 0.0
+    mean_support = float(np.mean(list(support.values()))) if support else 0.0
     candidates = tuple((round(lg * 1000.0 / rate, 3), round(v, 4)) for lg, v in peaks)
     return FeatureSync(
         offset_ms=lag * 1000.0 / rate, score=float(score), margin=float(margin), agreement=agreement,
         at_limit=at_limit, candidates=candidates,
-        confidence=sync_confidence(score, margin, agreement, at_limit=at_limit),
+        confidence=sync_confidence(score, margin, agreement, mean_support, at_limit=at_limit),
+        support=mean_support,
         details={"motion_weights": m_w, "speech_weights": a_w,
-                 "curve_peaks_ms": {k: round(v, 1) for k, v in own.items()}},
+                 "curve_peaks_ms": {k: round(v, 1) for k, v in own.items()},
+                 "curve_support": {k: round(v, 3) for k, v in support.items()}},
     )
 
 
