@@ -33,8 +33,9 @@ import numpy as np
 
 from pipeline.artifacts import CleanTake, RawTake, SentenceClip
 from pipeline.errors import InputError
+from pipeline.mocap.activity import SpeechActivity, speech_activity
 from pipeline.mocap.resample import clip_audio, resample_audio, resample_motion, resample_poses, resample_signal
-from pipeline.mocap.segmentation import Segment, assign_sentences, detect_speech, refine_bounds
+from pipeline.mocap.segmentation import Segment, assign_sentences, detect_regions, refine_bounds
 from pipeline.mocap.status import Status
 from pipeline.mocap.sync import (
     estimate_drift,
@@ -422,10 +423,11 @@ def _segments(sig: _Signals, face: np.ndarray, clean: CleanTake, p: AlignParams,
               source: str, take: str | None) -> list[Segment]:
     """One segment per sentence: its speech, bounded, padded and in capture frames and audio time."""
     rate, n_frames, ranges = clean.rate, face.shape[0], script.ranges
-    speech = _sentence_times(sig.envelope, sig.fs, script, p, offset_ms, drift_ppm, source=source, take=take)
-    if ranges is None and p.refine_bounds:
+    activity = None if ranges is not None else speech_activity(sig.audio, p.audio_rate, fs=sig.fs)
+    speech = _sentence_times(activity, script, p, offset_ms, drift_ppm, source=source, take=take)
+    if activity is not None and p.refine_bounds:
         speech, notes = refine_bounds(
-            speech, sig.envelope, sig.fs, sig.audio, p.audio_rate, face=face, labels=clean.labels, rate=rate,
+            speech, activity, sig.audio, p.audio_rate, face=face, labels=clean.labels, rate=rate,
             offset_ms=offset_ms, drift_ppm=drift_ppm, motion_fraction=p.motion_fraction,
             silent_tail_s=p.silent_tail_s, hold_fraction=p.hold_fraction)
         if any(notes):
@@ -444,18 +446,18 @@ def _segments(sig: _Signals, face: np.ndarray, clean: CleanTake, p: AlignParams,
     return segments
 
 
-def _sentence_times(env: np.ndarray, fs: float, script: TakeScript, p: AlignParams, offset_ms: float,
+def _sentence_times(activity: SpeechActivity | None, script: TakeScript, p: AlignParams, offset_ms: float,
                     drift_ppm: float, *, source: str, take: str | None) -> np.ndarray:
-    """Sentence speech ranges in C3D seconds, (n, 2): the manifest's, else detected and grouped."""
+    """Sentence speech ranges in C3D seconds, (n, 2): the manifest's, else detected in the
+    speech activity (which sees fricatives; breaths and clicks are unvoiced) and grouped."""
     n = len(script.sentences) if script.sentences else None
-    if script.ranges is not None:
+    if script.ranges is not None or activity is None:
         r = np.asarray(script.ranges, dtype=float).reshape(-1, 2)
         if n is not None and r.shape[0] != n:
             raise InputError(source, f"the manifest gives {r.shape[0]} ranges for {n} sentences", take=take)
         return r
-    regions = detect_speech(env, fs, vad_high=p.vad_high, vad_low=p.vad_low,
-                            min_snr_db=p.min_snr_db, min_speech_s=p.min_speech_s,
-                            merge_gap_s=p.merge_gap_s)
+    regions = detect_regions(activity, vad_high=p.vad_high, vad_low=p.vad_low, min_snr_db=p.min_snr_db,
+                             min_speech_s=p.min_speech_s, merge_gap_s=p.merge_gap_s)
     if regions.shape[0] == 0:
         raise InputError(source, "no speech found in the WAV", take=take)
     if n is None:

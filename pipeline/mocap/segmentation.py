@@ -20,7 +20,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Segment", "assign_sentences", "detect_speech", "refine_bounds"]
+from pipeline.mocap.activity import SpeechActivity
+
+__all__ = ["Segment", "activity_edges", "assign_sentences", "detect_regions", "detect_speech", "refine_bounds"]
 
 
 @dataclass(frozen=True)
@@ -52,12 +54,14 @@ class Segment:
 
 def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
                   vad_low: float = 0.5, min_snr_db: float = 15.0, min_speech_s: float = 0.08,
-                  merge_gap_s: float = 0.3) -> np.ndarray:
+                  merge_gap_s: float = 0.3, voiced: np.ndarray | None = None) -> np.ndarray:
     """Speech regions of an envelope by hysteresis on its level in dB.
 
     A region starts where the level exceeds ``floor + vad_high * range`` and extends while it
     stays above ``floor + vad_low * range`` (floor: 10th percentile; range: to the 99.5th).
-    Regions shorter than ``min_speech_s`` are dropped, pauses shorter than ``merge_gap_s`` merged.
+    With ``voiced`` ((N,) bool), a region holding no voiced sample is not speech (a breath, a
+    click, a cough's noise) and is dropped. Pauses shorter than ``merge_gap_s`` are then merged
+    and regions shorter than ``min_speech_s`` dropped.
 
     Returns
     -------
@@ -79,7 +83,10 @@ def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
     # runs of `low` that contain at least one `high` sample
     edges = np.diff(np.concatenate([[0], low.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
-    regions = [(int(s), int(e)) for s, e in zip(starts, ends, strict=True) if high[s:e].any()]
+    if voiced is not None and np.shape(voiced) != env.shape:
+        raise ValueError(f"voiced: expected {env.shape}, got {np.shape(voiced)}")
+    regions = [(int(s), int(e)) for s, e in zip(starts, ends, strict=True)
+               if high[s:e].any() and (voiced is None or voiced[s:e].any())]
     merged: list[list[int]] = []
     for s, e in regions:
         if merged and (s - merged[-1][1]) / rate < merge_gap_s:
@@ -88,6 +95,23 @@ def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
             merged.append([s, e])
     out = [(s / rate, e / rate) for s, e in merged if (e - s) / rate >= min_speech_s]
     return np.asarray(out, dtype=float).reshape(-1, 2)
+
+
+def detect_regions(activity: SpeechActivity, *, vad_high: float = 0.6, vad_low: float = 0.5,
+                   min_snr_db: float = 15.0, min_speech_s: float = 0.08,
+                   merge_gap_s: float = 0.3) -> np.ndarray:
+    """Speech regions of a recording's speech activity (:func:`detect_speech` on its level).
+
+    The level is the best band's above its own noise floor, so a fricative counts as much as a
+    vowel; regions without voicing (breaths, clicks) are dropped.
+
+    Returns
+    -------
+    (R, 2) ndarray of [start, end) audio seconds.
+    """
+    return detect_speech(10.0 ** (activity.level_db / 20.0), activity.fs, vad_high=vad_high,
+                         vad_low=vad_low, min_snr_db=min_snr_db, min_speech_s=min_speech_s,
+                         merge_gap_s=merge_gap_s, voiced=activity.voiced)
 
 
 def assign_sentences(regions: np.ndarray, n_sentences: int, *, sentence_gap_s: float = 0.5,
@@ -167,6 +191,50 @@ def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float,
     return float(on), float(off)
 
 
+def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fraction: float = 0.5,
+                   reach_s: float = 0.03, present_db: float = 12.0,
+                   edge_db: float = 6.0) -> tuple[float, float]:
+    """A speech region's acoustic onset and offset (audio seconds), seen in every band.
+
+    The onset is the first phone's start: the earliest, over the bands present at the region's
+    edge (at least ``present_db`` above their floor within ``reach_s`` of it), of the moment the
+    band first reaches ``fraction`` of its level next to the edge (in amplitude), searched from
+    where the activity first rose ``edge_db`` above the noise. The offset, the last phone's end,
+    likewise backwards from the end. A fricative's band gives the edge of a region that opens or
+    closes with /s/; a vowel's the edge of a voiced one.
+
+    Parameters
+    ----------
+    act : SpeechActivity
+    start_s, end_s : float
+        The detector's region, audio seconds; it is first widened to where the activity falls
+        to ``edge_db``.
+
+    Returns
+    -------
+    (onset, offset) : tuple of float
+        Audio seconds. The region's own edges when no band is present.
+    """
+    fs, n = act.fs, act.level_db.size
+    i0 = int(np.clip(round(start_s * fs), 0, max(n - 1, 0)))
+    i1 = int(np.clip(round(end_s * fs), i0 + 1, n))
+    quiet = act.level_db < edge_db
+    before = np.flatnonzero(quiet[:i0])
+    after = np.flatnonzero(quiet[i1:])
+    w0 = int(before[-1]) + 1 if before.size else 0
+    w1 = i1 + int(after[0]) if after.size else n
+    reach = max(1, round(reach_s * fs))
+    onsets, offsets = [], []
+    for band in act.band_db:
+        amp = 10.0 ** (band / 20.0)
+        on, off = _half_height_edges(amp, fs, w0 / fs, w1 / fs, fraction=fraction, reach_s=reach_s)
+        if band[w0:min(w0 + reach, w1)].max(initial=-np.inf) >= present_db:
+            onsets.append(on)
+        if band[max(w1 - reach, w0):w1].max(initial=-np.inf) >= present_db:
+            offsets.append(off)
+    return (min(onsets) if onsets else start_s, max(offsets) if offsets else end_s)
+
+
 def _voiceless_onset(audio: np.ndarray, rate: float, t_s: float, *, frame_s: float = 0.015,
                      low_hz: float = 900.0, max_low_share: float = 0.3) -> bool:
     """Whether the sound starting at ``t_s`` (audio seconds) is voiceless (a release or friction).
@@ -238,7 +306,7 @@ def _crossing(x: np.ndarray, rate: float, t_from: float, level: float, *, direct
     return None
 
 
-def refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.ndarray,
+def refine_bounds(speech: np.ndarray, activity: SpeechActivity, audio: np.ndarray,
                   audio_rate: float, *, face: np.ndarray | None, labels: Sequence[str], rate: float,
                   offset_ms: float, drift_ppm: float, motion_fraction: float = 0.4,
                   silent_tail_s: float = 0.06, hold_fraction: float = 0.25) -> tuple[np.ndarray, list]:
@@ -285,7 +353,7 @@ def refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.ndar
     out = speech.copy()
     notes = []
     for i, (s0, s1) in enumerate(speech):
-        a0, a1 = _half_height_edges(env, fs, to_audio(s0), to_audio(s1), fraction=0.5)
+        a0, a1 = activity_edges(activity, to_audio(s0), to_audio(s1), fraction=0.5)
         # a release: the sound opens voiceless and voicing follows within ~30 ms (a fricative
         # stays voiceless longer and is audible from its start)
         release = (_voiceless_onset(audio, audio_rate, to_audio(s0))
