@@ -48,8 +48,10 @@ FRICATIVE_SHARE = 0.3
 class BoundsScore:
     """Edge errors (ms, detected - true) and region counts over one or more takes."""
 
-    start_ms: list[float] = field(default_factory=list)
+    start_ms: list[float] = field(default_factory=list)      # against the phones' edges
     end_ms: list[float] = field(default_factory=list)
+    gate_start_ms: list[float] = field(default_factory=list)  # against the gate's
+    gate_end_ms: list[float] = field(default_factory=list)
     fricative_start: list[bool] = field(default_factory=list)
     fricative_end: list[bool] = field(default_factory=list)
     regions: int = 0
@@ -85,14 +87,15 @@ def detected_bounds(audio: np.ndarray, rate: float, params: AlignParams | None =
     return bounds
 
 
-def _merge(regions: np.ndarray, gap_s: float) -> np.ndarray:
-    out: list[list[float]] = []
-    for t0, t1 in regions:
-        if out and t0 - out[-1][1] < gap_s:
-            out[-1][1] = t1
+def _groups(regions: np.ndarray, gap_s: float) -> list[tuple[int, int]]:
+    """Index ranges [i, j) of regions whose pauses are shorter than ``gap_s`` (one detection)."""
+    out: list[tuple[int, int]] = []
+    for k in range(len(regions)):
+        if out and regions[k, 0] - regions[k - 1, 1] < gap_s:
+            out[-1] = (out[-1][0], k + 1)
         else:
-            out.append([t0, t1])
-    return np.asarray(out, dtype=float).reshape(-1, 2)
+            out.append((k, k + 1))
+    return out
 
 
 def _overlaps(a: np.ndarray, t0: float, t1: float) -> np.ndarray:
@@ -101,27 +104,33 @@ def _overlaps(a: np.ndarray, t0: float, t1: float) -> np.ndarray:
 
 def score_take(take: RoomTake, detected: np.ndarray, *, clean: np.ndarray,
                merge_gap_s: float = 0.3) -> BoundsScore:
-    """Score detected regions against a room take's truth (merged as the detector merges).
+    """Score detected regions against a room take's truth.
 
+    The truth's regions are grouped as the detector merges them (pauses between phones shorter
+    than ``merge_gap_s``); a group's detection is the span of the detected regions overlapping
+    it (``split`` when there are several), unless one of them reaches into another group
+    (``merged``). Edges are scored against the phones' edges and, apart, the gate's.
     ``clean`` is the gated recording itself, for classifying the edges.
     """
-    truth = _merge(take.regions, merge_gap_s)
-    share = edge_hf_share(clean, take.rate, truth)
-    s = BoundsScore(regions=len(truth), breaths=len(take.breaths), clicks=len(take.clicks))
-    for k, (t0, t1) in enumerate(truth):
+    groups = _groups(take.phones, merge_gap_s)
+    phones = np.array([[take.phones[i, 0], take.phones[j - 1, 1]] for i, j in groups]).reshape(-1, 2)
+    gates = np.array([[take.regions[i, 0], take.regions[j - 1, 1]] for i, j in groups]).reshape(-1, 2)
+    share = edge_hf_share(clean, take.rate, phones)
+    s = BoundsScore(regions=len(phones), breaths=len(take.breaths), clicks=len(take.clicks))
+    for k, (t0, t1) in enumerate(phones):
         hits = _overlaps(detected, t0, t1)
         if hits.size == 0:
             s.missed += 1
             continue
-        if hits.size > 1:
-            s.split += 1
-            continue
-        d0, d1 = detected[hits[0]]
-        if _overlaps(truth, d0, d1).size > 1:
+        if any(_overlaps(phones, *detected[h]).size > 1 for h in hits):
             s.merged += 1
             continue
+        s.split += int(hits.size > 1)
+        d0, d1 = detected[hits[0], 0], detected[hits[-1], 1]
         s.start_ms.append((d0 - t0) * 1000)
         s.end_ms.append((d1 - t1) * 1000)
+        s.gate_start_ms.append((d0 - gates[k, 0]) * 1000)
+        s.gate_end_ms.append((d1 - gates[k, 1]) * 1000)
         s.fricative_start.append(bool(share[k, 0] > FRICATIVE_SHARE))
         s.fricative_end.append(bool(share[k, 1] > FRICATIVE_SHARE))
     for b0, b1 in take.breaths:
@@ -129,7 +138,7 @@ def score_take(take: RoomTake, detected: np.ndarray, *, clean: np.ndarray,
     for c0, c1 in take.clicks:
         s.clicks_as_speech += int(_overlaps(detected, c0 - 0.005, c1 + 0.005).size > 0)
     for d0, d1 in detected:
-        if _overlaps(truth, d0, d1).size == 0 and _overlaps(take.breaths, d0, d1).size == 0 \
+        if _overlaps(gates, d0, d1).size == 0 and _overlaps(take.breaths, d0, d1).size == 0 \
                 and _overlaps(take.clicks, d0 - 0.005, d1 + 0.005).size == 0:
             s.other_false += 1
     return s
@@ -178,9 +187,11 @@ def print_table(scores: dict[int, BoundsScore], *, title: str = "real speech bou
         print(_row("ends", end))
         print(_row("  fricative ends", end[fe]))
         print(_row("  other ends", end[~fe]))
+        print(_row("starts (gate edge)", np.asarray(s.gate_start_ms)))
+        print(_row("ends (gate edge)", np.asarray(s.gate_end_ms)))
         both = np.concatenate([start, end])
         share = np.mean(np.abs(both) <= 30) if both.size else float("nan")
-        print(f"  edges within 30 ms {share:6.1%}   breaths counted as speech {s.breaths_as_speech}"
+        print(f"  phone edges within 30 ms {share:6.1%}   breaths counted as speech {s.breaths_as_speech}"
               f"/{s.breaths}   clicks {s.clicks_as_speech}/{s.clicks}   other false regions "
               f"{s.other_false}")
 

@@ -8,8 +8,8 @@ what the speech detector and the sentence bounds read instead:
 - each band (default 80-900, 900-4000, 4000-8000 Hz) has its own level in dB above its own
   noise floor (a low percentile over the take: room noise is loud in the low band and faint in
   the high one, a fricative the other way round), and the activity is the best band's;
-- voicing: periodicity at a speaking pitch (2.5-12.5 ms) in the low band, with the low band
-  well above its floor. A breath (broadband noise) and a click (a few ms) have none, so a region
+- voicing: periodicity at a speaking pitch (2.5-12.5 ms) in the low band for at least 40 ms,
+  with the low band well above its floor. A breath (broadband noise) and a click (a few ms) have none, so a region
   without voicing is not speech.
 
 A band that does not fit under the recording's Nyquist frequency is left out (a recording at
@@ -67,7 +67,7 @@ class SpeechActivity:
 def speech_activity(audio: np.ndarray, rate: float, *, fs: float = 1000.0,
                     bands_hz: Sequence[tuple[float, float]] = BANDS_HZ, smooth_ms: float = 4.0,
                     floor_percentile: float = 5.0, voiced_db: float = 15.0,
-                    periodicity: float = 0.5) -> SpeechActivity:
+                    periodicity: float = 0.7, min_voiced_s: float = 0.04) -> SpeechActivity:
     """Band levels over their noise floors, and voicing, of a mono recording.
 
     Parameters
@@ -88,7 +88,10 @@ def speech_activity(audio: np.ndarray, rate: float, *, fs: float = 1000.0,
         Voicing also needs the first band this far above its floor (a periodic hum is part of
         the floor).
     periodicity : float
-        Minimum normalised autocorrelation at a pitch lag (2.5-12.5 ms) for voicing.
+        Minimum normalised autocorrelation at a pitch lag (2.5-12.5 ms) for voicing (voiced
+        speech: 0.9-1 in most frames; a breath's band-passed noise reaches 0.5-0.8 by chance).
+    min_voiced_s : float
+        Voicing lasts at least this long (shorter runs are chance; a syllable's vowel is longer).
 
     Returns
     -------
@@ -122,6 +125,9 @@ def speech_activity(audio: np.ndarray, rate: float, *, fs: float = 1000.0,
     level = band_db.max(axis=0) if n_out else np.zeros(0)
     periodic = _periodicity(low_band, rate, n_out, fs) >= periodicity
     voiced = periodic & (band_db[0] >= voiced_db)
+    run = round(min_voiced_s * fs)
+    if run > 1 and voiced.size:
+        voiced = ndimage.binary_opening(voiced, structure=np.ones(run, bool))
     return SpeechActivity(level_db=level, band_db=band_db, voiced=voiced, fs=float(fs), bands_hz=bands)
 
 

@@ -192,8 +192,8 @@ def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float,
 
 
 def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fraction: float = 0.5,
-                   reach_s: float = 0.03, present_db: float = 12.0,
-                   edge_db: float = 6.0) -> tuple[float, float]:
+                   reach_s: float = 0.03, present_db: float = 12.0, edge_db: float = 6.0,
+                   max_unvoiced_s: float = 0.3) -> tuple[float, float]:
     """A speech region's acoustic onset and offset (audio seconds), seen in every band.
 
     The onset is the first phone's start: the earliest, over the bands present at the region's
@@ -223,6 +223,12 @@ def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fractio
     after = np.flatnonzero(quiet[i1:])
     w0 = int(before[-1]) + 1 if before.size else 0
     w1 = i1 + int(after[0]) if after.size else n
+    # a voiceless phone (a fricative, aspiration) is a short lead-in to voicing or tail after it;
+    # unvoiced sound further away is a breath joined to the region
+    voiced = np.flatnonzero(act.voiced[w0:w1])
+    if voiced.size:
+        v0, v1 = w0 + int(voiced[0]), w0 + int(voiced[-1]) + 1
+        w0, w1 = max(w0, v0 - round(max_unvoiced_s * fs)), min(w1, v1 + round(max_unvoiced_s * fs))
     reach = max(1, round(reach_s * fs))
     onsets, offsets = [], []
     for band in act.band_db:
@@ -232,7 +238,7 @@ def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fractio
             onsets.append(on)
         if band[max(w1 - reach, w0):w1].max(initial=-np.inf) >= present_db:
             offsets.append(off)
-    return (min(onsets) if onsets else start_s, max(offsets) if offsets else end_s)
+    return (min(onsets) if onsets else w0 / fs, max(offsets) if offsets else w1 / fs)
 
 
 def _voiceless_onset(audio: np.ndarray, rate: float, t_s: float, *, frame_s: float = 0.015,

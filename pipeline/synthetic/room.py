@@ -18,7 +18,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy import signal
 
-__all__ = ["RoomTake", "edge_hf_share", "gate_regions", "room_noise", "room_take"]
+__all__ = ["RoomTake", "edge_hf_share", "gate_regions", "phone_edges", "room_noise", "room_take"]
 
 # Paul Kellet's pink-noise filter (1/f within 0.05 dB over the audio band)
 _PINK_B = (0.049922035, -0.095993537, 0.050612699, -0.004408786)
@@ -36,6 +36,9 @@ class RoomTake:
     rate : float
     regions : (R, 2) ndarray
         The speech regions (the gate's), seconds.
+    phones : (R, 2) ndarray
+        The same regions from their first phone's start to their last one's end
+        (:func:`phone_edges`).
     breaths, clicks : (K, 2) ndarray
         Where the breaths and clicks were put, seconds.
     noise_dbfs : float
@@ -45,6 +48,7 @@ class RoomTake:
     audio: np.ndarray
     rate: float
     regions: np.ndarray
+    phones: np.ndarray
     breaths: np.ndarray
     clicks: np.ndarray
     noise_dbfs: float
@@ -79,6 +83,38 @@ def gate_regions(audio: np.ndarray, rate: float, *, min_silence_s: float = 0.001
     level = np.abs(x).max() * 10 ** (min_peak_db / 20)
     loud = np.array([np.abs(x[a:b]).max() >= level for a, b in zip(starts, ends, strict=True)])
     return np.stack([starts[loud], ends[loud]], axis=1) / rate
+
+
+def phone_edges(audio: np.ndarray, rate: float, regions: np.ndarray, *, below_peak_db: float = 45.0,
+                frame_s: float = 0.005) -> np.ndarray:
+    """Each gated region narrowed to its phones: where its sound is within ``below_peak_db`` of
+    its loudest frame.
+
+    A gate does not open exactly at the first phone: in the development set it opens on room
+    sound at -75..-85 dBFS (mostly below 80 Hz) up to 300 ms before the first phone rises out of
+    it by 20-30 dB, and closes as late after the last. The phones' edges are where the level
+    (above 80 Hz, ``frame_s`` frames) first and last comes within ``below_peak_db`` of the
+    region's peak (50 dB: -65 dBFS for speech peaking at -15 dBFS, between that room sound and a
+    fricative's first 20 ms).
+
+    Returns
+    -------
+    (R, 2) ndarray of [start, end) seconds, inside ``regions``.
+    """
+    x = np.asarray(audio, dtype=float)
+    if rate / 2 > 100:
+        x = signal.sosfiltfilt(signal.butter(4, 80.0, "highpass", fs=rate, output="sos"), x)
+    n = max(1, round(frame_s * rate))
+    out = np.array(regions, dtype=float).reshape(-1, 2)
+    for k, (t0, t1) in enumerate(out):
+        a, b = round(t0 * rate), round(t1 * rate)
+        m = (b - a) // n
+        if m < 1:
+            continue
+        db = 10 * np.log10(np.mean(x[a:a + m * n].reshape(m, n) ** 2, axis=1) + 1e-20)
+        loud = np.flatnonzero(db >= db.max() - below_peak_db)
+        out[k] = (a + loud[0] * n) / rate, min(b, a + (loud[-1] + 1) * n) / rate
+    return out
 
 
 def edge_hf_share(audio: np.ndarray, rate: float, regions: np.ndarray, *, window_s: float = 0.04,
@@ -155,10 +191,14 @@ def room_take(audio: np.ndarray, rate: float, *, rng: np.random.Generator,
     peak = float(np.abs(x).max())
     out = x + room_noise(x.size, rate, level_dbfs=noise_dbfs, rng=rng)
     sos = signal.butter(4, [300.0, min(3000.0, 0.45 * rate)], "bandpass", fs=rate, output="sos")
+    phones = phone_edges(x, rate, regions)
     breaths = []
     prev_end = 0.0
-    for t0, t1 in regions:
+    for t0, t1 in phones:
         dur, gap = rng.uniform(0.25, 0.5), rng.uniform(0.15, 0.4)
+        room = t0 - prev_end - 0.1
+        if dur + gap > room:    # a shorter breath closer to the onset, if that fits
+            dur, gap = 0.25, 0.15
         b0 = t0 - gap - dur
         if b0 > prev_end + 0.1 and rng.uniform() < breath_share:
             n = round(dur * rate)
@@ -169,7 +209,7 @@ def room_take(audio: np.ndarray, rate: float, *, rng: np.random.Generator,
             out[i:i + n] += burst
             breaths.append((b0, b0 + dur))
         prev_end = t1
-    pauses = [(regions[k, 1], regions[k + 1, 0]) for k in range(len(regions) - 1)]
+    pauses = [(phones[k, 1], phones[k + 1, 0]) for k in range(len(phones) - 1)]
     pauses.sort(key=lambda p: p[0] - p[1])  # longest first
     placed = []
     for p0, p1 in pauses[:clicks]:
@@ -182,7 +222,7 @@ def room_take(audio: np.ndarray, rate: float, *, rng: np.random.Generator,
         i = round(mid * rate)
         out[i:i + n] += burst
         placed.append((mid, mid + n / rate))
-    return RoomTake(audio=out, rate=float(rate), regions=regions,
+    return RoomTake(audio=out, rate=float(rate), regions=regions, phones=phones,
                     breaths=np.asarray(breaths, dtype=float).reshape(-1, 2),
                     clicks=np.asarray(sorted(placed), dtype=float).reshape(-1, 2),
                     noise_dbfs=float(noise_dbfs))
