@@ -160,20 +160,25 @@ _MOUTH_LABELS = ("LIP_UP_MID", "LIP_LO_MID", "LIP_UP_L", "LIP_UP_R", "LIP_LO_L",
 
 
 def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float, *,
-                       fraction: float = 0.5, reach_s: float = 0.03) -> tuple[float, float]:
+                       fraction: float = 0.5, reach_s: float = 0.03,
+                       level_s: tuple[float, float] | None = None) -> tuple[float, float]:
     """Onset and offset of one speech region at ``fraction`` of the level next to each edge.
 
     The detector's hysteresis thresholds sit far below speech level, so its edges fall early on
     a rising ramp and late on a falling one. A phoneme's acoustic boundary is the middle of its
     amplitude ramp: the first (last) time the envelope reaches ``fraction`` of its peak within
-    ``reach_s`` after the start (before the end), linearly interpolated.
+    ``reach_s`` after the start (before the end), linearly interpolated. With ``level_s``
+    (inner edges, inside the region), the peak is taken from the start to ``reach_s`` after
+    ``level_s[0]`` (from ``reach_s`` before ``level_s[1]`` to the end): a region widened into
+    its faint tails keeps the level of its sound.
     """
     n = env.size
     i0 = int(np.clip(round(start_s * fs), 0, n - 1))
     i1 = int(np.clip(round(end_s * fs), i0 + 1, n))
+    k0, k1 = (i0, i1) if level_s is None else (round(level_s[0] * fs), round(level_s[1] * fs))
     reach = max(1, round(reach_s * fs))
     on = start_s
-    level = env[i0:min(i0 + reach, i1)].max()
+    level = env[i0:min(max(k0, i0) + reach, i1)].max()
     above = np.flatnonzero(env[i0:i1] >= fraction * level)
     if above.size:
         j = i0 + int(above[0])
@@ -181,7 +186,7 @@ def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float,
         frac = (fraction * level - x0) / (x1 - x0) if x1 > x0 else 1.0
         on = (j - 1 + float(np.clip(frac, 0.0, 1.0))) / fs
     off = end_s
-    level = env[max(i1 - reach, i0):i1].max()
+    level = env[max(min(k1, i1) - reach, i0):i1].max()
     above = np.flatnonzero(env[i0:i1] >= fraction * level)
     if above.size:
         j = i0 + int(above[-1])
@@ -192,8 +197,8 @@ def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float,
 
 
 def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fraction: float = 0.5,
-                   reach_s: float = 0.03, present_db: float = 12.0, edge_db: float = 6.0,
-                   max_unvoiced_s: float = 0.3) -> tuple[float, float]:
+                   reach_s: float = 0.03, present_db: float = 12.0, band_range_db: float = 20.0,
+                   edge_db: float = 6.0, max_unvoiced_s: float = 0.3) -> tuple[float, float]:
     """A speech region's acoustic onset and offset (audio seconds), seen in every band.
 
     The onset is the first phone's start: the earliest, over the bands present at the region's
@@ -230,13 +235,19 @@ def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fractio
         v0, v1 = w0 + int(voiced[0]), w0 + int(voiced[-1]) + 1
         w0, w1 = max(w0, v0 - round(max_unvoiced_s * fs)), min(w1, v1 + round(max_unvoiced_s * fs))
     reach = max(1, round(reach_s * fs))
+    # each band's level next to each edge: where the detector put it, and out to the widened one
+    near = np.array([[band[w0:min(max(i0, w0) + reach, w1)].max(initial=-np.inf),
+                      band[max(min(i1, w1) - reach, w0):w1].max(initial=-np.inf)] for band in act.band_db])
+    present = (near >= present_db) & (near >= near.max(axis=0) - band_range_db)
     onsets, offsets = [], []
-    for band in act.band_db:
-        amp = 10.0 ** (band / 20.0)
-        on, off = _half_height_edges(amp, fs, w0 / fs, w1 / fs, fraction=fraction, reach_s=reach_s)
-        if band[w0:min(w0 + reach, w1)].max(initial=-np.inf) >= present_db:
+    for b, band in enumerate(act.band_db):
+        if not present[b].any():
+            continue
+        on, off = _half_height_edges(10.0 ** (band / 20.0), fs, w0 / fs, w1 / fs, fraction=fraction,
+                                     reach_s=reach_s, level_s=(i0 / fs, i1 / fs))
+        if present[b, 0]:
             onsets.append(on)
-        if band[max(w1 - reach, w0):w1].max(initial=-np.inf) >= present_db:
+        if present[b, 1]:
             offsets.append(off)
     return (min(onsets) if onsets else w0 / fs, max(offsets) if offsets else w1 / fs)
 
