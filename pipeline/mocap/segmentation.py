@@ -1,7 +1,9 @@
 """Speech segmentation of a take: speech regions, their sentences, and each sentence's bounds.
 
-The audio's speech regions are found by hysteresis on the envelope's level
-(:func:`detect_speech`), grouped in order into the take's sentences by their pauses
+The audio's speech regions are found by hysteresis on the level of its speech activity
+(:mod:`pipeline.mocap.activity`: band levels over their own noise floors, so fricatives count;
+unvoiced regions such as breaths and clicks dropped; :func:`detect_regions`,
+:func:`detect_speech`), grouped in order into the take's sentences by their pauses
 (:func:`assign_sentences`), and each sentence is then bounded like a phonetic segmentation
 (:func:`refine_bounds`): from the first phoneme's start (a voiceless stop's silent closure
 included, seen in the mouth's motion) to the last one's end (a silent final glottal stop
@@ -54,14 +56,17 @@ class Segment:
 
 def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
                   vad_low: float = 0.5, min_snr_db: float = 15.0, min_speech_s: float = 0.08,
-                  merge_gap_s: float = 0.3, voiced: np.ndarray | None = None) -> np.ndarray:
+                  merge_gap_s: float = 0.3, voiced: np.ndarray | None = None,
+                  max_unvoiced_s: float = 0.25, closure_s: float = 0.12) -> np.ndarray:
     """Speech regions of an envelope by hysteresis on its level in dB.
 
     A region starts where the level exceeds ``floor + vad_high * range`` and extends while it
     stays above ``floor + vad_low * range`` (floor: 10th percentile; range: to the 99.5th).
-    With ``voiced`` ((N,) bool), a region holding no voiced sample is not speech (a breath, a
-    click, a cough's noise) and is dropped. Pauses shorter than ``merge_gap_s`` are then merged
-    and regions shorter than ``min_speech_s`` dropped.
+    With ``voiced`` ((N,) bool), a region holding no voiced sample is speech only as a voiceless
+    phone next to voiced speech: at most ``max_unvoiced_s`` long and at most ``closure_s`` from
+    a voiced region (a final stop's burst after its closure, a fricative after a short pause);
+    otherwise it is a breath, a click or a cough's noise and is dropped. Pauses shorter than
+    ``merge_gap_s`` are then merged and regions shorter than ``min_speech_s`` dropped.
 
     Returns
     -------
@@ -85,8 +90,9 @@ def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
     if voiced is not None and np.shape(voiced) != env.shape:
         raise ValueError(f"voiced: expected {env.shape}, got {np.shape(voiced)}")
-    regions = [(int(s), int(e)) for s, e in zip(starts, ends, strict=True)
-               if high[s:e].any() and (voiced is None or voiced[s:e].any())]
+    regions = [(int(s), int(e)) for s, e in zip(starts, ends, strict=True) if high[s:e].any()]
+    if voiced is not None:
+        regions = _voiced_or_next_to_it(regions, voiced, rate, max_unvoiced_s, closure_s)
     merged: list[list[int]] = []
     for s, e in regions:
         if merged and (s - merged[-1][1]) / rate < merge_gap_s:
@@ -95,6 +101,19 @@ def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
             merged.append([s, e])
     out = [(s / rate, e / rate) for s, e in merged if (e - s) / rate >= min_speech_s]
     return np.asarray(out, dtype=float).reshape(-1, 2)
+
+
+def _voiced_or_next_to_it(regions: list[tuple[int, int]], voiced: np.ndarray, rate: float,
+                          max_unvoiced_s: float, closure_s: float) -> list[tuple[int, int]]:
+    """The regions with voicing, and the short unvoiced ones close to one of those."""
+    has = [bool(voiced[s:e].any()) for s, e in regions]
+    keep = []
+    for k, (s, e) in enumerate(regions):
+        near = any(has[j] and max(regions[j][0] - e, s - regions[j][1]) <= closure_s * rate
+                   for j in (k - 1, k + 1) if 0 <= j < len(regions))
+        if has[k] or (near and e - s <= max_unvoiced_s * rate):
+            keep.append((s, e))
+    return keep
 
 
 def detect_regions(activity: SpeechActivity, *, vad_high: float = 0.6, vad_low: float = 0.5,
@@ -333,8 +352,11 @@ def refine_bounds(speech: np.ndarray, activity: SpeechActivity, audio: np.ndarra
     phoneme's t0, last phoneme's t1, a stop's closure included), and how a phonetic segmentation
     would.
 
-    - Acoustic edges at half height (:func:`_half_height_edges`): the synthesizer's (and the
-      vocal tract's) amplitude ramps are centred on the phoneme boundary.
+    - Acoustic edges in the speech activity (:func:`activity_edges`): at half height of the
+      first (last) phone's own band, so a sentence opening or closing with /s/ is bounded by its
+      frication, one with a vowel by the vowel; the synthesizer's (and the vocal tract's)
+      amplitude ramps are centred on the phoneme boundary. A phone that stays under the room's
+      noise in every band cannot be seen: on a slow decay the end comes early by that tail.
     - A sentence that opens with a voiceless release (voiceless sound, voiced within 30 ms: a
       stop's burst) began with a silent closure. The mouth moved into it: the start is where
       the mouth was ``motion_fraction`` of the way from rest to its pose at the burst.
@@ -346,8 +368,9 @@ def refine_bounds(speech: np.ndarray, activity: SpeechActivity, audio: np.ndarra
     ----------
     speech : (n, 2) ndarray
         The detector's sentence regions in C3D seconds.
-    env : (N,) ndarray
-        The speech envelope at ``fs``, in audio time.
+    activity : SpeechActivity
+        The audio's speech activity (:func:`pipeline.mocap.activity.speech_activity`), in
+        audio time.
     audio : (S,) ndarray
         Mono audio at ``audio_rate``, in audio time.
     face : (F, M, 3) ndarray or None

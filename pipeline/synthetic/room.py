@@ -156,10 +156,11 @@ def room_noise(n: int, rate: float, *, level_dbfs: float, rng: np.random.Generat
     # brown: integrated white noise, leaky below 20 Hz so that it does not wander off
     brown = signal.lfilter([1.0], [1.0, -np.exp(-2 * np.pi * 20.0 / rate)], white[1])
     t = np.arange(n) / rate
-    hum = sum(a * np.sin(2 * np.pi * k * hum_hz * t + rng.uniform(0, 2 * np.pi))
-              for k, a in ((1, 1.0), (2, 0.5), (3, 0.3)))
-    parts = [_at_rms(pink, 1.0), _at_rms(brown, 1.0), _at_rms(hum, 2 * 10 ** (hum_db / 20))]
-    return _at_rms(sum(parts), 10 ** (level_dbfs / 20))
+    hum = np.sum([a * np.sin(2 * np.pi * k * hum_hz * t + rng.uniform(0, 2 * np.pi))
+                  for k, a in ((1, 1.0), (2, 0.5), (3, 0.3))], axis=0)
+    # pink and brown at RMS 1 each (together sqrt 2), the hum hum_db under them
+    parts = [_at_rms(pink, 1.0), _at_rms(brown, 1.0), _at_rms(hum, np.sqrt(2) * 10 ** (hum_db / 20))]
+    return _at_rms(np.sum(parts, axis=0), 10 ** (level_dbfs / 20))
 
 
 def _at_rms(x: np.ndarray, rms: float) -> np.ndarray:
