@@ -216,23 +216,31 @@ def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float,
 
 
 def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fraction: float = 0.5,
-                   reach_s: float = 0.03, present_db: float = 12.0, band_range_db: float = 20.0,
-                   edge_db: float = 6.0, max_unvoiced_s: float = 0.3) -> tuple[float, float]:
+                   voiceless_fraction: float = 0.1, reach_s: float = 0.03, present_db: float = 12.0,
+                   band_range_db: float = 20.0, edge_db: float = 6.0,
+                   max_unvoiced_s: float = 0.3) -> tuple[float, float]:
     """A speech region's acoustic onset and offset (audio seconds), seen in every band.
 
     The onset is the first phone's start: the earliest, over the bands present at the region's
-    edge (at least ``present_db`` above their floor within ``reach_s`` of it), of the moment the
-    band first reaches ``fraction`` of its level next to the edge (in amplitude), searched from
+    edge (at least ``present_db`` above their floor within ``reach_s`` of the detector's edge,
+    and within ``band_range_db`` of the strongest band there), of the moment the band first
+    reaches ``fraction`` of its level next to the detector's edge (in amplitude), searched from
     where the activity first rose ``edge_db`` above the noise. The offset, the last phone's end,
     likewise backwards from the end. A fricative's band gives the edge of a region that opens or
     closes with /s/; a vowel's the edge of a voiced one.
+
+    A voiced phone's amplitude ramp is centred on its boundary (half height, ``fraction``); a
+    voiceless edge phone (no voicing within ``reach_s`` of the detector's edge) builds up from
+    its start and dies away to its end, so its edge is at ``voiceless_fraction``. The widening
+    stops ``max_unvoiced_s`` before the first voicing and after the last (further unvoiced sound
+    is a breath, not a fricative).
 
     Parameters
     ----------
     act : SpeechActivity
     start_s, end_s : float
         The detector's region, audio seconds; it is first widened to where the activity falls
-        to ``edge_db``.
+        to ``edge_db`` (dB above the noise floors).
 
     Returns
     -------
@@ -258,16 +266,20 @@ def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fractio
     near = np.array([[band[w0:min(max(i0, w0) + reach, w1)].max(initial=-np.inf),
                       band[max(min(i1, w1) - reach, w0):w1].max(initial=-np.inf)] for band in act.band_db])
     present = (near >= present_db) & (near >= near.max(axis=0) - band_range_db)
+    # a voiceless edge phone (no voicing within reach of the detector's edge): frication builds
+    # up from its start and dies away to its end, so its edge is where it is faint
+    unvoiced = (not act.voiced[w0:min(max(i0, w0) + reach, w1)].any(),
+                not act.voiced[max(min(i1, w1) - reach, w0):w1].any())
+    frac = [voiceless_fraction if u else fraction for u in unvoiced]
     onsets, offsets = [], []
     for b, band in enumerate(act.band_db):
-        if not present[b].any():
-            continue
-        on, off = _half_height_edges(10.0 ** (band / 20.0), fs, w0 / fs, w1 / fs, fraction=fraction,
-                                     reach_s=reach_s, level_s=(i0 / fs, i1 / fs))
+        amp = 10.0 ** (band / 20.0)
         if present[b, 0]:
-            onsets.append(on)
+            onsets.append(_half_height_edges(amp, fs, w0 / fs, w1 / fs, fraction=frac[0], reach_s=reach_s,
+                                             level_s=(i0 / fs, i1 / fs))[0])
         if present[b, 1]:
-            offsets.append(off)
+            offsets.append(_half_height_edges(amp, fs, w0 / fs, w1 / fs, fraction=frac[1], reach_s=reach_s,
+                                              level_s=(i0 / fs, i1 / fs))[1])
     return (min(onsets) if onsets else w0 / fs, max(offsets) if offsets else w1 / fs)
 
 
