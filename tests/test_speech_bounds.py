@@ -132,7 +132,9 @@ def test_a_voiced_tone_burst_is_speech_with_its_edges():
     audio[i:i + t.size] += vowel
     bounds = _bounds(audio, RATE)
     assert bounds.shape == (1, 2)
-    assert bounds[0] == pytest.approx([0.3, 0.5], abs=0.01)
+    # an abrupt step: its edges a tenth of the way up the smoothed level, 11 ms outside
+    assert bounds[0] == pytest.approx([0.3, 0.5], abs=0.015)
+    assert bounds[0, 0] < 0.3 < 0.5 < bounds[0, 1]
 
 
 @needs_data

@@ -215,8 +215,8 @@ def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float,
     return float(on), float(off)
 
 
-def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fraction: float = 0.5,
-                   voiceless_fraction: float = 0.1, reach_s: float = 0.03, present_db: float = 12.0,
+def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fraction: float = 0.1,
+                   reach_s: float = 0.03, present_db: float = 12.0,
                    band_range_db: float = 20.0, edge_db: float = 6.0,
                    max_unvoiced_s: float = 0.3) -> tuple[float, float]:
     """A speech region's acoustic onset and offset (audio seconds), seen in every band.
@@ -229,11 +229,13 @@ def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fractio
     likewise backwards from the end. A fricative's band gives the edge of a region that opens or
     closes with /s/; a vowel's the edge of a voiced one.
 
-    A voiced phone's amplitude ramp is centred on its boundary (half height, ``fraction``); a
-    voiceless edge phone (no voicing within ``reach_s`` of the detector's edge) builds up from
-    its start and dies away to its end, so its edge is at ``voiceless_fraction``. The widening
-    stops ``max_unvoiced_s`` before the first voicing and after the last (further unvoiced sound
-    is a breath, not a fricative).
+    Real phones rise from their start over 20-50 ms (a fricative's noise builds up with the
+    airflow, a vowel's voice within a few periods) and die away as slowly, so ``fraction`` is a
+    tenth (-20 dB): the edge where the phone becomes audible over the next ones' level. On an
+    amplitude ramp centred on the boundary (the synthetic actor's, 10 ms) that is ~4 ms
+    outside it, on an abrupt step ~11 ms (the 4 ms smoothing); at half height (0.5) real
+    edges come 15-45 ms inside. The widening stops ``max_unvoiced_s`` before the first voicing
+    and after the last (further unvoiced sound is a breath, not a fricative).
 
     Parameters
     ----------
@@ -266,20 +268,16 @@ def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fractio
     near = np.array([[band[w0:min(max(i0, w0) + reach, w1)].max(initial=-np.inf),
                       band[max(min(i1, w1) - reach, w0):w1].max(initial=-np.inf)] for band in act.band_db])
     present = (near >= present_db) & (near >= near.max(axis=0) - band_range_db)
-    # a voiceless edge phone (no voicing within reach of the detector's edge): frication builds
-    # up from its start and dies away to its end, so its edge is where it is faint
-    unvoiced = (not act.voiced[w0:min(max(i0, w0) + reach, w1)].any(),
-                not act.voiced[max(min(i1, w1) - reach, w0):w1].any())
-    frac = [voiceless_fraction if u else fraction for u in unvoiced]
     onsets, offsets = [], []
     for b, band in enumerate(act.band_db):
-        amp = 10.0 ** (band / 20.0)
+        if not present[b].any():
+            continue
+        on, off = _half_height_edges(10.0 ** (band / 20.0), fs, w0 / fs, w1 / fs, fraction=fraction,
+                                     reach_s=reach_s, level_s=(i0 / fs, i1 / fs))
         if present[b, 0]:
-            onsets.append(_half_height_edges(amp, fs, w0 / fs, w1 / fs, fraction=frac[0], reach_s=reach_s,
-                                             level_s=(i0 / fs, i1 / fs))[0])
+            onsets.append(on)
         if present[b, 1]:
-            offsets.append(_half_height_edges(amp, fs, w0 / fs, w1 / fs, fraction=frac[1], reach_s=reach_s,
-                                              level_s=(i0 / fs, i1 / fs))[1])
+            offsets.append(off)
     return (min(onsets) if onsets else w0 / fs, max(offsets) if offsets else w1 / fs)
 
 
@@ -364,10 +362,9 @@ def refine_bounds(speech: np.ndarray, activity: SpeechActivity, audio: np.ndarra
     phoneme's t0, last phoneme's t1, a stop's closure included), and how a phonetic segmentation
     would.
 
-    - Acoustic edges in the speech activity (:func:`activity_edges`): at half height of the
-      first (last) phone's own band, so a sentence opening or closing with /s/ is bounded by its
-      frication, one with a vowel by the vowel; the synthesizer's (and the vocal tract's)
-      amplitude ramps are centred on the phoneme boundary. A phone that stays under the room's
+    - Acoustic edges in the speech activity (:func:`activity_edges`): where the first (last)
+      phone's own band is at a tenth of its level, so a sentence opening or closing with /s/ is
+      bounded by its frication, one with a vowel by the vowel. A phone that stays under the room's
       noise in every band cannot be seen: on a slow decay the end comes early by that tail.
     - A sentence that opens with a voiceless release (voiceless sound, voiced within 30 ms: a
       stop's burst) began with a silent closure. The mouth moved into it: the start is where
@@ -405,7 +402,7 @@ def refine_bounds(speech: np.ndarray, activity: SpeechActivity, audio: np.ndarra
     out = speech.copy()
     notes = []
     for i, (s0, s1) in enumerate(speech):
-        a0, a1 = activity_edges(activity, to_audio(s0), to_audio(s1), fraction=0.5)
+        a0, a1 = activity_edges(activity, to_audio(s0), to_audio(s1))
         # a release: the sound opens voiceless and voicing follows within ~30 ms (a fricative
         # stays voiceless longer and is audible from its start)
         release = (_voiceless_onset(audio, audio_rate, to_audio(s0))
