@@ -119,7 +119,9 @@ def speech_activity(audio: np.ndarray, rate: float, *, fs: float = 1000.0,
         y = _bandpass(x, rate, lo, hi)
         if b == 0:
             low_band = y
-        power = ndimage.gaussian_filter1d(y * y, smooth_ms * rate / 1000.0, mode="nearest")[at]
+        # mean power over each output sample's span, then the Gaussian at the output rate
+        power = ndimage.uniform_filter1d(y * y, max(1, round(rate / fs)), mode="nearest")[at]
+        power = ndimage.gaussian_filter1d(power, smooth_ms * fs / 1000.0, mode="nearest")
         floor = max(float(np.percentile(power, floor_percentile)) if n_out else 0.0, 1e-20)
         band_db[b] = 10.0 * np.log10(np.maximum(power, 1e-20) / floor)
     level = band_db.max(axis=0) if n_out else np.zeros(0)
