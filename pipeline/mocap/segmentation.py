@@ -1,7 +1,9 @@
 """Speech segmentation of a take: speech regions, their sentences, and each sentence's bounds.
 
-The audio's speech regions are found by hysteresis on the envelope's level
-(:func:`detect_speech`), grouped in order into the take's sentences by their pauses
+The audio's speech regions are found by hysteresis on the level of its speech activity
+(:mod:`pipeline.mocap.activity`: band levels over their own noise floors, so fricatives count;
+unvoiced regions such as breaths and clicks dropped; :func:`detect_regions`,
+:func:`detect_speech`), grouped in order into the take's sentences by their pauses
 (:func:`assign_sentences`), and each sentence is then bounded like a phonetic segmentation
 (:func:`refine_bounds`): from the first phoneme's start (a voiceless stop's silent closure
 included, seen in the mouth's motion) to the last one's end (a silent final glottal stop
@@ -20,7 +22,9 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["Segment", "assign_sentences", "detect_speech", "refine_bounds"]
+from pipeline.mocap.activity import SpeechActivity
+
+__all__ = ["Segment", "activity_edges", "assign_sentences", "detect_regions", "detect_speech", "refine_bounds"]
 
 
 @dataclass(frozen=True)
@@ -52,12 +56,17 @@ class Segment:
 
 def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
                   vad_low: float = 0.5, min_snr_db: float = 15.0, min_speech_s: float = 0.08,
-                  merge_gap_s: float = 0.3) -> np.ndarray:
+                  merge_gap_s: float = 0.3, voiced: np.ndarray | None = None,
+                  max_unvoiced_s: float = 0.25, closure_s: float = 0.12) -> np.ndarray:
     """Speech regions of an envelope by hysteresis on its level in dB.
 
     A region starts where the level exceeds ``floor + vad_high * range`` and extends while it
     stays above ``floor + vad_low * range`` (floor: 10th percentile; range: to the 99.5th).
-    Regions shorter than ``min_speech_s`` are dropped, pauses shorter than ``merge_gap_s`` merged.
+    With ``voiced`` ((N,) bool), a region holding no voiced sample is speech only as a voiceless
+    phone next to voiced speech: at most ``max_unvoiced_s`` long and at most ``closure_s`` from
+    a voiced region (a final stop's burst after its closure, a fricative after a short pause);
+    otherwise it is a breath, a click or a cough's noise and is dropped. Pauses shorter than
+    ``merge_gap_s`` are then merged and regions shorter than ``min_speech_s`` dropped.
 
     Returns
     -------
@@ -79,7 +88,11 @@ def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
     # runs of `low` that contain at least one `high` sample
     edges = np.diff(np.concatenate([[0], low.astype(np.int8), [0]]))
     starts, ends = np.flatnonzero(edges == 1), np.flatnonzero(edges == -1)
+    if voiced is not None and np.shape(voiced) != env.shape:
+        raise ValueError(f"voiced: expected {env.shape}, got {np.shape(voiced)}")
     regions = [(int(s), int(e)) for s, e in zip(starts, ends, strict=True) if high[s:e].any()]
+    if voiced is not None:
+        regions = _voiced_or_next_to_it(regions, voiced, rate, max_unvoiced_s, closure_s)
     merged: list[list[int]] = []
     for s, e in regions:
         if merged and (s - merged[-1][1]) / rate < merge_gap_s:
@@ -88,6 +101,36 @@ def detect_speech(envelope: np.ndarray, rate: float, *, vad_high: float = 0.6,
             merged.append([s, e])
     out = [(s / rate, e / rate) for s, e in merged if (e - s) / rate >= min_speech_s]
     return np.asarray(out, dtype=float).reshape(-1, 2)
+
+
+def _voiced_or_next_to_it(regions: list[tuple[int, int]], voiced: np.ndarray, rate: float,
+                          max_unvoiced_s: float, closure_s: float) -> list[tuple[int, int]]:
+    """The regions with voicing, and the short unvoiced ones close to one of those."""
+    has = [bool(voiced[s:e].any()) for s, e in regions]
+    keep = []
+    for k, (s, e) in enumerate(regions):
+        near = any(has[j] and max(regions[j][0] - e, s - regions[j][1]) <= closure_s * rate
+                   for j in (k - 1, k + 1) if 0 <= j < len(regions))
+        if has[k] or (near and e - s <= max_unvoiced_s * rate):
+            keep.append((s, e))
+    return keep
+
+
+def detect_regions(activity: SpeechActivity, *, vad_high: float = 0.6, vad_low: float = 0.5,
+                   min_snr_db: float = 15.0, min_speech_s: float = 0.08,
+                   merge_gap_s: float = 0.3) -> np.ndarray:
+    """Speech regions of a recording's speech activity (:func:`detect_speech` on its level).
+
+    The level is the best band's above its own noise floor, so a fricative counts as much as a
+    vowel; regions without voicing (breaths, clicks) are dropped.
+
+    Returns
+    -------
+    (R, 2) ndarray of [start, end) audio seconds.
+    """
+    return detect_speech(10.0 ** (activity.level_db / 20.0), activity.fs, vad_high=vad_high,
+                         vad_low=vad_low, min_snr_db=min_snr_db, min_speech_s=min_speech_s,
+                         merge_gap_s=merge_gap_s, voiced=activity.voiced)
 
 
 def assign_sentences(regions: np.ndarray, n_sentences: int, *, sentence_gap_s: float = 0.5,
@@ -136,20 +179,25 @@ _MOUTH_LABELS = ("LIP_UP_MID", "LIP_LO_MID", "LIP_UP_L", "LIP_UP_R", "LIP_LO_L",
 
 
 def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float, *,
-                       fraction: float = 0.5, reach_s: float = 0.03) -> tuple[float, float]:
+                       fraction: float = 0.5, reach_s: float = 0.03,
+                       level_s: tuple[float, float] | None = None) -> tuple[float, float]:
     """Onset and offset of one speech region at ``fraction`` of the level next to each edge.
 
     The detector's hysteresis thresholds sit far below speech level, so its edges fall early on
     a rising ramp and late on a falling one. A phoneme's acoustic boundary is the middle of its
     amplitude ramp: the first (last) time the envelope reaches ``fraction`` of its peak within
-    ``reach_s`` after the start (before the end), linearly interpolated.
+    ``reach_s`` after the start (before the end), linearly interpolated. With ``level_s``
+    (inner edges, inside the region), the peak is taken from the start to ``reach_s`` after
+    ``level_s[0]`` (from ``reach_s`` before ``level_s[1]`` to the end): a region widened into
+    its faint tails keeps the level of its sound.
     """
     n = env.size
     i0 = int(np.clip(round(start_s * fs), 0, n - 1))
     i1 = int(np.clip(round(end_s * fs), i0 + 1, n))
+    k0, k1 = (i0, i1) if level_s is None else (round(level_s[0] * fs), round(level_s[1] * fs))
     reach = max(1, round(reach_s * fs))
     on = start_s
-    level = env[i0:min(i0 + reach, i1)].max()
+    level = env[i0:min(max(k0, i0) + reach, i1)].max()
     above = np.flatnonzero(env[i0:i1] >= fraction * level)
     if above.size:
         j = i0 + int(above[0])
@@ -157,7 +205,7 @@ def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float,
         frac = (fraction * level - x0) / (x1 - x0) if x1 > x0 else 1.0
         on = (j - 1 + float(np.clip(frac, 0.0, 1.0))) / fs
     off = end_s
-    level = env[max(i1 - reach, i0):i1].max()
+    level = env[max(min(k1, i1) - reach, i0):i1].max()
     above = np.flatnonzero(env[i0:i1] >= fraction * level)
     if above.size:
         j = i0 + int(above[-1])
@@ -165,6 +213,72 @@ def _half_height_edges(env: np.ndarray, fs: float, start_s: float, end_s: float,
         frac = (x0 - fraction * level) / (x0 - x1) if x0 > x1 else 1.0
         off = (j + float(np.clip(frac, 0.0, 1.0))) / fs
     return float(on), float(off)
+
+
+def activity_edges(act: SpeechActivity, start_s: float, end_s: float, *, fraction: float = 0.1,
+                   reach_s: float = 0.03, present_db: float = 12.0,
+                   band_range_db: float = 20.0, edge_db: float = 6.0,
+                   max_unvoiced_s: float = 0.3) -> tuple[float, float]:
+    """A speech region's acoustic onset and offset (audio seconds), seen in every band.
+
+    The onset is the first phone's start: the earliest, over the bands present at the region's
+    edge (at least ``present_db`` above their floor within ``reach_s`` of the detector's edge,
+    and within ``band_range_db`` of the strongest band there), of the moment the band first
+    reaches ``fraction`` of its level next to the detector's edge (in amplitude), searched from
+    where the activity first rose ``edge_db`` above the noise. The offset, the last phone's end,
+    likewise backwards from the end. A fricative's band gives the edge of a region that opens or
+    closes with /s/; a vowel's the edge of a voiced one.
+
+    Real phones rise from their start over 20-50 ms (a fricative's noise builds up with the
+    airflow, a vowel's voice within a few periods) and die away as slowly, so ``fraction`` is a
+    tenth (-20 dB): the edge where the phone becomes audible over the next ones' level. On an
+    amplitude ramp centred on the boundary (the synthetic actor's, 10 ms) that is ~4 ms
+    outside it, on an abrupt step ~11 ms (the 4 ms smoothing); at half height (0.5) real
+    edges come 15-45 ms inside. The widening stops ``max_unvoiced_s`` before the first voicing
+    and after the last (further unvoiced sound is a breath, not a fricative).
+
+    Parameters
+    ----------
+    act : SpeechActivity
+    start_s, end_s : float
+        The detector's region, audio seconds; it is first widened to where the activity falls
+        to ``edge_db`` (dB above the noise floors).
+
+    Returns
+    -------
+    (onset, offset) : tuple of float
+        Audio seconds. The region's own edges when no band is present.
+    """
+    fs, n = act.fs, act.level_db.size
+    i0 = int(np.clip(round(start_s * fs), 0, max(n - 1, 0)))
+    i1 = int(np.clip(round(end_s * fs), i0 + 1, n))
+    quiet = act.level_db < edge_db
+    before = np.flatnonzero(quiet[:i0])
+    after = np.flatnonzero(quiet[i1:])
+    w0 = int(before[-1]) + 1 if before.size else 0
+    w1 = i1 + int(after[0]) if after.size else n
+    # a voiceless phone (a fricative, aspiration) is a short lead-in to voicing or tail after it;
+    # unvoiced sound further away is a breath joined to the region
+    voiced = np.flatnonzero(act.voiced[w0:w1])
+    if voiced.size:
+        v0, v1 = w0 + int(voiced[0]), w0 + int(voiced[-1]) + 1
+        w0, w1 = max(w0, v0 - round(max_unvoiced_s * fs)), min(w1, v1 + round(max_unvoiced_s * fs))
+    reach = max(1, round(reach_s * fs))
+    # each band's level next to each edge: where the detector put it, and out to the widened one
+    near = np.array([[band[w0:min(max(i0, w0) + reach, w1)].max(initial=-np.inf),
+                      band[max(min(i1, w1) - reach, w0):w1].max(initial=-np.inf)] for band in act.band_db])
+    present = (near >= present_db) & (near >= near.max(axis=0) - band_range_db)
+    onsets, offsets = [], []
+    for b, band in enumerate(act.band_db):
+        if not present[b].any():
+            continue
+        on, off = _half_height_edges(10.0 ** (band / 20.0), fs, w0 / fs, w1 / fs, fraction=fraction,
+                                     reach_s=reach_s, level_s=(i0 / fs, i1 / fs))
+        if present[b, 0]:
+            onsets.append(on)
+        if present[b, 1]:
+            offsets.append(off)
+    return (min(onsets) if onsets else w0 / fs, max(offsets) if offsets else w1 / fs)
 
 
 def _voiceless_onset(audio: np.ndarray, rate: float, t_s: float, *, frame_s: float = 0.015,
@@ -238,7 +352,7 @@ def _crossing(x: np.ndarray, rate: float, t_from: float, level: float, *, direct
     return None
 
 
-def refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.ndarray,
+def refine_bounds(speech: np.ndarray, activity: SpeechActivity, audio: np.ndarray,
                   audio_rate: float, *, face: np.ndarray | None, labels: Sequence[str], rate: float,
                   offset_ms: float, drift_ppm: float, motion_fraction: float = 0.4,
                   silent_tail_s: float = 0.06, hold_fraction: float = 0.25) -> tuple[np.ndarray, list]:
@@ -248,8 +362,10 @@ def refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.ndar
     phoneme's t0, last phoneme's t1, a stop's closure included), and how a phonetic segmentation
     would.
 
-    - Acoustic edges at half height (:func:`_half_height_edges`): the synthesizer's (and the
-      vocal tract's) amplitude ramps are centred on the phoneme boundary.
+    - Acoustic edges in the speech activity (:func:`activity_edges`): where the first (last)
+      phone's own band is at a tenth of its level, so a sentence opening or closing with /s/ is
+      bounded by its frication, one with a vowel by the vowel. A phone that stays under the room's
+      noise in every band cannot be seen: on a slow decay the end comes early by that tail.
     - A sentence that opens with a voiceless release (voiceless sound, voiced within 30 ms: a
       stop's burst) began with a silent closure. The mouth moved into it: the start is where
       the mouth was ``motion_fraction`` of the way from rest to its pose at the burst.
@@ -261,8 +377,9 @@ def refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.ndar
     ----------
     speech : (n, 2) ndarray
         The detector's sentence regions in C3D seconds.
-    env : (N,) ndarray
-        The speech envelope at ``fs``, in audio time.
+    activity : SpeechActivity
+        The audio's speech activity (:func:`pipeline.mocap.activity.speech_activity`), in
+        audio time.
     audio : (S,) ndarray
         Mono audio at ``audio_rate``, in audio time.
     face : (F, M, 3) ndarray or None
@@ -285,7 +402,7 @@ def refine_bounds(speech: np.ndarray, env: np.ndarray, fs: float, audio: np.ndar
     out = speech.copy()
     notes = []
     for i, (s0, s1) in enumerate(speech):
-        a0, a1 = _half_height_edges(env, fs, to_audio(s0), to_audio(s1), fraction=0.5)
+        a0, a1 = activity_edges(activity, to_audio(s0), to_audio(s1))
         # a release: the sound opens voiceless and voicing follows within ~30 ms (a fricative
         # stays voiceless longer and is audible from its start)
         release = (_voiceless_onset(audio, audio_rate, to_audio(s0))
