@@ -6,8 +6,9 @@ marker layout (pipeline.synthetic.speech_takes) with speech-unrelated jaw, lip a
 marker noise and gaps; one-sentence windows (2-3 s) are cut from it, the WAV shifted by known
 amounts between -400 and +400 ms (not whole frames) with room noise in the pauses, at the
 recording's own 30 Hz and at 100 Hz. The truth is the shift plus the window's own motion-to-sound
-lag (the window unshifted, at 100 Hz, without nuisance; the whole recording's when that one is
-more than a video frame from it). Printed: offset error median / p95 / worst, share within
+lag: the window unshifted, at 100 Hz, without nuisance, when that estimate is confident and within
+100 ms of the whole recording's (1114_2_01 was corrected by hand, and some of its windows lag by
+50-80 ms), else the whole recording's. Printed: offset error median / p95 / worst, share within
 20 ms, estimates more than 40 ms off and how many of them went without the sync_uncertain flag.
 ``--calibrate`` fits the confidence model (pipeline.mocap.sync.CONFIDENCE_MODEL) to the cases'
 evidence and prints it with a leave-one-recording-out check.
@@ -100,7 +101,8 @@ def evaluate_real(recs: list[Recording], cases: list[dict], params: AlignParams)
         key = (case["rec"], case["t0"])
         if key not in refs:
             ref = align_case(recs[case["rec"]], dict(case, shift=0.0, rate=100.0, nuisance=0.0), params)
-            ok = ref is not None and abs(ref.offset_ms - base[case["rec"]]) <= 33.0
+            ok = (ref is not None and ref.confidence >= params.sync_threshold
+                  and abs(ref.offset_ms - base[case["rec"]]) <= 100.0)
             refs[key] = ref.offset_ms if ok and ref is not None else base[case["rec"]]
         a = align_case(recs[case["rec"]], case, params)
         if a is None:
@@ -232,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
         _real_table(rows)
         if args.calibrate:
             calibrate(rows)
+        from real_speech_bounds import evaluate, print_table, speech_files
+        print_table(evaluate(speech_files(), rates=(16000, 8000), seed=args.seed_offset),
+                    title="real speech: sentence bounds against the recordings' own edges")
     if args.real_only:
         return 0
     base = args.out or Path(tempfile.mkdtemp(prefix="bench_align_"))

@@ -603,7 +603,9 @@ def test_voiced_sentence_edges_stay_acoustic():
     take = _generated(["saya suka baju", "ibu membeli buku"], offset_ms=77.0, seed=4)
     alignment, _ = run_align(take)
     err_ms = (np.array([s.speech_s for s in alignment.segments]) - take["bounds"]) * 1000
-    assert np.abs(err_ms).max() < 15.0, err_ms
+    # edges sit where each band falls to a tenth of its level (pipeline.mocap.activity): on the
+    # synthesizer's 10 ms ramps, which the truth splits in the middle, some ms outside them
+    assert np.abs(err_ms).max() < 20.0, err_ms
     assert not any(n.get("start_from_motion_ms") for n in alignment.details.get("bounds", []))
 
 

@@ -1,6 +1,6 @@
 """What follows from an uncertain sync (issue 14): ``on_uncertain_sync: flag | fail | manual``.
 
-The flag is forced with a high ``sync_threshold`` (0.999) on takes whose offset is otherwise
+The flag is forced with a high ``sync_threshold`` (0.99995) on takes whose offset is otherwise
 found: a synthetic take of tests/test_align.py through the align stage's ``run_item``, and the
 sample corpus's takes through real engine runs (a corpus of two takes, one with a manual offset,
 which is never uncertain): ``fail`` fails the one take naming its WAV while the other completes;
@@ -32,7 +32,7 @@ from stages import align as align_stage
 from tests.test_align import _ctx, _write_inputs, synth_take
 from tests.test_corpus_run import sample_corpus_in
 
-FORCED = {"sync_threshold": 0.999}      # every data-correlation offset is uncertain
+FORCED = {"sync_threshold": 0.99995}      # every data-correlation offset is uncertain
 
 
 # --------------------------------------------------------------------------------------------
@@ -109,7 +109,7 @@ def test_flag_cuts_the_clips_and_the_record_carries_the_flag(tmp_path, take):
     record = load_json(ctx.out_dir / "alignment.json")
     assert al.SYNC_UNCERTAIN in summary["flags"] and al.SYNC_UNCERTAIN in record["flags"]
     assert record["status"] == "cut" and record["sync_uncertain"] is True
-    assert record["sync_threshold"] == 0.999 and record["on_uncertain_sync"] == "flag"
+    assert record["sync_threshold"] == 0.99995 and record["on_uncertain_sync"] == "flag"
     assert abs(record["offset_ms"] + 120.0) < 5.0                     # the estimate, still used
     assert sorted(p.name for p in ctx.out_dir.glob("*.npz")) == ["S0001.npz", "S0002.npz"]
 
@@ -130,7 +130,7 @@ def test_fail_names_the_wav_the_confidence_the_threshold_the_candidates_and_what
     assert err.file == "/data/T001.wav" and err.take == "T001"
     text = str(err)
     assert text.startswith("take T001: /data/T001.wav: the audio offset is uncertain: sync confidence")
-    assert "below the threshold 0.999" in text and "estimate -1" in text
+    assert "below the threshold 0.99995" in text and "estimate -1" in text
     assert "offset_ms in this take's entry of the corpus manifest" in text
     assert not list(ctx.out_dir.glob("*.npz"))
 
@@ -146,7 +146,7 @@ def test_manual_holds_the_take_then_a_manual_offset_wins(tmp_path, take):
     record = load_json(ctx.out_dir / "alignment.json")
     assert record["status"] == "held" and not list(ctx.out_dir.glob("*.npz"))
     waiting = record["waiting"]
-    assert waiting == err.details and waiting["threshold"] == 0.999 and waiting["needs"] == "offset_ms"
+    assert waiting == err.details and waiting["threshold"] == 0.99995 and waiting["needs"] == "offset_ms"
     assert waiting["sentences"] == ["S0001", "S0002"] and waiting["wav"] == "/data/T001.wav"
     assert abs(waiting["candidates"][0]["offset_ms"] + 120.0) < 5.0
     assert err.to_dict()["details"] == waiting
@@ -228,7 +228,7 @@ def test_fail_fails_the_take_naming_its_wav_and_the_others_complete(corpus, fail
     bad = final["align/T001"]
     assert bad["event"] == "failed" and bad["error_type"] == "InputError"
     assert bad["file"].endswith("sample/takes/T001.wav") and "T001.wav" in bad["message"]
-    assert "below the threshold 0.999" in bad["message"] and "offset_ms" in bad["message"]
+    assert "below the threshold 0.99995" in bad["message"] and "offset_ms" in bad["message"]
     assert final["retarget/serpent/S0001"]["event"] == "upstream-failed"
     for item in ("align/T004", "stats/serpent/S0007", "take_page/serpent/S0007", "qa/corpus", "dashboard/corpus"):
         assert final[item]["event"] in ("ok", "cached"), (item, final[item])
@@ -313,7 +313,7 @@ def test_flag_cuts_the_clips_and_qa_reports_sync_uncertain(corpus, held_runs):
     findings = load_json(corpus.tmp / "out" / "qa" / "flags.json")["findings"]
     uncertain = [f for f in findings if f["check"] == "sync_uncertain"]
     assert [(f["sentence"], f["character"]) for f in uncertain] == [("S0001", CHARACTER)]
-    assert uncertain[0]["limit"] == 0.999 and "threshold 0.999" in uncertain[0]["message"]
+    assert uncertain[0]["limit"] == 0.99995 and "threshold 0.99995" in uncertain[0]["message"]
     index = (corpus.tmp / "out" / "qa" / "index.html").read_text()
     assert index.count('class="sync-uncertain"') == 1
     page = (corpus.tmp / "out" / "qa" / "takes" / f"{CHARACTER}_S0001.html").read_text()
@@ -326,7 +326,7 @@ def test_the_align_command_says_what_a_corpus_run_would_do(corpus):
     takes = corpus.tmp / "sample" / "takes"
     result = align_files(takes / "T001.c3d", takes / "T001.wav", {**FORCED, "on_uncertain_sync": "manual"},
                          sentences=["S0001"])
-    assert result["sync_uncertain"] is True and result["sync_threshold"] == 0.999
+    assert result["sync_uncertain"] is True and result["sync_threshold"] == 0.99995
     assert result["sync_verdict"]["action"] == "hold" and result["sync_verdict"]["candidates"]
     text = format_alignment(result)
     assert "in a corpus run (on_uncertain_sync: manual) this take would be held" in text

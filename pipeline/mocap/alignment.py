@@ -88,9 +88,11 @@ class AlignParams(StageParams):
     analysis_rate: float = param(1000.0, help="rate of the correlated envelopes (Hz)", above=0.0)
     envelope_smooth_ms: float = param(3.0, help="Gaussian smoothing (std) of the speech envelope", min=0.0)
     av_lag_ms: float = param(
-        0.0, help="known lag of the sound behind the mouth, subtracted from the estimate")
+        0.0, help="known lag of the sound behind the mouth, subtracted from the estimate (takes synchronised "
+        "by timecode, clap or hand measure it: alignment.json details.measured_av_lag_ms)")
     refine_ms: float = param(
-        20.0, help="+- range of the derivative-correlation refinement of the offset (0: off)", min=0.0)
+        10.0, help="+- range of the refinement of the feature offset on the mouth's opening against the speech "
+        "envelope at the analysis rate (0: off)", min=0.0)
     drift_min_duration_s: float = param(40.0, help="shorter takes get no drift estimate", min=0.0)
     drift_window_s: float = param(15.0, help="windows whose local offsets give the drift", above=0.0)
     drift_hop_s: float = param(
@@ -290,6 +292,8 @@ def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: T
     details: dict[str, Any] = {}
     sig = _signals(face, clean, raw, params, details, source=source, take=take)
     off = _offset(sig, raw, params, script, flags, details, source=source, take=take)
+    if off.method != "xcorr":
+        _measure_av_lag(sig, off.offset_ms, details)
     drift_ppm, offset_ms = _drift(sig, off, params, flags, details)
     if off.method == "xcorr" and off.confidence < params.sync_threshold:
         flags.append(SYNC_UNCERTAIN)
@@ -412,6 +416,24 @@ def _offset(sig: _Signals, raw: RawTake, p: AlignParams, script: TakeScript, fla
         if not fine.at_limit:
             offset_ms = fine.offset_ms - p.av_lag_ms
     return _Offset("xcorr", offset_ms, confidence, mouth, p.av_lag_ms, False)
+
+
+def _measure_av_lag(sig: _Signals, offset_ms: float, details: dict[str, Any]) -> None:
+    """With the offset known from another source, what the correlation would add to it.
+
+    The features' correlation measures when the mouth moves against when the sound changes, and
+    the articulators lead the sound by a speaker's own 0-50 ms; this is that lead, as
+    ``align.av_lag_ms`` would take it (``details["measured_av_lag_ms"]``; the median over the takes
+    a lab synchronised by timecode, clap or hand is the value for its takes that have nothing
+    but the correlation).
+    """
+    if not sig.motion_features or not sig.speech_features:
+        return
+    est = feature_offset(sig.motion_features, sig.speech_features, FEATURE_RATE, max_offset_ms=150.0,
+                         center_ms=offset_ms)
+    if not est.at_limit:
+        details["measured_av_lag_ms"] = round(est.offset_ms - offset_ms, 2)
+        details["measured_av_lag_confidence"] = round(est.confidence, 4)
 
 
 def _drift(sig: _Signals, off: _Offset, p: AlignParams, flags: list[str],

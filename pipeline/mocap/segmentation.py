@@ -317,10 +317,9 @@ def _mouth_departure(face: np.ndarray, labels: Sequence[str], rate: float,
     if not cols or r1 - r0 < 3:
         return None
     pts = face[:, cols]
-    with np.errstate(all="ignore"):
-        base = np.nanmedian(pts[r0:r1], axis=0)
-    if not np.isfinite(base).all():
+    if not np.isfinite(pts[r0:r1]).any(axis=0).all():   # a marker missing all through the rest
         return None
+    base = np.nanmedian(pts[r0:r1], axis=0)
     dep = np.sqrt(np.sum((pts - base) ** 2, axis=(1, 2)))
     return dep, float(np.nanstd(dep[r0:r1]))
 
@@ -449,7 +448,10 @@ def _end_from_motion(face: np.ndarray, labels: Sequence[str], rate: float, c1: f
     # the mouth's pose at the sound's end: its most open one in the last 60 ms
     x, noise = dep
     k1 = int(np.clip(round(c1 * rate), 0, x.size - 1))
-    edge = float(np.nanmax(x[max(0, k1 - round(0.06 * rate)):k1 + 1]))
+    tail = x[max(0, k1 - round(0.06 * rate)):k1 + 1]
+    if not np.isfinite(tail).any():   # the mouth's markers missing there
+        return c1
+    edge = float(np.nanmax(tail))
     t_hold = c1 + silent_tail_s
     hold = _value_at(x, rate, t_hold)
     # still far from rest well after the sound stopped: a silent last phoneme holds

@@ -234,13 +234,13 @@ def _peak(lags: np.ndarray, r: np.ndarray, rate: float, *, exclude: int) -> tupl
 # Offset from articulator and speech features (pipeline.mocap.features)
 
 # The confidence's logistic model: P(offset within 20 ms) from the evidence (FeatureSync's score,
-# margin, agreement and support), fitted on one-sentence takes (2-3 s) of real speech with
-# speech-unrelated motion, at 30 and 100 Hz (benchmarks/bench_align.py --calibrate refits it and
-# prints its table). SYNC_THRESHOLD is where no case more than 40 ms off was accepted, in the
-# fitted set and in a second set of other windows and shifts.
-CONFIDENCE_MODEL: dict[str, float] = {"bias": -2.46, "score": 0.70, "margin": 1.51, "agreement": 2.45,
-                                      "support": 1.06}
-SYNC_THRESHOLD = 0.9
+# margin, agreement and support), fitted on 672 one-sentence takes (2-3 s) of real speech with
+# speech-unrelated motion, at 30 and 100 Hz, shifts -400..+400 ms (benchmarks/bench_align.py
+# --calibrate refits it on its cases and prints the table). SYNC_THRESHOLD: the highest confidence
+# any of those takes more than 40 ms off had was 0.895; 0.92 leaves a margin over it.
+CONFIDENCE_MODEL: dict[str, float] = {"bias": -2.92, "score": 0.865, "margin": 1.767, "agreement": 2.847,
+                                      "support": 1.126}
+SYNC_THRESHOLD = 0.92
 
 
 @dataclass(frozen=True)
@@ -256,7 +256,7 @@ class FeatureSync:
         Pearson r over the overlap, times the square root of the overlap's effective sample count
         (fewer samples, less evidence), and the pairs' curves are averaged.
     margin : float
-        ``score`` minus the best competing peak further than 100 ms away.
+        ``score`` minus the best other local maximum of the combined curve.
     agreement : float
         Share of the views (the combined curves, each articulator against the loudness, each half of
         the take on its own) whose own peak lies within 30 ms of the offset.
@@ -266,7 +266,7 @@ class FeatureSync:
     at_limit : bool
         The peak lies on the search range's edge.
     candidates : tuple of (offset_ms, score)
-        The best peaks, best first (at most 3, at least 100 ms apart).
+        The best local maxima, best first (at most 3).
     confidence : float
         :func:`sync_confidence` of the evidence.
     details : dict
@@ -292,7 +292,8 @@ def sync_confidence(score: float, margin: float, agreement: float, support: floa
     m = CONFIDENCE_MODEL
     x = (m["bias"] + m["score"] * score + m["margin"] * margin + m["agreement"] * agreement
          + m["support"] * support)
-    return float(1.0 / (1.0 + math.exp(-min(max(x, -50.0), 50.0))))
+    # capped below 1 (0.9999): only a source that is not an estimate (manual, timecode, ...) has 1
+    return float(1.0 / (1.0 + math.exp(-min(max(x, -9.2), 9.2))))
 
 
 def _tau(a: np.ndarray, b: np.ndarray, max_lag: int) -> float:
@@ -360,18 +361,21 @@ def _taper(x: np.ndarray, n: int) -> np.ndarray:
     return x * w
 
 
-def _peaks(lags: np.ndarray, z: np.ndarray, rate: float, *, exclude_s: float = 0.1,
-           count: int = 3) -> list[tuple[float, float]]:
-    """The best ``count`` peaks of z(lag) at least ``exclude_s`` apart: (lag, value), sub-sample."""
+def _peaks(lags: np.ndarray, z: np.ndarray, rate: float, *, count: int = 3) -> list[tuple[float, float]]:
+    """The curve's maximum and its best other local maxima, ``count`` at most: (lag, value), sub-sample.
+
+    Any local maximum competes, however near (a syllable's worth of lag away is the usual rival
+    on a short take); a shoulder of the main peak is not one.
+    """
     zz = np.where(np.isfinite(z), z, -np.inf)
+    if not np.isfinite(zz).any():
+        return []
+    best = int(np.argmax(zz))
+    floor = float(np.min(zz[np.isfinite(zz)]))
+    found, _ = signal.find_peaks(np.where(np.isfinite(zz), zz, floor))
+    others = sorted((i for i in found if i != best), key=lambda i: -zz[i])
     out: list[tuple[float, float]] = []
-    taken = np.zeros(z.size, dtype=bool)
-    ex = max(1, round(exclude_s * rate))
-    for _ in range(count):
-        cand = np.where(taken, -np.inf, zz)
-        i = int(np.argmax(cand))
-        if not np.isfinite(cand[i]):
-            break
+    for i in [best, *others][:count]:
         lag, val = float(lags[i]), float(zz[i])
         if 0 < i < z.size - 1 and np.isfinite(zz[i - 1]) and np.isfinite(zz[i + 1]):
             y0, y1, y2 = zz[i - 1], zz[i], zz[i + 1]
@@ -381,7 +385,6 @@ def _peaks(lags: np.ndarray, z: np.ndarray, rate: float, *, exclude_s: float = 0
                 lag += delta
                 val = float(y1 - 0.25 * (y0 - y2) * delta)
         out.append((lag, val))
-        taken[max(0, i - ex):i + ex + 1] = True
     return out
 
 
@@ -464,8 +467,9 @@ def feature_offset(motion: dict[str, np.ndarray], speech: dict[str, np.ndarray],
         own[name] = float(lags[int(np.nanargmax(z))]) * 1000.0 / rate
         # how much of the view's own peak height (above its median) it has at the offset
         base, top = float(np.nanmedian(z)), float(np.nanmax(z))
-        here = float(np.nanmax(z[max(0, at - reach):at + reach + 1]))
-        support[name] = float(np.clip((here - base) / max(top - base, 1e-9), 0.0, 1.0)) if np.isfinite(here) else 0.0
+        near_at = z[max(0, at - reach):at + reach + 1]
+        here = float(np.nanmax(near_at)) if np.isfinite(near_at).any() else -np.inf
+        support[name] = float(np.clip((here - base) / max(top - base, 1e-9), 0.0, 1.0))
     near = [abs(v - lag * 1000.0 / rate) <= 30.0 for v in own.values()]
     agreement = float(np.mean(near)) if near else 0.0
     mean_support = float(np.mean(list(support.values()))) if support else 0.0

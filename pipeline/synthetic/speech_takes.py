@@ -13,8 +13,8 @@ take of the project's marker layout with a known audio offset, and makes it as h
 - marker noise and gaps as in the generated corpus;
 - the WAV starts ``offset_ms`` after the capture's first frame (the time model of
   :mod:`pipeline.mocap.sync`: ``t_wav = t_c3d - offset_ms / 1000``), covers the take's end plus a
-  little, and has room noise (pink noise and a mains hum) instead of the recording's gated
-  digital silence.
+  little, and has room noise (:func:`pipeline.synthetic.room.room_noise`) over the recording's
+  gated digital silence.
 
 The truth is the shift: the recording's own motion-to-sound lag (about one video frame) is not in
 it, so a benchmark measures it on the unshifted recording and adds it.
@@ -36,6 +36,7 @@ from pipeline.artifacts import RawTake
 from pipeline.formats.wav import read_wav
 from pipeline.mocap import markerset
 from pipeline.synthetic.corpus import NOISE_MM, apply_pose, face_motion, head_pose_track, marker_gaps
+from pipeline.synthetic.room import room_noise
 
 __all__ = ["CONTROLS", "Recording", "SpeechTake", "facegood_controls", "load_facegood", "make_speech_take",
            "speech_share"]
@@ -173,19 +174,6 @@ def _nuisance(face: np.ndarray, t: np.ndarray, rng: np.random.Generator, rate: f
             face[:, _IDX[lip], 0] += 0.4 * sign * smile
 
 
-def _room_noise(rng: np.random.Generator, n: int, rate: int, dbfs: float) -> np.ndarray:
-    """Pink noise at ``dbfs`` RMS and a 50 Hz hum 6 dB under it."""
-    white = np.fft.rfft(rng.normal(0.0, 1.0, n))
-    f = np.fft.rfftfreq(n, 1.0 / rate)
-    white[1:] /= np.sqrt(f[1:])
-    white[0] = 0.0
-    pink = np.fft.irfft(white, n)
-    pink /= max(float(np.std(pink)), 1e-12)
-    level = 10 ** (dbfs / 20)
-    hum = np.sin(2 * math.pi * 50.0 * np.arange(n) / rate + float(rng.uniform(0, 2 * math.pi)))
-    return level * pink + 0.5 * level * math.sqrt(2) * hum
-
-
 def make_speech_take(rec: Recording, *, start_s: float, duration_s: float, offset_ms: float,
                      rate: float = 100.0, seed: int = 0, nuisance_mm: float = 1.0,
                      noise_dbfs: float = -55.0, gaps: bool = True) -> SpeechTake:
@@ -244,7 +232,7 @@ def make_speech_take(rec: Recording, *, start_s: float, duration_s: float, offse
     if hi > lo:
         audio[lo - first:hi - first] = rec.audio[lo:hi]
     if math.isfinite(noise_dbfs):
-        audio += _room_noise(rng, n_audio, rec.audio_rate, noise_dbfs)
+        audio += room_noise(n_audio, rec.audio_rate, level_dbfs=noise_dbfs, rng=rng)
     return SpeechTake(markers=markers, labels=tuple(_LABELS), rate=float(rate), audio=audio,
                       audio_rate=int(rec.audio_rate), offset_ms=float(offset_ms),
                       window_s=(float(start_s), float(start_s + duration_s)))
