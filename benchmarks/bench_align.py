@@ -60,7 +60,7 @@ def real_cases(recs: list[Recording], *, windows: int, seed: int = 0, rates: tup
                duration_s: tuple[float, float] = (2.0, 3.0)) -> list[dict]:
     """One-sentence windows with speech in at least 40 % of them, every shift at every rate."""
     rng = np.random.default_rng(seed)
-    out = []
+    out: list[dict] = []
     for ri, rec in enumerate(recs):
         found = 0
         while found < windows:
