@@ -234,6 +234,9 @@ def main(argv: list[str] | None = None) -> int:
         _real_table(rows)
         if args.calibrate:
             calibrate(rows)
+        longer = real_cases(recs, windows=2 if args.quick else 4, seed=args.seed_offset + 1, duration_s=(6.0, 10.0))
+        print(f"real speech: {len(longer)} takes of several sentences (6-10 s)")
+        _real_table(evaluate_real(recs, longer, AlignParams()))
         from real_speech_bounds import evaluate, print_table, speech_files
         print_table(evaluate(speech_files(), rates=(16000, 8000), seed=args.seed_offset),
                     title="real speech: sentence bounds against the recordings' own edges")
