@@ -14,11 +14,13 @@ Example: a WAV whose first sample was recorded 100 ms after the capture's first 
 audio's first sample is at C3D time ``offset_ms/1000``, and a positive drift means the recorder's
 clock runs fast (more samples per real second than its nominal rate).
 
-- the signals: :func:`mouth_signal` (the mouth's opening, from head-stabilised markers) and
-  :func:`speech_envelope` (the speech's amplitude), both sampled at an analysis rate;
-- the offset: :func:`estimate_offset` cross-correlates them, :func:`refine_offset` refines on
-  their time derivatives (timecode, a clap and a sync channel give it directly:
-  :mod:`pipeline.mocap.sync_sources`);
+- the offset from the data: :func:`feature_offset` correlates the articulators' and the speech's
+  features (:mod:`pipeline.mocap.features`) over the lags, and :func:`sync_confidence` says how far
+  to trust it (calibrated on real speech: :data:`CONFIDENCE_MODEL`, :data:`SYNC_THRESHOLD`);
+  :func:`refine_offset` refines it within a few ms on :func:`mouth_signal` (the mouth's opening)
+  against :func:`speech_envelope` (the speech's amplitude) at the analysis rate, and
+  :func:`estimate_offset` correlates those two (a sync channel's audio against the WAV's); timecode,
+  a clap and a sync channel give the offset directly (:mod:`pipeline.mocap.sync_sources`);
 - the drift: :func:`estimate_drift` fits a line to local offsets in windows along a long take.
 
 Shapes: ``face (F, M, 3)`` mm, ``audio (S,)``, envelopes ``(N,)`` at the analysis rate.
@@ -33,6 +35,7 @@ from typing import Any
 import numpy as np
 from scipy import ndimage, signal
 
+from pipeline.mocap.features import leading_component
 from pipeline.mocap.resample import interpolate_nan
 
 __all__ = [
@@ -321,7 +324,6 @@ def _z_curve(a: np.ndarray, b: np.ndarray, lags: np.ndarray, rate: float, min_ov
 
 def _activity(motion: dict[str, np.ndarray], rate: float) -> np.ndarray:
     """How much the mouth moves: the summed speed of its features, smoothed over 100 ms."""
-    from scipy import ndimage
     speed = np.sum([np.abs(np.gradient(v)) for k, v in motion.items() if k != "width"] or
                    [np.abs(np.gradient(v)) for v in motion.values()], axis=0)
     return ndimage.gaussian_filter1d(speed, 0.05 * rate)
@@ -329,8 +331,7 @@ def _activity(motion: dict[str, np.ndarray], rate: float) -> np.ndarray:
 
 def _activity_audio(speech: dict[str, np.ndarray], rate: float) -> np.ndarray:
     """How loud the speech is: the whole band's log energy, smoothed over 100 ms."""
-    from scipy import ndimage
-    x = speech.get("energy_raw", speech.get("energy", next(iter(speech.values()))))
+    x = speech.get("energy", next(iter(speech.values())))
     return ndimage.gaussian_filter1d(x, 0.05 * rate)
 
 
@@ -420,8 +421,6 @@ def feature_offset(motion: dict[str, np.ndarray], speech: dict[str, np.ndarray],
     ValueError
         When either side has no features.
     """
-    from pipeline.mocap.features import leading_component
-
     if not motion or not speech:
         raise ValueError("motion, speech: features needed on both sides")
     ex = max(1, round(taper_s * rate))
