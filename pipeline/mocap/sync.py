@@ -240,10 +240,10 @@ def _peak(lags: np.ndarray, r: np.ndarray, rate: float, *, exclude: int) -> tupl
 # margin, agreement and support), fitted on 672 one-sentence takes (2-3 s) of real speech with
 # speech-unrelated motion, at 30 and 100 Hz, shifts -400..+400 ms (benchmarks/bench_align.py
 # --calibrate refits it on its cases and prints the table). SYNC_THRESHOLD: the highest confidence
-# any of those takes more than 40 ms off had was 0.895; 0.92 leaves a margin over it.
-CONFIDENCE_MODEL: dict[str, float] = {"bias": -2.92, "score": 0.865, "margin": 1.767, "agreement": 2.847,
-                                      "support": 1.126}
-SYNC_THRESHOLD = 0.92
+# any of those takes more than 40 ms off had was 0.932; 0.94 leaves a margin over it.
+CONFIDENCE_MODEL: dict[str, float] = {"bias": -1.421, "score": 0.959, "margin": 1.543, "agreement": 0.764,
+                                      "support": 0.453}
+SYNC_THRESHOLD = 0.94
 
 
 @dataclass(frozen=True)
@@ -396,10 +396,11 @@ def feature_offset(motion: dict[str, np.ndarray], speech: dict[str, np.ndarray],
 
     Each side's features are combined into their leading component
     (:func:`pipeline.mocap.features.leading_component`: weighted from the take's own data), and
-    two curves over the lags are averaged: the components' levels (opening against loudness)
-    and their time derivatives (opening and closing against rising and falling loudness). Each
-    curve is Fisher's z of Pearson r computed over the actual overlap at that lag, scaled by the
-    overlap's effective sample size, so a lag that overlaps a second of the take does not beat
+    curves over the lags are averaged: the components' levels (opening against loudness), their
+    time derivatives (opening and closing against rising and falling loudness), how much the mouth
+    moves against how loud the speech is, and each articulator against the whole band's and the
+    low band's loudness. Each curve is Fisher's z of Pearson r computed over the actual overlap at
+    that lag, scaled by the overlap's effective sample size, so a lag that overlaps a second of the take does not beat
     one that overlaps all of it by luck. Lags overlapping less than ``min_overlap_share`` of the
     shorter signal are not considered.
 
@@ -439,9 +440,10 @@ def feature_offset(motion: dict[str, np.ndarray], speech: dict[str, np.ndarray],
         "derivative": _z_curve(np.gradient(m), np.gradient(a), lags, rate, min_overlap),
         "activity": _z_curve(_activity(mot, rate), _activity_audio(spe, rate), lags, rate, min_overlap),
     }
-    combined = np.mean(list(curves.values()), axis=0)
     singles = {f"{mk}~{ak}": _z_curve(mot[mk], spe[ak], lags, rate, min_overlap)
                for mk in mot for ak in ("energy", "low") if ak in spe and mk != "width"}
+    # every view's evidence: the components' curves and each articulator against the loudness
+    combined = np.mean([*curves.values(), *singles.values()], axis=0)
     peaks = _peaks(lags, combined, rate)
     if not peaks:
         return FeatureSync(offset_ms=float(center_ms), score=0.0, margin=0.0, agreement=0.0, at_limit=True,
