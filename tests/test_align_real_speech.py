@@ -63,15 +63,18 @@ def test_a_ten_second_take_gets_its_offset(recordings, name, offset_ms):
     assert a.details["sync"]["confidence"] >= a.details["sync"]["threshold"]
 
 
-@pytest.mark.parametrize(("name", "start_s"), [("1114_3_15", 20.3), ("1114_3_16", 31.0), ("1114_2_01", 41.7)])
+@pytest.mark.parametrize(("name", "start_s"), [("1114_3_15", 12.0), ("1114_3_16", 31.0), ("1114_2_01", 41.7)])
 def test_the_shift_of_a_one_sentence_take_is_recovered_at_30_and_100_hz(recordings, name, start_s):
     # the same 2.6 s window at two shifts: the recording's own lag cancels from the difference
+    checked = 0
     for rate in (30.0, 100.0):
         a = _align(recordings[name], start_s=start_s, duration_s=2.6, offset_ms=-240.0, rate=rate, seed=5)
         b = _align(recordings[name], start_s=start_s, duration_s=2.6, offset_ms=+163.0, rate=rate, seed=5)
         if SYNC_UNCERTAIN in a.flags or SYNC_UNCERTAIN in b.flags:
             continue   # said so; the benchmark counts how often
+        checked += 1
         assert abs((b.offset_ms - a.offset_ms) - 403.0) <= 20.0, (rate, a.offset_ms, b.offset_ms)
+    assert checked, "every estimate of this window was flagged: nothing was checked"
 
 
 def test_no_confident_answer_is_far_off_on_one_sentence_takes(recordings):
