@@ -335,20 +335,25 @@ def _activity_audio(speech: dict[str, np.ndarray], rate: float) -> np.ndarray:
     return ndimage.gaussian_filter1d(x, 0.05 * rate)
 
 
+def _component_curves(m: np.ndarray, a: np.ndarray, mot: dict[str, np.ndarray], spe: dict[str, np.ndarray],
+                      lags: np.ndarray, rate: float, min_overlap: int) -> dict[str, np.ndarray]:
+    """The leading components' curves: levels, time derivatives, and movement against loudness."""
+    return {
+        "level": _z_curve(m, a, lags, rate, min_overlap),
+        "derivative": _z_curve(np.gradient(m), np.gradient(a), lags, rate, min_overlap),
+        "activity": _z_curve(_activity(mot, rate), _activity_audio(spe, rate), lags, rate, min_overlap),
+    }
+
+
 def _half_curve(m: np.ndarray, a: np.ndarray, mot: dict[str, np.ndarray], spe: dict[str, np.ndarray],
                 lags: np.ndarray, rate: float, h0: int, h1: int) -> np.ndarray | None:
-    """The combined curve of the motion's frames [h0, h1) alone, on the same lags."""
+    """The components' curves of the motion's frames [h0, h1) alone, averaged, on the same lags."""
     if h1 - h0 < round(0.8 * rate):
         return None
     sub = {k: v[h0:h1] for k, v in mot.items()}
     shifted = lags - h0       # sample n of the part is sample n + h0 of the whole
-    min_overlap = max(4, int(0.9 * (h1 - h0)))
-    curves = [
-        _z_curve(m[h0:h1], a, shifted, rate, min_overlap),
-        _z_curve(np.gradient(m[h0:h1]), np.gradient(a), shifted, rate, min_overlap),
-        _z_curve(_activity(sub, rate), _activity_audio(spe, rate), shifted, rate, min_overlap),
-    ]
-    return np.mean(curves, axis=0)
+    curves = _component_curves(m[h0:h1], a, sub, spe, shifted, rate, max(4, int(0.9 * (h1 - h0))))
+    return np.mean(list(curves.values()), axis=0)
 
 
 def _taper(x: np.ndarray, n: int) -> np.ndarray:
@@ -435,11 +440,7 @@ def feature_offset(motion: dict[str, np.ndarray], speech: dict[str, np.ndarray],
     hi = math.ceil((center_ms + max_offset_ms) * rate / 1000)
     lags = np.arange(lo, hi + 1)
     min_overlap = max(4, int(min_overlap_share * min(m.size, a.size)))
-    curves = {
-        "level": _z_curve(m, a, lags, rate, min_overlap),
-        "derivative": _z_curve(np.gradient(m), np.gradient(a), lags, rate, min_overlap),
-        "activity": _z_curve(_activity(mot, rate), _activity_audio(spe, rate), lags, rate, min_overlap),
-    }
+    curves = _component_curves(m, a, mot, spe, lags, rate, min_overlap)
     singles = {f"{mk}~{ak}": _z_curve(mot[mk], spe[ak], lags, rate, min_overlap)
                for mk in mot for ak in ("energy", "low") if ak in spe and mk != "width"}
     # every view's evidence: the components' curves and each articulator against the loudness

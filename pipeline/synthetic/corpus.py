@@ -300,7 +300,7 @@ def _smoothstep(u: np.ndarray) -> np.ndarray:
     return u * u * (3.0 - 2.0 * u)
 
 
-def _bump(t: np.ndarray, centre: float, half_width: float) -> np.ndarray:
+def bump(t: np.ndarray, centre: float, half_width: float) -> np.ndarray:
     u = np.clip((t - centre) / half_width, -1.0, 1.0)
     q = 1.0 - u * u
     return q * q
@@ -389,11 +389,11 @@ def _brows(
     out = np.zeros_like(t)
     for t0, t1 in bounds:
         if rng.random() < 0.7:
-            out += float(rng.uniform(0.3, 0.9)) * _bump(
+            out += float(rng.uniform(0.3, 0.9)) * bump(
                 t, t0 + float(rng.uniform(0.0, 0.4)), float(rng.uniform(0.4, 0.8))
             )
         for _ in range(int(rng.integers(0, 2))):
-            out += float(rng.uniform(0.2, 0.5)) * _bump(
+            out += float(rng.uniform(0.2, 0.5)) * bump(
                 t, float(rng.uniform(t0, t1)), float(rng.uniform(0.3, 0.6))
             )
     return np.clip(out, 0.0, 1.0)

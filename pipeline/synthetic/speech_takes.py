@@ -35,7 +35,7 @@ from scipy import signal
 from pipeline.artifacts import RawTake
 from pipeline.formats.wav import read_wav
 from pipeline.mocap import markerset
-from pipeline.synthetic.corpus import NOISE_MM, apply_pose, face_motion, head_pose_track, marker_gaps
+from pipeline.synthetic.corpus import NOISE_MM, apply_pose, bump, face_motion, head_pose_track, marker_gaps
 from pipeline.synthetic.room import room_noise
 
 __all__ = ["CONTROLS", "Recording", "SpeechTake", "facegood_controls", "load_facegood", "make_speech_take",
@@ -147,9 +147,7 @@ def _bumps(t: np.ndarray, rng: np.random.Generator, per_s: float, width_s: tuple
     duration = float(t[-1] - t[0]) if t.size else 0.0
     for _ in range(int(rng.poisson(per_s * duration))):
         c = float(rng.uniform(t[0], t[-1]))
-        half = 0.5 * float(rng.uniform(*width_s))
-        u = np.clip((t - c) / half, -1.0, 1.0)
-        out += (1.0 - u * u) ** 2
+        out += bump(t, c, 0.5 * float(rng.uniform(*width_s)))
     return np.clip(out, 0.0, 1.0)
 
 
