@@ -178,9 +178,9 @@ def _variant(tmp_path, edit, name="human"):
         (lambda d: d["camera"].pop("fov_deg"), "camera", "fov_deg"),
         (lambda d: d.update(mesh="meshes/nothing_here.ply"), "mesh", "not found"),
         (
-            lambda d: d["markers"].update(LIP_UPPER="lip_up_mid"),
-            "markers.LIP_UPPER",
-            "unknown marker label",
+            lambda d: d.update(roles={"CHIN": "CHINN"}),
+            "roles.CHIN",
+            "unknown role",
         ),
         (lambda d: d["markers"].update(CHIN="chin_point"), "markers.CHIN", "not defined"),
         (lambda d: d["feature_points"].update(chin=10**7), "feature_points.chin", "out of range"),

@@ -49,8 +49,9 @@ def read_character_manifest(path: str | Path) -> dict[str, Any]:
 
     The dict is the manifest plus ``manifest`` (absolute path of the file) and ``mesh``
     (absolute path of the mesh). Checks beyond the schema: the mesh file exists and has a known
-    suffix, every ``markers`` key is a label of :mod:`pipeline.mocap.markerset` and every value names
-    a feature point, and every feature point named by a region rule exists.
+    suffix, every ``markers`` value names a feature point (the keys are the marker set's labels,
+    checked against a corpus by ``validate``), every ``roles`` value is a Table 1 label, and every
+    feature point named by a region rule exists.
 
     Raises
     ------
@@ -85,13 +86,15 @@ def _mesh_path(doc: dict[str, Any], path: Path) -> Path:
 def _check_markers(doc: dict[str, Any], path: Path) -> None:
     features = doc["feature_points"]
     for label, feature in doc["markers"].items():
-        if label not in markerset.LABELS:
-            raise ManifestError(path, f"markers.{label}",
-                                f"unknown marker label {label!r}; expected one of the 37 labels of "
-                                "pipeline/markerset.py (e.g. LIP_UP_MID, MOUTH_CORNER_L)")
         if feature not in features:
             raise ManifestError(path, f"markers.{label}",
                                 f"feature point {feature!r} is not defined under feature_points")
+    for label, role in doc.get("roles", {}).items():
+        if label not in doc["markers"]:
+            raise ManifestError(path, f"roles.{label}", f"{label!r} is not a key of markers")
+        if role not in markerset.LABELS:
+            raise ManifestError(path, f"roles.{label}", f"unknown role {role!r}; a role is a label of Table 1 "
+                                                        "(pipeline/mocap/markerset.py, e.g. LIP_UP_MID, CHIN)")
 
 
 def _check_region_rules(doc: dict[str, Any], path: Path) -> None:

@@ -12,7 +12,9 @@ module's ``Params`` class (:mod:`pipeline.params`), overridden by the corpus's
 
 from __future__ import annotations
 
+import difflib
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -223,17 +225,51 @@ def _takes(doc: dict[str, Any], path: Path, sentences: dict[str, dict[str, Any]]
 
 
 def _markerset(doc: dict[str, Any], path: Path) -> dict[str, Any]:
-    """Labels, head markers and groups, defaults from Table 1 (pipeline.mocap.markerset)."""
+    """The corpus's marker set, as declared (``schemas/corpus.schema.json``, ``markerset``).
+
+    Defaults from Table 1 (:mod:`pipeline.mocap.markerset`): its 37 labels, its 4 head markers,
+    every other label driving, each Table 1 label its own role, the mouth the driving labels whose
+    role is one of the 13 mouth markers. Keys: ``name``, ``labels``, ``head``, ``drive``,
+    ``ignore``, ``mouth``, ``roles``, ``neutral`` and ``groups``.
+    """
     ms = doc.get("markerset") or {}
     labels = list(ms.get("labels", markerset.LABELS))
-    head = list(ms.get("head", [h for h in markerset.HEAD if h in labels]))
-    for j, label in enumerate(head):
-        if label not in labels:
-            raise ManifestError(path, f"markerset.head[{j}]", f"head marker {label!r} is not in markerset.labels")
+    known = set(labels)
+    head = list(ms.get("head", [h for h in markerset.HEAD if h in known]))
+    ignore = list(ms.get("ignore", []))
+    for key, listed in (("head", head), ("ignore", ignore), ("drive", ms.get("drive", [])),
+                        ("mouth", ms.get("mouth", [])), ("roles", list(ms.get("roles", {})))):
+        for j, label in enumerate(listed):
+            if label not in known:
+                where = f"markerset.{key}[{j}]" if key != "roles" else f"markerset.roles.{label}"
+                raise ManifestError(path, where, f"{label!r} is not in markerset.labels"
+                                                 f"{_nearest_hint(label, labels)}")
+    drive = list(ms.get("drive", [x for x in labels if x not in set(head) | set(ignore)]))
+    for j, label in enumerate(drive):
+        if label in head:
+            raise ManifestError(path, f"markerset.drive[{j}]", f"{label!r} is a head marker: head markers "
+                                                               "are rigid and cannot drive a character")
+    roles = {x: x for x in labels if x in markerset.LABELS}
+    roles.update(ms.get("roles", {}))
+    for label, role in roles.items():
+        if role not in markerset.LABELS:
+            raise ManifestError(path, f"markerset.roles.{label}", f"unknown role {role!r}; a role is a label of "
+                                f"Table 1 (pipeline/mocap/markerset.py){_nearest_hint(role, markerset.LABELS)}")
+    mouth = list(ms.get("mouth", [x for x in drive if roles.get(x) in markerset.MOUTH13]))
+    neutral = dict(ms["neutral"]) if ms.get("neutral") else None
     groups = dict(ms.get("groups") or {})
-    groups.setdefault("lips", [m for m in markerset.LIPS if m in labels])
-    groups.setdefault("mouth13", [m for m in markerset.MOUTH13 if m in labels])
-    return {"labels": labels, "head": head, "groups": groups}
+    groups.setdefault("lips", [x for x in drive if roles.get(x) in markerset.LIPS])
+    groups.setdefault("mouth13", mouth)
+    return {"name": ms.get("name", "table1" if "markerset" not in doc else "declared"), "labels": labels,
+            "head": head, "drive": drive, "ignore": ignore, "mouth": mouth, "roles": roles, "neutral": neutral,
+            "groups": groups}
+
+
+def _nearest_hint(name: str, choices: Sequence[str]) -> str:
+    """``"; did you mean 'x'?"`` for the nearest of ``choices`` (case-insensitive), else ``""``."""
+    folded = {c.casefold(): c for c in choices}
+    close = difflib.get_close_matches(name.casefold(), list(folded), n=3, cutoff=0.6)
+    return f"; did you mean {', '.join(repr(folded[c]) for c in close)}?" if close else ""
 
 
 def load_corpus(

@@ -47,7 +47,7 @@ RUN_FIELDS = frozenset({"run_id", "started_at", "command", "code_version", "mani
 _FIELDS = {
     "take": frozenset({"c3d", "wav", "sentences", "ranges", "offset_ms", "neutral_frame"}),
     "sentence": frozenset({"text"}),
-    "markerset": frozenset({"labels", "head", "groups"}),
+    "markerset": frozenset({"name", "labels", "head", "drive", "ignore", "mouth", "roles", "neutral", "groups"}),
     "corpus": frozenset({"corpus", "manifest", "output_dir", "sentences", "takes", "characters"}) | RUN_FIELDS,
 }
 _WHOLE = frozenset({"markerset", "source_digests"})   # owners read as a whole
