@@ -46,7 +46,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     wav = raw.wav or "audio"       # the take's WAV, as ingest read it (errors name it)
     if raw.audio.size == 0 or not raw.audio_rate:
         raise InputError(wav, "no audio: the WAV is missing or unreadable", take=take_id)
-    result = align_take(clean, raw, p, script=TakeScript.from_entry(take), source=wav, take=take_id)
+    result = align_take(clean, raw, p, script=TakeScript.from_entry(take), source=wav, take=take_id,
+                        roles=(ctx.markerset or {}).get("roles"))
     verdict = sync_verdict(result.alignment, p)
     if verdict.action == FAIL:
         raise InputError(wav, verdict.reason(), take=take_id)

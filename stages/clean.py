@@ -49,7 +49,9 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         rep["take"] = take_id
     result.save(ctx.out_dir)
     # In a child process: ezc3d's writer leaks ~1.5 MB per file, and a worker cleans many takes.
-    c3d_io.write_c3d_isolated(ctx.out_dir / "clean.c3d", result.markers, list(result.labels), result.rate,
+    # The labels as the take's C3D spells them, so the cleaned file matches the lab's own tools.
+    spelled = list(raw.file_labels) if len(raw.file_labels) == len(result.labels) else list(result.labels)
+    c3d_io.write_c3d_isolated(ctx.out_dir / "clean.c3d", result.markers, spelled, result.rate,
                               units="mm", status=result.status)
     save_json(ctx.out_dir / "report.json", rep)
     return {

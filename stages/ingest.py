@@ -31,8 +31,9 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     take_id = (ctx.take or {}).get("id")
     c3d_path, wav_path = Path(ctx.inputs["c3d"]), Path(ctx.inputs["wav"])
     c3d, wav = _read(c3d_path, wav_path, p, take_id)
+    markers = ctx.markerset or {}
     raw = ingest_take(
-        c3d, wav, labels=list((ctx.markerset or {}).get("labels") or LABELS),
+        c3d, wav, labels=list(markers.get("labels") or LABELS), optional=tuple(markers.get("ignore") or ()),
         label_map=p.label_map or None, allow_extra_markers=p.allow_extra_markers,
         c3d_file=c3d_path, wav_file=wav_path, take=take_id,
     )

@@ -53,6 +53,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
             joint_names=joint_names, up_axis=str(rig.up_axis).upper(), meters_per_unit=float(rig.meters_per_unit),
             max_influences=params.max_influences, display_color=params.display_color,
             metadata={"character": character, "units": rig.units},
+            joint_labels=[*rig.feature_markers, *joint_names[len(rig.feature_markers):]],
         )
     except ValueError as exc:
         raise InputError(rig_path, str(exc)) from exc

@@ -1,5 +1,5 @@
 name: clean
-version: 1
+version: 2                # 2: the cleaned C3D keeps the take's own label spelling
 implementation: stages.clean
 partition: take
 description: swaps and spikes repaired, gaps filled (spline / PCA / rigid body), zero-phase low-pass, head-stabilised face with per-sample provenance

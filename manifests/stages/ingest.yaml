@@ -1,5 +1,5 @@
 name: ingest
-version: 2
+version: 3                # 3: labels matched exactly first, markerset.ignore markers optional
 implementation: stages.ingest
 partition: take
 description: C3D and WAV of a take read, checked against the marker set and reordered into raw.npz
@@ -8,4 +8,4 @@ inputs:
   wav: {source: take.wav}
 outputs: [raw.npz]
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
-reads: [markerset.labels]
+reads: [markerset.labels, markerset.ignore]

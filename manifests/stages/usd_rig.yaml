@@ -1,5 +1,5 @@
 name: usd_rig
-version: 1
+version: 2                # 2: Skeleton jointNames carry the driving markers' labels exactly
 implementation: stages.usd_rig
 partition: character
 description: UsdSkel rig layer of a character (one joint per feature point, skinned mesh with the deformation weights)

@@ -135,11 +135,12 @@ def load_character(path: str | Path) -> Character:
     file = doc["manifest"]
     vertices, faces = mesh_io.load_mesh(doc["mesh"])
     label_of = {feature: label for label, feature in doc["markers"].items()}
+    role_of = character_roles(doc)
     driven = _driven_features(doc, file)
     points, vertex, snap = _place_features(vertices, faces, doc["feature_points"], driven, file)
     resolved = regions.build_regions(
         vertices, faces, {f: int(vertex[i]) for i, f in enumerate(driven)},
-        rules=doc.get("regions", {}), feature_labels={f: label_of[f] for f in driven},
+        rules=doc.get("regions", {}), feature_labels={f: role_of[label_of[f]] for f in driven},
     )
     for name, ids in resolved.items():
         if len(ids) and (ids.min() < 0 or ids.max() >= len(vertices)):
@@ -162,12 +163,24 @@ def load_character(path: str | Path) -> Character:
         mesh_path=doc["mesh"],
         facing=doc.get("facing", "+Z"),
         snap_distance=snap,
+        feature_roles=tuple(role_of[label_of[f]] for f in driven),
     )
 
 
+def character_roles(doc: dict[str, Any]) -> dict[str, str]:
+    """Driving label -> Table 1 role (``"?label"`` when none): the manifest's ``roles``, else each
+    Table 1 label its own role (see :func:`pipeline.mocap.markerset.role_names`)."""
+    labels = list(doc["markers"])
+    given = {x: x for x in labels if x in markerset.LABELS} if "roles" not in doc else dict(doc["roles"])
+    return dict(zip(labels, markerset.role_names(labels, given), strict=True))
+
+
 def _driven_features(doc: dict[str, Any], file: str) -> list[str]:
-    """The feature points some marker drives, in the marker set's order; each driven once."""
-    driven = [feature for label in markerset.LABELS for feature in [doc["markers"].get(label)] if feature is not None]
+    """The feature points some marker drives, each once: Table 1's labels in its order, then any
+    other marker set's labels in the manifest's order."""
+    table1 = [label for label in markerset.LABELS if label in doc["markers"]]
+    order = table1 + [label for label in doc["markers"] if label not in set(table1)]
+    driven = [doc["markers"][label] for label in order]
     if len(set(driven)) != len(driven):
         twice = sorted({f for f in driven if driven.count(f) > 1})
         raise ManifestError(file, "markers", f"feature point(s) {twice} driven by more than one marker")
@@ -255,10 +268,11 @@ def _check_errors(character: Character) -> list[str]:
               for name, d in off_surface(character)]
     up, lo = _lips(character)
     lips = set(up.tolist()) | set(lo.tolist())
-    for name, label, vid in zip(character.feature_names, character.feature_markers, character.feature_vertex,
-                                strict=True):
-        if label in markerset.LIPS and int(vid) not in lips:
-            errors.append(f"lip feature point {name!r} ({label}) vertex {int(vid)} is in neither "
+    for name, label, role, vid in zip(character.feature_names, character.feature_markers, character.roles,
+                                      character.feature_vertex, strict=True):
+        if role in markerset.LIPS and int(vid) not in lips:
+            shown = label if label == role else f"{label}, role {role}"
+            errors.append(f"lip feature point {name!r} ({shown}) vertex {int(vid)} is in neither "
                           "upper_lip nor lower_lip")
     shared = np.intersect1d(up, lo)
     if len(shared):
@@ -276,12 +290,12 @@ def _check_warnings(character: Character) -> tuple[list[str], list[str], bool]:
     warnings: list[str] = []
     if len(character.vertices) < 5000:
         warnings.append(f"mesh has {len(character.vertices)} vertices; at least 5000 deform smoothly")
-    missing = [m for m in markerset.MOUTH13 if m not in character.feature_markers]
+    missing = [m for m in markerset.MOUTH13 if m not in character.roles]
     if missing:
         warnings.append(f"{13 - len(missing)} of the 13 mouth markers mapped; missing {missing}")
     groups = {"brows": regions.BROWS, "eyelids": regions.LIDS, "jaw": regions.JAW}
     for region, labels in groups.items():
-        if any(x in character.feature_markers for x in labels) and len(character.regions.get(region, [])) == 0:
+        if any(x in character.roles for x in labels) and len(character.regions.get(region, [])) == 0:
             warnings.append(f"region {region!r} is empty although its feature points are mapped")
     slit = regions.has_slit(character.faces, *_lips(character))
     if not slit:

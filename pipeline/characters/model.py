@@ -49,6 +49,13 @@ class Character:
     mesh_path: str = ""  # absolute path of the mesh file
     facing: str = "+Z"  # axis the face looks along
     snap_distance: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) manifest point to surface
+    feature_roles: tuple[str, ...] = ()  # (K,) Table 1 role of each driving marker, "?label" when none
+
+    @property
+    def roles(self) -> tuple[str, ...]:
+        """``(K,)`` each feature point's role (Table 1 label); its marker's label when none given
+        and the character has no roles (a Table 1 character)."""
+        return self.feature_roles or self.feature_markers
 
 
 def surface_tolerance(character: Character) -> float:

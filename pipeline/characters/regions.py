@@ -63,8 +63,9 @@ def build_regions(
         Region name -> rule (see ``schemas/character.schema.json``); regions not named are
         ``automatic``.
     feature_labels : mapping, optional
-        Feature point name -> driving marker label (the automatic rules are written in marker
-        labels; without it feature names are taken to be labels).
+        Feature point name -> its driving marker's Table 1 role (the automatic rules are written in
+        Table 1 labels; a feature point without a role, ``"?label"``, counts only as a face point;
+        without the mapping feature names are taken to be roles).
 
     Returns
     -------
@@ -127,7 +128,7 @@ def _automatic_regions(
             vertices, faces, graph, ids(UPPER_LIP), ids(LOWER_LIP), ids(CORNERS), 0.35 * s
         )
     if "jaw" in names:
-        others = np.array([v for label, v in by_label.items() if label not in JAW and label in markerset.FACE],
+        others = np.array([v for label, v in by_label.items() if label not in JAW and label not in markerset.HEAD],
                           dtype=np.int64)
         out["jaw"] = _jaw(graph, ids(JAW), others, s)
     if "brows" in names:
@@ -141,7 +142,8 @@ def _automatic_regions(
         r = max(0.15 * s, 0.6 * opening)
         out["eyelids"] = np.flatnonzero(_geodesic(graph, ids(LIDS), r) <= r)
     if "rigid_skull" in names:
-        out["rigid_skull"] = _skull(vertices, ids(tuple(markerset.FACE)), s)
+        face = np.array([v for label, v in by_label.items() if label not in markerset.HEAD], dtype=np.int64)
+        out["rigid_skull"] = _skull(vertices, face, s)
     return out
 
 

@@ -86,7 +86,8 @@ class RigParams(StageParams):
 
 
 def feature_sides(feature_markers: Sequence[str]) -> np.ndarray:
-    """Side of the mouth seam of each feature point from the marker driving it.
+    """Side of the mouth seam of each feature point from the role (Table 1 label) of the marker
+    driving it; a marker without a role (``"?label"``) counts as upper.
 
     Returns
     -------
@@ -237,7 +238,7 @@ def build_rig(character: Character, params: RigParams | None = None) -> Rig:
     regions = dict(character.regions)
     w = skinning_weights(
         vertices, faces, feature_vertex,
-        feature_side=feature_sides(character.feature_markers) if params.lip_seam else None,
+        feature_side=feature_sides(character.roles) if params.lip_seam else None,
         regions=regions, k=params.k, falloff=params.falloff,
     )
     names = tuple(regions)

@@ -12,7 +12,10 @@ Prim paths (identical in the rig and animation layers, so the sentence stage com
 sublayering)::
 
     /<Char>            SkelRoot (kind component); head motion as time-sampled xformOp:transform
-    /<Char>/Skel       Skeleton: one root joint per feature point, bind = rest = translate(p_k)
+    /<Char>/Skel       Skeleton: one root joint per feature point, bind = rest = translate(p_k);
+                       joints are the feature point names made valid identifiers
+                       (Tf.MakeValidIdentifier, then unique), jointNames the driving markers'
+                       labels exactly as the lab's files spell them (the static skull joint: its name)
     /<Char>/Mesh       Mesh bound to /<Char>/Skel (jointIndices / jointWeights primvars)
     /<Char>/Anim       SkelAnimation: translations time-sampled, rotations / scales constant
     /<Char>/Audio      SpatialAudio (nonSpatial, onceFromStartToEnd)
@@ -181,6 +184,7 @@ class RigLayer:
     up_axis: str = "Y"
     meters_per_unit: float = 0.01
     metadata: Mapping[str, Any] = field(default_factory=dict)   # customLayerData
+    joint_labels: tuple[str, ...] = ()  # (K,) each joint's driving marker label exactly (Skeleton jointNames)
 
 
 @dataclass(frozen=True)
@@ -251,6 +255,7 @@ def rig_layer(
     max_influences: int | None = None,
     display_color: Sequence[float] = (0.8, 0.7, 0.6),
     metadata: Mapping[str, Any] | None = None,
+    joint_labels: Sequence[str] = (),
 ) -> RigLayer:
     """The rig layer's content from a rig's arrays (every joint explicit).
 
@@ -273,6 +278,9 @@ def rig_layer(
         Joint names (made valid and unique).
     max_influences : int, optional
         Keep this many weights per vertex (``None``: all nonzero ones, lossless).
+    joint_labels : sequence of str, length K, optional
+        Each joint's driving marker label as the lab spells it (any characters): written as the
+        Skeleton's ``jointNames``, beside the identifier-valid ``joints``.
 
     Raises
     ------
@@ -297,6 +305,8 @@ def rig_layer(
         raise ValueError(f"`joint_names` must have length {k}, got {len(joint_names)}")
     if len(display_color) != 3:
         raise ValueError(f"`display_color` must have 3 components, got {len(display_color)}")
+    if joint_labels and len(joint_labels) != k:
+        raise ValueError(f"`joint_labels` must have length {k}, got {len(joint_labels)}")
     indices, values = sparse_weights(weights, max_influences=max_influences)
     return RigLayer(
         character=prim_name(character),
@@ -485,6 +495,8 @@ def write_rig_layer(path: str | Path, rig: RigLayer) -> Path:
 
         skel = UsdSkel.Skeleton.Define(stage, f"/{rig.character}/{SKEL}")
         skel.CreateJointsAttr(Vt.TokenArray(list(rig.joints)))
+        if rig.joint_labels:   # the labels exactly; joints must be valid path names
+            skel.CreateJointNamesAttr(Vt.TokenArray(list(rig.joint_labels)))
         xforms = Vt.Matrix4dArray([_translate(p) for p in pos])
         skel.CreateBindTransformsAttr(xforms)
         skel.CreateRestTransformsAttr(xforms)
@@ -665,6 +677,7 @@ def read_rig_layer(path: str | Path) -> RigLayer:
         up_axis=str(UsdGeom.GetStageUpAxis(stage)),
         meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
         metadata=dict(layer.customLayerData),
+        joint_labels=tuple(str(j) for j in (skel.GetJointNamesAttr().Get() or ())),
     )
 
 

@@ -31,6 +31,7 @@ the analysis rate.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -42,6 +43,7 @@ from pipeline.artifacts import CleanTake, RawTake, SentenceClip
 from pipeline.errors import InputError
 from pipeline.mocap.activity import SpeechActivity, speech_activity
 from pipeline.mocap.features import FEATURE_RATE, articulator_features, speech_features
+from pipeline.mocap.markerset import role_names
 from pipeline.mocap.resample import clip_audio, resample_audio, resample_motion, resample_poses, resample_signal
 from pipeline.mocap.segmentation import Segment, assign_sentences, detect_regions, refine_bounds
 from pipeline.mocap.status import Status
@@ -256,7 +258,8 @@ class _Offset:
 
 
 def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: TakeScript | None = None,
-               source: str | None = None, take: str | None = None) -> AlignResult:
+               source: str | None = None, take: str | None = None,
+               roles: Mapping[str, str] | None = None) -> AlignResult:
     """Offset, drift and sentence segments of one take.
 
     Parameters
@@ -271,6 +274,9 @@ def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: T
         The take's sentences, ranges and manual offset from the manifest.
     source, take : str, optional
         The WAV's path (default ``raw.wav``) and the take id, for error messages.
+    roles : mapping, optional
+        The marker set's label -> Table 1 role (``markerset.roles``): which markers are lips, jaw
+        and nose for the mouth features. None: the labels are Table 1's.
 
     Returns
     -------
@@ -286,6 +292,10 @@ def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: T
     """
     script = script or TakeScript()
     source = source or raw.wav or "audio"
+    if roles is not None:   # the analysis names markers by role; the clips keep the labels
+        named = tuple(role_names(clean.labels, roles))
+        raw = dataclasses.replace(raw, labels=named) if tuple(raw.labels) == tuple(clean.labels) else raw
+        clean = dataclasses.replace(clean, labels=named)
     face = np.asarray(clean.face, dtype=float)
     _check_shapes(face, clean)
     flags: list[str] = []

@@ -7,8 +7,11 @@ a label from a file is compared in its :func:`normalise_label` form.
 from __future__ import annotations
 
 import re
+from collections.abc import Mapping, Sequence
 
-__all__ = ["AREAS", "FACE", "HEAD", "LABELS", "LIPS", "MOUTH13", "NEUTRAL_FACE_MM", "normalise_label"]
+__all__ = [
+    "AREAS", "FACE", "HEAD", "LABELS", "LIPS", "MOUTH13", "NEUTRAL_FACE_MM", "normalise_label", "role_names",
+]
 
 
 def normalise_label(label: str) -> str:
@@ -24,6 +27,21 @@ def normalise_label(label: str) -> str:
     """
     name = label.rsplit(":", 1)[-1]
     return re.sub(r"\s+", "_", name.strip()).upper()
+
+
+def role_names(labels: Sequence[str], roles: Mapping[str, str]) -> list[str]:
+    """Each label's Table 1 role (``roles[label]``), or ``"?" + label`` when it has none.
+
+    The code that needs to know which marker is the lower lip or the chin is written in Table 1's
+    labels (the roles); a lab's own marker set says which of its labels plays which role. A label
+    without a role can never be taken for one, even when it is spelt like a Table 1 label.
+
+    Examples
+    --------
+    >>> role_names(["section13-2", "Unlabeled1"], {"section13-2": "LIP_LO_MID"})
+    ['LIP_LO_MID', '?Unlabeled1']
+    """
+    return [roles[x] if x in roles else f"?{x}" for x in labels]
 
 
 # Table 1 area -> labels, in the order of the table. Left/right are the actor's.

@@ -6,12 +6,15 @@ Works in ``markers (F, M, 3)`` float64 millimetres (NaN where missing), ``valid 
 are what :func:`ingest_take` takes (any object with the same attributes will do: see
 :class:`Capture` and :class:`Audio`; their optional ``timecode_s`` and ``timecode_notes`` become
 the take's ``c3d_timecode_s``, ``wav_timecode_s`` and ``timecode_notes``). A file label matches a
-marker-set label when their normalised forms (:func:`pipeline.mocap.markerset.normalise_label`)
-are equal, after the stage's ``label_map`` renamed it.
+marker-set label when it is spelt the same (after the stage's ``label_map`` renamed it), else when
+their normalised forms (:func:`pipeline.mocap.markerset.normalise_label`) are equal and no other
+file label shares that form. Labels are never changed: the take keeps the marker set's labels and
+each marker's spelling in the file (``RawTake.file_labels``).
 """
 
 from __future__ import annotations
 
+import difflib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,7 +37,7 @@ class IngestParams(StageParams):
     allow_extra_markers: bool = param(
         False, help="true: markers the marker set does not name are dropped, not an error")
     label_map: dict[str, str] = param(
-        {}, help="file label -> canonical label (matched after normalising both)")
+        {}, help="file label -> marker-set label (a key matches a file label exactly, else by normalised form)")
     isolate: bool = param(
         True, help="read the C3D in a child process: an ezc3d crash fails this take only")
     timeout_s: float = param(120.0, help="the child process is given up after this long", above=0.0)
@@ -81,13 +84,17 @@ class MarkerMatch:
     Attributes
     ----------
     order : (M,) ndarray
-        int64, the file column of each marker-set label, in the marker set's order.
+        int64, the file column of each marker-set label, in the marker set's order; -1 for an
+        optional label the file lacks.
     extra : tuple of str
         file labels (as the file spells them) that the marker set does not name.
+    notes : tuple of str
+        labels matched by their normalised form only, and optional labels the file lacks.
     """
 
     order: np.ndarray
     extra: tuple[str, ...]
+    notes: tuple[str, ...] = ()
 
 
 def match_markers(
@@ -97,61 +104,103 @@ def match_markers(
     original_labels: Sequence[str] | None = None,
     label_map: Mapping[str, str] | None = None,
     allow_extra_markers: bool = False,
+    optional: Sequence[str] = (),
     source: str | Path = "<c3d>",
     take: str | None = None,
 ) -> MarkerMatch:
-    """Find every marker-set label among a file's labels.
+    """Find every marker-set label among a file's labels: exactly, else by normalised form.
+
+    A marker-set label matches the file label spelt the same (after ``label_map`` renamed it);
+    failing that, the one file label whose :func:`~pipeline.mocap.markerset.normalise_label` form
+    is the same (``actor:Lip Up`` for ``LIP_UP``), noted in ``notes``; two such file labels are an
+    error, never a guess.
 
     Parameters
     ----------
     file_labels : sequence of str
-        the file's labels (normalised or not: they are normalised here).
+        the file's labels, as it spells them.
     labels : sequence of M str
         the marker set's labels, in order.
     original_labels : sequence of str, optional
-        the file's labels as it spells them, for messages (default ``file_labels``).
+        ignored (the file's labels are ``file_labels``); kept for callers of the old signature.
     label_map : mapping of str to str, optional
-        file label -> canonical label; keys are matched in normalised form.
+        file label -> marker-set label; a key matches a file label exactly, else by normalised form.
     allow_extra_markers : bool
         when False, a marker in the file that the marker set does not name is an error.
+    optional : sequence of str
+        marker-set labels a file may lack (the marker set's ``ignore``): their column is -1.
     source, take : for error messages.
 
     Raises
     ------
     InputError
-        naming the marker set's labels the file lacks, the file's extra labels, or labels that
-        two file markers both map to.
+        naming the marker set's labels the file lacks (with the nearest file labels), the file's
+        extra labels, or labels that two file markers both match.
     ValueError
         on an empty or duplicated ``labels``.
     """
-    canon = [normalise_label(x) for x in labels]
-    if not canon or len(set(canon)) != len(canon):
-        raise ValueError(f"`labels` must be non-empty and unique, got {list(labels)}")
-    spelled = list(file_labels if original_labels is None else original_labels)
-    rename = {normalise_label(k): normalise_label(v) for k, v in (label_map or {}).items()}
-    mapped = [rename.get(x, x) for x in (normalise_label(f) for f in file_labels)]
-    index: dict[str, int] = {}
-    doubles = []
-    for i, label in enumerate(mapped):
-        if label in index:
-            doubles.append(label)
-        index[label] = i
+    del original_labels
+    labels = list(labels)
+    if not labels or len(set(labels)) != len(labels):
+        raise ValueError(f"`labels` must be non-empty and unique, got {labels}")
+    spelled = [str(x) for x in file_labels]
+    renamed = [_renamed(x, label_map or {}) for x in spelled]
+    doubles = sorted({x for x in renamed if renamed.count(x) > 1})
     if doubles:
-        raise InputError(source, f"markers {sorted(set(doubles))} occur more than once in the file", take=take)
-    missing = [x for x in canon if x not in index]
-    known = set(canon)
-    extra = [spelled[i] for i, x in enumerate(mapped) if x not in known]
+        raise InputError(source, f"markers {doubles} occur more than once in the file", take=take)
+    exact = {x: i for i, x in enumerate(renamed)}
+    declared = set(labels)
+    loose: dict[str, list[int]] = {}
+    for i, x in enumerate(renamed):
+        if x not in declared:
+            loose.setdefault(normalise_label(x), []).append(i)
+    order, missing, notes = [], [], []
+    for label in labels:
+        if label in exact:
+            order.append(exact[label])
+            continue
+        found = loose.get(normalise_label(label), [])
+        if len(found) > 1:
+            raise InputError(source, f"marker {label!r} matches {[spelled[i] for i in found]} of the file "
+                                     "equally (by normalised form): rename them with label_map", take=take)
+        if found:
+            order.append(found[0])
+            notes.append(f"file label {spelled[found[0]]!r} taken as {label!r} (same normalised form)")
+        elif label in optional:
+            order.append(-1)
+            notes.append(f"optional marker {label!r} is not in the file: left missing")
+        else:
+            order.append(-1)
+            missing.append(label)
+    used = set(order)
+    extra = [spelled[i] for i in range(len(spelled)) if i not in used]
     if missing:
-        hint = f"; the file has {_listing(extra)} the marker set does not name" if extra else ""
-        raise InputError(source, f"missing markers {_listing(missing)} of the marker set{hint}", take=take)
+        hint = "".join(f"; nearest to {m!r}: {near}" for m in missing[:5] if (near := _nearest(m, extra)))
+        more = f"; the file has {_listing(extra)} the marker set does not name" if extra else ""
+        raise InputError(source, f"missing markers {_listing(missing)} of the marker set{hint}{more}", take=take)
     if extra and not allow_extra_markers:
         raise InputError(
             source,
             f"unexpected markers {_listing(extra)} not in the marker set "
-            "(set allow_extra_markers or map them with label_map)",
+            "(list them in markerset.labels, under markerset.ignore to carry them without using them, "
+            "or set ingest's allow_extra_markers to drop them)",
             take=take,
         )
-    return MarkerMatch(order=np.array([index[x] for x in canon], dtype=np.int64), extra=tuple(extra))
+    return MarkerMatch(order=np.array(order, dtype=np.int64), extra=tuple(extra), notes=tuple(notes))
+
+
+def _renamed(label: str, label_map: Mapping[str, str]) -> str:
+    if label in label_map:
+        return str(label_map[label])
+    norm = normalise_label(label)
+    hits = [v for k, v in label_map.items() if normalise_label(k) == norm]
+    return str(hits[0]) if len(hits) == 1 else label
+
+
+def _nearest(label: str, choices: Sequence[str]) -> str:
+    folded = {c.casefold(): c for c in choices}
+    close = difflib.get_close_matches(label.casefold(), list(folded), n=3, cutoff=0.6)
+    return ", ".join(repr(folded[c]) for c in close)
 
 
 def ingest_take(
@@ -161,6 +210,7 @@ def ingest_take(
     labels: Sequence[str],
     label_map: Mapping[str, str] | None = None,
     allow_extra_markers: bool = False,
+    optional: Sequence[str] = (),
     c3d_file: str | Path = "<c3d>",
     wav_file: str | Path = "",
     take: str | None = None,
@@ -175,8 +225,9 @@ def ingest_take(
         the WAV's content (``pipeline.formats.wav.WavData``).
     labels : sequence of M str
         the marker set's labels, in order.
-    label_map, allow_extra_markers
-        as for :func:`match_markers`; dropped extra markers are listed in ``warnings``.
+    label_map, allow_extra_markers, optional
+        as for :func:`match_markers`; dropped extra markers and the matching's notes are listed in
+        ``warnings``.
     c3d_file, wav_file : str or Path
         the source files, recorded in the take and named in errors.
     take : str, optional
@@ -194,9 +245,10 @@ def ingest_take(
     ValueError
         on an empty or duplicated ``labels``.
     """
-    match = match_markers(c3d.labels, labels, original_labels=c3d.original_labels, label_map=label_map,
-                          allow_extra_markers=allow_extra_markers, source=c3d_file, take=take)
-    warnings = list(c3d.warnings)
+    spelled = getattr(c3d, "original_labels", c3d.labels)    # the file's labels exactly
+    match = match_markers(spelled, labels, label_map=label_map, allow_extra_markers=allow_extra_markers,
+                          optional=optional, source=c3d_file, take=take)
+    warnings = [*c3d.warnings, *match.notes]
     if match.extra:
         warnings.append(f"dropped markers not in the marker set: {_listing(list(match.extra))}")
     raw = _raw_take(c3d, wav, match.order, labels=tuple(labels), warnings=tuple(warnings),
@@ -221,9 +273,13 @@ def capture_take(c3d: Capture, wav: Audio | None = None, *, c3d_file: str | Path
 
 def _raw_take(c3d: Capture, wav: Audio | None, order: np.ndarray, *, labels: tuple[str, ...],
               warnings: tuple[str, ...], c3d_file: str | Path, wav_file: str | Path) -> RawTake:
-    markers = np.ascontiguousarray(c3d.markers[:, order])
-    valid = np.ascontiguousarray(c3d.valid[:, order])
+    present = order >= 0
+    markers = np.full((c3d.markers.shape[0], len(order), 3), np.nan)
+    valid = np.zeros((c3d.markers.shape[0], len(order)), dtype=bool)
+    markers[:, present] = c3d.markers[:, order[present]]
+    valid[:, present] = c3d.valid[:, order[present]]
     markers[~valid] = np.nan
+    spelled = getattr(c3d, "original_labels", c3d.labels)
     audio = np.zeros(0, np.float32) if wav is None else np.asarray(wav.audio, dtype=np.float32)
     notes = (*getattr(c3d, "timecode_notes", ()), *getattr(wav, "timecode_notes", ()))
     analogs: Any = c3d.analogs if c3d.analogs.size else np.zeros((0, 0))
@@ -233,7 +289,7 @@ def _raw_take(c3d: Capture, wav: Audio | None, order: np.ndarray, *, labels: tup
         analogs=analogs,
         audio=audio,
         labels=labels,
-        file_labels=tuple(c3d.original_labels[i] for i in order),
+        file_labels=tuple(spelled[i] if i >= 0 else labels[j] for j, i in enumerate(order)),
         rate=float(c3d.rate),
         frames=int(markers.shape[0]),
         first_frame=int(c3d.first_frame),
