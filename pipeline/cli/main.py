@@ -79,15 +79,20 @@ def _cmd_nightly(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline.engine.manifests import load_stages
+    from pipeline.engine.preflight import preflight
     from pipeline.engine.runner import plan_corpus
 
-    plan, _corpus = plan_corpus(_options(args, argv))
+    options = _options(args, argv)
+    plan, corpus = plan_corpus(options)
+    errors = list(preflight(corpus, load_stages(options.stages_dir)).errors)
     rows: list[dict[str, Any]] = [
         {"item": i.item, "state": "cached" if i.cached else "to-run", "reason": i.reason or "cached",
          "key": i.key or None, "waits_on": i.waits_on} for i in plan.items.values()]
     if args.json:
-        print(json.dumps({"items": rows, "notes": plan.notes, "parameters": plan.parameters}, indent=1))
-        return 0
+        print(json.dumps({"items": rows, "notes": plan.notes, "parameters": plan.parameters, "errors": errors},
+                         indent=1))
+        return 1 if errors else 0
     for note in plan.notes:
         print(f"note: {note}")
     if plan.parameters:
@@ -99,14 +104,18 @@ def _cmd_plan(args: argparse.Namespace, argv: list[str]) -> int:
     waiting = sum(bool(r["waits_on"]) for r in rows)
     print(f"{len(rows)} items: {len(rows) - to_run} cached, {to_run} to run"
           + (f" ({waiting} only if their upstream output changes)" if waiting else ""))
-    return 0
+    for error in errors:
+        print(f"error: {error}")
+    return 1 if errors else 0
 
 
 def _cmd_validate(args: argparse.Namespace, argv: list[str]) -> int:
-    """Every manifest against its schema, every stage's parameters for every character, and the
-    take files (unless the corpus's sample takes are still to be generated at the first run)."""
+    """Every manifest against its schema, every stage's parameters for every character, the take
+    files, and their C3D headers against the marker set and the characters (unless the corpus's
+    sample takes are still to be generated at the first run)."""
     from pipeline.engine.manifests import check_take_files, load_corpus, load_stages, sample_pending
     from pipeline.engine.planner import load_character_manifest
+    from pipeline.engine.preflight import preflight
     from pipeline.engine.settings import check_parameters
 
     corpus = load_corpus(args.corpus, check_files=False)
@@ -126,6 +135,8 @@ def _cmd_validate(args: argparse.Namespace, argv: list[str]) -> int:
         else:
             characters[name] = doc
     problems.extend(str(exc) for exc in check_parameters(corpus, stages, characters))
+    if not sample_pending(corpus):
+        problems.extend(preflight(corpus, stages).errors)
     result = {"corpus": str(corpus.file), "sentences": len(corpus.sentences), "takes": len(corpus.takes),
               "characters": list(corpus.characters), "stages": list(stages), "errors": problems, "notes": notes}
     if args.json:

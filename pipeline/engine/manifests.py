@@ -12,7 +12,6 @@ module's ``Params`` class (:mod:`pipeline.params`), overridden by the corpus's
 
 from __future__ import annotations
 
-import difflib
 import json
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -35,6 +34,7 @@ __all__ = [
     "load_corpus",
     "load_stages",
     "load_yaml",
+    "nearest_hint",
     "resolve_character_path",
     "sample_pending",
     "validate",
@@ -243,7 +243,7 @@ def _markerset(doc: dict[str, Any], path: Path) -> dict[str, Any]:
             if label not in known:
                 where = f"markerset.{key}[{j}]" if key != "roles" else f"markerset.roles.{label}"
                 raise ManifestError(path, where, f"{label!r} is not in markerset.labels"
-                                                 f"{_nearest_hint(label, labels)}")
+                                                 f"{nearest_hint(label, labels)}")
     drive = list(ms.get("drive", [x for x in labels if x not in set(head) | set(ignore)]))
     for j, label in enumerate(drive):
         if label in head:
@@ -254,7 +254,7 @@ def _markerset(doc: dict[str, Any], path: Path) -> dict[str, Any]:
     for label, role in roles.items():
         if role not in markerset.LABELS:
             raise ManifestError(path, f"markerset.roles.{label}", f"unknown role {role!r}; a role is a label of "
-                                f"Table 1 (pipeline/mocap/markerset.py){_nearest_hint(role, markerset.LABELS)}")
+                                f"Table 1 (pipeline/mocap/markerset.py){nearest_hint(role, markerset.LABELS)}")
     mouth = list(ms.get("mouth", [x for x in drive if roles.get(x) in markerset.MOUTH13]))
     neutral = dict(ms["neutral"]) if ms.get("neutral") else None
     groups = dict(ms.get("groups") or {})
@@ -265,11 +265,10 @@ def _markerset(doc: dict[str, Any], path: Path) -> dict[str, Any]:
             "groups": groups}
 
 
-def _nearest_hint(name: str, choices: Sequence[str]) -> str:
+def nearest_hint(name: str, choices: Sequence[str]) -> str:
     """``"; did you mean 'x'?"`` for the nearest of ``choices`` (case-insensitive), else ``""``."""
-    folded = {c.casefold(): c for c in choices}
-    close = difflib.get_close_matches(name.casefold(), list(folded), n=3, cutoff=0.6)
-    return f"; did you mean {', '.join(repr(folded[c]) for c in close)}?" if close else ""
+    close = markerset.nearest_labels(name, choices)
+    return f"; did you mean {', '.join(map(repr, close))}?" if close else ""
 
 
 def load_corpus(

@@ -320,6 +320,7 @@ def rig_layer(
         up_axis=up_axis,
         meters_per_unit=float(meters_per_unit),
         metadata=dict(metadata or {}),
+        joint_labels=tuple(str(x) for x in joint_labels),
     )
 
 

@@ -6,11 +6,13 @@ a label from a file is compared in its :func:`normalise_label` form.
 
 from __future__ import annotations
 
+import difflib
 import re
 from collections.abc import Mapping, Sequence
 
 __all__ = [
-    "AREAS", "FACE", "HEAD", "LABELS", "LIPS", "MOUTH13", "NEUTRAL_FACE_MM", "normalise_label", "role_names",
+    "AREAS", "FACE", "HEAD", "LABELS", "LIPS", "MOUTH13", "NEUTRAL_FACE_MM",
+    "nearest_labels", "normalise_label", "role_names",
 ]
 
 
@@ -27,6 +29,18 @@ def normalise_label(label: str) -> str:
     """
     name = label.rsplit(":", 1)[-1]
     return re.sub(r"\s+", "_", name.strip()).upper()
+
+
+def nearest_labels(label: str, choices: Sequence[str], n: int = 3) -> list[str]:
+    """Up to ``n`` of ``choices`` spelt most like ``label`` (case-insensitive), for "did you mean".
+
+    Examples
+    --------
+    >>> nearest_labels("Section10-2", ["section10-2", "section10-3", "root-1"])
+    ['section10-2', 'section10-3']
+    """
+    folded = {c.casefold(): c for c in choices}
+    return [folded[c] for c in difflib.get_close_matches(label.casefold(), list(folded), n=n, cutoff=0.6)]
 
 
 def role_names(labels: Sequence[str], roles: Mapping[str, str]) -> list[str]:

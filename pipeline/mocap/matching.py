@@ -14,7 +14,6 @@ each marker's spelling in the file (``RawTake.file_labels``).
 
 from __future__ import annotations
 
-import difflib
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -24,7 +23,7 @@ import numpy as np
 
 from pipeline.artifacts import RawTake
 from pipeline.errors import InputError
-from pipeline.mocap.markerset import normalise_label
+from pipeline.mocap.markerset import nearest_labels, normalise_label
 from pipeline.params import StageParams, param
 
 __all__ = ["Audio", "Capture", "IngestParams", "MarkerMatch", "capture_take", "ingest_take", "match_markers"]
@@ -175,7 +174,8 @@ def match_markers(
     used = set(order)
     extra = [spelled[i] for i in range(len(spelled)) if i not in used]
     if missing:
-        hint = "".join(f"; nearest to {m!r}: {near}" for m in missing[:5] if (near := _nearest(m, extra)))
+        near = {m: nearest_labels(m, extra) for m in missing[:5]}
+        hint = "".join(f"; nearest to {m!r}: {', '.join(map(repr, c))}" for m, c in near.items() if c)
         more = f"; the file has {_listing(extra)} the marker set does not name" if extra else ""
         raise InputError(source, f"missing markers {_listing(missing)} of the marker set{hint}{more}", take=take)
     if extra and not allow_extra_markers:
@@ -195,12 +195,6 @@ def _renamed(label: str, label_map: Mapping[str, str]) -> str:
     norm = normalise_label(label)
     hits = [v for k, v in label_map.items() if normalise_label(k) == norm]
     return str(hits[0]) if len(hits) == 1 else label
-
-
-def _nearest(label: str, choices: Sequence[str]) -> str:
-    folded = {c.casefold(): c for c in choices}
-    close = difflib.get_close_matches(label.casefold(), list(folded), n=3, cutoff=0.6)
-    return ", ".join(repr(folded[c]) for c in close)
 
 
 def ingest_take(

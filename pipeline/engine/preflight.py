@@ -1,0 +1,113 @@
+"""Preflight: the takes' C3D headers and the characters checked against the marker set, before a run.
+
+``validate`` and ``plan`` call :func:`check_marker_sets`. It reads only the C3D headers (labels,
+rate, frames: :func:`pipeline.formats.c3d.read_c3d_headers`, one child process for all takes) and
+reports, per take and per character, what ingest or retargeting would otherwise refuse after the
+stages before them had run:
+
+- a take whose labels do not match the corpus's ``markerset`` (a marker missing, one the marker
+  set does not name, two that match one label), with the nearest names
+  (:func:`pipeline.mocap.matching.match_markers`, the rule ingest applies);
+- a character driven by a label the marker set does not list under ``drive``, and for each take,
+  a character's driving marker the take's file lacks.
+
+Each problem names the file and the key path (``takes[2].c3d``, ``markers.<label>``) and, for a
+take and a character, both.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from pipeline.engine.manifests import Corpus, nearest_hint
+from pipeline.errors import InputError
+from pipeline.formats import c3d as c3d_io
+from pipeline.mocap.matching import match_markers
+
+__all__ = ["MarkerReport", "check_marker_sets", "preflight"]
+
+
+@dataclass(frozen=True)
+class MarkerReport:
+    """What :func:`check_marker_sets` found: ``errors`` (each a sentence naming the file) and
+    ``takes`` (take id -> ``{"labels", "rate", "frames"}`` of its header, or ``{"error"}``)."""
+
+    errors: tuple[str, ...]
+    takes: Mapping[str, Mapping[str, Any]]
+
+
+def check_marker_sets(corpus: Corpus, characters: Mapping[str, Mapping[str, Any]], *,
+                      label_map: Mapping[str, str] | None = None,
+                      allow_extra_markers: bool = False) -> MarkerReport:
+    """Check every take's C3D labels and every character's driving markers against the marker set.
+
+    Parameters
+    ----------
+    corpus : Corpus
+        The loaded corpus (its takes' files must exist: see
+        :func:`pipeline.engine.manifests.check_take_files`).
+    characters : mapping
+        Character name -> its manifest as read (``markers``, ``manifest``).
+    label_map, allow_extra_markers
+        Ingest's parameters of the same names, so the check applies ingest's rule.
+    """
+    ms = corpus.markerset
+    labels, drive = list(ms["labels"]), set(ms["drive"])
+    errors: list[str] = []
+    for name, doc in characters.items():
+        where = f"character {name!r} ({doc.get('manifest', '')})"
+        for label in doc.get("markers", {}):
+            if label not in drive:
+                kind = "a head or ignored marker" if label in labels else "not in markerset.labels"
+                errors.append(f"{where}: markers.{label}: {label!r} is not a driving marker of the corpus's "
+                              f"marker set ({kind}){nearest_hint(label, sorted(drive))}")
+    ids = list(corpus.takes)
+    paths = [Path(corpus.takes[t]["c3d"]) for t in ids]
+    headers = c3d_io.read_c3d_headers(paths)
+    takes: dict[str, dict[str, Any]] = {}
+    for i, (take_id, path) in enumerate(zip(ids, paths, strict=True)):
+        key = f"{corpus.file}: takes[{i}].c3d ({take_id}, {path})"
+        header = headers[path]
+        if isinstance(header, InputError):
+            takes[take_id] = {"error": header.reason}
+            errors.append(f"{key}: {header.reason}")
+            continue
+        takes[take_id] = {"labels": list(header.labels), "rate": header.rate, "frames": header.frames}
+        present = set(header.labels)
+        try:
+            match = match_markers(header.labels, labels, label_map=label_map, optional=ms.get("ignore", ()),
+                                  allow_extra_markers=allow_extra_markers, source=path, take=take_id)
+        except InputError as exc:
+            errors.append(f"{key}: {exc.reason}")
+            continue
+        present = {lab for lab, j in zip(labels, match.order, strict=True) if j >= 0}
+        for name, doc in characters.items():
+            lacking = [x for x in doc.get("markers", {}) if x in drive and x not in present]
+            if lacking:
+                errors.append(f"{key}: character {name!r} ({doc.get('manifest', '')}) needs driving markers "
+                              f"{lacking} that the take's C3D lacks")
+    return MarkerReport(errors=tuple(errors), takes=takes)
+
+
+
+
+def preflight(corpus: Corpus, stages: Mapping[str, Any]) -> MarkerReport:
+    """:func:`check_marker_sets` for every character of the corpus that loads, with ingest's
+    parameters; nothing to check while the sample takes are still to be generated."""
+    from pipeline.engine.manifests import sample_pending
+    from pipeline.engine.planner import load_character_manifest
+    from pipeline.engine.settings import corpus_stage_params
+
+    if sample_pending(corpus):
+        return MarkerReport(errors=(), takes={})
+    characters = {}
+    for name, path in corpus.characters.items():
+        doc, error = load_character_manifest(name, path)
+        if error is None:
+            characters[name] = doc
+    ingest = corpus_stage_params(corpus, stages, "ingest") if "ingest" in stages else None
+    return check_marker_sets(corpus, characters, label_map=getattr(ingest, "label_map", None) or None,
+                             allow_extra_markers=bool(getattr(ingest, "allow_extra_markers", False)))
