@@ -8,6 +8,7 @@ by a lab's spelling and the roles declared must give what the Table 1 labels giv
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -74,7 +75,7 @@ def test_optional_markers_may_be_absent():
 
 
 def _corpus(tmp_path: Path, markerset_doc: dict | None) -> Path:
-    doc = {"corpus": "t", "sentences": [{"id": "S1", "text": "satu"}],
+    doc: dict[str, Any] = {"corpus": "t", "sentences": [{"id": "S1", "text": "satu"}],
            "takes": [{"id": "T1", "c3d": "t.c3d", "wav": "t.wav", "sentences": ["S1"]}],
            "characters": ["human"]}
     if markerset_doc is not None:

@@ -63,10 +63,11 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str,
     from pipeline.mocap.sync_policy import sync_verdict
 
     p, clean_p, head_labels = AlignParams(), CleanParams(), tuple(markerset.HEAD)
+    roles = None   # Table 1's labels name the lips and jaw
     if corpus is not None:
         p, ms = corpus_params(corpus, "align")
         clean_p, _ = corpus_params(corpus, "clean")
-        head_labels = tuple(ms.get("head") or ())
+        head_labels, roles = tuple(ms.get("head") or ()), ms.get("roles")
     if params:
         p = AlignParams.from_mapping({**p.to_dict(), **params}, file="--params", key="align")
     c3d_path, wav_path = Path(c3d_path), Path(wav_path)
@@ -78,7 +79,7 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str,
     raw = capture_take(data, read_wav(wav_path), c3d_file=c3d_path, wav_file=wav_path)
     cleaned = clean_take(raw, dataclasses.replace(clean_p, head_labels=head if len(head) >= 3 else ()))
     script = TakeScript(sentences=tuple(sentences) if sentences else None)
-    alignment = align_take(cleaned, raw, p, script=script, source=str(wav_path)).alignment
+    alignment = align_take(cleaned, raw, p, script=script, source=str(wav_path), roles=roles).alignment
     verdict = sync_verdict(alignment, p)
     out = alignment.to_dict()
     out.update(c3d=str(c3d_path), wav=str(wav_path), rate=data.rate, frames=data.frames, **verdict.record_fields())
