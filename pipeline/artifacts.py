@@ -368,7 +368,11 @@ class RenderRecord(Artifact):
 @dataclass(frozen=True)
 class TakeStats(Artifact):
     """The displacement statistics of one sentence on one character (``stats``), made by
-    :func:`pipeline.statistics.take_statistics`; ``displacement.csv`` beside it holds the table."""
+    :func:`pipeline.statistics.take_statistics`; ``displacement.csv`` beside it holds the table.
+
+    ``std`` is the paper's figure, over the mouth feature points only (``mouth``: their names,
+    driving labels, count, and the ``reason`` when ``std`` is None); ``std_all_points`` is over
+    every feature point; ``mean`` and ``max`` are over every feature point."""
 
     FILE = "stats.json"
     sentence: str = ""
@@ -378,9 +382,11 @@ class TakeStats(Artifact):
     n_frames: int = 0
     n_feature_points: int = 0
     n_values: int = 0
-    std: float | None = None
+    std: float | None = None                       # the paper's: over the mouth feature points
+    std_all_points: float | None = None            # over every feature point
     mean: float | None = None
     max: float | None = None
+    mouth: dict[str, Any] = dataclasses.field(default_factory=dict)
     per_feature_point: dict[str, Any] = dataclasses.field(default_factory=dict)
     per_region: dict[str, Any] = dataclasses.field(default_factory=dict)
     feature_regions: dict[str, str] = dataclasses.field(default_factory=dict)

@@ -7,6 +7,10 @@ Inputs: ``retarget`` (:class:`~pipeline.artifacts.Retargeted`), ``rig``
 (its ``report.json``, optional). Outputs: ``displacement.csv`` (:mod:`pipeline.formats.table`) and
 ``stats.json`` (:class:`~pipeline.artifacts.TakeStats`, whose ``input_digest`` is this item's cache
 key). The figures are computed by :mod:`pipeline.statistics`.
+
+The headline ``std`` is the paper's, over the feature points driven by the corpus's declared
+mouth labels (``ctx.markerset["mouth"]``, declared under ``reads:``); ``std_all_points`` is over
+every feature point. ``displacement.csv`` holds every feature point's row.
 """
 
 from __future__ import annotations
@@ -67,6 +71,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         raise InputError(retarget_path, str(exc), take=take_id) from exc
     stats = take_statistics(
         table, names, retargeted, rig,
+        mouth=list(ctx.markerset["mouth"]),
         clip=_optional_clip(clip_dir, sentence),
         alignment=_optional_json(clip_dir / "alignment.json" if clip_dir else None),
         cleaning_report=_optional_json(clean_dir / "report.json" if clean_dir else None),
@@ -77,5 +82,6 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     )
     write_table(Path(ctx.out_dir) / "displacement.csv", table, names)
     stats.save(ctx.out_dir)
-    return {"std": stats.std, "max": stats.max, "n_frames": stats.n_frames,
-            "ratio_std": stats.ratio["std"]}
+    return {"std": stats.std, "std_all_points": stats.std_all_points,
+            "n_mouth_points": stats.mouth["n_feature_points"], "max": stats.max,
+            "n_frames": stats.n_frames, "ratio_std": stats.ratio["std"]}

@@ -40,6 +40,7 @@ NS = {"h": "http://www.w3.org/1999/xhtml", "s": "http://www.w3.org/2000/svg"}
 CHARACTERS = ("tortoise", "serpent")
 SENTENCES = tuple(f"S{i:04d}" for i in range(1, 7))
 NAMES = ["lip_up", "lip_lo", "corner_l", "corner_r", "chin"]
+MOUTH = NAMES[:4]                    # the declared mouth: chin drives a feature point outside it
 F = 30
 OUTLIER = ("S0004", "tortoise")      # std x 6: a std_outlier warning
 CHANGED = ("S0002", "tortoise")      # run 1 had another std with the same inputs: regression
@@ -95,7 +96,7 @@ def _stats_item(root: Path, sentence: str, character: str) -> Path:
         partition={"character": character, "sentence": sentence}, params=stats_stage.Params(),
         inputs={"retarget": ret, "rig": rig, "clip": clip, "clean": clean}, out_dir=out,
         sentence={"id": sentence, "text": f"kalimat {sentence}"}, take={"id": "T001"},
-        character={"name": character}, key=f"key-{character}-{sentence}",
+        character={"name": character}, key=f"key-{character}-{sentence}", markerset={"mouth": MOUTH},
     )
     stats_stage.run_item(ctx)
     return out
@@ -328,8 +329,10 @@ def test_take_tables_hold_the_stats_figures_and_flags(site):
     for character in CHARACTERS:
         tab = _takes_table(index, character)
         headers = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)]
-        std_col = headers.index("std")
-        assert tab.findall(".//h:thead//h:th", NS)[std_col].get("data-sort") == "number"
+        std_col, all_col = headers.index("mouth std"), headers.index("all-points std")
+        ths = tab.findall(".//h:thead//h:th", NS)
+        assert ths[std_col].get("data-sort") == "number"
+        assert "paper" in ths[std_col].get("title") and "every feature point" in ths[all_col].get("title")
         rows = tab.findall(".//h:tbody/h:tr", NS)
         assert [_text(r.findall("h:td", NS)[0]) for r in rows] == list(SENTENCES)
         for r in rows:
@@ -339,6 +342,7 @@ def test_take_tables_hold_the_stats_figures_and_flags(site):
                                      if p.parts[-2:] == (sentence, "stats")
                                      and p.parts[-3] == character) / "stats.json")
             assert float(cells[std_col].get("data-value")) == s["std"]  # exact repr
+            assert float(cells[all_col].get("data-value")) == s["std_all_points"] != s["std"]
             badge = _text(cells[headers.index("findings")])
             assert badge == flagged.get((sentence, character), "\u2013")
             assert (r.get("class") or "") == {"regression": "error", "std_outlier": "flagged",
@@ -359,7 +363,7 @@ def test_distribution_plot_per_character(site):
         assert n_flagged == (2 if character == "tortoise" else 1)
         median = float(svg.find(".//s:line[@class='median']", NS).get("data-value"))
         tab = _takes_table(index, character)
-        std_col = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)].index("std")
+        std_col = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)].index("mouth std")
         stds = [float(r.findall("h:td", NS)[std_col].get("data-value"))
                 for r in tab.findall(".//h:tbody/h:tr", NS)]
         assert median == pytest.approx(np.median(stds), rel=1e-12)

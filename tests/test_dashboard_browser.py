@@ -102,7 +102,7 @@ def _std_order(driver, character: str) -> tuple[list[str], list[float]]:
     sentences = [r.find_element(By.CSS_SELECTOR, "td a").text for r in rows]
     headers = [th.text.strip(" ▲▼") for th in driver.find_elements(
         By.CSS_SELECTOR, f"#char-{character} table.takes thead th")]
-    col = headers.index("std") + 1
+    col = headers.index("mouth std") + 1
     values = [float(r.find_element(By.CSS_SELECTOR, f"td:nth-child({col})")
                     .get_attribute("data-value")) for r in rows]
     return sentences, values
@@ -111,7 +111,7 @@ def _std_order(driver, character: str) -> tuple[list[str], list[float]]:
 def _click_std(driver, character: str) -> str:
     th = next(th for th in driver.find_elements(
         By.CSS_SELECTOR, f"#char-{character} table.takes thead th[data-sort]")
-        if th.text.strip(" ▲▼") == "std")
+        if th.text.strip(" ▲▼") == "mouth std")
     th.find_element(By.TAG_NAME, "button").click()
     return th.get_attribute("aria-sort")
 

@@ -48,7 +48,7 @@ def test_quiet_on_a_normal_corpus():
 
 def test_every_check_has_a_name_and_one_line_description():
     names = [c.name for c in qa.CHECKS]
-    assert len(set(names)) == len(names) == 6
+    assert len(set(names)) == len(names) == 7
     assert all(c.description and "\n" not in c.description for c in qa.CHECKS)
 
 
@@ -67,6 +67,27 @@ def test_std_outlier_fires():
     # Other characters are judged against their own median.
     other = [_normal(f"S{i:04d}", "serpent", std=0.3 + 0.01 * i) for i in range(6)]
     assert qa.StdOutlier().run(_corpus() + other, qa.CheckContext()) == []
+
+
+def test_std_outlier_judges_the_papers_mouth_std_not_the_all_points_one():
+    rows = _corpus()
+    for r in rows:
+        r["std_all_points"] = 0.2
+    rows[3]["std_all_points"] = 5.0            # the whole face moved, the mouth did not
+    assert qa.StdOutlier().run(rows, qa.CheckContext()) == []
+    rows[6]["std"] = 0.3                       # the mouth moved far more than the others'
+    found = qa.StdOutlier().run(rows, qa.CheckContext())
+    assert _names(found) == [("std_outlier", "S0006")] and found[0].message.startswith("mouth std 0.3 ")
+
+
+def test_no_mouth_std_is_a_finding_and_not_judged_as_an_outlier():
+    rows = _corpus()
+    reason = "the marker set declares no mouth markers (markerset.mouth is empty): no mouth std"
+    for r in rows:
+        r.update(std=None, std_all_points=5.0 if r["sentence"] == "S0002" else 0.2, mouth_reason=reason)
+    found = qa.run_checks(rows, qa.CheckContext())
+    assert {f.check for f in found} == {"no_mouth_std"} and len(found) == len(rows)
+    assert found[0].message == reason and found[0].severity == "warning"
 
 
 def test_std_outlier_needs_enough_takes():
@@ -200,7 +221,7 @@ def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     assert summary == {"n_takes": 6, "n_findings": 0,
                        "database": str(tmp_path / "out" / "qa" / "stats.sqlite")}
     flags = json.loads((ctx1.out_dir / "flags.json").read_text())
-    assert flags["findings"] == [] and len(flags["checks"]) == 6
+    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 7
 
     changed = list(stds)
     changed[2] = 0.029 * 1.2  # same inputs (digests), different figure: a code regression

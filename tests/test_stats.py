@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
@@ -16,7 +17,9 @@ from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
 from pipeline.formats.artifacts import save_json
 from pipeline.formats.table import format_table, read_table, write_table
+from pipeline.mocap import markerset
 from pipeline.mocap.status import Status
+from pipeline.qa import CheckContext, run_checks, take_row
 from stages import stats as stats_stage
 
 # Table 2 of the lab paper (000_*.txt): displacement of the 13 feature points of the tortoise
@@ -186,7 +189,8 @@ def test_ratio_is_scale_free():
     assert stats.ratio(None, 1.0, 1.0, 1.0) is None
 
 
-def _make_item(tmp_path: Path, *, with_clip: bool = True) -> ItemContext:
+def _make_item(tmp_path: Path, *, with_clip: bool = True,
+               mouth: tuple[str, ...] = markerset.MOUTH13) -> ItemContext:
     rng = np.random.default_rng(2)
     F, K = 12, 4
     names = ("lip_up", "lip_lo", "corner_l", "chin")
@@ -228,7 +232,7 @@ def _make_item(tmp_path: Path, *, with_clip: bool = True) -> ItemContext:
         partition={"character": "tortoise", "sentence": "S0001"}, params=stats_stage.Params(),
         inputs={"retarget": ret_dir, "rig": rig_dir, "clip": clip_dir, "clean": clean_dir},
         out_dir=out, sentence={"id": "S0001", "text": "saya"}, take={"id": "T001"},
-        character={"name": "tortoise"}, key="k" * 64,
+        character={"name": "tortoise"}, key="k" * 64, markerset={"mouth": list(mouth)},
     )
 
 
@@ -238,7 +242,9 @@ def test_run_item_writes_table_and_stats(tmp_path):
     csv_path = ctx.out_dir / "displacement.csv"
     d = stats_from_csv(csv_path)
     s = json.loads((ctx.out_dir / "stats.json").read_text())
-    assert d["std"] == s["std"] == summary["std"]
+    # Every feature point of this rig is driven by a mouth label: both stds are the table's.
+    assert d["std"] == s["std"] == s["std_all_points"] == summary["std"]
+    assert s["mouth"]["n_feature_points"] == 4 and s["mouth"]["reason"] is None
     assert list(d["per_feature_point"]) == ["lip_up", "lip_lo", "corner_l", "chin"]
     # The CSV round-trips the magnitudes exactly.
     disp = np.load(ctx.inputs["retarget"] / "retarget.npz")["displacements"]
@@ -370,3 +376,105 @@ def test_table_reader_errors_name_the_file(tmp_path):
     with pytest.raises(InputError, match="not UTF-8") as info:
         read_table(bad)
     assert info.value.file == str(bad)
+
+
+# ---------------------------------------------------------------- the paper's std: the mouth only
+
+def _paper_take(tmp_path: Path, *, mouth: Sequence[str] = markerset.MOUTH13,
+                feature_markers: Sequence[str] = markerset.FACE) -> ItemContext:
+    """A tortoise driven by all 33 face markers of Table 1 whose 13 mouth feature points move as
+    the paper's Table 2 and whose 20 others move much more (brows, lids, nose...)."""
+    k_all, table2 = len(feature_markers), np.array(PAPER_TABLE_2)
+    table = np.zeros((k_all, table2.shape[1]))
+    mouth_rows = [k for k, m in enumerate(feature_markers) if m in markerset.MOUTH13]
+    assert len(mouth_rows) in (0, 13)
+    others = [k for k in range(k_all) if k not in mouth_rows]
+    if mouth_rows:
+        table[mouth_rows] = table2
+    table[others, 1:] = 0.5 + 0.01 * np.arange(len(others))[:, None]
+    disp = np.zeros((table.shape[1], k_all, 3))
+    disp[:, :, 0] = table.T                                  # |d| is the table's value
+    names = tuple(m.lower() for m in feature_markers)
+    rest = np.random.default_rng(4).normal(size=(k_all, 3))
+    ret_dir, rig_dir, out = (tmp_path / n for n in ("ret", "rig", "out"))
+    for d in (ret_dir, rig_dir, out):
+        d.mkdir()
+    Retargeted(displacements=disp, mapped=rest + disp, head_pose=np.tile(np.eye(4), (7, 1, 1)),
+               actor_displacements=disp * 30.0, fps=100, feature_names=names).save(ret_dir)
+    Rig(rest_vertices=rest, faces=np.array([[0, 1, 2]], np.int32), feature_points=rest,
+        weights=np.eye(k_all, dtype=np.float32), static_weight=np.zeros(k_all, np.float32),
+        feature_vertex=np.arange(k_all), vertex_region=np.zeros(k_all, np.int8),
+        feature_names=names, feature_markers=tuple(feature_markers), regions=("face",)).save(rig_dir)
+    return ItemContext(
+        item="stats/tortoise/S0001", stage="stats", partition={"character": "tortoise", "sentence": "S0001"},
+        params=stats_stage.Params(), inputs={"retarget": ret_dir, "rig": rig_dir}, out_dir=out,
+        sentence={"id": "S0001"}, take={"id": "T001"}, character={"name": "tortoise"},
+        markerset={"mouth": list(mouth)},
+    )
+
+
+def test_headline_std_is_the_papers_over_the_13_mouth_points_of_33(tmp_path):
+    """The paper's 0.028261 comes from its 13 mouth rows; a character drives 33 feature points.
+    The headline std must be over the 13 (it would be ~0.19 over all 33), the all-points figure
+    beside it under its own name, in the stage's summary, stats.json and the database row."""
+    ctx = _paper_take(tmp_path)
+    summary = stats_stage.run_item(ctx)
+    s = TakeStats.load(ctx.out_dir)
+    assert s.n_feature_points == 33 and s.mouth["n_feature_points"] == 13
+    assert round(s.std, 6) == 0.028261 == round(summary["std"], 6)
+    assert s.std_all_points == pytest.approx(np.std(read_table(ctx.out_dir / "displacement.csv")[1], ddof=1))
+    assert s.std_all_points > 5 * s.std                       # not the same measure
+    assert s.mouth["labels"] == [m for m in markerset.FACE if m in markerset.MOUTH13]
+    assert s.mouth["feature_points"] == [m.lower() for m in s.mouth["labels"]]
+    # The actor's std follows the same rule (the actor moved 30 times the character).
+    assert s.actor["std"] == pytest.approx(30 * s.std) and s.actor["std_all_points"] == pytest.approx(
+        30 * s.std_all_points)
+    row = take_row(s)
+    assert round(row["std"], 6) == 0.028261 and row["std_all_points"] == s.std_all_points
+    assert row["n_mouth_points"] == 13 and row["mouth_reason"] is None
+
+
+def test_headline_std_follows_the_declared_mouth_labels_not_table_1_names(tmp_path):
+    """A lab's own labels (any spelling): the mouth is whatever markerset.mouth names."""
+    lab = [f"section{k // 3 + 1}-{k % 3 + 1}" for k in range(33)]
+    table1_of = dict(zip(lab, markerset.FACE, strict=True))
+    mouth = [x for x in lab if table1_of[x] in markerset.MOUTH13]
+    ctx = _paper_take(tmp_path, mouth=mouth, feature_markers=markerset.FACE)
+    # Relabel the rig's driving markers with the lab's spelling.
+    rig = Rig.load(ctx.inputs["rig"])
+    dataclasses.replace(rig, feature_markers=tuple(lab)).save(ctx.inputs["rig"])
+    stats_stage.run_item(ctx)
+    s = TakeStats.load(ctx.out_dir)
+    assert round(s.std, 6) == 0.028261 and s.mouth["labels"] == mouth
+
+
+@pytest.mark.parametrize(("mouth", "markers", "needle"), [
+    ((), markerset.FACE, "declares no mouth markers"),
+    (markerset.MOUTH13, tuple(m for m in markerset.FACE if m not in markerset.MOUTH13),
+     "none of the character's 20 feature points is driven by a mouth marker"),
+])
+def test_no_mouth_gives_no_std_and_says_why_never_the_all_points_figure(tmp_path, mouth, markers, needle):
+    ctx = _paper_take(tmp_path, mouth=mouth, feature_markers=markers)
+    summary = stats_stage.run_item(ctx)
+    s = TakeStats.load(ctx.out_dir)
+    assert s.std is None and summary["std"] is None and s.actor["std"] is None and s.ratio["std"] is None
+    assert s.std_all_points is not None and s.std_all_points > 0
+    assert needle in s.mouth["reason"] and s.mouth["n_feature_points"] == 0
+    row = take_row(s)
+    findings = [f for f in run_checks([row], CheckContext()) if f.check == "no_mouth_std"]
+    assert len(findings) == 1 and needle in findings[0].message
+
+
+def test_mouth_selection_and_std():
+    sel = stats.mouth_selection(["CHIN", "BROW_L_IN", "LIP_UP_MID"], ["c", "b", "l"], ["LIP_UP_MID", "CHIN"])
+    assert sel.rows == (0, 2) and sel.feature_points == ("c", "l") and sel.reason is None
+    table = np.array([[0.0, 1.0], [0.0, 50.0], [0.0, 3.0]])
+    assert stats.mouth_std(table, sel) == (pytest.approx(np.std([0, 1, 0, 3], ddof=1)), None)
+    # No fallback: an empty declaration or a rig without driving markers has no mouth rows.
+    assert stats.mouth_selection(["CHIN"], ["c"], []).rows == ()
+    assert "rebuild the rig" in stats.mouth_selection([], ["c"], ["CHIN"]).reason
+    assert stats.mouth_std(table, stats.mouth_selection([], ["c"], ["CHIN"]))[0] is None
+    one = stats.mouth_selection(["CHIN"], ["c"], ["CHIN"])
+    assert stats.mouth_std(np.array([[0.2]]), one) == (None, "1 mouth value (one feature point, one frame): no std")
+    with pytest.raises(ValueError, match="one `feature_markers` label per feature point"):
+        stats.mouth_selection(["CHIN"], ["a", "b"], ["CHIN"])

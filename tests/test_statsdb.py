@@ -52,7 +52,7 @@ def test_schema_version_and_wal(tmp_path):
     db = tmp_path / "stats.sqlite"
     statsdb.connect(db).close()
     conn = sqlite3.connect(db)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == statsdb.SCHEMA_VERSION == 3
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == statsdb.SCHEMA_VERSION == 4
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     conn.close()
 
@@ -71,10 +71,12 @@ def test_migration_from_version_1_keeps_rows(tmp_path):
                        [{"check": "sync_confidence", "severity": "warning", "message": "low",
                          "sentence": "S1", "character": "tortoise", "value": 0.2, "limit": 0.5}])
     conn = sqlite3.connect(db)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 3
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 4
     conn.close()
     old = statsdb.read_take_stats(db, "old")
-    assert old[0]["std"] == 0.5 and old[0]["missing_share"] is None
+    # Schema 1's std was over every feature point: version 4 keeps it under that name.
+    assert old[0]["std"] is None and old[0]["std_all_points"] == 0.5
+    assert old[0]["missing_share"] is None
     assert statsdb.read_take_stats(db, "new")[0]["missing_share"] == 0.1
     assert statsdb.read_flags(db, "new")[0]["limit_value"] == 0.5
 
@@ -199,3 +201,30 @@ def test_unchanged_takes_add_no_details(tmp_path):
     latest = statsdb.read_take_stats(db, "r3")
     assert [r["details"] for r in latest] == [{"per_region": {"lips": {"std": 0.07}}},
                                               {"per_region": {"lips": {"std": 0.05}}}]
+
+
+def test_migration_from_version_3_moves_the_all_points_std_beside_the_papers(tmp_path):
+    """Up to version 3 ``std`` (and actor_std, ratio_std) were over every feature point; version 4's
+    ``std`` is the paper's, over the mouth. The old values move to the *_all_points columns, the
+    mouth std of those rows is unknown (NULL, with the reason), so one column holds one measure."""
+    db = tmp_path / "stats.sqlite"
+    conn = statsdb.connect(db, target_version=3)
+    conn.execute("INSERT INTO runs (run_id, started_at) VALUES ('old', '2026-01-01')")
+    conn.execute("INSERT INTO take_stats (run_id, sentence, character, std, actor_std, ratio_std, max) "
+                 "VALUES ('old', 'S1', 'ape', 0.19, 5.7, 1.1, 0.6)")
+    conn.close()
+    statsdb.append_run(db, _run("new", "2026-01-02"), [_row("S1", std=0.028, std_all_points=0.19,
+                                                            n_mouth_points=13)])
+    new, old = statsdb.read_take_stats(db)          # by run_id
+    assert (old["std"], old["std_all_points"]) == (None, 0.19)
+    assert (old["actor_std"], old["actor_std_all_points"]) == (None, 5.7)
+    assert (old["ratio_std"], old["ratio_std_all_points"]) == (None, 1.1) and old["max"] == 0.6
+    assert "before schema version 4" in old["mouth_reason"]
+    assert (new["std"], new["std_all_points"], new["n_mouth_points"]) == (0.028, 0.19, 13)
+    assert new["mouth_reason"] is None
+    # The trend reads the paper's std only: the old run has none rather than another measure.
+    assert [r["std"] for r in statsdb.read_figure(db, "std")] == [0.028, None]
+    assert [r["std_all_points"] for r in statsdb.read_figure(db, "std_all_points")] == [0.19, 0.19]
+    # Code of schema 3 refuses the migrated file with a message saying why.
+    with pytest.raises(ValueError, match="schema version 4 is newer than this code's 3"):
+        statsdb.connect(db, target_version=3)

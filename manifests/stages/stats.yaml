@@ -1,5 +1,5 @@
 name: stats
-version: 3                      # 2: input_digest is the item's cache key; 3: alignment.threshold (the sync threshold)
+version: 4                      # 2: input_digest is the item's cache key; 3: alignment.threshold (the sync threshold); 4: std over the declared mouth (the paper's), std_all_points beside it
 implementation: stages.stats
 partition: sentence_character
 description: displacement table (paper Table 2) and its statistics per sentence and character, with the actor's for comparison
@@ -12,4 +12,4 @@ outputs: [displacement.csv, stats.json]
 publish:
   displacement.csv: "{character}/stats/{sentence}.displacement.csv"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
-reads: []
+reads: [markerset.mouth]

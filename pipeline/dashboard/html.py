@@ -22,6 +22,10 @@ import numpy as np
 __all__ = [
     "MISSING",
     "PALETTE",
+    "STD_ALL_LABEL",
+    "STD_ALL_TITLE",
+    "STD_LABEL",
+    "STD_TITLE",
     "attr",
     "box_strip_plot",
     "finite_or_none",
@@ -40,6 +44,16 @@ PALETTE = (
 )
 MISSING = "\N{EN DASH}"  # shown for an absent figure
 _ALIGN = frozenset({"left", "right"})
+
+# The two standard deviations of a take, named alike on every page (the database's ``std`` and
+# ``std_all_points``, :mod:`pipeline.formats.statsdb`): the headline is the paper's.
+STD_LABEL = "mouth std"
+STD_TITLE = ("the lab paper's standard deviation (Table 2): sample std of |d| over the mouth "
+             "feature points only (those driven by the corpus's markerset.mouth labels, 13 for "
+             "Table 1), rest frame included; the QA outlier check judges this one")
+STD_ALL_LABEL = "all-points std"
+STD_ALL_TITLE = ("sample std of |d| over every feature point of the character (25 to 33 for "
+                 "Table 1), not the paper's figure: shown beside it for comparison")
 
 
 def attr(value: Any) -> str:
@@ -381,6 +395,7 @@ def table(
     sort_values: Sequence[Sequence[Any]] | None = None,
     align: Sequence[str] | None = None,
     row_classes: Sequence[str] | None = None,
+    titles: Sequence[str | None] | None = None,
 ) -> str:
     """An HTML table; cells are HTML strings already (escape text with :func:`attr`).
 
@@ -393,9 +408,10 @@ def table(
     sort_values : optional R rows of C values written as ``data-value`` for sorting (numbers
         as ``repr`` floats; None sorts last)
     align : optional C of ``"left"`` / ``"right"``
+    titles : optional C of header tooltips (text, escaped here) or None
     """
     c = len(headers)
-    for name, seq in (("sort_keys", sort_keys), ("align", align)):
+    for name, seq in (("sort_keys", sort_keys), ("align", align), ("titles", titles)):
         if seq is not None and len(seq) != c:
             raise ValueError(f"Expected {c} `{name}` (one per header), got {len(seq)}")
     if any(len(r) != c for r in rows):
@@ -410,6 +426,8 @@ def table(
     for j, h in enumerate(headers):
         kind = sort_keys[j] if sort_keys is not None else None
         a = f' class="{align[j]}"' if align is not None else ""
+        if titles is not None and titles[j]:
+            a += f' title="{attr(titles[j])}"'
         if kind:
             out.append(f'<th{a} data-sort="{attr(kind)}" aria-sort="none">'
                        f'<button type="button">{attr(h)}</button></th>')

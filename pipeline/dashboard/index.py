@@ -8,7 +8,8 @@ standard deviation across runs, which ``assets/dashboard.js`` draws on the take 
 
 The index reads one :class:`TakeSummary` per take (a few figures of its
 :class:`~pipeline.artifacts.TakeStats`, so 9174 takes stay small in memory), the qa stage's
-findings and checks, the statistics database's runs and ``std`` column, and one
+findings and checks, the statistics database's runs and ``std`` column (the paper's, over the
+mouth feature points; ``std_all_points``, over every feature point, is shown beside it), and one
 :class:`WaitingTake` per capture take the align stage holds for a manual audio offset
 (``on_uncertain_sync: manual``), listed with its estimate and candidate offsets. A take whose
 offset is uncertain shows it in its row (the sync confidence marked, the ``sync_uncertain``
@@ -28,6 +29,10 @@ import numpy as np
 from pipeline.artifacts import TakeStats
 from pipeline.dashboard.html import (
     MISSING,
+    STD_ALL_LABEL,
+    STD_ALL_TITLE,
+    STD_LABEL,
+    STD_TITLE,
     attr,
     box_strip_plot,
     finite_or_none,
@@ -69,7 +74,10 @@ class DashboardParams(StageParams):
 
 @dataclass(frozen=True)
 class TakeSummary:
-    """One sentence on one character as the index shows it: a few figures of its statistics."""
+    """One sentence on one character as the index shows it: a few figures of its statistics.
+
+    ``std`` is the paper's (over the ``n_mouth_points`` mouth feature points; None with
+    ``mouth_reason``), ``std_all_points`` over every feature point."""
 
     sentence: str
     character: str
@@ -77,6 +85,9 @@ class TakeSummary:
     units: str | None = None
     n_frames: int | None = None
     std: float | None = None
+    std_all_points: float | None = None
+    n_mouth_points: int | None = None
+    mouth_reason: str | None = None
     mean: float | None = None
     max: float | None = None
     ratio_std: float | None = None
@@ -89,9 +100,11 @@ class TakeSummary:
     @classmethod
     def from_stats(cls, s: TakeStats) -> TakeSummary:
         """The summary of a take's statistics."""
-        al = s.alignment or {}
+        al, mouth = s.alignment or {}, s.mouth or {}
         return cls(sentence=s.sentence, character=s.character, take=s.take, units=s.units,
-                   n_frames=s.n_frames, std=s.std, mean=s.mean, max=s.max,
+                   n_frames=s.n_frames, std=s.std, std_all_points=s.std_all_points,
+                   n_mouth_points=mouth.get("n_feature_points"), mouth_reason=mouth.get("reason"),
+                   mean=s.mean, max=s.max,
                    ratio_std=(s.ratio or {}).get("std"),
                    sync_confidence=al.get("confidence"), offset_ms=al.get("offset_ms"),
                    filled_share=(s.cleaning or {}).get("filled_share"),
@@ -312,8 +325,8 @@ def _trend_plot(character: str, takes: Sequence[TakeSummary], flagged_idx: Seque
     all_series = [("median of the takes", xs, quantile(0.5)), *extra, *series]
     return ["<h3>Trend across runs</h3>", line_plot(
         all_series,
-        title=f"{character}: standard deviation per run ({note})",
-        x_label="run", y_label=f"std of |d|{unit_text}",
+        title=f"{character}: {STD_LABEL} (the paper's) per run ({note})",
+        x_label="run", y_label=f"{STD_LABEL} of |d|{unit_text}",
         markers=len(all_series) * len(run_ids) <= _MAX_TREND_MARKERS, height=240,
         series_classes=["median", *(["quartile"] * len(extra)), *(["take"] * len(series))],
         xtick_labels=_trend_labels(runs),
@@ -321,12 +334,17 @@ def _trend_plot(character: str, takes: Sequence[TakeSummary], flagged_idx: Seque
     )]
 
 
-_TAKE_HEADERS = ["Sentence", "Take", "Frames", "std", "mean", "max", "ratio std",
-                 "sync conf.", "offset ms", "filled", "findings", "std per run"]
+_TAKE_HEADERS = ["Sentence", "Take", "Frames", STD_LABEL, STD_ALL_LABEL, "mean", "max", "ratio std",
+                 "sync conf.", "offset ms", "filled", "findings", f"{STD_LABEL} per run"]
 _TAKE_SORT_KEYS = ["text", "text", "number", "number", "number", "number", "number", "number",
-                   "number", "number", "number", None]
+                   "number", "number", "number", "number", None]
 _TAKE_ALIGN = ["left", "left", "right", "right", "right", "right", "right", "right", "right",
-               "right", "left", "left"]
+               "right", "right", "left", "left"]
+_TAKE_TITLES = [None, None, None, STD_TITLE, STD_ALL_TITLE, "mean |d| over every feature point",
+                "max |d| over every feature point",
+                f"the character's {STD_LABEL} over the actor's, each in units of its rest size",
+                None, None, None, None, f"{STD_LABEL} in the database's latest runs"]
+_FILLED_COL, _SYNC_COL = 8, 6   # in the figures of a row (from Frames)
 
 
 def _takes_table(takes: Sequence[TakeSummary],
@@ -342,14 +360,15 @@ def _takes_table(takes: Sequence[TakeSummary],
             if v is not None][-_SPARKLINE_RUNS:]
         spark = sparkline([v for _, v in past], titles=[f"{rid}: {fmt(v)}" for rid, v in past]) \
             if past else ""
-        figures = [t.n_frames, t.std, t.mean, t.max, t.ratio_std, t.sync_confidence, t.offset_ms,
-                   t.filled_share]
+        figures = [t.n_frames, t.std, t.std_all_points, t.mean, t.max, t.ratio_std,
+                   t.sync_confidence, t.offset_ms, t.filled_share]
         name = take_page_name(t.character, t.sentence)
         link = f'<a href="takes/{attr(name)}">{attr(t.sentence)}</a>' if name in pages \
             else attr(t.sentence)
-        cells = [attr(fmt(v, percent=(i == 7))) for i, v in enumerate(figures)]
+        cells = [attr(fmt(v, percent=(i == _FILLED_COL))) for i, v in enumerate(figures)]
+        cells[1] = _mouth_std_cell(t)
         if t.sync_uncertain:
-            cells[5] = _uncertain_cell(t)
+            cells[_SYNC_COL] = _uncertain_cell(t)
         rows.append([
             link, attr(t.take or MISSING), *cells,
             _badges(found) or f'<span class="muted">{MISSING}</span>', spark,
@@ -359,7 +378,16 @@ def _takes_table(takes: Sequence[TakeSummary],
         classes.append("error" if "error" in sev else "flagged" if found else "")
     return ["<h3>Takes</h3>", '<div class="scroll">' + table(
         _TAKE_HEADERS, rows, css_class="takes", sort_keys=_TAKE_SORT_KEYS, sort_values=values,
-        align=_TAKE_ALIGN, row_classes=classes) + "</div>"]
+        align=_TAKE_ALIGN, row_classes=classes, titles=_TAKE_TITLES) + "</div>"]
+
+
+def _mouth_std_cell(t: TakeSummary) -> str:
+    """The paper's std of a take, its mouth feature points in the title; the reason when absent."""
+    if t.std is None:
+        reason = t.mouth_reason or "no mouth std"
+        return f'<span class="no-mouth-std" title="{attr(reason)}">{MISSING} no mouth</span>'
+    n = f" over {t.n_mouth_points} mouth feature points" if t.n_mouth_points else ""
+    return f'<span title="{attr(STD_LABEL + n)}">{attr(fmt(t.std))}</span>'
 
 
 def _uncertain_cell(t: TakeSummary) -> str:
@@ -385,13 +413,21 @@ def _character_section(character: str, takes: Sequence[TakeSummary],
     finite = [s for s in stds if s is not None]
     median = float(np.median(finite)) if finite else None
     flagged_idx = [i for i, t in enumerate(takes) if by_take.get((t.sentence, t.character))]
-    parts = [head, f'<p>{len(takes)} takes; median standard deviation {attr(fmt(median))}'
-                   f"{attr(unit_text)}; {len(flagged_idx)} with findings.</p>"]
-    parts.append("<h3>Distribution of the standard deviation</h3>")
+    all_points = [v for v in (finite_or_none(t.std_all_points) for t in takes) if v is not None]
+    median_all = float(np.median(all_points)) if all_points else None
+    n_mouth = sorted({t.n_mouth_points for t in takes if t.n_mouth_points})
+    over = f" over {'/'.join(str(n) for n in n_mouth)} mouth feature points" if n_mouth else ""
+    without = len(takes) - len(finite)
+    parts = [head, f'<p>{len(takes)} takes; median {attr(STD_LABEL)} (the paper\'s{attr(over)}) '
+                   f'<span class="median-std">{attr(fmt(median))}</span>{attr(unit_text)}; median '
+                   f"{attr(STD_ALL_LABEL)} {attr(fmt(median_all))}{attr(unit_text)}; "
+                   f"{len(flagged_idx)} with findings"
+                   + (f"; {without} without a {attr(STD_LABEL)}" if without else "") + ".</p>"]
+    parts.append(f"<h3>Distribution of the {attr(STD_LABEL)}</h3>")
     parts.append(box_strip_plot(
         [s if s is not None else math.nan for s in stds],
-        title=f"{character}: standard deviation of |d| per take",
-        x_label=f"standard deviation of |d|{unit_text}",
+        title=f"{character}: {STD_LABEL} (the paper's) of |d| per take",
+        x_label=f"{STD_LABEL} of |d|{unit_text}",
         labels=[t.sentence for t in takes], flagged=flagged_idx,
     ))
     parts.extend(_trend_plot(character, takes, flagged_idx, history, runs, unit_text))

@@ -23,7 +23,18 @@ from typing import Any
 import numpy as np
 
 from pipeline.artifacts import TakeStats
-from pipeline.dashboard.html import MISSING, PALETTE, attr, finite_or_none, fmt, line_plot, page, table
+from pipeline.dashboard.html import (
+    MISSING,
+    PALETTE,
+    STD_ALL_LABEL,
+    STD_LABEL,
+    attr,
+    finite_or_none,
+    fmt,
+    line_plot,
+    page,
+    table,
+)
 from pipeline.dashboard.layout import data_file_name
 
 __all__ = ["TakeView", "find_media", "take_page_html"]
@@ -158,16 +169,23 @@ def _units(s: TakeStats) -> str:
 
 def _figures(t: TakeView) -> list[str]:
     s, u = t.stats, _units(t.stats)
-    actor, ratio_ = s.actor or {}, s.ratio or {}
+    actor, ratio_, mouth = s.actor or {}, s.ratio or {}, s.mouth or {}
+    n_mouth, reason = mouth.get("n_feature_points"), mouth.get("reason")
+    mouth_std = fmt(s.std, digits=6) if s.std is not None else f"{MISSING} ({reason or 'no mouth std'})"
     return ["<h2>Figures</h2>", _dl([
-        (f"std of |d|{u}", fmt(s.std, digits=6)),
-        (f"mean{u}", fmt(s.mean, digits=6)),
-        (f"max{u}", fmt(s.max, digits=6)),
+        (f"{STD_LABEL} of |d|, the paper's (over {fmt(n_mouth)} mouth feature points){u}", mouth_std),
+        (f"{STD_ALL_LABEL} of |d| (over all {fmt(s.n_feature_points)} feature points){u}",
+         fmt(s.std_all_points, digits=6)),
+        (f"mean (all points){u}", fmt(s.mean, digits=6)),
+        (f"max (all points){u}", fmt(s.max, digits=6)),
         ("values", fmt(s.n_values)),
+        ("mouth feature points", ", ".join(mouth.get("feature_points") or []) or MISSING),
         (f"rest size{u}", fmt(s.rest_size)),
-        ("actor std (mm)", fmt(actor.get("std"))),
+        (f"actor {STD_LABEL} (mm)", fmt(actor.get("std"))),
+        (f"actor {STD_ALL_LABEL} (mm)", fmt(actor.get("std_all_points"))),
         ("actor rest size (mm)", fmt(actor.get("rest_size_mm"))),
-        ("ratio std", fmt(ratio_.get("std"))),
+        (f"ratio {STD_LABEL}", fmt(ratio_.get("std"))),
+        (f"ratio {STD_ALL_LABEL}", fmt(ratio_.get("std_all_points"))),
         ("ratio max", fmt(ratio_.get("max"))),
     ], "figures")]
 
@@ -290,7 +308,7 @@ def take_page_html(t: TakeView, *, text: str | None = None) -> str:
         *_feature_point_table(t),
         *_region_table(s),
         *_displacement_table(t, tab),
-        '<section id="trend"><h2>Standard deviation across runs</h2>' + _LIVE_NOTE + "</section>",
+        '<section id="trend"><h2>Mouth std (the paper\'s) across runs</h2>' + _LIVE_NOTE + "</section>",
         # Not deferred: it defines QA_DATA before dashboard.js runs (deferred, at DOMContentLoaded).
         f'<script src="../data/{attr(data_file_name(t.character))}"></script>',
     ]

@@ -16,6 +16,16 @@ Tables (schema version in ``PRAGMA user_version``, see :data:`SCHEMA_VERSION`):
   table was up to version 2;
 - ``qa_flags`` (since version 2): one row per QA finding.
 
+The two standard deviations (since version 4): ``std`` is the lab paper's (Table 2), the sample
+std of the displacement magnitudes of the *mouth* feature points only (those driven by the
+corpus's ``markerset.mouth`` labels, 13 for Table 1; ``n_mouth_points`` of them), NULL with
+``mouth_reason`` when the take has none; ``std_all_points`` is over every feature point
+(``n_feature_points``). ``actor_std`` / ``actor_std_all_points`` and ``ratio_std`` /
+``ratio_std_all_points`` follow the same rule; ``mean`` and ``max`` are over every feature point.
+Up to version 3, ``std`` (and ``actor_std``, ``ratio_std``) were over every feature point: the
+3 -> 4 migration moves those values to the ``*_all_points`` columns and leaves ``std`` NULL with
+``mouth_reason`` saying so, so one column never holds two measures.
+
 Writes: :func:`append_run` writes one run in a single ``BEGIN IMMEDIATE`` ... ``COMMIT``
 transaction; any exception rolls it back, so a killed or failed run leaves no rows. The file is
 in WAL journal mode so dashboards can read while a run writes (WAL needs a local file system,
@@ -54,15 +64,20 @@ TAKE_COLUMNS: dict[str, str] = {
     "n_frames": "INTEGER",
     "n_feature_points": "INTEGER",
     "fps": "REAL",
-    "std": "REAL",
+    "std": "REAL",                  # the paper's: over the mouth feature points (since version 4)
+    "std_all_points": "REAL",       # over every feature point (the meaning of std up to version 3)
+    "n_mouth_points": "INTEGER",
+    "mouth_reason": "TEXT",         # why std is NULL (no mouth declared, none driven, ...)
     "mean": "REAL",
     "max": "REAL",
     "rest_size": "REAL",
     "actor_std": "REAL",
+    "actor_std_all_points": "REAL",
     "actor_mean": "REAL",
     "actor_max": "REAL",
     "actor_rest_size_mm": "REAL",
     "ratio_std": "REAL",
+    "ratio_std_all_points": "REAL",
     "ratio_max": "REAL",
     "gap_share_before": "REAL",
     "gap_share_after": "REAL",
@@ -73,7 +88,21 @@ TAKE_COLUMNS: dict[str, str] = {
     "rbf_condition_number": "REAL",
     "rbf_ill_conditioned": "INTEGER",
 }
-_V1_COLUMNS = [c for c in TAKE_COLUMNS if c != "missing_share"]
+_V4_COLUMNS = ("std_all_points", "n_mouth_points", "mouth_reason", "actor_std_all_points",
+               "ratio_std_all_points")
+_V3_COLUMNS = [c for c in TAKE_COLUMNS if c not in _V4_COLUMNS]
+_V1_COLUMNS = [c for c in _V3_COLUMNS if c != "missing_share"]
+_OLD_STD_REASON = ("written before schema version 4, when std was over every feature point "
+                   "(now std_all_points): the mouth std is unknown")
+
+
+def _view_sql(columns: Sequence[str]) -> str:
+    """``take_stats_full``: take_stats with its details JSON joined back."""
+    return ("CREATE VIEW take_stats_full AS SELECT t.run_id, t.sentence, t.character,\n"
+            + "".join(f"    t.{c},\n" for c in columns)
+            + "    COALESCE(d.details, t.details) AS details\n"
+              "    FROM take_stats t LEFT JOIN take_details d ON d.digest = t.details_digest;")
+
 
 def _move_details(conn: sqlite3.Connection) -> None:
     """2 -> 3: move each row's details JSON into take_details, once per distinct content."""
@@ -134,13 +163,13 @@ _MIGRATIONS: list[list[str | Callable[[sqlite3.Connection], None]]] = [
     ["""
     CREATE TABLE take_details (digest TEXT PRIMARY KEY, details TEXT NOT NULL);
     ALTER TABLE take_stats ADD COLUMN details_digest TEXT;
-    CREATE VIEW take_stats_full AS SELECT t.run_id, t.sentence, t.character,
-    """
-    + "".join(f"    t.{c},\n" for c in TAKE_COLUMNS)
-    + """
-        COALESCE(d.details, t.details) AS details
-        FROM take_stats t LEFT JOIN take_details d ON d.digest = t.details_digest;
-    """, _move_details],
+    """ + _view_sql(_V3_COLUMNS), _move_details],
+    # 3 -> 4: std is the paper's (over the mouth); the old all-points figures move beside it.
+    ["".join(f"ALTER TABLE take_stats ADD COLUMN {c} {TAKE_COLUMNS[c]};\n" for c in _V4_COLUMNS)
+     + "UPDATE take_stats SET std_all_points = std, actor_std_all_points = actor_std, "
+       "ratio_std_all_points = ratio_std, std = NULL, actor_std = NULL, ratio_std = NULL, "
+       f"mouth_reason = '{_OLD_STD_REASON}';\n"
+       "DROP VIEW take_stats_full;\n" + _view_sql(list(TAKE_COLUMNS))],
 ]
 SCHEMA_VERSION = len(_MIGRATIONS)
 _RUN_COLUMNS = ("run_id", "started_at", "command", "manifest_digest", "code_version", "n_takes")

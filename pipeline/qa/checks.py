@@ -32,6 +32,7 @@ __all__ = [
     "FilledShare",
     "Finding",
     "IllConditionedRbf",
+    "NoMouthStd",
     "QaParams",
     "RegressionAgainstPrevious",
     "StdOutlier",
@@ -48,8 +49,8 @@ SEVERITIES = frozenset({"info", "warning", "error"})
 class QaParams(StageParams):
     """The qa stage's parameters: the checks' limits and where the database lives."""
 
-    std_z_max: float = param(3.5, above=0.0, help="|robust z| of a take's std among its character's takes "
-                             "above this: an outlier (Iglewicz & Hoaglin)")
+    std_z_max: float = param(3.5, above=0.0, help="|robust z| of a take's mouth std (the paper's) among its "
+                             "character's takes above this: an outlier (Iglewicz & Hoaglin)")
     std_min_takes: int = param(5, min=1, help="fewer takes of a character: no outlier judgement")
     max_filled_share: float = param(0.2, min=0.0, max=1.0, help="share of the sentence's marker samples "
                                     "filled by cleaning above this: a finding")
@@ -60,13 +61,13 @@ class QaParams(StageParams):
                                                     "names the character (null: no relative limit)")
     displacement_limits: dict[str, float] = param({}, help="character -> absolute displacement limit in "
                                                   "character units")
-    max_change_share: float = param(0.01, min=0.0, help="regression: relative change of std, mean, max, "
-                                    "actor_std or ratio_std between two runs of the same inputs")
+    max_change_share: float = param(0.01, min=0.0, help="regression: relative change of std, std_all_points, "
+                                    "mean, max, actor_std or ratio_std between two runs of the same inputs")
     db_path: str = param("qa/stats.sqlite", help="the statistics database, relative to the output dir")
 
 
 _QA_FIELDS = frozenset(f.name for f in dataclasses.fields(QaParams))
-_REGRESSION_FIELDS = ("std", "mean", "max", "actor_std", "ratio_std")
+_REGRESSION_FIELDS = ("std", "std_all_points", "mean", "max", "actor_std", "ratio_std")
 
 
 @dataclass(frozen=True)
@@ -134,8 +135,11 @@ def robust_z(values: Sequence[float]) -> np.ndarray:
 
 
 class StdOutlier:
+    """A take whose mouth std (the paper's ``std``, not ``std_all_points``) is far from its
+    character's median. Takes without a mouth std are not judged (:class:`NoMouthStd` says so)."""
+
     name = "std_outlier"
-    description = "take's displacement std far from its character's median (robust z via MAD)"
+    description = "take's mouth displacement std (the paper's) far from its character's median (robust z via MAD)"
 
     def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
         z_max, min_takes = ctx.params.std_z_max, ctx.params.std_min_takes
@@ -150,7 +154,7 @@ class StdOutlier:
                 if abs(zi) > z_max:
                     out.append(Finding(
                         self.name, "warning", r["sentence"], character,
-                        f"std {r['std']:.6g} vs the character's median {median:.6g} "
+                        f"mouth std {r['std']:.6g} vs the character's median {median:.6g} "
                         f"(robust z {zi:+.1f})", float(zi), z_max,
                     ))
         return out
@@ -231,6 +235,20 @@ class SyncUncertain:
                 float(limit) if _finite(limit) else None,
             ))
         return out
+
+
+class NoMouthStd:
+    """A take without the paper's std: the marker set declares no mouth, or the character drives
+    none of its labels. Said once per take, with the stats stage's reason, rather than judging
+    the all-points figure in its place."""
+
+    name = "no_mouth_std"
+    description = "no mouth std (the paper's): no mouth declared, or the character drives no mouth marker"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        return [Finding(self.name, "warning", r["sentence"], r["character"],
+                        str(r.get("mouth_reason") or "no mouth std"))
+                for r in rows if not _finite(r.get("std")) and "mouth_reason" in r]
 
 
 class FilledShare(ThresholdCheck):
@@ -325,7 +343,7 @@ class RegressionAgainstPrevious:
 
 
 CHECKS: tuple[Check, ...] = (
-    StdOutlier(), SyncUncertain(), FilledShare(), IllConditionedRbf(), DisplacementLimit(),
+    StdOutlier(), NoMouthStd(), SyncUncertain(), FilledShare(), IllConditionedRbf(), DisplacementLimit(),
     RegressionAgainstPrevious(),
 )
 

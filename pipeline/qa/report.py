@@ -24,9 +24,11 @@ def take_row(stats: TakeStats) -> dict[str, Any]:
     """The flat database row of one take's statistics (missing figures become None).
 
     ``input_digest`` is the stats item's cache key (see
-    :class:`~pipeline.qa.checks.RegressionAgainstPrevious`).
+    :class:`~pipeline.qa.checks.RegressionAgainstPrevious`). ``std`` is the paper's (over the
+    mouth feature points, ``n_mouth_points``; None with ``mouth_reason``), ``std_all_points``
+    over every feature point (see :mod:`pipeline.formats.statsdb`).
     """
-    actor = stats.actor or {}
+    actor, mouth = stats.actor or {}, stats.mouth or {}
     ratio, cleaning, alignment, rbf = stats.ratio or {}, stats.cleaning or {}, stats.alignment or {}, stats.rbf or {}
     ill = rbf.get("ill_conditioned")
     return {
@@ -38,14 +40,19 @@ def take_row(stats: TakeStats) -> dict[str, Any]:
         "n_feature_points": stats.n_feature_points,
         "fps": stats.fps,
         "std": stats.std,
+        "std_all_points": stats.std_all_points,
+        "n_mouth_points": mouth.get("n_feature_points"),
+        "mouth_reason": mouth.get("reason"),
         "mean": stats.mean,
         "max": stats.max,
         "rest_size": stats.rest_size,
         "actor_std": actor.get("std"),
+        "actor_std_all_points": actor.get("std_all_points"),
         "actor_mean": actor.get("mean"),
         "actor_max": actor.get("max"),
         "actor_rest_size_mm": actor.get("rest_size_mm"),
         "ratio_std": ratio.get("std"),
+        "ratio_std_all_points": ratio.get("std_all_points"),
         "ratio_max": ratio.get("max"),
         "gap_share_before": cleaning.get("gap_share_before"),
         "gap_share_after": cleaning.get("gap_share_after"),
@@ -56,6 +63,7 @@ def take_row(stats: TakeStats) -> dict[str, Any]:
         "rbf_condition_number": rbf.get("condition_number"),
         "rbf_ill_conditioned": None if ill is None else int(bool(ill)),
         "details": {
+            "mouth_feature_points": mouth.get("feature_points") or [],
             "per_feature_point": stats.per_feature_point or {},
             "per_region": stats.per_region or {},
             "actor_per_feature_point": actor.get("per_feature_point") or {},
@@ -76,10 +84,13 @@ def _character_summary(rows: Sequence[Mapping[str, Any]], findings: Sequence[Fin
                        character: str) -> dict[str, Any]:
     mine = [r for r in rows if r["character"] == character]
     stds = [r["std"] for r in mine if _finite(r["std"])]
+    stds_all = [float(r["std_all_points"]) for r in mine if _finite(r.get("std_all_points"))]
     ratios = [r["ratio_std"] for r in mine if _finite(r["ratio_std"])]
     return {
         "n_takes": len(mine),
-        "median_std": float(np.median(stds)) if stds else None,
+        "median_std": float(np.median(stds)) if stds else None,   # the paper's, over the mouth
+        "median_std_all_points": float(np.median(stds_all)) if stds_all else None,
+        "n_without_mouth_std": len(mine) - len(stds),
         "max": max((r["max"] for r in mine if _finite(r["max"])), default=None),
         "median_ratio_std": float(np.median(ratios)) if ratios else None,
         "n_findings": sum(1 for f in findings if f.character == character),

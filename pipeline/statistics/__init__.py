@@ -4,9 +4,12 @@
 
 from pipeline.statistics.displacement import (
     UNASSIGNED_REGION,
+    MouthSelection,
     TableStats,
     displacement_table,
     feature_regions,
+    mouth_selection,
+    mouth_std,
     ratio,
     region_stats,
     rest_size,
@@ -23,6 +26,7 @@ from pipeline.statistics.take import (
 
 __all__ = [
     "UNASSIGNED_REGION",
+    "MouthSelection",
     "TableStats",
     "checked_table",
     "cleaning_figures",
@@ -30,6 +34,8 @@ __all__ = [
     "feature_names",
     "feature_regions",
     "mean_opinion_score",
+    "mouth_selection",
+    "mouth_std",
     "ratio",
     "region_stats",
     "rest_size",

@@ -4,8 +4,12 @@ Shapes: ``displacements (F, K, 3)`` float (feature-point displacement from the t
 shape), ``table (K, F)`` float (its magnitude ``|d_if|``: one row per feature point, one column per
 frame, the layout of the paper's Table 2), ``points (K, 3)`` rest positions.
 
-The take's figure is the paper's: the sample standard deviation (``n - 1``) of *all* values of
-the table, rest frame included. On the paper's 13 x 7 tortoise table it is 0.028261.
+The take's figure is the paper's: the sample standard deviation (``n - 1``) of all values of
+the table's *mouth* rows, rest frame included. The paper's Table 2 has one row per mouth feature
+point (13 for Table 1) and its 13 x 7 tortoise table gives 0.028261; a character drives more
+feature points than that (25 to 33), so :func:`mouth_selection` picks the rows driven by a label of
+the corpus's declared mouth (``markerset.mouth``) and the std over every row is kept beside it
+under another name (``std_all_points``), never in its place.
 
 Character and actor are compared in units of their own size. The *rest size* of a shape is the
 RMS distance of its K feature points from their centroid (character units for the character, mm
@@ -25,9 +29,12 @@ import numpy as np
 
 __all__ = [
     "UNASSIGNED_REGION",
+    "MouthSelection",
     "TableStats",
     "displacement_table",
     "feature_regions",
+    "mouth_selection",
+    "mouth_std",
     "ratio",
     "region_stats",
     "rest_size",
@@ -121,6 +128,97 @@ def table_stats(table: np.ndarray, feature_names: Sequence[str]) -> TableStats:
         std=_std(t), mean=float(t.mean()), max=float(t.max()), n_values=int(t.size),
         per_feature_point=per_fp,
     )
+
+
+@dataclass(frozen=True)
+class MouthSelection:
+    """The rows of a displacement table that are the paper's mouth feature points.
+
+    ``rows`` index the table's K rows (feature points driven by a declared mouth label, in table
+    order); ``feature_points`` and ``labels`` are their names and driving labels; ``reason`` says
+    why there is no mouth figure (no row, or too few values), ``None`` when there is one.
+    """
+
+    rows: tuple[int, ...]
+    feature_points: tuple[str, ...]
+    labels: tuple[str, ...]
+    reason: str | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"feature_points": list(self.feature_points), "labels": list(self.labels),
+                "n_feature_points": len(self.rows), "reason": self.reason}
+
+
+def mouth_selection(
+    feature_markers: Sequence[str], feature_names: Sequence[str], mouth: Sequence[str],
+) -> MouthSelection:
+    """The feature points driven by a label of the declared mouth set, or the reason for none.
+
+    Parameters
+    ----------
+    feature_markers : K str
+        The marker label driving each feature point (the rig's ``feature_markers``), or empty
+        when the rig does not record them.
+    feature_names : K str
+    mouth : sequence of str
+        The corpus's mouth labels (``markerset.mouth``), spelled as its C3D files spell them.
+
+    Never falls back to every feature point: without a mouth row the selection is empty and
+    ``reason`` says why.
+
+    Examples
+    --------
+    >>> s = mouth_selection(["CHIN", "BROW_L_IN"], ["chin", "brow"], ["CHIN", "LIP_UP_MID"])
+    >>> s.rows, s.feature_points, s.reason
+    ((0,), ('chin',), None)
+    """
+    names, mouth = list(feature_names), list(mouth)
+    if not mouth:
+        return MouthSelection((), (), (), "the marker set declares no mouth markers (markerset.mouth "
+                                           "is empty): no mouth std")
+    if not feature_markers:
+        return MouthSelection((), (), (), "the rig records no driving marker per feature point "
+                                           "(rebuild the rig): no mouth std")
+    if len(feature_markers) != len(names):
+        raise ValueError(f"Expected one `feature_markers` label per feature point ({len(names)}), "
+                         f"got {len(feature_markers)}")
+    declared = set(mouth)
+    rows = tuple(k for k, label in enumerate(feature_markers) if label in declared)
+    if not rows:
+        shown = ", ".join(repr(m) for m in mouth[:5]) + (", ..." if len(mouth) > 5 else "")
+        return MouthSelection((), (), (), f"none of the character's {len(names)} feature points is "
+                                           f"driven by a mouth marker (markerset.mouth: {shown}): "
+                                           "no mouth std")
+    return MouthSelection(rows, tuple(names[k] for k in rows),
+                          tuple(feature_markers[k] for k in rows))
+
+
+def mouth_std(table: np.ndarray, selection: MouthSelection) -> tuple[float | None, str | None]:
+    """The paper's std: sample std (ddof=1) of every value of the mouth rows, and why if None.
+
+    Parameters
+    ----------
+    table : (K, F) ndarray
+    selection : :func:`mouth_selection` of the table's feature points
+
+    Examples
+    --------
+    >>> t = np.array([[0.0, 2.0], [0.0, 100.0]])
+    >>> mouth_std(t, MouthSelection((0,), ("lip",), ("LIP_UP_MID",)))
+    (1.4142135623730951, None)
+    """
+    t = np.asarray(table, dtype=np.float64)
+    if t.ndim != 2:
+        raise ValueError(f"Expected `table` of shape (K, F), got {t.shape}")
+    if selection.reason is not None or not selection.rows:
+        return None, selection.reason or "no mouth feature point"
+    if max(selection.rows) >= t.shape[0]:
+        raise ValueError(f"Expected mouth rows below K = {t.shape[0]}, got {max(selection.rows)}")
+    values = t[list(selection.rows)]
+    std = _std(values)
+    if std is None:
+        return None, f"{values.size} mouth value (one feature point, one frame): no std"
+    return std, None
 
 
 def feature_regions(

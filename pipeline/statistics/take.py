@@ -6,6 +6,12 @@ feature point, per region), the same for the actor's driving markers, their rati
 each shape's rest size (see :mod:`pipeline.statistics.displacement`), the RBF's condition, and
 the take's alignment and cleaning figures.
 
+Two standard deviations, never confused: ``std`` is the paper's (Table 2), over the *mouth*
+feature points only (those driven by a label of the corpus's ``markerset.mouth``, 13 for Table
+1), ``None`` with ``mouth["reason"]`` when there is none; ``std_all_points`` is over every
+feature point. ``mean`` and ``max`` are over every feature point. The actor's and the ratio's
+``std`` / ``std_all_points`` follow the same rule.
+
 Shapes: ``table (K, F)`` float64 (the take's displacement magnitudes, see
 :func:`~pipeline.statistics.displacement.displacement_table`), ``status (F, M)`` uint8
 (:mod:`pipeline.mocap.status` codes).
@@ -22,8 +28,11 @@ import numpy as np
 from pipeline.artifacts import Retargeted, Rig, SentenceClip, TakeStats
 from pipeline.mocap.status import FILLED, Status
 from pipeline.statistics.displacement import (
+    MouthSelection,
     displacement_table,
     feature_regions,
+    mouth_selection,
+    mouth_std,
     ratio,
     region_stats,
     rest_size,
@@ -155,11 +164,16 @@ def status_figures(status: np.ndarray | None) -> dict[str, float | None]:
 
 def _actor_figures(
     retargeted: Retargeted, rig: Rig, clip: SentenceClip | None,
-    names: Sequence[str], regions_of_fp: Sequence[str],
+    names: Sequence[str], regions_of_fp: Sequence[str], mouth: MouthSelection,
 ) -> dict[str, Any]:
-    """The actor's table figures (mm) and its rest size from the clip's neutral face, if known."""
+    """The actor's table figures (mm) and its rest size from the clip's neutral face, if known.
+
+    ``std`` is over the mouth rows (the driving markers of the mouth feature points),
+    ``std_all_points`` over every row, as the character's."""
     actor_table = displacement_table(retargeted.actor_displacements)
     actor = table_stats(actor_table, names).to_dict()
+    actor["std_all_points"] = actor["std"]
+    actor["std"] = mouth_std(actor_table, mouth)[0]
     actor["per_region"] = region_stats(actor_table, regions_of_fp)
     markers = list(rig.feature_markers)
     labels = list(clip.labels) if clip is not None else []
@@ -190,6 +204,7 @@ def take_statistics(
     retargeted: Retargeted,
     rig: Rig,
     *,
+    mouth: Sequence[str],
     clip: SentenceClip | None = None,
     alignment: Mapping[str, Any] | None = None,
     cleaning_report: Mapping[str, Any] | None = None,
@@ -206,6 +221,9 @@ def take_statistics(
         :func:`checked_table` of ``retargeted.displacements``.
     names : K str, :func:`feature_names`
     retargeted, rig : the sentence's retarget result and the character's rig
+    mouth : the corpus's mouth labels (``markerset.mouth``); the headline ``std`` is over the
+        feature points they drive (``rig.feature_markers``), ``None`` with a reason in
+        ``mouth["reason"]`` when they drive none (never the all-points figure instead)
     clip : the sentence's clip (its neutral face gives the actor's rest size, its status the
         sentence's filled and missing shares), optional
     alignment : the take's ``alignment.json`` (``offset_ms``, ``confidence``, ``sync_threshold``, ``flags``), optional
@@ -214,13 +232,16 @@ def take_statistics(
     input_digest : the stats item's cache key (the identity the QA regression check compares)
     """
     char = table_stats(table, names)
+    selection = mouth_selection(rig.feature_markers or retargeted.feature_markers, names, mouth)
+    std, reason = mouth_std(table, selection)
     regions_of_fp = feature_regions(rig.feature_vertex, rig.vertex_region, list(rig.regions))
     char_regions = region_stats(table, regions_of_fp)
     char_size = rest_size(rig.feature_points)
-    actor = _actor_figures(retargeted, rig, clip, names, regions_of_fp)
+    actor = _actor_figures(retargeted, rig, clip, names, regions_of_fp, selection)
     actor_size = actor["rest_size_mm"]
     ratios = {
-        "std": ratio(char.std, char_size, actor["std"], actor_size),
+        "std": ratio(std, char_size, actor["std"], actor_size),
+        "std_all_points": ratio(char.std, char_size, actor["std_all_points"], actor_size),
         "max": ratio(char.max, char_size, actor["max"], actor_size),
         "per_region": {r: ratio(v["std"], char_size, actor["per_region"][r]["std"], actor_size)
                        for r, v in char_regions.items()},
@@ -230,7 +251,8 @@ def take_statistics(
     return TakeStats(
         sentence=sentence, character=character, take=take or retargeted.take,
         fps=_num(retargeted.fps), n_frames=int(table.shape[1]), n_feature_points=int(table.shape[0]),
-        n_values=char.n_values, std=char.std, mean=char.mean, max=char.max,
+        n_values=char.n_values, std=std, std_all_points=char.std, mean=char.mean, max=char.max,
+        mouth={**selection.to_dict(), "reason": reason},
         per_feature_point=char.per_feature_point, per_region=char_regions,
         feature_regions=dict(zip(names, regions_of_fp, strict=True)),
         rest_size=char_size, units=rig.units or None, actor=actor, ratio=ratios,

@@ -126,7 +126,7 @@ function trendPlot(runs, values, units) {
   const py = v => T + (hi - v) / (hi - lo) * (H - T - B);
   const svg = el("svg:svg", {class: "plot line-plot trend", width: W, height: H,
                              viewBox: `0 0 ${W} ${H}`, role: "img"});
-  svg.appendChild(el("svg:title", {}, "std per run"));
+  svg.appendChild(el("svg:title", {}, "mouth std (the paper's) per run"));
   svg.appendChild(el("svg:rect", {class: "plot-area", x: L, y: T, width: W - L - R, height: H - T - B}));
   ticks.forEach(t => {
     svg.appendChild(el("svg:line", {class: "grid", x1: L, x2: W - R, y1: py(t), y2: py(t)}));
@@ -143,7 +143,7 @@ function trendPlot(runs, values, units) {
                                   "text-anchor": "middle"}, "run"));
   svg.appendChild(el("svg:text", {class: "label", x: 14, y: T + (H - T - B) / 2, "text-anchor": "middle",
                                   transform: `rotate(-90 14 ${T + (H - T - B) / 2})`},
-                     "std of |d|" + (units ? ` (${units})` : "")));
+                     "mouth std of |d|" + (units ? ` (${units})` : "")));
   const g = el("svg:g", {class: "series", "data-name": "std"});
   const points = [];
   values.forEach((v, i) => { if (v !== null && isFinite(v)) points.push(`${px(i).toFixed(2)},${py(v).toFixed(2)}`); });
@@ -191,7 +191,7 @@ function initLive() {
   trend.appendChild(trendPlot(data.runs, take.std, data.units));
   const table = el("table", {class: "runs"});
   const head = el("tr");
-  ["Run", "Started", "std"].forEach(h => head.appendChild(el("th", {}, h)));
+  ["Run", "Started", "mouth std"].forEach(h => head.appendChild(el("th", {}, h)));
   table.appendChild(el("thead")).appendChild(head);
   const body = table.appendChild(el("tbody"));
   rows.forEach(([r, v]) => {
