@@ -19,7 +19,7 @@ import pytest
 from pipeline.artifacts import RenderRecord, Retargeted, Rig, SentenceClip, TakeStats
 from pipeline.dashboard import html as dh
 from pipeline.dashboard import index as dashboard
-from pipeline.dashboard import layout
+from pipeline.dashboard import layout, take_page
 from pipeline.engine.executor import publish_item
 from pipeline.engine.item import ItemContext
 from pipeline.engine.manifests import load_stages
@@ -694,3 +694,39 @@ def test_output_stages_import_no_other_stage_and_no_image_library():
         imported |= {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
         assert not {m for m in imported if m == "stages" or m.startswith("stages.")}, name
         assert not {m for m in imported if m.split(".")[0] in ("PIL", "OpenEXR", "zlib", "struct")}, name
+
+
+def test_take_page_names_both_stds_and_shows_the_papers_first(site):
+    """The take page says which std is the paper's (over the 4 declared mouth points of 5) and
+    which is over every feature point, with the values of stats.json."""
+    folder = site["stats"][0]
+    s = load_json(folder / "stats.json")
+    html = take_page.take_page_html(take_page_stage.load_take(folder, site["out"]))
+    figures = ET.fromstring(html).find(".//h:dl[@id='figures']", NS)
+    items = dict(zip((_text(d) for d in figures.findall("h:dt", NS)),
+                     (_text(d) for d in figures.findall("h:dd", NS)), strict=True))
+    keys = list(items)
+    assert keys[0] == "mouth std of |d|, the paper's (over 4 mouth feature points) (cm)"
+    assert keys[1] == "all-points std of |d| (over all 5 feature points) (cm)"
+    assert items[keys[0]] == dh.fmt(s["std"], digits=6) != items[keys[1]]
+    assert items[keys[1]] == dh.fmt(s["std_all_points"], digits=6)
+    assert items["mouth feature points"] == ", ".join(MOUTH)
+
+
+def test_a_take_without_a_mouth_std_says_why_in_its_row():
+    reason = "the marker set declares no mouth markers (markerset.mouth is empty): no mouth std"
+    takes = [dashboard.TakeSummary(sentence="S0001", character="ape", std=None, std_all_points=0.3,
+                                   mouth_reason=reason),
+             dashboard.TakeSummary(sentence="S0002", character="ape", std=0.02, std_all_points=0.3,
+                                   n_mouth_points=13)]
+    index = ET.fromstring(dashboard.build_site(takes, run={"run_id": "r"})["index.html"])
+    tab = _takes_table(index, "ape")
+    headers = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)]
+    col = headers.index("mouth std")
+    first, second = (r.findall("h:td", NS)[col] for r in tab.findall(".//h:tbody/h:tr", NS))
+    assert first.get("data-value") is None and _text(first) == "\u2013 no mouth"
+    assert first.find("h:span", NS).get("title") == reason
+    assert second.get("data-value") == "0.02" and "13 mouth feature points" in second.find("h:span", NS).get("title")
+    assert _text(tab.findall(".//h:tbody/h:tr", NS)[0].findall("h:td", NS)[headers.index("all-points std")]) == "0.3"
+    summary = _text(index.find(".//h:section[@id='char-ape']/h:p", NS))
+    assert "over 13 mouth feature points" in summary and "1 without a mouth std" in summary
