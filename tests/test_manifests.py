@@ -154,7 +154,8 @@ def test_every_shipped_stage_declares_what_it_reads() -> None:
     assert stages["align"].reads == ("take.sentences", "take.ranges", "take.offset_ms")
     assert stages["clean"].reads == ("take.neutral_frame", "markerset.head")
     assert stages["ingest"].reads == ("markerset.labels",)
-    assert stages["stats"].reads == stages["usd_rig"].reads == ()
+    assert stages["stats"].reads == ("markerset.mouth",)      # the paper's std is over the mouth
+    assert stages["usd_rig"].reads == ()
 
 
 def test_every_real_stage_has_a_params_class() -> None:

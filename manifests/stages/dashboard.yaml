@@ -1,5 +1,5 @@
 name: dashboard
-version: 3                      # 3: lists the takes waiting for a manual offset
+version: 4                      # 3: lists the takes waiting for a manual offset; 4: mouth std and all-points std columns
 implementation: stages.dashboard
 partition: corpus
 cache: false                    # rebuilt every run: it shows the run id, this run's findings and the database's trend

@@ -1,5 +1,5 @@
 name: qa
-version: 1
+version: 2                      # 2: std_outlier on the mouth std, the no_mouth_std check, the all-points figures in the rows
 implementation: stages.qa
 partition: corpus
 cache: false                    # appends this run to the database on every run
