@@ -9,6 +9,7 @@ import io
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -19,6 +20,8 @@ from pipeline.engine.runner import RunOptions, run_corpus
 from pipeline.errors import ManifestError
 from pipeline.formats import statsdb
 from pipeline.formats.artifacts import save_json
+from pipeline.formats.table import read_table
+from pipeline.mocap.markerset import MOUTH13
 from pipeline.qa import checks as qa
 from stages import qa as qa_stage
 
@@ -286,6 +289,14 @@ def test_a_parameter_change_is_not_a_regression_but_new_figures_for_the_same_key
     build, db = tmp_path / "build", tmp_path / "out" / "qa" / "stats.sqlite"
     flags, summary = _sample_run(corpus, build)
     assert summary["n_takes"] == 1 and summary["n_previous_compared"] == 0
+    # Through the engine (markerset.mouth declared by the Table 1 default): the row's std is the
+    # paper's, over the 13 mouth rows of the published table; std_all_points over its 25 rows.
+    names, table = read_table(tmp_path / "out" / "serpent" / "stats" / "S0001.displacement.csv")
+    mouth_rows = [k for k, n in enumerate(names) if n.upper() in MOUTH13]
+    row = statsdb.read_take_stats(db)[0]
+    assert len(names) == row["n_feature_points"] == 25 and len(mouth_rows) == row["n_mouth_points"] == 13
+    assert row["std"] == pytest.approx(np.std(table[mouth_rows], ddof=1), rel=1e-12)
+    assert row["std_all_points"] == pytest.approx(np.std(table, ddof=1), rel=1e-12) != row["std"]
 
     doc = yaml.safe_load(corpus.read_text())
     doc["stage_parameters"] = {"retarget": {"kernel": "multiquadric_c"}}
