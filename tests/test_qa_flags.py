@@ -9,6 +9,7 @@ import io
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -19,6 +20,8 @@ from pipeline.engine.runner import RunOptions, run_corpus
 from pipeline.errors import ManifestError
 from pipeline.formats import statsdb
 from pipeline.formats.artifacts import save_json
+from pipeline.formats.table import read_table
+from pipeline.mocap.markerset import MOUTH13
 from pipeline.qa import checks as qa
 from stages import qa as qa_stage
 
@@ -48,7 +51,7 @@ def test_quiet_on_a_normal_corpus():
 
 def test_every_check_has_a_name_and_one_line_description():
     names = [c.name for c in qa.CHECKS]
-    assert len(set(names)) == len(names) == 6
+    assert len(set(names)) == len(names) == 7
     assert all(c.description and "\n" not in c.description for c in qa.CHECKS)
 
 
@@ -67,6 +70,27 @@ def test_std_outlier_fires():
     # Other characters are judged against their own median.
     other = [_normal(f"S{i:04d}", "serpent", std=0.3 + 0.01 * i) for i in range(6)]
     assert qa.StdOutlier().run(_corpus() + other, qa.CheckContext()) == []
+
+
+def test_std_outlier_judges_the_papers_mouth_std_not_the_all_points_one():
+    rows = _corpus()
+    for r in rows:
+        r["std_all_points"] = 0.2
+    rows[3]["std_all_points"] = 5.0            # the whole face moved, the mouth did not
+    assert qa.StdOutlier().run(rows, qa.CheckContext()) == []
+    rows[6]["std"] = 0.3                       # the mouth moved far more than the others'
+    found = qa.StdOutlier().run(rows, qa.CheckContext())
+    assert _names(found) == [("std_outlier", "S0006")] and found[0].message.startswith("mouth std 0.3 ")
+
+
+def test_no_mouth_std_is_a_finding_and_not_judged_as_an_outlier():
+    rows = _corpus()
+    reason = "the marker set declares no mouth markers (markerset.mouth is empty): no mouth std"
+    for r in rows:
+        r.update(std=None, std_all_points=5.0 if r["sentence"] == "S0002" else 0.2, mouth_reason=reason)
+    found = qa.run_checks(rows, qa.CheckContext())
+    assert {f.check for f in found} == {"no_mouth_std"} and len(found) == len(rows)
+    assert found[0].message == reason and found[0].severity == "warning"
 
 
 def test_std_outlier_needs_enough_takes():
@@ -200,7 +224,7 @@ def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     assert summary == {"n_takes": 6, "n_findings": 0,
                        "database": str(tmp_path / "out" / "qa" / "stats.sqlite")}
     flags = json.loads((ctx1.out_dir / "flags.json").read_text())
-    assert flags["findings"] == [] and len(flags["checks"]) == 6
+    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 7
 
     changed = list(stds)
     changed[2] = 0.029 * 1.2  # same inputs (digests), different figure: a code regression
@@ -265,6 +289,14 @@ def test_a_parameter_change_is_not_a_regression_but_new_figures_for_the_same_key
     build, db = tmp_path / "build", tmp_path / "out" / "qa" / "stats.sqlite"
     flags, summary = _sample_run(corpus, build)
     assert summary["n_takes"] == 1 and summary["n_previous_compared"] == 0
+    # Through the engine (markerset.mouth declared by the Table 1 default): the row's std is the
+    # paper's, over the 13 mouth rows of the published table; std_all_points over its 25 rows.
+    names, table = read_table(tmp_path / "out" / "serpent" / "stats" / "S0001.displacement.csv")
+    mouth_rows = [k for k, n in enumerate(names) if n.upper() in MOUTH13]
+    row = statsdb.read_take_stats(db)[0]
+    assert len(names) == row["n_feature_points"] == 25 and len(mouth_rows) == row["n_mouth_points"] == 13
+    assert row["std"] == pytest.approx(np.std(table[mouth_rows], ddof=1), rel=1e-12)
+    assert row["std_all_points"] == pytest.approx(np.std(table, ddof=1), rel=1e-12) != row["std"]
 
     doc = yaml.safe_load(corpus.read_text())
     doc["stage_parameters"] = {"retarget": {"kernel": "multiquadric_c"}}
