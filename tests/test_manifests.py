@@ -151,9 +151,9 @@ def test_stage_manifests_refuse_a_parameters_block(tmp_path: Path) -> None:
 
 def test_every_shipped_stage_declares_what_it_reads() -> None:
     stages = load_stages(STAGES)
-    assert stages["align"].reads == ("take.sentences", "take.ranges", "take.offset_ms")
+    assert stages["align"].reads == ("take.sentences", "take.ranges", "take.offset_ms", "markerset.roles")
     assert stages["clean"].reads == ("take.neutral_frame", "markerset.head")
-    assert stages["ingest"].reads == ("markerset.labels",)
+    assert stages["ingest"].reads == ("markerset.labels", "markerset.ignore")
     assert stages["stats"].reads == ("markerset.mouth",)      # the paper's std is over the mouth
     assert stages["usd_rig"].reads == ()
 
