@@ -81,8 +81,8 @@ def test_round_trip_keeps_values_gaps_labels_and_non_integer_rate(tmp_path):
     data = read_c3d(path)
     assert data.markers.shape == markers.shape
     assert data.rate == 119.88
-    assert data.labels == ["NOSE_TIP", "CHIN", "JAW_L", "JAW_R", "LIP_UP_MID"]
-    assert data.original_labels == labels
+    assert data.labels == labels  # exactly as written: prefix, case and spaces kept
+    assert data.original_labels == labels  # the alias older callers read
     np.testing.assert_array_equal(data.valid, ~np.isnan(markers).any(axis=2))
     np.testing.assert_array_equal(np.isnan(data.markers), np.isnan(markers))
     np.testing.assert_allclose(data.markers, markers, atol=1e-4, equal_nan=True)  # float32
@@ -218,7 +218,7 @@ def test_arena_quirks_file_is_refused_by_ezc3d_and_read_by_us(tmp_path):
     ours, reference = read_c3d(quirky), read_c3d(plain)
     np.testing.assert_array_equal(ours.markers, reference.markers)
     np.testing.assert_array_equal(ours.valid, reference.valid)
-    assert ours.labels == reference.labels == [f"M{i}" for i in range(6)]
+    assert ours.labels == reference.labels == labels
     assert ours.rate == reference.rate == 100.0
     assert any("ARENA" in w for w in ours.warnings)
 

@@ -181,7 +181,7 @@ def test_match_markers_and_the_label_rule():
 def test_capture_take_keeps_the_file_s_own_labels(tmp_path):
     c3d, wav, markers = _files(tmp_path, ["s:A", "B", "C"])
     raw = capture_take(read_c3d(c3d), read_wav(wav), c3d_file=c3d, wav_file=wav)
-    assert raw.labels == ("A", "B", "C") and raw.file_labels == ("s:A", "B", "C")
+    assert raw.labels == raw.file_labels == ("s:A", "B", "C")  # exactly as the file spells them
     np.testing.assert_allclose(raw.markers, markers, atol=1e-3, equal_nan=True)
     assert raw.audio_rate == AUDIO_RATE and raw.frames == 50
     silent = capture_take(read_c3d(c3d))
@@ -294,7 +294,7 @@ def test_compressed_subtypes_are_an_input_error_naming_the_file(tmp_path, subtyp
 def test_inspect_c3d_wav_and_a_broken_file(tmp_path):
     c3d, wav, _ = _files(tmp_path, ["s:A", "B", "C"])
     info = inspect_path(c3d)
-    assert info["kind"] == "c3d" and info["labels"] == ["A", "B", "C"]
+    assert info["kind"] == "c3d" and info["labels"] == ["s:A", "B", "C"]  # as the file spells them
     assert info["frames"] == 50 and info["rate"] == RATE and info["points"] == 3
     assert info["gap_share_per_marker"]["C"] == pytest.approx(4 / 50)
     assert info["analog_channels"] == 0 and info["first_frame"] == 1

@@ -125,7 +125,7 @@ def test_values_labels_and_rate_agree_with_the_c3d_package(loaded, name):
         # integer files: the two readers round the scaled value differently (< 1e-3 mm)
         np.testing.assert_allclose(data.markers, xyz, rtol=0, atol=1e-3, equal_nan=True)
     n = data.markers.shape[1]
-    assert data.labels == [normalise_label(x) for x in labels[:n]]
+    assert data.labels == [x.rstrip(" ") for x in labels[:n]]  # exactly, less the record's padding
     assert data.rate == rate
     if data.analogs.size:
         keep = np.ones(analogs.shape[0], bool)
@@ -168,11 +168,13 @@ def test_gap_share_matches_the_data_readme(loaded, name, share):
     assert loaded(name).gap_share == pytest.approx(share, abs=0.005)
 
 
-def test_subject_prefixes_and_spaces_are_normalised(loaded):
+def test_subject_prefixes_spaces_and_case_are_kept(loaded):
     vicon = loaded("Vicon.c3d")
-    assert vicon.original_labels[0] == "boite:gauche_ext" and vicon.labels[0] == "GAUCHE_EXT"
-    bts = loaded("BTS.c3d")
-    assert "r should" in bts.original_labels and "R_SHOULD" in bts.labels
+    assert vicon.labels[0] == "boite:gauche_ext" and vicon.original_labels == vicon.labels
+    assert "r should" in loaded("BTS.c3d").labels
+    arena = loaded("arena-facial-sing-first-half.c3d")
+    assert arena.labels[:6] == [f"root-{i}" for i in range(1, 7)]
+    assert "section10-2" in arena.labels and "Unlabeled1" in arena.labels
 
 
 def test_intel_integer_and_dec_real_files_hold_the_same_recording(loaded):
@@ -243,7 +245,7 @@ def test_ingest_of_every_real_file_fails_typed_and_named(tmp_path, loaded, name)
     if name in FAILS:
         assert FAILS[name] in info.value.reason
     else:
-        present = set(loaded(name).labels)
+        present = {normalise_label(x) for x in loaded(name).labels}
         missing = [x for x in LABELS if normalise_label(x) not in present]
         assert missing, f"{name} unexpectedly holds every marker of the set"
         assert info.value.reason.startswith(f"missing markers [{', '.join(missing[:3])}")

@@ -10,11 +10,17 @@ manifest from what a run of that corpus gives the ``clean`` stage
 (:func:`pipeline.engine.planner.corpus_stage_params`), then from ``params`` overrides. Head
 markers: ``head_labels`` when given; else the parameters' ``head_labels``; else, with a corpus,
 its marker set's head markers (with a corpus, as in the stage, those the file lacks are left out).
+
+Labels are the file's exactly, in the report and in ``OUT.c3d``. A head label is looked up as
+given; failing that, it is the one file label with the same normalised form
+(:func:`pipeline.mocap.markerset.normalise_label`: ``ROOT-1`` finds ``root-1``), and the report's
+``label_notes`` says so; a label matching none or several is refused with the nearest names.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import difflib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -22,9 +28,10 @@ from typing import Any
 from pipeline.errors import InputError
 from pipeline.formats.c3d import read_c3d, write_c3d
 from pipeline.mocap.cleaning import CleanParams, clean_take, cleaning_report
+from pipeline.mocap.markerset import normalise_label
 from pipeline.mocap.matching import capture_take
 
-__all__ = ["clean_file", "corpus_params"]
+__all__ = ["clean_file", "corpus_params", "resolve_labels"]
 
 
 def corpus_params(corpus_path: str | Path, stage: str) -> tuple[Any, dict[str, Any]]:
@@ -59,14 +66,16 @@ def clean_file(
         :class:`~pipeline.mocap.cleaning.CleanParams` fields overriding the defaults (or the
         corpus's values), checked by :meth:`CleanParams.from_mapping`.
     head_labels : sequence of str, optional
-        Head markers (normalised labels, see :func:`pipeline.mocap.markerset.normalise_label`).
+        Head markers, as the file spells them (or, failing that, in a spelling whose normalised
+        form matches exactly one file label).
     corpus : str or Path, optional
         A corpus manifest whose ``clean`` parameters and marker set to use.
 
     Raises
     ------
     InputError
-        The C3D cannot be read, has no points or frames, or the parameters do not fit it.
+        The C3D cannot be read, has no points or frames, a head label is not the file's, or the
+        parameters do not fit it.
     ManifestError
         The corpus is not valid, or a parameter is unknown or has a bad value.
     """
@@ -79,13 +88,16 @@ def clean_file(
     data = read_c3d(in_path)
     if data.frames == 0 or data.markers.shape[1] == 0:
         raise InputError(in_path, "no point data to clean")
+    notes: list[str] = []
     if head_labels is not None:
-        heads = tuple(head_labels)
+        heads = resolve_labels(head_labels, data.labels, source=in_path, what="--head-labels", notes=notes)
     elif corpus_heads is not None:   # as the stage: the parameters' or the marker set's, those present
         chosen = p.head_labels if p.head_labels is not None else corpus_heads
-        heads = tuple(h for h in chosen if h in data.labels)
+        heads = resolve_labels(chosen, data.labels, source=in_path, what="head label", notes=notes,
+                               missing_ok=True)
     else:
-        heads = tuple(p.head_labels or ())
+        heads = resolve_labels(p.head_labels or (), data.labels, source=in_path, what="head_labels",
+                               notes=notes)
     try:
         take = clean_take(capture_take(data, c3d_file=in_path), dataclasses.replace(p, head_labels=heads))
     except ValueError as exc:
@@ -94,4 +106,56 @@ def clean_file(
     rep = cleaning_report(data.valid, take)
     rep["input"] = str(in_path)
     rep["output"] = str(out_path)
+    rep["label_notes"] = notes
     return rep
+
+
+def resolve_labels(
+    wanted: Sequence[str],
+    file_labels: Sequence[str],
+    *,
+    source: str | Path = "<c3d>",
+    what: str = "label",
+    notes: list[str] | None = None,
+    missing_ok: bool = False,
+) -> tuple[str, ...]:
+    """Each wanted label as the file spells it.
+
+    A label the file holds exactly is itself. Otherwise it is the one file label with the same
+    normalised form (:func:`pipeline.mocap.markerset.normalise_label`), and a line saying so is
+    appended to ``notes``. With ``missing_ok`` a label matching nothing is left out.
+
+    Raises
+    ------
+    InputError
+        naming ``source`` when a label matches several file labels, or none (unless
+        ``missing_ok``), with the nearest file labels.
+
+    Examples
+    --------
+    >>> resolve_labels(["ROOT-1", "root-2"], ["root-1", "root-2", "root-3"])
+    ('root-1', 'root-2')
+    """
+    exact = set(file_labels)
+    by_form: dict[str, list[str]] = {}
+    for label in file_labels:
+        by_form.setdefault(normalise_label(label), []).append(label)
+    out = []
+    for label in wanted:
+        if label in exact:
+            out.append(label)
+            continue
+        found = by_form.get(normalise_label(label), [])
+        if len(found) == 1:
+            out.append(found[0])
+            if notes is not None:
+                notes.append(f"{what} {label!r} matched the file's {found[0]!r}")
+        elif len(found) > 1:
+            raise InputError(source, f"{what} {label!r} matches several of the file's labels {found}: "
+                                     "give one as the file spells it")
+        elif not missing_ok:
+            forms = difflib.get_close_matches(normalise_label(label), list(by_form), n=5, cutoff=0.5)
+            near = [x for form in forms for x in by_form[form]][:5] or list(file_labels)[:5]
+            raise InputError(source, f"{what} {label!r} is not a label of the file; nearest: "
+                                     + ", ".join(repr(x) for x in near))
+    return tuple(out)

@@ -21,10 +21,12 @@ _WAV_SUFFIXES = frozenset({".wav", ".wave", ".flac", ".ogg", ".aif", ".aiff"})
 def inspect_path(path: str | Path) -> dict[str, Any]:
     """Summarise a C3D or audio file (chosen by suffix, ``.c3d`` otherwise by content).
 
-    C3D: ``kind, file, labels, original_labels, rate, frames, points, units, file_units,
-    duration_s, first_frame, gap_share, gap_share_per_marker, analog_channels, analog_labels,
-    analog_rate, has_status, warnings``. Audio: ``kind, file, rate, channels, frames, duration_s,
-    subtype, peak``. The C3D is read in a child process, so a crashing file reports an error.
+    C3D: ``kind, file, labels, rate, frames, points, units, file_units, duration_s, first_frame,
+    gap_share, gap_share_per_marker, analog_channels, analog_labels, analog_rate, has_status,
+    warnings``; ``labels`` (and the keys of ``gap_share_per_marker``) are the file's exactly.
+    Audio: ``kind, file, rate, channels, frames, duration_s, subtype, peak``. The C3D is read in
+    a child process (with the lenient read: a file only ezc3d's ``ignore_bad_formatting`` reads
+    is read so, and a warning says why), so a crashing file reports an error.
     """
     from pipeline.formats.c3d import read_c3d_isolated
     from pipeline.formats.wav import read_wav
@@ -54,7 +56,6 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
         "kind": "c3d",
         "file": str(path),
         "labels": list(c3d.labels),
-        "original_labels": list(c3d.original_labels),
         "rate": c3d.rate,
         "frames": c3d.frames,
         "points": int(c3d.markers.shape[1]),
@@ -103,10 +104,15 @@ def format_inspection(d: dict[str, Any]) -> str:
         f"  status    {'PROVENANCE group present' if d['has_status'] else 'none'}",
     ]
     worst = sorted(d["gap_share_per_marker"].items(), key=lambda kv: -kv[1])
-    lines.append("  markers   " + _wrap([f"{k} {100 * v:.0f}%" for k, v in worst], 12))
+    lines.append("  markers   " + _wrap([f"{_shown(k)} {100 * v:.0f}%" for k, v in worst], 12))
     for warning in d["warnings"]:
         lines.append(f"  warning   {warning}")
     return "\n".join(lines)
+
+
+def _shown(label: str) -> str:
+    """A label as the file spells it, quoted where spaces or commas would make the list ambiguous."""
+    return repr(label) if any(ch.isspace() or ch in ",'\"" for ch in label) or not label else label
 
 
 def _wrap(items: list[str], indent: int, width: int = 96) -> str:

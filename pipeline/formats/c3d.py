@@ -8,10 +8,19 @@ Only this module converts between the two.
 Conventions
 -----------
 - Missing samples are written with residual -1 (the C3D convention) and read back as NaN.
-- Labels are normalised by :func:`normalise_label`: the subject prefix up to the last ``:`` is
-  dropped, surrounding whitespace is stripped, inner whitespace runs become ``_`` and the result is
-  upper-cased (``"boite:gauche ext"`` -> ``"GAUCHE_EXT"``). The file's labels are kept in
-  ``C3DData.original_labels``.
+- Labels are kept exactly as the file spells them (``root-1``, ``boite:gauche_ext``, ``r should``):
+  only the space padding of C3D's fixed-width text records is removed, and a repeated label is made
+  unique (``X_2``) with a warning. :func:`write_c3d` writes them back byte for byte (UTF-8), and
+  refuses labels a C3D file cannot give back (empty, trailing whitespace, control characters,
+  over 255 bytes). Matching against a marker set compares :func:`normalise_label` forms
+  (``"boite:gauche ext"`` -> ``"GAUCHE_EXT"``); that is the matcher's business, not the reader's.
+- The lenient read: a parameter section whose record offsets do not follow the records (ezc3d
+  refuses it: "The format is not standard") is read with ezc3d's ``ignore_bad_formatting`` mode,
+  which takes the records one after another, when a walk of ours done the same way makes sense;
+  a warning names what was wrong. :func:`read_c3d_isolated` does this by default (in its child
+  process: ezc3d can crash in that mode), :func:`read_c3d` only when asked (``lenient=True``).
+- Header-only reads (:func:`read_c3d_header`, :func:`read_c3d_headers`) give labels, rate and
+  frame count from the header and parameter blocks alone, by the same rules, without ezc3d.
 - The rate is stored as float32 in C3D; it is read back rounded to 7 significant digits, so 119.88
   survives a round trip.
 - Cleaning provenance ``status (F, M) uint8`` is stored in a ``PROVENANCE`` parameter group
@@ -32,7 +41,7 @@ import struct
 import subprocess
 import sys
 import tempfile
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -40,12 +49,15 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import InputError
-from pipeline.mocap.markerset import normalise_label  # the label rule read_c3d applies
+from pipeline.mocap.markerset import normalise_label  # re-exported: the rule matchers compare by
 
 __all__ = [
     "C3DData",
+    "C3DHeader",
     "normalise_label",
     "read_c3d",
+    "read_c3d_header",
+    "read_c3d_headers",
     "read_c3d_isolated",
     "repair_parameter_section",
     "write_c3d",
@@ -70,9 +82,9 @@ class C3DData:
     valid : (F, M) ndarray
         bool, sample measured.
     labels : list of str
-        normalised labels (see :func:`normalise_label`), length M.
-    original_labels : list of str
-        labels as stored in the file.
+        the file's labels exactly (case, spaces, prefixes kept; only the space padding of the
+        fixed-width text record removed), length M; made unique where the file repeats one.
+        ``original_labels`` is the same list (kept for older callers).
     rate : float
         point rate, Hz (non-integer allowed).
     first_frame : int
@@ -99,7 +111,6 @@ class C3DData:
     markers: np.ndarray
     valid: np.ndarray
     labels: list[str]
-    original_labels: list[str]
     rate: float
     first_frame: int = 1
     units: str = "mm"
@@ -115,6 +126,11 @@ class C3DData:
     @property
     def frames(self) -> int:
         return int(self.markers.shape[0])
+
+    @property
+    def original_labels(self) -> list[str]:
+        """The file's labels: the same as ``labels`` (which are no longer normalised)."""
+        return self.labels
 
     @property
     def gap_share(self) -> float:
@@ -148,6 +164,9 @@ def write_c3d(
     markers : (F, M, 3) ndarray
         positions in ``units``; NaN (any coordinate) marks a missing sample (residual -1).
     labels : sequence of M str
+        written byte for byte (UTF-8; POINT:LABELS, then LABELS2, ... past 255 markers). C3D
+        text records are fixed-width and space-padded, so a label must be non-empty, end in a
+        non-space character, hold no control characters and be at most 255 bytes long.
     rate : float
         point rate, Hz.
     units : {"mm", "cm", "dm", "m", "in"}
@@ -170,7 +189,8 @@ def write_c3d(
     Raises
     ------
     ValueError
-        on shapes or options that do not fit.
+        on shapes or options that do not fit, and on labels C3D cannot hold (the message names
+        the label and the rule).
     """
     import ezc3d
 
@@ -180,7 +200,7 @@ def write_c3d(
     n_frames, n_points, _ = markers.shape
     if n_frames == 0:
         raise ValueError("`markers` must have at least one frame (ezc3d cannot write none)")
-    labels = [str(label) for label in labels]
+    labels = _check_labels(labels, "labels")
     if len(labels) != n_points:
         raise ValueError(f"`labels` must have {n_points} entries (markers' M), got {len(labels)}")
     if units not in _UNITS:
@@ -220,7 +240,7 @@ def write_c3d(
         a_labels = (
             [f"A{i + 1}" for i in range(analogs.shape[0])]
             if analog_labels is None
-            else [str(x) for x in analog_labels]
+            else _check_labels(analog_labels, "analog_labels")
         )
         if len(a_labels) != analogs.shape[0]:
             raise ValueError(f"`analog_labels` must have {analogs.shape[0]} entries")
@@ -262,6 +282,37 @@ def write_c3d(
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+_LABEL_BYTES = 255  # a C3D dimension is one byte: the width of a text record
+
+
+def _check_labels(labels: Any, name: str) -> list[str]:
+    """Labels as C3D can store them exactly, or ValueError naming the label and the rule."""
+    out = []
+    for i, label in enumerate(labels):
+        if not isinstance(label, str):
+            raise ValueError(f"`{name}`[{i}] must be a str, got {label!r}")
+        try:
+            size = len(label.encode("utf-8"))
+        except UnicodeEncodeError as exc:  # surrogate escapes: bytes that were not UTF-8
+            raise ValueError(
+                f"`{name}`[{i}] {label!r} holds bytes that are not UTF-8 text; ezc3d writes "
+                "labels as UTF-8 only"
+            ) from exc
+        if not label or label != label.rstrip():
+            raise ValueError(
+                f"`{name}`[{i}] {label!r} is empty or ends in whitespace: C3D pads labels "
+                "with spaces, so readers would not give it back"
+            )
+        if any(ord(ch) < 32 or ord(ch) == 127 for ch in label):
+            raise ValueError(f"`{name}`[{i}] {label!r} holds control characters")
+        if size > _LABEL_BYTES:
+            raise ValueError(
+                f"`{name}`[{i}] is {size} bytes long; a C3D label holds at most {_LABEL_BYTES}"
+            )
+        out.append(label)
+    return out
 
 
 def _parameter_value(value: Any) -> Any:
@@ -318,8 +369,16 @@ def _param_start(data: bytes) -> int:
     return (data[0] - 1) * 512
 
 
-def _walk_parameters(data: bytes, *, endian: str = "<") -> tuple[list[_Record], list[str]]:
+def _walk_parameters(
+    data: bytes, *, endian: str = "<", sequential: bool = False
+) -> tuple[list[_Record], list[str]]:
     """Parse the parameter section of a whole C3D file's bytes, tolerating ARENA's quirks.
+
+    Records are followed by their offsets to the next record. A record whose offset points past
+    its end over bytes that are not padding (0x00 or space) is refused: the offsets then do not
+    describe the records. With ``sequential`` the records are read one after another and the
+    offsets are only compared (what ezc3d's ``ignore_bad_formatting`` mode does); the notes then
+    say which offsets disagree.
 
     Raises ValueError with the cause when the section cannot be made sense of.
     """
@@ -334,6 +393,7 @@ def _walk_parameters(data: bytes, *, endian: str = "<") -> tuple[list[_Record], 
     section = data[start:end]
     records: list[_Record] = []
     notes: list[str] = []
+    disagree: list[tuple[int, int]] = []  # (record index, offset target - record end)
     pos = 4
     while pos + 2 <= len(section):
         name_len = struct.unpack_from("b", section, pos)[0]
@@ -350,16 +410,13 @@ def _walk_parameters(data: bytes, *, endian: str = "<") -> tuple[list[_Record], 
                 f"the record at byte {pos} has no readable name (bytes {name[:8].hex(' ')})"
             )
         offset = struct.unpack_from(endian + "h", section, off_pos)[0]
-        nxt = off_pos + offset if offset > 0 else None
-        if offset < 0:
+        if offset < 0 and not sequential:
             raise ValueError(f"record {name.decode()} has a negative offset to the next record")
+        nxt = off_pos + offset if offset != 0 else None
         body = off_pos + 2
         rec = _Record(name=name, group_id=group_id, locked=name_len < 0)
-        if group_id < 0:
-            if body < len(section):
-                d_len = section[body]
-                rec.description = bytes(section[body + 1 : body + 1 + d_len])
-        else:
+        described = body  # where the description-length byte is
+        if group_id > 0:
             if body + 2 > len(section):
                 raise ValueError(f"parameter {name.decode()} runs past the parameter section")
             dtype = struct.unpack_from("b", section, body)[0]
@@ -368,28 +425,54 @@ def _walk_parameters(data: bytes, *, endian: str = "<") -> tuple[list[_Record], 
             n_dims = section[body + 1]
             dims = tuple(section[body + 2 : body + 2 + n_dims])
             size = abs(dtype) * int(np.prod(dims)) if n_dims else abs(dtype)
-            data_end = body + 2 + n_dims + size
-            if data_end > len(section) or (nxt is not None and nxt < data_end):
+            described = body + 2 + n_dims + size
+            if described > len(section) or (not sequential and nxt is not None and nxt < described):
                 raise ValueError(
                     f"parameter {name.decode()} claims {size} bytes of data that overlap the "
                     "next record or run past the section"
                 )
             rec.dtype, rec.dims = dtype, dims
-            rec.data = bytes(section[body + 2 + n_dims : data_end])
-            if nxt is not None and nxt == data_end:
-                notes.append(
-                    f"parameter {name.decode()} has no description-length byte "
-                    "(OptiTrack ARENA layout); inserted one"
-                )
-            elif data_end < len(section):
-                d_len = section[data_end]
-                rec.description = bytes(section[data_end + 1 : data_end + 1 + d_len])
+            rec.data = bytes(section[body + 2 + n_dims : described])
+        record_end = described
+        if group_id > 0 and not sequential and nxt == described:
+            notes.append(
+                f"parameter {name.decode()} has no description-length byte "
+                "(OptiTrack ARENA layout); inserted one"
+            )
+        elif described < len(section):
+            d_len = section[described]
+            rec.description = bytes(section[described + 1 : described + 1 + d_len])
+            record_end = described + 1 + d_len
         records.append(rec)
-        if nxt is None:
+        if nxt is None:  # offset 0: the last record (ezc3d stops here too)
             break
+        if nxt != record_end and (group_id > 0 or nxt > record_end):
+            disagree.append((len(records) - 1, nxt - record_end))
+        if sequential:
+            pos = record_end
+            continue
+        if nxt > record_end and section[record_end:nxt].strip(b"\x00 "):
+            raise ValueError(
+                f"record {name.decode()} gives the next record {nxt - record_end} bytes after "
+                "its end, over bytes that are not padding: the offsets do not follow the records"
+            )
         pos = nxt
     _check_groups(records)
+    if sequential and disagree:
+        shown = ", ".join(f"{_record_name(records, i)} {d:+d}" for i, d in disagree[:4])
+        notes.append(
+            f"{len(disagree)} of {len(records)} records give an offset to the next record that is "
+            f"not where the record ends (bytes off: {shown}{', ...' if len(disagree) > 4 else ''})"
+        )
     return records, notes
+
+
+def _record_name(records: list[_Record], index: int) -> str:
+    """``GROUP:NAME`` of a parameter record (the bare name of a group)."""
+    rec = records[index]
+    groups = {-r.group_id: r.name for r in records if r.group_id < 0}
+    prefix = groups.get(rec.group_id, b"?") + b":" if rec.group_id > 0 else b""
+    return (prefix + rec.name).decode()
 
 
 def _check_groups(records: list[_Record]) -> None:
@@ -568,7 +651,7 @@ def _make_arena_quirks(data: bytes) -> bytes:
 # reading
 
 
-def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DData:
+def read_c3d(path: str | Path, *, lenient: bool = False, ignore_bad_formatting: bool = False) -> C3DData:
     """Read a C3D file into pipeline layout (see :class:`C3DData`).
 
     ezc3d reads the file; files it refuses (OptiTrack ARENA's layout) are repaired in memory
@@ -583,12 +666,22 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
     This runs ezc3d in the calling process; a corrupt file can crash it (SIGSEGV). Use
     :func:`read_c3d_isolated` for files you do not trust.
 
+    Labels are the file's (POINT:LABELS, LABELS2, ...) exactly, without the space padding of
+    C3D's fixed-width text records; a label the file repeats is made unique (``X``, ``X_2``)
+    with a warning.
+
     Parameters
     ----------
     path : str or Path
+    lenient : bool
+        when the parameter section breaks the standard in a way that neither ezc3d nor
+        :func:`repair_parameter_section` accepts, read it with ezc3d's ``ignore_bad_formatting``
+        mode (records taken one after another, their offsets ignored), provided a walk of the
+        section done that way makes sense; a warning names what was wrong. ezc3d may crash the
+        process in this mode: use it through :func:`read_c3d_isolated` (which asks for it).
     ignore_bad_formatting : bool
-        skip our parameter-section check and use ezc3d's lenient mode. ezc3d may crash the
-        process on corrupt files in this mode: use it through :func:`read_c3d_isolated` only.
+        skip our parameter-section check and go straight to ezc3d's lenient mode, even where the
+        walk above does not make sense (for tests of the crash containment).
 
     Raises
     ------
@@ -599,17 +692,10 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
     import ezc3d
 
     path = Path(path)
-    data = _read_bytes(path)
     warnings: list[str] = []
-    if len(data) >= 512 and data[1] == 0x50 and _is_mips(data):
-        try:
-            data = _mips_to_intel(data)
-        except (ValueError, struct.error) as why:
-            raise InputError(
-                path, f"big-endian SGI/MIPS C3D file that could not be converted: {why}"
-            ) from why
-        warnings.append("big-endian SGI/MIPS file: converted to Intel byte order in memory")
-    header = _check_header(path, data, check_parameters=not ignore_bad_formatting)
+    data, header = _checked(path, _read_bytes(path), warnings, lenient=lenient,
+                            check_parameters=not ignore_bad_formatting)
+    ignore_bad_formatting = ignore_bad_formatting or "lenient_note" in header
     try:
         if ignore_bad_formatting:
             c3d = ezc3d.c3d(str(path), ignore_bad_formatting=True)
@@ -695,11 +781,7 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
     first_frame = int(c3d["header"]["points"]["first_frame"]) + 1
     timecode_s, timecode_notes = _read_timecode(params, rate, first_frame)
 
-    original = _all_labels(params["POINT"])[:n_points]
-    if len(original) < n_points:
-        warnings.append(f"POINT:LABELS has {len(original)} labels for {n_points} points")
-        original += [f"POINT{i + 1}" for i in range(len(original), n_points)]
-    labels = _unique([normalise_label(x) for x in original], warnings)
+    labels = _point_labels(_all_labels(params["POINT"]), n_points, warnings)
 
     analogs = np.asarray(c3d["data"]["analogs"], dtype=np.float64)
     analogs = analogs[0] if analogs.ndim == 3 else analogs.reshape(0, 0)
@@ -714,7 +796,6 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
         markers=markers,
         valid=valid,
         labels=labels,
-        original_labels=original,
         rate=rate,
         first_frame=first_frame,
         units="mm",
@@ -727,6 +808,33 @@ def read_c3d(path: str | Path, *, ignore_bad_formatting: bool = False) -> C3DDat
         timecode_s=timecode_s,
         timecode_notes=timecode_notes,
     )
+
+
+def _checked(path: Path, data: bytes, warnings: list[str], *, lenient: bool,
+             check_parameters: bool = True) -> tuple[bytes, dict]:
+    """The file's bytes (big-endian files converted) and :func:`_check_header`'s fields.
+
+    With ``lenient``, a section our walk cannot follow by its offsets is walked record after
+    record (:func:`_lenient_walk`); the header then has a ``lenient_note``, also in ``warnings``.
+    """
+    mips = len(data) >= 512 and data[1] == 0x50 and _is_mips(data)
+    if mips:
+        try:
+            data = _mips_to_intel(data)
+        except (ValueError, struct.error) as why:
+            raise InputError(
+                path, f"big-endian SGI/MIPS C3D file that could not be converted: {why}"
+            ) from why
+        warnings.append("big-endian SGI/MIPS file: converted to Intel byte order in memory")
+    try:
+        return data, _check_header(path, data, check_parameters=check_parameters)
+    except _SectionError as exc:
+        if not lenient or mips:  # MIPS files were converted by our walker: nothing to retry
+            raise
+        header = _check_header(path, data, check_parameters=False)
+        header.update(_lenient_walk(path, data, exc))
+        warnings.append(header["lenient_note"])
+        return data, header
 
 
 class _NonStandard(Exception):
@@ -743,6 +851,8 @@ def _read_bytes(path: Path) -> bytes:
         raise InputError(path, "file not found")
     if path.is_dir():
         raise InputError(path, "is a folder, not a C3D file")
+    if not path.is_file():  # a FIFO or a device would block the read or never end
+        raise InputError(path, "not a regular file (a pipe, socket or device), not a C3D file")
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -784,18 +894,53 @@ def _check_header(path: Path, data: bytes, *, check_parameters: bool = True) -> 
         "processor": processor,
         "scale": scale,
     }
-    try:
-        if check_parameters:
+    if check_parameters:
+        try:
             records, notes = _walk_parameters(data)
-            frames = _point_frames(records, default=n_frames, endian="<")
-            header["announced"] = frames
-            header["layout_notes"] = notes
-            if frames == 0 and n_frames == 0:
-                raise InputError(path, "no frames: the file holds no samples")
-    except ValueError as why:
-        # ezc3d spends tens of seconds refusing such sections (or crashes when told to ignore)
-        raise InputError(path, f"corrupt parameter section: {why}") from why
+        except ValueError as why:
+            # ezc3d spends tens of seconds refusing such sections (or crashes when told to ignore)
+            raise _SectionError(path, f"corrupt parameter section: {why}") from why
+        header.update(_section_fields(path, records, n_frames))
+        header["layout_notes"] = notes
     return header
+
+
+def _section_fields(path: Path, records: list[_Record], n_frames: int) -> dict:
+    """What the header checks take from a walked parameter section."""
+    frames = _point_frames(records, default=n_frames, endian="<")
+    if frames == 0 and n_frames == 0:
+        raise InputError(path, "no frames: the file holds no samples")
+    return {"announced": frames, "records": records}
+
+
+def _lenient_walk(path: Path, data: bytes, strict: _SectionError) -> dict:
+    """Header fields for ezc3d's lenient read, and the warning saying what was wrong.
+
+    ezc3d's ``ignore_bad_formatting`` mode reads the records one after another; it is tried only
+    when our walk done the same way makes sense (a section that does not can crash ezc3d).
+    """
+    try:
+        records, notes = _walk_parameters(data, sequential=True)
+    except ValueError as why:
+        same = strict.reason.endswith(str(why))
+        raise InputError(
+            path,
+            f"{strict.reason}; ezc3d's lenient mode (records read one after another) was not "
+            + ("tried: the same walk fails there" if same else f"tried: that walk fails too ({why})"),
+        ) from strict
+    start = struct.unpack_from("<HH", data, 6)
+    fields = _section_fields(path, records, start[1] - start[0] + 1 if start[1] >= start[0] else 0)
+    what = strict.reason.removeprefix("corrupt parameter section: ")
+    fields["lenient_note"] = (
+        f"the parameter section breaks the standard ({what}); read with ezc3d's "
+        f"ignore_bad_formatting mode, records taken one after another"
+        + (f": {'; '.join(notes)}" if notes else "")
+    )
+    return fields
+
+
+class _SectionError(InputError):
+    """The parameter section cannot be walked by its offsets (the lenient read may still work)."""
 
 
 def _check_size(path: Path, data: bytes, header: dict, n_frames: int, n_points: int) -> None:
@@ -876,14 +1021,23 @@ def _all_labels(group) -> list[str]:
     return labels
 
 
-def _unique(labels: list[str], warnings: list[str]) -> list[str]:
+def _point_labels(found: list[str], n_points: int, warnings: list[str]) -> list[str]:
+    """The file's point labels, one per point, unique: missing ones are ``POINTi``, a repeated
+    one gets ``_2``, ``_3`` (each with a warning)."""
+    labels = found[:n_points]
+    if len(labels) < n_points:
+        warnings.append(f"POINT:LABELS has {len(labels)} labels for {n_points} points")
+        labels += [f"POINT{i + 1}" for i in range(len(labels), n_points)]
     seen: dict[str, int] = {}
     out = []
     for label in labels:
         if label in seen:
             seen[label] += 1
             new = f"{label}_{seen[label]}"
-            warnings.append(f"label {label!r} occurs more than once after normalising: {new!r}")
+            while new in labels:
+                seen[label] += 1
+                new = f"{label}_{seen[label]}"
+            warnings.append(f"label {label!r} occurs more than once in the file: renamed {new!r}")
             out.append(new)
         else:
             seen[label] = 1
@@ -1017,22 +1171,196 @@ def _tc_fields(raw: list[Any]) -> tuple[int, int, int, int, int, bool] | None:
     return ints[0], ints[1], ints[2], ints[3], ints[4], False
 
 
+# --------------------------------------------------------------------------------------------
+# header-only reads (preflight)
+
+
+@dataclass(frozen=True)
+class C3DHeader:
+    """What a C3D file's header and parameter section say, without its data.
+
+    Attributes
+    ----------
+    file : Path
+    labels : tuple of str
+        the point labels exactly as :func:`read_c3d` gives them (same rules), length ``points``.
+    rate : float
+        point rate, Hz (rounded as :func:`read_c3d` does).
+    frames : int
+        the frames the file holds (as :func:`read_c3d` reads them).
+    first_frame : int
+        the header's first frame number (1-based).
+    points : int
+    warnings : tuple of str
+        what was worked around (ARENA layout, the lenient walk, repeated labels, fewer frames).
+    """
+
+    file: Path
+    labels: tuple[str, ...]
+    rate: float
+    frames: int
+    first_frame: int
+    points: int
+    warnings: tuple[str, ...] = ()
+
+
+def read_c3d_header(path: str | Path) -> C3DHeader:
+    """Read a C3D file's labels, rate and frame count from its header and parameter blocks.
+
+    Reads the first blocks of the file only (the header, then the parameter section its first
+    byte points to) and walks the section in Python (no ezc3d, so nothing can crash); the frame
+    count is checked against the file's size. Big-endian (SGI/MIPS) files are read whole and
+    converted. A section that only ezc3d's lenient mode reads is walked the same way, with a
+    warning (the full read, :func:`read_c3d_isolated`, does the same).
+
+    Raises
+    ------
+    InputError
+        as :func:`read_c3d` would for the same file: missing, not a regular file, empty, not a
+        C3D, corrupt parameter section, truncated, no frames or no points.
+    """
+    path = Path(path)
+    try:
+        return _read_header(path)
+    except (ValueError, IndexError, struct.error) as exc:  # bytes no check above foresaw
+        raise InputError(path, f"unreadable header or parameter section ({exc})") from exc
+
+
+def read_c3d_headers(paths: Sequence[str | Path]) -> dict[Path, C3DHeader | InputError]:
+    """:func:`read_c3d_header` for each file: its header, or the InputError saying why not.
+
+    Runs in the calling process: the reads are pure Python over the first blocks of each file
+    (no ezc3d, so no crash to contain), and a path that is not a regular file (a FIFO,
+    ``/dev/zero``) is refused before it is opened. About 0.2 ms a file (see
+    ``benchmarks/bench_c3d_headers.py``).
+
+    Examples
+    --------
+    >>> found = read_c3d_headers(["take1.c3d", "missing.c3d"])
+    >>> found[Path("missing.c3d")].reason
+    'file not found'
+    """
+    out: dict[Path, C3DHeader | InputError] = {}
+    for item in paths:
+        path = Path(item)
+        try:
+            out[path] = read_c3d_header(path)
+        except InputError as exc:
+            out[path] = exc
+    return out
+
+
+def _read_header(path: Path) -> C3DHeader:
+    if not path.exists() or path.is_dir() or not path.is_file():
+        _read_bytes(path)  # raises the same error read_c3d would
+    size = path.stat().st_size
+    if size == 0:
+        raise InputError(path, "empty file (0 bytes)")
+    with open(path, "rb") as fh:  # the header, then up to the end of the parameter section
+        data = fh.read(512)
+        if len(data) == 512 and data[1] == 0x50 and data[0] >= 2:
+            fh.seek(_param_start(data))
+            blocks = fh.read(4)[2:3] or b"\x01"
+            fh.seek(512)
+            data += fh.read(_param_start(data) - 512 + max(blocks[0], 1) * 512)
+            if _is_mips(data):  # converted whole: every word is swapped
+                fh.seek(0)
+                data = fh.read()
+    warnings: list[str] = []
+    data, header = _checked(path, data, warnings, lenient=True)
+    if header.get("layout_notes"):
+        warnings.append("non-standard parameter section: " + "; ".join(header["layout_notes"]))
+    records = header["records"]
+    used = _find(records, "POINT", "USED")
+    points = _int_value(used) if used is not None else header["points"]
+    if points <= 0:
+        raise InputError(path, "no points: the file holds no 3-D marker data (POINT:USED = 0)")
+    frames = _frames_held(path, size, header, header["announced"], points, warnings)
+    found: list[str] = []
+    for name in ["LABELS", *(f"LABELS{i}" for i in range(2, 100))]:
+        rec = _find(records, "POINT", name)
+        if rec is None:
+            break
+        found += _text_values(rec)
+    labels = _point_labels(found, points, warnings)
+    processor = header["processor"]
+    raw = data[20:24] if processor == _INTEL else data[22:24] + data[20:22]
+    rate = struct.unpack("<f", raw)[0] / (1.0 if processor == _INTEL else 4.0)
+    first, _ = struct.unpack_from("<HH", data, 6)
+    return C3DHeader(file=path, labels=tuple(labels), rate=_round_rate(rate), frames=frames,
+                     first_frame=max(int(first), 1), points=points, warnings=tuple(warnings))
+
+
+def _frames_held(path: Path, size: int, header: dict, announced: int, points: int,
+                 warnings: list[str]) -> int:
+    """The whole frames a file of ``size`` bytes holds of the ``announced`` ones (read_c3d's
+    rule: fewer whole frames is a warning, a file ending inside a frame is truncated)."""
+    frame_bytes = (4 * points + max(header["analog_per_frame"], 0)) * header["word"]
+    room = max(size - header["data_offset"], 0)
+    held = min(announced, room // max(frame_bytes, 1))
+    if held == 0:
+        raise InputError(path, "no frames: the file holds no samples")
+    if held < announced:
+        if room % max(frame_bytes, 1):
+            raise InputError(
+                path,
+                f"truncated: {announced} frames announced but the file ends inside frame "
+                f"{held + 1}",
+            )
+        warnings.append(
+            f"the header announces {announced} frames but the file holds {held} whole "
+            "frames: read those"
+        )
+    return held
+
+
+def _int_value(rec: _Record) -> int:
+    """The first value of an integer (or float) parameter record."""
+    if rec.dtype == 2 and len(rec.data) >= 2:
+        return int(struct.unpack_from("<h", rec.data)[0])
+    if rec.dtype == 1 and rec.data:
+        return int(rec.data[0])
+    if rec.dtype == 4 and len(rec.data) >= 4:
+        return int(struct.unpack_from("<f", rec.data)[0])
+    return 0
+
+
+def _text_values(rec: _Record) -> list[str]:
+    """A character parameter's strings as ezc3d gives them: UTF-8 (undecodable bytes kept as
+    surrogate escapes), the space padding at the end removed."""
+    if rec.dtype != -1 or not rec.dims:
+        return []
+    width = rec.dims[0]
+    count = int(np.prod(rec.dims[1:])) if len(rec.dims) > 1 else 1
+    return [
+        rec.data[i * width : (i + 1) * width].decode("utf-8", "surrogateescape").rstrip(" ")
+        for i in range(count)
+    ]
+
+
 _CHILD_INPUT_ERROR = 3
 
 
 def read_c3d_isolated(
-    path: str | Path, *, timeout_s: float = 120, ignore_bad_formatting: bool = False
+    path: str | Path,
+    *,
+    timeout_s: float = 120,
+    lenient: bool = True,
+    ignore_bad_formatting: bool = False,
 ) -> C3DData:
     """:func:`read_c3d` in a child process, so that an ezc3d crash cannot take the caller down.
 
     Uses ``subprocess`` (not multiprocessing: daemonic dask workers cannot have children). The
-    child writes the arrays to a temporary ``.npz`` that is read back here.
+    child writes the arrays to a temporary ``.npz`` that is read back here. Unlike
+    :func:`read_c3d`, the lenient read is on by default (``lenient``): a file whose parameter
+    section only ezc3d's ``ignore_bad_formatting`` mode reads is read that way, with a warning.
 
     Raises
     ------
     InputError
         as :func:`read_c3d`, plus "ezc3d crashed (SIGSEGV) while reading ..." when the child dies
-        of a signal, and a timeout after ``timeout_s`` seconds.
+        of a signal (with what is wrong with the parameter section, where our walk finds it),
+        and a timeout after ``timeout_s`` seconds.
 
     Examples
     --------
@@ -1053,6 +1381,7 @@ def read_c3d_isolated(
                 [
                     sys.executable, "-m", "pipeline.formats.c3d", "--to-npz", str(out), str(path),
                     *(["--ignore-bad-formatting"] if ignore_bad_formatting else []),
+                    *(["--lenient"] if lenient else []),
                 ],
                 capture_output=True,
                 text=True,
@@ -1064,10 +1393,13 @@ def read_c3d_isolated(
         except subprocess.TimeoutExpired as exc:
             raise InputError(path, f"reading took longer than {timeout_s} s; gave up") from exc
         if proc.returncode < 0:
+            problem = _section_problem(path)
             raise InputError(
                 path,
-                f"ezc3d crashed ({_signal_name(-proc.returncode)}) while reading the file; "
-                "the file is most likely corrupt",
+                f"ezc3d crashed ({_signal_name(-proc.returncode)}) while reading the file"
+                + (" in its lenient mode (ignore_bad_formatting)" if ignore_bad_formatting else "")
+                + (f"; {problem}" if problem else "")
+                + "; the file is most likely corrupt",
             )
         lines = proc.stderr.strip().splitlines()
         if proc.returncode == _CHILD_INPUT_ERROR:
@@ -1127,6 +1459,19 @@ def write_c3d_isolated(
                       f"{lines[-1] if lines else 'no message'}")
 
 
+def _section_problem(path: Path) -> str | None:
+    """What our (pure Python, crash-free) parameter-section walk finds wrong with a file, if any."""
+    try:
+        data = _read_bytes(path)
+        if not _is_mips(data):
+            _check_header(path, data)
+    except InputError as exc:
+        return exc.reason
+    except (ValueError, IndexError, struct.error) as exc:
+        return f"unreadable header ({exc})"
+    return None
+
+
 def _signal_name(number: int) -> str:
     import signal
 
@@ -1145,6 +1490,7 @@ def _main(argv: list[str] | None = None) -> int:
     parser.add_argument("--from-npz", help="write PATH from the arrays and options here")
     parser.add_argument("path")
     parser.add_argument("--ignore-bad-formatting", action="store_true")
+    parser.add_argument("--lenient", action="store_true")
     args = parser.parse_args(argv)
     if args.from_npz:
         from pipeline.formats.artifacts import load_npz
@@ -1156,7 +1502,7 @@ def _main(argv: list[str] | None = None) -> int:
     if not args.to_npz:
         parser.error("one of --to-npz or --from-npz is required")
     try:
-        c3d = read_c3d(args.path, ignore_bad_formatting=args.ignore_bad_formatting)
+        c3d = read_c3d(args.path, lenient=args.lenient, ignore_bad_formatting=args.ignore_bad_formatting)
     except InputError as exc:
         sys.stderr.write(exc.reason.replace("\n", " ") + "\n")
         return _CHILD_INPUT_ERROR
@@ -1165,7 +1511,6 @@ def _main(argv: list[str] | None = None) -> int:
         arrays["status"] = c3d.status
     meta = {
         "labels": c3d.labels,
-        "original_labels": c3d.original_labels,
         "rate": c3d.rate,
         "first_frame": c3d.first_frame,
         "units": c3d.units,
