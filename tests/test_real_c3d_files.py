@@ -255,8 +255,11 @@ def test_ingest_of_every_real_file_fails_typed_and_named(tmp_path, loaded, name)
 
 @pytest.mark.slow
 def test_ezc3d_crash_is_contained_and_named():
-    # ezc3d's lenient mode dies with SIGSEGV on this file (after about a minute)
-    with pytest.raises(InputError, match=r"ezc3d crashed \(SIGSEGV\)"):
-        read_c3d_isolated(
-            DATA / "bad_parameter_section.c3d", ignore_bad_formatting=True, timeout_s=600
-        )
+    # ezc3d's lenient mode dies with SIGSEGV on this file (after about a minute); the lenient
+    # read of read_c3d_isolated never asks for it (tests/test_c3d_labels.py), forcing it does
+    path = DATA / "bad_parameter_section.c3d"
+    with pytest.raises(InputError) as info:
+        read_c3d_isolated(path, ignore_bad_formatting=True, timeout_s=600)
+    reason = info.value.reason
+    assert reason.startswith("ezc3d crashed (SIGSEGV) while reading the file in its lenient mode")
+    assert "parameter LABELS claims 192 bytes" in reason and info.value.file == str(path)

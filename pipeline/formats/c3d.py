@@ -36,7 +36,9 @@ Conventions
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import re
 import struct
 import subprocess
 import sys
@@ -369,6 +371,9 @@ def _param_start(data: bytes) -> int:
     return (data[0] - 1) * 512
 
 
+_READABLE = re.compile(rb"[\x20-\x7e]+")  # a record name: printable ASCII
+
+
 def _walk_parameters(
     data: bytes, *, endian: str = "<", sequential: bool = False
 ) -> tuple[list[_Record], list[str]]:
@@ -405,7 +410,7 @@ def _walk_parameters(
         off_pos = pos + 2 + n
         if off_pos + 2 > len(section):
             raise ValueError(f"record {name!r} runs past the end of the parameter section")
-        if not all(32 <= ch < 127 for ch in name):
+        if not _READABLE.fullmatch(name):
             raise ValueError(
                 f"the record at byte {pos} has no readable name (bytes {name[:8].hex(' ')})"
             )
@@ -424,7 +429,7 @@ def _walk_parameters(
                 raise ValueError(f"parameter {name.decode()} has unknown data type {dtype}")
             n_dims = section[body + 1]
             dims = tuple(section[body + 2 : body + 2 + n_dims])
-            size = abs(dtype) * int(np.prod(dims)) if n_dims else abs(dtype)
+            size = abs(dtype) * math.prod(dims)  # no dimensions: a scalar
             described = body + 2 + n_dims + size
             if described > len(section) or (not sequential and nxt is not None and nxt < described):
                 raise ValueError(
@@ -1231,8 +1236,8 @@ def read_c3d_headers(paths: Sequence[str | Path]) -> dict[Path, C3DHeader | Inpu
 
     Runs in the calling process: the reads are pure Python over the first blocks of each file
     (no ezc3d, so no crash to contain), and a path that is not a regular file (a FIFO,
-    ``/dev/zero``) is refused before it is opened. About 0.2 ms a file (see
-    ``benchmarks/bench_c3d_headers.py``).
+    ``/dev/zero``) is refused before it is opened. About 1 ms a file for the lab's ARENA takes,
+    against 100 ms for ezc3d's full read (``benchmarks/bench_c3d_headers.py``).
 
     Examples
     --------
