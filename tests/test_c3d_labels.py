@@ -219,6 +219,29 @@ def test_the_lenient_read_gives_the_original_data_with_a_warning(lenient_file):
 
 
 @real
+def test_ingest_reads_the_built_file_leniently_and_keeps_its_labels(tmp_path, lenient_file):
+    from pipeline.artifacts import RawTake
+    from pipeline.engine.item import ItemContext
+    from pipeline.formats.wav import write_wav
+    from pipeline.mocap.matching import IngestParams
+    from stages import ingest
+
+    path, src = lenient_file
+    wav = tmp_path / "take.wav"
+    write_wav(wav, np.zeros(16000), 16000)
+    labels = read_c3d(src).labels  # the marker set declared in the file's own spelling
+    ctx = ItemContext(item="ingest/T001", stage="ingest", partition={"take": "T001"},
+                      params=IngestParams(), inputs={"c3d": path, "wav": wav}, out_dir=tmp_path,
+                      markerset={"labels": labels},
+                      take={"id": "T001", "c3d": str(path), "wav": str(wav), "sentences": ["S0001"]})
+    summary = ingest.run_item(ctx)
+    raw = RawTake.load(tmp_path)
+    assert raw.file_labels == tuple(labels) and raw.frames == 580
+    assert summary["warnings"] == len(raw.warnings)
+    assert any("ignore_bad_formatting" in w for w in raw.warnings)
+
+
+@real
 def test_a_section_the_lenient_walk_cannot_follow_is_refused_without_calling_ezc3d():
     path = DATA / "bad_parameter_section.c3d"
     with pytest.raises(InputError) as info:
@@ -268,6 +291,15 @@ def test_headers_never_open_what_is_not_a_regular_file(tmp_path):
     assert header.labels == ("root-1", "Lip Up") and header.rate == 120.0 and header.frames == 5
     with pytest.raises(InputError, match="not a regular file"):
         read_c3d(fifo)
+
+
+def test_the_header_of_an_arena_layout_file_needs_no_repair(tmp_path):
+    path = tmp_path / "arena.c3d"
+    labels = ["root-1", "section1-1", "Unlabeled1"]
+    write_c3d(path, _markers(30, 3), labels, 100.0, arena_quirks=True)
+    header, full = read_c3d_header(path), read_c3d(path)
+    assert list(header.labels) == full.labels == labels and header.frames == full.frames == 30
+    assert any("ARENA" in w for w in header.warnings)
 
 
 def test_a_truncated_file_is_caught_from_its_size(tmp_path):
