@@ -218,6 +218,31 @@ def test_the_lenient_read_gives_the_original_data_with_a_warning(lenient_file):
     assert any("ignore_bad_formatting" in w for w in header.warnings)
 
 
+def test_junk_between_records_is_skipped_by_the_offsets_and_repaired(tmp_path):
+    # the other way offsets and records can disagree: bytes that are no record between two
+    # records, the offset pointing past them (ezc3d refuses it; our walk follows the offsets)
+    path = tmp_path / "take.c3d"
+    write_c3d(path, _markers(20, 3), ["root-1", "b", "c"], 100.0)
+    data = bytearray(path.read_bytes())
+    first = c3d_io._param_start(data) + 4  # the first record: a group, description empty
+    name_len = abs(struct.unpack_from("b", data, first)[0])
+    off_pos = first + 2 + name_len
+    end = off_pos + struct.unpack_from("<h", data, off_pos)[0]
+    struct.pack_into("<h", data, off_pos, end - off_pos + 3)
+    data_start = (struct.unpack_from("<h", data, 16)[0] - 1) * 512
+    assert data[data_start - 3 : data_start] == bytes(3)  # the section's padding, given up
+    del data[data_start - 3 : data_start]
+    data[end:end] = b"\xff\xfe\xfd"
+    junk = tmp_path / "junk.c3d"
+    junk.write_bytes(bytes(data))
+    with pytest.raises(Exception, match="format is not standard"):
+        ezc3d.c3d(str(junk))
+    back, original = read_c3d(junk), read_c3d(path)
+    np.testing.assert_array_equal(back.markers, original.markers)
+    assert back.labels == original.labels
+    assert any("repaired in memory" in w for w in back.warnings)
+
+
 @real
 def test_ingest_reads_the_built_file_leniently_and_keeps_its_labels(tmp_path, lenient_file):
     from pipeline.artifacts import RawTake

@@ -380,10 +380,10 @@ def _walk_parameters(
     """Parse the parameter section of a whole C3D file's bytes, tolerating ARENA's quirks.
 
     Records are followed by their offsets to the next record. A record whose offset points past
-    its end over bytes that are not padding (0x00 or space) is refused: the offsets then do not
-    describe the records. With ``sequential`` the records are read one after another and the
-    offsets are only compared (what ezc3d's ``ignore_bad_formatting`` mode does); the notes then
-    say which offsets disagree.
+    its end, skipping what reads as a record header there, is refused: the offsets then do not
+    describe the records (padding or junk between records is skipped as the offsets say). With
+    ``sequential`` the records are read one after another and the offsets are only compared
+    (what ezc3d's ``ignore_bad_formatting`` mode does); the notes then say which disagree.
 
     Raises ValueError with the cause when the section cannot be made sense of.
     """
@@ -456,10 +456,11 @@ def _walk_parameters(
         if sequential:
             pos = record_end
             continue
-        if nxt > record_end and section[record_end:nxt].strip(b"\x00 "):
+        if nxt > record_end and _starts_a_record(section, record_end):
             raise ValueError(
                 f"record {name.decode()} gives the next record {nxt - record_end} bytes after "
-                "its end, over bytes that are not padding: the offsets do not follow the records"
+                "its end, skipping what reads as a record there: the offsets do not follow the "
+                "records"
             )
         pos = nxt
     _check_groups(records)
@@ -470,6 +471,16 @@ def _walk_parameters(
             f"not where the record ends (bytes off: {shown}{', ...' if len(disagree) > 4 else ''})"
         )
     return records, notes
+
+
+def _starts_a_record(section: bytes, pos: int) -> bool:
+    """Whether a record header (name length, group id, readable name) starts at ``pos``."""
+    if pos + 2 > len(section):
+        return False
+    name_len, group_id = struct.unpack_from("bb", section, pos)
+    return name_len != 0 and group_id != 0 and bool(
+        _READABLE.fullmatch(section[pos + 2 : pos + 2 + abs(name_len)])
+    ) and pos + 2 + abs(name_len) <= len(section)
 
 
 def _record_name(records: list[_Record], index: int) -> str:
