@@ -204,3 +204,61 @@ def test_usd_joints_are_identifiers_and_joint_names_the_labels(tmp_path):
     assert list(skel.GetJointNamesAttr().Get()) == labels
     assert usd_io.read_rig_layer(path).joint_labels == tuple(labels)
     assert not usd_io.validate(path)
+
+
+# --------------------------------------------------------------------------------------------
+# preflight: validate and plan read the C3D headers
+
+
+def _table1_corpus_with_a_take_lacking(tmp_path: Path, lacking: str) -> Path:
+    from pipeline.formats.c3d import write_c3d
+    from pipeline.formats.wav import write_wav
+
+    rng = np.random.default_rng(0)
+    takes = []
+    for take_id, labels in (("T1", list(markerset.LABELS)), ("T2", [x for x in markerset.LABELS if x != lacking])):
+        write_c3d(tmp_path / f"{take_id}.c3d", 500.0 + rng.normal(size=(20, len(labels), 3)), labels, 100.0)
+        write_wav(tmp_path / f"{take_id}.wav", 0.1 * rng.normal(size=3200), 16000)
+        takes.append({"id": take_id, "c3d": f"{take_id}.c3d", "wav": f"{take_id}.wav", "sentences": [f"S{take_id}"]})
+    doc = {"corpus": "t", "sentences": [{"id": "ST1", "text": "satu"}, {"id": "ST2", "text": "dua"}],
+           "takes": takes, "characters": ["human", "serpent"]}
+    path = tmp_path / "corpus.yaml"
+    path.write_text(yaml.safe_dump(doc))
+    return path
+
+
+def _cli(*args: str) -> tuple[int, dict]:
+    import json
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "pipeline", *args, "--json"], capture_output=True, text=True,
+                          cwd=ROOT, timeout=300)
+    return proc.returncode, json.loads(proc.stdout)
+
+
+def test_validate_names_the_take_the_character_and_the_marker_before_running(tmp_path):
+    corpus = _table1_corpus_with_a_take_lacking(tmp_path, "CHIN")
+    code, result = _cli("validate", "--corpus", str(corpus))
+    assert code == 1
+    take_errors = [e for e in result["errors"] if "takes[1].c3d (T2," in e]
+    assert any("missing markers [CHIN]" in e for e in take_errors)
+    for character in ("human", "serpent"):
+        assert any(f"character {character!r}" in e and "['CHIN']" in e for e in take_errors), character
+    assert not any("takes[0]" in e for e in result["errors"])
+    code, plan = _cli("plan", "--corpus", str(corpus), "--build", str(tmp_path / "build"))
+    assert code == 1 and set(plan["errors"]) == set(result["errors"])
+    assert not (tmp_path / "build" / "artifacts").exists()   # nothing ran
+
+
+def test_a_character_of_another_marker_set_is_named_once(tmp_path):
+    from pipeline.engine.manifests import load_corpus, load_stages
+    from pipeline.engine.preflight import preflight
+
+    corpus = _table1_corpus_with_a_take_lacking(tmp_path, "CHIN")
+    doc = yaml.safe_load(corpus.read_text())
+    doc["characters"] = [str(_renamed_character(tmp_path, "human", roles=True))]
+    corpus.write_text(yaml.safe_dump(doc))
+    errors = preflight(load_corpus(corpus), load_stages()).errors
+    mine = [e for e in errors if "character 'human'" in e]
+    assert len(mine) == 1 and "made for another marker set" in mine[0] and "--corpus" in mine[0]

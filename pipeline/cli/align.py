@@ -54,7 +54,7 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str,
     ManifestError
         The corpus is not valid, or a parameter is unknown or has a bad value.
     """
-    from pipeline.cli.clean import corpus_params
+    from pipeline.cli.clean import corpus_params, resolve_labels
     from pipeline.formats.c3d import read_c3d
     from pipeline.formats.wav import read_wav
     from pipeline.mocap.alignment import AlignParams, TakeScript, align_take
@@ -75,7 +75,7 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str,
     if data.frames < 2:
         raise InputError(c3d_path, f"holds {data.frames} frames, nothing to align")
     chosen = clean_p.head_labels if clean_p.head_labels is not None else head_labels
-    head = tuple(label for label in chosen if label in data.labels)
+    head = resolve_labels(chosen, data.labels, source=c3d_path, what="head label", missing_ok=True)
     raw = capture_take(data, read_wav(wav_path), c3d_file=c3d_path, wav_file=wav_path)
     cleaned = clean_take(raw, dataclasses.replace(clean_p, head_labels=head if len(head) >= 3 else ()))
     script = TakeScript(sentences=tuple(sentences) if sentences else None)

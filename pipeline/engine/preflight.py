@@ -58,12 +58,7 @@ def check_marker_sets(corpus: Corpus, characters: Mapping[str, Mapping[str, Any]
     labels, drive = list(ms["labels"]), set(ms["drive"])
     errors: list[str] = []
     for name, doc in characters.items():
-        where = f"character {name!r} ({doc.get('manifest', '')})"
-        for label in doc.get("markers", {}):
-            if label not in drive:
-                kind = "a head or ignored marker" if label in labels else "not in markerset.labels"
-                errors.append(f"{where}: markers.{label}: {label!r} is not a driving marker of the corpus's "
-                              f"marker set ({kind}){nearest_hint(label, sorted(drive))}")
+        errors.extend(_character_errors(name, doc, labels, drive, corpus.file))
     ids = list(corpus.takes)
     paths = [Path(corpus.takes[t]["c3d"]) for t in ids]
     headers = c3d_io.read_c3d_headers(paths)
@@ -76,14 +71,17 @@ def check_marker_sets(corpus: Corpus, characters: Mapping[str, Mapping[str, Any]
             errors.append(f"{key}: {header.reason}")
             continue
         takes[take_id] = {"labels": list(header.labels), "rate": header.rate, "frames": header.frames}
-        present = set(header.labels)
         try:
-            match = match_markers(header.labels, labels, label_map=label_map, optional=ms.get("ignore", ()),
-                                  allow_extra_markers=allow_extra_markers, source=path, take=take_id)
+            match_markers(header.labels, labels, label_map=label_map, optional=ms.get("ignore", ()),
+                          allow_extra_markers=allow_extra_markers, source=path, take=take_id)
         except InputError as exc:
             errors.append(f"{key}: {exc.reason}")
+        try:   # which labels the file has, whatever else is wrong with it
+            found = match_markers(header.labels, labels, label_map=label_map, optional=labels,
+                                  allow_extra_markers=True, source=path, take=take_id).order
+        except InputError:
             continue
-        present = {lab for lab, j in zip(labels, match.order, strict=True) if j >= 0}
+        present = {label for label, j in zip(labels, found, strict=True) if j >= 0}
         for name, doc in characters.items():
             lacking = [x for x in doc.get("markers", {}) if x in drive and x not in present]
             if lacking:
@@ -92,6 +90,26 @@ def check_marker_sets(corpus: Corpus, characters: Mapping[str, Mapping[str, Any]
     return MarkerReport(errors=tuple(errors), takes=takes)
 
 
+
+
+def _character_errors(name: str, doc: Mapping[str, Any], labels: list[str], drive: set[str],
+                      corpus_file: Path) -> list[str]:
+    """One line per driving label the marker set does not drive (with the nearest names); one
+    line for a character made for another marker set altogether."""
+    where = f"character {name!r} ({doc.get('manifest', '')})"
+    markers = list(doc.get("markers", {}))
+    wrong = [x for x in markers if x not in drive]
+    if markers and len(wrong) == len(markers):
+        return [f"{where}: none of its {len(markers)} driving markers ({', '.join(markers[:4])}, ...) is a "
+                f"driving marker of the marker set of {corpus_file}: the character is made for another marker "
+                f"set (make one for this corpus with `python -m pipeline character init MESH --corpus "
+                f"{corpus_file}`)"]
+    out = []
+    for label in wrong:
+        kind = "a head or ignored marker" if label in labels else "not in markerset.labels"
+        out.append(f"{where}: markers.{label}: {label!r} is not a driving marker of the corpus's marker set "
+                   f"({kind}){nearest_hint(label, sorted(drive))}")
+    return out
 
 
 def preflight(corpus: Corpus, stages: Mapping[str, Any]) -> MarkerReport:
