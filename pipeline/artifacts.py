@@ -265,7 +265,7 @@ class SentenceClip(Artifact):
     take: str | None = None
     labels: tuple[str, ...] = ()
     fps: int = 25
-    audio_rate: int = 16000
+    audio_rate: int = 16000                        # of <sentence>.wav; 0: motion only, no WAV
     n_frames: int = 0
     frame_range: tuple[int, int] = (0, 0)          # in the take's frames
     audio_range_s: tuple[float, float] = (0.0, 0.0)
@@ -337,6 +337,7 @@ class UsdSentence(Artifact):
     baked: bool = False                            # time-sampled mesh points written too
     up_axis: str = "Y"
     meters_per_unit: float = 0.01
+    motion_only: bool = False                      # no audio (no SpatialAudio prim, no WAV)
 
 
 @dataclass(frozen=True)

@@ -14,6 +14,10 @@ candidate offsets; ``manual`` writes ``alignment.json`` with ``status: held`` an
 needs to decide, and raises :class:`~pipeline.errors.WaitingForInput`: the engine holds the take
 (no clips, nothing below it runs) until the manifest gives ``offset_ms``, which is in this stage's
 cache key (``reads: take.offset_ms``), so the next run aligns it with that offset.
+
+A motion-only take (no WAV declared, or a missing or silent one with ``offset_ms`` and ``ranges``:
+the flag ``motion_only``) gets its clips without any ``<S>.wav``: no audio file is made up for it.
+Its segmentation by mouth motion uses the marker set's roles (``reads: markerset.roles``).
 """
 
 from __future__ import annotations
@@ -43,10 +47,9 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     take_id = take.get("id")
     raw = RawTake.load(Path(ctx.inputs["raw"]))
     clean = CleanTake.load(Path(ctx.inputs["clean"]))
-    wav = raw.wav or "audio"       # the take's WAV, as ingest read it (errors name it)
-    if raw.audio.size == 0 or not raw.audio_rate:
-        raise InputError(wav, "no audio: the WAV is missing or unreadable", take=take_id)
-    result = align_take(clean, raw, p, script=TakeScript.from_entry(take), source=wav, take=take_id)
+    wav = raw.wav or raw.c3d or "audio"     # the take's WAV, as ingest read it (errors name it)
+    roles = (ctx.markerset or {}).get("roles") or None
+    result = align_take(clean, raw, p, script=TakeScript.from_entry(take), source=wav, take=take_id, roles=roles)
     verdict = sync_verdict(result.alignment, p)
     if verdict.action == FAIL:
         raise InputError(wav, verdict.reason(), take=take_id)
@@ -63,11 +66,13 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         raise StageError("align", ctx.item, str(exc)) from exc
     for cut in cuts:
         cut.clip.save(out, name=f"{cut.clip.sentence}.npz")
-        write_wav(out / f"{cut.clip.sentence}.wav", np.clip(cut.audio, -1.0, 1.0), p.audio_rate, subtype="PCM_16")
+        if cut.audio is not None:
+            write_wav(out / f"{cut.clip.sentence}.wav", np.clip(cut.audio, -1.0, 1.0), p.audio_rate, subtype="PCM_16")
     save_json(out / "alignment.json", {**record, "status": "cut"})
     return {"offset_ms": record["offset_ms"], "drift_ppm": record["drift_ppm"],
             "confidence": record["confidence"], "method": result.alignment.method,
-            "sentences": len(cuts), "flags": list(result.alignment.flags)}
+            "sentences": len(cuts), "flags": list(result.alignment.flags),
+            "motion_only": result.alignment.motion_only}
 
 
 def _record(result: AlignResult, verdict: SyncVerdict, take_id: str | None, rate: float,
@@ -75,5 +80,7 @@ def _record(result: AlignResult, verdict: SyncVerdict, take_id: str | None, rate
     """``alignment.json`` but for ``status``: the alignment, the take, its rates, and the sync
     verdict's threshold and whether the offset is uncertain (the QA finding's figures)."""
     record = result.alignment.to_dict()
-    record.update(take=take_id, rate=rate, fps=p.fps, audio_rate=p.audio_rate, **verdict.record_fields())
+    audio_rate = 0 if result.alignment.motion_only else p.audio_rate
+    record.update(take=take_id, rate=rate, fps=p.fps, audio_rate=audio_rate, motion_only=result.alignment.motion_only,
+                  **verdict.record_fields())
     return record

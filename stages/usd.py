@@ -11,7 +11,11 @@ Published layout (relative paths inside the layers are valid there)::
     <character>/usd/rig.usdc
     <character>/usd/sentences/<S>.anim.usdc   joint translations, head xform, audio, metadata
     <character>/usd/sentences/<S>.usda        sublayers ./<S>.anim.usdc over ../rig.usdc
-    <character>/usd/sentences/<S>.wav
+    <character>/usd/sentences/<S>.wav         (not for a motion-only sentence)
+
+A motion-only sentence (its clip's ``audio_rate`` is 0: the take has no usable audio) gets no
+``UsdMedia.SpatialAudio`` prim and no ``audio.wav``; its layer metadata says ``motion_only``, and
+its ``sentence.json`` has ``audio_duration_s`` 0 and ``motion_only`` true.
 """
 
 from __future__ import annotations
@@ -24,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifacts import Retargeted, UsdSentence
+from pipeline.artifacts import Retargeted, SentenceClip, UsdSentence
 from pipeline.characters.skinning import STATIC_JOINT, deform
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError, StageError
@@ -51,7 +55,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     """Write ``anim.usdc``, ``stage.usda``, ``audio.wav`` and ``sentence.json`` for one sentence.
 
     Inputs: ``usd_rig`` (the rig layer's artifact folder), ``retarget`` (``retarget.npz``) and
-    ``clip`` (the align folder holding ``<sentence>.wav``).
+    ``clip`` (the align folder holding ``<sentence>.npz`` and ``<sentence>.wav``; no WAV and no
+    ``audio.wav`` for a motion-only sentence).
     """
     params: UsdParams = ctx.params
     sentence = ctx.partition["sentence"]
@@ -62,11 +67,16 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     ret = Retargeted.load(ctx.inputs["retarget"])
     take = ret.take
     displacements = _joint_displacements(ret, rig)
-    wav = Path(ctx.inputs["clip"]) / f"{sentence}.wav"
-    try:
-        duration = read_wav(wav).duration_s
-    except InputError as exc:
-        raise InputError(wav, f"cannot read the sentence's audio clip: {exc.reason}", take=take) from exc
+    wav = _audio_clip(Path(ctx.inputs["clip"]), sentence)
+    duration = 0.0
+    if wav is not None:
+        try:
+            duration = read_wav(wav).duration_s
+        except InputError as exc:
+            raise InputError(wav, f"cannot read the sentence's audio clip: {exc.reason}", take=take) from exc
+    metadata: dict[str, Any] = {"take": take or "", "character": ret.character or rig.character}
+    if wav is None:
+        metadata["motion_only"] = True
 
     out = Path(ctx.out_dir)
     fps = float(ret.fps)
@@ -74,8 +84,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         baked = deform(rig.points, usd_io.stored_weights(rig), displacements) if params.bake_points else None
         anim = usd_io.anim_layer(
             rig, displacements, ret.head_pose, fps=fps, sentence=sentence, text=text,
-            audio_path=f"./{sentence}.wav", audio_duration_s=duration, baked_points=baked,
-            metadata={"take": take or "", "character": ret.character or rig.character},
+            audio_path=None if wav is None else f"./{sentence}.wav", audio_duration_s=duration,
+            baked_points=baked, metadata=metadata,
         )
     except ValueError as exc:
         raise InputError(Path(ctx.inputs["retarget"]) / Retargeted.FILE, str(exc), take=take) from exc
@@ -83,15 +93,24 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     stage = usd_io.sentence_stage(anim, anim_file=f"./{sentence}.anim.{params.format}",
                                   rig_file=f"{usd_io.RIG_DIR}/{rig_file.name}")
     usd_io.write_sentence_stage(out / "stage.usda", stage)
-    shutil.copyfile(wav, out / "audio.wav")
+    if wav is not None:
+        shutil.copyfile(wav, out / "audio.wav")
     record = UsdSentence(
         sentence=sentence, text=text, take=take, character=rig.character, fps=fps,
         n_frames=int(displacements.shape[0]), anim=anim_out.name, stage=f"{sentence}.usda",
         audio_duration_s=duration, baked=anim.baked_points is not None, up_axis=rig.up_axis,
-        meters_per_unit=rig.meters_per_unit,
+        meters_per_unit=rig.meters_per_unit, motion_only=wav is None,
     )
     record.save(out)
     return dataclasses.asdict(record)
+
+
+def _audio_clip(clip_dir: Path, sentence: str) -> Path | None:
+    """The sentence's WAV clip in the align folder, or None for a motion-only sentence (its clip's
+    ``audio_rate`` is 0: no WAV was cut)."""
+    if SentenceClip.load(clip_dir / f"{sentence}.npz").audio_rate == 0:
+        return None
+    return clip_dir / f"{sentence}.wav"
 
 
 def _rig_layer(folder: Path) -> tuple[Path, usd_io.RigLayer]:

@@ -1,13 +1,13 @@
 name: align
-version: 4                # 3: timecode and clap sources; 4: alignment.json says status (cut, held), sync_threshold, sync_uncertain, on_uncertain_sync; the feature-based offset
+version: 5                # 3: timecode and clap sources; 4: alignment.json says status (cut, held), sync_threshold, sync_uncertain, on_uncertain_sync; the feature-based offset; 5: motion-only takes (no WAV clips, alignment.json motion_only)
 implementation: stages.align
 partition: take
 description: audio offset (manual, timecode, clap or slate, sync channel, or speech-envelope x mouth correlation), clock drift, sentence segments, per-sentence clips at the output fps and audio rate
 inputs:
   raw: {stage: ingest}
   clean: {stage: clean}
-outputs: [alignment.json, "*.npz", "*.wav"]
+outputs: [alignment.json, "*.npz", "*.wav"]    # no *.wav for a motion-only take
 publish:
   alignment.json: "takes/{take}.alignment.json"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
-reads: [take.sentences, take.ranges, take.offset_ms]
+reads: [take.sentences, take.ranges, take.offset_ms, markerset.roles]

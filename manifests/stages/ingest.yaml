@@ -5,7 +5,7 @@ partition: take
 description: C3D and WAV of a take read, checked against the marker set and reordered into raw.npz
 inputs:
   c3d: {source: take.c3d}
-  wav: {source: take.wav}
+  wav: {source: take.wav, optional: true}   # a take without wav is motion only (null input)
 outputs: [raw.npz]
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: [markerset.labels]

@@ -1,5 +1,5 @@
 name: usd
-version: 1
+version: 2                # 2: motion-only sentences (no audio prim, no audio.wav, sentence.json motion_only)
 implementation: stages.usd
 partition: sentence_character
 description: USD animation layer (SkelAnimation, head motion, audio) and a small stage that plays one sentence on one character
@@ -7,7 +7,7 @@ inputs:
   usd_rig: {stage: usd_rig}
   retarget: {stage: retarget}
   clip: {stage: align}
-outputs: ["anim.usd[ac]", stage.usda, audio.wav, sentence.json]
+outputs: ["anim.usd[ac]", stage.usda, sentence.json]   # and audio.wav, but for a motion-only sentence
 publish:
   anim.usdc: "{character}/usd/sentences/{sentence}.anim.usdc"
   anim.usda: "{character}/usd/sentences/{sentence}.anim.usda"

@@ -12,7 +12,9 @@ findings and checks, the statistics database's runs and ``std`` column, and one
 :class:`WaitingTake` per capture take the align stage holds for a manual audio offset
 (``on_uncertain_sync: manual``), listed with its estimate and candidate offsets. A take whose
 offset is uncertain shows it in its row (the sync confidence marked, the ``sync_uncertain``
-finding). Output is deterministic apart from the run id and time.
+finding). A motion-only take (the align stage's ``motion_only`` flag: no usable audio) has a
+"motion only" badge in place of its sync confidence and no offset. Output is deterministic apart
+from the run id and time.
 """
 
 from __future__ import annotations
@@ -52,6 +54,9 @@ __all__ = [
 
 _SEVERITY_ORDER = {"error": 0, "warning": 1, "info": 2}
 SYNC_UNCERTAIN = "sync_uncertain"   # pipeline.mocap.alignment.SYNC_UNCERTAIN, the align stage's flag
+MOTION_ONLY = "motion_only"         # pipeline.mocap.alignment.MOTION_ONLY, the align stage's flag
+MOTION_ONLY_BADGE = ('<span class="badge motion-only" title="no usable audio: segmented by its ranges or '
+                     'mouth motion, no audio published">motion only</span>')
 _MAX_TREND_LABELS = 8
 _SPARKLINE_RUNS = 20        # the index table's sparkline: this many latest runs
 _MAX_TREND_TAKES = 40       # more takes than this: the index trend draws quartiles, not every take
@@ -85,6 +90,7 @@ class TakeSummary:
     filled_share: float | None = None       # the sentence's share of filled marker samples
     sync_uncertain: bool = False            # the align stage's sync_uncertain flag
     sync_threshold: float | None = None
+    motion_only: bool = False               # the align stage's motion_only flag: no audio
 
     @classmethod
     def from_stats(cls, s: TakeStats) -> TakeSummary:
@@ -96,7 +102,7 @@ class TakeSummary:
                    sync_confidence=al.get("confidence"), offset_ms=al.get("offset_ms"),
                    filled_share=(s.cleaning or {}).get("filled_share"),
                    sync_uncertain=SYNC_UNCERTAIN in (al.get("flags") or ()),
-                   sync_threshold=al.get("threshold"))
+                   sync_threshold=al.get("threshold"), motion_only=MOTION_ONLY in (al.get("flags") or ()))
 
 
 @dataclass(frozen=True)
@@ -342,14 +348,16 @@ def _takes_table(takes: Sequence[TakeSummary],
             if v is not None][-_SPARKLINE_RUNS:]
         spark = sparkline([v for _, v in past], titles=[f"{rid}: {fmt(v)}" for rid, v in past]) \
             if past else ""
-        figures = [t.n_frames, t.std, t.mean, t.max, t.ratio_std, t.sync_confidence, t.offset_ms,
-                   t.filled_share]
+        sync = (None, None) if t.motion_only else (t.sync_confidence, t.offset_ms)
+        figures = [t.n_frames, t.std, t.mean, t.max, t.ratio_std, *sync, t.filled_share]
         name = take_page_name(t.character, t.sentence)
         link = f'<a href="takes/{attr(name)}">{attr(t.sentence)}</a>' if name in pages \
             else attr(t.sentence)
         cells = [attr(fmt(v, percent=(i == 7))) for i, v in enumerate(figures)]
         if t.sync_uncertain:
             cells[5] = _uncertain_cell(t)
+        if t.motion_only:
+            cells[5] = MOTION_ONLY_BADGE
         rows.append([
             link, attr(t.take or MISSING), *cells,
             _badges(found) or f'<span class="muted">{MISSING}</span>', spark,

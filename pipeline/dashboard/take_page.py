@@ -33,6 +33,8 @@ _LIVE_NOTE = ('<p class="muted live">Filled in from the latest run by the dashbo
               '(<code>../data/</code>); see also <a href="../index.html">the dashboard</a>.</p>')
 _UP = "../../"       # from qa/takes/ to the output folder
 _SYNC_UNCERTAIN = "sync_uncertain"   # pipeline.mocap.alignment.SYNC_UNCERTAIN, the align stage's flag
+_MOTION_ONLY = "motion_only"         # pipeline.mocap.alignment.MOTION_ONLY, the align stage's flag
+_NO_AUDIO = {"audio_missing": "its WAV is missing on disk", "audio_silent": "its WAV is silent"}
 
 
 @dataclass(frozen=True)
@@ -180,7 +182,7 @@ def _cleaning_sync(s: TakeStats) -> list[str]:
         ("filled (take)", fmt(cl.get("take_filled_share"), percent=True)),
         ("filled (sentence)", fmt(cl.get("filled_share"), percent=True)),
         ("missing (sentence)", fmt(cl.get("missing_share"), percent=True)),
-        ("audio offset (ms)", fmt(al.get("offset_ms"))),
+        ("audio offset (ms)", "none (motion only)" if _motion_only(s) else fmt(al.get("offset_ms"))),
         ("sync confidence", fmt(al.get("confidence"))),
         ("sync threshold", fmt(al.get("threshold"))),
         ("alignment flags", ", ".join(str(x) for x in al.get("flags") or []) or "none"),
@@ -200,6 +202,21 @@ def _sync_warning(s: TakeStats) -> str:
             f"{attr(fmt(al.get('confidence')))}{attr(limit)}. The clips were cut with it; give "
             f"<code>offset_ms</code> in take {attr(s.take or MISSING)}'s manifest entry to set it "
             "(positive when the audio starts later than the motion).</p>")
+
+
+def _motion_only(s: TakeStats) -> bool:
+    return _MOTION_ONLY in ((s.alignment or {}).get("flags") or ())
+
+
+def _motion_only_banner(s: TakeStats) -> str:
+    """The "motion only" badge and why, on a take without usable audio (no player on the page)."""
+    if not _motion_only(s):
+        return ""
+    flags = (s.alignment or {}).get("flags") or ()
+    why = " and ".join(text for flag, text in _NO_AUDIO.items() if flag in flags) or "it declares no audio"
+    return (f'<p class="motion-only banner" id="motion-only"><span class="badge motion-only">motion only'
+            f"</span> Take {attr(s.take or MISSING)} has no usable audio ({attr(why)}): it was segmented by "
+            "its ranges or its mouth's motion, and no audio is published for it.</p>")
 
 
 def _files(media: Mapping[str, Any]) -> list[str]:
@@ -279,11 +296,12 @@ def take_page_html(t: TakeView, *, text: str | None = None) -> str:
         f"<b>{attr(t.character)}</b>, {attr(fmt(s.n_frames))} frames at "
         f"{attr(fmt(s.fps))} fps, {len(t.feature_names)} feature points.</p>",
         _sync_warning(s),
+        _motion_only_banner(s),
         f'<section id="take-findings" data-live-take="{attr(t.sentence)}">'
         "<h2>Findings</h2>" + _LIVE_NOTE + "</section>",
         *_figures(t),
         *_cleaning_sync(s),
-        _media_section(t.media),
+        _media_section({**t.media, "audio": None} if _motion_only(s) else t.media),
         *_files(t.media),
         '<section id="displacement"><h2>Displacement versus frame</h2>',
         *_plot(t, tab),

@@ -264,8 +264,8 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
     artifacts = {u["item"]: Path(u["artifact"]) for u in upstream}
     inputs: dict[str, Any] = {}
     for name, source in spec["inputs"].items():
-        if "path" in source:
-            inputs[name] = Path(source["path"])
+        if "path" in source:      # a source file; None: an optional one the take declares none of
+            inputs[name] = None if source["path"] is None else Path(source["path"])
         elif "item" in source:
             inputs[name] = artifacts.get(source["item"])   # None: a failed optional upstream
         else:

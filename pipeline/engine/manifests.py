@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import difflib
 import json
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
 from pathlib import Path
@@ -31,10 +31,12 @@ __all__ = [
     "PROJECT_ROOT",
     "Corpus",
     "StageSpec",
+    "audio_waivable",
     "check_take_files",
     "load_corpus",
     "load_stages",
     "load_yaml",
+    "missing_wav_reason",
     "resolve_character_path",
     "sample_pending",
     "validate",
@@ -194,7 +196,10 @@ def _sentences(doc: dict[str, Any], path: Path) -> dict[str, dict[str, Any]]:
 
 def _takes(doc: dict[str, Any], path: Path, sentences: dict[str, dict[str, Any]]
            ) -> tuple[dict[str, dict[str, Any]], dict[str, str]]:
-    """Take entries (paths absolute, every optional key present) and sentence id -> take id."""
+    """Take entries (paths absolute, every optional key present) and sentence id -> take id.
+
+    A take without ``wav`` (absent or null) has ``"wav": None``: it has no audio (motion only).
+    """
     takes: dict[str, dict[str, Any]] = {}
     sentence_take: dict[str, str] = {}
     for i, take in enumerate(doc["takes"]):
@@ -215,7 +220,7 @@ def _takes(doc: dict[str, Any], path: Path, sentences: dict[str, dict[str, Any]]
         takes[take["id"]] = {
             "id": take["id"],
             "c3d": str((path.parent / take["c3d"]).resolve()),
-            "wav": str((path.parent / take["wav"]).resolve()),
+            "wav": None if take.get("wav") is None else str((path.parent / take["wav"]).resolve()),
             "sentences": list(take["sentences"]),
             "ranges": ranges,
             "offset_ms": take.get("offset_ms"),
@@ -331,11 +336,33 @@ def load_corpus(
 
 
 def check_take_files(corpus: Corpus) -> None:
-    """Every take's C3D and WAV file exists; else a ManifestError naming ``takes[i].c3d``."""
+    """Every take's C3D and declared WAV file exists; else a ManifestError naming ``takes[i].c3d``.
+
+    A take without ``wav`` is motion only and has no WAV to check. A declared WAV that is missing
+    is accepted when the take can do without its audio (:func:`audio_waivable`: ``offset_ms`` and
+    ``ranges`` given); else the error says what to add.
+    """
     for i, take in enumerate(corpus.takes.values()):
-        for key in ("c3d", "wav"):
-            if not Path(take[key]).is_file():
-                raise ManifestError(corpus.file, f"takes[{i}].{key}", f"file not found: {take[key]}")
+        if not Path(take["c3d"]).is_file():
+            raise ManifestError(corpus.file, f"takes[{i}].c3d", f"file not found: {take['c3d']}")
+        wav = take.get("wav")
+        if wav is not None and not Path(wav).is_file() and not audio_waivable(take):
+            raise ManifestError(corpus.file, f"takes[{i}].wav", f"{wav}: {missing_wav_reason()}")
+
+
+def audio_waivable(take: Mapping[str, Any]) -> bool:
+    """True when a take can be processed without its WAV: its entry gives ``offset_ms`` and ``ranges``.
+
+    Such a take whose WAV is missing on disk or silent is aligned by its ranges alone (motion
+    only, with a QA finding) instead of failing.
+    """
+    return take.get("offset_ms") is not None and take.get("ranges") is not None
+
+
+def missing_wav_reason() -> str:
+    """The reason a missing WAV fails a take, with what to add to the manifest instead."""
+    return ("file not found (give the take's entry offset_ms and ranges to process it without its "
+            "audio, or drop its wav for a motion-only take)")
 
 
 def sample_pending(corpus: Corpus) -> bool:

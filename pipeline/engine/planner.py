@@ -26,7 +26,7 @@ from typing import Any
 
 from pipeline.engine.executor import HELD, blocked_status, publish_item, upstream_failure
 from pipeline.engine.identity import META, PARTIAL_META, item_key, library_versions, meta_output_digest
-from pipeline.engine.manifests import Corpus, StageSpec, load_yaml, validate
+from pipeline.engine.manifests import Corpus, StageSpec, audio_waivable, load_yaml, missing_wav_reason, validate
 from pipeline.engine.reads import OWNERS, ReadsSelector
 from pipeline.engine.settings import Settings, corpus_stage_params, params_class
 from pipeline.engine.state import StateDB
@@ -359,6 +359,11 @@ class _Builder:
         if path is None and owner == "character" and part.get("character") in self.scope.character_errors:
             got.inputs[name], got.digests[name] = {"path": None}, "unavailable"   # fails with the manifest's error
             return
+        take = self.corpus.takes.get(part.get("take", ""), {})
+        if path is None and owner == "take" and source.get("optional") and field_name in take:
+            # the take declares none (a take without ``wav``: motion only): the input is null
+            got.inputs[name], got.digests[name] = {"path": None}, "none"
+            return
         if path is None:
             raise ManifestError(spec.file, f"inputs.{name}.source",
                                 f"{source['source']} is not available to a {spec.partition} stage")
@@ -366,8 +371,12 @@ class _Builder:
         try:
             got.digests[name] = got.sources[source["source"]] = self.state.file_digest(path)
         except FileNotFoundError:
+            # "missing" is in the key: the item runs again once the file is there
             got.digests[name] = "missing"
-            got.error = got.error or InputError(path, "file not found", take=part.get("take")).to_dict()
+            if source.get("optional") and field_name == "wav" and audio_waivable(take):
+                return          # the take can do without its audio (offset_ms and ranges): ingest notes it
+            reason = missing_wav_reason() if field_name == "wav" else "file not found"
+            got.error = got.error or InputError(path, reason, take=part.get("take")).to_dict()
         except OSError as exc:
             got.digests[name] = "unreadable"
             got.error = got.error or InputError(path, f"cannot read: {exc.strerror or exc}").to_dict()

@@ -5,7 +5,7 @@ Layout of one character's published tree (all asset paths inside layers are rela
     <character>/usd/rig.usdc                  rig layer: SkelRoot, Skeleton, skinned Mesh
     <character>/usd/sentences/<S>.anim.usdc   animation layer: SkelAnimation, head xform, audio
     <character>/usd/sentences/<S>.usda        sentence stage: sublayers <S>.anim.usdc, ../rig.usdc
-    <character>/usd/sentences/<S>.wav         the sentence's audio clip
+    <character>/usd/sentences/<S>.wav         the sentence's audio clip (none: motion only)
     <character>/usd/index.usda                corpus index: one payload per sentence stage
 
 Prim paths (identical in the rig and animation layers, so the sentence stage composes them by
@@ -342,7 +342,8 @@ def anim_layer(
     head_pose : (F, 4, 4) ndarray or None
         Rigid head motion, put on the character's root prim.
     audio_path : str or None
-        The WAV clip relative to the layer (e.g. ``"./S0001.wav"``); it starts at frame 0.
+        The WAV clip relative to the layer (e.g. ``"./S0001.wav"``); it starts at frame 0. None:
+        no ``UsdMedia.SpatialAudio`` prim (a motion-only sentence has no audio).
     audio_duration_s : float
         Clip length; the SpatialAudio prim ends at ``audio_duration_s * fps``.
     baked_points : (F, V, 3) ndarray, optional

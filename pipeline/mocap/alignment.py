@@ -18,6 +18,14 @@ holding the audio,
 - the **segments**: speech regions assigned in order to the take's sentence ids, each bounded
   like a phonetic segmentation (:mod:`pipeline.mocap.segmentation`);
 
+A take without usable audio is **motion only** (the flag :data:`MOTION_ONLY`, ``details.audio``
+says why: ``none`` declared, ``missing`` on disk, ``silent``): no offset is estimated (method
+``none``, or ``manual`` when the manifest gives one), it is segmented by its ``ranges``, else by
+its mouth's motion (:mod:`pipeline.mocap.motion_activity`, the markers chosen by their Table 1
+roles), and its clips have no audio. A declared WAV that is missing or silent is accepted only
+when the take gives ``offset_ms`` and ``ranges`` (flag ``audio_missing`` / ``audio_silent``);
+else it is an :class:`~pipeline.errors.InputError` saying what to add.
+
 A data-correlation offset whose calibrated confidence is below ``sync_threshold`` gets the flag
 :data:`SYNC_UNCERTAIN`; what follows (``on_uncertain_sync``) is :mod:`pipeline.mocap.sync_policy`'s.
 :func:`cut_clips` cuts one :class:`pipeline.artifacts.SentenceClip` per sentence at the
@@ -42,6 +50,7 @@ from pipeline.artifacts import CleanTake, RawTake, SentenceClip
 from pipeline.errors import InputError
 from pipeline.mocap.activity import SpeechActivity, speech_activity
 from pipeline.mocap.features import FEATURE_RATE, articulator_features, speech_features
+from pipeline.mocap.motion_activity import motion_regions
 from pipeline.mocap.resample import clip_audio, resample_audio, resample_motion, resample_poses, resample_signal
 from pipeline.mocap.segmentation import Segment, assign_sentences, detect_regions, refine_bounds
 from pipeline.mocap.status import Status
@@ -57,6 +66,10 @@ from pipeline.mocap.sync_sources import external_offset
 from pipeline.params import StageParams, param
 
 __all__ = [
+    "AUDIO_MISSING",
+    "AUDIO_SILENT",
+    "MOTION_ONLY",
+    "NO_AUDIO_HINT",
     "ON_UNCERTAIN_SYNC",
     "OUTPUT_FPS",
     "SYNC_METHODS",
@@ -71,9 +84,15 @@ __all__ = [
 ]
 
 OUTPUT_FPS = frozenset({25, 30, 60, 100})
-SYNC_METHODS = frozenset({"manual", "timecode", "clap", "sync_pulse", "sync_audio", "xcorr"})  # Alignment.method
+# Alignment.method; "none": a motion-only take without a manual offset
+SYNC_METHODS = frozenset({"manual", "timecode", "clap", "sync_pulse", "sync_audio", "xcorr", "none"})
 ON_UNCERTAIN_SYNC = frozenset({"flag", "fail", "manual"})
 SYNC_UNCERTAIN = "sync_uncertain"   # the flag of a take whose offset is not trusted
+MOTION_ONLY = "motion_only"         # the flag of a take aligned without audio (its clips have none)
+AUDIO_MISSING = "audio_missing"     # ... because its declared WAV is not on disk
+AUDIO_SILENT = "audio_silent"       # ... because its WAV is silent
+NO_AUDIO_HINT = ("give the take's entry offset_ms and ranges to process it without its audio, or drop "
+                 "its wav for a motion-only take")
 
 
 @dataclass(frozen=True)
@@ -128,7 +147,15 @@ class AlignParams(StageParams):
     max_audio_channels: int = param(2, help="more: InputError", min=1)
     min_audio_fraction: float = param(
         0.5, help="WAV shorter than this share of the take: InputError", min=0.0, max=1.0)
-    silence_dbfs: float = param(-60.0, help="WAV peak below this: InputError (silent)", max=0.0)
+    silence_dbfs: float = param(
+        -60.0, help="WAV peak below this: silent (InputError, or motion only when the take gives offset_ms "
+        "and ranges)", max=0.0)
+    motion_min_range_db: float = param(
+        12.0, help="motion-only takes without ranges: a mouth speed whose dB range is below this never rests "
+        "(no sentences found)", min=0.0)
+    motion_smooth_s: float = param(
+        0.03, help="motion-only takes without ranges: the mouth markers' positions smoothed over this (std) "
+        "before their speed is taken", min=0.0)
     sync_audio_labels: tuple[str, ...] = param(
         ("AUDIO", "MIC", "SOUND", "VOICE"), help="analog channels holding the audio")
     sync_pulse_labels: tuple[str, ...] = param(
@@ -211,13 +238,18 @@ class Alignment:
             "details": self.details,
         }
 
+    @property
+    def motion_only(self) -> bool:
+        """Aligned without audio: the clips have none."""
+        return MOTION_ONLY in self.flags
+
 
 @dataclass(frozen=True)
 class AlignResult:
     """:func:`align_take`'s result: the alignment, and the take's audio at the output rate.
 
     ``audio`` is mono (S,) float64 at ``AlignParams.audio_rate`` in the recording's own time
-    (what :func:`cut_clips` cuts the sentences' audio from)."""
+    (what :func:`cut_clips` cuts the sentences' audio from); (0,) for a motion-only take."""
 
     alignment: Alignment
     audio: np.ndarray
@@ -225,10 +257,11 @@ class AlignResult:
 
 @dataclass(frozen=True)
 class SentenceCut:
-    """One sentence's clip and its audio: (S,) float32 at the output rate from frame 0's time."""
+    """One sentence's clip and its audio: (S,) float32 at the output rate from frame 0's time, or
+    None for a motion-only take (no audio file is written for it)."""
 
     clip: SentenceClip
-    audio: np.ndarray
+    audio: np.ndarray | None
 
 
 @dataclass(frozen=True)
@@ -256,7 +289,8 @@ class _Offset:
 
 
 def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: TakeScript | None = None,
-               source: str | None = None, take: str | None = None) -> AlignResult:
+               source: str | None = None, take: str | None = None,
+               roles: Mapping[str, str] | None = None) -> AlignResult:
     """Offset, drift and sentence segments of one take.
 
     Parameters
@@ -271,15 +305,22 @@ def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: T
         The take's sentences, ranges and manual offset from the manifest.
     source, take : str, optional
         The WAV's path (default ``raw.wav``) and the take id, for error messages.
+    roles : mapping of label to Table 1 role, optional
+        The marker set's roles (``markerset.roles``): a motion-only take without ranges is
+        segmented by the markers whose roles are the lips and jaw. Default: each label its own.
 
     Returns
     -------
     AlignResult
+        A take without audio (``raw.wav`` empty and no samples), or whose WAV is missing or silent
+        while the script gives ``offset_ms`` and ``ranges``, is motion only (flag
+        :data:`MOTION_ONLY`).
 
     Raises
     ------
     InputError
-        Silent, empty or too short WAV, too many channels, no speech, or speech regions that do
+        Silent or empty WAV without a manual offset and ranges, too short a WAV, too many
+        channels, no speech, or speech regions (or, motion only, regions of mouth motion) that do
         not match the sentences.
     ValueError
         On arrays whose shapes do not fit together.
@@ -288,6 +329,10 @@ def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: T
     source = source or raw.wav or "audio"
     face = np.asarray(clean.face, dtype=float)
     _check_shapes(face, clean)
+    no_audio = _no_audio(raw, params, script, source=source, take=take)
+    if no_audio is not None:
+        return _align_motion_only(face, clean, params, script, no_audio, roles=roles,
+                                  source=raw.c3d or source, take=take)
     flags: list[str] = []
     details: dict[str, Any] = {}
     sig = _signals(face, clean, raw, params, details, source=source, take=take)
@@ -316,10 +361,9 @@ def _check_shapes(face: np.ndarray, clean: CleanTake) -> None:
 
 
 def _mono(audio: np.ndarray, params: AlignParams, source: str, take: str | None) -> np.ndarray:
-    """The WAV mixed down to mono, checked: samples there, not too many channels, finite, not silent."""
+    """The WAV mixed down to mono, checked: not too many channels, finite (:func:`_no_audio` has
+    seen that it holds samples and is not silent)."""
     audio = np.asarray(audio, dtype=float)
-    if audio.size == 0:
-        raise InputError(source, "WAV holds no samples", take=take)
     if audio.ndim == 2:
         if audio.shape[1] > params.max_audio_channels:
             raise InputError(source, f"WAV has {audio.shape[1]} channels, expected at most "
@@ -330,11 +374,66 @@ def _mono(audio: np.ndarray, params: AlignParams, source: str, take: str | None)
                          take=take)
     if not np.isfinite(audio).all():
         raise InputError(source, "WAV holds non-finite samples", take=take)
-    peak = float(np.max(np.abs(audio)))
-    if peak <= 10 ** (params.silence_dbfs / 20):
-        level = -np.inf if peak == 0 else 20 * math.log10(peak)
-        raise InputError(source, f"WAV is silent (peak {level:.1f} dBFS)", take=take)
     return audio
+
+
+def _no_audio(raw: RawTake, p: AlignParams, script: TakeScript, *, source: str, take: str | None) -> str | None:
+    """Why the take is motion only (``"none"``, ``"missing"``, ``"silent"``), or None: its audio is used.
+
+    ``none``: no WAV declared (``raw.wav`` empty, no samples). A declared WAV without samples
+    (ingest found it missing on disk) or a silent one makes the take motion only when the script
+    gives ``offset_ms`` and ``ranges``; else an InputError says what to add.
+    """
+    if not raw.wav and np.size(raw.audio) == 0:
+        return "none"
+    waivable = script.offset_ms is not None and script.ranges is not None
+    if np.size(raw.audio) == 0 or not raw.audio_rate:
+        if waivable:
+            return "missing"
+        raise InputError(source, f"WAV holds no samples (missing or unreadable); {NO_AUDIO_HINT}", take=take)
+    with np.errstate(invalid="ignore"):
+        peak = float(np.max(np.abs(np.asarray(raw.audio, dtype=float))))
+    if peak <= 10 ** (p.silence_dbfs / 20):
+        if waivable:
+            return "silent"
+        level = -np.inf if peak == 0 else 20 * math.log10(peak)
+        raise InputError(source, f"WAV is silent (peak {level:.1f} dBFS); {NO_AUDIO_HINT}", take=take)
+    return None
+
+
+def _align_motion_only(face: np.ndarray, clean: CleanTake, p: AlignParams, script: TakeScript, why: str, *,
+                       roles: Mapping[str, str] | None, source: str, take: str | None) -> AlignResult:
+    """A take without usable audio: segments from its ranges, else from its mouth's motion; no audio.
+
+    The offset is the manual one when given (method ``manual``), else 0 (method ``none``, confidence
+    0); the segments' audio times are 0.
+    """
+    flags = [MOTION_ONLY] + ({"missing": [AUDIO_MISSING], "silent": [AUDIO_SILENT]}.get(why) or [])
+    details: dict[str, Any] = {"audio": why}
+    if script.ranges is not None:
+        speech = _sentence_times(None, script, p, 0.0, 0.0, source=source, take=take)
+        details["segmentation"] = "ranges"
+    else:
+        try:
+            regions = motion_regions(face, clean.labels, clean.rate, roles=roles, vad_high=p.vad_high,
+                                     vad_low=p.vad_low, min_range_db=p.motion_min_range_db,
+                                     min_speech_s=p.min_speech_s, merge_gap_s=p.merge_gap_s,
+                                     smooth_s=p.motion_smooth_s)
+        except ValueError as exc:
+            raise InputError(source, f"no audio and no ranges, and the mouth's motion cannot segment it: "
+                             f"{exc}; give the take's ranges", take=take) from exc
+        speech = _group_regions(regions, script, p, what="regions of mouth motion",
+                                none_found="the mouth does not move like speech anywhere in the take, or "
+                                "never rests (no audio, no ranges); give the take's ranges",
+                                source=source, take=take)
+        details["segmentation"] = "mouth_motion"
+    pad = 0.0 if script.ranges is not None else p.padding_s
+    segments = _to_segments(speech, script, clean.rate, face.shape[0], pad)
+    manual = script.offset_ms is not None
+    alignment = Alignment(offset_ms=float(script.offset_ms or 0.0), drift_ppm=0.0,
+                          confidence=1.0 if manual else 0.0, method="manual" if manual else "none",
+                          segments=tuple(segments), flags=tuple(flags), details=details)
+    return AlignResult(alignment=alignment, audio=np.zeros(0))
 
 
 def _signals(face: np.ndarray, clean: CleanTake, raw: RawTake, p: AlignParams, details: dict[str, Any], *,
@@ -481,16 +580,25 @@ def _segments(sig: _Signals, face: np.ndarray, clean: CleanTake, p: AlignParams,
             silent_tail_s=p.silent_tail_s, hold_fraction=p.hold_fraction)
         if any(notes):
             details["bounds"] = notes
-    names = list(script.sentences) if script.sentences else [f"s{i + 1:02d}" for i in range(len(speech))]
     pad = 0.0 if ranges is not None else p.padding_s
+    segments = _to_segments(speech, script, rate, n_frames, pad, offset_ms=offset_ms, drift_ppm=drift_ppm)
+    flags.extend(f"audio_short:{s.sentence}" for s in segments if s.audio_start_s < 0 or s.audio_end_s > sig.audio_s)
+    return segments
+
+
+def _to_segments(speech: np.ndarray, script: TakeScript, rate: float, n_frames: int, pad: float, *,
+                 offset_ms: float | None = None, drift_ppm: float = 0.0) -> list[Segment]:
+    """The sentences' speech (C3D s, (n, 2)) padded into capture frames, named by the script (else
+    ``s01, s02, ...``), with their audio times (0 without an offset: a motion-only take)."""
+    names = list(script.sentences) if script.sentences else [f"s{i + 1:02d}" for i in range(len(speech))]
     segments = []
     for name, (s0, s1) in zip(names, speech, strict=True):
         f0 = int(np.clip(math.floor((s0 - pad) * rate), 0, n_frames - 1))
         f1 = int(np.clip(math.ceil((s1 + pad) * rate), f0 + 1, n_frames))
-        a0 = (f0 / rate - offset_ms / 1000) * (1 + drift_ppm * 1e-6)
-        a1 = (f1 / rate - offset_ms / 1000) * (1 + drift_ppm * 1e-6)
-        if a0 < 0 or a1 > sig.audio_s:
-            flags.append(f"audio_short:{name}")
+        a0 = a1 = 0.0
+        if offset_ms is not None:
+            a0 = (f0 / rate - offset_ms / 1000) * (1 + drift_ppm * 1e-6)
+            a1 = (f1 / rate - offset_ms / 1000) * (1 + drift_ppm * 1e-6)
         segments.append(Segment(name, f0, f1, float(a0), float(a1), (float(s0), float(s1))))
     return segments
 
@@ -507,19 +615,25 @@ def _sentence_times(activity: SpeechActivity | None, script: TakeScript, p: Alig
         return r
     regions = detect_regions(activity, vad_high=p.vad_high, vad_low=p.vad_low, min_snr_db=p.min_snr_db,
                              min_speech_s=p.min_speech_s, merge_gap_s=p.merge_gap_s)
-    if regions.shape[0] == 0:
-        raise InputError(source, "no speech found in the WAV", take=take)
-    if n is None:
-        gaps = regions[1:, 0] - regions[:-1, 1]
-        n = int(np.sum(gaps >= p.sentence_gap_s)) + 1
-    grouped = assign_sentences(regions, n, sentence_gap_s=p.sentence_gap_s, gap_ratio=p.gap_ratio)
-    if grouped is None:
-        gaps = regions[1:, 0] - regions[:-1, 1]
-        raise InputError(source, f"{regions.shape[0]} speech regions (pauses "
-                         f"{np.round(gaps, 2).tolist()} s) cannot be matched to {n} sentences",
-                         take=take)
+    grouped = _group_regions(regions, script, p, what="speech regions", none_found="no speech found in the WAV",
+                             source=source, take=take)
     # audio time -> C3D time
     return grouped / (1 + drift_ppm * 1e-6) + offset_ms / 1000.0
+
+
+def _group_regions(regions: np.ndarray, script: TakeScript, p: AlignParams, *, what: str, none_found: str,
+                   source: str, take: str | None) -> np.ndarray:
+    """Regions ``(R, 2)`` grouped into the script's sentences by their pauses (as many sentences
+    as long pauses allow when the script names none), or an InputError naming what was found."""
+    if regions.shape[0] == 0:
+        raise InputError(source, none_found, take=take)
+    gaps = regions[1:, 0] - regions[:-1, 1]
+    n = len(script.sentences) if script.sentences else int(np.sum(gaps >= p.sentence_gap_s)) + 1
+    grouped = assign_sentences(regions, n, sentence_gap_s=p.sentence_gap_s, gap_ratio=p.gap_ratio)
+    if grouped is None:
+        raise InputError(source, f"{regions.shape[0]} {what} (pauses {np.round(gaps, 2).tolist()} s) cannot "
+                         f"be matched to {n} sentences", take=take)
+    return grouped
 
 
 def cut_clips(result: AlignResult, clean: CleanTake, params: AlignParams, *,
@@ -529,7 +643,8 @@ def cut_clips(result: AlignResult, clean: CleanTake, params: AlignParams, *,
     Motion by :func:`pipeline.mocap.resample.resample_motion` (samples still missing in the
     take, or without a face, are NaN), head poses by
     :func:`~pipeline.mocap.resample.resample_poses`, the status of the nearest capture frame, the
-    audio corrected for offset and drift; every clip carries the take's neutral face.
+    audio corrected for offset and drift (none for a motion-only take: ``audio`` None, the clip's
+    ``audio_rate`` 0); every clip carries the take's neutral face.
 
     Raises
     ------
@@ -549,9 +664,11 @@ def cut_clips(result: AlignResult, clean: CleanTake, params: AlignParams, *,
         missing = (st == Status.MISSING) | ~np.isfinite(face[nearest]).all(axis=2)
         f[missing] = np.nan
         hp = resample_poses(clean.head_pose, rate, p.fps, start_frame=seg.frame_start, n_out=n_out)
-        n_samples = round(n_out / p.fps * p.audio_rate)
-        audio, _ = clip_audio(result.audio, p.audio_rate, t0_c=seg.frame_start / rate, n_samples=n_samples,
-                              offset_ms=alignment.offset_ms, drift_ppm=alignment.drift_ppm)
+        audio = None
+        if not alignment.motion_only:
+            n_samples = round(n_out / p.fps * p.audio_rate)
+            audio, _ = clip_audio(result.audio, p.audio_rate, t0_c=seg.frame_start / rate, n_samples=n_samples,
+                                  offset_ms=alignment.offset_ms, drift_ppm=alignment.drift_ppm)
         cuts.append((seg, f, hp, st, audio))
     neutral = clean.neutral_frame
     if not 0 <= neutral < face.shape[0]:
@@ -561,7 +678,8 @@ def cut_clips(result: AlignResult, clean: CleanTake, params: AlignParams, *,
         SentenceCut(
             clip=SentenceClip(
                 face=f, head_pose=hp, status=st, neutral_face=neutral_face, sentence=seg.sentence, take=take,
-                labels=tuple(clean.labels), fps=p.fps, audio_rate=p.audio_rate, n_frames=int(f.shape[0]),
+                labels=tuple(clean.labels), fps=p.fps, audio_rate=0 if audio is None else p.audio_rate,
+                n_frames=int(f.shape[0]),
                 frame_range=(seg.frame_start, seg.frame_end), audio_range_s=(seg.audio_start_s, seg.audio_end_s),
             ),
             audio=audio,

@@ -156,7 +156,7 @@ def match_markers(
 
 def ingest_take(
     c3d: Capture,
-    wav: Audio,
+    wav: Audio | None,
     *,
     labels: Sequence[str],
     label_map: Mapping[str, str] | None = None,
@@ -171,8 +171,9 @@ def ingest_take(
     ----------
     c3d : Capture
         the C3D's content (``pipeline.formats.c3d.C3DData``).
-    wav : Audio
-        the WAV's content (``pipeline.formats.wav.WavData``).
+    wav : Audio or None
+        the WAV's content (``pipeline.formats.wav.WavData``); None: the take has no audio
+        (``audio`` of shape (0,), ``audio_rate`` 0).
     labels : sequence of M str
         the marker set's labels, in order.
     label_map, allow_extra_markers

@@ -24,14 +24,18 @@ import numpy as np
 from pipeline.params import StageParams, param
 
 __all__ = [
+    "AUDIO_UNUSABLE",
     "CHECKS",
+    "MOTION_ONLY",
     "SEVERITIES",
+    "AudioUnusable",
     "Check",
     "CheckContext",
     "DisplacementLimit",
     "FilledShare",
     "Finding",
     "IllConditionedRbf",
+    "MotionOnly",
     "QaParams",
     "RegressionAgainstPrevious",
     "StdOutlier",
@@ -233,6 +237,48 @@ class SyncUncertain:
         return out
 
 
+MOTION_ONLY = "motion_only"        # pipeline.mocap.alignment.MOTION_ONLY
+AUDIO_UNUSABLE = "audio_unusable"  # this check's name; the align flags it reports:
+_AUDIO_FLAGS = {"audio_missing": "its WAV is missing on disk", "audio_silent": "its WAV is silent"}
+
+
+def _alignment_flags(row: Mapping[str, Any]) -> Sequence[str]:
+    return (row.get("details") or {}).get("alignment_flags") or ()
+
+
+class MotionOnly:
+    """The take was aligned and published without audio (the align stage's ``motion_only`` flag):
+    segmented by its ranges or its mouth's motion, no audio in USD or on the dashboard."""
+
+    name = MOTION_ONLY
+    description = "motion only: the take has no usable audio (none declared, or a missing or silent WAV)"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        return [Finding(self.name, "info", r["sentence"], r["character"],
+                        f"motion only: take {r.get('take') or '?'} has no usable audio; the sentence has no "
+                        "audio in USD or on the dashboard")
+                for r in rows if MOTION_ONLY in _alignment_flags(r)]
+
+
+class AudioUnusable:
+    """A declared WAV that is missing on disk or silent, accepted because the take gives
+    ``offset_ms`` and ``ranges`` (the align flags ``audio_missing`` and ``audio_silent``)."""
+
+    name = AUDIO_UNUSABLE
+    description = "the take's declared WAV is missing or silent; it was processed from its offset_ms and ranges"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        out = []
+        for r in rows:
+            why = [text for flag, text in _AUDIO_FLAGS.items() if flag in _alignment_flags(r)]
+            if why:
+                out.append(Finding(self.name, "warning", r["sentence"], r["character"],
+                                   f"take {r.get('take') or '?'}: {' and '.join(why)}; processed without audio "
+                                   "from the manifest's offset_ms and ranges (replace the WAV, or drop wav from "
+                                   "the take's entry if it has none)"))
+        return out
+
+
 class FilledShare(ThresholdCheck):
     name = "filled_share"
     description = "too large a share of the take's marker samples filled by cleaning"
@@ -325,8 +371,8 @@ class RegressionAgainstPrevious:
 
 
 CHECKS: tuple[Check, ...] = (
-    StdOutlier(), SyncUncertain(), FilledShare(), IllConditionedRbf(), DisplacementLimit(),
-    RegressionAgainstPrevious(),
+    StdOutlier(), SyncUncertain(), MotionOnly(), AudioUnusable(), FilledShare(), IllConditionedRbf(),
+    DisplacementLimit(), RegressionAgainstPrevious(),
 )
 
 
