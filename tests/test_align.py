@@ -7,6 +7,7 @@ jaw) and the audio's amplitude, so the truth (offset, drift, sentence boundaries
 
 from __future__ import annotations
 
+import dataclasses
 import inspect
 import json
 import os
@@ -105,13 +106,14 @@ def _raw_take(take: dict, *, audio=None, analogs=None, analog_labels=(), analog_
 
 
 def run_align(take: dict, *, sentences=None, n=None, params=None, ranges=None, manual_offset_ms=None,
-              **analog):
+              audio=None, **analog):
     """align_take on a synthetic take: (Alignment, the audio at the output rate)."""
     n = n or len(take["bounds"])
     sentences = sentences if sentences is not None else [f"S{i:04d}" for i in range(n)]
     script = al.TakeScript(sentences=tuple(sentences), offset_ms=manual_offset_ms,
                            ranges=None if ranges is None else tuple(map(tuple, ranges)))
-    result = al.align_take(_clean_take(take), _raw_take(take, **analog), al.AlignParams.from_mapping(params),
+    result = al.align_take(_clean_take(take), _raw_take(take, audio=audio, **analog),
+                           al.AlignParams.from_mapping(params),
                            script=script, source="T.wav", take="T")
     return result.alignment, result.audio
 
@@ -328,6 +330,78 @@ def test_silent_wav_is_input_error():
     take["audio"] = np.zeros_like(take["audio"])
     with pytest.raises(InputError, match=r"T\.wav: WAV is silent"):
         run_align(take)
+
+
+def test_silent_wav_without_offset_and_ranges_says_what_to_add():
+    take = synth_take(seed=1)
+    take["audio"] = np.zeros_like(take["audio"])
+    with pytest.raises(InputError, match=r"WAV is silent .*give the take's entry offset_ms and ranges"):
+        run_align(take, manual_offset_ms=10.0)          # an offset alone is not enough: no ranges
+
+
+def test_silent_wav_with_manual_offset_and_ranges_is_motion_only():
+    take = synth_take(seed=1)
+    take["audio"] = np.zeros_like(take["audio"])
+    ranges = take["bounds"] + [-0.1, 0.1]
+    alignment, audio = run_align(take, manual_offset_ms=25.0, ranges=ranges)
+    assert alignment.motion_only and al.AUDIO_SILENT in alignment.flags
+    assert alignment.method == "manual" and alignment.offset_ms == 25.0
+    assert alignment.details["audio"] == "silent" and audio.size == 0
+    assert [s.speech_s for s in alignment.segments] == [tuple(r) for r in ranges]
+    assert not any(f.startswith("audio_short") for f in alignment.flags)
+
+
+def test_missing_wav_with_manual_offset_and_ranges_is_motion_only():
+    # ingest leaves a declared WAV it did not find as no samples with the file's name kept
+    take = synth_take(seed=1)
+    alignment, _ = run_align(take, audio=np.zeros(0, np.float32), manual_offset_ms=0.0, ranges=take["bounds"])
+    assert alignment.motion_only and al.AUDIO_MISSING in alignment.flags
+
+
+def test_a_take_without_audio_is_segmented_by_its_mouth_motion():
+    take = synth_take(n_sentences=3, seed=5)
+    take["audio_rate"] = 0
+    raw = dataclasses.replace(_raw_take(take, audio=np.zeros(0, np.float32)), wav="")
+    script = al.TakeScript(sentences=("A", "B", "C"))
+    result = al.align_take(_clean_take(take), raw, al.AlignParams(), script=script, source="T.c3d", take="T")
+    alignment = result.alignment
+    assert alignment.motion_only and alignment.method == "none" and alignment.details["audio"] == "none"
+    assert alignment.details["segmentation"] == "mouth_motion" and result.audio.size == 0
+    speech = np.array([s.speech_s for s in alignment.segments])
+    assert [s.sentence for s in alignment.segments] == ["A", "B", "C"]
+    # the mouth moves from the first phoneme to the last, give or take a viseme's ramp
+    assert np.abs(speech - take["bounds"]).max() < 0.15, (speech, take["bounds"])
+    # its clips carry no audio
+    cuts = al.cut_clips(result, _clean_take(take), al.AlignParams())
+    assert all(c.audio is None and c.clip.audio_rate == 0 for c in cuts)
+
+
+def test_mouth_motion_segmentation_uses_the_marker_sets_roles():
+    # the same take with a lab's own labels: found through markerset.roles, not the names
+    take = synth_take(n_sentences=2, seed=8)
+    own = tuple(f"section{i}-1" for i in range(len(LABELS)))
+    roles = dict(zip(own, LABELS, strict=True))
+    take["labels"], take["audio_rate"] = own, 0
+    raw = dataclasses.replace(_raw_take(take, audio=np.zeros(0, np.float32)), wav="")
+    script = al.TakeScript(sentences=("A", "B"))
+    with pytest.raises(InputError, match="no marker has a mouth role"):
+        al.align_take(_clean_take(take), raw, al.AlignParams(), script=script, source="T.c3d", take="T")
+    alignment = al.align_take(_clean_take(take), raw, al.AlignParams(), script=script, source="T.c3d",
+                              take="T", roles=roles).alignment
+    speech = np.array([s.speech_s for s in alignment.segments])
+    assert np.abs(speech - take["bounds"]).max() < 0.15
+
+
+def test_mouth_motion_that_does_not_fit_the_sentences_fails_naming_the_c3d():
+    take = synth_take(n_sentences=2, seed=8)
+    take["audio_rate"] = 0
+    raw = dataclasses.replace(_raw_take(take, audio=np.zeros(0, np.float32)), wav="", c3d="/data/T.c3d")
+    script = al.TakeScript(sentences=("A", "B", "C", "D", "E"))
+    with pytest.raises(InputError, match=r"T\.c3d: .*regions of mouth motion .* cannot be matched to 5 sentences"):
+        al.align_take(_clean_take(take), raw, al.AlignParams(), script=script, take="T")
+    still = dict(take, face=np.repeat(take["face"][:1], take["face"].shape[0], axis=0))
+    with pytest.raises(InputError, match="does not move like speech.*give the take's ranges"):
+        al.align_take(_clean_take(still), raw, al.AlignParams(), script=script, take="T")
 
 
 def test_short_wav_is_input_error():
