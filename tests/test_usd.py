@@ -18,7 +18,7 @@ import pytest
 import yaml
 from pxr import Sdf, Usd, UsdGeom, UsdMedia, UsdSkel
 
-from pipeline.artifacts import Retargeted, Rig
+from pipeline.artifacts import Retargeted, Rig, SentenceClip
 from pipeline.characters.skinning import deform
 from pipeline.engine.executor import publish_item
 from pipeline.engine.item import ItemContext
@@ -99,8 +99,16 @@ def _write_inputs(root: Path):
         s = np.arange(int(SR * n / FPS))
         tone = (0.2 * np.sin(2 * np.pi * 220 * s / SR)).astype(np.float32)
         write_wav(clip / f"{sid}.wav", tone, SR)
+        _sentence_clip(sid, n, SR).save(clip, name=f"{sid}.npz")
     return {"rig": rig_dir, "retarget": retargets, "align": root / "align",
             "arrays": {"verts": verts, "faces": faces, "fp": fp, "w": w}}
+
+
+def _sentence_clip(sid: str, n: int, audio_rate: int) -> SentenceClip:
+    """The align stage's clip of a sentence (one marker, still): the USD stage reads its audio rate."""
+    return SentenceClip(face=np.zeros((n, 1, 3)), head_pose=np.tile(np.eye(4), (n, 1, 1)),
+                        status=np.zeros((n, 1), np.uint8), neutral_face=np.zeros((1, 3)), sentence=sid,
+                        take="T001", labels=("M",), fps=int(FPS), audio_rate=audio_rate, n_frames=n)
 
 
 def _publish(stage: str, artifact: Path, partition: dict, out: Path):
@@ -384,6 +392,7 @@ def test_bad_inputs_raise_named_errors(built, tmp_path):
         usd_io.write_rig_layer(tmp_path / "rig.usd", rig)
     rig_art = tmp_path / "rig_art"
     usd_io.write_rig_layer(rig_art / "rig.usdc", rig)
+    _sentence_clip("S9", 3, SR).save(tmp_path, name="S9.npz")      # a clip with audio, its WAV missing
     with pytest.raises(InputError, match="audio clip"):
         usd_stage.run_item(ItemContext(
             item="usd/x/S9", stage="usd", partition={"character": CHAR, "sentence": "S9"},
