@@ -6,7 +6,7 @@ description: audio offset (manual, timecode, clap or slate, sync channel, or spe
 inputs:
   raw: {stage: ingest}
   clean: {stage: clean}
-outputs: [alignment.json, "*.npz", "*.wav"]    # no *.wav for a motion-only take
+outputs: [alignment.json, "*.npz"]    # and <S>.wav per sentence, but for a motion-only take (outputs must exist)
 publish:
   alignment.json: "takes/{take}.alignment.json"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
