@@ -400,7 +400,7 @@ def test_mouth_motion_that_does_not_fit_the_sentences_fails_naming_the_c3d():
     with pytest.raises(InputError, match=r"T\.c3d: .*regions of mouth motion .* cannot be matched to 5 sentences"):
         al.align_take(_clean_take(take), raw, al.AlignParams(), script=script, take="T")
     still = dict(take, face=np.repeat(take["face"][:1], take["face"].shape[0], axis=0))
-    with pytest.raises(InputError, match="does not move like speech.*give the take's ranges"):
+    with pytest.raises(InputError, match=r"does not move like speech.*give the take's ranges"):
         al.align_take(_clean_take(still), raw, al.AlignParams(), script=script, take="T")
 
 
