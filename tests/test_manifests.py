@@ -83,9 +83,15 @@ def test_wrong_type_is_named(tmp_path: Path) -> None:
 
 def test_missing_required_key(tmp_path: Path) -> None:
     doc = good()
-    del doc["takes"][0]["wav"]
+    del doc["takes"][0]["c3d"]
     err = error_of(tmp_path, doc)
-    assert err.key_path == "takes[0]" and "wav" in err.reason
+    assert err.key_path == "takes[0]" and "c3d" in err.reason
+
+
+def test_a_take_without_wav_is_motion_only(tmp_path: Path) -> None:
+    doc = good()
+    del doc["takes"][0]["wav"]
+    assert load_corpus(write(tmp_path, doc), check_files=False).takes["T1"]["wav"] is None
 
 
 def test_missing_file_is_named(tmp_path: Path) -> None:
@@ -151,7 +157,7 @@ def test_stage_manifests_refuse_a_parameters_block(tmp_path: Path) -> None:
 
 def test_every_shipped_stage_declares_what_it_reads() -> None:
     stages = load_stages(STAGES)
-    assert stages["align"].reads == ("take.sentences", "take.ranges", "take.offset_ms")
+    assert stages["align"].reads == ("take.sentences", "take.ranges", "take.offset_ms", "markerset.roles")
     assert stages["clean"].reads == ("take.neutral_frame", "markerset.head")
     assert stages["ingest"].reads == ("markerset.labels",)
     assert stages["stats"].reads == stages["usd_rig"].reads == ()
