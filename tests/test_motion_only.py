@@ -154,7 +154,7 @@ def test_the_dashboard_marks_motion_only_takes_and_plays_no_audio(motion_run):
     rows = {m.group(1): m.group(0) for m in re.finditer(r"<tr[^>]*>.*?>(S\d{4})</a>.*?</tr>", index, re.S)}
     assert "motion only" in rows["S0002"] and "motion only" not in rows["S0008"]
     page = (qa / "takes" / f"{CHARACTER}_S0002.html").read_text()
-    assert 'id="motion-only"' in page and "<audio" not in page
+    assert 'id="motion-only"' in page and "<audio" not in page and "none (motion only)" in page
     silent = (qa / "takes" / f"{CHARACTER}_S0001.html").read_text()
     assert "its WAV is silent" in silent and "<audio" not in silent
     assert "<audio" in (qa / "takes" / f"{CHARACTER}_S0008.html").read_text()

@@ -176,15 +176,16 @@ def _figures(t: TakeView) -> list[str]:
 
 def _cleaning_sync(s: TakeStats) -> list[str]:
     al, cl, rbf = s.alignment or {}, s.cleaning or {}, s.rbf or {}
+    none = "none (motion only)" if _motion_only(s) else None
     return ["<h2>Cleaning and sync</h2>", _dl([
         ("gaps before cleaning (take)", fmt(cl.get("gap_share_before"), percent=True)),
         ("gaps after cleaning (take)", fmt(cl.get("gap_share_after"), percent=True)),
         ("filled (take)", fmt(cl.get("take_filled_share"), percent=True)),
         ("filled (sentence)", fmt(cl.get("filled_share"), percent=True)),
         ("missing (sentence)", fmt(cl.get("missing_share"), percent=True)),
-        ("audio offset (ms)", "none (motion only)" if _motion_only(s) else fmt(al.get("offset_ms"))),
-        ("sync confidence", fmt(al.get("confidence"))),
-        ("sync threshold", fmt(al.get("threshold"))),
+        ("audio offset (ms)", none or fmt(al.get("offset_ms"))),
+        ("sync confidence", none or fmt(al.get("confidence"))),
+        ("sync threshold", none or fmt(al.get("threshold"))),
         ("alignment flags", ", ".join(str(x) for x in al.get("flags") or []) or "none"),
         ("RBF condition number", fmt(rbf.get("condition_number"))),
         ("RBF ill-conditioned", fmt(rbf.get("ill_conditioned"))),
