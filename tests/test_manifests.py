@@ -83,9 +83,15 @@ def test_wrong_type_is_named(tmp_path: Path) -> None:
 
 def test_missing_required_key(tmp_path: Path) -> None:
     doc = good()
-    del doc["takes"][0]["wav"]
+    del doc["takes"][0]["c3d"]
     err = error_of(tmp_path, doc)
-    assert err.key_path == "takes[0]" and "wav" in err.reason
+    assert err.key_path == "takes[0]" and "c3d" in err.reason
+
+
+def test_a_take_without_wav_is_motion_only(tmp_path: Path) -> None:
+    doc = good()
+    del doc["takes"][0]["wav"]
+    assert load_corpus(write(tmp_path, doc), check_files=False).takes["T1"]["wav"] is None
 
 
 def test_missing_file_is_named(tmp_path: Path) -> None:

@@ -51,7 +51,7 @@ def test_quiet_on_a_normal_corpus():
 
 def test_every_check_has_a_name_and_one_line_description():
     names = [c.name for c in qa.CHECKS]
-    assert len(set(names)) == len(names) == 7
+    assert len(set(names)) == len(names) == 9
     assert all(c.description and "\n" not in c.description for c in qa.CHECKS)
 
 
@@ -224,7 +224,7 @@ def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     assert summary == {"n_takes": 6, "n_findings": 0,
                        "database": str(tmp_path / "out" / "qa" / "stats.sqlite")}
     flags = json.loads((ctx1.out_dir / "flags.json").read_text())
-    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 7
+    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 9
 
     changed = list(stds)
     changed[2] = 0.029 * 1.2  # same inputs (digests), different figure: a code regression
