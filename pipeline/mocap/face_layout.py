@@ -36,6 +36,7 @@ __all__ = [
     "canonical_frame",
     "check_roles",
     "guess_roles",
+    "head_stabilised",
     "neutral_frame_index",
     "neutral_points",
     "template_frame",
@@ -135,7 +136,7 @@ def neutral_frame_index(markers: np.ndarray, *, head: Sequence[int] = ()) -> int
         ``markers`` is not (F, M, 3) or has no frame measuring those markers.
     """
     x = _check_markers(markers)
-    stable = _head_stabilised(x, head)
+    stable = head_stabilised(x, head)
     ok = np.isfinite(stable).all(axis=2)
     usual = ok.mean(axis=0) >= 0.5
     complete = ok[:, usual].all(axis=1)
@@ -171,7 +172,11 @@ def _check_markers(markers: np.ndarray) -> np.ndarray:
     return x
 
 
-def _head_stabilised(x: np.ndarray, head: Sequence[int]) -> np.ndarray:
+def head_stabilised(markers: np.ndarray, head: Sequence[int]) -> np.ndarray:
+    """``(F, M, 3)`` markers in the head frame of the ``head`` indices' mean rigid shape
+    (:func:`pipeline.mocap.headframe.head_poses`); as given with fewer than 3 head markers or no
+    frame measuring them all. Frames without a head pose are NaN."""
+    x = _check_markers(markers)
     if len(head) < 3:
         return x
     reference = gapfill.rigid_reference(x[:, list(head)])
@@ -363,7 +368,7 @@ def guess_roles(
     problems = check_roles(p, labels, roles)
     if problems:  # drop the matched roles a check names; the midline passed on its own
         named = {label for label, role in roles.items() if role not in _MIDLINE and any(
-            role in msg for msg in problems)}
+            f"{role} ({label!r})" in msg for msg in problems)}
         roles = {label: role for label, role in roles.items() if label not in named}
     return roles
 
@@ -493,7 +498,7 @@ def check_roles(canonical_points: np.ndarray, labels: Sequence[str], roles: Mapp
             if corner not in at:
                 continue
             c = at[corner]
-            if not bottom - gap <= c[1] <= top + gap:
+            if not bottom - 0.5 * gap <= c[1] <= top + 0.5 * gap:
                 problems.append(f"mouth corner not beside the lips: {name(corner)} is not at the lips' height")
             elif abs(c[0] - midline) <= max(lip_x, 0.5 * gap):
                 problems.append(f"mouth corner not beside the lips: {name(corner)} is not outside the lips")
