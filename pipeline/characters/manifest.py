@@ -10,7 +10,7 @@ regions (vertex ids, rules, or ``automatic``), a render camera and the units.
   (:mod:`pipeline.characters.regions`): the frozen :class:`~pipeline.characters.model.Character`;
 - :func:`check_character` collects findings (``ok``, ``errors``, ``warnings``, ``summary``);
 - :func:`init_character` writes a manifest for any mesh by fitting the actor's neutral face
-  (:mod:`pipeline.characters.placement`).
+  (:mod:`pipeline.characters.placement`): Table 1's, or a corpus's own (:func:`corpus_template`).
 
 Meshes are read by :mod:`pipeline.formats.mesh`. Shapes: ``vertices (V, 3)`` float64,
 ``faces (T, 3)`` int64, ``feature_points (K, 3)`` float64.
@@ -19,6 +19,7 @@ Meshes are read by :mod:`pipeline.formats.mesh`. Shapes: ``vertices (V, 3)`` flo
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +33,9 @@ from pipeline.formats import mesh as mesh_io
 from pipeline.mocap import markerset
 
 __all__ = [
+    "NeutralTemplate",
     "check_character",
+    "corpus_template",
     "format_check",
     "init_character",
     "load_character",
@@ -309,6 +312,95 @@ def format_check(d: dict[str, Any]) -> str:
 # Bring your own mesh
 
 
+@dataclass(frozen=True)
+class NeutralTemplate:
+    """A marker set's own neutral face, ready to fit to a mesh (:func:`corpus_template`)."""
+
+    points: dict[str, tuple[float, float, float]]   # driving label -> mm in Table 1's template frame
+    roles: dict[str, str]                           # label -> Table 1 role (declared, else guessed)
+    source: str                                     # the C3D file and frame it was read from
+    guessed: tuple[str, ...] = ()                   # the labels whose role was guessed
+    problems: tuple[str, ...] = ()                  # check_roles' findings on the roles
+
+
+def corpus_template(corpus_yaml: str | Path) -> NeutralTemplate:
+    """A corpus's neutral face template: its declared neutral frame, in Table 1's frame, with roles.
+
+    Reads the corpus manifest (``markerset``: labels, head, drive, roles, neutral), the neutral
+    take's C3D (``markerset.neutral`` ``{take, frame}`` or ``{file, frame}``; default the first
+    take at its ``neutral_frame``, else the frame nearest the median face), turns the face into
+    the canonical frame (:func:`pipeline.mocap.face_layout.canonical_frame`), completes the
+    declared roles with guesses for the other driving markers
+    (:func:`~pipeline.mocap.face_layout.guess_roles`, the take's head-stabilised motion as
+    evidence), checks them, and turns the face onto Table 1's template by its roles
+    (:func:`~pipeline.mocap.face_layout.template_frame`).
+
+    Raises
+    ------
+    ManifestError
+        The corpus manifest is invalid, or its ``markerset.neutral.take`` is not a take.
+    InputError
+        The C3D cannot be read or lacks the marker set's labels; a driving marker is missing in
+        the neutral frame; the face is not laid out as a face; no nose tip can be found.
+    """
+    from pipeline.engine.manifests import load_corpus
+    from pipeline.formats.c3d import read_c3d_isolated
+    from pipeline.mocap import face_layout
+    from pipeline.mocap.matching import match_markers
+
+    corpus = load_corpus(Path(corpus_yaml), check_files=False)
+    ms = corpus.markerset
+    neutral = ms["neutral"] or {}
+    first = next(iter(corpus.takes.values()))
+    if "file" in neutral:
+        c3d, frame = (corpus.file.parent / neutral["file"]).resolve(), neutral.get("frame")
+    else:
+        take_id = neutral.get("take", first["id"])
+        if take_id not in corpus.takes:
+            raise ManifestError(corpus.file, "markerset.neutral.take", f"no take {take_id!r} in takes")
+        take = corpus.takes[take_id]
+        c3d, frame = Path(take["c3d"]), neutral.get("frame", take["neutral_frame"])
+    data = read_c3d_isolated(c3d)
+    label_map = (corpus.stage_parameters.get("ingest") or {}).get("label_map") or {}
+    match = match_markers(data.labels, ms["labels"], original_labels=data.original_labels,
+                          label_map=label_map, allow_extra_markers=True, source=c3d)
+    head, drive = list(ms["head"]), list(ms["drive"])
+    labels = head + drive  # what the face's frame and roles are made of: no ignored marker
+    order = [list(ms["labels"]).index(x) for x in labels]
+    markers = data.markers[:, match.order][:, order]
+    head_idx = list(range(len(head)))
+    try:
+        if frame is None:
+            frame = face_layout.neutral_frame_index(markers, head=head_idx)
+        points = face_layout.neutral_points(markers, frame)
+        face = face_layout.canonical_frame(points, labels, head)
+    except ValueError as exc:
+        raise InputError(c3d, f"no neutral face template: {exc}") from exc
+    where = f"{c3d.name} frame {frame}"
+    lost = [x for x in drive if not np.isfinite(points[labels.index(x)]).all()]
+    if lost:
+        raise InputError(c3d, f"driving markers {lost} are missing in the neutral frame ({where}); "
+                              "choose another with markerset.neutral.frame")
+    canonical = face.apply(points)
+    declared = {x: r for x, r in ms["roles"].items() if x in drive}
+    motion = face_layout.head_stabilised(markers, head_idx)
+    taken = set(declared.values())
+    guessed = {x: r for x, r in face_layout.guess_roles(canonical, labels, head, motion=motion).items()
+               if x not in declared and r not in taken}
+    roles = {**declared, **guessed}
+    if "NOSE_TIP" not in roles.values():
+        raise InputError(c3d, f"no marker of role NOSE_TIP in the neutral face ({where}): declare it in "
+                              "markerset.roles")
+    placed = face_layout.template_frame(canonical[len(head):], drive, roles)
+    return NeutralTemplate(
+        points={x: (float(p[0]), float(p[1]), float(p[2])) for x, p in zip(drive, placed, strict=True)},
+        roles={x: roles[x] for x in drive if x in roles},
+        source=where,
+        guessed=tuple(x for x in drive if x in guessed),
+        problems=tuple(face_layout.check_roles(canonical, labels, roles)),
+    )
+
+
 def init_character(
     mesh_path: str | Path,
     out_yaml: str | Path,
@@ -316,15 +408,19 @@ def init_character(
     name: str | None = None,
     facing: str | None = None,
     up: str = "+Y",
+    template: NeutralTemplate | None = None,
 ) -> Path:
-    """Write a character manifest for any mesh, placing the 33 face feature points automatically.
+    """Write a character manifest for any mesh, placing its face feature points automatically.
 
-    The actor's neutral face template is fitted to the mesh
+    A neutral face template is fitted to the mesh
     (:func:`pipeline.characters.placement.fit_template`: turned to ``facing``, guessed when
     ``None``, and ``up``; scaled to the head's width; its nose tip on the mesh's) and each marker
     is projected onto the surface along its outward direction. Feature points are written as
     vertex ids, each marker on its own vertex; regions are ``automatic``; the units are guessed
-    from the fitted scale.
+    from the fitted scale. The template is the actor's 33 Table 1 face markers, or a corpus's
+    own (:func:`corpus_template`): then ``markers`` is keyed by the corpus's driving labels
+    exactly, their feature points named by :func:`~pipeline.characters.placement.feature_point_names`,
+    and ``roles`` gives the labels that have one.
 
     Parameters
     ----------
@@ -336,6 +432,8 @@ def init_character(
         Character name (default: the mesh file's stem, lower case).
     facing, up : str
         One of :data:`pipeline.characters.model.FACINGS` (``facing`` may be None).
+    template : NeutralTemplate, optional
+        A marker set's neutral face (default: Table 1's).
 
     Returns
     -------
@@ -345,7 +443,7 @@ def init_character(
     Raises
     ------
     ValueError
-        Bad ``facing`` or ``up``.
+        Bad ``facing`` or ``up``; a template without a nose tip or too few roles to size it.
     InputError
         The mesh cannot be read.
     """
@@ -353,7 +451,11 @@ def init_character(
     mesh_path = Path(mesh_path).resolve()
     out_yaml = Path(out_yaml).resolve()
     vertices, faces = mesh_io.load_mesh(mesh_path)
-    fit = placement.fit_template(vertices, faces, facing=facing, up=up)
+    if template is None:
+        fit = placement.fit_template(vertices, faces, facing=facing, up=up)
+    else:
+        fit = placement.fit_template(vertices, faces, facing=facing, up=up, template=template.points,
+                                     roles=template.roles)
     origins = fit.points + fit.reach * fit.directions
     locations, ray = mesh_io.ray_hits(vertices, faces, origins, -fit.directions)
     closest, _, _ = mesh_io.closest_points(vertices, faces, fit.points)
@@ -363,24 +465,34 @@ def init_character(
         mesh_ref = os.path.relpath(mesh_path, out_yaml.parent)
     except ValueError:  # another drive on Windows
         mesh_ref = str(mesh_path)
-    doc = {
+    names = placement.feature_point_names(fit.labels)
+    made = "Table 1's neutral face" if template is None else f"the neutral face of {template.source}"
+    doc: dict[str, Any] = {
         "name": name or _slug(mesh_path.stem),
-        "description": f"Bring-your-own mesh {mesh_path.name}, feature points by init_character.",
+        "description": f"Bring-your-own mesh {mesh_path.name}, feature points by init_character from {made}.",
         "source": str(mesh_path.name),
         "mesh": mesh_ref,
         "units": units,
         "meters_per_unit": meters_per_unit,
         "up_axis": up[1],
         "facing": fit.facing,
-        "feature_points": placement.assign_vertices(vertices, snapped, markerset.FACE),
-        "markers": {label: label.lower() for label in markerset.FACE},
-        "regions": dict.fromkeys(REGION_NAMES, "automatic"),
-        "camera": placement.framing_camera(vertices, fit),
+        "feature_points": placement.assign_vertices(vertices, snapped, names),
+        "markers": dict(zip(fit.labels, names, strict=True)),
     }
+    if template is not None:
+        doc["roles"] = dict(template.roles)
+    doc["regions"] = dict.fromkeys(REGION_NAMES, "automatic")
+    doc["camera"] = placement.framing_camera(vertices, fit)
     out_yaml.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_yaml.with_name(out_yaml.name + ".tmp")
-    tmp.write_text(f"# Written by pipeline.characters.manifest.init_character from {mesh_path.name}.\n"
-                   + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100))
+    header = [f"# Written by pipeline.characters.manifest.init_character from {mesh_path.name}."]
+    if template is not None:
+        header.append(f"# The neutral face: {template.source}.")
+        if template.guessed:
+            header.append("# Guessed roles (check them): "
+                          + ", ".join(f"{x} {template.roles[x]}" for x in template.guessed))
+        header += [f"# Role check: {p}" for p in template.problems]
+    tmp.write_text("\n".join(header) + "\n" + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100))
     tmp.replace(out_yaml)
     return out_yaml
 

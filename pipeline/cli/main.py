@@ -251,8 +251,23 @@ def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
         return _single(args, lambda: characters.check_character(args.path),
                        getattr(characters, "format_check", _pretty))
     out = args.out or Path(args.path).with_suffix(".yaml")
-    return _single(args, lambda: {"manifest": str(characters.init_character(args.path, out, name=args.name))},
-                   lambda d: f"wrote {d['manifest']}")
+
+    def init() -> dict[str, Any]:
+        template = characters.corpus_template(args.corpus) if args.corpus else None
+        path = characters.init_character(args.path, out, name=args.name, facing=args.facing, template=template)
+        if template is None:
+            return {"manifest": str(path), "template": "table1"}
+        return {"manifest": str(path), "template": template.source, "roles": template.roles,
+                "guessed": list(template.guessed), "problems": list(template.problems)}
+
+    def report(d: dict[str, Any]) -> str:
+        lines = [f"wrote {d['manifest']} (neutral face: {d['template']})"]
+        if d.get("guessed"):
+            lines.append("guessed roles (check them): " + ", ".join(f"{x} {d['roles'][x]}" for x in d["guessed"]))
+        lines += [f"role check: {p}" for p in d.get("problems", [])]
+        return "\n".join(lines)
+
+    return _single(args, init, report)
 
 
 def _cmd_sample(args: argparse.Namespace, argv: list[str]) -> int:
@@ -336,6 +351,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", type=Path, help="character manifest (check) or mesh file (init)")
     p.add_argument("--out", type=Path, default=None, help="init: manifest to write")
     p.add_argument("--name", default=None, help="init: character name")
+    p.add_argument("--corpus", type=Path, default=None,
+                   help="init: fit this corpus's own neutral face (markerset.neutral), keyed by its labels "
+                        "(default: Table 1's)")
+    p.add_argument("--facing", default=None, help="init: the axis the mesh's face looks along (+Z, -X, ...; "
+                                                  "default: guessed)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_character)
 
