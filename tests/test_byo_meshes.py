@@ -187,7 +187,7 @@ def test_a_neutral_frame_missing_a_driving_marker_is_refused(tmp_path):
     frame = int(np.flatnonzero(~data.valid[:, column])[0])
     with pytest.raises(InputError, match=r"section4-2.*missing in the neutral frame") as info:
         corpus_template(arena_corpus(tmp_path, neutral={"take": "sing", "frame": frame}))
-    assert info.value.file == ARENA or str(ARENA) in str(info.value)
+    assert Path(info.value.file).resolve() == ARENA.resolve()
 
 
 @needs_arena
@@ -201,7 +201,11 @@ def test_arena_face_lands_on_the_mesh_where_table1s_does(tmp_path, arena_templat
     assert doc["markers"]["section10-2"] == "section10_2"
     assert doc["roles"] == arena_template.roles
     assert len(set(doc["feature_points"].values())) == len(ARENA_FACE)
-    assert check_character(out)["ok"], check_character(out)["errors"]
+    result = check_character(out)
+    assert result["ok"], result["errors"]
+    character = load_character(out)  # regions by role: the lips are found from the ARENA labels' roles
+    assert len(character.regions["upper_lip"]) and len(character.regions["lower_lip"])
+    assert len(np.intersect1d(character.regions["upper_lip"], character.regions["lower_lip"])) == 0
 
     vertices, _ = load_mesh(mesh)
     t1 = yaml.safe_load(table1.read_text())

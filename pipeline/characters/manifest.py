@@ -376,8 +376,8 @@ def corpus_template(corpus_yaml: str | Path) -> NeutralTemplate:
         c3d, frame = Path(take["c3d"]), neutral.get("frame", take["neutral_frame"])
     data = read_c3d_isolated(c3d)
     label_map = (corpus.stage_parameters.get("ingest") or {}).get("label_map") or {}
-    match = match_markers(data.labels, ms["labels"], original_labels=data.original_labels,
-                          label_map=label_map, allow_extra_markers=True, source=c3d)
+    match = match_markers(data.original_labels, ms["labels"], label_map=label_map, allow_extra_markers=True,
+                          optional=ms["ignore"], source=c3d)
     head, drive = list(ms["head"]), list(ms["drive"])
     labels = head + drive  # what the face's frame and roles are made of: no ignored marker
     order = [list(ms["labels"]).index(x) for x in labels]
