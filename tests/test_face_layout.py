@@ -164,20 +164,27 @@ def test_template_frame_keeps_the_face_size():
 
 
 # --------------------------------------------------------------------------------------------
-# neutral_points
+# neutral_points and face_template
+
+
+def _table1_take(n: int = 41, neutral: int = 17, seed: int = 2) -> np.ndarray:
+    """A take of Table 1's face: the jaw opens and closes around the neutral frame while the
+    head turns and moves; frame ``neutral`` is exactly the template (turned and moved)."""
+    rng = np.random.default_rng(seed)
+    change = np.zeros((len(LABELS), 3))
+    change[[LABELS.index(x) for x in ("LIP_LO_MID", "CHIN", "LIP_LO_L", "LIP_LO_R")], 1] = -6.0
+    sign = np.insert(rng.permutation(np.r_[1.0, -1.0].repeat(n // 2)) * rng.uniform(0.5, 1.0, n - 1),
+                     neutral, 0.0)
+    faces = TABLE1[None] + sign[:, None, None] * change[None]
+    turns = Rotation.from_rotvec(rng.normal(0.0, 0.2, (n, 3))).as_matrix()
+    return np.einsum("fij,fmj->fmi", turns, faces) + rng.normal(0.0, 50.0, (n, 1, 3))
 
 
 def test_neutral_frame_is_the_one_nearest_the_median_head_stabilised_face():
-    # 41 frames: the face opens in 20 and closes in 20, neutral in frame 17; the whole head turns
+    # the face opens in 20 frames and closes in 20, neutral in frame 17; the whole head turns
     # and moves in every frame, so only head stabilisation finds it; a marker nearly never seen.
-    rng = np.random.default_rng(2)
     n = 41
-    change = np.zeros((len(LABELS), 3))
-    change[[LABELS.index(x) for x in ("LIP_LO_MID", "CHIN", "LIP_LO_L", "LIP_LO_R")], 1] = -6.0
-    sign = np.insert(rng.permutation(np.r_[1.0, -1.0].repeat(20)) * rng.uniform(0.5, 1.0, n - 1), 17, 0.0)
-    faces = TABLE1[None] + sign[:, None, None] * change[None]
-    turns = Rotation.from_rotvec(rng.normal(0.0, 0.2, (n, 3))).as_matrix()
-    markers = np.einsum("fij,fmj->fmi", turns, faces) + rng.normal(0.0, 50.0, (n, 1, 3))
+    markers = _table1_take(n, 17)
     extra = np.full((n, 1, 3), np.nan)
     extra[3] = 0.0
     markers = np.concatenate([markers, extra], axis=1)
@@ -190,6 +197,28 @@ def test_neutral_frame_is_the_one_nearest_the_median_head_stabilised_face():
         neutral_points(markers, n)
     with pytest.raises(ValueError, match=r"\(F, M, 3\)"):
         neutral_points(markers[0])
+
+
+def test_face_template_of_a_table1_take_is_table1():
+    take = _table1_take()
+    t = face_layout.face_template(take, LABELS, HEAD)
+    assert t.frame == 17 and t.labels == tuple(markerset.FACE)
+    assert np.allclose(t.points, TABLE1[len(HEAD):], atol=1e-6)
+    assert all(label == role for label, role in t.roles.items()) and REQUIRED <= set(t.roles.values())
+    assert set(t.guessed) == set(t.roles) and t.problems == ()
+
+
+def test_face_template_keeps_declared_roles_and_needs_a_nose_tip():
+    take = _table1_take()
+    t = face_layout.face_template(take, LABELS, HEAD, frame=17, declared={"PUFF_L": "PUFF_L", "HEAD_FL": "CHIN"})
+    assert t.roles["PUFF_L"] == "PUFF_L" and "PUFF_L" not in t.guessed
+    assert "HEAD_FL" not in t.roles  # a head marker drives nothing, so it has no role here
+    drive = [x for x in markerset.FACE if x != "CHIN"]
+    with pytest.raises(ValueError, match="NOSE_TIP"):
+        face_layout.face_template(take, LABELS, HEAD, drive=drive)
+    take[17, LABELS.index("CHIN")] = np.nan
+    with pytest.raises(ValueError, match=r"\['CHIN'\] are missing in the neutral frame 17"):
+        face_layout.face_template(take, LABELS, HEAD, frame=17)
 
 
 # --------------------------------------------------------------------------------------------

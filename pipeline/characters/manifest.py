@@ -340,14 +340,12 @@ class NeutralTemplate:
 def corpus_template(corpus_yaml: str | Path) -> NeutralTemplate:
     """A corpus's neutral face template: its declared neutral frame, in Table 1's frame, with roles.
 
-    Reads the corpus manifest (``markerset``: labels, head, drive, roles, neutral), the neutral
+    Reads the corpus manifest (``markerset``: labels, head, drive, roles, neutral) and the neutral
     take's C3D (``markerset.neutral`` ``{take, frame}`` or ``{file, frame}``; default the first
-    take at its ``neutral_frame``, else the frame nearest the median face), turns the face into
-    the canonical frame (:func:`pipeline.mocap.face_layout.canonical_frame`), completes the
-    declared roles with guesses for the other driving markers
-    (:func:`~pipeline.mocap.face_layout.guess_roles`, the take's head-stabilised motion as
-    evidence), checks them, and turns the face onto Table 1's template by its roles
-    (:func:`~pipeline.mocap.face_layout.template_frame`).
+    take at its ``neutral_frame``, else the frame nearest the median face), and makes the template
+    with :func:`pipeline.mocap.face_layout.face_template`: the face in the canonical frame, the
+    declared roles completed by guesses (the take's head-stabilised motion as evidence) and
+    checked, turned onto Table 1's template by its roles.
 
     Raises
     ------
@@ -378,40 +376,18 @@ def corpus_template(corpus_yaml: str | Path) -> NeutralTemplate:
     label_map = (corpus.stage_parameters.get("ingest") or {}).get("label_map") or {}
     match = match_markers(data.original_labels, ms["labels"], label_map=label_map, allow_extra_markers=True,
                           optional=ms["ignore"], source=c3d)
-    head, drive = list(ms["head"]), list(ms["drive"])
-    labels = head + drive  # what the face's frame and roles are made of: no ignored marker
-    order = [list(ms["labels"]).index(x) for x in labels]
-    markers = data.markers[:, match.order][:, order]
-    head_idx = list(range(len(head)))
     try:
-        if frame is None:
-            frame = face_layout.neutral_frame_index(markers, head=head_idx)
-        points = face_layout.neutral_points(markers, frame)
-        face = face_layout.canonical_frame(points, labels, head)
+        markers = np.where((match.order >= 0)[None, :, None], data.markers[:, match.order], np.nan)
+        face = face_layout.face_template(markers, ms["labels"], ms["head"], drive=ms["drive"], frame=frame,
+                                         declared=ms["roles"])
     except ValueError as exc:
-        raise InputError(c3d, f"no neutral face template: {exc}") from exc
-    where = f"{c3d.name} frame {frame}"
-    lost = [x for x in drive if not np.isfinite(points[labels.index(x)]).all()]
-    if lost:
-        raise InputError(c3d, f"driving markers {lost} are missing in the neutral frame ({where}); "
-                              "choose another with markerset.neutral.frame")
-    canonical = face.apply(points)
-    declared = {x: r for x, r in ms["roles"].items() if x in drive}
-    motion = face_layout.head_stabilised(markers, head_idx)
-    taken = set(declared.values())
-    guessed = {x: r for x, r in face_layout.guess_roles(canonical, labels, head, motion=motion).items()
-               if x not in declared and r not in taken}
-    roles = {**declared, **guessed}
-    if "NOSE_TIP" not in roles.values():
-        raise InputError(c3d, f"no marker of role NOSE_TIP in the neutral face ({where}): declare it in "
-                              "markerset.roles")
-    placed = face_layout.template_frame(canonical[len(head):], drive, roles)
+        raise InputError(c3d, f"no neutral face template: {exc} (markerset.neutral, markerset.roles)") from exc
     return NeutralTemplate(
-        points={x: (float(p[0]), float(p[1]), float(p[2])) for x, p in zip(drive, placed, strict=True)},
-        roles={x: roles[x] for x in drive if x in roles},
-        source=where,
-        guessed=tuple(x for x in drive if x in guessed),
-        problems=tuple(face_layout.check_roles(canonical, labels, roles)),
+        points={x: (float(p[0]), float(p[1]), float(p[2])) for x, p in zip(face.labels, face.points, strict=True)},
+        roles=face.roles,
+        source=f"{c3d.name} frame {face.frame}",
+        guessed=face.guessed,
+        problems=face.problems,
     )
 
 

@@ -14,7 +14,8 @@ the face), millimetres. A role is a Table 1 label (:data:`pipeline.mocap.markers
    other roles by matching Table 1 scaled to that midline, each only where the match is clear;
 4. :func:`check_roles`: what is wrong with roles, guessed or declared;
 5. :func:`template_frame`: the face turned onto Table 1 by its roles (what ``character init
-   --corpus`` fits to a mesh).
+   --corpus`` fits to a mesh);
+6. :func:`face_template`: all of it on a take, the declared roles completed by guesses.
 """
 
 from __future__ import annotations
@@ -33,8 +34,10 @@ from pipeline.mocap.headframe import head_poses, to_head
 __all__ = [
     "MIN_FLATNESS",
     "FaceFrame",
+    "FaceTemplate",
     "canonical_frame",
     "check_roles",
+    "face_template",
     "guess_roles",
     "head_stabilised",
     "neutral_frame_index",
@@ -543,3 +546,110 @@ def template_frame(points: np.ndarray, labels: Sequence[str], roles: Mapping[str
     rotation, _ = Rotation.align_vectors(b / b_size, a / a_size)
     size = a_size / b_size
     return rotation.apply(p - src_c) + dst_c * size
+
+
+# --------------------------------------------------------------------------------------------
+# All of it, on a take
+
+
+@dataclass(frozen=True)
+class FaceTemplate:
+    """A marker set's neutral face from a take, with roles (:func:`face_template`).
+
+    Attributes
+    ----------
+    labels : tuple of K str
+        The driving labels, in the order given.
+    points : (K, 3) ndarray
+        Their neutral positions in Table 1's template frame, mm (:func:`template_frame`).
+    roles : dict
+        label -> role: the declared ones, then the guesses for the other labels.
+    guessed : tuple of str
+        The labels whose role was guessed.
+    problems : tuple of str
+        :func:`check_roles` on ``roles`` (empty when none is found).
+    frame : int
+        The neutral frame.
+    face_frame : FaceFrame
+        File coordinates to the canonical frame, and how sure each axis is.
+    """
+
+    labels: tuple[str, ...]
+    points: np.ndarray
+    roles: dict[str, str]
+    guessed: tuple[str, ...]
+    problems: tuple[str, ...]
+    frame: int
+    face_frame: FaceFrame
+
+
+def face_template(
+    markers: np.ndarray,
+    labels: Sequence[str],
+    head: Sequence[str],
+    *,
+    drive: Sequence[str] | None = None,
+    frame: int | None = None,
+    declared: Mapping[str, str] | None = None,
+) -> FaceTemplate:
+    """A take's neutral face in Table 1's frame, its declared roles completed by guesses.
+
+    The neutral frame (``frame``, else :func:`neutral_frame_index` on the head-stabilised take),
+    its canonical frame from the head and driving markers (:func:`canonical_frame`), guesses
+    (:func:`guess_roles`, the take's head-stabilised motion as evidence) for the driving labels
+    ``declared`` does not name and for roles it does not give, the check of them all
+    (:func:`check_roles`), and the face turned onto Table 1 by its roles (:func:`template_frame`).
+
+    Parameters
+    ----------
+    markers : (F, M, 3) ndarray
+        The take, mm, NaN where missing.
+    labels : sequence of M str
+    head : sequence of str
+        Rigid head labels (at least 3 for head stabilisation, 1 for the frame).
+    drive : sequence of str, optional
+        The face's driving labels (default: every label not in ``head``).
+    frame : int, optional
+    declared : mapping, optional
+        label -> role, as the marker set declares them.
+
+    Raises
+    ------
+    ValueError
+        Bad shapes or labels; a driving marker missing in the neutral frame; the face not laid
+        out as a face (:func:`canonical_frame`); no marker of role NOSE_TIP.
+    """
+    x = _check_markers(markers)
+    if x.shape[1] != len(labels):
+        raise ValueError(f"`markers` has {x.shape[1]} markers but `labels` {len(labels)}")
+    drive = [label for label in labels if label not in set(head)] if drive is None else list(drive)
+    unknown = [label for label in [*head, *drive] if label not in labels]
+    if unknown:
+        raise ValueError(f"labels {unknown} of `head` or `drive` are not in `labels`")
+    names = [*head, *drive]   # no ignored marker is part of the face's frame or roles
+    take = x[:, [list(labels).index(label) for label in names]]
+    head_idx = list(range(len(head)))
+    if frame is None:
+        frame = neutral_frame_index(take, head=head_idx)
+    points = neutral_points(take, frame)
+    lost = [label for label in drive if not np.isfinite(points[names.index(label)]).all()]
+    if lost:
+        raise ValueError(f"driving markers {lost} are missing in the neutral frame {frame}; choose another")
+    face = canonical_frame(points, names, head)
+    canonical = face.apply(points)
+    declared = {label: role for label, role in (declared or {}).items() if label in drive}
+    taken = set(declared.values())
+    guesses = guess_roles(canonical, names, head, motion=head_stabilised(take, head_idx))
+    guessed = {label: role for label, role in guesses.items() if label not in declared and role not in taken}
+    roles = {**declared, **guessed}
+    if "NOSE_TIP" not in roles.values():
+        raise ValueError(f"no marker of role NOSE_TIP in the neutral face (frame {frame}): declare it")
+    return FaceTemplate(
+        labels=tuple(drive),
+        points=template_frame(canonical[len(head):], drive, roles),
+        roles={label: roles[label] for label in drive if label in roles},
+        guessed=tuple(label for label in drive if label in guessed),
+        problems=tuple(check_roles(canonical, names, roles)),
+        frame=int(frame),
+        face_frame=face,
+    )
