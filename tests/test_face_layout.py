@@ -104,7 +104,22 @@ def test_a_missing_midline_marker_leaves_the_lips_unassigned():
     points[LABELS.index("CHIN")] = np.nan
     frame = canonical_frame(points, LABELS, HEAD)
     roles = guess_roles(frame.apply(points), LABELS, HEAD)
-    assert "LIP_LO_MID" not in roles.values() and "LIP_UP_MID" not in roles.values()
+    assert roles == {"NOSE_TIP": "NOSE_TIP"}  # the lips and the chin are not clear without it
+
+
+def test_a_fourth_midline_marker_below_the_nose_needs_the_motion():
+    labels = [*LABELS, "PHILTRUM"]
+    points = np.vstack([TABLE1, [[0.0, -40.0, 112.0]]])  # between the nose tip and the upper lip
+    frame = canonical_frame(points, labels, HEAD)
+    assert guess_roles(frame.apply(points), labels, HEAD) == {"NOSE_TIP": "NOSE_TIP"}
+    # speech: the jaw carries the lower lip and the chin, the upper lip moves a little
+    t = np.linspace(0.0, 2.0 * np.pi, 50)
+    motion = np.repeat(points[None], len(t), axis=0)
+    for label, amplitude in (("LIP_LO_MID", 6.0), ("CHIN", 7.0), ("LIP_UP_MID", 1.0)):
+        motion[:, labels.index(label), 1] -= amplitude * (1 - np.cos(t))
+    roles = guess_roles(frame.apply(points), labels, HEAD, motion=motion)
+    assert {roles.get(x) for x in ("LIP_UP_MID", "LIP_LO_MID", "CHIN")} == {"LIP_UP_MID", "LIP_LO_MID", "CHIN"}
+    assert "PHILTRUM" not in roles
 
 
 # --------------------------------------------------------------------------------------------
@@ -213,7 +228,7 @@ def test_face_template_keeps_declared_roles_and_needs_a_nose_tip():
     t = face_layout.face_template(take, LABELS, HEAD, frame=17, declared={"PUFF_L": "PUFF_L", "HEAD_FL": "CHIN"})
     assert t.roles["PUFF_L"] == "PUFF_L" and "PUFF_L" not in t.guessed
     assert "HEAD_FL" not in t.roles  # a head marker drives nothing, so it has no role here
-    drive = [x for x in markerset.FACE if x != "CHIN"]
+    drive = [x for x in markerset.FACE if x not in ("CHIN", "LIP_LO_MID")]  # one midline marker under the nose
     with pytest.raises(ValueError, match="NOSE_TIP"):
         face_layout.face_template(take, LABELS, HEAD, drive=drive)
     take[17, LABELS.index("CHIN")] = np.nan

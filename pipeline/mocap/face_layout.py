@@ -315,12 +315,17 @@ def guess_roles(
     """Guess each face marker's Table 1 role from the neutral face in the canonical frame.
 
     The midline (markers within 6 % of the face's width of the mirror plane) gives the nose tip
-    (its most forward marker) and, below it, the chin (the lowest) and the lower and upper lip
-    midpoints (the next two up). Table 1's template, scaled and moved onto that nose tip and
-    chin, then gives the other roles: each face marker and each role are paired by least total
-    distance (depth weighted less), and a pair is kept only when it is within reach (20 % of the
-    nose-to-chin distance) and clearly better than the next candidate on both sides. The result
-    is checked (:func:`check_roles`); when the lips or chin fail, no role is given.
+    (its most forward marker, given when at least two midline markers are below it) and, when
+    exactly three are below it, the chin (the lowest) and the lower and upper lip midpoints (the
+    next two up; with more than three, only when ``motion`` confirms the lowest three). Table 1's
+    template, scaled and moved onto that nose tip and chin, then gives the other roles: each face
+    marker and each role are paired by least total distance (depth weighted less, costs made
+    mirror-symmetric), and a pair is kept only when it is within reach (20 % of the nose-to-chin
+    distance), clearly better than the next candidate on both sides, and, for a left/right role,
+    matched by the marker's mirror partner on the other side. Eyelids are never guessed (a lid
+    marker and one under the brow or on the cheekbone look alike in a neutral frame). The result
+    is checked (:func:`check_roles`): when the lips or chin fail, only the nose tip is given, and a
+    matched role a check names is dropped.
 
     Parameters
     ----------
@@ -330,8 +335,9 @@ def guess_roles(
     head : sequence of str
         Head marker labels (never given a role here).
     motion : (F, M, 3) ndarray, optional
-        Head-stabilised markers of a take with speech: the lower lip must move more than the
-        upper (it moves with the jaw), else the lips are left unassigned.
+        Head-stabilised markers of a take with speech, in any frame: the lower lip must move
+        more than the upper relative to the nose tip (it moves with the jaw), else the lips are
+        left unassigned.
 
     Returns
     -------
@@ -357,15 +363,19 @@ def guess_roles(
         return {}
     nose = max(mid, key=lambda i: p[i, 2])
     below = sorted((i for i in mid if p[i, 1] < p[nose, 1]), key=lambda i: p[i, 1])
-    if len(below) < 3:
+    if len(below) < 2:
         return {}
+    only_nose = {labels[nose]: "NOSE_TIP"}
+    # three midline markers below the nose tip are lower lip, upper lip and chin; with more (a
+    # philtrum, a second chin marker) which three is not clear from the layout: the motion decides
+    if len(below) < 3 or (len(below) > 3 and motion is None):
+        return only_nose
     chin, lower, upper = below[0], below[1], below[2]
-    roles = {labels[nose]: "NOSE_TIP", labels[upper]: "LIP_UP_MID", labels[lower]: "LIP_LO_MID",
-             labels[chin]: "CHIN"}
+    roles = {**only_nose, labels[upper]: "LIP_UP_MID", labels[lower]: "LIP_LO_MID", labels[chin]: "CHIN"}
     if check_roles(p, labels, roles):
-        return {}
+        return only_nose
     if motion is not None and _travel(motion, lower, nose) <= _travel(motion, upper, nose):
-        roles = {labels[nose]: "NOSE_TIP"}
+        roles = only_nose
     else:
         roles.update(_match_table1(p, labels, [i for i in face if labels[i] not in roles], nose, chin))
     problems = check_roles(p, labels, roles)
