@@ -237,6 +237,7 @@ def test_cli_character_init_with_a_corpus(tmp_path, capsys):
     result = json.loads(capsys.readouterr().out)
     assert code == 0, result
     assert result["manifest"] == str(out) and result["roles"]["section13-2"] == "LIP_LO_MID"
+    assert result["facing"] == "+Z" and result["facing_guessed"] is False
     doc = read_character_manifest(out)
     assert doc["name"] == "human_arena" and "section10-2" in doc["markers"]
     assert "# Guessed roles (check them):" in out.read_text()

@@ -19,6 +19,7 @@ Meshes are read by :mod:`pipeline.formats.mesh`. Shapes: ``vertices (V, 3)`` flo
 from __future__ import annotations
 
 import os
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -479,8 +480,8 @@ def init_character(
     if template is not None:
         header.append(f"# The neutral face: {template.source}.")
         if template.guessed:
-            header.append("# Guessed roles (check them): "
-                          + ", ".join(f"{x} {template.roles[x]}" for x in template.guessed))
+            guessed = "Guessed roles (check them): " + ", ".join(f"{x} {template.roles[x]}" for x in template.guessed)
+            header += ["# " + line for line in textwrap.wrap(guessed, 98)]
         header += [f"# Role check: {p}" for p in template.problems]
     tmp.write_text("\n".join(header) + "\n" + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100))
     tmp.replace(out_yaml)

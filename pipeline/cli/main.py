@@ -266,13 +266,16 @@ def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
     def init() -> dict[str, Any]:
         template = characters.corpus_template(args.corpus) if args.corpus else None
         path = characters.init_character(args.path, out, name=args.name, facing=args.facing, template=template)
+        facing = characters.read_character_manifest(path)["facing"]
+        result = {"manifest": str(path), "facing": facing, "facing_guessed": args.facing is None}
         if template is None:
-            return {"manifest": str(path), "template": "table1"}
-        return {"manifest": str(path), "template": template.source, "roles": template.roles,
+            return {**result, "template": "table1"}
+        return {**result, "template": template.source, "roles": template.roles,
                 "guessed": list(template.guessed), "problems": list(template.problems)}
 
     def report(d: dict[str, Any]) -> str:
-        lines = [f"wrote {d['manifest']} (neutral face: {d['template']})"]
+        guessed = " (guessed: look at it, and give --facing when it is wrong)" if d["facing_guessed"] else ""
+        lines = [f"wrote {d['manifest']} (neutral face: {d['template']}; the face looks along {d['facing']}{guessed})"]
         if d.get("guessed"):
             lines.append("guessed roles (check them): " + ", ".join(f"{x} {d['roles'][x]}" for x in d["guessed"]))
         lines += [f"role check: {p}" for p in d.get("problems", [])]
