@@ -279,3 +279,20 @@ def test_feature_point_names_are_valid_and_unique():
     assert len(set(names)) == len(names)
     assert all(re.fullmatch(r"[a-z][a-z0-9_]*", n) for n in names), names
     assert names[:2] == ["section10_2", "lip_up"]
+
+
+def test_a_table1_corpus_own_face_lands_where_table1_does(tmp_path):
+    from pipeline.characters.manifest import corpus_template
+    from pipeline.synthetic.corpus import generate_corpus
+
+    corpus = generate_corpus(tmp_path / "sample", n_sentences=1)  # the synthetic actor wears Table 1
+    template = corpus_template(corpus)
+    assert template.guessed == () and template.problems == ()  # a Table 1 label is its own role
+    mesh = ROOT / "manifests" / "characters" / "meshes" / "human.ply"
+    own = yaml.safe_load(init_character(mesh, tmp_path / "own.yaml", facing="+Z", template=template).read_text())
+    t1 = yaml.safe_load(init_character(mesh, tmp_path / "t1.yaml", facing="+Z").read_text())
+    assert own["markers"] == t1["markers"] and set(own["roles"]) == set(markerset.FACE)
+    vertices, _ = load_mesh(mesh)
+    d = [np.linalg.norm(vertices[own["feature_points"][k]] - vertices[t1["feature_points"][k]])
+         for k in t1["feature_points"]]
+    assert np.median(d) < 0.01 * np.ptp(vertices[:, 1]) and max(d) < 0.05 * np.ptp(vertices[:, 1])

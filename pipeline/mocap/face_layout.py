@@ -86,8 +86,8 @@ class FaceFrame:
     flatness : float
         The face markers' thinnest spread over the next one (smaller: surer of forward).
     lift : float
-        Angle in degrees between the head markers' direction from the face and the face's plane
-        (larger: surer of up).
+        Angle in degrees between forward's opposite and the head markers' direction from the face
+        (0: straight behind it, no up; 90: in the face's plane; larger: surer of up).
     symmetry_mm : float
         RMS distance of the mirrored face to the nearest face marker (smaller: surer of left).
     """
