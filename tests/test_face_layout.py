@@ -45,7 +45,7 @@ def test_table1_turned_and_moved_gives_back_its_own_roles(seed):
     frame = canonical_frame(points, LABELS, HEAD)
     # the frame undoes the turn, up to how Table 1's own face plane leans (a few degrees)
     assert np.degrees(Rotation.from_matrix(frame.rotation @ rotation).magnitude()) < 6.0
-    assert frame.flatness < face_layout.MIN_FLATNESS
+    assert frame.flatness < face_layout.MAX_FLATNESS
     roles = guess_roles(frame.apply(points), LABELS, HEAD)
     assert REQUIRED <= set(roles.values())
     assert all(label == role for label, role in roles.items())

@@ -32,7 +32,7 @@ from pipeline.mocap import gapfill, markerset
 from pipeline.mocap.headframe import head_poses, to_head
 
 __all__ = [
-    "MIN_FLATNESS",
+    "MAX_FLATNESS",
     "FaceFrame",
     "FaceTemplate",
     "canonical_frame",
@@ -47,8 +47,9 @@ __all__ = [
 ]
 
 # The face's thinnest spread must be at most this share of the next one (the face is a shell):
-# Table 1's template gives 0.37, the ARENA take 0.35; a ball of markers gives ~1.
-MIN_FLATNESS = 0.9
+# Table 1's template gives 0.79 (its ears and jaw ends wrap round the head), the ARENA take 0.43,
+# markers evenly over a ball ~1.
+MAX_FLATNESS = 0.9
 # Matching Table 1 to a face: the largest distance (share of the nose-tip-to-chin distance) and
 # the least ratio of the second-best to the best candidate, on both sides, for a clear match.
 _MATCH_REACH = 0.2
@@ -103,7 +104,7 @@ class FaceFrame:
 
     def apply(self, points: np.ndarray) -> np.ndarray:
         """``(..., 3)`` file coordinates into the canonical frame."""
-        return (np.asarray(points, float) - self.origin) @ self.rotation.T
+        return to_canonical(points, self)
 
 
 def to_canonical(points: np.ndarray, frame: FaceFrame | tuple[np.ndarray, np.ndarray]) -> np.ndarray:
@@ -194,7 +195,7 @@ def head_stabilised(markers: np.ndarray, head: Sequence[int]) -> np.ndarray:
 
 
 def canonical_frame(
-    points: np.ndarray, labels: Sequence[str], head: Sequence[str], *, max_flatness: float = MIN_FLATNESS
+    points: np.ndarray, labels: Sequence[str], head: Sequence[str], *, max_flatness: float = MAX_FLATNESS
 ) -> FaceFrame:
     """The rotation and origin taking a neutral face's file coordinates to the template frame.
 
