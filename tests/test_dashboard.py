@@ -19,7 +19,7 @@ import pytest
 from pipeline.artifacts import RenderRecord, Retargeted, Rig, SentenceClip, TakeStats
 from pipeline.dashboard import html as dh
 from pipeline.dashboard import index as dashboard
-from pipeline.dashboard import layout
+from pipeline.dashboard import layout, take_page
 from pipeline.engine.executor import publish_item
 from pipeline.engine.item import ItemContext
 from pipeline.engine.manifests import load_stages
@@ -40,6 +40,7 @@ NS = {"h": "http://www.w3.org/1999/xhtml", "s": "http://www.w3.org/2000/svg"}
 CHARACTERS = ("tortoise", "serpent")
 SENTENCES = tuple(f"S{i:04d}" for i in range(1, 7))
 NAMES = ["lip_up", "lip_lo", "corner_l", "corner_r", "chin"]
+MOUTH = NAMES[:4]                    # the declared mouth: chin drives a feature point outside it
 F = 30
 OUTLIER = ("S0004", "tortoise")      # std x 6: a std_outlier warning
 CHANGED = ("S0002", "tortoise")      # run 1 had another std with the same inputs: regression
@@ -95,7 +96,7 @@ def _stats_item(root: Path, sentence: str, character: str) -> Path:
         partition={"character": character, "sentence": sentence}, params=stats_stage.Params(),
         inputs={"retarget": ret, "rig": rig, "clip": clip, "clean": clean}, out_dir=out,
         sentence={"id": sentence, "text": f"kalimat {sentence}"}, take={"id": "T001"},
-        character={"name": character}, key=f"key-{character}-{sentence}",
+        character={"name": character}, key=f"key-{character}-{sentence}", markerset={"mouth": MOUTH},
     )
     stats_stage.run_item(ctx)
     return out
@@ -328,8 +329,10 @@ def test_take_tables_hold_the_stats_figures_and_flags(site):
     for character in CHARACTERS:
         tab = _takes_table(index, character)
         headers = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)]
-        std_col = headers.index("std")
-        assert tab.findall(".//h:thead//h:th", NS)[std_col].get("data-sort") == "number"
+        std_col, all_col = headers.index("mouth std"), headers.index("all-points std")
+        ths = tab.findall(".//h:thead//h:th", NS)
+        assert ths[std_col].get("data-sort") == "number"
+        assert "paper" in ths[std_col].get("title") and "every feature point" in ths[all_col].get("title")
         rows = tab.findall(".//h:tbody/h:tr", NS)
         assert [_text(r.findall("h:td", NS)[0]) for r in rows] == list(SENTENCES)
         for r in rows:
@@ -339,6 +342,7 @@ def test_take_tables_hold_the_stats_figures_and_flags(site):
                                      if p.parts[-2:] == (sentence, "stats")
                                      and p.parts[-3] == character) / "stats.json")
             assert float(cells[std_col].get("data-value")) == s["std"]  # exact repr
+            assert float(cells[all_col].get("data-value")) == s["std_all_points"] != s["std"]
             badge = _text(cells[headers.index("findings")])
             assert badge == flagged.get((sentence, character), "\u2013")
             assert (r.get("class") or "") == {"regression": "error", "std_outlier": "flagged",
@@ -359,7 +363,7 @@ def test_distribution_plot_per_character(site):
         assert n_flagged == (2 if character == "tortoise" else 1)
         median = float(svg.find(".//s:line[@class='median']", NS).get("data-value"))
         tab = _takes_table(index, character)
-        std_col = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)].index("std")
+        std_col = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)].index("mouth std")
         stds = [float(r.findall("h:td", NS)[std_col].get("data-value"))
                 for r in tab.findall(".//h:tbody/h:tr", NS)]
         assert median == pytest.approx(np.median(stds), rel=1e-12)
@@ -690,3 +694,39 @@ def test_output_stages_import_no_other_stage_and_no_image_library():
         imported |= {n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)}
         assert not {m for m in imported if m == "stages" or m.startswith("stages.")}, name
         assert not {m for m in imported if m.split(".")[0] in ("PIL", "OpenEXR", "zlib", "struct")}, name
+
+
+def test_take_page_names_both_stds_and_shows_the_papers_first(site):
+    """The take page says which std is the paper's (over the 4 declared mouth points of 5) and
+    which is over every feature point, with the values of stats.json."""
+    folder = site["stats"][0]
+    s = load_json(folder / "stats.json")
+    html = take_page.take_page_html(take_page_stage.load_take(folder, site["out"]))
+    figures = ET.fromstring(html).find(".//h:dl[@id='figures']", NS)
+    items = dict(zip((_text(d) for d in figures.findall("h:dt", NS)),
+                     (_text(d) for d in figures.findall("h:dd", NS)), strict=True))
+    keys = list(items)
+    assert keys[0] == "mouth std of |d|, the paper's (over 4 mouth feature points) (cm)"
+    assert keys[1] == "all-points std of |d| (over all 5 feature points) (cm)"
+    assert items[keys[0]] == dh.fmt(s["std"], digits=6) != items[keys[1]]
+    assert items[keys[1]] == dh.fmt(s["std_all_points"], digits=6)
+    assert items["mouth feature points"] == ", ".join(MOUTH)
+
+
+def test_a_take_without_a_mouth_std_says_why_in_its_row():
+    reason = "the marker set declares no mouth markers (markerset.mouth is empty): no mouth std"
+    takes = [dashboard.TakeSummary(sentence="S0001", character="ape", std=None, std_all_points=0.3,
+                                   mouth_reason=reason),
+             dashboard.TakeSummary(sentence="S0002", character="ape", std=0.02, std_all_points=0.3,
+                                   n_mouth_points=13)]
+    index = ET.fromstring(dashboard.build_site(takes, run={"run_id": "r"})["index.html"])
+    tab = _takes_table(index, "ape")
+    headers = [_text(th) for th in tab.findall(".//h:thead//h:th", NS)]
+    col = headers.index("mouth std")
+    first, second = (r.findall("h:td", NS)[col] for r in tab.findall(".//h:tbody/h:tr", NS))
+    assert first.get("data-value") is None and _text(first) == "\u2013 no mouth"
+    assert first.find("h:span", NS).get("title") == reason
+    assert second.get("data-value") == "0.02" and "13 mouth feature points" in second.find("h:span", NS).get("title")
+    assert _text(tab.findall(".//h:tbody/h:tr", NS)[0].findall("h:td", NS)[headers.index("all-points std")]) == "0.3"
+    summary = _text(index.find(".//h:section[@id='char-ape']/h:p", NS))
+    assert "over 13 mouth feature points" in summary and "1 without a mouth std" in summary
