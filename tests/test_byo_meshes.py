@@ -171,9 +171,13 @@ def test_declared_roles_win_over_guesses(tmp_path):
     from pipeline.characters.manifest import corpus_template
 
     # the lab says section11-2 is a puffer and section7-2 its nose tip
-    t = corpus_template(arena_corpus(tmp_path, roles={"section11-2": "PUFF_L", "section7-2": "NOSE_TIP"}))
+    from pipeline.engine.manifests import load_corpus
+
+    path = arena_corpus(tmp_path, roles={"section11-2": "PUFF_L", "section7-2": "NOSE_TIP"})
+    t = corpus_template(path)
     assert t.roles["section11-2"] == "PUFF_L" and "section11-2" not in t.guessed
     assert "section7-2" not in t.guessed and "section10-2" in t.guessed
+    assert corpus_template(load_corpus(path, check_files=False)) == t  # a loaded corpus gives the same
 
 
 @needs_arena

@@ -22,7 +22,7 @@ import os
 import textwrap
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import yaml
@@ -32,6 +32,9 @@ from pipeline.characters.model import REGION_NAMES, Character, off_surface, surf
 from pipeline.errors import InputError, ManifestError
 from pipeline.formats import mesh as mesh_io
 from pipeline.mocap import markerset
+
+if TYPE_CHECKING:
+    from pipeline.engine.manifests import Corpus
 
 __all__ = [
     "NeutralTemplate",
@@ -338,10 +341,11 @@ class NeutralTemplate:
     problems: tuple[str, ...] = ()                  # check_roles' findings on the roles
 
 
-def corpus_template(corpus_yaml: str | Path) -> NeutralTemplate:
+def corpus_template(corpus: str | Path | Corpus) -> NeutralTemplate:
     """A corpus's neutral face template: its declared neutral frame, in Table 1's frame, with roles.
 
-    Reads the corpus manifest (``markerset``: labels, head, drive, roles, neutral) and the neutral
+    Reads the corpus manifest (a path, or one loaded by :func:`pipeline.engine.manifests.load_corpus`;
+    ``markerset``: labels, head, drive, roles, neutral) and the neutral
     take's C3D (``markerset.neutral`` ``{take, frame}`` or ``{file, frame}``; default the first
     take at its ``neutral_frame``, else the frame nearest the median face), and makes the template
     with :func:`pipeline.mocap.face_layout.face_template`: the face in the canonical frame, the
@@ -361,7 +365,8 @@ def corpus_template(corpus_yaml: str | Path) -> NeutralTemplate:
     from pipeline.mocap import face_layout
     from pipeline.mocap.matching import match_markers
 
-    corpus = load_corpus(Path(corpus_yaml), check_files=False)
+    if isinstance(corpus, str | Path):
+        corpus = load_corpus(Path(corpus), check_files=False)
     ms = corpus.markerset
     neutral = ms["neutral"] or {}
     first = next(iter(corpus.takes.values()))
