@@ -366,7 +366,7 @@ def corpus_template(corpus: str | Path | Corpus) -> NeutralTemplate:
     from pipeline.mocap.matching import match_markers
 
     if isinstance(corpus, str | Path):
-        corpus = load_corpus(Path(corpus), check_files=False)
+        corpus = load_corpus(Path(corpus), check_files=False, check_characters=False)  # init makes them
     ms = corpus.markerset
     neutral = ms["neutral"] or {}
     first = next(iter(corpus.takes.values()))

@@ -115,7 +115,7 @@ def _cmd_validate(args: argparse.Namespace, argv: list[str]) -> int:
     sample takes are still to be generated at the first run)."""
     from pipeline.engine.manifests import check_take_files, load_corpus, load_stages, sample_pending
     from pipeline.engine.planner import load_character_manifest
-    from pipeline.engine.preflight import preflight
+    from pipeline.engine.preflight import complete_roles, preflight
     from pipeline.engine.settings import check_parameters
 
     corpus = load_corpus(args.corpus, check_files=False)
@@ -136,6 +136,7 @@ def _cmd_validate(args: argparse.Namespace, argv: list[str]) -> int:
             characters[name] = doc
     problems.extend(str(exc) for exc in check_parameters(corpus, stages, characters))
     if not sample_pending(corpus):
+        notes.extend(complete_roles(corpus, check_declared=True))
         problems.extend(preflight(corpus, stages).errors)
     result = {"corpus": str(corpus.file), "sentences": len(corpus.sentences), "takes": len(corpus.takes),
               "characters": list(corpus.characters), "stages": list(stages), "errors": problems, "notes": notes}

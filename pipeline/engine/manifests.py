@@ -39,6 +39,7 @@ __all__ = [
     "nearest_hint",
     "resolve_character_path",
     "sample_pending",
+    "set_roles",
     "validate",
 ]
 
@@ -84,6 +85,7 @@ class Corpus:
     stage_parameters: dict[str, dict[str, Any]]
     sample: dict[str, Any] | None = None
     raw: dict[str, Any] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)   # said by plan and run (guessed roles, ...)
 
 
 def load_yaml(path: Path) -> Any:
@@ -260,14 +262,22 @@ def _markerset(doc: dict[str, Any], path: Path) -> dict[str, Any]:
         if role not in markerset.LABELS:
             raise ManifestError(path, f"markerset.roles.{label}", f"unknown role {role!r}; a role is a label of "
                                 f"Table 1 (pipeline/mocap/markerset.py){nearest_hint(role, markerset.LABELS)}")
-    mouth = list(ms.get("mouth", [x for x in drive if roles.get(x) in markerset.MOUTH13]))
     neutral = dict(ms["neutral"]) if ms.get("neutral") else None
-    groups = dict(ms.get("groups") or {})
+    out = {"name": ms.get("name", "table1" if "markerset" not in doc else "declared"), "labels": labels,
+           "head": head, "drive": drive, "ignore": ignore, "neutral": neutral}
+    return set_roles(out, roles, ms)
+
+
+def set_roles(marker_set: dict[str, Any], roles: Mapping[str, str], declared: Mapping[str, Any]) -> dict[str, Any]:
+    """``marker_set`` with these ``roles``, and the defaults that follow from them (``mouth``, the
+    ``lips`` and ``mouth13`` groups) unless the manifest's ``markerset`` (``declared``) gives them."""
+    drive = marker_set["drive"]
+    mouth = list(declared.get("mouth", [x for x in drive if roles.get(x) in markerset.MOUTH13]))
+    groups = dict(declared.get("groups") or {})
     groups.setdefault("lips", [x for x in drive if roles.get(x) in markerset.LIPS])
     groups.setdefault("mouth13", mouth)
-    return {"name": ms.get("name", "table1" if "markerset" not in doc else "declared"), "labels": labels,
-            "head": head, "drive": drive, "ignore": ignore, "mouth": mouth, "roles": roles, "neutral": neutral,
-            "groups": groups}
+    marker_set.update(roles=dict(roles), mouth=mouth, groups=groups)
+    return marker_set
 
 
 def nearest_hint(name: str, choices: Sequence[str]) -> str:
@@ -280,6 +290,7 @@ def load_corpus(
     path: Path,
     *,
     check_files: bool = True,
+    check_characters: bool = True,
     characters_dir: Path | None = None,
     output_dir: Path | None = None,
 ) -> Corpus:
@@ -287,8 +298,10 @@ def load_corpus(
 
     Checks beyond the schema, each naming its key path: sentence and take ids are unique, every
     sentence a take lists exists and is spoken in exactly one take, ``ranges`` has one entry per
-    sentence, every named character has a manifest, and (with ``check_files``) every C3D and WAV
-    file exists (:func:`check_take_files`). ``output`` is kept as written: ``output.fps`` and
+    sentence, every named character has a manifest (unless ``check_characters`` is False:
+    ``character init --corpus`` makes one for a corpus that already names it), and (with
+    ``check_files``) every C3D and WAV file exists (:func:`check_take_files`). ``output`` is kept
+    as written: ``output.fps`` and
     ``output.audio_rate`` override the stage parameters declared ``corpus="fps"`` /
     ``corpus="audio_rate"`` only when the corpus sets them (no default here).
     """
@@ -302,7 +315,7 @@ def load_corpus(
     characters: dict[str, Path] = {}
     for i, entry_name in enumerate(doc.get("characters") or []):
         char_path = resolve_character_path(entry_name, base, characters_dir)
-        if not char_path.is_file():
+        if check_characters and not char_path.is_file():
             raise ManifestError(path, f"characters[{i}]",
                                 f"no character manifest for {entry_name!r} (looked for {char_path})")
         characters[char_path.stem] = char_path

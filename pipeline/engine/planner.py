@@ -257,7 +257,7 @@ def _select_stages(corpus: Corpus, stages: dict[str, StageSpec], sel: Selection)
 
 
 def _scope(corpus: Corpus, stages: dict[str, StageSpec], sel: Selection) -> _Scope:
-    notes: list[str] = []
+    notes: list[str] = list(corpus.notes)
     sentence_ids, take_ids = _select_sentences(corpus, sel, notes)
     characters, errors = _select_characters(corpus, sel)
     return _Scope(sentence_ids, take_ids, characters, errors, _select_stages(corpus, stages, sel), notes)

@@ -27,7 +27,7 @@ from pipeline.errors import InputError
 from pipeline.formats import c3d as c3d_io
 from pipeline.mocap.matching import match_markers
 
-__all__ = ["MarkerReport", "check_marker_sets", "preflight"]
+__all__ = ["MarkerReport", "check_marker_sets", "complete_roles", "preflight"]
 
 
 @dataclass(frozen=True)
@@ -129,3 +129,44 @@ def preflight(corpus: Corpus, stages: Mapping[str, Any]) -> MarkerReport:
     ingest = corpus_stage_params(corpus, stages, "ingest") if "ingest" in stages else None
     return check_marker_sets(corpus, characters, label_map=getattr(ingest, "label_map", None) or None,
                              allow_extra_markers=bool(getattr(ingest, "allow_extra_markers", False)))
+
+
+def complete_roles(corpus: Corpus, *, check_declared: bool = False) -> list[str]:
+    """Guess the roles of a marker set that declares none, from its neutral face; notes to show.
+
+    A marker set whose manifest gives no ``roles`` and whose driving labels are not all Table 1's
+    gets the roles :func:`pipeline.characters.manifest.corpus_template` guesses on its neutral take
+    (only the clear ones; see :func:`pipeline.mocap.face_layout.guess_roles`), with the defaults
+    that follow (``mouth``): ``corpus.markerset`` is updated in place. The notes say what was
+    guessed (to paste into the manifest) and what the role check found. With ``check_declared``
+    declared roles are checked too (``validate``). Nothing is read while the sample takes are
+    still to be generated.
+    """
+    from pipeline.characters.manifest import corpus_template
+    from pipeline.engine.manifests import sample_pending, set_roles
+    from pipeline.errors import ManifestError
+
+    ms = corpus.markerset
+    declared = dict(corpus.raw.get("markerset") or {})
+    unroled = [x for x in ms["drive"] if x not in ms["roles"]]
+    guess = "roles" not in declared and bool(unroled)
+    if sample_pending(corpus) or not (guess or (check_declared and "roles" in declared)):
+        return []
+    try:
+        template = corpus_template(corpus)
+    except (InputError, ManifestError) as exc:
+        what = "no roles declared and none could be guessed" if guess else "the declared roles cannot be checked"
+        return [f"markerset.roles: {what}: {exc}. Alignment's mouth features and the characters' regions "
+                "need the lips, corners, chin and nose: declare markerset.roles"]
+    notes = []
+    if guess:
+        set_roles(ms, {**ms["roles"], **template.roles}, declared)
+        shown = ", ".join(f"{label}: {role}" for label, role in template.roles.items())
+        notes.append(f"markerset.roles guessed from {template.source} ({len(template.roles)} of "
+                     f"{len(ms['drive'])} driving markers; declare them in the manifest to fix them): {{{shown}}}")
+        left = [x for x in ms["drive"] if x not in template.roles]
+        if left:
+            notes.append(f"markerset.roles: no role for {left} (they drive their feature points, and are never "
+                         "taken for lips or jaw)")
+    notes += [f"markerset.roles check: {problem}" for problem in template.problems]
+    return notes

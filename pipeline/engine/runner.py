@@ -28,6 +28,7 @@ from typing import Any, TextIO
 from pipeline.engine.executor import FAILED, HELD, UPSTREAM_HELD, publish_item, sweep_outputs, sweep_temporaries
 from pipeline.engine.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
 from pipeline.engine.planner import Plan, Selection, make_plan
+from pipeline.engine.preflight import complete_roles
 from pipeline.engine.state import StateDB, sha256_file
 from pipeline.version import code_version
 
@@ -95,6 +96,7 @@ def ensure_sample(corpus_path: Path, out: TextIO = sys.stdout) -> None:
 def _load(options: RunOptions, *, check_files: bool = False) -> tuple[Corpus, dict]:
     ensure_sample(Path(options.corpus).resolve())
     corpus = load_corpus(options.corpus, check_files=check_files, output_dir=options.output_dir)
+    corpus.notes.extend(complete_roles(corpus))   # a lab's marker set declaring no roles: guessed
     stages = load_stages(options.stages_dir)
     return corpus, stages
 
