@@ -54,7 +54,8 @@ def arena_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     for name in ("human", "ape"):
         proc = subprocess.run(
             [sys.executable, "-m", "pipeline", "character", "init", str(MESHES / f"{name}.ply"),
-             "--corpus", str(corpus), "--out", str(tmp / "characters" / f"{name}.yaml"), "--name", name, "--facing", "+Z"],
+             "--corpus", str(corpus), "--out", str(tmp / "characters" / f"{name}.yaml"), "--name", name,
+             "--facing", "+Z"],
             capture_output=True, text=True, cwd=ROOT, timeout=600)
         inits[name] = proc
     validate = subprocess.run([sys.executable, "-m", "pipeline", "validate", "--corpus", str(corpus), "--json"],
