@@ -116,7 +116,7 @@ def test_the_take_is_motion_only_and_cut_at_its_ranges(arena_run: dict) -> None:
 def test_the_lower_lip_moves_more_than_the_brows(arena_run: dict, character: str) -> None:
     build = arena_run["tmp"] / "build" / "artifacts"
     rig = Rig.load(next((build / "rig" / character).iterdir()))
-    moved = {}
+    moved: dict[str, float] = {}
     for sentence in ("S1", "S2"):
         ret = Retargeted.load(next((build / "retarget" / character / sentence).iterdir()))
         assert np.isfinite(ret.displacements).all()
