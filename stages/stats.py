@@ -80,7 +80,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         # two rows with the same key were made from the same inputs (the QA regression check).
         input_digest=ctx.key or None,
     )
-    write_table(Path(ctx.out_dir) / "displacement.csv", table, names)
+    markers = list(rig.feature_markers) if len(rig.feature_markers) == len(names) else None
+    write_table(Path(ctx.out_dir) / "displacement.csv", table, names, markers)
     stats.save(ctx.out_dir)
     return {"std": stats.std, "std_all_points": stats.std_all_points,
             "n_mouth_points": stats.mouth["n_feature_points"], "max": stats.max,

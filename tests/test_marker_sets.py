@@ -262,3 +262,17 @@ def test_a_character_of_another_marker_set_is_named_once(tmp_path):
     errors = preflight(load_corpus(corpus), load_stages()).errors
     mine = [e for e in errors if "character 'human'" in e]
     assert len(mine) == 1 and "made for another marker set" in mine[0] and "--corpus" in mine[0]
+
+
+def test_the_displacement_table_keeps_each_driving_label_exactly(tmp_path):
+    from pipeline.formats.table import read_table, write_table
+
+    labels = ["section10-2", "Lip, Up \"mid\"", "Unlabeled 1"]
+    path = write_table(tmp_path / "t.csv", np.array([[0.0, 1.5], [2.0, 0.25], [1.0, 1.0]]), ["a", "b", "c"], labels)
+    import csv
+
+    rows = list(csv.reader(path.read_text().splitlines()))
+    assert rows[0][:3] == ["feature_point", "marker", "0"]
+    assert [r[1] for r in rows[1:]] == labels                       # the csv module's reading
+    names, table = read_table(path)                                 # and ours skips the column
+    assert names == ["a", "b", "c"] and table.tolist() == [[0.0, 1.5], [2.0, 0.25], [1.0, 1.0]]

@@ -248,8 +248,11 @@ def test_run_item_writes_table_and_stats(tmp_path):
     assert list(d["per_feature_point"]) == ["lip_up", "lip_lo", "corner_l", "chin"]
     # The CSV round-trips the magnitudes exactly.
     disp = np.load(ctx.inputs["retarget"] / "retarget.npz")["displacements"]
-    rows = [line.split(",")[1:] for line in csv_path.read_text().splitlines()[1:]]
-    assert np.array_equal(np.array(rows, dtype=float), stats.displacement_table(disp))
+    lines = csv_path.read_text().splitlines()
+    assert lines[0].startswith("feature_point,marker,0,")
+    rows = [line.split(",") for line in lines[1:]]
+    assert [r[1] for r in rows] == list(Rig.load(ctx.inputs["rig"]).feature_markers)   # the labels exactly
+    assert np.array_equal(np.array([r[2:] for r in rows], dtype=float), stats.displacement_table(disp))
     assert s["ratio"]["std"] == pytest.approx(2.0)
     assert s["ratio"]["max"] == pytest.approx(2.0)
     assert s["ratio"]["per_region"]["lips"] == pytest.approx(2.0)

@@ -1,5 +1,5 @@
 name: stats
-version: 4                      # 2: input_digest is the item's cache key; 3: alignment.threshold (the sync threshold); 4: std over the declared mouth (the paper's), std_all_points beside it
+version: 5                      # 2: input_digest is the item's cache key; 3: alignment.threshold (the sync threshold); 4: std over the declared mouth (the paper's), std_all_points beside it; 5: displacement.csv has a marker column (the driving labels exactly)
 implementation: stages.stats
 partition: sentence_character
 description: displacement table (paper Table 2) and its statistics per sentence and character, with the actor's for comparison

@@ -6,7 +6,9 @@ Displacement table
 ------------------
 
 Layout: a header ``feature_point,0,1,...,F-1`` (frame numbers in order), then one row per feature
-point, its name and its ``F`` displacement magnitudes (non-negative, character units). Values are
+point, its name and its ``F`` displacement magnitudes (non-negative, character units). The stats
+stage also writes, after the name, a ``marker`` column: the label of the marker driving the feature
+point, exactly as the lab spells it (quoted as CSV quotes it when it holds a comma or a quote). Values are
 written as the shortest repr that round-trips (``repr(float(v))``), so reading gives back the
 exact ``(K, F)`` float64 table, and the same table always gives the same bytes.
 
@@ -41,16 +43,19 @@ from pipeline.formats.artifacts import atomic_path
 __all__ = ["Ratings", "format_table", "parse_table", "read_ratings", "read_table", "write_table"]
 
 _HEADER = "feature_point"
+_MARKER = "marker"
 _RATING_HEADER = ("rater", "character", "score")
 
 
-def format_table(table: np.ndarray, feature_names: Sequence[str]) -> str:
+def format_table(table: np.ndarray, feature_names: Sequence[str], markers: Sequence[str] | None = None) -> str:
     """The table as CSV text: header ``feature_point,0,1,...``; values in shortest round-trip repr.
 
     Parameters
     ----------
     table : (K, F) array_like
     feature_names : sequence of K str, without commas or newlines
+    markers : sequence of K str, optional
+        Each feature point's driving marker label, written as a ``marker`` column after the name.
 
     Raises
     ------
@@ -65,18 +70,33 @@ def format_table(table: np.ndarray, feature_names: Sequence[str]) -> str:
     t = np.asarray(table, dtype=np.float64)
     if t.ndim != 2 or len(feature_names) != t.shape[0]:
         raise ValueError(f"Expected `table` (K, F) and K `feature_names`, got {t.shape}")
-    lines = [",".join([_HEADER, *(str(f) for f in range(t.shape[1]))])]
-    for name, row in zip(feature_names, t, strict=True):
+    if markers is not None and len(markers) != t.shape[0]:
+        raise ValueError(f"Expected {t.shape[0]} `markers`, got {len(markers)}")
+    extra = [_MARKER] if markers is not None else []
+    lines = [",".join([_HEADER, *extra, *(str(f) for f in range(t.shape[1]))])]
+    for i, (name, row) in enumerate(zip(feature_names, t, strict=True)):
         if "," in str(name) or "\n" in str(name):
             raise ValueError(f"Expected feature names without commas or newlines, got {name!r}")
-        lines.append(",".join([str(name), *(repr(float(v)) for v in row)]))
+        label = [_quoted(str(markers[i]))] if markers is not None else []
+        lines.append(",".join([str(name), *label, *(repr(float(v)) for v in row)]))
     return "\n".join(lines) + "\n"
 
 
-def write_table(path: str | Path, table: np.ndarray, feature_names: Sequence[str]) -> Path:
+def _quoted(cell: str) -> str:
+    """A CSV cell as the csv module reads it back: quoted when it holds a comma, quote, newline
+    or surrounding space."""
+    if "\n" in cell or "\r" in cell:
+        raise ValueError(f"Expected a marker label without newlines, got {cell!r}")
+    if any(c in cell for c in ',"') or cell != cell.strip():
+        return '"' + cell.replace('"', '""') + '"'
+    return cell
+
+
+def write_table(path: str | Path, table: np.ndarray, feature_names: Sequence[str],
+                markers: Sequence[str] | None = None) -> Path:
     """Write :func:`format_table` of the table to ``path`` (atomically); returns ``path``."""
     path = Path(path)
-    text = format_table(table, feature_names)
+    text = format_table(table, feature_names, markers)
     with atomic_path(path) as tmp:
         tmp.write_text(text)
     return path
@@ -105,11 +125,14 @@ def _read_text(path: Path) -> str:
 
 
 def parse_table(text: str, *, file: str | Path = "<table>") -> tuple[list[str], np.ndarray]:
-    """:func:`read_table` of CSV text; errors name ``file``."""
+    """:func:`read_table` of CSV text; errors name ``file``. A ``marker`` column is skipped."""
     rows = _rows(text)
     if not rows:
         raise InputError(file, "line 1: empty file, expected a header 'feature_point,0,1,...'")
     line, header = rows[0]
+    if len(header) > 1 and header[1] == _MARKER:
+        rows = [(n, [row[0], *row[2:]]) for n, row in rows]
+        line, header = rows[0]
     _check_header(header, line, file)
     names: list[str] = []
     values: list[list[float]] = []
