@@ -710,7 +710,10 @@ def test_take_page_names_both_stds_and_shows_the_papers_first(site):
     assert keys[1] == "all-points std of |d| (over all 5 feature points) (cm)"
     assert items[keys[0]] == dh.fmt(s["std"], digits=6) != items[keys[1]]
     assert items[keys[1]] == dh.fmt(s["std_all_points"], digits=6)
-    assert items["mouth feature points"] == ", ".join(MOUTH)
+    labels = s["mouth"]["labels"]     # the driving labels exactly; their feature points' names when other
+    assert s["mouth"]["feature_points"] == MOUTH and len(labels) == len(MOUTH)
+    assert items["mouth markers (their feature points)"] == ", ".join(
+        x if x.lower() == n else f"{x} ({n})" for x, n in zip(labels, MOUTH, strict=True))
 
 
 def test_a_take_without_a_mouth_std_says_why_in_its_row():

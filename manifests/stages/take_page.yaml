@@ -1,5 +1,5 @@
 name: take_page
-version: 2                      # 2: the mouth std (the paper's) and the all-points std, each named
+version: 3                      # 2: the mouth std (the paper's) and the all-points std, each named; 3: the mouth markers by their labels exactly
 implementation: stages.take_page
 partition: sentence_character
 description: the dashboard's page of one take (out/qa/takes/<character>_<sentence>.html), cached like any item; its findings and trend come from the dashboard's data/<character>.js

@@ -181,7 +181,7 @@ def _figures(t: TakeView) -> list[str]:
         (f"mean (all points){u}", fmt(s.mean, digits=6)),
         (f"max (all points){u}", fmt(s.max, digits=6)),
         ("values", fmt(s.n_values)),
-        ("mouth feature points", ", ".join(mouth.get("feature_points") or []) or MISSING),
+        ("mouth markers (their feature points)", _mouth_names(mouth)),
         (f"rest size{u}", fmt(s.rest_size)),
         (f"actor {STD_LABEL} (mm)", fmt(actor.get("std"))),
         (f"actor {STD_ALL_LABEL} (mm)", fmt(actor.get("std_all_points"))),
@@ -336,3 +336,12 @@ def take_page_html(t: TakeView, *, text: str | None = None) -> str:
         nav={"\u2190 dashboard": "../index.html",
              f"{t.character}": f"../index.html#char-{t.character}"},
     )
+
+
+def _mouth_names(mouth: dict) -> str:
+    """The mouth's driving labels exactly, each with its feature point's name when that differs."""
+    labels, names = list(mouth.get("labels") or []), list(mouth.get("feature_points") or [])
+    if len(labels) != len(names):
+        return ", ".join(names or labels) or MISSING
+    return ", ".join(x if x == n or x.lower() == n else f"{x} ({n})" for x, n in zip(labels, names, strict=True)) \
+        or MISSING
