@@ -132,3 +132,16 @@ def test_the_statistics_use_the_guessed_mouth(arena_run: dict) -> None:
         stats = json.loads((next((build / "stats" / character / "S1").iterdir()) / "stats.json").read_text())
         assert stats["std"] is not None and stats["std_all_points"] is not None
         assert "section13-2" in stats["mouth"]["labels"]
+
+
+def test_the_displacement_csv_names_each_driving_label_exactly(arena_run: dict) -> None:
+    import csv
+
+    build = arena_run["tmp"] / "build" / "artifacts"
+    for character in ("human", "ape"):
+        rig = Rig.load(next((build / "rig" / character).iterdir()))
+        rows = list(csv.reader((arena_run["tmp"] / "out" / character / "stats" / "S1.displacement.csv")
+                               .read_text().splitlines()))
+        assert rows[0][:2] == ["feature_point", "marker"]
+        assert [r[1] for r in rows[1:]] == list(rig.feature_markers)
+        assert "section13-2" in [r[1] for r in rows[1:]]
