@@ -17,6 +17,7 @@ from pipeline.errors import InputError, StageError
 from pipeline.formats import c3d as c3d_io
 from pipeline.formats.artifacts import save_json
 from pipeline.mocap.cleaning import CleanParams, clean_take, cleaning_report
+from pipeline.mocap.matching import resolve_labels
 
 __all__ = ["Params", "run_item"]
 
@@ -37,9 +38,12 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         raise InputError(raw_path, f"cannot read the ingested take: {exc.reason}", take=take_id) from exc
     source = raw.c3d or raw_path      # the take's C3D, as ingest read it: the file a user can open
     p: CleanParams = ctx.params
-    heads = p.head_labels if p.head_labels is not None else (ctx.markerset or {}).get("head", ())
+    if p.head_labels is not None:   # the parameters' spelling may be the file's or another: resolve it
+        heads = resolve_labels(p.head_labels, raw.labels, source=source, what="clean.head_labels")
+    else:
+        heads = tuple((ctx.markerset or {}).get("head", ()))   # the marker set's: the take's labels
     neutral = p.neutral_frame if p.neutral_frame is not None else take_entry.get("neutral_frame")
-    p = dataclasses.replace(p, head_labels=tuple(h for h in heads if h in raw.labels), neutral_frame=neutral)
+    p = dataclasses.replace(p, head_labels=heads, neutral_frame=neutral)
     try:
         result = clean_take(raw, p)
     except ValueError as exc:
@@ -51,8 +55,11 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     # In a child process: ezc3d's writer leaks ~1.5 MB per file, and a worker cleans many takes.
     # The labels as the take's C3D spells them, so the cleaned file matches the lab's own tools.
     spelled = list(raw.file_labels) if len(raw.file_labels) == len(result.labels) else list(result.labels)
-    c3d_io.write_c3d_isolated(ctx.out_dir / "clean.c3d", result.markers, spelled, result.rate,
-                              units="mm", status=result.status)
+    try:
+        c3d_io.write_c3d_isolated(ctx.out_dir / "clean.c3d", result.markers, spelled, result.rate,
+                                  units="mm", status=result.status)
+    except ValueError as exc:   # a label no C3D can hold exactly
+        raise InputError(source, f"cannot write the cleaned C3D with the take's labels: {exc}", take=take_id) from exc
     save_json(ctx.out_dir / "report.json", rep)
     return {
         "frames": rep["frames"],

@@ -69,6 +69,7 @@ def _read(c3d_path: Path, wav_path: Path | None, p: IngestParams, take_id: str |
     """The C3D and the WAV; no WAV when none is declared or the declared one is not on disk (the
     planner lets only a take that can do without it through)."""
     try:
+        # In-process (isolate: false) there is no lenient read: ezc3d could crash the worker.
         c3d = read_c3d_isolated(c3d_path, timeout_s=p.timeout_s) if p.isolate else read_c3d(c3d_path)
         if wav_path is None or not wav_path.exists():
             return c3d, None

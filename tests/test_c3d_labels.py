@@ -129,9 +129,9 @@ def test_non_ascii_and_leading_spaces_round_trip_as_utf8(tmp_path):
     [
         ("x" * 256, "256 bytes long; a C3D label holds at most 255"),
         ("é" * 128, "256 bytes long"),
-        ("trailing ", "ends in whitespace"),
+        ("trailing ", "ends in a space"),
         ("", "is empty"),
-        ("tab\there", "control characters"),
+        ("bell\x07", "control characters"),
         ("\udce9lip", "not UTF-8"),
     ],
 )
@@ -143,6 +143,8 @@ def test_labels_a_c3d_cannot_give_back_are_refused(tmp_path, label, message):
     assert not path.exists()
     write_c3d(path, _markers(3, 2), ["ok", "x" * 255], 100.0)  # the longest that fits
     assert read_c3d(path).labels == ["ok", "x" * 255]
+    write_c3d(path, _markers(3, 2), ["tab\there", "nose\t"], 100.0)   # a tab is kept, by ezc3d too
+    assert read_c3d(path).labels == ["tab\there", "nose\t"]
 
 
 def test_a_label_the_file_repeats_is_made_unique_with_a_warning(tmp_path):

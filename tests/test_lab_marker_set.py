@@ -132,6 +132,7 @@ def test_the_statistics_use_the_guessed_mouth(arena_run: dict) -> None:
         stats = json.loads((next((build / "stats" / character / "S1").iterdir()) / "stats.json").read_text())
         assert stats["std"] is not None and stats["std_all_points"] is not None
         assert "section13-2" in stats["mouth"]["labels"]
+        assert stats["alignment"]["confidence"] is None and stats["alignment"]["offset_ms"] is None  # not measured
 
 
 def test_the_displacement_csv_names_each_driving_label_exactly(arena_run: dict) -> None:
@@ -145,3 +146,39 @@ def test_the_displacement_csv_names_each_driving_label_exactly(arena_run: dict) 
         assert rows[0][:2] == ["feature_point", "marker"]
         assert [r[1] for r in rows[1:]] == list(rig.feature_markers)
         assert "section13-2" in [r[1] for r in rows[1:]]
+
+
+def _arena_corpus(tmp: Path, **markerset: object) -> Path:
+    corpus = tmp / "corpus.yaml"
+    corpus.write_text(yaml.safe_dump({
+        "corpus": "arena", "sentences": [{"id": "S1", "text": "satu"}],
+        "takes": [{"id": "sing", "c3d": str(ARENA), "sentences": ["S1"]}],
+        "markerset": {"labels": _ezc3d_labels(ARENA), "head": ["root-1", "root-2", "root-3", "root-4"],
+                      "ignore": ["Unlabeled1"], **markerset},
+        "characters": ["human"]}, sort_keys=False))
+    return corpus
+
+
+def test_declared_roles_win_and_the_others_are_still_guessed(tmp_path: Path) -> None:
+    from pipeline.engine.manifests import load_corpus
+    from pipeline.engine.preflight import complete_roles
+
+    full = load_corpus(_arena_corpus(tmp_path))
+    complete_roles(full)
+    partial = load_corpus(_arena_corpus(tmp_path, roles={"section14-1": "JAW_L", "section14-3": "JAW_R"}))
+    notes = complete_roles(partial)
+    roles = partial.markerset["roles"]
+    assert roles["section14-1"] == "JAW_L" and roles["section14-3"] == "JAW_R"      # declared
+    assert roles["section13-2"] == full.markerset["roles"]["section13-2"] == "LIP_LO_MID"  # guessed
+    assert set(partial.markerset["mouth"]) == set(full.markerset["mouth"]) | {"section14-1", "section14-3"}
+    assert any("guessed" in n and "section13-2: LIP_LO_MID" in n for n in notes)
+
+
+def test_align_with_the_corpus_uses_the_guessed_roles(tmp_path: Path) -> None:
+    wav = ROOT.parent / "shared" / "data" / "speech" / "1114_3_15.wav"
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "align", str(ARENA), str(wav), "--corpus",
+                           str(_arena_corpus(tmp_path)), "--json"], capture_output=True, text=True, cwd=ROOT,
+                          timeout=600)
+    result = json.loads(proc.stdout)
+    assert "no usable mouth markers" not in result.get("error", ""), result
+    assert proc.returncode == 0 and result["method"] == "xcorr"    # the mouth was found by its roles

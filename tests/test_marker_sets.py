@@ -276,3 +276,15 @@ def test_the_displacement_table_keeps_each_driving_label_exactly(tmp_path):
     assert [r[1] for r in rows[1:]] == labels                       # the csv module's reading
     names, table = read_table(path)                                 # and ours skips the column
     assert names == ["a", "b", "c"] and table.tolist() == [[0.0, 1.5], [2.0, 0.25], [1.0, 1.0]]
+
+
+def test_one_file_marker_is_never_taken_for_two_labels():
+    with pytest.raises(InputError, match=r"missing markers \[lip_up\]"):
+        match_markers(["LIP UP", "B"], ["Lip Up", "lip_up", "B"])
+
+
+def test_a_role_given_twice_is_refused(tmp_path):
+    doc = yaml.safe_load(yaml.safe_dump(ARENA_LIKE))
+    doc["roles"]["section14-2"] = "LIP_LO_MID"
+    with pytest.raises(ManifestError, match="role 'LIP_LO_MID' is given to 'section13-2' too"):
+        load_corpus(_corpus(tmp_path, doc), check_files=False, characters_dir=CHARACTERS)

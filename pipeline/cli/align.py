@@ -1,7 +1,7 @@
 """``python -m pipeline align TAKE.c3d TAKE.wav [--corpus CORPUS.yaml] [--json]``: align one take
 outside the engine.
 
-Reads the C3D (:func:`pipeline.formats.c3d.read_c3d`) and the WAV
+Reads the C3D (:func:`pipeline.formats.c3d.read_c3d_isolated`) and the WAV
 (:func:`pipeline.formats.wav.read_wav`), cleans the take (:func:`pipeline.mocap.cleaning.clean_take`,
 head-stabilised when the file holds at least three of the marker set's head markers) and runs
 :func:`pipeline.mocap.alignment.align_take`. Nothing is written. Parameters are the defaults of
@@ -54,12 +54,12 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str,
     ManifestError
         The corpus is not valid, or a parameter is unknown or has a bad value.
     """
-    from pipeline.cli.clean import corpus_params, resolve_labels
-    from pipeline.formats.c3d import read_c3d
+    from pipeline.cli.clean import corpus_params
+    from pipeline.formats.c3d import read_c3d_isolated
     from pipeline.formats.wav import read_wav
     from pipeline.mocap.alignment import AlignParams, TakeScript, align_take
     from pipeline.mocap.cleaning import CleanParams, clean_take
-    from pipeline.mocap.matching import capture_take
+    from pipeline.mocap.matching import capture_take, resolve_labels
     from pipeline.mocap.sync_policy import sync_verdict
 
     p, clean_p, head_labels = AlignParams(), CleanParams(), tuple(markerset.HEAD)
@@ -71,7 +71,7 @@ def align_files(c3d_path: str | Path, wav_path: str | Path, params: Mapping[str,
     if params:
         p = AlignParams.from_mapping({**p.to_dict(), **params}, file="--params", key="align")
     c3d_path, wav_path = Path(c3d_path), Path(wav_path)
-    data = read_c3d(c3d_path)
+    data = read_c3d_isolated(c3d_path)   # a child process: an ezc3d crash, and the lenient read
     if data.frames < 2:
         raise InputError(c3d_path, f"holds {data.frames} frames, nothing to align")
     chosen = clean_p.head_labels if clean_p.head_labels is not None else head_labels

@@ -20,18 +20,16 @@ given; failing that, it is the one file label with the same normalised form
 from __future__ import annotations
 
 import dataclasses
-import difflib
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from pipeline.errors import InputError
-from pipeline.formats.c3d import read_c3d, write_c3d
+from pipeline.formats.c3d import read_c3d_isolated, write_c3d
 from pipeline.mocap.cleaning import CleanParams, clean_take, cleaning_report
-from pipeline.mocap.markerset import normalise_label
-from pipeline.mocap.matching import capture_take
+from pipeline.mocap.matching import capture_take, resolve_labels
 
-__all__ = ["clean_file", "corpus_params", "resolve_labels"]
+__all__ = ["clean_file", "corpus_params"]
 
 
 def corpus_params(corpus_path: str | Path, stage: str) -> tuple[Any, dict[str, Any]]:
@@ -44,8 +42,10 @@ def corpus_params(corpus_path: str | Path, stage: str) -> tuple[Any, dict[str, A
     """
     from pipeline.engine.manifests import load_corpus, load_stages
     from pipeline.engine.planner import corpus_stage_params
+    from pipeline.engine.preflight import complete_roles
 
     corpus = load_corpus(Path(corpus_path), check_files=False)
+    complete_roles(corpus)   # the roles a run would use (guessed where none is declared)
     return corpus_stage_params(corpus, load_stages(), stage), dict(corpus.markerset)
 
 
@@ -85,7 +85,7 @@ def clean_file(
         corpus_heads = tuple(markerset.get("head") or ())
     if params:
         p = CleanParams.from_mapping({**p.to_dict(), **params}, file="--params", key="clean")
-    data = read_c3d(in_path)
+    data = read_c3d_isolated(in_path)   # a child process: an ezc3d crash, and the lenient read
     if data.frames == 0 or data.markers.shape[1] == 0:
         raise InputError(in_path, "no point data to clean")
     notes: list[str] = []
@@ -110,52 +110,3 @@ def clean_file(
     return rep
 
 
-def resolve_labels(
-    wanted: Sequence[str],
-    file_labels: Sequence[str],
-    *,
-    source: str | Path = "<c3d>",
-    what: str = "label",
-    notes: list[str] | None = None,
-    missing_ok: bool = False,
-) -> tuple[str, ...]:
-    """Each wanted label as the file spells it.
-
-    A label the file holds exactly is itself. Otherwise it is the one file label with the same
-    normalised form (:func:`pipeline.mocap.markerset.normalise_label`), and a line saying so is
-    appended to ``notes``. With ``missing_ok`` a label matching nothing is left out.
-
-    Raises
-    ------
-    InputError
-        naming ``source`` when a label matches several file labels, or none (unless
-        ``missing_ok``), with the nearest file labels.
-
-    Examples
-    --------
-    >>> resolve_labels(["ROOT-1", "root-2"], ["root-1", "root-2", "root-3"])
-    ('root-1', 'root-2')
-    """
-    exact = set(file_labels)
-    by_form: dict[str, list[str]] = {}
-    for label in file_labels:
-        by_form.setdefault(normalise_label(label), []).append(label)
-    out = []
-    for label in wanted:
-        if label in exact:
-            out.append(label)
-            continue
-        found = by_form.get(normalise_label(label), [])
-        if len(found) == 1:
-            out.append(found[0])
-            if notes is not None:
-                notes.append(f"{what} {label!r} matched the file's {found[0]!r}")
-        elif len(found) > 1:
-            raise InputError(source, f"{what} {label!r} matches several of the file's labels {found}: "
-                                     "give one as the file spells it")
-        elif not missing_ok:
-            forms = difflib.get_close_matches(normalise_label(label), list(by_form), n=5, cutoff=0.5)
-            near = [x for form in forms for x in by_form[form]][:5] or list(file_labels)[:5]
-            raise InputError(source, f"{what} {label!r} is not a label of the file; nearest: "
-                                     + ", ".join(repr(x) for x in near))
-    return tuple(out)

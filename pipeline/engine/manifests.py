@@ -258,10 +258,15 @@ def _markerset(doc: dict[str, Any], path: Path) -> dict[str, Any]:
                                                                "are rigid and cannot drive a character")
     roles = {x: x for x in labels if x in markerset.LABELS}
     roles.update(ms.get("roles", {}))
+    holder: dict[str, str] = {}
     for label, role in roles.items():
         if role not in markerset.LABELS:
             raise ManifestError(path, f"markerset.roles.{label}", f"unknown role {role!r}; a role is a label of "
                                 f"Table 1 (pipeline/mocap/markerset.py){nearest_hint(role, markerset.LABELS)}")
+        if role in holder:
+            raise ManifestError(path, f"markerset.roles.{label}", f"role {role!r} is given to {holder[role]!r} "
+                                                                  "too: one marker plays each role")
+        holder[role] = label
     neutral = dict(ms["neutral"]) if ms.get("neutral") else None
     out = {"name": ms.get("name", "table1" if "markerset" not in doc else "declared"), "labels": labels,
            "head": head, "drive": drive, "ignore": ignore, "neutral": neutral}

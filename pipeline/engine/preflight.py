@@ -90,8 +90,6 @@ def check_marker_sets(corpus: Corpus, characters: Mapping[str, Mapping[str, Any]
     return MarkerReport(errors=tuple(errors), takes=takes)
 
 
-
-
 def _character_errors(name: str, doc: Mapping[str, Any], labels: list[str], drive: set[str],
                       corpus_file: Path) -> list[str]:
     """One line per driving label the marker set does not drive (with the nearest names); one
@@ -118,29 +116,34 @@ def preflight(corpus: Corpus, stages: Mapping[str, Any]) -> MarkerReport:
     from pipeline.engine.manifests import sample_pending
     from pipeline.engine.planner import load_character_manifest
     from pipeline.engine.settings import corpus_stage_params
+    from pipeline.errors import ManifestError
 
-    if sample_pending(corpus):
-        return MarkerReport(errors=(), takes={})
+    ingest_spec = stages.get("ingest")
+    if sample_pending(corpus) or getattr(ingest_spec, "implementation", None) != "stages.ingest":
+        return MarkerReport(errors=(), takes={})   # the takes are not read by our ingest: its rule does not apply
     characters = {}
     for name, path in corpus.characters.items():
         doc, error = load_character_manifest(name, path)
         if error is None:
             characters[name] = doc
-    ingest = corpus_stage_params(corpus, stages, "ingest") if "ingest" in stages else None
+    try:
+        ingest = corpus_stage_params(corpus, stages, "ingest")
+    except ManifestError:   # a bad ingest parameter: check_parameters reports it; match by the defaults
+        ingest = None
     return check_marker_sets(corpus, characters, label_map=getattr(ingest, "label_map", None) or None,
                              allow_extra_markers=bool(getattr(ingest, "allow_extra_markers", False)))
 
 
 def complete_roles(corpus: Corpus, *, check_declared: bool = False) -> list[str]:
-    """Guess the roles of a marker set that declares none, from its neutral face; notes to show.
+    """Guess the roles a marker set does not declare, from its neutral face; notes to show.
 
-    A marker set whose manifest gives no ``roles`` and whose driving labels are not all Table 1's
-    gets the roles :func:`pipeline.characters.manifest.corpus_template` guesses on its neutral take
-    (only the clear ones; see :func:`pipeline.mocap.face_layout.guess_roles`), with the defaults
-    that follow (``mouth``): ``corpus.markerset`` is updated in place. The notes say what was
-    guessed (to paste into the manifest) and what the role check found. With ``check_declared``
-    declared roles are checked too (``validate``). Nothing is read while the sample takes are
-    still to be generated.
+    Driving labels without a role (none declared for them, and not Table 1 labels) get the roles
+    :func:`pipeline.characters.manifest.corpus_template` guesses on the neutral take (only the clear
+    ones; see :func:`pipeline.mocap.face_layout.guess_roles`); declared roles always win, as in
+    ``character init --corpus``. ``corpus.markerset`` is updated in place, with the defaults that
+    follow (``mouth``). The notes say what was guessed (to paste into the manifest and correct)
+    and what the role check found. With ``check_declared`` the roles are checked even when all are
+    declared (``validate``). Nothing is read while the sample takes are still to be generated.
     """
     from pipeline.characters.manifest import corpus_template
     from pipeline.engine.manifests import sample_pending, set_roles
@@ -149,24 +152,26 @@ def complete_roles(corpus: Corpus, *, check_declared: bool = False) -> list[str]
     ms = corpus.markerset
     declared = dict(corpus.raw.get("markerset") or {})
     unroled = [x for x in ms["drive"] if x not in ms["roles"]]
-    guess = "roles" not in declared and bool(unroled)
-    if sample_pending(corpus) or not (guess or (check_declared and "roles" in declared)):
+    if sample_pending(corpus) or not (unroled or (check_declared and "roles" in declared)):
         return []
     try:
         template = corpus_template(corpus)
     except (InputError, ManifestError) as exc:
-        what = "no roles declared and none could be guessed" if guess else "the declared roles cannot be checked"
+        what = "some driving markers have no role and none could be guessed" if unroled \
+            else "the declared roles cannot be checked"
         return [f"markerset.roles: {what}: {exc}. Alignment's mouth features and the characters' regions "
                 "need the lips, corners, chin and nose: declare markerset.roles"]
     notes = []
-    if guess:
-        set_roles(ms, {**ms["roles"], **template.roles}, declared)
-        shown = ", ".join(f"{label}: {role}" for label, role in template.roles.items())
-        notes.append(f"markerset.roles guessed from {template.source} ({len(template.roles)} of "
-                     f"{len(ms['drive'])} driving markers; declare them in the manifest to fix them): {{{shown}}}")
-        left = [x for x in ms["drive"] if x not in template.roles]
-        if left:
-            notes.append(f"markerset.roles: no role for {left} (they drive their feature points, and are never "
-                         "taken for lips or jaw)")
+    guessed = {x: template.roles[x] for x in unroled if x in template.roles}
+    if guessed:
+        set_roles(ms, {**guessed, **ms["roles"]}, declared)
+        shown = ", ".join(f"{label}: {role}" for label, role in guessed.items())
+        notes.append(f"markerset.roles guessed from {template.source} for {len(guessed)} of the "
+                     f"{len(unroled)} driving markers without a declared role (declare them in the manifest "
+                     f"to fix or correct them): {{{shown}}}")
+    left = [x for x in unroled if x not in guessed]
+    if left:
+        notes.append(f"markerset.roles: no role for {left} (they drive their feature points, and are never "
+                     "taken for lips or jaw)")
     notes += [f"markerset.roles check: {problem}" for problem in template.problems]
     return notes

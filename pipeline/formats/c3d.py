@@ -302,12 +302,12 @@ def _check_labels(labels: Any, name: str) -> list[str]:
                 f"`{name}`[{i}] {label!r} holds bytes that are not UTF-8 text; ezc3d writes "
                 "labels as UTF-8 only"
             ) from exc
-        if not label or label != label.rstrip():
+        if not label or label != label.rstrip(" "):
             raise ValueError(
-                f"`{name}`[{i}] {label!r} is empty or ends in whitespace: C3D pads labels "
+                f"`{name}`[{i}] {label!r} is empty or ends in a space: C3D pads labels "
                 "with spaces, so readers would not give it back"
             )
-        if any(ord(ch) < 32 or ord(ch) == 127 for ch in label):
+        if any((ord(ch) < 32 and ch != "\t") or ord(ch) == 127 for ch in label):
             raise ValueError(f"`{name}`[{i}] {label!r} holds control characters")
         if size > _LABEL_BYTES:
             raise ValueError(
@@ -1448,6 +1448,7 @@ def write_c3d_isolated(
     worker that writes a cleaned C3D per take would grow with the corpus. The child takes the
     leak with it. Options are those of :func:`write_c3d`.
     """
+    _check_labels(labels, "labels")   # here, so a label C3D cannot hold is a ValueError naming it
     from pipeline.formats.artifacts import save_npz
 
     arrays = {"markers": np.asarray(markers, dtype=np.float64)}

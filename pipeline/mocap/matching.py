@@ -26,7 +26,10 @@ from pipeline.errors import InputError
 from pipeline.mocap.markerset import nearest_labels, normalise_label
 from pipeline.params import StageParams, param
 
-__all__ = ["Audio", "Capture", "IngestParams", "MarkerMatch", "capture_take", "ingest_take", "match_markers"]
+__all__ = [
+    "Audio", "Capture", "IngestParams", "MarkerMatch", "candidate_columns", "capture_take", "ingest_take",
+    "match_markers", "resolve_labels",
+]
 
 
 @dataclass(frozen=True)
@@ -38,7 +41,8 @@ class IngestParams(StageParams):
     label_map: dict[str, str] = param(
         {}, help="file label -> marker-set label (a key matches a file label exactly, else by normalised form)")
     isolate: bool = param(
-        True, help="read the C3D in a child process: an ezc3d crash fails this take only")
+        True, help="read the C3D in a child process: an ezc3d crash fails this take only, and a file only "
+                   "ezc3d's lenient mode reads is read that way (false: neither)")
     timeout_s: float = param(120.0, help="the child process is given up after this long", above=0.0)
 
 
@@ -147,24 +151,15 @@ def match_markers(
     doubles = sorted({x for x in renamed if renamed.count(x) > 1})
     if doubles:
         raise InputError(source, f"markers {doubles} occur more than once in the file", take=take)
-    exact = {x: i for i, x in enumerate(renamed)}
-    declared = set(labels)
-    loose: dict[str, list[int]] = {}
-    for i, x in enumerate(renamed):
-        if x not in declared:
-            loose.setdefault(normalise_label(x), []).append(i)
     order, missing, notes = [], [], []
-    for label in labels:
-        if label in exact:
-            order.append(exact[label])
-            continue
-        found = loose.get(normalise_label(label), [])
+    for label, found in zip(labels, candidate_columns(renamed, labels), strict=True):
         if len(found) > 1:
             raise InputError(source, f"marker {label!r} matches {[spelled[i] for i in found]} of the file "
                                      "equally (by normalised form): rename them with label_map", take=take)
         if found:
             order.append(found[0])
-            notes.append(f"file label {spelled[found[0]]!r} taken as {label!r} (same normalised form)")
+            if renamed[found[0]] != label:
+                notes.append(f"file label {spelled[found[0]]!r} taken as {label!r} (same normalised form)")
         elif label in optional:
             order.append(-1)
             notes.append(f"optional marker {label!r} is not in the file: left missing")
@@ -187,6 +182,74 @@ def match_markers(
             take=take,
         )
     return MarkerMatch(order=np.array(order, dtype=np.int64), extra=tuple(extra), notes=tuple(notes))
+
+
+def candidate_columns(file_labels: Sequence[str], wanted: Sequence[str]) -> list[list[int]]:
+    """The file columns each wanted label may be, by the matching rule: ``[i]`` for the file label
+    spelt the same; else the file labels with the same normalised form that no wanted label is
+    spelt as and no earlier wanted label took (one: a match; several: ambiguous; none: missing).
+
+    Examples
+    --------
+    >>> candidate_columns(["root-1", "ROOT-1", "a:X", "b:X"], ["ROOT-1", "Root 1", "X"])
+    [[1], [0], [2, 3]]
+    """
+    exact = {x: i for i, x in enumerate(file_labels)}
+    spelt = set(wanted)
+    loose: dict[str, list[int]] = {}
+    for i, x in enumerate(file_labels):
+        if x not in spelt:
+            loose.setdefault(normalise_label(x), []).append(i)
+    out: list[list[int]] = []
+    taken: set[int] = set()
+    for label in wanted:
+        found = [exact[label]] if label in exact else \
+            [i for i in loose.get(normalise_label(label), []) if i not in taken]
+        if len(found) == 1:
+            taken.add(found[0])
+        out.append(found)
+    return out
+
+
+def resolve_labels(
+    wanted: Sequence[str],
+    file_labels: Sequence[str],
+    *,
+    source: str | Path = "<c3d>",
+    what: str = "label",
+    notes: list[str] | None = None,
+    missing_ok: bool = False,
+) -> tuple[str, ...]:
+    """Each wanted label as the file spells it, by ingest's rule (:func:`candidate_columns`).
+
+    A label matched by its normalised form only is noted in ``notes``; with ``missing_ok`` a label
+    matching nothing is left out.
+
+    Raises
+    ------
+    InputError
+        naming ``source`` when a label matches several file labels, or none (unless
+        ``missing_ok``), with the nearest file labels.
+
+    Examples
+    --------
+    >>> resolve_labels(["ROOT-1", "root-2"], ["root-1", "root-2", "root-3"])
+    ('root-1', 'root-2')
+    """
+    out = []
+    for label, found in zip(wanted, candidate_columns(file_labels, wanted), strict=True):
+        if len(found) > 1:
+            raise InputError(source, f"{what} {label!r} matches several of the file's labels "
+                                     f"{[file_labels[i] for i in found]}: give one as the file spells it")
+        if found:
+            out.append(file_labels[found[0]])
+            if notes is not None and file_labels[found[0]] != label:
+                notes.append(f"{what} {label!r} matched the file's {file_labels[found[0]]!r}")
+        elif not missing_ok:
+            near = nearest_labels(label, file_labels, n=5) or list(file_labels)[:5]
+            raise InputError(source, f"{what} {label!r} is not a label of the file; nearest: "
+                                     + ", ".join(repr(x) for x in near))
+    return tuple(out)
 
 
 def _renamed(label: str, label_map: Mapping[str, str]) -> str:

@@ -184,6 +184,17 @@ def _actor_figures(
     return actor
 
 
+def _alignment(al: Mapping[str, Any]) -> dict[str, Any]:
+    """The take's offset, sync confidence, threshold and flags; a motion-only take has no measured
+    offset or confidence (None, not 0), only a manual offset when the manifest gave one."""
+    flags = list(al.get("flags") or [])
+    motion_only = "motion_only" in flags
+    manual = al.get("method") == "manual"
+    return {"offset_ms": None if motion_only and not manual else _num(al.get("offset_ms")),
+            "confidence": None if motion_only else _num(al.get("confidence")),
+            "threshold": None if motion_only else _num(al.get("sync_threshold")), "flags": flags}
+
+
 def _cleaning(report: Mapping[str, Any] | None, clip: SentenceClip | None) -> dict[str, float | None]:
     take_level = cleaning_figures(report)
     # The sentence's own share of filled / missing samples, from the clip's status.
@@ -258,8 +269,7 @@ def take_statistics(
         rest_size=char_size, units=rig.units or None, actor=actor, ratio=ratios,
         rbf={"condition_number": _num(rbf.get("condition_number")),
              "ill_conditioned": bool(ill) if ill is not None else None},
-        alignment={"offset_ms": _num(al.get("offset_ms")), "confidence": _num(al.get("confidence")),
-                   "threshold": _num(al.get("sync_threshold")), "flags": list(al.get("flags") or [])},
+        alignment=_alignment(al),
         cleaning=_cleaning(cleaning_report, clip),
         input_digest=input_digest,
     )
