@@ -5,20 +5,22 @@ deterministic: the same pixels and settings give the same bytes (with the same P
 libjpeg). Files are written to a temporary name and renamed into place.
 
 The render stage writes its contact sheet as PNG (lossless) and its preview sprite as JPEG
-(small, played by the dashboard).
+(small, played by the dashboard). :class:`TextPainter` writes labels on an image with Pillow's
+default font (the placement sheet's, :mod:`pipeline.rendering.placement_sheet`).
 """
 
 from __future__ import annotations
 
 import io
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
-from PIL import Image
+from PIL import Image, ImageDraw, ImageFont
 
 from pipeline.formats.artifacts import atomic_path
 
-__all__ = ["encode_jpeg", "encode_png", "read_image", "write_jpeg", "write_png"]
+__all__ = ["TextPainter", "encode_jpeg", "encode_png", "read_image", "write_jpeg", "write_png"]
 
 
 def _rgb(rgb: np.ndarray) -> np.ndarray:
@@ -64,3 +66,32 @@ def _write(path: Path, data: bytes) -> Path:
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
     return path
+
+
+class TextPainter:
+    """Text on ``(H, W, 3) uint8`` images in Pillow's default font, with a dark outline.
+
+    Parameters
+    ----------
+    size : int
+        Font size in pixels (Pillow's default font, FreeType when Pillow has it).
+    """
+
+    def __init__(self, *, size: int = 11):
+        if int(size) < 1:
+            raise ValueError(f"`size` must be a positive number of pixels, got {size}")
+        self._font = ImageFont.load_default(size=int(size))
+
+    def size(self, text: str) -> tuple[int, int]:
+        """``(width, height)`` in pixels of ``text`` drawn at (0, 0) by :meth:`draw`, outline included."""
+        _, _, right, bottom = self._font.getbbox(text, stroke_width=1)
+        return int(right), int(bottom)
+
+    def draw(self, rgb: np.ndarray, items: Iterable[tuple[int, int, str, tuple[int, int, int]]]) -> np.ndarray:
+        """A copy of ``rgb`` with each ``(x, y, text, colour)`` written, its top-left at ``(x, y)``."""
+        image = Image.fromarray(_rgb(rgb), mode="RGB")
+        pen = ImageDraw.Draw(image)
+        for x, y, text, colour in items:
+            pen.text((int(x), int(y)), text, fill=tuple(colour), font=self._font, stroke_width=1,
+                     stroke_fill=(0, 0, 0))
+        return np.asarray(image, dtype=np.uint8).copy()
