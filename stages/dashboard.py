@@ -25,7 +25,7 @@ from typing import Any
 
 from pipeline.artifacts import TakeStats
 from pipeline.dashboard.index import DashboardParams, TakeSummary, WaitingTake, iter_site, take_history
-from pipeline.dashboard.layout import ASSETS_DIR, take_page_name
+from pipeline.dashboard.layout import ASSETS_DIR, placement_sheet_name, take_page_name
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
 from pipeline.formats import statsdb
@@ -108,11 +108,14 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     waiting = _waiting(ctx.inputs.get("align") or [])
     takes_dir = output_dir / "qa" / "takes"
     pages = {p.name for p in takes_dir.iterdir()} if takes_dir.is_dir() else set()
+    # The placement sheets the rig items published (they ran before the statistics).
+    sheets = {str(c) for c in corpus.get("characters") or []
+              if (output_dir / placement_sheet_name(str(c))).is_file()}
     site = Path(ctx.out_dir) / "site"
     n_files = 0
     for rel, text in iter_site(takes, run=_run_info(corpus, flags, runs, output_dir),
                                findings=flags.get("findings") or [], checks=flags.get("checks") or [],
-                               runs=runs, history=history, pages=pages, waiting=waiting):
+                               runs=runs, history=history, pages=pages, waiting=waiting, sheets=sheets):
         path = site / rel
         path.parent.mkdir(parents=True, exist_ok=True)
         # ctx.out_dir is the item's temporary folder, renamed whole: plain writes suffice.

@@ -1,11 +1,13 @@
 name: rig
-version: 1
+version: 2                # 2: sheet.png, the placement sheet
 implementation: stages.rig
 partition: character
 description: skinning weights of the character mesh to its feature points (surface-distance blend, lip seam, static skull)
 inputs:
   manifest: {source: character.manifest}
   mesh: {source: character.mesh}
-outputs: [rig.npz]
+outputs: [rig.npz, sheet.png]
+publish:
+  sheet.png: "{character}/placement.png"   # the dashboard's character section shows it (pipeline/dashboard/layout.py)
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: []

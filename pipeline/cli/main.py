@@ -260,8 +260,14 @@ def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
     from pipeline.characters import manifest as characters
 
     if args.action == "check":
-        return _single(args, lambda: characters.check_character(args.path),
-                       getattr(characters, "format_check", _pretty))
+        def check() -> dict[str, Any]:
+            result = characters.check_character(args.path)
+            if args.sheet and "vertices" in result["summary"]:   # the manifest loaded
+                result["sheet"] = str(_write_sheet(characters.load_character(args.path), args.sheet))
+            return result
+
+        fmt = getattr(characters, "format_check", _pretty)
+        return _single(args, check, lambda d: fmt(d) + (f"\n  placement sheet: {d['sheet']}" if "sheet" in d else ""))
     out = args.out or Path(args.path).with_suffix(".yaml")
 
     def init() -> dict[str, Any]:
@@ -283,6 +289,14 @@ def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
         return "\n".join(lines)
 
     return _single(args, init, report)
+
+
+def _write_sheet(character: Any, out: Path) -> Path:
+    """The placement sheet of ``character`` as a PNG at ``out``."""
+    from pipeline.formats.image import TextPainter, write_png
+    from pipeline.rendering.placement_sheet import placement_sheet
+
+    return write_png(out, placement_sheet(character, TextPainter()).image)
 
 
 def _cmd_sample(args: argparse.Namespace, argv: list[str]) -> int:
@@ -371,6 +385,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: Table 1's)")
     p.add_argument("--facing", default=None, help="init: the axis the mesh's face looks along (+Z, -X, ...; "
                                                   "default: guessed)")
+    p.add_argument("--sheet", type=Path, default=None,
+                   help="check: also render the placement sheet (front, three-quarter, side; regions, lip seam, "
+                        "labelled feature points) to this PNG")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_character)
 

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -44,7 +44,7 @@ from pipeline.dashboard.html import (
     sparkline,
     table,
 )
-from pipeline.dashboard.layout import DATA_PREFIX, data_file_name, take_page_name
+from pipeline.dashboard.layout import DATA_PREFIX, data_file_name, placement_sheet_name, take_page_name
 from pipeline.params import StageParams, param
 
 __all__ = [
@@ -408,10 +408,12 @@ def _uncertain_cell(t: TakeSummary) -> str:
 def _character_section(character: str, takes: Sequence[TakeSummary],
                        by_take: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
                        history: Mapping[tuple[str, str], Sequence[float | None]],
-                       runs: Sequence[Mapping[str, Any]], pages: set[str]) -> str:
+                       runs: Sequence[Mapping[str, Any]], pages: set[str], *, sheet: bool = False) -> str:
     cid = f"char-{character}"
     head = f'<section class="character" id="{attr(cid)}" data-character="{attr(character)}">' \
            f"<h2>{attr(character)}</h2>"
+    if sheet:
+        head += _sheet_figure(character)
     if not takes:
         return head + '<p class="muted">No statistics for this character in this run.</p>' \
                       "</section>"
@@ -444,11 +446,20 @@ def _character_section(character: str, takes: Sequence[TakeSummary],
     return "\n".join(parts)
 
 
+def _sheet_figure(character: str) -> str:
+    """The character's placement sheet (published by the rig stage), linked full size."""
+    href = attr("../" + placement_sheet_name(character))
+    return (f'<figure class="placement-sheet"><a href="{href}"><img src="{href}" loading="lazy" '
+            f'style="max-width:100%" alt="placement sheet of {attr(character)}"></a>'
+            f"<figcaption>Placement sheet: front, three-quarter and side; regions coloured, lip seam in cyan, "
+            f"feature points labelled with their markers (rings: hidden in that view).</figcaption></figure>")
+
+
 def _index_page(takes: Sequence[TakeSummary], run: Mapping[str, Any],
                 findings: Sequence[Mapping[str, Any]], checks: Sequence[Mapping[str, Any]],
                 history: Mapping[tuple[str, str], Sequence[float | None]],
                 runs: Sequence[Mapping[str, Any]], pages: set[str],
-                waiting: Sequence[WaitingTake] = ()) -> str:
+                waiting: Sequence[WaitingTake] = (), sheets: frozenset[str] = frozenset()) -> str:
     by_take = _findings_by_take(findings)
     characters = list(run.get("characters") or [])
     for t in takes:
@@ -462,7 +473,7 @@ def _index_page(takes: Sequence[TakeSummary], run: Mapping[str, Any],
         f'<li><a href="#char-{attr(c)}">{attr(c)}</a></li>' for c in characters) + "</ul></nav>")
     for c in characters:
         mine = sorted((t for t in takes if t.character == c), key=lambda t: t.sentence)
-        body.append(_character_section(c, mine, by_take, history, runs, pages))
+        body.append(_character_section(c, mine, by_take, history, runs, pages, sheet=c in sheets))
     body.append(_findings_section(findings, pages))
     return page("QA dashboard", "\n".join(body), assets="assets/")
 
@@ -513,6 +524,7 @@ def iter_site(
     history: Mapping[tuple[str, str], Sequence[float | None]] | None = None,
     pages: set[str] | None = None,
     waiting: Sequence[WaitingTake] = (),
+    sheets: Iterable[str] = (),
 ) -> Iterator[tuple[str, str]]:
     """The index page, then one data file per character, one at a time.
 
@@ -527,6 +539,8 @@ def iter_site(
     pages : names of the take pages that exist (:func:`~pipeline.dashboard.layout.take_page_name`);
         the index links only those. Default: every take's.
     waiting : the capture takes held for a manual audio offset (listed after the summary)
+    sheets : the characters whose placement sheet is published
+        (:func:`~pipeline.dashboard.layout.placement_sheet_name`); their sections show it
 
     Yields ``(relative path, text)``: ``index.html``, ``data/<character>.js``. The assets
     (``assets/dashboard.css``, ``assets/dashboard.js``) are the files of
@@ -538,7 +552,7 @@ def iter_site(
     history = history or {}
     if pages is None:
         pages = {take_page_name(t.character, t.sentence) for t in takes}
-    yield "index.html", _index_page(takes, run, findings, checks, history, runs, pages, waiting)
+    yield "index.html", _index_page(takes, run, findings, checks, history, runs, pages, waiting, frozenset(sheets))
     characters = list(dict.fromkeys([*(run.get("characters") or []), *(t.character for t in takes)]))
     for c in characters:
         data = character_data(c, takes, run=run, findings=findings, runs=runs, history=history)
