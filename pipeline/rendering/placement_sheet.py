@@ -29,6 +29,7 @@ import numpy as np
 from scipy.ndimage import binary_dilation, minimum_filter
 from scipy.spatial import cKDTree
 
+from pipeline.characters import meshgraph
 from pipeline.characters.model import AXES, REGION_NAMES, Character
 from pipeline.errors import PipelineError
 from pipeline.rendering import gl as gl_render
@@ -39,6 +40,7 @@ __all__ = [
     "DOT_COLOUR",
     "HIDDEN_COLOUR",
     "LABEL_COLOUR",
+    "LEADER_COLOUR",
     "REGION_COLOURS",
     "SEAM_COLOUR",
     "VIEWS",
@@ -48,6 +50,7 @@ __all__ = [
     "TextItem",
     "head_frame",
     "placement_sheet",
+    "seam_vertices",
     "view_cameras",
 ]
 
@@ -68,11 +71,13 @@ DOT_COLOUR: RGB = (255, 236, 0)
 HIDDEN_COLOUR: RGB = (255, 120, 0)
 SEAM_COLOUR: RGB = (0, 235, 235)
 LABEL_COLOUR: RGB = (255, 255, 255)
+LEADER_COLOUR: RGB = (150, 150, 150)
 VIEWS = ("front", "three-quarter", "side")
 
 _HEADER = 44        # pixels above the views: the character, its mesh and orientation
 _LEGEND = 40        # pixels below: region colours, dots, seam
 _DOT_RADIUS = 4
+_LEADER_STEPS = (0, 12, 26, 44)   # pixels past the dot a label may move (beyond 0 with a leader line)
 _FOV_DEG = 30.0
 _MARGIN = 1.3
 
@@ -208,6 +213,7 @@ def placement_sheet(character: Character, painter: TextPainter, *, size: int = 6
     size = int(size)
     cameras = view_cameras(character, size=size)
     region_of = _vertex_regions(character)
+    seam_of = seam_vertices(character)
     tree = cKDTree(character.vertices)
     sheet = np.empty((_HEADER + size + _LEGEND, 3 * size, 3), np.uint8)
     sheet[:] = BACKGROUND
@@ -224,21 +230,23 @@ def placement_sheet(character: Character, painter: TextPainter, *, size: int = 6
         for i, name in enumerate(VIEWS):
             camera = cameras[name]
             channels = renderer.render(character.vertices, camera)
-            panel, z = _panel(channels, camera, tree, region_of)
+            panel, z = _panel(channels, camera, tree, region_of, seam_of)
             xy, dist = project(character.feature_points, camera)
             visible = _visible(xy, dist, z, tol=0.02 * extent)
-            _dots(panel, xy, visible)
             origin = (i * size, _HEADER)
-            sheet[_HEADER:_HEADER + size, i * size:(i + 1) * size] = panel
             dots = xy + np.asarray(origin, dtype=np.float64)
+            # the front view labels every point; the others only those they show
+            labelled = np.ones(len(dots), bool) if name == "front" else visible
+            items, placed, leaders = _labels(dots, labelled, character.feature_markers, painter,
+                                             bounds=(origin[0], _HEADER, origin[0] + size, _HEADER + size),
+                                             colour=LABEL_COLOUR)
+            for segment in leaders:
+                _leader(panel, segment, origin)
+            _dots(panel, xy, visible)
+            sheet[_HEADER:_HEADER + size, i * size:(i + 1) * size] = panel
             views.append(SheetView(name=name, camera=camera, origin=origin, dots=dots, visible=visible))
             caption = f"{name} (from {_axis_name(camera.view[2, :3])})"
             texts.append((origin[0] + 6, _HEADER + 4, caption, LABEL_COLOUR))
-            # the front view labels every point; the others only those they show
-            labelled = np.ones(len(dots), bool) if name == "front" else visible
-            items, placed = _labels(dots, labelled, character.feature_markers, painter,
-                                    bounds=(origin[0], _HEADER, origin[0] + size, _HEADER + size),
-                                    colour=LABEL_COLOUR)
             texts.extend(items)
             boxes.extend(placed)
     sheet[_HEADER:_HEADER + size, size - 1:size + 1] = BACKGROUND          # view separators
@@ -266,17 +274,24 @@ def _vertex_regions(character: Character) -> np.ndarray:
 
 
 def _panel(channels: dict[str, np.ndarray], camera: Camera, tree: cKDTree,
-           region_of: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W, 3) uint8 shaded, region-coloured view with the lip seam, and its (H, W) distances."""
+           region_of: np.ndarray, seam_of: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W, 3) uint8 shaded, region-coloured view with the lip seam, and its (H, W) distances.
+
+    The seam: the pixels whose nearest vertex is on it (:func:`seam_vertices`), and where the
+    upper- and lower-lip pixels come within a few pixels of each other (a mouth slit, whose two
+    sides meet on the image but not on the surface)."""
     z = channels["Z"]
     covered = np.isfinite(z)
     shade = np.clip(channels["R"].astype(np.float32), 0.0, 1.0)
     h, w = z.shape
     ys, xs = np.nonzero(covered)
     region = np.zeros((h, w), np.int64)
+    on_seam = np.zeros((h, w), bool)
     if len(xs):
         world = _unproject(xs + 0.5, ys + 0.5, z[ys, xs].astype(np.float64), camera)
-        region[ys, xs] = region_of[tree.query(world)[1]]
+        nearest = tree.query(world)[1]
+        region[ys, xs] = region_of[nearest]
+        on_seam[ys, xs] = seam_of[nearest]
     palette = np.array([FACE_COLOUR, *REGION_COLOURS.values()], dtype=np.float32)
     rgb = palette[region] * shade[..., None]
     panel = np.where(covered[..., None], np.round(rgb), np.asarray(BACKGROUND, np.float32)).astype(np.uint8)
@@ -284,9 +299,26 @@ def _panel(channels: dict[str, np.ndarray], camera: Camera, tree: cKDTree,
     upper = region == names.index("upper_lip") + 1
     lower = region == names.index("lower_lip") + 1
     grow = max(2, round(0.005 * w))
-    seam = binary_dilation(upper, iterations=grow) & binary_dilation(lower, iterations=grow) & covered
+    seam = (binary_dilation(upper, iterations=grow) & binary_dilation(lower, iterations=grow) & covered) | on_seam
     panel[seam] = SEAM_COLOUR
     return panel, z
+
+
+def seam_vertices(character: Character) -> np.ndarray:
+    """(V,) bool: the lip seam on the mesh, the vertices whose one-ring holds both an upper-lip
+    and a lower-lip vertex (the regions keep such a ring between them where they meet)."""
+    n = len(character.vertices)
+    flags = []
+    for name in ("upper_lip", "lower_lip"):
+        member = np.zeros(n, np.int32)
+        member[np.asarray(character.regions.get(name, ()), dtype=np.int64)] = 1
+        flags.append(member)
+    if not (flags[0].any() and flags[1].any()):
+        return np.zeros(n, bool)
+    adj = meshgraph.adjacency(n, character.faces)
+    near_upper = ((adj @ flags[0]) + flags[0]) > 0
+    near_lower = ((adj @ flags[1]) + flags[1]) > 0
+    return np.asarray(near_upper & near_lower)
 
 
 def _unproject(x: np.ndarray, y: np.ndarray, distance: np.ndarray, camera: Camera) -> np.ndarray:
@@ -332,37 +364,55 @@ def _dots(panel: np.ndarray, xy: np.ndarray, visible: np.ndarray) -> None:
             patch[(d <= r + 1) & (d >= r - 1)] = HIDDEN_COLOUR
 
 
+Box = tuple[int, int, int, int]   # x0, y0, x1, y1
+
+
 def _labels(dots: np.ndarray, labelled: np.ndarray, labels: Sequence[str], painter: TextPainter, *,
-            bounds: tuple[int, int, int, int], colour: RGB) -> tuple[list[TextItem], list[tuple[int, int, int, int]]]:
-    """Each labelled dot's text beside it: the first of eight places that overlaps no earlier label
-    nor a dot and stays in ``bounds``, else the least crowded of them."""
+            bounds: Box, colour: RGB) -> tuple[list[TextItem], list[Box], list[Box]]:
+    """Each labelled dot's text near it: of eight directions at growing distances, the nearest
+    place that stays in ``bounds`` and overlaps the fewest earlier labels and dots. A label set
+    away from its dot gets a leader line ``(x0, y0, x1, y1)`` from the dot to the label."""
     bx0, by0, bx1, by1 = bounds
     r = _DOT_RADIUS + 2
-    taken: list[tuple[int, int, int, int]] = []
+    taken: list[Box] = []
     inside = (dots[:, 0] >= bx0) & (dots[:, 0] < bx1) & (dots[:, 1] >= by0) & (dots[:, 1] < by1)
     dot_boxes = [(int(x) - r, int(y) - r, int(x) + r, int(y) + r) for x, y in dots[inside]]
     items: list[TextItem] = []
-    placed: list[tuple[int, int, int, int]] = []
+    leaders: list[Box] = []
     for k in (int(i) for i in np.flatnonzero(labelled & inside)):
         w, h = painter.size(labels[k])
         cx, cy = int(dots[k, 0]), int(dots[k, 1])
-        places = [(cx + r, cy - h // 2), (cx - r - w, cy - h // 2), (cx - w // 2, cy - r - h),
-                  (cx - w // 2, cy + r), (cx + r, cy - r - h), (cx - r - w, cy - r - h),
-                  (cx + r, cy + r), (cx - r - w, cy + r)]
+        places = []
+        for ring, away in enumerate(_LEADER_STEPS):
+            q = r + away
+            places += [(ring, (cx + q, cy - h // 2)), (ring, (cx - q - w, cy - h // 2)),
+                       (ring, (cx - w // 2, cy - q - h)), (ring, (cx - w // 2, cy + q)),
+                       (ring, (cx + q, cy - q - h)), (ring, (cx - q - w, cy - q - h)),
+                       (ring, (cx + q, cy + q)), (ring, (cx - q - w, cy + q))]
 
-        def crowding(p: tuple[int, int], w: int = w, h: int = h) -> tuple[int, int]:
-            box = (p[0], p[1], p[0] + w, p[1] + h)
+        def crowding(place: tuple[int, tuple[int, int]], w: int = w, h: int = h) -> tuple[int, int, int]:
+            ring, (x, y) = place
+            box = (x, y, x + w, y + h)
             out = box[0] < bx0 or box[1] < by0 + 18 or box[2] > bx1 or box[3] > by1
-            hits = sum(_overlap(box, b) for b in (*taken, *dot_boxes))
-            return int(out), hits
+            return int(out), sum(_overlap(box, b) for b in (*taken, *dot_boxes)), ring
 
-        best = min(places, key=crowding)
-        x, y = min(max(best[0], bx0), bx1 - w), min(max(best[1], by0 + 18), by1 - h)
-        box = (x, y, x + w, y + h)
-        taken.append(box)
-        placed.append(box)
+        ring, (x, y) = min(places, key=crowding)
+        x, y = min(max(x, bx0), bx1 - w), min(max(y, by0 + 18), by1 - h)
+        taken.append((x, y, x + w, y + h))
         items.append((x, y, labels[k], colour))
-    return items, placed
+        if ring:
+            leaders.append((cx, cy, min(max(cx, x), x + w), min(max(cy, y), y + h)))
+    return items, taken, leaders
+
+
+def _leader(panel: np.ndarray, segment: Box, origin: tuple[int, int]) -> None:
+    """A one-pixel line of :data:`LEADER_COLOUR` on ``panel`` (``segment`` in sheet pixels)."""
+    x0, y0, x1, y1 = (segment[0] - origin[0], segment[1] - origin[1], segment[2] - origin[0], segment[3] - origin[1])
+    n = max(abs(x1 - x0), abs(y1 - y0)) + 1
+    xs = np.round(np.linspace(x0, x1, n)).astype(np.int64)
+    ys = np.round(np.linspace(y0, y1, n)).astype(np.int64)
+    ok = (xs >= 0) & (xs < panel.shape[1]) & (ys >= 0) & (ys < panel.shape[0])
+    panel[ys[ok], xs[ok]] = LEADER_COLOUR
 
 
 def _overlap(a: tuple[int, int, int, int], b: tuple[int, int, int, int]) -> bool:
