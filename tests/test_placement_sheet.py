@@ -193,3 +193,47 @@ def test_without_gl_the_sheet_is_a_clear_error(tmp_path: Path) -> None:
     assert error["type"] == "RenderUnavailable"
     assert "no headless GL context" in error["error"] and "'human'" in error["error"]
     assert not out.exists()
+
+
+def test_the_seam_is_the_ring_between_the_lips() -> None:
+    # a 5 x 5 grid: the upper lip its top two rows, the lower lip its bottom two; the seam the middle row
+    n = 5
+    gy, gx = np.mgrid[0:n, 0:n]
+    vertices = np.c_[gx.ravel(), -gy.ravel(), np.zeros(n * n)].astype(np.float64)
+    quads = [(r * n + c, r * n + c + 1, (r + 1) * n + c, (r + 1) * n + c + 1)
+             for r in range(n - 1) for c in range(n - 1)]
+    faces = np.array([f for a, b, c, d in quads for f in ((a, c, b), (b, c, d))], dtype=np.int64)
+    rows = gy.ravel()
+    grid = Character(name="grid", vertices=vertices, faces=faces, feature_names=(), feature_points=np.zeros((0, 3)),
+                     feature_vertex=np.zeros(0, np.int64), feature_markers=(),
+                     regions={"upper_lip": np.flatnonzero(rows <= 1), "lower_lip": np.flatnonzero(rows >= 3)})
+    np.testing.assert_array_equal(np.flatnonzero(ps.seam_vertices(grid)), np.flatnonzero(rows == 2))
+    no_lower = dataclasses.replace(grid, regions={"upper_lip": np.flatnonzero(rows <= 1)})
+    assert not ps.seam_vertices(no_lower).any()
+
+
+def test_without_gl_the_rig_stage_writes_a_sheet_saying_why(tmp_path: Path) -> None:
+    env = {**os.environ, "__EGL_VENDOR_LIBRARY_FILENAMES": str(tmp_path / "no-such-vendor.json")}
+    script = (
+        "import json, sys\n"
+        "from pathlib import Path\n"
+        "from pipeline.characters.skinning import RigParams\n"
+        "from pipeline.engine.item import ItemContext\n"
+        "from stages import rig\n"
+        "out = Path(sys.argv[1])\n"
+        "ctx = ItemContext(item='rig/human', stage='rig', partition={'character': 'human'}, params=RigParams(),\n"
+        "                  inputs={'manifest': Path(sys.argv[2])}, out_dir=out)\n"
+        "print(json.dumps(rig.run_item(ctx)))\n"
+    )
+    out = tmp_path / "out"
+    out.mkdir()
+    run = subprocess.run([sys.executable, "-c", script, str(out), str(HUMAN)], env=env, cwd=ROOT,
+                         capture_output=True, text=True)
+    assert run.returncode == 0, run.stderr
+    result = json.loads(run.stdout.strip().splitlines()[-1])
+    if result["sheet"] == "rendered":
+        pytest.skip("EGL does not go through glvnd here: cannot take the driver away")
+    assert result["sheet"].startswith("not rendered: ") and "no headless GL context" in result["sheet"]
+    image = read_image(out / "sheet.png")
+    assert image.shape == (48, 1280, 3) and (image.min(axis=2) >= 225).sum() > 50   # the reason, written
+    assert (out / "rig.npz").is_file()
