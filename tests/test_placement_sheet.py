@@ -237,3 +237,33 @@ def test_without_gl_the_rig_stage_writes_a_sheet_saying_why(tmp_path: Path) -> N
     image = read_image(out / "sheet.png")
     assert image.shape == (48, 1280, 3) and (image.min(axis=2) >= 225).sum() > 50   # the reason, written
     assert (out / "rig.npz").is_file()
+
+
+def test_the_dashboard_stage_shows_the_sheets_the_rig_items_published(tmp_path: Path) -> None:
+    from pipeline.engine.item import ItemContext
+    from pipeline.formats.artifacts import save_json
+    from pipeline.formats.image import write_png
+    from stages import dashboard as dashboard_stage
+
+    qa_dir = tmp_path / "qa"
+    save_json(qa_dir / "flags.json", {"run_id": "r", "checks": [], "findings": []})
+    save_json(qa_dir / "summary.json", {"run_id": "r", "database": str(tmp_path / "no.sqlite")})
+    output = tmp_path / "out"
+    write_png(output / "ape" / "placement.png", np.zeros((4, 4, 3), np.uint8))   # as rig.yaml publishes it
+    art = tmp_path / "art"
+    art.mkdir()
+    dashboard_stage.run_item(ItemContext(
+        item="dashboard/corpus", stage="dashboard", partition={}, params=dashboard_stage.Params(),
+        inputs={"stats": [], "qa": qa_dir}, out_dir=art,
+        corpus={"run_id": "r", "output_dir": str(output), "characters": ["ape", "human"]}))
+    html = (art / "site" / "index.html").read_text()
+    assert html.count('<img src="../ape/placement.png"') == 1 and "human/placement.png" not in html
+    # the link resolves from where the index is published (out/qa/index.html), where rig.yaml publishes
+    assert (output / "qa" / "../ape/placement.png").resolve().is_file()
+    import yaml
+
+    from pipeline.dashboard.layout import placement_sheet_name
+
+    rig = yaml.safe_load((ROOT / "manifests" / "stages" / "rig.yaml").read_text())
+    assert rig["publish"]["sheet.png"] == placement_sheet_name("{character}")
+    assert "sheet.png" in rig["outputs"]
