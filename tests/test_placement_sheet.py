@@ -117,12 +117,13 @@ def test_the_regions_and_the_lip_seam_are_coloured(sheet: ps.PlacementSheet, hum
     seam = np.argwhere((front == ps.SEAM_COLOUR).all(axis=2))
     assert len(seam) > 20
     xy = sheet.views[0].dots - sheet.views[0].origin
-    name = {m: k for k, m in enumerate(human.feature_markers)}
-    mid = 0.5 * (xy[name["LIP_UP_MID"]] + xy[name["LIP_LO_MID"]])
-    corners = xy[[name["MOUTH_CORNER_L"], name["MOUTH_CORNER_R"]]]
+    at = {m: xy[k] for k, m in enumerate(human.feature_markers)}
+    mid = 0.5 * (at["LIP_UP_MID"] + at["LIP_LO_MID"])
+    right, left = at["MOUTH_CORNER_R"], at["MOUTH_CORNER_L"]     # the character's right: the image's left
+    assert right[0] < mid[0] < left[0]
     assert abs(np.median(seam[:, 0]) - mid[1]) < 6
-    assert seam[:, 1].min() < mid[0] - 0.5 * abs(corners[0, 0] - mid[0])
-    assert seam[:, 1].max() > mid[0] + 0.5 * abs(corners[1, 0] - mid[0])
+    assert seam[:, 1].min() < mid[0] - 0.5 * (mid[0] - right[0])
+    assert seam[:, 1].max() > mid[0] + 0.5 * (left[0] - mid[0])
 
 
 def test_every_feature_point_is_labelled_in_the_front_view(sheet: ps.PlacementSheet, human: Character) -> None:
