@@ -140,7 +140,7 @@ def load_character(path: str | Path) -> Character:
     """
     doc = read_character_manifest(path)
     file = doc["manifest"]
-    vertices, faces = mesh_io.load_mesh(doc["mesh"])
+    vertices, faces = mesh_io.load_mesh(doc["mesh"], part=doc.get("mesh_part"))
     label_of = {feature: label for label, feature in doc["markers"].items()}
     role_of = character_roles(doc)
     driven = _driven_features(doc, file)
@@ -168,6 +168,7 @@ def load_character(path: str | Path) -> Character:
         up_axis=doc["up_axis"],
         manifest=file,
         mesh_path=doc["mesh"],
+        mesh_part=doc.get("mesh_part"),
         facing=doc.get("facing", "+Z"),
         snap_distance=snap,
         feature_roles=tuple(role_of[label_of[f]] for f in driven),
@@ -446,7 +447,8 @@ def init_character(
     placement.check_axes(facing, up)
     mesh_path = Path(mesh_path).resolve()
     out_yaml = Path(out_yaml).resolve()
-    vertices, faces = mesh_io.load_mesh(mesh_path)
+    parts = mesh_io.load_mesh_parts(mesh_path)
+    vertices, faces = parts.face.vertices, parts.face.faces
     if template is None:
         fit = placement.fit_template(vertices, faces, facing=facing, up=up)
     else:
@@ -468,6 +470,7 @@ def init_character(
         "description": f"Bring-your-own mesh {mesh_path.name}, feature points by init_character from {made}.",
         "source": str(mesh_path.name),
         "mesh": mesh_ref,
+        **({"mesh_part": parts.face.name} if parts.others or parts.chosen_by != "only part" else {}),
         "units": units,
         "meters_per_unit": meters_per_unit,
         "up_axis": up[1],

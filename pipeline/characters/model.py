@@ -47,6 +47,7 @@ class Character:
     up_axis: str = "Y"
     manifest: str = ""  # absolute path of the manifest
     mesh_path: str = ""  # absolute path of the mesh file
+    mesh_part: str | None = None  # the face part of a multi-part mesh file (manifest's mesh_part)
     facing: str = "+Z"  # axis the face looks along
     snap_distance: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (K,) manifest point to surface
     feature_roles: tuple[str, ...] = ()  # (K,) Table 1 role of each driving marker, "?label" when none

@@ -2,16 +2,36 @@
 
 Shapes: ``vertices (V, 3)`` float64, ``faces (T, 3)`` int64, query ``points (K, 3)``.
 
-- :func:`load_mesh` reads OBJ, PLY, GLB/glTF, STL, OFF (trimesh) and USD/USDA/USDC (pxr) files
-  in the file's vertex order (the order defines a character's vertex ids);
+- :func:`load_mesh` reads OBJ, PLY (faces or triangle strips), GLB/glTF, STL, OFF (trimesh) and
+  USD/USDA/USDC (pxr) files; :func:`load_mesh_parts` gives every part of a multi-part file and
+  which of them is the face; :mod:`pipeline.formats.mesh_material` reads the material;
 - :func:`write_ply` writes a binary PLY (the shipped characters' meshes);
 - :func:`closest_points` and :func:`ray_hits` are the surface queries character placement needs
   (trimesh's closest-point search and ray-triangle intersector), returned as plain arrays so the
   domain code in :mod:`pipeline.characters` stays numpy/scipy only.
+
+Vertex ids (what a character manifest stores) are the order :func:`load_mesh` gives, fixed per
+format so that they never depend on materials:
+
+- OBJ: the file's ``v`` lines; PLY and OFF: the vertex element; USD: each mesh's ``points``.
+  A UV seam never adds a vertex: the material keeps per-corner UVs instead.
+- glTF/GLB and STL store a vertex per seam (per corner in STL); their exactly coincident
+  positions are welded within a part, in order of first appearance, so that the surface is one
+  connected piece (a mouth modelled as coincident but unconnected vertices is closed by this;
+  model it open).
+
+A multi-part file (glTF nodes, USD meshes; OBJ, PLY, STL and OFF are one part) gives the face
+part only: the part named by ``part`` (a glTF node or mesh name, a USD prim path or name; the
+character manifest's ``mesh_part``), else the part with the largest bounding box (it contains
+the eyes and teeth; ties: the most faces), together with every part that shares a vertex
+position with it (a face split by material into skin and lips is one face). The other parts
+(eyes, teeth) are left out of the character: they carry no feature point and no deformation; a
+renderer that wants them draws them from :func:`load_mesh_parts` rigidly with the head.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -19,20 +39,67 @@ import numpy as np
 
 from pipeline.errors import InputError
 
-__all__ = ["MESH_SUFFIXES", "closest_points", "load_mesh", "ray_hits", "write_ply"]
+__all__ = [
+    "MESH_SUFFIXES",
+    "MeshPart",
+    "MeshParts",
+    "closest_points",
+    "load_mesh",
+    "load_mesh_parts",
+    "ray_hits",
+    "strips_to_triangles",
+    "write_ply",
+]
 
 MESH_SUFFIXES = frozenset({".obj", ".ply", ".glb", ".gltf", ".stl", ".off", ".usd", ".usda", ".usdc"})
 _USD_SUFFIXES = frozenset({".usd", ".usda", ".usdc"})
+_GLTF_SUFFIXES = frozenset({".glb", ".gltf"})
 
 
-def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
-    """Read a triangle mesh, keeping the file's vertex order.
+@dataclass(frozen=True)
+class MeshPart:
+    """One part of a mesh file, in the file's (welded, see the module) vertex order.
+
+    ``names`` are the names that select it (glTF node and mesh; USD prim path and prim name; the
+    file stem for single-part formats). ``uv (V, 2)``, ``corner_uv (T, 3, 2)``, ``colors (V, 4)``
+    float 0..1, ``base_color (4,)`` and ``texture (H, W, C) uint8`` are the material attributes
+    the file gives (None when it has none; only filled when read with materials).
+    """
+
+    names: tuple[str, ...]
+    vertices: np.ndarray
+    faces: np.ndarray
+    uv: np.ndarray | None = None
+    corner_uv: np.ndarray | None = None
+    colors: np.ndarray | None = None
+    base_color: np.ndarray | None = None
+    texture: np.ndarray | None = None
+    attributes: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def name(self) -> str:
+        return self.names[0]
+
+
+@dataclass(frozen=True)
+class MeshParts:
+    """A file's parts: ``face`` (what :func:`load_mesh` returns) and the ``others``."""
+
+    face: MeshPart
+    others: tuple[MeshPart, ...]
+    chosen_by: str  # "only part", "declared", "largest"
+
+
+def load_mesh(path: str | Path, *, part: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Read a triangle mesh's face part, in the vertex order the module docstring fixes.
 
     Parameters
     ----------
     path : str or Path
-        OBJ, PLY, GLB/glTF, STL, OFF (trimesh) or USD/USDA/USDC (pxr; every ``UsdGeom.Mesh`` in
-        world space, polygons fan-triangulated).
+        OBJ, PLY (``face`` or ``tristrips`` elements), GLB/glTF, STL, OFF (trimesh) or
+        USD/USDA/USDC (pxr; every ``UsdGeom.Mesh`` in world space, polygons fan-triangulated).
+    part : str, optional
+        The face part's name in a multi-part file (default: chosen, see the module docstring).
 
     Returns
     -------
@@ -42,7 +109,28 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     Raises
     ------
     InputError
-        The file is missing, cannot be parsed or holds no triangles.
+        The file is missing, cannot be parsed, holds no triangles or no part named ``part``.
+    """
+    face = load_mesh_parts(path, part=part).face
+    return face.vertices, face.faces
+
+
+def load_mesh_parts(path: str | Path, *, part: str | None = None, materials: bool = False) -> MeshParts:
+    """Every part of a mesh file, the face part chosen (see the module docstring).
+
+    Parameters
+    ----------
+    path : str or Path
+        As :func:`load_mesh`.
+    part : str, optional
+        The face part's name (default: the largest part).
+    materials : bool
+        Also read UVs, colours, the base colour and the base-colour texture.
+
+    Raises
+    ------
+    InputError
+        As :func:`load_mesh`; ``part`` names no part (the message lists the names).
     """
     path = Path(path)
     suffix = path.suffix.lower()
@@ -52,39 +140,223 @@ def load_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         raise InputError(path, "mesh file not found")
     try:
         if suffix in _USD_SUFFIXES:
-            vertices, faces = _load_usd(path)
+            parts = _load_usd(path, materials)
         elif suffix == ".obj":
-            vertices, faces = _load_obj(path)
+            parts = [_load_obj(path, materials)]
+        elif suffix == ".ply":
+            parts = [_load_ply(path, materials)]
+        elif suffix in _GLTF_SUFFIXES:
+            parts = _load_gltf(path, materials)
         else:
-            vertices, faces = _load_trimesh(path)
+            parts = [_load_trimesh(path, weld=suffix == ".stl")]
     except InputError:
         raise
     except Exception as exc:  # any parser failure is a bad input file
         raise InputError(path, f"cannot read mesh: {exc}") from exc
-    return _checked(path, vertices, faces)
+    parts = [_checked(path, p) for p in parts]
+    return _choose_face(path, parts, part)
 
 
-def _checked(path: Path, vertices: Any, faces: Any) -> tuple[np.ndarray, np.ndarray]:
-    vertices = np.asarray(vertices, dtype=np.float64).reshape(-1, 3)
-    faces = np.asarray(faces, dtype=np.int64).reshape(-1, 3)
+def _checked(path: Path, part: MeshPart) -> MeshPart:
+    vertices = np.asarray(part.vertices, dtype=np.float64).reshape(-1, 3)
+    faces = np.asarray(part.faces, dtype=np.int64).reshape(-1, 3)
+    where = f"part {part.name!r}: " if part.attributes.get("multi_part") else ""
     if len(faces) == 0 or len(vertices) < 3:
-        raise InputError(path, "mesh has no triangles")
+        raise InputError(path, f"{where}mesh has no triangles")
     if faces.min() < 0 or faces.max() >= len(vertices):
-        raise InputError(path, "mesh faces index vertices that do not exist")
+        raise InputError(path, f"{where}mesh faces index vertices that do not exist")
     if not np.isfinite(vertices).all():
-        raise InputError(path, "mesh has non-finite vertex coordinates")
-    return vertices, faces
+        raise InputError(path, f"{where}mesh has non-finite vertex coordinates")
+    return replace(part, vertices=vertices, faces=faces)
 
 
-def _load_trimesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
+# --------------------------------------------------------------------------------------------
+# Choosing the face part
+
+
+def _choose_face(path: Path, parts: list[MeshPart], declared: str | None) -> MeshParts:
+    if declared is not None:
+        hits = [i for i, p in enumerate(parts) if declared in p.names]
+        if not hits:
+            names = sorted({n for p in parts for n in p.names})
+            raise InputError(path, f"no mesh part named {declared!r}; the file's parts are {names}")
+        seed, chosen_by = hits[0], "declared"
+    elif len(parts) == 1:
+        return MeshParts(face=parts[0], others=(), chosen_by="only part")
+    else:
+        extent = [float(np.linalg.norm(np.ptp(p.vertices, axis=0))) for p in parts]
+        seed = max(range(len(parts)), key=lambda i: (round(extent[i], 9), len(parts[i].faces), -i))
+        chosen_by = "largest"
+    group = _touching(parts, seed)
+    face = parts[seed] if len(group) == 1 else _merge([parts[seed]] + [parts[i] for i in group if i != seed])
+    others = tuple(p for i, p in enumerate(parts) if i not in set(group))
+    return MeshParts(face=face, others=others, chosen_by=chosen_by)
+
+
+def _touching(parts: list[MeshPart], seed: int) -> list[int]:
+    """``seed`` and every part linked to it through shared vertex positions (file order)."""
+    keys = [{row.tobytes() for row in p.vertices} for p in parts]
+    group, frontier = {seed}, [seed]
+    while frontier:
+        i = frontier.pop()
+        for j in range(len(parts)):
+            if j not in group and not keys[i].isdisjoint(keys[j]):
+                group.add(j)
+                frontier.append(j)
+    return sorted(group)
+
+
+def _merge(parts: list[MeshPart]) -> MeshPart:
+    offsets = np.cumsum([0] + [len(p.vertices) for p in parts])
+    vertices = np.concatenate([p.vertices for p in parts])
+    faces = np.concatenate([p.faces + o for p, o in zip(parts, offsets, strict=False)])
+    corner_uv = _concat_optional([_corner_uv(p) for p in parts], [(len(p.faces), 3, 2) for p in parts])
+    colors = _concat_optional([p.colors for p in parts], [(len(p.vertices), 4) for p in parts], fill=1.0)
+    first = max(parts, key=lambda p: len(p.faces))  # the material of the most faces
+    merged = MeshPart(
+        names=tuple(n for p in parts for n in p.names), vertices=vertices, faces=faces,
+        corner_uv=corner_uv, colors=colors, base_color=first.base_color, texture=first.texture,
+        attributes={"multi_part": True},
+    )
+    return _weld(merged)
+
+
+def _corner_uv(part: MeshPart) -> np.ndarray | None:
+    if part.corner_uv is not None or part.uv is None:
+        return part.corner_uv
+    return np.asarray(part.uv)[part.faces]
+
+
+def _concat_optional(arrays: list[np.ndarray | None], shapes: list[tuple[int, ...]], fill: float = 0.0
+                     ) -> np.ndarray | None:
+    if all(a is None for a in arrays):
+        return None
+    return np.concatenate([np.full(s, fill) if a is None else a for a, s in zip(arrays, shapes, strict=True)])
+
+
+def _weld(part: MeshPart) -> MeshPart:
+    """Exactly coincident positions become one vertex, in order of first appearance; per-vertex
+    UVs become per-corner UVs first, so a seam keeps both sides' UVs."""
+    vertices = np.asarray(part.vertices, dtype=np.float64)
+    faces = np.asarray(part.faces, dtype=np.int64)
+    corner_uv = _corner_uv(part)
+    _, first, inverse = np.unique(vertices, axis=0, return_index=True, return_inverse=True)
+    order = np.argsort(first)
+    rank = np.empty(len(order), dtype=np.int64)
+    rank[order] = np.arange(len(order))
+    keep = first[order]
+    remap = rank[inverse.reshape(-1)]
+    return replace(
+        part, vertices=vertices[keep], faces=remap[faces], uv=None, corner_uv=corner_uv,
+        colors=None if part.colors is None else np.asarray(part.colors)[keep],
+    )
+
+
+# --------------------------------------------------------------------------------------------
+# Readers: each returns parts in the file's vertex order
+
+
+def strips_to_triangles(strips: np.ndarray) -> np.ndarray:
+    """Triangles of a PLY ``tristrips`` list: strips separated by ``-1``, winding alternating.
+
+    Each strip ``v0 v1 v2 v3 ...`` gives ``(v0, v1, v2)``, ``(v2, v1, v3)``, ``(v2, v3, v4)``, ...
+    (OpenGL's rule, trimesh's :func:`trimesh.util.triangle_strips_to_faces`); the alternation
+    restarts after each ``-1``; degenerate triangles (a repeated index, used to turn a strip) are
+    dropped.
+
+    Parameters
+    ----------
+    strips : (N,) int array_like
+
+    Returns
+    -------
+    (T, 3) int64 ndarray
+
+    Examples
+    --------
+    >>> strips_to_triangles([0, 1, 2, 3, -1, 4, 5, 6]).tolist()
+    [[0, 1, 2], [3, 2, 1], [4, 5, 6]]
+    """
+    import trimesh
+
+    flat = np.asarray(strips, dtype=np.int64).reshape(-1)
+    cuts = np.flatnonzero(flat < 0)
+    pieces = [s for s in np.split(flat, cuts) if len(s)]
+    pieces = [s[1:] if s[0] < 0 else s for s in pieces]
+    pieces = [s for s in pieces if len(s) >= 3]
+    if not pieces:
+        return np.zeros((0, 3), dtype=np.int64)
+    tri = np.asarray(trimesh.util.triangle_strips_to_faces(pieces), dtype=np.int64).reshape(-1, 3)
+    good = (tri[:, 0] != tri[:, 1]) & (tri[:, 1] != tri[:, 2]) & (tri[:, 0] != tri[:, 2])
+    return tri[good]
+
+
+def _load_ply(path: Path, materials: bool) -> MeshPart:
+    import trimesh
+
+    resolver = trimesh.resolvers.FilePathResolver(str(path))
+    with open(path, "rb") as fh:
+        try:
+            # fix_texture=False: per-face UVs must not split vertices (they are corner UVs here)
+            kwargs = trimesh.exchange.ply.load_ply(fh, resolver=resolver, fix_texture=False,
+                                                   skip_materials=not materials)
+        except ValueError as exc:
+            fh.seek(0)
+            if b"element tristrips" in fh.read(4096):
+                raise InputError(path, f"PLY tristrips cannot be read ({exc}): a binary file's strips must be "
+                                       "one list with -1 restarts, or all of one length") from exc
+            raise
+    elements = kwargs["metadata"]["_ply_raw"]
+    vertices = kwargs.get("vertices")
+    if vertices is None:
+        raise InputError(path, "PLY file has no vertex element")
+    faces = kwargs.get("faces")
+    if (faces is None or len(faces) == 0) and "tristrips" in elements:
+        faces = strips_to_triangles(_ply_list(path, elements["tristrips"]))
+    if faces is None:
+        raise InputError(path, "mesh has no triangles (no face or tristrips element)")
+    part = MeshPart(names=(path.stem,), vertices=vertices, faces=faces)
+    if not materials:
+        return part
+    from pipeline.formats import mesh_material
+
+    return mesh_material.ply_attributes(part, elements, kwargs)
+
+
+def _ply_list(path: Path, element: dict[str, Any]) -> np.ndarray:
+    """The ``vertex_indices`` lists of a PLY ``tristrips`` element, joined with ``-1`` restarts."""
+    unreadable = InputError(path, "PLY tristrips cannot be read: a binary file's strips must be one list "
+                                  "with -1 restarts, or all of one length")
+    data = element.get("data")
+    if data is None:
+        raise unreadable
+    if isinstance(data, dict):  # ASCII with lists of different lengths: one array per entry
+        values = data.get("vertex_indices", next(iter(data.values())))
+        strips = [np.asarray(v, dtype=np.int64).reshape(-1) for v in values]
+    else:
+        if data.dtype.names:
+            data = data["vertex_indices" if "vertex_indices" in data.dtype.names else data.dtype.names[0]]
+        if data.dtype.names:  # binary list: (count, values), every count read as the first one
+            counts, data = data[data.dtype.names[0]], data[data.dtype.names[-1]]
+            if np.any(counts != data.shape[-1]):
+                raise unreadable
+        strips = list(np.asarray(data, dtype=np.int64).reshape(len(data), -1))
+    joined = [x for s in strips for x in (s, np.array([-1]))]
+    return np.concatenate(joined) if joined else np.zeros(0, dtype=np.int64)
+
+
+def _load_trimesh(path: Path, *, weld: bool) -> MeshPart:
     import trimesh
 
     loaded = trimesh.load(str(path), process=False, force="mesh")
-    return np.asarray(loaded.vertices), np.asarray(loaded.faces)  # type: ignore[attr-defined]
+    part = MeshPart(names=(path.stem,), vertices=np.asarray(loaded.vertices),  # type: ignore[attr-defined]
+                    faces=np.asarray(loaded.faces))  # type: ignore[attr-defined]
+    return _weld(part) if weld else part
 
 
-def _load_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    # trimesh.load would load the materials (and needs PIL for textures); geometry is enough.
+def _load_obj(path: Path, materials: bool) -> MeshPart:
+    # the geometry without materials keeps the file's ``v`` order (with materials trimesh splits
+    # vertices at UV seams); the material read is mapped back onto it face by face
     import trimesh
 
     with open(path, "rb") as fh:
@@ -97,16 +369,51 @@ def _load_obj(path: Path) -> tuple[np.ndarray, np.ndarray]:
         offset += len(v)
     if not vertices:
         raise InputError(path, "OBJ file holds no geometry")
-    return np.concatenate(vertices), np.concatenate(faces)
+    part = MeshPart(names=(path.stem,), vertices=np.concatenate(vertices), faces=np.concatenate(faces))
+    if not materials:
+        return part
+    from pipeline.formats import mesh_material
+
+    return mesh_material.obj_attributes(path, part)
 
 
-def _load_usd(path: Path) -> tuple[np.ndarray, np.ndarray]:
+def _load_gltf(path: Path, materials: bool) -> list[MeshPart]:
+    import trimesh
+
+    scene = trimesh.load(str(path), process=False, skip_materials=not materials)
+    if isinstance(scene, trimesh.Trimesh):
+        scene = trimesh.Scene(scene)
+    if not isinstance(scene, trimesh.Scene):
+        raise InputError(path, "glTF file holds no triangle mesh")
+    parts = []
+    for node in sorted(scene.graph.nodes_geometry):
+        transform, geometry_name = scene.graph[node]
+        geometry = scene.geometry[geometry_name]
+        if not isinstance(geometry, trimesh.Trimesh) or len(geometry.faces) == 0:
+            continue
+        xf = np.asarray(transform, dtype=np.float64)
+        vertices = np.asarray(geometry.vertices, dtype=np.float64) @ xf[:3, :3].T + xf[:3, 3]
+        part = MeshPart(names=tuple(dict.fromkeys((str(node), str(geometry_name)))), vertices=vertices,
+                        faces=np.asarray(geometry.faces, dtype=np.int64))
+        if materials:
+            from pipeline.formats import mesh_material
+
+            part = mesh_material.trimesh_attributes(part, geometry)
+        parts.append(_weld(part))
+    if not parts:
+        raise InputError(path, "glTF file holds no triangle mesh")
+    if len(parts) > 1:
+        parts = [replace(p, attributes={**p.attributes, "multi_part": True}) for p in parts]
+    return parts
+
+
+def _load_usd(path: Path, materials: bool) -> list[MeshPart]:
     from pxr import Usd, UsdGeom
 
     stage = Usd.Stage.Open(str(path))
     if stage is None:
         raise InputError(path, "cannot open USD stage")
-    vertices, faces, offset = [], [], 0
+    parts = []
     for prim in stage.Traverse():
         if not prim.IsA(UsdGeom.Mesh):
             continue
@@ -118,14 +425,26 @@ def _load_usd(path: Path) -> tuple[np.ndarray, np.ndarray]:
             continue
         xf = np.asarray(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
         points = points @ xf[:3, :3] + xf[3, :3]  # USD matrices act on row vectors
-        starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-        tris = [indices[[s, s + k, s + k + 1]] for s, n in zip(starts, counts, strict=True) for k in range(1, n - 1)]
-        vertices.append(points)
-        faces.append(np.asarray(tris, dtype=np.int64).reshape(-1, 3) + offset)
-        offset += len(points)
-    if not vertices:
+        corners = _fan_corners(counts)  # (T, 3) positions in faceVertexIndices
+        part = MeshPart(names=(str(prim.GetPath()), prim.GetName()), vertices=points, faces=indices[corners])
+        if materials:
+            from pipeline.formats import mesh_material
+
+            part = mesh_material.usd_attributes(part, mesh, corners, counts)
+        parts.append(part)
+    if not parts:
         raise InputError(path, "USD file holds no UsdGeom.Mesh with faces")
-    return np.concatenate(vertices), np.concatenate(faces)
+    if len(parts) > 1:
+        parts = [replace(p, attributes={**p.attributes, "multi_part": True}) for p in parts]
+    return parts
+
+
+def _fan_corners(counts: np.ndarray) -> np.ndarray:
+    """``(T, 3)`` positions into a polygon list's flat index array: each n-gon fanned from its
+    first corner."""
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    tris = [[s, s + k, s + k + 1] for s, n in zip(starts, counts, strict=True) for k in range(1, n - 1)]
+    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
 
 
 def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> Path:
