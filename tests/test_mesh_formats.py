@@ -352,3 +352,24 @@ def test_a_broken_glb_names_the_file(tmp_path):
     (tmp_path / "broken.glb").write_bytes(b"glTF\x02\x00\x00\x00garbage")
     with pytest.raises(InputError, match=r"broken\.glb: cannot read mesh"):
         load_mesh(tmp_path / "broken.glb")
+
+
+# --------------------------------------------------------------------------------------------
+# The shared real meshes in other formats keep the OBJ's vertex ids
+
+
+@pytest.mark.skipif(not MESHES.is_dir(), reason=f"shared meshes not found at {MESHES}")
+@pytest.mark.parametrize("mesh", ["demosthenes-low-res.obj", "goathead.obj", "mediapipe_canonical_face_model.obj",
+                                  "penguin.obj", "spot.obj"])
+def test_a_shared_mesh_as_glb_and_as_tristrip_ply_has_the_objs_vertex_ids(tmp_path, mesh):
+    v0, f0 = load_mesh(MESHES / mesh)
+    uv0 = load_mesh_material(MESHES / mesh).corner_uv
+    # trimesh reads the OBJ with its UVs split at the seams and writes that into the GLB
+    trimesh.load(str(MESHES / mesh), process=False).export(tmp_path / "m.glb")
+    _write_strip_ply(tmp_path / "m.ply", v0, [list(t) for t in f0], ascii=False)
+    for name in ("m.glb", "m.ply"):
+        v, f = load_mesh(tmp_path / name)
+        np.testing.assert_allclose(v, v0, atol=1e-5, err_msg=name)
+        np.testing.assert_array_equal(f, f0, err_msg=name)
+    if uv0 is not None:
+        np.testing.assert_allclose(load_mesh_material(tmp_path / "m.glb").corner_uv, uv0, atol=1e-6)

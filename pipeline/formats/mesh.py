@@ -442,9 +442,12 @@ def _load_usd(path: Path, materials: bool) -> list[MeshPart]:
 def _fan_corners(counts: np.ndarray) -> np.ndarray:
     """``(T, 3)`` positions into a polygon list's flat index array: each n-gon fanned from its
     first corner."""
+    counts = np.asarray(counts, dtype=np.int64)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
-    tris = [[s, s + k, s + k + 1] for s, n in zip(starts, counts, strict=True) for k in range(1, n - 1)]
-    return np.asarray(tris, dtype=np.int64).reshape(-1, 3)
+    per = np.clip(counts - 2, 0, None)  # triangles of each polygon
+    first = np.repeat(starts, per)
+    k = 1 + np.arange(int(per.sum())) - np.repeat(np.cumsum(per) - per, per)
+    return np.column_stack([first, first + k, first + k + 1]).astype(np.int64).reshape(-1, 3)
 
 
 def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> Path:
