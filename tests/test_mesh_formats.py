@@ -243,6 +243,22 @@ def test_an_obj_whose_mtl_is_missing_keeps_its_uvs_and_is_grey(tmp_path):
     np.testing.assert_array_equal(m.base_color, GREY)
 
 
+def test_an_obj_with_several_materials_keeps_the_v_order_and_takes_the_material_of_most_faces(tmp_path):
+    (tmp_path / "two.mtl").write_text("newmtl a\nKd 1 0 0\nnewmtl b\nKd 0 1 0\n")
+    (tmp_path / "two.obj").write_text(
+        "mtllib two.mtl\nv 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0\nv 2 0 0\nvt 0 0\nvt 1 0\nvt 1 1\nvt 0 1\n"
+        "usemtl b\nf 1/1 3/3 4/4\nusemtl a\nf 1/1 2/2 3/3\nf 2/2 5/1 3/3\n")
+    v, f = load_mesh(tmp_path / "two.obj")
+    np.testing.assert_array_equal(v, [[0, 0, 0], [1, 0, 0], [1, 1, 0], [0, 1, 0], [2, 0, 0]])
+    assert _canonical(f) == _canonical(np.array([[0, 2, 3], [0, 1, 2], [1, 4, 2]]))
+    m = load_mesh_material(tmp_path / "two.obj")
+    np.testing.assert_allclose(m.base_color, [1, 0, 0, 1])
+    uv_of = {0: (0, 0), 1: (1, 0), 2: (1, 1), 3: (0, 1)}
+    for face, corners in zip(f.tolist(), m.corner_uv.tolist(), strict=True):
+        expected = [(0, 0) if (vid == 4) else uv_of[vid] for vid in face]
+        assert [tuple(c) for c in corners] == expected
+
+
 @pytest.mark.skipif(not (MESHES / "spot.obj").is_file(), reason=f"shared meshes not found at {MESHES}")
 def test_the_real_spot_obj_keeps_its_2930_vertices_and_its_3225_uvs():
     vt, corners = [], []

@@ -355,21 +355,26 @@ def _load_trimesh(path: Path, *, weld: bool) -> MeshPart:
 
 
 def _load_obj(path: Path, materials: bool) -> MeshPart:
-    # the geometry without materials keeps the file's ``v`` order (with materials trimesh splits
-    # vertices at UV seams); the material read is mapped back onto it face by face
+    # Without materials and with maintain_order, trimesh gives every chunk (one per ``usemtl`` or
+    # object) the file's ``v`` list, or a prefix of it, and faces that index it: the file's vertex
+    # ids. (With materials it splits vertices at UV seams; the material read is mapped back onto
+    # these faces one by one.) Its UV bookkeeping warns on vertices a chunk does not use.
+    import warnings
+
     import trimesh
 
-    with open(path, "rb") as fh:
+    with open(path, "rb") as fh, warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
         kwargs = trimesh.exchange.obj.load_obj(fh, skip_materials=True, maintain_order=True, group_material=False)
-    vertices, faces, offset = [], [], 0
-    for geometry in kwargs["geometry"].values():
-        v = np.asarray(geometry["vertices"], dtype=np.float64)
-        vertices.append(v)
-        faces.append(np.asarray(geometry["faces"], dtype=np.int64) + offset)
-        offset += len(v)
-    if not vertices:
+    chunks = [(np.asarray(g["vertices"], dtype=np.float64), np.asarray(g["faces"], dtype=np.int64))
+              for g in kwargs["geometry"].values()]
+    if not chunks:
         raise InputError(path, "OBJ file holds no geometry")
-    part = MeshPart(names=(path.stem,), vertices=np.concatenate(vertices), faces=np.concatenate(faces))
+    vertices = max((v for v, _ in chunks), key=len)
+    for v, f in chunks:
+        if not np.array_equal(v, vertices[: len(v)]) or (len(f) and f.max() >= len(v)):
+            raise InputError(path, "OBJ chunks do not share the file's vertex list (cannot keep its vertex ids)")
+    part = MeshPart(names=(path.stem,), vertices=vertices, faces=np.concatenate([f for _, f in chunks]))
     if not materials:
         return part
     from pipeline.formats import mesh_material

@@ -9,11 +9,14 @@ What each format gives (only what the file has; :attr:`MeshMaterial.given` says 
 
 - glTF/GLB: ``TEXCOORD_0``, ``COLOR_0``, the PBR ``baseColorFactor`` and ``baseColorTexture``;
 - OBJ + MTL: ``vt``, per-vertex colours (``v x y z r g b``), ``Kd`` and ``map_Kd`` of the material
-  the file uses (the MTL and image are looked up beside the OBJ);
+  that covers the most faces (the MTL and image are looked up beside the OBJ);
 - PLY: per-vertex ``u v`` / ``s t`` / ``texture_u texture_v``, per-face ``texcoord`` lists,
   ``red green blue [alpha]`` and a ``comment TextureFile`` image;
 - USD: ``primvars:st`` (vertex or faceVarying) and ``primvars:displayColor`` (constant: the base
   colour; vertex: vertex colours); USD shading networks are not read.
+
+Per-face colours are not read; a part with several materials gives the one that covers the most
+faces.
 
 UV seams never change vertex ids. A vertex on a seam has one UV per side: ``corner_uv`` keeps
 every corner's UV exactly; ``uv`` gives each vertex its first corner's UV (exact off the seams,
@@ -244,7 +247,8 @@ def obj_attributes(path: Path, part: MeshPart) -> MeshPart:
         kwargs = trimesh.exchange.obj.load_obj(fh, resolver=resolver, skip_materials=False, maintain_order=False,
                                                group_material=False)
     corner_uv, colors = [], np.full((len(part.vertices), 4), np.nan)
-    base = texture = None
+    faces_of: dict[int, int] = {}
+    found: dict[int, Any] = {}
     done = 0
     for geometry in kwargs["geometry"].values():
         v = np.asarray(geometry["vertices"], dtype=np.float64)
@@ -259,14 +263,19 @@ def obj_attributes(path: Path, part: MeshPart) -> MeshPart:
         vc = _rgba(geometry.get("vertex_colors"), len(v))
         if vc is not None:
             colors[original.reshape(-1)] = vc[f.reshape(-1)]
-        if base is None and texture is None and visual is not None:
-            base, texture = _material_colour_and_texture(getattr(visual, "material", None))
+        material = getattr(visual, "material", None)
+        if material is not None:
+            faces_of[id(material)] = faces_of.get(id(material), 0) + len(f)
+            found[id(material)] = material
     cuv = np.concatenate(corner_uv) if corner_uv else None
     if cuv is not None and np.isnan(cuv).all():
         cuv = None
     elif cuv is not None:
         cuv = np.nan_to_num(cuv)
     has_colors = not np.isnan(colors).all()
+    base = texture = None
+    if faces_of:  # the material of the most faces
+        base, texture = _material_colour_and_texture(found[max(faces_of, key=faces_of.__getitem__)])
     if not _obj_has_mtl(path):
         base = texture = None  # trimesh's default material, not the file's
     return replace(part, corner_uv=cuv, colors=np.nan_to_num(colors, nan=1.0) if has_colors else None,
