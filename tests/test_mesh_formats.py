@@ -89,12 +89,7 @@ def test_strips_alternate_their_winding_restart_at_minus_one_and_drop_degenerate
 def test_a_tristrip_ply_reads_as_its_triangles_with_their_normals(tmp_path, ascii, one_list):
     vertices, faces = _grid()
     path = _write_strip_ply(tmp_path / "strips.ply", vertices, _row_strips(6, 9), ascii=ascii, one_list=one_list)
-    if one_list or ascii:
-        v, f = load_mesh(path)
-    else:  # trimesh's binary reader takes every list of an element to be as long as the first
-        with pytest.raises(InputError, match=r"strips\.ply: PLY tristrips cannot be read"):
-            load_mesh(path)
-        return
+    v, f = load_mesh(path)
     np.testing.assert_allclose(v, vertices, atol=1e-6)
     assert _canonical(f) == _canonical(faces)
     ours = trimesh.Trimesh(v, f, process=False).face_normals
@@ -106,6 +101,14 @@ def test_a_tristrip_ply_reads_as_its_triangles_with_their_normals(tmp_path, asci
     # the half cylinder's normals point away from its axis
     centres = v[f].mean(axis=1)
     assert (np.einsum("ij,ij->i", ours[:, :2], centres[:, :2]) > 0).all()
+
+
+def test_a_truncated_tristrip_ply_names_the_file(tmp_path):
+    vertices, _ = _grid()
+    path = _write_strip_ply(tmp_path / "cut.ply", vertices, _row_strips(6, 9), ascii=False, one_list=False)
+    path.write_bytes(path.read_bytes()[:-10])
+    with pytest.raises(InputError, match=r"cut\.ply: cannot read mesh"):
+        load_mesh(path)
 
 
 def test_a_ply_without_faces_or_strips_names_the_file(tmp_path):

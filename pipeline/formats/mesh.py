@@ -300,12 +300,13 @@ def _load_ply(path: Path, materials: bool) -> MeshPart:
             # fix_texture=False: per-face UVs must not split vertices (they are corner UVs here)
             kwargs = trimesh.exchange.ply.load_ply(fh, resolver=resolver, fix_texture=False,
                                                    skip_materials=not materials)
-        except ValueError as exc:
+        except ValueError:
             fh.seek(0)
-            if b"element tristrips" in fh.read(4096):
-                raise InputError(path, f"PLY tristrips cannot be read ({exc}): a binary file's strips must be "
-                                       "one list with -1 restarts, or all of one length") from exc
-            raise
+            if b"element tristrips" not in fh.read(4096):
+                raise
+            # trimesh's binary reader takes each list of an element to be as long as its first:
+            # strips of different lengths are read entry by entry here
+            kwargs = _binary_ply_elements(path)
     elements = kwargs["metadata"]["_ply_raw"]
     vertices = kwargs.get("vertices")
     if vertices is None:
@@ -321,6 +322,52 @@ def _load_ply(path: Path, materials: bool) -> MeshPart:
     from pipeline.formats import mesh_material
 
     return mesh_material.ply_attributes(part, elements, kwargs)
+
+
+_PLY_TYPES = {"char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
+              "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
+              "float": "f4", "float32": "f4", "double": "f8", "float64": "f8"}
+
+
+def _binary_ply_elements(path: Path) -> dict[str, Any]:
+    """A binary PLY's elements (scalar elements as structured arrays, list properties as one
+    array per entry), in the layout trimesh's ``load_ply`` gives (``metadata._ply_raw``)."""
+    blob = path.read_bytes()
+    end = blob.find(b"end_header")
+    if end < 0:
+        raise InputError(path, "PLY header has no end_header")
+    lines = blob[:end].decode("ascii", "replace").splitlines()
+    offset = end + len(b"end_header") + (2 if blob[end + 10:end + 12] == b"\r\n" else 1)
+    endian = ">" if any(line.startswith("format binary_big_endian") for line in lines) else "<"
+    header: list[tuple[str, int, list[tuple[str, str | None, str]]]] = []
+    for line in lines:
+        words = line.split()
+        if words[:1] == ["element"]:
+            header.append((words[1], int(words[2]), []))
+        elif words[:2] == ["property", "list"]:
+            header[-1][2].append((words[4], endian + _PLY_TYPES[words[2]], endian + _PLY_TYPES[words[3]]))
+        elif words[:1] == ["property"]:
+            header[-1][2].append((words[2], None, endian + _PLY_TYPES[words[1]]))
+    elements: dict[str, Any] = {}
+    for name, count, props in header:
+        if all(c is None for _, c, _ in props):
+            dtype = np.dtype([(n, t) for n, _, t in props])
+            data: Any = np.frombuffer(blob, dtype=dtype, count=count, offset=offset)
+            offset += count * dtype.itemsize
+        else:
+            data = {n: [] for n, _, _ in props}
+            for _ in range(count):
+                for n, c, t in props:
+                    size = 1
+                    if c is not None:
+                        size = int(np.frombuffer(blob, dtype=c, count=1, offset=offset)[0])
+                        offset += np.dtype(c).itemsize
+                    data[n].append(np.frombuffer(blob, dtype=t, count=size, offset=offset))
+                    offset += size * np.dtype(t).itemsize
+        elements[name] = {"length": count, "data": data}
+    vertex = elements.get("vertex", {}).get("data")
+    vertices = None if vertex is None else np.column_stack([vertex[k] for k in "xyz"])
+    return {"vertices": vertices, "metadata": {"_ply_raw": elements}}
 
 
 def _ply_list(path: Path, element: dict[str, Any]) -> np.ndarray:

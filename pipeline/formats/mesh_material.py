@@ -309,7 +309,8 @@ def ply_attributes(part: MeshPart, elements: dict[str, Any], kwargs: dict[str, A
         tc = np.asarray(tc, dtype=np.float64)
         if tc.shape == (len(part.faces), 6):
             corner_uv = tc.reshape(-1, 3, 2)
-    colors = _rgba(kwargs.get("vertex_colors"), n) if {"red", "green", "blue"} <= names else None
+    channels = [c for c in ("red", "green", "blue", "alpha") if c in names]
+    colors = _rgba(np.column_stack([vertex[c] for c in channels]), n) if len(channels) >= 3 else None
     visual = kwargs.get("visual")
     texture = _image(getattr(getattr(visual, "material", None), "image", None)) if visual is not None else None
     return replace(part, uv=uv, corner_uv=corner_uv, colors=colors, texture=texture)
