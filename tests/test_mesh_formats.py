@@ -139,13 +139,18 @@ def _pbr(texture: np.ndarray | None, factor=(255, 128, 64, 255)) -> trimesh.visu
         baseColorTexture=None if texture is None else Image.fromarray(texture))
 
 
-def test_a_textured_glb_keeps_uvs_texture_and_base_colour_in_the_files_vertex_order(tmp_path):
+@pytest.mark.parametrize("suffix", [".glb", ".gltf"])
+def test_a_textured_glb_keeps_uvs_texture_and_base_colour_in_the_files_vertex_order(tmp_path, suffix):
     sphere = trimesh.creation.uv_sphere(radius=1.0, count=[10, 12])
     uv = np.column_stack([np.arctan2(sphere.vertices[:, 1], sphere.vertices[:, 0]) / (2 * np.pi) + 0.5,
                           sphere.vertices[:, 2] * 0.5 + 0.5])
     sphere.visual = trimesh.visual.TextureVisuals(uv=uv, material=_pbr(_checker()))
-    path = tmp_path / "ball.glb"
-    sphere.export(path)
+    path = tmp_path / f"ball{suffix}"
+    if suffix == ".glb":
+        sphere.export(path)
+    else:  # JSON beside its buffers and texture image
+        for name, data in trimesh.exchange.gltf.export_gltf(trimesh.Scene(sphere)).items():
+            (tmp_path / ("ball.gltf" if name == "model.gltf" else name)).write_bytes(data)
 
     v, f = load_mesh(path)
     np.testing.assert_allclose(v, sphere.vertices, atol=1e-6)  # no duplicate positions: order kept
