@@ -54,9 +54,9 @@ def _camera_on(point: np.ndarray, *, distance: float) -> camera_mod.Camera:
          "fov_deg": 40.0, "near": 0.5, "far": 10.0}, width=N, height=N)
 
 
-def _render(vertices, faces, camera, previous=None, object_id=5):
+def _render(vertices, faces, camera, previous=None, object_id=5, **options):
     with gl_render.Renderer(faces, len(vertices), width=camera.width,
-                            height=camera.height) as r:
+                            height=camera.height, **options) as r:
         return r.render(vertices, camera, previous=previous, object_id=object_id)
 
 
@@ -156,7 +156,7 @@ def test_motion_vectors_match_projected_vertex_displacement():
 
 def test_id_covers_exactly_the_silhouette():
     v, f = _sphere()
-    ch = _render(v, f, _camera(v), object_id=123457)
+    ch = _render(v, f, _camera(v), object_id=123457, antialias="none")
     finite = np.isfinite(ch["Z"])
     assert 0.1 * W * H < finite.sum() < 0.9 * W * H
     np.testing.assert_array_equal(ch["id"] > 0, finite)
@@ -166,6 +166,118 @@ def test_id_covers_exactly_the_silhouette():
     assert ch["R"][finite].max() > 0.5                 # lit side
     assert ch["id"].dtype == np.uint32 and ch["Z"].dtype == np.float32
     assert ch["R"].dtype == np.float16
+
+
+def test_antialiasing_smooths_the_beauty_only():
+    """FXAA: fractional coverage on the silhouette, the interior and the far background as
+    without it; Z, normals, motion and id bit for bit those of the unfiltered render."""
+    from scipy import ndimage
+
+    v, f = _sphere()
+    cam = _camera(v)
+    prev = v - np.array([0.05, 0.02, 0.0])
+    sharp = _render(v, f, cam, previous=prev, antialias="none")
+    smooth = _render(v, f, cam, previous=prev)
+    for name in ("Z", "N.X", "N.Y", "N.Z", "motion.X", "motion.Y", "id"):
+        np.testing.assert_array_equal(smooth[name], sharp[name], err_msg=name)
+    finite = np.isfinite(sharp["Z"])
+    a = smooth["A"].astype(np.float32)
+    assert a.min() >= 0 and a.max() <= 1
+    interior = ndimage.binary_erosion(finite, iterations=2)
+    assert np.all(a[interior] == 1)
+    np.testing.assert_array_equal(smooth["R"][interior], sharp["R"][interior])
+    far = ~ndimage.binary_dilation(finite, iterations=2)
+    assert not a[far].any() and not smooth["R"][far].any()
+    rim = finite & ~ndimage.binary_erosion(finite)
+    assert np.mean((a[rim] > 0) & (a[rim] < 1)) > 0.3        # most edge pixels are blended
+    # premultiplied: colour never exceeds what the coverage allows
+    assert np.all(smooth["R"].astype(np.float32) <= a * sharp["R"].astype(np.float32).max() + 1e-3)
+
+
+def _quad() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A unit quad in the z = 0 plane facing +Z, its faces and OpenGL uv (v up)."""
+    v = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float64)
+    f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    uv = (v[:, :2] + 1) / 2
+    return v, f, uv
+
+
+class _Material:
+    def __init__(self, *, uv=None, vertex_colors=None, base_color=(1.0, 1.0, 1.0, 1.0), texture=None):
+        self.uv, self.vertex_colors, self.texture = uv, vertex_colors, texture
+        self.base_color = np.asarray(base_color, np.float64)
+
+
+def _front_camera(size: int = N) -> camera_mod.Camera:
+    return camera_mod.camera_from_dict({"position": [0, 0, 5.0], "target": [0, 0, 0], "up": [0, 1, 0],
+                                        "fov_deg": 30.0, "near": 0.5, "far": 10.0}, width=size, height=size)
+
+
+def _srgb_to_linear(c):
+    c = np.asarray(c, np.float64) / 255
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+def test_a_textured_quad_shows_its_texture_in_the_right_place():
+    """Four coloured quadrants (image row 0 the top): the render's quadrants have their colours,
+    each the texture's (sRGB decoded) times the same lighting as the untextured white quad."""
+    v, f, uv = _quad()
+    colours = np.array([[[200, 30, 30], [30, 200, 30]], [[30, 30, 200], [220, 220, 40]]], np.uint8)
+    texture = np.repeat(np.repeat(colours, 32, 0), 32, 1)      # (64, 64, 3): TL red, TR green, ...
+    cam = _front_camera()
+    lit = _render(v, f, cam, antialias="none", albedo=(1.0, 1.0, 1.0))
+    ch = _render(v, f, cam, antialias="none", material=_Material(uv=uv, texture=texture))
+    xy, _ = camera_mod.project(np.array([[-0.5, 0.5, 0], [0.5, 0.5, 0], [-0.5, -0.5, 0], [0.5, -0.5, 0]]), cam)
+    for (x, y), rgb in zip(xy.astype(int), colours.reshape(4, 3), strict=True):
+        got = np.array([ch[c][y, x] for c in "RGB"], np.float64)
+        want = _srgb_to_linear(rgb) * float(lit["R"][y, x])
+        np.testing.assert_allclose(got, want, rtol=0.01, atol=2e-3)
+
+
+def test_vertex_colours_and_base_colour_multiply():
+    v, f, _ = _quad()
+    colours = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+    cam = _front_camera()
+    lit = _render(v, f, cam, antialias="none", albedo=(1.0, 1.0, 1.0))
+    ch = _render(v, f, cam, antialias="none",
+                 material=_Material(vertex_colors=colours, base_color=(0.5, 1.0, 1.0, 1.0)))
+    xy, _ = camera_mod.project(v * 0.98, cam)          # just inside each corner
+    for (x, y), c in zip(np.floor(xy).astype(int), colours, strict=True):
+        got = np.array([ch[k][y, x] for k in "RGB"], np.float64)
+        np.testing.assert_allclose(got, c * [0.5, 1, 1] * float(lit["R"][y, x]), atol=0.03)
+    # no material: the grey fallback, R = G = B
+    grey = _render(v, f, cam)
+    covered = np.isfinite(grey["Z"])
+    np.testing.assert_array_equal(grey["R"][covered], grey["B"][covered])
+    assert float(grey["R"][N // 2, N // 2]) == pytest.approx(
+        gl_render.GREY[0] * float(lit["R"][N // 2, N // 2]), rel=2e-3)
+
+
+def test_three_point_lighting_lights_the_silhouette_from_behind():
+    """The rim light reaches surfaces facing away from the key: a sphere's upper silhouette is
+    brighter with it than under the key and fill alone."""
+    v, f = _sphere(4)
+    cam = _front_camera(129)
+    full = _render(v, f, cam, antialias="none")
+    no_rim = _render(v, f, cam, antialias="none", lights=gl_render.THREE_POINT[:2])
+    finite = np.isfinite(full["Z"])
+    rows = np.flatnonzero(finite.any(1))
+    top = rows[0] + 1
+    cols = np.flatnonzero(finite[top])
+    assert np.all(full["R"][top, cols] > no_rim["R"][top, cols])
+    centre = 64
+    assert full["R"][centre, centre] == no_rim["R"][centre, centre]
+
+
+def test_material_arrays_of_the_wrong_shape_are_refused():
+    _, f, uv = _quad()
+    with pytest.raises(ValueError, match="vertex_colors"):
+        gl_render.Renderer(f, 4, width=8, height=8, material=_Material(vertex_colors=np.ones((3, 3))))
+    with pytest.raises(ValueError, match="uv"):
+        gl_render.Renderer(f, 4, width=8, height=8,
+                           material=_Material(uv=uv[:3], texture=np.zeros((4, 4, 3), np.uint8)))
+    with pytest.raises(ValueError, match="antialias"):
+        gl_render.Renderer(f, 4, width=8, height=8, antialias="msaa")
 
 
 def test_posed_vertices_apply_deformation_then_head_pose():

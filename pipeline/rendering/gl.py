@@ -7,16 +7,24 @@ looking down -Z, ``clip = projection @ x_cam``).
 Images are ``(H, W)`` with row 0 at the top; pixel ``(x, y)`` covers ``[x, x+1) x [y, y+1)``,
 x to the right, y down (EXR's pixel space).
 
-One pass with five outputs (multiple render targets) gives every channel of a frame:
+One pass with three render targets gives every channel of a frame:
 
-- ``R, G, B, A`` (float16): Lambert + ambient under a light fixed to the camera, A = coverage;
+- ``R, G, B, A`` (float16, linear, premultiplied by coverage): the surface colour (the
+  material's base colour x vertex colour x texture, grey without a material) under three lights
+  fixed to the camera (key, fill, rim) and an ambient term; A = coverage. With
+  ``antialias="fxaa"`` (the default) a post pass smooths the edges of R, G, B and A only;
 - ``Z`` (float32): distance from the camera centre to the surface, ``inf`` where empty;
 - ``N.X, N.Y, N.Z`` (float16): unit camera-space normal of the visible side, 0 where empty;
 - ``motion.X, motion.Y`` (float16): this frame's pixel position minus the previous frame's
   position of the same surface point, in pixels (x right, y down), 0 where empty;
 - ``id`` (uint32): the object id where covered, 0 where empty.
 
-No multisampling, so a pixel is covered or not and ``id > 0`` exactly where ``Z`` is finite.
+The data passes (Z, N, motion, id) are never filtered: each pixel holds the surface seen through
+its centre, and ``id > 0`` exactly where ``Z`` is finite. Antialiasing touches the beauty only,
+so ``A`` may be fractional on the silhouette and reach one pixel beyond ``id > 0``.
+Materials follow glTF's conventions: ``base_color`` and ``vertex_colors`` are linear, the
+texture is sRGB (decoded to linear here), ``uv`` in OpenGL's convention (``(0, 0)`` the bottom
+left of the image, v up, as trimesh gives them); the material's alpha is ignored (opaque).
 The GL context is made on first use in each process and kept (keyed by pid, never pickled):
 llvmpipe on CPU machines, the vendor's EGL driver on GPU nodes.
 """
@@ -26,7 +34,7 @@ from __future__ import annotations
 import os
 import time
 from collections.abc import Sequence
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import scipy.sparse
@@ -34,7 +42,11 @@ import scipy.sparse
 from pipeline.rendering.camera import Camera
 
 __all__ = [
+    "ANTIALIAS",
     "CHANNELS",
+    "GREY",
+    "THREE_POINT",
+    "Material",
     "Renderer",
     "context_info",
     "get_context",
@@ -42,8 +54,27 @@ __all__ = [
 ]
 
 CHANNELS = ("R", "G", "B", "A", "Z", "N.X", "N.Y", "N.Z", "motion.X", "motion.Y", "id")
+ANTIALIAS = ("fxaa", "none")
+GREY = (0.8, 0.8, 0.8)      # linear albedo of a mesh without a material
+# (direction towards the light in camera space, intensity): key from the upper left, fill from
+# the right, rim from behind and above (lights the silhouette's upper edge)
+THREE_POINT: tuple[tuple[tuple[float, float, float], float], ...] = (
+    ((-0.45, 0.55, 0.70), 0.70),
+    ((0.60, 0.05, 0.80), 0.25),
+    ((0.10, 0.55, -0.83), 0.40),
+)
 
 _CONTEXTS: dict[int, Any] = {}   # pid -> moderngl.Context
+
+
+class Material(Protocol):
+    """What the beauty pass reads of a mesh's material (``pipeline.formats.mesh.MeshMaterial``)."""
+
+    uv: np.ndarray | None              # (V, 2) float, OpenGL convention
+    vertex_colors: np.ndarray | None   # (V, 3 | 4) float 0..1, linear
+    base_color: np.ndarray             # (4,) float, linear
+    texture: np.ndarray | None         # (H, W, 3 | 4) uint8, sRGB, row 0 the top of the image
+
 
 _VERTEX_SHADER = """
 #version 330
@@ -52,14 +83,20 @@ uniform mat4 proj;
 in vec3 in_pos;
 in vec3 in_prev;
 in vec3 in_normal;
+in vec3 in_color;
+in vec2 in_uv;
 out vec3 v_cam;
 out vec3 v_normal;
+out vec3 v_color;
+out vec2 v_uv;
 out vec4 v_clip;
 out vec4 v_prev_clip;
 void main() {
     vec4 cam = view * vec4(in_pos, 1.0);
     v_cam = cam.xyz;
     v_normal = mat3(view) * in_normal;
+    v_color = in_color;
+    v_uv = in_uv;
     v_clip = proj * cam;
     v_prev_clip = proj * (view * vec4(in_prev, 1.0));
     gl_Position = v_clip;
@@ -68,28 +105,76 @@ void main() {
 
 _FRAGMENT_SHADER = """
 #version 330
-uniform vec3 light_dir;
-uniform vec3 albedo;
+uniform vec3 light_dir[3];
+uniform float light_power[3];
+uniform vec3 base_color;
 uniform float ambient;
 uniform vec2 viewport;
 uniform float object_id;
+uniform bool textured;
+uniform sampler2D albedo_map;
 in vec3 v_cam;
 in vec3 v_normal;
+in vec3 v_color;
+in vec2 v_uv;
 in vec4 v_clip;
 in vec4 v_prev_clip;
 layout(location = 0) out vec4 o_color;    // RGBA16F: R, G, B, A
 layout(location = 1) out vec4 o_normal;   // RGBA16F: N.X, N.Y, N.Z, motion.X
 layout(location = 2) out vec4 o_aux;      // RGBA32F: distance, id, motion.Y, 1
+vec3 srgb_to_linear(vec3 c) {
+    return mix(c / 12.92, pow((c + 0.055) / 1.055, vec3(2.4)), step(0.04045, c));
+}
 void main() {
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;
-    float lambert = max(dot(n, light_dir), 0.0);
-    o_color = vec4(albedo * (ambient + (1.0 - ambient) * lambert), 1.0);
+    float light = ambient;
+    for (int i = 0; i < 3; ++i) light += light_power[i] * max(dot(n, light_dir[i]), 0.0);
+    vec3 albedo = base_color * v_color;
+    if (textured) albedo *= srgb_to_linear(texture(albedo_map, v_uv).rgb);
+    o_color = vec4(albedo * light, 1.0);
     vec2 cur = v_clip.xy / v_clip.w;
     vec2 prev = v_prev_clip.xy / v_prev_clip.w;
     vec2 motion = 0.5 * (cur - prev) * viewport;
     o_normal = vec4(n, motion.x);
     o_aux = vec4(length(v_cam), object_id, -motion.y, 1.0);
+}
+"""
+
+_FULLSCREEN_SHADER = """
+#version 330
+in vec2 in_xy;
+void main() { gl_Position = vec4(in_xy, 0.0, 1.0); }
+"""
+
+# FXAA in its compact form (Lottes' FXAA 3.11 "console" variant): the edge direction from four
+# diagonal bilinear taps, then the mean along it; pixels without a contrast edge are copied as
+# they are. The edge measure adds the coverage to the luma, so a dark surface still has an edge
+# against the empty background; R, G, B and A are filtered alike (premultiplied).
+_FXAA_SHADER = """
+#version 330
+uniform sampler2D beauty;
+uniform vec2 texel;
+out vec4 o_color;
+float edge_luma(vec4 c) { return dot(c.rgb, vec3(0.299, 0.587, 0.114)) + c.a; }
+void main() {
+    vec2 uv = gl_FragCoord.xy * texel;
+    vec4 m = texelFetch(beauty, ivec2(gl_FragCoord.xy), 0);
+    float nw = edge_luma(texture(beauty, uv + vec2(-0.5, -0.5) * texel));
+    float ne = edge_luma(texture(beauty, uv + vec2(0.5, -0.5) * texel));
+    float sw = edge_luma(texture(beauty, uv + vec2(-0.5, 0.5) * texel));
+    float se = edge_luma(texture(beauty, uv + vec2(0.5, 0.5) * texel));
+    float lm = edge_luma(m);
+    float lo = min(lm, min(min(nw, ne), min(sw, se)));
+    float hi = max(lm, max(max(nw, ne), max(sw, se)));
+    if (hi - lo < max(0.0625, 0.125 * hi)) { o_color = m; return; }
+    vec2 dir = vec2((sw + se) - (nw + ne), (nw + sw) - (ne + se));
+    float reduce = max(0.25 * 0.125 * (nw + ne + sw + se), 1.0 / 128.0);
+    dir = clamp(dir / (min(abs(dir.x), abs(dir.y)) + reduce), -8.0, 8.0) * texel;
+    vec4 a = 0.5 * (texture(beauty, uv + dir * (1.0 / 3.0 - 0.5)) + texture(beauty, uv + dir * (2.0 / 3.0 - 0.5)));
+    vec4 b = 0.5 * a + 0.25 * (texture(beauty, uv - 0.5 * dir) + texture(beauty, uv + 0.5 * dir));
+    float lb = edge_luma(b);
+    o_color = (lb < lo || lb > hi) ? a : b;
 }
 """
 
@@ -161,12 +246,22 @@ class Renderer:
     faces : (T, 3) array_like of int
     n_vertices : int
     width, height : int
+    material : Material, optional
+        The mesh's colour (see the module docstring); None: a uniform ``albedo``.
     albedo : (3,) float
-        Linear grey-ish surface colour.
+        Linear surface colour without a material (the grey fallback :data:`GREY`).
     ambient : float
-        Fraction of the albedo lit without the key light.
-    light_dir : (3,) float
-        Direction towards the key light in camera space (fixed to the camera).
+        Light that reaches every surface, as a fraction of the albedo.
+    lights : sequence of ((3,) float, float)
+        Direction towards each light in camera space (fixed to the camera) and its intensity;
+        default :data:`THREE_POINT`. At most three.
+    antialias : {"fxaa", "none"}
+        Post-process antialiasing of the beauty (R, G, B, A); the data passes are never filtered.
+
+    Raises
+    ------
+    ValueError
+        Faces, size, material arrays or lights of the wrong shape.
     """
 
     def __init__(
@@ -176,9 +271,11 @@ class Renderer:
         *,
         width: int,
         height: int,
-        albedo: Sequence[float] = (0.8, 0.8, 0.8),
-        ambient: float = 0.15,
-        light_dir: Sequence[float] = (-0.4, 0.5, 0.75),
+        material: Material | None = None,
+        albedo: Sequence[float] = GREY,
+        ambient: float = 0.1,
+        lights: Sequence[tuple[Sequence[float], float]] = THREE_POINT,
+        antialias: str = "fxaa",
     ):
         f = np.asarray(faces)
         if f.ndim != 2 or f.shape[1] != 3 or len(f) == 0:
@@ -187,36 +284,79 @@ class Renderer:
             raise ValueError(f"`faces` index outside [0, {n_vertices})")
         if width < 1 or height < 1:
             raise ValueError(f"`width` and `height` must be positive, got {width}x{height}")
+        if antialias not in ANTIALIAS:
+            raise ValueError(f"`antialias` must be one of {ANTIALIAS}, got {antialias!r}")
+        if not 1 <= len(lights) <= 3:
+            raise ValueError(f"`lights` must hold 1 to 3 (direction, intensity) pairs, got {len(lights)}")
         import moderngl
 
         self.width, self.height, self.n_vertices = int(width), int(height), int(n_vertices)
+        self.antialias = antialias
         self._normals = _Normals(f.astype(np.int64), self.n_vertices)
         ctx = self._ctx = get_context()
         self._prog = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
-        light = np.asarray(light_dir, dtype=np.float64)
-        self._prog["light_dir"].value = tuple(float(x) for x in light / np.linalg.norm(light))
-        self._prog["albedo"].value = tuple(float(x) for x in albedo)
+        dirs = np.zeros((3, 3))
+        power = np.zeros(3)
+        for i, (direction, intensity) in enumerate(lights):
+            d = np.asarray(direction, dtype=np.float64)
+            if d.shape != (3,) or not np.linalg.norm(d) > 0:
+                raise ValueError(f"light {i}: direction must be a non-zero (3,) vector, got {direction}")
+            dirs[i], power[i] = d / np.linalg.norm(d), float(intensity)
+        self._prog["light_dir"].write(dirs.astype(np.float32).tobytes())
+        self._prog["light_power"].write(power.astype(np.float32).tobytes())
         self._prog["ambient"].value = float(ambient)
         self._prog["viewport"].value = (float(width), float(height))
+        colors, uv, texture, base = _surface(material, albedo, self.n_vertices)
+        self._prog["base_color"].value = tuple(float(x) for x in base)
+        self._prog["textured"].value = texture is not None
         size = 4 * 3 * self.n_vertices
         self._vbo_pos = ctx.buffer(reserve=size)
         self._vbo_prev = ctx.buffer(reserve=size)
         self._vbo_normal = ctx.buffer(reserve=size)
+        self._vbo_color = ctx.buffer(colors.tobytes())
+        self._vbo_uv = ctx.buffer(uv.tobytes())
         self._ibo = ctx.buffer(np.ascontiguousarray(f, dtype=np.int32).tobytes())
         self._vao = ctx.vertex_array(
             self._prog,
             [(self._vbo_pos, "3f", "in_pos"), (self._vbo_prev, "3f", "in_prev"),
-             (self._vbo_normal, "3f", "in_normal")],
+             (self._vbo_normal, "3f", "in_normal"), (self._vbo_color, "3f", "in_color"),
+             (self._vbo_uv, "2f", "in_uv")],
             index_buffer=self._ibo,
             index_element_size=4,
         )
+        self._gl: list[Any] = [self._vao, self._ibo, self._vbo_pos, self._vbo_prev, self._vbo_normal,
+                               self._vbo_color, self._vbo_uv, self._prog]
+        self._albedo_map = None
+        if texture is not None:
+            # GL's first row is v = 0, the bottom of the image (OpenGL uv)
+            tex = ctx.texture((texture.shape[1], texture.shape[0]), 4,
+                              np.ascontiguousarray(texture[::-1]).tobytes())
+            tex.build_mipmaps()
+            tex.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
+            self._prog["albedo_map"].value = 0
+            self._albedo_map = tex
+            self._gl.append(tex)
         # Half-float targets for the half channels: the driver converts while it writes, and
         # the readback moves half the bytes.
         self._dtypes = ("f2", "f2", "f4")
         self._targets = [ctx.texture((width, height), 4, dtype=dt) for dt in self._dtypes]
         self._depth = ctx.depth_renderbuffer((width, height))
         self._fbo = ctx.framebuffer(color_attachments=self._targets, depth_attachment=self._depth)
+        self._gl += [self._fbo, self._depth, *self._targets]
         self._read = [np.empty((height, width, 4), np.dtype(dt)) for dt in self._dtypes]
+        self._beauty = self._read[0]
+        if antialias == "fxaa":
+            self._targets[0].filter = (moderngl.LINEAR, moderngl.LINEAR)
+            self._targets[0].repeat_x = self._targets[0].repeat_y = False
+            self._fxaa = ctx.program(vertex_shader=_FULLSCREEN_SHADER, fragment_shader=_FXAA_SHADER)
+            self._fxaa["texel"].value = (1.0 / width, 1.0 / height)
+            self._fxaa["beauty"].value = 1
+            self._quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], np.float32).tobytes())
+            self._fxaa_vao = ctx.vertex_array(self._fxaa, [(self._quad, "2f", "in_xy")])
+            self._aa_target = ctx.texture((width, height), 4, dtype="f2")
+            self._aa_fbo = ctx.framebuffer(color_attachments=[self._aa_target])
+            self._beauty = np.empty((height, width, 4), np.float16)
+            self._gl += [self._aa_fbo, self._aa_target, self._fxaa_vao, self._quad, self._fxaa]
         self._moderngl = moderngl
 
     def render(
@@ -241,7 +381,8 @@ class Renderer:
         object_id : int
             In ``[1, 2**24)`` (exact as a float32 on the GPU).
         timings : dict, optional
-            Accumulates seconds under ``normals``, ``upload``, ``draw_readback``, ``convert``.
+            Accumulates seconds under ``normals``, ``upload``, ``draw_readback``, ``antialias``,
+            ``convert``.
 
         Returns
         -------
@@ -276,18 +417,31 @@ class Renderer:
         ctx.viewport = (0, 0, self.width, self.height)
         ctx.enable_only(self._moderngl.DEPTH_TEST)
         self._fbo.clear(0.0, 0.0, 0.0, 0.0, depth=1.0)
+        if self._albedo_map is not None:
+            self._albedo_map.use(location=0)
         self._vao.render(self._moderngl.TRIANGLES)
-        for i, (buf, dt) in enumerate(zip(self._read, self._dtypes, strict=True)):
-            self._fbo.read_into(buf, components=4, attachment=i, dtype=dt)
+        first = 1 if self.antialias == "fxaa" else 0
+        for i in range(first, len(self._read)):
+            self._fbo.read_into(self._read[i], components=4, attachment=i, dtype=self._dtypes[i])
         clock("draw_readback")
+        if self.antialias == "fxaa":
+            self._aa_fbo.use()
+            ctx.disable(self._moderngl.DEPTH_TEST)
+            self._targets[0].use(location=1)
+            self._fxaa_vao.render(self._moderngl.TRIANGLES)
+            self._aa_fbo.read_into(self._beauty, components=4, dtype="f2")
+        else:
+            self._fbo.read_into(self._beauty, components=4, attachment=0, dtype="f2")
+        clock("antialias")
         channels = self._channels()
         clock("convert")
         return channels
 
     def _channels(self) -> dict[str, np.ndarray]:
         # GL's row 0 is the bottom: flip while splitting the interleaved targets.
-        color, normal, aux = (buf[::-1] for buf in self._read)
-        covered = color[..., 3] > 0
+        color = self._beauty[::-1]
+        normal, aux = (buf[::-1] for buf in self._read[1:])
+        covered = aux[..., 3] > 0
         split = {
             "R": color[..., 0], "G": color[..., 1], "B": color[..., 2], "A": color[..., 3],
             "Z": np.where(covered, aux[..., 0], np.float32(np.inf)).astype(np.float32),
@@ -299,8 +453,7 @@ class Renderer:
 
     def release(self) -> None:
         """Free the GL objects (the context stays for the next renderer)."""
-        for obj in (self._fbo, self._depth, *self._targets, self._vao, self._ibo,
-                    self._vbo_pos, self._vbo_prev, self._vbo_normal, self._prog):
+        for obj in self._gl:
             obj.release()
 
     def __enter__(self) -> Renderer:
@@ -308,3 +461,35 @@ class Renderer:
 
     def __exit__(self, *exc: object) -> None:
         self.release()
+
+
+def _surface(
+    material: Material | None, albedo: Sequence[float], n_vertices: int,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
+    """Per-vertex colour (V, 3) and uv (V, 2) float32, the RGBA8 texture or None, the base colour
+    (3,) of a material (``albedo`` without one)."""
+    if material is None:
+        base = np.asarray(albedo, dtype=np.float64)
+        if base.shape != (3,):
+            raise ValueError(f"`albedo` must be 3 numbers, got {albedo}")
+        return (np.ones((n_vertices, 3), np.float32), np.zeros((n_vertices, 2), np.float32), None, base)
+    base = np.asarray(material.base_color, dtype=np.float64).reshape(-1)
+    if base.shape not in ((3,), (4,)):
+        raise ValueError(f"material base_color must be 3 or 4 numbers, got shape {base.shape}")
+    colors = np.ones((n_vertices, 3), np.float32)
+    if material.vertex_colors is not None:
+        vc = np.asarray(material.vertex_colors, dtype=np.float32)
+        if vc.ndim != 2 or vc.shape[0] != n_vertices or vc.shape[1] not in (3, 4):
+            raise ValueError(f"material vertex_colors must have shape ({n_vertices}, 3 or 4), got {vc.shape}")
+        colors = np.ascontiguousarray(vc[:, :3])
+    texture = None
+    uv = np.zeros((n_vertices, 2), np.float32)
+    if material.texture is not None and material.uv is not None:
+        t = np.asarray(material.texture)
+        if t.ndim != 3 or t.shape[2] not in (3, 4) or t.dtype != np.uint8:
+            raise ValueError(f"material texture must be an (H, W, 3 or 4) uint8 image, got {t.shape} {t.dtype}")
+        uv = np.ascontiguousarray(material.uv, dtype=np.float32)
+        if uv.shape != (n_vertices, 2):
+            raise ValueError(f"material uv must have shape ({n_vertices}, 2), got {uv.shape}")
+        texture = t if t.shape[2] == 4 else np.concatenate([t, np.full((*t.shape[:2], 1), 255, np.uint8)], 2)
+    return colors, uv, texture, base[:3]
