@@ -3,8 +3,9 @@ preview of every frame for the dashboard.
 
 Inputs: ``rig`` (:class:`~pipeline.artifacts.Rig`) and ``retarget``
 (:class:`~pipeline.artifacts.Retargeted`). The clip is resampled to ``fps``, posed
-(:mod:`pipeline.rendering.posing`), rendered with the rig's camera
-(:mod:`pipeline.rendering.camera`, :mod:`pipeline.rendering.frames`, channels as in
+(:mod:`pipeline.rendering.posing`), rendered with the rig's camera (the manifest's when it
+gives a position and target, else framed on the feature points:
+:func:`pipeline.rendering.camera.rig_camera`; :mod:`pipeline.rendering.frames`, channels as in
 :mod:`pipeline.rendering.gl`) and reviewed (:mod:`pipeline.rendering.sheets`). Outputs, in
 ``ctx.out_dir``: ``frames/<S>.<ffff>.exr`` (every ``stride``-th frame at ``fps``, via
 :mod:`pipeline.formats.exr`), ``contact.png`` and ``preview.jpg`` (:mod:`pipeline.formats.image`)
@@ -111,7 +112,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     character = str((ctx.character or {}).get("name") or rig.character or ctx.partition.get("character"))
     displacements, head_pose, fps = _motion(ret, params, Path(ctx.inputs["retarget"]), take)
     try:
-        camera = rig_camera(rig.camera, rig.rest_vertices, up_axis=rig.up_axis,
+        camera = rig_camera(rig.camera, rig.rest_vertices, feature_points=rig.feature_points, up_axis=rig.up_axis,
                             width=params.width, height=params.height)
     except ValueError as exc:
         raise InputError(Path(ctx.inputs["retarget"]), str(exc), take=take) from exc

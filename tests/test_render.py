@@ -280,6 +280,66 @@ def test_material_arrays_of_the_wrong_shape_are_refused():
         gl_render.Renderer(f, 4, width=8, height=8, antialias="msaa")
 
 
+def _head_on_a_body(facing_axis: int = 2, sign: float = 1.0):
+    """A unit-sphere head on a large box body below it, 12 feature points on the face's cap
+    (looking along +/- axis ``facing_axis``); Y up."""
+    head, hf = _sphere(3)
+    body = trimesh.creation.box(extents=(4.0, 6.0, 3.0))
+    bv = np.asarray(body.vertices) - [0, 4.2, 0]
+    v = np.r_[head, bv]
+    f = np.r_[hf, np.asarray(body.faces) + len(head)].astype(np.int32)
+    front = np.zeros(3)
+    front[facing_axis] = sign
+    cap = np.flatnonzero(head @ front > 0.75)
+    features = head[cap[np.linspace(0, len(cap) - 1, 12).astype(int)]]
+    return v, f, features, front
+
+
+@pytest.mark.parametrize(("axis", "sign"), [(2, 1.0), (0, -1.0), (0, 1.0), (2, -1.0)])
+def test_facing_is_estimated_from_the_features_even_on_a_body(axis, sign):
+    v, _, features, front = _head_on_a_body(axis, sign)
+    np.testing.assert_array_equal(camera_mod.estimate_facing(features, v, up=[0, 1, 0]), front)
+
+
+def test_head_camera_frames_the_face_not_the_body():
+    """Without a manifest camera, the feature points fill the frame (to about 1 / margin) and
+    sit inside it; framing the whole mesh, as before, made them small."""
+    v, f, features, front = _head_on_a_body()
+    cam = camera_mod.rig_camera({}, v, feature_points=features, width=96, height=64)
+    xy, _ = camera_mod.project(features, cam)
+    assert np.all((xy > 0) & (xy < [96, 64]))
+    span = np.ptp(xy, axis=0) / [96, 64]
+    assert 0.6 / 1.4 < span.max() < 1 / 1.4 + 1e-6
+    whole = camera_mod.rig_camera({}, v, width=96, height=64)
+    assert np.ptp(camera_mod.project(features, whole)[0], axis=0).max() / 64 < 0.5 * span.max()
+    # from the front of the face: the camera is on the features' side, turned by 20 degrees
+    look = -cam.view[2, :3]                                  # the camera's forward in world axes
+    assert np.degrees(np.arccos(-look @ front)) == pytest.approx(np.hypot(20.0, 8.0), abs=1.5)
+    ch = _render(v, f, cam)
+    assert np.isfinite(ch["Z"]).mean() > 0.25
+    # straight on: the target is on the axis through the camera, and turned to the face's left
+    straight = camera_mod.head_camera(features, v, up=[0, 1, 0], turn_deg=0, elevation_deg=0)
+    d = np.subtract(straight["position"], straight["target"])
+    np.testing.assert_allclose(d / np.linalg.norm(d), front, atol=1e-12)
+    left = camera_mod.head_camera(features, v, up=[0, 1, 0], turn_deg=30, elevation_deg=0)
+    assert np.subtract(left["position"], left["target"])[0] > 0      # +X is the face's left
+
+
+def test_a_manifest_camera_with_position_and_target_wins():
+    v, _, features, _ = _head_on_a_body()
+    given = {"position": [3.0, 1.0, 9.0], "target": [0.0, 0.5, 0.0], "up": [0, 1, 0], "fov_deg": 25.0,
+             "near": 1.0, "far": 50.0}
+    cam = camera_mod.rig_camera(given, v, feature_points=features, width=32, height=32)
+    want = camera_mod.camera_from_dict(given, width=32, height=32)
+    np.testing.assert_array_equal(cam.view, want.view)
+    np.testing.assert_array_equal(cam.projection, want.projection)
+    # a camera with only some keys: framed on the head, its field of view kept
+    narrow = camera_mod.rig_camera({"fov_deg": 15.0}, v, feature_points=features, width=32, height=32)
+    assert narrow.projection[1, 1] == pytest.approx(1 / np.tan(np.radians(7.5)))
+    xy, _ = camera_mod.project(features, narrow)
+    assert np.all((xy > 0) & (xy < 32))
+
+
 def test_posed_vertices_apply_deformation_then_head_pose():
     v, _ = _sphere(1)
     rng = np.random.default_rng(0)
