@@ -194,6 +194,31 @@ def test_antialiasing_smooths_the_beauty_only():
     assert np.all(smooth["R"].astype(np.float32) <= a * sharp["R"].astype(np.float32).max() + 1e-3)
 
 
+def test_fxaa_brings_a_jagged_edge_closer_to_its_true_coverage():
+    """A half-plane at a shallow slope, rasterised at pixel centres: after FXAA, the alpha is
+    nearer the exact area coverage (by 16x16 supersampling); a flat image comes back unchanged."""
+    from pipeline.rendering.antialias import fxaa
+
+    n, slope = 48, 0.3
+    def inside(y, x):
+        return y > slope * x + 10.3
+    yc, xc = np.mgrid[0:n, 0:n] + 0.5
+    sharp = inside(yc, xc).astype(np.float32)
+    sub = (np.arange(16) + 0.5) / 16
+    exact = np.mean([inside(yc - 0.5 + a, xc - 0.5 + b) for a in sub for b in sub], axis=0)
+    rgba = np.repeat(sharp[..., None], 4, axis=2) * [0.6, 0.5, 0.4, 1.0]
+    smooth = fxaa(rgba.astype(np.float16))
+    assert smooth.dtype == np.float16
+    alpha = smooth[..., 3].astype(np.float32)
+    edge = np.abs(sharp - exact) > 0.05
+    before = np.sqrt(np.mean((sharp[edge] - exact[edge]) ** 2))
+    after = np.sqrt(np.mean((alpha[edge] - exact[edge]) ** 2))
+    assert after < 0.75 * before
+    np.testing.assert_allclose(smooth[..., 0].astype(np.float32), 0.6 * alpha, atol=2e-3)   # premultiplied
+    flat = np.full((8, 8, 4), 0.25, np.float32)
+    np.testing.assert_array_equal(fxaa(flat), flat)
+
+
 def _quad() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """A unit quad in the z = 0 plane facing +Z, its faces and OpenGL uv (v up)."""
     v = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float64)

@@ -221,7 +221,7 @@ def head_camera(
 def _unit(vector: ArrayLike, name: str) -> np.ndarray:
     a = np.asarray(vector, dtype=np.float64)
     if a.shape != (3,) or not np.linalg.norm(a) > 0:
-        raise ValueError(f"`{name}` must be a non-zero (3,) vector, got {vector}")
+        raise ValueError(f"`{name}` must be a non-zero (3,) vector, got {a.tolist()}")
     return a / np.linalg.norm(a)
 
 

@@ -12,7 +12,8 @@ One pass with three render targets gives every channel of a frame:
 - ``R, G, B, A`` (float16, linear, premultiplied by coverage): the surface colour (the
   material's base colour x vertex colour x texture, grey without a material) under three lights
   fixed to the camera (key, fill, rim) and an ambient term; A = coverage. With
-  ``antialias="fxaa"`` (the default) a post pass smooths the edges of R, G, B and A only;
+  ``antialias="fxaa"`` (the default) :func:`pipeline.rendering.antialias.fxaa` smooths the
+  edges of R, G, B and A only;
 - ``Z`` (float32): distance from the camera centre to the surface, ``inf`` where empty;
 - ``N.X, N.Y, N.Z`` (float16): unit camera-space normal of the visible side, 0 where empty;
 - ``motion.X, motion.Y`` (float16): this frame's pixel position minus the previous frame's
@@ -39,6 +40,7 @@ from typing import Any, Protocol
 import numpy as np
 import scipy.sparse
 
+from pipeline.rendering.antialias import fxaa
 from pipeline.rendering.camera import Camera
 
 __all__ = [
@@ -121,7 +123,7 @@ in vec4 v_clip;
 in vec4 v_prev_clip;
 layout(location = 0) out vec4 o_color;    // RGBA16F: R, G, B, A
 layout(location = 1) out vec4 o_normal;   // RGBA16F: N.X, N.Y, N.Z, motion.X
-layout(location = 2) out vec4 o_aux;      // RGBA32F: distance, id, motion.Y, 1
+layout(location = 2) out vec4 o_aux;      // RGBA32F: distance, id, motion.Y, luma + 1 (> 0: covered)
 vec3 srgb_to_linear(vec3 c) {
     return mix(c / 12.92, pow((c + 0.055) / 1.055, vec3(2.4)), step(0.04045, c));
 }
@@ -132,52 +134,15 @@ void main() {
     for (int i = 0; i < 3; ++i) light += light_power[i] * max(dot(n, light_dir[i]), 0.0);
     vec3 albedo = base_color * v_color;
     if (textured) albedo *= srgb_to_linear(texture(albedo_map, v_uv).rgb);
-    o_color = vec4(albedo * light, 1.0);
+    vec3 color = albedo * light;
+    o_color = vec4(color, 1.0);
     vec2 cur = v_clip.xy / v_clip.w;
     vec2 prev = v_prev_clip.xy / v_prev_clip.w;
     vec2 motion = 0.5 * (cur - prev) * viewport;
     o_normal = vec4(n, motion.x);
-    o_aux = vec4(length(v_cam), object_id, -motion.y, 1.0);
+    o_aux = vec4(length(v_cam), object_id, -motion.y, dot(color, vec3(0.299, 0.587, 0.114)) + 1.0);
 }
 """
-
-_FULLSCREEN_SHADER = """
-#version 330
-in vec2 in_xy;
-void main() { gl_Position = vec4(in_xy, 0.0, 1.0); }
-"""
-
-# FXAA in its compact form (Lottes' FXAA 3.11 "console" variant): the edge direction from four
-# diagonal bilinear taps, then the mean along it; pixels without a contrast edge are copied as
-# they are. The edge measure adds the coverage to the luma, so a dark surface still has an edge
-# against the empty background; R, G, B and A are filtered alike (premultiplied).
-_FXAA_SHADER = """
-#version 330
-uniform sampler2D beauty;
-uniform vec2 texel;
-out vec4 o_color;
-float edge_luma(vec4 c) { return dot(c.rgb, vec3(0.299, 0.587, 0.114)) + c.a; }
-void main() {
-    vec2 uv = gl_FragCoord.xy * texel;
-    vec4 m = texelFetch(beauty, ivec2(gl_FragCoord.xy), 0);
-    float nw = edge_luma(texture(beauty, uv + vec2(-0.5, -0.5) * texel));
-    float ne = edge_luma(texture(beauty, uv + vec2(0.5, -0.5) * texel));
-    float sw = edge_luma(texture(beauty, uv + vec2(-0.5, 0.5) * texel));
-    float se = edge_luma(texture(beauty, uv + vec2(0.5, 0.5) * texel));
-    float lm = edge_luma(m);
-    float lo = min(lm, min(min(nw, ne), min(sw, se)));
-    float hi = max(lm, max(max(nw, ne), max(sw, se)));
-    if (hi - lo < max(0.0625, 0.125 * hi)) { o_color = m; return; }
-    vec2 dir = vec2((sw + se) - (nw + ne), (nw + sw) - (ne + se));
-    float reduce = max(0.25 * 0.125 * (nw + ne + sw + se), 1.0 / 128.0);
-    dir = clamp(dir / (min(abs(dir.x), abs(dir.y)) + reduce), -8.0, 8.0) * texel;
-    vec4 a = 0.5 * (texture(beauty, uv + dir * (1.0 / 3.0 - 0.5)) + texture(beauty, uv + dir * (2.0 / 3.0 - 0.5)));
-    vec4 b = 0.5 * a + 0.25 * (texture(beauty, uv - 0.5 * dir) + texture(beauty, uv + 0.5 * dir));
-    float lb = edge_luma(b);
-    o_color = (lb < lo || lb > hi) ? a : b;
-}
-"""
-
 
 def vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     """(V, 3) float32 unit area-weighted vertex normals (``(0, 0, 1)`` for isolated vertices)."""
@@ -344,19 +309,6 @@ class Renderer:
         self._fbo = ctx.framebuffer(color_attachments=self._targets, depth_attachment=self._depth)
         self._gl += [self._fbo, self._depth, *self._targets]
         self._read = [np.empty((height, width, 4), np.dtype(dt)) for dt in self._dtypes]
-        self._beauty = self._read[0]
-        if antialias == "fxaa":
-            self._targets[0].filter = (moderngl.LINEAR, moderngl.LINEAR)
-            self._targets[0].repeat_x = self._targets[0].repeat_y = False
-            self._fxaa = ctx.program(vertex_shader=_FULLSCREEN_SHADER, fragment_shader=_FXAA_SHADER)
-            self._fxaa["texel"].value = (1.0 / width, 1.0 / height)
-            self._fxaa["beauty"].value = 1
-            self._quad = ctx.buffer(np.array([-1, -1, 3, -1, -1, 3], np.float32).tobytes())
-            self._fxaa_vao = ctx.vertex_array(self._fxaa, [(self._quad, "2f", "in_xy")])
-            self._aa_target = ctx.texture((width, height), 4, dtype="f2")
-            self._aa_fbo = ctx.framebuffer(color_attachments=[self._aa_target])
-            self._beauty = np.empty((height, width, 4), np.float16)
-            self._gl += [self._aa_fbo, self._aa_target, self._fxaa_vao, self._quad, self._fxaa]
         self._moderngl = moderngl
 
     def render(
@@ -420,27 +372,28 @@ class Renderer:
         if self._albedo_map is not None:
             self._albedo_map.use(location=0)
         self._vao.render(self._moderngl.TRIANGLES)
-        first = 1 if self.antialias == "fxaa" else 0
-        for i in range(first, len(self._read)):
-            self._fbo.read_into(self._read[i], components=4, attachment=i, dtype=self._dtypes[i])
+        for i, (buf, dt) in enumerate(zip(self._read, self._dtypes, strict=True)):
+            self._fbo.read_into(buf, components=4, attachment=i, dtype=dt)
         clock("draw_readback")
         if self.antialias == "fxaa":
-            self._aa_fbo.use()
-            ctx.disable(self._moderngl.DEPTH_TEST)
-            self._targets[0].use(location=1)
-            self._fxaa_vao.render(self._moderngl.TRIANGLES)
-            self._aa_fbo.read_into(self._beauty, components=4, dtype="f2")
-        else:
-            self._fbo.read_into(self._beauty, components=4, attachment=0, dtype="f2")
+            self._antialias()
         clock("antialias")
         channels = self._channels()
         clock("convert")
         return channels
 
+    def _antialias(self) -> None:
+        """FXAA on the beauty within the covered box (2 pixels more); outside it is empty."""
+        covered = self._read[2][..., 3] > 0
+        rows, cols = np.flatnonzero(covered.any(axis=1)), np.flatnonzero(covered.any(axis=0))
+        if len(rows):
+            box = (slice(max(int(rows[0]) - 2, 0), int(rows[-1]) + 3),
+                   slice(max(int(cols[0]) - 2, 0), int(cols[-1]) + 3))
+            self._read[0][box] = fxaa(self._read[0][box], self._read[2][(*box, 3)])
+
     def _channels(self) -> dict[str, np.ndarray]:
         # GL's row 0 is the bottom: flip while splitting the interleaved targets.
-        color = self._beauty[::-1]
-        normal, aux = (buf[::-1] for buf in self._read[1:])
+        color, normal, aux = (buf[::-1] for buf in self._read)
         covered = aux[..., 3] > 0
         split = {
             "R": color[..., 0], "G": color[..., 1], "B": color[..., 2], "A": color[..., 3],
