@@ -56,7 +56,14 @@ class RenderParams(StageParams):
                               help="output frame rate; clips at another rate are resampled (slerp for head "
                                    "rotation); null: the clip's own rate")
     stride: int = param(1, min=1, help="render every n-th output frame (motion vectors still refer to frame f-1)")
-    compression: str = param("ZIP", choices=exr_io.COMPRESSIONS, help="EXR compression")
+    compression: str = param("ZIP", choices=exr_io.COMPRESSIONS,
+                             help="EXR compression (all lossless but PXR24, DWAA, DWAB)")
+    exr_threads: int = param(2, min=0, help="OpenEXR's thread pool (compresses a frame's chunks in parallel; "
+                                            "0: on the writing thread); files are written in the background "
+                                            "while the next frame renders")
+    antialias: str = param("fxaa", choices=gl_render.ANTIALIAS,
+                           help="antialiasing of the beauty (R, G, B, A); depth, normals, motion and id are never "
+                                "filtered")
     head_motion: bool = param(True, help="move the whole head by head_pose, as the USD layer does")
     contact_tiles: int = param(16, min=1, help="at most this many frames on the contact sheet (every n-th)")
     contact_columns: int = param(4, min=1, help="contact sheet tiles per row")
@@ -88,16 +95,15 @@ def _write_frames(
     name: Callable[[int], str], attributes: Callable[[int], dict[str, Any]], compression: str,
     sheets: SheetBuilder, timings: dict[str, float],
 ) -> tuple[list[str], int]:
-    """Write each rendered frame as EXR and give it to the sheets: (file names, total bytes)."""
-    names, size = [], 0
-    for f, channels in stream:
-        t0 = time.perf_counter()
-        path = exr_io.write_exr(folder / name(f), channels, attributes=attributes(f), compression=compression)
-        timings["exr"] = timings.get("exr", 0.0) + time.perf_counter() - t0
-        size += path.stat().st_size
-        names.append(path.name)
-        sheets.add(channels)
-    return names, size
+    """Write each rendered frame as EXR (in the background) and give it to the sheets: (file names,
+    total bytes). ``timings["exr_wait"]``: the time the render waited for the writer."""
+    with exr_io.ExrWriter() as writer:
+        for f, channels in stream:
+            t0 = time.perf_counter()
+            writer.write(folder / name(f), channels, attributes=attributes(f), compression=compression)
+            timings["exr_wait"] = timings.get("exr_wait", 0.0) + time.perf_counter() - t0
+            sheets.add(channels)
+    return [p.name for p in writer.paths], sum(p.stat().st_size for p in writer.paths)
 
 
 def run_item(ctx: ItemContext) -> dict[str, Any]:
@@ -125,9 +131,11 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
                           preview_tile_width=params.preview_tile_width)
     timings: dict[str, float] = {}
     oid = character_id(character)
+    exr_io.set_threads(params.exr_threads)
     try:
         stream = render_frames(rig.rest_vertices, rig.faces, rig.weights, displacements, camera,
-                               head_pose=head_pose, frames=frames, object_id=oid, timings=timings)
+                               head_pose=head_pose, frames=frames, object_id=oid, timings=timings,
+                               antialias=params.antialias)
         names, size = _write_frames(
             stream, out / "frames", name=lambda f: f"{sentence}.{f:04d}.exr",
             attributes=lambda f: frame_attributes(camera, sentence=sentence, text=text, character=character,

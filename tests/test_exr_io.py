@@ -111,3 +111,43 @@ def test_bad_arguments_are_named(tmp_path, channels, kwargs, match):
     with pytest.raises(ValueError, match=match):
         exr_io.write_exr(tmp_path / "a.exr", channels, **kwargs)
     assert not list(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("threads", [0, 3])
+def test_background_writer_on_the_thread_pool_is_exact_for_both_readers(tmp_path, threads):
+    """Frames written by ExrWriter with OpenEXR's pool (several chunks: 64 rows of ZIP's 16)
+    read back bit for bit by OpenEXR and, if installed, OpenImageIO, in the order given."""
+    oiio = pytest.importorskip("OpenImageIO") if threads else None
+    frames = [_channels(64, 48) for _ in range(3)]
+    for i, ch in enumerate(frames):
+        ch["R"] = (ch["R"] + np.float16(i)).astype(np.float16)
+    exr_io.set_threads(threads)
+    try:
+        with exr_io.ExrWriter(pending=1) as writer:
+            for i, ch in enumerate(frames):
+                writer.write(tmp_path / f"f{i}.exr", ch, compression="ZIP")
+    finally:
+        exr_io.set_threads(0)
+    assert [p.name for p in writer.paths] == ["f0.exr", "f1.exr", "f2.exr"]
+    for path, ch in zip(writer.paths, frames, strict=True):
+        back, _ = exr_io.read_exr(path)
+        for name, a in ch.items():
+            np.testing.assert_array_equal(back[name], a)
+        if oiio is not None:
+            buf = oiio.ImageBuf(str(path))
+            names = list(buf.spec().channelnames)
+            as_float, as_uint = buf.get_pixels(oiio.FLOAT), buf.get_pixels(oiio.UINT)
+            for name, a in ch.items():
+                got = (as_uint if a.dtype == np.uint32 else as_float)[..., names.index(name)]
+                np.testing.assert_array_equal(got, a)
+
+
+def test_background_writer_raises_the_first_error_and_keeps_the_good_files(tmp_path):
+    good = _channels()
+    with pytest.raises(ValueError, match="float16, float32 or uint32"):
+        with exr_io.ExrWriter() as writer:
+            writer.write(tmp_path / "a.exr", good)
+            writer.write(tmp_path / "b.exr", {"R": np.zeros((2, 2), np.float64)})
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr"]
+    with pytest.raises(ValueError, match=">= 0"):
+        exr_io.set_threads(-1)

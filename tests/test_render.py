@@ -577,7 +577,8 @@ def test_parameters_are_checked_before_anything_runs():
         assert info.value.key_path == f"stage_parameters.render.{key}"
     assert render.Params.corpus_fields() == {"fps": "fps"}
     assert render.Params().to_dict() == {
-        "width": 512, "height": 512, "fps": 25.0, "stride": 1, "compression": "ZIP", "head_motion": True,
+        "width": 512, "height": 512, "fps": 25.0, "stride": 1, "compression": "ZIP", "exr_threads": 2,
+        "antialias": "fxaa", "head_motion": True,
         "contact_tiles": 16, "contact_columns": 4, "contact_tile_width": 128, "preview_tile_width": 128,
         "preview_columns": 10, "preview_quality": 85}
 

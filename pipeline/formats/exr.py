@@ -7,11 +7,23 @@ Channels are ``(H, W)`` arrays keyed by EXR channel name (``"R"``, ``"N.X"``, ``
 Header attributes are plain values: ``str`` -> string, ``int`` -> int, ``float`` -> float,
 ``(4, 4) float32`` ndarray -> M44f, ``(4, 4) float64`` ndarray -> M44d. Files are written to a
 temporary name and renamed into place.
+
+Speed: OpenEXR compresses the chunks of a file (16 scanlines each for ZIP) on its global
+thread pool (:func:`set_threads`; 0, OpenEXR's default, compresses on the calling thread), and
+:class:`ExrWriter` writes in a background thread so that the next frame renders meanwhile (the
+binding releases the GIL while it encodes). Measured on a 512x512 frame of all 11 channels
+(``benchmarks/bench_render.py``): CPU per write NONE 14 ms (6.7 MB), RLE 45 ms (2.7 MB), ZIP
+95 ms (1.45 MB), ZSTD 85 ms (1.2 MB; readers before OpenEXR 3.4 cannot open it), PIZ 140 ms;
+every one lossless (PXR24 rounds FLOAT to 24 bits, DWAA/DWAB quantise R, G, B). The Python
+binding sets no zlib level (``zipCompressionLevel`` is stored as a plain attribute and ignored),
+and one part has one compression, so per-channel compression would need a multi-part file.
 """
 
 from __future__ import annotations
 
+from collections import deque
 from collections.abc import Mapping
+from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
@@ -20,7 +32,7 @@ import OpenEXR
 
 from pipeline.formats.artifacts import atomic_path
 
-__all__ = ["COMPRESSIONS", "read_exr", "read_exr_header", "write_exr"]
+__all__ = ["COMPRESSIONS", "ExrWriter", "read_exr", "read_exr_header", "set_threads", "write_exr"]
 
 COMPRESSIONS = frozenset({"NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"})
 
@@ -99,6 +111,55 @@ def write_exr(
         with OpenEXR.File(header, pixels) as exr:
             exr.write(str(tmp))
     return path
+
+
+def set_threads(n: int) -> None:
+    """Size OpenEXR's process-wide thread pool (0: encode on the calling thread)."""
+    if int(n) < 0:
+        raise ValueError(f"the EXR thread count must be >= 0, got {n}")
+    if OpenEXR.global_thread_count() != int(n):
+        OpenEXR.set_global_thread_count(int(n))
+
+
+class ExrWriter:
+    """Writes EXR files in one background thread, in order, at most ``pending`` behind.
+
+    ``write`` takes the same arguments as :func:`write_exr` (the channel arrays must not change
+    afterwards); leaving the ``with`` block waits for every file and raises the first error.
+    ``paths`` lists the files written, in the order given.
+    """
+
+    def __init__(self, *, pending: int = 2):
+        if pending < 1:
+            raise ValueError(f"`pending` must be >= 1, got {pending}")
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="exr")
+        self._pending = int(pending)
+        self._queue: deque[Future[Path]] = deque()
+        self.paths: list[Path] = []
+
+    def write(self, path: str | Path, channels: Mapping[str, np.ndarray], *,
+              attributes: Mapping[str, Any] | None = None, compression: str = "ZIP") -> None:
+        while len(self._queue) >= self._pending:
+            self.paths.append(self._queue.popleft().result())
+        self._queue.append(self._pool.submit(write_exr, path, channels, attributes=attributes,
+                                             compression=compression))
+
+    def close(self) -> None:
+        """Wait for every file; the first error is raised (the others still finish)."""
+        try:
+            while self._queue:
+                self.paths.append(self._queue.popleft().result())
+        finally:
+            for future in self._queue:
+                future.cancel()
+            self._queue.clear()
+            self._pool.shutdown(wait=True)
+
+    def __enter__(self) -> ExrWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
 
 def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
