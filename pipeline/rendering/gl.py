@@ -56,7 +56,7 @@ __all__ = [
 ]
 
 CHANNELS = ("R", "G", "B", "A", "Z", "N.X", "N.Y", "N.Z", "motion.X", "motion.Y", "id")
-ANTIALIAS = ("fxaa", "none")
+ANTIALIAS = frozenset({"fxaa", "none"})
 GREY = (0.8, 0.8, 0.8)      # linear albedo of a mesh without a material
 # (direction towards the light in camera space, intensity): key from the upper left, fill from
 # the right, rim from behind and above (lights the silhouette's upper edge)
@@ -250,7 +250,7 @@ class Renderer:
         if width < 1 or height < 1:
             raise ValueError(f"`width` and `height` must be positive, got {width}x{height}")
         if antialias not in ANTIALIAS:
-            raise ValueError(f"`antialias` must be one of {ANTIALIAS}, got {antialias!r}")
+            raise ValueError(f"`antialias` must be one of {sorted(ANTIALIAS)}, got {antialias!r}")
         if not 1 <= len(lights) <= 3:
             raise ValueError(f"`lights` must hold 1 to 3 (direction, intensity) pairs, got {len(lights)}")
         import moderngl
