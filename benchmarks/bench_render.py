@@ -1,9 +1,13 @@
-"""Render throughput per worker process: deform + upload + render/readback + EXR write.
+"""Render throughput per worker process: deform + upload + render/readback + antialias + EXR.
 
 A procedural 20k-triangle character (trimesh icosphere(5): 10242 vertices, 20480 faces) with
 30 feature points, top-4 weights, smooth random displacements and a swaying head, rendered at
 256x256 and 512x512 with the stage's own code path (``pipeline.rendering.frames.render_frames`` and
-``pipeline.formats.exr.write_exr``). Then one 512x512 frame written with every compression.
+``pipeline.formats.exr``), once with the old defaults (no antialiasing, EXR written on the
+render's thread without OpenEXR's pool) and once with the render stage's defaults (FXAA, the
+pool of ``exr_threads``, the background writer). Wall-clock fps and the process's CPU time per
+frame (all threads; steadier than wall time on a shared machine). Then one 512x512 frame
+written with every compression, with and without the pool.
 
     .venv/bin/python benchmarks/bench_render.py [--frames 60]
 """
@@ -12,10 +16,12 @@ A procedural 20k-triangle character (trimesh icosphere(5): 10242 vertices, 20480
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import trimesh
@@ -26,6 +32,7 @@ from pipeline.formats import exr as exr_io
 from pipeline.rendering import gl as gl_render
 from pipeline.rendering.camera import camera_from_dict, framing_camera
 from pipeline.rendering.frames import frame_attributes, render_frames
+from stages.render import RenderParams
 
 
 def character(n_features: int = 30, k: int = 4):
@@ -53,28 +60,41 @@ def motion(n_frames: int, n_features: int):
     return d, h
 
 
-def run(size: int, n_frames: int, out: Path, compression: str = "ZIP") -> dict[str, float]:
+OLD: dict[str, Any] = {"antialias": "none", "compression": "ZIP", "exr_threads": 0, "background": False}
+_STAGE = RenderParams()
+NEW: dict[str, Any] = {"antialias": _STAGE.antialias, "compression": _STAGE.compression,
+                       "exr_threads": _STAGE.exr_threads, "background": True}
+
+
+def run(size: int, n_frames: int, out: Path, config: dict) -> dict[str, float]:
     v, f, w = character()
     d, h = motion(n_frames, w.shape[1])
     cam = camera_from_dict(framing_camera(v), width=size, height=size)
     t: dict[str, float] = {}
+    exr_io.set_threads(config["exr_threads"])
     # One warm-up frame (shader compile, first allocation) outside the measurement.
-    for _ in render_frames(v, f, w, d[:1], cam, head_pose=h[:1]):
+    for _ in render_frames(v, f, w, d[:1], cam, head_pose=h[:1], antialias=config["antialias"]):
         pass
-    start = time.perf_counter()
-    for frame, ch in render_frames(v, f, w, d, cam, head_pose=h, timings=t):
-        t0 = time.perf_counter()
-        attrs = frame_attributes(cam, sentence="S0001", text="", character="bench",
-                                 frame=frame, fps=25.0, stride=1)
-        exr_io.write_exr(out / f"S0001.{frame:04d}.exr", ch, attributes=attrs,
-                         compression=compression)
-        t["exr"] = t.get("exr", 0.0) + time.perf_counter() - t0
+    start, cpu = time.perf_counter(), time.process_time()
+    with exr_io.ExrWriter() as writer:
+        for frame, ch in render_frames(v, f, w, d, cam, head_pose=h, timings=t, antialias=config["antialias"]):
+            t0 = time.perf_counter()
+            attrs = frame_attributes(cam, sentence="S0001", text="", character="bench",
+                                     frame=frame, fps=25.0, stride=1)
+            path = out / f"S0001.{frame:04d}.exr"
+            if config["background"]:
+                writer.write(path, ch, attributes=attrs, compression=config["compression"])
+            else:
+                exr_io.write_exr(path, ch, attributes=attrs, compression=config["compression"])
+            t["exr"] = t.get("exr", 0.0) + time.perf_counter() - t0
     t["total"] = time.perf_counter() - start
+    t["cpu"] = time.process_time() - cpu
     t["bytes"] = float(np.mean([p.stat().st_size for p in out.glob("S0001.*.exr")]))
+    exr_io.set_threads(0)
     return t
 
 
-def compressions(size: int, out: Path) -> list[tuple[str, float, float, float]]:
+def compressions(size: int, out: Path) -> list[tuple[str, int, float, float, float, float]]:
     v, f, w = character()
     d, h = motion(2, w.shape[1])
     cam = camera_from_dict(framing_camera(v), width=size, height=size)
@@ -82,17 +102,20 @@ def compressions(size: int, out: Path) -> list[tuple[str, float, float, float]]:
     ch = frames[1][1]
     rows = []
     for comp in ["NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"]:
-        path = out / f"c_{comp}.exr"
-        reps = 5
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            exr_io.write_exr(path, ch, compression=comp)
-        t_write = (time.perf_counter() - t0) / reps
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            exr_io.read_exr(path)
-        t_read = (time.perf_counter() - t0) / reps
-        rows.append((comp, path.stat().st_size / 1024, 1000 * t_write, 1000 * t_read))
+        for threads in (0, NEW["exr_threads"]):
+            exr_io.set_threads(threads)
+            path = out / f"c_{comp}.exr"
+            reps = 5
+            t0, c0 = time.perf_counter(), time.process_time()
+            for _ in range(reps):
+                exr_io.write_exr(path, ch, compression=comp)
+            t_write, c_write = (time.perf_counter() - t0) / reps, (time.process_time() - c0) / reps
+            t0 = time.perf_counter()
+            for _ in range(reps):
+                exr_io.read_exr(path)
+            t_read = (time.perf_counter() - t0) / reps
+            rows.append((comp, threads, path.stat().st_size / 1024, 1000 * t_write, 1000 * c_write, 1000 * t_read))
+    exr_io.set_threads(0)
     return rows
 
 
@@ -101,23 +124,29 @@ def main() -> None:
     ap.add_argument("--frames", type=int, default=60)
     args = ap.parse_args()
     info = gl_render.context_info()
-    print(f"GL: {info['renderer']} | {info['version']}")
-    print(f"mesh: icosphere(5), 10242 vertices, 20480 triangles; {args.frames} frames, ZIP")
+    print(f"GL: {info['renderer']} | {info['version']} | {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
+    print(f"mesh: icosphere(5), 10242 vertices, 20480 triangles; {args.frames} frames")
+    print("old:", OLD)
+    print("new:", NEW)
     print()
-    cols = ["deform", "normals", "upload", "draw_readback", "convert", "exr"]
-    print(f"{'size':>9} {'fps':>7} " + " ".join(f"{c + ' ms':>17}" for c in cols) + f" {'KiB/frame':>10}")
+    cols = ["deform", "normals", "upload", "draw_readback", "antialias", "convert", "exr"]
+    print(f"{'defaults':>8} {'size':>9} {'fps':>6} {'cpu ms':>7} " + " ".join(f"{c + ' ms':>9}" for c in cols)
+          + f" {'KiB/frame':>10}")
     for size in (256, 512):
-        with tempfile.TemporaryDirectory() as tmp:
-            t = run(size, args.frames, Path(tmp))
-        per = {c: 1000 * t.get(c, 0.0) / args.frames for c in cols}
-        print(f"{size:>4}x{size:<4} {args.frames / t['total']:7.1f} "
-              + " ".join(f"{per[c]:17.2f}" for c in cols) + f" {t['bytes'] / 1024:10.1f}")
+        for label, config in (("old", OLD), ("new", NEW)):
+            with tempfile.TemporaryDirectory() as tmp:
+                t = run(size, args.frames, Path(tmp), config)
+            per = {c: 1000 * t.get(c, 0.0) / args.frames for c in cols}
+            fps, cpu = args.frames / t["total"], 1000 * t["cpu"] / args.frames
+            print(f"{label:>8} {size:>4}x{size:<4} {fps:6.1f} {cpu:7.1f} "
+                  + " ".join(f"{per[c]:9.2f}" for c in cols) + f" {t['bytes'] / 1024:10.1f}")
+    print("(exr ms: the time the render's thread spent on the EXR, writing it or, new, waiting for the writer)")
     print()
-    print("one 512x512 frame, all 11 channels, by compression")
-    print(f"{'compression':>11} {'KiB':>8} {'write ms':>9} {'read ms':>8}")
+    print("one 512x512 frame, all 11 channels, by compression and OpenEXR thread pool")
+    print(f"{'compression':>11} {'threads':>7} {'KiB':>8} {'write ms':>9} {'cpu ms':>7} {'read ms':>8}")
     with tempfile.TemporaryDirectory() as tmp:
-        for comp, kib, tw, tr in compressions(512, Path(tmp)):
-            print(f"{comp:>11} {kib:8.1f} {tw:9.2f} {tr:8.2f}")
+        for comp, threads, kib, tw, cw, tr in compressions(512, Path(tmp)):
+            print(f"{comp:>11} {threads:>7} {kib:8.1f} {tw:9.2f} {cw:7.2f} {tr:8.2f}")
 
 
 if __name__ == "__main__":
