@@ -228,8 +228,9 @@ def _quad() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 class _Material:
-    def __init__(self, *, uv=None, vertex_colors=None, base_color=(1.0, 1.0, 1.0, 1.0), texture=None):
-        self.uv, self.vertex_colors, self.texture = uv, vertex_colors, texture
+    def __init__(self, *, uv=None, vertex_colors=None, base_color=(1.0, 1.0, 1.0, 1.0), texture=None,
+                 corner_uv=None):
+        self.uv, self.vertex_colors, self.texture, self.corner_uv = uv, vertex_colors, texture, corner_uv
         self.base_color = np.asarray(base_color, np.float64)
 
 
@@ -243,15 +244,20 @@ def _srgb_to_linear(c):
     return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
 
 
-def test_a_textured_quad_shows_its_texture_in_the_right_place():
+@pytest.mark.parametrize("per_corner", [False, True])
+def test_a_textured_quad_shows_its_texture_in_the_right_place(per_corner):
     """Four coloured quadrants (image row 0 the top): the render's quadrants have their colours,
-    each the texture's (sRGB decoded) times the same lighting as the untextured white quad."""
+    each the texture's (sRGB decoded) times the same lighting as the untextured white quad; the
+    same with the UVs given per face corner (as a mesh with seams has them), data passes alike."""
     v, f, uv = _quad()
     colours = np.array([[[200, 30, 30], [30, 200, 30]], [[30, 30, 200], [220, 220, 40]]], np.uint8)
     texture = np.repeat(np.repeat(colours, 32, 0), 32, 1)      # (64, 64, 3): TL red, TR green, ...
     cam = _front_camera()
     lit = _render(v, f, cam, antialias="none", albedo=(1.0, 1.0, 1.0))
-    ch = _render(v, f, cam, antialias="none", material=_Material(uv=uv, texture=texture))
+    material = _Material(corner_uv=uv[f], texture=texture) if per_corner else _Material(uv=uv, texture=texture)
+    ch = _render(v, f, cam, antialias="none", material=material)
+    for name in ("Z", "N.X", "N.Y", "N.Z", "id"):
+        np.testing.assert_array_equal(ch[name], lit[name])
     xy, _ = camera_mod.project(np.array([[-0.5, 0.5, 0], [0.5, 0.5, 0], [-0.5, -0.5, 0], [0.5, -0.5, 0]]), cam)
     for (x, y), rgb in zip(xy.astype(int), colours.reshape(4, 3), strict=True):
         got = np.array([ch[c][y, x] for c in "RGB"], np.float64)
@@ -301,6 +307,9 @@ def test_material_arrays_of_the_wrong_shape_are_refused():
     with pytest.raises(ValueError, match="uv"):
         gl_render.Renderer(f, 4, width=8, height=8,
                            material=_Material(uv=uv[:3], texture=np.zeros((4, 4, 3), np.uint8)))
+    with pytest.raises(ValueError, match="corner_uv"):
+        gl_render.Renderer(f, 4, width=8, height=8,
+                           material=_Material(corner_uv=uv[:3], texture=np.zeros((4, 4, 3), np.uint8)))
     with pytest.raises(ValueError, match="antialias"):
         gl_render.Renderer(f, 4, width=8, height=8, antialias="msaa")
 

@@ -70,11 +70,14 @@ _CONTEXTS: dict[int, Any] = {}   # pid -> moderngl.Context
 
 
 class Material(Protocol):
-    """What the beauty pass reads of a mesh's material (``pipeline.formats.mesh.MeshMaterial``)."""
+    """What the beauty pass reads of a mesh's material (``pipeline.formats.mesh``'s material or
+    mesh part). Optional too, read when present: ``corner_uv (T, 3, 2)`` (UVs per face corner,
+    for seams that do not split vertices; they win over ``uv``) and ``colors`` (the name
+    ``vertex_colors`` has in a mesh part). A ``base_color`` of None is white."""
 
     uv: np.ndarray | None              # (V, 2) float, OpenGL convention
     vertex_colors: np.ndarray | None   # (V, 3 | 4) float 0..1, linear
-    base_color: np.ndarray             # (4,) float, linear
+    base_color: np.ndarray | None      # (4,) float, linear
     texture: np.ndarray | None         # (H, W, 3 | 4) uint8, sRGB, row 0 the top of the image
 
 
@@ -271,10 +274,15 @@ class Renderer:
         self._prog["light_power"].write(power.astype(np.float32).tobytes())
         self._prog["ambient"].value = float(ambient)
         self._prog["viewport"].value = (float(width), float(height))
-        colors, uv, texture, base = _surface(material, albedo, self.n_vertices)
+        colors, uv, texture, base = _surface(material, albedo, self.n_vertices, len(f))
         self._prog["base_color"].value = tuple(float(x) for x in base)
         self._prog["textured"].value = texture is not None
-        size = 4 * 3 * self.n_vertices
+        # Corner UVs: every face corner is its own GL vertex (positions gathered per frame).
+        self._corners = np.ascontiguousarray(f.reshape(-1), dtype=np.int64) if uv.ndim == 3 else None
+        if self._corners is not None:
+            colors = np.ascontiguousarray(colors[self._corners])
+            uv = np.ascontiguousarray(uv.reshape(-1, 2))
+        size = 4 * 3 * len(colors)
         self._vbo_pos = ctx.buffer(reserve=size)
         self._vbo_prev = ctx.buffer(reserve=size)
         self._vbo_normal = ctx.buffer(reserve=size)
@@ -286,7 +294,7 @@ class Renderer:
             [(self._vbo_pos, "3f", "in_pos"), (self._vbo_prev, "3f", "in_prev"),
              (self._vbo_normal, "3f", "in_normal"), (self._vbo_color, "3f", "in_color"),
              (self._vbo_uv, "2f", "in_uv")],
-            index_buffer=self._ibo,
+            index_buffer=None if self._corners is not None else self._ibo,
             index_element_size=4,
         )
         self._gl: list[Any] = [self._vao, self._ibo, self._vbo_pos, self._vbo_prev, self._vbo_normal,
@@ -356,6 +364,8 @@ class Renderer:
         clock = _Clock(timings)
         normals = self._normals(v)
         clock("normals")
+        if self._corners is not None:
+            v, p, normals = v[self._corners], p[self._corners], normals[self._corners]
         self._vbo_pos.write(v.tobytes())
         self._vbo_prev.write(p.tobytes())
         self._vbo_normal.write(normals.tobytes())
@@ -417,32 +427,42 @@ class Renderer:
 
 
 def _surface(
-    material: Material | None, albedo: Sequence[float], n_vertices: int,
+    material: Material | None, albedo: Sequence[float], n_vertices: int, n_faces: int,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray | None, np.ndarray]:
-    """Per-vertex colour (V, 3) and uv (V, 2) float32, the RGBA8 texture or None, the base colour
-    (3,) of a material (``albedo`` without one)."""
+    """Per-vertex colour (V, 3) float32, uv ((V, 2), or (T, 3, 2) for corner UVs) float32, the
+    RGBA8 texture or None, and the base colour (3,) of a material (``albedo`` without one)."""
     if material is None:
         base = np.asarray(albedo, dtype=np.float64)
         if base.shape != (3,):
             raise ValueError(f"`albedo` must be 3 numbers, got {albedo}")
         return (np.ones((n_vertices, 3), np.float32), np.zeros((n_vertices, 2), np.float32), None, base)
-    base = np.asarray(material.base_color, dtype=np.float64).reshape(-1)
+    given = getattr(material, "base_color", None)
+    base = np.ones(3) if given is None else np.asarray(given, dtype=np.float64).reshape(-1)
     if base.shape not in ((3,), (4,)):
         raise ValueError(f"material base_color must be 3 or 4 numbers, got shape {base.shape}")
     colors = np.ones((n_vertices, 3), np.float32)
-    if material.vertex_colors is not None:
-        vc = np.asarray(material.vertex_colors, dtype=np.float32)
+    vertex_colors = getattr(material, "vertex_colors", None)
+    if vertex_colors is None:
+        vertex_colors = getattr(material, "colors", None)
+    if vertex_colors is not None:
+        vc = np.asarray(vertex_colors, dtype=np.float32)
         if vc.ndim != 2 or vc.shape[0] != n_vertices or vc.shape[1] not in (3, 4):
             raise ValueError(f"material vertex_colors must have shape ({n_vertices}, 3 or 4), got {vc.shape}")
         colors = np.ascontiguousarray(vc[:, :3])
     texture = None
     uv = np.zeros((n_vertices, 2), np.float32)
-    if material.texture is not None and material.uv is not None:
+    corner_uv, vertex_uv = getattr(material, "corner_uv", None), getattr(material, "uv", None)
+    if getattr(material, "texture", None) is not None and (corner_uv is not None or vertex_uv is not None):
         t = np.asarray(material.texture)
         if t.ndim != 3 or t.shape[2] not in (3, 4) or t.dtype != np.uint8:
             raise ValueError(f"material texture must be an (H, W, 3 or 4) uint8 image, got {t.shape} {t.dtype}")
-        uv = np.ascontiguousarray(material.uv, dtype=np.float32)
-        if uv.shape != (n_vertices, 2):
-            raise ValueError(f"material uv must have shape ({n_vertices}, 2), got {uv.shape}")
+        if corner_uv is not None:
+            uv = np.ascontiguousarray(corner_uv, dtype=np.float32)
+            if uv.shape != (n_faces, 3, 2):
+                raise ValueError(f"material corner_uv must have shape ({n_faces}, 3, 2), got {uv.shape}")
+        else:
+            uv = np.ascontiguousarray(vertex_uv, dtype=np.float32)
+            if uv.shape != (n_vertices, 2):
+                raise ValueError(f"material uv must have shape ({n_vertices}, 2), got {uv.shape}")
         texture = t if t.shape[2] == 4 else np.concatenate([t, np.full((*t.shape[:2], 1), 255, np.uint8)], 2)
     return colors, uv, texture, base[:3]
