@@ -44,6 +44,7 @@ def render_frames(
     object_id: int = 1,
     timings: dict[str, float] | None = None,
     antialias: str = "fxaa",
+    material: gl_render.Material | None = None,
 ) -> Iterator[tuple[int, dict[str, np.ndarray]]]:
     """Render the given frames: yields ``(frame, channels)`` in order.
 
@@ -60,7 +61,8 @@ def render_frames(
     timings : dict, optional
         Accumulates seconds under ``"deform"`` and ``"render"`` (and the renderer's parts).
     antialias : {"fxaa", "none"}
-        See :class:`pipeline.rendering.gl.Renderer`.
+    material : Material, optional
+        The mesh's colour; None: grey. Both as in :class:`pipeline.rendering.gl.Renderer`.
     """
     d = np.asarray(displacements)
     n = len(d)
@@ -71,7 +73,7 @@ def render_frames(
     w = np.asarray(weights, dtype=np.float32)
     t = timings if timings is not None else {}
     with gl_render.Renderer(faces, len(rest_vertices), width=camera.width,
-                            height=camera.height, antialias=antialias) as renderer:
+                            height=camera.height, antialias=antialias, material=material) as renderer:
         for start in range(0, len(idx), _CHUNK):
             chunk = idx[start:start + _CHUNK]
             need = np.union1d(chunk, chunk[chunk > 0] - 1)
