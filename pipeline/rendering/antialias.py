@@ -42,9 +42,10 @@ def fxaa(rgba: np.ndarray, luma: np.ndarray | None = None) -> np.ndarray:
     img = np.asarray(rgba)
     if img.ndim != 3 or img.shape[2] != 4 or img.dtype.kind != "f":
         raise ValueError(f"`rgba` must be a float (H, W, 4) array, got shape {img.shape} dtype {img.dtype}")
-    lum = img.astype(np.float32) @ _LUMA if luma is None else np.asarray(luma, dtype=np.float32)
+    lum = img.astype(np.float32) @ _LUMA if luma is None else np.ascontiguousarray(luma, dtype=np.float32)
     if lum.shape != img.shape[:2]:
         raise ValueError(f"`luma` must have shape {img.shape[:2]}, got {lum.shape}")
+    img = np.ascontiguousarray(img)          # one copy of a cropped view, not one per tap
     out = img.copy()
     pad = np.pad(lum, 1, mode="edge")
     lo = np.minimum(np.minimum(pad[:-2, 1:-1], pad[2:, 1:-1]), np.minimum(pad[1:-1, :-2], pad[1:-1, 2:]))
