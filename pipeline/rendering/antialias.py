@@ -7,6 +7,11 @@ along it from four diagonal bilinear taps, then the mean of two or four bilinear
 direction (the four unless that leaves the local luma range). R, G, B and A are filtered alike,
 so a premultiplied image stays premultiplied.
 
+Chosen by measurement (CPU time of one 512x512 frame of the 20k-triangle
+benchmark mesh, llvmpipe with one thread, on a shared 2-core machine): no antialiasing 90 ms,
+this FXAA +28 ms, MSAA 4x on a beauty-only second draw +166 ms, MSAA 4x on all three targets
++198 ms (and it averages the data passes), FXAA as a GL post pass +40 ms.
+
 Run on the CPU because llvmpipe's texture fetches of a half-float target cost more than the
 whole scene's rasterisation; with the edge measure given (the renderer writes it in its main
 pass), the few thousand edge pixels of a 512x512 head cost a few milliseconds. Images are

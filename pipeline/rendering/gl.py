@@ -22,7 +22,9 @@ One pass with three render targets gives every channel of a frame:
 
 The data passes (Z, N, motion, id) are never filtered: each pixel holds the surface seen through
 its centre, and ``id > 0`` exactly where ``Z`` is finite. Antialiasing touches the beauty only,
-so ``A`` may be fractional on the silhouette and reach one pixel beyond ``id > 0``.
+so ``A`` may be fractional on the silhouette and reach one pixel beyond ``id > 0``; the FXAA
+runs on the CPU at the edge pixels, its edge measure (luma + 1 where covered) written by the main
+pass into the fourth channel of the ``Z``/``id`` target.
 Materials follow glTF's conventions: ``base_color`` and ``vertex_colors`` are linear, the
 texture is sRGB (decoded to linear here), ``uv`` in OpenGL's convention (``(0, 0)`` the bottom
 left of the image, v up, as trimesh gives them); the material's alpha is ignored (opaque).
