@@ -12,8 +12,8 @@ benchmark mesh, llvmpipe with one thread, on a shared 2-core machine): no antial
 this FXAA +28 ms, MSAA 4x on a beauty-only second draw +166 ms, MSAA 4x on all three targets
 +198 ms (and it averages the data passes), FXAA as a GL post pass +40 ms.
 
-Run on the CPU because llvmpipe's texture fetches of a half-float target cost more than the
-whole scene's rasterisation; with the edge measure given (the renderer writes it in its main
+Run on the CPU because llvmpipe fetches texels of a half-float target slowly (five fetches a
+pixel cost a quarter of the scene's rasterisation); with the edge measure given (the renderer writes it in its main
 pass), the few thousand edge pixels of a 512x512 head cost a few milliseconds. Images are
 ``(H, W, 4)`` (float16 or float32), any row order.
 """
