@@ -56,8 +56,9 @@ class RenderParams(StageParams):
                               help="output frame rate; clips at another rate are resampled (slerp for head "
                                    "rotation); null: the clip's own rate")
     stride: int = param(1, min=1, help="render every n-th output frame (motion vectors still refer to frame f-1)")
-    compression: str = param("ZIP", choices=exr_io.COMPRESSIONS,
-                             help="EXR compression (all lossless but PXR24, DWAA, DWAB)")
+    compression: str = param("RLE", choices=exr_io.COMPRESSIONS,
+                             help="EXR compression (all lossless but PXR24, DWAA, DWAB); RLE costs 40% of ZIP's CPU "
+                                  "at 512x512 for files 1.9x larger (benchmarks/bench_render.py)")
     exr_threads: int = param(2, min=0, help="OpenEXR's thread pool (compresses a frame's chunks in parallel; "
                                             "0: on the writing thread); files are written in the background "
                                             "while the next frame renders")

@@ -504,12 +504,12 @@ def test_run_item_writes_frames_contact_sheet_and_is_byte_identical(tmp_path):
     render.run_item(_ctx(inputs, tmp_path / "b"))
     names = sorted(p.name for p in (tmp_path / "a" / "frames").iterdir())
     assert names == [f"S0007.{i:04d}.exr" for i in range(6)]
-    assert a["n_rendered"] == 6 and a["compression"] == "ZIP"
+    assert a["n_rendered"] == 6 and a["compression"] == "RLE"
     for rel in [*(f"frames/{n}" for n in names), "contact.png", "preview.jpg", "render.json"]:
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
     channels, header = exr_io.read_exr(tmp_path / "a" / "frames" / names[3])
     assert set(channels) == set(gl_render.CHANNELS)
-    assert header["compression"] == "ZIP"
+    assert header["compression"] == "RLE"
     assert (header["sentence"], header["character"], header["frame"]) == ("S0007", "ball", 3)
     assert header["fps"] == 25.0 and header["characterId"] == frames_mod.character_id("ball")
     assert header["view"].dtype == np.float32 and header["projection"].shape == (4, 4)
@@ -586,7 +586,7 @@ def test_parameters_are_checked_before_anything_runs():
         assert info.value.key_path == f"stage_parameters.render.{key}"
     assert render.Params.corpus_fields() == {"fps": "fps"}
     assert render.Params().to_dict() == {
-        "width": 512, "height": 512, "fps": 25.0, "stride": 1, "compression": "ZIP", "exr_threads": 2,
+        "width": 512, "height": 512, "fps": 25.0, "stride": 1, "compression": "RLE", "exr_threads": 2,
         "antialias": "fxaa", "head_motion": True,
         "contact_tiles": 16, "contact_columns": 4, "contact_tile_width": 128, "preview_tile_width": 128,
         "preview_columns": 10, "preview_quality": 85}

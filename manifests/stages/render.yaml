@@ -1,5 +1,6 @@
 name: render
-version: 4                # 4: three-point lighting, FXAA on the beauty, camera framed on the feature points when the manifest gives none; 3: contact.png written by Pillow
+version: 4                # 4: three-point lighting, FXAA on the beauty, camera framed on the feature points when
+                          # the manifest gives none, RLE; 3: contact.png written by Pillow
 implementation: stages.render
 partition: sentence_character
 description: multi-pass EXR frames (beauty, distance Z, camera-space normals, motion vectors, object id) rendered headless with moderngl/EGL, a contact sheet and a preview of every frame for the dashboard
