@@ -16,7 +16,10 @@ binding releases the GIL while it encodes). Measured on a 512x512 frame of all 1
 95 ms (1.45 MB), ZSTD 85 ms (1.2 MB; readers before OpenEXR 3.4 cannot open it), PIZ 140 ms;
 every one lossless (PXR24 rounds FLOAT to 24 bits, DWAA/DWAB quantise R, G, B). The Python
 binding sets no zlib level (``zipCompressionLevel`` is stored as a plain attribute and ignored),
-and one part has one compression, so per-channel compression would need a multi-part file.
+and one part has one compression, so per-channel compression would need a multi-part file
+(per channel group, ZIP's CPU at 512x512: R,G,B,A 26 ms, N 33, motion 24, Z 33, id 15). The render
+stage writes RLE by default: where every core renders (a render node's workers), the pool and
+the background writer cannot halve ZIP's time, RLE does.
 """
 
 from __future__ import annotations
