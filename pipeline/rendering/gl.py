@@ -118,8 +118,9 @@ uniform vec3 base_color;
 uniform float ambient;
 uniform vec2 viewport;
 uniform float object_id;
-uniform bool textured;
+#ifdef TEXTURED
 uniform sampler2D albedo_map;
+#endif
 in vec3 v_cam;
 in vec3 v_normal;
 in vec3 v_color;
@@ -138,7 +139,9 @@ void main() {
     float light = ambient;
     for (int i = 0; i < 3; ++i) light += light_power[i] * max(dot(n, light_dir[i]), 0.0);
     vec3 albedo = base_color * v_color;
-    if (textured) albedo *= srgb_to_linear(texture(albedo_map, v_uv).rgb);
+#ifdef TEXTURED
+    albedo *= srgb_to_linear(texture(albedo_map, v_uv).rgb);
+#endif
     vec3 color = albedo * light;
     o_color = vec4(color, 1.0);
     vec2 cur = v_clip.xy / v_clip.w;
@@ -264,7 +267,11 @@ class Renderer:
         self.antialias = antialias
         self._normals = _Normals(f.astype(np.int64), self.n_vertices)
         ctx = self._ctx = get_context()
-        self._prog = ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
+        colors, uv, texture, base = _surface(material, albedo, self.n_vertices, len(f))
+        # Compiled without the texture lookup when there is no texture (llvmpipe would run it).
+        fragment = _FRAGMENT_SHADER.replace("#version 330", "#version 330\n#define TEXTURED", 1)
+        self._prog = ctx.program(vertex_shader=_VERTEX_SHADER,
+                                 fragment_shader=fragment if texture is not None else _FRAGMENT_SHADER)
         dirs = np.zeros((3, 3))
         power = np.zeros(3)
         for i, (direction, intensity) in enumerate(lights):
@@ -276,9 +283,7 @@ class Renderer:
         self._prog["light_power"].write(power.astype(np.float32).tobytes())
         self._prog["ambient"].value = float(ambient)
         self._prog["viewport"].value = (float(width), float(height))
-        colors, uv, texture, base = _surface(material, albedo, self.n_vertices, len(f))
         self._prog["base_color"].value = tuple(float(x) for x in base)
-        self._prog["textured"].value = texture is not None
         # Corner UVs: every face corner is its own GL vertex (positions gathered per frame).
         self._corners = np.ascontiguousarray(f.reshape(-1), dtype=np.int64) if uv.ndim == 3 else None
         if self._corners is not None:
@@ -295,7 +300,7 @@ class Renderer:
             self._prog,
             [(self._vbo_pos, "3f", "in_pos"), (self._vbo_prev, "3f", "in_prev"),
              (self._vbo_normal, "3f", "in_normal"), (self._vbo_color, "3f", "in_color"),
-             (self._vbo_uv, "2f", "in_uv")],
+             *([(self._vbo_uv, "2f", "in_uv")] if texture is not None else [])],
             index_buffer=None if self._corners is not None else self._ibo,
             index_element_size=4,
         )
