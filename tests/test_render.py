@@ -343,7 +343,7 @@ def test_head_camera_frames_the_face_not_the_body():
     xy, _ = camera_mod.project(features, cam)
     assert np.all((xy > 0) & (xy < [96, 64]))
     span = np.ptp(xy, axis=0) / [96, 64]
-    assert 0.6 / 1.4 < span.max() < 1 / 1.4 + 1e-6
+    assert 0.6 / 1.5 < span.max() < 1 / 1.5 + 1e-6
     whole = camera_mod.rig_camera({}, v, width=96, height=64)
     assert np.ptp(camera_mod.project(features, whole)[0], axis=0).max() / 64 < 0.5 * span.max()
     # from the front of the face: the camera is on the features' side, turned by 20 degrees

@@ -155,7 +155,7 @@ def head_camera(
     facing: ArrayLike | None = None,
     fov_deg: float = 30.0,
     aspect: float = 1.0,
-    margin: float = 1.4,
+    margin: float = 1.5,
     turn_deg: float = 20.0,
     elevation_deg: float = 8.0,
 ) -> dict[str, Any]:
