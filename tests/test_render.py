@@ -54,9 +54,9 @@ def _camera_on(point: np.ndarray, *, distance: float) -> camera_mod.Camera:
          "fov_deg": 40.0, "near": 0.5, "far": 10.0}, width=N, height=N)
 
 
-def _render(vertices, faces, camera, previous=None, object_id=5):
+def _render(vertices, faces, camera, previous=None, object_id=5, **options):
     with gl_render.Renderer(faces, len(vertices), width=camera.width,
-                            height=camera.height) as r:
+                            height=camera.height, **options) as r:
         return r.render(vertices, camera, previous=previous, object_id=object_id)
 
 
@@ -156,7 +156,7 @@ def test_motion_vectors_match_projected_vertex_displacement():
 
 def test_id_covers_exactly_the_silhouette():
     v, f = _sphere()
-    ch = _render(v, f, _camera(v), object_id=123457)
+    ch = _render(v, f, _camera(v), object_id=123457, antialias="none")
     finite = np.isfinite(ch["Z"])
     assert 0.1 * W * H < finite.sum() < 0.9 * W * H
     np.testing.assert_array_equal(ch["id"] > 0, finite)
@@ -166,6 +166,212 @@ def test_id_covers_exactly_the_silhouette():
     assert ch["R"][finite].max() > 0.5                 # lit side
     assert ch["id"].dtype == np.uint32 and ch["Z"].dtype == np.float32
     assert ch["R"].dtype == np.float16
+
+
+def test_antialiasing_smooths_the_beauty_only():
+    """FXAA: fractional coverage on the silhouette, the interior and the far background as
+    without it; Z, normals, motion and id bit for bit those of the unfiltered render."""
+    from scipy import ndimage
+
+    v, f = _sphere()
+    cam = _camera(v)
+    prev = v - np.array([0.05, 0.02, 0.0])
+    sharp = _render(v, f, cam, previous=prev, antialias="none")
+    smooth = _render(v, f, cam, previous=prev)
+    for name in ("Z", "N.X", "N.Y", "N.Z", "motion.X", "motion.Y", "id"):
+        np.testing.assert_array_equal(smooth[name], sharp[name], err_msg=name)
+    finite = np.isfinite(sharp["Z"])
+    a = smooth["A"].astype(np.float32)
+    assert a.min() >= 0 and a.max() <= 1
+    interior = ndimage.binary_erosion(finite, iterations=2)
+    assert np.all(a[interior] == 1)
+    np.testing.assert_array_equal(smooth["R"][interior], sharp["R"][interior])
+    far = ~ndimage.binary_dilation(finite, iterations=2)
+    assert not a[far].any() and not smooth["R"][far].any()
+    rim = finite & ~ndimage.binary_erosion(finite)
+    assert np.mean((a[rim] > 0) & (a[rim] < 1)) > 0.3        # most edge pixels are blended
+    # premultiplied: colour never exceeds what the coverage allows
+    assert np.all(smooth["R"].astype(np.float32) <= a * sharp["R"].astype(np.float32).max() + 1e-3)
+
+
+def test_fxaa_brings_a_jagged_edge_closer_to_its_true_coverage():
+    """A half-plane at a shallow slope, rasterised at pixel centres: after FXAA, the alpha is
+    nearer the exact area coverage (by 16x16 supersampling); a flat image comes back unchanged."""
+    from pipeline.rendering.antialias import fxaa
+
+    n, slope = 48, 0.3
+    def inside(y, x):
+        return y > slope * x + 10.3
+    yc, xc = np.mgrid[0:n, 0:n] + 0.5
+    sharp = inside(yc, xc).astype(np.float32)
+    sub = (np.arange(16) + 0.5) / 16
+    exact = np.mean([inside(yc - 0.5 + a, xc - 0.5 + b) for a in sub for b in sub], axis=0)
+    rgba = np.repeat(sharp[..., None], 4, axis=2) * [0.6, 0.5, 0.4, 1.0]
+    smooth = fxaa(rgba.astype(np.float16))
+    assert smooth.dtype == np.float16
+    alpha = smooth[..., 3].astype(np.float32)
+    edge = np.abs(sharp - exact) > 0.05
+    before = np.sqrt(np.mean((sharp[edge] - exact[edge]) ** 2))
+    after = np.sqrt(np.mean((alpha[edge] - exact[edge]) ** 2))
+    assert after < 0.75 * before
+    np.testing.assert_allclose(smooth[..., 0].astype(np.float32), 0.6 * alpha, atol=2e-3)   # premultiplied
+    flat = np.full((8, 8, 4), 0.25, np.float32)
+    np.testing.assert_array_equal(fxaa(flat), flat)
+
+
+def _quad() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A unit quad in the z = 0 plane facing +Z, its faces and OpenGL uv (v up)."""
+    v = np.array([[-1, -1, 0], [1, -1, 0], [1, 1, 0], [-1, 1, 0]], np.float64)
+    f = np.array([[0, 1, 2], [0, 2, 3]], np.int32)
+    uv = (v[:, :2] + 1) / 2
+    return v, f, uv
+
+
+class _Material:
+    def __init__(self, *, uv=None, vertex_colors=None, base_color=(1.0, 1.0, 1.0, 1.0), texture=None,
+                 corner_uv=None):
+        self.uv, self.vertex_colors, self.texture, self.corner_uv = uv, vertex_colors, texture, corner_uv
+        self.base_color = np.asarray(base_color, np.float64)
+
+
+def _front_camera(size: int = N) -> camera_mod.Camera:
+    return camera_mod.camera_from_dict({"position": [0, 0, 5.0], "target": [0, 0, 0], "up": [0, 1, 0],
+                                        "fov_deg": 30.0, "near": 0.5, "far": 10.0}, width=size, height=size)
+
+
+def _srgb_to_linear(c):
+    c = np.asarray(c, np.float64) / 255
+    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+
+@pytest.mark.parametrize("per_corner", [False, True])
+def test_a_textured_quad_shows_its_texture_in_the_right_place(per_corner):
+    """Four coloured quadrants (image row 0 the top): the render's quadrants have their colours,
+    each the texture's (sRGB decoded) times the same lighting as the untextured white quad; the
+    same with the UVs given per face corner (as a mesh with seams has them), data passes alike."""
+    v, f, uv = _quad()
+    colours = np.array([[[200, 30, 30], [30, 200, 30]], [[30, 30, 200], [220, 220, 40]]], np.uint8)
+    texture = np.repeat(np.repeat(colours, 32, 0), 32, 1)      # (64, 64, 3): TL red, TR green, ...
+    cam = _front_camera()
+    lit = _render(v, f, cam, antialias="none", albedo=(1.0, 1.0, 1.0))
+    material = _Material(corner_uv=uv[f], texture=texture) if per_corner else _Material(uv=uv, texture=texture)
+    ch = _render(v, f, cam, antialias="none", material=material)
+    for name in ("Z", "N.X", "N.Y", "N.Z", "id"):
+        np.testing.assert_array_equal(ch[name], lit[name])
+    xy, _ = camera_mod.project(np.array([[-0.5, 0.5, 0], [0.5, 0.5, 0], [-0.5, -0.5, 0], [0.5, -0.5, 0]]), cam)
+    for (x, y), rgb in zip(xy.astype(int), colours.reshape(4, 3), strict=True):
+        got = np.array([ch[c][y, x] for c in "RGB"], np.float64)
+        want = _srgb_to_linear(rgb) * float(lit["R"][y, x])
+        np.testing.assert_allclose(got, want, rtol=0.01, atol=2e-3)
+
+
+def test_vertex_colours_and_base_colour_multiply():
+    v, f, _ = _quad()
+    colours = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0], [1.0, 1.0, 1.0]])
+    cam = _front_camera()
+    lit = _render(v, f, cam, antialias="none", albedo=(1.0, 1.0, 1.0))
+    ch = _render(v, f, cam, antialias="none",
+                 material=_Material(vertex_colors=colours, base_color=(0.5, 1.0, 1.0, 1.0)))
+    xy, _ = camera_mod.project(v * 0.98, cam)          # just inside each corner
+    for (x, y), c in zip(np.floor(xy).astype(int), colours, strict=True):
+        got = np.array([ch[k][y, x] for k in "RGB"], np.float64)
+        np.testing.assert_allclose(got, c * [0.5, 1, 1] * float(lit["R"][y, x]), atol=0.03)
+    # no material: the grey fallback, R = G = B
+    grey = _render(v, f, cam)
+    covered = np.isfinite(grey["Z"])
+    np.testing.assert_array_equal(grey["R"][covered], grey["B"][covered])
+    assert float(grey["R"][N // 2, N // 2]) == pytest.approx(
+        gl_render.GREY[0] * float(lit["R"][N // 2, N // 2]), rel=2e-3)
+
+
+def test_three_point_lighting_lights_the_silhouette_from_behind():
+    """The rim light reaches surfaces facing away from the key: a sphere's upper silhouette is
+    brighter with it than under the key and fill alone."""
+    v, f = _sphere(4)
+    cam = _front_camera(129)
+    full = _render(v, f, cam, antialias="none")
+    no_rim = _render(v, f, cam, antialias="none", lights=gl_render.THREE_POINT[:2])
+    finite = np.isfinite(full["Z"])
+    rows = np.flatnonzero(finite.any(1))
+    top = rows[0] + 1
+    cols = np.flatnonzero(finite[top])
+    assert np.all(full["R"][top, cols] > no_rim["R"][top, cols])
+    centre = 64
+    assert full["R"][centre, centre] == no_rim["R"][centre, centre]
+
+
+def test_material_arrays_of_the_wrong_shape_are_refused():
+    _, f, uv = _quad()
+    with pytest.raises(ValueError, match="vertex_colors"):
+        gl_render.Renderer(f, 4, width=8, height=8, material=_Material(vertex_colors=np.ones((3, 3))))
+    with pytest.raises(ValueError, match="uv"):
+        gl_render.Renderer(f, 4, width=8, height=8,
+                           material=_Material(uv=uv[:3], texture=np.zeros((4, 4, 3), np.uint8)))
+    with pytest.raises(ValueError, match="corner_uv"):
+        gl_render.Renderer(f, 4, width=8, height=8,
+                           material=_Material(corner_uv=uv[:3], texture=np.zeros((4, 4, 3), np.uint8)))
+    with pytest.raises(ValueError, match="antialias"):
+        gl_render.Renderer(f, 4, width=8, height=8, antialias="msaa")
+
+
+def _head_on_a_body(facing_axis: int = 2, sign: float = 1.0):
+    """A unit-sphere head on a large box body below it, 12 feature points on the face's cap
+    (looking along +/- axis ``facing_axis``); Y up."""
+    head, hf = _sphere(3)
+    body = trimesh.creation.box(extents=(4.0, 6.0, 3.0))
+    bv = np.asarray(body.vertices) - [0, 4.2, 0]
+    v = np.r_[head, bv]
+    f = np.r_[hf, np.asarray(body.faces) + len(head)].astype(np.int32)
+    front = np.zeros(3)
+    front[facing_axis] = sign
+    cap = np.flatnonzero(head @ front > 0.75)
+    features = head[cap[np.linspace(0, len(cap) - 1, 12).astype(int)]]
+    return v, f, features, front
+
+
+@pytest.mark.parametrize(("axis", "sign"), [(2, 1.0), (0, -1.0), (0, 1.0), (2, -1.0)])
+def test_facing_is_estimated_from_the_features_even_on_a_body(axis, sign):
+    v, _, features, front = _head_on_a_body(axis, sign)
+    np.testing.assert_array_equal(camera_mod.estimate_facing(features, v, up=[0, 1, 0]), front)
+
+
+def test_head_camera_frames_the_face_not_the_body():
+    """Without a manifest camera, the feature points fill the frame (to about 1 / margin) and
+    sit inside it; framing the whole mesh, as before, made them small."""
+    v, f, features, front = _head_on_a_body()
+    cam = camera_mod.rig_camera({}, v, feature_points=features, width=96, height=64)
+    xy, _ = camera_mod.project(features, cam)
+    assert np.all((xy > 0) & (xy < [96, 64]))
+    span = np.ptp(xy, axis=0) / [96, 64]
+    assert 0.6 / 1.5 < span.max() < 1 / 1.5 + 1e-6
+    whole = camera_mod.rig_camera({}, v, width=96, height=64)
+    assert np.ptp(camera_mod.project(features, whole)[0], axis=0).max() / 64 < 0.5 * span.max()
+    # from the front of the face: the camera is on the features' side, turned by 20 degrees
+    look = -cam.view[2, :3]                                  # the camera's forward in world axes
+    assert np.degrees(np.arccos(-look @ front)) == pytest.approx(np.hypot(20.0, 8.0), abs=1.5)
+    ch = _render(v, f, cam)
+    assert np.isfinite(ch["Z"]).mean() > 0.25
+    # straight on: the target is on the axis through the camera, and turned to the face's left
+    straight = camera_mod.head_camera(features, v, up=[0, 1, 0], turn_deg=0, elevation_deg=0)
+    d = np.subtract(straight["position"], straight["target"])
+    np.testing.assert_allclose(d / np.linalg.norm(d), front, atol=1e-12)
+    left = camera_mod.head_camera(features, v, up=[0, 1, 0], turn_deg=30, elevation_deg=0)
+    assert np.subtract(left["position"], left["target"])[0] > 0      # +X is the face's left
+
+
+def test_a_manifest_camera_with_position_and_target_wins():
+    v, _, features, _ = _head_on_a_body()
+    given = {"position": [3.0, 1.0, 9.0], "target": [0.0, 0.5, 0.0], "up": [0, 1, 0], "fov_deg": 25.0,
+             "near": 1.0, "far": 50.0}
+    cam = camera_mod.rig_camera(given, v, feature_points=features, width=32, height=32)
+    want = camera_mod.camera_from_dict(given, width=32, height=32)
+    np.testing.assert_array_equal(cam.view, want.view)
+    np.testing.assert_array_equal(cam.projection, want.projection)
+    # a camera with only some keys: framed on the head, its field of view kept
+    narrow = camera_mod.rig_camera({"fov_deg": 15.0}, v, feature_points=features, width=32, height=32)
+    assert narrow.projection[1, 1] == pytest.approx(1 / np.tan(np.radians(7.5)))
+    xy, _ = camera_mod.project(features, narrow)
+    assert np.all((xy > 0) & (xy < 32))
 
 
 def test_posed_vertices_apply_deformation_then_head_pose():
@@ -298,12 +504,12 @@ def test_run_item_writes_frames_contact_sheet_and_is_byte_identical(tmp_path):
     render.run_item(_ctx(inputs, tmp_path / "b"))
     names = sorted(p.name for p in (tmp_path / "a" / "frames").iterdir())
     assert names == [f"S0007.{i:04d}.exr" for i in range(6)]
-    assert a["n_rendered"] == 6 and a["compression"] == "ZIP"
+    assert a["n_rendered"] == 6 and a["compression"] == "RLE"
     for rel in [*(f"frames/{n}" for n in names), "contact.png", "preview.jpg", "render.json"]:
         assert (tmp_path / "a" / rel).read_bytes() == (tmp_path / "b" / rel).read_bytes(), rel
     channels, header = exr_io.read_exr(tmp_path / "a" / "frames" / names[3])
     assert set(channels) == set(gl_render.CHANNELS)
-    assert header["compression"] == "ZIP"
+    assert header["compression"] == "RLE"
     assert (header["sentence"], header["character"], header["frame"]) == ("S0007", "ball", 3)
     assert header["fps"] == 25.0 and header["characterId"] == frames_mod.character_id("ball")
     assert header["view"].dtype == np.float32 and header["projection"].shape == (4, 4)
@@ -380,7 +586,8 @@ def test_parameters_are_checked_before_anything_runs():
         assert info.value.key_path == f"stage_parameters.render.{key}"
     assert render.Params.corpus_fields() == {"fps": "fps"}
     assert render.Params().to_dict() == {
-        "width": 512, "height": 512, "fps": 25.0, "stride": 1, "compression": "ZIP", "head_motion": True,
+        "width": 512, "height": 512, "fps": 25.0, "stride": 1, "compression": "RLE", "exr_threads": 2,
+        "antialias": "fxaa", "head_motion": True,
         "contact_tiles": 16, "contact_columns": 4, "contact_tile_width": 128, "preview_tile_width": 128,
         "preview_columns": 10, "preview_quality": 85}
 
