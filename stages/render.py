@@ -36,6 +36,7 @@ from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError, StageError
 from pipeline.formats import exr as exr_io
 from pipeline.formats.image import write_jpeg, write_png
+from pipeline.formats.mesh_material import MeshMaterial, load_mesh_material
 from pipeline.mocap.resample import resample_linear
 from pipeline.params import StageParams, param
 from pipeline.rendering import gl as gl_render
@@ -107,6 +108,22 @@ def _write_frames(
     return [p.name for p in writer.paths], sum(p.stat().st_size for p in writer.paths)
 
 
+def _material(ctx: ItemContext, n_vertices: int, take: str | None) -> MeshMaterial | None:
+    """The character mesh's own material (colour, vertex colours, texture) for the beauty pass,
+    per vertex id of the rig; None (grey) when the file gives none."""
+    mesh = ctx.inputs.get("mesh")
+    if not mesh:
+        return None
+    material = load_mesh_material(mesh, part=(ctx.character or {}).get("mesh_part"))
+    if not material.given:
+        return None
+    n = len(material.uv) if material.uv is not None else len(material.vertex_colors) \
+        if material.vertex_colors is not None else n_vertices
+    if n != n_vertices:
+        raise InputError(Path(mesh), f"the mesh's material has {n} vertices, the rig {n_vertices}", take=take)
+    return material
+
+
 def run_item(ctx: ItemContext) -> dict[str, Any]:
     """Write ``frames/<S>.<ffff>.exr``, ``contact.png``, ``preview.jpg`` and ``render.json`` for
     one sentence."""
@@ -124,6 +141,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     except ValueError as exc:
         raise InputError(Path(ctx.inputs["retarget"]), str(exc), take=take) from exc
 
+    material = _material(ctx, len(rig.rest_vertices), take)
     out = Path(ctx.out_dir)
     (out / "frames").mkdir(parents=True, exist_ok=True)
     frames = np.arange(0, len(displacements), params.stride)
@@ -136,7 +154,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     try:
         stream = render_frames(rig.rest_vertices, rig.faces, rig.weights, displacements, camera,
                                head_pose=head_pose, frames=frames, object_id=oid, timings=timings,
-                               antialias=params.antialias)
+                               antialias=params.antialias, material=material)
         names, size = _write_frames(
             stream, out / "frames", name=lambda f: f"{sentence}.{f:04d}.exr",
             attributes=lambda f: frame_attributes(camera, sentence=sentence, text=text, character=character,

@@ -1,5 +1,5 @@
 name: render
-version: 4                # 4: three-point lighting, FXAA on the beauty, camera framed on the feature points when
+version: 5                # 5: the mesh's own material (colour, vertex colours, texture) in the beauty pass; 4: three-point lighting, FXAA on the beauty, camera framed on the feature points when
                           # the manifest gives none, RLE; 3: contact.png written by Pillow
 implementation: stages.render
 partition: sentence_character
@@ -7,6 +7,7 @@ description: multi-pass EXR frames (beauty, distance Z, camera-space normals, mo
 inputs:
   rig: {stage: rig}
   retarget: {stage: retarget}
+  mesh: {source: character.mesh}   # its material (colour, texture): the beauty pass
 resources: {render: 1}    # on a cluster whose workers offer it (dask worker --resources render=1), renders run only there
 outputs: ["frames/*.exr", contact.png, preview.jpg, render.json]
 publish:
@@ -14,4 +15,4 @@ publish:
   contact.png: "{character}/renders/{sentence}.contact.png"
   preview.jpg: "{character}/renders/{sentence}.preview.jpg"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
-reads: [sentence.text]
+reads: [sentence.text, character.mesh_part]

@@ -77,10 +77,14 @@ class Material(Protocol):
     for seams that do not split vertices; they win over ``uv``) and ``colors`` (the name
     ``vertex_colors`` has in a mesh part). A ``base_color`` of None is white."""
 
-    uv: np.ndarray | None              # (V, 2) float, OpenGL convention
-    vertex_colors: np.ndarray | None   # (V, 3 | 4) float 0..1, linear
-    base_color: np.ndarray | None      # (4,) float, linear
-    texture: np.ndarray | None         # (H, W, 3 | 4) uint8, sRGB, row 0 the top of the image
+    @property
+    def uv(self) -> np.ndarray | None: ...              # (V, 2) float, OpenGL convention
+    @property
+    def vertex_colors(self) -> np.ndarray | None: ...   # (V, 3 | 4) float 0..1, linear
+    @property
+    def base_color(self) -> np.ndarray | None: ...      # (4,) float, linear
+    @property
+    def texture(self) -> np.ndarray | None: ...         # (H, W, 3 | 4) uint8, sRGB, row 0 the top of the image
 
 
 _VERTEX_SHADER = """
