@@ -175,7 +175,7 @@ def _variant(tmp_path, edit, name="human"):
     [
         (lambda d: d.update(colour="green"), "colour", "unknown key"),
         (lambda d: d.update(meters_per_unit="cm"), "meters_per_unit", "number"),
-        (lambda d: d["camera"].pop("fov_deg"), "camera", "fov_deg"),
+        (lambda d: d["camera"].update(zoom=2), "camera.zoom", "unknown key"),
         (lambda d: d.update(mesh="meshes/nothing_here.ply"), "mesh", "not found"),
         (
             lambda d: d.update(roles={"CHIN": "CHINN"}),
@@ -250,3 +250,27 @@ def test_usd_mesh_loads_like_the_ply(tmp_path):
     np.testing.assert_allclose(c.vertices, v + np.array([1.0, 2.0, 3.0]), atol=1e-5)
     np.testing.assert_array_equal(c.faces, f)
     assert check_character(path)["ok"]
+
+
+def test_init_writes_no_camera_so_the_render_frames_the_head(tmp_path):
+    from pipeline.characters.manifest import init_character
+    from pipeline.rendering.camera import rig_camera
+
+    path = init_character(CHARACTERS / "meshes" / "human.ply", tmp_path / "h.yaml", name="h", facing="+Z")
+    assert "camera" not in yaml.safe_load(path.read_text())
+    character = load_character(path)
+    assert character.camera == {}
+    # the head on a body three times its height (a koala): the body must not shrink the face
+    v = character.vertices
+    body = v.mean(axis=0) + (v - v.mean(axis=0)) * 3.0 - [0.0, 3.0 * float(np.ptp(v[:, 1])), 0.0]
+    with_body = np.concatenate([v, body])
+    head = rig_camera(character.camera, with_body, feature_points=character.feature_points, width=64, height=64)
+    whole = rig_camera(character.camera, with_body, width=64, height=64)
+
+
+    def extent(camera) -> float:   # how much of the image the feature points span
+        p = np.c_[character.feature_points, np.ones(len(character.feature_points))] @ (
+            camera.projection @ camera.view).T
+        return float(np.ptp(p[:, :2] / p[:, 3:], axis=0).max())
+
+    assert extent(head) > 2.0 * extent(whole)   # framed on the face, not the whole mesh

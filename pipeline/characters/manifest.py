@@ -162,7 +162,7 @@ def load_character(path: str | Path) -> Character:
         feature_vertex=vertex,
         feature_markers=tuple(label_of[f] for f in driven),
         regions=resolved,
-        camera=dict(doc["camera"]),
+        camera=dict(doc.get("camera") or {}),
         units=doc["units"],
         meters_per_unit=float(doc["meters_per_unit"]),
         up_axis=doc["up_axis"],
@@ -481,7 +481,7 @@ def init_character(
     if template is not None:
         doc["roles"] = dict(template.roles)
     doc["regions"] = dict.fromkeys(REGION_NAMES, "automatic")
-    doc["camera"] = placement.framing_camera(vertices, fit)
+    # No camera: the render frames the head from the feature points (pipeline.rendering.camera).
     out_yaml.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_yaml.with_name(out_yaml.name + ".tmp")
     header = [f"# Written by pipeline.characters.manifest.init_character from {mesh_path.name}."]
