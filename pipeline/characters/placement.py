@@ -33,6 +33,7 @@ from pipeline.characters.model import AXES, FACINGS
 from pipeline.mocap import markerset
 
 __all__ = [
+    "UP_AXES",
     "TemplateFit",
     "assign_vertices",
     "check_axes",
@@ -40,15 +41,22 @@ __all__ = [
     "feature_point_names",
     "fit_template",
     "framing_camera",
+    "FACING_CONFIDENCE",
+    "FacingEstimate",
+    "estimate_facing",
     "guess_facing",
     "guess_units",
     "nearest_corner",
     "template_size_ratio",
+    "up_vector",
 ]
 
 NEUTRAL_FACE_MM = markerset.NEUTRAL_FACE_MM   # the actor's neutral face (pipeline/mocap/markerset.py)
 # Table 1's head centre (between the ears, 20 mm forward) from its nose tip, mm
 _TABLE1_HEAD_CENTRE_MM = np.array([0.0, 0.0, 20.0]) - np.array(NEUTRAL_FACE_MM["NOSE_TIP"])
+UP_AXES = frozenset({"+Y", "+Z"})
+FACING_CONFIDENCE = 0.25  # below it, init asks for --facing (estimate_facing's confidence, 0..1)
+_ESTIMATE_VERTICES = 4000
 _UNITS = (("mm", 0.001), ("cm", 0.01), ("dm", 0.1), ("m", 1.0))
 
 
@@ -81,62 +89,195 @@ class TemplateFit:
 
 
 def check_axes(facing: str | None, up: str) -> None:
-    """Raise ValueError unless ``facing`` (or None) and ``up`` are axes of :data:`FACINGS`,
-    ``up`` is a Y or Z axis and ``facing`` lies across it."""
+    """Raise ValueError unless ``facing`` (or None) is an axis of :data:`FACINGS`, ``up`` one of
+    :data:`UP_AXES` and ``facing`` lies across it."""
     if facing is not None and facing not in FACINGS:
         raise ValueError(f"`facing` must be one of {sorted(FACINGS)} or None, got {facing!r}")
-    if up not in FACINGS:
-        raise ValueError(f"`up` must be one of {sorted(FACINGS)}, got {up!r}")
-    if up[1] == "X":
-        raise ValueError(f"`up` must be a Y or Z axis (USD up axes), got {up!r}")
+    if up not in UP_AXES:
+        raise ValueError(f"`up` must be one of {sorted(UP_AXES)} (the USD up axes a manifest's up_axis names), "
+                         f"got {up!r}")
     if facing is not None and facing[1] == up[1]:
         raise ValueError(f"`facing` {facing!r} must be across `up` {up!r}")
 
 
-def guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray) -> str:
-    """Guess the axis a head looks along, for a mesh whose up axis is known (a heuristic).
+def up_vector(up: str) -> np.ndarray:
+    """``(3,)`` the unit vector of an axis of :data:`FACINGS`."""
+    return np.asarray(AXES[up], float)
 
-    An open surface (a face mask) looks along its area-weighted mean normal. Otherwise, of the
-    four axes across ``up`` whose lateral axis is a mirror axis of the mesh (heads are left-right
-    symmetric), the face looks where the upper half of the mesh ends in the thinnest tip (the
-    fewest vertices near the extreme: a nose, snout or beak rather than the back of a skull).
+
+@dataclass(frozen=True)
+class FacingEstimate:
+    """Where a mesh's face looks, with how sure the estimate is (see :func:`estimate_facing`)."""
+
+    facing: str                                   # the best candidate
+    confidence: float                             # 0 (a guess) .. 1 (certain); refuse below FACING_CONFIDENCE
+    ranking: tuple[tuple[str, float], ...]        # every candidate across up with its score, best first
+    cues: dict[str, float] = field(default_factory=dict)  # the margins the confidence is made of
+
+    @property
+    def runner_up(self) -> str:
+        """The second best candidate (what to try when the best is wrong)."""
+        return self.ranking[1][0]
+
+    @property
+    def confident(self) -> bool:
+        """Whether the estimate is sure enough to place the face without asking."""
+        return self.confidence >= FACING_CONFIDENCE
+
+
+def estimate_facing(vertices: np.ndarray, faces: np.ndarray, up: str = "+Y") -> FacingEstimate:
+    """Estimate the axis a head looks along, of the four across ``up``, with a confidence.
+
+    An open surface (a face mask: area-weighted normals that do not cancel) looks along its mean
+    normal; the confidence is how much more the best axis has of it than the next. A closed mesh:
+
+    1. the lateral axis is the one the mesh is mirror-symmetric across (median distance of the
+       mirrored vertices to the mesh); its margin ``symmetry = 1 - best / other``;
+    2. of the two ways along the remaining axis, the face is where the features are, by three
+       cues each a margin in [-1, 1] (positive: the face looks that way): ``profile``, the
+       concavity of the upper mid-sagittal profile (between nose, lips and chin); ``hollows``,
+       how deep inside the convex hull the front half's mid band lies (eye sockets, the mouth);
+       ``nose``, how far the forward tip of the upper half stands out of the surface a fifth of
+       the head's width beside it (a nose, snout or beak, not the round back of a skull).
+       Their mean is ``sign``.
+
+    The confidence is ``min(symmetry, |sign|)``. Measured on the shared and shipped meshes
+    (tests/test_placement.py): every shipped head is above :data:`FACING_CONFIDENCE` and right;
+    the real third-party meshes whose cues disagree (a bust with sculpted hair, horns on the back
+    of a goat) come out below it, with the right facing among the two best.
 
     Parameters
     ----------
     vertices : (V, 3) ndarray
     faces : (T, 3) int ndarray
-    up : (3,) ndarray
-        Unit up axis.
+    up : str
+        The up axis (:func:`check_axes`).
 
     Returns
     -------
-    str
-        One of :data:`FACINGS`.
+    FacingEstimate
     """
-    candidates = [k for k, a in AXES.items() if abs(np.dot(a, up)) < 0.5]
+    check_axes(None, up)
+    u = up_vector(up)
+    candidates = [k for k, a in AXES.items() if abs(np.dot(a, u)) < 0.5]
     tri = vertices[faces]
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-    if np.linalg.norm(normal) > 0.2 * 2.0 * area:
-        return max(candidates, key=lambda k: float(np.dot(normal, AXES[k])))
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal = cross.sum(0)
+    area2 = float(np.linalg.norm(cross, axis=1).sum())
+    if area2 > 0 and np.linalg.norm(normal) > 0.4 * area2:
+        score = {k: float(np.dot(normal, AXES[k])) / area2 for k in candidates}
+        ranking = tuple(sorted(score.items(), key=lambda kv: -kv[1]))
+        return FacingEstimate(facing=ranking[0][0], confidence=min(1.0, ranking[0][1] - ranking[1][1]),
+                              ranking=ranking, cues={"open_surface": float(np.linalg.norm(normal) / area2)})
 
     centred = vertices - vertices.mean(0)
-    diag = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    diag = float(np.linalg.norm(np.ptp(vertices, axis=0))) or 1.0
     tree = cKDTree(centred)
-    symmetry = {}
+    few = centred[:: -(-len(vertices) // _ESTIMATE_VERTICES)]  # medians and means of a sample: 10x faster
+    asym = {}
     for k in candidates:
-        lateral = np.cross(up, AXES[k])
-        mirrored = centred - 2.0 * np.outer(centred @ lateral, lateral)
-        symmetry[k] = float(np.median(tree.query(mirrored)[0])) / diag
-    heights = centred @ up
-    top = centred[heights >= np.median(heights)]
-    tip = {}
+        lateral = np.cross(u, AXES[k])
+        mirrored = few - 2.0 * np.outer(few @ lateral, lateral)
+        asym[k] = float(np.median(tree.query(mirrored)[0])) / diag
+    worst = max(asym.values())
+    depth = _hull_depth(centred, few) / diag
+    sign = {}
+    cues: dict[str, dict[str, float]] = {}
     for k in candidates:
-        reach = top @ np.asarray(AXES[k], float)
-        tip[k] = float(np.mean(reach >= reach.max() - 0.1 * np.ptp(reach)))
-    best = min(symmetry.values())
-    plausible = [k for k in candidates if symmetry[k] <= 1.5 * best + 1e-3]
-    return min(plausible, key=lambda k: tip[k])
+        f = np.asarray(AXES[k], float)
+        mine = {"profile": _profile_concavity(centred, u, f), "nose": _nose_standout(centred, u, f),
+                "hollows": _front_hollows(few, depth, u, f)}
+        back = {"profile": _profile_concavity(centred, u, -f), "nose": _nose_standout(centred, u, -f),
+                "hollows": _front_hollows(few, depth, u, -f)}
+        floors = {"profile": 0.02, "nose": 0.1, "hollows": 0.01}
+        cues[k] = {c: (mine[c] - back[c]) / max(abs(mine[c]) + abs(back[c]), floors[c]) for c in mine}
+        sign[k] = float(np.mean(list(cues[k].values())))
+    score = {k: (1.0 - asym[k] / worst if worst > 0 else 0.0) + sign[k] for k in candidates}
+    ranking = tuple(sorted(((k, round(v, 6)) for k, v in score.items()), key=lambda kv: -kv[1]))
+    best = ranking[0][0]
+    other = [k for k in candidates if k[1] != best[1]]
+    symmetry = 1.0 - asym[best] / asym[other[0]] if asym[other[0]] > 0 else 0.0
+    confidence = max(0.0, min(symmetry, sign[best]))
+    return FacingEstimate(facing=best, confidence=round(float(confidence), 4), ranking=ranking,
+                          cues={"symmetry": round(symmetry, 4), "sign": round(sign[best], 4),
+                                **{c: round(x, 4) for c, x in cues[best].items()}})
+
+
+def guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray | str) -> str:
+    """The best facing of :func:`estimate_facing` (``up`` an axis name or its unit vector)."""
+    if not isinstance(up, str):
+        up = next(k for k, a in AXES.items() if np.allclose(a, up))
+    return estimate_facing(vertices, faces, up).facing
+
+
+def _hull_depth(points: np.ndarray, query: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    """``(Q,)`` how far inside the convex hull of ``points (V, 3)`` each of ``query (Q, 3)`` is."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        eq = ConvexHull(points).equations
+    except (QhullError, ValueError):  # flat: every point on the hull
+        return np.zeros(len(query))
+    out = np.empty(len(query))
+    for i in range(0, len(query), chunk):
+        out[i:i + chunk] = np.maximum(0.0, -(query[i:i + chunk] @ eq[:, :3].T + eq[:, 3]).max(1))
+    return out
+
+
+def _front_hollows(centred: np.ndarray, depth: np.ndarray, u: np.ndarray, f: np.ndarray) -> float:
+    """Mean hull depth of the mid band (half the width) of the half of the mesh ahead along ``f``."""
+    lateral = centred @ np.cross(u, f)
+    ahead = centred @ f
+    band = np.abs(lateral - np.median(lateral)) < 0.25 * np.ptp(lateral)
+    sel = band & (ahead > np.median(ahead))
+    return float(depth[sel].mean()) if sel.any() else 0.0
+
+
+def _profile_concavity(centred: np.ndarray, u: np.ndarray, f: np.ndarray, bins: int = 40) -> float:
+    """How far the upper half's mid-sagittal profile, seen along ``f``, lies inside its convex
+    envelope (mean, as a fraction of the height): the hollows between nose, lips and chin."""
+    lateral, height, ahead = centred @ np.cross(u, f), centred @ u, centred @ f
+    sel = (np.abs(lateral - np.median(lateral)) < 0.05 * np.ptp(lateral)) & (height >= np.median(height))
+    if sel.sum() < 3 or np.ptp(height) == 0:
+        return 0.0
+    h, d = height[sel], ahead[sel]
+    edges = np.linspace(h.min(), h.max(), bins + 1)
+    which = np.clip(np.digitize(h, edges) - 1, 0, bins - 1)
+    filled = np.unique(which)
+    y = edges[filled]
+    x = np.array([d[which == b].max() for b in filled])
+    if len(y) < 3:
+        return 0.0
+    envelope = _upper_envelope(y, x)
+    return float(np.mean(envelope - x) / np.ptp(height))
+
+
+def _upper_envelope(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The concave-down hull of the profile ``x(y)`` (``y`` increasing), evaluated at ``y``."""
+    hull: list[int] = []
+    for i in range(len(y)):  # Andrew's monotone chain, the upper part
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            if (y[b] - y[a]) * (x[i] - x[a]) - (x[b] - x[a]) * (y[i] - y[a]) >= 0:
+                hull.pop()
+            else:
+                break
+        hull.append(i)
+    return np.interp(y, y[hull], x[hull])
+
+
+def _nose_standout(centred: np.ndarray, u: np.ndarray, f: np.ndarray) -> float:
+    """How far the upper half's forward tip along ``f`` stands out of the surface a fifth of the
+    head's width to either side of it, at its height (a fraction of that width)."""
+    basis = np.stack([np.cross(u, f), u, f])
+    local = centred @ basis.T
+    anchor, width = _nose_tip_and_width(local)
+    if width <= 0:
+        return 0.0
+    height = np.ptp(local[:, 1])
+    beside = ((np.abs(local[:, 1] - anchor[1]) < 0.05 * height)
+              & (np.abs(np.abs(local[:, 0] - anchor[0]) - 0.2 * width) < 0.05 * width))
+    return float((anchor[2] - local[beside, 2].max()) / width) if beside.any() else 0.0
 
 
 def fit_template(
@@ -190,8 +331,8 @@ def fit_template(
                          f"(got {nose or 'none'})")
     ratio = template_size_ratio(template, roles)
 
-    u = np.asarray(AXES[up], float)
-    facing = facing or guess_facing(vertices, faces, u)
+    u = up_vector(up)
+    facing = facing or estimate_facing(vertices, faces, up).facing
     f = np.asarray(AXES[facing], float)
     basis = np.stack([np.cross(u, f), u, f])  # template X, Y, Z in mesh coordinates
     centre = vertices.mean(0)
