@@ -17,11 +17,11 @@ from pipeline.synthetic.character_meshes import build_character
 
 ROOT = Path(__file__).resolve().parents[1]
 MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes"
-# facing where we know it (looked at the meshes), None: let init_character guess
+# the facing of each shared mesh, looked at (estimate_facing refuses all but the mask: see test_placement)
 KNOWN = {
     "mediapipe_canonical_face_model.obj": "+Z",
-    "demosthenes-low-res.obj": None,
-    "goathead.obj": None,
+    "demosthenes-low-res.obj": "+Z",
+    "goathead.obj": "-X",
     "penguin.obj": "+Z",
     "spot.obj": "-Z",
 }

@@ -41,7 +41,9 @@ __all__ = [
     "check_character",
     "corpus_template",
     "format_check",
+    "InitReport",
     "init_character",
+    "place_character",
     "load_character",
     "read_character_manifest",
 ]
@@ -226,11 +228,18 @@ def _place_features(
 def check_character(path: str | Path) -> dict[str, Any]:
     """Check a character manifest and its mesh; findings, never an exception.
 
-    Errors: the manifest or mesh does not load; a coordinate feature point lies farther than
-    0.5% of the bounding-box diagonal from the surface; a lip feature point's vertex is in
-    neither lip region; the lip regions share vertices; two feature points share a vertex.
+    Errors: the manifest or mesh does not load; the mesh cannot be a head (flat, too few
+    triangles: :func:`pipeline.characters.placement.mesh_problems`); the feature points do not sit
+    as a face does for the manifest's ``facing`` and ``up_axis``
+    (:func:`pipeline.characters.placement.placement_problems`: on several parts of the mesh, the
+    mouth not on the front or not below the eyes, left and right swapped; feature points are
+    vertex ids, so an edited ``facing:`` is checked against where they are, and the error says
+    to re-run ``init`` with the right one); a coordinate feature point lies farther than 0.5% of
+    the bounding-box diagonal from the surface; a lip feature point's vertex is in neither lip
+    region; the lip regions share vertices; two feature points share a vertex.
     Warnings: fewer than 5000 vertices; fewer than the 13 mouth markers mapped; an empty region
-    although its feature points are mapped; no mouth slit.
+    although its feature points are mapped; no mouth slit; the facing estimated from the mesh
+    alone (:func:`pipeline.characters.placement.estimate_facing`) is confident and another.
 
     Returns
     -------
@@ -245,7 +254,20 @@ def check_character(path: str | Path) -> dict[str, Any]:
     errors = _check_errors(character)
     warnings, missing, slit = _check_warnings(character)
     v, found = character.vertices, character.regions
+    up = "+" + character.up_axis
+    estimate = placement.estimate_facing(v, character.faces, up)
+    if estimate.confident and estimate.facing != character.facing:
+        warnings.append(f"the mesh looks along {estimate.facing} (confidence {estimate.confidence:.2f}), the "
+                        f"manifest says facing {character.facing}")
+    left = np.cross(placement.up_vector(up), placement.up_vector(character.facing))
+    face_width = float(np.ptp(character.feature_points @ left)) if len(character.feature_points) else 0.0
     summary.update({
+        "facing": character.facing,
+        "up": up,
+        "facing_estimate": {"facing": estimate.facing, "confidence": estimate.confidence,
+                            "candidates": [list(c) for c in estimate.ranking]},
+        "face_width": round(face_width, 6),
+        "face_width_mm": round(face_width * character.meters_per_unit * 1000.0, 2),
         "name": character.name,
         "mesh": character.mesh_path,
         "vertices": len(v),
@@ -269,10 +291,16 @@ def _lips(character: Character) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _check_errors(character: Character) -> list[str]:
-    """Off-surface feature points, lip points outside the lips, shared lip or feature vertices."""
+    """A mesh that cannot be a head, feature points not laid out as a face for the manifest's
+    facing and up, off-surface feature points, lip points outside the lips, shared vertices."""
+    errors = placement.mesh_problems(character.vertices, character.faces)
+    if not errors:
+        errors = placement.placement_problems(character.vertices, character.faces, character.feature_names,
+                                              character.feature_vertex, character.roles,
+                                              facing=character.facing, up="+" + character.up_axis)
     tol = surface_tolerance(character)
-    errors = [f"feature point {name!r} is {d:.4g} {character.units} off the surface (tolerance {tol:.3g})"
-              for name, d in off_surface(character)]
+    errors += [f"feature point {name!r} is {d:.4g} {character.units} off the surface (tolerance {tol:.3g})"
+               for name, d in off_surface(character)]
     up, lo = _lips(character)
     lips = set(up.tolist()) | set(lo.tolist())
     for name, label, role, vid in zip(character.feature_names, character.feature_markers, character.roles,
@@ -321,6 +349,10 @@ def format_check(d: dict[str, Any]) -> str:
         lines.append(f"  {s['feature_points']} feature points ({s['mouth_markers']}/13 mouth markers), "
                      f"mouth slit: {'yes' if s['mouth_slit'] else 'no'}")
         lines.append("  regions: " + ", ".join(f"{k} {n}" for k, n in s["regions"].items()))
+        est = s["facing_estimate"]
+        lines.append(f"  placement: facing {s['facing']} (the mesh alone: {est['facing']}, confidence "
+                     f"{est['confidence']:.2f}), up {s['up']}, units {s['units']} ({s['meters_per_unit']} m per "
+                     f"unit), face width {s['face_width']:.4g} {s['units']} = {s['face_width_mm']:.0f} mm")
     lines += [f"  error: {e}" for e in d["errors"]]
     lines += [f"  warning: {w}" for w in d["warnings"]]
     return "\n".join(lines)
@@ -397,6 +429,29 @@ def corpus_template(corpus: str | Path | Corpus) -> NeutralTemplate:
     )
 
 
+@dataclass(frozen=True)
+class InitReport:
+    """What :func:`place_character` wrote and how it placed the face."""
+
+    manifest: Path              # the manifest written
+    facing: str                 # the axis the face looks along (given or estimated)
+    facing_guessed: bool        # True: estimated (:func:`pipeline.characters.placement.estimate_facing`)
+    confidence: float           # the estimate's confidence (1.0 when given)
+    candidates: tuple[tuple[str, float], ...]  # the estimate's ranking (empty when given)
+    up: str                     # the up axis
+    units: str                  # guessed from the fitted scale
+    meters_per_unit: float
+    scale: float                # mesh units per mm of the actor's face
+    head_width: float           # the fitted head width, mesh units
+
+    def as_dict(self) -> dict[str, Any]:
+        """The report as JSON-ready values."""
+        return {"manifest": str(self.manifest), "facing": self.facing, "facing_guessed": self.facing_guessed,
+                "facing_confidence": self.confidence, "facing_candidates": [list(c) for c in self.candidates],
+                "up": self.up, "units": self.units, "meters_per_unit": self.meters_per_unit,
+                "scale_units_per_mm": self.scale, "head_width": self.head_width}
+
+
 def init_character(
     mesh_path: str | Path,
     out_yaml: str | Path,
@@ -406,7 +461,26 @@ def init_character(
     up: str = "+Y",
     template: NeutralTemplate | None = None,
 ) -> Path:
+    """Write a character manifest for any mesh: :func:`place_character`'s manifest path."""
+    return place_character(mesh_path, out_yaml, name=name, facing=facing, up=up, template=template).manifest
+
+
+def place_character(
+    mesh_path: str | Path,
+    out_yaml: str | Path,
+    *,
+    name: str | None = None,
+    facing: str | None = None,
+    up: str = "+Y",
+    template: NeutralTemplate | None = None,
+) -> InitReport:
     """Write a character manifest for any mesh, placing its face feature points automatically.
+
+    The mesh must be able to be a head (:func:`pipeline.characters.placement.mesh_problems`: not
+    flat, enough triangles). When ``facing`` is None it is estimated
+    (:func:`pipeline.characters.placement.estimate_facing`); below
+    :data:`~pipeline.characters.placement.FACING_CONFIDENCE` nothing is written and the error
+    names the two best candidates to give as ``facing``.
 
     A neutral face template is fitted to the mesh
     (:func:`pipeline.characters.placement.fit_template`: turned to ``facing``, guessed when
@@ -433,20 +507,32 @@ def init_character(
 
     Returns
     -------
-    Path
-        The manifest written.
+    InitReport
 
     Raises
     ------
     ValueError
         Bad ``facing`` or ``up``; a template without a nose tip or too few roles to size it.
     InputError
-        The mesh cannot be read.
+        The mesh cannot be read or cannot be a head; the facing is not given and not clear.
     """
     placement.check_axes(facing, up)
     mesh_path = Path(mesh_path).resolve()
     out_yaml = Path(out_yaml).resolve()
     vertices, faces = mesh_io.load_mesh(mesh_path)
+    problems = placement.mesh_problems(vertices, faces)
+    if problems:
+        raise InputError(mesh_path, "; ".join(problems))
+    estimate = None
+    if facing is None:
+        estimate = placement.estimate_facing(vertices, faces, up)
+        if not estimate.confident:
+            best, second = estimate.facing, estimate.runner_up
+            raise InputError(mesh_path, f"cannot tell which way the face looks (up {up}): best {best}, confidence "
+                                        f"{estimate.confidence:.2f} < {placement.FACING_CONFIDENCE}, then {second}; "
+                                        f"give --facing {best} or --facing {second} (and --up +Z if the mesh's "
+                                        "up is Z)")
+        facing = estimate.facing
     if template is None:
         fit = placement.fit_template(vertices, faces, facing=facing, up=up)
     else:
@@ -482,6 +568,9 @@ def init_character(
     out_yaml.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_yaml.with_name(out_yaml.name + ".tmp")
     header = [f"# Written by pipeline.characters.manifest.init_character from {mesh_path.name}."]
+    if estimate is not None:
+        header.append(f"# Facing {fit.facing} estimated (confidence {estimate.confidence:.2f}; then "
+                      f"{estimate.runner_up}); up {up} given. If wrong: character init --facing AXIS --up AXIS.")
     if template is not None:
         header.append(f"# The neutral face: {template.source}.")
         if template.guessed:
@@ -490,7 +579,10 @@ def init_character(
         header += [f"# Role check: {p}" for p in template.problems]
     tmp.write_text("\n".join(header) + "\n" + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100))
     tmp.replace(out_yaml)
-    return out_yaml
+    return InitReport(manifest=out_yaml, facing=fit.facing, facing_guessed=estimate is not None,
+                      confidence=estimate.confidence if estimate is not None else 1.0,
+                      candidates=estimate.ranking if estimate is not None else (), up=up, units=units,
+                      meters_per_unit=meters_per_unit, scale=float(fit.scale), head_width=float(fit.width))
 
 
 def _slug(text: str) -> str:

@@ -42,11 +42,16 @@ __all__ = [
     "fit_template",
     "framing_camera",
     "FACING_CONFIDENCE",
+    "FLAT_RATIO",
+    "MIN_FACES",
     "FacingEstimate",
     "estimate_facing",
     "guess_facing",
     "guess_units",
+    "mesh_components",
+    "mesh_problems",
     "nearest_corner",
+    "placement_problems",
     "template_size_ratio",
     "up_vector",
 ]
@@ -56,6 +61,8 @@ NEUTRAL_FACE_MM = markerset.NEUTRAL_FACE_MM   # the actor's neutral face (pipeli
 _TABLE1_HEAD_CENTRE_MM = np.array([0.0, 0.0, 20.0]) - np.array(NEUTRAL_FACE_MM["NOSE_TIP"])
 UP_AXES = frozenset({"+Y", "+Z"})
 FACING_CONFIDENCE = 0.25  # below it, init asks for --facing (estimate_facing's confidence, 0..1)
+FLAT_RATIO = 1e-3  # an extent below this fraction of the largest is none (a flat mesh)
+MIN_FACES = 100  # fewer triangles cannot carry 33 feature points on their own vertices
 _ESTIMATE_VERTICES = 4000
 _UNITS = (("mm", 0.001), ("cm", 0.01), ("dm", 0.1), ("m", 1.0))
 
@@ -500,3 +507,112 @@ def framing_camera(vertices: np.ndarray, fit: TemplateFit, *, fov_deg: float = 3
         "near": round(0.02 * distance, 6),
         "far": round(4.0 * distance + float(np.linalg.norm(hi - lo)), 6),
     }
+
+
+def mesh_problems(vertices: np.ndarray, faces: np.ndarray) -> list[str]:
+    """Why a mesh cannot be a head, if it cannot: flat (no extent along an axis, next to the
+    largest: below :data:`FLAT_RATIO` of it) or fewer than :data:`MIN_FACES` triangles."""
+    problems = []
+    extent = np.ptp(vertices, axis=0)
+    flat = [axis for axis, e in zip("XYZ", extent, strict=True) if e <= FLAT_RATIO * extent.max()]
+    if flat:
+        problems.append(f"the mesh is flat: no extent along {', '.join(flat)} (extent {np.round(extent, 6).tolist()}); "
+                        "a head has depth on every axis")
+    if len(faces) < MIN_FACES:
+        problems.append(f"the mesh has {len(faces)} triangles; a head needs at least {MIN_FACES}")
+    return problems
+
+
+def mesh_components(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(V,)`` int: the connected part (by edges) each vertex is on, 0 the largest part."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(vertices)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    order = np.argsort(-np.bincount(labels), kind="stable")  # relabel: largest part first
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return rank[labels]
+
+
+def placement_problems(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    names: Sequence[str],
+    vertex: np.ndarray,
+    roles: Sequence[str],
+    *,
+    facing: str,
+    up: str,
+) -> list[str]:
+    """What is wrong with where the feature points are, for a head looking along ``facing``.
+
+    - the feature points are on more than one connected part of the mesh (the face is one part);
+    - the mouth is not on the front of the head: at its height, more than half of the face's part
+      lies ahead of it along ``facing`` (the face is on the back, or ``facing`` is wrong);
+    - the mouth is not below the eyes and brows along ``up``;
+    - left and right are swapped: most ``*_L`` points lie right of their ``*_R`` twins
+      (left is ``up x facing``, the actor's left as Table 1's X).
+
+    Parameters
+    ----------
+    vertices : (V, 3) ndarray
+    faces : (T, 3) int ndarray
+    names : (K,) sequence of str
+        Feature point names (for the messages).
+    vertex : (K,) int ndarray
+        Each feature point's vertex.
+    roles : (K,) sequence of str
+        Each feature point's Table 1 role (``"?label"`` when none).
+    facing, up : str
+        The axes the manifest declares (:func:`check_axes`).
+
+    Returns
+    -------
+    list of str
+        Empty when the placement is plausible.
+    """
+    check_axes(facing, up)
+    problems: list[str] = []
+    part = mesh_components(vertices, faces)
+    on = part[vertex]
+    if len(set(on.tolist())) > 1:
+        main = int(np.bincount(on).argmax())
+        stray = [n for n, p in zip(names, on, strict=True) if p != main]
+        problems.append(f"the feature points are on {len(set(on.tolist()))} separate parts of the mesh "
+                        f"({stray[:6]} are not on the face's part, {int((part == main).sum())} vertices); "
+                        "the face must be one connected part: join the parts, or give the head alone")
+    f, u = up_vector(facing), up_vector(up)
+    left = np.cross(u, f)
+    p = vertices[vertex]
+    role = list(roles)
+    mouth = np.array([r in markerset.LIPS for r in role])
+    eyes = np.array([r.startswith(("BROW", "LID", "ORB")) for r in role])
+    face = vertices[part == int(np.bincount(on).argmax())]
+    if mouth.any():
+        m = p[mouth].mean(0)
+        height = face @ u
+        size = float(np.ptp(p @ u)) or float(np.ptp(height))
+        slab = np.abs(height - m @ u) < 0.1 * size
+        ahead = float(np.mean(face[slab] @ f > m @ f)) if slab.any() else 0.0
+        if ahead > 0.5:
+            problems.append(f"the mouth is not on the front of the head along facing {facing}: {ahead:.0%} of "
+                            f"the head at its height lies ahead of it (the face looks along {_opposite(facing)}, "
+                            f"or another axis: re-run `character init MESH --facing AXIS`)")
+        if eyes.any() and m @ u >= p[eyes].mean(0) @ u:
+            problems.append(f"the mouth is not below the eyes and brows along up {up} (is the mesh's up another "
+                            "axis? re-run `character init MESH --up AXIS`)")
+    pairs = [(i, role.index(r[:-2] + "_R")) for i, r in enumerate(role)
+             if r.endswith("_L") and r[:-2] + "_R" in role]
+    swapped = [names[i] for i, j in pairs if (p[i] - p[j]) @ left < 0]
+    if pairs and len(swapped) > len(pairs) / 2:
+        problems.append(f"left and right are swapped: {len(swapped)} of {len(pairs)} left feature points "
+                        f"(e.g. {swapped[0]!r}) lie on the right of their twins for facing {facing}, up {up}")
+    return problems
+
+
+def _opposite(axis: str) -> str:
+    return ("-" if axis[0] == "+" else "+") + axis[1]

@@ -260,29 +260,43 @@ def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
     from pipeline.characters import manifest as characters
 
     if args.action == "check":
-        return _single(args, lambda: characters.check_character(args.path),
-                       getattr(characters, "format_check", _pretty))
+        result: dict[str, Any] = {}
+
+        def check() -> dict[str, Any]:
+            result.update(characters.check_character(args.path))
+            return result
+
+        code = _single(args, check, getattr(characters, "format_check", _pretty))
+        return code or (0 if result.get("ok") else 1)  # errors exit 1, warnings alone 0
     out = args.out or Path(args.path).with_suffix(".yaml")
+    checked: dict[str, Any] = {}
 
     def init() -> dict[str, Any]:
         template = characters.corpus_template(args.corpus) if args.corpus else None
-        path = characters.init_character(args.path, out, name=args.name, facing=args.facing, template=template)
-        facing = characters.read_character_manifest(path)["facing"]
-        result = {"manifest": str(path), "facing": facing, "facing_guessed": args.facing is None}
+        made = characters.place_character(args.path, out, name=args.name, facing=args.facing, up=args.up,
+                                          template=template)
+        checked.update(characters.check_character(made.manifest))
+        result = {**made.as_dict(), "check": checked}
         if template is None:
             return {**result, "template": "table1"}
         return {**result, "template": template.source, "roles": template.roles,
                 "guessed": list(template.guessed), "problems": list(template.problems)}
 
     def report(d: dict[str, Any]) -> str:
-        guessed = " (guessed: look at it, and give --facing when it is wrong)" if d["facing_guessed"] else ""
-        lines = [f"wrote {d['manifest']} (neutral face: {d['template']}; the face looks along {d['facing']}{guessed})"]
+        how = (f"estimated, confidence {d['facing_confidence']:.2f}, then {d['facing_candidates'][1][0]}: look at it"
+               if d["facing_guessed"] else "given")
+        lines = [f"wrote {d['manifest']} (neutral face: {d['template']})",
+                 f"  facing {d['facing']} ({how}), up {d['up']}, units {d['units']} ({d['meters_per_unit']} m per "
+                 f"unit), scale {d['scale_units_per_mm']:.4g} {d['units']} per mm of the actor's face, head width "
+                 f"{d['head_width']:.4g} {d['units']}"]
         if d.get("guessed"):
             lines.append("guessed roles (check them): " + ", ".join(f"{x} {d['roles'][x]}" for x in d["guessed"]))
         lines += [f"role check: {p}" for p in d.get("problems", [])]
+        lines.append(characters.format_check(d["check"]))
         return "\n".join(lines)
 
-    return _single(args, init, report)
+    code = _single(args, init, report)
+    return code or (0 if checked.get("ok") else 1)  # written, but it does not check: exit 1
 
 
 def _cmd_sample(args: argparse.Namespace, argv: list[str]) -> int:
@@ -369,8 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--corpus", type=Path, default=None,
                    help="init: fit this corpus's own neutral face (markerset.neutral), keyed by its labels "
                         "(default: Table 1's)")
-    p.add_argument("--facing", default=None, help="init: the axis the mesh's face looks along (+Z, -X, ...; "
-                                                  "default: guessed)")
+    p.add_argument("--facing", default=None, choices=("+X", "-X", "+Y", "-Y", "+Z", "-Z"),
+                   help="init: the axis the mesh's face looks along (default: estimated; init refuses when unsure)")
+    p.add_argument("--up", default="+Y", choices=("+Y", "+Z"), help="init: the mesh's up axis (default +Y)")
     p.add_argument("--json", action="store_true")
     p.set_defaults(func=_cmd_character)
 
@@ -383,9 +398,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _joined_axes(argv: list[str]) -> list[str]:
+    """``--facing -X`` as ``--facing=-X``: argparse takes a value starting with ``-`` for an option."""
+    out: list[str] = []
+    args = iter(argv)
+    for arg in args:
+        value = next(args, None) if arg in _AXIS_OPTIONS else None
+        out.append(arg if value is None else f"{arg}={value}")
+    return out
+
+
+_AXIS_OPTIONS = frozenset({"--facing", "--up"})
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
+    args = build_parser().parse_args(_joined_axes(argv))
     try:
         return int(args.func(args, ["python -m pipeline", *argv]) or 0)
     except BrokenPipeError:
