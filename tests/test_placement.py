@@ -80,7 +80,7 @@ def test_a_mesh_turned_to_each_facing_is_placed_the_same_or_refused(tmp_path, pl
             assert made.facing == to_facing and made.facing_guessed
             assert yaml.safe_load(made.manifest.read_text())["feature_points"] == placed[name]
         else:
-            with pytest.raises(InputError, match=rf"give --facing [-+][XYZ] or --facing [-+][XYZ]"):
+            with pytest.raises(InputError, match=r"give --facing [-+][XYZ] or --facing [-+][XYZ]"):
                 place_character(mesh, tmp_path / f"{name}_{to_facing}.yaml", up=to_up)
             assert not (tmp_path / f"{name}_{to_facing}.yaml").exists()  # nothing written
     # the confidence is a property of the mesh, not of the way it is turned

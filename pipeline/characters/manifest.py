@@ -37,14 +37,14 @@ if TYPE_CHECKING:
     from pipeline.engine.manifests import Corpus
 
 __all__ = [
+    "InitReport",
     "NeutralTemplate",
     "check_character",
     "corpus_template",
     "format_check",
-    "InitReport",
     "init_character",
-    "place_character",
     "load_character",
+    "place_character",
     "read_character_manifest",
 ]
 

@@ -33,19 +33,19 @@ from pipeline.characters.model import AXES, FACINGS
 from pipeline.mocap import markerset
 
 __all__ = [
+    "FACING_CONFIDENCE",
+    "FLAT_RATIO",
+    "MIN_FACES",
     "UP_AXES",
+    "FacingEstimate",
     "TemplateFit",
     "assign_vertices",
     "check_axes",
     "choose_hits",
+    "estimate_facing",
     "feature_point_names",
     "fit_template",
     "framing_camera",
-    "FACING_CONFIDENCE",
-    "FLAT_RATIO",
-    "MIN_FACES",
-    "FacingEstimate",
-    "estimate_facing",
     "guess_facing",
     "guess_units",
     "mesh_components",
@@ -551,8 +551,9 @@ def placement_problems(
     """What is wrong with where the feature points are, for a head looking along ``facing``.
 
     - the feature points are on more than one connected part of the mesh (the face is one part);
-    - the mouth is not on the front of the head: at its height, more than half of the face's part
-      lies ahead of it along ``facing`` (the face is on the back, or ``facing`` is wrong);
+    - the mouth is not on the front of the head: at its height, it lies in the back half of the
+      face's part along ``facing`` (the face is on the back, or ``facing`` is wrong; measured on
+      the shipped characters: at 74-90 % from the back when right, 10-26 % when turned round);
     - the mouth is not below the eyes and brows along ``up``;
     - left and right are swapped: most ``*_L`` points lie right of their ``*_R`` twins
       (left is ``up x facing``, the actor's left as Table 1's X).
@@ -597,11 +598,12 @@ def placement_problems(
         height = face @ u
         size = float(np.ptp(p @ u)) or float(np.ptp(height))
         slab = np.abs(height - m @ u) < 0.1 * size
-        ahead = float(np.mean(face[slab] @ f > m @ f)) if slab.any() else 0.0
-        if ahead > 0.5:
-            problems.append(f"the mouth is not on the front of the head along facing {facing}: {ahead:.0%} of "
-                            f"the head at its height lies ahead of it (the face looks along {_opposite(facing)}, "
-                            f"or another axis: re-run `character init MESH --facing AXIS`)")
+        depth = face[slab] @ f
+        where = float((m @ f - depth.min()) / np.ptp(depth)) if slab.sum() > 1 and np.ptp(depth) > 0 else 1.0
+        if where < 0.5:
+            problems.append(f"the mouth is not on the front of the head along facing {facing}: it sits at "
+                            f"{where:.0%} of the head's depth at its height, from the back (the face looks along "
+                            f"{_opposite(facing)}, or another axis: re-run `character init MESH --facing AXIS`)")
         if eyes.any() and m @ u >= p[eyes].mean(0) @ u:
             problems.append(f"the mouth is not below the eyes and brows along up {up} (is the mesh's up another "
                             "axis? re-run `character init MESH --up AXIS`)")
