@@ -398,6 +398,8 @@ class TakeStats(Artifact):
     rbf: dict[str, Any] = dataclasses.field(default_factory=dict)
     alignment: dict[str, Any] = dataclasses.field(default_factory=dict)
     cleaning: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # how far the mouth feature points' motion reaches over the mesh (pipeline.statistics.reach)
+    mouth_reach: dict[str, Any] = dataclasses.field(default_factory=dict)
     # The stats item's cache key (everything upstream: parameters, inputs, code versions); the
     # QA regression check compares only rows whose key is equal, i.e. the same inputs made again.
     input_digest: str | None = None

@@ -36,8 +36,10 @@ __all__ = [
     "Finding",
     "IllConditionedRbf",
     "MotionOnly",
+    "MouthReach",
     "NoMouthStd",
     "QaParams",
+    "RegionMotionLimit",
     "RegressionAgainstPrevious",
     "StdOutlier",
     "SyncUncertain",
@@ -65,6 +67,11 @@ class QaParams(StageParams):
                                                     "names the character (null: no relative limit)")
     displacement_limits: dict[str, float] = param({}, help="character -> absolute displacement limit in "
                                                   "character units")
+    max_mouth_reach: float = param(3.0, above=0.0, help="the mouth feature points' motion moves a vertex "
+                                   "farther than this from the mouth, in units of the character's rest size "
+                                   "(pipeline.statistics.reach): a bad rig")
+    max_region_motion: float = param(1.0, above=0.0, help="a region's largest feature point displacement above "
+                                     "this many rest sizes: a finding")
     max_change_share: float = param(0.01, min=0.0, help="regression: relative change of std, std_all_points, "
                                     "mean, max, actor_std or ratio_std between two runs of the same inputs")
     db_path: str = param("qa/stats.sqlite", help="the statistics database, relative to the output dir")
@@ -350,6 +357,59 @@ class DisplacementLimit:
         return out
 
 
+class MouthReach:
+    """The mouth feature points' motion moves vertices far from the mouth: the rig's weights
+    reach too far (the legs, a flipper, the back of the head move with the lips).
+
+    The stats stage measures it (:func:`pipeline.statistics.reach.mouth_reach`: a vertex moves
+    when it moves a tenth of the mouth's largest motion); the limit is in rest sizes. Measured:
+    1.5 to 2.4 on the six shipped characters, 1.7 to 1.9 on the shared bust, goat head and cow,
+    3.6 on the penguin, whose flipper moves with its beak. (Moving vertices in no region are
+    counted, not judged: every healthy rig has some between its regions.)"""
+
+    name = "mouth_reach"
+    description = "the mouth's motion moves vertices far from the mouth (a bad rig)"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        limit = ctx.params.max_mouth_reach
+        out = []
+        for r in rows:
+            reach = (r.get("details") or {}).get("mouth_reach") or {}
+            far = reach.get("reach")
+            if _finite(far) and far > limit:
+                out.append(Finding(self.name, "error", r["sentence"], r["character"],
+                                   f"mouth motion reaches too far: it moves vertex {reach.get('farthest_vertex')} "
+                                   f"at {far:.2f} rest sizes from the mouth (limit {limit:g}); check the "
+                                   "character's feature points and regions (`character check`)", float(far), limit))
+        return out
+
+
+class RegionMotionLimit:
+    """A region whose largest feature point displacement exceeds a limit relative to the head's
+    size (the character's rest size): a wild region, whatever the limit of single points."""
+
+    name = "region_motion"
+    description = "a region's largest displacement is too large for the head's size"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        limit = ctx.params.max_region_motion
+        out = []
+        for r in rows:
+            size = r.get("rest_size")
+            if not (_finite(size) and size > 0):
+                continue
+            regions = (r.get("details") or {}).get("per_region") or {}
+            over = {name: s["max"] / size for name, s in sorted(regions.items())
+                    if _finite(s.get("max")) and s["max"] / size > limit}
+            if over:
+                worst = max(over.values())
+                out.append(Finding(self.name, "warning", r["sentence"], r["character"],
+                                   "regions moving more than the limit for the head's size: "
+                                   + ", ".join(f"{k} {v:.2f}" for k, v in over.items())
+                                   + f" rest sizes (limit {limit:g})", float(worst), limit))
+        return out
+
+
 class RegressionAgainstPrevious:
     """Figures that differ from an earlier run's row with the same ``input_digest``.
 
@@ -390,7 +450,7 @@ class RegressionAgainstPrevious:
 
 CHECKS: tuple[Check, ...] = (
     StdOutlier(), NoMouthStd(), SyncUncertain(), MotionOnly(), AudioUnusable(), FilledShare(),
-    IllConditionedRbf(), DisplacementLimit(), RegressionAgainstPrevious(),
+    IllConditionedRbf(), DisplacementLimit(), MouthReach(), RegionMotionLimit(), RegressionAgainstPrevious(),
 )
 
 

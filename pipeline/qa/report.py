@@ -72,6 +72,7 @@ def take_row(stats: TakeStats) -> dict[str, Any]:
             "alignment_flags": alignment.get("flags") or [],
             "sync_threshold": alignment.get("threshold"),
             "take_filled_share": cleaning.get("take_filled_share"),
+            "mouth_reach": stats.mouth_reach or {},
         },
     }
 

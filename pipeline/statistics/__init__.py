@@ -16,6 +16,7 @@ from pipeline.statistics.displacement import (
     table_stats,
 )
 from pipeline.statistics.mos import mean_opinion_score
+from pipeline.statistics.reach import mouth_reach
 from pipeline.statistics.take import (
     checked_table,
     cleaning_figures,
@@ -34,6 +35,7 @@ __all__ = [
     "feature_names",
     "feature_regions",
     "mean_opinion_score",
+    "mouth_reach",
     "mouth_selection",
     "mouth_std",
     "ratio",

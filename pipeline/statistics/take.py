@@ -38,6 +38,7 @@ from pipeline.statistics.displacement import (
     rest_size,
     table_stats,
 )
+from pipeline.statistics.reach import mouth_reach
 
 __all__ = [
     "checked_table",
@@ -248,6 +249,8 @@ def take_statistics(
     regions_of_fp = feature_regions(rig.feature_vertex, rig.vertex_region, list(rig.regions))
     char_regions = region_stats(table, regions_of_fp)
     char_size = rest_size(rig.feature_points)
+    reach = mouth_reach(rig.rest_vertices, rig.weights, retargeted.displacements, selection.rows, rig.feature_vertex,
+                        rig.vertex_region, size=char_size)
     actor = _actor_figures(retargeted, rig, clip, names, regions_of_fp, selection)
     actor_size = actor["rest_size_mm"]
     ratios = {
@@ -266,7 +269,7 @@ def take_statistics(
         mouth={**selection.to_dict(), "reason": reason},
         per_feature_point=char.per_feature_point, per_region=char_regions,
         feature_regions=dict(zip(names, regions_of_fp, strict=True)),
-        rest_size=char_size, units=rig.units or None, actor=actor, ratio=ratios,
+        rest_size=char_size, units=rig.units or None, actor=actor, ratio=ratios, mouth_reach=reach,
         rbf={"condition_number": _num(rbf.get("condition_number")),
              "ill_conditioned": bool(ill) if ill is not None else None},
         alignment=_alignment(al),
