@@ -224,7 +224,7 @@ def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     assert summary == {"n_takes": 6, "n_findings": 0,
                        "database": str(tmp_path / "out" / "qa" / "stats.sqlite")}
     flags = json.loads((ctx1.out_dir / "flags.json").read_text())
-    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 9
+    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 11
 
     changed = list(stds)
     changed[2] = 0.029 * 1.2  # same inputs (digests), different figure: a code regression
