@@ -66,7 +66,7 @@ def placed(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, int]
 def test_a_mesh_turned_to_each_facing_is_placed_the_same_or_refused(tmp_path, placed, name):
     path, facing, up = TRUTH[name]
     vertices, faces = load_mesh(path)
-    diag = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    edge = float(np.median(np.linalg.norm(vertices[faces[:, 0]] - vertices[faces[:, 1]], axis=1)))
     seen = []
     for to_facing, to_up in TURNS:
         v = turned(vertices, facing, up, to_facing, to_up)
@@ -80,10 +80,10 @@ def test_a_mesh_turned_to_each_facing_is_placed_the_same_or_refused(tmp_path, pl
             made = place_character(mesh, tmp_path / f"{name}_{to_facing}.yaml", up=to_up)
             assert made.facing == to_facing and made.facing_guessed
             ids = yaml.safe_load(made.manifest.read_text())["feature_points"]
-            # the same vertices, but for floating-point ties of the ray casts between neighbours
+            # the same vertices, but for floating-point ties of the ray casts between neighbours (an edge or two apart)
             same = [k for k in ids if ids[k] == placed[name][k]]
             apart = max(np.linalg.norm(vertices[ids[k]] - vertices[placed[name][k]]) for k in ids)
-            assert len(same) >= 0.9 * len(ids) and apart < 0.01 * diag, (to_facing, sorted(set(ids) - set(same)))
+            assert len(same) >= 0.9 * len(ids) and apart < 2.5 * edge, (to_facing, sorted(set(ids) - set(same)), apart)
         else:
             with pytest.raises(InputError, match=r"give --facing [-+][XYZ] or --facing [-+][XYZ]"):
                 place_character(mesh, tmp_path / f"{name}_{to_facing}.yaml", up=to_up)
