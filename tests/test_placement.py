@@ -212,6 +212,8 @@ def test_init_exits_1_when_it_refuses_and_names_the_candidates(tmp_path):
     d = json.loads(given.stdout)
     assert (d["facing"], d["facing_guessed"], d["up"], d["units"]) == ("-X", False, "+Y", "cm")
     assert d["scale_units_per_mm"] > 0 and d["check"]["ok"]
+    checked = _run("character", "check", str(out))  # warnings only (2763 vertices): exit 0
+    assert checked.returncode == 0 and "warning: mesh has 2763 vertices" in checked.stdout, checked.stdout
 
 
 def test_init_prints_the_estimate_units_and_scale(tmp_path):
