@@ -33,22 +33,37 @@ from pipeline.characters.model import AXES, FACINGS
 from pipeline.mocap import markerset
 
 __all__ = [
+    "FACING_CONFIDENCE",
+    "FLAT_RATIO",
+    "MIN_FACES",
+    "UP_AXES",
+    "FacingEstimate",
     "TemplateFit",
     "assign_vertices",
     "check_axes",
     "choose_hits",
+    "estimate_facing",
     "feature_point_names",
     "fit_template",
     "framing_camera",
     "guess_facing",
     "guess_units",
+    "mesh_components",
+    "mesh_problems",
     "nearest_corner",
+    "placement_problems",
     "template_size_ratio",
+    "up_vector",
 ]
 
 NEUTRAL_FACE_MM = markerset.NEUTRAL_FACE_MM   # the actor's neutral face (pipeline/mocap/markerset.py)
 # Table 1's head centre (between the ears, 20 mm forward) from its nose tip, mm
 _TABLE1_HEAD_CENTRE_MM = np.array([0.0, 0.0, 20.0]) - np.array(NEUTRAL_FACE_MM["NOSE_TIP"])
+UP_AXES = frozenset({"+Y", "+Z"})
+FACING_CONFIDENCE = 0.25  # below it, init asks for --facing (estimate_facing's confidence, 0..1)
+FLAT_RATIO = 1e-3  # an extent below this fraction of the largest is none (a flat mesh)
+MIN_FACES = 100  # fewer triangles cannot carry 33 feature points on their own vertices
+_ESTIMATE_VERTICES = 4000
 _UNITS = (("mm", 0.001), ("cm", 0.01), ("dm", 0.1), ("m", 1.0))
 
 
@@ -81,62 +96,195 @@ class TemplateFit:
 
 
 def check_axes(facing: str | None, up: str) -> None:
-    """Raise ValueError unless ``facing`` (or None) and ``up`` are axes of :data:`FACINGS`,
-    ``up`` is a Y or Z axis and ``facing`` lies across it."""
+    """Raise ValueError unless ``facing`` (or None) is an axis of :data:`FACINGS`, ``up`` one of
+    :data:`UP_AXES` and ``facing`` lies across it."""
     if facing is not None and facing not in FACINGS:
         raise ValueError(f"`facing` must be one of {sorted(FACINGS)} or None, got {facing!r}")
-    if up not in FACINGS:
-        raise ValueError(f"`up` must be one of {sorted(FACINGS)}, got {up!r}")
-    if up[1] == "X":
-        raise ValueError(f"`up` must be a Y or Z axis (USD up axes), got {up!r}")
+    if up not in UP_AXES:
+        raise ValueError(f"`up` must be one of {sorted(UP_AXES)} (the USD up axes a manifest's up_axis names), "
+                         f"got {up!r}")
     if facing is not None and facing[1] == up[1]:
         raise ValueError(f"`facing` {facing!r} must be across `up` {up!r}")
 
 
-def guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray) -> str:
-    """Guess the axis a head looks along, for a mesh whose up axis is known (a heuristic).
+def up_vector(up: str) -> np.ndarray:
+    """``(3,)`` the unit vector of an axis of :data:`FACINGS`."""
+    return np.asarray(AXES[up], float)
 
-    An open surface (a face mask) looks along its area-weighted mean normal. Otherwise, of the
-    four axes across ``up`` whose lateral axis is a mirror axis of the mesh (heads are left-right
-    symmetric), the face looks where the upper half of the mesh ends in the thinnest tip (the
-    fewest vertices near the extreme: a nose, snout or beak rather than the back of a skull).
+
+@dataclass(frozen=True)
+class FacingEstimate:
+    """Where a mesh's face looks, with how sure the estimate is (see :func:`estimate_facing`)."""
+
+    facing: str                                   # the best candidate
+    confidence: float                             # 0 (a guess) .. 1 (certain); refuse below FACING_CONFIDENCE
+    ranking: tuple[tuple[str, float], ...]        # every candidate across up with its score, best first
+    cues: dict[str, float] = field(default_factory=dict)  # the margins the confidence is made of
+
+    @property
+    def runner_up(self) -> str:
+        """The second best candidate (what to try when the best is wrong)."""
+        return self.ranking[1][0]
+
+    @property
+    def confident(self) -> bool:
+        """Whether the estimate is sure enough to place the face without asking."""
+        return self.confidence >= FACING_CONFIDENCE
+
+
+def estimate_facing(vertices: np.ndarray, faces: np.ndarray, up: str = "+Y") -> FacingEstimate:
+    """Estimate the axis a head looks along, of the four across ``up``, with a confidence.
+
+    An open surface (a face mask: area-weighted normals that do not cancel) looks along its mean
+    normal; the confidence is how much more the best axis has of it than the next. A closed mesh:
+
+    1. the lateral axis is the one the mesh is mirror-symmetric across (median distance of the
+       mirrored vertices to the mesh); its margin ``symmetry = 1 - best / other``;
+    2. of the two ways along the remaining axis, the face is where the features are, by three
+       cues each a margin in [-1, 1] (positive: the face looks that way): ``profile``, the
+       concavity of the upper mid-sagittal profile (between nose, lips and chin); ``hollows``,
+       how deep inside the convex hull the front half's mid band lies (eye sockets, the mouth);
+       ``nose``, how far the forward tip of the upper half stands out of the surface a fifth of
+       the head's width beside it (a nose, snout or beak, not the round back of a skull).
+       Their mean is ``sign``.
+
+    The confidence is ``min(symmetry, |sign|)``. Measured on the shared and shipped meshes
+    (tests/test_placement.py): every shipped head is above :data:`FACING_CONFIDENCE` and right;
+    the real third-party meshes whose cues disagree (a bust with sculpted hair, horns on the back
+    of a goat) come out below it, with the right facing among the two best.
 
     Parameters
     ----------
     vertices : (V, 3) ndarray
     faces : (T, 3) int ndarray
-    up : (3,) ndarray
-        Unit up axis.
+    up : str
+        The up axis (:func:`check_axes`).
 
     Returns
     -------
-    str
-        One of :data:`FACINGS`.
+    FacingEstimate
     """
-    candidates = [k for k, a in AXES.items() if abs(np.dot(a, up)) < 0.5]
+    check_axes(None, up)
+    u = up_vector(up)
+    candidates = [k for k, a in AXES.items() if abs(np.dot(a, u)) < 0.5]
     tri = vertices[faces]
-    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]).sum(0)
-    area = 0.5 * np.linalg.norm(np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0]), axis=1).sum()
-    if np.linalg.norm(normal) > 0.2 * 2.0 * area:
-        return max(candidates, key=lambda k: float(np.dot(normal, AXES[k])))
+    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    normal = cross.sum(0)
+    area2 = float(np.linalg.norm(cross, axis=1).sum())
+    if area2 > 0 and np.linalg.norm(normal) > 0.4 * area2:
+        score = {k: float(np.dot(normal, AXES[k])) / area2 for k in candidates}
+        ranking = tuple(sorted(score.items(), key=lambda kv: -kv[1]))
+        return FacingEstimate(facing=ranking[0][0], confidence=min(1.0, ranking[0][1] - ranking[1][1]),
+                              ranking=ranking, cues={"open_surface": float(np.linalg.norm(normal) / area2)})
 
     centred = vertices - vertices.mean(0)
-    diag = float(np.linalg.norm(np.ptp(vertices, axis=0)))
+    diag = float(np.linalg.norm(np.ptp(vertices, axis=0))) or 1.0
     tree = cKDTree(centred)
-    symmetry = {}
+    few = centred[:: -(-len(vertices) // _ESTIMATE_VERTICES)]  # medians and means of a sample: 10x faster
+    asym = {}
     for k in candidates:
-        lateral = np.cross(up, AXES[k])
-        mirrored = centred - 2.0 * np.outer(centred @ lateral, lateral)
-        symmetry[k] = float(np.median(tree.query(mirrored)[0])) / diag
-    heights = centred @ up
-    top = centred[heights >= np.median(heights)]
-    tip = {}
+        lateral = np.cross(u, AXES[k])
+        mirrored = few - 2.0 * np.outer(few @ lateral, lateral)
+        asym[k] = float(np.median(tree.query(mirrored)[0])) / diag
+    worst = max(asym.values())
+    depth = _hull_depth(centred, few) / diag
+    sign = {}
+    cues: dict[str, dict[str, float]] = {}
     for k in candidates:
-        reach = top @ np.asarray(AXES[k], float)
-        tip[k] = float(np.mean(reach >= reach.max() - 0.1 * np.ptp(reach)))
-    best = min(symmetry.values())
-    plausible = [k for k in candidates if symmetry[k] <= 1.5 * best + 1e-3]
-    return min(plausible, key=lambda k: tip[k])
+        f = np.asarray(AXES[k], float)
+        mine = {"profile": _profile_concavity(centred, u, f), "nose": _nose_standout(centred, u, f),
+                "hollows": _front_hollows(few, depth, u, f)}
+        back = {"profile": _profile_concavity(centred, u, -f), "nose": _nose_standout(centred, u, -f),
+                "hollows": _front_hollows(few, depth, u, -f)}
+        floors = {"profile": 0.02, "nose": 0.1, "hollows": 0.01}
+        cues[k] = {c: (mine[c] - back[c]) / max(abs(mine[c]) + abs(back[c]), floors[c]) for c in mine}
+        sign[k] = float(np.mean(list(cues[k].values())))
+    score = {k: (1.0 - asym[k] / worst if worst > 0 else 0.0) + sign[k] for k in candidates}
+    ranking = tuple(sorted(((k, round(v, 6)) for k, v in score.items()), key=lambda kv: -kv[1]))
+    best = ranking[0][0]
+    other = [k for k in candidates if k[1] != best[1]]
+    symmetry = 1.0 - asym[best] / asym[other[0]] if asym[other[0]] > 0 else 0.0
+    confidence = max(0.0, min(symmetry, sign[best]))
+    return FacingEstimate(facing=best, confidence=round(float(confidence), 4), ranking=ranking,
+                          cues={"symmetry": round(symmetry, 4), "sign": round(sign[best], 4),
+                                **{c: round(x, 4) for c, x in cues[best].items()}})
+
+
+def guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray | str) -> str:
+    """The best facing of :func:`estimate_facing` (``up`` an axis name or its unit vector)."""
+    if not isinstance(up, str):
+        up = next(k for k, a in AXES.items() if np.allclose(a, up))
+    return estimate_facing(vertices, faces, up).facing
+
+
+def _hull_depth(points: np.ndarray, query: np.ndarray, chunk: int = 1024) -> np.ndarray:
+    """``(Q,)`` how far inside the convex hull of ``points (V, 3)`` each of ``query (Q, 3)`` is."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    try:
+        eq = ConvexHull(points).equations
+    except (QhullError, ValueError):  # flat: every point on the hull
+        return np.zeros(len(query))
+    out = np.empty(len(query))
+    for i in range(0, len(query), chunk):
+        out[i:i + chunk] = np.maximum(0.0, -(query[i:i + chunk] @ eq[:, :3].T + eq[:, 3]).max(1))
+    return out
+
+
+def _front_hollows(centred: np.ndarray, depth: np.ndarray, u: np.ndarray, f: np.ndarray) -> float:
+    """Mean hull depth of the mid band (half the width) of the half of the mesh ahead along ``f``."""
+    lateral = centred @ np.cross(u, f)
+    ahead = centred @ f
+    band = np.abs(lateral - np.median(lateral)) < 0.25 * np.ptp(lateral)
+    sel = band & (ahead > np.median(ahead))
+    return float(depth[sel].mean()) if sel.any() else 0.0
+
+
+def _profile_concavity(centred: np.ndarray, u: np.ndarray, f: np.ndarray, bins: int = 40) -> float:
+    """How far the upper half's mid-sagittal profile, seen along ``f``, lies inside its convex
+    envelope (mean, as a fraction of the height): the hollows between nose, lips and chin."""
+    lateral, height, ahead = centred @ np.cross(u, f), centred @ u, centred @ f
+    sel = (np.abs(lateral - np.median(lateral)) < 0.05 * np.ptp(lateral)) & (height >= np.median(height))
+    if sel.sum() < 3 or np.ptp(height) == 0:
+        return 0.0
+    h, d = height[sel], ahead[sel]
+    edges = np.linspace(h.min(), h.max(), bins + 1)
+    which = np.clip(np.digitize(h, edges) - 1, 0, bins - 1)
+    filled = np.unique(which)
+    y = edges[filled]
+    x = np.array([d[which == b].max() for b in filled])
+    if len(y) < 3:
+        return 0.0
+    envelope = _upper_envelope(y, x)
+    return float(np.mean(envelope - x) / np.ptp(height))
+
+
+def _upper_envelope(y: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """The concave-down hull of the profile ``x(y)`` (``y`` increasing), evaluated at ``y``."""
+    hull: list[int] = []
+    for i in range(len(y)):  # Andrew's monotone chain, the upper part
+        while len(hull) >= 2:
+            a, b = hull[-2], hull[-1]
+            if (y[b] - y[a]) * (x[i] - x[a]) - (x[b] - x[a]) * (y[i] - y[a]) >= 0:
+                hull.pop()
+            else:
+                break
+        hull.append(i)
+    return np.interp(y, y[hull], x[hull])
+
+
+def _nose_standout(centred: np.ndarray, u: np.ndarray, f: np.ndarray) -> float:
+    """How far the upper half's forward tip along ``f`` stands out of the surface a fifth of the
+    head's width to either side of it, at its height (a fraction of that width)."""
+    basis = np.stack([np.cross(u, f), u, f])
+    local = centred @ basis.T
+    anchor, width = _nose_tip_and_width(local)
+    if width <= 0:
+        return 0.0
+    height = np.ptp(local[:, 1])
+    beside = ((np.abs(local[:, 1] - anchor[1]) < 0.05 * height)
+              & (np.abs(np.abs(local[:, 0] - anchor[0]) - 0.2 * width) < 0.05 * width))
+    return float((anchor[2] - local[beside, 2].max()) / width) if beside.any() else 0.0
 
 
 def fit_template(
@@ -190,8 +338,8 @@ def fit_template(
                          f"(got {nose or 'none'})")
     ratio = template_size_ratio(template, roles)
 
-    u = np.asarray(AXES[up], float)
-    facing = facing or guess_facing(vertices, faces, u)
+    u = up_vector(up)
+    facing = facing or estimate_facing(vertices, faces, up).facing
     f = np.asarray(AXES[facing], float)
     basis = np.stack([np.cross(u, f), u, f])  # template X, Y, Z in mesh coordinates
     centre = vertices.mean(0)
@@ -359,3 +507,114 @@ def framing_camera(vertices: np.ndarray, fit: TemplateFit, *, fov_deg: float = 3
         "near": round(0.02 * distance, 6),
         "far": round(4.0 * distance + float(np.linalg.norm(hi - lo)), 6),
     }
+
+
+def mesh_problems(vertices: np.ndarray, faces: np.ndarray) -> list[str]:
+    """Why a mesh cannot be a head, if it cannot: flat (no extent along an axis, next to the
+    largest: below :data:`FLAT_RATIO` of it) or fewer than :data:`MIN_FACES` triangles."""
+    problems = []
+    extent = np.ptp(vertices, axis=0)
+    flat = [axis for axis, e in zip("XYZ", extent, strict=True) if e <= FLAT_RATIO * extent.max()]
+    if flat:
+        problems.append(f"the mesh is flat: no extent along {', '.join(flat)} (extent {np.round(extent, 6).tolist()}); "
+                        "a head has depth on every axis")
+    if len(faces) < MIN_FACES:
+        problems.append(f"the mesh has {len(faces)} triangles; a head needs at least {MIN_FACES}")
+    return problems
+
+
+def mesh_components(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """``(V,)`` int: the connected part (by edges) each vertex is on, 0 the largest part."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(vertices)
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    graph = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    _, labels = connected_components(graph, directed=False)
+    order = np.argsort(-np.bincount(labels), kind="stable")  # relabel: largest part first
+    rank = np.empty_like(order)
+    rank[order] = np.arange(len(order))
+    return rank[labels]
+
+
+def placement_problems(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    names: Sequence[str],
+    vertex: np.ndarray,
+    roles: Sequence[str],
+    *,
+    facing: str,
+    up: str,
+) -> list[str]:
+    """What is wrong with where the feature points are, for a head looking along ``facing``.
+
+    - the feature points are on more than one connected part of the mesh (the face is one part);
+    - the mouth is not on the front of the head: at its height, it lies in the back half of the
+      face's part along ``facing`` (the face is on the back, or ``facing`` is wrong; measured on
+      the shipped characters: at 74-90 % from the back when right, 10-26 % when turned round);
+    - the mouth is not below the eyes and brows along ``up``;
+    - left and right are swapped: most ``*_L`` points lie right of their ``*_R`` twins
+      (left is ``up x facing``, the actor's left as Table 1's X).
+
+    Parameters
+    ----------
+    vertices : (V, 3) ndarray
+    faces : (T, 3) int ndarray
+    names : (K,) sequence of str
+        Feature point names (for the messages).
+    vertex : (K,) int ndarray
+        Each feature point's vertex.
+    roles : (K,) sequence of str
+        Each feature point's Table 1 role (``"?label"`` when none).
+    facing, up : str
+        The axes the manifest declares (:func:`check_axes`).
+
+    Returns
+    -------
+    list of str
+        Empty when the placement is plausible.
+    """
+    check_axes(facing, up)
+    problems: list[str] = []
+    part = mesh_components(vertices, faces)
+    on = part[vertex]
+    if len(set(on.tolist())) > 1:
+        main = int(np.bincount(on).argmax())
+        stray = [n for n, p in zip(names, on, strict=True) if p != main]
+        problems.append(f"the feature points are on {len(set(on.tolist()))} separate parts of the mesh "
+                        f"({stray[:6]} are not on the face's part, {int((part == main).sum())} vertices); "
+                        "the face must be one connected part: join the parts, or give the head alone")
+    f, u = up_vector(facing), up_vector(up)
+    left = np.cross(u, f)
+    p = vertices[vertex]
+    role = list(roles)
+    mouth = np.array([r in markerset.LIPS for r in role])
+    eyes = np.array([r.startswith(("BROW", "LID", "ORB")) for r in role])
+    face = vertices[part == int(np.bincount(on).argmax())]
+    if mouth.any():
+        m = p[mouth].mean(0)
+        height = face @ u
+        size = float(np.ptp(p @ u)) or float(np.ptp(height))
+        slab = np.abs(height - m @ u) < 0.1 * size
+        depth = face[slab] @ f
+        where = float((m @ f - depth.min()) / np.ptp(depth)) if slab.sum() > 1 and np.ptp(depth) > 0 else 1.0
+        if where < 0.5:
+            problems.append(f"the mouth is not on the front of the head along facing {facing}: it sits at "
+                            f"{where:.0%} of the head's depth at its height, from the back (the face looks along "
+                            f"{_opposite(facing)}, or another axis: re-run `character init MESH --facing AXIS`)")
+        if eyes.any() and m @ u >= p[eyes].mean(0) @ u:
+            problems.append(f"the mouth is not below the eyes and brows along up {up} (is the mesh's up another "
+                            "axis? re-run `character init MESH --up AXIS`)")
+    pairs = [(i, role.index(r[:-2] + "_R")) for i, r in enumerate(role)
+             if r.endswith("_L") and r[:-2] + "_R" in role]
+    swapped = [names[i] for i, j in pairs if (p[i] - p[j]) @ left < 0]
+    if pairs and len(swapped) > len(pairs) / 2:
+        problems.append(f"left and right are swapped: {len(swapped)} of {len(pairs)} left feature points "
+                        f"(e.g. {swapped[0]!r}) lie on the right of their twins for facing {facing}, up {up}")
+    return problems
+
+
+def _opposite(axis: str) -> str:
+    return ("-" if axis[0] == "+" else "+") + axis[1]

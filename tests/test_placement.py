@@ -1,0 +1,297 @@
+"""Placement that is right or refuses: the facing estimate on real and shipped meshes turned every
+way, sanity checks on built meshes, and the exit codes of ``character init`` / ``check``."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from pipeline.characters import placement
+from pipeline.characters.manifest import check_character, init_character, place_character
+from pipeline.errors import InputError
+from pipeline.formats.mesh import load_mesh, write_ply
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "manifests" / "characters" / "meshes"
+MESHES = Path(__file__).resolve().parents[2] / "shared" / "data" / "meshes"
+# (path, facing, up) of every mesh, looked at (all Y up)
+TRUTH = {p.stem: (p, "+Z", "+Y") for p in sorted(SHIPPED.glob("*.ply"))}
+if MESHES.is_dir():
+    TRUTH.update({
+        "demosthenes": (MESHES / "demosthenes-low-res.obj", "+Z", "+Y"),
+        "goathead": (MESHES / "goathead.obj", "-X", "+Y"),
+        "mediapipe": (MESHES / "mediapipe_canonical_face_model.obj", "+Z", "+Y"),
+        "penguin": (MESHES / "penguin.obj", "+Z", "+Y"),
+        "spot": (MESHES / "spot.obj", "-Z", "+Y"),
+    })
+# the six facing axes a mesh is turned to, with an up axis across each
+TURNS = [("+Z", "+Y"), ("-Z", "+Y"), ("+X", "+Y"), ("-X", "+Y"), ("+Y", "+Z"), ("-Y", "+Z")]
+
+
+def _frame(facing: str, up: str) -> np.ndarray:
+    f, u = placement.up_vector(facing), placement.up_vector(up)
+    return np.stack([np.cross(u, f), u, f])
+
+
+def turned(vertices: np.ndarray, facing: str, up: str, to_facing: str, to_up: str) -> np.ndarray:
+    """The vertices rotated (an exact axis permutation) so that ``facing, up`` become ``to_*``."""
+    rotation = _frame(to_facing, to_up).T @ _frame(facing, up)
+    assert np.isclose(np.linalg.det(rotation), 1.0)
+    return vertices @ rotation.T
+
+
+def test_turning_is_a_rotation_onto_the_axes():
+    v = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0]])  # a facing +Z, up +Y
+    assert np.allclose(turned(v, "+Z", "+Y", "-X", "+Y"), [[-1, 0, 0], [0, 1, 0]])
+    assert np.allclose(turned(v, "+Z", "+Y", "+Y", "+Z"), [[0, 1, 0], [0, 0, 1]])
+
+
+@pytest.fixture(scope="module")
+def placed(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, int]]:
+    """Each mesh's feature point vertex ids, placed with its true facing given."""
+    out = tmp_path_factory.mktemp("placed")
+    return {name: yaml.safe_load(init_character(path, out / f"{name}.yaml", facing=facing, up=up)
+                                 .read_text())["feature_points"]
+            for name, (path, facing, up) in TRUTH.items()}
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(TRUTH))
+def test_a_mesh_turned_to_each_facing_is_placed_the_same_or_refused(tmp_path, placed, name):
+    path, facing, up = TRUTH[name]
+    vertices, faces = load_mesh(path)
+    edge = float(np.median(np.linalg.norm(vertices[faces[:, 0]] - vertices[faces[:, 1]], axis=1)))
+    seen = []
+    for to_facing, to_up in TURNS:
+        v = turned(vertices, facing, up, to_facing, to_up)
+        estimate = placement.estimate_facing(v, faces, to_up)
+        seen.append((to_facing, estimate.facing, estimate.confidence))
+        # right, or refused with the right facing among the two best
+        assert estimate.facing == to_facing or not estimate.confident, (to_facing, estimate)
+        assert to_facing in (estimate.facing, estimate.runner_up), (to_facing, estimate)
+        mesh = write_ply(tmp_path / f"{name}_{to_facing}.ply", v, faces)
+        if estimate.confident:
+            made = place_character(mesh, tmp_path / f"{name}_{to_facing}.yaml", up=to_up)
+            assert made.facing == to_facing and made.facing_guessed
+            ids = yaml.safe_load(made.manifest.read_text())["feature_points"]
+            # the same vertices, but for floating-point ties of the ray casts between neighbours (an edge or two apart)
+            same = [k for k in ids if ids[k] == placed[name][k]]
+            apart = max(np.linalg.norm(vertices[ids[k]] - vertices[placed[name][k]]) for k in ids)
+            assert len(same) >= 0.9 * len(ids) and apart < 2.5 * edge, (to_facing, sorted(set(ids) - set(same)), apart)
+        else:
+            with pytest.raises(InputError, match=r"give --facing [-+][XYZ] or --facing [-+][XYZ]"):
+                place_character(mesh, tmp_path / f"{name}_{to_facing}.yaml", up=to_up)
+            assert not (tmp_path / f"{name}_{to_facing}.yaml").exists()  # nothing written
+    # the confidence is a property of the mesh, not of the way it is turned
+    assert np.ptp([c for _, _, c in seen]) < 0.05, seen
+
+
+def test_the_shipped_heads_are_estimated_right_and_confidently():
+    for name, (path, facing, up) in TRUTH.items():
+        if path.parent != SHIPPED:
+            continue
+        estimate = placement.estimate_facing(*load_mesh(path), up)
+        assert estimate.facing == facing and estimate.confident, (name, estimate)
+
+
+# --------------------------------------------------------------------------------------------
+# built meshes
+
+
+def _grid(n: int = 20) -> tuple[np.ndarray, np.ndarray]:
+    """A flat n x n grid in the XY plane (zero extent along Z)."""
+    x, y = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
+    vertices = np.c_[x.ravel(), y.ravel(), np.zeros(n * n)]
+    ids = np.arange(n * n).reshape(n, n)
+    a, b, c, d = ids[:-1, :-1].ravel(), ids[:-1, 1:].ravel(), ids[1:, :-1].ravel(), ids[1:, 1:].ravel()
+    return vertices, np.r_[np.c_[a, b, d], np.c_[a, d, c]]
+
+
+def test_a_flat_mesh_is_refused(tmp_path):
+    mesh = write_ply(tmp_path / "flat.ply", *_grid())
+    with pytest.raises(InputError, match=r"flat: no extent along Z") as info:
+        init_character(mesh, tmp_path / "flat.yaml", facing="+Z")
+    assert Path(info.value.file) == mesh.resolve()
+    assert not (tmp_path / "flat.yaml").exists()
+
+
+def test_a_mesh_of_few_triangles_is_refused(tmp_path):
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1]], float)
+    f = np.array([[0, 2, 1], [0, 1, 3], [0, 3, 2], [1, 2, 3]])
+    assert placement.mesh_problems(v, f) == [f"the mesh has 4 triangles; a head needs at least {placement.MIN_FACES}"]
+    with pytest.raises(InputError, match="4 triangles"):
+        init_character(write_ply(tmp_path / "tet.ply", v, f), tmp_path / "tet.yaml", facing="+Z")
+
+
+@pytest.fixture(scope="module")
+def human(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("human")
+    path = init_character(SHIPPED / "human.ply", out / "human.yaml", facing="+Z")
+    return path, yaml.safe_load(path.read_text())
+
+
+def _manifest(folder: Path, doc: dict, mesh: Path, name: str, **changes: object) -> Path:
+    path = folder / f"{name}.yaml"
+    path.write_text(yaml.safe_dump({**doc, "mesh": str(mesh), **changes}, sort_keys=False))
+    return path
+
+
+def test_a_face_on_the_back_is_an_error(tmp_path, human):
+    _, doc = human
+    v, f = load_mesh(SHIPPED / "human.ply")
+    back = write_ply(tmp_path / "back.ply", v * [-1.0, 1.0, -1.0], f)  # turned 180 deg about Y
+    result = check_character(_manifest(tmp_path, doc, back, "back"))  # still declared facing +Z
+    assert not result["ok"]
+    assert any("not on the front of the head along facing +Z" in e and "-Z" in e for e in result["errors"])
+    assert any("left and right are swapped" in e for e in result["errors"])
+    assert result["summary"]["facing_estimate"]["facing"] == "-Z"
+    # declaring the facing it has makes it right again (the ids are the same, the head is turned)
+    again = check_character(_manifest(tmp_path, doc, back, "back_declared", facing="-Z"))
+    assert again["ok"], again["errors"]
+
+
+def test_an_edited_facing_is_checked_against_the_feature_points(tmp_path, human):
+    _, doc = human
+    result = check_character(_manifest(tmp_path, doc, SHIPPED / "human.ply", "edited", facing="-Z"))
+    assert not result["ok"] and any("--facing" in e for e in result["errors"])
+    v, f = load_mesh(SHIPPED / "human.ply")
+    down = write_ply(tmp_path / "down.ply", v * [-1.0, -1.0, 1.0], f)  # upside down, still looking along +Z
+    upside = check_character(_manifest(tmp_path, doc, down, "down"))
+    assert any("not below the eyes and brows along up +Y" in e for e in upside["errors"]), upside["errors"]
+
+
+def test_feature_points_on_another_part_are_an_error(tmp_path, human):
+    _, doc = human
+    v, f = load_mesh(SHIPPED / "human.ply")
+    shift = np.array([3.0 * np.ptp(v[:, 0]), 0.0, 0.0])
+    two = write_ply(tmp_path / "two.ply", np.r_[v, v + shift], np.r_[f, f + len(v)])  # two heads side by side
+    assert np.bincount(placement.mesh_components(*load_mesh(two))).tolist() == [len(v), len(v)]
+    ok = check_character(_manifest(tmp_path, doc, two, "two"))
+    assert ok["ok"], ok["errors"]  # every feature point on the first head
+    moved = dict(doc["feature_points"], chin=doc["feature_points"]["chin"] + len(v))
+    bad = check_character(_manifest(tmp_path, doc, two, "two_bad", feature_points=moved))
+    assert any("2 separate parts" in e and "'chin'" in e for e in bad["errors"]), bad["errors"]
+
+
+# --------------------------------------------------------------------------------------------
+# the command line: what it prints and its exit codes
+
+
+def _run(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run([sys.executable, "-m", "pipeline", *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=600)
+
+
+def test_check_exits_1_on_errors_and_0_with_warnings_only(tmp_path, human):
+    path, doc = human
+    good = _run("character", "check", str(path))
+    assert good.returncode == 0, good.stdout + good.stderr
+    assert "placement: facing +Z" in good.stdout and "up +Y" in good.stdout and "units cm" in good.stdout
+    v, f = load_mesh(SHIPPED / "human.ply")
+    back = write_ply(tmp_path / "back.ply", v * [-1.0, 1.0, -1.0], f)
+    bad = _run("character", "check", str(_manifest(tmp_path, doc, back, "back")), "--json")
+    assert bad.returncode == 1, bad.stdout + bad.stderr
+    result = json.loads(bad.stdout)
+    assert not result["ok"] and result["summary"]["facing"] == "+Z" and result["summary"]["up"] == "+Y"
+
+
+@pytest.mark.skipif(not MESHES.is_dir(), reason=f"shared meshes not found at {MESHES}")
+def test_init_exits_1_when_it_refuses_and_names_the_candidates(tmp_path):
+    out = tmp_path / "goat.yaml"
+    refused = _run("character", "init", str(MESHES / "goathead.obj"), "--out", str(out))
+    assert refused.returncode == 1 and not out.exists()
+    assert "cannot tell which way the face looks" in refused.stderr and "--facing -X or --facing +X" in refused.stderr
+    given = _run("character", "init", str(MESHES / "goathead.obj"), "--out", str(out), "--facing", "-X", "--json")
+    assert given.returncode == 0, given.stdout + given.stderr
+    d = json.loads(given.stdout)
+    assert (d["facing"], d["facing_guessed"], d["up"], d["units"]) == ("-X", False, "+Y", "cm")
+    assert d["scale_units_per_mm"] > 0 and d["check"]["ok"]
+    checked = _run("character", "check", str(out))  # warnings only (2763 vertices): exit 0
+    assert checked.returncode == 0 and "warning: mesh has 2763 vertices" in checked.stdout, checked.stdout
+
+
+def test_init_prints_the_estimate_units_and_scale(tmp_path):
+    out = tmp_path / "human.yaml"
+    run = _run("character", "init", str(SHIPPED / "human.ply"), "--out", str(out), "--up", "+Y")
+    assert run.returncode == 0, run.stdout + run.stderr
+    assert "facing +Z (estimated, confidence" in run.stdout and "units cm" in run.stdout and "per mm" in run.stdout
+    assert "# Facing +Z estimated (confidence" in out.read_text()
+    flat = _run("character", "init", str(write_ply(tmp_path / "flat.ply", *_grid())), "--out", str(tmp_path / "f.yaml"),
+                "--facing", "+Z")
+    assert flat.returncode == 1 and "flat" in flat.stderr
+
+
+# --------------------------------------------------------------------------------------------
+# QA that sees a bad rig: the mouth's motion moving vertices far from the mouth, wild regions
+
+
+def test_mouth_reach_of_a_built_rig_is_the_farthest_moving_vertex():
+    from pipeline.statistics.reach import mouth_reach
+
+    rest = np.array([[0.0, 0, 0], [1, 0, 0], [0, 5, 0], [0, 0, 9]])
+    weights = np.array([[1.0, 0], [0.5, 0], [0.2, 0.8], [0.05, 1.0]])  # column 0 the mouth point
+    d = np.zeros((3, 2, 3))
+    d[1, 0] = [0, -2.0, 0]
+    d[2, 1] = [0, 0, 7.0]  # the other feature point's motion is not the mouth's
+    r = mouth_reach(rest, weights, d, [0], np.array([0, 3]), np.array([0, 0, -1, 0]), size=2.5)
+    # vertex 2 moves 0.2 x 2 = 0.4 >= a tenth of 2; vertex 3 only 0.1 x ... = 0.1 < 0.2
+    assert r["farthest_vertex"] == 2 and np.isclose(r["reach"], 5.0 / 2.5)
+    assert r["n_moving"] == 3 and r["n_moving_outside_regions"] == 1
+    assert mouth_reach(rest, weights, np.zeros((2, 2, 3)), [0], np.array([0, 3]), np.zeros(4, int),
+                       size=2.5)["reach"] is None  # no motion: nothing to judge
+
+
+def _reach_row(character, weights):
+    from pipeline.characters.skinning import build_rig
+    from pipeline.mocap import markerset
+    from pipeline.statistics import rest_size
+    from pipeline.statistics.reach import mouth_reach
+
+    rig = build_rig(character)
+    mouth = [i for i, r in enumerate(character.roles) if r in markerset.MOUTH13]
+    size = rest_size(rig.feature_points)
+    d = np.zeros((2, len(character.roles), 3))
+    d[1, mouth, 1] = -0.1 * size  # the jaw drops a tenth of the face's size
+    w = weights(rig.weights.copy(), rig.rest_vertices, mouth)
+    reach = mouth_reach(rig.rest_vertices, w, d, mouth, rig.feature_vertex, rig.vertex_region, size=size)
+    return {"sentence": "S0001", "character": character.name, "rest_size": size,
+            "details": {"mouth_reach": reach, "per_region": {}}}
+
+
+def test_qa_flags_a_rig_whose_mouth_moves_the_far_end_of_the_mesh(tmp_path, human):
+    from pipeline.characters.manifest import load_character
+    from pipeline.qa import checks as qa
+
+    _, doc = human
+    v, f = load_mesh(SHIPPED / "human.ply")
+    below = np.array([0.0, -2.0 * np.ptp(v[:, 1]), 0.0])  # a second part well below the head: a body
+    body = write_ply(tmp_path / "body.ply", np.r_[v, v + below], np.r_[f, f + len(v)])
+    character = load_character(_manifest(tmp_path, doc, body, "with_body"))
+    healthy = _reach_row(character, lambda w, v, mouth: w)
+    assert qa.MouthReach().run([healthy], qa.CheckContext()) == []
+    assert healthy["details"]["mouth_reach"]["reach"] < qa.QaParams().max_mouth_reach
+
+    def bad(w, vertices, mouth):  # the body's feet follow the lips
+        feet = np.flatnonzero(vertices[:, 1] < vertices[:, 1].min() + 0.05 * np.ptp(vertices[:, 1]))
+        w[np.ix_(feet, mouth)] = 0.5 / len(mouth)
+        return w
+
+    findings = qa.MouthReach().run([_reach_row(character, bad)], qa.CheckContext())
+    assert [f.check for f in findings] == ["mouth_reach"] and findings[0].severity == "error"
+    assert findings[0].value > qa.QaParams().max_mouth_reach and "rest sizes from the mouth" in findings[0].message
+
+
+def test_qa_flags_a_region_moving_too_much_for_the_heads_size():
+    from pipeline.qa import checks as qa
+
+    row = {"sentence": "S0001", "character": "c", "rest_size": 2.0,
+           "details": {"per_region": {"jaw": {"max": 1.0}, "upper_lip": {"max": 3.0}}}}
+    findings = qa.RegionMotionLimit().run([row], qa.CheckContext())
+    assert len(findings) == 1 and "upper_lip 1.50" in findings[0].message and "jaw" not in findings[0].message
+    assert qa.RegionMotionLimit().run([row], qa.CheckContext(params=qa.QaParams(max_region_motion=2.0))) == []
