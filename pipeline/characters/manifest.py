@@ -453,17 +453,10 @@ class InitReport:
                 "scale_units_per_mm": self.scale, "head_width": self.head_width}
 
 
-def init_character(
-    mesh_path: str | Path,
-    out_yaml: str | Path,
-    *,
-    name: str | None = None,
-    facing: str | None = None,
-    up: str = "+Y",
-    template: NeutralTemplate | None = None,
-) -> Path:
-    """Write a character manifest for any mesh: :func:`place_character`'s manifest path."""
-    return place_character(mesh_path, out_yaml, name=name, facing=facing, up=up, template=template).manifest
+def init_character(mesh_path: str | Path, out_yaml: str | Path, **options: Any) -> Path:
+    """Write a character manifest for any mesh: :func:`place_character` (same options: ``name``,
+    ``facing``, ``up``, ``template``), returning the manifest's path."""
+    return place_character(mesh_path, out_yaml, **options).manifest
 
 
 def place_character(
