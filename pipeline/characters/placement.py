@@ -15,7 +15,8 @@ puts the steps together:
 2. rays cast inwards onto each template marker, :func:`choose_hits` keeps the outermost hit;
 3. :func:`assign_vertices` gives each marker its own nearest vertex, named by
    :func:`feature_point_names`;
-4. :func:`guess_units` and :func:`framing_camera` for the manifest.
+4. :func:`guess_units` for the manifest (no camera: the render frames the head from the feature
+   points, :func:`pipeline.rendering.camera.rig_camera`).
 """
 
 from __future__ import annotations
@@ -24,7 +25,6 @@ import math
 import re
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -45,7 +45,6 @@ __all__ = [
     "estimate_facing",
     "feature_point_names",
     "fit_template",
-    "framing_camera",
     "guess_facing",
     "guess_units",
     "mesh_components",
@@ -489,24 +488,6 @@ def guess_units(scale: float) -> tuple[str, float]:
         if abs(math.log10(meters_per_unit / mpu)) < 0.35:
             units, meters_per_unit = unit, mpu
     return units, meters_per_unit
-
-
-def framing_camera(vertices: np.ndarray, fit: TemplateFit, *, fov_deg: float = 30.0) -> dict[str, Any]:
-    """A render camera in front of the face (slightly above), framing 1.2 head widths."""
-    lo, hi = vertices.min(0), vertices.max(0)
-    head = fit.head_centre
-    u = np.asarray(AXES[fit.up], float)
-    f = np.asarray(AXES[fit.facing], float)
-    distance = 1.2 * fit.width / math.sin(math.radians(fov_deg / 2))
-    position = head + distance * (f + 0.15 * u)
-    return {
-        "position": [round(float(x), 6) for x in position],
-        "target": [round(float(x), 6) for x in head],
-        "up": [float(x) for x in u],
-        "fov_deg": fov_deg,
-        "near": round(0.02 * distance, 6),
-        "far": round(4.0 * distance + float(np.linalg.norm(hi - lo)), 6),
-    }
 
 
 def mesh_problems(vertices: np.ndarray, faces: np.ndarray) -> list[str]:
