@@ -104,7 +104,6 @@ def match_markers(
     file_labels: Sequence[str],
     labels: Sequence[str],
     *,
-    original_labels: Sequence[str] | None = None,
     label_map: Mapping[str, str] | None = None,
     allow_extra_markers: bool = False,
     optional: Sequence[str] = (),
@@ -124,8 +123,6 @@ def match_markers(
         the file's labels, as it spells them.
     labels : sequence of M str
         the marker set's labels, in order.
-    original_labels : sequence of str, optional
-        ignored (the file's labels are ``file_labels``); kept for callers of the old signature.
     label_map : mapping of str to str, optional
         file label -> marker-set label; a key matches a file label exactly, else by normalised form.
     allow_extra_markers : bool
@@ -142,7 +139,6 @@ def match_markers(
     ValueError
         on an empty or duplicated ``labels``.
     """
-    del original_labels
     labels = list(labels)
     if not labels or len(set(labels)) != len(labels):
         raise ValueError(f"`labels` must be non-empty and unique, got {labels}")
