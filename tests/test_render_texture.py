@@ -25,6 +25,8 @@ LEFT = (200, 30, 30)        # sRGB: the texture's left half (u < 0.5) is red ...
 RIGHT = (30, 170, 40)       # ... and its right half green
 SIZE = 160
 
+pytestmark = pytest.mark.slow     # two characters through init, retarget and render: ~40 s
+
 
 def _srgb_to_linear(rgb: tuple[int, int, int]) -> np.ndarray:
     c = np.asarray(rgb, np.float64) / 255
