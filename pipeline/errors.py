@@ -6,9 +6,43 @@ the file (and, for manifests, the key path) it is about.
 
 from __future__ import annotations
 
+import reprlib
 from pathlib import Path
 
-__all__ = ["InputError", "ManifestError", "PipelineError", "StageError", "WaitingForInput"]
+__all__ = ["InputError", "ManifestError", "PipelineError", "StageError", "UnsafePathError", "WaitingForInput",
+           "key_part", "shorten"]
+
+MAX_REASON = 2000   # characters of a reason kept in a message (the rest is cut, and counted)
+_REPR = reprlib.Repr()   # how much of an offending value a message shows
+_REPR.maxstring = _REPR.maxother = 60
+_REPR.maxlong = 40
+_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 6
+_REPR.maxlevel = 3
+
+
+def shorten(value: object) -> str:
+    """``repr(value)`` bounded: long strings, lists, mappings and numbers are cut (:mod:`reprlib`).
+
+    Every message that quotes a value from a file goes through this, so a 5000-character id or
+    an expanded YAML anchor gives a message of a line, not of megabytes (and costs no more).
+    """
+    shown = _REPR.repr(value)
+    if isinstance(value, str) and len(value) > _REPR.maxstring:
+        shown += f" ({len(value)} characters)"
+    return shown
+
+
+def key_part(key: object) -> str:
+    """A mapping key as a key path shows it (``stage_parameters.rig.k``): itself, or shortened
+    (:func:`shorten`) when it is long."""
+    text = str(key)
+    return text if len(text) <= _REPR.maxstring else shorten(key)
+
+
+def _bounded(reason: str) -> str:
+    if len(reason) <= MAX_REASON:
+        return reason
+    return f"{reason[:MAX_REASON]}... ({len(reason) - MAX_REASON} more characters)"
 
 
 class PipelineError(Exception):
@@ -26,9 +60,9 @@ class ManifestError(PipelineError):
     def __init__(self, file: str | Path, key_path: str, reason: str):
         self.file = str(file)
         self.key_path = key_path
-        self.reason = reason
+        self.reason = _bounded(reason)
         where = f" at {key_path}" if key_path else ""
-        super().__init__(f"{self.file}{where}: {reason}")
+        super().__init__(f"{self.file}{where}: {self.reason}")
 
 
 class InputError(PipelineError):
@@ -75,3 +109,13 @@ class WaitingForInput(PipelineError):
 
     def to_dict(self) -> dict:
         return {**super().to_dict(), "take": self.take, "needs": self.needs, "details": self.details}
+
+
+class UnsafePathError(PipelineError):
+    """A path built from manifest data would leave the folder it belongs under (``..``, an
+    absolute part, a link out of it): refused before anything is written there."""
+
+    def __init__(self, root: str | Path, reason: str):
+        self.file = str(root)
+        self.reason = reason
+        super().__init__(f"{self.file}: {reason}")

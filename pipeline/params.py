@@ -34,12 +34,13 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
-from pipeline.errors import ManifestError
+from pipeline.errors import ManifestError, key_part, shorten
 
 __all__ = ["Layer", "StageParams", "describe", "param"]
 
 P = TypeVar("P", bound="StageParams")
 _MISSING = dataclasses.MISSING
+_INT_LIMIT = 2**63 - 1      # an integer parameter fits in 64 bits (numpy's int64), else it is refused
 
 
 def param(
@@ -105,7 +106,7 @@ class StageParams:
         names = [f.name for f in dataclasses.fields(cls)]
         for name in values:
             if name not in names:
-                raise ManifestError(file, f"{key}.{name}", f"unknown parameter (known: {', '.join(names)})")
+                raise ManifestError(file, f"{key}.{key_part(name)}", f"unknown parameter (known: {', '.join(names)})")
         hints = _hints(cls)  # type: ignore[arg-type]
         checked: dict[str, Any] = {}
         for f in dataclasses.fields(cls):
@@ -132,7 +133,7 @@ class StageParams:
         origin: dict[str, Layer] = {}
         for layer in layers:
             for name, value in (layer.values or {}).items():
-                key = layer.key_of(name)
+                key = layer.key_of(key_part(name))
                 if name not in fields:
                     raise ManifestError(layer.file, key, f"unknown parameter (known: {', '.join(fields)})")
                 merged[name] = _check(value, hints[name], fields[name], file=layer.file, key=key)
@@ -180,25 +181,27 @@ def _type_name(tp: Any) -> str:
         return "null"
     if origin is not None:
         return {list: "a list", tuple: "a list", dict: "a mapping"}.get(origin, str(origin))
-    return {bool: "true or false", int: "an integer", float: "a number", str: "a string"}.get(tp, str(tp))
+    return {bool: "true or false", int: "an integer (of at most 64 bits)", float: "a number",
+            str: "a string"}.get(tp, str(tp))
 
 
 def _check(value: Any, tp: Any, f: dataclasses.Field, *, file: str | Path, key: str) -> Any:
     """``value`` converted to the annotated type (int -> float, list -> tuple), or a ManifestError."""
     converted = _convert(value, tp)
     if converted is _MISSING:
-        raise ManifestError(file, key, f"expected {_type_name(tp)}, got {value!r}")
+        raise ManifestError(file, key, f"expected {_type_name(tp)}, got {shorten(value)}")
     meta = f.metadata
     if meta.get("choices") is not None and converted not in meta["choices"]:
         raise ManifestError(file, key, f"expected one of {', '.join(map(str, sorted(meta['choices'], key=str)))}, "
-                            f"got {value!r}")
+                            f"got {shorten(value)}")
     if isinstance(converted, (int, float)) and not isinstance(converted, bool):
         lo, hi, above = meta.get("min"), meta.get("max"), meta.get("above")
         if (lo is not None and converted < lo) or (hi is not None and converted > hi) or \
                 (above is not None and converted <= above):
             bounds = [f">= {lo}" if lo is not None else "", f"> {above}" if above is not None else "",
                       f"<= {hi}" if hi is not None else ""]
-            raise ManifestError(file, key, f"expected a value {' and '.join(b for b in bounds if b)}, got {value!r}")
+            raise ManifestError(file, key, f"expected a value {' and '.join(b for b in bounds if b)}, "
+                                f"got {shorten(value)}")
     return converted
 
 
@@ -220,11 +223,9 @@ def _convert(value: Any, tp: Any) -> Any:
     if tp is int:
         if isinstance(value, bool):
             return _MISSING
-        if isinstance(value, int):
-            return value
         if isinstance(value, float) and value.is_integer():
-            return int(value)
-        return _MISSING
+            value = int(value)
+        return value if isinstance(value, int) and abs(value) <= _INT_LIMIT else _MISSING
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
             return _MISSING

@@ -52,6 +52,7 @@ from typing import Any
 from pipeline.engine.identity import HELD_META, META, PARTIAL_META, meta_output_digest, output_digest
 from pipeline.engine.item import Declared, ItemContext
 from pipeline.errors import PipelineError, WaitingForInput
+from pipeline.names import join_under
 from pipeline.params import StageParams
 
 __all__ = [
@@ -317,8 +318,8 @@ def publish_item(spec: dict[str, Any]) -> list[str]:
         else:
             sources = [os.path.join(artifact, pattern)]
         for src in sources:
-            dest = os.path.join(out_root, target, os.path.basename(src)) if target.endswith("/") \
-                else os.path.join(out_root, target)
+            dest = join_under(out_root, target, os.path.basename(src)) if target.endswith("/") \
+                else join_under(out_root, target)    # refused if it would leave the output folder
             try:
                 src_stat = os.stat(src)
             except FileNotFoundError:

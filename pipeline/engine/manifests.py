@@ -13,24 +13,29 @@ module's ``Params`` class (:mod:`pipeline.params`), overridden by the corpus's
 from __future__ import annotations
 
 import json
+import math
+import re
+import stat
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 from typing import Any
 
 import jsonschema
 import yaml
 
 from pipeline.engine.reads import check_reads
-from pipeline.errors import ManifestError
+from pipeline.errors import ManifestError, key_part, shorten
 from pipeline.mocap import markerset
+from pipeline.names import check_name, name_problem
 
 __all__ = [
     "PROJECT_ROOT",
     "Corpus",
     "StageSpec",
     "audio_waivable",
+    "check_character_name",
     "check_take_files",
     "load_corpus",
     "load_stages",
@@ -88,19 +93,135 @@ class Corpus:
     notes: list[str] = field(default_factory=list)   # said by plan and run (guessed roles, ...)
 
 
-def load_yaml(path: Path) -> Any:
-    """Parse a YAML file; a syntax error becomes a ManifestError naming the line."""
+MAX_YAML_BYTES = 16 * 2**20     # a manifest file's size (the 1529-sentence corpus is 122 kB)
+MAX_YAML_NODES = 1_000_000      # nodes once every alias is expanded (that corpus: 16,129)
+MAX_YAML_DEPTH = 50             # nesting of mappings and lists (the shipped manifests: 5)
+
+
+class _ManifestLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing what a manifest never needs and a hostile one uses.
+
+    Duplicate mapping keys are an error (PyYAML keeps the last one silently), and so is nesting
+    deeper than :data:`MAX_YAML_DEPTH`; :func:`load_yaml` then counts the nodes every alias
+    expands to (a "billion laughs" is a few lines that expand to 10^9) before anything is built.
+    """
+
+    def __init__(self, stream: str) -> None:
+        super().__init__(stream)
+        self.depth = 0
+        self.first_alias: Any = None        # the mark of the first alias, for the error
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.first_alias is None and self.check_event(yaml.AliasEvent):
+            self.first_alias = self.peek_event().start_mark
+        self.depth += 1
+        try:
+            if self.depth > MAX_YAML_DEPTH:
+                raise yaml.composer.ComposerError(
+                    None, None, f"nested deeper than {MAX_YAML_DEPTH} levels", self.peek_event().start_mark)
+            return super().compose_node(parent, index)
+        finally:
+            self.depth -= 1
+
+    def construct_mapping(self, node: Any, deep: bool = False) -> Any:
+        if isinstance(node, yaml.MappingNode):
+            seen: dict[Any, Any] = {}
+            for key_node, _ in node.value:
+                if key_node.tag == "tag:yaml.org,2002:merge" or not isinstance(key_node, yaml.ScalarNode):
+                    continue
+                key = self.construct_object(key_node)
+                if key in seen:
+                    raise yaml.constructor.ConstructorError(
+                        None, None, f"duplicate key {shorten(key)} (first at line {seen[key].line + 1})",
+                        key_node.start_mark)
+                seen[key] = key_node.start_mark
+        return super().construct_mapping(node, deep=deep)
+
+
+def _expansion_problem(root: Any) -> str | None:
+    """Why ``root`` with every alias expanded is too big for a manifest, or None.
+
+    Each node is measured once (its expanded size and height are kept), so a bomb costs what its
+    few lines are, not what they expand to.
+    """
+    measured: dict[int, tuple[int, int]] = {}      # id(node) -> (expanded nodes, height)
+    open_nodes: set[int] = set()
+
+    def measure(node: Any, depth: int) -> tuple[int, int]:
+        known = measured.get(id(node))
+        if known is None:
+            if id(node) in open_nodes:
+                raise _Refused("an alias refers to a node that holds it (a recursive structure)")
+            if depth > MAX_YAML_DEPTH:
+                raise _Refused(f"its aliases expand deeper than {MAX_YAML_DEPTH} levels")
+            open_nodes.add(id(node))
+            children = node.value if isinstance(node, yaml.SequenceNode) else \
+                [n for pair in node.value for n in pair] if isinstance(node, yaml.MappingNode) else []
+            total, height = 1, 0
+            for child in children:
+                n, h = measure(child, depth + 1)
+                total, height = total + n, max(height, h + 1)
+                if total > MAX_YAML_NODES:
+                    raise _Refused(f"it is more than {MAX_YAML_NODES:,} nodes once its aliases are expanded")
+            open_nodes.discard(id(node))
+            known = measured[id(node)] = (total, height)
+        if depth + known[1] > MAX_YAML_DEPTH:
+            raise _Refused(f"its aliases expand deeper than {MAX_YAML_DEPTH} levels")
+        return known
+
     try:
-        text = Path(path).read_text()
+        measure(root, 0)
+    except _Refused as exc:
+        return str(exc)
+    return None
+
+
+class _Refused(Exception):
+    pass
+
+
+def load_yaml(path: Path) -> Any:
+    """Parse a manifest's YAML; anything wrong is a ManifestError naming the file (and the line).
+
+    Refused: a file that is not a regular file or is over :data:`MAX_YAML_BYTES`, text that is
+    not UTF-8, a YAML error, a duplicate key, nesting deeper than :data:`MAX_YAML_DEPTH`, aliases
+    that expand to more than :data:`MAX_YAML_NODES` nodes or into themselves.
+    """
+    path = Path(path)
+    try:
+        st = path.stat()
+        if not stat.S_ISREG(st.st_mode):
+            raise ManifestError(path, "", "not a regular file (a manifest is a YAML file)")
+        if st.st_size > MAX_YAML_BYTES:
+            raise ManifestError(path, "", f"the file is {st.st_size} bytes: a manifest is at most {MAX_YAML_BYTES}")
+        with path.open("rb") as f:
+            data = f.read(MAX_YAML_BYTES + 1)
     except OSError as exc:
         raise ManifestError(path, "", f"cannot read manifest: {exc.strerror or exc}") from exc
+    if len(data) > MAX_YAML_BYTES:
+        raise ManifestError(path, "", f"the file is over {MAX_YAML_BYTES} bytes: a manifest is at most that")
     try:
-        return yaml.safe_load(text)
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ManifestError(path, "", f"not UTF-8 text (byte {exc.start} is {data[exc.start]:#04x})") from None
+    loader = _ManifestLoader(text)
+    try:
+        node = loader.get_single_node()
+        if node is None:
+            return None
+        problem = _expansion_problem(node)
+        if problem is not None:
+            mark = loader.first_alias
+            raise ManifestError(path, f"line {mark.line + 1}" if mark is not None else "",
+                                f"{problem}: a manifest is limited to that (write the values out)")
+        return loader.construct_document(node)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark is not None else ""
         problem = getattr(exc, "problem", None) or str(exc)
-        raise ManifestError(path, where, f"invalid YAML: {problem}") from exc
+        raise ManifestError(path, where, f"invalid YAML: {problem}") from None
+    finally:
+        loader.dispose()
 
 
 @cache
@@ -111,17 +232,89 @@ def _schema(name: str) -> dict[str, Any]:
 def _key_path(parts: Any) -> str:
     out = ""
     for part in parts:
+        part = part if isinstance(part, int) else key_part(part)
         out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
     return out or "(top level)"
+
+
+@cache
+def _ecma_pattern(pattern: str) -> re.Pattern[str]:
+    """``pattern`` as JSON Schema means it (ECMA-262): ``$`` is the end of the string.
+
+    jsonschema runs ``pattern`` with Python's ``re.search``, where ``$`` also matches before a
+    final newline: ``^[a-z]+$`` would take ``"serpent\\n"``. Every ``$`` outside a character class
+    and not escaped becomes ``\\Z``.
+    """
+    out, in_class, escaped = [], False, False
+    for ch in pattern:
+        if escaped:
+            out.append(ch)
+            escaped = False
+        elif ch == "\\":
+            out.append(ch)
+            escaped = True
+        elif ch == "[" and not in_class:
+            in_class = True
+            out.append(ch)
+        elif ch == "]" and in_class:
+            in_class = False
+            out.append(ch)
+        else:
+            out.append("\\Z" if ch == "$" and not in_class else ch)
+    return re.compile("".join(out))
+
+
+def _pattern(validator: Any, pattern: str, instance: Any, schema: Any) -> Any:
+    if validator.is_type(instance, "string") and not _ecma_pattern(pattern).search(instance):
+        yield jsonschema.ValidationError(f"{shorten(instance)} does not match {pattern!r}")
+
+
+def _is_finite_number(checker: Any, instance: Any) -> bool:
+    """JSON has no NaN or infinity, but YAML's ``.nan`` and ``.inf`` are floats: not a ``number`` here."""
+    return jsonschema.Draft202012Validator.TYPE_CHECKER.is_type(instance, "number") and \
+        (not isinstance(instance, float) or math.isfinite(instance))
+
+
+_Validator = jsonschema.validators.extend(
+    jsonschema.Draft202012Validator,
+    validators={"pattern": _pattern},
+    type_checker=jsonschema.Draft202012Validator.TYPE_CHECKER.redefine("number", _is_finite_number),
+)
+
+
+def _reason(error: Any) -> str:
+    """One line on what the schema expected and what it got (the value shortened)."""
+    instance, expected = error.instance, error.validator_value
+    if error.validator == "type":
+        if isinstance(instance, float) and not math.isfinite(instance):
+            return f"expected a finite number, got {instance}"
+        return f"expected {expected}, got {type(instance).__name__} {shorten(instance)}"
+    if error.validator == "pattern":
+        return f"expected a string matching {expected}, got {shorten(instance)}"
+    if error.validator == "maxLength":
+        return f"{shorten(instance)} is {len(instance)} characters long: at most {expected}"
+    if error.validator in ("maxItems", "minItems"):
+        bound = "at most" if error.validator == "maxItems" else "at least"
+        return f"expected {bound} {expected} items, got {len(instance)}"
+    if error.validator in ("minimum", "maximum", "exclusiveMinimum", "exclusiveMaximum"):
+        relation = {"minimum": ">=", "maximum": "<=", "exclusiveMinimum": ">", "exclusiveMaximum": "<"}
+        return f"expected a value {relation[error.validator]} {expected}, got {shorten(instance)}"
+    if error.validator == "enum":
+        return f"expected one of {', '.join(map(str, expected))}, got {shorten(instance)}"
+    if error.validator == "not" and isinstance(error.schema, dict) and error.schema.get("description"):
+        return f"not allowed: {error.schema['description']}"   # a key the schema refuses, and why
+    return error.message
 
 
 def validate(document: Any, schema_name: str, file: Path) -> None:
     """Validate ``document`` against ``schemas/<schema_name>``; raise on the first error.
 
     The error reported is jsonschema's most relevant one, with the key path in dotted form
-    (``takes[3].c3d``) and what the schema expected.
+    (``takes[3].c3d``), what the schema expected and the value (shortened: a message is a line).
+    As JSON Schema means them, ``$`` in a ``pattern`` is the end of the string (Python's also
+    matches before a final newline) and a ``number`` is finite (YAML's ``.nan`` and ``.inf`` are not).
     """
-    validator = jsonschema.Draft202012Validator(_schema(schema_name))
+    validator = _Validator(_schema(schema_name))
     errors = sorted(validator.iter_errors(document), key=lambda e: list(e.absolute_path))
     if not errors:
         return
@@ -130,17 +323,13 @@ def validate(document: Any, schema_name: str, file: Path) -> None:
     if error.validator == "additionalProperties":
         allowed = sorted(error.schema.get("properties", {}))
         extra = sorted(set(error.instance) - set(allowed)) if isinstance(error.instance, dict) else []
-        reason = f"unknown key {', '.join(map(repr, extra))}; expected one of {', '.join(allowed)}"
+        reason = f"unknown key {', '.join(map(shorten, extra[:5]))}; expected one of {', '.join(allowed)}"
         if extra:
             path = [*path, extra[0]]
     elif error.validator == "required":
         reason = f"missing required key: {error.message.split(' ')[0]}"
-    elif error.validator == "type":
-        reason = f"expected {error.validator_value}, got {type(error.instance).__name__} {error.instance!r}"
-    elif error.validator == "not" and isinstance(error.schema, dict) and error.schema.get("description"):
-        reason = f"not allowed: {error.schema['description']}"   # a key the schema refuses, and why
     else:
-        reason = error.message
+        reason = _reason(error)
     raise ManifestError(file, _key_path(path), reason)
 
 
@@ -151,8 +340,10 @@ def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
     for file in sorted(stages_dir.glob("*.yaml")):
         doc = load_yaml(file)
         validate(doc, "stage.schema.json", file)
+        check_name(doc["name"], file=file, key="name", what="stage name")
         if doc["name"] != file.stem:
             raise ManifestError(file, "name", f"stage name {doc['name']!r} must equal the file name {file.stem!r}")
+        _check_paths(doc, file)
         cache_it = doc.get("cache", True)
         specs[doc["name"]] = StageSpec(
             name=doc["name"],
@@ -180,6 +371,34 @@ def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
     return specs
 
 
+PARTITION_FIELDS = {"take": ("take",), "character": ("character",),
+                    "sentence_character": ("character", "sentence", "take"), "corpus": ()}
+
+
+def _check_paths(doc: dict[str, Any], file: Path) -> None:
+    """A stage's ``outputs`` and ``publish`` are relative paths that stay in their folder (no
+    absolute path, no ``..``), and its publish templates use only its partition's fields."""
+    fields = PARTITION_FIELDS[doc["partition"]]
+    for i, output in enumerate(doc["outputs"]):
+        _relative(output, file=file, key=f"outputs[{i}]")
+    for pattern, template in (doc.get("publish") or {}).items():
+        _relative(pattern, file=file, key=f"publish.{pattern}")
+        try:
+            target = template.format(**{f: "x" for f in fields})
+        except (KeyError, IndexError, ValueError) as exc:
+            raise ManifestError(file, f"publish.{pattern}", f"{shorten(template)}: a {doc['partition']} stage's "
+                                f"template may use {', '.join('{' + f + '}' for f in fields) or 'no field'} "
+                                f"({type(exc).__name__}: {shorten(str(exc))})") from None
+        _relative(target, file=file, key=f"publish.{pattern}")
+
+
+def _relative(path: str, *, file: Path, key: str) -> None:
+    pure = PurePosixPath(path)
+    if pure.is_absolute() or ".." in pure.parts or "\0" in path or "\n" in path:
+        raise ManifestError(file, key, f"{shorten(path)} must be a relative path that stays in its folder "
+                                       "(no leading /, no .., no NUL or line break)")
+
+
 def resolve_character_path(entry: str, base: Path, characters_dir: Path | None = None) -> Path:
     """A character given by name (``serpent``) or by a manifest path relative to ``base``."""
     if entry.endswith((".yaml", ".yml")) or "/" in entry:
@@ -187,13 +406,39 @@ def resolve_character_path(entry: str, base: Path, characters_dir: Path | None =
     return (Path(characters_dir or DEFAULT_CHARACTERS_DIR) / f"{entry}.yaml").resolve()
 
 
+def check_character_name(doc: Mapping[str, Any], file: Path, name: str) -> None:
+    """A corpus's character ``name`` (its manifest's file stem) equals the manifest's ``name:``.
+
+    The name is in every path the character's outputs take (``out/<name>/usd/rig.usdc``), in its
+    items (``rig/<name>``) and in ``--character``; a manifest whose ``name:`` says otherwise is
+    refused rather than one of the two silently winning.
+    """
+    given = doc.get("name")
+    if given != name:
+        raise ManifestError(file, "name", f"name {shorten(given)} differs from the manifest's file name "
+                            f"{shorten(Path(file).name)}: a character is named by its file (its outputs go to "
+                            f"out/{name}/); rename the file to {given}.yaml (and the corpus entry) or set name: {name}")
+
+
 def _sentences(doc: dict[str, Any], path: Path) -> dict[str, dict[str, Any]]:
     sentences: dict[str, dict[str, Any]] = {}
+    seen: dict[str, str] = {}
     for i, sentence in enumerate(doc["sentences"]):
-        if sentence["id"] in sentences:
-            raise ManifestError(path, f"sentences[{i}].id", f"duplicate sentence id {sentence['id']!r}")
-        sentences[sentence["id"]] = {"id": sentence["id"], "text": sentence["text"]}
+        sid = _unique_name(sentence["id"], seen, file=path, key=f"sentences[{i}].id", what="sentence id")
+        sentences[sid] = {"id": sid, "text": sentence["text"]}
     return sentences
+
+
+def _unique_name(name: str, seen: dict[str, str], *, file: Path, key: str, what: str) -> str:
+    """``name`` checked as a path component (:func:`pipeline.names.check_name`) and unique in
+    ``seen`` (folded names -> names so far) even where a file system ignores case."""
+    check_name(name, file=file, key=key, what=what)
+    other = seen.get(name.casefold())
+    if other is not None:
+        same = "" if other == name else f" ({other!r}: the same file name where case is ignored)"
+        raise ManifestError(file, key, f"duplicate {what} {name!r}{same}")
+    seen[name.casefold()] = name
+    return name
 
 
 def _takes(doc: dict[str, Any], path: Path, sentences: dict[str, dict[str, Any]]
@@ -204,10 +449,10 @@ def _takes(doc: dict[str, Any], path: Path, sentences: dict[str, dict[str, Any]]
     """
     takes: dict[str, dict[str, Any]] = {}
     sentence_take: dict[str, str] = {}
+    seen: dict[str, str] = {}
     for i, take in enumerate(doc["takes"]):
         where = f"takes[{i}]"
-        if take["id"] in takes:
-            raise ManifestError(path, f"{where}.id", f"duplicate take id {take['id']!r}")
+        _unique_name(take["id"], seen, file=path, key=f"{where}.id", what="take id")
         for j, sid in enumerate(take["sentences"]):
             if sid not in sentences:
                 raise ManifestError(path, f"{where}.sentences[{j}]", f"unknown sentence id {sid!r}")
@@ -219,6 +464,10 @@ def _takes(doc: dict[str, Any], path: Path, sentences: dict[str, dict[str, Any]]
         if ranges is not None and len(ranges) != len(take["sentences"]):
             raise ManifestError(path, f"{where}.ranges",
                                 f"expected {len(take['sentences'])} ranges (one per sentence), got {len(ranges)}")
+        for j, (start, end) in enumerate(ranges or []):
+            if not start < end:
+                raise ManifestError(path, f"{where}.ranges[{j}]", f"expected [start, end] with start < end (seconds), "
+                                                                  f"got [{start}, {end}]")
         takes[take["id"]] = {
             "id": take["id"],
             "c3d": str((path.parent / take["c3d"]).resolve()),
@@ -318,11 +567,17 @@ def load_corpus(
     takes, sentence_take = _takes(doc, path, sentences)
     marker_info = _markerset(doc, path)
     characters: dict[str, Path] = {}
+    seen: dict[str, str] = {}
     for i, entry_name in enumerate(doc.get("characters") or []):
         char_path = resolve_character_path(entry_name, base, characters_dir)
+        problem = name_problem(char_path.stem)
+        if problem is not None:
+            raise ManifestError(path, f"characters[{i}]", f"a character is named by its manifest's file name, and "
+                                f"{shorten(char_path.name)} gives none: {problem} (rename the file)")
+        _unique_name(char_path.stem, seen, file=path, key=f"characters[{i}]", what="character")
         if check_characters and not char_path.is_file():
             raise ManifestError(path, f"characters[{i}]",
-                                f"no character manifest for {entry_name!r} (looked for {char_path})")
+                                f"no character manifest for {shorten(entry_name)} (looked for {char_path})")
         characters[char_path.stem] = char_path
 
     output = dict(doc.get("output") or {})

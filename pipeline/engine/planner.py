@@ -26,11 +26,20 @@ from typing import Any
 
 from pipeline.engine.executor import HELD, blocked_status, publish_item, upstream_failure
 from pipeline.engine.identity import META, PARTIAL_META, item_key, library_versions, meta_output_digest
-from pipeline.engine.manifests import Corpus, StageSpec, audio_waivable, load_yaml, missing_wav_reason, validate
+from pipeline.engine.manifests import (
+    Corpus,
+    StageSpec,
+    audio_waivable,
+    check_character_name,
+    load_yaml,
+    missing_wav_reason,
+    validate,
+)
 from pipeline.engine.reads import OWNERS, ReadsSelector
 from pipeline.engine.settings import Settings, corpus_stage_params, params_class
 from pipeline.engine.state import StateDB
 from pipeline.errors import InputError, ManifestError, PipelineError
+from pipeline.names import join_under
 
 __all__ = ["CUT_OFF", "Item", "Plan", "Selection", "corpus_stage_params", "decide_at_run_time", "library_versions",
            "load_character_manifest", "make_plan", "params_class", "parse_sentence_selector"]
@@ -167,6 +176,7 @@ def load_character_manifest(name: str, path: Path) -> tuple[dict[str, Any], dict
         schema = Path(__file__).resolve().parents[2] / "schemas" / "character.schema.json"
         if schema.is_file():
             validate(doc, "character.schema.json", path)
+            check_character_name(doc, path, name)
         if not isinstance(doc, dict) or not isinstance(doc.get("mesh"), str):
             raise ManifestError(path, "mesh", "expected the mesh file name (a string)")
         mesh = (path.parent / doc["mesh"]).resolve()
@@ -344,7 +354,7 @@ class _Builder:
             parts=parts, artifact="", outputs=list(spec.outputs), publish=spec.publish,
             output_dir=str(self.corpus.output_dir), context=context, cache=spec.cache,
             resources=dict(spec.resources), plan_error=got.error,
-            artifact_dir=os.path.join(self.artifacts_root, spec.name, path), reads=spec.reads,
+            artifact_dir=join_under(self.artifacts_root, spec.name, path, follow_links=False), reads=spec.reads,
         )
 
     def _source_input(self, spec: StageSpec, part: dict[str, str], name: str, source: dict[str, Any],
