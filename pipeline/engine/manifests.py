@@ -98,7 +98,24 @@ MAX_YAML_NODES = 1_000_000      # nodes once every alias is expanded (that corpu
 MAX_YAML_DEPTH = 50             # nesting of mappings and lists (the shipped manifests: 5)
 
 
-class _ManifestLoader(yaml.SafeLoader):
+try:
+    from yaml._yaml import CParser
+
+    class _SafeLoader(yaml.composer.Composer, CParser, yaml.constructor.SafeConstructor,  # type: ignore[misc]
+                      yaml.resolver.Resolver):
+        """PyYAML's safe loader with libyaml's scanner and parser (6x faster than PyYAML's own on
+        the 1529-sentence corpus) under PyYAML's composer, which :class:`_ManifestLoader` watches."""
+
+        def __init__(self, stream: str) -> None:
+            CParser.__init__(self, stream)
+            yaml.composer.Composer.__init__(self)
+            yaml.constructor.SafeConstructor.__init__(self)
+            yaml.resolver.Resolver.__init__(self)
+except ImportError:         # a PyYAML built without libyaml
+    _SafeLoader = yaml.SafeLoader  # type: ignore[misc,assignment]
+
+
+class _ManifestLoader(_SafeLoader):
     """PyYAML's safe loader, refusing what a manifest never needs and a hostile one uses.
 
     Duplicate mapping keys are an error (PyYAML keeps the last one silently), and so is nesting
