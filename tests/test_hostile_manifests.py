@@ -400,3 +400,19 @@ def test_a_schema_pattern_dollar_is_the_end_of_the_string():
     assert _ecma_pattern(r"^a\$$").search("a$") and not _ecma_pattern(r"^a\$$").search("a$\n")
     reads = "^(take|corpus)(\\.[a-z][a-z0-9_]*)?$|^source_digests$"
     assert _ecma_pattern(reads).search("take.ranges") and not _ecma_pattern(reads).search("take.ranges\n")
+
+
+def test_two_items_publishing_one_path_are_refused(tmp_path, capsys):
+    """``{character}_{sentence}.html``: character ``a_b`` with sentence ``c`` is the page of ``a``
+    with ``b_c``."""
+    _character(tmp_path / "chars", "a_b")
+    _character(tmp_path / "chars", "a")
+    doc = yaml.safe_load(_corpus(tmp_path, characters=["chars/a_b.yaml", "chars/a.yaml"]).read_text())
+    doc["sentences"] = [{"id": "c", "text": "satu"}, {"id": "b_c", "text": "dua"}]
+    doc["takes"][0]["sentences"] = ["c", "b_c"]
+    corpus = _corpus(tmp_path, text=yaml.safe_dump(doc))
+    code = main(["plan", "--corpus", str(corpus), "--build", str(tmp_path / "build"), "--out", str(tmp_path / "out")])
+    said = capsys.readouterr()
+    assert code == 1
+    assert "take_page.yaml at publish.page.html: take_page/a_b/c and take_page/a/b_c would both publish " \
+           "qa/takes/a_b_c.html" in said.out + said.err

@@ -454,11 +454,27 @@ def make_plan(
     for name in _stage_order(stages):
         if name in scope.stages:
             builder.add_stage(stages[name], plan)
+    _check_publish_targets(plan, stages)
     if sel.items is not None:
         _restrict_to_items(plan, sel.items)
     plan.parameters = settings.overrides({i.stage for i in plan.items.values()})
     _Decider(plan, state, sel, run_id).decide_all()
     return plan
+
+
+def _check_publish_targets(plan: Plan, stages: dict[str, StageSpec]) -> None:
+    """No two items publish to one path: ``qa/takes/{character}_{sentence}.html`` is one file for
+    character ``a_b`` with sentence ``c`` and ``a`` with ``b_c``. Refused before anything runs,
+    rather than one deliverable silently replacing the other."""
+    owner: dict[str, str] = {}
+    for item in plan.items.values():
+        for pattern, template in item.publish.items():
+            target = template.format(**item.partition)
+            other = owner.setdefault(target, item.item)
+            if other != item.item:
+                raise ManifestError(stages[item.stage].file, f"publish.{pattern}",
+                                    f"{other} and {item.item} would both publish {target}: their ids make one "
+                                    "path (rename one of them)")
 
 
 # ------------------------------------------------------------------------------------------
