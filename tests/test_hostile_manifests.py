@@ -18,6 +18,7 @@ import pytest
 import yaml
 
 from pipeline.cli.main import main
+from pipeline.engine import manifests
 from pipeline.engine.executor import publish_item
 from pipeline.engine.manifests import (
     MAX_YAML_BYTES,
@@ -352,7 +353,8 @@ def test_yaml_nan_through_validate(tmp_path):
     text = _corpus(tmp_path).read_text().replace("- id: T001\n", "- id: T001\n  offset_ms: .nan\n")
     run = _command("validate", "--corpus", str(_corpus(tmp_path, text=text)))
     assert run.returncode == 1
-    assert f"{tmp_path / 'corpus.yaml'} at takes[0].offset_ms: expected a finite number, got nan" in run.stderr + run.stdout
+    said = run.stderr + run.stdout
+    assert f"{tmp_path / 'corpus.yaml'} at takes[0].offset_ms: expected a finite number, got nan" in said
 
 
 @pytest.mark.parametrize(("values", "key", "said"), [
@@ -416,3 +418,15 @@ def test_two_items_publishing_one_path_are_refused(tmp_path, capsys):
     assert code == 1
     assert "take_page.yaml at publish.page.html: take_page/a_b/c and take_page/a/b_c would both publish " \
            "qa/takes/a_b_c.html" in said.out + said.err
+
+
+def test_too_many_nodes_without_aliases_are_refused(tmp_path, monkeypatch):
+    """The same count as for aliases, on the nodes as written (at a limit of 1000 here: the real
+    one, 500,000, takes the composer a while)."""
+    monkeypatch.setattr(manifests, "MAX_YAML_NODES", 1000)
+    path = tmp_path / "wide.yaml"
+    path.write_text("a: [" + "0, " * 997 + "]\n")
+    assert len(load_yaml(path)["a"]) == 997          # 1000 nodes: the mapping, its key, the list, 997 items
+    path.write_text("a: [" + "0, " * 998 + "]\n")
+    with pytest.raises(ManifestError, match="invalid YAML: more than 1,000 nodes"):
+        load_yaml(path)

@@ -93,8 +93,8 @@ class Corpus:
     notes: list[str] = field(default_factory=list)   # said by plan and run (guessed roles, ...)
 
 
-MAX_YAML_BYTES = 16 * 2**20     # a manifest file's size (the 1529-sentence corpus is 122 kB)
-MAX_YAML_NODES = 1_000_000      # nodes once every alias is expanded (that corpus: 16,129)
+MAX_YAML_BYTES = 8 * 2**20      # a manifest file's size (the 1529-sentence corpus is 122 kB)
+MAX_YAML_NODES = 500_000        # nodes once every alias is expanded (that corpus: 16,129)
 MAX_YAML_DEPTH = 50             # nesting of mappings and lists (the shipped manifests: 5)
 
 
@@ -118,24 +118,30 @@ except ImportError:         # a PyYAML built without libyaml
 class _ManifestLoader(_SafeLoader):
     """PyYAML's safe loader, refusing what a manifest never needs and a hostile one uses.
 
-    Duplicate mapping keys are an error (PyYAML keeps the last one silently), and so is nesting
-    deeper than :data:`MAX_YAML_DEPTH`; :func:`load_yaml` then counts the nodes every alias
-    expands to (a "billion laughs" is a few lines that expand to 10^9) before anything is built.
+    Duplicate mapping keys are an error (PyYAML keeps the last one silently), and so are nesting
+    deeper than :data:`MAX_YAML_DEPTH` and more than :data:`MAX_YAML_NODES` nodes as written;
+    :func:`load_yaml` then counts the nodes every alias expands to (a "billion laughs" is a few
+    lines that expand to 10^9) before anything is built.
     """
 
     def __init__(self, stream: str) -> None:
         super().__init__(stream)
         self.depth = 0
+        self.nodes = 0                      # composed, each alias counted once
         self.first_alias: Any = None        # the mark of the first alias, for the error
 
     def compose_node(self, parent: Any, index: Any) -> Any:
         if self.first_alias is None and self.check_event(yaml.AliasEvent):
             self.first_alias = self.peek_event().start_mark
         self.depth += 1
+        self.nodes += 1
         try:
             if self.depth > MAX_YAML_DEPTH:
                 raise yaml.composer.ComposerError(
                     None, None, f"nested deeper than {MAX_YAML_DEPTH} levels", self.peek_event().start_mark)
+            if self.nodes > MAX_YAML_NODES:
+                raise yaml.composer.ComposerError(
+                    None, None, f"more than {MAX_YAML_NODES:,} nodes", self.peek_event().start_mark)
             return super().compose_node(parent, index)
         finally:
             self.depth -= 1
@@ -226,7 +232,8 @@ def load_yaml(path: Path) -> Any:
         node = loader.get_single_node()
         if node is None:
             return None
-        problem = _expansion_problem(node)
+        # without an alias the composer's limits on depth and nodes are the document's
+        problem = None if loader.first_alias is None else _expansion_problem(node)
         if problem is not None:
             mark = loader.first_alias
             raise ManifestError(path, f"line {mark.line + 1}" if mark is not None else "",
