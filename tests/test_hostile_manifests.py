@@ -141,7 +141,8 @@ def test_ids_differing_only_in_case_are_refused(tmp_path):
     assert error.key_path == "sentences[1].id" and "case is ignored" in error.reason
 
 
-@pytest.mark.parametrize("template", ["{character}/../../escape.png", "/tmp/escape.png", "{sentence}/x.png"])
+@pytest.mark.parametrize("template", ["{character}/../../escape.png", "/tmp/escape.png", "{sentence}/x.png",
+                                      "{character:>999999999}.png", "{character.x}.png", "{character!r}", "{"])
 def test_a_stage_publishing_outside_the_output_folder_is_refused(tmp_path, template):
     stages = tmp_path / "stages"
     stages.mkdir()

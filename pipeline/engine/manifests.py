@@ -16,6 +16,7 @@ import json
 import math
 import re
 import stat
+import string
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from functools import cache
@@ -401,19 +402,24 @@ PARTITION_FIELDS = {"take": ("take",), "character": ("character",),
 
 def _check_paths(doc: dict[str, Any], file: Path) -> None:
     """A stage's ``outputs`` and ``publish`` are relative paths that stay in their folder (no
-    absolute path, no ``..``), and its publish templates use only its partition's fields."""
+    absolute path, no ``..``), and its publish templates use only its partition's fields, bare
+    (``{sentence}``: no attribute, index, conversion or format spec)."""
     fields = PARTITION_FIELDS[doc["partition"]]
     for i, output in enumerate(doc["outputs"]):
         _relative(output, file=file, key=f"outputs[{i}]")
     for pattern, template in (doc.get("publish") or {}).items():
-        _relative(pattern, file=file, key=f"publish.{pattern}")
+        key = f"publish.{key_part(pattern)}"
+        _relative(pattern, file=file, key=key)
         try:
-            target = template.format(**{f: "x" for f in fields})
-        except (KeyError, IndexError, ValueError) as exc:
-            raise ManifestError(file, f"publish.{pattern}", f"{shorten(template)}: a {doc['partition']} stage's "
-                                f"template may use {', '.join('{' + f + '}' for f in fields) or 'no field'} "
-                                f"({type(exc).__name__}: {shorten(str(exc))})") from None
-        _relative(target, file=file, key=f"publish.{pattern}")
+            parsed = list(string.Formatter().parse(template))
+        except ValueError as exc:
+            raise ManifestError(file, key, f"{shorten(template)}: {exc}") from None
+        for _, field_name, spec, conversion in parsed:
+            if field_name is not None and (field_name not in fields or spec or conversion):
+                allowed = ", ".join("{" + f + "}" for f in fields) or "no field"
+                raise ManifestError(file, key, f"{shorten(template)}: a {doc['partition']} stage's template may "
+                                               f"use {allowed}, got {shorten('{' + field_name + '}')}")
+        _relative(template.format(**{f: "x" for f in fields}), file=file, key=key)
 
 
 def _relative(path: str, *, file: Path, key: str) -> None:
