@@ -389,7 +389,7 @@ def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
             upstream = source.get("stage")
             if upstream is not None and upstream not in specs:
                 raise ManifestError(spec.file, f"inputs.{name}.stage",
-                                    f"unknown stage {upstream!r}; known: {', '.join(sorted(specs))}")
+                                    f"unknown stage {shorten(upstream)}; known: {', '.join(sorted(specs))}")
             if upstream is not None and specs[upstream].partition == "corpus" and spec.partition != "corpus":
                 raise ManifestError(spec.file, f"inputs.{name}.stage",
                                     "only corpus stages may depend on a corpus stage")
@@ -485,7 +485,7 @@ def _takes(doc: dict[str, Any], path: Path, sentences: dict[str, dict[str, Any]]
         _unique_name(take["id"], seen, file=path, key=f"{where}.id", what="take id")
         for j, sid in enumerate(take["sentences"]):
             if sid not in sentences:
-                raise ManifestError(path, f"{where}.sentences[{j}]", f"unknown sentence id {sid!r}")
+                raise ManifestError(path, f"{where}.sentences[{j}]", f"unknown sentence id {shorten(sid)}")
             if sid in sentence_take:
                 raise ManifestError(path, f"{where}.sentences[{j}]",
                                     f"sentence {sid!r} is already in take {sentence_take[sid]!r}")
@@ -527,24 +527,25 @@ def _markerset(doc: dict[str, Any], path: Path) -> dict[str, Any]:
                         ("mouth", ms.get("mouth", [])), ("roles", list(ms.get("roles", {})))):
         for j, label in enumerate(listed):
             if label not in known:
-                where = f"markerset.{key}[{j}]" if key != "roles" else f"markerset.roles.{label}"
-                raise ManifestError(path, where, f"{label!r} is not in markerset.labels"
+                where = f"markerset.{key}[{j}]" if key != "roles" else f"markerset.roles.{key_part(label)}"
+                raise ManifestError(path, where, f"{shorten(label)} is not in markerset.labels"
                                                  f"{nearest_hint(label, labels)}")
     drive = list(ms.get("drive", [x for x in labels if x not in set(head) | set(ignore)]))
     for j, label in enumerate(drive):
         if label in head:
-            raise ManifestError(path, f"markerset.drive[{j}]", f"{label!r} is a head marker: head markers "
+            raise ManifestError(path, f"markerset.drive[{j}]", f"{shorten(label)} is a head marker: head markers "
                                                                "are rigid and cannot drive a character")
     roles = {x: x for x in labels if x in markerset.LABELS}
     roles.update(ms.get("roles", {}))
     holder: dict[str, str] = {}
     for label, role in roles.items():
         if role not in markerset.LABELS:
-            raise ManifestError(path, f"markerset.roles.{label}", f"unknown role {role!r}; a role is a label of "
-                                f"Table 1 (pipeline/mocap/markerset.py){nearest_hint(role, markerset.LABELS)}")
+            raise ManifestError(path, f"markerset.roles.{key_part(label)}",
+                                f"unknown role {shorten(role)}; a role is a label of Table 1 "
+                                f"(pipeline/mocap/markerset.py){nearest_hint(role, markerset.LABELS)}")
         if role in holder:
-            raise ManifestError(path, f"markerset.roles.{label}", f"role {role!r} is given to {holder[role]!r} "
-                                                                  "too: one marker plays each role")
+            raise ManifestError(path, f"markerset.roles.{key_part(label)}",
+                                f"role {role!r} is given to {shorten(holder[role])} too: one marker plays each role")
         holder[role] = label
     neutral = dict(ms["neutral"]) if ms.get("neutral") else None
     out = {"name": ms.get("name", "table1" if "markerset" not in doc else "declared"), "labels": labels,
