@@ -11,8 +11,20 @@ items below key on it (early cutoff).
 An item made while one of its ``optional`` upstream items had failed is renamed into place with
 ``_partial.json`` instead of ``_meta.json``: its outputs are published and readable, but it is not
 a cache hit, so it is made again once that upstream item succeeds.
+``_meta.json`` records every artifact file's sha256, size and mtime
+(:func:`pipeline.engine.identity.hash_files`); a cached artifact is checked against that record
+before it is reused or published (:func:`pipeline.engine.identity.check_artifact`) and made again
+when a file is missing, truncated or changed.
+
 Deliverables are then published into the output folder by the same write-then-rename rule, their
-temporary names in ``<out>/.partial/``.
+temporary names in ``<out>/.partial/``. They are copies (a reflink where the file system has one),
+never hard links: a deliverable someone edits or truncates is not the cache's file, and the next
+run puts the cache's bytes back (a deliverable is up to date when it has the cache file's size and
+mtime and is not the same inode). A folder named after the item's partition (the render's
+``{character}/renders/{sentence}/``) belongs to the item and is published whole: it is built
+complete under ``.partial`` and renamed into place, so it is complete or absent, never 7 frames of
+79. An error while publishing (a full disk) fails the item, naming the file and the cause; the
+cache keeps the artifact, and the next run publishes it.
 
 An item whose stage raises :class:`~pipeline.errors.WaitingForInput` waits for a person (an audio
 offset to give in the manifest): it is ``held``, not failed. Its folder is renamed into place with
@@ -36,22 +48,33 @@ here.
 from __future__ import annotations
 
 import contextlib
+import errno
+import fcntl
 import glob
 import importlib
 import json
 import os
+import re
 import shutil
 import sys
 import time
 import traceback
 import uuid
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from pipeline.engine.identity import HELD_META, META, PARTIAL_META, meta_output_digest, output_digest
+from pipeline.engine.identity import (
+    FILES_KEY,
+    HELD_META,
+    META,
+    PARTIAL_META,
+    check_artifact,
+    hash_files,
+    meta_output_digest,
+)
 from pipeline.engine.item import Declared, ItemContext
-from pipeline.errors import PipelineError, WaitingForInput
+from pipeline.errors import PipelineError, StageError, WaitingForInput
 from pipeline.params import StageParams
 
 __all__ = [
@@ -67,6 +90,8 @@ __all__ = [
     "execute_item",
     "peak_rss_mb",
     "publish_item",
+    "published_bytes",
+    "reuse_item",
     "sweep_outputs",
     "sweep_temporaries",
     "upstream_failure",
@@ -124,10 +149,11 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
     if failed_up:
         return {"item": item, "status": blocked_status(failed_up, status.get), "upstream": failed_up}
     artifact = Path(spec["artifact"])
+    corrupt = ""
     if spec.get("cache", True) and not spec.get("force") and (artifact / META).is_file():
-        publish_item(spec)
-        return {"item": item, "status": "ok", "cached": True, "artifact": str(artifact),
-                "output_digest": meta_output_digest(artifact)}
+        corrupt = check_artifact(artifact)
+        if not corrupt:
+            return reuse_item(spec)
     if spec.get("cache", True) and not spec.get("force") and (artifact / HELD_META).is_file():
         held = _held_again(spec, artifact)      # same key: it still waits for the same thing
         if held is not None:
@@ -145,19 +171,24 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
         tmp.mkdir()
         # held upstream items' folders reach only ``all: true`` inputs: a named one blocks the item
         ok = [u for u in upstream if u.get("status") in ("ok", HELD) and u.get("artifact")]
-        summary, digest = _run_stage(spec, ok, tmp, started, without)
+        summary, digest, size = _run_stage(spec, ok, tmp, started, without)
         _rename_into_place(tmp, artifact)
-        publish_item(spec)
+        measured = {"bytes": size, "published_bytes": published_bytes(spec)}
+        try:
+            publish_item(spec)
+        except OSError as exc:          # the artifact is cached: the next run publishes it
+            raise _publish_error(spec, exc) from exc
         return {"item": item, "status": "ok", "artifact": str(artifact), "summary": summary,
-                "output_digest": digest, "duration_s": time.time() - started,
-                **({"without": without} if without else {}), **_memory()}
+                "output_digest": digest, "duration_s": time.time() - started, **measured,
+                **({"without": without} if without else {}),
+                **({"reason": f"made again: {corrupt}"} if corrupt else {}), **_memory()}
     except WaitingForInput as exc:
         try:
             return _hold(spec, exc, tmp, artifact, started)
         except Exception as hold_exc:       # the record could not be kept: a failure after all
             return {"item": item, "status": "failed", "duration_s": time.time() - started,
                     "error": _error_dict(hold_exc), **_memory()}
-    except (Exception, SystemExit) as exc:  # a stage failure must never escape into dask
+    except (Exception, SystemExit) as exc:  # a stage failure (a full disk too) must never escape into dask
         return {"item": item, "status": "failed", "duration_s": time.time() - started,
                 "error": _error_dict(exc), **_memory()}
     finally:
@@ -165,25 +196,54 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def reuse_item(spec: dict[str, Any], **extra: Any) -> dict[str, Any]:
+    """The result of a cached item whose artifact was checked: its deliverables published.
+
+    A failure to publish (a full disk, a read-only output folder) is the item's failure, naming
+    the file and the cause: never an exception in the engine's process.
+    """
+    failed = _publish_or_fail(spec)
+    if failed is not None:
+        return failed
+    artifact = spec["artifact"]
+    return {"item": spec["item"], "status": "ok", "cached": True, "artifact": artifact,
+            "output_digest": meta_output_digest(artifact), **extra}
+
+
+def _publish_or_fail(spec: dict[str, Any]) -> dict[str, Any] | None:
+    """Publish the item's deliverables; the failed result when that fails, else None."""
+    try:
+        publish_item(spec)
+    except OSError as exc:
+        return {"item": spec["item"], "status": "failed", "error": _error_dict(_publish_error(spec, exc))}
+    return None
+
+
+def _publish_error(spec: dict[str, Any], exc: OSError) -> StageError:
+    where = exc.filename or spec["output_dir"]
+    return StageError(spec["stage"], spec["item"], f"publishing to {where} failed: {exc.strerror or exc}",
+                      file=where)
+
+
 def _run_stage(spec: dict[str, Any], upstream: list[dict[str, Any]], tmp: Path, started: float,
-               without: list[str]) -> tuple[dict[str, Any], str]:
-    """The stage's ``run_item`` into ``tmp``, its declared outputs checked, its digest and metadata
-    written last. Returns (summary, output digest)."""
+               without: list[str]) -> tuple[dict[str, Any], str, int]:
+    """The stage's ``run_item`` into ``tmp``, its declared outputs checked, its digest, its files'
+    record and metadata written last. Returns (summary, output digest, bytes of its files)."""
     module = importlib.import_module(spec["implementation"])
     ctx = _context(spec, upstream, tmp, module.Params)   # every stage has one (checked at plan time)
     summary = module.run_item(ctx) or {}
     missing = [pattern for pattern in spec["outputs"] if not glob.glob(str(tmp / pattern))]
     if missing:
         raise RuntimeError(f"stage {spec['stage']} did not write its declared output(s): {', '.join(missing)}")
-    digest = output_digest(tmp)
+    digest, files = hash_files(tmp)
     meta = {
         "item": spec["item"], "key": spec["key"], "parts": spec["parts"], "summary": summary,
-        "output_digest": digest, "started": started, "duration_s": time.time() - started,
+        "output_digest": digest, "started": started, "duration_s": time.time() - started, FILES_KEY: files,
     }
     if without:
         meta["without"] = without
     (tmp / (PARTIAL_META if without else META)).write_text(json.dumps(meta, indent=1, sort_keys=True, default=str))
-    return summary, digest
+    return summary, digest, sum(f["size"] for f in files.values())
 
 
 def _hold(spec: dict[str, Any], exc: WaitingForInput, tmp: Path, artifact: Path, started: float) -> dict[str, Any]:
@@ -205,7 +265,9 @@ def _held_again(spec: dict[str, Any], artifact: Path) -> dict[str, Any] | None:
         error = json.loads((artifact / HELD_META).read_text())["error"]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    publish_item(spec)
+    failed = _publish_or_fail(spec)
+    if failed is not None:
+        return failed
     return {"item": spec["item"], "status": HELD, "artifact": str(artifact), "error": error, "reason": HELD_AGAIN}
 
 
@@ -298,52 +360,143 @@ def _rename_into_place(tmp: Path, final: Path) -> None:
         os.rename(tmp, final)
 
 
+_FICLONE = 0x40049409          # linux/fs.h: share the source's extents (btrfs, XFS, bcachefs)
+_NO_REFLINK = frozenset({errno.EOPNOTSUPP, errno.ENOTTY, errno.EXDEV, errno.EINVAL, errno.EBADF, errno.EPERM})
+_FIELD = re.compile(r"{[a-z_]+}")
+
+
+def _targets(spec: dict[str, Any]) -> list[tuple[list[str], str, bool]]:
+    """What the item publishes: (source files, destination, whether it is a whole folder).
+
+    A destination ending in ``/`` is a folder that receives every matched file under its own name;
+    it is the item's own (published whole) when its last component names a partition field
+    (``{character}/renders/{sentence}/``), else shared (``qa/``: file by file).
+    """
+    artifact, fields = spec["artifact"], spec["partition"]
+    targets = []
+    for pattern, template in spec.get("publish", {}).items():
+        if glob.has_magic(pattern):
+            sources = sorted(glob.glob(os.path.join(artifact, pattern)))
+        else:
+            sources = [s for s in [os.path.join(artifact, pattern)] if os.path.exists(s)]
+        target = os.path.join(spec["output_dir"], template.format(**fields))
+        whole = template.endswith("/") and bool(_FIELD.search(template.rstrip("/").rsplit("/", 1)[-1]))
+        targets.append((sources, target, whole))
+    return targets
+
+
+def published_bytes(spec: dict[str, Any]) -> int:
+    """Bytes the item's deliverables take in the output folder (its published artifact files)."""
+    return sum(os.path.getsize(src) for sources, _target, _whole in _targets(spec) for src in sources)
+
+
 def publish_item(spec: dict[str, Any]) -> list[str]:
     """Publish the item's deliverables from its artifact folder into the output folder.
 
     ``publish`` maps an artifact file (glob) to a path template under the output folder
     (``{character}/usd/{sentence}.usdc``); a template ending in ``/`` is a folder that receives
-    every matched file under its own name. Each file is hard-linked (or copied) to a temporary
-    name and renamed into place; an up-to-date file is left alone.
+    every matched file under its own name (see :func:`_targets`). Each file is copied (reflinked
+    where the file system can) to a temporary name under ``<out>/.partial`` and renamed into
+    place; a folder of the item's own is built there whole and renamed into place. An up-to-date
+    file is left alone. Returns the paths written; raises OSError (the caller fails the item).
     """
-    artifact = spec["artifact"]
     out_root = spec["output_dir"]
-    fields = spec["partition"]
-    written = []
-    for pattern, template in spec.get("publish", {}).items():
-        target = template.format(**fields)
-        if glob.has_magic(pattern):
-            sources = sorted(glob.glob(os.path.join(artifact, pattern)))
-        else:
-            sources = [os.path.join(artifact, pattern)]
+    partial = os.path.join(out_root, PARTIAL_DIR)
+    written: list[str] = []
+    for sources, target, whole in _targets(spec):
+        if whole:
+            with _naming(target.rstrip("/")):
+                written.extend(_publish_folder(sources, target.rstrip("/"), partial))
+            continue
         for src in sources:
-            dest = os.path.join(out_root, target, os.path.basename(src)) if target.endswith("/") \
-                else os.path.join(out_root, target)
-            try:
-                src_stat = os.stat(src)
-            except FileNotFoundError:
-                continue                   # an optional output (``anim.usd[ac]``) this item did not write
-            if _same_file(src_stat, dest):
+            dest = os.path.join(target, os.path.basename(src)) if target.endswith("/") else target
+            if _up_to_date(os.stat(src), dest):
                 continue
-            os.makedirs(os.path.dirname(dest), exist_ok=True)
-            partial = os.path.join(out_root, PARTIAL_DIR)
-            os.makedirs(partial, exist_ok=True)
             tmp = os.path.join(partial, f"{os.path.basename(dest)}.{uuid.uuid4().hex[:8]}.part")
             try:
-                os.link(src, tmp)
-            except OSError:
-                shutil.copyfile(src, tmp)
-            os.replace(tmp, dest)
+                with _naming(dest):
+                    os.makedirs(os.path.dirname(dest), exist_ok=True)
+                    os.makedirs(partial, exist_ok=True)
+                    _copy(src, tmp)
+                    os.replace(tmp, dest)
+            finally:
+                with contextlib.suppress(FileNotFoundError):
+                    os.unlink(tmp)
             written.append(dest)
     return written
 
 
-def _same_file(src_stat: os.stat_result, dest: str) -> bool:
+@contextlib.contextmanager
+def _naming(dest: str) -> Iterator[None]:
+    """An OSError while publishing names the deliverable (a failed write names no file)."""
+    try:
+        yield
+    except OSError as exc:
+        raise OSError(exc.errno, exc.strerror or str(exc), dest) from exc
+
+
+def _publish_folder(sources: list[str], folder: str, partial: str) -> list[str]:
+    """Make ``folder`` hold exactly ``sources`` (by name): built whole aside, renamed into place."""
+    names = [os.path.basename(src) for src in sources]
+    try:
+        present = set(os.listdir(folder))
+    except FileNotFoundError:
+        present = None
+    if present == set(names) and all(_up_to_date(os.stat(s), os.path.join(folder, n))
+                                     for s, n in zip(sources, names, strict=True)):
+        return []
+    os.makedirs(partial, exist_ok=True)
+    nonce = uuid.uuid4().hex[:8]
+    tmp = os.path.join(partial, f"{os.path.basename(folder)}.{nonce}.part")
+    old = os.path.join(partial, f"{os.path.basename(folder)}.{nonce}.old-part")
+    try:
+        os.mkdir(tmp)
+        for src, name in zip(sources, names, strict=True):
+            current = os.path.join(folder, name)
+            if present and name in present and _up_to_date(os.stat(src), current):
+                os.link(current, os.path.join(tmp, name))     # a deliverable already, not the cache's
+            else:
+                _copy(src, os.path.join(tmp, name))
+        os.makedirs(os.path.dirname(folder), exist_ok=True)
+        if present is not None:
+            os.rename(folder, old)
+        os.rename(tmp, folder)
+    finally:
+        for leftover in (tmp, old):
+            if os.path.isdir(leftover):
+                shutil.rmtree(leftover, ignore_errors=True)
+    return [os.path.join(folder, n) for n in names]
+
+
+def _copy(src: str, dest: str) -> None:
+    """Copy ``src`` to ``dest`` (a reflink where the file system shares extents), with its mtime.
+
+    Never a hard link: the deliverable and the cache file are different inodes, so editing one
+    cannot change the other.
+    """
+    with open(src, "rb") as fin, open(dest, "wb") as fout:
+        try:
+            fcntl.ioctl(fout.fileno(), _FICLONE, fin.fileno())
+            cloned = True
+        except OSError as exc:
+            if exc.errno not in _NO_REFLINK:
+                raise
+            cloned = False
+        st = os.fstat(fin.fileno())
+    if not cloned:
+        shutil.copyfile(src, dest)          # sendfile: in the kernel, no Python-level buffers
+    os.utime(dest, ns=(st.st_atime_ns, st.st_mtime_ns))
+
+
+def _up_to_date(src_stat: os.stat_result, dest: str) -> bool:
+    """A deliverable that is a copy of the cache file: same size and mtime, another inode."""
     try:
         st = os.stat(dest)
     except OSError:
         return False
-    return st.st_ino == src_stat.st_ino and st.st_dev == src_stat.st_dev
+    if st.st_ino == src_stat.st_ino and st.st_dev == src_stat.st_dev:
+        return False        # a hard link into the cache (published before copies): replace it
+    return st.st_size == src_stat.st_size and st.st_mtime_ns == src_stat.st_mtime_ns
 
 
 def sweep_temporaries(artifacts_root: Path) -> int:

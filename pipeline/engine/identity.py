@@ -8,6 +8,13 @@ that item's artifact files (relative names, sizes and bytes; ``_meta.json`` and
 ``_partial.json`` left out). Keying on what an upstream item made rather than on its key is early
 cutoff, as in Bazel or Shake: an upstream item that runs again and makes the same bytes leaves
 every item below it cached.
+
+``_meta.json`` also records every artifact file's sha256, size and mtime
+(:func:`hash_files`), and :func:`check_artifact` compares a folder with that record before it is
+reused or published: a file whose size differs, or whose mtime differs and whose bytes no longer
+hash the same, is corrupt (a truncated ``clean.npz``, an edited file), and the item is made
+again. Only a file whose mtime changed is read again, so checking a cached corpus costs one
+``stat`` per file.
 """
 
 from __future__ import annotations
@@ -20,11 +27,14 @@ from pathlib import Path
 from typing import Any
 
 __all__ = [
+    "FILES_KEY",
     "HELD_META",
     "KEY_LIBRARIES",
     "META",
     "PARTIAL_META",
+    "check_artifact",
     "digest",
+    "hash_files",
     "item_key",
     "library_versions",
     "meta_output_digest",
@@ -36,6 +46,7 @@ META = "_meta.json"             # written last: the artifact folder is complete 
 PARTIAL_META = "_partial.json"  # instead of _meta.json: made without a failed optional upstream
 HELD_META = "_held.json"        # instead of _meta.json: the item waits for a person (WaitingForInput)
 _NOT_OUTPUT = frozenset({META, PARTIAL_META, HELD_META})
+FILES_KEY = "files"             # in _meta.json: {relative name: {"sha256", "size", "mtime_ns"}}
 
 
 def digest(obj: Any) -> str:
@@ -59,13 +70,9 @@ def library_versions() -> dict[str, str]:
     return versions
 
 
-def output_digest(folder: str | Path, chunk: int = 1 << 20) -> str:
-    """sha256 over every file under ``folder`` but the metadata: relative name, size, bytes.
-
-    Files are taken in the order of their relative POSIX names, so the digest does not depend on
-    the file system's listing order.
-    """
-    root = Path(folder)
+def _artifact_files(root: Path) -> list[tuple[str, Path]]:
+    """Every file under ``root`` but the metadata, as (relative POSIX name, path), sorted by name
+    (the digest does not depend on the file system's listing order)."""
     files = []
     for dirpath, _dirs, names in os.walk(root):
         for name in names:
@@ -73,13 +80,99 @@ def output_digest(folder: str | Path, chunk: int = 1 << 20) -> str:
             rel = path.relative_to(root).as_posix()
             if rel not in _NOT_OUTPUT:
                 files.append((rel, path))
+    return sorted(files)
+
+
+def hash_files(folder: str | Path, chunk: int = 1 << 20) -> tuple[str, dict[str, dict[str, Any]]]:
+    """The output digest of ``folder`` and every file's ``{"sha256", "size", "mtime_ns"}``, in one
+    read of each file.
+
+    The output digest is a sha256 over every file but the metadata: relative name, size, bytes.
+    """
     h = hashlib.sha256()
-    for rel, path in sorted(files):
-        h.update(f"{rel}\0{path.stat().st_size}\0".encode())
+    record: dict[str, dict[str, Any]] = {}
+    for rel, path in _artifact_files(Path(folder)):
+        st = path.stat()
+        h.update(f"{rel}\0{st.st_size}\0".encode())
+        one = hashlib.sha256()
         with open(path, "rb") as fh:
             while block := fh.read(chunk):
                 h.update(block)
-    return h.hexdigest()
+                one.update(block)
+        record[rel] = {"sha256": one.hexdigest(), "size": st.st_size, "mtime_ns": st.st_mtime_ns}
+    return h.hexdigest(), record
+
+
+def output_digest(folder: str | Path) -> str:
+    """sha256 over every file under ``folder`` but the metadata: relative name, size, bytes."""
+    return hash_files(folder)[0]
+
+
+def _file_sha256(path: Path, chunk: int = 1 << 20) -> str:
+    one = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while block := fh.read(chunk):
+            one.update(block)
+    return one.hexdigest()
+
+
+def check_artifact(folder: str | Path, meta_name: str = META) -> str:
+    """What is wrong with a complete artifact folder, or "" when it is as its metadata records.
+
+    Every file ``_meta.json`` lists must be there with its size; one whose mtime changed is
+    hashed again and must have its sha256; no other file may be there. A folder from before the
+    per-file record is hashed whole and compared with its recorded output digest (and, when it
+    matches, its ``_meta.json`` gains the record, so the next check is one ``stat`` per file).
+    The answer names the file and the cause.
+    """
+    root = Path(folder)
+    meta_path = root / meta_name
+    try:
+        meta = json.loads(meta_path.read_text())
+        if not isinstance(meta, dict):
+            raise ValueError("not a JSON object")
+    except (OSError, ValueError) as exc:
+        return f"{meta_path} is unreadable ({exc})"
+    record = meta.get(FILES_KEY)
+    if not isinstance(record, dict):
+        return _check_whole(root, meta_path, meta)
+    extra = sorted({rel for rel, _path in _artifact_files(root)} - set(record))
+    if extra:
+        return f"{root / extra[0]} is not in {meta_name}'s record of the artifact's files"
+    for rel, want in sorted(record.items()):
+        path = root / rel
+        try:
+            st = path.stat()
+        except OSError as exc:
+            return f"{path} is missing ({exc.strerror or exc})"
+        if st.st_size != want.get("size"):
+            return f"{path} is {st.st_size} bytes, {want.get('size')} when it was made (truncated or overwritten)"
+        if st.st_mtime_ns != want.get("mtime_ns"):
+            try:
+                same = _file_sha256(path) == want.get("sha256")
+            except OSError as exc:
+                return f"{path} is unreadable ({exc.strerror or exc})"
+            if not same:
+                return f"{path} was changed after it was made (its sha256 differs from {meta_name}'s)"
+    return ""
+
+
+def _check_whole(root: Path, meta_path: Path, meta: dict[str, Any]) -> str:
+    """An artifact recorded before per-file digests: its output digest, then the record added."""
+    try:
+        found, record = hash_files(root)
+    except OSError as exc:
+        return f"{root} is unreadable ({exc.strerror or exc})"
+    recorded = meta.get("output_digest")
+    if isinstance(recorded, str) and recorded and found != recorded:
+        return f"{root}: its files differ from the output digest {meta_path.name} records"
+    tmp = meta_path.with_name(f".{meta_path.name}.{os.getpid()}.part")
+    try:        # best effort: without the record, the next check hashes the folder again
+        tmp.write_text(json.dumps({**meta, FILES_KEY: record, "output_digest": found}, indent=1, sort_keys=True))
+        os.replace(tmp, meta_path)
+    except OSError:
+        tmp.unlink(missing_ok=True)
+    return ""
 
 
 def meta_output_digest(artifact: str | Path) -> str:

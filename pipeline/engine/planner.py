@@ -24,8 +24,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pipeline.engine.executor import HELD, blocked_status, publish_item, upstream_failure
-from pipeline.engine.identity import META, PARTIAL_META, item_key, library_versions, meta_output_digest
+from pipeline.engine.executor import HELD, blocked_status, reuse_item, upstream_failure
+from pipeline.engine.identity import META, PARTIAL_META, check_artifact, item_key, library_versions, meta_output_digest
 from pipeline.engine.manifests import Corpus, StageSpec, audio_waivable, load_yaml, missing_wav_reason, validate
 from pipeline.engine.reads import OWNERS, ReadsSelector
 from pipeline.engine.settings import Settings, corpus_stage_params, params_class
@@ -482,13 +482,21 @@ class _Decider:
             item.fill_inputs(lambda u: self.plan.items[u].output_digest, skip=unknown)
         else:
             item.settle(lambda u: self.plan.items[u].output_digest)
-        item.forced = self.sel.force and (self.sel.stages is None or item.stage in self.sel.stages)
+        # --force forces what was selected: the named items (not what they need upstream or what
+        # follows them: those run when their inputs change), else the selected stages' items
+        sel = self.sel
+        item.forced = sel.force and (item.item in sel.items if sel.items is not None
+                                     else sel.stages is None or item.stage in sel.stages)
         if item.forced:
             item.reason = "forced"
         elif not item.cache:
             item.reason = "runs every time"
         elif item.key and os.path.isfile(os.path.join(item.artifact, META)):
-            item.cached, item.output_digest, self.status[item.item] = True, self._cached_digest(item), "ok"
+            corrupt = check_artifact(item.artifact)      # one stat per file unless one changed
+            if corrupt:
+                item.reason = f"cached artifact is corrupt, made again: {corrupt}"
+            else:
+                item.cached, item.output_digest, self.status[item.item] = True, self._cached_digest(item), "ok"
         else:
             item.reason = _why(item, self.state.item(item.item), unknown)
             if not item.reason:
@@ -587,10 +595,9 @@ def decide_at_run_time(item: Item, results: Mapping[str, dict[str, Any]]) -> dic
     if item.key:
         return None
     item.settle(lambda u: results[u].get("output_digest") if results.get(u, {}).get("status") == "ok" else None)
-    if item.cache and not item.forced and os.path.isfile(os.path.join(item.artifact, META)):
-        publish_item(item.spec())
-        return {"item": item.item, "status": "ok", "cached": True, "reason": CUT_OFF, "artifact": item.artifact,
-                "output_digest": meta_output_digest(item.artifact)}
+    if item.cache and not item.forced and os.path.isfile(os.path.join(item.artifact, META)) \
+            and not check_artifact(item.artifact):
+        return reuse_item(item.spec(), reason=CUT_OFF)
     return None
 
 

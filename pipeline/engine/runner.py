@@ -6,6 +6,11 @@ failed, upstream-failed, with duration and, for failures, error type, message an
 ``build/runs/latest`` points at the newest. Exit codes: 0 all items succeeded, 2 some failed,
 3 none failed but some are held (waiting for a person: a take's manual audio offset; ``run.json``
 ``held`` and the summary list them with what they wait for), 1 the engine itself could not run.
+
+An error of the file system (a full disk, a read-only folder, a database that cannot be written)
+is never a traceback: while an item is made or published it fails that item (naming the file and
+the cause); anywhere else in the engine it ends the run with exit code 1 and the run record
+(``run.json`` with ``engine_error``, ``summary.txt``, ``latest``) written where it can be.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ import fcntl
 import json
 import os
 import shlex
+import sqlite3
 import sys
 import threading
 import time
@@ -25,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
-from pipeline.engine.executor import FAILED, HELD, UPSTREAM_HELD, publish_item, sweep_outputs, sweep_temporaries
+from pipeline.engine.executor import HELD, UPSTREAM_HELD, reuse_item, sweep_outputs, sweep_temporaries
 from pipeline.engine.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
 from pipeline.engine.planner import Plan, Selection, make_plan
 from pipeline.engine.preflight import complete_roles
@@ -134,26 +140,37 @@ class _EventLog:
 
 
 class _Progress:
-    """Items done per stage, failures and rate, printed at most every few seconds."""
+    """Items done per stage, failures and rate, printed at most every few seconds.
+
+    An item that failed is counted as failed; one that did not run because an item above it
+    failed (upstream-failed) is counted apart, as the summary does.
+    """
 
     def __init__(self, totals: Counter, out: TextIO, every_s: float = 5.0):
         self.totals, self.out, self.every_s = totals, out, every_s
         self.done: Counter = Counter()
-        self.failed = 0
+        self.outcomes: Counter = Counter()
         self.started = time.time()
         self.last = 0.0
 
-    def update(self, stage: str, ok: bool) -> None:
+    def update(self, stage: str, status: str) -> None:
         self.done[stage] += 1
-        self.failed += 0 if ok else 1
+        self.outcomes[status] += 1
         now = time.time()
         finished = sum(self.done.values()) == sum(self.totals.values())
         if now - self.last >= self.every_s or finished:
             self.last = now
-            rate = sum(self.done.values()) / max(now - self.started, 1e-9)
-            stages = ", ".join(f"{s} {self.done[s]}/{n}" for s, n in self.totals.items())
-            print(f"  [{time.strftime('%H:%M:%S')}] {stages}; failed {self.failed}; {rate:.1f} items/s",
-                  file=self.out, flush=True)
+            print(f"  [{time.strftime('%H:%M:%S')}] {self.line(now)}", file=self.out, flush=True)
+
+    def line(self, now: float) -> str:
+        rate = sum(self.done.values()) / max(now - self.started, 1e-9)
+        stages = ", ".join(f"{s} {self.done[s]}/{n}" for s, n in self.totals.items())
+        upstream = self.outcomes["upstream-failed"]
+        return (f"{stages}; failed {self.outcomes['failed']}"
+                + (f", upstream-failed {upstream}" if upstream else "") + f"; {rate:.1f} items/s")
+
+
+_ENGINE_ERRORS = (OSError, sqlite3.Error)   # a full disk, a read-only folder, a database it cannot write
 
 
 def run_corpus(options: RunOptions, out: TextIO = sys.stdout) -> int:
@@ -168,6 +185,17 @@ def run_corpus(options: RunOptions, out: TextIO = sys.stdout) -> int:
     except LockHeld as exc:
         print(f"error: {exc}", file=out)
         return EXIT_ENGINE
+    except _ENGINE_ERRORS as exc:     # before the run had a record folder (the build folder unwritable)
+        print(f"error: the run could not start: {_describe(exc)}", file=out)
+        return EXIT_ENGINE
+
+
+def _describe(exc: BaseException) -> str:
+    """An engine error as one line naming the file: ``<file>: <cause>``."""
+    if isinstance(exc, OSError):
+        where = f"{exc.filename}: " if exc.filename else ""
+        return f"{where}{exc.strerror or exc}"
+    return f"{type(exc).__name__}: {exc}"
 
 
 def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) -> int:
@@ -177,6 +205,8 @@ def _run_locked(options: RunOptions, corpus: Corpus, stages: dict, out: TextIO) 
         to_run = run.take_planned(plan)
         run.execute(plan, to_run)
         return run.finish()
+    except _ENGINE_ERRORS as exc:
+        return run.abort(exc)
     finally:
         run.close()
 
@@ -201,8 +231,9 @@ class _Run:
         self.items: dict[str, Any] = {}
 
     def close(self) -> None:
-        self.events.close()
-        self.state.close()
+        for close in (self.events.close, self.state.close):
+            with contextlib.suppress(*_ENGINE_ERRORS):
+                close()
 
     def plan(self) -> Plan:
         run_info = {
@@ -230,7 +261,10 @@ class _Run:
             self.events.write({"event": "planned", "item": item.item, "key": item.key or None,
                                "reason": item.reason or "cached"}, flush=False)
             if item.cached:
-                publish_item(item.spec())
+                result = reuse_item(item.spec())    # checked by the plan; a full disk fails it here
+                if result["status"] != "ok":
+                    self.on_result(result)
+                    continue
                 self.results[item.item] = {"item": item.item, "status": "ok", "cached": True,
                                            "artifact": item.artifact, "output_digest": item.output_digest}
                 self.counts[item.stage]["cached"] += 1
@@ -253,7 +287,7 @@ class _Run:
 
         def on_result(result: dict[str, Any]) -> None:
             self.on_result(result)
-            progress.update(plan.items[result["item"]].stage, result["status"] not in FAILED)
+            progress.update(plan.items[result["item"]].stage, result["status"])
 
         try:
             run_items(to_run, self.results, scheduler=self.options.scheduler, workers=self.options.workers,
@@ -270,10 +304,40 @@ class _Run:
         _record(result, item, self.state, self.run_id, self.counts, self.failures, self.events, self.held)
 
     def finish(self) -> int:
-        options, corpus = self.options, self.corpus
         exit_code = EXIT_FAILED if self.failures else EXIT_HELD if self.held else EXIT_OK
-        summary = _summary(self.counts, self.failures, options, time.time() - self.started, self.held)
+        summary = self._summary()
         print(summary, file=self.out, flush=True)
+        try:
+            self._write_record(exit_code, summary)
+        except _ENGINE_ERRORS as exc:
+            print(f"error: the run record could not be written: {_describe(exc)}", file=self.out, flush=True)
+            return EXIT_ENGINE
+        return exit_code
+
+    def abort(self, exc: BaseException) -> int:
+        """The engine could not go on (a full disk outside any item): say why, keep the record."""
+        with contextlib.suppress(*_ENGINE_ERRORS):
+            self.state.commit()      # what finished is remembered, when the database can be written
+        message = _describe(exc)
+        summary = self._summary() + f"\n  the engine stopped: {message}"
+        print(summary, file=self.out, flush=True)
+        print(f"error: {message}", file=self.out, flush=True)
+        error = {"type": type(exc).__name__, "message": message, "file": getattr(exc, "filename", None)}
+        try:
+            self._write_record(EXIT_ENGINE, summary, engine_error=error)
+        except _ENGINE_ERRORS as again:
+            print(f"error: the run record could not be written either: {_describe(again)}", file=self.out)
+        return EXIT_ENGINE
+
+    def _summary(self) -> str:
+        return _summary(self.counts, self.failures, self.rerun_command(), time.time() - self.started, self.held)
+
+    def rerun_command(self) -> str | None:
+        return _rerun_command(self.failures, self.options, list(self.corpus.sentences))
+
+    def _write_record(self, exit_code: int, summary: str, **extra: Any) -> None:
+        """``run.json``, ``summary.txt``, ``latest`` and the pruning of old records."""
+        options, corpus = self.options, self.corpus
         run_record = {
             "run_id": self.run_id,
             "command": options.argv or sys.argv,
@@ -289,13 +353,25 @@ class _Run:
             "started": self.started,
             "duration_s": time.time() - self.started,
             "exit_code": exit_code,
-            "rerun_failures": _rerun_command(self.failures, options),
+            "rerun_failures": self.rerun_command(),
+            **extra,
         }
-        (self.run_dir / "run.json").write_text(json.dumps(run_record, indent=2, sort_keys=True, default=str))
-        (self.run_dir / "summary.txt").write_text(summary + "\n")
+        with contextlib.suppress(*_ENGINE_ERRORS):
+            self.events.flush()
+        _write_atomic(self.run_dir / "run.json", json.dumps(run_record, indent=2, sort_keys=True, default=str))
+        _write_atomic(self.run_dir / "summary.txt", summary + "\n")
         _point_latest(self.build / "runs", self.run_id)
         _prune_runs(self.build / "runs", options.keep_runs)
-        return exit_code
+
+
+def _write_atomic(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` by a temporary name and a rename: never half a record."""
+    tmp = path.with_name(f".{path.name}.part")
+    try:
+        tmp.write_text(text)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, failures, events,
@@ -328,11 +404,14 @@ def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, f
         event["upstream"] = result.get("upstream")
     events.write(event)
     if status not in ("upstream-failed", UPSTREAM_HELD) and item.key:
+        measured = {n: result[n] for n in ("bytes", "published_bytes", "duration_s")
+                    if n in result} if status == "ok" and not cached else None
         state.record_item(item.item, item.key, item.parts, status, run_id,
-                          None if status == "ok" else json.dumps(result.get("error")), result.get("output_digest"))
+                          None if status == "ok" else json.dumps(result.get("error")), result.get("output_digest"),
+                          measured)
 
 
-def _summary(counts, failures, options: RunOptions, duration: float, held: Sequence[dict[str, Any]] = ()) -> str:
+def _summary(counts, failures, rerun: str | None, duration: float, held: Sequence[dict[str, Any]] = ()) -> str:
     header = f"  {'stage':<14}{'ok':>7}{'cached':>8}{'failed':>8}{'upstream-failed':>17}{'held':>6}"
     lines = ["", f"summary ({duration:.1f} s):", header]
     for stage, c in counts.items():
@@ -353,22 +432,55 @@ def _summary(counts, failures, options: RunOptions, duration: float, held: Seque
         if len(failures) > 50:
             lines.append(f"    ... and {len(failures) - 50} more (see run.json)")
         lines.append("  rerun only the failures with:")
-        lines.append(f"    {_rerun_command(failures, options)}")
+        lines.append(f"    {rerun}")
     elif not held:
         lines.append("  all items succeeded")
     return "\n".join(lines)
 
 
-def _rerun_command(failures, options: RunOptions) -> str | None:
+def _rerun_command(failures, options: RunOptions, sentence_order: Sequence[str] = ()) -> str | None:
+    """The command that reruns only the failed items, in the same scope as this run: the same
+    corpus, stages, build and output folders, characters, sentences and stages (without them a
+    corpus item below a failure, the QA or the dashboard, would pull in every other character's
+    and sentence's items)."""
     if not failures:
         return None
-    items = ",".join(f["item"] for f in failures)
-    parts = [sys.executable, "-m", "pipeline", "run", "--corpus", str(options.corpus), "--items", items]
+    sel = options.selection
+    parts = [sys.executable, "-m", "pipeline", "run", "--corpus", str(options.corpus),
+             "--build", str(options.build_dir)]
+    if options.stages_dir is not None:
+        parts += ["--stages-dir", str(options.stages_dir)]
     if options.output_dir is not None:
         parts += ["--out", str(options.output_dir)]
+    if sel.characters is not None:
+        parts += ["--character", ",".join(sel.characters)]
+    if sel.sentences is not None:
+        parts += ["--sentences", _sentence_ranges(sel.sentences, sentence_order)]
+    if sel.stages is not None:
+        parts += ["--stage", ",".join(sel.stages)]
+    parts += ["--items", ",".join(f["item"] for f in failures)]
     if options.scheduler != "local":
         parts += ["--scheduler", options.scheduler]
+    if options.workers is not None:
+        parts += ["--workers", str(options.workers)]
     return shlex.join(parts)
+
+
+def _sentence_ranges(chosen: Sequence[str], order: Sequence[str]) -> str:
+    """Sentence ids as ``--sentences`` takes them, runs of three or more consecutive ones (in the
+    corpus's order) as ranges: ``S0001-S0040,S0042``."""
+    index = {sid: i for i, sid in enumerate(order)}
+    if any(sid not in index or "-" in sid for sid in chosen):     # "-" in an id: no range can say it
+        return ",".join(chosen)
+    positions = sorted(index[sid] for sid in chosen)
+    tokens, start = [], 0
+    for i in range(1, len(positions) + 1):
+        if i == len(positions) or positions[i] != positions[i - 1] + 1:
+            run = positions[start:i]
+            tokens.append(f"{order[run[0]]}-{order[run[-1]]}" if len(run) >= 3
+                          else ",".join(order[j] for j in run))
+            start = i
+    return ",".join(tokens)
 
 
 def _manifest_digests(corpus: Corpus, stages: dict) -> dict[str, str]:
