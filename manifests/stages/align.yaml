@@ -11,3 +11,6 @@ publish:
   alignment.json: "takes/{take}.alignment.json"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: [take.sentences, take.ranges, take.offset_ms, markerset.roles]
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 0.33, published_mb: 0.002, seconds: 1.4}

@@ -11,3 +11,6 @@ publish:
   report.json: "takes/{take}.clean.json"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: [take.neutral_frame, markerset.head]
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 1.8, published_mb: 0.4, seconds: 4.6}

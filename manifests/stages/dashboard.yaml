@@ -16,3 +16,6 @@ publish:
   "site/assets/*": "qa/assets/"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: [corpus.run_id, corpus.started_at, corpus.corpus, corpus.characters, corpus.sentences, corpus.takes, corpus.output_dir]
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 0.035, published_mb: 0.035, seconds: 0.12}

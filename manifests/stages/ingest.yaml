@@ -9,3 +9,6 @@ inputs:
 outputs: [raw.npz]
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: [markerset.labels, markerset.ignore]
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 1.0, published_mb: 0, seconds: 1.2}

@@ -12,3 +12,6 @@ publish:
   summary.json: "qa/summary.json"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: [corpus.run_id, corpus.started_at, corpus.command, corpus.code_version, corpus.manifest_digest, corpus.manifest, corpus.output_dir]
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 0.002, published_mb: 0.002, seconds: 0.23}

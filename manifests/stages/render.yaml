@@ -16,3 +16,6 @@ publish:
   preview.jpg: "{character}/renders/{sentence}.preview.jpg"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: [sentence.text, character.mesh_part]
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 47.4, published_mb: 47.4, seconds: 23.2}

@@ -11,3 +11,6 @@ publish:
   sheet.png: "{character}/placement.png"   # the dashboard's character section shows it (pipeline/dashboard/layout.py)
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: []
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 2.5, published_mb: 0, seconds: 2.4}

@@ -13,3 +13,6 @@ publish:
   displacement.csv: "{character}/stats/{sentence}.displacement.csv"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: [markerset.mouth]
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 0.052, published_mb: 0.042, seconds: 0.14}

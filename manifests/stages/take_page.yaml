@@ -14,3 +14,6 @@ publish:
   page.html: "qa/takes/{character}_{sentence}.html"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: [sentence.text]
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 0.11, published_mb: 0.11, seconds: 0.11}

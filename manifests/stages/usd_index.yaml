@@ -10,3 +10,6 @@ publish:
   index.usda: "{character}/usd/index.usda"
 # the manifest fields run_item reads (in the cache key; nothing else reaches it): pipeline/engine/reads.py
 reads: []
+# per item, for plan's estimate until the stage's items have run (then their measured figures):
+# the 10-sentence sample at the default parameters on a 2-core machine
+estimate: {output_mb: 0.004, published_mb: 0.004, seconds: 0.03}

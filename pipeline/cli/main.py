@@ -79,19 +79,22 @@ def _cmd_nightly(args: argparse.Namespace, argv: list[str]) -> int:
 
 
 def _cmd_plan(args: argparse.Namespace, argv: list[str]) -> int:
+    from pipeline.engine.estimate import format_estimate, space_warnings
     from pipeline.engine.manifests import load_stages
     from pipeline.engine.preflight import preflight
-    from pipeline.engine.runner import plan_corpus
+    from pipeline.engine.runner import plan_and_estimate
 
     options = _options(args, argv)
-    plan, corpus = plan_corpus(options)
+    plan, corpus, estimate = plan_and_estimate(options)
     errors = list(preflight(corpus, load_stages(options.stages_dir)).errors)
     rows: list[dict[str, Any]] = [
         {"item": i.item, "state": "cached" if i.cached else "to-run", "reason": i.reason or "cached",
          "key": i.key or None, "waits_on": i.waits_on} for i in plan.items.values()]
+    build, output = Path(options.build_dir), corpus.output_dir
+    warnings = space_warnings(estimate, build_dir=build, output_dir=output)
     if args.json:
-        print(json.dumps({"items": rows, "notes": plan.notes, "parameters": plan.parameters, "errors": errors},
-                         indent=1))
+        print(json.dumps({"items": rows, "notes": plan.notes, "parameters": plan.parameters, "errors": errors,
+                          "estimate": estimate.as_dict(), "warnings": warnings}, indent=1))
         return 1 if errors else 0
     for note in plan.notes:
         print(f"note: {note}")
@@ -104,6 +107,9 @@ def _cmd_plan(args: argparse.Namespace, argv: list[str]) -> int:
     waiting = sum(bool(r["waits_on"]) for r in rows)
     print(f"{len(rows)} items: {len(rows) - to_run} cached, {to_run} to run"
           + (f" ({waiting} only if their upstream output changes)" if waiting else ""))
+    print(format_estimate(estimate, build_dir=build, output_dir=output, workers=os.cpu_count() or 1))
+    for warning in warnings:
+        print(f"warning: {warning}")
     for error in errors:
         print(f"error: {error}")
     return 1 if errors else 0

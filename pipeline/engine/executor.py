@@ -189,8 +189,11 @@ def execute_item(spec: dict[str, Any], upstream: list[dict[str, Any]], emit: Emi
             return {"item": item, "status": "failed", "duration_s": time.time() - started,
                     "error": _error_dict(hold_exc), **_memory()}
     except (Exception, SystemExit) as exc:  # a stage failure (a full disk too) must never escape into dask
-        return {"item": item, "status": "failed", "duration_s": time.time() - started,
-                "error": _error_dict(exc), **_memory()}
+        error = _error_dict(exc)
+        if isinstance(exc, OSError) and not exc.filename:    # a failed write names no file: say where
+            error.update(file=str(tmp_root), message=f"{exc.strerror or exc} (while the item wrote its artifact "
+                                                     f"folder under {tmp_root})")
+        return {"item": item, "status": "failed", "duration_s": time.time() - started, "error": error, **_memory()}
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)

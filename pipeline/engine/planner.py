@@ -32,11 +32,24 @@ from pipeline.engine.settings import Settings, corpus_stage_params, params_class
 from pipeline.engine.state import StateDB
 from pipeline.errors import InputError, ManifestError, PipelineError
 
-__all__ = ["CUT_OFF", "Item", "Plan", "Selection", "corpus_stage_params", "decide_at_run_time", "library_versions",
-           "load_character_manifest", "make_plan", "params_class", "parse_sentence_selector"]
+__all__ = [
+    "CUT_OFF",
+    "UPSTREAM_CANNOT_RUN",
+    "Item",
+    "Plan",
+    "Selection",
+    "corpus_stage_params",
+    "decide_at_run_time",
+    "library_versions",
+    "load_character_manifest",
+    "make_plan",
+    "params_class",
+    "parse_sentence_selector",
+]
 
 PARTITIONS = frozenset({"take", "character", "sentence_character", "corpus"})
 CUT_OFF = "cut off: inputs unchanged"
+UPSTREAM_CANNOT_RUN = "upstream cannot run"     # the reason of an item that fails at plan time, below one
 
 
 @dataclass
@@ -474,7 +487,7 @@ class _Decider:
         failed = upstream_failure(item.inputs, self.status.get)
         if failed:
             more = f" and {len(failed) - 3} more" if len(failed) > 3 else ""
-            item.reason = f"upstream cannot run ({', '.join(failed[:3])}{more})"
+            item.reason = f"{UPSTREAM_CANNOT_RUN} ({', '.join(failed[:3])}{more})"
             self.status[item.item] = "upstream-failed"
             return
         unknown = self._unknown_inputs(item)

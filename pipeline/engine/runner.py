@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
+from pipeline.engine.estimate import Estimate, estimate_plan
 from pipeline.engine.executor import HELD, UPSTREAM_HELD, reuse_item, sweep_outputs, sweep_temporaries
 from pipeline.engine.manifests import PROJECT_ROOT, Corpus, load_corpus, load_stages
 from pipeline.engine.planner import Plan, Selection, make_plan
@@ -38,7 +39,7 @@ from pipeline.engine.preflight import complete_roles
 from pipeline.engine.state import StateDB, sha256_file
 from pipeline.version import code_version
 
-__all__ = ["RunOptions", "ensure_sample", "lock", "plan_corpus", "run_corpus"]
+__all__ = ["RunOptions", "ensure_sample", "lock", "plan_and_estimate", "plan_corpus", "run_corpus"]
 
 EXIT_OK, EXIT_ENGINE, EXIT_FAILED, EXIT_HELD = 0, 1, 2, 3
 
@@ -108,14 +109,21 @@ def _load(options: RunOptions, *, check_files: bool = False) -> tuple[Corpus, di
 
 
 def plan_corpus(options: RunOptions) -> tuple[Plan, Corpus]:
+    plan, corpus, _estimate = plan_and_estimate(options)
+    return plan, corpus
+
+
+def plan_and_estimate(options: RunOptions) -> tuple[Plan, Corpus, Estimate]:
+    """The plan (a dry run) and what it would cost (:mod:`pipeline.engine.estimate`)."""
     corpus, stages = _load(options)
     state = StateDB(Path(options.build_dir) / "state.sqlite")
     try:
         plan = make_plan(corpus, stages, state, build_dir=Path(options.build_dir), selection=options.selection)
         state.commit()
+        measured = state.measurements()
     finally:
         state.close()
-    return plan, corpus
+    return plan, corpus, estimate_plan(plan, stages, measured)
 
 
 class _EventLog:
@@ -318,7 +326,7 @@ class _Run:
         """The engine could not go on (a full disk outside any item): say why, keep the record."""
         with contextlib.suppress(*_ENGINE_ERRORS):
             self.state.commit()      # what finished is remembered, when the database can be written
-        message = _describe(exc)
+        message = _describe(exc) if isinstance(exc, OSError) else f"{self.state.path}: {_describe(exc)}"
         summary = self._summary() + f"\n  the engine stopped: {message}"
         print(summary, file=self.out, flush=True)
         print(f"error: {message}", file=self.out, flush=True)
@@ -404,7 +412,7 @@ def _record(result: dict[str, Any], item, state: StateDB, run_id: str, counts, f
         event["upstream"] = result.get("upstream")
     events.write(event)
     if status not in ("upstream-failed", UPSTREAM_HELD) and item.key:
-        measured = {n: result[n] for n in ("bytes", "published_bytes", "duration_s")
+        measured: dict[str, float] | None = {n: result[n] for n in ("bytes", "published_bytes", "duration_s")
                     if n in result} if status == "ok" and not cached else None
         state.record_item(item.item, item.key, item.parts, status, run_id,
                           None if status == "ok" else json.dumps(result.get("error")), result.get("output_digest"),
@@ -449,7 +457,7 @@ def _rerun_command(failures, options: RunOptions, sentence_order: Sequence[str] 
     parts = [sys.executable, "-m", "pipeline", "run", "--corpus", str(options.corpus),
              "--build", str(options.build_dir)]
     if options.stages_dir is not None:
-        parts += ["--stages-dir", str(options.stages_dir)]
+        parts += ["--stages-dir", str(Path(options.stages_dir).resolve())]
     if options.output_dir is not None:
         parts += ["--out", str(options.output_dir)]
     if sel.characters is not None:
