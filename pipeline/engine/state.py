@@ -68,9 +68,10 @@ class StateDB:
     def _open(self) -> None:
         self._db = sqlite3.connect(self.path, timeout=60)
         try:
-            check = self._db.execute("PRAGMA quick_check").fetchone()
-            if not check or check[0] != "ok":
-                raise sqlite3.DatabaseError(f"quick_check: {check[0] if check else 'no answer'}")
+            check = [row[0] for row in self._db.execute("PRAGMA quick_check(3)")]
+            if check != ["ok"]:
+                found = " ".join(" ".join(check).split()).replace("*** in database main *** ", "")
+                raise sqlite3.DatabaseError(f"quick_check: {found[:200] or 'no answer'}")
             self._db.execute("PRAGMA journal_mode=WAL")
             self._db.executescript(_SCHEMA)
             columns = {row[1] for row in self._db.execute("PRAGMA table_info(item)")}
