@@ -96,7 +96,9 @@ def synthetic_cache(work: Path, n: int) -> tuple[Path, Path, Path]:
         digests[item.item] = hashlib.sha256(item.item.encode()).hexdigest()
         if item.cache:
             os.makedirs(item.artifact, exist_ok=True)
-            (Path(item.artifact) / "_meta.json").write_text(json.dumps({"output_digest": digests[item.item]}))
+            # an empty artifact: its (empty) record of files, checked as a cached artifact is
+            (Path(item.artifact) / "_meta.json").write_text(json.dumps({"output_digest": digests[item.item],
+                                                                        "files": {}}))
         state.record_item(item.item, item.key, item.parts, "ok", "synthetic", None, digests[item.item])
     state.commit()
     state.close()

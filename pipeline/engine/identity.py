@@ -70,17 +70,23 @@ def library_versions() -> dict[str, str]:
     return versions
 
 
-def _artifact_files(root: Path) -> list[tuple[str, Path]]:
-    """Every file under ``root`` but the metadata, as (relative POSIX name, path), sorted by name
-    (the digest does not depend on the file system's listing order)."""
-    files = []
-    for dirpath, _dirs, names in os.walk(root):
-        for name in names:
-            path = Path(dirpath) / name
-            rel = path.relative_to(root).as_posix()
-            if rel not in _NOT_OUTPUT:
-                files.append((rel, path))
-    return sorted(files)
+def _artifact_files(root: str | Path) -> dict[str, os.DirEntry[str]]:
+    """Every file under ``root`` but the metadata, by relative POSIX name (as ``os.walk`` finds
+    them: a symlink to a folder is not followed). Plain strings and ``scandir``: this runs once
+    per cached item on every plan."""
+    found: dict[str, os.DirEntry[str]] = {}
+    stack = [("", os.fspath(root))]
+    while stack:
+        prefix, folder = stack.pop()
+        with os.scandir(folder) as entries:
+            for entry in entries:
+                rel = prefix + entry.name
+                if entry.is_dir():
+                    if not entry.is_symlink():
+                        stack.append((rel + "/", entry.path))
+                elif rel not in _NOT_OUTPUT:
+                    found[rel] = entry
+    return found
 
 
 def hash_files(folder: str | Path, chunk: int = 1 << 20) -> tuple[str, dict[str, dict[str, Any]]]:
@@ -91,8 +97,10 @@ def hash_files(folder: str | Path, chunk: int = 1 << 20) -> tuple[str, dict[str,
     """
     h = hashlib.sha256()
     record: dict[str, dict[str, Any]] = {}
-    for rel, path in _artifact_files(Path(folder)):
-        st = path.stat()
+    files = _artifact_files(folder)
+    for rel in sorted(files):          # by relative name: not the file system's listing order
+        path = files[rel].path
+        st = os.stat(path)
         h.update(f"{rel}\0{st.st_size}\0".encode())
         one = hashlib.sha256()
         with open(path, "rb") as fh:
@@ -108,7 +116,7 @@ def output_digest(folder: str | Path) -> str:
     return hash_files(folder)[0]
 
 
-def _file_sha256(path: Path, chunk: int = 1 << 20) -> str:
+def _file_sha256(path: str, chunk: int = 1 << 20) -> str:
     one = hashlib.sha256()
     with open(path, "rb") as fh:
         while block := fh.read(chunk):
@@ -125,26 +133,34 @@ def check_artifact(folder: str | Path, meta_name: str = META) -> str:
     matches, its ``_meta.json`` gains the record, so the next check is one ``stat`` per file).
     The answer names the file and the cause.
     """
-    root = Path(folder)
-    meta_path = root / meta_name
+    root = os.fspath(folder)
+    meta_path = os.path.join(root, meta_name)
     try:
-        meta = json.loads(meta_path.read_text())
+        with open(meta_path) as fh:
+            meta = json.load(fh)
         if not isinstance(meta, dict):
             raise ValueError("not a JSON object")
     except (OSError, ValueError) as exc:
         return f"{meta_path} is unreadable ({exc})"
     record = meta.get(FILES_KEY)
     if not isinstance(record, dict):
-        return _check_whole(root, meta_path, meta)
-    extra = sorted({rel for rel, _path in _artifact_files(root)} - set(record))
+        return _check_whole(Path(root), Path(meta_path), meta)
+    try:
+        present = _artifact_files(root)
+    except OSError as exc:
+        return f"{root} is unreadable ({exc.strerror or exc})"
+    extra = sorted(set(present) - set(record))
     if extra:
-        return f"{root / extra[0]} is not in {meta_name}'s record of the artifact's files"
+        return f"{os.path.join(root, extra[0])} is not in {meta_name}'s record of the artifact's files"
     for rel, want in sorted(record.items()):
-        path = root / rel
+        path = os.path.join(root, rel)
+        entry = present.get(rel)
+        if entry is None:
+            return f"{path} is missing"
         try:
-            st = path.stat()
+            st = entry.stat()
         except OSError as exc:
-            return f"{path} is missing ({exc.strerror or exc})"
+            return f"{path} is unreadable ({exc.strerror or exc})"
         if st.st_size != want.get("size"):
             return f"{path} is {st.st_size} bytes, {want.get('size')} when it was made (truncated or overwritten)"
         if st.st_mtime_ns != want.get("mtime_ns"):
