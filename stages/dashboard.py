@@ -18,6 +18,7 @@ takes here.
 
 from __future__ import annotations
 
+import os
 import shutil
 from collections.abc import Mapping
 from pathlib import Path
@@ -62,7 +63,7 @@ def _waiting(folders: list[Any]) -> list[WaitingTake]:
 
 def _history(db: Path, trend_runs: int) -> tuple[list[dict[str, Any]], dict[tuple[str, str], list[float | None]]]:
     """The database's last ``trend_runs`` runs and each take's std in them."""
-    if not db.is_file():  # statsdb.connect would create an empty file otherwise
+    if not os.path.lexists(db):  # statsdb.connect would create an empty file (a folder or FIFO there: its error)
         return [], {}
     # Trends show the last runs only, and read one column: the database grows every night.
     runs = statsdb.read_runs(db)[-trend_runs:]

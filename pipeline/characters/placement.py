@@ -36,6 +36,7 @@ __all__ = [
     "FACING_CONFIDENCE",
     "FLAT_RATIO",
     "MIN_FACES",
+    "MIN_VERTICES",
     "UP_AXES",
     "FacingEstimate",
     "TemplateFit",
@@ -62,6 +63,7 @@ UP_AXES = frozenset({"+Y", "+Z"})
 FACING_CONFIDENCE = 0.25  # below it, init asks for --facing (estimate_facing's confidence, 0..1)
 FLAT_RATIO = 1e-3  # an extent below this fraction of the largest is none (a flat mesh)
 MIN_FACES = 100  # fewer triangles cannot carry 33 feature points on their own vertices
+MIN_VERTICES = 50  # distinct positions the triangles use: a feature point each, and skin between
 _ESTIMATE_VERTICES = 4000
 _UNITS = (("mm", 0.001), ("cm", 0.01), ("dm", 0.1), ("m", 1.0))
 
@@ -492,7 +494,9 @@ def guess_units(scale: float) -> tuple[str, float]:
 
 def mesh_problems(vertices: np.ndarray, faces: np.ndarray) -> list[str]:
     """Why a mesh cannot be a head, if it cannot: flat (no extent along an axis, next to the
-    largest: below :data:`FLAT_RATIO` of it) or fewer than :data:`MIN_FACES` triangles."""
+    largest: below :data:`FLAT_RATIO` of it), fewer than :data:`MIN_FACES` triangles, or enough
+    triangles on fewer than :data:`MIN_VERTICES` distinct vertex positions (repeated or
+    coincident vertices: each feature point needs a vertex of its own)."""
     problems = []
     extent = np.ptp(vertices, axis=0)
     flat = [axis for axis, e in zip("XYZ", extent, strict=True) if e <= FLAT_RATIO * extent.max()]
@@ -501,6 +505,9 @@ def mesh_problems(vertices: np.ndarray, faces: np.ndarray) -> list[str]:
                         "a head has depth on every axis")
     if len(faces) < MIN_FACES:
         problems.append(f"the mesh has {len(faces)} triangles; a head needs at least {MIN_FACES}")
+    if not problems and (distinct := len(np.unique(np.asarray(vertices)[np.unique(faces)], axis=0))) < MIN_VERTICES:
+        problems.append(f"the mesh's triangles use {distinct} distinct vertex positions; a head needs at least "
+                        f"{MIN_VERTICES} (a vertex for each feature point)")
     return problems
 
 

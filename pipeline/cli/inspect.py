@@ -76,8 +76,10 @@ def inspect_path(path: str | Path) -> dict[str, Any]:
 
 
 def _looks_like_riff(path: Path) -> bool:
+    from pipeline.formats.files import open_regular
+
     try:
-        with open(path, "rb") as fh:
+        with open_regular(path) as fh:   # a FIFO or device is no audio (and must not block)
             return fh.read(4) in (b"RIFF", b"RIFX", b"fLaC", b"OggS", b"FORM")
     except OSError:
         return False

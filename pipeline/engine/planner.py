@@ -379,7 +379,8 @@ class _Builder:
             got.error = got.error or InputError(path, reason, take=part.get("take")).to_dict()
         except OSError as exc:
             got.digests[name] = "unreadable"
-            got.error = got.error or InputError(path, f"cannot read: {exc.strerror or exc}").to_dict()
+            got.error = got.error or InputError(path, f"cannot read: {exc.strerror or exc}",
+                                                take=part.get("take")).to_dict()
 
     def _stage_input(self, spec: StageSpec, part: dict[str, str], pid: str, name: str, source: dict[str, Any],
                      got: _Inputs) -> None:

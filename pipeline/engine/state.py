@@ -12,11 +12,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import sqlite3
 import time
 from pathlib import Path
 from typing import Any
+
+from pipeline.formats.files import MAX_INPUT_BYTES, open_regular, read_limited, regular_file
 
 __all__ = ["StateDB", "sha256_file"]
 
@@ -31,10 +32,20 @@ CREATE TABLE IF NOT EXISTS item (
 """
 
 
-def sha256_file(path: str | Path, chunk: int = 1 << 20) -> str:
+def sha256_file(path: str | Path, chunk: int = 1 << 20, *, limit: int = MAX_INPUT_BYTES) -> str:
+    """The sha256 of a regular file of at most ``limit`` bytes (:mod:`pipeline.formats.files`).
+
+    Raises
+    ------
+    FileNotFoundError
+        Nothing at ``path``.
+    FileRefused
+        An ``OSError``: a device, FIFO, socket, folder (or a symlink to one), a NUL in the path,
+        or more than ``limit`` bytes; ``strerror`` says which. Nothing blocks or reads forever.
+    """
     digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while block := fh.read(chunk):
+    with open_regular(path, limit=limit) as fh:
+        for block in read_limited(fh, path, limit=limit, chunk=chunk):
             digest.update(block)
     return digest.hexdigest()
 
@@ -61,9 +72,16 @@ class StateDB:
         self._db.close()
 
     def file_digest(self, path: str | Path) -> str:
-        """Content digest of a source file, re-hashed only when its size or mtime changed."""
+        """Content digest of a source file, re-hashed only when its size or mtime changed.
+
+        Raises
+        ------
+        FileNotFoundError, FileRefused
+            As :func:`sha256_file`, before anything is read: a path that is not a regular file
+            is refused even when a digest of it is remembered.
+        """
+        st = regular_file(path)
         path = str(Path(path).resolve())
-        st = os.stat(path)
         known = self._digests.get(path)
         if known is not None and known[0] == st.st_size and known[1] == st.st_mtime_ns:
             return known[2]

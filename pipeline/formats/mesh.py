@@ -27,10 +27,21 @@ the eyes and teeth; ties: the most faces), together with every part that shares 
 position with it (a face split by material into skin and lips is one face). The other parts
 (eyes, teeth) are left out of the character: they carry no feature point and no deformation; a
 renderer that wants them draws them from :func:`load_mesh_parts` rigidly with the head.
+
+Bad files are refused naming the file and the cause: only regular files of at most
+:data:`~pipeline.formats.files.MAX_MESH_BYTES` (1 GiB) are read, and so are the files a mesh
+names (an OBJ's MTL and textures, a glTF's buffers and images: a FIFO or ``/dev/zero`` there is
+skipped or refused, never read); text formats (OBJ, OFF, ASCII STL) are decoded here (UTF-8,
+else Latin-1: their syntax is ASCII) and refused when they hold binary data, rather than left to
+trimesh's encoding guess; a parser's failure is reported with its type and a short message.
 """
 
 from __future__ import annotations
 
+import io
+import json
+import os
+import re
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -38,6 +49,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.formats.files import MAX_MESH_BYTES, input_file, open_regular, read_limited
 
 __all__ = [
     "MESH_SUFFIXES",
@@ -136,8 +148,7 @@ def load_mesh_parts(path: str | Path, *, part: str | None = None, materials: boo
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise InputError(path, f"unsupported mesh format {suffix!r}; expected one of {sorted(MESH_SUFFIXES)}")
-    if not path.is_file():
-        raise InputError(path, "mesh file not found")
+    input_file(path, what="mesh file", limit=MAX_MESH_BYTES)
     try:
         if suffix in _USD_SUFFIXES:
             parts = _load_usd(path, materials)
@@ -152,9 +163,62 @@ def load_mesh_parts(path: str | Path, *, part: str | None = None, materials: boo
     except InputError:
         raise
     except Exception as exc:  # any parser failure is a bad input file
-        raise InputError(path, f"cannot read mesh: {exc}") from exc
+        raise InputError(path, f"cannot read mesh: {_parser_error(exc)}") from exc
     parts = [_checked(path, p) for p in parts]
     return _choose_face(path, parts, part)
+
+
+def _parser_error(exc: BaseException, *, limit: int = 300, what: str | None = "not a valid mesh file") -> str:
+    """A parser's failure in one short line: pxr's ``Error in '...' at line N in file F : 'text'``
+    reports give their texts only; the exception's type is kept when it says more than the text."""
+    text = str(exc).strip()
+    quoted = re.findall(r" : '(.*?)'\s*(?:$|\n)", text + "\n")
+    if quoted:
+        text = "; ".join(dict.fromkeys(quoted))
+    text = " ".join(text.split())
+    if len(text) > limit:
+        text = text[:limit - 3] + "..."
+    if not text or isinstance(exc, (KeyError, IndexError, ValueError, TypeError, AttributeError, EOFError,
+                                    OSError)):
+        text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+    return text if what is None else f"{what} ({text})"
+
+
+def _read_bytes(path: Path) -> bytes:
+    with open_regular(path, limit=MAX_MESH_BYTES) as fh:
+        return b"".join(read_limited(fh, path, limit=MAX_MESH_BYTES))
+
+
+def _mesh_text(path: Path, data: bytes, kind: str) -> str:
+    """A text mesh file's content: UTF-8, else Latin-1 (the syntax is ASCII, only names can
+    differ); binary data is refused instead of left to trimesh's encoding guess."""
+    nul = data.find(b"\0")
+    if nul >= 0:
+        raise InputError(path, f"not a text {kind} file: it holds binary data (a NUL byte at offset {nul})")
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError:
+        return data.decode("latin-1")
+
+
+def _resolver(path: Path) -> Any:
+    """trimesh's resolver for the files a mesh names (MTL, textures, glTF buffers), reading only
+    regular files under the mesh limit: a FIFO or device there raises an OSError, never blocks."""
+    import trimesh
+
+    class _RegularFiles(trimesh.resolvers.FilePathResolver):
+        def get(self, name: str) -> bytes:
+            for candidate in (name.strip(), name.strip().lstrip("/"), os.path.split(name)[-1]):
+                try:
+                    target = self.absolute(candidate)
+                except ValueError:
+                    continue
+                if target.exists():
+                    return _read_bytes(target)
+            self.absolute(name)
+            raise FileNotFoundError(name)
+
+    return _RegularFiles(str(path))
 
 
 def _checked(path: Path, part: MeshPart) -> MeshPart:
@@ -294,8 +358,8 @@ def strips_to_triangles(strips: np.ndarray) -> np.ndarray:
 def _load_ply(path: Path, materials: bool) -> MeshPart:
     import trimesh
 
-    resolver = trimesh.resolvers.FilePathResolver(str(path))
-    with open(path, "rb") as fh:
+    resolver = _resolver(path)
+    with open_regular(path, limit=MAX_MESH_BYTES) as fh:
         try:
             # fix_texture=False: per-face UVs must not split vertices (they are corner UVs here)
             kwargs = trimesh.exchange.ply.load_ply(fh, resolver=resolver, fix_texture=False,
@@ -395,7 +459,12 @@ def _ply_list(path: Path, element: dict[str, Any]) -> np.ndarray:
 def _load_trimesh(path: Path, *, weld: bool) -> MeshPart:
     import trimesh
 
-    loaded = trimesh.load(str(path), process=False, force="mesh")
+    data = _read_bytes(path)
+    kind = path.suffix.lower()[1:]
+    binary_stl = kind == "stl" and len(data) >= 84 and len(data) == 84 + 50 * int.from_bytes(data[80:84], "little")
+    if not binary_stl:   # OFF, ASCII STL
+        data = _mesh_text(path, data, kind.upper()).encode("utf-8")
+    loaded = trimesh.load(io.BytesIO(data), file_type=kind, process=False, force="mesh", resolver=_resolver(path))
     part = MeshPart(names=(path.stem,), vertices=np.asarray(loaded.vertices),  # type: ignore[attr-defined]
                     faces=np.asarray(loaded.faces))  # type: ignore[attr-defined]
     return _weld(part) if weld else part
@@ -410,9 +479,11 @@ def _load_obj(path: Path, materials: bool) -> MeshPart:
 
     import trimesh
 
-    with open(path, "rb") as fh, warnings.catch_warnings():
+    text = _mesh_text(path, _read_bytes(path), "OBJ")
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
-        kwargs = trimesh.exchange.obj.load_obj(fh, skip_materials=True, maintain_order=True, group_material=False)
+        kwargs = trimesh.exchange.obj.load_obj(io.StringIO(text), skip_materials=True, maintain_order=True,
+                                               group_material=False)
     chunks = [(np.asarray(g["vertices"], dtype=np.float64), np.asarray(g["faces"], dtype=np.int64))
               for g in kwargs["geometry"].values()]
     if not chunks:
@@ -426,13 +497,20 @@ def _load_obj(path: Path, materials: bool) -> MeshPart:
         return part
     from pipeline.formats import mesh_material
 
-    return mesh_material.obj_attributes(path, part)
+    return mesh_material.obj_attributes(path, part, text=text, resolver=_resolver(path))
 
 
 def _load_gltf(path: Path, materials: bool) -> list[MeshPart]:
     import trimesh
 
-    scene = trimesh.load(str(path), process=False, skip_materials=not materials)
+    data = _read_bytes(path)
+    if path.suffix.lower() == ".gltf":
+        try:
+            json.loads(data)
+        except ValueError as exc:   # UnicodeDecodeError too
+            raise InputError(path, f"not a glTF file: it is not JSON ({_parser_error(exc, what=None)})") from exc
+    scene = trimesh.load(io.BytesIO(data), file_type=path.suffix.lower()[1:], process=False,
+                         skip_materials=not materials, resolver=_resolver(path))
     if isinstance(scene, trimesh.Trimesh):
         scene = trimesh.Scene(scene)
     if not isinstance(scene, trimesh.Scene):

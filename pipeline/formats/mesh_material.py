@@ -236,16 +236,18 @@ def trimesh_attributes(part: MeshPart, geometry: Any) -> MeshPart:
     return replace(part, uv=uv, colors=colors, base_color=base, texture=texture)
 
 
-def obj_attributes(path: Path, part: MeshPart) -> MeshPart:
-    """Read an OBJ again with its MTL and map it onto ``part`` (the file's ``v`` order) face by face."""
+def obj_attributes(path: Path, part: MeshPart, *, text: str, resolver: Any) -> MeshPart:
+    """Parse an OBJ's ``text`` again with its MTL and map it onto ``part`` (the file's ``v`` order)
+    face by face; ``resolver`` reads the MTL and textures (regular files only, see
+    :mod:`pipeline.formats.mesh`)."""
+    import io
+
     import trimesh
 
-    resolver = trimesh.resolvers.FilePathResolver(str(path))
-    with open(path, "rb") as fh:
-        # maintain_order=False: vertices split at UV seams keep every corner's UV (True would keep
-        # one UV per vertex, the median); the face order is the same either way
-        kwargs = trimesh.exchange.obj.load_obj(fh, resolver=resolver, skip_materials=False, maintain_order=False,
-                                               group_material=False)
+    # maintain_order=False: vertices split at UV seams keep every corner's UV (True would keep
+    # one UV per vertex, the median); the face order is the same either way
+    kwargs = trimesh.exchange.obj.load_obj(io.StringIO(text), resolver=resolver, skip_materials=False,
+                                           maintain_order=False, group_material=False)
     corner_uv, colors = [], np.full((len(part.vertices), 4), np.nan)
     faces_of: dict[int, int] = {}
     found: dict[int, Any] = {}
@@ -276,18 +278,16 @@ def obj_attributes(path: Path, part: MeshPart) -> MeshPart:
     base = texture = None
     if faces_of:  # the material of the most faces
         base, texture = _material_colour_and_texture(found[max(faces_of, key=faces_of.__getitem__)])
-    if not _obj_has_mtl(path):
+    if not _obj_has_mtl(path, text):
         base = texture = None  # trimesh's default material, not the file's
     return replace(part, corner_uv=cuv, colors=np.nan_to_num(colors, nan=1.0) if has_colors else None,
                    base_color=base, texture=texture)
 
 
-def _obj_has_mtl(path: Path) -> bool:
-    with open(path, "rb") as fh:
-        for line in fh:
-            if line.startswith(b"mtllib"):
-                name = line[6:].strip().decode("utf-8", "replace")
-                return (path.parent / name).is_file()
+def _obj_has_mtl(path: Path, text: str) -> bool:
+    for line in text.splitlines():
+        if line.startswith("mtllib"):
+            return (path.parent / line[6:].strip()).is_file()   # a regular file (or a link to one)
     return False
 
 

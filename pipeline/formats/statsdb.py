@@ -34,16 +34,27 @@ of the same run); rows of other runs are never touched.
 
 Migrations: :data:`_MIGRATIONS` holds the SQL from each version to the next; :func:`connect`
 applies the missing ones in one transaction and refuses a file newer than this code.
+
+Errors: every SQLite failure (a damaged or foreign file, a folder or FIFO at the path, a
+``-wal`` file that cannot be opened, a disk I/O error, a lock held too long) is raised as
+:class:`~pipeline.errors.InputError` naming the database file, SQLite's message and what to do;
+only a regular file (or none yet) is opened (:func:`pipeline.formats.files.regular_file`).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
+import os
 import sqlite3
-from collections.abc import Callable, Iterable, Mapping, Sequence
+import sys
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any
+
+from pipeline.errors import InputError
+from pipeline.formats.files import input_file
 
 __all__ = [
     "SCHEMA_VERSION",
@@ -177,6 +188,42 @@ _FLAG_COLUMNS = ("sentence", "character", "check_name", "severity", "message", "
                  "limit_value")
 
 
+_HINTS = {   # SQLite's message -> what it means here
+    "file is not a database": "not an SQLite database (damaged, or another file at this path): move it "
+                              "aside, the next run starts a new one",
+    "database disk image is malformed": "the database is damaged: move it aside (and its -wal and -shm "
+                                        "files), the next run starts a new one",
+    "unable to open database file": "cannot open it or its -wal/-shm file beside it (a folder missing or "
+                                    "not writable, or a folder at one of those paths)",
+    "disk I/O error": "the disk failed a read or write (full, read-only, removed, or a damaged -wal/-shm "
+                      "file beside it)",
+    "attempt to write a readonly database": "it, its folder or its -shm file is read-only",
+    "database is locked": "another process has held it for over 30 s",
+}
+
+
+@contextlib.contextmanager
+def _errors(path: Path) -> Iterator[None]:
+    """SQLite failures on the database at ``path`` as InputError naming it."""
+    try:
+        yield
+    except sqlite3.Error as exc:
+        message = str(exc)
+        hint = next((h for m, h in _HINTS.items() if m in message), "")
+        raise InputError(path, f"statistics database: {message}" + (f": {hint}" if hint else "")) from exc
+
+
+@contextlib.contextmanager
+def _opened(path: str | Path) -> Iterator[sqlite3.Connection]:
+    """:func:`connect`, its SQLite failures as InputError naming the file, closed at the end."""
+    conn = connect(path)
+    try:
+        with _errors(Path(path)):
+            yield conn
+    finally:
+        conn.close()
+
+
 def connect(path: str | Path, *, target_version: int = SCHEMA_VERSION) -> sqlite3.Connection:
     """Open (creating if needed) the database at ``path`` and migrate it to ``target_version``.
 
@@ -187,20 +234,26 @@ def connect(path: str | Path, *, target_version: int = SCHEMA_VERSION) -> sqlite
     ------
     ValueError
         If the file's schema is newer than ``target_version`` (written by newer code).
+    InputError
+        Naming the file: not a regular file (a folder, FIFO, device), not an SQLite database, or
+        any other SQLite failure (see the module docstring).
     """
     if not 0 <= target_version <= SCHEMA_VERSION:
         raise ValueError(f"Expected `target_version` in 0..{SCHEMA_VERSION}, got {target_version}")
     path = Path(path)
+    if "\0" in str(path) or os.path.lexists(path):   # a new file is created; an existing one must be a file
+        input_file(path, what="statistics database", limit=sys.maxsize)
     path.parent.mkdir(parents=True, exist_ok=True)
-    conn = sqlite3.connect(str(path), isolation_level=None, timeout=30.0)
-    try:
-        conn.row_factory = sqlite3.Row
-        conn.execute("PRAGMA foreign_keys = ON")
-        conn.execute("PRAGMA journal_mode = WAL")
-        _migrate(conn, path, target_version)
-    except BaseException:
-        conn.close()
-        raise
+    with _errors(path):
+        conn = sqlite3.connect(str(path), isolation_level=None, timeout=30.0)
+        try:
+            conn.row_factory = sqlite3.Row
+            conn.execute("PRAGMA foreign_keys = ON")
+            conn.execute("PRAGMA journal_mode = WAL")
+            _migrate(conn, path, target_version)
+        except BaseException:
+            conn.close()
+            raise
     return conn
 
 
@@ -223,8 +276,15 @@ def _migrate(conn: sqlite3.Connection, path: Path, target_version: int) -> None:
         conn.execute(f"PRAGMA user_version = {int(target_version)}")
         conn.execute("COMMIT")
     except BaseException:
-        conn.execute("ROLLBACK")
+        _rollback(conn)
         raise
+
+
+def _rollback(conn: sqlite3.Connection) -> None:
+    """Roll back an open transaction; one that failed to begin has nothing to roll back (and its
+    error, not "no transaction is active", is the one to report)."""
+    if conn.in_transaction:
+        conn.execute("ROLLBACK")
 
 
 def append_run(
@@ -253,8 +313,7 @@ def append_run(
         raise ValueError("Expected `run` to have a non-empty 'run_id'")
     run_id = str(run["run_id"])
     rows = list(rows)
-    conn = connect(path)
-    try:
+    with _opened(path) as conn:
         conn.execute("BEGIN IMMEDIATE")
         try:
             conn.execute("DELETE FROM runs WHERE run_id = ?", (run_id,))  # cascades
@@ -280,10 +339,8 @@ def append_run(
                 conn.execute(flag_sql, _flag_values(run_id, flag))
             conn.execute("COMMIT")
         except BaseException:
-            conn.execute("ROLLBACK")
+            _rollback(conn)
             raise
-    finally:
-        conn.close()
     return len(rows)
 
 
@@ -324,18 +381,14 @@ def _row_dict(row: sqlite3.Row) -> dict[str, Any]:
 
 def read_runs(path: str | Path) -> list[dict[str, Any]]:
     """Every run, oldest first (by ``started_at``, then insertion order)."""
-    conn = connect(path)
-    try:
+    with _opened(path) as conn:
         rows = conn.execute("SELECT * FROM runs ORDER BY started_at, rowid").fetchall()
         return [dict(r) for r in rows]
-    finally:
-        conn.close()
 
 
 def read_take_stats(path: str | Path, run_id: str | None = None) -> list[dict[str, Any]]:
     """Take rows (``details`` decoded) of one run or of all, by (run, sentence, character)."""
-    conn = connect(path)
-    try:
+    with _opened(path) as conn:
         if run_id is None:
             cur = conn.execute("SELECT * FROM take_stats_full ORDER BY run_id, sentence, character")
         else:
@@ -343,8 +396,6 @@ def read_take_stats(path: str | Path, run_id: str | None = None) -> list[dict[st
                 "SELECT * FROM take_stats_full WHERE run_id = ? ORDER BY sentence, character",
                 (run_id,))
         return [_row_dict(r) for r in cur.fetchall()]
-    finally:
-        conn.close()
 
 
 def read_figure(path: str | Path, column: str, *, run_ids: Sequence[str] | None = None) -> list[dict[str, Any]]:
@@ -355,8 +406,7 @@ def read_figure(path: str | Path, column: str, *, run_ids: Sequence[str] | None 
     """
     if column not in TAKE_COLUMNS:
         raise ValueError(f"`column` must be one of the take_stats columns {sorted(TAKE_COLUMNS)}, got {column!r}")
-    conn = connect(path)
-    try:
+    with _opened(path) as conn:
         sql = f"SELECT run_id, sentence, character, {column} FROM take_stats"
         args: tuple[str, ...] = ()
         if run_ids is not None:
@@ -364,17 +414,12 @@ def read_figure(path: str | Path, column: str, *, run_ids: Sequence[str] | None 
             args = tuple(run_ids)
         cur = conn.execute(sql + " ORDER BY run_id, sentence, character", args)
         return [dict(r) for r in cur.fetchall()]
-    finally:
-        conn.close()
 
 
 def read_flags(path: str | Path, run_id: str) -> list[dict[str, Any]]:
-    conn = connect(path)
-    try:
+    with _opened(path) as conn:
         cur = conn.execute("SELECT * FROM qa_flags WHERE run_id = ? ORDER BY rowid", (run_id,))
         return [dict(r) for r in cur.fetchall()]
-    finally:
-        conn.close()
 
 
 def previous_row(
@@ -386,12 +431,21 @@ def previous_row(
     ``input_digest`` is the stats item's cache key: a row with the same one was made from the
     same inputs (parameters, upstream artifacts, code versions), which is what the QA regression
     check compares against."""
-    row = conn.execute(
-        """
+    with _errors(_file_of(conn)):
+        row = conn.execute(
+            """
         SELECT t.* FROM take_stats_full t JOIN runs r ON r.run_id = t.run_id
         WHERE t.sentence = ? AND t.character = ? AND t.input_digest = ? AND t.run_id IS NOT ?
         ORDER BY r.started_at DESC, r.rowid DESC LIMIT 1
         """,
-        (sentence, character, input_digest, exclude_run),
-    ).fetchone()
+            (sentence, character, input_digest, exclude_run),
+        ).fetchone()
     return None if row is None else _row_dict(row)
+
+
+def _file_of(conn: sqlite3.Connection) -> Path:
+    """The file of a connection's main database (for error messages)."""
+    try:
+        return Path(conn.execute("PRAGMA database_list").fetchone()[2])
+    except sqlite3.Error:
+        return Path("statistics database")

@@ -1,8 +1,11 @@
 """WAV files in and out through soundfile: ``audio (S,)`` mono or ``(S, C)`` float32.
 
 The one place where soundfile's layout meets ours. Samples are float32 in [-1, 1] whatever the
-file's subtype; the subtype (``PCM_16``, ``FLOAT``, ...) is kept for reports. Any sample rate is
-read as it is (align resamples). Compressed subtypes (u-law, ADPCM, GSM, MP3, Vorbis, ...) and WAV
+file's subtype; the subtype (``PCM_16``, ``FLOAT``, ...) is kept for reports. A sample rate is
+read as it is (align resamples) within the audio limits of :mod:`pipeline.mocap.resample` (8 kHz to
+384 kHz, an hour, 2**28 samples, 64 channels; float samples finite and within 16 times full
+scale), checked from the header before any sample is read; only regular files are opened
+(:mod:`pipeline.formats.files`). Compressed subtypes (u-law, ADPCM, GSM, MP3, Vorbis, ...) and WAV
 files cut short (the header announces more audio than the file holds) are bad inputs: libsndfile
 would decode them silently, lossy or padded to a codec block or shorter than recorded, and the
 alignment would measure that clock instead of the recording's.
@@ -23,12 +26,16 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.errors import InputError
+from pipeline.formats.files import input_file
+from pipeline.mocap.resample import audio_problem, peak_problem
 
 __all__ = ["WavData", "read_wav", "write_wav"]
 
 _SUBTYPES = frozenset({"PCM_16", "PCM_24", "PCM_32", "FLOAT", "DOUBLE"})
 # what read_wav accepts: uncompressed integer PCM and float, in any container libsndfile reads
 _READ_SUBTYPES = _SUBTYPES | {"PCM_S8", "PCM_U8"}
+_FLOAT_SUBTYPES = frozenset({"FLOAT", "DOUBLE"})   # the only ones that can hold NaN, inf or 1e30
+_BLOCK_FRAMES = 1 << 18   # frames read at a time (a 1 MiB block of mono float32)
 
 
 @dataclass(frozen=True)
@@ -76,20 +83,24 @@ class WavData:
 def read_wav(path: str | Path) -> WavData:
     """Read an audio file (WAV, or anything libsndfile reads) as float32.
 
+    The file must be a regular file (:func:`pipeline.formats.files.input_file`); its header is
+    checked against the audio limits (:func:`pipeline.mocap.resample.audio_problem`: rate,
+    channels, duration, samples) before any sample is read, and the samples are read in blocks
+    of :data:`_BLOCK_FRAMES` into the one output array, each float block checked for non-finite
+    or absurd values (:func:`pipeline.mocap.resample.peak_problem`) as it comes.
+
     Raises
     ------
     InputError
-        the file is missing, empty (0 bytes), not audio soundfile can read, compressed (a subtype
-        other than uncompressed PCM or float), truncated (a WAV whose ``data`` chunk announces
-        more bytes than the file holds), or has no samples.
+        the file is missing, not a regular file (a folder, FIFO, device or a symlink to one),
+        empty (0 bytes), not audio soundfile can read, compressed (a subtype other than
+        uncompressed PCM or float), truncated (a WAV whose ``data`` chunk announces more bytes than
+        the file holds), has no samples, a header outside the audio limits (a rate of 1 Hz,
+        hours of audio), or float samples that are NaN, infinite or far beyond full scale.
     """
     import soundfile as sf
 
-    path = Path(path)
-    if not path.exists():
-        raise InputError(path, "file not found")
-    if path.is_dir():
-        raise InputError(path, "is a folder, not an audio file")
+    path = input_file(path, what="audio file")
     if path.stat().st_size == 0:
         raise InputError(path, "empty file (0 bytes)")
     try:
@@ -110,26 +121,55 @@ def read_wav(path: str | Path) -> WavData:
             f"truncated WAV: the header announces {declared} bytes of audio data but the file "
             f"holds {present} ({1.0 - present / declared:.0%} missing); copy or export it again",
         )
-    try:
-        audio, rate = sf.read(str(path), dtype="float32", always_2d=False)
-    except (sf.LibsndfileError, RuntimeError, OSError) as exc:
-        raise InputError(path, f"not a readable audio file ({_short(exc)})") from exc
-    audio = np.ascontiguousarray(audio, dtype=np.float32)
-    frames = int(audio.shape[0])
-    if frames == 0:
+    if info.frames <= 0:
         raise InputError(path, "the audio file holds no samples (zero length)")
-    if rate <= 0:
-        raise InputError(path, f"the audio file claims a sample rate of {rate} Hz")
-    time_reference, notes = _time_reference(path, int(rate))
+    problem = audio_problem(info.samplerate, info.frames, info.channels)
+    if problem is not None:
+        raise InputError(path, f"{problem} (header: {info.samplerate} Hz, {info.channels} channels, "
+                               f"{info.frames} frames)")
+    # uncompressed: at least a byte per sample, so a header cannot make more room than the file fills
+    frames = min(int(info.frames), path.stat().st_size // int(info.channels))
+    audio = _read_samples(path, frames, int(info.channels), check=info.subtype in _FLOAT_SUBTYPES)
+    time_reference, notes = _time_reference(path, int(info.samplerate))
     return WavData(
         audio=audio,
-        rate=int(rate),
+        rate=int(info.samplerate),
         channels=int(info.channels),
-        frames=frames,
+        frames=int(audio.shape[0]),
         subtype=str(info.subtype),
         time_reference=time_reference,
         timecode_notes=notes,
     )
+
+
+def _read_samples(path: Path, frames: int, channels: int, *, check: bool) -> np.ndarray:
+    """``(S,)`` or ``(S, C)`` float32, read block by block into one array (no second copy).
+
+    ``check``: float samples, each block checked by :func:`peak_problem` as it is read. Fewer
+    frames than the header's (a stream cut short) give the frames there are.
+    """
+    import soundfile as sf
+
+    out = np.empty((frames,) if channels == 1 else (frames, channels), dtype=np.float32)
+    n = 0
+    try:
+        with sf.SoundFile(str(path)) as fh:
+            while n < frames:
+                block = fh.read(min(_BLOCK_FRAMES, frames - n), dtype="float32", always_2d=channels > 1,
+                                out=out[n:n + _BLOCK_FRAMES])
+                if len(block) == 0:
+                    break
+                if check:   # NaN propagates through max: peak_problem names it
+                    problem = peak_problem(float(np.max(np.abs(block))))
+                    if problem is not None:
+                        raise InputError(path, f"{problem} (samples {n} to {n + len(block)}, from "
+                                               f"{n / max(frames, 1):.0%} into the file)")
+                n += len(block)
+    except (sf.LibsndfileError, RuntimeError, OSError) as exc:
+        raise InputError(path, f"not a readable audio file ({_short(exc)})") from exc
+    if n == 0:
+        raise InputError(path, "the audio file holds no samples (zero length)")
+    return out[:n]
 
 
 def _time_reference(path: Path, rate: int) -> tuple[int | None, tuple[str, ...]]:

@@ -53,7 +53,15 @@ from pipeline.mocap.activity import SpeechActivity, speech_activity
 from pipeline.mocap.features import FEATURE_RATE, articulator_features, speech_features
 from pipeline.mocap.markerset import role_names
 from pipeline.mocap.motion_activity import motion_regions
-from pipeline.mocap.resample import clip_audio, resample_audio, resample_motion, resample_poses, resample_signal
+from pipeline.mocap.resample import (
+    audio_problem,
+    clip_audio,
+    peak_problem,
+    resample_audio,
+    resample_motion,
+    resample_poses,
+    resample_signal,
+)
 from pipeline.mocap.segmentation import Segment, assign_sentences, detect_regions, refine_bounds
 from pipeline.mocap.status import Status
 from pipeline.mocap.sync import (
@@ -322,9 +330,11 @@ def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: T
     Raises
     ------
     InputError
-        Silent or empty WAV without a manual offset and ranges, too short a WAV, too many
-        channels, no speech, or speech regions (or, motion only, regions of mouth motion) that do
-        not match the sentences.
+        Silent or empty WAV without a manual offset and ranges, audio outside the limits of
+        :mod:`pipeline.mocap.resample` (a rate outside 8..384 kHz, over an hour, non-finite
+        samples or samples far beyond full scale), too short a WAV, too many channels, no
+        speech, or speech regions (or, motion only, regions of mouth motion) that do not match
+        the sentences.
     ValueError
         On arrays whose shapes do not fit together.
     """
@@ -371,15 +381,16 @@ def _check_shapes(face: np.ndarray, clean: CleanTake) -> None:
 def _mono(audio: np.ndarray, params: AlignParams, source: str, take: str | None) -> np.ndarray:
     """The WAV mixed down to mono, checked: not too many channels, finite (:func:`_no_audio` has
     seen that it holds samples and is not silent)."""
-    audio = np.asarray(audio, dtype=float)
+    audio = np.asarray(audio)
     if audio.ndim == 2:
         if audio.shape[1] > params.max_audio_channels:
             raise InputError(source, f"WAV has {audio.shape[1]} channels, expected at most "
                              f"{params.max_audio_channels}", take=take)
-        audio = audio.mean(axis=1)
+        audio = audio.mean(axis=1, dtype=np.float64)   # no float64 copy of every channel first
     elif audio.ndim != 1:
         raise InputError(source, f"audio array has shape {audio.shape}, expected (S,) or (S, C)",
                          take=take)
+    audio = np.asarray(audio, dtype=float)
     if not np.isfinite(audio).all():
         raise InputError(source, "WAV holds non-finite samples", take=take)
     return audio
@@ -399,14 +410,28 @@ def _no_audio(raw: RawTake, p: AlignParams, script: TakeScript, *, source: str, 
         if waivable:
             return "missing"
         raise InputError(source, f"WAV holds no samples (missing or unreadable); {NO_AUDIO_HINT}", take=take)
-    with np.errstate(invalid="ignore"):
-        peak = float(np.max(np.abs(np.asarray(raw.audio, dtype=float))))
+    _check_audio(raw, source, take)
+    audio = np.asarray(raw.audio)
+    peak = float(np.maximum(np.max(audio), -np.min(audio)))   # max |x| without a copy; NaN propagates
+    problem = peak_problem(peak)
+    if problem is not None:
+        raise InputError(source, f"WAV: {problem}", take=take)
     if peak <= 10 ** (p.silence_dbfs / 20):
         if waivable:
             return "silent"
         level = -np.inf if peak == 0 else 20 * math.log10(peak)
         raise InputError(source, f"WAV is silent (peak {level:.1f} dBFS); {NO_AUDIO_HINT}", take=take)
     return None
+
+
+def _check_audio(raw: RawTake, source: str, take: str | None) -> None:
+    """The audio's rate, length and channels within the limits
+    (:func:`pipeline.mocap.resample.audio_problem`), before anything is resampled or copied."""
+    shape = np.shape(raw.audio)
+    channels = shape[1] if len(shape) == 2 else 1
+    problem = audio_problem(float(raw.audio_rate), int(shape[0]) if shape else 0, int(channels))
+    if problem is not None:
+        raise InputError(source, f"WAV: {problem}", take=take)
 
 
 def _align_motion_only(face: np.ndarray, clean: CleanTake, p: AlignParams, script: TakeScript, why: str, *,

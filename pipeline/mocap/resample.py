@@ -12,6 +12,19 @@ Two families:
 Audio: :func:`resample_audio` changes the sample rate, :func:`clip_audio` cuts a stretch of C3D
 time out of a recording on its own clock (offset and drift). :func:`resample_signal` puts a
 smooth signal on an analysis grid; :func:`interpolate_nan` bridges missing samples.
+
+Audio limits, checked from a WAV's header before it is read (:func:`pipeline.formats.wav.read_wav`)
+and again before a take's audio is resampled (:func:`audio_problem`, :func:`peak_problem`), so
+that a damaged header cannot make a multi-gigabyte allocation and garbage is not aligned as
+speech:
+
+- sample rate within :data:`AUDIO_RATES`, 8 kHz (telephone speech) to 384 kHz (the highest
+  studio rate): a header saying 1 Hz or 100 Hz is damaged, not a recording;
+- at most :data:`MAX_AUDIO_S` (one hour) and :data:`MAX_AUDIO_SAMPLES` samples over all channels
+  (2**28: 1 GiB as float32, 46 minutes of 48 kHz stereo), at most :data:`MAX_AUDIO_CHANNELS`;
+- samples finite and within :data:`MAX_SAMPLE_PEAK` (16, +24 dB over full scale): float samples
+  at 1e30, or float files holding integer-scaled samples (full scale 32768), are not audio as
+  written.
 """
 
 from __future__ import annotations
@@ -25,14 +38,64 @@ from scipy.interpolate import make_interp_spline
 from scipy.spatial.transform import Rotation, Slerp
 
 __all__ = [
+    "AUDIO_RATES",
+    "MAX_AUDIO_CHANNELS",
+    "MAX_AUDIO_S",
+    "MAX_AUDIO_SAMPLES",
+    "MAX_SAMPLE_PEAK",
+    "audio_problem",
     "clip_audio",
     "interpolate_nan",
+    "peak_problem",
     "resample_audio",
     "resample_linear",
     "resample_motion",
     "resample_poses",
     "resample_signal",
 ]
+
+AUDIO_RATES = (8000, 384000)        # Hz, the plausible recording rates (inclusive)
+MAX_AUDIO_S = 3600.0                # one hour
+MAX_AUDIO_SAMPLES = 1 << 28         # frames x channels: 1 GiB as float32
+MAX_AUDIO_CHANNELS = 64             # a multitrack recorder's polyphonic WAV
+MAX_SAMPLE_PEAK = 16.0              # full scale is 1: +24 dB over it
+
+
+def audio_problem(rate: float, frames: int, channels: int) -> str | None:
+    """Why audio of this rate, length and channel count cannot be used (the limits of the module
+    docstring), or None. Cheap: for a header, before anything is read or allocated.
+
+    Examples
+    --------
+    >>> audio_problem(1, 44100, 1)
+    'sample rate 1 Hz is outside the plausible 8000..384000 Hz of a recording (a damaged header?)'
+    >>> audio_problem(48000, 48000 * 60, 2) is None
+    True
+    """
+    lo, hi = AUDIO_RATES
+    if not (math.isfinite(rate) and lo <= rate <= hi):
+        return f"sample rate {rate:g} Hz is outside the plausible {lo}..{hi} Hz of a recording (a damaged header?)"
+    if not 1 <= channels <= MAX_AUDIO_CHANNELS:
+        return f"{channels} channels: expected 1 to {MAX_AUDIO_CHANNELS} (a damaged header?)"
+    if frames / rate > MAX_AUDIO_S:
+        return (f"{frames / rate / 60:.1f} minutes of audio, more than the {MAX_AUDIO_S / 60:g}-minute limit "
+                "of a take's recording; cut the recording to the take")
+    if frames * channels > MAX_AUDIO_SAMPLES:
+        return (f"{frames} samples x {channels} channels is more than the {MAX_AUDIO_SAMPLES} samples "
+                f"a take's audio may hold ({frames / rate / 60:.1f} minutes); cut the recording to the take "
+                "or keep only the channels used")
+    return None
+
+
+def peak_problem(peak: float) -> str | None:
+    """Why samples whose largest magnitude is ``peak`` are not audio (non-finite, or above
+    :data:`MAX_SAMPLE_PEAK` where full scale is 1), or None."""
+    if not math.isfinite(peak):
+        return "the audio holds non-finite samples (NaN or infinity)"
+    if peak > MAX_SAMPLE_PEAK:
+        return (f"samples reach {peak:.3g} where full scale is 1 (more than the {MAX_SAMPLE_PEAK:g} limit): not "
+                "audio as written (float samples scaled as integers, or garbage); re-export it as PCM")
+    return None
 
 
 def interpolate_nan(x: np.ndarray, *, max_missing: float = 0.5) -> np.ndarray | None:
@@ -220,10 +283,24 @@ def resample_linear(
 
 
 def resample_audio(audio: np.ndarray, rate: int, out_rate: int) -> np.ndarray:
-    """Mono audio (S,) from ``rate`` to ``out_rate`` Hz with ``scipy.signal.resample_poly``."""
+    """Mono audio (S,) from ``rate`` to ``out_rate`` Hz with ``scipy.signal.resample_poly``.
+
+    Raises
+    ------
+    ValueError
+        ``rate`` or ``out_rate`` not an integer within :data:`AUDIO_RATES`, or an output longer
+        than :data:`MAX_AUDIO_SAMPLES` (checked before the filter or the output is allocated).
+    """
     audio = np.asarray(audio, dtype=float)
     if audio.ndim != 1:
         raise ValueError(f"audio: expected (S,), got {audio.shape}")
+    lo, hi = AUDIO_RATES
+    for name, value in (("rate", rate), ("out_rate", out_rate)):
+        if not (float(value).is_integer() and lo <= value <= hi):
+            raise ValueError(f"{name}: expected an integer from {lo} to {hi} Hz, got {value!r}")
+    if audio.size * out_rate / rate > MAX_AUDIO_SAMPLES:
+        raise ValueError(f"audio: {audio.size} samples at {rate} Hz make more than {MAX_AUDIO_SAMPLES} at "
+                         f"{out_rate} Hz")
     if int(rate) == int(out_rate):
         return audio.copy()
     frac = Fraction(int(out_rate), int(rate))
