@@ -52,7 +52,9 @@ class FileRefused(OSError):
 
 
 def _gib(n: int) -> str:
-    return f"{n / (1 << 30):.3g} GiB" if n >= 1 << 30 else f"{n / (1 << 20):.3g} MiB"
+    if n >= 1 << 30:
+        return f"{n / (1 << 30):.3g} GiB"
+    return f"{n / (1 << 20):.3g} MiB" if n >= 1 << 20 else f"{n} B"
 
 
 def _what(mode: int) -> str:

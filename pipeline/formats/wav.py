@@ -125,8 +125,8 @@ def read_wav(path: str | Path) -> WavData:
         raise InputError(path, "the audio file holds no samples (zero length)")
     problem = audio_problem(info.samplerate, info.frames, info.channels)
     if problem is not None:
-        raise InputError(path, f"{problem} (header: {info.samplerate} Hz, {info.channels} channels, "
-                               f"{info.frames} frames)")
+        channels = f"{info.channels} channel" + ("s" if info.channels != 1 else "")
+        raise InputError(path, f"{problem} (header: {info.samplerate} Hz, {channels}, {info.frames} frames)")
     # uncompressed: at least a byte per sample, so a header cannot make more room than the file fills
     frames = min(int(info.frames), path.stat().st_size // int(info.channels))
     audio = _read_samples(path, frames, int(info.channels), check=info.subtype in _FLOAT_SUBTYPES)
@@ -162,8 +162,7 @@ def _read_samples(path: Path, frames: int, channels: int, *, check: bool) -> np.
                 if check:   # NaN propagates through max: peak_problem names it
                     problem = peak_problem(float(np.max(np.abs(block))))
                     if problem is not None:
-                        raise InputError(path, f"{problem} (samples {n} to {n + len(block)}, from "
-                                               f"{n / max(frames, 1):.0%} into the file)")
+                        raise InputError(path, f"{problem} (in samples {n} to {n + len(block)} of {frames})")
                 n += len(block)
     except (sf.LibsndfileError, RuntimeError, OSError) as exc:
         raise InputError(path, f"not a readable audio file ({_short(exc)})") from exc
