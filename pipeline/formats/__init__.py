@@ -8,7 +8,9 @@
 - :mod:`~pipeline.formats.image`: PNG and JPEG through Pillow;
 - :mod:`~pipeline.formats.table`: the displacement table and ratings CSVs;
 - :mod:`~pipeline.formats.artifacts`: cached artifacts (``.npz`` and JSON, written atomically);
-- :mod:`~pipeline.formats.statsdb`: the statistics database (SQLite).
+- :mod:`~pipeline.formats.statsdb`: the statistics database (SQLite);
+- :mod:`~pipeline.formats.files`: source files opened safely (regular files only, under a size
+  limit), for hashing and for every reader.
 
 No other module imports soundfile, trimesh, pxr, OpenEXR, Pillow or ezc3d (``tests/test_layout.py``).
 """
