@@ -252,6 +252,16 @@ def test_duplicate_keys_in_a_nested_mapping_are_refused(tmp_path):
     assert "duplicate key 'id'" in error.reason
 
 
+def test_a_nul_in_a_path_is_refused_naming_the_file_and_line(tmp_path):
+    """A path holding a NUL fails in the OS with "embedded null byte" naming nothing: refused where
+    the manifest is read."""
+    text = _corpus(tmp_path).read_text().replace("c3d: t.c3d", 'c3d: "t\\0.c3d"')
+    assert "\\0" in text
+    error = _refused(_corpus(tmp_path, text=text))
+    assert "holds a NUL character" in error.reason and error.key_path.startswith("line ")
+    assert error.file == str(tmp_path / "corpus.yaml")
+
+
 def test_merge_keys_still_override(tmp_path):
     """A YAML merge (``<<: *base``) is not a duplicate: the mapping's own keys override it."""
     path = tmp_path / "m.yaml"

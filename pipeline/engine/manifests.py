@@ -120,7 +120,8 @@ except ImportError:         # a PyYAML built without libyaml
 class _ManifestLoader(_SafeLoader):
     """PyYAML's safe loader, refusing what a manifest never needs and a hostile one uses.
 
-    Duplicate mapping keys are an error (PyYAML keeps the last one silently), and so are nesting
+    Duplicate mapping keys are an error (PyYAML keeps the last one silently), and so are NUL
+    characters in a value (``"\\0"``: a path holding one fails later naming no file), nesting
     deeper than :data:`MAX_YAML_DEPTH` and more than :data:`MAX_YAML_NODES` nodes as written;
     :func:`load_yaml` then counts the nodes every alias expands to (a "billion laughs" is a few
     lines that expand to 10^9) before anything is built.
@@ -161,6 +162,13 @@ class _ManifestLoader(_SafeLoader):
                         key_node.start_mark)
                 seen[key] = key_node.start_mark
         return super().construct_mapping(node, deep=deep)
+
+    def construct_scalar(self, node: Any) -> Any:
+        value = super().construct_scalar(node)
+        if isinstance(value, str) and "\0" in value:    # no name, id, path or text of a manifest holds one
+            raise yaml.constructor.ConstructorError(
+                None, None, f"{shorten(value)} holds a NUL character", node.start_mark)
+        return value
 
 
 def _expansion_problem(root: Any) -> str | None:
