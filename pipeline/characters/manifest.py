@@ -240,7 +240,9 @@ def check_character(path: str | Path) -> dict[str, Any]:
     region; the lip regions share vertices; two feature points share a vertex.
     Warnings: fewer than 5000 vertices; fewer than the 13 mouth markers mapped; an empty region
     although its feature points are mapped; no mouth slit; the facing estimated from the mesh
-    alone (:func:`pipeline.characters.placement.estimate_facing`) is confident and another.
+    alone for the manifest's up (:func:`pipeline.characters.placement.estimate_facing`) is
+    confident and another; the up estimated with the facing
+    (:func:`pipeline.characters.placement.estimate_orientation`) is confident and another.
 
     Returns
     -------
@@ -256,10 +258,14 @@ def check_character(path: str | Path) -> dict[str, Any]:
     warnings, missing, slit = _check_warnings(character)
     v, found = character.vertices, character.regions
     up = "+" + character.up_axis
-    estimate = placement.estimate_facing(v, character.faces, up)
+    oriented = placement.estimate_orientation(v, character.faces)
+    estimate = oriented.facings[up]
     if estimate.confident and estimate.facing != character.facing:
         warnings.append(f"the mesh looks along {estimate.facing} (confidence {estimate.confidence:.2f}), the "
                         f"manifest says facing {character.facing}")
+    if oriented.confident and oriented.up != up:
+        warnings.append(f"the mesh's up looks like {oriented.up} (facing {oriented.facing}, confidence "
+                        f"{oriented.confidence:.2f}), the manifest says up {up}")
     left = np.cross(placement.up_vector(up), placement.up_vector(character.facing))
     face_width = float(np.ptp(character.feature_points @ left)) if len(character.feature_points) else 0.0
     summary.update({
@@ -267,6 +273,8 @@ def check_character(path: str | Path) -> dict[str, Any]:
         "up": up,
         "facing_estimate": {"facing": estimate.facing, "confidence": estimate.confidence,
                             "candidates": [list(c) for c in estimate.ranking]},
+        "orientation_estimate": {"facing": oriented.facing, "up": oriented.up, "confidence": oriented.confidence,
+                                 "candidates": [list(c) for c in oriented.ranking[:4]]},
         "face_width": round(face_width, 6),
         "face_width_mm": round(face_width * character.meters_per_unit * 1000.0, 2),
         "name": character.name,
@@ -350,10 +358,12 @@ def format_check(d: dict[str, Any]) -> str:
         lines.append(f"  {s['feature_points']} feature points ({s['mouth_markers']}/13 mouth markers), "
                      f"mouth slit: {'yes' if s['mouth_slit'] else 'no'}")
         lines.append("  regions: " + ", ".join(f"{k} {n}" for k, n in s["regions"].items()))
-        est = s["facing_estimate"]
+        est, both = s["facing_estimate"], s["orientation_estimate"]
         lines.append(f"  placement: facing {s['facing']} (the mesh alone: {est['facing']}, confidence "
-                     f"{est['confidence']:.2f}), up {s['up']}, units {s['units']} ({s['meters_per_unit']} m per "
-                     f"unit), face width {s['face_width']:.4g} {s['units']} = {s['face_width_mm']:.0f} mm")
+                     f"{est['confidence']:.2f}), up {s['up']} (the mesh alone: facing {both['facing']} up "
+                     f"{both['up']}, confidence {both['confidence']:.2f}), units {s['units']} "
+                     f"({s['meters_per_unit']} m per unit), face width {s['face_width']:.4g} {s['units']} = "
+                     f"{s['face_width_mm']:.0f} mm")
     lines += [f"  error: {e}" for e in d["errors"]]
     lines += [f"  warning: {w}" for w in d["warnings"]]
     return "\n".join(lines)
@@ -437,20 +447,22 @@ class InitReport:
     manifest: Path              # the manifest written
     facing: str                 # the axis the face looks along (given or estimated)
     facing_guessed: bool        # True: estimated (:func:`pipeline.characters.placement.estimate_facing`)
-    confidence: float           # the estimate's confidence (1.0 when given)
-    candidates: tuple[tuple[str, float], ...]  # the estimate's ranking (empty when given)
+    confidence: float           # the estimate's confidence (1.0 when facing and up are given)
+    candidates: tuple[tuple[str, str, float], ...]  # the estimate's (facing, up, score) ranking (empty when given)
     up: str                     # the up axis
     units: str                  # guessed from the fitted scale
     meters_per_unit: float
     scale: float                # mesh units per mm of the actor's face
     head_width: float           # the fitted head width, mesh units
+    up_guessed: bool = False    # True: estimated (:func:`pipeline.characters.placement.estimate_orientation`)
 
     def as_dict(self) -> dict[str, Any]:
         """The report as JSON-ready values."""
         return {"manifest": str(self.manifest), "facing": self.facing, "facing_guessed": self.facing_guessed,
-                "facing_confidence": self.confidence, "facing_candidates": [list(c) for c in self.candidates],
-                "up": self.up, "units": self.units, "meters_per_unit": self.meters_per_unit,
-                "scale_units_per_mm": self.scale, "head_width": self.head_width}
+                "up": self.up, "up_guessed": self.up_guessed, "confidence": self.confidence,
+                "candidates": [list(c) for c in self.candidates], "units": self.units,
+                "meters_per_unit": self.meters_per_unit, "scale_units_per_mm": self.scale,
+                "head_width": self.head_width}
 
 
 def init_character(mesh_path: str | Path, out_yaml: str | Path, **options: Any) -> Path:
@@ -465,13 +477,18 @@ def place_character(
     *,
     name: str | None = None,
     facing: str | None = None,
-    up: str = "+Y",
+    up: str | None = "+Y",
     template: NeutralTemplate | None = None,
 ) -> InitReport:
     """Write a character manifest for any mesh, placing its face feature points automatically.
 
     The mesh must be able to be a head (:func:`pipeline.characters.placement.mesh_problems`: not
-    flat, enough triangles). When ``facing`` is None it is estimated
+    flat, enough triangles). When ``up`` is None, the facing (unless given) and the up axis are
+    estimated together (:func:`pipeline.characters.placement.estimate_orientation`): below
+    :data:`~pipeline.characters.placement.ORIENTATION_CONFIDENCE` nothing is written and the
+    error names the two best ``(facing, up)`` pairs and their flags; an up that is neither +Y nor
+    +Z (a mesh turned on its side or upside down) is refused with what to do. When ``up`` is
+    given and ``facing`` is None, the facing is estimated
     (:func:`pipeline.characters.placement.estimate_facing`); below
     :data:`~pipeline.characters.placement.FACING_CONFIDENCE` nothing is written and the error
     names the two best candidates to give as ``facing``.
@@ -494,8 +511,11 @@ def place_character(
         The manifest to write (its folder is created).
     name : str, optional
         Character name (default: the mesh file's stem, lower case).
-    facing, up : str
-        One of :data:`pipeline.characters.model.FACINGS` (``facing`` may be None).
+    facing : str, optional
+        One of :data:`pipeline.characters.model.FACINGS`; None: estimated.
+    up : str or None
+        One of :data:`~pipeline.characters.placement.UP_AXES` (default ``+Y``); None: estimated
+        with the facing (``character init`` without ``--up``).
     template : NeutralTemplate, optional
         A marker set's neutral face (default: Table 1's).
 
@@ -508,9 +528,13 @@ def place_character(
     ValueError
         Bad ``facing`` or ``up``; a template without a nose tip or too few roles to size it.
     InputError
-        The mesh cannot be read or cannot be a head; the facing is not given and not clear.
+        The mesh cannot be read or cannot be a head; the facing or up is not given and not clear,
+        or the estimated up is not a manifest's.
     """
-    placement.check_axes(facing, up)
+    if up is not None:
+        placement.check_axes(facing, up)
+    elif facing is not None and facing not in placement.FACINGS:
+        raise ValueError(f"`facing` must be one of {sorted(placement.FACINGS)} or None, got {facing!r}")
     mesh_path = Path(mesh_path).resolve()
     out_yaml = Path(out_yaml).resolve()
     parts = mesh_io.load_mesh_parts(mesh_path)
@@ -518,16 +542,24 @@ def place_character(
     problems = placement.mesh_problems(vertices, faces)
     if problems:
         raise InputError(mesh_path, "; ".join(problems))
-    estimate = None
-    if facing is None:
+    given, up_given = facing, up
+    confidence: float = 1.0
+    candidates: tuple[tuple[str, str, float], ...] = ()
+    if up is None:
+        oriented = placement.estimate_orientation(vertices, faces, facing=facing)
+        _refuse_orientation(mesh_path, oriented, facing)
+        facing, up = oriented.facing, oriented.up
+        confidence, candidates = oriented.confidence, oriented.ranking
+    elif facing is None:
         estimate = placement.estimate_facing(vertices, faces, up)
         if not estimate.confident:
             best, second = estimate.facing, estimate.runner_up
             raise InputError(mesh_path, f"cannot tell which way the face looks (up {up}): best {best}, confidence "
                                         f"{estimate.confidence:.2f} < {placement.FACING_CONFIDENCE}, then {second}; "
-                                        f"give --facing {best} or --facing {second} (and --up +Z if the mesh's "
-                                        "up is Z)")
+                                        f"give --facing {best} or --facing {second} (or --up {_other_up(up)} if "
+                                        f"the mesh's up is {_other_up(up)})")
         facing = estimate.facing
+        confidence, candidates = estimate.confidence, tuple((k, up, x) for k, x in estimate.ranking)
     if template is None:
         fit = placement.fit_template(vertices, faces, facing=facing, up=up)
     else:
@@ -564,9 +596,15 @@ def place_character(
     out_yaml.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_yaml.with_name(out_yaml.name + ".tmp")
     header = [f"# Written by pipeline.characters.manifest.init_character from {mesh_path.name}."]
-    if estimate is not None:
-        header.append(f"# Facing {fit.facing} estimated (confidence {estimate.confidence:.2f}; then "
-                      f"{estimate.runner_up}); up {up} given. If wrong: character init --facing AXIS --up AXIS.")
+    if candidates:
+        f2, u2, _ = candidates[1]
+        if up_given is None and given is None:
+            what = f"Facing {fit.facing} and up {up} estimated (confidence {confidence:.2f}; then facing {f2} up {u2})"
+        elif up_given is None:
+            what = f"Facing {fit.facing} given; up {up} estimated (confidence {confidence:.2f}; then {u2})"
+        else:
+            what = f"Facing {fit.facing} estimated (confidence {confidence:.2f}; then {f2}); up {up} given"
+        header.append(f"# {what}. If wrong: character init --facing AXIS --up AXIS.")
     if template is not None:
         header.append(f"# The neutral face: {template.source}.")
         if template.guessed:
@@ -575,10 +613,35 @@ def place_character(
         header += [f"# Role check: {p}" for p in template.problems]
     tmp.write_text("\n".join(header) + "\n" + yaml.safe_dump(doc, sort_keys=False, default_flow_style=None, width=100))
     tmp.replace(out_yaml)
-    return InitReport(manifest=out_yaml, facing=fit.facing, facing_guessed=estimate is not None,
-                      confidence=estimate.confidence if estimate is not None else 1.0,
-                      candidates=estimate.ranking if estimate is not None else (), up=up, units=units,
-                      meters_per_unit=meters_per_unit, scale=float(fit.scale), head_width=float(fit.width))
+    return InitReport(manifest=out_yaml, facing=fit.facing, facing_guessed=given is None, confidence=confidence,
+                      candidates=candidates, up=up, units=units, meters_per_unit=meters_per_unit,
+                      scale=float(fit.scale), head_width=float(fit.width), up_guessed=up_given is None)
+
+
+def _other_up(up: str) -> str:
+    return "+Z" if up == "+Y" else "+Y"
+
+
+def _pair_flags(facing: str, up: str) -> str:
+    """The flags that give ``(facing, up)``, or what to do when ``up`` is no manifest's up."""
+    if up in placement.UP_AXES:
+        return f"--facing {facing} --up {up}"
+    return f"facing {facing} with up {up} (turn the mesh so that its up is +Y or +Z)"
+
+
+def _refuse_orientation(mesh: Path, oriented: placement.OrientationEstimate, facing: str | None) -> None:
+    """Raise InputError when the orientation is not clear, or clear and no manifest's up."""
+    best, second = (oriented.facing, oriented.up), oriented.runner_up
+    if not oriented.confident:
+        what = "which way is up" if facing else "which way the face looks and which way is up"
+        raise InputError(mesh, f"cannot tell {what}: best facing {best[0]} up {best[1]}, confidence "
+                               f"{oriented.confidence:.2f} < {placement.ORIENTATION_CONFIDENCE}, then facing "
+                               f"{second[0]} up {second[1]}; give {_pair_flags(*best)} or {_pair_flags(*second)}")
+    if oriented.up not in placement.UP_AXES:
+        raise InputError(mesh, f"the mesh's up is {oriented.up} (facing {oriented.facing}, confidence "
+                               f"{oriented.confidence:.2f}), but a character's up axis is +Y or +Z (USD's up axes): "
+                               f"turn the mesh so that its up is +Y or +Z and run init again, or give --up +Y or "
+                               f"--up +Z if the estimate is wrong")
 
 
 def _slug(text: str) -> str:

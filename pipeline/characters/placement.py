@@ -36,13 +36,16 @@ __all__ = [
     "FACING_CONFIDENCE",
     "FLAT_RATIO",
     "MIN_FACES",
+    "ORIENTATION_CONFIDENCE",
     "UP_AXES",
     "FacingEstimate",
+    "OrientationEstimate",
     "TemplateFit",
     "assign_vertices",
     "check_axes",
     "choose_hits",
     "estimate_facing",
+    "estimate_orientation",
     "feature_point_names",
     "fit_template",
     "guess_facing",
@@ -60,6 +63,7 @@ NEUTRAL_FACE_MM = markerset.NEUTRAL_FACE_MM   # the actor's neutral face (pipeli
 _TABLE1_HEAD_CENTRE_MM = np.array([0.0, 0.0, 20.0]) - np.array(NEUTRAL_FACE_MM["NOSE_TIP"])
 UP_AXES = frozenset({"+Y", "+Z"})
 FACING_CONFIDENCE = 0.25  # below it, init asks for --facing (estimate_facing's confidence, 0..1)
+ORIENTATION_CONFIDENCE = 0.25  # below it, init asks for --facing and --up (estimate_orientation's, 0..1)
 FLAT_RATIO = 1e-3  # an extent below this fraction of the largest is none (a flat mesh)
 MIN_FACES = 100  # fewer triangles cannot carry 33 feature points on their own vertices
 _ESTIMATE_VERTICES = 4000
@@ -94,14 +98,16 @@ class TemplateFit:
         return self.centre + (self.anchor + self.scale * self.head_offset) @ self.basis
 
 
-def check_axes(facing: str | None, up: str) -> None:
+def check_axes(facing: str | None, up: str, *, ups: frozenset[str] = UP_AXES) -> None:
     """Raise ValueError unless ``facing`` (or None) is an axis of :data:`FACINGS`, ``up`` one of
-    :data:`UP_AXES` and ``facing`` lies across it."""
+    ``ups`` (the manifest's :data:`UP_AXES`; :data:`FACINGS` where any axis may be up, as in the
+    orientation estimate) and ``facing`` lies across it."""
     if facing is not None and facing not in FACINGS:
         raise ValueError(f"`facing` must be one of {sorted(FACINGS)} or None, got {facing!r}")
-    if up not in UP_AXES:
-        raise ValueError(f"`up` must be one of {sorted(UP_AXES)} (the USD up axes a manifest's up_axis names), "
-                         f"got {up!r}")
+    if up not in ups:
+        raise ValueError(f"`up` must be one of {sorted(ups)}"
+                         + (" (the USD up axes a manifest's up_axis names)" if ups == UP_AXES else "")
+                         + f", got {up!r}")
     if facing is not None and facing[1] == up[1]:
         raise ValueError(f"`facing` {facing!r} must be across `up` {up!r}")
 
@@ -151,62 +157,21 @@ def estimate_facing(vertices: np.ndarray, faces: np.ndarray, up: str = "+Y") -> 
     (tests/test_placement.py): every shipped head is above :data:`FACING_CONFIDENCE` and right;
     the real third-party meshes whose cues disagree (a bust with sculpted hair, horns on the back
     of a goat) come out below it, with the right facing among the two best.
+    :func:`estimate_orientation` estimates the up axis too.
 
     Parameters
     ----------
     vertices : (V, 3) ndarray
     faces : (T, 3) int ndarray
     up : str
-        The up axis (:func:`check_axes`).
+        The up axis, any of :data:`FACINGS`.
 
     Returns
     -------
     FacingEstimate
     """
-    check_axes(None, up)
-    u = up_vector(up)
-    candidates = [k for k, a in AXES.items() if abs(np.dot(a, u)) < 0.5]
-    tri = vertices[faces]
-    cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    normal = cross.sum(0)
-    area2 = float(np.linalg.norm(cross, axis=1).sum())
-    if area2 > 0 and np.linalg.norm(normal) > 0.4 * area2:
-        score = {k: float(np.dot(normal, AXES[k])) / area2 for k in candidates}
-        ranking = tuple(sorted(score.items(), key=lambda kv: -kv[1]))
-        return FacingEstimate(facing=ranking[0][0], confidence=min(1.0, ranking[0][1] - ranking[1][1]),
-                              ranking=ranking, cues={"open_surface": float(np.linalg.norm(normal) / area2)})
-
-    centred = vertices - vertices.mean(0)
-    diag = float(np.linalg.norm(np.ptp(vertices, axis=0))) or 1.0
-    tree = cKDTree(centred)
-    few = centred[:: -(-len(vertices) // _ESTIMATE_VERTICES)]  # medians and means of a sample: 10x faster
-    asym = {}
-    for k in candidates:
-        lateral = np.cross(u, AXES[k])
-        mirrored = few - 2.0 * np.outer(few @ lateral, lateral)
-        asym[k] = float(np.median(tree.query(mirrored)[0])) / diag
-    worst = max(asym.values())
-    depth = _hull_depth(centred, few) / diag
-    sign = {}
-    cues: dict[str, dict[str, float]] = {}
-    for k in candidates:
-        f = np.asarray(AXES[k], float)
-        mine = {"profile": _profile_concavity(centred, u, f), "nose": _nose_standout(centred, u, f),
-                "hollows": _front_hollows(few, depth, u, f)}
-        back = {"profile": _profile_concavity(centred, u, -f), "nose": _nose_standout(centred, u, -f),
-                "hollows": _front_hollows(few, depth, u, -f)}
-        floors = {"profile": 0.02, "nose": 0.1, "hollows": 0.01}
-        cues[k] = {c: (mine[c] - back[c]) / max(abs(mine[c]) + abs(back[c]), floors[c]) for c in mine}
-        sign[k] = float(np.mean(list(cues[k].values())))
-    score = {k: (1.0 - asym[k] / worst if worst > 0 else 0.0) + sign[k] for k in candidates}
-    ranking = tuple(sorted(((k, round(v, 6)) for k, v in score.items()), key=lambda kv: -kv[1]))
-    best = ranking[0][0]
-    other = [k for k in candidates if k[1] != best[1]]
-    symmetry = 1.0 - asym[best] / asym[other[0]] if asym[other[0]] > 0 else 0.0
-    confidence = max(0.0, min(symmetry, sign[best]))
-    return FacingEstimate(facing=best, confidence=round(float(confidence), 4), ranking=ranking,
-                          cues={"symmetry": round(symmetry, 4), "sign": round(sign[best], 4),
-                                **{c: round(x, 4) for c, x in cues[best].items()}})
+    check_axes(None, up, ups=FACINGS)
+    return _Shape.of(vertices, faces).facing_estimate(up)
 
 
 def guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray | str) -> str:
@@ -214,6 +179,244 @@ def guess_facing(vertices: np.ndarray, faces: np.ndarray, up: np.ndarray | str) 
     if not isinstance(up, str):
         up = next(k for k, a in AXES.items() if np.allclose(a, up))
     return estimate_facing(vertices, faces, up).facing
+
+
+@dataclass(frozen=True)
+class OrientationEstimate:
+    """Where a mesh's face looks and which way is up, with how sure (see :func:`estimate_orientation`)."""
+
+    facing: str                                        # the best (facing, up) pair
+    up: str
+    confidence: float                                  # 0 .. 1; refuse below ORIENTATION_CONFIDENCE
+    ranking: tuple[tuple[str, str, float], ...]        # every (facing, up, score), best first
+    cues: dict[str, float] = field(default_factory=dict)  # the margins the confidence is made of
+    facings: Mapping[str, FacingEstimate] = field(default_factory=dict)  # up -> estimate_facing's, given that up
+
+    @property
+    def runner_up(self) -> tuple[str, str]:
+        """The second best ``(facing, up)`` (what to try when the best is wrong)."""
+        return self.ranking[1][0], self.ranking[1][1]
+
+    @property
+    def confident(self) -> bool:
+        """Whether the estimate is sure enough to place the face without asking."""
+        return self.confidence >= ORIENTATION_CONFIDENCE
+
+
+def estimate_orientation(vertices: np.ndarray, faces: np.ndarray, *, facing: str | None = None
+                         ) -> OrientationEstimate:
+    """Estimate the facing and the up axis of a head together, over the 24 axis-aligned pairs.
+
+    Each pair ``(facing, up)`` (``facing`` across ``up``) scores the facing cues of
+    :func:`estimate_facing` taken with that up (the mirror symmetry across ``up x facing``
+    and the feature ``sign``) plus two up cues, each in [-1, 1]:
+
+    - ``boundary`` (weight :data:`_W_BOUNDARY`): where the mesh is open. A slit (a hole of
+      little area for its rim: a mouth) lies on the front and low: its centre's offset from the
+      box centre along ``facing`` minus that along ``up``, per box extent; a wide hole (a bust's
+      or a neck's cut) opens downwards: its opening direction against ``up``, when within 45 deg
+      of it (a mask's rim is its outline and tells nothing);
+    - ``footprint`` (weight :data:`_W_FOOTPRINT`): what the mesh stands on is flat and wide (a
+      bust's base, feet, the cut of a neck), its top round (a skull, a head on a body): the
+      surface area within 3 % of the extent from the lowest plane against that from the highest,
+      ``(low - high) / (low + high)``.
+
+    The confidence is ``min(symmetry, sign, up_margin)``: the facing's two margins of
+    :func:`estimate_facing` at the best pair's up, and how far the best pair's score is above
+    the best pair with another up. An open surface (a mask) looks along its mean normal (its
+    margin over the next axis is ``symmetry`` and ``sign``); only the up cues rank its ups.
+    With ``facing`` given, only its four ups are ranked and the confidence is ``up_margin``.
+    The measured figures (every shipped and shared mesh, all 24 turns) are in
+    tests/test_placement.py and the README's "How to add a character".
+
+    Parameters
+    ----------
+    vertices : (V, 3) ndarray
+    faces : (T, 3) int ndarray
+    facing : str, optional
+        The facing, when known (an axis of :data:`FACINGS`).
+
+    Returns
+    -------
+    OrientationEstimate
+    """
+    if facing is not None and facing not in FACINGS:
+        raise ValueError(f"`facing` must be one of {sorted(FACINGS)} or None, got {facing!r}")
+    shape = _Shape.of(vertices, faces)
+    pairs = [(f, u) for u in AXES for f in AXES if f[1] != u[1] and facing in (None, f)]
+    up_cues = {p: _W_BOUNDARY * shape.boundary(*p) + _W_FOOTPRINT * shape.footprint(p[1]) for p in pairs}
+    if shape.open_normal is not None:  # the mean normal decides the facing: the up cues only rank its ups
+        normal = {k: float(np.dot(shape.open_normal, a)) for k, a in AXES.items()}
+        score = {p: _W_OPEN * normal[p[0]] + up_cues[p] for p in pairs}
+    else:
+        sign = {p: shape.sign(*p) for p in pairs}
+        score = {p: shape.symmetric(*p) + sign[p][0] + up_cues[p] for p in pairs}
+    ranking = tuple(sorted(((f, u, round(v, 6)) for (f, u), v in score.items()), key=lambda r: (-r[2], r[0], r[1])))
+    facing, up = ranking[0][0], ranking[0][1]
+    up_margin = ranking[0][2] - max(r[2] for r in ranking if r[1] != up)
+    if shape.open_normal is not None:
+        symmetry = sign_best = normal[facing] - max(x for k, x in normal.items() if k != facing)
+        cues = {"open_surface": round(float(np.linalg.norm(shape.open_normal)), 4)}
+    else:
+        symmetry, sign_best = shape.symmetry_margin(facing, up), sign[facing, up][0]
+        cues = {c: round(x, 4) for c, x in sign[facing, up][1].items()}
+    confidence = max(0.0, min(up_margin, 1.0) if facing else min(symmetry, sign_best, up_margin, 1.0))
+    return OrientationEstimate(
+        facing=facing, up=up, confidence=round(float(confidence), 4), ranking=ranking,
+        cues={"symmetry": round(float(symmetry), 4), "sign": round(float(sign_best), 4),
+              "up_margin": round(float(up_margin), 4), "boundary": round(shape.boundary(facing, up), 4),
+              "footprint": round(shape.footprint(up), 4), **cues},
+        facings={u: shape.facing_estimate(u) for u in AXES})
+
+
+_W_BOUNDARY = 3.0   # the up cues' weights against the facing cues (each in [-1, 1]; symmetry in [0, 1])
+_W_FOOTPRINT = 1.0
+_W_OPEN = 10.0      # an open surface's mean normal against the up cues: it alone decides the facing
+_OPENS_ALONG = 0.7  # a wide hole tells up when it opens within 45 deg of the axis (a cut, not a tilted rim)
+_SLIT = 0.02        # a hole whose opening area is below this fraction of its rim length squared is a slit
+
+
+@dataclass(frozen=True)
+class _Shape:
+    """What the orientation cues need of a mesh, computed once for every (facing, up) pair."""
+
+    centred: np.ndarray               # (V, 3) vertices about their centroid
+    few: np.ndarray                   # (S, 3) a sample of them (medians and means: 10x faster)
+    depth: np.ndarray                 # (S,) the sample's depth inside the convex hull / diagonal
+    asym: dict[str, float]            # lateral axis letter -> median mirror distance / diagonal
+    holes: tuple[tuple[np.ndarray, np.ndarray, bool], ...]  # per boundary loop: centre, opening, slit
+    foot: dict[str, float]            # axis -> surface area near the extreme plane along it / box face
+    open_normal: np.ndarray | None    # (3,) mean normal / area of an open surface (a mask), else None
+    cache: dict[tuple[str, str], dict[str, float]] = field(default_factory=dict)
+
+    @classmethod
+    def of(cls, vertices: np.ndarray, faces: np.ndarray) -> _Shape:
+        tri = vertices[faces]
+        cross = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+        normal = cross.sum(0)
+        area2 = float(np.linalg.norm(cross, axis=1).sum())
+        is_open = area2 > 0 and np.linalg.norm(normal) > 0.4 * area2
+        centred = vertices - vertices.mean(0)
+        diag = float(np.linalg.norm(np.ptp(vertices, axis=0))) or 1.0
+        few = centred[:: -(-len(vertices) // _ESTIMATE_VERTICES)]
+        asym = {}
+        if not is_open:
+            tree = cKDTree(centred)
+            for a in "XYZ":
+                lateral = np.asarray(AXES["+" + a], float)
+                mirrored = few - 2.0 * np.outer(few @ lateral, lateral)
+                asym[a] = float(np.median(tree.query(mirrored)[0])) / diag
+        depth = np.zeros(len(few)) if is_open else _hull_depth(centred, few) / diag
+        return cls(centred=centred, few=few, depth=depth, asym=asym, holes=_holes(vertices, faces),
+                   foot=_footprints(vertices, faces, np.linalg.norm(cross, axis=1) / 2),
+                   open_normal=normal / area2 if is_open else None)
+
+    def facing_estimate(self, up: str) -> FacingEstimate:
+        """:func:`estimate_facing` for ``up``."""
+        candidates = [k for k in AXES if k[1] != up[1]]
+        if self.open_normal is not None:
+            score = {k: float(np.dot(self.open_normal, AXES[k])) for k in candidates}
+            ranked = tuple(sorted(score.items(), key=lambda kv: -kv[1]))
+            return FacingEstimate(facing=ranked[0][0], confidence=min(1.0, ranked[0][1] - ranked[1][1]),
+                                  ranking=ranked, cues={"open_surface": float(np.linalg.norm(self.open_normal))})
+        sign = {k: self.sign(k, up) for k in candidates}
+        ranking = tuple(sorted(((k, round(self.symmetric(k, up) + sign[k][0], 6)) for k in candidates),
+                               key=lambda kv: -kv[1]))
+        best = ranking[0][0]
+        symmetry = self.symmetry_margin(best, up)
+        confidence = max(0.0, min(symmetry, sign[best][0]))
+        return FacingEstimate(facing=best, confidence=round(float(confidence), 4), ranking=ranking,
+                              cues={"symmetry": round(symmetry, 4), "sign": round(sign[best][0], 4),
+                                    **{c: round(x, 4) for c, x in sign[best][1].items()}})
+
+    def _raw(self, facing: str, up: str) -> dict[str, float]:
+        if (facing, up) not in self.cache:
+            u, f = up_vector(up), up_vector(facing)
+            self.cache[facing, up] = {"profile": _profile_concavity(self.centred, u, f),
+                                      "nose": _nose_standout(self.centred, u, f),
+                                      "hollows": _front_hollows(self.few, self.depth, u, f)}
+        return self.cache[facing, up]
+
+    def sign(self, facing: str, up: str) -> tuple[float, dict[str, float]]:
+        """The mean of the facing cues' margins (``facing`` against its opposite) and the margins."""
+        mine, back = self._raw(facing, up), self._raw(_opposite(facing), up)
+        floors = {"profile": 0.02, "nose": 0.1, "hollows": 0.01}
+        cues = {c: (mine[c] - back[c]) / max(abs(mine[c]) + abs(back[c]), floors[c]) for c in mine}
+        return float(np.mean(list(cues.values()))), cues
+
+    def _lateral(self, facing: str, up: str) -> str:
+        return ({"X", "Y", "Z"} - {facing[1], up[1]}).pop()
+
+    def symmetric(self, facing: str, up: str) -> float:
+        """``1 - asym / worst`` of the lateral axis ``up x facing`` (1: the most mirror-symmetric)."""
+        worst = max(self.asym.values())
+        return 1.0 - self.asym[self._lateral(facing, up)] / worst if worst > 0 else 0.0
+
+    def symmetry_margin(self, facing: str, up: str) -> float:
+        """``1 - best / other``: how much more symmetric the mesh is across ``up x facing`` than
+        across the more symmetric of the other two axes."""
+        lateral = self._lateral(facing, up)
+        other = min(x for a, x in self.asym.items() if a != lateral)
+        return 1.0 - self.asym[lateral] / other if other > 0 else 0.0
+
+    def boundary(self, facing: str, up: str) -> float:
+        """The ``boundary`` up cue of :func:`estimate_orientation`: a slit low on the front, a
+        wide hole opening downwards (the mean over the holes; 0 for a closed mesh)."""
+        if not self.holes:
+            return 0.0
+        f, u = up_vector(facing), up_vector(up)
+        cue = [c @ f - c @ u if slit else -(opening @ u) if abs(opening @ u) > _OPENS_ALONG else 0.0
+               for c, opening, slit in self.holes if slit or self.open_normal is None]  # a mask's rim is its outline
+        return float(np.mean(cue)) if cue else 0.0
+
+    def footprint(self, up: str) -> float:
+        """The ``footprint`` up cue of :func:`estimate_orientation`: flat below, round above."""
+        low, high = self.foot[_opposite(up)], self.foot[up]
+        return float((low - high) / max(low + high, 1e-3))
+
+
+def _holes(vertices: np.ndarray, faces: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray, bool], ...]:
+    """Per boundary loop: its centre's offset from the box centre per box extent ``(3,)``, the
+    unit direction its hole opens to ``(3,)`` (outwards, by the faces' winding) and whether it
+    is a slit (opening area below :data:`_SLIT` of its rim length squared)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    edges = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    _, inverse, count = np.unique(np.sort(edges, axis=1), axis=0, return_inverse=True, return_counts=True)
+    rim = edges[count[inverse.ravel()] == 1]  # each directed as its one face has it
+    if not len(rim):
+        return ()
+    extent = np.where(np.ptp(vertices, axis=0) > 0, np.ptp(vertices, axis=0), 1.0)
+    middle = 0.5 * (vertices.max(0) + vertices.min(0))
+    n = len(vertices)
+    _, loop = connected_components(coo_matrix((np.ones(len(rim)), (rim[:, 0], rim[:, 1])), shape=(n, n)),
+                                   directed=False)
+    out = []
+    for i in np.unique(loop[rim[:, 0]]):
+        mine = rim[loop[rim[:, 0]] == i]
+        ids = np.unique(mine)
+        centre = vertices[ids].mean(0)
+        a, b = vertices[mine[:, 0]] - centre, vertices[mine[:, 1]] - centre
+        opening = 0.5 * np.cross(b, a).sum(0)  # the rim walked against its faces: the hole's outward area
+        length = float(np.linalg.norm(b - a, axis=1).sum())
+        area = float(np.linalg.norm(opening))
+        out.append(((centre - middle) / extent, opening / area if area > 0 else np.zeros(3),
+                    area < _SLIT * length**2))
+    return tuple(out)
+
+
+def _footprints(vertices: np.ndarray, faces: np.ndarray, area: np.ndarray) -> dict[str, float]:
+    """Axis -> the area of the triangles within 3 % of the extent from the mesh's extreme plane
+    along it, per area of the box's face across it."""
+    extent = np.ptp(vertices, axis=0)
+    out = {}
+    for name, a in AXES.items():
+        h = vertices @ np.asarray(a, float)
+        i = int(np.flatnonzero(a)[0])
+        box = float(np.prod(np.delete(extent, i))) or 1.0
+        out[name] = float(area[(h[faces] > h.max() - 0.03 * np.ptp(h)).all(1)].sum()) / box
+    return out
 
 
 def _hull_depth(points: np.ndarray, query: np.ndarray, chunk: int = 1024) -> np.ndarray:
@@ -273,11 +476,14 @@ def _upper_envelope(y: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 
 def _nose_standout(centred: np.ndarray, u: np.ndarray, f: np.ndarray) -> float:
-    """How far the upper half's forward tip along ``f`` stands out of the surface a fifth of the
-    head's width to either side of it, at its height (a fraction of that width)."""
+    """How far the upper half's forward tip along ``f`` on the mid-plane stands out of the surface
+    a fifth of the head's width to either side of it, at its height (a fraction of that width).
+
+    The tip is sought within a tenth of the width of the mid-plane: a nose, snout or beak is on
+    it, a pair of horns or ears is not (a goat's horns made the back of its head a nose)."""
     basis = np.stack([np.cross(u, f), u, f])
     local = centred @ basis.T
-    anchor, width = _nose_tip_and_width(local)
+    anchor, width = _nose_tip_and_width(local, midline=True)
     if width <= 0:
         return 0.0
     height = np.ptp(local[:, 1])
@@ -382,12 +588,17 @@ def template_size_ratio(template: Mapping[str, Sequence[float]], roles: Mapping[
     return float(np.sqrt((table1**2).sum(1).mean() / (mine**2).sum(1).mean()))
 
 
-def _nose_tip_and_width(local: np.ndarray) -> tuple[np.ndarray, float]:
+def _nose_tip_and_width(local: np.ndarray, *, midline: bool = False) -> tuple[np.ndarray, float]:
     """The local anchor ``(lateral centre, tip height, tip forward)`` and the head width there.
 
-    ``local (V, 3)``: vertices in (left, up, forward) about their centroid."""
+    ``local (V, 3)``: vertices in (left, up, forward) about their centroid. The tip is the most
+    forward vertex of the upper half (``midline``: of those within a tenth of the lateral extent
+    of the median lateral position)."""
     height = local[:, 1]
-    upper_half = np.flatnonzero(height >= np.median(height))
+    keep = height >= np.median(height)
+    if midline:
+        keep &= np.abs(local[:, 0] - np.median(local[:, 0])) < 0.1 * np.ptp(local[:, 0])
+    upper_half = np.flatnonzero(keep) if keep.any() else np.flatnonzero(height >= np.median(height))
     tip = upper_half[np.argmax(local[upper_half, 2])]
     tip_up, tip_fwd = local[tip, 1], local[tip, 2]
     extent = np.ptp(local, axis=0)

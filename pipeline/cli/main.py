@@ -286,10 +286,20 @@ def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
                 "guessed": list(template.guessed), "problems": list(template.problems)}
 
     def report(d: dict[str, Any]) -> str:
-        how = (f"estimated, confidence {d['facing_confidence']:.2f}, then {d['facing_candidates'][1][0]}: look at it"
-               if d["facing_guessed"] else "given")
+        second = d["candidates"][1] if len(d["candidates"]) > 1 else None
+        if d["facing_guessed"] and d["up_guessed"] and second:
+            how = (f"facing {d['facing']} and up {d['up']} (estimated, confidence {d['confidence']:.2f}, then facing "
+                   f"{second[0]} up {second[1]}: look at it)")
+        elif d["facing_guessed"] and second:
+            how = (f"facing {d['facing']} (estimated, confidence {d['confidence']:.2f}, then {second[0]}: look at it), "
+                   f"up {d['up']} (given)")
+        elif d["up_guessed"] and second:
+            how = (f"facing {d['facing']} (given), up {d['up']} (estimated, confidence {d['confidence']:.2f}, then "
+                   f"{second[1]}: look at it)")
+        else:
+            how = f"facing {d['facing']} (given), up {d['up']} (given)"
         lines = [f"wrote {d['manifest']} (neutral face: {d['template']})",
-                 f"  facing {d['facing']} ({how}), up {d['up']}, units {d['units']} ({d['meters_per_unit']} m per "
+                 f"  {how}, units {d['units']} ({d['meters_per_unit']} m per "
                  f"unit), scale {d['scale_units_per_mm']:.4g} {d['units']} per mm of the actor's face, head width "
                  f"{d['head_width']:.4g} {d['units']}"]
         if d.get("guessed"):
@@ -396,7 +406,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default: Table 1's)")
     p.add_argument("--facing", default=None, choices=("+X", "-X", "+Y", "-Y", "+Z", "-Z"),
                    help="init: the axis the mesh's face looks along (default: estimated; init refuses when unsure)")
-    p.add_argument("--up", default="+Y", choices=("+Y", "+Z"), help="init: the mesh's up axis (default +Y)")
+    p.add_argument("--up", default=None, choices=("+Y", "+Z"),
+                   help="init: the mesh's up axis (default: estimated with the facing; init refuses when unsure, "
+                        "or when the mesh's up is neither +Y nor +Z)")
     p.add_argument("--sheet", type=Path, default=None,
                    help="check: also render the placement sheet (front, three-quarter, side; regions, lip seam, "
                         "labelled feature points) to this PNG")
