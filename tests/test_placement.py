@@ -30,8 +30,8 @@ if MESHES.is_dir():
         "penguin": (MESHES / "penguin.obj", "+Z", "+Y"),
         "spot": (MESHES / "spot.obj", "-Z", "+Y"),
     })
-# the six facing axes a mesh is turned to, with an up axis across each
-TURNS = [("+Z", "+Y"), ("-Z", "+Y"), ("+X", "+Y"), ("-X", "+Y"), ("+Y", "+Z"), ("-Y", "+Z")]
+# the six facing axes and the six up axes a mesh is turned to, each once
+TURNS = [("+Z", "+Y"), ("-X", "-Y"), ("+X", "+Z"), ("-Y", "-Z"), ("+Y", "+X"), ("-Z", "-X")]
 
 
 def _frame(facing: str, up: str) -> np.ndarray:
@@ -61,43 +61,94 @@ def placed(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, int]
             for name, (path, facing, up) in TRUTH.items()}
 
 
+def _same_vertices(vertices: np.ndarray, faces: np.ndarray, ids: dict[str, int], placed: dict[str, int]) -> None:
+    """The same vertices, but for floating-point ties of the ray casts between neighbours (an edge or two apart)."""
+    edge = float(np.median(np.linalg.norm(vertices[faces[:, 0]] - vertices[faces[:, 1]], axis=1)))
+    same = [k for k in ids if ids[k] == placed[k]]
+    apart = max(np.linalg.norm(vertices[ids[k]] - vertices[placed[k]]) for k in ids)
+    assert len(same) >= 0.9 * len(ids) and apart < 2.5 * edge, (sorted(set(ids) - set(same)), apart)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(TRUTH))
-def test_a_mesh_turned_to_each_facing_is_placed_the_same_or_refused(tmp_path, placed, name):
+def test_a_mesh_turned_to_each_facing_and_up_is_placed_the_same_or_refused(tmp_path, placed, name):
+    """Six turns per mesh (every facing axis once, every up axis once): the facing and up
+    estimated together, and the facing alone with the up given, are right or refused; init
+    places the same vertices when sure, and refuses naming the candidates (or an up no manifest
+    has) when not. Never placed with a wrong facing or up."""
     path, facing, up = TRUTH[name]
     vertices, faces = load_mesh(path)
-    edge = float(np.median(np.linalg.norm(vertices[faces[:, 0]] - vertices[faces[:, 1]], axis=1)))
     seen = []
     for to_facing, to_up in TURNS:
         v = turned(vertices, facing, up, to_facing, to_up)
-        estimate = placement.estimate_facing(v, faces, to_up)
-        seen.append((to_facing, estimate.facing, estimate.confidence))
-        # right, or refused with the right facing among the two best
-        assert estimate.facing == to_facing or not estimate.confident, (to_facing, estimate)
-        assert to_facing in (estimate.facing, estimate.runner_up), (to_facing, estimate)
-        mesh = write_ply(tmp_path / f"{name}_{to_facing}.ply", v, faces)
-        if estimate.confident:
-            made = place_character(mesh, tmp_path / f"{name}_{to_facing}.yaml", up=to_up)
-            assert made.facing == to_facing and made.facing_guessed
-            ids = yaml.safe_load(made.manifest.read_text())["feature_points"]
-            # the same vertices, but for floating-point ties of the ray casts between neighbours (an edge or two apart)
-            same = [k for k in ids if ids[k] == placed[name][k]]
-            apart = max(np.linalg.norm(vertices[ids[k]] - vertices[placed[name][k]]) for k in ids)
-            assert len(same) >= 0.9 * len(ids) and apart < 2.5 * edge, (to_facing, sorted(set(ids) - set(same)), apart)
+        both = placement.estimate_orientation(v, faces)
+        alone = both.facings[to_up]  # estimate_facing's, for the up given
+        seen.append((to_facing, to_up, both.facing, both.up, both.confidence, alone.confidence))
+        assert (both.facing, both.up) == (to_facing, to_up) or not both.confident, (to_facing, to_up, both)
+        assert alone.facing == to_facing or not alone.confident, (to_facing, to_up, alone)
+        mesh = write_ply(tmp_path / f"{name}_{to_facing}{to_up}.ply", v, faces)
+        out = tmp_path / f"{name}_{to_facing}{to_up}.yaml"
+        if both.confident and to_up in placement.UP_AXES:
+            made = place_character(mesh, out, up=None)
+            assert (made.facing, made.up, made.facing_guessed, made.up_guessed) == (to_facing, to_up, True, True)
+            _same_vertices(vertices, faces, yaml.safe_load(made.manifest.read_text())["feature_points"], placed[name])
+        elif both.confident:
+            with pytest.raises(InputError, match=rf"the mesh's up is \{to_up}.*turn the mesh"):
+                place_character(mesh, out, up=None)
+        elif to_up in placement.UP_AXES and alone.confident:  # sure of the facing once the up is given
+            made = place_character(mesh, out, up=to_up)
+            assert (made.facing, made.facing_guessed, made.up_guessed) == (to_facing, True, False)
+            _same_vertices(vertices, faces, yaml.safe_load(made.manifest.read_text())["feature_points"], placed[name])
         else:
-            with pytest.raises(InputError, match=r"give --facing [-+][XYZ] or --facing [-+][XYZ]"):
-                place_character(mesh, tmp_path / f"{name}_{to_facing}.yaml", up=to_up)
-            assert not (tmp_path / f"{name}_{to_facing}.yaml").exists()  # nothing written
-    # the confidence is a property of the mesh, not of the way it is turned
-    assert np.ptp([c for _, _, c in seen]) < 0.05, seen
+            with pytest.raises(InputError, match=r"cannot tell which way the face looks and which way is up: best "
+                                                 r"facing [-+][XYZ] up [-+][XYZ].*then facing [-+][XYZ] up [-+][XYZ]"):
+                place_character(mesh, out, up=None)
+        assert out.exists() == (to_up in placement.UP_AXES and (both.confident or alone.confident))
+    # the confidences are properties of the mesh, not of the way it is turned
+    assert np.ptp([s[4] for s in seen]) < 0.05 and np.ptp([s[5] for s in seen]) < 0.05, seen
 
 
-def test_the_shipped_heads_are_estimated_right_and_confidently():
+# the (facing, up) estimated together and the facing alone for the true up, with their
+# confidences, measured on every shipped and shared mesh as it comes (the README's table):
+# right and sure, or refused (below 0.25); never wrong and sure
+ESTIMATES = {
+    "ape": (("+Z", "+Y", 0.46), ("+Z", 0.46)),
+    "goose": (("+Z", "+Y", 0.52), ("+Z", 0.60)),
+    "human": (("+Z", "+Y", 0.35), ("+Z", 0.35)),
+    "serpent": (("+Z", "+Y", 0.31), ("+Z", 0.41)),
+    "shrew": (("+Z", "+Y", 0.27), ("+Z", 0.81)),
+    "tortoise": (("+Z", "+Y", 0.27), ("+Z", 0.27)),
+    "demosthenes": (("+Z", "+Y", 0.13), ("+Z", 0.13)),
+    "goathead": (("-Y", "+X", 0.03), ("-X", 0.37)),
+    "mediapipe": (("+Z", "+X", 0.0), ("+Z", 0.63)),
+    "penguin": (("-Z", "+Y", 0.08), ("-Z", 0.09)),
+    "spot": (("-Y", "+Z", 0.01), ("-Z", 0.19)),
+}
+
+
+@pytest.mark.slow
+def test_every_mesh_is_estimated_as_measured_right_or_refused():
+    """About 30 s: each mesh once, as it comes, against the measured table above."""
+    assert set(ESTIMATES) == set(TRUTH)
     for name, (path, facing, up) in TRUTH.items():
-        if path.parent != SHIPPED:
-            continue
-        estimate = placement.estimate_facing(*load_mesh(path), up)
-        assert estimate.facing == facing and estimate.confident, (name, estimate)
+        both = placement.estimate_orientation(*load_mesh(path))
+        alone = both.facings[up]
+        (f2, u2, c2), (f1, c1) = ESTIMATES[name]
+        assert (both.facing, both.up, alone.facing) == (f2, u2, f1), (name, both, alone)
+        assert np.isclose(both.confidence, c2, atol=0.01) and np.isclose(alone.confidence, c1, atol=0.01), name
+        assert (both.facing, both.up) == (facing, up) or not both.confident, (name, both)
+        assert alone.facing == facing or not alone.confident, (name, alone)
+
+
+def test_a_head_upside_down_is_refused_with_what_to_do(tmp_path):
+    v, f = load_mesh(SHIPPED / "human.ply")
+    down = v * [-1.0, -1.0, 1.0]  # turned 180 deg about Z: up -Y, still looking along +Z
+    both = placement.estimate_orientation(down, f)
+    assert (both.facing, both.up) == ("+Z", "-Y") and both.confident, both
+    with pytest.raises(InputError, match=r"the mesh's up is -Y \(facing \+Z.*turn the mesh so that its up is \+Y "
+                                         r"or \+Z.*or give --up \+Y or --up \+Z"):
+        place_character(write_ply(tmp_path / "down.ply", down, f), tmp_path / "down.yaml", up=None)
+    assert not (tmp_path / "down.yaml").exists()
 
 
 # --------------------------------------------------------------------------------------------
@@ -164,6 +215,9 @@ def test_an_edited_facing_is_checked_against_the_feature_points(tmp_path, human)
     down = write_ply(tmp_path / "down.ply", v * [-1.0, -1.0, 1.0], f)  # upside down, still looking along +Z
     upside = check_character(_manifest(tmp_path, doc, down, "down"))
     assert any("not below the eyes and brows along up +Y" in e for e in upside["errors"]), upside["errors"]
+    assert any("the mesh's up looks like -Y (facing +Z, confidence 0.35), the manifest says up +Y" in w
+               for w in upside["warnings"]), upside["warnings"]
+    assert upside["summary"]["orientation_estimate"]["up"] == "-Y"
 
 
 def test_feature_points_on_another_part_are_an_error(tmp_path, human):
@@ -206,22 +260,28 @@ def test_init_exits_1_when_it_refuses_and_names_the_candidates(tmp_path):
     out = tmp_path / "goat.yaml"
     refused = _run("character", "init", str(MESHES / "goathead.obj"), "--out", str(out))
     assert refused.returncode == 1 and not out.exists()
-    assert "cannot tell which way the face looks" in refused.stderr and "--facing -X or --facing +X" in refused.stderr
-    given = _run("character", "init", str(MESHES / "goathead.obj"), "--out", str(out), "--facing", "-X", "--json")
+    # the best pair's up is no manifest's: said so; the second is the truth, given as flags
+    assert "cannot tell which way the face looks and which way is up: best facing -Y up +X" in refused.stderr
+    assert "(turn the mesh so that its up is +Y or +Z) or --facing -X --up +Y" in refused.stderr, refused.stderr
+    given = _run("character", "init", str(MESHES / "goathead.obj"), "--out", str(out), "--up", "+Y", "--json")
     assert given.returncode == 0, given.stdout + given.stderr
-    d = json.loads(given.stdout)
-    assert (d["facing"], d["facing_guessed"], d["up"], d["units"]) == ("-X", False, "+Y", "cm")
-    assert d["scale_units_per_mm"] > 0 and d["check"]["ok"]
+    d = json.loads(given.stdout)  # with the up given, the facing is sure (the horns are no nose)
+    assert (d["facing"], d["facing_guessed"], d["up"], d["up_guessed"], d["units"]) == ("-X", True, "+Y", False, "cm")
+    assert d["scale_units_per_mm"] > 0 and d["check"]["ok"] and d["confidence"] >= placement.FACING_CONFIDENCE
     checked = _run("character", "check", str(out))  # warnings only (2763 vertices): exit 0
     assert checked.returncode == 0 and "warning: mesh has 2763 vertices" in checked.stdout, checked.stdout
+    assert "(the mesh alone: facing -Y up +X, confidence 0.03)" in checked.stdout, checked.stdout
+    penguin = _run("character", "init", str(MESHES / "penguin.obj"), "--out", str(out), "--up", "+Y")
+    assert penguin.returncode == 1 and "cannot tell which way the face looks (up +Y): best -Z" in penguin.stderr
 
 
 def test_init_prints_the_estimate_units_and_scale(tmp_path):
     out = tmp_path / "human.yaml"
-    run = _run("character", "init", str(SHIPPED / "human.ply"), "--out", str(out), "--up", "+Y")
+    run = _run("character", "init", str(SHIPPED / "human.ply"), "--out", str(out))
     assert run.returncode == 0, run.stdout + run.stderr
-    assert "facing +Z (estimated, confidence" in run.stdout and "units cm" in run.stdout and "per mm" in run.stdout
-    assert "# Facing +Z estimated (confidence" in out.read_text()
+    assert "facing +Z and up +Y (estimated, confidence 0.35, then facing -Y up -Z" in run.stdout, run.stdout
+    assert "units cm" in run.stdout and "per mm" in run.stdout
+    assert "# Facing +Z and up +Y estimated (confidence 0.35; then facing -Y up -Z)" in out.read_text()
     flat = _run("character", "init", str(write_ply(tmp_path / "flat.ply", *_grid())), "--out", str(tmp_path / "f.yaml"),
                 "--facing", "+Z")
     assert flat.returncode == 1 and "flat" in flat.stderr

@@ -252,19 +252,19 @@ def estimate_orientation(vertices: np.ndarray, faces: np.ndarray, *, facing: str
         sign = {p: shape.sign(*p) for p in pairs}
         score = {p: shape.symmetric(*p) + sign[p][0] + up_cues[p] for p in pairs}
     ranking = tuple(sorted(((f, u, round(v, 6)) for (f, u), v in score.items()), key=lambda r: (-r[2], r[0], r[1])))
-    facing, up = ranking[0][0], ranking[0][1]
+    best, up = ranking[0][0], ranking[0][1]
     up_margin = ranking[0][2] - max(r[2] for r in ranking if r[1] != up)
     if shape.open_normal is not None:
-        symmetry = sign_best = normal[facing] - max(x for k, x in normal.items() if k != facing)
+        symmetry = sign_best = normal[best] - max(x for k, x in normal.items() if k != best)
         cues = {"open_surface": round(float(np.linalg.norm(shape.open_normal)), 4)}
     else:
-        symmetry, sign_best = shape.symmetry_margin(facing, up), sign[facing, up][0]
-        cues = {c: round(x, 4) for c, x in sign[facing, up][1].items()}
+        symmetry, sign_best = shape.symmetry_margin(best, up), sign[best, up][0]
+        cues = {c: round(x, 4) for c, x in sign[best, up][1].items()}
     confidence = max(0.0, min(up_margin, 1.0) if facing else min(symmetry, sign_best, up_margin, 1.0))
     return OrientationEstimate(
-        facing=facing, up=up, confidence=round(float(confidence), 4), ranking=ranking,
+        facing=best, up=up, confidence=round(float(confidence), 4), ranking=ranking,
         cues={"symmetry": round(float(symmetry), 4), "sign": round(float(sign_best), 4),
-              "up_margin": round(float(up_margin), 4), "boundary": round(shape.boundary(facing, up), 4),
+              "up_margin": round(float(up_margin), 4), "boundary": round(shape.boundary(best, up), 4),
               "footprint": round(shape.footprint(up), 4), **cues},
         facings={u: shape.facing_estimate(u) for u in AXES})
 
