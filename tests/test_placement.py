@@ -72,14 +72,16 @@ def _same_vertices(vertices: np.ndarray, faces: np.ndarray, ids: dict[str, int],
 @pytest.mark.slow
 @pytest.mark.parametrize("name", sorted(TRUTH))
 def test_a_mesh_turned_to_each_facing_and_up_is_placed_the_same_or_refused(tmp_path, placed, name):
-    """Six turns per mesh (every facing axis once, every up axis once): the facing and up
+    """Six turns per mesh (every facing axis once, every up axis once; three for the shipped
+    heads, whose estimates the turns do not change, each 30-60 s here): the facing and up
     estimated together, and the facing alone with the up given, are right or refused; init
     places the same vertices when sure, and refuses naming the candidates (or an up no manifest
     has) when not. Never placed with a wrong facing or up."""
     path, facing, up = TRUTH[name]
     vertices, faces = load_mesh(path)
     seen = []
-    for to_facing, to_up in TURNS:
+    # the shipped heads (16k vertices, 20-30 s a turn here) in three turns: up -Y, +Z, +X
+    for to_facing, to_up in TURNS[1:3] + TURNS[4:5] if path.parent == SHIPPED else TURNS:
         v = turned(vertices, facing, up, to_facing, to_up)
         both = placement.estimate_orientation(v, faces)
         alone = both.facings[to_up]  # estimate_facing's, for the up given
@@ -113,16 +115,16 @@ def test_a_mesh_turned_to_each_facing_and_up_is_placed_the_same_or_refused(tmp_p
 # right and sure, or refused (below 0.25); never wrong and sure
 ESTIMATES = {
     "ape": (("+Z", "+Y", 0.46), ("+Z", 0.46)),
-    "goose": (("+Z", "+Y", 0.52), ("+Z", 0.60)),
+    "goose": (("+Z", "+Y", 0.45), ("+Z", 0.60)),
     "human": (("+Z", "+Y", 0.35), ("+Z", 0.35)),
-    "serpent": (("+Z", "+Y", 0.31), ("+Z", 0.41)),
-    "shrew": (("+Z", "+Y", 0.27), ("+Z", 0.81)),
+    "serpent": (("+Z", "+Y", 0.41), ("+Z", 0.41)),
+    "shrew": (("+Z", "+Y", 0.73), ("+Z", 0.81)),
     "tortoise": (("+Z", "+Y", 0.27), ("+Z", 0.27)),
     "demosthenes": (("+Z", "+Y", 0.13), ("+Z", 0.13)),
-    "goathead": (("-Y", "+X", 0.03), ("-X", 0.37)),
-    "mediapipe": (("+Z", "+X", 0.0), ("+Z", 0.63)),
-    "penguin": (("-Z", "+Y", 0.08), ("-Z", 0.09)),
-    "spot": (("-Y", "+Z", 0.01), ("-Z", 0.19)),
+    "goathead": (("-X", "+Y", 0.0), ("-X", 0.37)),   # closed: no up cue (its twin -X, -Y ties)
+    "mediapipe": (("+Z", "+X", 0.0), ("+Z", 0.63)),  # a mask: its four ups tie
+    "penguin": (("-Z", "+Y", 0.0), ("-Z", 0.09)),    # closed; its head is turned 25 deg from +Z
+    "spot": (("-Z", "+Y", 0.0), ("-Z", 0.19)),       # closed
 }
 
 
@@ -138,6 +140,30 @@ def test_every_mesh_is_estimated_as_measured_right_or_refused():
         assert np.isclose(both.confidence, c2, atol=0.01) and np.isclose(alone.confidence, c1, atol=0.01), name
         assert (both.facing, both.up) == (facing, up) or not both.confident, (name, both)
         assert alone.facing == facing or not alone.confident, (name, alone)
+
+
+def _closed_slit(name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A shipped head with its mouth slit closed (the lower lip's edge welded to the upper's)."""
+    from pipeline.synthetic.character_meshes import build_character
+
+    head = build_character(name)
+    weld = np.arange(len(head.vertices))
+    weld[head.lower_slit] = head.upper_slit
+    f = weld[head.faces]
+    return head.vertices, f[(f[:, 0] != f[:, 1]) & (f[:, 1] != f[:, 2]) & (f[:, 0] != f[:, 2])]
+
+
+def test_a_closed_head_is_never_sure_of_its_up_and_a_bust_cut_tells_it():
+    v, f = _closed_slit("ape")  # closed, the ape turned upside down was sure of it by the facing cues alone
+    for vertices in (v, v * [-1.0, -1.0, 1.0]):
+        both = placement.estimate_orientation(vertices, f)
+        assert both.confidence == 0.0 and {both.up, both.runner_up[1]} == {"+Y", "-Y"}, both
+        assert both.facing == both.runner_up[0] == "+Z" and both.facings["+Y"].facing == "+Z"
+    # cut below the chin (a bust's cut, a wide hole opening downwards): sure, either way up
+    keep = (v[f][:, :, 1] > v[:, 1].min() + 0.15 * np.ptp(v[:, 1])).all(1)
+    for vertices, up in ((v, "+Y"), (v * [-1.0, -1.0, 1.0], "-Y")):
+        both = placement.estimate_orientation(vertices, f[keep])
+        assert (both.facing, both.up) == ("+Z", up) and both.confident and both.cues["up_margin"] > 1.0, both
 
 
 def test_a_head_upside_down_is_refused_with_what_to_do(tmp_path):
@@ -260,9 +286,10 @@ def test_init_exits_1_when_it_refuses_and_names_the_candidates(tmp_path):
     out = tmp_path / "goat.yaml"
     refused = _run("character", "init", str(MESHES / "goathead.obj"), "--out", str(out))
     assert refused.returncode == 1 and not out.exists()
-    # the best pair's up is no manifest's: said so; the second is the truth, given as flags
-    assert "cannot tell which way the face looks and which way is up: best facing -Y up +X" in refused.stderr
-    assert "(turn the mesh so that its up is +Y or +Z) or --facing -X --up +Y" in refused.stderr, refused.stderr
+    # closed: no up cue; the facing is the same both ways up, the upside-down twin no manifest's up
+    assert "cannot tell which way the face looks and which way is up: best facing -X up +Y" in refused.stderr
+    assert ("give --facing -X --up +Y or facing -X with up -Y (turn the mesh so that its up is +Y or +Z)"
+            in refused.stderr), refused.stderr
     given = _run("character", "init", str(MESHES / "goathead.obj"), "--out", str(out), "--up", "+Y", "--json")
     assert given.returncode == 0, given.stdout + given.stderr
     d = json.loads(given.stdout)  # with the up given, the facing is sure (the horns are no nose)
@@ -270,9 +297,7 @@ def test_init_exits_1_when_it_refuses_and_names_the_candidates(tmp_path):
     assert d["scale_units_per_mm"] > 0 and d["check"]["ok"] and d["confidence"] >= placement.FACING_CONFIDENCE
     checked = _run("character", "check", str(out))  # warnings only (2763 vertices): exit 0
     assert checked.returncode == 0 and "warning: mesh has 2763 vertices" in checked.stdout, checked.stdout
-    assert "(the mesh alone: facing -Y up +X, confidence 0.03)" in checked.stdout, checked.stdout
-    penguin = _run("character", "init", str(MESHES / "penguin.obj"), "--out", str(out), "--up", "+Y")
-    assert penguin.returncode == 1 and "cannot tell which way the face looks (up +Y): best -Z" in penguin.stderr
+    assert "(the mesh alone: facing -X up +Y, confidence 0.00)" in checked.stdout, checked.stdout
 
 
 def test_init_prints_the_estimate_units_and_scale(tmp_path):

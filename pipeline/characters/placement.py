@@ -190,7 +190,7 @@ class OrientationEstimate:
     confidence: float                                  # 0 .. 1; refuse below ORIENTATION_CONFIDENCE
     ranking: tuple[tuple[str, str, float], ...]        # every (facing, up, score), best first
     cues: dict[str, float] = field(default_factory=dict)  # the margins the confidence is made of
-    facings: Mapping[str, FacingEstimate] = field(default_factory=dict)  # up -> estimate_facing's, given that up
+    facings: Mapping[str, FacingEstimate] = field(default_factory=dict)  # up -> estimate_facing's (facing not given)
 
     @property
     def runner_up(self) -> tuple[str, str]:
@@ -208,26 +208,28 @@ def estimate_orientation(vertices: np.ndarray, faces: np.ndarray, *, facing: str
     """Estimate the facing and the up axis of a head together, over the 24 axis-aligned pairs.
 
     Each pair ``(facing, up)`` (``facing`` across ``up``) scores the facing cues of
-    :func:`estimate_facing` taken with that up (the mirror symmetry across ``up x facing``
-    and the feature ``sign``) plus two up cues, each in [-1, 1]:
+    :func:`estimate_facing`: the mirror symmetry across ``up x facing`` and the feature ``sign``,
+    here the mean of the signs taken with ``up`` and with its opposite, so that they choose the
+    facing axis and its way but say nothing of which way is up (a snout below the middle of the
+    head stands out more with the head upside down); plus the up cue ``boundary`` (weight
+    :data:`_W_BOUNDARY`), where the mesh is open: a slit (a hole of little area for its rim: a
+    mouth) lies on the front and low, more front than low: its centre's offset from the box
+    centre along ``facing`` twice, minus that along ``up``, per box extent (a mouth as much
+    front as low, as on the shipped heads, would tell a head lying on its back from an upright
+    one by the facing cues alone); a wide hole (a bust's or a neck's cut)
+    opens downwards: its opening direction against ``up``, when within 45 deg of it (a mask's
+    rim is its outline and tells nothing). A closed mesh has no up cue: its up is never sure.
 
-    - ``boundary`` (weight :data:`_W_BOUNDARY`): where the mesh is open. A slit (a hole of
-      little area for its rim: a mouth) lies on the front and low: its centre's offset from the
-      box centre along ``facing`` minus that along ``up``, per box extent; a wide hole (a bust's
-      or a neck's cut) opens downwards: its opening direction against ``up``, when within 45 deg
-      of it (a mask's rim is its outline and tells nothing);
-    - ``footprint`` (weight :data:`_W_FOOTPRINT`): what the mesh stands on is flat and wide (a
-      bust's base, feet, the cut of a neck), its top round (a skull, a head on a body): the
-      surface area within 3 % of the extent from the lowest plane against that from the highest,
-      ``(low - high) / (low + high)``.
+    Measured and rejected as up cues (tests/test_placement.py's meshes, and the shipped heads
+    with their mouth slits closed): the fit residual of Table 1's face in each orientation (a
+    snout fits worse the right way up than a round skull the wrong way), the hull depth below
+    against above, and a flat, wide footprint below (the flat back of a head made it lie on it).
 
     The confidence is ``min(symmetry, sign, up_margin)``: the facing's two margins of
-    :func:`estimate_facing` at the best pair's up, and how far the best pair's score is above
-    the best pair with another up. An open surface (a mask) looks along its mean normal (its
-    margin over the next axis is ``symmetry`` and ``sign``); only the up cues rank its ups.
-    With ``facing`` given, only its four ups are ranked and the confidence is ``up_margin``.
-    The measured figures (every shipped and shared mesh, all 24 turns) are in
-    tests/test_placement.py and the README's "How to add a character".
+    :func:`estimate_facing` for the best pair's up and how far the best pair's score is above
+    the best pair with another up. An open surface (a mask) looks along its mean normal (its margin
+    over the next axis is ``symmetry`` and ``sign``); only the up cue ranks its ups. With
+    ``facing`` given, only its four ups are ranked and the confidence is ``up_margin``.
 
     Parameters
     ----------
@@ -244,12 +246,12 @@ def estimate_orientation(vertices: np.ndarray, faces: np.ndarray, *, facing: str
         raise ValueError(f"`facing` must be one of {sorted(FACINGS)} or None, got {facing!r}")
     shape = _Shape.of(vertices, faces)
     pairs = [(f, u) for u in AXES for f in AXES if f[1] != u[1] and facing in (None, f)]
-    up_cues = {p: _W_BOUNDARY * shape.boundary(*p) + _W_FOOTPRINT * shape.footprint(p[1]) for p in pairs}
+    up_cues = {p: _W_BOUNDARY * shape.boundary(*p) for p in pairs}
     if shape.open_normal is not None:  # the mean normal decides the facing: the up cues only rank its ups
         normal = {k: float(np.dot(shape.open_normal, a)) for k, a in AXES.items()}
         score = {p: _W_OPEN * normal[p[0]] + up_cues[p] for p in pairs}
     else:
-        sign = {p: shape.sign(*p) for p in pairs}
+        sign = {p: shape.either_up_sign(*p) for p in pairs}
         score = {p: shape.symmetric(*p) + sign[p][0] + up_cues[p] for p in pairs}
     ranking = tuple(sorted(((f, u, round(v, 6)) for (f, u), v in score.items()), key=lambda r: (-r[2], r[0], r[1])))
     best, up = ranking[0][0], ranking[0][1]
@@ -258,19 +260,20 @@ def estimate_orientation(vertices: np.ndarray, faces: np.ndarray, *, facing: str
         symmetry = sign_best = normal[best] - max(x for k, x in normal.items() if k != best)
         cues = {"open_surface": round(float(np.linalg.norm(shape.open_normal)), 4)}
     else:
-        symmetry, sign_best = shape.symmetry_margin(best, up), sign[best, up][0]
-        cues = {c: round(x, 4) for c, x in sign[best, up][1].items()}
+        # the facing's sign for the up chosen (the up decided by the up cue alone, as between a pair
+        # and its upside-down twin the either-up signs are equal)
+        sign_best, at_up = shape.sign(best, up)
+        symmetry = shape.symmetry_margin(best, up)
+        cues = {c: round(x, 4) for c, x in at_up.items()}
     confidence = max(0.0, min(up_margin, 1.0) if facing else min(symmetry, sign_best, up_margin, 1.0))
     return OrientationEstimate(
         facing=best, up=up, confidence=round(float(confidence), 4), ranking=ranking,
         cues={"symmetry": round(float(symmetry), 4), "sign": round(float(sign_best), 4),
-              "up_margin": round(float(up_margin), 4), "boundary": round(shape.boundary(best, up), 4),
-              "footprint": round(shape.footprint(up), 4), **cues},
-        facings={u: shape.facing_estimate(u) for u in AXES})
+              "up_margin": round(float(up_margin), 4), "boundary": round(shape.boundary(best, up), 4), **cues},
+        facings={} if facing else {u: shape.facing_estimate(u) for u in AXES})
 
 
-_W_BOUNDARY = 3.0   # the up cues' weights against the facing cues (each in [-1, 1]; symmetry in [0, 1])
-_W_FOOTPRINT = 1.0
+_W_BOUNDARY = 3.0   # the up cue's weight against the facing cues (each in [-1, 1]; symmetry in [0, 1])
 _W_OPEN = 10.0      # an open surface's mean normal against the up cues: it alone decides the facing
 _OPENS_ALONG = 0.7  # a wide hole tells up when it opens within 45 deg of the axis (a cut, not a tilted rim)
 _SLIT = 0.02        # a hole whose opening area is below this fraction of its rim length squared is a slit
@@ -285,7 +288,6 @@ class _Shape:
     depth: np.ndarray                 # (S,) the sample's depth inside the convex hull / diagonal
     asym: dict[str, float]            # lateral axis letter -> median mirror distance / diagonal
     holes: tuple[tuple[np.ndarray, np.ndarray, bool], ...]  # per boundary loop: centre, opening, slit
-    foot: dict[str, float]            # axis -> surface area near the extreme plane along it / box face
     open_normal: np.ndarray | None    # (3,) mean normal / area of an open surface (a mask), else None
     cache: dict[tuple[str, str], dict[str, float]] = field(default_factory=dict)
 
@@ -308,7 +310,6 @@ class _Shape:
                 asym[a] = float(np.median(tree.query(mirrored)[0])) / diag
         depth = np.zeros(len(few)) if is_open else _hull_depth(centred, few) / diag
         return cls(centred=centred, few=few, depth=depth, asym=asym, holes=_holes(vertices, faces),
-                   foot=_footprints(vertices, faces, np.linalg.norm(cross, axis=1) / 2),
                    open_normal=normal / area2 if is_open else None)
 
     def facing_estimate(self, up: str) -> FacingEstimate:
@@ -344,6 +345,12 @@ class _Shape:
         cues = {c: (mine[c] - back[c]) / max(abs(mine[c]) + abs(back[c]), floors[c]) for c in mine}
         return float(np.mean(list(cues.values()))), cues
 
+    def either_up_sign(self, facing: str, up: str) -> tuple[float, dict[str, float]]:
+        """:meth:`sign` averaged over ``up`` and its opposite: the facing cues' say on the facing
+        axis and way, with nothing on which way is up."""
+        (mine, cues), (flipped, other) = self.sign(facing, up), self.sign(facing, _opposite(up))
+        return 0.5 * (mine + flipped), {c: 0.5 * (x + other[c]) for c, x in cues.items()}
+
     def _lateral(self, facing: str, up: str) -> str:
         return ({"X", "Y", "Z"} - {facing[1], up[1]}).pop()
 
@@ -365,14 +372,9 @@ class _Shape:
         if not self.holes:
             return 0.0
         f, u = up_vector(facing), up_vector(up)
-        cue = [c @ f - c @ u if slit else -(opening @ u) if abs(opening @ u) > _OPENS_ALONG else 0.0
+        cue = [2.0 * c @ f - c @ u if slit else -(opening @ u) if abs(opening @ u) > _OPENS_ALONG else 0.0
                for c, opening, slit in self.holes if slit or self.open_normal is None]  # a mask's rim is its outline
         return float(np.mean(cue)) if cue else 0.0
-
-    def footprint(self, up: str) -> float:
-        """The ``footprint`` up cue of :func:`estimate_orientation`: flat below, round above."""
-        low, high = self.foot[_opposite(up)], self.foot[up]
-        return float((low - high) / max(low + high, 1e-3))
 
 
 def _holes(vertices: np.ndarray, faces: np.ndarray) -> tuple[tuple[np.ndarray, np.ndarray, bool], ...]:
@@ -404,19 +406,6 @@ def _holes(vertices: np.ndarray, faces: np.ndarray) -> tuple[tuple[np.ndarray, n
         out.append(((centre - middle) / extent, opening / area if area > 0 else np.zeros(3),
                     area < _SLIT * length**2))
     return tuple(out)
-
-
-def _footprints(vertices: np.ndarray, faces: np.ndarray, area: np.ndarray) -> dict[str, float]:
-    """Axis -> the area of the triangles within 3 % of the extent from the mesh's extreme plane
-    along it, per area of the box's face across it."""
-    extent = np.ptp(vertices, axis=0)
-    out = {}
-    for name, a in AXES.items():
-        h = vertices @ np.asarray(a, float)
-        i = int(np.flatnonzero(a)[0])
-        box = float(np.prod(np.delete(extent, i))) or 1.0
-        out[name] = float(area[(h[faces] > h.max() - 0.03 * np.ptp(h)).all(1)].sum()) / box
-    return out
 
 
 def _hull_depth(points: np.ndarray, query: np.ndarray, chunk: int = 1024) -> np.ndarray:
