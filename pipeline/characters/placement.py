@@ -1,4 +1,4 @@
-"""Placing the actor's face on any mesh: facing guess, template fit, snapping, units, camera.
+"""Placing the actor's face on any mesh: facing and up estimates, template fit, snapping, units.
 
 Shapes: ``vertices (V, 3)`` float, ``faces (T, 3)`` int, template ``points (K, 3)`` and
 ``directions (K, 3)`` in mesh coordinates (one row per template marker: the 33 face markers of
@@ -9,7 +9,8 @@ The surface queries (closest points, ray casts) are done by :mod:`pipeline.forma
 functions here take their results as arrays. :func:`pipeline.characters.manifest.init_character`
 puts the steps together:
 
-1. :func:`guess_facing` (when the facing is not given) and :func:`fit_template`: the neutral face
+1. :func:`estimate_orientation` (facing and up, when the up is not given) or
+   :func:`estimate_facing` (the facing, for a given up), and :func:`fit_template`: the neutral face
    template (Table 1's, or a corpus's own in the same frame) turned to the mesh's axes, scaled to
    its width, its nose tip on the mesh's;
 2. rays cast inwards onto each template marker, :func:`choose_hits` keeps the outermost hit;
@@ -324,7 +325,7 @@ class _Shape:
         ranking = tuple(sorted(((k, round(self.symmetric(k, up) + sign[k][0], 6)) for k in candidates),
                                key=lambda kv: -kv[1]))
         best = ranking[0][0]
-        symmetry = self.symmetry_margin(best, up)
+        symmetry = self.symmetry_margin(best, up, up_known=True)
         confidence = max(0.0, min(symmetry, sign[best][0]))
         return FacingEstimate(facing=best, confidence=round(float(confidence), 4), ranking=ranking,
                               cues={"symmetry": round(symmetry, 4), "sign": round(sign[best][0], 4),
@@ -359,11 +360,12 @@ class _Shape:
         worst = max(self.asym.values())
         return 1.0 - self.asym[self._lateral(facing, up)] / worst if worst > 0 else 0.0
 
-    def symmetry_margin(self, facing: str, up: str) -> float:
+    def symmetry_margin(self, facing: str, up: str, *, up_known: bool = False) -> float:
         """``1 - best / other``: how much more symmetric the mesh is across ``up x facing`` than
-        across the more symmetric of the other two axes."""
+        across the more symmetric of the other two axes (``up_known``: than across ``facing``,
+        the other lateral axis there is when the up is given)."""
         lateral = self._lateral(facing, up)
-        other = min(x for a, x in self.asym.items() if a != lateral)
+        other = self.asym[facing[1]] if up_known else min(x for a, x in self.asym.items() if a != lateral)
         return 1.0 - self.asym[lateral] / other if other > 0 else 0.0
 
     def boundary(self, facing: str, up: str) -> float:
