@@ -46,14 +46,17 @@ import tempfile
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
 
 from pipeline.errors import InputError
 from pipeline.mocap.markerset import normalise_label  # re-exported: the rule matchers compare by
+from pipeline.mocap.status import Status
 
 __all__ = [
+    "LIMITS",
     "C3DData",
     "C3DHeader",
     "normalise_label",
@@ -70,7 +73,34 @@ _UNITS_TO_MM: dict[str, float] = {"mm": 1.0, "cm": 10.0, "dm": 100.0, "m": 1000.
 _UNITS = frozenset(_UNITS_TO_MM)
 _PROVENANCE = "PROVENANCE"
 _RLE_CHUNK = 6000  # float values per parameter: 24000 bytes, under the int16 record offset limit
+_STATUS_CODES = np.array(sorted(int(code) for code in Status), dtype=np.float64)
 _INTEL, _DEC, _MIPS = 84, 85, 86
+
+# What a C3D may hold before anything is allocated for it (ezc3d sizes its arrays from the
+# header and parameters): every read checks the header and parameter section against these
+# first, and the data it gives back against the last two. name -> (lowest, highest) allowed.
+LIMITS: Mapping[str, tuple[float, float]] = MappingProxyType({
+    "file_bytes": (512, 2 * 1024**3),        # a 2 GiB file is about 6 GB once read
+    "frames": (1, 10_000_000),               # 7.7 hours at 360 Hz
+    "points": (0, 10_000),                   # POINT:USED (the lab's takes: 37)
+    "analog_channels": (0, 4_096),           # ANALOG:USED
+    "point_rate_hz": (1.0, 10_000.0),        # POINT:RATE and the header's rate
+    "analog_rate_hz": (1.0, 1_000_000.0),    # ANALOG:RATE, when there are analog channels
+    "parameters": (1, 10_000),               # records in the parameter section
+    "coordinate_mm": (-100_000.0, 100_000.0),  # |x|, |y|, |z| of a measured sample: 100 m
+    "implausible_share": (0.0, 0.01),        # share of samples beyond coordinate_mm marked missing
+})
+
+
+def _limit(path: Path, what: str, name: str, value: float) -> None:
+    """InputError naming ``what`` (the parameter) unless ``value`` is finite and within
+    ``LIMITS[name]``."""
+    low, high = LIMITS[name]
+    if not math.isfinite(value):
+        raise InputError(path, f"{what} is {value!r}: not a finite number")
+    if not low <= value <= high:
+        raise InputError(path, f"{what} is {value:g}, outside the limits {low:g} to {high:g} "
+                               f"(pipeline.formats.c3d.LIMITS[{name!r}])")
 
 
 @dataclass(frozen=True)
@@ -341,12 +371,30 @@ def _rle_encode(status: np.ndarray) -> np.ndarray:
 
 
 def _rle_decode(runs: np.ndarray, n_frames: int, n_points: int) -> np.ndarray:
-    pairs = np.asarray(runs, dtype=np.float64).reshape(-1, 2)
-    flat = np.repeat(pairs[:, 0].astype(np.uint8), pairs[:, 1].astype(np.int64))
-    if flat.size != n_frames * n_points:
+    """Flat ``[value, length, ...]`` runs -> (F, M) uint8, checked before anything is expanded.
+
+    Raises ValueError (the caller names the file) when a value is not a status code, a length is
+    not a whole non-negative number, or the lengths do not add up to F x M: a run length of 1e12
+    would otherwise ask ``np.repeat`` for 931 GiB.
+    """
+    runs = np.asarray(runs, dtype=np.float64)
+    if runs.size % 2:
+        raise ValueError(f"PROVENANCE status runs hold {runs.size} numbers, not (value, length) pairs")
+    pairs = runs.reshape(-1, 2)
+    values, lengths = pairs[:, 0], pairs[:, 1]
+    bad = ~np.isin(values, _STATUS_CODES)
+    if bad.any():
+        raise ValueError(f"PROVENANCE status value {values[bad][0]!r} is not a status code "
+                         f"({', '.join(str(int(c)) for c in _STATUS_CODES)})")
+    if not (np.isfinite(lengths).all() and (lengths >= 0).all() and (lengths == np.round(lengths)).all()):
+        bad_length = lengths[~(np.isfinite(lengths) & (lengths >= 0) & (lengths == np.round(lengths)))][0]
+        raise ValueError(f"PROVENANCE status run length {bad_length!r} is not a whole number of samples")
+    total = float(lengths.sum())
+    if total != n_frames * n_points:
         raise ValueError(
-            f"PROVENANCE status holds {flat.size} samples, expected {n_frames}x{n_points}"
+            f"PROVENANCE status runs hold {total:.0f} samples, expected {n_frames}x{n_points}"
         )
+    flat = np.repeat(values.astype(np.uint8), lengths.astype(np.int64))
     return flat.reshape(n_points, n_frames).T.copy()
 
 
@@ -648,7 +696,10 @@ def _point_frames(records: list[_Record], *, default: int, endian: str) -> int:
     if rec.dtype == 2:
         return int(struct.unpack_from(endian + "H", rec.data)[0])
     if rec.dtype == 4:
-        return int(struct.unpack_from(endian + "f", rec.data)[0])
+        frames = struct.unpack_from(endian + "f", rec.data)[0]
+        if not (math.isfinite(frames) and frames >= 0):
+            raise ValueError(f"POINT:FRAMES is {frames!r}: not a frame count")
+        return int(frames)
     return default
 
 
@@ -792,6 +843,7 @@ def read_c3d(path: str | Path, *, lenient: bool = False, ignore_bad_formatting: 
                 f"coordinates span only {size:.3g} mm although the units are taken as {unit}: "
                 "the data looks like metres and was scaled by 1000"
             )
+    _implausible_coordinates(path, markers, valid, warnings)
 
     rate = _round_rate(c3d["header"]["points"]["frame_rate"])
     first_frame = int(c3d["header"]["points"]["first_frame"]) + 1
@@ -807,6 +859,8 @@ def read_c3d(path: str | Path, *, lenient: bool = False, ignore_bad_formatting: 
         analog_rate = _round_rate(c3d["header"]["analogs"]["frame_rate"])
         analog_labels = _all_labels(params.get("ANALOG", {}))[: analogs.shape[0]]
         analog_labels += [f"A{i + 1}" for i in range(len(analog_labels), analogs.shape[0])]
+        analogs, analog_labels = _finite_channels(analogs, analog_labels, warnings)
+        analog_rate = analog_rate if analog_labels else 0.0
 
     return C3DData(
         markers=markers,
@@ -826,13 +880,53 @@ def read_c3d(path: str | Path, *, lenient: bool = False, ignore_bad_formatting: 
     )
 
 
+def _implausible_coordinates(path: Path, markers: np.ndarray, valid: np.ndarray,
+                             warnings: list[str]) -> None:
+    """Mark measured samples beyond ``LIMITS["coordinate_mm"]`` missing (in place), with a
+    warning; refuse the file when they are more than ``LIMITS["implausible_share"]`` of them.
+
+    No capture volume is 100 m across: such a coordinate is a corrupt word or a wrong unit, and
+    one of them would throw every filter and fit downstream.
+    """
+    low, high = LIMITS["coordinate_mm"]
+    beyond = valid & ((markers < low) | (markers > high)).any(axis=2)
+    count = int(beyond.sum())
+    if not count:
+        return
+    share, largest = count / max(int(valid.sum()), 1), float(np.abs(markers[beyond]).max())
+    if share > LIMITS["implausible_share"][1]:
+        raise InputError(path, f"{count} of {int(valid.sum())} measured samples ({100 * share:.1f}%) "
+                               f"lie beyond {high / 1000:g} m (up to {largest:.3g} mm): the data, its "
+                               "units or its scale are wrong (pipeline.formats.c3d.LIMITS['coordinate_mm'])")
+    valid[beyond] = False
+    markers[beyond] = np.nan
+    warnings.append(f"{count} samples lie beyond {high / 1000:g} m (up to {largest:.3g} mm): "
+                    "marked missing")
+
+
+def _finite_channels(analogs: np.ndarray, labels: list[str], warnings: list[str]
+                     ) -> tuple[np.ndarray, list[str]]:
+    """The analog channels whose samples are all finite; the others dropped with a warning."""
+    finite = np.isfinite(analogs).all(axis=1)
+    if finite.all():
+        return analogs, labels
+    dropped = [label for label, ok in zip(labels, finite, strict=True) if not ok]
+    warnings.append(f"analog channel(s) {', '.join(dropped[:8])}{', ...' if len(dropped) > 8 else ''} "
+                    "hold non-finite samples (NaN or infinity): dropped")
+    if not finite.any():
+        return np.zeros((0, 0)), []
+    return analogs[finite], [label for label, ok in zip(labels, finite, strict=True) if ok]
+
+
 def _checked(path: Path, data: bytes, warnings: list[str], *, lenient: bool,
-             check_parameters: bool = True) -> tuple[bytes, dict]:
+             check_parameters: bool = True, size: int | None = None) -> tuple[bytes, dict]:
     """The file's bytes (big-endian files converted) and :func:`_check_header`'s fields.
 
     With ``lenient``, a section our walk cannot follow by its offsets is walked record after
     record (:func:`_lenient_walk`); the header then has a ``lenient_note``, also in ``warnings``.
+    ``size`` is the file's size when ``data`` holds only its first blocks.
     """
+    size = len(data) if size is None else size
     mips = len(data) >= 512 and data[1] == 0x50 and _is_mips(data)
     if mips:
         try:
@@ -843,12 +937,12 @@ def _checked(path: Path, data: bytes, warnings: list[str], *, lenient: bool,
             ) from why
         warnings.append("big-endian SGI/MIPS file: converted to Intel byte order in memory")
     try:
-        return data, _check_header(path, data, check_parameters=check_parameters)
+        return data, _check_header(path, data, check_parameters=check_parameters, size=size)
     except _SectionError as exc:
         if not lenient or mips:  # MIPS files were converted by our walker: nothing to retry
             raise
-        header = _check_header(path, data, check_parameters=False)
-        header.update(_lenient_walk(path, data, exc))
+        header = _check_header(path, data, check_parameters=False, size=size)
+        header.update(_lenient_walk(path, data, exc, header, size))
         warnings.append(header["lenient_note"])
         return data, header
 
@@ -869,6 +963,7 @@ def _read_bytes(path: Path) -> bytes:
         raise InputError(path, "is a folder, not a C3D file")
     if not path.is_file():  # a FIFO or a device would block the read or never end
         raise InputError(path, "not a regular file (a pipe, socket or device), not a C3D file")
+    _limit(path, "the file's size in bytes", "file_bytes", max(path.stat().st_size, 512))
     try:
         data = path.read_bytes()
     except OSError as exc:
@@ -878,8 +973,10 @@ def _read_bytes(path: Path) -> bytes:
     return data
 
 
-def _check_header(path: Path, data: bytes, *, check_parameters: bool = True) -> dict:
-    """Check what ezc3d takes on trust: the magic byte, the processor type, the data size."""
+def _check_header(path: Path, data: bytes, *, check_parameters: bool = True,
+                  size: int | None = None) -> dict:
+    """Check what ezc3d takes on trust: the magic byte, the processor type, the data size, and
+    (with ``check_parameters``) the header's and parameters' values against :data:`LIMITS`."""
     if len(data) < 512 or data[1] != 0x50:
         what = f"header byte 2 is 0x{data[1]:02x}" if len(data) > 1 else "1 byte long"
         if len(data) < 512 and len(data) > 1 and data[1] == 0x50:
@@ -895,10 +992,7 @@ def _check_header(path: Path, data: bytes, *, check_parameters: bool = True) -> 
         raise InputError(path, f"not a C3D file (unknown processor type {processor})")
     n_points, n_analog, first, last = struct.unpack_from("<hhHH", data, 2)
     data_block = struct.unpack_from("<h", data, 16)[0]
-    if processor == _INTEL:
-        scale = struct.unpack_from("<f", data, 12)[0]
-    else:
-        scale = -1.0 if data[13] & 0x80 else 1.0  # DEC: the sign is bit 15 of the first word
+    scale = _float(data[12:16], processor)
     word = 4 if scale < 0 else 2
     n_frames = last - first + 1 if last >= first else 0
     header = {
@@ -907,8 +1001,10 @@ def _check_header(path: Path, data: bytes, *, check_parameters: bool = True) -> 
         "frames": n_frames,
         "word": word,
         "data_offset": (data_block - 1) * 512,
+        "param_offset": start,
         "processor": processor,
         "scale": scale,
+        "rate": _float(data[20:24], processor),
     }
     if check_parameters:
         try:
@@ -916,20 +1012,104 @@ def _check_header(path: Path, data: bytes, *, check_parameters: bool = True) -> 
         except ValueError as why:
             # ezc3d spends tens of seconds refusing such sections (or crashes when told to ignore)
             raise _SectionError(path, f"corrupt parameter section: {why}") from why
-        header.update(_section_fields(path, records, n_frames))
+        header.update(_section_fields(path, records, header, len(data) if size is None else size))
         header["layout_notes"] = notes
     return header
 
 
-def _section_fields(path: Path, records: list[_Record], n_frames: int) -> dict:
-    """What the header checks take from a walked parameter section."""
-    frames = _point_frames(records, default=n_frames, endian="<")
-    if frames == 0 and n_frames == 0:
+def _float(raw: bytes, processor: int) -> float:
+    """A 4-byte float as the processor type stores it (DEC: words swapped, exponent bias 2 more)."""
+    if processor == _DEC:
+        return float(struct.unpack("<f", raw[2:4] + raw[0:2])[0]) / 4.0
+    return float(struct.unpack("<f", raw)[0])
+
+
+def _number(rec: _Record | None, processor: int) -> float | None:
+    """The first value of a numeric parameter record (None: absent or empty)."""
+    if rec is None:
+        return None
+    if rec.dtype == 4 and len(rec.data) >= 4:
+        return _float(rec.data[:4], processor)
+    if rec.dtype == 2 and len(rec.data) >= 2:
+        return float(struct.unpack_from("<h", rec.data)[0])
+    if rec.dtype == 1 and rec.data:
+        return float(rec.data[0])
+    return None
+
+
+def _section_fields(path: Path, records: list[_Record], header: dict, size: int) -> dict:
+    """The frames the file announces, checked with the header's and parameters' values against
+    :data:`LIMITS` and each other, before ezc3d allocates anything from them.
+
+    ezc3d lays out the data from POINT:USED, POINT:SCALE (its sign: float or integer words),
+    ANALOG:USED and ANALOG:RATE / POINT:RATE, and reads from the header's data-start block; a
+    value that is not finite, is out of bounds or disagrees with the header would make it read
+    garbage (coordinates of 1e19 mm, points shifted by the analog words), so it is refused with
+    the parameter named.
+    """
+    _limit(path, "the parameter section's record count", "parameters", len(records))
+    processor = header["processor"]
+
+    def value(group: str, name: str) -> float | None:
+        return _number(_find(records, group, name), processor)
+
+    used = value("POINT", "USED")
+    points = header["points"] if used is None else used
+    _limit(path, "POINT:USED", "points", points)
+    if used is not None and used != header["points"]:
+        raise InputError(path, f"POINT:USED is {used:g} but the header says {header['points']} points")
+    rate = value("POINT", "RATE")
+    _limit(path, "the header's point rate", "point_rate_hz", header["rate"])
+    if rate is not None:
+        _limit(path, "POINT:RATE", "point_rate_hz", rate)
+        if abs(rate - header["rate"]) > 1e-4 * rate:
+            raise InputError(path, f"POINT:RATE is {rate:g} Hz but the header says {header['rate']:g} Hz")
+    rate = header["rate"] if rate is None else rate
+    scales = {"the header's scale factor": header["scale"], "POINT:SCALE": value("POINT", "SCALE")}
+    for what, scale in scales.items():
+        if scale is not None and not (math.isfinite(scale) and scale != 0):
+            raise InputError(path, f"{what} is {scale!r}: it must be a finite, non-zero number "
+                                   "(its sign says whether the data is float or integer)")
+    point_scale = scales["POINT:SCALE"]
+    if point_scale is not None and (point_scale < 0) != (header["scale"] < 0):
+        raise InputError(path, f"POINT:SCALE ({point_scale:g}) and the header's scale factor "
+                               f"({header['scale']:g}) disagree on the data format: a negative "
+                               "scale means float data, a positive one integer data")
+    channels = value("ANALOG", "USED") or 0.0
+    _limit(path, "ANALOG:USED", "analog_channels", channels)
+    per_frame = 0.0
+    if channels:
+        analog_rate = value("ANALOG", "RATE")
+        _limit(path, "ANALOG:RATE", "analog_rate_hz", rate if analog_rate is None else analog_rate)
+        ratio = (rate if analog_rate is None else analog_rate) / rate
+        if ratio < 1 or abs(ratio - round(ratio)) > 1e-3:
+            raise InputError(path, f"ANALOG:RATE ({analog_rate:g} Hz) is not a whole multiple of "
+                                   f"POINT:RATE ({rate:g} Hz)")
+        per_frame = channels * round(ratio)
+    if per_frame != header["analog_per_frame"]:
+        raise InputError(path, f"the header says {header['analog_per_frame']} analog samples per "
+                               f"frame, ANALOG:USED x ANALOG:RATE / POINT:RATE gives {per_frame:g}")
+    if header["data_offset"] <= header["param_offset"]:
+        raise InputError(path, f"the header's data start (block {header['data_offset'] // 512 + 1}) "
+                               f"is not after the parameter section's start (block "
+                               f"{header['param_offset'] // 512 + 1}): the data would be read from "
+                               "the header's or the parameters' bytes")
+    try:
+        frames = _point_frames(records, default=header["frames"], endian="<")
+    except ValueError as why:
+        raise InputError(path, str(why)) from why
+    if frames == 0 and header["frames"] == 0:
         raise InputError(path, "no frames: the file holds no samples")
-    return {"announced": frames, "records": records}
+    _limit(path, "the frame count", "frames", frames)
+    _limit(path, "the file's size in bytes", "file_bytes", size)
+    if points == 0:
+        raise InputError(path, "no points: the file holds no 3-D marker data (POINT:USED = 0)")
+    held_notes: list[str] = []
+    held = _frames_held(path, size, header, frames, int(points), held_notes)
+    return {"announced": frames, "held": held, "held_notes": held_notes, "records": records}
 
 
-def _lenient_walk(path: Path, data: bytes, strict: _SectionError) -> dict:
+def _lenient_walk(path: Path, data: bytes, strict: _SectionError, header: dict, size: int) -> dict:
     """Header fields for ezc3d's lenient read, and the warning saying what was wrong.
 
     ezc3d's ``ignore_bad_formatting`` mode reads the records one after another; it is tried only
@@ -944,8 +1124,7 @@ def _lenient_walk(path: Path, data: bytes, strict: _SectionError) -> dict:
             f"{strict.reason}; ezc3d's lenient mode (records read one after another) was not "
             + ("tried: the same walk fails there" if same else f"tried: that walk fails too ({why})"),
         ) from strict
-    start = struct.unpack_from("<HH", data, 6)
-    fields = _section_fields(path, records, start[1] - start[0] + 1 if start[1] >= start[0] else 0)
+    fields = _section_fields(path, records, header, size)
     what = strict.reason.removeprefix("corrupt parameter section: ")
     fields["lenient_note"] = (
         f"the parameter section breaks the standard ({what}); read with ezc3d's "
@@ -1066,12 +1245,15 @@ def _read_status(path: Path, params, n_frames: int, n_points: int) -> np.ndarray
         return None
     group = params[_PROVENANCE]
     try:
-        shape = [round(float(x)) for x in np.ravel(group["SHAPE"]["value"])]
-        chunks = round(float(np.ravel(group["CHUNKS"]["value"])[0]))
+        shape = [_whole(x, "PROVENANCE:SHAPE") for x in np.ravel(group["SHAPE"]["value"])]
+        chunks = _whole(np.ravel(group["CHUNKS"]["value"])[0], "PROVENANCE:CHUNKS")
         if shape != [n_frames, n_points]:
             raise ValueError(f"PROVENANCE:SHAPE {shape} does not match {n_frames}x{n_points}")
         if chunks == 0 or n_frames * n_points == 0:
             return np.zeros((n_frames, n_points), dtype=np.uint8)
+        if f"STATUS{chunks}" not in group or f"STATUS{chunks + 1}" in group:
+            raise ValueError(f"PROVENANCE:CHUNKS is {chunks} but the group holds another number of "
+                             "STATUS parameters")
         runs = np.concatenate(
             [
                 np.ravel(np.asarray(group[f"STATUS{i + 1}"]["value"], dtype=np.float64))
@@ -1079,8 +1261,16 @@ def _read_status(path: Path, params, n_frames: int, n_points: int) -> np.ndarray
             ]
         )
         return _rle_decode(runs, n_frames, n_points)
-    except (KeyError, ValueError, IndexError) as exc:
+    except (KeyError, ValueError, IndexError, TypeError) as exc:
         raise InputError(path, f"corrupt PROVENANCE group: {exc}") from exc
+
+
+def _whole(value: Any, what: str) -> int:
+    """A parameter value that must be a whole non-negative number, as an int (ValueError if not)."""
+    number = float(value)
+    if not (math.isfinite(number) and number >= 0 and number == round(number)):
+        raise ValueError(f"{what} is {number!r}, not a whole non-negative number")
+    return round(number)
 
 
 # timecode standards: name -> (timecode frames per timecode second, real frames per second)
@@ -1283,15 +1473,11 @@ def _read_header(path: Path) -> C3DHeader:
                 fh.seek(0)
                 data = fh.read()
     warnings: list[str] = []
-    data, header = _checked(path, data, warnings, lenient=True)
+    data, header = _checked(path, data, warnings, lenient=True, size=size)
     if header.get("layout_notes"):
         warnings.append("non-standard parameter section: " + "; ".join(header["layout_notes"]))
-    records = header["records"]
-    used = _find(records, "POINT", "USED")
-    points = _int_value(used) if used is not None else header["points"]
-    if points <= 0:
-        raise InputError(path, "no points: the file holds no 3-D marker data (POINT:USED = 0)")
-    frames = _frames_held(path, size, header, header["announced"], points, warnings)
+    records, points, frames = header["records"], header["points"], header["held"]
+    warnings += header["held_notes"]
     found: list[str] = []
     for name in ["LABELS", *(f"LABELS{i}" for i in range(2, 100))]:
         rec = _find(records, "POINT", name)
@@ -1299,11 +1485,8 @@ def _read_header(path: Path) -> C3DHeader:
             break
         found += _text_values(rec)
     labels = _point_labels(found, points, warnings)
-    processor = header["processor"]
-    raw = data[20:24] if processor == _INTEL else data[22:24] + data[20:22]
-    rate = struct.unpack("<f", raw)[0] / (1.0 if processor == _INTEL else 4.0)
     first, _ = struct.unpack_from("<HH", data, 6)
-    return C3DHeader(file=path, labels=tuple(labels), rate=_round_rate(rate), frames=frames,
+    return C3DHeader(file=path, labels=tuple(labels), rate=_round_rate(header["rate"]), frames=frames,
                      first_frame=max(int(first), 1), points=points, warnings=tuple(warnings))
 
 
@@ -1328,17 +1511,6 @@ def _frames_held(path: Path, size: int, header: dict, announced: int, points: in
             "frames: read those"
         )
     return held
-
-
-def _int_value(rec: _Record) -> int:
-    """The first value of an integer (or float) parameter record."""
-    if rec.dtype == 2 and len(rec.data) >= 2:
-        return int(struct.unpack_from("<h", rec.data)[0])
-    if rec.dtype == 1 and rec.data:
-        return int(rec.data[0])
-    if rec.dtype == 4 and len(rec.data) >= 4:
-        return int(struct.unpack_from("<f", rec.data)[0])
-    return 0
 
 
 def _text_values(rec: _Record) -> list[str]:
