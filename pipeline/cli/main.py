@@ -181,6 +181,7 @@ def _single(args: argparse.Namespace, compute: Callable[[], dict[str, Any]],
     """Run a single-item command: JSON or human output; errors are reported, never raised."""
     try:
         result = compute()
+        text = _strict_json(result) if args.json else fmt(result)
     except (PipelineError, OSError, ValueError) as exc:
         file = getattr(exc, "file", None) or getattr(exc, "filename", None)
         error = {"error": str(exc), "type": type(exc).__name__, "file": file}
@@ -189,11 +190,17 @@ def _single(args: argparse.Namespace, compute: Callable[[], dict[str, Any]],
         else:
             print(f"error: {exc}", file=sys.stderr)
         return 1
-    if args.json:
-        print(json.dumps(result, indent=1, sort_keys=True, default=_json_default))
-    else:
-        print(fmt(result))
+    print(text)
     return 1 if isinstance(result, dict) and result.get("error") else 0
+
+
+def _strict_json(result: Any) -> str:
+    """``result`` as JSON that every parser reads: a NaN or infinity is an error, not a token."""
+    try:
+        return json.dumps(result, indent=1, sort_keys=True, default=_json_default, allow_nan=False)
+    except ValueError as exc:
+        raise ValueError(f"the result holds a number that is not finite (NaN or infinity), which JSON "
+                         f"cannot carry: {exc}") from exc
 
 
 def _json_default(obj: Any) -> Any:

@@ -384,11 +384,11 @@ def _rle_decode(runs: np.ndarray, n_frames: int, n_points: int) -> np.ndarray:
     values, lengths = pairs[:, 0], pairs[:, 1]
     bad = ~np.isin(values, _STATUS_CODES)
     if bad.any():
-        raise ValueError(f"PROVENANCE status value {values[bad][0]!r} is not a status code "
+        raise ValueError(f"PROVENANCE status value {float(values[bad][0])!r} is not a status code "
                          f"({', '.join(str(int(c)) for c in _STATUS_CODES)})")
     if not (np.isfinite(lengths).all() and (lengths >= 0).all() and (lengths == np.round(lengths)).all()):
         bad_length = lengths[~(np.isfinite(lengths) & (lengths >= 0) & (lengths == np.round(lengths)))][0]
-        raise ValueError(f"PROVENANCE status run length {bad_length!r} is not a whole number of samples")
+        raise ValueError(f"PROVENANCE status run length {float(bad_length)!r} is not a whole number of samples")
     total = float(lengths.sum())
     if total != n_frames * n_points:
         raise ValueError(
@@ -420,6 +420,7 @@ def _param_start(data: bytes) -> int:
 
 
 _READABLE = re.compile(rb"[\x20-\x7e]+")  # a record name: printable ASCII
+_MAX_DIMS = 7  # the C3D standard's most dimensions for a parameter
 
 
 def _walk_parameters(
@@ -476,6 +477,9 @@ def _walk_parameters(
             if dtype not in (-1, 1, 2, 4):
                 raise ValueError(f"parameter {name.decode()} has unknown data type {dtype}")
             n_dims = section[body + 1]
+            if n_dims > _MAX_DIMS:
+                raise ValueError(f"parameter {name.decode()} has {n_dims} dimensions (C3D allows "
+                                 f"at most {_MAX_DIMS})")
             dims = tuple(section[body + 2 : body + 2 + n_dims])
             size = abs(dtype) * math.prod(dims)  # no dimensions: a scalar
             described = body + 2 + n_dims + size
@@ -504,6 +508,11 @@ def _walk_parameters(
         if sequential:
             pos = record_end
             continue
+        if nxt < record_end:   # ezc3d reads the description, then jumps back into it (it crashed so)
+            raise ValueError(
+                f"record {name.decode()}'s description ({record_end - described - 1} bytes) runs "
+                f"{record_end - nxt} bytes into the next record"
+            )
         if nxt > record_end and _starts_a_record(section, record_end):
             raise ValueError(
                 f"record {name.decode()} gives the next record {nxt - record_end} bytes after "
@@ -847,7 +856,10 @@ def read_c3d(path: str | Path, *, lenient: bool = False, ignore_bad_formatting: 
 
     rate = _round_rate(c3d["header"]["points"]["frame_rate"])
     first_frame = int(c3d["header"]["points"]["first_frame"]) + 1
-    timecode_s, timecode_notes = _read_timecode(params, rate, first_frame)
+    try:
+        timecode_s, timecode_notes = _read_timecode(params, rate, first_frame)
+    except (ValueError, TypeError, OverflowError) as exc:   # text where numbers belong
+        timecode_s, timecode_notes = None, [f"the TIMECODE group could not be read ({_bounded(str(exc))})"]
 
     labels = _point_labels(_all_labels(params["POINT"]), n_points, warnings)
 
@@ -1189,6 +1201,11 @@ def _load_bytes(path: Path, data: bytes, first_error: Exception | None):
         os.unlink(tmp)
 
 
+def _bounded(text: str, limit: int = 300) -> str:
+    """``text`` cut to ``limit`` characters: a message quoting file content stays readable."""
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
 def _short(exc: BaseException) -> str:
     return str(exc).replace(": iostream error", "").strip() or type(exc).__name__
 
@@ -1313,6 +1330,10 @@ def _read_timecode(params: Any, rate: float, first_frame: int) -> tuple[float | 
         entry = group.get(name)
         return list(np.ravel(entry["value"])) if isinstance(entry, dict) and "value" in entry else []
 
+    for name in ("DROP_FRAMES", "OFFSETS", "SUBFRAMESPERFRAME"):
+        numbers = [v for v in value(name) if not isinstance(v, str)]
+        if not all(isinstance(v, (int, float, np.number)) and math.isfinite(float(v)) for v in numbers):
+            return None, [f"TIMECODE:{name} {numbers[:6]!r} holds a value that is not a finite number"]
     standard = " ".join(str(v) for v in value("STANDARD")).strip().upper()
     found = _tc_standard(standard)
     if found is None:
@@ -1343,7 +1364,9 @@ def _read_timecode(params: Any, rate: float, first_frame: int) -> tuple[float | 
         frames -= (nominal // 15) * (minutes - minutes // 10)
     trial = params["TRIAL"] if "TRIAL" in params else {}
     start = list(np.ravel(trial["ACTUAL_START_FIELD"]["value"])) if "ACTUAL_START_FIELD" in trial else []
-    first = round(float(start[0])) + 65536 * round(float(start[1])) if len(start) >= 2 else first_frame
+    whole = len(start) >= 2 and all(isinstance(v, (int, float, np.number)) and math.isfinite(float(v))
+                                    for v in start[:2])
+    first = round(float(start[0])) + 65536 * round(float(start[1])) if whole else first_frame
     return frames / tc_rate + sub / (subframes * tc_rate) + (first - 1) / rate, []
 
 
@@ -1527,6 +1550,7 @@ def _text_values(rec: _Record) -> list[str]:
 
 
 _CHILD_INPUT_ERROR = 3
+_CHILD_FAILED = 4
 
 
 def read_c3d_isolated(
@@ -1548,7 +1572,10 @@ def read_c3d_isolated(
     InputError
         as :func:`read_c3d`, plus "ezc3d crashed (SIGSEGV) while reading ..." when the child dies
         of a signal (with what is wrong with the parameter section, where our walk finds it),
-        and a timeout after ``timeout_s`` seconds.
+        "the C3D reader failed (exit 4): <exception>" for an error no check foresaw (one line,
+        at most 300 characters), and a timeout after ``timeout_s`` seconds. The header and
+        parameter checks (:func:`read_c3d_header`, :data:`LIMITS`) run here first, so a file they
+        refuse starts no child.
 
     Examples
     --------
@@ -1559,6 +1586,10 @@ def read_c3d_isolated(
     from pipeline.formats.artifacts import load_npz
 
     path = Path(path).absolute()
+    if not ignore_bad_formatting:
+        # Pure Python over the first blocks: a file the limits or the header checks refuse is
+        # refused here, before a child is started or anything is allocated for it.
+        read_c3d_header(path)
     root = str(Path(__file__).resolve().parents[2])
     env = dict(os.environ)
     env["PYTHONPATH"] = root + (os.pathsep + env["PYTHONPATH"] if env.get("PYTHONPATH") else "")
@@ -1591,9 +1622,9 @@ def read_c3d_isolated(
             )
         lines = proc.stderr.strip().splitlines()
         if proc.returncode == _CHILD_INPUT_ERROR:
-            raise InputError(path, lines[-1] if lines else "unreadable")
+            raise InputError(path, _bounded(lines[-1]) if lines else "unreadable")
         if proc.returncode != 0 or not out.exists():
-            tail = lines[-1] if lines else "no message"
+            tail = _bounded(lines[-1]) if lines else "no message"
             raise InputError(path, f"the C3D reader failed (exit {proc.returncode}): {tail}")
         arrays, meta = load_npz(out)
     return C3DData(
@@ -1695,6 +1726,9 @@ def _main(argv: list[str] | None = None) -> int:
     except InputError as exc:
         sys.stderr.write(exc.reason.replace("\n", " ") + "\n")
         return _CHILD_INPUT_ERROR
+    except Exception as exc:   # bytes no check foresaw (MemoryError under a limit among them): one line
+        sys.stderr.write(f"{type(exc).__name__}: {_bounded(str(exc))}".replace("\n", " ") + "\n")
+        return _CHILD_FAILED
     arrays = {"markers": c3d.markers, "valid": c3d.valid, "analogs": c3d.analogs}
     if c3d.status is not None:
         arrays["status"] = c3d.status
