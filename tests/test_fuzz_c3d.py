@@ -44,8 +44,10 @@ DRIVERS = 2                     # driver processes at once (the machine's cores)
 
 _EXTREMES = (0.0, -1.0, math.nan, math.inf, -math.inf, 1e30, 3.0e38, 2.0**31)
 _INT_EXTREMES = (0, -1, 32767, -32768, 255)
+# header fields (byte, format): points, analog samples per frame, first and last frame, max gap,
+# scale, data start, analog samples per channel, rate
 _HEADER_FIELDS = ((2, "<h"), (4, "<h"), (6, "<H"), (8, "<H"), (10, "<H"), (12, "<f"), (16, "<h"),
-                  (18, "<h"), (20, "<f"))   # points, analog/frame, first, last, max gap, scale, data start, analog/ch, rate
+                  (18, "<h"), (20, "<f"))
 
 
 def mutants(base: bytes, rng: np.random.Generator, count: int, prefix: str) -> list[tuple[str, bytes]]:

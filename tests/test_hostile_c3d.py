@@ -48,8 +48,9 @@ def sample_c3d(path: Path, *, markers: np.ndarray | None = None, analogs: np.nda
 def parameter_offsets(data: bytes) -> dict[tuple[str, str], tuple[int, int, tuple[int, ...]]]:
     """``(GROUP, NAME) -> (offset of the value's bytes in the file, data type, dimensions)`` for
     every parameter record, walked by the records' offsets (an Intel file)."""
-    start = (data[0] - 1) * 512
-    pos, groups, out = start + 4, {}, {}
+    pos = (data[0] - 1) * 512 + 4
+    groups: dict[int, str] = {}
+    out: dict[tuple[str, str], tuple[int, int, tuple[int, ...]]] = {}
     while True:
         name_len, group_id = struct.unpack_from("bb", data, pos)
         if name_len == 0:
@@ -125,8 +126,19 @@ def test_the_misspelt_analog_scale_crashes_ezc3d_in_process(sample):
     assert proc.returncode < 0, proc.returncode
 
 
+def test_the_isolated_read_contains_the_crash_naming_the_file_and_the_signal(sample):
+    """With our checks skipped (``ignore_bad_formatting``), ezc3d gets the file and crashes in the
+    child: the caller gets an InputError, not a signal."""
+    bad = _misspelt_analog_scale(sample)
+    with pytest.raises(InputError, match=r"ezc3d crashed \(SIGSEGV\)") as info:
+        read_c3d_isolated(bad, ignore_bad_formatting=True)
+    assert info.value.file == str(bad)
+
+
 @pytest.mark.slow
-def test_inspect_clean_and_align_contain_the_crash_naming_the_file_and_the_signal(sample, tmp_path):
+def test_inspect_clean_and_align_refuse_the_misspelt_scale_naming_the_file(sample, tmp_path):
+    """Before: SIGSEGV (contained in inspect; said to kill align and clean). Now the parameter
+    check refuses it before ezc3d sees it, in every command."""
     bad = _misspelt_analog_scale(sample)
     wav = tmp_path / "take.wav"
     from pipeline.formats.wav import write_wav
@@ -138,7 +150,8 @@ def test_inspect_clean_and_align_contain_the_crash_naming_the_file_and_the_signa
         assert proc.returncode == 1, (args, proc.returncode, proc.stderr)
         assert "Traceback" not in proc.stderr
         error = strict_json(proc.stdout)
-        assert str(bad) in error["file"] and "SIGSEGV" in error["error"], (args, error)
+        assert str(bad) in error["file"], (args, error)
+        assert "ANALOG:SCALE is missing: ANALOG:USED says 2 channels, one each" in error["error"], (args, error)
     assert not (tmp_path / "out.c3d").exists()
 
 
@@ -183,7 +196,7 @@ def test_provenance_counts_that_are_not_counts_are_refused(sample, name, value, 
 
 def test_a_provenance_value_that_is_no_status_code_is_refused(sample):
     sample.write_bytes(set_parameter(sample.read_bytes(), "PROVENANCE", "STATUS1", 7.0))
-    with pytest.raises(InputError, match="status value 7.0 is not a status code"):
+    with pytest.raises(InputError, match=r"status value 7\.0 is not a status code"):
         read_c3d(sample)
 
 

@@ -1066,6 +1066,8 @@ def _section_fields(path: Path, records: list[_Record], header: dict, size: int)
         return _number(_find(records, group, name), processor)
 
     used = value("POINT", "USED")
+    if used is None and header["points"]:
+        raise InputError(path, f"POINT:USED is missing (the header says {header['points']} points)")
     points = header["points"] if used is None else used
     _limit(path, "POINT:USED", "points", points)
     if used is not None and used != header["points"]:
@@ -1098,6 +1100,12 @@ def _section_fields(path: Path, records: list[_Record], header: dict, size: int)
             raise InputError(path, f"ANALOG:RATE ({analog_rate:g} Hz) is not a whole multiple of "
                                    f"POINT:RATE ({rate:g} Hz)")
         per_frame = channels * round(ratio)
+        for name in ("SCALE", "OFFSET"):   # ezc3d takes one per channel: a missing one crashed it
+            rec = _find(records, "ANALOG", name)
+            held = math.prod(rec.dims) if rec is not None and rec.dtype != -1 else 0
+            if held < channels:
+                raise InputError(path, f"ANALOG:{name} " + (f"holds {held} values" if rec is not None else
+                                 "is missing") + f": ANALOG:USED says {channels:g} channels, one each")
     if per_frame != header["analog_per_frame"]:
         raise InputError(path, f"the header says {header['analog_per_frame']} analog samples per "
                                f"frame, ANALOG:USED x ANALOG:RATE / POINT:RATE gives {per_frame:g}")
