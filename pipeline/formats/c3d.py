@@ -21,6 +21,11 @@ Conventions
   process: ezc3d can crash in that mode), :func:`read_c3d` only when asked (``lenient=True``).
 - Header-only reads (:func:`read_c3d_header`, :func:`read_c3d_headers`) give labels, rate and
   frame count from the header and parameter blocks alone, by the same rules, without ezc3d.
+- Limits (:data:`LIMITS`): before ezc3d sees a file, its header and parameters are checked (finite,
+  within the limits, header and parameters agreeing on points, rate, scale sign, analog layout and
+  data start; frames that fit in the file), and every read does so; after reading, coordinates
+  beyond 100 m are marked missing (the file refused past 1% of samples) and analog channels
+  holding NaN or infinity dropped, each with a warning.
 - The rate is stored as float32 in C3D; it is read back rounded to 7 significant digits, so 119.88
   survives a round trip.
 - Cleaning provenance ``status (F, M) uint8`` is stored in a ``PROVENANCE`` parameter group
