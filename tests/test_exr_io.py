@@ -7,7 +7,7 @@ import pytest
 
 from pipeline.formats import exr as exr_io
 
-LOSSLESS = ("NONE", "RLE", "ZIP", "PIZ")
+LOSSLESS = ("NONE", "RLE", "ZIPS", "ZIP", "PIZ", "ZSTD", "HTJ2K32")
 
 
 def _channels(h: int = 24, w: int = 40) -> dict[str, np.ndarray]:
@@ -151,3 +151,50 @@ def test_background_writer_raises_the_first_error_and_keeps_the_good_files(tmp_p
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr"]
     with pytest.raises(ValueError, match=">= 0"):
         exr_io.set_threads(-1)
+
+
+def test_multi_part_file_has_a_compression_per_part_and_its_data_part_exact(tmp_path):
+    """A lossy beauty part beside a lossless data part: OpenEXR reads the parts merged, the data
+    channels bit for bit; OpenImageIO sees one named subimage per part with the same pixels."""
+    channels = _channels(48, 40)
+    channels["G"] = channels["R"][::-1].copy()
+    parts = {"beauty": ("DWAA", ["R", "G"]), "data": ("RLE", ["N.X", "Z", "id"])}
+    exr_io.write_exr(tmp_path / "a.exr", channels, attributes=_attributes(), parts=parts)
+    back, header = exr_io.read_exr(tmp_path / "a.exr")
+    assert set(back) == set(channels)
+    assert header["parts"] == {"beauty": "DWAA", "data": "RLE"} and header["sentence"] == "S0042"
+    for name in parts["data"][1]:
+        assert back[name].dtype == channels[name].dtype
+        assert back[name].tobytes() == channels[name].tobytes(), name
+    np.testing.assert_allclose(back["R"].astype(np.float32), channels["R"].astype(np.float32), atol=0.05)
+    oiio = pytest.importorskip("OpenImageIO")
+    inp = oiio.ImageInput.open(str(tmp_path / "a.exr"))
+    assert inp is not None, oiio.geterror()
+    try:
+        seen = {}
+        for index in range(2):
+            assert inp.seek_subimage(index, 0)
+            spec = inp.spec()
+            seen[spec.getattribute("oiio:subimagename")] = (spec.getattribute("compression"),
+                                                            sorted(spec.channelnames))
+            if index == 1:
+                names = list(spec.channelnames)
+                z = inp.read_image(index, 0, names.index("Z"), names.index("Z") + 1, "float")
+                np.testing.assert_array_equal(np.squeeze(z, -1), channels["Z"])
+        assert seen == {"beauty": ("dwaa", ["G", "R"]), "data": ("rle", ["N.X", "Z", "id"])}
+    finally:
+        inp.close()
+
+
+@pytest.mark.parametrize(
+    ("parts", "match"),
+    [
+        ({"a": ("RLE", ["R", "N.X", "Z"])}, "every channel once"),                       # id in no part
+        ({"a": ("RLE", ["R", "N.X", "Z", "id"]), "b": ("ZIP", ["id"])}, "every channel once"),
+        ({"a": ("B44", ["R", "N.X", "Z", "id"])}, "compression"),
+    ],
+)
+def test_bad_parts_are_named(tmp_path, parts, match):
+    with pytest.raises(ValueError, match=match):
+        exr_io.write_exr(tmp_path / "a.exr", _channels(), parts=parts)
+    assert not list(tmp_path.iterdir())

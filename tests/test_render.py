@@ -22,10 +22,10 @@ from pipeline.errors import ManifestError
 from pipeline.formats import exr as exr_io
 from pipeline.formats import image as image_io
 from pipeline.mocap.resample import resample_linear
+from pipeline.rendering import antialias, posing, sheets
 from pipeline.rendering import camera as camera_mod
 from pipeline.rendering import frames as frames_mod
 from pipeline.rendering import gl as gl_render
-from pipeline.rendering import posing, sheets
 from stages import render
 
 W = H = 64
@@ -192,6 +192,36 @@ def test_antialiasing_smooths_the_beauty_only():
     assert np.mean((a[rim] > 0) & (a[rim] < 1)) > 0.3        # most edge pixels are blended
     # premultiplied: colour never exceeds what the coverage allows
     assert np.all(smooth["R"].astype(np.float32) <= a * sharp["R"].astype(np.float32).max() + 1e-3)
+
+
+DATA_CHANNELS = ("Z", "N.X", "N.Y", "N.Z", "motion.X", "motion.Y", "id")
+
+
+@pytest.mark.parametrize("compression", ["NONE", "RLE", "ZIPS", "ZIP", "PIZ", "ZSTD", "HTJ2K32", "beauty DWAA"])
+def test_rendered_data_channels_come_back_bit_for_bit(tmp_path, compression):
+    """A rendered frame (inf depth where empty, half normals and motion, uint id) through every
+    lossless compression, and a two-part file with a lossy beauty: the data passes exact."""
+    v, f = _sphere()
+    cam = _camera(v)
+    ch = _render(v, f, cam, previous=v - np.array([0.05, 0.02, 0.0]))
+    assert np.isinf(ch["Z"]).any() and ch["motion.X"].any()
+    parts = {"beauty": ("DWAA", ["R", "G", "B", "A"]), "data": ("RLE", list(DATA_CHANNELS))} \
+        if compression == "beauty DWAA" else None
+    exr_io.write_exr(tmp_path / "f.exr", ch, compression=compression if parts is None else "ZIP", parts=parts)
+    back, _ = exr_io.read_exr(tmp_path / "f.exr")
+    for name in DATA_CHANNELS if parts else gl_render.CHANNELS:
+        assert back[name].dtype == ch[name].dtype and back[name].tobytes() == ch[name].tobytes(), name
+
+
+def test_fxaa_in_place_equals_the_copy():
+    v, f = _sphere()
+    sharp = _render(v, f, _camera(v), antialias="none")
+    rgba = np.stack([sharp[c] for c in "RGBA"], -1)
+    copy = antialias.fxaa(rgba)
+    assert not np.array_equal(copy, rgba)
+    same = rgba.copy()
+    assert antialias.fxaa(same, out=same) is same
+    np.testing.assert_array_equal(same, copy)
 
 
 def test_fxaa_brings_a_jagged_edge_closer_to_its_true_coverage():

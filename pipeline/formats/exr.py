@@ -25,7 +25,7 @@ the background writer cannot halve ZIP's time, RLE does.
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -37,12 +37,15 @@ from pipeline.formats.artifacts import atomic_path
 
 __all__ = ["COMPRESSIONS", "ExrWriter", "read_exr", "read_exr_header", "set_threads", "write_exr"]
 
-COMPRESSIONS = frozenset({"NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"})
+COMPRESSIONS = frozenset({"NONE", "RLE", "ZIPS", "ZIP", "PIZ", "ZSTD", "HTJ2K32", "PXR24", "DWAA", "DWAB"})
 
 _COMPRESSION = {
     "NONE": OpenEXR.NO_COMPRESSION,
     "RLE": OpenEXR.RLE_COMPRESSION,
+    "ZIPS": OpenEXR.ZIPS_COMPRESSION,
     "ZIP": OpenEXR.ZIP_COMPRESSION,
+    "ZSTD": OpenEXR.ZSTD_COMPRESSION,
+    "HTJ2K32": OpenEXR.HTJ2K32_COMPRESSION,
     "PIZ": OpenEXR.PIZ_COMPRESSION,
     "PXR24": OpenEXR.PXR24_COMPRESSION,
     "DWAA": OpenEXR.DWAA_COMPRESSION,
@@ -62,8 +65,9 @@ def write_exr(
     *,
     attributes: Mapping[str, Any] | None = None,
     compression: str = "ZIP",
+    parts: Mapping[str, tuple[str, Sequence[str]]] | None = None,
 ) -> Path:
-    """Write one scanline EXR image.
+    """Write one scanline EXR image (single-part, or multi-part with ``parts``).
 
     Parameters
     ----------
@@ -71,8 +75,12 @@ def write_exr(
     channels : mapping of str to (H, W) ndarray
         float16, float32 or uint32, all the same shape.
     attributes : mapping of str to str, int, float or (4, 4) float32/float64 ndarray, optional
-        Extra header attributes.
-    compression : {"NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"}
+        Extra header attributes (in every part's header).
+    compression : {"NONE", "RLE", "ZIPS", "ZIP", "PIZ", "ZSTD", "HTJ2K32", "PXR24", "DWAA", "DWAB"}
+        Of the single part.
+    parts : mapping of str to (str, sequence of str), optional
+        A multi-part file instead (one compression per part): part name -> (its compression,
+        its channel names), every channel in exactly one part; ``compression`` is then unused.
 
     Returns
     -------
@@ -82,13 +90,19 @@ def write_exr(
     Raises
     ------
     ValueError
-        Unknown compression, no channels, a channel of the wrong shape or dtype, or an attribute
-        of an unsupported type or a reserved name.
+        Unknown compression, no channels, a channel of the wrong shape or dtype, channels in no
+        part or in two, or an attribute of an unsupported type or a reserved name.
     """
-    if compression not in COMPRESSIONS:
-        raise ValueError(f"`compression` must be one of {sorted(COMPRESSIONS)}, got {compression!r}")
+    layout = {"": (compression, list(channels))} if parts is None else {
+        str(name): (comp, list(names)) for name, (comp, names) in parts.items()}
+    for comp, _ in layout.values():
+        if comp not in COMPRESSIONS:
+            raise ValueError(f"`compression` must be one of {sorted(COMPRESSIONS)}, got {comp!r}")
     if not channels:
         raise ValueError("`channels` must hold at least one (H, W) array")
+    placed = [n for _, names in layout.values() for n in names]
+    if sorted(placed) != sorted(channels):
+        raise ValueError(f"`parts` must hold every channel once: channels {sorted(channels)}, parts {sorted(placed)}")
     shape = None
     pixels: dict[str, np.ndarray] = {}
     for name, array in channels.items():
@@ -103,15 +117,17 @@ def write_exr(
         elif a.shape != shape:
             raise ValueError(f"channel {name!r} has shape {a.shape}, the others {shape}")
         pixels[name] = np.ascontiguousarray(a)
-    header: dict[str, Any] = {
-        "compression": _COMPRESSION[compression],
-        "type": OpenEXR.scanlineimage,
-    }
-    for key, value in (attributes or {}).items():
-        header[key] = _check_attribute(key, value)
+    extra = {key: _check_attribute(key, value) for key, value in (attributes or {}).items()}
+    headers = {name: {"compression": _COMPRESSION[comp], "type": OpenEXR.scanlineimage, **extra}
+               for name, (comp, _) in layout.items()}
     path = Path(path)
     with atomic_path(path) as tmp:
-        with OpenEXR.File(header, pixels) as exr:
+        if parts is None:
+            exr = OpenEXR.File(headers[""], pixels)
+        else:
+            exr = OpenEXR.File([OpenEXR.Part(headers[name], {n: pixels[n] for n in names}, name)
+                                for name, (_, names) in layout.items()])
+        with exr:
             exr.write(str(tmp))
     return path
 
@@ -141,11 +157,12 @@ class ExrWriter:
         self.paths: list[Path] = []
 
     def write(self, path: str | Path, channels: Mapping[str, np.ndarray], *,
-              attributes: Mapping[str, Any] | None = None, compression: str = "ZIP") -> None:
+              attributes: Mapping[str, Any] | None = None, compression: str = "ZIP",
+              parts: Mapping[str, tuple[str, Sequence[str]]] | None = None) -> None:
         while len(self._queue) >= self._pending:
             self.paths.append(self._queue.popleft().result())
         self._queue.append(self._pool.submit(write_exr, path, channels, attributes=attributes,
-                                             compression=compression))
+                                             compression=compression, parts=parts))
 
     def close(self) -> None:
         """Wait for every file; the first error is raised (the others still finish)."""
@@ -166,18 +183,23 @@ class ExrWriter:
 
 
 def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Read an EXR file: ``(channels, header)``.
+    """Read an EXR file: ``(channels, header)``; a multi-part file's channels are merged.
 
     Returns
     -------
     channels : dict of str to (H, W) ndarray
         float16 / float32 / uint32 as stored.
     header : dict
-        Every header attribute (OpenEXR's own included; ``compression`` as its name, e.g. "ZIP").
+        Every header attribute of the (first) part (OpenEXR's own included; ``compression`` as
+        its name, e.g. "ZIP"); a multi-part file adds ``parts``: part name -> compression name.
     """
     with OpenEXR.File(str(path), separate_channels=True) as exr:
+        n_parts = len(exr.parts)
         header = dict(exr.header())
-        channels = {name: np.array(ch.pixels) for name, ch in exr.channels().items()}
+        channels = {name: np.array(ch.pixels) for i in range(n_parts) for name, ch in exr.channels(i).items()}
+        if n_parts > 1:
+            header["parts"] = {str(exr.header(i)["name"]): _compression_name(exr.header(i).get("compression"))
+                               for i in range(n_parts)}
     header["compression"] = _compression_name(header.get("compression"))
     return channels, header
 

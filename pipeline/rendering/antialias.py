@@ -30,7 +30,7 @@ _RELATIVE = 0.125            # ... and relative to the local maximum
 _REDUCE_MUL, _REDUCE_MIN, _SPAN_MAX = 0.125, 1.0 / 128.0, 8.0
 
 
-def fxaa(rgba: np.ndarray, luma: np.ndarray | None = None) -> np.ndarray:
+def fxaa(rgba: np.ndarray, luma: np.ndarray | None = None, *, out: np.ndarray | None = None) -> np.ndarray:
     """The antialiased copy of an RGBA image (see the module docstring).
 
     Parameters
@@ -38,11 +38,14 @@ def fxaa(rgba: np.ndarray, luma: np.ndarray | None = None) -> np.ndarray:
     rgba : (H, W, 4) ndarray of float
     luma : (H, W) ndarray of float, optional
         The edge measure ``0.299 R + 0.587 G + 0.114 B + A``; computed from ``rgba`` if None.
+    out : (H, W, 4) ndarray, optional
+        Where to write the result (it may be ``rgba`` itself: every tap is read before any pixel
+        is written); only the edge pixels are written. None: a new array.
 
     Returns
     -------
     (H, W, 4) ndarray
-        Of ``rgba``'s dtype; equal to it wherever no edge is found.
+        ``out`` or a new array of ``rgba``'s dtype; equal to ``rgba`` wherever no edge is found.
     """
     img = np.asarray(rgba)
     if img.ndim != 3 or img.shape[2] != 4 or img.dtype.kind != "f":
@@ -50,8 +53,11 @@ def fxaa(rgba: np.ndarray, luma: np.ndarray | None = None) -> np.ndarray:
     lum = img.astype(np.float32) @ _LUMA if luma is None else np.ascontiguousarray(luma, dtype=np.float32)
     if lum.shape != img.shape[:2]:
         raise ValueError(f"`luma` must have shape {img.shape[:2]}, got {lum.shape}")
+    if out is not None and out.shape != img.shape:
+        raise ValueError(f"`out` must have shape {img.shape}, got {out.shape}")
     img = np.ascontiguousarray(img)          # one copy of a cropped view, not one per tap
-    out = img.copy()
+    if out is None:
+        out = img.copy()
     pad = np.pad(lum, 1, mode="edge")
     lo = np.minimum(np.minimum(pad[:-2, 1:-1], pad[2:, 1:-1]), np.minimum(pad[1:-1, :-2], pad[1:-1, 2:]))
     hi = np.maximum(np.maximum(pad[:-2, 1:-1], pad[2:, 1:-1]), np.maximum(pad[1:-1, :-2], pad[1:-1, 2:]))

@@ -174,8 +174,10 @@ class _Normals:
 
     def __call__(self, vertices: np.ndarray) -> np.ndarray:
         v = np.asarray(vertices, dtype=np.float32)
-        a, b, c = v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]
-        n = np.asarray(self.incidence @ np.cross(b - a, c - a), dtype=np.float32)
+        # np.take gathers the (T, 3, 3) corners four times faster than fancy indexing
+        corners = np.take(v, self.faces, axis=0)
+        a = corners[:, 0]
+        n = np.asarray(self.incidence @ np.cross(corners[:, 1] - a, corners[:, 2] - a), dtype=np.float32)
         length = np.linalg.norm(n, axis=1, keepdims=True)
         n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
         n[length[:, 0] == 0] = (0.0, 0.0, 1.0)
@@ -352,8 +354,8 @@ class Renderer:
         object_id : int
             In ``[1, 2**24)`` (exact as a float32 on the GPU).
         timings : dict, optional
-            Accumulates seconds under ``normals``, ``upload``, ``draw_readback``, ``antialias``,
-            ``convert``.
+            Accumulates seconds under ``normals``, ``upload``, ``draw`` (llvmpipe rasterises here),
+            ``readback``, ``antialias``, ``convert``.
 
         Returns
         -------
@@ -393,9 +395,12 @@ class Renderer:
         if self._albedo_map is not None:
             self._albedo_map.use(location=0)
         self._vao.render(self._moderngl.TRIANGLES)
+        if timings is not None:
+            ctx.finish()            # the draw's own time (the readback would wait for it anyway)
+        clock("draw")
         for i, (buf, dt) in enumerate(zip(self._read, self._dtypes, strict=True)):
             self._fbo.read_into(buf, components=4, attachment=i, dtype=dt)
-        clock("draw_readback")
+        clock("readback")
         if self.antialias == "fxaa":
             self._antialias()
         clock("antialias")
@@ -410,20 +415,20 @@ class Renderer:
         if len(rows):
             box = (slice(max(int(rows[0]) - 2, 0), int(rows[-1]) + 3),
                    slice(max(int(cols[0]) - 2, 0), int(cols[-1]) + 3))
-            self._read[0][box] = fxaa(self._read[0][box], self._read[2][(*box, 3)])
+            fxaa(self._read[0][box], self._read[2][(*box, 3)], out=self._read[0][box])
 
     def _channels(self) -> dict[str, np.ndarray]:
-        # GL's row 0 is the bottom: flip while splitting the interleaved targets.
-        color, normal, aux = (buf[::-1] for buf in self._read)
-        covered = aux[..., 3] > 0
+        # One planar copy per target, flipped on the way (GL's row 0 is the bottom): three
+        # copies, not one strided copy per channel; each channel is a contiguous plane of it.
+        color, normal, aux = (np.moveaxis(buf[::-1], 2, 0).copy() for buf in self._read)
+        z = aux[0]
+        z[~(aux[3] > 0)] = np.inf               # empty: luma + 1 is 0 only where nothing was drawn
         split = {
-            "R": color[..., 0], "G": color[..., 1], "B": color[..., 2], "A": color[..., 3],
-            "Z": np.where(covered, aux[..., 0], np.float32(np.inf)).astype(np.float32),
-            "N.X": normal[..., 0], "N.Y": normal[..., 1], "N.Z": normal[..., 2],
-            "motion.X": normal[..., 3], "motion.Y": aux[..., 2].astype(np.float16),
-            "id": aux[..., 1].astype(np.uint32),
+            "R": color[0], "G": color[1], "B": color[2], "A": color[3],
+            "Z": z, "N.X": normal[0], "N.Y": normal[1], "N.Z": normal[2],
+            "motion.X": normal[3], "motion.Y": aux[2].astype(np.float16), "id": aux[1].astype(np.uint32),
         }
-        return {name: np.ascontiguousarray(split[name]) for name in CHANNELS}
+        return {name: split[name] for name in CHANNELS}
 
     def release(self) -> None:
         """Free the GL objects (the context stays for the next renderer)."""
