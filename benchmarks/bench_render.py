@@ -5,11 +5,13 @@ A procedural 20k-triangle character (trimesh icosphere(5): 10242 vertices, 20480
 256x256 and 512x512 with the stage's own code path (``pipeline.rendering.frames.render_frames`` and
 ``pipeline.formats.exr``), once with the old defaults (no antialiasing, EXR written on the
 render's thread without OpenEXR's pool) and once with the render stage's defaults (FXAA, the
-pool of ``exr_threads``, the background writer). Wall-clock fps and the process's CPU time per
-frame (all threads; steadier than wall time on a shared machine). Then one 512x512 frame
-written with every compression, with and without the pool.
+pool of ``exr_threads``, the background writer), then the new defaults with one thing changed
+at 512x512. Wall-clock fps (one process, which may use every core: llvmpipe's threads, the
+background writer, OpenEXR's pool) and the process's CPU time per frame (all threads; steadier
+than wall time on a shared machine), each the median of ``--repeat`` runs. Then one 512x512
+frame written with every compression and as two-part files, with and without the pool.
 
-    .venv/bin/python benchmarks/bench_render.py [--frames 60]
+    .venv/bin/python benchmarks/bench_render.py [--frames 60] [--repeat 3] [--no-variants]
 """
 
 
@@ -64,6 +66,18 @@ OLD: dict[str, Any] = {"antialias": "none", "compression": "ZIP", "exr_threads":
 _STAGE = RenderParams()
 NEW: dict[str, Any] = {"antialias": _STAGE.antialias, "compression": _STAGE.compression,
                        "exr_threads": _STAGE.exr_threads, "background": True}
+# the new defaults with one thing changed, at 512x512
+_DATA = ["Z", "N.X", "N.Y", "N.Z", "motion.X", "motion.Y", "id"]
+VARIANTS: list[tuple[str, dict[str, Any]]] = [
+    ("pool 0", {"exr_threads": 0}),
+    ("pool 1", {"exr_threads": 1}),
+    ("NONE", {"compression": "NONE"}),
+    ("ZIP", {"compression": "ZIP"}),
+    ("ZSTD", {"compression": "ZSTD"}),
+    ("2 parts ZIP+RLE", {"parts": {"beauty": ("ZIP", ["R", "G", "B", "A"]), "data": ("RLE", _DATA)}}),
+    ("no antialiasing", {"antialias": "none"}),
+]
+COLUMNS = ["deform", "normals", "upload", "draw", "readback", "antialias", "convert", "exr"]
 
 
 def run(size: int, n_frames: int, out: Path, config: dict) -> dict[str, float]:
@@ -72,6 +86,7 @@ def run(size: int, n_frames: int, out: Path, config: dict) -> dict[str, float]:
     cam = camera_from_dict(framing_camera(v), width=size, height=size)
     t: dict[str, float] = {}
     exr_io.set_threads(config["exr_threads"])
+    options = {"compression": config["compression"], "parts": config.get("parts")}
     # One warm-up frame (shader compile, first allocation) outside the measurement.
     for _ in render_frames(v, f, w, d[:1], cam, head_pose=h[:1], antialias=config["antialias"]):
         pass
@@ -83,9 +98,9 @@ def run(size: int, n_frames: int, out: Path, config: dict) -> dict[str, float]:
                                      frame=frame, fps=25.0, stride=1)
             path = out / f"S0001.{frame:04d}.exr"
             if config["background"]:
-                writer.write(path, ch, attributes=attrs, compression=config["compression"])
+                writer.write(path, ch, attributes=attrs, **options)
             else:
-                exr_io.write_exr(path, ch, attributes=attrs, compression=config["compression"])
+                exr_io.write_exr(path, ch, attributes=attrs, **options)
             t["exr"] = t.get("exr", 0.0) + time.perf_counter() - t0
     t["total"] = time.perf_counter() - start
     t["cpu"] = time.process_time() - cpu
@@ -94,27 +109,50 @@ def run(size: int, n_frames: int, out: Path, config: dict) -> dict[str, float]:
     return t
 
 
-def compressions(size: int, out: Path) -> list[tuple[str, int, float, float, float, float]]:
+def measured(size: int, n_frames: int, config: dict, repeat: int) -> dict[str, float]:
+    """Per frame, the median over ``repeat`` runs: fps, CPU ms (all threads), each part's ms."""
+    runs = []
+    for _ in range(repeat):
+        with tempfile.TemporaryDirectory() as tmp:
+            t = run(size, n_frames, Path(tmp), config)
+        runs.append({"fps": n_frames / t["total"], "cpu": 1000 * t["cpu"] / n_frames,
+                     "kib": t["bytes"] / 1024, **{c: 1000 * t.get(c, 0.0) / n_frames for c in COLUMNS}})
+    return {k: float(np.median([r[k] for r in runs])) for k in runs[0]}
+
+
+def _row(label: str, size: int, m: dict[str, float]) -> str:
+    return (f"{label:>20} {size:>4}x{size:<4} {m['fps']:6.1f} {m['cpu']:7.1f} "
+            + " ".join(f"{m[c]:9.2f}" for c in COLUMNS) + f" {m['kib']:10.1f}")
+
+
+def compressions(size: int, out: Path, reps: int = 7) -> list[tuple[str, int, float, float, float, float]]:
+    """One rendered frame (all 11 channels) written ``reps`` times with each compression, with
+    and without the pool, and as two-part files: medians of write wall ms, write CPU ms, read ms."""
     v, f, w = character()
     d, h = motion(2, w.shape[1])
     cam = camera_from_dict(framing_camera(v), width=size, height=size)
     frames = list(render_frames(v, f, w, d, cam, head_pose=h))
     ch = frames[1][1]
+    layouts: list[tuple[str, str, dict | None]] = [
+        (c, c, None) for c in ["NONE", "RLE", "ZIPS", "ZIP", "PIZ", "ZSTD", "HTJ2K32", "PXR24", "DWAA", "DWAB"]]
+    layouts += [(f"{b}+{dc}", "ZIP", {"beauty": (b, ["R", "G", "B", "A"]), "data": (dc, _DATA)})
+                for b, dc in [("RLE", "RLE"), ("ZIP", "RLE"), ("DWAA", "RLE"), ("RLE", "NONE"), ("DWAA", "ZIP")]]
     rows = []
-    for comp in ["NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"]:
+    for label, comp, parts in layouts:
         for threads in (0, NEW["exr_threads"]):
             exr_io.set_threads(threads)
-            path = out / f"c_{comp}.exr"
-            reps = 5
-            t0, c0 = time.perf_counter(), time.process_time()
+            path = out / "c.exr"
+            walls, cpus, reads = [], [], []
             for _ in range(reps):
-                exr_io.write_exr(path, ch, compression=comp)
-            t_write, c_write = (time.perf_counter() - t0) / reps, (time.process_time() - c0) / reps
-            t0 = time.perf_counter()
-            for _ in range(reps):
+                t0, c0 = time.perf_counter(), time.process_time()
+                exr_io.write_exr(path, ch, compression=comp, parts=parts)
+                walls.append(time.perf_counter() - t0)
+                cpus.append(time.process_time() - c0)
+                t0 = time.perf_counter()
                 exr_io.read_exr(path)
-            t_read = (time.perf_counter() - t0) / reps
-            rows.append((comp, threads, path.stat().st_size / 1024, 1000 * t_write, 1000 * c_write, 1000 * t_read))
+                reads.append(time.perf_counter() - t0)
+            rows.append((label, threads, path.stat().st_size / 1024, 1000 * float(np.median(walls)),
+                         1000 * float(np.median(cpus)), 1000 * float(np.median(reads))))
     exr_io.set_threads(0)
     return rows
 
@@ -122,31 +160,36 @@ def compressions(size: int, out: Path) -> list[tuple[str, int, float, float, flo
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=60)
+    ap.add_argument("--repeat", type=int, default=3, help="runs per row; the table gives their median")
+    ap.add_argument("--no-variants", action="store_true", help="old and new defaults only")
     args = ap.parse_args()
     info = gl_render.context_info()
-    print(f"GL: {info['renderer']} | {info['version']} | {os.cpu_count()} CPUs, load {os.getloadavg()[0]:.1f}")
-    print(f"mesh: icosphere(5), 10242 vertices, 20480 triangles; {args.frames} frames")
+    print(f"GL: {info['renderer']} | {info['version']} | {os.cpu_count()} CPUs, "
+          f"LP_NUM_THREADS={os.environ.get('LP_NUM_THREADS', '(default)')}")
+    print(f"mesh: icosphere(5), 10242 vertices, 20480 triangles; {args.frames} frames; median of {args.repeat} runs")
     print("old:", OLD)
     print("new:", NEW)
+    print(f"load average at the start: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     print()
-    cols = ["deform", "normals", "upload", "draw_readback", "antialias", "convert", "exr"]
-    print(f"{'defaults':>8} {'size':>9} {'fps':>6} {'cpu ms':>7} " + " ".join(f"{c + ' ms':>9}" for c in cols)
+    print(f"{'defaults':>20} {'size':>9} {'fps':>6} {'cpu ms':>7} " + " ".join(f"{c + ' ms':>9}" for c in COLUMNS)
           + f" {'KiB/frame':>10}")
     for size in (256, 512):
         for label, config in (("old", OLD), ("new", NEW)):
-            with tempfile.TemporaryDirectory() as tmp:
-                t = run(size, args.frames, Path(tmp), config)
-            per = {c: 1000 * t.get(c, 0.0) / args.frames for c in cols}
-            fps, cpu = args.frames / t["total"], 1000 * t["cpu"] / args.frames
-            print(f"{label:>8} {size:>4}x{size:<4} {fps:6.1f} {cpu:7.1f} "
-                  + " ".join(f"{per[c]:9.2f}" for c in cols) + f" {t['bytes'] / 1024:10.1f}")
-    print("(exr ms: the time the render's thread spent on the EXR, writing it or, new, waiting for the writer)")
+            print(_row(label, size, measured(size, args.frames, config, args.repeat)), flush=True)
+    if not args.no_variants:
+        for label, change in VARIANTS:
+            print(_row(f"new, {label}", 512, measured(512, args.frames, {**NEW, **change}, args.repeat)), flush=True)
+    print("(cpu ms: the process's CPU time per frame, every thread; exr ms: the time the render's thread spent on "
+          "the EXR, writing it or, new, waiting for the writer; draw: llvmpipe's rasterisation)")
+    print(f"load average: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
     print()
-    print("one 512x512 frame, all 11 channels, by compression and OpenEXR thread pool")
+    print("one 512x512 frame, all 11 channels, by compression and OpenEXR thread pool (A+B: two parts, "
+          "beauty R,G,B,A in A, data in B)")
     print(f"{'compression':>11} {'threads':>7} {'KiB':>8} {'write ms':>9} {'cpu ms':>7} {'read ms':>8}")
     with tempfile.TemporaryDirectory() as tmp:
         for comp, threads, kib, tw, cw, tr in compressions(512, Path(tmp)):
             print(f"{comp:>11} {threads:>7} {kib:8.1f} {tw:9.2f} {cw:7.2f} {tr:8.2f}")
+    print(f"load average at the end: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
 
 if __name__ == "__main__":

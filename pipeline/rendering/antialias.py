@@ -99,7 +99,9 @@ def _bilinear(img: np.ndarray, r: np.ndarray, c: np.ndarray) -> np.ndarray:
     c0 = np.minimum(c.astype(np.int64), max(w - 2, 0))
     dr, dc = int(h > 1) * w, int(w > 1)
     i = r0 * w + c0
-    corners = img.reshape(h * w, -1)[np.concatenate([i, i + dc, i + dr, i + dr + dc])].astype(np.float32)
+    # np.take: fancy indexing gathers float16 rows some fifteen times slower
+    corners = np.take(img.reshape(h * w, -1), np.concatenate([i, i + dc, i + dr, i + dr + dc]), axis=0)
+    corners = corners.astype(np.float32)
     c00, c01, c10, c11 = corners.reshape(4, len(r), -1)
     fr, fc = (r - r0)[:, None].astype(np.float32), (c - c0)[:, None].astype(np.float32)
     return (c00 * (1 - fc) + c01 * fc) * (1 - fr) + (c10 * (1 - fc) + c11 * fc) * fr
