@@ -378,7 +378,7 @@ class Renderer:
         normals = self._normals(v)
         clock("normals")
         if self._corners is not None:
-            v, p, normals = v[self._corners], p[self._corners], normals[self._corners]
+            v, p, normals = (np.take(a, self._corners, axis=0) for a in (v, p, normals))
         self._vbo_pos.write(v.tobytes())
         self._vbo_prev.write(p.tobytes())
         self._vbo_normal.write(normals.tobytes())
