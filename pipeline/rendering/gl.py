@@ -34,6 +34,8 @@ llvmpipe on CPU machines, the vendor's EGL driver on GPU nodes.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import time
 from collections.abc import Sequence
@@ -197,6 +199,21 @@ def get_context() -> Any:
     return ctx
 
 
+def _gil_free_finish() -> Any:
+    """``glFinish`` called through ctypes, which releases the GIL while the driver works
+    (moderngl's ``finish`` and ``read`` hold it: llvmpipe's rasterisation would stall every other
+    Python thread, the background EXR writer's included); None if EGL does not give it."""
+    name = ctypes.util.find_library("EGL") or "libEGL.so.1"
+    try:
+        egl = ctypes.CDLL(name)
+    except OSError:
+        return None
+    egl.eglGetProcAddress.restype = ctypes.c_void_p
+    egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+    address = egl.eglGetProcAddress(b"glFinish")
+    return ctypes.CFUNCTYPE(None)(address) if address else None
+
+
 def context_info() -> dict[str, str]:
     """The GL vendor, renderer and version of this process's context."""
     info = get_context().info
@@ -331,6 +348,7 @@ class Renderer:
         self._gl += [self._fbo, self._depth, *self._targets]
         self._read = [np.empty((height, width, 4), np.dtype(dt)) for dt in self._dtypes]
         self._moderngl = moderngl
+        self._finish = _gil_free_finish() or ctx.finish
 
     def render(
         self,
@@ -395,8 +413,8 @@ class Renderer:
         if self._albedo_map is not None:
             self._albedo_map.use(location=0)
         self._vao.render(self._moderngl.TRIANGLES)
-        if timings is not None:
-            ctx.finish()            # the draw's own time (the readback would wait for it anyway)
+        # Wait for the draw here, without the GIL (the readback would wait for it holding it).
+        self._finish()
         clock("draw")
         for i, (buf, dt) in enumerate(zip(self._read, self._dtypes, strict=True)):
             self._fbo.read_into(buf, components=4, attachment=i, dtype=dt)
