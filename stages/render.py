@@ -58,8 +58,9 @@ class RenderParams(StageParams):
                                    "rotation); null: the clip's own rate")
     stride: int = param(1, min=1, help="render every n-th output frame (motion vectors still refer to frame f-1)")
     compression: str = param("RLE", choices=exr_io.COMPRESSIONS,
-                             help="EXR compression (all lossless but PXR24, DWAA, DWAB); RLE costs 40% of ZIP's CPU "
-                                  "at 512x512 for files 1.9x larger (benchmarks/bench_render.py)")
+                             help="EXR compression (all lossless but PXR24, DWAA, DWAB); RLE costs half ZIP's CPU "
+                                  "at 512x512 for files 1.9x larger; ZSTD and HTJ2K32 are smaller but need readers "
+                                  "on OpenEXR 3.4+ (benchmarks/bench_render.py, README: Renders)")
     exr_threads: int = param(2, min=0, help="OpenEXR's thread pool (compresses a frame's chunks in parallel; "
                                             "0: on the writing thread); files are written in the background "
                                             "while the next frame renders")

@@ -8,18 +8,26 @@ Header attributes are plain values: ``str`` -> string, ``int`` -> int, ``float``
 ``(4, 4) float32`` ndarray -> M44f, ``(4, 4) float64`` ndarray -> M44d. Files are written to a
 temporary name and renamed into place.
 
-Speed: OpenEXR compresses the chunks of a file (16 scanlines each for ZIP) on its global
-thread pool (:func:`set_threads`; 0, OpenEXR's default, compresses on the calling thread), and
-:class:`ExrWriter` writes in a background thread so that the next frame renders meanwhile (the
-binding releases the GIL while it encodes). Measured on a 512x512 frame of all 11 channels
-(``benchmarks/bench_render.py``): CPU per write NONE 14 ms (6.7 MB), RLE 45 ms (2.7 MB), ZIP
-95 ms (1.45 MB), ZSTD 85 ms (1.2 MB; readers before OpenEXR 3.4 cannot open it), PIZ 140 ms;
-every one lossless (PXR24 rounds FLOAT to 24 bits, DWAA/DWAB quantise R, G, B). The Python
-binding sets no zlib level (``zipCompressionLevel`` is stored as a plain attribute and ignored),
-and one part has one compression, so per-channel compression would need a multi-part file
-(per channel group, ZIP's CPU at 512x512: R,G,B,A 26 ms, N 33, motion 24, Z 33, id 15). The render
-stage writes RLE by default: where every core renders (a render node's workers), the pool and
-the background writer cannot halve ZIP's time, RLE does.
+Speed: OpenEXR compresses the chunks of a file (16 scanlines each for ZIP, one for RLE) on its
+global thread pool (:func:`set_threads`; 0, OpenEXR's default, compresses on the calling
+thread), and :class:`ExrWriter` writes in a background thread so that the next frame renders
+meanwhile (the binding releases the GIL while it encodes and writes). CPU per write of one
+512x512 frame of all 11 channels (``benchmarks/bench_render.py``, a 2-core machine shared with
+other work): NONE 15-23 ms (6.7 MB), RLE 41-70 ms (2.7 MB), ZIP 85-130 ms (1.45 MB), ZSTD about
+ZIP's (1.2 MB), HTJ2K32 (0.9 MB, lossless) a little less, PIZ 1.5x ZIP; all of these lossless
+(PXR24 rounds FLOAT to 24 bits, DWAA/DWAB quantise the colour and cost more than ZIP). ZSTD and
+HTJ2K32 files open only in readers built on OpenEXR 3.4 or later. The binding sets no zlib
+level (``zipCompressionLevel`` is stored as a plain attribute and ignored); OpenImageIO's
+writer, which can, is 2-3x slower than the binding at any level (its ``zip:1`` 12% faster than
+its ``zip:4``, files 2% larger).
+
+One part has one compression, so per-channel compression takes a multi-part file (``parts``):
+measured, a beauty part (R, G, B, A) and a data part cost what one part does (RLE + RLE as RLE;
+ZIP beauty + RLE data 15% smaller for 5-10% more CPU; a lossy DWAA beauty is slower), because the
+data channels (7 of 11 channels, 18 of a pixel's 26 bytes, noisy mantissas) take most of the
+time and bytes. And a reader that opens "the image" sees the first part only (OpenImageIO's
+subimage 0, ``OpenEXR.File(path).channels()``). The render stage therefore writes one RLE part:
+lossless, half ZIP's CPU, read by every OpenEXR reader.
 """
 
 from __future__ import annotations

@@ -436,17 +436,17 @@ class Renderer:
             fxaa(self._read[0][box], self._read[2][(*box, 3)], out=self._read[0][box])
 
     def _channels(self) -> dict[str, np.ndarray]:
-        # One planar copy per target, flipped on the way (GL's row 0 is the bottom): three
-        # copies, not one strided copy per channel; each channel is a contiguous plane of it.
-        color, normal, aux = (np.moveaxis(buf[::-1], 2, 0).copy() for buf in self._read)
-        z = aux[0]
-        z[~(aux[3] > 0)] = np.inf               # empty: luma + 1 is 0 only where nothing was drawn
+        # GL's row 0 is the bottom: flip while splitting the interleaved targets.
+        color, normal, aux = (buf[::-1] for buf in self._read)
+        covered = aux[..., 3] > 0
         split = {
-            "R": color[0], "G": color[1], "B": color[2], "A": color[3],
-            "Z": z, "N.X": normal[0], "N.Y": normal[1], "N.Z": normal[2],
-            "motion.X": normal[3], "motion.Y": aux[2].astype(np.float16), "id": aux[1].astype(np.uint32),
+            "R": color[..., 0], "G": color[..., 1], "B": color[..., 2], "A": color[..., 3],
+            "Z": np.where(covered, aux[..., 0], np.float32(np.inf)).astype(np.float32),
+            "N.X": normal[..., 0], "N.Y": normal[..., 1], "N.Z": normal[..., 2],
+            "motion.X": normal[..., 3], "motion.Y": aux[..., 2].astype(np.float16),
+            "id": aux[..., 1].astype(np.uint32),
         }
-        return {name: split[name] for name in CHANNELS}
+        return {name: np.ascontiguousarray(split[name]) for name in CHANNELS}
 
     def release(self) -> None:
         """Free the GL objects (the context stays for the next renderer)."""
