@@ -8,24 +8,32 @@ Header attributes are plain values: ``str`` -> string, ``int`` -> int, ``float``
 ``(4, 4) float32`` ndarray -> M44f, ``(4, 4) float64`` ndarray -> M44d. Files are written to a
 temporary name and renamed into place.
 
-Speed: OpenEXR compresses the chunks of a file (16 scanlines each for ZIP) on its global
-thread pool (:func:`set_threads`; 0, OpenEXR's default, compresses on the calling thread), and
-:class:`ExrWriter` writes in a background thread so that the next frame renders meanwhile (the
-binding releases the GIL while it encodes). Measured on a 512x512 frame of all 11 channels
-(``benchmarks/bench_render.py``): CPU per write NONE 14 ms (6.7 MB), RLE 45 ms (2.7 MB), ZIP
-95 ms (1.45 MB), ZSTD 85 ms (1.2 MB; readers before OpenEXR 3.4 cannot open it), PIZ 140 ms;
-every one lossless (PXR24 rounds FLOAT to 24 bits, DWAA/DWAB quantise R, G, B). The Python
-binding sets no zlib level (``zipCompressionLevel`` is stored as a plain attribute and ignored),
-and one part has one compression, so per-channel compression would need a multi-part file
-(per channel group, ZIP's CPU at 512x512: R,G,B,A 26 ms, N 33, motion 24, Z 33, id 15). The render
-stage writes RLE by default: where every core renders (a render node's workers), the pool and
-the background writer cannot halve ZIP's time, RLE does.
+Speed: OpenEXR compresses the chunks of a file (16 scanlines each for ZIP, one for RLE) on its
+global thread pool (:func:`set_threads`; 0, OpenEXR's default, compresses on the calling
+thread), and :class:`ExrWriter` writes in a background thread so that the next frame renders
+meanwhile (the binding releases the GIL while it encodes and writes). CPU per write of one
+512x512 frame of all 11 channels (``benchmarks/bench_render.py``, a 2-core machine shared with
+other work): NONE 15-23 ms (6.7 MB), RLE 41-70 ms (2.7 MB), ZIP 85-130 ms (1.45 MB), ZSTD about
+ZIP's (1.2 MB), HTJ2K32 (0.9 MB, lossless) a little less, PIZ 1.5x ZIP; all of these lossless
+(PXR24 rounds FLOAT to 24 bits, DWAA/DWAB quantise the colour and cost more than ZIP). ZSTD and
+HTJ2K32 files open only in readers built on OpenEXR 3.4 or later. The binding sets no zlib
+level (``zipCompressionLevel`` is stored as a plain attribute and ignored); OpenImageIO's
+writer, which can, is 2-3x slower than the binding at any level (its ``zip:1`` 12% faster than
+its ``zip:4``, files 2% larger).
+
+One part has one compression, so per-channel compression takes a multi-part file (``parts``):
+measured, a beauty part (R, G, B, A) and a data part cost what one part does (RLE + RLE as RLE;
+ZIP beauty + RLE data 15% smaller for 5-10% more CPU; a lossy DWAA beauty is slower), because the
+data channels (7 of 11 channels, 18 of a pixel's 26 bytes, noisy mantissas) take most of the
+time and bytes. And a reader that opens "the image" sees the first part only (OpenImageIO's
+subimage 0, ``OpenEXR.File(path).channels()``). The render stage therefore writes one RLE part:
+lossless, half ZIP's CPU, read by every OpenEXR reader.
 """
 
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
@@ -37,12 +45,15 @@ from pipeline.formats.artifacts import atomic_path
 
 __all__ = ["COMPRESSIONS", "ExrWriter", "read_exr", "read_exr_header", "set_threads", "write_exr"]
 
-COMPRESSIONS = frozenset({"NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"})
+COMPRESSIONS = frozenset({"NONE", "RLE", "ZIPS", "ZIP", "PIZ", "ZSTD", "HTJ2K32", "PXR24", "DWAA", "DWAB"})
 
 _COMPRESSION = {
     "NONE": OpenEXR.NO_COMPRESSION,
     "RLE": OpenEXR.RLE_COMPRESSION,
+    "ZIPS": OpenEXR.ZIPS_COMPRESSION,
     "ZIP": OpenEXR.ZIP_COMPRESSION,
+    "ZSTD": OpenEXR.ZSTD_COMPRESSION,
+    "HTJ2K32": OpenEXR.HTJ2K32_COMPRESSION,
     "PIZ": OpenEXR.PIZ_COMPRESSION,
     "PXR24": OpenEXR.PXR24_COMPRESSION,
     "DWAA": OpenEXR.DWAA_COMPRESSION,
@@ -62,8 +73,9 @@ def write_exr(
     *,
     attributes: Mapping[str, Any] | None = None,
     compression: str = "ZIP",
+    parts: Mapping[str, tuple[str, Sequence[str]]] | None = None,
 ) -> Path:
-    """Write one scanline EXR image.
+    """Write one scanline EXR image (single-part, or multi-part with ``parts``).
 
     Parameters
     ----------
@@ -71,8 +83,12 @@ def write_exr(
     channels : mapping of str to (H, W) ndarray
         float16, float32 or uint32, all the same shape.
     attributes : mapping of str to str, int, float or (4, 4) float32/float64 ndarray, optional
-        Extra header attributes.
-    compression : {"NONE", "RLE", "ZIP", "PIZ", "PXR24", "DWAA", "DWAB"}
+        Extra header attributes (in every part's header).
+    compression : {"NONE", "RLE", "ZIPS", "ZIP", "PIZ", "ZSTD", "HTJ2K32", "PXR24", "DWAA", "DWAB"}
+        Of the single part.
+    parts : mapping of str to (str, sequence of str), optional
+        A multi-part file instead (one compression per part): part name -> (its compression,
+        its channel names), every channel in exactly one part; ``compression`` is then unused.
 
     Returns
     -------
@@ -82,13 +98,19 @@ def write_exr(
     Raises
     ------
     ValueError
-        Unknown compression, no channels, a channel of the wrong shape or dtype, or an attribute
-        of an unsupported type or a reserved name.
+        Unknown compression, no channels, a channel of the wrong shape or dtype, channels in no
+        part or in two, or an attribute of an unsupported type or a reserved name.
     """
-    if compression not in COMPRESSIONS:
-        raise ValueError(f"`compression` must be one of {sorted(COMPRESSIONS)}, got {compression!r}")
+    layout = {"": (compression, list(channels))} if parts is None else {
+        str(name): (comp, list(names)) for name, (comp, names) in parts.items()}
+    for comp, _ in layout.values():
+        if comp not in COMPRESSIONS:
+            raise ValueError(f"`compression` must be one of {sorted(COMPRESSIONS)}, got {comp!r}")
     if not channels:
         raise ValueError("`channels` must hold at least one (H, W) array")
+    placed = [n for _, names in layout.values() for n in names]
+    if sorted(placed) != sorted(channels):
+        raise ValueError(f"`parts` must hold every channel once: channels {sorted(channels)}, parts {sorted(placed)}")
     shape = None
     pixels: dict[str, np.ndarray] = {}
     for name, array in channels.items():
@@ -103,15 +125,17 @@ def write_exr(
         elif a.shape != shape:
             raise ValueError(f"channel {name!r} has shape {a.shape}, the others {shape}")
         pixels[name] = np.ascontiguousarray(a)
-    header: dict[str, Any] = {
-        "compression": _COMPRESSION[compression],
-        "type": OpenEXR.scanlineimage,
-    }
-    for key, value in (attributes or {}).items():
-        header[key] = _check_attribute(key, value)
+    extra = {key: _check_attribute(key, value) for key, value in (attributes or {}).items()}
+    headers = {name: {"compression": _COMPRESSION[comp], "type": OpenEXR.scanlineimage, **extra}
+               for name, (comp, _) in layout.items()}
     path = Path(path)
     with atomic_path(path) as tmp:
-        with OpenEXR.File(header, pixels) as exr:
+        if parts is None:
+            exr = OpenEXR.File(headers[""], pixels)
+        else:
+            exr = OpenEXR.File([OpenEXR.Part(headers[name], {n: pixels[n] for n in names}, name)
+                                for name, (_, names) in layout.items()])
+        with exr:
             exr.write(str(tmp))
     return path
 
@@ -141,11 +165,12 @@ class ExrWriter:
         self.paths: list[Path] = []
 
     def write(self, path: str | Path, channels: Mapping[str, np.ndarray], *,
-              attributes: Mapping[str, Any] | None = None, compression: str = "ZIP") -> None:
+              attributes: Mapping[str, Any] | None = None, compression: str = "ZIP",
+              parts: Mapping[str, tuple[str, Sequence[str]]] | None = None) -> None:
         while len(self._queue) >= self._pending:
             self.paths.append(self._queue.popleft().result())
         self._queue.append(self._pool.submit(write_exr, path, channels, attributes=attributes,
-                                             compression=compression))
+                                             compression=compression, parts=parts))
 
     def close(self) -> None:
         """Wait for every file; the first error is raised (the others still finish)."""
@@ -166,18 +191,23 @@ class ExrWriter:
 
 
 def read_exr(path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    """Read an EXR file: ``(channels, header)``.
+    """Read an EXR file: ``(channels, header)``; a multi-part file's channels are merged.
 
     Returns
     -------
     channels : dict of str to (H, W) ndarray
         float16 / float32 / uint32 as stored.
     header : dict
-        Every header attribute (OpenEXR's own included; ``compression`` as its name, e.g. "ZIP").
+        Every header attribute of the (first) part (OpenEXR's own included; ``compression`` as
+        its name, e.g. "ZIP"); a multi-part file adds ``parts``: part name -> compression name.
     """
     with OpenEXR.File(str(path), separate_channels=True) as exr:
+        n_parts = len(exr.parts)
         header = dict(exr.header())
-        channels = {name: np.array(ch.pixels) for name, ch in exr.channels().items()}
+        channels = {name: np.array(ch.pixels) for i in range(n_parts) for name, ch in exr.channels(i).items()}
+        if n_parts > 1:
+            header["parts"] = {str(exr.header(i)["name"]): _compression_name(exr.header(i).get("compression"))
+                               for i in range(n_parts)}
     header["compression"] = _compression_name(header.get("compression"))
     return channels, header
 

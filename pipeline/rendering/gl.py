@@ -34,6 +34,8 @@ llvmpipe on CPU machines, the vendor's EGL driver on GPU nodes.
 
 from __future__ import annotations
 
+import ctypes
+import ctypes.util
 import os
 import time
 from collections.abc import Sequence
@@ -174,8 +176,10 @@ class _Normals:
 
     def __call__(self, vertices: np.ndarray) -> np.ndarray:
         v = np.asarray(vertices, dtype=np.float32)
-        a, b, c = v[self.faces[:, 0]], v[self.faces[:, 1]], v[self.faces[:, 2]]
-        n = np.asarray(self.incidence @ np.cross(b - a, c - a), dtype=np.float32)
+        # np.take gathers the (T, 3, 3) corners four times faster than fancy indexing
+        corners = np.take(v, self.faces, axis=0)
+        a = corners[:, 0]
+        n = np.asarray(self.incidence @ np.cross(corners[:, 1] - a, corners[:, 2] - a), dtype=np.float32)
         length = np.linalg.norm(n, axis=1, keepdims=True)
         n = np.divide(n, length, out=np.zeros_like(n), where=length > 0)
         n[length[:, 0] == 0] = (0.0, 0.0, 1.0)
@@ -193,6 +197,21 @@ def get_context() -> Any:
         _CONTEXTS.clear()           # contexts inherited through fork are not ours to use
         _CONTEXTS[pid] = ctx
     return ctx
+
+
+def _gil_free_finish() -> Any:
+    """``glFinish`` called through ctypes, which releases the GIL while the driver works
+    (moderngl's ``finish`` and ``read`` hold it: llvmpipe's rasterisation would stall every other
+    Python thread, the background EXR writer's included); None if EGL does not give it."""
+    name = ctypes.util.find_library("EGL") or "libEGL.so.1"
+    try:
+        egl = ctypes.CDLL(name)
+    except OSError:
+        return None
+    egl.eglGetProcAddress.restype = ctypes.c_void_p
+    egl.eglGetProcAddress.argtypes = [ctypes.c_char_p]
+    address = egl.eglGetProcAddress(b"glFinish")
+    return ctypes.CFUNCTYPE(None)(address) if address else None
 
 
 def context_info() -> dict[str, str]:
@@ -329,6 +348,7 @@ class Renderer:
         self._gl += [self._fbo, self._depth, *self._targets]
         self._read = [np.empty((height, width, 4), np.dtype(dt)) for dt in self._dtypes]
         self._moderngl = moderngl
+        self._finish = _gil_free_finish() or ctx.finish
 
     def render(
         self,
@@ -352,8 +372,8 @@ class Renderer:
         object_id : int
             In ``[1, 2**24)`` (exact as a float32 on the GPU).
         timings : dict, optional
-            Accumulates seconds under ``normals``, ``upload``, ``draw_readback``, ``antialias``,
-            ``convert``.
+            Accumulates seconds under ``normals``, ``upload``, ``draw`` (llvmpipe rasterises here),
+            ``readback``, ``antialias``, ``convert``.
 
         Returns
         -------
@@ -376,7 +396,7 @@ class Renderer:
         normals = self._normals(v)
         clock("normals")
         if self._corners is not None:
-            v, p, normals = v[self._corners], p[self._corners], normals[self._corners]
+            v, p, normals = (np.take(a, self._corners, axis=0) for a in (v, p, normals))
         self._vbo_pos.write(v.tobytes())
         self._vbo_prev.write(p.tobytes())
         self._vbo_normal.write(normals.tobytes())
@@ -393,9 +413,12 @@ class Renderer:
         if self._albedo_map is not None:
             self._albedo_map.use(location=0)
         self._vao.render(self._moderngl.TRIANGLES)
+        # Wait for the draw here, without the GIL (the readback would wait for it holding it).
+        self._finish()
+        clock("draw")
         for i, (buf, dt) in enumerate(zip(self._read, self._dtypes, strict=True)):
             self._fbo.read_into(buf, components=4, attachment=i, dtype=dt)
-        clock("draw_readback")
+        clock("readback")
         if self.antialias == "fxaa":
             self._antialias()
         clock("antialias")
@@ -410,7 +433,7 @@ class Renderer:
         if len(rows):
             box = (slice(max(int(rows[0]) - 2, 0), int(rows[-1]) + 3),
                    slice(max(int(cols[0]) - 2, 0), int(cols[-1]) + 3))
-            self._read[0][box] = fxaa(self._read[0][box], self._read[2][(*box, 3)])
+            fxaa(self._read[0][box], self._read[2][(*box, 3)], out=self._read[0][box])
 
     def _channels(self) -> dict[str, np.ndarray]:
         # GL's row 0 is the bottom: flip while splitting the interleaved targets.
