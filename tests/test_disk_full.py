@@ -10,6 +10,7 @@ them as the folder ``{character}/frames/{sentence}/``, which must be complete or
 
 from __future__ import annotations
 
+import errno
 import json
 import os
 import shutil
@@ -18,8 +19,10 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from pipeline.formats import exr as exr_io
 from pipeline.params import StageParams, param
 from tests.test_engine import FIXTURE_STAGES, ROOT, make_corpus
 
@@ -170,3 +173,16 @@ def test_full_build_volume_ends_the_run_cleanly(tmp_path: Path, small_volume) ->
         assert "the run record could not be written" in text
     frame_folders_complete_or_absent(tmp_path / "out", expected=12)
     assert not list((build / "artifacts" / ".tmp").glob("*")) if (build / "artifacts" / ".tmp").exists() else True
+
+
+def test_an_exr_write_onto_a_full_volume_is_an_oserror_naming_the_file(tmp_path: Path, small_volume) -> None:
+    """OpenEXR reports a full disk as a RuntimeError: the format module gives the engine an
+    OSError (ENOSPC, the file) it turns into a failed item, not a "GL rendering failed"."""
+    volume = small_volume("exr", "256k")
+    rng = np.random.default_rng(0)
+    channels = {c: rng.random((256, 256), dtype=np.float32) for c in "RGBA"}    # ~1 MiB, incompressible
+    target = volume / "frame.0000.exr"
+    with pytest.raises(OSError) as info:
+        exr_io.write_exr(target, channels, compression="NONE")
+    assert info.value.errno == errno.ENOSPC and info.value.filename == str(target)
+    assert not target.exists() and not list(volume.iterdir())   # no half-written frame left

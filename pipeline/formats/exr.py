@@ -32,6 +32,8 @@ lossless, half ZIP's CPU, read by every OpenEXR reader.
 
 from __future__ import annotations
 
+import errno
+import os
 from collections import deque
 from collections.abc import Mapping, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -136,8 +138,17 @@ def write_exr(
             exr = OpenEXR.File([OpenEXR.Part(headers[name], {n: pixels[n] for n in names}, name)
                                 for name, (_, names) in layout.items()])
         with exr:
-            exr.write(str(tmp))
+            try:
+                exr.write(str(tmp))
+            except RuntimeError as exc:      # OpenEXR raises its I/O failures (a full disk) as RuntimeError
+                raise OSError(_errno_of(str(exc)), f"cannot write the EXR file: {exc}", str(path)) from exc
     return path
+
+
+def _errno_of(message: str) -> int | None:
+    """The errno whose text OpenEXR's message quotes (``No space left on device``), else None."""
+    return next((code for code in (errno.ENOSPC, errno.EDQUOT, errno.EIO, errno.EACCES, errno.EROFS)
+                 if os.strerror(code) in message), None)
 
 
 def set_threads(n: int) -> None:
