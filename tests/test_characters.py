@@ -252,6 +252,17 @@ def test_usd_mesh_loads_like_the_ply(tmp_path):
     assert check_character(path)["ok"]
 
 
+def test_init_names_the_character_after_its_manifest_file(tmp_path):
+    """A corpus names a character by its manifest's file stem (and refuses a differing ``name:``):
+    init's default name is that stem, so what it writes is usable as it is."""
+    from pipeline.characters.manifest import init_character
+    from pipeline.engine.manifests import check_character_name
+
+    path = init_character(CHARACTERS / "meshes" / "human.ply", tmp_path / "my-head.yaml", facing="+Z")
+    assert yaml.safe_load(path.read_text())["name"] == "my-head"
+    check_character_name(yaml.safe_load(path.read_text()), path, path.stem)     # raises if they differ
+
+
 def test_init_writes_no_camera_so_the_render_frames_the_head(tmp_path):
     from pipeline.characters.manifest import init_character
     from pipeline.rendering.camera import rig_camera

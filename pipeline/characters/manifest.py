@@ -32,6 +32,7 @@ from pipeline.characters.model import REGION_NAMES, Character, off_surface, surf
 from pipeline.errors import InputError, ManifestError
 from pipeline.formats import mesh as mesh_io
 from pipeline.mocap import markerset
+from pipeline.names import name_problem
 
 if TYPE_CHECKING:
     from pipeline.engine.manifests import Corpus
@@ -510,7 +511,9 @@ def place_character(
     out_yaml : str or Path
         The manifest to write (its folder is created).
     name : str, optional
-        Character name (default: the mesh file's stem, lower case).
+        Character name (default: the manifest file's stem, which names the character in a corpus:
+        :func:`pipeline.engine.manifests.check_character_name`; the mesh file's stem, made a
+        name, when that stem is not one).
     facing : str, optional
         One of :data:`pipeline.characters.model.FACINGS`; None: estimated.
     up : str or None
@@ -577,7 +580,7 @@ def place_character(
     names = placement.feature_point_names(fit.labels)
     made = "Table 1's neutral face" if template is None else f"the neutral face of {template.source}"
     doc: dict[str, Any] = {
-        "name": name or _slug(mesh_path.stem),
+        "name": name or (out_yaml.stem if name_problem(out_yaml.stem) is None else _slug(mesh_path.stem)),
         "description": f"Bring-your-own mesh {mesh_path.name}, feature points by init_character from {made}.",
         "source": str(mesh_path.name),
         "mesh": mesh_ref,
