@@ -16,8 +16,10 @@ from pipeline.artifacts import Retargeted, Rig
 from pipeline.characters.manifest import init_character
 from pipeline.engine.planner import Selection
 from pipeline.engine.runner import RunOptions, run_corpus
-from tests.test_byo_meshes import KNOWN, MESHES
+from tests.test_byo_meshes import KNOWN, MESHES, REFUSED
 from tests.test_corpus_run import sample_corpus_in
+
+PLACED = {mesh: facing for mesh, facing in KNOWN.items() if mesh not in REFUSED}  # init refuses the rest
 
 pytestmark = pytest.mark.skipif(not MESHES.is_dir(), reason=f"shared meshes not found at {MESHES}")
 
@@ -26,7 +28,7 @@ pytestmark = pytest.mark.skipif(not MESHES.is_dir(), reason=f"shared meshes not 
 def byo_run(tmp_path_factory: pytest.TempPathFactory) -> dict:
     tmp = tmp_path_factory.mktemp("byo")
     names = []
-    for mesh, facing in sorted(KNOWN.items()):
+    for mesh, facing in sorted(PLACED.items()):
         name = Path(mesh).stem.replace("-", "_")
         init_character(MESHES / mesh, tmp / "characters" / f"{name}.yaml", name=name, facing=facing)
         names.append(name)
@@ -51,7 +53,7 @@ def test_every_real_mesh_gets_the_sentence(byo_run: dict) -> None:
         assert (byo_run["tmp"] / "out" / name / "usd" / "sentences" / "S0002.usda").is_file()
 
 
-@pytest.mark.parametrize("mesh", sorted(KNOWN))
+@pytest.mark.parametrize("mesh", sorted(PLACED))
 def test_the_mouth_moves_and_the_skull_stays(byo_run: dict, mesh: str) -> None:
     name = Path(mesh).stem.replace("-", "_")
     build = byo_run["tmp"] / "build" / "artifacts"

@@ -11,6 +11,7 @@ import yaml
 from pipeline.characters import placement
 from pipeline.characters.manifest import check_character, init_character, load_character, read_character_manifest
 from pipeline.characters.placement import guess_facing
+from pipeline.errors import InputError
 from pipeline.formats.mesh import load_mesh
 from pipeline.mocap import markerset
 from pipeline.synthetic.character_meshes import build_character
@@ -25,6 +26,8 @@ KNOWN = {
     "penguin.obj": "+Z",
     "spot.obj": "-Z",
 }
+# init refuses these (the fit check, test_placement's FIT_MEASURES): why
+REFUSED = {"penguin.obj": "the chin or jaw is on the neck or body"}
 
 
 def _meshes():
@@ -46,6 +49,11 @@ def test_every_shared_mesh_is_covered():
 @needs_data
 @pytest.mark.parametrize("mesh", _meshes() or ["none"])
 def test_init_character_gives_a_character_that_checks(tmp_path, mesh):
+    if mesh in REFUSED:
+        with pytest.raises(InputError, match=REFUSED[mesh]):
+            init_character(MESHES / mesh, tmp_path / "byo.yaml", facing=KNOWN.get(mesh))
+        assert not (tmp_path / "byo.yaml").exists()
+        return
     out = init_character(MESHES / mesh, tmp_path / "byo.yaml", facing=KNOWN.get(mesh))
     doc = read_character_manifest(out)  # validates against the schema
     assert Path(doc["mesh"]) == (MESHES / mesh).resolve()

@@ -54,11 +54,12 @@ def test_turning_is_a_rotation_onto_the_axes():
 
 @pytest.fixture(scope="module")
 def placed(tmp_path_factory: pytest.TempPathFactory) -> dict[str, dict[str, int]]:
-    """Each mesh's feature point vertex ids, placed with its true facing given."""
+    """Each mesh's feature point vertex ids, placed with its true facing given (but those whose fit
+    init refuses, FIT_MEASURES)."""
     out = tmp_path_factory.mktemp("placed")
     return {name: yaml.safe_load(init_character(path, out / f"{name}.yaml", facing=facing, up=up)
                                  .read_text())["feature_points"]
-            for name, (path, facing, up) in TRUTH.items()}
+            for name, (path, facing, up) in TRUTH.items() if FIT_MEASURES[name][1] != "refused"}
 
 
 def _same_vertices(vertices: np.ndarray, faces: np.ndarray, ids: dict[str, int], placed: dict[str, int]) -> None:
@@ -90,6 +91,10 @@ def test_a_mesh_turned_to_each_facing_and_up_is_placed_the_same_or_refused(tmp_p
         assert alone.facing == to_facing or not alone.confident, (to_facing, to_up, alone)
         mesh = write_ply(tmp_path / f"{name}_{to_facing}{to_up}.ply", v, faces)
         out = tmp_path / f"{name}_{to_facing}{to_up}.yaml"
+        if FIT_MEASURES[name][1] == "refused" and to_up in placement.UP_AXES and (both.confident or alone.confident):
+            with pytest.raises(InputError, match="the template fit is wrong"):  # the same fit, turned
+                place_character(mesh, out, up=None if both.confident else to_up)
+            continue
         if both.confident and to_up in placement.UP_AXES:
             made = place_character(mesh, out, up=None)
             assert (made.facing, made.up, made.facing_guessed, made.up_guessed) == (to_facing, to_up, True, True)
@@ -257,6 +262,84 @@ def test_feature_points_on_another_part_are_an_error(tmp_path, human):
     moved = dict(doc["feature_points"], chin=doc["feature_points"]["chin"] + len(v))
     bad = check_character(_manifest(tmp_path, doc, two, "two_bad", feature_points=moved))
     assert any("2 separate parts" in e and "'chin'" in e for e in bad["errors"]), bad["errors"]
+
+
+# --------------------------------------------------------------------------------------------
+# the fit: a face crowded onto a bill, or its chin on the body, is refused; a stretched one warned
+
+# fit_measures of Table 1's face placed by init's steps on every mesh, with its orientation
+# (TRUTH): eye band, chin drop, elongation; and what fit_problems says (looked at on the sheets)
+FIT_MEASURES = {
+    "ape": ((0.375, 0.082, 0.947), "placed"),
+    "goose": ((0.182, 0.056, 0.717), "refused"),     # every point on the tip of the bill
+    "human": ((0.436, 0.37, 0.831), "placed"),
+    "serpent": ((0.266, -0.024, 0.791), "placed"),
+    "shrew": ((0.008, np.nan, -0.069), "refused"),   # a scrambled ring on the tip of the snout
+    "tortoise": ((0.436, 0.173, 0.904), "placed"),
+    "demosthenes": ((0.403, 0.562, 0.803), "placed"),
+    "goathead": ((0.28, 0.4, 1.335), "warned"),      # eyes and orbits on the forehead
+    "mediapipe": ((0.407, 0.514, 0.982), "placed"),
+    "penguin": ((0.372, 2.843, 0.475), "refused"),   # jaw and chin on the body
+    "spot": ((0.461, 0.21, 0.888), "placed"),
+}
+
+
+def _fit_verdict(measures: dict[str, float]) -> str:
+    errors, warnings = placement.fit_problems(measures)
+    return "refused" if errors else "warned" if warnings else "placed"
+
+
+def test_the_fit_measures_tell_the_wrong_placements_from_the_right_ones():
+    """Init's fit on every mesh as measured (FIT_MEASURES), and the shipped characters' own
+    (built) feature points, side eyes and all, pass."""
+    from pipeline.characters.manifest import load_character
+    from pipeline.formats import mesh as mesh_io
+
+    seen = {}
+    for name, (path, facing, up) in TRUTH.items():
+        v, f = load_mesh(path)
+        fit = placement.fit_template(v, f, facing=facing, up=up)
+        locations, ray = mesh_io.ray_hits(v, f, fit.points + fit.reach * fit.directions, -fit.directions)
+        snapped = placement.choose_hits(fit, locations, ray, mesh_io.closest_points(v, f, fit.points)[0])
+        names = placement.feature_point_names(fit.labels)
+        ids = placement.assign_vertices(v, snapped, names)
+        m = placement.fit_measures(v, f, np.array([ids[n] for n in names]), fit.labels, facing=facing, up=up)
+        seen[name] = (tuple(m.values()), _fit_verdict(m))
+    for name, (measures, verdict) in FIT_MEASURES.items():
+        if name in seen:
+            np.testing.assert_allclose(seen[name][0], measures, atol=0.01, err_msg=name)
+            assert seen[name][1] == verdict, (name, seen[name])
+    for path in sorted((ROOT / "manifests" / "characters").glob("*.yaml")):
+        c = load_character(path)
+        m = placement.fit_measures(c.vertices, c.faces, c.feature_vertex, c.roles, facing=c.facing,
+                                   up="+" + c.up_axis)
+        assert _fit_verdict(m) == "placed", (path.name, m)
+
+
+def test_the_fit_measures_do_not_change_when_the_mesh_is_turned_or_scaled(human):
+    _, doc = human
+    v, f = load_mesh(SHIPPED / "human.ply")
+    ids = np.array([doc["feature_points"][doc["markers"][x]] for x in doc["markers"]])
+    roles = list(doc["markers"])
+    before = placement.fit_measures(v, f, ids, roles, facing="+Z", up="+Y")
+    after = placement.fit_measures(100.0 * turned(v, "+Z", "+Y", "-X", "+Z"), f, ids, roles, facing="-X", up="+Z")
+    assert before == after and before["eye_band"] > placement.EYE_BAND_MIN
+
+
+def test_a_chin_on_the_body_is_an_error_and_init_refuses_a_crowded_face(tmp_path, human):
+    _, doc = human
+    v, f = load_mesh(SHIPPED / "human.ply")
+    body = 2.0 * v - [0.0, 2.0 * np.ptp(v[:, 1]), 0.0]  # a body twice the head's size below it
+    mesh = write_ply(tmp_path / "body.ply", np.r_[v, body], np.r_[f, f + len(v)])
+    moved = dict(doc["feature_points"], chin=len(v) + int(np.argmax(body[:, 2])))  # the body's front
+    result = check_character(_manifest(tmp_path, doc, mesh, "chin", feature_points=moved))
+    assert not result["ok"] and any("the chin or jaw is on the neck or body" in e for e in result["errors"]), result
+    assert result["summary"]["fit"]["chin_drop"] > placement.CHIN_DROP_MAX
+    out = tmp_path / "goose.yaml"
+    refused = _run("character", "init", str(SHIPPED / "goose.ply"), "--out", str(out), "--facing", "+Z", "--up", "+Y")
+    assert refused.returncode == 1 and not out.exists(), refused.stdout + refused.stderr
+    assert "the template fit is wrong (facing +Z, up +Y): the face is crowded: the eyes span 18%" in refused.stderr
+    assert "place the feature points by hand" in refused.stderr
 
 
 # --------------------------------------------------------------------------------------------

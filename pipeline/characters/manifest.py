@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import os
 import textwrap
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -237,9 +237,13 @@ def check_character(path: str | Path) -> dict[str, Any]:
     vertex ids, so an edited ``facing:`` is checked against where they are, and the error says
     to re-run ``init`` with the right one); a coordinate feature point lies farther than 0.5% of
     the bounding-box diagonal from the surface; a lip feature point's vertex is in neither lip
-    region; the lip regions share vertices; two feature points share a vertex.
-    Warnings: fewer than 5000 vertices; fewer than the 13 mouth markers mapped; an empty region
-    although its feature points are mapped; no mouth slit; the facing estimated from the mesh
+    region; the lip regions share vertices; two feature points share a vertex; the face is
+    crowded onto a bill or snout, or its chin or jaw on the neck or body
+    (:func:`pipeline.characters.placement.fit_problems` of
+    :func:`~pipeline.characters.placement.fit_measures`, in ``summary["fit"]``).
+    Warnings: the face stretched from a muzzle's end to its forehead (``fit_problems``); fewer
+    than 5000 vertices; fewer than the 13 mouth markers mapped; an empty region although its
+    feature points are mapped; no mouth slit; the facing estimated from the mesh
     alone for the manifest's up (:func:`pipeline.characters.placement.estimate_facing`) is
     confident and another; the up estimated with the facing
     (:func:`pipeline.characters.placement.estimate_orientation`) is confident and another.
@@ -258,6 +262,11 @@ def check_character(path: str | Path) -> dict[str, Any]:
     warnings, missing, slit = _check_warnings(character)
     v, found = character.vertices, character.regions
     up = "+" + character.up_axis
+    fit = placement.fit_measures(v, character.faces, character.feature_vertex, character.roles,
+                                 facing=character.facing, up=up)
+    fit_errors, fit_warnings = placement.fit_problems(fit)
+    errors += fit_errors
+    warnings += fit_warnings
     oriented = placement.estimate_orientation(v, character.faces)
     estimate = oriented.facings[up]
     if estimate.confident and estimate.facing != character.facing:
@@ -277,6 +286,7 @@ def check_character(path: str | Path) -> dict[str, Any]:
                                  "candidates": [list(c) for c in oriented.ranking[:4]]},
         "face_width": round(face_width, 6),
         "face_width_mm": round(face_width * character.meters_per_unit * 1000.0, 2),
+        "fit": fit,
         "name": character.name,
         "mesh": character.mesh_path,
         "vertices": len(v),
@@ -364,6 +374,10 @@ def format_check(d: dict[str, Any]) -> str:
                      f"{both['up']}, confidence {both['confidence']:.2f}), units {s['units']} "
                      f"({s['meters_per_unit']} m per unit), face width {s['face_width']:.4g} {s['units']} = "
                      f"{s['face_width_mm']:.0f} mm")
+        fit = s["fit"]
+        lines.append(f"  fit: eye band {fit['eye_band']:.2f} of the head's width (at least {placement.EYE_BAND_MIN}), "
+                     f"chin drop {fit['chin_drop']:.2f} (at most {placement.CHIN_DROP_MAX}), elongation "
+                     f"{fit['elongation']:.2f} (at most {placement.ELONGATION_MAX})")
     lines += [f"  error: {e}" for e in d["errors"]]
     lines += [f"  warning: {w}" for w in d["warnings"]]
     return "\n".join(lines)
@@ -455,6 +469,7 @@ class InitReport:
     scale: float                # mesh units per mm of the actor's face
     head_width: float           # the fitted head width, mesh units
     up_guessed: bool = False    # True: estimated (:func:`pipeline.characters.placement.estimate_orientation`)
+    fit: dict[str, float] = field(default_factory=dict)  # :func:`pipeline.characters.placement.fit_measures`
 
     def as_dict(self) -> dict[str, Any]:
         """The report as JSON-ready values."""
@@ -462,7 +477,7 @@ class InitReport:
                 "up": self.up, "up_guessed": self.up_guessed, "confidence": self.confidence,
                 "candidates": [list(c) for c in self.candidates], "units": self.units,
                 "meters_per_unit": self.meters_per_unit, "scale_units_per_mm": self.scale,
-                "head_width": self.head_width}
+                "head_width": self.head_width, "fit": dict(self.fit)}
 
 
 def init_character(mesh_path: str | Path, out_yaml: str | Path, **options: Any) -> Path:
@@ -501,7 +516,9 @@ def place_character(
     from the fitted scale. The template is the actor's 33 Table 1 face markers, or a corpus's
     own (:func:`corpus_template`): then ``markers`` is keyed by the corpus's driving labels
     exactly, their feature points named by :func:`~pipeline.characters.placement.feature_point_names`,
-    and ``roles`` gives the labels that have one.
+    and ``roles`` gives the labels that have one. A fit that crowds the face onto a bill or snout,
+    or puts the chin or jaw on the neck or body, is refused
+    (:func:`pipeline.characters.placement.fit_problems`): nothing is written.
 
     Parameters
     ----------
@@ -529,7 +546,7 @@ def place_character(
         Bad ``facing`` or ``up``; a template without a nose tip or too few roles to size it.
     InputError
         The mesh cannot be read or cannot be a head; the facing or up is not given and not clear,
-        or the estimated up is not a manifest's.
+        or the estimated up is not a manifest's; the template fit is wrong (``fit_problems``).
     """
     if up is not None:
         placement.check_axes(facing, up)
@@ -575,6 +592,15 @@ def place_character(
     except ValueError:  # another drive on Windows
         mesh_ref = str(mesh_path)
     names = placement.feature_point_names(fit.labels)
+    feature_points = placement.assign_vertices(vertices, snapped, names)
+    roles = markerset.role_names(fit.labels, dict(template.roles) if template is not None
+                                 else {x: x for x in fit.labels if x in markerset.LABELS})
+    measures = placement.fit_measures(vertices, faces, np.array([feature_points[n] for n in names]), roles,
+                                      facing=fit.facing, up=up)
+    fit_errors, _ = placement.fit_problems(measures)
+    if fit_errors:
+        raise InputError(mesh_path, f"the template fit is wrong (facing {fit.facing}, up {up}): "
+                                    + "; ".join(fit_errors))
     made = "Table 1's neutral face" if template is None else f"the neutral face of {template.source}"
     doc: dict[str, Any] = {
         "name": name or _slug(mesh_path.stem),
@@ -586,7 +612,7 @@ def place_character(
         "meters_per_unit": meters_per_unit,
         "up_axis": up[1],
         "facing": fit.facing,
-        "feature_points": placement.assign_vertices(vertices, snapped, names),
+        "feature_points": feature_points,
         "markers": dict(zip(fit.labels, names, strict=True)),
     }
     if template is not None:
@@ -615,7 +641,8 @@ def place_character(
     tmp.replace(out_yaml)
     return InitReport(manifest=out_yaml, facing=fit.facing, facing_guessed=given is None, confidence=confidence,
                       candidates=candidates, up=up, units=units, meters_per_unit=meters_per_unit,
-                      scale=float(fit.scale), head_width=float(fit.width), up_guessed=up_given is None)
+                      scale=float(fit.scale), head_width=float(fit.width), up_guessed=up_given is None,
+                      fit=measures)
 
 
 def _other_up(up: str) -> str:

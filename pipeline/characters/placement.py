@@ -34,6 +34,9 @@ from pipeline.characters.model import AXES, FACINGS
 from pipeline.mocap import markerset
 
 __all__ = [
+    "CHIN_DROP_MAX",
+    "ELONGATION_MAX",
+    "EYE_BAND_MIN",
     "FACING_CONFIDENCE",
     "FLAT_RATIO",
     "MIN_FACES",
@@ -49,6 +52,8 @@ __all__ = [
     "estimate_facing",
     "estimate_orientation",
     "feature_point_names",
+    "fit_measures",
+    "fit_problems",
     "fit_template",
     "guess_facing",
     "guess_units",
@@ -808,3 +813,115 @@ def placement_problems(
 
 def _opposite(axis: str) -> str:
     return ("-" if axis[0] == "+" else "+") + axis[1]
+
+
+# The fit's sanity limits, from the table of the 11 meshes (6 shipped, 5 shared) in
+# tests/test_placement.py's FIT_MEASURES: the right placements against the wrong ones.
+EYE_BAND_MIN = 0.21    # eye span / head width at the eyes: right 0.25 (ape, shipped) .. 0.84; goose's bill 0.18
+CHIN_DROP_MAX = 1.2    # (mouth - lowest of chin, jaw) / (eyes - mouth): right -0.02 .. 0.67; penguin's body 2.8
+ELONGATION_MAX = 1.2  # (eyes - mouth) / eye span: right 0.26 (side eyes) .. 1.05; goat's forehead 1.34
+
+
+def fit_measures(
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    vertex: np.ndarray,
+    roles: Sequence[str],
+    *,
+    facing: str,
+    up: str,
+) -> dict[str, float]:
+    """How a placed face spreads over its head: what tells a crowded or misplaced face from a right one.
+
+    Heights are along ``up``, widths along ``up x facing`` (the actor's left); the eyes are the
+    mean of the ``LID_*`` and ``ORB_*`` points of each side, the mouth the mean of the lip points
+    (:data:`pipeline.mocap.markerset.LIPS`).
+
+    - ``eye_band``: the span between the two eyes over the width of the head at their height
+      (the vertices of the face's connected part within 5 % of its height): a face crowded onto
+      the tip of a bill or snout spans a small part of the head behind it;
+    - ``chin_drop``: how far the lowest of ``CHIN``, ``JAW_L``, ``JAW_R`` lies below the mouth,
+      over the eyes' height above it: a chin or jaw on the neck or the body drops far;
+    - ``elongation``: the eyes' height above the mouth over the eye span: a face stretched from a
+      muzzle's end to its forehead (side eyes, far apart, make it small: 0.26 on the shipped goose).
+
+    A measure whose points are missing (no eyes on one side, no lips, no chin nor jaw) is NaN.
+
+    Parameters
+    ----------
+    vertices : (V, 3) ndarray
+    faces : (T, 3) int ndarray
+    vertex : (K,) int ndarray
+        Each feature point's vertex.
+    roles : (K,) sequence of str
+        Each feature point's Table 1 role (``"?label"`` when none).
+    facing, up : str
+        The axes the face looks along and up (:func:`check_axes`).
+
+    Returns
+    -------
+    dict
+        ``eye_band``, ``chin_drop``, ``elongation`` (floats, rounded to 3 digits).
+    """
+    check_axes(facing, up)
+    u = up_vector(up)
+    left = np.cross(u, up_vector(facing))
+    vertex = np.asarray(vertex, dtype=np.int64)
+    p = vertices[vertex]
+    role = list(roles)
+
+    def mean_of(select: Sequence[bool]) -> np.ndarray | None:
+        mask = np.asarray(select, dtype=bool)
+        return p[mask].mean(0) if mask.any() else None
+
+    eye_l = mean_of([r.startswith(("LID", "ORB")) and r.endswith("_L") for r in role])
+    eye_r = mean_of([r.startswith(("LID", "ORB")) and r.endswith("_R") for r in role])
+    mouth = mean_of([r in markerset.LIPS for r in role])
+    low = [p[i] @ u for i, r in enumerate(role) if r in ("CHIN", "JAW_L", "JAW_R")]
+    out = {"eye_band": math.nan, "chin_drop": math.nan, "elongation": math.nan}
+    if eye_l is None or eye_r is None:
+        return out
+    span = float((eye_l - eye_r) @ left)
+    eyes = 0.5 * (eye_l + eye_r)
+    part = mesh_components(vertices, faces)
+    head = vertices[part == int(np.bincount(part[vertex]).argmax())]
+    height = head @ u
+    slab = np.abs(height - eyes @ u) < 0.05 * np.ptp(height)
+    width = float(np.ptp(head[slab] @ left)) if slab.sum() > 1 else 0.0
+    out["eye_band"] = span / width if width > 0 else math.nan
+    if mouth is not None:
+        rise = float((eyes - mouth) @ u)
+        out["elongation"] = rise / span if span > 0 else math.nan
+        if low and rise > 0:
+            out["chin_drop"] = (float(mouth @ u) - min(low)) / rise
+    return {k: round(float(x), 3) for k, x in out.items()}
+
+
+def fit_problems(measures: Mapping[str, float]) -> tuple[list[str], list[str]]:
+    """``(errors, warnings)``: what :func:`fit_measures` says is wrong with a placed face.
+
+    Errors (``init`` refuses, ``check`` fails): the eyes span less than :data:`EYE_BAND_MIN` of
+    the head's width at their height (the face crowds the tip of a bill or snout); the chin or
+    jaw drops more than :data:`CHIN_DROP_MAX` times the eyes' height above the mouth (on the neck
+    or body). A warning: the eyes' height above the mouth more than :data:`ELONGATION_MAX` times
+    their span (the face stretched from the end of a muzzle to its forehead).
+    NaN measures say nothing.
+    """
+    errors: list[str] = []
+    warnings: list[str] = []
+    what = "give the head alone (cut off the neck and body), or place the feature points by hand in the manifest"
+    band = measures.get("eye_band", math.nan)
+    if band < EYE_BAND_MIN:
+        errors.append(f"the face is crowded: the eyes span {band:.0%} of the head's width at their height (a face "
+                      f"spans at least {EYE_BAND_MIN:.0%}); the template was sized to a bill or snout, not the "
+                      f"head: {what}")
+    drop = measures.get("chin_drop", math.nan)
+    if drop > CHIN_DROP_MAX:
+        errors.append(f"the chin or jaw is on the neck or body: it lies {drop:.1f} times the eyes' height above "
+                      f"the mouth below the mouth (at most {CHIN_DROP_MAX}); {what}")
+    stretch = measures.get("elongation", math.nan)
+    if stretch > ELONGATION_MAX:
+        warnings.append(f"the face looks stretched: the eyes are {stretch:.2f} times their span above the mouth "
+                        f"(a face: at most {ELONGATION_MAX}); eye points on the forehead of a long muzzle, the eyes "
+                        "behind? look at the placement sheet (character check --sheet)")
+    return errors, warnings
