@@ -284,7 +284,7 @@ FIT_MEASURES = {
 }
 
 
-def _fit_verdict(measures: dict[str, float]) -> str:
+def _fit_verdict(measures: dict[str, float | None]) -> str:
     errors, warnings = placement.fit_problems(measures)
     return "refused" if errors else "warned" if warnings else "placed"
 
@@ -304,7 +304,7 @@ def test_the_fit_measures_tell_the_wrong_placements_from_the_right_ones():
         names = placement.feature_point_names(fit.labels)
         ids = placement.assign_vertices(v, snapped, names)
         m = placement.fit_measures(v, f, np.array([ids[n] for n in names]), fit.labels, facing=facing, up=up)
-        seen[name] = (tuple(m.values()), _fit_verdict(m))
+        seen[name] = (tuple(np.nan if x is None else x for x in m.values()), _fit_verdict(m))
     for name, (measures, verdict) in FIT_MEASURES.items():
         if name in seen:
             np.testing.assert_allclose(seen[name][0], measures, atol=0.01, err_msg=name)

@@ -374,10 +374,10 @@ def format_check(d: dict[str, Any]) -> str:
                      f"{both['up']}, confidence {both['confidence']:.2f}), units {s['units']} "
                      f"({s['meters_per_unit']} m per unit), face width {s['face_width']:.4g} {s['units']} = "
                      f"{s['face_width_mm']:.0f} mm")
-        fit = s["fit"]
-        lines.append(f"  fit: eye band {fit['eye_band']:.2f} of the head's width (at least {placement.EYE_BAND_MIN}), "
-                     f"chin drop {fit['chin_drop']:.2f} (at most {placement.CHIN_DROP_MAX}), elongation "
-                     f"{fit['elongation']:.2f} (at most {placement.ELONGATION_MAX})")
+        fit = {k: "-" if x is None else f"{x:.2f}" for k, x in s["fit"].items()}
+        lines.append(f"  fit: eye band {fit['eye_band']} of the head's width (at least {placement.EYE_BAND_MIN}), "
+                     f"chin drop {fit['chin_drop']} (at most {placement.CHIN_DROP_MAX}), elongation "
+                     f"{fit['elongation']} (at most {placement.ELONGATION_MAX})")
     lines += [f"  error: {e}" for e in d["errors"]]
     lines += [f"  warning: {w}" for w in d["warnings"]]
     return "\n".join(lines)
@@ -469,7 +469,7 @@ class InitReport:
     scale: float                # mesh units per mm of the actor's face
     head_width: float           # the fitted head width, mesh units
     up_guessed: bool = False    # True: estimated (:func:`pipeline.characters.placement.estimate_orientation`)
-    fit: dict[str, float] = field(default_factory=dict)  # :func:`pipeline.characters.placement.fit_measures`
+    fit: dict[str, float | None] = field(default_factory=dict)  # :func:`pipeline.characters.placement.fit_measures`
 
     def as_dict(self) -> dict[str, Any]:
         """The report as JSON-ready values."""

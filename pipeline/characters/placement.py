@@ -830,7 +830,7 @@ def fit_measures(
     *,
     facing: str,
     up: str,
-) -> dict[str, float]:
+) -> dict[str, float | None]:
     """How a placed face spreads over its head: what tells a crowded or misplaced face from a right one.
 
     Heights are along ``up``, widths along ``up x facing`` (the actor's left); the eyes are the
@@ -845,7 +845,8 @@ def fit_measures(
     - ``elongation``: the eyes' height above the mouth over the eye span: a face stretched from a
       muzzle's end to its forehead (side eyes, far apart, make it small: 0.26 on the shipped goose).
 
-    A measure whose points are missing (no eyes on one side, no lips, no chin nor jaw) is NaN.
+    A measure whose points are missing (no eyes on one side, no lips, no chin nor jaw, the eyes
+    not above the mouth) is None.
 
     Parameters
     ----------
@@ -861,7 +862,7 @@ def fit_measures(
     Returns
     -------
     dict
-        ``eye_band``, ``chin_drop``, ``elongation`` (floats, rounded to 3 digits).
+        ``eye_band``, ``chin_drop``, ``elongation`` (floats rounded to 3 digits, or None).
     """
     check_axes(facing, up)
     u = up_vector(up)
@@ -880,8 +881,8 @@ def fit_measures(
     low = [p[i] @ u for i, r in enumerate(role) if r in ("CHIN", "JAW_L", "JAW_R")]
     out = {"eye_band": math.nan, "chin_drop": math.nan, "elongation": math.nan}
     if eye_l is None or eye_r is None:
-        return out
-    span = float((eye_l - eye_r) @ left)
+        return dict.fromkeys(out)
+    span = abs(float((eye_l - eye_r) @ left))  # left and right swapped is placement_problems' error
     eyes = 0.5 * (eye_l + eye_r)
     part = mesh_components(vertices, faces)
     head = vertices[part == int(np.bincount(part[vertex]).argmax())]
@@ -894,10 +895,10 @@ def fit_measures(
         out["elongation"] = rise / span if span > 0 else math.nan
         if low and rise > 0:
             out["chin_drop"] = (float(mouth @ u) - min(low)) / rise
-    return {k: round(float(x), 3) for k, x in out.items()}
+    return {k: round(float(x), 3) if math.isfinite(x) else None for k, x in out.items()}
 
 
-def fit_problems(measures: Mapping[str, float]) -> tuple[list[str], list[str]]:
+def fit_problems(measures: Mapping[str, float | None]) -> tuple[list[str], list[str]]:
     """``(errors, warnings)``: what :func:`fit_measures` says is wrong with a placed face.
 
     Errors (``init`` refuses, ``check`` fails): the eyes span less than :data:`EYE_BAND_MIN` of
@@ -905,22 +906,21 @@ def fit_problems(measures: Mapping[str, float]) -> tuple[list[str], list[str]]:
     jaw drops more than :data:`CHIN_DROP_MAX` times the eyes' height above the mouth (on the neck
     or body). A warning: the eyes' height above the mouth more than :data:`ELONGATION_MAX` times
     their span (the face stretched from the end of a muzzle to its forehead).
-    NaN measures say nothing.
+    A missing (None) measure says nothing.
     """
     errors: list[str] = []
     warnings: list[str] = []
-    what = "give the head alone (cut off the neck and body), or place the feature points by hand in the manifest"
-    band = measures.get("eye_band", math.nan)
-    if band < EYE_BAND_MIN:
+    by_hand = "place the feature points by hand (a manifest's feature_points: vertex ids or [x, y, z])"
+    band, drop, stretch = (measures.get(k) for k in ("eye_band", "chin_drop", "elongation"))
+    if band is not None and band < EYE_BAND_MIN:
         errors.append(f"the face is crowded: the eyes span {band:.0%} of the head's width at their height (a face "
                       f"spans at least {EYE_BAND_MIN:.0%}); the template was sized to a bill or snout, not the "
-                      f"head: {what}")
-    drop = measures.get("chin_drop", math.nan)
-    if drop > CHIN_DROP_MAX:
-        errors.append(f"the chin or jaw is on the neck or body: it lies {drop:.1f} times the eyes' height above "
-                      f"the mouth below the mouth (at most {CHIN_DROP_MAX}); {what}")
-    stretch = measures.get("elongation", math.nan)
-    if stretch > ELONGATION_MAX:
+                      f"head: {by_hand}")
+    if drop is not None and drop > CHIN_DROP_MAX:
+        errors.append(f"the chin or jaw is on the neck or body: it lies below the mouth {drop:.1f} times as far as "
+                      f"the eyes lie above it (at most {CHIN_DROP_MAX}); give the head alone (cut off the neck and "
+                      f"body), or {by_hand}")
+    if stretch is not None and stretch > ELONGATION_MAX:
         warnings.append(f"the face looks stretched: the eyes are {stretch:.2f} times their span above the mouth "
                         f"(a face: at most {ELONGATION_MAX}); eye points on the forehead of a long muzzle, the eyes "
                         "behind? look at the placement sheet (character check --sheet)")
