@@ -340,6 +340,12 @@ def test_a_chin_on_the_body_is_an_error_and_init_refuses_a_crowded_face(tmp_path
     assert refused.returncode == 1 and not out.exists(), refused.stdout + refused.stderr
     assert "the template fit is wrong (facing +Z, up +Y): the face is crowded: the eyes span 18%" in refused.stderr
     assert "place the feature points by hand" in refused.stderr
+    # --draft writes it, marked, to correct by hand; it does not check until then: exit 1
+    draft = _run("character", "init", str(SHIPPED / "goose.ply"), "--out", str(out), "--facing", "+Z", "--up", "+Y",
+                 "--draft")
+    assert draft.returncode == 1 and out.exists(), draft.stdout + draft.stderr
+    assert "# DRAFT: the template fit is wrong" in out.read_text() and "the face is crowded" in draft.stdout
+    assert _run("character", "check", str(out)).returncode == 1
 
 
 # --------------------------------------------------------------------------------------------

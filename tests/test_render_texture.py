@@ -36,7 +36,7 @@ def _srgb_to_linear(rgb: tuple[int, int, int]) -> np.ndarray:
 def _glb(path: Path, *, textured: bool) -> Path:
     """The shipped human head (facing +Z, Y up) as a GLB; textured: planar UVs u = x, v = y over
     its bounding box and a texture whose left half is LEFT and right half RIGHT."""
-    mesh = trimesh.load(HUMAN, process=False)
+    mesh = trimesh.load_mesh(HUMAN, process=False)
     if textured:
         v = np.asarray(mesh.vertices)
         lo, hi = v.min(0), v.max(0)

@@ -495,6 +495,7 @@ def place_character(
     facing: str | None = None,
     up: str | None = "+Y",
     template: NeutralTemplate | None = None,
+    draft: bool = False,
 ) -> InitReport:
     """Write a character manifest for any mesh, placing its face feature points automatically.
 
@@ -519,7 +520,9 @@ def place_character(
     exactly, their feature points named by :func:`~pipeline.characters.placement.feature_point_names`,
     and ``roles`` gives the labels that have one. A fit that crowds the face onto a bill or snout,
     or puts the chin or jaw on the neck or body, is refused
-    (:func:`pipeline.characters.placement.fit_problems`): nothing is written.
+    (:func:`pipeline.characters.placement.fit_problems`): nothing is written, unless ``draft``
+    (then the manifest is written with the fit's errors in its header, a start for placing the
+    points by hand: :func:`check_character` reports the errors until they are fixed).
 
     Parameters
     ----------
@@ -538,6 +541,8 @@ def place_character(
         with the facing (``character init`` without ``--up``).
     template : NeutralTemplate, optional
         A marker set's neutral face (default: Table 1's).
+    draft : bool
+        Write the manifest even when the fit is wrong (marked DRAFT in its header).
 
     Returns
     -------
@@ -601,9 +606,9 @@ def place_character(
     measures = placement.fit_measures(vertices, faces, np.array([feature_points[n] for n in names]), roles,
                                       facing=fit.facing, up=up)
     fit_errors, _ = placement.fit_problems(measures)
-    if fit_errors:
+    if fit_errors and not draft:
         raise InputError(mesh_path, f"the template fit is wrong (facing {fit.facing}, up {up}): "
-                                    + "; ".join(fit_errors))
+                                    + "; ".join(fit_errors) + " (--draft writes it anyway, to correct by hand)")
     made = "Table 1's neutral face" if template is None else f"the neutral face of {template.source}"
     doc: dict[str, Any] = {
         "name": name or (out_yaml.stem if name_problem(out_yaml.stem) is None else _slug(mesh_path.stem)),
@@ -634,6 +639,10 @@ def place_character(
         else:
             what = f"Facing {fit.facing} estimated (confidence {confidence:.2f}; then {f2}); up {up} given"
         header.append(f"# {what}. If wrong: character init --facing AXIS --up AXIS.")
+    if fit_errors:
+        header += ["# " + line for line in textwrap.wrap(
+            "DRAFT: the template fit is wrong (" + "; ".join(fit_errors) + "). Move the feature points by hand "
+            "(character check --sheet shows them); check fails until the fit is right.", 98)]
     if template is not None:
         header.append(f"# The neutral face: {template.source}.")
         if template.guessed:

@@ -290,7 +290,7 @@ def _cmd_character(args: argparse.Namespace, argv: list[str]) -> int:
     def init() -> dict[str, Any]:
         template = characters.corpus_template(args.corpus) if args.corpus else None
         made = characters.place_character(args.path, out, name=args.name, facing=args.facing, up=args.up,
-                                          template=template)
+                                          template=template, draft=args.draft)
         checked.update(characters.check_character(made.manifest))
         result = {**made.as_dict(), "check": checked}
         if template is None:
@@ -414,6 +414,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("path", type=Path, help="character manifest (check) or mesh file (init)")
     p.add_argument("--out", type=Path, default=None, help="init: manifest to write")
     p.add_argument("--name", default=None, help="init: character name")
+    p.add_argument("--draft", action="store_true",
+                   help="init: write the manifest even when the template fit is refused, to correct by hand "
+                        "(exit 1 until check passes)")
     p.add_argument("--corpus", type=Path, default=None,
                    help="init: fit this corpus's own neutral face (markerset.neutral), keyed by its labels "
                         "(default: Table 1's)")
