@@ -143,40 +143,45 @@ def _active_set(g: np.ndarray, c: np.ndarray, w: np.ndarray, *, simplex: bool,
     not positive definite (the caller then falls back, see :func:`_fallback`).
     """
     k = g.shape[0]
-    passive = w > 0
+    # the passive set as an index list (any order) with its weights: small arrays, few calls
+    idx = (w > 0).nonzero()[0]
+    wi = w[idx]
     rhs = np.column_stack([c, np.ones(k)]) if simplex else c
+    zi, mu = wi, 0.0
     for _ in range(steps or 3 * k + 3):
         while True:   # inner loop: solve on the passive set, step back to feasibility
-            idx = np.flatnonzero(passive)
-            z = np.zeros(k)
-            mu = 0.0
             if idx.size:
                 _, sol, info = _dposv(g[idx[:, None], idx], rhs[idx])
                 if info:
                     return None
                 if simplex:
                     mu = (sol[:, 0].sum() - 1.0) / sol[:, 1].sum()
-                    z[idx] = sol[:, 0] - mu * sol[:, 1]
+                    zi = sol[:, 0] - mu * sol[:, 1]
                 else:
-                    z[idx] = sol
-            neg = np.flatnonzero(z[idx] <= 0)
-            if not neg.size:
-                w = z
+                    zi = sol
+            else:
+                zi = wi
+            if not idx.size or zi.min() > 0:   # (numpy calls cost microseconds: few of them)
                 break
-            blocking = idx[neg]
-            ratio = w[blocking] / (w[blocking] - z[blocking])
+            neg = zi <= 0
+            gap = wi - zi
+            ratio = np.where(neg, wi / np.where(neg & (gap > 0), gap, 1.0), np.inf)
             i = int(ratio.argmin())
-            w = w + ratio[i] * (z - w)
-            w[blocking[i]] = 0.0   # exactly: round-off must not keep it passive
-            passive = w > 0
-            w[~passive] = 0.0
+            wi = wi + ratio[i] * (zi - wi)
+            keep = wi > 0
+            keep[i] = False   # exactly: round-off must not keep the blocking weight passive
+            idx, wi = idx[keep], wi[keep]
+        wi = zi
+        out = np.zeros(k)
+        out[idx] = zi
         # multipliers of the bounds: (G w - c + mu 1)_j, which must be >= 0 off the support
-        dual = g @ w - c + mu
-        dual[passive] = np.inf
+        dual = g.dot(out)
+        dual -= c - mu if simplex else c
+        dual[idx] = np.inf
         j = int(dual.argmin())
         if dual[j] >= -tol:
-            return w, mu
-        passive[j] = True
+            return out, mu
+        idx, wi = np.append(idx, j), np.append(wi, 0.0)
     return None
 
 
@@ -199,20 +204,20 @@ def _solve_frames(b: np.ndarray, t: np.ndarray, *, simplex_cap: bool, smoothness
     else:
         ok = np.zeros(nf, dtype=bool)
     prev = np.zeros(k)
-    for f in range(nf):
-        if ok[f]:
+    for f, done in enumerate(ok.tolist()):
+        if done:
             prev = out[f]
             continue
-        c = c_all[f] + smoothness * prev
+        c = c_all[f] + smoothness * prev if smoothness else c_all[f]
         w = None
         if simplex_cap and abs(prev.sum() - 1.0) < 1e-9:
             # the previous frame was on the face sum = 1: try it first; a multiplier mu >= 0
             # of the sum row proves the optimum of the inequality problem (KKT)
-            found = _active_set(g, c, prev.copy(), simplex=True, tol=tol)
+            found = _active_set(g, c, prev, simplex=True, tol=tol)
             if found is not None and found[1] >= -tol:
                 w = found[0]
         if w is None:
-            found = _active_set(g, c, prev.copy(), simplex=False, tol=tol)
+            found = _active_set(g, c, prev, simplex=False, tol=tol)
             w = found[0] if found is not None else _fallback(b, t[f], prev, smoothness, False)
             if simplex_cap and w.sum() > 1.0:
                 # the optimum over {w >= 0, sum <= 1} is on the face sum = 1 (G is definite)
