@@ -83,10 +83,12 @@ def main() -> None:
           f"error on the {len(held)} frames after; frames/s on {len(long)} frames "
           f"(naive nnls and convex+correction: {len(held)}), one core")
     print(f"{'method':<26} {'K':>3} {'frames/s':>10} {'err mm':>8} {'p95 mm':>8} "
-          f"{'err on given basis':>18}")
+          f"{'w min':>7} {'w max':>7} {'sum max':>7} {'err on given basis':>18}")
 
-    def row(name: str, k: int, fps: float, err: tuple[float, float], given: str = "") -> None:
-        print(f"{name:<26} {k:>3} {fps:>10.0f} {err[0]:>8.3f} {err[1]:>8.3f} {given:>18}")
+    def row(name: str, k: int, fps: float, w: np.ndarray, err: tuple[float, float],
+            given: str = "") -> None:
+        print(f"{name:<26} {k:>3} {fps:>10.0f} {err[0]:>8.3f} {err[1]:>8.3f} {w.min():>7.2f} "
+              f"{w.max():>7.2f} {w.sum(axis=1).max():>7.2f} {given:>18}")
 
     def fast(basis: np.ndarray, method: str, smoothness: float = 0.0) -> tuple[np.ndarray, float]:
         """Weights of the held-out frames (the first repeat: every fast method is per frame or
@@ -106,26 +108,33 @@ def main() -> None:
         basis = full[:k]
         for method in ("lstsq", "nnls", "convex", "euclidean", "pca"):
             w, fps = fast(basis, method)
-            row(method + (" (QP only)" if method == "convex" else ""), k, fps, error_mm(w, basis, held))
+            row(method + (" (QP only)" if method == "convex" else ""), k, fps, w, error_mm(w, basis, held))
         w, fps = naive(basis)
-        row("nnls, naive scipy", k, fps, error_mm(w, basis, held))
+        row("nnls, naive scipy", k, fps, w, error_mm(w, basis, held))
         start = time.perf_counter()
         solved = solve_weights(held, basis, method="convex")
         fps = len(held) / (time.perf_counter() - start)
         given = error_mm(solved.weights, basis, held)
         row(f"convex+correction ({solved.corrections}{'' if solved.converged else '!'})", k, fps,
-            error_mm(solved.weights, solved.basis, held), f"{given[0]:.3f}")
+            solved.weights, error_mm(solved.weights, solved.basis, held), f"{given[0]:.3f}")
+        # generalisation: the basis corrected on the frames it was chosen from, then the QP on
+        # the held-out frames with it
+        trained = solve_weights(disp[:split], basis, method="convex").basis
+        w, fps = fast(trained, "convex")
+        row("convex, trained correction", k, fps, w, error_mm(w, trained, held))
         w, fps = fast(basis, "nnls", smoothness=args.smoothness)
-        row(f"nnls, smoothness {args.smoothness:g}", k, fps, error_mm(w, basis, held))
+        row(f"nnls, smoothness {args.smoothness:g}", k, fps, w, error_mm(w, basis, held))
     if args.basis >= 50:   # the issue's speed target: 50 shapes (this take has 31 face markers)
         basis = full[:50]
         w, fps = fast(basis, "nnls")
-        row("nnls (speed check)", 50, fps, error_mm(w, basis, held))
+        row("nnls (speed check)", 50, fps, w, error_mm(w, basis, held))
         w, fps = naive(basis)
-        row("nnls, naive scipy", 50, fps, error_mm(w, basis, held))
+        row("nnls, naive scipy", 50, fps, w, error_mm(w, basis, held))
     print("err: mean per-marker distance W B - t on the held-out frames; p95 its 95th percentile;"
           " convex+correction (rounds, ! = not converged) measured on its corrected basis, and"
-          " on the given basis (what reaches the target's blendshapes) in the last column")
+          " on the given basis (what reaches the target's blendshapes) in the last column; trained"
+          " correction: the basis corrected on the basis-building frames, the QP alone on the"
+          " held-out frames")
 
 
 if __name__ == "__main__":
