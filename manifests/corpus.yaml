@@ -25,4 +25,4 @@ markerset:
   labels: [HEAD_FL, HEAD_FR, HEAD_BL, HEAD_BR, BROW_L_IN, BROW_L_MID, BROW_L_OUT, BROW_R_IN, BROW_R_MID, BROW_R_OUT, ORB_UP_L, ORB_UP_R, LID_UP_L, LID_LO_L, LID_UP_R, LID_LO_R, EAR_L, EAR_R, ORB_LO_L, ORB_LO_R, NOSTRIL_L, NOSTRIL_R, PUFF_L, PUFF_R, MOUTH_CORNER_L, MOUTH_CORNER_R, LIP_UP_L, LIP_UP_R, LIP_LO_L, LIP_LO_R, JAW_L, JAW_R, NOSE_BRIDGE, NOSE_TIP, LIP_UP_MID, LIP_LO_MID, CHIN]
   head: [HEAD_FL, HEAD_FR, HEAD_BL, HEAD_BR]
 characters: [human, tortoise, shrew, serpent, goose, ape]
-output: {fps: 25, audio_rate: 16000}
+output: {fps: 25, audio_rate: 16000, deformers: [skinning, blendshapes]}   # deformers: skinning, blendshapes or both (README "Blendshapes")

@@ -18,6 +18,8 @@ The kinds, in pipeline order (the README's "How the stages meet" table):
 - :class:`SentenceClip` ``align/<take>/<S>.npz``: one sentence at the output frame rate;
 - :class:`Rig` ``rig/<character>/rig.npz``: the character's mesh, feature points and weights;
 - :class:`Retargeted` ``retarget/<character>/<S>/retarget.npz``: feature-point displacements;
+- :class:`Blendshapes` ``blendshapes/<character>/blendshapes.npz``: the blendshape targets;
+- :class:`BlendWeights` ``weights/<character>/<S>/weights.npz``: a sentence's blend weights;
 - :class:`UsdSentence` ``usd/<character>/<S>/sentence.json``: what a sentence's USD layers hold;
 - :class:`RenderRecord` ``render/<character>/<S>/render.json``: what the render wrote;
 - :class:`TakeStats` ``stats/<character>/<S>/stats.json``: the take's displacement statistics.
@@ -41,6 +43,8 @@ from pipeline.formats.artifacts import load_json, load_npz, save_json, save_npz
 __all__ = [
     "Artifact",
     "ArtifactError",
+    "BlendWeights",
+    "Blendshapes",
     "CleanTake",
     "RawTake",
     "RenderRecord",
@@ -318,6 +322,40 @@ class Retargeted(Artifact):
     rbf: dict[str, Any] = dataclasses.field(default_factory=dict)        # settings, condition number
     scale_actor_to_character: float = 1.0
     filled_samples: int = 0
+
+
+@dataclass(frozen=True)
+class Blendshapes(Artifact):
+    """A character's blendshape targets (``blendshapes``), shape by shape: the basis the weights
+    are solved against and the offsets on the mesh (:mod:`pipeline.characters.blendshape_rig`)."""
+
+    FILE = "blendshapes.npz"
+    basis: np.ndarray = array(("S", "K", 3), np.float64)      # actor mm ("actor") or character units
+    offsets: np.ndarray = array(("S", "V", 3), np.float32)    # from the rest mesh, character units
+    ids: tuple[str, ...] = ()                      # pc01_min, ... or the file's target names
+    names: tuple[str, ...] = ()                    # exported names (blendshapes.names, e.g. ARKit's)
+    sources: tuple[str, ...] = ()                  # "take T001 frame 412", a sculpt's file, the mesh
+    space: str = "actor"                           # the basis's space: "actor" or "character"
+    feature_markers: tuple[str, ...] = ()          # the basis's K points: these driving markers
+    character: str = ""
+    units: str = ""
+
+
+@dataclass(frozen=True)
+class BlendWeights(Artifact):
+    """One sentence's blend weights on one character (``weights``) and how well they fit."""
+
+    FILE = "weights.npz"
+    weights: np.ndarray = array(("F", "S"), np.float64)
+    marker_error_mm: np.ndarray = array(("F",), np.float64)   # mean driving-marker error per frame
+    vertex_error_mm: np.ndarray = array(("F",), np.float64)   # mean vertex distance to the skinning result
+    names: tuple[str, ...] = ()
+    method: str = ""
+    sentence: str = ""
+    take: str | None = None
+    character: str = ""
+    fps: int = 25
+    converged: bool = True
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,14 @@ Published layout (relative paths inside the layers are valid there)::
     <character>/usd/sentences/<S>.anim.usdc   joint translations, head xform, audio, metadata
     <character>/usd/sentences/<S>.usda        sublayers ./<S>.anim.usdc over ../rig.usdc
     <character>/usd/sentences/<S>.wav         (not for a motion-only sentence)
+    <character>/usd/sentences/<S>.blendshapes.usda, <S>.blendshapes.anim.usdc
+                                              with output.deformers [skinning, blendshapes]: the
+                                              blend weights' animation (<S>.usda the skinning's)
+
+With ``deformers`` (the corpus's ``output.deformers``) ``[blendshapes]`` alone, ``<S>.usda`` plays
+the blend weights: the joints stay at rest and the SkelAnimation's ``blendShapeWeights`` (from the
+``weights`` item) move the rig's BlendShape targets; with both, each deformer has its own layer
+and stage over the same rig layer (UsdSkel would add the two motions if one layer had both).
 
 A motion-only sentence (its clip's ``audio_rate`` is 0: the take has no usable audio) gets no
 ``UsdMedia.SpatialAudio`` prim and no ``audio.wav``; its layer metadata says ``motion_only``, and
@@ -28,7 +36,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifacts import Retargeted, SentenceClip, UsdSentence
+from pipeline.artifacts import BlendWeights, Retargeted, SentenceClip, UsdSentence
 from pipeline.characters.skinning import STATIC_JOINT, deform
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError, StageError
@@ -46,6 +54,11 @@ class UsdParams(StageParams):
     format: str = param("usdc", help="usdc | usda (the animation layer; the sentence stage is always .usda)",
                         choices=usd_io.FORMATS)
     bake_points: bool = param(False, help="also write time-sampled mesh points for consumers without UsdSkel")
+    deformers: tuple[str, ...] = param(("skinning",), help="skinning | blendshapes | both (the corpus's "
+                                                          "output.deformers)", corpus="deformers")
+
+    def check(self) -> None:
+        usd_io.check_deformers(self.deformers)
 
 
 Params = UsdParams
@@ -80,19 +93,37 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
 
     out = Path(ctx.out_dir)
     fps = float(ret.fps)
-    try:
-        baked = deform(rig.points, usd_io.stored_weights(rig), displacements) if params.bake_points else None
-        anim = usd_io.anim_layer(
-            rig, displacements, ret.head_pose, fps=fps, sentence=sentence, text=text,
-            audio_path=None if wav is None else f"./{sentence}.wav", audio_duration_s=duration,
-            baked_points=baked, metadata=metadata,
-        )
-    except ValueError as exc:
-        raise InputError(Path(ctx.inputs["retarget"]) / Retargeted.FILE, str(exc), take=take) from exc
-    anim_out = usd_io.write_anim_layer(out / f"anim.{params.format}", anim)
-    stage = usd_io.sentence_stage(anim, anim_file=f"./{sentence}.anim.{params.format}",
-                                  rig_file=f"{usd_io.RIG_DIR}/{rig_file.name}")
-    usd_io.write_sentence_stage(out / "stage.usda", stage)
+    blend = _blend_weights(ctx, params, rig, displacements.shape[0], take)
+    layers = []   # (deformer, file stem in the artifact, published stem): the first is <S>.usda
+    if "skinning" in params.deformers:
+        layers.append(("skinning", "", ""))
+    if blend is not None:
+        layers.append(("blendshapes", "blendshapes." if layers else "", "blendshapes." if layers else ""))
+    anim = None
+    for deformer, stem, published in layers:
+        skinning = deformer == "skinning"
+        moved = displacements if skinning else np.zeros_like(displacements)
+        try:
+            baked = None
+            if params.bake_points:
+                baked = deform(rig.points, usd_io.stored_weights(rig), moved)
+                if blend is not None and not skinning and rig.blend_offsets is not None:
+                    baked = baked + np.einsum("fs,svc->fvc", blend, rig.blend_offsets).astype(np.float32)
+            layer = usd_io.anim_layer(
+                rig, moved, ret.head_pose, fps=fps, sentence=sentence, text=text,
+                audio_path=None if wav is None else f"./{sentence}.wav", audio_duration_s=duration,
+                baked_points=baked, metadata={**metadata, "deformer": deformer},
+                blend_weights=None if skinning else blend,
+            )
+        except ValueError as exc:
+            raise InputError(Path(ctx.inputs["retarget"]) / Retargeted.FILE, str(exc), take=take) from exc
+        written = usd_io.write_anim_layer(out / f"{stem}anim.{params.format}", layer)
+        stage = usd_io.sentence_stage(layer, anim_file=f"./{sentence}.{published}anim.{params.format}",
+                                      rig_file=f"{usd_io.RIG_DIR}/{rig_file.name}")
+        usd_io.write_sentence_stage(out / f"{stem}stage.usda", stage)
+        if anim is None:
+            anim, anim_out = layer, written
+    assert anim is not None   # deformers is never empty (UsdParams.check)
     if wav is not None:
         shutil.copyfile(wav, out / "audio.wav")
     record = UsdSentence(
@@ -103,6 +134,26 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     )
     record.save(out)
     return dataclasses.asdict(record)
+
+
+def _blend_weights(ctx: ItemContext, params: UsdParams, rig: usd_io.RigLayer, n_frames: int,
+                   take: str | None) -> np.ndarray | None:
+    """``(F, S)`` the sentence's blend weights (``weights``) when the corpus chooses blendshapes."""
+    if "blendshapes" not in params.deformers:
+        return None
+    folder = ctx.inputs.get("weights")
+    if folder is None:
+        raise InputError(Path(ctx.inputs["retarget"]), "the corpus chooses the blendshapes deformer, but this "
+                                                      "sentence's weights item did not succeed", take=take)
+    solved = BlendWeights.load(folder)
+    if len(solved.names) != len(rig.blend_shapes):
+        raise InputError(Path(folder) / BlendWeights.FILE, f"{len(solved.names)} weights per frame, but the rig "
+                                                           f"layer has {len(rig.blend_shapes)} blendshapes",
+                         take=take)
+    if solved.weights.shape[0] != n_frames:
+        raise InputError(Path(folder) / BlendWeights.FILE, f"{solved.weights.shape[0]} frames of weights, the "
+                                                           f"retarget has {n_frames}", take=take)
+    return solved.weights
 
 
 def _audio_clip(clip_dir: Path, sentence: str) -> Path | None:

@@ -4,7 +4,9 @@ Loads the :class:`pipeline.artifacts.Rig`, makes every joint explicit (the rigid
 the static joint :data:`pipeline.characters.skinning.STATIC_JOINT`, since UsdSkel does not
 renormalise: :func:`pipeline.characters.skinning.with_static_joint`) and writes ``rig.usdc`` (or
 ``rig.usda``) with :func:`pipeline.formats.usd.rig_layer` and
-:func:`~pipeline.formats.usd.write_rig_layer`. The summary reports how far the stored weights are
+:func:`~pipeline.formats.usd.write_rig_layer`. When the corpus chooses the blendshapes deformer,
+the character's targets (``blendshapes``, a :class:`pipeline.artifacts.Blendshapes`) become
+``UsdSkel.BlendShape`` prims under the mesh, by their exported names. The summary reports how far the stored weights are
 from the pipeline's (0 unless ``max_influences`` truncates them).
 """
 
@@ -16,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.artifacts import Rig
+from pipeline.artifacts import Blendshapes, Rig
 from pipeline.characters.skinning import with_static_joint
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
@@ -35,6 +37,11 @@ class UsdRigParams(StageParams):
                                                   "renormalises", min=1)
     display_color: tuple[float, float, float] = param((0.8, 0.7, 0.6), help="the mesh's display colour (RGB); "
                                                       "a character overrides it under parameters.usd_rig")
+    deformers: tuple[str, ...] = param(("skinning",), help="skinning | blendshapes | both (the corpus's "
+                                                          "output.deformers)", corpus="deformers")
+
+    def check(self) -> None:
+        usd_io.check_deformers(self.deformers)
 
 
 Params = UsdRigParams
@@ -45,6 +52,12 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     params: UsdRigParams = ctx.params
     rig_path = Path(ctx.inputs["rig"]) / Rig.FILE
     rig = Rig.load(rig_path)
+    shapes = None
+    if "blendshapes" in params.deformers:
+        if ctx.inputs.get("blendshapes") is None:
+            raise InputError(rig_path, "the corpus chooses the blendshapes deformer, but the character's blendshapes "
+                                       "item did not succeed (see blendshapes/<character>)")
+        shapes = Blendshapes.load(ctx.inputs["blendshapes"])
     weights, joint_positions, joint_names = with_static_joint(rig)
     character = rig.character or ctx.partition["character"]
     try:
@@ -54,6 +67,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
             max_influences=params.max_influences, display_color=params.display_color,
             metadata={"character": character, "units": rig.units},
             joint_labels=[*rig.feature_markers, *joint_names[len(rig.feature_markers):]],
+            blend_shapes=shapes.names if shapes is not None else (),
+            blend_offsets=shapes.offsets if shapes is not None else None,
         )
     except ValueError as exc:
         raise InputError(rig_path, str(exc)) from exc
@@ -66,4 +81,5 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         "influences_per_vertex": int(layer.joint_indices.shape[1]),
         "max_weight_error": weight_error,
         "validation_findings": len(usd_io.validate(out)),
+        "blend_shapes": len(layer.blend_shapes),
     }

@@ -103,6 +103,41 @@ def test_usdskel_plays_what_the_pipeline_deforms(sample_run: dict) -> None:
     assert np.abs(ours - rig["rest_vertices"][None]).max() > 1e-3      # it does move
 
 
+def test_usdskel_plays_the_blend_weights_applied_by_hand(sample_run: dict) -> None:
+    """The corpus chooses both deformers: UsdSkel's blendshape query on <S>.blendshapes.usda gives
+    the rest mesh plus the weights (weights.npz) applied by hand to the targets (blendshapes.npz),
+    to 1e-5; the weights are NNLS's (never negative) and the result follows the skinning's."""
+    from pxr import Usd, UsdGeom
+
+    from pipeline.characters.skinning import deform
+    from pipeline.formats import usd as usd_io
+
+    build, out = sample_run["tmp"] / "build", sample_run["tmp"] / "out"
+    sid = "S0004"
+    shapes, meta = load_npz(next((build / "artifacts" / "blendshapes" / CHARACTER).iterdir()) / "blendshapes.npz")
+    weights, _ = load_npz(out / CHARACTER / "blendshapes" / f"{sid}.weights.npz")
+    rig, _ = load_npz(next((build / "artifacts" / "rig" / CHARACTER).iterdir()) / "rig.npz")
+    w = weights["weights"]
+    assert w.shape[1] == shapes["offsets"].shape[0] == len(meta["names"]) > 10
+    assert w.min() >= 0.0 and w.max() > 0.1
+    by_hand = rig["rest_vertices"][None] + np.einsum("fs,svc->fvc", w, shapes["offsets"].astype(np.float64))
+    stage_path = out / CHARACTER / "usd" / "sentences" / f"{sid}.blendshapes.usda"
+    stage = Usd.Stage.Open(str(stage_path))
+    mesh = next(p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh))
+    times = [stage.GetStartTimeCode() + f for f in range(w.shape[0])]
+    theirs = usd_io.skinned_points(stage_path, str(mesh.GetPath()), times=times)
+    assert np.abs(theirs - by_hand).max() < 1e-5 * max(1.0, np.abs(by_hand).max())
+    # the blendshape motion is the skinning motion, up to the basis's reach
+    ret, _ = load_npz(next((build / "artifacts" / "retarget" / CHARACTER / sid).iterdir()) / "retarget.npz")
+    skinned = deform(rig["rest_vertices"], rig["weights"], ret["displacements"]) - rig["rest_vertices"][None]
+    blended = by_hand - rig["rest_vertices"][None]
+    motion = np.linalg.norm(skinned, axis=2).mean()
+    assert motion > 1e-3
+    assert np.linalg.norm(blended - skinned, axis=2).mean() < 0.25 * motion
+    header = (out / CHARACTER / "blendshapes" / f"{sid}.weights.csv").read_text().splitlines()[0]
+    assert header.split(",") == ["frame", "time_s", *meta["names"]]
+
+
 def test_published_usd_passes_usd_validators(sample_run: dict) -> None:
     from pipeline.formats import usd as usd_io
 
@@ -163,7 +198,8 @@ def test_a_nightly_where_one_take_offset_changes(sample_run: dict) -> None:
     code, text = run(corpus, build)
     assert code == 0, text
     ran = {e["item"] for e in events(build) if e["event"] == "ok"}
-    below = {f"{stage}/{CHARACTER}/{sid}" for stage in ("retarget", "stats", "usd") for sid in ("S0002", "S0003")}
+    below = {f"{stage}/{CHARACTER}/{sid}" for stage in ("retarget", "stats", "usd", "weights")
+             for sid in ("S0002", "S0003")}
     assert ran == {"align/T002", "qa/corpus", f"usd_index/{CHARACTER}", *below}
     alignment = json.loads((sample_run["tmp"] / "out" / "takes" / "T002.alignment.json").read_text())
     assert alignment["method"] == "manual" and alignment["offset_ms"] == round(estimated) + 100

@@ -173,6 +173,6 @@ def test_every_real_stage_has_a_params_class() -> None:
 
 def test_the_shipped_corpus_sets_output_rates_only_as_written() -> None:
     corpus = load_corpus(PROJECT_ROOT / "manifests" / "corpus.yaml", check_files=False)
-    assert corpus.output == {"fps": 25, "audio_rate": 16000}
+    assert corpus.output == {"fps": 25, "audio_rate": 16000, "deformers": ["skinning", "blendshapes"]}
     doc = yaml.safe_load((PROJECT_ROOT / "manifests" / "corpus.yaml").read_text())
     assert doc["output"] == corpus.output

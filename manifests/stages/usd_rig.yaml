@@ -1,10 +1,11 @@
 name: usd_rig
-version: 2                # 2: Skeleton jointNames carry the driving markers' labels exactly
+version: 3                # 3: BlendShape targets under the mesh (blendshapes deformer); 2: Skeleton jointNames carry the driving markers' labels exactly
 implementation: stages.usd_rig
 partition: character
 description: UsdSkel rig layer of a character (one joint per feature point, skinned mesh with the deformation weights)
 inputs:
   rig: {stage: rig}
+  blendshapes: {stage: blendshapes, optional: true}   # planned with output.deformers [.., blendshapes]
 outputs: ["rig.usd[ac]"]
 publish:
   rig.usdc: "{character}/usd/rig.usdc"

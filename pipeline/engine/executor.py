@@ -332,6 +332,8 @@ def _context(spec: dict[str, Any], upstream: list[dict[str, Any]], out_dir: Path
     for name, source in spec["inputs"].items():
         if "path" in source:      # a source file; None: an optional one the take declares none of
             inputs[name] = None if source["path"] is None else Path(source["path"])
+        elif "paths" in source:   # a list of source files (character.blendshape_files)
+            inputs[name] = [Path(p) for p in source["paths"]]
         elif "item" in source:
             inputs[name] = artifacts.get(source["item"])   # None: a failed optional upstream
         else:

@@ -71,6 +71,7 @@ class StageSpec:
     resources: dict[str, float] = field(default_factory=dict)   # dask worker resources per item
     reads: tuple[str, ...] = ()     # the manifest fields the stage reads (pipeline.engine.reads)
     estimate: dict[str, float] = field(default_factory=dict)    # declared per-item figures (plan's estimate)
+    deformer: str | None = None     # planned only when the corpus's output.deformers names it
 
     def upstream(self) -> list[str]:
         return [spec["stage"] for spec in self.inputs.values() if "stage" in spec]
@@ -393,6 +394,7 @@ def load_stages(stages_dir: Path | None = None) -> dict[str, StageSpec]:
             resources=dict(doc.get("resources") or {}),
             reads=check_reads(doc.get("reads"), partition=doc["partition"], cache=cache_it, file=file),
             estimate=dict(doc.get("estimate") or {}),
+            deformer=doc.get("deformer"),
         )
     for spec in specs.values():
         for name, source in spec.inputs.items():

@@ -16,6 +16,7 @@ an item is planned as ``runs if <upstream> changes``.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import re
@@ -24,6 +25,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from pipeline.characters.blendshape_rig import blendshape_files
 from pipeline.engine.executor import HELD, blocked_status, reuse_item, upstream_failure
 from pipeline.engine.identity import META, PARTIAL_META, check_artifact, item_key, library_versions, meta_output_digest
 from pipeline.engine.manifests import (
@@ -49,6 +51,7 @@ __all__ = [
     "Selection",
     "corpus_stage_params",
     "decide_at_run_time",
+    "deformers",
     "library_versions",
     "load_character_manifest",
     "make_plan",
@@ -56,6 +59,7 @@ __all__ = [
     "parse_sentence_selector",
 ]
 
+DEFAULT_DEFORMERS = ("skinning",)
 PARTITIONS = frozenset({"take", "character", "sentence_character", "corpus"})
 CUT_OFF = "cut off: inputs unchanged"
 UPSTREAM_CANNOT_RUN = "upstream cannot run"     # the reason of an item that fails at plan time, below one
@@ -193,7 +197,8 @@ def load_character_manifest(name: str, path: Path) -> tuple[dict[str, Any], dict
         if not isinstance(doc, dict) or not isinstance(doc.get("mesh"), str):
             raise ManifestError(path, "mesh", "expected the mesh file name (a string)")
         mesh = (path.parent / doc["mesh"]).resolve()
-        return {**doc, "name": name, "manifest": str(path), "mesh": str(mesh)}, None
+        return {**doc, "name": name, "manifest": str(path), "mesh": str(mesh),
+                "blendshape_files": [str(f) for f in blendshape_files(doc, path)]}, None
     except PipelineError as exc:
         return {"name": name, "manifest": str(path)}, exc.to_dict()
 
@@ -263,19 +268,31 @@ def _select_characters(corpus: Corpus, sel: Selection) -> tuple[dict[str, dict[s
     return characters, errors
 
 
+def deformers(corpus: Corpus) -> tuple[str, ...]:
+    """The corpus's ``output.deformers`` (default: skinning only)."""
+    return tuple(corpus.output.get("deformers") or DEFAULT_DEFORMERS)
+
+
 def _select_stages(corpus: Corpus, stages: dict[str, StageSpec], sel: Selection) -> set[str]:
+    chosen = deformers(corpus)
+    off = {name for name, spec in stages.items() if spec.deformer is not None and spec.deformer not in chosen}
     if sel.stages is None:
-        return set(stages)
+        return set(stages) - off
     unknown = [s for s in sel.stages if s not in stages]
     if unknown:
         raise ManifestError(corpus.file, "", f"STAGE {', '.join(unknown)} unknown; stages: {', '.join(sorted(stages))}")
+    asked_off = sorted(off & set(sel.stages))
+    if asked_off:
+        raise ManifestError(corpus.file, "output.deformers",
+                            f"STAGE {', '.join(asked_off)} makes the {stages[asked_off[0]].deformer} deformer, which "
+                            f"this corpus does not choose (output.deformers: {list(chosen)})")
     wanted: set[str] = set()
     todo = list(sel.stages)
     while todo:
         name = todo.pop()
         if name not in wanted:
             wanted.add(name)
-            todo.extend(stages[name].upstream())
+            todo.extend(u for u in stages[name].upstream() if u not in off)
     return wanted
 
 
@@ -374,6 +391,9 @@ class _Builder:
                       got: _Inputs) -> None:
         """A source file input: its path and content digest (or the plan-time error it makes)."""
         owner, _, field_name = source["source"].partition(".")
+        if field_name == "blendshape_files":
+            self._files_input(part, name, source, got)
+            return
         path = None
         if owner == "take" and "take" in part:
             path = self.corpus.takes[part["take"]][field_name]
@@ -404,6 +424,25 @@ class _Builder:
             got.digests[name] = "unreadable"
             got.error = got.error or InputError(path, f"cannot read: {exc.strerror or exc}",
                                                 take=part.get("take")).to_dict()
+
+    def _files_input(self, part: dict[str, str], name: str, source: dict[str, Any], got: _Inputs) -> None:
+        """A list of source files (a character's sculpted blendshape targets): their paths, and
+        one digest over their names and contents."""
+        files = self.scope.characters.get(part.get("character", ""), {}).get("blendshape_files") or []
+        got.inputs[name] = {"paths": list(files)}
+        digests = []
+        for file in files:
+            try:
+                digests.append(f"{file}:{self.state.file_digest(file)}")
+            except FileNotFoundError:
+                digests.append(f"{file}:missing")
+                got.error = got.error or InputError(file, "file not found (named by the character's "
+                                                          "blendshapes section)").to_dict()
+            except OSError as exc:
+                digests.append(f"{file}:unreadable")
+                got.error = got.error or InputError(file, f"cannot read: {exc.strerror or exc}").to_dict()
+        got.digests[name] = hashlib.sha256("\n".join(digests).encode()).hexdigest()
+        got.sources[source["source"]] = got.digests[name]
 
     def _stage_input(self, spec: StageSpec, part: dict[str, str], pid: str, name: str, source: dict[str, Any],
                      got: _Inputs) -> None:

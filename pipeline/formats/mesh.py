@@ -5,7 +5,8 @@ Shapes: ``vertices (V, 3)`` float64, ``faces (T, 3)`` int64, query ``points (K, 
 - :func:`load_mesh` reads OBJ, PLY (faces or triangle strips), GLB/glTF, STL, OFF (trimesh) and
   USD/USDA/USDC (pxr) files; :func:`load_mesh_parts` gives every part of a multi-part file and
   which of them is the face; :mod:`pipeline.formats.mesh_material` reads the material;
-- :func:`write_ply` writes a binary PLY (the shipped characters' meshes);
+- :func:`write_ply` writes a binary PLY (the shipped characters' meshes), :func:`write_obj` an OBJ
+  in vertex order (exported blendshape targets);
 - :func:`closest_points` and :func:`ray_hits` are the surface queries character placement needs
   (trimesh's closest-point search and ray-triangle intersector), returned as plain arrays so the
   domain code in :mod:`pipeline.characters` stays numpy/scipy only.
@@ -60,6 +61,7 @@ __all__ = [
     "load_mesh_parts",
     "ray_hits",
     "strips_to_triangles",
+    "write_obj",
     "write_ply",
 ]
 
@@ -595,6 +597,23 @@ def write_ply(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> Path
     data = trimesh.exchange.ply.export_ply(mesh, encoding="binary", include_attributes=False)
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_bytes(data)
+    tmp.replace(path)
+    return path
+
+
+def write_obj(path: str | Path, vertices: np.ndarray, faces: np.ndarray) -> Path:
+    """Write a Wavefront OBJ (vertices in order, then faces) atomically; returns the path.
+
+    The vertex order is kept (no merging, no reordering), so the file read back by
+    :func:`load_mesh` has the same vertex ids: a blendshape target exported this way, sculpted
+    and read again lines up with the mesh.
+    """
+    path = Path(path)
+    v = np.asarray(vertices, dtype=np.float64)
+    f = np.asarray(faces, dtype=np.int64) + 1
+    lines = [f"v {x:.9g} {y:.9g} {z:.9g}" for x, y, z in v] + [f"f {a} {b} {c}" for a, b, c in f]
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text("\n".join(lines) + "\n")
     tmp.replace(path)
     return path
 

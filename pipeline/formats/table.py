@@ -20,6 +20,11 @@ mark and quoted cells, and strict about everything else: every error is an
 
 Shapes: ``table (K, F)`` float64, ``feature_names`` K str.
 
+Blend weights
+-------------
+A header ``frame,time_s,<shape>,...`` (the shapes' exported names), then one row per frame: the
+weights stage's ``<character>/blendshapes/<S>.weights.csv`` (:func:`write_weights_csv`).
+
 Ratings
 -------
 A header ``rater,character,score`` (an optional ``sentence`` column may follow), then one row per
@@ -99,6 +104,20 @@ def write_table(path: str | Path, table: np.ndarray, feature_names: Sequence[str
     text = format_table(table, feature_names, markers)
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+    return path
+
+
+def write_weights_csv(path: str | Path, weights: np.ndarray, names: Sequence[str], *, fps: float) -> Path:
+    """Write a sentence's blend weights: columns ``frame``, ``time_s``, then one per shape (its
+    exported name), one row per frame; numbers with 9 significant digits. Returns ``path``."""
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim != 2 or w.shape[1] != len(names):
+        raise ValueError(f"`weights` must have shape (F, {len(names)}), got {w.shape}")
+    lines = [",".join(["frame", "time_s", *(_quoted(str(n)) for n in names)])]
+    lines += [",".join([str(f), f"{f / fps:.6f}", *(f"{x:.9g}" for x in row)]) for f, row in enumerate(w)]
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        tmp.write_text("\n".join(lines) + "\n")
     return path
 
 

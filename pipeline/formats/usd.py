@@ -53,6 +53,7 @@ from pxr import Gf, Kind, Sdf, Tf, Usd, UsdGeom, UsdMedia, UsdSkel, UsdValidatio
 
 __all__ = [
     "ARCS",
+    "DEFORMERS",
     "FORMATS",
     "RIG_DIR",
     "SENTENCES_DIR",
@@ -62,6 +63,7 @@ __all__ = [
     "RigLayer",
     "SentenceStage",
     "anim_layer",
+    "check_deformers",
     "check_displacements",
     "dense_weights",
     "index_stage",
@@ -83,6 +85,7 @@ __all__ = [
 
 FORMATS = frozenset({"usdc", "usda"})
 ARCS = frozenset({"payload", "reference"})   # how the index composes a sentence stage
+DEFORMERS = frozenset({"skinning", "blendshapes"})   # what moves the mesh in an animation layer
 _UP_AXES = frozenset({"Y", "Z"})
 
 RIG_DIR = ".."                 # the rig layer's folder, seen from the sentences folder
@@ -185,6 +188,8 @@ class RigLayer:
     meters_per_unit: float = 0.01
     metadata: Mapping[str, Any] = field(default_factory=dict)   # customLayerData
     joint_labels: tuple[str, ...] = ()  # (K,) each joint's driving marker label exactly (Skeleton jointNames)
+    blend_shapes: tuple[str, ...] = ()  # (S,) BlendShape tokens (the mesh's skel:blendShapes)
+    blend_offsets: np.ndarray | None = None   # (S, V, 3) float32 offsets from the rest points
 
 
 @dataclass(frozen=True)
@@ -205,6 +210,8 @@ class AnimLayer:
     metadata: Mapping[str, Any] = field(default_factory=dict)
     baked_points: np.ndarray | None = None   # (F, V, 3) float32
     faces: np.ndarray | None = None          # (T, 3) int32, needed with baked_points
+    blend_shapes: tuple[str, ...] = ()       # (S,) the rig's BlendShape tokens
+    blend_weights: np.ndarray | None = None  # (F, S) float32, time-sampled blendShapeWeights
 
 
 @dataclass(frozen=True)
@@ -256,6 +263,8 @@ def rig_layer(
     display_color: Sequence[float] = (0.8, 0.7, 0.6),
     metadata: Mapping[str, Any] | None = None,
     joint_labels: Sequence[str] = (),
+    blend_shapes: Sequence[str] = (),
+    blend_offsets: np.ndarray | None = None,
 ) -> RigLayer:
     """The rig layer's content from a rig's arrays (every joint explicit).
 
@@ -281,6 +290,11 @@ def rig_layer(
     joint_labels : sequence of str, length K, optional
         Each joint's driving marker label as the lab spells it (any characters): written as the
         Skeleton's ``jointNames``, beside the identifier-valid ``joints``.
+    blend_shapes : sequence of str, length S, optional
+        Blendshape names (made valid and unique): ``UsdSkel.BlendShape`` prims under the mesh,
+        listed in its ``skel:blendShapes``.
+    blend_offsets : (S, V, 3) ndarray, optional
+        Each blendshape's offsets from the rest points (stored sparse: the vertices it moves).
 
     Raises
     ------
@@ -307,6 +321,12 @@ def rig_layer(
         raise ValueError(f"`display_color` must have 3 components, got {len(display_color)}")
     if joint_labels and len(joint_labels) != k:
         raise ValueError(f"`joint_labels` must have length {k}, got {len(joint_labels)}")
+    offsets = None
+    if len(blend_shapes) or blend_offsets is not None:
+        offsets = np.asarray(blend_offsets, dtype=np.float32)
+        if offsets.shape != (len(blend_shapes), v, 3) or not np.isfinite(offsets).all():
+            raise ValueError(f"`blend_offsets` must be finite with shape ({len(blend_shapes)}, {v}, 3), "
+                             f"got {offsets.shape}")
     indices, values = sparse_weights(weights, max_influences=max_influences)
     return RigLayer(
         character=prim_name(character),
@@ -321,7 +341,17 @@ def rig_layer(
         meters_per_unit=float(meters_per_unit),
         metadata=dict(metadata or {}),
         joint_labels=tuple(str(x) for x in joint_labels),
+        blend_shapes=joint_tokens(blend_shapes) if len(blend_shapes) else (),
+        blend_offsets=offsets,
     )
+
+
+def check_deformers(deformers: Sequence[str]) -> None:
+    """ValueError unless ``deformers`` is a non-empty set of :data:`DEFORMERS`."""
+    bad = [d for d in deformers if d not in DEFORMERS]
+    if not deformers or bad or len(set(deformers)) != len(deformers):
+        raise ValueError(f"deformers must be one or both of {', '.join(sorted(DEFORMERS))}, each once; "
+                         f"got {list(deformers)}")
 
 
 def stored_weights(rig: RigLayer) -> np.ndarray:
@@ -341,6 +371,7 @@ def anim_layer(
     audio_duration_s: float = 0.0,
     baked_points: np.ndarray | None = None,
     metadata: Mapping[str, Any] | None = None,
+    blend_weights: np.ndarray | None = None,
 ) -> AnimLayer:
     """The animation layer's content for one sentence.
 
@@ -360,6 +391,9 @@ def anim_layer(
     baked_points : (F, V, 3) ndarray, optional
         Also write these deformed points, time-sampled, on a plain mesh (for consumers without
         UsdSkel: deform with :func:`stored_weights` so they agree with the skinned mesh).
+    blend_weights : (F, S) ndarray, optional
+        Per-frame weights of the rig's blendshapes (``rig.blend_shapes``), written as the
+        SkelAnimation's time-sampled ``blendShapeWeights``.
 
     Raises
     ------
@@ -373,6 +407,14 @@ def anim_layer(
     if not fps > 0:
         raise ValueError(f"`fps` must be > 0, got {fps}")
     translations = (np.asarray(rig.joint_positions, dtype=np.float64)[None] + d).astype(np.float32)
+    bw = None
+    if blend_weights is not None:
+        bw = np.asarray(blend_weights, dtype=np.float32)
+        if not rig.blend_shapes:
+            raise ValueError("`blend_weights` given, but the rig layer has no blendshapes")
+        if bw.shape != (n, len(rig.blend_shapes)) or not np.isfinite(bw).all():
+            raise ValueError(f"`blend_weights` must be finite with shape ({n}, {len(rig.blend_shapes)}), "
+                             f"got {bw.shape}")
     return AnimLayer(
         character=rig.character,
         fps=float(fps),
@@ -388,6 +430,8 @@ def anim_layer(
         metadata=dict(metadata or {}),
         baked_points=baked_points,
         faces=rig.faces if baked_points is not None else None,
+        blend_shapes=rig.blend_shapes if bw is not None else (),
+        blend_weights=bw,
     )
 
 
@@ -525,8 +569,28 @@ def write_rig_layer(path: str | Path, rig: RigLayer) -> Path:
             Vt.FloatArray.FromNumpy(np.ascontiguousarray(wts, dtype=np.float32).ravel())
         )
         binding.CreateGeomBindTransformAttr(Gf.Matrix4d(1.0))
+        if rig.blend_shapes:
+            _author_blend_shapes(stage, mesh, binding, rig.blend_shapes, np.asarray(rig.blend_offsets))
 
     return _write_layer(path, author)
+
+
+def _author_blend_shapes(stage: Usd.Stage, mesh: UsdGeom.Mesh, binding: UsdSkel.BindingAPI,
+                         names: Sequence[str], offsets: np.ndarray) -> None:
+    """``UsdSkel.BlendShape`` children of the mesh, each with the points it moves (sparse
+    ``pointIndices`` unless it moves every point), bound in the mesh's ``skel:blendShapes``."""
+    paths = []
+    for name, off in zip(names, offsets, strict=True):
+        shape = UsdSkel.BlendShape.Define(stage, mesh.GetPath().AppendChild(name))
+        moved = np.flatnonzero(np.any(off != 0.0, axis=1)).astype(np.int32)
+        if moved.size == len(off):
+            shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(off, dtype=np.float32)))
+        else:
+            shape.CreateOffsetsAttr(Vt.Vec3fArray.FromNumpy(np.ascontiguousarray(off[moved], dtype=np.float32)))
+            shape.CreatePointIndicesAttr(Vt.IntArray.FromNumpy(moved))
+        paths.append(shape.GetPath())
+    binding.CreateBlendShapesAttr(Vt.TokenArray(list(names)))
+    binding.CreateBlendShapeTargetsRel().SetTargets(paths)
 
 
 def write_anim_layer(path: str | Path, anim: AnimLayer) -> Path:
@@ -542,6 +606,9 @@ def write_anim_layer(path: str | Path, anim: AnimLayer) -> Path:
         )
     if anim.fps <= 0:
         raise ValueError(f"`anim.fps` must be > 0, got {anim.fps}")
+    if anim.blend_weights is not None and np.shape(anim.blend_weights) != (n, len(anim.blend_shapes)):
+        raise ValueError(f"`anim.blend_weights` must have shape ({n}, {len(anim.blend_shapes)}), "
+                         f"got {np.shape(anim.blend_weights)}")
     baked = None
     if anim.baked_points is not None:
         baked = np.asarray(anim.baked_points, dtype=np.float32)
@@ -581,6 +648,12 @@ def write_anim_layer(path: str | Path, anim: AnimLayer) -> Path:
         tr32 = np.ascontiguousarray(tr, dtype=np.float32)
         for f in range(n):
             attr.Set(Vt.Vec3fArray.FromNumpy(tr32[f]), float(f))
+        if anim.blend_weights is not None:
+            sa.CreateBlendShapesAttr(Vt.TokenArray(list(anim.blend_shapes)))
+            bw_attr = sa.CreateBlendShapeWeightsAttr()
+            bw = np.ascontiguousarray(anim.blend_weights, dtype=np.float32)
+            for f in range(n):
+                bw_attr.Set(Vt.FloatArray.FromNumpy(bw[f]), float(f))
 
         if anim.audio_path is not None:
             audio = UsdMedia.SpatialAudio.Define(stage, f"{root_path}/{AUDIO}")
@@ -665,6 +738,7 @@ def read_rig_layer(path: str | Path) -> RigLayer:
     idx_pv, wts_pv = binding.GetJointIndicesPrimvar(), binding.GetJointWeightsPrimvar()
     e = idx_pv.GetElementSize()
     color = mesh.GetDisplayColorPrimvar().Get()
+    shapes, offsets = _read_blend_shapes(stage, binding, len(mesh.GetPointsAttr().Get()))
     return RigLayer(
         character=character,
         points=np.array(mesh.GetPointsAttr().Get(), dtype=np.float32),
@@ -680,7 +754,25 @@ def read_rig_layer(path: str | Path) -> RigLayer:
         meters_per_unit=float(UsdGeom.GetStageMetersPerUnit(stage)),
         metadata=dict(layer.customLayerData),
         joint_labels=tuple(str(j) for j in (skel.GetJointNamesAttr().Get() or ())),
+        blend_shapes=shapes,
+        blend_offsets=offsets,
     )
+
+
+def _read_blend_shapes(stage: Usd.Stage, binding: UsdSkel.BindingAPI, v: int
+                       ) -> tuple[tuple[str, ...], np.ndarray | None]:
+    """The mesh's blendshape tokens and dense ``(S, V, 3)`` offsets (None without any)."""
+    names = tuple(str(t) for t in (binding.GetBlendShapesAttr().Get() or ()))
+    if not names:
+        return (), None
+    targets = binding.GetBlendShapeTargetsRel().GetTargets()
+    offsets = np.zeros((len(names), v, 3), np.float32)
+    for i, target in enumerate(targets):
+        shape = UsdSkel.BlendShape(stage.GetPrimAtPath(target))
+        off = np.array(shape.GetOffsetsAttr().Get(), dtype=np.float32).reshape(-1, 3)
+        idx = shape.GetPointIndicesAttr().Get()
+        offsets[i][np.array(idx, dtype=np.int64) if idx else slice(None)] = off
+    return names, offsets
 
 
 def validate(path: str | Path) -> list[dict[str, str]]:
@@ -704,9 +796,11 @@ def validate(path: str | Path) -> list[dict[str, str]]:
 
 
 def skinned_points(path: str | Path, mesh_path: str, *, times: Sequence[float]) -> np.ndarray:
-    """Points of ``mesh_path`` skinned by UsdSkel at each time: ``(len(times), V, 3)`` float32.
+    """Points of ``mesh_path`` deformed by UsdSkel at each time: ``(len(times), V, 3)`` float32.
 
-    Uses ``UsdSkel.Cache`` and the mesh's skinning query. Points come out in the mesh's local
+    Uses ``UsdSkel.Cache`` and the mesh's skinning query; a mesh with blendshapes gets them first
+    (UsdSkel's order: blendshapes on the rest points, then skinning), from the animation's
+    ``blendShapeWeights`` through UsdSkel's ``BlendShapeQuery``. Points come out in the mesh's local
     space (the mesh and the skeleton share a parent with an identity transform in our layout).
     """
     stage = Usd.Stage.Open(str(path))
@@ -723,14 +817,41 @@ def skinned_points(path: str | Path, mesh_path: str, *, times: Sequence[float]) 
             if query.GetPrim().GetPath() != mesh.GetPath():
                 continue
             points_attr = UsdGeom.Mesh(mesh).GetPointsAttr()
+            blend = _BlendShapes(query, skel_query) if query.HasBlendShapes() else None
             for t in times:
                 xforms = skel_query.ComputeSkinningTransforms(t)
                 points = points_attr.Get(t)
+                if blend is not None:
+                    points = blend.apply(points, t)
                 if not query.ComputeSkinnedPoints(xforms, points, t):
                     raise RuntimeError(f"UsdSkel could not skin {mesh_path} at time {t}")
                 out.append(np.array(points, dtype=np.float32))
             return np.stack(out)
     raise ValueError(f"{mesh_path} in {path} is not skinned by any skeleton")
+
+
+class _BlendShapes:
+    """UsdSkel's own blendshape evaluation of one skinned mesh: the animation's weights remapped
+    to the mesh's shapes (``GetBlendShapeMapper``), split into sub-shapes and applied by
+    ``UsdSkel.BlendShapeQuery.ComputeDeformedPoints``."""
+
+    def __init__(self, query: UsdSkel.SkinningQuery, skel_query: UsdSkel.SkeletonQuery) -> None:
+        self.query, self.anim = query, skel_query.GetAnimQuery()
+        self.shapes = UsdSkel.BlendShapeQuery(UsdSkel.BindingAPI(query.GetPrim()))
+        self.point_indices = self.shapes.ComputeBlendShapePointIndices()
+        self.offsets = self.shapes.ComputeSubShapePointOffsets()
+
+    def apply(self, points: Vt.Vec3fArray, t: float) -> Vt.Vec3fArray:
+        weights = self.anim.ComputeBlendShapeWeights(t) if self.anim else Vt.FloatArray()
+        if not len(weights):
+            return points
+        mesh_weights = self.query.GetBlendShapeMapper().Remap(weights)
+        sub, shape_idx, sub_idx = self.shapes.ComputeSubShapeWeights(mesh_weights)
+        points = Vt.Vec3fArray(points)
+        if not self.shapes.ComputeDeformedPoints(sub, shape_idx, sub_idx, self.point_indices, self.offsets,
+                                                 points):
+            raise RuntimeError(f"UsdSkel could not apply the blendshapes of {self.query.GetPrim().GetPath()}")
+        return points
 
 
 def mesh_points(path: str | Path, mesh_path: str, *, times: Sequence[float]) -> np.ndarray:
