@@ -42,6 +42,7 @@ import io
 import json
 import os
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -87,6 +88,11 @@ class MeshPart:
     base_color: np.ndarray | None = None
     texture: np.ndarray | None = None
     attributes: dict[str, Any] = field(default_factory=dict)
+    targets: dict[str, np.ndarray] = field(default_factory=dict)
+    """Blendshape targets: name -> ``(V, 3)`` offsets, moved and welded with the vertices (only
+    filled when read by :mod:`pipeline.formats.mesh_targets`). A weld keeps the first vertex's
+    offset and records, per target, the largest difference between the offsets it merged as
+    ``attributes["target_spread"]``: ``{name: (difference, position)}``."""
 
     @property
     def name(self) -> str:
@@ -145,27 +151,45 @@ def load_mesh_parts(path: str | Path, *, part: str | None = None, materials: boo
         As :func:`load_mesh`; ``part`` names no part (the message lists the names).
     """
     path = Path(path)
+    return _choose_face(path, _read_parts(path, materials), part)
+
+
+@dataclass(frozen=True)
+class _TargetReaders:
+    """How :mod:`pipeline.formats.mesh_targets` reads blendshape targets with the parts.
+
+    ``gltf(data)`` gives the glTF file's bytes to load instead (marked so that each trimesh
+    geometry can be traced to its primitive's vertices) and a function of a trimesh geometry
+    giving its targets (name -> ``(V, 3)`` offsets in the geometry's vertex order, mesh space);
+    ``usd(prim)`` gives a ``UsdGeom.Mesh`` prim's targets in its points' order, mesh space.
+    """
+
+    gltf: Callable[[bytes], tuple[bytes, Callable[[Any], dict[str, np.ndarray]]]]
+    usd: Callable[[Any], dict[str, np.ndarray]]
+
+
+def _read_parts(path: Path, materials: bool, targets: _TargetReaders | None = None) -> list[MeshPart]:
+    """Every part of a mesh file, checked (the face not yet chosen)."""
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES:
         raise InputError(path, f"unsupported mesh format {suffix!r}; expected one of {sorted(MESH_SUFFIXES)}")
     input_file(path, what="mesh file", limit=MAX_MESH_BYTES)
     try:
         if suffix in _USD_SUFFIXES:
-            parts = _load_usd(path, materials)
+            parts = _load_usd(path, materials, None if targets is None else targets.usd)
         elif suffix == ".obj":
             parts = [_load_obj(path, materials)]
         elif suffix == ".ply":
             parts = [_load_ply(path, materials)]
         elif suffix in _GLTF_SUFFIXES:
-            parts = _load_gltf(path, materials)
+            parts = _load_gltf(path, materials, None if targets is None else targets.gltf)
         else:
             parts = [_load_trimesh(path, weld=suffix == ".stl")]
     except InputError:
         raise
     except Exception as exc:  # any parser failure is a bad input file
         raise InputError(path, f"cannot read mesh: {_parser_error(exc)}") from exc
-    parts = [_checked(path, p) for p in parts]
-    return _choose_face(path, parts, part)
+    return [_checked(path, p) for p in parts]
 
 
 def _parser_error(exc: BaseException, *, limit: int = 300, what: str | None = "not a valid mesh file") -> str:
@@ -231,7 +255,11 @@ def _checked(path: Path, part: MeshPart) -> MeshPart:
         raise InputError(path, f"{where}mesh faces index vertices that do not exist")
     if not np.isfinite(vertices).all():
         raise InputError(path, f"{where}mesh has non-finite vertex coordinates")
-    return replace(part, vertices=vertices, faces=faces)
+    targets = {name: np.asarray(d, dtype=np.float64).reshape(len(vertices), 3) for name, d in part.targets.items()}
+    for name, offsets in targets.items():
+        if not np.isfinite(offsets).all():
+            raise InputError(path, f"{where}blendshape target {name!r} has non-finite offsets")
+    return replace(part, vertices=vertices, faces=faces, targets=targets)
 
 
 # --------------------------------------------------------------------------------------------
@@ -277,12 +305,26 @@ def _merge(parts: list[MeshPart]) -> MeshPart:
     corner_uv = _concat_optional([_corner_uv(p) for p in parts], [(len(p.faces), 3, 2) for p in parts])
     colors = _concat_optional([p.colors for p in parts], [(len(p.vertices), 4) for p in parts], fill=1.0)
     first = max(parts, key=lambda p: len(p.faces))  # the material of the most faces
+    names = list(dict.fromkeys(n for p in parts for n in p.targets))  # a part without a target: zero offsets
+    targets = {n: np.concatenate([p.targets.get(n, np.zeros((len(p.vertices), 3))) for p in parts]) for n in names}
     merged = MeshPart(
         names=tuple(n for p in parts for n in p.names), vertices=vertices, faces=faces,
         corner_uv=corner_uv, colors=colors, base_color=first.base_color, texture=first.texture,
-        attributes={"multi_part": True},
+        attributes={"multi_part": True, **({"target_spread": _worst([p.attributes.get("target_spread", {})
+                                                                      for p in parts])} if names else {})},
+        targets=targets,
     )
     return _weld(merged)
+
+
+def _worst(spreads: list[dict[str, tuple[float, tuple[float, ...]]]]) -> dict[str, tuple[float, tuple[float, ...]]]:
+    """Per target, the largest of the recorded weld differences."""
+    worst: dict[str, tuple[float, tuple[float, ...]]] = {}
+    for spread in spreads:
+        for name, entry in spread.items():
+            if name not in worst or entry[0] > worst[name][0]:
+                worst[name] = entry
+    return worst
 
 
 def _corner_uv(part: MeshPart) -> np.ndarray | None:
@@ -310,9 +352,22 @@ def _weld(part: MeshPart) -> MeshPart:
     rank[order] = np.arange(len(order))
     keep = first[order]
     remap = rank[inverse.reshape(-1)]
+    spreads = [part.attributes.get("target_spread", {})]
+    targets = {}
+    for name, offsets in part.targets.items():
+        offsets = np.asarray(offsets, dtype=np.float64)
+        targets[name] = offsets[keep]
+        difference = np.abs(offsets - targets[name][remap]).max(axis=1)
+        worst = int(np.argmax(difference)) if len(difference) else 0
+        if len(difference) and difference[worst] > 0:
+            spreads.append({name: (float(difference[worst]), tuple(float(x) for x in vertices[worst]))})
+    attributes = part.attributes
+    if part.targets:
+        attributes = {**part.attributes, "target_spread": _worst(spreads)}
     return replace(
         part, vertices=vertices[keep], faces=remap[faces], uv=None, corner_uv=corner_uv,
-        colors=None if part.colors is None else np.asarray(part.colors)[keep],
+        colors=None if part.colors is None else np.asarray(part.colors)[keep], targets=targets,
+        attributes=attributes,
     )
 
 
@@ -500,7 +555,9 @@ def _load_obj(path: Path, materials: bool) -> MeshPart:
     return mesh_material.obj_attributes(path, part, text=text, resolver=_resolver(path))
 
 
-def _load_gltf(path: Path, materials: bool) -> list[MeshPart]:
+def _load_gltf(path: Path, materials: bool,
+               targets: Callable[[bytes], tuple[bytes, Callable[[Any], dict[str, np.ndarray]]]] | None = None
+               ) -> list[MeshPart]:
     import trimesh
 
     data = _read_bytes(path)
@@ -509,6 +566,9 @@ def _load_gltf(path: Path, materials: bool) -> list[MeshPart]:
             json.loads(data)
         except ValueError as exc:   # UnicodeDecodeError too
             raise InputError(path, f"not a glTF file: it is not JSON ({_parser_error(exc, what=None)})") from exc
+    geometry_targets = None
+    if targets is not None:
+        data, geometry_targets = targets(data)
     scene = trimesh.load(io.BytesIO(data), file_type=path.suffix.lower()[1:], process=False,
                          skip_materials=not materials, resolver=_resolver(path))
     if isinstance(scene, trimesh.Trimesh):
@@ -525,6 +585,9 @@ def _load_gltf(path: Path, materials: bool) -> list[MeshPart]:
         vertices = np.asarray(geometry.vertices, dtype=np.float64) @ xf[:3, :3].T + xf[:3, 3]
         part = MeshPart(names=tuple(dict.fromkeys((str(node), str(geometry_name)))), vertices=vertices,
                         faces=np.asarray(geometry.faces, dtype=np.int64))
+        if geometry_targets is not None:   # offsets are directions: the linear part only
+            part = replace(part, targets={n: np.asarray(d, dtype=np.float64) @ xf[:3, :3].T
+                                          for n, d in geometry_targets(geometry).items()})
         if materials:
             from pipeline.formats import mesh_material
 
@@ -537,7 +600,8 @@ def _load_gltf(path: Path, materials: bool) -> list[MeshPart]:
     return parts
 
 
-def _load_usd(path: Path, materials: bool) -> list[MeshPart]:
+def _load_usd(path: Path, materials: bool, targets: Callable[[Any], dict[str, np.ndarray]] | None = None
+              ) -> list[MeshPart]:
     from pxr import Usd, UsdGeom
 
     stage = Usd.Stage.Open(str(path))
@@ -557,6 +621,9 @@ def _load_usd(path: Path, materials: bool) -> list[MeshPart]:
         points = points @ xf[:3, :3] + xf[3, :3]  # USD matrices act on row vectors
         corners = _fan_corners(counts)  # (T, 3) positions in faceVertexIndices
         part = MeshPart(names=(str(prim.GetPath()), prim.GetName()), vertices=points, faces=indices[corners])
+        if targets is not None:   # offsets are directions: the linear part only
+            part = replace(part, targets={n: np.asarray(d, dtype=np.float64) @ xf[:3, :3]
+                                          for n, d in targets(prim).items()})
         if materials:
             from pipeline.formats import mesh_material
 
