@@ -157,6 +157,30 @@ def test_a_face_split_into_touching_parts_gets_each_parts_targets_and_not_the_ey
     np.testing.assert_allclose(targets["lipsPucker"][moved[0]], [0, -0.5, 0], atol=1e-7)
 
 
+def test_a_mesh_of_two_primitives_shares_the_mesh_target_names_and_welds_between_them(tmp_path):
+    gltf = _Gltf()
+    skin, lips = STRIP[:6], np.array([[0, 0, 0], [1, 0, 0], [0.5, -1, 0.3]])
+    skin_jaw, lips_jaw = JAW[:6], np.array([[0, 0, 0], [0, -1, 0.5], [0, -3, 0]])   # agree on (1, 0, 0)
+
+    def primitive(positions, faces, jaw):
+        return {"attributes": {"POSITION": gltf.accessor(positions.astype("<f4"), 5126, "VEC3")},
+                "indices": gltf.accessor(faces.astype("<u4").reshape(-1), 5125, "SCALAR"),
+                "targets": [{"POSITION": gltf.accessor(jaw.astype("<f4"), 5126, "VEC3")}]}
+
+    gltf.doc["meshes"].append({"name": "head", "extras": {"targetNames": ["jawOpen"]}, "primitives": [
+        primitive(skin, np.array([[0, 1, 4], [0, 4, 3], [1, 2, 5], [1, 5, 4]]), skin_jaw),
+        primitive(lips, np.array([[0, 2, 1]]), lips_jaw)]})
+    gltf.doc["nodes"].append({"name": "head", "mesh": 0})
+    gltf.doc["scenes"][0]["nodes"].append(0)
+    path = gltf.glb(tmp_path / "head.glb")
+    rest, _ = load_mesh(path)
+    assert len(rest) == 7
+    targets = read_mesh_targets(path)
+    for position, offset in zip(np.concatenate([skin, lips]), np.concatenate([skin_jaw, lips_jaw]), strict=True):
+        row = np.flatnonzero(np.isclose(rest, position).all(axis=1))
+        np.testing.assert_allclose(targets["jawOpen"][row[0]], offset, atol=1e-7)
+
+
 def test_welded_copies_with_different_offsets_are_refused_naming_the_target(tmp_path):
     torn = JAW.copy()
     torn[6] = [0, 1, 0.5]   # the seam copy of vertex 1 moves the other way

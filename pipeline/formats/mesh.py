@@ -5,6 +5,8 @@ Shapes: ``vertices (V, 3)`` float64, ``faces (T, 3)`` int64, query ``points (K, 
 - :func:`load_mesh` reads OBJ, PLY (faces or triangle strips), GLB/glTF, STL, OFF (trimesh) and
   USD/USDA/USDC (pxr) files; :func:`load_mesh_parts` gives every part of a multi-part file and
   which of them is the face; :mod:`pipeline.formats.mesh_material` reads the material;
+  :mod:`pipeline.formats.mesh_targets` reads blendshape targets through the same parts, transforms
+  and welds (``MeshPart.targets``), so that their offsets follow these vertex ids;
 - :func:`write_ply` writes a binary PLY (the shipped characters' meshes);
 - :func:`closest_points` and :func:`ray_hits` are the surface queries character placement needs
   (trimesh's closest-point search and ray-triangle intersector), returned as plain arrays so the
