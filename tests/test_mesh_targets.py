@@ -265,6 +265,18 @@ def test_formats_without_targets_give_none(tmp_path):
     assert read_mesh_targets(FACE) == {}
     rest, faces = load_mesh(FACE)
     assert read_mesh_targets(write_ply(tmp_path / "face.ply", rest, faces)) == {}
+    gltf = _Gltf()
+    gltf.mesh("face", rest, faces, [])
+    assert read_mesh_targets(gltf.glb(tmp_path / "face.glb")) == {}   # a glTF and a USD mesh without shapes
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.CreateNew(str(tmp_path / "face.usda"))
+    mesh = UsdGeom.Mesh.Define(stage, "/Face")
+    mesh.CreatePointsAttr(rest.tolist())
+    mesh.CreateFaceVertexCountsAttr([3] * len(faces))
+    mesh.CreateFaceVertexIndicesAttr(faces.reshape(-1).tolist())
+    stage.Save()
+    assert read_mesh_targets(tmp_path / "face.usda") == {}
     with pytest.raises(InputError, match="mesh file not found"):
         read_mesh_targets(tmp_path / "missing.obj")
 
