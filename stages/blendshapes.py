@@ -41,12 +41,11 @@ from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
 from pipeline.formats.artifacts import save_json
 from pipeline.formats.mesh import write_obj
+from pipeline.formats.mesh_targets import read_mesh_targets, read_target_file, read_target_folder
 
 __all__ = ["Params", "run_item"]
 
 Params = BlendshapeParams
-
-CARRY_TARGETS = frozenset({".glb", ".gltf", ".usd", ".usda", ".usdc"})   # mesh formats with blendshape targets
 
 
 def run_item(ctx: ItemContext) -> dict[str, Any]:
@@ -59,12 +58,10 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     targets = _targets(ctx, params, doc, section, rig, manifest)
     sculpts = {}
     for shape, file in (section.get("replace") or {}).items():
-        from pipeline.formats.mesh_targets import read_target_file
-
         path = (manifest.parent / file).resolve()
-        sculpts[shape] = (read_target_file(path, rig.rest_vertices), f"sculpt {path.name}")
+        sculpts[shape] = (read_target_file(path, rig.rest_vertices, faces=rig.faces), f"sculpt {path.name}")
     try:
-        targets = replace_targets(targets, sculpts)
+        targets = replace_targets(targets, sculpts, rig.feature_vertex)
         names = export_names(targets.ids, section.get("names") or {})
     except ValueError as exc:
         raise InputError(manifest, str(exc)) from exc
@@ -94,18 +91,14 @@ def _targets(ctx: ItemContext, params: BlendshapeParams, doc: dict[str, Any], se
     mesh = Path(doc["mesh"])
     found: dict[str, np.ndarray] = {}
     source = f"mesh {mesh.name}"
-    if kind == "mesh" or (kind is None and mesh.suffix.lower() in CARRY_TARGETS):
-        from pipeline.formats.mesh_targets import read_mesh_targets
-
+    if kind in (None, "mesh"):
         found = read_mesh_targets(mesh, part=doc.get("mesh_part"))
         if kind == "mesh" and not found:
             raise InputError(mesh, "the character manifest says blendshapes.targets: mesh, but the mesh file has "
                                    "no blendshape targets (glTF morph targets or USD BlendShapes)")
-    elif kind not in (None, "generated"):
-        from pipeline.formats.mesh_targets import read_target_folder
-
+    elif kind != "generated":
         folder = (manifest.parent / kind).resolve()
-        found = read_target_folder(folder, rig.rest_vertices)
+        found = read_target_folder(folder, rig.rest_vertices, faces=rig.faces)
         if not found:
             raise InputError(folder, "blendshapes.targets names a folder with no OBJ or PLY target")
         source = f"folder {folder.name}"

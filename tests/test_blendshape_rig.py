@@ -222,3 +222,75 @@ def test_the_deformers_choose_the_planned_stages(tmp_path):
     assert sum(i.startswith("weights/") for i in both) == 10
     assert plans["both"].items["usd/serpent/S0001"].params["deformers"] == ["skinning", "blendshapes"]
     assert plans["skin"].items["usd/serpent/S0001"].params["deformers"] == ["skinning"]
+
+
+@pytest.fixture(scope="module")
+def serpent_rig(tmp_path_factory):
+    """The shipped serpent's rig, built as the rig stage builds it."""
+    from pipeline.characters.manifest import load_character
+    from pipeline.characters.skinning import build_rig
+
+    folder = tmp_path_factory.mktemp("rig")
+    build_rig(load_character(PROJECT_ROOT / "manifests" / "characters" / "serpent.yaml")).save(folder)
+    return folder
+
+
+def _run_blendshapes(tmp_path, rig_folder, section):
+    """The blendshapes stage on a copy of the serpent's manifest with ``section`` as its blendshapes."""
+    from pipeline.artifacts import Blendshapes
+    from pipeline.engine.item import ItemContext
+    from stages import blendshapes as stage
+
+    doc = yaml.safe_load((PROJECT_ROOT / "manifests" / "characters" / "serpent.yaml").read_text())
+    doc["mesh"] = str((PROJECT_ROOT / "manifests" / "characters" / doc["mesh"]).resolve())
+    doc["blendshapes"] = section
+    tmp_path.mkdir(parents=True, exist_ok=True)
+    manifest = tmp_path / "serpent.yaml"
+    manifest.write_text(yaml.safe_dump(doc, sort_keys=False))
+    out = tmp_path / "art"
+    out.mkdir()
+    summary = stage.run_item(ItemContext(
+        item="blendshapes/serpent", stage="blendshapes", partition={"character": "serpent"},
+        params=stage.Params(), inputs={"rig": rig_folder, "manifest": manifest, "clean": [], "files": []},
+        out_dir=out))
+    return Blendshapes.load(out), out, summary
+
+
+def test_folder_targets_names_and_a_sculpt_through_the_stage(tmp_path, serpent_rig):
+    """A folder of OBJ targets (the mesh's topology) becomes a "character"-space set whose basis is
+    the targets at the feature points; names export under ARKit's; a sculpt replaces one target
+    and the exported OBJ files read back as the targets."""
+    from pipeline.artifacts import Rig
+    from pipeline.formats.mesh import load_mesh, write_obj
+
+    rig = Rig.load(serpent_rig)
+    rest, faces = rig.rest_vertices, rig.faces
+    rng = np.random.default_rng(7)
+    known = {"jaw": rng.normal(0, 0.05, rest.shape), "smile": rng.normal(0, 0.05, rest.shape)}
+    folder = tmp_path / "targets"
+    folder.mkdir()
+    for name, off in known.items():
+        write_obj(folder / f"{name}.obj", rest + off, faces)
+    sculpt = rng.normal(0, 0.05, rest.shape)
+    write_obj(tmp_path / "smile_sculpt.obj", rest + sculpt, faces)
+    shapes, out, summary = _run_blendshapes(tmp_path, serpent_rig, {
+        "targets": "targets", "names": {"jaw": "jawOpen"}, "replace": {"smile": "smile_sculpt.obj"}})
+    assert shapes.space == "character" and shapes.ids == ("jaw", "smile") and shapes.names == ("jawOpen", "smile")
+    np.testing.assert_allclose(shapes.offsets[0], known["jaw"], atol=1e-6)
+    np.testing.assert_allclose(shapes.offsets[1], sculpt, atol=1e-6)
+    np.testing.assert_allclose(shapes.basis, shapes.offsets[:, rig.feature_vertex], atol=1e-12)
+    assert summary["replaced"] == ["smile"] and shapes.sources[1] == "sculpt smile_sculpt.obj"
+    back, _ = load_mesh(out / "targets" / "jawOpen.obj")
+    np.testing.assert_allclose(back - rest, known["jaw"], atol=1e-6)
+
+
+def test_bad_blendshape_sections_are_refused_naming_the_file(tmp_path, serpent_rig):
+    from pipeline.errors import InputError
+
+    with pytest.raises(InputError, match="no blendshape targets"):
+        _run_blendshapes(tmp_path / "a", serpent_rig, {"targets": "mesh"})
+    (tmp_path / "b" / "t").mkdir(parents=True)
+    with pytest.raises(InputError, match="t"):
+        _run_blendshapes(tmp_path / "b", serpent_rig, {"targets": "t"})
+    with pytest.raises(InputError, match="no take"):
+        _run_blendshapes(tmp_path / "c", serpent_rig, {"targets": "generated"})

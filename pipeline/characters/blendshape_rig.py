@@ -255,8 +255,13 @@ def vertex_error(weights: np.ndarray, offsets: np.ndarray, skinned: np.ndarray) 
     return np.linalg.norm(blended - skinned, axis=2).mean(axis=1)
 
 
-def replace_targets(targets: TargetSet, sculpts: Mapping[str, tuple[np.ndarray, str]]) -> TargetSet:
+def replace_targets(targets: TargetSet, sculpts: Mapping[str, tuple[np.ndarray, str]],
+                    feature_vertex: np.ndarray | None = None) -> TargetSet:
     """``targets`` with some shapes' offsets replaced by sculpts: ``{id: (offsets (V, 3), source)}``.
+
+    An ``"actor"`` set keeps its basis (the weights are the actor's; the sculpt only changes
+    what they drive); a ``"character"`` set's basis is the targets at the feature points
+    (``feature_vertex`` required), so it is taken again from the sculpted offsets.
 
     Raises
     ------
@@ -274,4 +279,9 @@ def replace_targets(targets: TargetSet, sculpts: Mapping[str, tuple[np.ndarray, 
             raise ValueError(f"the sculpt for {shape} has shape {np.shape(sculpt)}, the mesh {offsets.shape[1:]}")
         offsets[i] = sculpt
         sources[i] = source
-    return dataclasses.replace(targets, offsets=offsets, sources=tuple(sources))
+    basis = targets.basis
+    if targets.space == "character" and sculpts:
+        if feature_vertex is None:
+            raise ValueError("a character-space target set needs `feature_vertex` to take its basis again")
+        basis = character_basis(offsets, feature_vertex)
+    return dataclasses.replace(targets, basis=basis, offsets=offsets, sources=tuple(sources))
