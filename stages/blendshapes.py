@@ -30,11 +30,13 @@ from pipeline.characters.blendshape_rig import (
     BlendshapeParams,
     TargetSet,
     actor_basis,
+    basis_problem,
     character_basis,
     driving_displacements,
     export_names,
     replace_targets,
     retarget_basis,
+    solvable,
 )
 from pipeline.characters.manifest import read_character_manifest
 from pipeline.engine.item import ItemContext
@@ -65,6 +67,10 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         names = export_names(targets.ids, section.get("names") or {})
     except ValueError as exc:
         raise InputError(manifest, str(exc)) from exc
+    problem = basis_problem(targets.basis, targets.ids)
+    if problem is not None:
+        raise InputError(manifest, f"the blendshape targets cannot be solved for: {problem}")
+    unseen = [i for i, ok in zip(targets.ids, solvable(targets.basis), strict=True) if not ok]
     art = Blendshapes(
         basis=targets.basis, offsets=targets.offsets.astype(np.float32), ids=targets.ids, names=names,
         sources=targets.sources, space=targets.space, feature_markers=rig.feature_markers,
@@ -76,11 +82,12 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     for name, offset in zip(names, art.offsets, strict=True):
         write_obj(out / "targets" / f"{name}.obj", rig.rest_vertices + offset, rig.faces)
     moved = np.linalg.norm(art.offsets, axis=2).max(axis=1)
-    shapes = [{"id": i, "name": n, "source": s, "max_offset": float(m)}
+    shapes = [{"id": i, "name": n, "source": s, "max_offset": float(m), "solved": i not in unseen}
               for i, n, s, m in zip(targets.ids, names, targets.sources, moved, strict=True)]
     save_json(out / "blendshapes.json", {"character": rig.character, "space": targets.space,
                                          "units": rig.units, "shapes": shapes})
-    return {"shapes": len(names), "space": targets.space, "replaced": sorted(sculpts),
+    # shapes no feature point sees (eye-look, tongue) keep weight 0: said, not hidden
+    return {"shapes": len(names), "space": targets.space, "replaced": sorted(sculpts), "unsolved": unseen,
             "max_offset": float(moved.max()) if moved.size else 0.0}
 
 
@@ -104,10 +111,7 @@ def _targets(ctx: ItemContext, params: BlendshapeParams, doc: dict[str, Any], se
         source = f"folder {folder.name}"
     if found:
         offsets = np.stack([found[n] for n in found])
-        try:
-            basis = character_basis(offsets, rig.feature_vertex)
-        except ValueError as exc:
-            raise InputError(mesh if kind in (None, "mesh") else manifest, str(exc)) from exc
+        basis = character_basis(offsets, rig.feature_vertex)
         return TargetSet(basis, offsets, tuple(found), tuple(f"{source}: {n}" for n in found), "character")
     return _generated(ctx, params, rig)
 

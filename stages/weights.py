@@ -26,7 +26,7 @@ from typing import Any
 import numpy as np
 
 from pipeline.artifacts import Blendshapes, BlendWeights, Retargeted, Rig, SentenceClip
-from pipeline.characters.blendshape_rig import driving_displacements, vertex_error
+from pipeline.characters.blendshape_rig import driving_displacements, solvable, vertex_error
 from pipeline.characters.blendshapes import METHODS, solve_weights
 from pipeline.characters.skinning import deform
 from pipeline.engine.item import ItemContext
@@ -71,33 +71,36 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         per_mm = 1.0
     else:
         targets, per_mm = ret.displacements, scale
+    active = solvable(shapes.basis)    # a shape no feature point sees keeps weight 0
     try:
-        solved = solve_weights(targets, shapes.basis, method=params.method, smoothness=params.smoothness,
+        solved = solve_weights(targets, shapes.basis[active], method=params.method, smoothness=params.smoothness,
                                correction_iterations=params.correction_iterations)
     except ValueError as exc:
         raise InputError(clip_path, f"cannot solve blend weights: {exc}", take=clip.take) from exc
+    weights = np.zeros((solved.weights.shape[0], len(shapes.names)))
+    weights[:, active] = solved.weights
     # the error on the basis the weights are applied to (for convex: the uncorrected one)
-    fitted = np.einsum("fs,skc->fkc", solved.weights, shapes.basis)
+    fitted = np.einsum("fs,skc->fkc", weights, shapes.basis)
     marker_error = np.linalg.norm(fitted - targets, axis=2).mean(axis=1) / per_mm
     rest = rig.rest_vertices.astype(np.float32)
     skinned = deform(rest, rig.weights, ret.displacements) - rest[None]
-    vert_error = vertex_error(solved.weights, shapes.offsets, skinned) / scale
+    vert_error = vertex_error(weights, shapes.offsets, skinned) / scale
     out = Path(ctx.out_dir)
     BlendWeights(
-        weights=solved.weights, marker_error_mm=marker_error, vertex_error_mm=vert_error, names=shapes.names,
+        weights=weights, marker_error_mm=marker_error, vertex_error_mm=vert_error, names=shapes.names,
         method=params.method, sentence=sentence, take=clip.take, character=shapes.character, fps=clip.fps,
         converged=solved.converged,
     ).save(out)
-    write_weights_csv(out / "weights.csv", solved.weights, shapes.names, fps=float(clip.fps))
+    write_weights_csv(out / "weights.csv", weights, shapes.names, fps=float(clip.fps))
     return {
-        "frames": int(solved.weights.shape[0]),
+        "frames": int(weights.shape[0]),
         "shapes": len(shapes.names),
         "method": params.method,
         "marker_error_mm": float(marker_error.mean()),
         "marker_error_p95_mm": float(np.percentile(marker_error, 95)),
         "vertex_error_mm": float(vert_error.mean()),
         "vertex_error_max_mm": float(vert_error.max()),
-        "weight_min": float(solved.weights.min()),
-        "weight_max": float(solved.weights.max()),
+        "weight_min": float(weights.min()),
+        "weight_max": float(weights.max()),
         "converged": bool(solved.converged),
     }

@@ -16,11 +16,13 @@ from pipeline.characters.blendshape_rig import (
     ARKIT_NAMES,
     TargetSet,
     actor_basis,
+    basis_problem,
     character_basis,
     driving_displacements,
     export_names,
     replace_targets,
     retarget_basis,
+    solvable,
 )
 from pipeline.characters.blendshapes import solve_weights
 from pipeline.characters.retargeting import retarget_clip
@@ -94,9 +96,14 @@ def test_a_mix_of_basis_frames_gives_the_mix_of_their_targets_in_character_space
     solved = solve_weights(np.einsum("fs,skc->fkc", known, basis), basis, method="nnls")
     np.testing.assert_allclose(solved.weights, known, atol=1e-9)
     still = offsets.copy()
-    still[1][fv] = 0.0
-    with pytest.raises(ValueError, match="move no feature point"):
-        character_basis(still, fv)
+    still[1][fv] = 0.0              # an eye-look shape: no feature point sees it
+    b = character_basis(still, fv)
+    assert solvable(b).tolist() == [True, False, True, True]
+    assert basis_problem(b, ["a", "b", "c", "d"]) is None
+    twin = b.copy()
+    twin[3] = 2.0 * twin[0]
+    assert "a and d" in basis_problem(twin, ["a", "b", "c", "d"])
+    assert "no shape moves" in basis_problem(np.zeros_like(b), ["a", "b", "c", "d"])
 
 
 def test_basis_refusals_name_the_cause():
@@ -294,3 +301,15 @@ def test_bad_blendshape_sections_are_refused_naming_the_file(tmp_path, serpent_r
         _run_blendshapes(tmp_path / "b", serpent_rig, {"targets": "t"})
     with pytest.raises(InputError, match="no take"):
         _run_blendshapes(tmp_path / "c", serpent_rig, {"targets": "generated"})
+    from pipeline.artifacts import Rig
+    from pipeline.formats.mesh import write_obj
+
+    rig = Rig.load(serpent_rig)
+    folder = tmp_path / "d" / "t"
+    folder.mkdir(parents=True)
+    off = np.zeros_like(rig.rest_vertices)
+    off[rig.feature_vertex[:3]] = 0.1
+    write_obj(folder / "a.obj", rig.rest_vertices + off, rig.faces)
+    write_obj(folder / "b.obj", rig.rest_vertices + 3 * off, rig.faces)     # the same shape, scaled
+    with pytest.raises(InputError, match="a and b"):
+        _run_blendshapes(tmp_path / "d", serpent_rig, {"targets": "t"})

@@ -41,9 +41,9 @@ from pipeline.characters.retargeting import RetargetParams, retarget_clip
 from pipeline.characters.skinning import deform
 from pipeline.params import param
 
-__all__ = ["ARKIT_NAMES", "TARGET_SUFFIXES", "BlendshapeParams", "TargetSet", "actor_basis", "blendshape_files",
-           "character_basis", "driving_displacements", "export_names", "replace_targets", "retarget_basis",
-           "vertex_error"]
+__all__ = ["ARKIT_NAMES", "MAX_BASIS_CONDITION", "TARGET_SUFFIXES", "BlendshapeParams", "TargetSet", "actor_basis", "basis_problem",
+           "blendshape_files", "character_basis", "driving_displacements", "export_names", "replace_targets",
+           "retarget_basis", "solvable", "vertex_error"]
 
 # ARKit's ARFaceAnchor.BlendShapeLocation names, in Apple's documentation order.
 ARKIT_NAMES = (
@@ -59,6 +59,7 @@ ARKIT_NAMES = (
 )
 
 TARGET_SUFFIXES = (".obj", ".ply")   # a folder of targets: these files, one shape each
+MAX_BASIS_CONDITION = 1e6            # above it, the shapes are too alike at the feature points to tell apart
 
 
 @dataclass(frozen=True)
@@ -214,19 +215,38 @@ def retarget_basis(basis: ActorBasis, rest_vertices: np.ndarray, feature_points:
 
 def character_basis(offsets: np.ndarray, feature_vertex: np.ndarray) -> np.ndarray:
     """``(S, K, 3)`` the targets' offsets at the feature points' vertices: the basis a sentence's
-    retargeted feature-point displacements are solved against (space ``"character"``).
+    retargeted feature-point displacements are solved against (space ``"character"``). A target
+    that moves none of the feature points (an eye-look or tongue shape: the markers cannot see
+    it) has an all-zero row: :func:`solvable` leaves it out of the solve, at weight 0."""
+    return np.asarray(offsets, dtype=np.float64)[:, np.asarray(feature_vertex)]
 
-    Raises
-    ------
-    ValueError
-        A target moves none of the feature points (it could never be given a weight).
-    """
-    basis = np.asarray(offsets, dtype=np.float64)[:, np.asarray(feature_vertex)]
-    still = np.flatnonzero(~(np.abs(basis) > 0).any(axis=(1, 2)))
-    if still.size:
-        raise ValueError(f"{still.size} target(s) move no feature point (first: shape {int(still[0])}): the "
-                         "markers cannot tell their weight")
-    return basis
+
+def solvable(basis: np.ndarray) -> np.ndarray:
+    """``(S,)`` bool: the shapes that move at least one of the basis's points."""
+    b = np.asarray(basis)
+    return (np.abs(b.reshape(b.shape[0], -1)) > 0).any(axis=1)
+
+
+def basis_problem(basis: np.ndarray, ids: Sequence[str]) -> str | None:
+    """Why the solvable shapes of ``basis`` cannot be given trustworthy weights, or None: none is
+    solvable, or they are (nearly) linearly dependent at the basis's points, the condition number
+    over :data:`MAX_BASIS_CONDITION` (then the most alike pair is named: two targets that move the
+    feature points alike share any weight between them arbitrarily)."""
+    b = np.asarray(basis, dtype=np.float64)
+    active = np.flatnonzero(solvable(b))
+    if active.size == 0:
+        return "no shape moves any feature point: the markers cannot tell any weight"
+    flat = b[active].reshape(active.size, -1)
+    sv = np.linalg.svd(flat, compute_uv=False)
+    condition = float(sv[0] / sv[-1]) if sv[-1] > 0 and active.size <= flat.shape[1] else np.inf
+    if condition <= MAX_BASIS_CONDITION:
+        return None
+    unit = flat / np.linalg.norm(flat, axis=1, keepdims=True)
+    cos = np.abs(unit @ unit.T) - 2 * np.eye(active.size)
+    i, j = np.unravel_index(int(np.argmax(cos)), cos.shape)
+    return (f"{active.size} shapes at {flat.shape[1] // 3} points are (nearly) dependent (condition number "
+            f"{condition:.3g} > {MAX_BASIS_CONDITION:.0e}); the most alike at the feature points: "
+            f"{ids[active[i]]} and {ids[active[j]]} (|cos| {cos[i, j]:.6f}): remove one, or give fewer shapes")
 
 
 def export_names(ids: Sequence[str], names: Mapping[str, str]) -> tuple[str, ...]:

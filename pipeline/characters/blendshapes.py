@@ -34,7 +34,7 @@ import numpy as np
 import scipy.linalg
 from scipy.linalg.lapack import dposv as _dposv
 
-__all__ = ["METHODS", "BasisChoice", "WeightSolve", "choose_basis", "distance_weights",
+__all__ = ["METHODS", "BasisChoice", "WeightSolve", "check_rank", "choose_basis", "distance_weights",
            "solve_weights"]
 
 METHODS = frozenset({"lstsq", "nnls", "convex", "euclidean", "pca"})
@@ -116,8 +116,9 @@ def _as_frames(x: np.ndarray, name: str, m: int | None = None) -> np.ndarray:
     return a
 
 
-def _check_rank(b: np.ndarray) -> None:
-    """ValueError when the basis shapes are linearly dependent (weights would not be unique)."""
+def check_rank(b: np.ndarray) -> None:
+    """ValueError when the basis shapes ``(K, 3M)`` are linearly dependent (weights would not be
+    unique): the singular values below ``s_max max(K, 3M) eps`` count as zero."""
     s = scipy.linalg.svdvals(b)
     rank = int(np.sum(s > s[0] * max(b.shape) * np.finfo(float).eps)) if s[0] > 0 else 0
     if rank < b.shape[0]:
@@ -432,7 +433,7 @@ def solve_weights(targets: np.ndarray, basis: np.ndarray, *, method: str = "nnls
     if method in {"euclidean", "pca"}:
         w = distance_weights(t, b, method=method, pca_variance=pca_variance)
         return WeightSolve(w, shaped, method)
-    _check_rank(b)
+    check_rank(b)
     if method == "lstsq":
         return WeightSolve(_lstsq(b, t, smoothness), shaped, method)
     if method == "nnls":
@@ -445,7 +446,7 @@ def solve_weights(targets: np.ndarray, basis: np.ndarray, *, method: str = "nnls
     while rounds < correction_iterations:
         corrected = _correct_basis(b, w, t, correction_stiffness)
         try:
-            _check_rank(corrected)
+            check_rank(corrected)
         except ValueError:
             break   # the correction collapsed shapes together: keep the last independent basis
         w_new = _solve_frames(corrected, t, simplex_cap=True, smoothness=smoothness)
