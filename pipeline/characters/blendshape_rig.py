@@ -42,8 +42,8 @@ from pipeline.characters.skinning import deform
 from pipeline.params import param
 
 __all__ = ["ARKIT_NAMES", "MAX_BASIS_CONDITION", "TARGET_SUFFIXES", "BlendshapeParams", "TargetSet", "actor_basis",
-           "basis_problem", "blendshape_files", "character_basis", "driving_displacements", "export_names", "replace_targets",
-           "retarget_basis", "solvable", "vertex_error"]
+           "basis_problem", "blendshape_files", "character_basis", "driving_displacements", "export_names",
+           "replace_targets", "retarget_basis", "solvable", "vertex_error"]
 
 # ARKit's ARFaceAnchor.BlendShapeLocation names, in Apple's documentation order.
 ARKIT_NAMES = (
