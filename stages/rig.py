@@ -2,7 +2,8 @@
 
 Loads the character manifest (:func:`pipeline.characters.manifest.load_character`), refuses
 feature points off the surface, builds the rig (:func:`pipeline.characters.skinning.build_rig`:
-surface-distance blend, lip seam, static skull) and saves it as a
+surface-distance blend, lip seam, static skull, negligible weights pruned and the influences per
+vertex capped as ``prune_below`` / ``max_influences`` say) and saves it as a
 :class:`pipeline.artifacts.Rig` (``rig.npz``), with the character's placement sheet
 (``sheet.png``, :mod:`pipeline.rendering.placement_sheet`; published as
 ``<character>/placement.png`` for the dashboard's character section). Without a GL context the
@@ -54,7 +55,8 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         raise InputError(character.mesh_path or path, f"cannot rig the character {character.name!r}: {exc}") from exc
     rig.save(ctx.out_dir)
     sheet = _write_sheet(character, Path(ctx.out_dir) / SHEET)
-    nnz = (rig.weights > 0).sum(axis=1)
+    # influences as a DCC counts them: the feature points and the static skull
+    nnz = (rig.weights > 0).sum(axis=1) + (rig.static_weight > 0)
     return {
         "vertices": int(rig.rest_vertices.shape[0]),
         "feature_points": int(rig.feature_points.shape[0]),

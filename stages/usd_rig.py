@@ -4,8 +4,10 @@ Loads the :class:`pipeline.artifacts.Rig`, makes every joint explicit (the rigid
 the static joint :data:`pipeline.characters.skinning.STATIC_JOINT`, since UsdSkel does not
 renormalise: :func:`pipeline.characters.skinning.with_static_joint`) and writes ``rig.usdc`` (or
 ``rig.usda``) with :func:`pipeline.formats.usd.rig_layer` and
-:func:`~pipeline.formats.usd.write_rig_layer`. The summary reports how far the stored weights are
-from the pipeline's (0 unless ``max_influences`` truncates them).
+:func:`~pipeline.formats.usd.write_rig_layer`, every nonzero weight of the rig: pruning and the cap
+on influences per vertex are the ``rig`` stage's (``RigParams.prune_below`` / ``max_influences``),
+so UsdSkel, the renders and ``deform`` use the same weights. The summary reports how far the
+stored weights are from the rig's (float32 rounding).
 """
 
 from __future__ import annotations
@@ -31,8 +33,6 @@ class UsdRigParams(StageParams):
     """Parameters of the ``usd_rig`` stage."""
 
     format: str = param("usdc", help="usdc | usda", choices=usd_io.FORMATS)
-    max_influences: int | None = param(None, help="null: every nonzero weight (lossless); an int truncates and "
-                                                  "renormalises", min=1)
     display_color: tuple[float, float, float] = param((0.8, 0.7, 0.6), help="the mesh's display colour (RGB); "
                                                       "a character overrides it under parameters.usd_rig")
 
@@ -51,7 +51,7 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         layer = usd_io.rig_layer(
             rig.rest_vertices, rig.faces, joint_positions, weights, character=character,
             joint_names=joint_names, up_axis=str(rig.up_axis).upper(), meters_per_unit=float(rig.meters_per_unit),
-            max_influences=params.max_influences, display_color=params.display_color,
+            display_color=params.display_color,
             metadata={"character": character, "units": rig.units},
             joint_labels=[*rig.feature_markers, *joint_names[len(rig.feature_markers):]],
         )

@@ -12,7 +12,15 @@ import pytest
 from pipeline.characters.meshgraph import edge_graph, edges, surface_distances
 from pipeline.characters.model import Character
 from pipeline.characters.regions import build_regions
-from pipeline.characters.skinning import RigParams, build_rig, deform, feature_sides, skinning_weights
+from pipeline.characters.skinning import (
+    RigParams,
+    build_rig,
+    deform,
+    feature_sides,
+    prune_weights,
+    skinning_weights,
+)
+from pipeline.errors import ManifestError
 
 
 @dataclass(frozen=True)
@@ -343,3 +351,85 @@ def test_regions_and_skinning_measure_on_one_graph() -> None:
     hard = skinning_weights(verts, faces, np.array(list(seeds.values())), falloff="nearest")
     ok = hard.max(axis=1) == 1.0
     np.testing.assert_array_equal(hard[ok].argmax(axis=1), d[:, ok].argmin(axis=0))
+
+
+# ---- pruning negligible weights, capping influences ------------------------------------------
+
+
+def test_prune_weights_known_answer() -> None:
+    w = np.array([[0.5, 0.3, 0.19995, 0.00005],       # one weight under 1e-4 of the total
+                  [0.25, 0.25, 0.25, 0.0],            # total 0.75, the skull the rest
+                  [1.0, 0.0, 0.0, 0.0],
+                  [0.4, 0.3, 0.2, 0.1]])
+    static = np.array([0.0, 0.25, 1e-16, 0.0])        # 1e-16: the rounding residue of 1 - sum
+    pw, ps = prune_weights(w, static, threshold=1e-4)
+    np.testing.assert_allclose(pw[0], np.array([0.5, 0.3, 0.19995, 0.0]) / 0.99995)
+    np.testing.assert_array_equal(pw[1:], w[1:])      # nothing negligible: unchanged
+    np.testing.assert_array_equal(ps, [0.0, 0.25, 0.0, 0.0])
+    # the cap: the 2 largest influences, the skull counting as one, ties in joint order
+    cw, cs = prune_weights(w, static, threshold=1e-4, max_influences=2)
+    want = np.array([[0.625, 0.375, 0, 0], [0.5, 0.5, 0, 0], [1, 0, 0, 0], [4 / 7, 3 / 7, 0, 0]])
+    np.testing.assert_allclose(cw, want)
+    np.testing.assert_array_equal(cs, 0.0)           # row 1: four ties, the first two joints win
+
+
+@pytest.mark.parametrize(("threshold", "cap"), [(1e-4, None), (1e-3, None), (1e-4, 2), (0.0, 1), (0.01, 3)])
+def test_prune_weights_properties(face: SlitFace, weights: np.ndarray, threshold: float, cap: int | None) -> None:
+    static = np.clip(1.0 - weights.sum(axis=1), 0.0, 1.0)
+    full = np.hstack([weights, static[:, None]])
+    pw, ps = prune_weights(weights, static, threshold=threshold, max_influences=cap)
+    out = np.hstack([pw, ps[:, None]])
+    np.testing.assert_allclose(out.sum(axis=1), full.sum(axis=1), rtol=0, atol=1e-12)   # totals kept
+    kept = out > 0
+    assert (out[kept] >= threshold * np.broadcast_to(out.sum(axis=1, keepdims=True), out.shape)[kept]).all()
+    assert not (kept & (full == 0)).any()             # no new influence appears
+    if cap is not None:
+        assert kept.sum(axis=1).max() <= cap
+    rows = np.arange(len(full))
+    assert kept[rows, full.argmax(axis=1)].all()      # the largest influence always stays
+    assert (out >= full - 1e-12)[kept].all()          # the kept ones only grow
+
+
+def test_prune_weights_refuses_bad_input() -> None:
+    with pytest.raises(ValueError, match="threshold"):
+        prune_weights(np.ones((2, 2)) / 2, threshold=1.0)
+    with pytest.raises(ValueError, match="max_influences"):
+        prune_weights(np.ones((2, 2)) / 2, max_influences=0)
+    with pytest.raises(ValueError, match=r"static_weight.*\(2,\)"):
+        prune_weights(np.ones((2, 2)) / 2, np.zeros(3))
+    with pytest.raises(ValueError, match=">= 0"):
+        prune_weights(np.array([[1.5, -0.5]]))
+
+
+def test_build_rig_prunes_and_caps(face: SlitFace) -> None:
+    raw = build_rig(_character(face), RigParams(prune_below=0.0))
+    raw_full = np.hstack([raw.weights, raw.static_weight[:, None]])
+    assert ((raw_full > 0) & (raw_full < 1e-4)).any()             # the blend leaves tiny weights ...
+    rig = build_rig(_character(face))
+    full = np.hstack([rig.weights, rig.static_weight[:, None]]).astype(np.float64)
+    assert not ((full > 0) & (full < 1e-4)).any()                 # ... pruning removes them
+    np.testing.assert_allclose(full.sum(axis=1), 1.0, rtol=0, atol=1e-6)
+    assert rig.skinning["prune_below"] == 1e-4 and rig.skinning["max_influences"] is None
+    capped = build_rig(_character(face), RigParams(max_influences=2))
+    cfull = np.hstack([capped.weights, capped.static_weight[:, None]])
+    assert (cfull > 0).sum(axis=1).max() == 2 < (full > 0).sum(axis=1).max()
+    np.testing.assert_allclose(cfull.sum(axis=1), 1.0, rtol=0, atol=1e-6)
+    with pytest.raises(ManifestError, match="max_influences"):
+        RigParams.from_mapping({"max_influences": 0}, file="c.yaml", key="parameters.rig")
+
+
+def test_pruned_and_capped_rig_deforms_as_usdskel(face: SlitFace) -> None:
+    # UsdSkel (which does not renormalise) with the rig's pruned, capped weights and the skull made
+    # explicit moves every vertex exactly as deform does with the rig's weights
+    pytest.importorskip("pxr")
+    rig = build_rig(_character(face), RigParams(max_influences=2))
+    rng = np.random.default_rng(5)
+    n_feat = len(face.feature_vertex)
+    disp = rng.normal(scale=0.1, size=(3, n_feat, 3))
+    w_full = np.hstack([rig.weights, rig.static_weight[:, None]])
+    joints_rest = np.vstack([face.vertices[face.feature_vertex], [[0.0, 1.0, 0.0]]])
+    disp_full = np.concatenate([disp, np.zeros((len(disp), 1, 3))], axis=1)
+    usd = _usd_skinned(face.vertices, face.faces, joints_rest, w_full, disp_full)
+    np.testing.assert_allclose(deform(face.vertices, rig.weights, disp), usd, rtol=0, atol=1e-5)
+    # and the cap changed the deformation (the check can fail)
+    assert np.abs(deform(face.vertices, build_rig(_character(face)).weights, disp) - usd).max() > 1e-3

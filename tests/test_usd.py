@@ -19,10 +19,10 @@ import yaml
 from pxr import Sdf, Usd, UsdGeom, UsdMedia, UsdSkel
 
 from pipeline.artifacts import Retargeted, Rig, SentenceClip
-from pipeline.characters.skinning import deform
+from pipeline.characters.skinning import deform, prune_weights
 from pipeline.engine.executor import publish_item
 from pipeline.engine.item import ItemContext
-from pipeline.errors import InputError
+from pipeline.errors import InputError, ManifestError
 from pipeline.formats import usd as usd_io
 from pipeline.formats.wav import read_wav, write_wav
 from stages import usd as usd_stage
@@ -80,8 +80,11 @@ def _head_pose(n):
     return poses
 
 
-def _write_inputs(root: Path):
+def _write_inputs(root: Path, *, max_influences: int | None = None):
     verts, faces, fp, fv, w = _rig_arrays()
+    uncapped = w
+    if max_influences is not None:   # capped in the rig, as the rig stage does (RigParams.max_influences)
+        w = prune_weights(w, max_influences=max_influences)[0].astype(np.float32)
     names = [f"lip {i}" for i in range(len(fp) - 1)] + ["1jaw"]      # names USD must sanitise
     rig_dir = root / "rig"
     # no rigid region: static_weight 0, so the rig layer has no static joint
@@ -101,7 +104,7 @@ def _write_inputs(root: Path):
         write_wav(clip / f"{sid}.wav", tone, SR)
         _sentence_clip(sid, n, SR).save(clip, name=f"{sid}.npz")
     return {"rig": rig_dir, "retarget": retargets, "align": root / "align",
-            "arrays": {"verts": verts, "faces": faces, "fp": fp, "w": w}}
+            "arrays": {"verts": verts, "faces": faces, "fp": fp, "w": w, "w_uncapped": uncapped}}
 
 
 def _sentence_clip(sid: str, n: int, audio_rate: int) -> SentenceClip:
@@ -124,14 +127,14 @@ def _params(stage, **over):
 
 def _build(root: Path, *, fmt="usdc", bake=False, max_influences=None):
     """Run the three stages on the test inputs and publish them into root/out."""
-    src = _write_inputs(root / "in")
+    src = _write_inputs(root / "in", max_influences=max_influences)
     out = root / "out"
     art = root / "artifacts"
     rig_art = art / "usd_rig"
     rig_art.mkdir(parents=True)
     usd_rig.run_item(ItemContext(
         item=f"usd_rig/{CHAR}", stage="usd_rig", partition={"character": CHAR},
-        params=_params(usd_rig, format=fmt, max_influences=max_influences),
+        params=_params(usd_rig, format=fmt),
         inputs={"rig": src["rig"]}, out_dir=rig_art, character={"name": CHAR}))
     _publish("usd_rig", rig_art, {"character": CHAR}, out)
     usd_dirs = []
@@ -305,13 +308,17 @@ def test_usda_format_and_baked_points(tmp_path):
     np.testing.assert_allclose(skinned, expected, rtol=0, atol=1e-5)
 
 
-def test_truncated_weights_are_the_ones_usdskel_uses(tmp_path):
+def test_capped_rig_weights_are_the_ones_usdskel_uses(tmp_path):
+    # the rig caps the influences (one home: RigParams.max_influences); usd_rig stores them as they are
     out, src = _build(tmp_path, max_influences=1, bake=True)
     a, n = src["arrays"], SENTENCES["S0001"][1]
     rig = usd_io.read_rig_layer(out / CHAR / "usd" / "rig.usdc")
     assert rig.joint_indices.shape == (len(a["verts"]), 1)
     stored = usd_io.stored_weights(rig)
-    assert np.abs(stored - a["w"]).max() > 0.1                  # truncation did change them
+    np.testing.assert_array_equal(stored, a["w"])
+    assert np.abs(stored - a["w_uncapped"]).max() > 0.1         # the cap did change them
+    with pytest.raises(ManifestError, match="max_influences"):   # one home: the rig stage's parameter
+        _params(usd_rig, max_influences=4)
     d = _displacements(n, len(a["fp"]), seed=0)
     stage = out / CHAR / "usd" / "sentences" / "S0001.usda"
     skinned = usd_io.skinned_points(stage, f"/{CHAR}/Mesh", times=range(n))

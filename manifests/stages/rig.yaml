@@ -1,8 +1,8 @@
 name: rig
-version: 2                # 2: sheet.png, the placement sheet
+version: 3                # 2: sheet.png, the placement sheet; 3: weights under prune_below (1e-4) of a vertex's total pruned, max_influences
 implementation: stages.rig
 partition: character
-description: skinning weights of the character mesh to its feature points (surface-distance blend, lip seam, static skull)
+description: skinning weights of the character mesh to its feature points (surface-distance blend, lip seam, static skull, negligible weights pruned)
 inputs:
   manifest: {source: character.manifest}
   mesh: {source: character.mesh}

@@ -28,6 +28,18 @@ Weights (lab paper ``000_*`` eq. 4 needs ``W_i in [0, 1]``, ``sum_i W_i = 1``):
    adds nothing to ``v_f = v_0 + sum_i W_i d_if`` and :func:`deform` needs no extra column. A
    consumer that needs every joint explicit (UsdSkel does not renormalise) uses
    :func:`with_static_joint`, which names it :data:`STATIC_JOINT`.
+5. Negligible weights are pruned (:func:`prune_weights`, ``RigParams.prune_below``, default
+   :data:`PRUNE_BELOW` = 1e-4 of the vertex's total weight): the falloff reaches 0 smoothly, so
+   a blend leaves weights as small as 1e-16, and ``1 - sum`` leaves the skull a rounding residue
+   of 1e-16 on vertices it does not reach. Stored, each is one more influence per vertex for
+   every consumer (Blender's USD importer drops weights under about 1e-5 and keeps the rest,
+   engines cap vertices at 4 or 8 influences). The vertex's other weights are scaled so its
+   total (static weight included) is unchanged; on the shipped characters and the sample's
+   sentences no vertex moves by more than 1.7e-4 of the largest feature point displacement
+   (5.6e-4 cm on the serpent; README, Skinning).
+   ``RigParams.max_influences`` also keeps only the N largest weights per vertex (the skull
+   counting as one), renormalised the same way: the one place the influences are capped, so
+   every consumer (``deform``, the USD rig, the renders) uses the same weights.
 """
 
 from __future__ import annotations
@@ -48,6 +60,7 @@ from pipeline.params import StageParams, param
 __all__ = [
     "FALLOFFS",
     "LOWER_REGIONS",
+    "PRUNE_BELOW",
     "RIGID_REGION",
     "STATIC_JOINT",
     "UPPER_REGIONS",
@@ -55,6 +68,7 @@ __all__ = [
     "build_rig",
     "deform",
     "feature_sides",
+    "prune_weights",
     "skinning_weights",
     "with_static_joint",
 ]
@@ -64,6 +78,10 @@ UPPER_REGIONS = ("upper_lip",)
 LOWER_REGIONS = ("lower_lip", "jaw")
 RIGID_REGION = "rigid_skull"
 STATIC_JOINT = "static_skull"   # the joint of the rig's rigid region: never moves
+# Weights under this share of a vertex's total are dropped (module docstring, point 5): 10x above
+# Blender's ~1e-5 cut, so what Blender imports is what the rig holds, and ~40x under an 8-bit
+# engine weight's step (1/255), which would round them away anyway.
+PRUNE_BELOW = 1e-4
 
 # Marker label prefixes of the lower side of the mouth seam; mouth corners and cheeks (puffers)
 # sit on the seam and may drive both lips; everything else is above the mouth.
@@ -83,6 +101,12 @@ class RigParams(StageParams):
     falloff: str = param("shepard", help="shepard | linear | nearest (nearest = the clustering paper's hard "
                                          "clusters)", choices=FALLOFFS)
     lip_seam: bool = param(True, help="upper-lip vertices never follow lower-side feature points, and back")
+    prune_below: float = param(PRUNE_BELOW, help="weights under this share of the vertex's total weight are set "
+                                                 "to 0 and the rest renormalised (0: keep every nonzero weight)",
+                               min=0.0, max=0.01)
+    max_influences: int | None = param(None, help="null: no cap; an int keeps the N largest weights per vertex "
+                                                  "(the static skull counting as one), renormalised; engines "
+                                                  "expect 4 or 8", min=1)
 
 
 def feature_sides(feature_markers: Sequence[str]) -> np.ndarray:
@@ -170,6 +194,78 @@ def skinning_weights(
     return w[:, :n_feat]
 
 
+def prune_weights(
+    weights: np.ndarray,
+    static_weight: np.ndarray | None = None,
+    *,
+    threshold: float = PRUNE_BELOW,
+    max_influences: int | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Drop negligible weights (and those past the ``max_influences`` largest) per vertex.
+
+    The static skull's weight is one influence like a feature point's. A weight is dropped when
+    it is under ``threshold`` times the vertex's total weight, or not among the vertex's
+    ``max_influences`` largest (ties kept in joint order); the vertex's largest weight is always
+    kept. The kept weights are scaled so that the vertex's total is what it was.
+
+    Parameters
+    ----------
+    weights : (V, K) array_like
+        Feature point weights, >= 0.
+    static_weight : (V,) array_like, optional
+        The static skull joint's weight (0 when None).
+    threshold : float
+        In [0, 1); 0 drops nothing but exact zeros.
+    max_influences : int, optional
+        At most this many nonzero weights per vertex, the skull included (None: no cap).
+
+    Returns
+    -------
+    weights : (V, K) float64 ndarray
+    static_weight : (V,) float64 ndarray
+        Rows of ``[weights, static_weight]`` have the input's totals (to float64 rounding).
+
+    Raises
+    ------
+    ValueError
+        Bad shapes, negative or non-finite weights, ``threshold`` outside [0, 1),
+        ``max_influences < 1``.
+
+    Examples
+    --------
+    >>> w, s = prune_weights([[0.6, 0.39995, 0.00005]], [0.0], threshold=1e-4)
+    >>> w.round(6).tolist(), s.tolist()
+    ([[0.60003, 0.39997, 0.0]], [0.0])
+    """
+    w = np.asarray(weights, dtype=np.float64)
+    if w.ndim != 2:
+        raise ValueError(f"`weights` must have shape (V, K), got {w.shape}")
+    n_vert = w.shape[0]
+    s = np.zeros(n_vert) if static_weight is None else np.asarray(static_weight, dtype=np.float64)
+    if s.shape != (n_vert,):
+        raise ValueError(f"`static_weight` must have shape ({n_vert},), got {s.shape}")
+    if not 0.0 <= threshold < 1.0:
+        raise ValueError(f"`threshold` must be in [0, 1), got {threshold}")
+    if max_influences is not None and int(max_influences) < 1:
+        raise ValueError(f"`max_influences` must be >= 1 or None, got {max_influences}")
+    full = np.hstack([w, s[:, None]])                                   # (V, K + 1), skull last
+    if not np.isfinite(full).all() or (full < 0).any():
+        raise ValueError("`weights` and `static_weight` must be finite and >= 0")
+    total = full.sum(axis=1)
+    keep = (full > 0) & (full >= threshold * total[:, None])
+    if max_influences is not None and int(max_influences) < full.shape[1]:
+        order = np.argsort(-full, axis=1, kind="stable")
+        rank = np.empty_like(order)
+        np.put_along_axis(rank, order, np.arange(full.shape[1])[None], axis=1)
+        keep &= rank < int(max_influences)
+    keep[np.arange(n_vert), full.argmax(axis=1)] |= total > 0           # never an empty row
+    kept = np.where(keep, full, 0.0)
+    kept_total = kept.sum(axis=1)
+    scale = np.divide(total, kept_total, out=np.zeros_like(total), where=kept_total > 0)
+    kept *= scale[:, None]
+    return kept[:, :-1], kept[:, -1]
+
+
 def _candidate_distances(
     vertices: np.ndarray, graph: scipy.sparse.csr_matrix, feature_vertex: np.ndarray, rigid: np.ndarray
 ) -> np.ndarray:
@@ -218,12 +314,14 @@ def build_rig(character: Character, params: RigParams | None = None) -> Rig:
         Its ``regions`` drive the lip seam and the rigid skull; ``feature_markers`` the seam
         sides (with ``params.lip_seam``).
     params : RigParams, optional
-        Defaults when None.
+        Defaults when None. Its ``prune_below`` and ``max_influences`` go to :func:`prune_weights`.
 
     Returns
     -------
     Rig
-        ``weights`` float32 (V, K), ``static_weight`` float32 (V,), ``faces`` int32, ``vertex_region``
+        ``weights`` float32 (V, K), ``static_weight`` float32 (V,) (both pruned: no weight under
+        ``prune_below`` of its vertex's total, at most ``max_influences`` nonzero per row of
+        ``[weights, static_weight]``), ``faces`` int32, ``vertex_region``
         int8 (index into ``regions``, later regions winning where they overlap, -1 none).
 
     Raises
@@ -241,6 +339,8 @@ def build_rig(character: Character, params: RigParams | None = None) -> Rig:
         feature_side=feature_sides(character.roles) if params.lip_seam else None,
         regions=regions, k=params.k, falloff=params.falloff,
     )
+    w, static = prune_weights(w, np.clip(1.0 - w.sum(axis=1), 0.0, 1.0), threshold=params.prune_below,
+                              max_influences=params.max_influences)
     names = tuple(regions)
     vertex_region = np.full(vertices.shape[0], -1, np.int8)
     for i, name in enumerate(names):  # later regions win where they overlap
@@ -250,7 +350,7 @@ def build_rig(character: Character, params: RigParams | None = None) -> Rig:
         faces=faces.astype(np.int32),
         feature_points=feature_points,
         weights=w.astype(np.float32),
-        static_weight=np.clip(1.0 - w.sum(axis=1), 0.0, 1.0).astype(np.float32),
+        static_weight=static.astype(np.float32),
         feature_vertex=feature_vertex,
         vertex_region=vertex_region,
         character=character.name,
@@ -272,6 +372,8 @@ def _skinning_record(params: RigParams) -> dict[str, Any]:
         "k": params.k,
         "falloff": params.falloff,
         "lip_seam": params.lip_seam,
+        "prune_below": params.prune_below,
+        "max_influences": params.max_influences,
         "distance": "mesh edge graph (dijkstra)",
         "static_joint": "skull: weight 1 - sum(weights) = static_weight",
     }
