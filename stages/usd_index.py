@@ -1,10 +1,12 @@
-"""USD index stage: the corpus index of one character, one prim per sentence, each a payload.
+"""USD index stage: the corpus index of one character, one variant per sentence.
 
-Published as ``<character>/usd/index.usda`` beside ``sentences/``; opening it with payloads
-unloaded lists the corpus (the sentence text is each prim's documentation and customData), and
-loading a prim plays that sentence. Every sentence prim composes the whole character at the
-origin, so load one at a time (or a few, and move them apart). Reads every ``usd`` item's
-:class:`pipeline.artifacts.UsdSentence`; the layer's content is :func:`pipeline.formats.usd.index_stage`.
+Published as ``<character>/usd/index.usda`` beside ``sentences/``: one prim (named after the
+character) with a variant set ``sentence``, one variant per sentence, each holding a payload of
+that sentence's stage and its text (the prim's documentation and customData), the first sentence
+selected. Every DCC shows one sentence at a time (Blender's importer, which loads every payload,
+imports the selected one only); switching the variant (usdview's Metadata tab) plays another.
+Reads every ``usd`` item's :class:`pipeline.artifacts.UsdSentence`; the layer's content is
+:func:`pipeline.formats.usd.index_stage`.
 """
 
 from __future__ import annotations
@@ -49,4 +51,4 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
     except ValueError as exc:
         raise StageError(ctx.stage, ctx.item, str(exc)) from exc
     usd_io.write_index_stage(Path(ctx.out_dir) / "index.usda", spec)
-    return {"sentences": len(spec.entries), "fps": spec.fps, "end_time": spec.end_time}
+    return {"sentences": len(spec.entries), "fps": spec.fps, "end_time": spec.end_time, "default": spec.default}

@@ -216,22 +216,42 @@ def test_usdskel_skinning_equals_pipeline_deformation(built, sid):
     assert np.abs(expected[1:] - expected[0]).max() > 0.1
 
 
-def test_index_composes_every_sentence(built):
+def _select(index: Path, sid: str, tmp: Path) -> Path:
+    """A stage over the index that selects sentence ``sid`` (as a session layer or a DCC would)."""
+    over = tmp / f"select_{sid}.usda"
+    # the same timeCodesPerSecond as the index, or USD rescales the sublayer's time samples
+    over.write_text(f'#usda 1.0\n(\n    subLayers = [@{index}@]\n    timeCodesPerSecond = {FPS}\n)\n\n'
+                    f'over "{CHAR}_corpus"\n{{\n'
+                    f'    over "{CHAR}" (variants = {{ string sentence = "{sid}" }})\n    {{\n    }}\n}}\n')
+    return over
+
+
+def test_index_is_one_sentence_at_a_time(built, tmp_path):
     out, src = built
     index = out / CHAR / "usd" / "index.usda"
     stage = Usd.Stage.Open(str(index))
     root = stage.GetDefaultPrim()
-    assert [c.GetName() for c in root.GetChildren()] == sorted(SENTENCES)
-    for sid, (text, _) in SENTENCES.items():
-        prim = root.GetChild(sid)
+    assert [c.GetName() for c in root.GetChildren()] == [CHAR]          # one prim, not one per sentence
+    prim = root.GetChild(CHAR)
+    variants = prim.GetVariantSets().GetVariantSet(usd_io.INDEX_VARIANT_SET)
+    assert variants.GetVariantNames() == sorted(SENTENCES)
+    assert variants.GetVariantSelection() == sorted(SENTENCES)[0]      # the first sentence by default
+    meshes = [p for p in stage.Traverse() if p.IsA(UsdGeom.Mesh)]
+    assert [str(p.GetPath()) for p in meshes] == [f"/{CHAR}_corpus/{CHAR}/Mesh"]
+    a = src["arrays"]
+    for i, (sid, (text, n)) in enumerate(SENTENCES.items()):
+        selected = Usd.Stage.Open(str(_select(index, sid, tmp_path)))
+        prim = selected.GetPrimAtPath(f"/{CHAR}_corpus/{CHAR}")
         assert prim.GetDocumentation() == text
         assert prim.GetCustomDataByKey("sentence") == sid
+        assert prim.GetCustomDataByKey("frames") == n
         assert prim.GetTypeName() == "SkelRoot"
-    a = src["arrays"]
-    n = SENTENCES["S0002"][1]
-    points = usd_io.skinned_points(index, f"{root.GetPath()}/S0002/Mesh", times=range(n))
-    expected = _deform(a["verts"], a["w"], _displacements(n, len(a["fp"]), seed=1))
-    np.testing.assert_allclose(points, expected, rtol=0, atol=1e-5)
+        points = usd_io.skinned_points(_select(index, sid, tmp_path), f"/{CHAR}_corpus/{CHAR}/Mesh", times=range(n))
+        expected = _deform(a["verts"], a["w"], _displacements(n, len(a["fp"]), seed=i))
+        np.testing.assert_allclose(points, expected, rtol=0, atol=1e-5)
+    # opened unloaded, the sentence is not read (payloads)
+    unloaded = Usd.Stage.Open(str(index), Usd.Stage.LoadNone)
+    assert not unloaded.GetPrimAtPath(f"/{CHAR}_corpus/{CHAR}/Mesh").IsValid()
 
 
 def test_head_motion_timing_audio_and_metadata(built):
@@ -448,7 +468,7 @@ def test_index_with_references_composes_too(built, tmp_path):
     assert "references = @./sentences/S0001.usda@" in path.read_text()
     assert usd_io.validate(path) == []
     stage = Usd.Stage.Open(str(path), Usd.Stage.LoadNone)        # references ignore loading
-    assert stage.GetPrimAtPath(f"/{spec.root}/S0002/Mesh").IsValid()
+    assert stage.GetPrimAtPath(f"/{spec.root}/{CHAR}/Mesh").IsValid()
     with pytest.raises(ValueError, match="arc"):
         usd_io.index_stage(rows, character=CHAR, arc="inherit")
     with pytest.raises(ValueError, match="fps"):

@@ -1,8 +1,8 @@
 name: usd_index
-version: 1
+version: 2                # 2: one prim, variant set `sentence` (one payload per variant), not one payload prim per sentence
 implementation: stages.usd_index
 partition: character
-description: corpus index stage of a character, one payload per sentence stage with its text
+description: corpus index stage of a character, a variant set with one variant (a payload of the sentence stage, its text) per sentence
 inputs:
   usd: {stage: usd, all: true}
 outputs: [index.usda]

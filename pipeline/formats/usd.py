@@ -6,7 +6,7 @@ Layout of one character's published tree (all asset paths inside layers are rela
     <character>/usd/sentences/<S>.anim.usdc   animation layer: SkelAnimation, head xform, audio
     <character>/usd/sentences/<S>.usda        sentence stage: sublayers <S>.anim.usdc, ../rig.usdc
     <character>/usd/sentences/<S>.wav         the sentence's audio clip (none: motion only)
-    <character>/usd/index.usda                corpus index: one payload per sentence stage
+    <character>/usd/index.usda                corpus index: variant set "sentence", one payload per variant
 
 Prim paths (identical in the rig and animation layers, so the sentence stage composes them by
 sublayering)::
@@ -54,6 +54,7 @@ from pxr import Gf, Kind, Sdf, Tf, Usd, UsdGeom, UsdMedia, UsdSkel, UsdValidatio
 __all__ = [
     "ARCS",
     "FORMATS",
+    "INDEX_VARIANT_SET",
     "RIG_DIR",
     "SENTENCES_DIR",
     "AnimLayer",
@@ -83,6 +84,7 @@ __all__ = [
 
 FORMATS = frozenset({"usdc", "usda"})
 ARCS = frozenset({"payload", "reference"})   # how the index composes a sentence stage
+INDEX_VARIANT_SET = "sentence"                 # the index's variant set: one variant per sentence
 _UP_AXES = frozenset({"Y", "Z"})
 
 RIG_DIR = ".."                 # the rig layer's folder, seen from the sentences folder
@@ -230,11 +232,15 @@ class IndexEntry:
 
 @dataclass(frozen=True)
 class IndexStage:
+    """The corpus index: ``/<root>/<prim>`` with a variant set ``sentence``, one variant per entry."""
+
     root: str
     fps: float
     end_time: float
     entries: tuple[IndexEntry, ...]
     arc: str = "payload"                # "payload" (load on demand) or "reference"
+    prim: str = "sentence"              # the prim the variants compose (the character's name)
+    default: str = ""                   # the variant selected (the first entry when empty)
     up_axis: str = "Y"
     meters_per_unit: float = 0.01
     metadata: Mapping[str, Any] = field(default_factory=dict)
@@ -420,7 +426,12 @@ def index_stage(
     up_axis: str = "Y",
     meters_per_unit: float = 0.01,
 ) -> IndexStage:
-    """The index stage's content: one prim per sentence, sorted by sentence id.
+    """The index stage's content: one prim whose variant set ``sentence`` holds one variant per
+    sentence, sorted by sentence id, the first selected.
+
+    A DCC opening the index composes one sentence (the selected variant's payload), not the
+    whole corpus stacked at the origin; switching the variant (usdview's Metadata tab, a
+    session-layer ``variants = {string sentence = "S0042"}``) plays another.
 
     Parameters
     ----------
@@ -429,7 +440,7 @@ def index_stage(
         sentence stage's file name in the sentences folder); ``take`` if known.
     character : str
     arc : {"payload", "reference"}
-        Payloads let a DCC list the corpus without loading every sentence.
+        What each variant holds; a payload also lets a DCC open the index unloaded.
 
     Raises
     ------
@@ -464,9 +475,11 @@ def index_stage(
         end_time=float(max(int(s["n_frames"]) for s in rows) - 1),
         entries=entries,
         arc=arc,
+        prim=prim_name(character),
+        default=entries[0].name,
         up_axis=up_axis,
         meters_per_unit=float(meters_per_unit),
-        metadata={"character": character, "sentences": len(entries)},
+        metadata={"character": character, "sentences": len(entries), "variant_set": INDEX_VARIANT_SET},
     )
 
 
@@ -624,9 +637,16 @@ def write_sentence_stage(path: str | Path, spec: SentenceStage) -> Path:
 
 
 def write_index_stage(path: str | Path, spec: IndexStage) -> Path:
-    """Write the corpus index: ``/<root>/<entry>`` payloads (or references) a sentence stage."""
+    """Write the corpus index: ``/<root>/<prim>``, whose variant set ``sentence`` holds one
+    variant per entry, each a payload (or reference) of the sentence stage with the sentence's
+    text as the prim's documentation and customData."""
     if spec.arc not in ARCS:
         raise ValueError(f"`spec.arc` must be one of {sorted(ARCS)}, got {spec.arc!r}")
+    if not spec.entries:
+        raise ValueError("`spec.entries` must hold at least one sentence, got none")
+    default = spec.default or spec.entries[0].name
+    if default not in {e.name for e in spec.entries}:
+        raise ValueError(f"`spec.default` {default!r} is not one of the entries")
 
     def author(stage: Usd.Stage) -> None:
         layer = stage.GetRootLayer()
@@ -634,14 +654,19 @@ def write_index_stage(path: str | Path, spec: IndexStage) -> Path:
         _layer_timing(layer, spec.fps, spec.end_time)
         root = UsdGeom.Xform.Define(stage, f"/{spec.root}")
         Usd.ModelAPI(root.GetPrim()).SetKind(Kind.Tokens.assembly)
+        prim = stage.DefinePrim(f"/{spec.root}/{spec.prim}")
+        variants = prim.GetVariantSets().AddVariantSet(INDEX_VARIANT_SET)
         for entry in spec.entries:
-            prim = stage.DefinePrim(f"/{spec.root}/{entry.name}")
-            if spec.arc == "payload":
-                prim.GetPayloads().AddPayload(entry.asset)
-            else:
-                prim.GetReferences().AddReference(entry.asset)
-            prim.SetDocumentation(entry.text)
-            prim.SetCustomData({"text": entry.text, **entry.data})
+            variants.AddVariant(entry.name)
+            variants.SetVariantSelection(entry.name)
+            with variants.GetVariantEditContext():
+                if spec.arc == "payload":
+                    prim.GetPayloads().AddPayload(entry.asset)
+                else:
+                    prim.GetReferences().AddReference(entry.asset)
+                prim.SetDocumentation(entry.text)
+                prim.SetCustomData({"text": entry.text, **entry.data})
+        variants.SetVariantSelection(default)
 
     return _write_layer(path, author)
 
