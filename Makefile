@@ -6,6 +6,11 @@ PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
+# Blender as a Python module, for tests/test_blender.py and pipeline/dcc/blender_import.py: its own
+# environment, since bpy 5.0.1 pins numpy<2 (the project needs numpy 2) and only has CPython 3.11 wheels
+BLENDER_VENV := .venv-blender
+BLENDER_STAMP := $(BLENDER_VENV)/.installed
+BPY := bpy==5.0.1
 
 CORPUS ?= manifests/corpus.yaml
 CHARACTER ?=
@@ -25,7 +30,7 @@ SELECT = --corpus $(CORPUS) \
 	$(if $(filter 1 yes true,$(FORCE)),--force) \
 	$(if $(OUT),--out $(OUT))
 
-.PHONY: help setup system-packages corpus plan validate nightly test test-fast bench lint serve clean-cache
+.PHONY: help setup blender system-packages corpus plan validate nightly test test-fast bench lint serve clean-cache
 
 help: ## List the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-16s %s\n", $$1, $$2}'
@@ -38,6 +43,13 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet --upgrade pip
 	$(PY) -m pip install --quiet -e '.[test]'
 	@touch $@
+
+blender: $(BLENDER_STAMP) ## Install Blender's bpy module into .venv-blender (the Blender tests skip, saying why, without it)
+
+$(BLENDER_STAMP):
+	@test -x $(BLENDER_VENV)/bin/python || $(PYTHON) -m venv $(BLENDER_VENV)
+	@if $(BLENDER_VENV)/bin/python -m pip install --quiet '$(BPY)'; then touch $@; \
+	else echo "warning: could not install $(BPY) into $(BLENDER_VENV) (it needs CPython 3.11): the Blender tests will be skipped"; fi
 
 system-packages: ## Install the Debian packages the renderer and browser tests need (when missing)
 	@bash .ci/system-packages.sh
@@ -54,7 +66,7 @@ validate: setup ## Validate every manifest against its JSON Schema (and the file
 nightly: setup system-packages ## All characters, recomputing only what changed (exit 0 ok, 2 some failed, 3 some takes held for a manual offset, 1 could not run)
 	$(PY) -m pipeline nightly $(SELECT) --scheduler $(SCHEDULER)
 
-test: setup system-packages ## Run every test (slow ones included)
+test: setup system-packages blender ## Run every test (slow ones included)
 	$(PY) -m pytest $(PYTEST_ARGS)
 
 test-fast: setup ## Run the tests not marked slow
