@@ -309,7 +309,8 @@ def test_retarget_bad_parameters_are_refused_naming_the_key(values, key) -> None
 
 
 def test_parameter_defaults_are_todays() -> None:
-    assert RigParams().to_dict() == {"k": 4, "falloff": "shepard", "lip_seam": True}
+    assert RigParams().to_dict() == {"k": 4, "falloff": "shepard", "lip_seam": True, "prune_below": 1e-4,
+                                     "max_influences": None}
     assert RetargetParams().to_dict() == {"kernel": "multiquadric", "epsilon": None, "polynomial": True,
                                           "max_condition": 1e12}
 
