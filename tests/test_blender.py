@@ -28,6 +28,7 @@ from pipeline.dcc import blender_import
 from pipeline.engine.planner import Selection
 from pipeline.engine.runner import RunOptions, run_corpus
 from pipeline.formats import usd as usd_io
+from pipeline.formats.artifacts import load_npz
 from tests.test_corpus_run import sample_corpus_in
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -292,3 +293,24 @@ def test_blendshapes_become_animated_shape_keys(tmp_path: Path) -> None:
     for frame, weight in ((2, 0.25), (8, 0.75)):   # the shape's offsets times its weight, on the still joint
         np.testing.assert_allclose(_points(tmp_path / "blender", "Mesh", frame), rest + weight * offsets,
                                    rtol=0, atol=1e-6)
+
+
+@pytest.mark.slow
+@needs_blender
+def test_sentence_blend_weights_in_blender(sample_out: dict[str, Path], tmp_path: Path) -> None:
+    """The pipeline's own blendshape layer (the sample corpus chooses both deformers): Blender gets
+    one shape key per target, keyed to the weights the weights stage solved, and deforms the mesh
+    as UsdSkel's blendshape query does."""
+    sid = SENTENCES[1]
+    stage_path = sample_out["usd"] / "sentences" / f"{sid}.blendshapes.usda"
+    _, scene = _in_blender(stage_path, tmp_path)
+    weights, meta = load_npz(sample_out["tmp"] / "out" / CHARACTER / "blendshapes" / f"{sid}.weights.npz")
+    [(name, mesh)] = scene["meshes"].items()
+    assert mesh["shape_keys"] == ["Basis", *meta["names"]]
+    for frame in FRAMES:
+        got = mesh["key_values"][str(frame)]
+        np.testing.assert_allclose([got[n] for n in meta["names"]], weights["weights"][frame], rtol=0, atol=1e-6)
+    want = _skinned(stage_path, f"/{CHARACTER}/Mesh", FRAMES)
+    for i, frame in enumerate(FRAMES):
+        np.testing.assert_allclose(_points(tmp_path, name, frame), want[i], rtol=0, atol=2e-5)
+    assert np.abs(want[2] - want[1]).max() > 0.05
