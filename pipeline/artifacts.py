@@ -438,6 +438,10 @@ class TakeStats(Artifact):
     cleaning: dict[str, Any] = dataclasses.field(default_factory=dict)
     # how far the mouth feature points' motion reaches over the mesh (pipeline.statistics.reach)
     mouth_reach: dict[str, Any] = dataclasses.field(default_factory=dict)
+    # the blend weights' reconstruction error (pipeline.statistics.blendshape.blendshape_figures):
+    # None when the corpus chooses no blendshapes deformer; figures None with a reason when the
+    # sentence's weights item failed
+    blendshapes: dict[str, Any] | None = None
     # The stats item's cache key (everything upstream: parameters, inputs, code versions); the
     # QA regression check compares only rows whose key is equal, i.e. the same inputs made again.
     input_digest: str | None = None

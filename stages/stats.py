@@ -4,13 +4,20 @@ character.
 Inputs: ``retarget`` (:class:`~pipeline.artifacts.Retargeted`), ``rig``
 (:class:`~pipeline.artifacts.Rig`), ``clip`` (the align item: ``<S>.npz``, a
 :class:`~pipeline.artifacts.SentenceClip`, and ``alignment.json``, both optional) and ``clean``
-(its ``report.json``, optional). Outputs: ``displacement.csv`` (:mod:`pipeline.formats.table`) and
+(its ``report.json``, optional) and ``weights`` (the sentence's
+:class:`~pipeline.artifacts.BlendWeights`, an optional input planned only when the corpus's
+``output.deformers`` names ``blendshapes``). Outputs: ``displacement.csv`` (:mod:`pipeline.formats.table`) and
 ``stats.json`` (:class:`~pipeline.artifacts.TakeStats`, whose ``input_digest`` is this item's cache
 key). The figures are computed by :mod:`pipeline.statistics`.
 
 The headline ``std`` is the paper's, over the feature points driven by the corpus's declared
 mouth labels (``ctx.markerset["mouth"]``, declared under ``reads:``); ``std_all_points`` is over
 every feature point. ``displacement.csv`` holds every feature point's row.
+
+``blendshapes`` in ``stats.json`` (:func:`pipeline.statistics.blendshape_figures`) is absent
+(None) when the corpus has no blendshapes deformer (no ``weights`` input planned); when it has one
+but the sentence's weights item failed (the input is planned but None), its figures are None with
+the reason, never 0.
 """
 
 from __future__ import annotations
@@ -19,13 +26,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.artifacts import Retargeted, Rig, SentenceClip
+from pipeline.artifacts import BlendWeights, Retargeted, Rig, SentenceClip
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
 from pipeline.formats.artifacts import load_json
 from pipeline.formats.table import write_table
 from pipeline.params import StageParams
-from pipeline.statistics import checked_table, feature_names, take_statistics
+from pipeline.statistics import blendshape_figures, checked_table, feature_names, take_statistics
 
 __all__ = ["Params", "StatsParams", "run_item"]
 
@@ -54,6 +61,19 @@ def _optional_clip(folder: Path | None, sentence: str | None) -> SentenceClip | 
     return SentenceClip.load(folder / f"{sentence}.npz")
 
 
+def _blendshapes(ctx: ItemContext, n_frames: int, take: str | None) -> dict[str, Any] | None:
+    """The blend weights' reconstruction figures; None when the corpus chooses no blendshapes
+    (the planner gives no ``weights`` input), null figures when the weights item failed (None)."""
+    if "weights" not in ctx.inputs:
+        return None
+    folder = ctx.inputs["weights"]
+    solved = BlendWeights.load(folder) if folder is not None else None
+    try:
+        return blendshape_figures(solved, n_frames=n_frames)
+    except ValueError as exc:
+        raise InputError(Path(folder) / BlendWeights.FILE, str(exc), take=take) from exc
+
+
 def run_item(ctx: ItemContext) -> dict[str, Any]:
     """Write ``displacement.csv`` and ``stats.json`` for one sentence on one character."""
     retarget_path = Path(ctx.inputs["retarget"]) / Retargeted.FILE
@@ -79,10 +99,12 @@ def run_item(ctx: ItemContext) -> dict[str, Any]:
         # The item's cache key covers everything upstream of it (parameters, inputs, versions):
         # two rows with the same key were made from the same inputs (the QA regression check).
         input_digest=ctx.key or None,
+        blendshapes=_blendshapes(ctx, int(table.shape[1]), take_id),
     )
     markers = list(rig.feature_markers) if len(rig.feature_markers) == len(names) else None
     write_table(Path(ctx.out_dir) / "displacement.csv", table, names, markers)
     stats.save(ctx.out_dir)
     return {"std": stats.std, "std_all_points": stats.std_all_points,
             "n_mouth_points": stats.mouth["n_feature_points"], "max": stats.max,
-            "n_frames": stats.n_frames, "ratio_std": stats.ratio["std"]}
+            "n_frames": stats.n_frames, "ratio_std": stats.ratio["std"],
+            **({"blendshape_marker_error_mm": stats.blendshapes["marker_error_mm"]} if stats.blendshapes else {})}

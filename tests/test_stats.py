@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from pipeline import statistics as stats
-from pipeline.artifacts import Retargeted, Rig, SentenceClip, TakeStats
+from pipeline.artifacts import BlendWeights, Retargeted, Rig, SentenceClip, TakeStats
 from pipeline.cli.stats import format_mos, format_stats, mos_from_csv, stats_from_csv
 from pipeline.engine.item import ItemContext
 from pipeline.errors import InputError
@@ -481,3 +481,78 @@ def test_mouth_selection_and_std():
     assert stats.mouth_std(np.array([[0.2]]), one) == (None, "1 mouth value (one feature point, one frame): no std")
     with pytest.raises(ValueError, match="one `feature_markers` label per feature point"):
         stats.mouth_selection(["CHIN"], ["a", "b"], ["CHIN"])
+
+
+# ------------------------------------------------- the blend weights' reconstruction error
+
+def _weights_item(tmp_path: Path, marker_error: np.ndarray, vertex_error: np.ndarray, *, shapes: int = 3,
+                  method: str = "nnls") -> Path:
+    folder = tmp_path / "weights"
+    folder.mkdir()
+    f = len(marker_error)
+    BlendWeights(weights=np.linspace(0.0, 1.0, f * shapes).reshape(f, shapes), marker_error_mm=marker_error,
+                 vertex_error_mm=vertex_error, names=tuple(f"pc{i:02d}" for i in range(shapes)), method=method,
+                 sentence="S0001", take="T001", character="tortoise", fps=30).save(folder)
+    return folder
+
+
+def test_stats_carry_the_weights_items_reconstruction_error(tmp_path):
+    """Known answers: per-frame marker errors 1, 2, ..., 12 mm have mean 6.5 and a (linear) 95th
+    percentile of 1 + 0.95 * 11 = 11.45; the row and take_row carry those and the vertex figures."""
+    ctx = _make_item(tmp_path)
+    f = 12
+    vertex = np.array([0.5] * (f - 1) + [4.0])
+    ctx = dataclasses.replace(ctx, inputs={**ctx.inputs, "weights": _weights_item(
+        tmp_path, np.arange(1.0, f + 1), vertex, shapes=3)})
+    summary = stats_stage.run_item(ctx)
+    s = json.loads((ctx.out_dir / "stats.json").read_text())
+    assert s["blendshapes"] == {"marker_error_mm": 6.5, "marker_error_p95_mm": pytest.approx(11.45, abs=1e-12),
+                                "vertex_error_mm": pytest.approx((0.5 * 11 + 4.0) / 12, abs=1e-15),
+                                "vertex_error_max_mm": 4.0, "method": "nnls", "n_shapes": 3,
+                                "converged": True, "reason": None}
+    assert summary["blendshape_marker_error_mm"] == 6.5
+    row = take_row(TakeStats.load(ctx.out_dir))
+    assert (row["blendshape_marker_error_mm"], row["blendshape_marker_error_p95_mm"]) == (
+        6.5, s["blendshapes"]["marker_error_p95_mm"])
+    assert (row["blendshape_vertex_error_max_mm"], row["blendshape_method"], row["blendshape_shapes"],
+            row["blendshape_reason"]) == (4.0, "nnls", 3, None)
+
+
+def test_a_failed_weights_item_gives_null_figures_and_a_reason_never_zero(tmp_path):
+    """The corpus chooses blendshapes (the engine plans the input) but the sentence's weights
+    item failed (the engine gives None): no figure, the reason, and a QA finding saying so."""
+    ctx = _make_item(tmp_path)
+    ctx = dataclasses.replace(ctx, inputs={**ctx.inputs, "weights": None})
+    stats_stage.run_item(ctx)
+    blend = TakeStats.load(ctx.out_dir).blendshapes
+    assert blend is not None and blend["reason"] == stats.blendshape.NO_WEIGHTS_REASON
+    assert {k: v for k, v in blend.items() if k != "reason"} == dict.fromkeys(stats.blendshape.FIGURES)
+    row = take_row(TakeStats.load(ctx.out_dir))
+    assert row["blendshape_marker_error_mm"] is None and "did not succeed" in row["blendshape_reason"]
+    found = [f for f in run_checks([row], CheckContext()) if f.check == "blendshape_error"]
+    assert len(found) == 1 and found[0].value is None and "weights item did not succeed" in found[0].message
+
+
+def test_without_the_blendshapes_deformer_stats_say_nothing_about_them(tmp_path):
+    ctx = _make_item(tmp_path)           # no weights input: the corpus chooses skinning only
+    summary = stats_stage.run_item(ctx)
+    assert TakeStats.load(ctx.out_dir).blendshapes is None and "blendshape_marker_error_mm" not in summary
+    row = take_row(TakeStats.load(ctx.out_dir))
+    assert all(row[k] is None for k in row if k.startswith("blendshape_"))
+    assert [f for f in run_checks([row], CheckContext()) if f.check == "blendshape_error"] == []
+
+
+def test_weights_of_another_length_are_refused_naming_the_file(tmp_path):
+    ctx = _make_item(tmp_path)           # 12 frames
+    folder = _weights_item(tmp_path, np.ones(10), np.ones(10))
+    with pytest.raises(InputError, match="10 frames of blend weights, but the sentence has 12") as info:
+        stats_stage.run_item(dataclasses.replace(ctx, inputs={**ctx.inputs, "weights": folder}))
+    assert info.value.file == str(folder / "weights.npz")
+
+
+def test_blendshape_figures_refuse_to_average_errors_that_are_not_finite():
+    solved = BlendWeights(weights=np.zeros((4, 2)), marker_error_mm=np.array([1.0, np.nan, 1.0, 1.0]),
+                          vertex_error_mm=np.ones(4), names=("a", "b"), method="nnls")
+    got = stats.blendshape_figures(solved)
+    assert got["marker_error_mm"] is None and got["reason"] == (
+        "1 of 4 frames have a reconstruction error that is not finite")

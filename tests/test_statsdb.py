@@ -52,7 +52,7 @@ def test_schema_version_and_wal(tmp_path):
     db = tmp_path / "stats.sqlite"
     statsdb.connect(db).close()
     conn = sqlite3.connect(db)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == statsdb.SCHEMA_VERSION == 4
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == statsdb.SCHEMA_VERSION == 5
     assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
     conn.close()
 
@@ -71,7 +71,7 @@ def test_migration_from_version_1_keeps_rows(tmp_path):
                        [{"check": "sync_confidence", "severity": "warning", "message": "low",
                          "sentence": "S1", "character": "tortoise", "value": 0.2, "limit": 0.5}])
     conn = sqlite3.connect(db)
-    assert conn.execute("PRAGMA user_version").fetchone()[0] == 4
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == statsdb.SCHEMA_VERSION
     conn.close()
     old = statsdb.read_take_stats(db, "old")
     # Schema 1's std was over every feature point: version 4 keeps it under that name.
@@ -226,5 +226,69 @@ def test_migration_from_version_3_moves_the_all_points_std_beside_the_papers(tmp
     assert [r["std"] for r in statsdb.read_figure(db, "std")] == [0.028, None]
     assert [r["std_all_points"] for r in statsdb.read_figure(db, "std_all_points")] == [0.19, 0.19]
     # Code of schema 3 refuses the migrated file with a message saying why.
-    with pytest.raises(ValueError, match="schema version 4 is newer than this code's 3"):
+    with pytest.raises(ValueError, match=f"schema version {statsdb.SCHEMA_VERSION} is newer than this code's 3"):
         statsdb.connect(db, target_version=3)
+
+
+_BLEND = {"blendshape_marker_error_mm": 0.41, "blendshape_marker_error_p95_mm": 0.93,
+          "blendshape_vertex_error_mm": 0.27, "blendshape_vertex_error_max_mm": 1.6,
+          "blendshape_method": "nnls", "blendshape_shapes": 24, "blendshape_reason": None}
+
+
+def test_blendshape_figures_round_trip_and_read_as_figures(tmp_path):
+    db = tmp_path / "stats.sqlite"
+    failed = {**dict.fromkeys(_BLEND), "blendshape_reason": "the weights item did not succeed"}
+    statsdb.append_run(db, _run("r1", "2026-01-01"), [_row("S1", **_BLEND), _row("S2", **failed), _row("S3")])
+    s1, s2, s3 = statsdb.read_take_stats(db, "r1")
+    assert {k: s1[k] for k in _BLEND} == _BLEND
+    assert {k: s2[k] for k in _BLEND} == failed
+    assert all(s3[k] is None for k in _BLEND)              # no blendshapes deformer: NULL, and no reason
+    assert "blendshape_marker_error_mm" not in s1["details"]  # a column, not details
+    assert [r["blendshape_marker_error_mm"] for r in statsdb.read_figure(db, "blendshape_marker_error_mm")] == [
+        0.41, None, None]
+    assert [r["blendshape_shapes"] for r in statsdb.read_figure(db, "blendshape_shapes")] == [24, None, None]
+
+
+def test_migration_from_version_4_adds_the_blendshape_columns_null_in_old_rows(tmp_path):
+    """A database of schema 4 (before blendshapes) keeps its rows; they have no blendshape figures
+    (NULL: no corpus had the deformer), the view shows the new columns, new rows fill them."""
+    db = tmp_path / "stats.sqlite"
+    conn = statsdb.connect(db, target_version=4)
+    conn.execute("INSERT INTO runs (run_id, started_at) VALUES ('old', '2026-01-01')")
+    conn.execute("INSERT INTO take_stats (run_id, sentence, character, std, std_all_points, n_mouth_points) "
+                 "VALUES ('old', 'S1', 'serpent', 0.028, 0.19, 13)")
+    view = [r[1] for r in conn.execute("PRAGMA table_info(take_stats_full)")]
+    assert "std_all_points" in view and not any(c.startswith("blendshape_") for c in view)
+    conn.close()
+    statsdb.append_run(db, _run("new", "2026-01-02"), [_row("S1", std=0.028, **_BLEND)])
+    conn = sqlite3.connect(db)
+    assert conn.execute("PRAGMA user_version").fetchone()[0] == 5
+    view = [r[1] for r in conn.execute("PRAGMA table_info(take_stats_full)")]
+    assert view == ["run_id", "sentence", "character", *statsdb.TAKE_COLUMNS, "details"]
+    conn.close()
+    new, old = statsdb.read_take_stats(db)                 # by run_id
+    assert (old["std"], old["std_all_points"], old["n_mouth_points"]) == (0.028, 0.19, 13)
+    assert all(old[k] is None for k in _BLEND)
+    assert {k: new[k] for k in _BLEND} == _BLEND
+    with pytest.raises(ValueError, match="schema version 5 is newer than this code's 4"):
+        statsdb.connect(db, target_version=4)
+
+
+def test_every_version_migrates_to_the_same_schema_as_a_new_file(tmp_path):
+    """Each old version, migrated, has the columns and view of a file made at the current one."""
+    def schema(path: Path) -> tuple[list, list]:
+        conn = sqlite3.connect(path)
+        try:
+            return ([r[1] for r in conn.execute("PRAGMA table_info(take_stats_full)")],
+                    sorted(r[1] for r in conn.execute("PRAGMA table_info(take_stats)")))
+        finally:
+            conn.close()
+
+    statsdb.connect(tmp_path / "new.sqlite").close()
+    for version in range(1, statsdb.SCHEMA_VERSION):
+        path = tmp_path / f"v{version}.sqlite"
+        statsdb.connect(path, target_version=version).close()
+        statsdb.connect(path).close()
+        view, columns = schema(path)
+        assert view == schema(tmp_path / "new.sqlite")[0], version
+        assert set(statsdb.TAKE_COLUMNS) <= set(columns), version

@@ -1,5 +1,5 @@
 name: dashboard
-version: 5                      # 3: lists the takes waiting for a manual offset; 4: mouth std and all-points std columns; 5: the placement sheet per character
+version: 6                      # 3: lists the takes waiting for a manual offset; 4: mouth std and all-points std columns; 5: the placement sheet per character; 6: the blendshape error column (with that deformer)
 implementation: stages.dashboard
 partition: corpus
 cache: false                    # rebuilt every run: it shows the run id, this run's findings and the database's trend

@@ -1,5 +1,5 @@
 name: qa
-version: 3                      # 2: std_outlier on the mouth std, the no_mouth_std check, the all-points figures in the rows; 3: mouth_reach and region_motion checks
+version: 4                      # 2: std_outlier on the mouth std, the no_mouth_std check, the all-points figures in the rows; 3: mouth_reach and region_motion checks; 4: blendshape_error check, the blendshape_* columns
 implementation: stages.qa
 partition: corpus
 cache: false                    # appends this run to the database on every run

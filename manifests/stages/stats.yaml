@@ -1,5 +1,5 @@
 name: stats
-version: 7                      # 2: input_digest is the item's cache key; 3: alignment.threshold (the sync threshold); 4: std over the declared mouth (the paper's), std_all_points beside it; 5: displacement.csv has a marker column (the driving labels exactly); 6: a motion-only take has no offset or sync confidence (null, not 0); 7: mouth_reach (how far the mouth motion reaches over the mesh)
+version: 8                      # 2: input_digest is the item's cache key; 3: alignment.threshold (the sync threshold); 4: std over the declared mouth (the paper's), std_all_points beside it; 5: displacement.csv has a marker column (the driving labels exactly); 6: a motion-only take has no offset or sync confidence (null, not 0); 7: mouth_reach (how far the mouth motion reaches over the mesh); 8: blendshapes (the blend weights' reconstruction error) when the corpus chooses that deformer
 implementation: stages.stats
 partition: sentence_character
 description: displacement table (paper Table 2) and its statistics per sentence and character, with the actor's for comparison
@@ -8,6 +8,7 @@ inputs:
   rig: {stage: rig}
   clip: {stage: align}
   clean: {stage: clean}
+  weights: {stage: weights, optional: true}   # planned with output.deformers [.., blendshapes]; failed: null figures
 outputs: [displacement.csv, stats.json]
 publish:
   displacement.csv: "{character}/stats/{sentence}.displacement.csv"

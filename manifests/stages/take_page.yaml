@@ -1,5 +1,5 @@
 name: take_page
-version: 3                      # 2: the mouth std (the paper's) and the all-points std, each named; 3: the mouth markers by their labels exactly
+version: 4                      # 2: the mouth std (the paper's) and the all-points std, each named; 3: the mouth markers by their labels exactly; 4: the blendshape reconstruction error (with that deformer)
 implementation: stages.take_page
 partition: sentence_character
 description: the dashboard's page of one take (out/qa/takes/<character>_<sentence>.html), cached like any item; its findings and trend come from the dashboard's data/<character>.js

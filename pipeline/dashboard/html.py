@@ -20,6 +20,8 @@ from typing import Any
 import numpy as np
 
 __all__ = [
+    "BLEND_LABEL",
+    "BLEND_TITLE",
     "MISSING",
     "PALETTE",
     "STD_ALL_LABEL",
@@ -54,6 +56,12 @@ STD_TITLE = ("the lab paper's standard deviation (Table 2): sample std of |d| ov
 STD_ALL_LABEL = "all-points std"
 STD_ALL_TITLE = ("sample std of |d| over every feature point of the character (25 to 33 for "
                  "Table 1), not the paper's figure: shown beside it for comparison")
+# The blend weights' reconstruction error (the database's ``blendshape_marker_error_mm``), shown
+# only when the corpus chooses the blendshapes deformer.
+BLEND_LABEL = "blendshape error (mm)"
+BLEND_TITLE = ("the blend weights' mean driving-marker reconstruction error over the sentence's frames, in "
+               "the actor's mm (its 95th percentile and the vertex distance to the skinning result in the "
+               "cell's tooltip); the QA blendshape_error check judges it")
 
 
 def attr(value: Any) -> str:

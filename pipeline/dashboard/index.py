@@ -30,6 +30,8 @@ import numpy as np
 
 from pipeline.artifacts import TakeStats
 from pipeline.dashboard.html import (
+    BLEND_LABEL,
+    BLEND_TITLE,
     MISSING,
     STD_ALL_LABEL,
     STD_ALL_TITLE,
@@ -102,11 +104,17 @@ class TakeSummary:
     sync_uncertain: bool = False            # the align stage's sync_uncertain flag
     sync_threshold: float | None = None
     motion_only: bool = False               # the align stage's motion_only flag: no audio
+    # the blend weights' reconstruction error (mm); blendshapes False: the corpus has none
+    blendshapes: bool = False
+    blendshape_error_mm: float | None = None
+    blendshape_error_p95_mm: float | None = None
+    blendshape_vertex_error_mm: float | None = None
+    blendshape_reason: str | None = None    # why the error is None (the weights item failed)
 
     @classmethod
     def from_stats(cls, s: TakeStats) -> TakeSummary:
         """The summary of a take's statistics."""
-        al, mouth = s.alignment or {}, s.mouth or {}
+        al, mouth, blend = s.alignment or {}, s.mouth or {}, s.blendshapes or {}
         return cls(sentence=s.sentence, character=s.character, take=s.take, units=s.units,
                    n_frames=s.n_frames, std=s.std, std_all_points=s.std_all_points,
                    n_mouth_points=mouth.get("n_feature_points"), mouth_reason=mouth.get("reason"),
@@ -115,7 +123,10 @@ class TakeSummary:
                    sync_confidence=al.get("confidence"), offset_ms=al.get("offset_ms"),
                    filled_share=(s.cleaning or {}).get("filled_share"),
                    sync_uncertain=SYNC_UNCERTAIN in (al.get("flags") or ()),
-                   sync_threshold=al.get("threshold"), motion_only=MOTION_ONLY in (al.get("flags") or ()))
+                   sync_threshold=al.get("threshold"), motion_only=MOTION_ONLY in (al.get("flags") or ()),
+                   blendshapes=s.blendshapes is not None, blendshape_error_mm=blend.get("marker_error_mm"),
+                   blendshape_error_p95_mm=blend.get("marker_error_p95_mm"),
+                   blendshape_vertex_error_mm=blend.get("vertex_error_mm"), blendshape_reason=blend.get("reason"))
 
 
 @dataclass(frozen=True)
@@ -340,24 +351,36 @@ def _trend_plot(character: str, takes: Sequence[TakeSummary], flagged_idx: Seque
     )]
 
 
-_TAKE_HEADERS = ["Sentence", "Take", "Frames", STD_LABEL, STD_ALL_LABEL, "mean", "max", "ratio std",
-                 "sync conf.", "offset ms", "filled", "findings", f"{STD_LABEL} per run"]
-_TAKE_SORT_KEYS = ["text", "text", "number", "number", "number", "number", "number", "number",
-                   "number", "number", "number", "number", None]
-_TAKE_ALIGN = ["left", "left", "right", "right", "right", "right", "right", "right", "right",
-               "right", "right", "left", "left"]
-_TAKE_TITLES = [None, None, None, STD_TITLE, STD_ALL_TITLE, "mean |d| over every feature point",
-                "max |d| over every feature point",
-                f"the character's {STD_LABEL} over the actor's, each in units of its rest size",
-                None, None, None, None, f"{STD_LABEL} in the database's latest runs"]
-_FILLED_COL, _SYNC_COL = 8, 6   # in the figures of a row (from Frames)
+# The figure columns of the takes table (after Sentence and Take): header, tooltip. The blendshape
+# column stands beside the two stds, and only in a corpus that chooses the blendshapes deformer.
+_FIGURE_COLUMNS = (
+    ("Frames", None),
+    (STD_LABEL, STD_TITLE),
+    (STD_ALL_LABEL, STD_ALL_TITLE),
+    (BLEND_LABEL, BLEND_TITLE),
+    ("mean", "mean |d| over every feature point"),
+    ("max", "max |d| over every feature point"),
+    ("ratio std", f"the character's {STD_LABEL} over the actor's, each in units of its rest size"),
+    ("sync conf.", None),
+    ("offset ms", None),
+    ("filled", None),
+)
+
+
+def _figure_columns(blendshapes: bool) -> list[tuple[str, str | None]]:
+    return [c for c in _FIGURE_COLUMNS if blendshapes or c[0] != BLEND_LABEL]
 
 
 def _takes_table(takes: Sequence[TakeSummary],
                  by_take: Mapping[tuple[str, str], Sequence[Mapping[str, Any]]],
                  history: Mapping[tuple[str, str], Sequence[float | None]],
                  runs: Sequence[Mapping[str, Any]], pages: set[str]) -> list[str]:
-    """The sortable table of the character's takes, with findings and a sparkline of std."""
+    """The sortable table of the character's takes, with findings and a sparkline of std (and
+    the blendshape reconstruction error when the takes have one)."""
+    columns = _figure_columns(any(t.blendshapes for t in takes))
+    names = [c[0] for c in columns]
+    headers = ["Sentence", "Take", *names, "findings", f"{STD_LABEL} per run"]
+    n = len(columns)
     rows, values, classes = [], [], []
     for t in takes:
         found = by_take.get((t.sentence, t.character), [])
@@ -367,16 +390,22 @@ def _takes_table(takes: Sequence[TakeSummary],
         spark = sparkline([v for _, v in past], titles=[f"{rid}: {fmt(v)}" for rid, v in past]) \
             if past else ""
         sync = (None, None) if t.motion_only else (t.sync_confidence, t.offset_ms)
-        figures = [t.n_frames, t.std, t.std_all_points, t.mean, t.max, t.ratio_std, *sync, t.filled_share]
+        by_name = dict(zip((c[0] for c in _FIGURE_COLUMNS), (
+            t.n_frames, t.std, t.std_all_points, t.blendshape_error_mm, t.mean, t.max, t.ratio_std, *sync,
+            t.filled_share), strict=True))
+        figures = [by_name[c] for c in names]
         name = take_page_name(t.character, t.sentence)
         link = f'<a href="takes/{attr(name)}">{attr(t.sentence)}</a>' if name in pages \
             else attr(t.sentence)
-        cells = [attr(fmt(v, percent=(i == _FILLED_COL))) for i, v in enumerate(figures)]
-        cells[1] = _mouth_std_cell(t)
+        cells = [attr(fmt(v, percent=(c == "filled"))) for c, v in zip(names, figures, strict=True)]
+        cells[names.index(STD_LABEL)] = _mouth_std_cell(t)
+        if BLEND_LABEL in names:
+            cells[names.index(BLEND_LABEL)] = _blendshape_cell(t)
+        sync_col = names.index("sync conf.")
         if t.sync_uncertain:
-            cells[_SYNC_COL] = _uncertain_cell(t)
+            cells[sync_col] = _uncertain_cell(t)
         if t.motion_only:
-            cells[_SYNC_COL] = MOTION_ONLY_BADGE
+            cells[sync_col] = MOTION_ONLY_BADGE
         rows.append([
             link, attr(t.take or MISSING), *cells,
             _badges(found) or f'<span class="muted">{MISSING}</span>', spark,
@@ -385,8 +414,21 @@ def _takes_table(takes: Sequence[TakeSummary],
         sev = {x.get("severity") for x in found}
         classes.append("error" if "error" in sev else "flagged" if found else "")
     return ["<h3>Takes</h3>", '<div class="scroll">' + table(
-        _TAKE_HEADERS, rows, css_class="takes", sort_keys=_TAKE_SORT_KEYS, sort_values=values,
-        align=_TAKE_ALIGN, row_classes=classes, titles=_TAKE_TITLES) + "</div>"]
+        headers, rows, css_class="takes", sort_keys=["text", "text", *["number"] * n, "number", None],
+        sort_values=values, align=["left", "left", *["right"] * n, "left", "left"], row_classes=classes,
+        titles=[None, None, *(c[1] for c in columns), None, f"{STD_LABEL} in the database's latest runs"],
+    ) + "</div>"]
+
+
+def _blendshape_cell(t: TakeSummary) -> str:
+    """A take's blendshape reconstruction error, its p95 and vertex error in the title; the
+    reason when it has none (its weights item failed)."""
+    if t.blendshape_error_mm is None:
+        reason = t.blendshape_reason or "no blendshape reconstruction error"
+        return f'<span class="no-blendshape-error" title="{attr(reason)}">{MISSING} no weights</span>'
+    title = (f"marker error mean {fmt(t.blendshape_error_mm)} mm, p95 {fmt(t.blendshape_error_p95_mm)} mm; "
+             f"vertex distance to the skinning result, mean {fmt(t.blendshape_vertex_error_mm)} mm")
+    return f'<span class="blendshape-error" title="{attr(title)}">{attr(fmt(t.blendshape_error_mm))}</span>'
 
 
 def _mouth_std_cell(t: TakeSummary) -> str:
@@ -431,7 +473,7 @@ def _character_section(character: str, takes: Sequence[TakeSummary],
     parts = [head, f'<p>{len(takes)} takes; median {attr(STD_LABEL)} (the paper\'s{attr(over)}) '
                    f'<span class="median-std">{attr(fmt(median))}</span>{attr(unit_text)}; median '
                    f"{attr(STD_ALL_LABEL)} {attr(fmt(median_all))}{attr(unit_text)}; "
-                   f"{len(flagged_idx)} with findings"
+                   + _median_blendshape_error(takes) + f"{len(flagged_idx)} with findings"
                    + (f"; {without} without a {attr(STD_LABEL)}" if without else "") + ".</p>"]
     parts.append(f"<h3>Distribution of the {attr(STD_LABEL)}</h3>")
     parts.append(box_strip_plot(
@@ -444,6 +486,15 @@ def _character_section(character: str, takes: Sequence[TakeSummary],
     parts.extend(_takes_table(takes, by_take, history, runs, pages))
     parts.append("</section>")
     return "\n".join(parts)
+
+
+def _median_blendshape_error(takes: Sequence[TakeSummary]) -> str:
+    """``median blendshape error (mm) x; `` of the takes (nothing without the blendshapes deformer)."""
+    if not any(t.blendshapes for t in takes):
+        return ""
+    errors = [e for e in (finite_or_none(t.blendshape_error_mm) for t in takes) if e is not None]
+    median = float(np.median(errors)) if errors else None
+    return f'median {attr(BLEND_LABEL)} <span class="median-blendshape-error">{attr(fmt(median))}</span>; '
 
 
 def _sheet_figure(character: str) -> str:

@@ -1,6 +1,7 @@
 """The QA dashboard's page of one take: ``qa/takes/<character>_<sentence>.html``, pure HTML.
 
-On the page: the sentence, the figures of the take, cleaning and sync, the renders, audio and
+On the page: the sentence, the figures of the take (with the blend weights' reconstruction error
+when the corpus chooses the blendshapes deformer), cleaning and sync, the renders, audio and
 files published for it (relative links into the output folder, present when the page was made,
 found by :func:`find_media`), the displacement-versus-frame plot (one line per feature point, the
 paper's Figure 13), the per-feature-point and per-region tables and the displacement table. The
@@ -24,6 +25,7 @@ import numpy as np
 
 from pipeline.artifacts import TakeStats
 from pipeline.dashboard.html import (
+    BLEND_LABEL,
     MISSING,
     PALETTE,
     STD_ALL_LABEL,
@@ -189,7 +191,26 @@ def _figures(t: TakeView) -> list[str]:
         (f"ratio {STD_LABEL}", fmt(ratio_.get("std"))),
         (f"ratio {STD_ALL_LABEL}", fmt(ratio_.get("std_all_points"))),
         ("ratio max", fmt(ratio_.get("max"))),
+        *_blendshape_figures(s),
     ], "figures")]
+
+
+def _blendshape_figures(s: TakeStats) -> list[tuple[str, str]]:
+    """The blend weights' reconstruction error (none without the blendshapes deformer; the reason
+    when the sentence's weights item failed)."""
+    if s.blendshapes is None:
+        return []
+    b = s.blendshapes
+    if b.get("marker_error_mm") is None:
+        return [(f"{BLEND_LABEL}, driving markers", f"{MISSING} ({b.get('reason') or 'no weights'})")]
+    solver = f"{b.get('method') or MISSING}, {fmt(b.get('n_shapes'))} shapes" + (
+        "" if b.get("converged", True) else ", did not converge")
+    return [
+        (f"{BLEND_LABEL}, driving markers: mean / p95 over frames ({solver})",
+         f"{fmt(b['marker_error_mm'])} / {fmt(b.get('marker_error_p95_mm'))}"),
+        (f"{BLEND_LABEL}, vertices against the skinning result: mean / max",
+         f"{fmt(b.get('vertex_error_mm'))} / {fmt(b.get('vertex_error_max_mm'))}"),
+    ]
 
 
 def _cleaning_sync(s: TakeStats) -> list[str]:

@@ -16,6 +16,14 @@ Tables (schema version in ``PRAGMA user_version``, see :data:`SCHEMA_VERSION`):
   table was up to version 2;
 - ``qa_flags`` (since version 2): one row per QA finding.
 
+The blendshape reconstruction error (since version 5, :mod:`pipeline.statistics.blendshape`):
+``blendshape_marker_error_mm`` and ``blendshape_marker_error_p95_mm`` (the mean and 95th
+percentile over frames of the mean driving-marker error), ``blendshape_vertex_error_mm`` and
+``blendshape_vertex_error_max_mm`` (mean and max over frames of the mean vertex distance to the
+RBF + skinning result), all in the actor's mm, ``blendshape_method`` and ``blendshape_shapes``.
+All NULL when the corpus chooses no blendshapes deformer (and in rows written before version 5);
+NULL figures with ``blendshape_reason`` when it does but the sentence's weights item failed.
+
 The two standard deviations (since version 4): ``std`` is the lab paper's (Table 2), the sample
 std of the displacement magnitudes of the *mouth* feature points only (those driven by the
 corpus's ``markerset.mouth`` labels, 13 for Table 1; ``n_mouth_points`` of them), NULL with
@@ -98,10 +106,20 @@ TAKE_COLUMNS: dict[str, str] = {
     "sync_confidence": "REAL",
     "rbf_condition_number": "REAL",
     "rbf_ill_conditioned": "INTEGER",
+    # the blend weights' reconstruction error (since version 5; NULL without the blendshapes deformer)
+    "blendshape_marker_error_mm": "REAL",       # mean over frames of the mean driving-marker error
+    "blendshape_marker_error_p95_mm": "REAL",   # its 95th percentile over frames
+    "blendshape_vertex_error_mm": "REAL",       # mean vertex distance to the RBF + skinning result
+    "blendshape_vertex_error_max_mm": "REAL",   # its max over frames
+    "blendshape_method": "TEXT",                # the weight solver (nnls, ...)
+    "blendshape_shapes": "INTEGER",             # the number of shapes in the basis
+    "blendshape_reason": "TEXT",                # why the figures are NULL (the weights item failed, ...)
 }
+_V5_COLUMNS = tuple(c for c in TAKE_COLUMNS if c.startswith("blendshape_"))
 _V4_COLUMNS = ("std_all_points", "n_mouth_points", "mouth_reason", "actor_std_all_points",
                "ratio_std_all_points")
-_V3_COLUMNS = [c for c in TAKE_COLUMNS if c not in _V4_COLUMNS]
+_V4_VIEW = [c for c in TAKE_COLUMNS if c not in _V5_COLUMNS]
+_V3_COLUMNS = [c for c in _V4_VIEW if c not in _V4_COLUMNS]
 _V1_COLUMNS = [c for c in _V3_COLUMNS if c != "missing_share"]
 _OLD_STD_REASON = ("written before schema version 4, when std was over every feature point "
                    "(now std_all_points): the mouth std is unknown")
@@ -180,7 +198,10 @@ _MIGRATIONS: list[list[str | Callable[[sqlite3.Connection], None]]] = [
      + "UPDATE take_stats SET std_all_points = std, actor_std_all_points = actor_std, "
        "ratio_std_all_points = ratio_std, std = NULL, actor_std = NULL, ratio_std = NULL, "
        f"mouth_reason = '{_OLD_STD_REASON}';\n"
-       "DROP VIEW take_stats_full;\n" + _view_sql(list(TAKE_COLUMNS))],
+       "DROP VIEW take_stats_full;\n" + _view_sql(_V4_VIEW)],
+    # 4 -> 5: the blendshape reconstruction error (NULL in earlier rows: no corpus had blendshapes).
+    ["".join(f"ALTER TABLE take_stats ADD COLUMN {c} {TAKE_COLUMNS[c]};\n" for c in _V5_COLUMNS)
+     + "DROP VIEW take_stats_full;\n" + _view_sql(list(TAKE_COLUMNS))],
 ]
 SCHEMA_VERSION = len(_MIGRATIONS)
 _RUN_COLUMNS = ("run_id", "started_at", "command", "manifest_digest", "code_version", "n_takes")

@@ -29,6 +29,7 @@ __all__ = [
     "MOTION_ONLY",
     "SEVERITIES",
     "AudioUnusable",
+    "BlendshapeError",
     "Check",
     "CheckContext",
     "DisplacementLimit",
@@ -72,6 +73,9 @@ class QaParams(StageParams):
                                    "(pipeline.statistics.reach): a bad rig")
     max_region_motion: float = param(1.0, above=0.0, help="a region's largest feature point displacement above "
                                      "this many rest sizes: a finding")
+    max_blendshape_error_mm: float = param(2.0, above=0.0, help="the blend weights' mean driving-marker "
+                                           "reconstruction error of a sentence above this (actor mm): a finding "
+                                           "(BlendshapeError says what was measured)")
     max_change_share: float = param(0.01, min=0.0, help="regression: relative change of std, std_all_points, "
                                     "mean, max, actor_std or ratio_std between two runs of the same inputs")
     db_path: str = param("qa/stats.sqlite", help="the statistics database, relative to the output dir")
@@ -410,6 +414,39 @@ class RegionMotionLimit:
         return out
 
 
+class BlendshapeError:
+    """The sentence's blend weights reconstruct its driving markers badly: a basis too small or
+    not spanning the performance, or a solver that did not fit (the corpus chooses the
+    blendshapes deformer; rows without it are not judged).
+
+    The figure is the weights stage's mean over frames of the mean driving-marker error, in the
+    actor's mm (:mod:`pipeline.statistics.blendshape`). A sentence whose weights item failed has
+    no figure: it is a finding too, with the stats stage's reason, not a pass. Measured on the
+    sample corpus (serpent, NNLS, the generated basis of 16 shapes): TODO."""
+
+    name = "blendshape_error"
+    description = "the blend weights reconstruct the sentence's driving markers worse than the limit (mm)"
+
+    def run(self, rows: Sequence[Mapping[str, Any]], ctx: CheckContext) -> list[Finding]:
+        limit = ctx.params.max_blendshape_error_mm
+        return [f for f in (self._judge(r, limit) for r in rows) if f is not None]
+
+    def _judge(self, r: Mapping[str, Any], limit: float) -> Finding | None:
+        value, reason = r.get("blendshape_marker_error_mm"), r.get("blendshape_reason")
+        if not _finite(value):      # no figure: a finding when the stats stage says why (weights failed)
+            return Finding(self.name, "warning", r["sentence"], r["character"],
+                           f"no blendshape reconstruction error: {reason}", None, limit) if reason else None
+        if value <= limit:
+            return None
+        p95 = r.get("blendshape_marker_error_p95_mm")
+        at = f", p95 {p95:.3g} mm" if _finite(p95) else ""
+        basis = f"{r.get('blendshape_method') or '?'}, {r.get('blendshape_shapes') or '?'} shapes"
+        return Finding(self.name, "warning", r["sentence"], r["character"],
+                       f"blendshape marker reconstruction error {value:.3g} mm{at} is above the limit {limit:g} mm "
+                       f"({basis}): the basis does not span this sentence (more shapes, or a range-of-motion take)",
+                       float(value), limit)
+
+
 class RegressionAgainstPrevious:
     """Figures that differ from an earlier run's row with the same ``input_digest``.
 
@@ -450,7 +487,8 @@ class RegressionAgainstPrevious:
 
 CHECKS: tuple[Check, ...] = (
     StdOutlier(), NoMouthStd(), SyncUncertain(), MotionOnly(), AudioUnusable(), FilledShare(),
-    IllConditionedRbf(), DisplacementLimit(), MouthReach(), RegionMotionLimit(), RegressionAgainstPrevious(),
+    IllConditionedRbf(), DisplacementLimit(), MouthReach(), RegionMotionLimit(), BlendshapeError(),
+    RegressionAgainstPrevious(),
 )
 
 

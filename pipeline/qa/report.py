@@ -26,11 +26,14 @@ def take_row(stats: TakeStats) -> dict[str, Any]:
     ``input_digest`` is the stats item's cache key (see
     :class:`~pipeline.qa.checks.RegressionAgainstPrevious`). ``std`` is the paper's (over the
     mouth feature points, ``n_mouth_points``; None with ``mouth_reason``), ``std_all_points``
-    over every feature point (see :mod:`pipeline.formats.statsdb`).
+    over every feature point (see :mod:`pipeline.formats.statsdb`). The ``blendshape_*`` figures
+    are None without the blendshapes deformer; with it, None figures come with
+    ``blendshape_reason`` (the sentence's weights item failed).
     """
     actor, mouth = stats.actor or {}, stats.mouth or {}
     ratio, cleaning, alignment, rbf = stats.ratio or {}, stats.cleaning or {}, stats.alignment or {}, stats.rbf or {}
     ill = rbf.get("ill_conditioned")
+    blend = stats.blendshapes or {}     # empty: the corpus chooses no blendshapes deformer
     return {
         "sentence": stats.sentence,
         "character": stats.character,
@@ -62,6 +65,13 @@ def take_row(stats: TakeStats) -> dict[str, Any]:
         "sync_confidence": alignment.get("confidence"),
         "rbf_condition_number": rbf.get("condition_number"),
         "rbf_ill_conditioned": None if ill is None else int(bool(ill)),
+        "blendshape_marker_error_mm": blend.get("marker_error_mm"),
+        "blendshape_marker_error_p95_mm": blend.get("marker_error_p95_mm"),
+        "blendshape_vertex_error_mm": blend.get("vertex_error_mm"),
+        "blendshape_vertex_error_max_mm": blend.get("vertex_error_max_mm"),
+        "blendshape_method": blend.get("method"),
+        "blendshape_shapes": blend.get("n_shapes"),
+        "blendshape_reason": blend.get("reason"),
         "details": {
             "mouth_feature_points": mouth.get("feature_points") or [],
             "per_feature_point": stats.per_feature_point or {},
@@ -73,6 +83,7 @@ def take_row(stats: TakeStats) -> dict[str, Any]:
             "sync_threshold": alignment.get("threshold"),
             "take_filled_share": cleaning.get("take_filled_share"),
             "mouth_reach": stats.mouth_reach or {},
+            "blendshapes": stats.blendshapes,     # with the solver's converged flag
         },
     }
 

@@ -1,7 +1,10 @@
 """Statistics of the corpus, numpy only: the paper's displacement table and its figures
 (:mod:`~pipeline.statistics.displacement`), the figures of one take
-(:mod:`~pipeline.statistics.take`) and the mean opinion score (:mod:`~pipeline.statistics.mos`)."""
+(:mod:`~pipeline.statistics.take`), its blendshape reconstruction error
+(:mod:`~pipeline.statistics.blendshape`) and the mean opinion score
+(:mod:`~pipeline.statistics.mos`)."""
 
+from pipeline.statistics.blendshape import blendshape_figures
 from pipeline.statistics.displacement import (
     UNASSIGNED_REGION,
     MouthSelection,
@@ -29,6 +32,7 @@ __all__ = [
     "UNASSIGNED_REGION",
     "MouthSelection",
     "TableStats",
+    "blendshape_figures",
     "checked_table",
     "cleaning_figures",
     "displacement_table",

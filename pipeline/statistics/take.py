@@ -224,6 +224,7 @@ def take_statistics(
     character: str,
     take: str | None = None,
     input_digest: str | None = None,
+    blendshapes: Mapping[str, Any] | None = None,
 ) -> TakeStats:
     """Every figure of one sentence on one character (the stats stage's ``stats.json``).
 
@@ -242,6 +243,9 @@ def take_statistics(
     cleaning_report : the take's cleaning ``report.json``, optional (see :func:`cleaning_figures`)
     sentence, character, take : what the figures are of
     input_digest : the stats item's cache key (the identity the QA regression check compares)
+    blendshapes : the sentence's blendshape reconstruction figures
+        (:func:`~pipeline.statistics.blendshape.blendshape_figures`), None when the corpus chooses
+        no blendshapes deformer
     """
     char = table_stats(table, names)
     selection = mouth_selection(rig.feature_markers or retargeted.feature_markers, names, mouth)
@@ -275,4 +279,5 @@ def take_statistics(
         alignment=_alignment(al),
         cleaning=_cleaning(cleaning_report, clip),
         input_digest=input_digest,
+        blendshapes=dict(blendshapes) if blendshapes is not None else None,
     )
