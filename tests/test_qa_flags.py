@@ -51,7 +51,7 @@ def test_quiet_on_a_normal_corpus():
 
 def test_every_check_has_a_name_and_one_line_description():
     names = [c.name for c in qa.CHECKS]
-    assert len(set(names)) == len(names) == 11
+    assert len(set(names)) == len(names) == 12
     assert all(c.description and "\n" not in c.description for c in qa.CHECKS)
 
 
@@ -165,6 +165,39 @@ def test_displacement_limit_fires_on_relative_and_absolute_limits():
     assert qa.DisplacementLimit().run(_corpus(), ctx) == []
 
 
+def _with_blendshapes(rows: list[dict], errors: list[float | None], reason: str | None = None) -> list[dict]:
+    """The rows of a corpus that chooses the blendshapes deformer (24 shapes, NNLS)."""
+    return [{**r, "blendshape_marker_error_mm": e, "blendshape_marker_error_p95_mm": None if e is None else 2 * e,
+             "blendshape_method": None if e is None else "nnls", "blendshape_shapes": None if e is None else 24,
+             "blendshape_reason": reason if e is None else None} for r, e in zip(rows, errors, strict=True)]
+
+
+def test_blendshape_error_fires_above_the_limit_and_not_at_or_below_it():
+    limit = qa.QaParams().max_blendshape_error_mm
+    errors = [0.2] * 10
+    errors[3], errors[5], errors[7] = limit * 1.01, limit, limit * 0.99
+    rows = _with_blendshapes(_corpus(), errors)
+    found = qa.run_checks(rows, qa.CheckContext())
+    assert _names(found) == [("blendshape_error", "S0003")]
+    f = found[0]
+    assert (f.severity, f.value, f.limit) == ("warning", limit * 1.01, limit)
+    assert f.message.startswith(f"blendshape marker reconstruction error {limit * 1.01:.3g} mm, p95 "
+                                f"{2 * limit * 1.01:.3g} mm is above the limit {limit:g} mm (nnls, 24 shapes)")
+    # The limit is a QA parameter: a stricter one flags the normal takes too.
+    strict = qa.CheckContext(params=qa.QaParams(max_blendshape_error_mm=0.1))
+    assert len(qa.BlendshapeError().run(rows, strict)) == 10
+
+
+def test_blendshape_error_says_when_the_weights_failed_and_ignores_corpora_without_blendshapes():
+    reason = "the corpus chooses the blendshapes deformer, but this sentence's weights item did not succeed"
+    rows = _with_blendshapes(_corpus(3), [0.2, None, 0.2], reason)
+    found = qa.BlendshapeError().run(rows, qa.CheckContext())
+    assert _names(found) == [("blendshape_error", "S0001")]
+    assert found[0].value is None and found[0].message == f"no blendshape reconstruction error: {reason}"
+    # skinning only: no blendshape figure and no reason, nothing to say
+    assert qa.BlendshapeError().run(_corpus(), qa.CheckContext()) == []
+
+
 def test_regression_fires_only_on_a_changed_figure():
     rows = _corpus(3)
     previous = {(r["sentence"], r["character"]): {**r, "run_id": "r0"} for r in rows}
@@ -224,7 +257,7 @@ def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     assert summary == {"n_takes": 6, "n_findings": 0,
                        "database": str(tmp_path / "out" / "qa" / "stats.sqlite")}
     flags = json.loads((ctx1.out_dir / "flags.json").read_text())
-    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 11
+    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 12
 
     changed = list(stds)
     changed[2] = 0.029 * 1.2  # same inputs (digests), different figure: a code regression

@@ -73,7 +73,7 @@ class QaParams(StageParams):
                                    "(pipeline.statistics.reach): a bad rig")
     max_region_motion: float = param(1.0, above=0.0, help="a region's largest feature point displacement above "
                                      "this many rest sizes: a finding")
-    max_blendshape_error_mm: float = param(2.0, above=0.0, help="the blend weights' mean driving-marker "
+    max_blendshape_error_mm: float = param(0.35, above=0.0, help="the blend weights' mean driving-marker "
                                            "reconstruction error of a sentence above this (actor mm): a finding "
                                            "(BlendshapeError says what was measured)")
     max_change_share: float = param(0.01, min=0.0, help="regression: relative change of std, std_all_points, "
@@ -421,8 +421,14 @@ class BlendshapeError:
 
     The figure is the weights stage's mean over frames of the mean driving-marker error, in the
     actor's mm (:mod:`pipeline.statistics.blendshape`). A sentence whose weights item failed has
-    no figure: it is a finding too, with the stats stage's reason, not a pass. Measured on the
-    sample corpus (serpent, NNLS, the generated basis of 16 shapes): TODO."""
+    no figure: it is a finding too, with the stats stage's reason, not a pass.
+
+    The limit (0.35 mm) from the sample corpus's 10 sentences on serpent, NNLS on the generated
+    basis: 0.14 to 0.23 mm with the default 24 shapes, 0.18 to 0.30 with 12, 0.18 to 0.40 with 8,
+    0.37 to 0.47 with 4 and 0.41 to 0.67 with 2, against a mean marker motion of 1.6 to 2.0 mm
+    (the error of zero weights). It passes every sentence of the default basis with a margin of
+    1.5 and flags every one of a basis of 4 or 2 shapes. It is absolute: an actor who moves much
+    more than the sample's may need a larger one (``stage_parameters.qa``)."""
 
     name = "blendshape_error"
     description = "the blend weights reconstruct the sentence's driving markers worse than the limit (mm)"
