@@ -16,7 +16,7 @@ from urllib.parse import unquote, urlsplit
 import numpy as np
 import pytest
 
-from pipeline.artifacts import RenderRecord, Retargeted, Rig, SentenceClip, TakeStats
+from pipeline.artifacts import BlendWeights, RenderRecord, Retargeted, Rig, SentenceClip, TakeStats
 from pipeline.dashboard import html as dh
 from pipeline.dashboard import index as dashboard
 from pipeline.dashboard import layout, take_page
@@ -65,8 +65,14 @@ def _displacements(sentence: str, character: str) -> np.ndarray:
     return d
 
 
-def _stats_item(root: Path, sentence: str, character: str) -> Path:
-    """Run the real stats stage on a synthetic retarget/rig/clip/clean set; its artifact folder."""
+_NO_DEFORMER = object()   # the corpus chooses no blendshapes: the stats item has no weights input
+
+
+def _stats_item(root: Path, sentence: str, character: str, *, weights: Any = _NO_DEFORMER) -> Path:
+    """Run the real stats stage on a synthetic retarget/rig/clip/clean set; its artifact folder.
+
+    ``weights``: the sentence's weights artifact folder, None for a failed weights item, or
+    absent (the corpus chooses no blendshapes deformer)."""
     base = root / "artifacts" / character / sentence
     ret, rig, clip, clean, out = (base / n for n in ("ret", "rig", "clip", "clean", "stats"))
     for d in (ret, rig, clip, clean, out):
@@ -94,7 +100,8 @@ def _stats_item(root: Path, sentence: str, character: str) -> Path:
     ctx = ItemContext(
         item=f"stats/{character}/{sentence}", stage="stats",
         partition={"character": character, "sentence": sentence}, params=stats_stage.Params(),
-        inputs={"retarget": ret, "rig": rig, "clip": clip, "clean": clean}, out_dir=out,
+        inputs={"retarget": ret, "rig": rig, "clip": clip, "clean": clean,
+                **({} if weights is _NO_DEFORMER else {"weights": weights})}, out_dir=out,
         sentence={"id": sentence, "text": f"kalimat {sentence}"}, take={"id": "T001"},
         character={"name": character}, key=f"key-{character}-{sentence}", markerset={"mouth": MOUTH},
     )
@@ -733,3 +740,110 @@ def test_a_take_without_a_mouth_std_says_why_in_its_row():
     assert _text(tab.findall(".//h:tbody/h:tr", NS)[0].findall("h:td", NS)[headers.index("all-points std")]) == "0.3"
     summary = _text(index.find(".//h:section[@id='char-ape']/h:p", NS))
     assert "over 13 mouth feature points" in summary and "1 without a mouth std" in summary
+
+
+
+# ------------------------------------------------- the blendshape reconstruction error
+
+# serpent's sentences in a corpus that chooses the blendshapes deformer: mean marker error (mm), or
+# None for a sentence whose weights item failed
+BLEND_ERRORS: dict[str, float | None] = {"S0001": 0.2, "S0002": 0.8, "S0003": None}
+
+
+def _weights_item(root: Path, sentence: str, error_mm: float | None) -> Path | None:
+    """A weights artifact whose per-frame marker errors vary about ``error_mm`` (None: failed)."""
+    if error_mm is None:
+        return None
+    folder = root / "artifacts" / "weights" / sentence
+    folder.mkdir(parents=True)
+    wave = np.cos(2 * np.pi * np.arange(F) / F)
+    BlendWeights(weights=np.full((F, 4), 0.25), marker_error_mm=error_mm * (1 + 0.5 * wave),
+                 vertex_error_mm=0.5 * error_mm * (1 + 0.2 * wave), names=("a", "b", "c", "d"), method="nnls",
+                 sentence=sentence, take="T001", character="serpent", fps=30).save(folder)
+    return folder
+
+
+def build_blendshape_site(root: Path) -> dict:
+    """Stats, qa, take pages and the dashboard of serpent's sentences of :data:`BLEND_ERRORS`."""
+    out = root / "out"
+    folders = [_stats_item(root, s, "serpent", weights=_weights_item(root, s, e)) for s, e in BLEND_ERRORS.items()]
+    qa_out = root / "artifacts" / "qa"
+    qa_out.mkdir(parents=True)
+    qa_stage.run_item(ItemContext(item="qa/corpus", stage="qa", partition={}, params=qa_stage.Params(),
+                                  inputs={"stats": folders}, out_dir=qa_out, corpus=corpus_context(out)))
+    inputs = {"out": out, "stats": folders, "qa": qa_out, "align": []}
+    inputs["pages"] = build_take_pages(root, inputs)
+    build_site(root, inputs)
+    return inputs
+
+
+@pytest.fixture(scope="module")
+def blend_site(tmp_path_factory) -> dict:
+    return build_blendshape_site(tmp_path_factory.mktemp("blend"))
+
+
+def _figures_of(page: Path) -> dict[str, str]:
+    figures = _xml(page).find(".//h:dl[@id='figures']", NS)
+    return dict(zip((_text(d) for d in figures.findall("h:dt", NS)),
+                    (_text(d) for d in figures.findall("h:dd", NS)), strict=True))
+
+
+def test_without_the_blendshapes_deformer_no_page_shows_anything_of_them(site):
+    """The corpus of the main fixture chooses skinning only: no column, no line, no median; the
+    checks table lists the blendshape_error check (every check is listed) with no finding."""
+    qa_dir = site["out"] / "qa"
+    index = _xml(qa_dir / "index.html")
+    for character in CHARACTERS:
+        section = index.find(f".//h:section[@id='char-{character}']", NS)
+        assert "blendshape" not in ET.tostring(section, encoding="unicode").lower()
+    checks = index.find(".//h:section[@id='checks']", NS)
+    row = next(r for r in checks.findall(".//h:tbody/h:tr", NS) if _text(r.find("h:td", NS)) == "blendshape_error")
+    assert _text(row.findall("h:td", NS)[-1]) == "0"
+    for page in (qa_dir / "takes").glob("*.html"):
+        assert "blendshape" not in page.read_text().lower(), page.name
+
+
+def test_the_blendshape_error_stands_beside_the_std_with_its_finding(blend_site):
+    index = _xml(blend_site["out"] / "qa" / "index.html")
+    tab = _takes_table(index, "serpent")
+    ths = tab.findall(".//h:thead//h:th", NS)
+    headers = [_text(th) for th in ths]
+    col = headers.index(dh.BLEND_LABEL)
+    assert headers[col - 2:col] == ["mouth std", "all-points std"] and ths[col].get("data-sort") == "number"
+    assert "reconstruction error" in ths[col].get("title")
+    flags = {f["sentence"]: f for f in load_json(blend_site["qa"] / "flags.json")["findings"]
+             if f["check"] == "blendshape_error"}
+    assert set(flags) == {"S0002", "S0003"}                     # above the limit, and the failed weights
+    rows = {_text(r.findall("h:td", NS)[0]): r for r in tab.findall(".//h:tbody/h:tr", NS)}
+    for folder in blend_site["stats"]:
+        blend = load_json(folder / "stats.json")["blendshapes"]
+        sentence = folder.parts[-2]
+        cells = rows[sentence].findall("h:td", NS)
+        cell, badge = cells[col], _text(cells[headers.index("findings")])
+        if BLEND_ERRORS[sentence] is None:
+            assert cell.get("data-value") is None and _text(cell) == "\u2013 no weights"
+            assert cell.find("h:span", NS).get("title") == blend["reason"]
+        else:
+            assert float(cell.get("data-value")) == blend["marker_error_mm"]       # exact repr
+            assert blend["marker_error_mm"] == pytest.approx(BLEND_ERRORS[sentence], rel=1e-12)
+            assert _text(cell) == dh.fmt(blend["marker_error_mm"])
+            assert f"p95 {dh.fmt(blend['marker_error_p95_mm'])} mm" in cell.find("h:span", NS).get("title")
+        assert badge == ("blendshape_error" if sentence in flags else "\u2013")
+    assert flags["S0002"]["message"].startswith("blendshape marker reconstruction error 0.8 mm, p95 ")
+    assert "above the limit 0.35 mm (nnls, 4 shapes)" in flags["S0002"]["message"]
+    assert "weights item did not succeed" in flags["S0003"]["message"]
+    summary = _text(index.find(".//h:section[@id='char-serpent']/h:p", NS))
+    assert f"median {dh.BLEND_LABEL} 0.5;" in summary               # of 0.2 and 0.8; the failed one has none
+
+
+def test_the_take_page_has_the_blendshape_lines_only_with_the_deformer(blend_site):
+    pages = blend_site["out"] / "qa" / "takes"
+    good = load_json(blend_site["stats"][0] / "stats.json")["blendshapes"]
+    items = _figures_of(pages / "serpent_S0001.html")
+    key = f"{dh.BLEND_LABEL}, driving markers: mean / p95 over frames (nnls, 4 shapes)"
+    assert items[key] == f"{dh.fmt(good['marker_error_mm'])} / {dh.fmt(good['marker_error_p95_mm'])}"
+    assert items[f"{dh.BLEND_LABEL}, vertices against the skinning result: mean / max"] == (
+        f"{dh.fmt(good['vertex_error_mm'])} / {dh.fmt(good['vertex_error_max_mm'])}")
+    failed = _figures_of(pages / "serpent_S0003.html")
+    reason = load_json(blend_site["stats"][2] / "stats.json")["blendshapes"]["reason"]
+    assert failed[f"{dh.BLEND_LABEL}, driving markers"] == f"\u2013 ({reason})"

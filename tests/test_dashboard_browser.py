@@ -18,7 +18,15 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tests.test_dashboard import CHANGED, HELD, UNCERTAIN, WITH_MEDIA, build_published_site
+from pipeline.dashboard.html import BLEND_LABEL
+from tests.test_dashboard import (
+    CHANGED,
+    HELD,
+    UNCERTAIN,
+    WITH_MEDIA,
+    build_blendshape_site,
+    build_published_site,
+)
 
 CHROMIUM = next((p for p in ("/usr/lib/chromium/chromium", shutil.which("chromium") or "",
                              shutil.which("chromium-browser") or "") if p and Path(p).is_file()),
@@ -256,4 +264,45 @@ def test_uncertain_and_waiting_takes_are_visible(driver, base_url, tmp_path):
     badges = [b.text for b in driver.find_elements(By.CSS_SELECTOR, "#take-findings li .badge")]
     assert badges == ["sync_uncertain"]
     driver.save_screenshot(str(tmp_path / "uncertain_take.png"))
+    assert _console_errors(driver) == []
+
+
+def _column(driver, character: str, header: str) -> list[str]:
+    """The text of one column of a character's takes table, in the order shown."""
+    headers = [th.text.strip(" ▲▼") for th in driver.find_elements(
+        By.CSS_SELECTOR, f"#char-{character} table.takes thead th")]
+    col = headers.index(header) + 1
+    return [c.text for c in driver.find_elements(
+        By.CSS_SELECTOR, f"#char-{character} table.takes tbody td:nth-child({col})")]
+
+
+def test_blendshape_error_column_sorts_and_the_take_page_shows_its_finding(driver, tmp_path):
+    """A corpus with the blendshapes deformer: the column beside the stds is shown and sorts by
+    the error, the failed sentence last both ways; the take page above the limit lists the
+    blendshape_error finding (drawn by dashboard.js) under its figures' blendshape lines."""
+    out = build_blendshape_site(tmp_path / "site")
+    base = out["out"].resolve().as_uri()
+    _load(driver, f"{base}/qa/index.html")
+    th = next(th for th in driver.find_elements(By.CSS_SELECTOR, "#char-serpent table.takes thead th")
+              if th.text.strip(" ▲▼") == BLEND_LABEL)
+    assert th.is_displayed() and th.get_attribute("data-sort") == "number"
+    assert _column(driver, "serpent", "Sentence") == ["S0001", "S0002", "S0003"]
+    assert _column(driver, "serpent", BLEND_LABEL) == ["0.2", "0.8", "– no weights"]
+    th.find_element(By.TAG_NAME, "button").click()
+    assert _column(driver, "serpent", "Sentence") == ["S0001", "S0002", "S0003"]
+    th.find_element(By.TAG_NAME, "button").click()
+    assert th.get_attribute("aria-sort") == "descending"
+    assert _column(driver, "serpent", "Sentence") == ["S0002", "S0001", "S0003"]   # missing last
+    flagged = driver.find_element(By.CSS_SELECTOR, "#char-serpent table.takes tbody tr.flagged")
+    assert "blendshape_error" in flagged.text and flagged.text.startswith("S0002")
+    driver.execute_script("arguments[0].scrollIntoView()", driver.find_element(By.ID, "char-serpent"))
+    driver.save_screenshot(str(tmp_path / "blendshape_index.png"))
+    assert _console_errors(driver) == []
+    _load(driver, f"{base}/qa/takes/serpent_S0002.html")
+    WebDriverWait(driver, 10).until(lambda d: d.find_elements(By.CSS_SELECTOR, "#take-findings li .badge"))
+    badge = driver.find_element(By.CSS_SELECTOR, "#take-findings li")
+    assert "blendshape_error" in badge.text and "above the limit 0.35 mm" in badge.text
+    lines = [dt.text for dt in driver.find_elements(By.CSS_SELECTOR, "#figures dt")]
+    assert sum(BLEND_LABEL in t for t in lines) == 2
+    driver.save_screenshot(str(tmp_path / "blendshape_take.png"))
     assert _console_errors(driver) == []
