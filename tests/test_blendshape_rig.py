@@ -222,3 +222,7 @@ def test_the_deformers_choose_the_planned_stages(tmp_path):
     assert sum(i.startswith("weights/") for i in both) == 10
     assert plans["both"].items["usd/serpent/S0001"].params["deformers"] == ["skinning", "blendshapes"]
     assert plans["skin"].items["usd/serpent/S0001"].params["deformers"] == ["skinning"]
+    # stats reads the sentence's weights (its reconstruction error) only when they are planned
+    assert plans["both"].items["stats/serpent/S0001"].inputs["weights"] == {"item": "weights/serpent/S0001",
+                                                                            "optional": True}
+    assert "weights" not in plans["skin"].items["stats/serpent/S0001"].inputs

@@ -784,6 +784,7 @@ def blend_site(tmp_path_factory) -> dict:
 
 def _figures_of(page: Path) -> dict[str, str]:
     figures = _xml(page).find(".//h:dl[@id='figures']", NS)
+    assert figures is not None
     return dict(zip((_text(d) for d in figures.findall("h:dt", NS)),
                     (_text(d) for d in figures.findall("h:dd", NS)), strict=True))
 

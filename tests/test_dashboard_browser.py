@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from pipeline.dashboard.html import BLEND_LABEL
+from pipeline.dashboard.html import BLEND_LABEL, MISSING
 from tests.test_dashboard import (
     CHANGED,
     HELD,
@@ -287,7 +287,7 @@ def test_blendshape_error_column_sorts_and_the_take_page_shows_its_finding(drive
               if th.text.strip(" ▲▼") == BLEND_LABEL)
     assert th.is_displayed() and th.get_attribute("data-sort") == "number"
     assert _column(driver, "serpent", "Sentence") == ["S0001", "S0002", "S0003"]
-    assert _column(driver, "serpent", BLEND_LABEL) == ["0.2", "0.8", "– no weights"]
+    assert _column(driver, "serpent", BLEND_LABEL) == ["0.2", "0.8", f"{MISSING} no weights"]
     th.find_element(By.TAG_NAME, "button").click()
     assert _column(driver, "serpent", "Sentence") == ["S0001", "S0002", "S0003"]
     th.find_element(By.TAG_NAME, "button").click()

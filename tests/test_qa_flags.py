@@ -14,6 +14,7 @@ import pytest
 import yaml
 
 import stages.stats
+from pipeline.artifacts import BlendWeights
 from pipeline.engine.item import ItemContext
 from pipeline.engine.planner import Selection
 from pipeline.engine.runner import RunOptions, run_corpus
@@ -330,6 +331,22 @@ def test_a_parameter_change_is_not_a_regression_but_new_figures_for_the_same_key
     assert len(names) == row["n_feature_points"] == 25 and len(mouth_rows) == row["n_mouth_points"] == 13
     assert row["std"] == pytest.approx(np.std(table[mouth_rows], ddof=1), rel=1e-12)
     assert row["std_all_points"] == pytest.approx(np.std(table, ddof=1), rel=1e-12) != row["std"]
+    # The sample corpus chooses the blendshapes deformer: the row carries the published weights'
+    # reconstruction error, computed here from weights.npz's per-frame errors.
+    solved = BlendWeights.load(tmp_path / "out" / "serpent" / "blendshapes" / "S0001.weights.npz")
+    marker, vertex = solved.marker_error_mm, solved.vertex_error_mm
+    assert len(marker) == row["n_frames"] and row["blendshape_reason"] is None
+    assert row["blendshape_marker_error_mm"] == pytest.approx(np.sum(marker) / len(marker), rel=1e-12)
+    ranked = np.sort(marker)                     # the 95th percentile, linear between closest ranks
+    at = 0.95 * (len(ranked) - 1)
+    low = int(np.floor(at))
+    p95 = ranked[low] + (at - low) * (ranked[min(low + 1, len(ranked) - 1)] - ranked[low])
+    assert row["blendshape_marker_error_p95_mm"] == pytest.approx(p95, rel=1e-12)
+    assert row["blendshape_vertex_error_mm"] == pytest.approx(np.sum(vertex) / len(vertex), rel=1e-12)
+    assert row["blendshape_vertex_error_max_mm"] == max(vertex.tolist())
+    assert (row["blendshape_method"], row["blendshape_shapes"]) == ("nnls", solved.weights.shape[1])
+    assert 0 < row["blendshape_marker_error_mm"] < qa.QaParams().max_blendshape_error_mm
+    assert [f for f in flags["findings"] if f["check"] == "blendshape_error"] == []
 
     doc = yaml.safe_load(corpus.read_text())
     doc["stage_parameters"] = {"retarget": {"kernel": "multiquadric_c"}}
