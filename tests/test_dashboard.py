@@ -830,7 +830,7 @@ def test_the_blendshape_error_stands_beside_the_std_with_its_finding(blend_site)
             assert _text(cell) == dh.fmt(blend["marker_error_mm"])
             assert f"p95 {dh.fmt(blend['marker_error_p95_mm'])} mm" in cell.find("h:span", NS).get("title")
         assert badge == ("blendshape_error" if sentence in flags else "\u2013")
-    assert flags["S0002"]["message"].startswith("blendshape marker reconstruction error 0.8 mm, p95 ")
+    assert flags["S0002"]["message"].startswith("blendshape marker reconstruction error 0.8 mm (p95 ")
     assert "above the limit 0.35 mm (nnls, 4 shapes)" in flags["S0002"]["message"]
     assert "weights item did not succeed" in flags["S0003"]["message"]
     summary = _text(index.find(".//h:section[@id='char-serpent']/h:p", NS))

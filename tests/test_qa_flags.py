@@ -182,8 +182,8 @@ def test_blendshape_error_fires_above_the_limit_and_not_at_or_below_it():
     assert _names(found) == [("blendshape_error", "S0003")]
     f = found[0]
     assert (f.severity, f.value, f.limit) == ("warning", limit * 1.01, limit)
-    assert f.message.startswith(f"blendshape marker reconstruction error {limit * 1.01:.3g} mm, p95 "
-                                f"{2 * limit * 1.01:.3g} mm is above the limit {limit:g} mm (nnls, 24 shapes)")
+    assert f.message.startswith(f"blendshape marker reconstruction error {limit * 1.01:.3g} mm (p95 "
+                                f"{2 * limit * 1.01:.3g} mm) above the limit {limit:g} mm (nnls, 24 shapes)")
     # The limit is a QA parameter: a stricter one flags the normal takes too.
     strict = qa.CheckContext(params=qa.QaParams(max_blendshape_error_mm=0.1))
     assert len(qa.BlendshapeError().run(rows, strict)) == 10
@@ -197,6 +197,14 @@ def test_blendshape_error_says_when_the_weights_failed_and_ignores_corpora_witho
     assert found[0].value is None and found[0].message == f"no blendshape reconstruction error: {reason}"
     # skinning only: no blendshape figure and no reason, nothing to say
     assert qa.BlendshapeError().run(_corpus(), qa.CheckContext()) == []
+
+
+def test_regression_judges_the_blendshape_error_too():
+    rows = _with_blendshapes(_corpus(2), [0.2, 0.2])
+    previous = {(r["sentence"], r["character"]): {**r, "run_id": "r0"} for r in rows}
+    rows[1] = {**rows[1], "blendshape_marker_error_mm": 0.25}
+    found = qa.RegressionAgainstPrevious().run(rows, qa.CheckContext(previous=previous))
+    assert _names(found) == [("regression", "S0001")] and "blendshape_marker_error_mm 0.2 -> 0.25" in found[0].message
 
 
 def test_regression_fires_only_on_a_changed_figure():

@@ -77,12 +77,13 @@ class QaParams(StageParams):
                                            "reconstruction error of a sentence above this (actor mm): a finding "
                                            "(BlendshapeError says what was measured)")
     max_change_share: float = param(0.01, min=0.0, help="regression: relative change of std, std_all_points, "
-                                    "mean, max, actor_std or ratio_std between two runs of the same inputs")
+                                    "mean, max, actor_std, ratio_std or blendshape_marker_error_mm between two "
+                                    "runs of the same inputs")
     db_path: str = param("qa/stats.sqlite", help="the statistics database, relative to the output dir")
 
 
 _QA_FIELDS = frozenset(f.name for f in dataclasses.fields(QaParams))
-_REGRESSION_FIELDS = ("std", "std_all_points", "mean", "max", "actor_std", "ratio_std")
+_REGRESSION_FIELDS = ("std", "std_all_points", "mean", "max", "actor_std", "ratio_std", "blendshape_marker_error_mm")
 
 
 @dataclass(frozen=True)
@@ -445,10 +446,10 @@ class BlendshapeError:
         if value <= limit:
             return None
         p95 = r.get("blendshape_marker_error_p95_mm")
-        at = f", p95 {p95:.3g} mm" if _finite(p95) else ""
+        at = f" (p95 {p95:.3g} mm)" if _finite(p95) else ""
         basis = f"{r.get('blendshape_method') or '?'}, {r.get('blendshape_shapes') or '?'} shapes"
         return Finding(self.name, "warning", r["sentence"], r["character"],
-                       f"blendshape marker reconstruction error {value:.3g} mm{at} is above the limit {limit:g} mm "
+                       f"blendshape marker reconstruction error {value:.3g} mm{at} above the limit {limit:g} mm "
                        f"({basis}): the basis does not span this sentence (more shapes, or a range-of-motion take)",
                        float(value), limit)
 
