@@ -379,3 +379,31 @@ def test_a_parameter_change_is_not_a_regression_but_new_figures_for_the_same_key
     assert _regressions(flags) == [("S0001", "serpent")]
     third = statsdb.read_take_stats(db, statsdb.read_runs(db)[-1]["run_id"])[0]
     assert third["input_digest"] == second["input_digest"]
+
+
+@pytest.mark.slow
+def test_a_failed_weights_item_leaves_the_stats_with_no_figure_and_a_finding(tmp_path, monkeypatch):
+    """Through the engine on the sample corpus (blendshapes chosen): the sentence's weights item
+    fails, its stats item still runs (the input is optional) and records no blendshape figure with
+    the reason; the database row has NULLs, and the QA says so rather than passing it."""
+    import stages.weights
+    from pipeline.errors import InputError
+    from tests.test_corpus_run import sample_corpus_in
+
+    def broken(ctx):
+        raise InputError(Path(ctx.inputs["clip"]), "cannot solve blend weights: a test breaks them")
+
+    monkeypatch.setattr(stages.weights, "run_item", broken)
+    corpus = sample_corpus_in(tmp_path)
+    out = io.StringIO()
+    options = RunOptions(corpus=corpus, build_dir=tmp_path / "build", scheduler="sync", selection=Selection(
+        characters=["serpent"], sentences=["S0001"], stages=["qa"]))
+    assert run_corpus(options, out=out) == 2, out.getvalue()          # the weights item failed, nothing else
+    assert "weights/serpent/S0001: InputError" in out.getvalue()
+    row = statsdb.read_take_stats(tmp_path / "out" / "qa" / "stats.sqlite")[0]
+    assert row["std"] is not None and row["blendshape_marker_error_mm"] is None
+    assert row["blendshape_vertex_error_mm"] is None and row["blendshape_shapes"] is None
+    assert "weights item did not succeed" in row["blendshape_reason"]
+    flags = json.loads((tmp_path / "out" / "qa" / "flags.json").read_text())["findings"]
+    found = [f for f in flags if f["check"] == "blendshape_error"]
+    assert len(found) == 1 and found[0]["value"] is None and row["blendshape_reason"] in found[0]["message"]
