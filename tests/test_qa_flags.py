@@ -14,6 +14,7 @@ import pytest
 import yaml
 
 import stages.stats
+from pipeline.artifacts import BlendWeights
 from pipeline.engine.item import ItemContext
 from pipeline.engine.planner import Selection
 from pipeline.engine.runner import RunOptions, run_corpus
@@ -51,7 +52,7 @@ def test_quiet_on_a_normal_corpus():
 
 def test_every_check_has_a_name_and_one_line_description():
     names = [c.name for c in qa.CHECKS]
-    assert len(set(names)) == len(names) == 11
+    assert len(set(names)) == len(names) == 12
     assert all(c.description and "\n" not in c.description for c in qa.CHECKS)
 
 
@@ -165,6 +166,47 @@ def test_displacement_limit_fires_on_relative_and_absolute_limits():
     assert qa.DisplacementLimit().run(_corpus(), ctx) == []
 
 
+def _with_blendshapes(rows: list[dict], errors: list[float | None], reason: str | None = None) -> list[dict]:
+    """The rows of a corpus that chooses the blendshapes deformer (24 shapes, NNLS)."""
+    return [{**r, "blendshape_marker_error_mm": e, "blendshape_marker_error_p95_mm": None if e is None else 2 * e,
+             "blendshape_method": None if e is None else "nnls", "blendshape_shapes": None if e is None else 24,
+             "blendshape_reason": reason if e is None else None} for r, e in zip(rows, errors, strict=True)]
+
+
+def test_blendshape_error_fires_above_the_limit_and_not_at_or_below_it():
+    limit = qa.QaParams().max_blendshape_error_mm
+    errors = [0.2] * 10
+    errors[3], errors[5], errors[7] = limit * 1.01, limit, limit * 0.99
+    rows = _with_blendshapes(_corpus(), errors)
+    found = qa.run_checks(rows, qa.CheckContext())
+    assert _names(found) == [("blendshape_error", "S0003")]
+    f = found[0]
+    assert (f.severity, f.value, f.limit) == ("warning", limit * 1.01, limit)
+    assert f.message.startswith(f"blendshape marker reconstruction error {limit * 1.01:.3g} mm (p95 "
+                                f"{2 * limit * 1.01:.3g} mm) above the limit {limit:g} mm (nnls, 24 shapes)")
+    # The limit is a QA parameter: a stricter one flags the normal takes too.
+    strict = qa.CheckContext(params=qa.QaParams(max_blendshape_error_mm=0.1))
+    assert len(qa.BlendshapeError().run(rows, strict)) == 10
+
+
+def test_blendshape_error_says_when_the_weights_failed_and_ignores_corpora_without_blendshapes():
+    reason = "the corpus chooses the blendshapes deformer, but this sentence's weights item did not succeed"
+    rows = _with_blendshapes(_corpus(3), [0.2, None, 0.2], reason)
+    found = qa.BlendshapeError().run(rows, qa.CheckContext())
+    assert _names(found) == [("blendshape_error", "S0001")]
+    assert found[0].value is None and found[0].message == f"no blendshape reconstruction error: {reason}"
+    # skinning only: no blendshape figure and no reason, nothing to say
+    assert qa.BlendshapeError().run(_corpus(), qa.CheckContext()) == []
+
+
+def test_regression_judges_the_blendshape_error_too():
+    rows = _with_blendshapes(_corpus(2), [0.2, 0.2])
+    previous = {(r["sentence"], r["character"]): {**r, "run_id": "r0"} for r in rows}
+    rows[1] = {**rows[1], "blendshape_marker_error_mm": 0.25}
+    found = qa.RegressionAgainstPrevious().run(rows, qa.CheckContext(previous=previous))
+    assert _names(found) == [("regression", "S0001")] and "blendshape_marker_error_mm 0.2 -> 0.25" in found[0].message
+
+
 def test_regression_fires_only_on_a_changed_figure():
     rows = _corpus(3)
     previous = {(r["sentence"], r["character"]): {**r, "run_id": "r0"} for r in rows}
@@ -224,7 +266,7 @@ def test_qa_stage_appends_runs_and_flags_a_regression(tmp_path):
     assert summary == {"n_takes": 6, "n_findings": 0,
                        "database": str(tmp_path / "out" / "qa" / "stats.sqlite")}
     flags = json.loads((ctx1.out_dir / "flags.json").read_text())
-    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 11
+    assert flags["findings"] == [] and len(flags["checks"]) == len(qa.CHECKS) == 12
 
     changed = list(stds)
     changed[2] = 0.029 * 1.2  # same inputs (digests), different figure: a code regression
@@ -297,6 +339,22 @@ def test_a_parameter_change_is_not_a_regression_but_new_figures_for_the_same_key
     assert len(names) == row["n_feature_points"] == 25 and len(mouth_rows) == row["n_mouth_points"] == 13
     assert row["std"] == pytest.approx(np.std(table[mouth_rows], ddof=1), rel=1e-12)
     assert row["std_all_points"] == pytest.approx(np.std(table, ddof=1), rel=1e-12) != row["std"]
+    # The sample corpus chooses the blendshapes deformer: the row carries the published weights'
+    # reconstruction error, computed here from weights.npz's per-frame errors.
+    solved = BlendWeights.load(tmp_path / "out" / "serpent" / "blendshapes" / "S0001.weights.npz")
+    marker, vertex = solved.marker_error_mm, solved.vertex_error_mm
+    assert len(marker) == row["n_frames"] and row["blendshape_reason"] is None
+    assert row["blendshape_marker_error_mm"] == pytest.approx(np.sum(marker) / len(marker), rel=1e-12)
+    ranked = np.sort(marker)                     # the 95th percentile, linear between closest ranks
+    at = 0.95 * (len(ranked) - 1)
+    low = int(np.floor(at))
+    p95 = ranked[low] + (at - low) * (ranked[min(low + 1, len(ranked) - 1)] - ranked[low])
+    assert row["blendshape_marker_error_p95_mm"] == pytest.approx(p95, rel=1e-12)
+    assert row["blendshape_vertex_error_mm"] == pytest.approx(np.sum(vertex) / len(vertex), rel=1e-12)
+    assert row["blendshape_vertex_error_max_mm"] == max(vertex.tolist())
+    assert (row["blendshape_method"], row["blendshape_shapes"]) == ("nnls", solved.weights.shape[1])
+    assert 0 < row["blendshape_marker_error_mm"] < qa.QaParams().max_blendshape_error_mm
+    assert [f for f in flags["findings"] if f["check"] == "blendshape_error"] == []
 
     doc = yaml.safe_load(corpus.read_text())
     doc["stage_parameters"] = {"retarget": {"kernel": "multiquadric_c"}}
@@ -321,3 +379,31 @@ def test_a_parameter_change_is_not_a_regression_but_new_figures_for_the_same_key
     assert _regressions(flags) == [("S0001", "serpent")]
     third = statsdb.read_take_stats(db, statsdb.read_runs(db)[-1]["run_id"])[0]
     assert third["input_digest"] == second["input_digest"]
+
+
+@pytest.mark.slow
+def test_a_failed_weights_item_leaves_the_stats_with_no_figure_and_a_finding(tmp_path, monkeypatch):
+    """Through the engine on the sample corpus (blendshapes chosen): the sentence's weights item
+    fails, its stats item still runs (the input is optional) and records no blendshape figure with
+    the reason; the database row has NULLs, and the QA says so rather than passing it."""
+    import stages.weights
+    from pipeline.errors import InputError
+    from tests.test_corpus_run import sample_corpus_in
+
+    def broken(ctx):
+        raise InputError(Path(ctx.inputs["clip"]), "cannot solve blend weights: a test breaks them")
+
+    monkeypatch.setattr(stages.weights, "run_item", broken)
+    corpus = sample_corpus_in(tmp_path)
+    out = io.StringIO()
+    options = RunOptions(corpus=corpus, build_dir=tmp_path / "build", scheduler="sync", selection=Selection(
+        characters=["serpent"], sentences=["S0001"], stages=["qa"]))
+    assert run_corpus(options, out=out) == 2, out.getvalue()          # the weights item failed, nothing else
+    assert "weights/serpent/S0001: InputError" in out.getvalue()
+    row = statsdb.read_take_stats(tmp_path / "out" / "qa" / "stats.sqlite")[0]
+    assert row["std"] is not None and row["blendshape_marker_error_mm"] is None
+    assert row["blendshape_vertex_error_mm"] is None and row["blendshape_shapes"] is None
+    assert "weights item did not succeed" in row["blendshape_reason"]
+    flags = json.loads((tmp_path / "out" / "qa" / "flags.json").read_text())["findings"]
+    found = [f for f in flags if f["check"] == "blendshape_error"]
+    assert len(found) == 1 and found[0]["value"] is None and row["blendshape_reason"] in found[0]["message"]
