@@ -60,19 +60,82 @@ def test_self_retarget_with_polynomial_reproduces_every_frame() -> None:
 
 
 def test_self_retarget_without_polynomial(record_property) -> None:
+    """Without the linear term the map only approximates the identity away from the neutral. The
+    error is bounded per sample by Taylor's theorem about the centre the marker starts from:
+    ``y(x_k + d) - (x_k + d) = (J_k - I) d + R`` with ``J_k`` the map's Jacobian at ``x_k`` (the
+    interpolant passes through ``x_k`` exactly) and ``|R| <= 1/2 sum_j |w_j| max|H_j| |d|^2``;
+    the multiquadric ``phi = sqrt(1 + (eps r)^2)`` has Hessian eigenvalues ``eps^2 / phi`` and
+    ``eps^2 / phi^3``, so on the segment from ``x_k`` to ``x_k + d`` (at least ``|x_k - x_j| - |d|``
+    from ``x_j``) ``max|H_j| <= eps^2 / sqrt(1 + eps^2 max(|x_k - x_j| - |d|, 0)^2)``. And the
+    mapped points are scipy's interpolant of the same data, kernel and epsilon, without its
+    polynomial (``degree=-1``)."""
+    from scipy.interpolate import RBFInterpolator
+
     neutral = actor_neutral()
     face = sentence_face(neutral)
     face[0] = neutral
     drive = [LABELS.index(m) for m in MOUTH13]
     res = retarget_clip(face, neutral, LABELS, neutral[drive], MOUTH13, polynomial=False)
     np.testing.assert_allclose(res.mapped[0], neutral[drive], rtol=0, atol=1e-9)  # rest frame exact
-    err = np.linalg.norm(res.mapped - face[:, drive], axis=2)
-    motion = np.linalg.norm(res.actor_displacements, axis=2)
-    # Recorded, not hidden: without the linear term the map only approximates the identity away
-    # from the neutral (max error relative to the motion, in mm).
+    x, moved = neutral[drive], face[:, drive]
+    eps = float(res.rbf["epsilon"])
+    scipy_map = RBFInterpolator(x, x, kernel="multiquadric", epsilon=eps, degree=-1)
+    np.testing.assert_allclose(res.mapped, scipy_map(moved.reshape(-1, 3)).reshape(moved.shape), rtol=0, atol=1e-9)
+
+    w = np.linalg.solve(np.sqrt(1.0 + (eps * np.linalg.norm(x[:, None] - x[None], axis=2)) ** 2), x)
+    diff = x[:, None] - x[None]                                              # (k, j, 3)
+    grad = eps**2 * diff / np.sqrt(1.0 + eps**2 * (diff**2).sum(-1))[..., None]
+    jac = np.einsum("ja,kjb->kab", w, grad)                                  # (K, 3, 3)
+    d = moved - x                                                            # (F, K, 3)
+    step = np.linalg.norm(d, axis=2)
+    near = np.maximum(np.linalg.norm(diff, axis=2)[None] - step[..., None], 0.0)   # (F, K, J)
+    hess = (np.linalg.norm(w, axis=1) * eps**2 / np.sqrt(1.0 + (eps * near) ** 2)).sum(-1)
+    remainder = 0.5 * hess * step**2
+    err_vec = res.mapped - moved
+    linear = np.einsum("kab,fkb->fka", jac - np.eye(3), d)
+    assert np.all(np.linalg.norm(err_vec - linear, axis=2) <= remainder + 1e-9)
+    err = np.linalg.norm(err_vec, axis=2)
+    # Recorded, not hidden (mm; measured 3.4 mm at most, 40 % of the largest 8.5 mm motion).
     record_property("self_retarget_no_poly_max_err_mm", float(err.max()))
-    record_property("self_retarget_no_poly_rel_err", float(err.max() / motion.max()))
-    assert 0.0 < err.max() < motion.max()
+    record_property("self_retarget_no_poly_rel_err", float(err.max() / step.max()))
+    assert err.max() > 0.1
+
+
+def _similar_character(neutral: np.ndarray) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
+    """``(s, Q, b, vertices)``: the actor's 37 neutral markers moved by a known similarity (a 3.7 %
+    sized, rotated, shifted copy: a character that is the actor, in its own units)."""
+    q, _ = np.linalg.qr(np.random.default_rng(11).normal(size=(3, 3)))
+    q *= np.sign(np.linalg.det(q))
+    s, b = 0.037, np.array([4.0, -1.5, 2.5])
+    return s, q, b, s * neutral @ q.T + b
+
+
+def test_a_character_similar_to_the_actor_moves_by_the_similarity_of_the_actor(tmp_path: Path) -> None:
+    """Feature points ``s Q x + b`` of the actor's neutral ``x``: the linear term reproduces the
+    similarity, so the published displacements (the stage's ``retarget.npz``) are exactly ``s Q``
+    times the actor's marker motion; the jaw opens when the actor's does."""
+    from scipy.spatial import Delaunay
+
+    neutral = actor_neutral()
+    s, q, b, vertices = _similar_character(neutral)
+    drive = np.array([LABELS.index(m) for m in MOUTH13])
+    faces = Delaunay(neutral[:, :2]).simplices
+    inputs = _write_inputs(tmp_path, vertices, faces, drive, {})
+    np.testing.assert_allclose(Rig.load(inputs["rig"]).feature_points, s * neutral[drive] @ q.T + b, rtol=0, atol=1e-12)
+    retarget_stage.run_item(_ctx(inputs, tmp_path / "out"))
+    ret = Retargeted.load(tmp_path / "out")
+    actor = sentence_face(neutral, n_frames=40)[:, drive] - neutral[drive]       # (F, K, 3) mm
+    np.testing.assert_allclose(ret.displacements, s * actor @ q.T, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(ret.mapped, vertices[drive] + s * actor @ q.T, rtol=0, atol=1e-9)
+    assert ret.scale_actor_to_character == pytest.approx(s, rel=1e-12)
+    # The sign, on its own: the actor's lower lip goes down (-y), the character's along s Q (-y).
+    lip = MOUTH13.index("LIP_LO_MID")
+    opening = -actor[:, lip, 1]
+    down = s * q @ np.array([0.0, -1.0, 0.0])
+    along = ret.displacements[:, lip] @ down / (down @ down)
+    wide = opening > 2.0
+    assert wide.sum() > 10 and np.all(along[wide] > 0)
+    np.testing.assert_allclose(along[wide], opening[wide], rtol=0.1)   # noise is 0.2 mm a sample
 
 
 def test_head_pose_is_conjugated_into_character_space() -> None:
