@@ -671,3 +671,72 @@ def test_sheet_builder_takes_every_nth_frame_for_the_contact_sheet_and_every_fra
     short.add(frames[0])
     short.add(frames[1])
     assert short.columns == 2 and short.tiles[0] is short.previews[0]   # same widths: one thumbnail
+
+
+# ---------------------------------------------------------------- beauty against Lambert's law
+
+PAINT = (0.8, 0.4, 0.2)         # k / 255 each: exact through the MTL reader's 8-bit colour
+
+
+def _painted_ball(root: Path) -> dict[str, Path]:
+    """A unit UV sphere as an OBJ with an MTL colour (``PAINT``), its rig (no features that move)
+    and a one-frame still clip: the render stage's inputs."""
+    m = trimesh.creation.uv_sphere(radius=1.0, count=[64, 64])
+    v, f = np.asarray(m.vertices, np.float64), np.asarray(m.faces, np.int32)
+    (root / "ball.mtl").write_text("newmtl paint\nKd {} {} {}\n".format(*PAINT))
+    (root / "ball.obj").write_text("\n".join(
+        ["mtllib ball.mtl", "usemtl paint", *(f"v {x:.9f} {y:.9f} {z:.9f}" for x, y, z in v),
+         *(f"f {a + 1} {b + 1} {c + 1}" for a, b, c in f)]) + "\n")
+    cam = {"position": [0.9, 1.1, 3.4], "target": [0, 0, 0], "up": [0, 1, 0], "fov_deg": 40.0,
+           "near": 0.5, "far": 10.0}
+    Rig(rest_vertices=v, faces=f, feature_points=v[:1], weights=np.zeros((len(v), 1), np.float32),
+        static_weight=np.zeros(len(v), np.float32), feature_vertex=np.array([0]),
+        vertex_region=np.full(len(v), -1, np.int8), character="ball", units="cm", up_axis="Y",
+        camera=cam).save(root / "rig")
+    still = np.zeros((1, 1, 3))
+    Retargeted(displacements=still, mapped=still, head_pose=np.eye(4)[None], actor_displacements=still,
+               fps=25, character="ball").save(root / "ret")
+    return {"rig": root / "rig", "retarget": root / "ret", "mesh": root / "ball.obj"}
+
+
+def test_the_beauty_is_lambert_shading_of_the_material_colour(tmp_path):
+    """The render stage's beauty of a painted unit sphere equals, per pixel and per channel,
+    ``paint * (ambient + sum_i power_i max(n . l_i, 0))`` for the renderer's default lights (fixed
+    to the camera) and ambient, ``n`` the EXR's normal pass, which is itself within half a degree
+    of the sphere's analytic normal where each pixel's ray meets the sphere."""
+    import inspect
+
+    size = 96
+    inputs = _painted_ball(tmp_path)
+    render.run_item(_ctx(inputs, tmp_path / "out", width=size, height=size))
+    ch, header = exr_io.read_exr(tmp_path / "out" / "frames" / "S0007.0000.exr")
+    cam = camera_mod.Camera(view=header["view"].astype(np.float64),
+                            projection=header["projection"].astype(np.float64), width=size, height=size)
+    origins, dirs = _pixel_rays(cam)
+    od = np.sum(origins * dirs, 1)                       # ray-sphere |o + t d| = 1, the nearer root
+    disc = od**2 - (np.sum(origins**2, 1) - 1.0)
+    t = -od - np.sqrt(np.maximum(disc, 0.0))
+    sphere_normal = ((origins + t[:, None] * dirs) @ cam.view[:3, :3].T).reshape(size, size, 3)
+    facing = (-(dirs * (origins + t[:, None] * dirs)).sum(1)).reshape(size, size)
+    # Away from the rim: covered here and two pixels around (FXAA and coverage touch the rim
+    # only) and facing the camera.
+    covered = ch["A"].astype(np.float64) > 0
+    inner = (disc.reshape(size, size) > 0) & (facing > 0.3) & ~np.any(
+        [np.roll(~covered, (dy, dx), (0, 1)) for dy in range(-2, 3) for dx in range(-2, 3)], 0)
+    assert inner.sum() > 3000
+    normal = np.stack([ch[c].astype(np.float64) for c in ("N.X", "N.Y", "N.Z")], -1)[inner]
+    cos = np.sum(normal * sphere_normal[inner], 1) / np.linalg.norm(normal, axis=1)
+    assert np.degrees(np.arccos(np.minimum(cos, 1.0))).max() < 0.5     # the 64 x 64 mesh: 0.47 deg
+    ambient = inspect.signature(gl_render.Renderer).parameters["ambient"].default
+    light = np.full(len(normal), ambient)
+    for direction, power in gl_render.THREE_POINT:
+        light += power * np.maximum(normal @ (np.asarray(direction) / np.linalg.norm(direction)), 0.0)
+    # Tolerance: the shader lights the float32 normal the N pass holds rounded to half (each
+    # component within 2^-11 of it, so n . l within sqrt(3) 2^-11 for each light), and the beauty
+    # is half float computed in float32 (2^-10 relative).
+    total = sum(power for _, power in gl_render.THREE_POINT)
+    for i, c in enumerate("RGB"):
+        expected = PAINT[i] * light
+        tol = PAINT[i] * total * np.sqrt(3) * 2.0**-11 + expected * 2.0**-10
+        err = np.abs(ch[c].astype(np.float64)[inner] - expected)
+        assert np.all(err <= tol), (c, float(err.max()), float((err / tol).max()))   # 0.35 tol at most
