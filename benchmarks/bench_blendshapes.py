@@ -144,6 +144,14 @@ def performance(take_id: str, take: CleanTake, markers: Sequence[str], frames: s
     return Performance(take_id, np.nan_to_num(disp, nan=0.0), neutral, face, neutral_face, tuple(take.labels))
 
 
+def skinning_offsets(rig: Rig, perf: Performance) -> tuple[np.ndarray, float]:
+    """The RBF + skinning path on ``perf``: ``(F, V, 3)`` float32 offsets from the rest mesh
+    (:func:`retarget_clip` on the take's neutral, then :func:`deform`), and the retarget's scale."""
+    rest = rig.rest_vertices.astype(np.float32)
+    ret = retarget_clip(perf.face, perf.neutral_face, perf.labels, rig.feature_points, rig.feature_markers)
+    return deform(rest, rig.weights, ret.displacements) - rest[None], float(ret.scale_actor_to_character)
+
+
 def setup(data: Dataset, name: str) -> Setup:
     """A character of ``data``: its rig (:func:`build_rig` on its manifest), the performances on
     its driving markers, and the RBF + skinning result of each held-out take."""
@@ -153,9 +161,9 @@ def setup(data: Dataset, name: str) -> Setup:
     held = [performance(t, data.takes[t], rig.feature_markers, s) for t, s in data.held]
     skinned, scales = [], []
     for perf in held:
-        ret = retarget_clip(perf.face, perf.neutral_face, perf.labels, rig.feature_points, rig.feature_markers)
-        skinned.append(deform(rest, rig.weights, ret.displacements) - rest[None])
-        scales.append(float(ret.scale_actor_to_character))
+        offsets, scale = skinning_offsets(rig, perf)
+        skinned.append(offsets)
+        scales.append(scale)
     if max(scales) - min(scales) > 1e-3 * max(scales):
         raise ValueError(f"{name}: the held-out takes retarget at different scales {scales}")
     title = (f"{data.title}; character {name}: {len(rig.feature_markers)} driving markers, "
@@ -289,7 +297,8 @@ def evaluate(case: Setup, full: int, frames: int, shares: Sequence[float] = SHAR
                             (float(d.mean()), float(np.percentile(d, 95))), own))
 
         for method, label, smooth in METHODS:
-            def solve(x: np.ndarray, method: str = method, smooth: float = smooth) -> np.ndarray:
+            def solve(x: np.ndarray, method: str = method, smooth: float = smooth,
+                      basis: np.ndarray = basis) -> np.ndarray:
                 return solve_weights(x, basis, method=method, smoothness=smooth, correction_iterations=0).weights
             add(label, [solve(t) for t in takes], us_per_frame(solve, held, frames))
         # Choe and Ko: the correction fitted on each held-out take itself, as the weights stage
@@ -326,13 +335,13 @@ def speed_check(case: Setup, shapes: int) -> str:
 
 def table(rows: Sequence[Row]) -> list[str]:
     """The rows as aligned plain text."""
-    head = (f"{'method':<24} {'K':>3} {'us/frame':>9} {'mk mm':>7} {'mk p95':>7} {'w min':>7} {'w max':>7} "
+    head = (f"{'method':<24} {'K':>3} {'us/frame':>9} {'mk mm':>7} {'mk p95':>7} {'w min':>8} {'w max':>8} "
             f"{'sum max':>7} {'vtx mm':>7} {'vtx p95':>7} {'own basis':>9}")
     lines = [head, "-" * len(head)]
     for r in rows:
         own = f"{r.own_basis_mm:>9.3f}" if r.own_basis_mm is not None else ""
         lines.append(f"{r.method:<24} {r.shapes:>3} {r.us_per_frame:>9.1f} {r.marker.mean():>7.3f} "
-                     f"{np.percentile(r.marker, 95):>7.3f} {r.weights.min():>7.2f} {r.weights.max():>7.2f} "
+                     f"{np.percentile(r.marker, 95):>7.3f} {r.weights.min():>8.2f} {r.weights.max():>8.2f} "
                      f"{r.weights.sum(axis=1).max():>7.2f} {r.vertex[0]:>7.3f} {r.vertex[1]:>7.3f} {own}".rstrip())
     return lines
 
@@ -343,13 +352,14 @@ def summary(results: Sequence[tuple[str, list[Row]]]) -> list[str]:
     names = [r.method.split(" (")[0] if r.method.startswith("convex +") else r.method for r in results[0][1]]
     full = [[r for r in rows if r.shapes == max(x.shapes for x in rows)] for _, rows in results]
     cols = [title for title, _ in results]
-    head = f"{'method at 100 %':<24}" + "".join(f" {c:>14}" for c in cols) + f" {'w min':>7} {'w max':>7} {'us/frame':>9}"
+    head = (f"{'method at 100 %':<24}" + "".join(f" {c:>14}" for c in cols)
+            + f" {'w min':>8} {'w max':>8} {'us/frame':>9}")
     lines = [head, "-" * len(head)]
     order = sorted(range(len(full[0])), key=lambda i: float(np.mean([rows[i].vertex[0] for rows in full])))
     for i in order:
         lines.append(f"{names[i]:<24}" + "".join(f" {rows[i].vertex[0]:>14.3f}" for rows in full)
-                     + f" {min(rows[i].weights.min() for rows in full):>7.2f}"
-                     f" {max(rows[i].weights.max() for rows in full):>7.2f}"
+                     + f" {min(rows[i].weights.min() for rows in full):>8.2f}"
+                     f" {max(rows[i].weights.max() for rows in full):>8.2f}"
                      f" {np.mean([rows[i].us_per_frame for rows in full]):>9.1f}")
     best = names[order[0]]
     plausible = [names[i] for i in order if min(rows[i].weights.min() for rows in full) >= 0.0]
