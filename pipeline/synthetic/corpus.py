@@ -472,8 +472,16 @@ def make_take(
     audio_rate: int = 16000,
     rate: float = RATE,
     long_gap: bool = False,
+    av_lag_ms: float = 0.0,
 ) -> dict[str, Any]:
     """Simulate one take of the synthetic actor speaking ``texts`` (pure: no file I/O).
+
+    ``av_lag_ms`` is a lag between mouth and sound, in the sign of ``align.av_lag_ms`` (what the
+    mouth-to-speech correlation adds to the clock offset): the mouth shapes every sound that long
+    after it is heard (negative: before, as when the articulators lead). The clock offset
+    ``offset_ms`` stays the truth of the C3D-to-WAV timing: ``t_wav = (t_sound - offset_ms / 1000)
+    * (1 + drift_ppm * 1e-6)`` with ``t_sound = t_mouth - av_lag_ms / 1000``. The phonemes and
+    sentence bounds are the mouth's.
 
     Returns
     -------
@@ -492,6 +500,8 @@ def make_take(
         raise ValueError("`texts` must hold at least one sentence")
     if audio_rate < 8000:
         raise ValueError(f"`audio_rate` must be >= 8000 Hz, got {audio_rate!r}")
+    if not (math.isfinite(float(av_lag_ms)) and abs(float(av_lag_ms)) <= 250.0):
+        raise ValueError(f"`av_lag_ms` must be a finite number within +-250, got {av_lag_ms!r}")
     root = np.random.SeedSequence([int(seed), int(take_index)])
     r_time, r_face, r_head, r_noise, r_gap, r_audio = (
         np.random.default_rng(s) for s in root.spawn(6)
@@ -528,8 +538,9 @@ def make_take(
     gap_mask = marker_gaps(n_frames, r_gap, long_gap=long_gap, rate=rate)
     markers[gap_mask] = np.nan
 
-    # audio on its own clock: t_wav = (t - offset) * (1 + drift)
-    wav_tl = [(ph, (t0 - offset_s) * stretch, (t1 - offset_s) * stretch) for ph, t0, t1 in phonemes]
+    # audio on its own clock: t_wav = (t - lag - offset) * (1 + drift)
+    heard_s = -float(av_lag_ms) / 1000.0 - offset_s
+    wav_tl = [(ph, (t0 + heard_s) * stretch, (t1 + heard_s) * stretch) for ph, t0, t1 in phonemes]
     wav_end = wav_tl[-1][2] + float(r_audio.uniform(0.3, 0.6))
     audio = speech.synthesize(wav_tl, wav_end, rate=audio_rate, rng=r_audio)
     pcm = np.round(audio.astype(np.float64) * 32767.0).astype(np.int16)
