@@ -786,3 +786,43 @@ def test_align_command_with_a_bad_corpus_fails_naming_file_and_key(tmp_path):
     corpus = _corpus(tmp_path, {"align": {"fps": 24}})
     proc = _pipeline("align", c3d, wav, "--corpus", corpus, "--json")
     assert proc.returncode == 1 and "stage_parameters.align.fps" in json.loads(proc.stdout)["error"]
+
+
+# --------------------------------------------------------------------------------------------
+# a lag between mouth and sound (av_lag_ms)
+
+
+def test_a_known_lag_of_the_mouth_behind_the_sound_is_taken_out_with_its_sign():
+    """A sample take whose mouth moves 70 ms after its sound (``make_take(av_lag_ms=70)``, align's
+    sign), at a clock offset of 120 ms: the correlation finds offset + lag, ``av_lag_ms = 70``
+    gives the clock offset back (measured 0.3 ms off; 2.9 ms before the refinement), and the same
+    take synchronised by hand measures the lag (``details.measured_av_lag_ms``: 73.0 ms). A sign
+    error is 140 ms off."""
+    from pipeline.mocap.cleaning import CleanParams, clean_take
+    from pipeline.synthetic.corpus import PAPER_SENTENCES, make_take
+
+    offset_ms, lag_ms = 120.0, 70.0
+    take = make_take(PAPER_SENTENCES[:1], seed=0, take_index=3, offset_ms=offset_ms, av_lag_ms=lag_ms)
+    markers = take["markers"]
+    raw = RawTake(markers=markers, valid=np.isfinite(markers).all(axis=2), analogs=np.zeros((0, 0)),
+                  audio=(take["audio"] / 32767.0).astype(np.float32), labels=LABELS, rate=100.0,
+                  frames=markers.shape[0], audio_rate=16000, wav="/data/T004.wav")
+    clean = clean_take(raw, CleanParams(head_labels=tuple(HEAD)), neutral_frame=0)
+
+    def align(av_lag_ms: float, manual_ms: float | None = None) -> al.Alignment:
+        script = al.TakeScript(sentences=("S0001",), offset_ms=manual_ms)
+        return al.align_take(clean, raw, al.AlignParams(av_lag_ms=av_lag_ms), script=script,
+                             source="T004.wav", take="T004").alignment
+
+    heard = align(0.0)
+    assert heard.method == "xcorr" and abs(heard.offset_ms - (offset_ms + lag_ms)) < 5.0, heard.offset_ms
+    known = align(lag_ms)
+    assert abs(known.offset_ms - offset_ms) < 5.0, known.offset_ms
+    assert abs(known.details["feature_offset_ms"] - offset_ms) < 10.0, known.details["feature_offset_ms"]
+    assert al.SYNC_UNCERTAIN not in known.flags
+    # speech starts where its sound starts: lag before the mouth's first phoneme (measured 5 ms off)
+    start = known.segments[0].speech_s[0]
+    assert abs(start - (take["sentence_bounds"][0][0] - lag_ms / 1000)) < 0.025, start
+    by_hand = align(0.0, manual_ms=offset_ms)
+    assert by_hand.method == "manual"
+    assert abs(by_hand.details["measured_av_lag_ms"] - lag_ms) < 5.0, by_hand.details

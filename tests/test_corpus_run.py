@@ -154,6 +154,97 @@ def test_second_run_finds_everything_cached(sample_run: dict) -> None:
     assert ran == {"qa/corpus"}                     # the database append runs every time
 
 
+# -- every sample take's stages against its truth (T00x.truth.npz beside the take) -------------
+# Measured on the six takes of the sample corpus: filled samples 0.08-0.43 mm RMSE (worst sample
+# 1.2 mm, the first take's 1 s lip gap); the head-frame face 0.16-0.32 mm (published without head
+# stabilisation, 3.7-4.7 mm); the head pose carrying the true face 0.10-0.30 mm (worst 0.74 mm);
+# the offset 0.2-3.0 ms off; sentence edges 3-18 ms off.
+
+
+def truth_of(sample_run: dict, take: str) -> tuple[dict, dict]:
+    return load_npz(sample_run["tmp"] / "sample" / "takes" / f"{take}.truth.npz")
+
+
+def clean_of(sample_run: dict, take: str):
+    """The take's clean artifact made with the sample's head markers (later tests add others)."""
+    from pipeline.artifacts import CleanTake
+    from pipeline.mocap.markerset import HEAD
+
+    for folder in sorted((sample_run["tmp"] / "build" / "artifacts" / "clean" / take).iterdir()):
+        if (folder / "_meta.json").is_file():
+            clean = CleanTake.load(folder / "clean.npz")
+            if clean.head_labels == tuple(HEAD):
+                return clean
+    raise AssertionError(f"no clean artifact of {take} with the sample's head markers")
+
+
+def alignments_of(sample_run: dict, take: str) -> list[dict]:
+    """The take's alignment.json files estimated from the data (later tests add a manual one)."""
+    found = []
+    for folder in sorted((sample_run["tmp"] / "build" / "artifacts" / "align" / take).iterdir()):
+        if (folder / "_meta.json").is_file():
+            doc = json.loads((folder / "alignment.json").read_text())
+            if doc["method"] != "manual":
+                found.append(doc)
+    assert found, f"no estimated alignment of {take}"
+    return found
+
+
+TAKES = [f"T00{i}" for i in range(1, 7)]
+
+
+def _at_neutral(truth: dict, clean) -> np.ndarray:
+    """The true head-frame face placed where ours is: at the neutral frame's head pose."""
+    pose = truth["head_pose"][clean.neutral_frame]
+    return truth["face_clean"] @ pose[:3, :3].T + pose[:3, 3]
+
+
+def test_clean_fills_every_gap_of_every_take_near_the_true_trajectories(sample_run: dict) -> None:
+    for take in TAKES:
+        truth, _ = truth_of(sample_run, take)
+        clean = clean_of(sample_run, take)
+        gaps = truth["gap_mask"]
+        assert gaps.any() and np.isfinite(clean.markers).all(), take
+        err = np.linalg.norm(clean.markers - truth["clean_markers"], axis=2)
+        assert np.sqrt(np.mean(err[gaps] ** 2)) < 0.6 and err[gaps].max() < 2.0, take
+        # measured samples: closer to the truth than the 0.15 mm per-axis noise (0.26 mm 3-D)
+        assert np.sqrt(np.mean(err[~gaps] ** 2)) < 0.25, take
+
+
+def test_the_head_frame_face_is_the_true_face_and_the_pose_the_true_pose(sample_run: dict) -> None:
+    """clean's face is the head-frame face at the neutral frame's pose, and its head pose moves the
+    true face onto the true trajectories: a face left in actor space (head motion in it) is 4 mm off."""
+    for take in TAKES:
+        truth, _ = truth_of(sample_run, take)
+        clean = clean_of(sample_run, take)
+        face = _at_neutral(truth, clean)
+        err = np.linalg.norm(clean.face - face, axis=2)
+        assert np.sqrt(np.mean(err**2)) < 0.5 and err.max() < 3.0, take
+        pose = clean.head_pose
+        moved = np.einsum("fij,fmj->fmi", pose[:, :3, :3], face) + pose[:, None, :3, 3]
+        err = np.linalg.norm(moved - truth["clean_markers"], axis=2)
+        assert np.sqrt(np.mean(err**2)) < 0.45 and err.max() < 1.2, take
+
+
+def test_align_finds_every_take_s_true_offset(sample_run: dict) -> None:
+    for take in TAKES:
+        _, meta = truth_of(sample_run, take)
+        for alignment in alignments_of(sample_run, take):
+            assert alignment["method"] == "xcorr" and not alignment["sync_uncertain"], take
+            assert abs(alignment["offset_ms"] - meta["offset_ms"]) < 5.0, (take, alignment["offset_ms"])
+
+
+def test_align_finds_every_sentence_s_true_bounds(sample_run: dict) -> None:
+    for take in TAKES:
+        _, meta = truth_of(sample_run, take)
+        truth = np.asarray(meta["sentence_bounds"])
+        for alignment in alignments_of(sample_run, take):
+            segments = alignment["segments"]
+            assert [s["sentence"] for s in segments] == meta["sentences"], take
+            found = np.array([[s["speech_start_s"], s["speech_end_s"]] for s in segments])
+            assert np.abs(found - truth).max() < 0.025, (take, found - truth)
+
+
 # -- one identity on the real stages (after the complete run above) ----------------------------
 
 

@@ -117,8 +117,9 @@ class AlignParams(StageParams):
     analysis_rate: float = param(1000.0, help="rate of the correlated envelopes (Hz)", above=0.0)
     envelope_smooth_ms: float = param(3.0, help="Gaussian smoothing (std) of the speech envelope", min=0.0)
     av_lag_ms: float = param(
-        0.0, help="known lag of the sound behind the mouth, subtracted from the estimate (takes synchronised "
-        "by timecode, clap or hand measure it: alignment.json details.measured_av_lag_ms)")
+        0.0, help="known lag of the mouth behind the sound (negative: the mouth leads), subtracted from the "
+        "estimate (takes synchronised by timecode, clap or hand measure it: alignment.json "
+        "details.measured_av_lag_ms)")
     refine_ms: float = param(
         10.0, help="+- range of the refinement of the feature offset on the mouth's opening against the speech "
         "envelope at the analysis rate (0: off)", min=0.0)
@@ -553,11 +554,11 @@ def _offset(sig: _Signals, raw: RawTake, p: AlignParams, script: TakeScript, fla
 def _measure_av_lag(sig: _Signals, offset_ms: float, details: dict[str, Any]) -> None:
     """With the offset known from another source, what the correlation would add to it.
 
-    The features' correlation measures when the mouth moves against when the sound changes, and
-    the articulators lead the sound by a speaker's own 0-50 ms; this is that lead, as
-    ``align.av_lag_ms`` would take it (``details["measured_av_lag_ms"]``; the median over the takes
-    a lab synchronised by timecode, clap or hand is the value for its takes that have nothing
-    but the correlation).
+    The features' correlation measures when the mouth moves against when the sound changes; a
+    mouth that moves ``L`` ms after its sound makes the estimate ``L`` ms larger than the clock
+    offset (articulators that lead the sound: smaller). This is that ``L``, as ``align.av_lag_ms``
+    takes it (``details["measured_av_lag_ms"]``; the median over the takes a lab synchronised by
+    timecode, clap or hand is the value for its takes that have nothing but the correlation).
     """
     if not sig.motion_features or not sig.speech_features:
         return
