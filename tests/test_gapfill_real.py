@@ -101,8 +101,8 @@ def cut_gaps(n_frames: int, columns: list[int], n_markers: int, lengths: list[tu
     return events
 
 
-def _mask(n_frames: int, n_markers: int, events) -> np.ndarray:
-    mask = np.zeros((n_frames, n_markers), dtype=bool)
+def _mask(shape: tuple[int, ...], events) -> np.ndarray:
+    mask = np.zeros(shape[:2], dtype=bool)
     for s, length, cols in events:
         mask[s : s + length, list(cols)] = True
     return mask
@@ -125,7 +125,7 @@ def cut(name: str) -> Cut:
     long_len, short_len = round(case.long_s * rate), round(0.1 * rate)
     events = cut_gaps(markers.shape[0], columns, len(labels),
                       [(long_len, case.n_long), (short_len, case.n_short)], np.random.default_rng(case.seed))
-    return Cut(mask=_mask(*markers.shape[:2], events),
+    return Cut(mask=_mask(markers.shape, events),
                short=tuple(e for e in events if e[1] == short_len),
                long=tuple(e for e in events if e[1] == long_len))
 
@@ -138,7 +138,7 @@ def holed(name: str) -> np.ndarray:
 @functools.cache
 def cleaned(name: str, **params: float) -> tuple[np.ndarray, np.ndarray]:
     """``clean_take`` of the holed take: (markers, status)."""
-    markers, labels, rate = truth(name)
+    _, labels, rate = truth(name)
     x, mask = holed(name), cut(name).mask
     raw = RawTake(markers=x, valid=~mask, analogs=np.zeros((0, 0)), audio=np.zeros(0, np.float32),
                   labels=labels, rate=rate, frames=x.shape[0])
@@ -155,7 +155,7 @@ def spline(name: str) -> np.ndarray:
 
 def rmse(filled: np.ndarray, name: str, events) -> float:
     """3-D RMSE (mm) over the cut samples of ``events``."""
-    mask = _mask(*filled.shape[:2], events)
+    mask = _mask(filled.shape, events)
     return float(np.sqrt(np.mean(np.sum((filled - truth(name)[0])[mask] ** 2, axis=-1))))
 
 
@@ -164,7 +164,7 @@ def rmse(filled: np.ndarray, name: str, events) -> float:
 
 def test_the_cuts_are_several_markers_at_once_and_long_and_short():
     for name, case in CASES.items():
-        c, (markers, labels, rate) = cut(name), truth(name)
+        c, (markers, labels, _) = cut(name), truth(name)
         assert np.isfinite(markers).all() and markers.shape[1] >= 30, name
         assert len(c.long) == case.n_long and len(c.short) == case.n_short, name
         assert all(len(cols) == 3 for _, _, cols in c.long + c.short)
@@ -211,6 +211,6 @@ def test_pca_fill_at_its_default_variance_beats_the_spline_on_a_long_real_gap():
     columns = list(range(markers.shape[1]))
     min_len = round(CleanParams().max_spline_gap_s * rate)
     out, filled, _, left = gapfill.pca_fill(x, columns, columns, min_len=min_len, max_len=x.shape[0])
-    assert not left and filled[_mask(*filled.shape, cut(name).long)].all()
+    assert not left and filled[_mask(filled.shape, cut(name).long)].all()
     err, base = rmse(out, name, cut(name).long), rmse(spline(name), name, cut(name).long)
     assert err <= 70.0 and err <= 0.25 * base, (err, base)
