@@ -189,15 +189,20 @@ def _single(args: argparse.Namespace, compute: Callable[[], dict[str, Any]],
         result = compute()
         text = _strict_json(result) if args.json else fmt(result)
     except (PipelineError, OSError, ValueError) as exc:
-        file = getattr(exc, "file", None) or getattr(exc, "filename", None)
-        error = {"error": str(exc), "type": type(exc).__name__, "file": file}
-        if args.json:
-            print(json.dumps(error))
-        else:
-            print(f"error: {exc}", file=sys.stderr)
-        return 1
+        return _report_error(exc, as_json=args.json)
     print(text)
     return 1 if isinstance(result, dict) and result.get("error") else 0
+
+
+def _report_error(exc: Exception, *, as_json: bool) -> int:
+    """A command's failure: ``{"error", "type", "file"}`` on stdout with ``--json``, else one line on
+    stderr; exit code 1."""
+    if as_json:
+        file = getattr(exc, "file", None) or getattr(exc, "filename", None)
+        print(json.dumps({"error": str(exc), "type": type(exc).__name__, "file": file}, default=str))
+    else:
+        print(f"error: {exc}", file=sys.stderr)
+    return 1
 
 
 def _strict_json(result: Any) -> str:
@@ -462,9 +467,6 @@ def main(argv: list[str] | None = None) -> int:
         # The reader went away (``... | head``): not an error of ours, and nothing more to say.
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 0
-    except PipelineError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
-    except ValueError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 1
+    except (PipelineError, ValueError) as exc:
+        # plan, validate and params with --json answer in JSON too (a manifest error, no such stage)
+        return _report_error(exc, as_json=bool(getattr(args, "json", False)))
