@@ -76,6 +76,12 @@ def _json(proc: subprocess.CompletedProcess[str]) -> Any:
     return json.loads(proc.stdout, parse_constant=refuse)
 
 
+def _ok(proc: subprocess.CompletedProcess[str]) -> Any:
+    """The ``--json`` output of a command that exited 0."""
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    return _json(proc)
+
+
 def _error(proc: subprocess.CompletedProcess[str], file: Path | None, *causes: str) -> dict[str, Any]:
     """``proc`` failed with exit 1 and the ``--json`` error form naming ``file`` and each cause."""
     assert proc.returncode == 1, proc.stdout + proc.stderr
@@ -238,9 +244,7 @@ def test_params_of_an_unknown_stage_is_a_json_error_naming_the_stages(first):
 
 
 def test_stats_of_a_table_with_known_statistics(first, work):
-    proc = first["stats"]
-    assert proc.returncode == 0, proc.stderr
-    d = _json(proc)
+    d = _ok(first["stats"])
     values = np.array([1, 2, 3, 0, 0, 6], float)
     assert d["std"] == pytest.approx(values.std(ddof=1), abs=1e-12) and d["std"] != pytest.approx(values.std())
     assert (d["mean"], d["max"], d["n_values"], d["n_feature_points"], d["n_frames"]) == (2.0, 6.0, 6, 2, 3)
@@ -257,9 +261,7 @@ def test_stats_refuses_a_negative_displacement_naming_the_file_and_line(first, w
 
 
 def test_mos_of_ratings_with_a_known_score(first):
-    proc = first["mos"]
-    assert proc.returncode == 0, proc.stderr
-    d = _json(proc)
+    d = _ok(first["mos"])
     assert d["mos"] == pytest.approx(16 / 5) and d["n_ratings"] == 5 and d["n_raters"] == 3
     assert d["per_character"] == pytest.approx({"human": 13 / 3, "ape": 1.5})
     assert d["counts"] == {"human": [0, 0, 0, 2, 1], "ape": [1, 1, 0, 0, 0]}
@@ -277,9 +279,7 @@ def test_mos_refuses_a_score_out_of_range_naming_the_file_and_line(first, work):
 def test_inspect_reads_a_real_c3d_as_ezc3d_does(first):
     import ezc3d
 
-    proc = first["inspect_c3d"]
-    assert proc.returncode == 0, proc.stderr
-    d = _json(proc)
+    d = _ok(first["inspect_c3d"])
     c = ezc3d.c3d(str(VICON))
     labels = [x.strip() for x in c["parameters"]["POINT"]["LABELS"]["value"]]
     points = c["data"]["points"]
@@ -294,9 +294,7 @@ def test_inspect_reads_a_real_c3d_as_ezc3d_does(first):
 def test_inspect_reads_a_real_wav_as_soundfile_does(first):
     import soundfile
 
-    proc = first["inspect_wav"]
-    assert proc.returncode == 0, proc.stderr
-    d = _json(proc)
+    d = _ok(first["inspect_wav"])
     info = soundfile.info(str(SPEECH))
     assert (d["kind"], d["file"], d["rate"], d["frames"], d["channels"], d["subtype"]) == (
         "audio", str(SPEECH), info.samplerate, info.frames, info.channels, info.subtype)
@@ -316,9 +314,7 @@ def test_inspect_of_a_broken_c3d_names_the_file_and_the_cause(first):
 def test_clean_writes_a_gap_free_take_and_reports_it(first, work):
     from pipeline.formats.c3d import read_c3d
 
-    proc = first["clean"]
-    assert proc.returncode == 0, proc.stderr
-    d = _json(proc)
+    d = _ok(first["clean"])
     out = work / "vicon.clean.c3d"
     assert (d["input"], d["output"], d["markers"], d["frames"], d["rate"]) == (str(VICON), str(out), 51, 580, 100.0)
     assert d["gap_share_before"] == pytest.approx(_json(first["inspect_c3d"])["gap_share"])
@@ -342,9 +338,7 @@ def test_clean_errors_name_the_file_or_the_option(first, work):
 def test_character_init_on_an_stl_mesh_places_and_checks_it(first, work):
     from pipeline.characters.manifest import load_character
 
-    proc = first["init_stl"]
-    assert proc.returncode == 0, proc.stdout + proc.stderr
-    d = _json(proc)
+    d = _ok(first["init_stl"])
     assert (d["manifest"], d["facing"], d["up"], d["units"]) == (str(work / "human_stl_init.yaml"), "+Z", "+Y", "cm")
     assert d["check"]["ok"] and d["check"]["errors"] == []
     summary = d["check"]["summary"]
@@ -415,9 +409,7 @@ def test_align_finds_the_sample_takes_true_offset(second, work):
     take = work / "sample" / "takes" / "T002"
     truth = np.load(take.with_suffix(".truth.npz"))
     meta = json.loads(bytes(truth["__meta__"]).decode())
-    proc = second["align"]
-    assert proc.returncode == 0, proc.stderr
-    d = _json(proc)
+    d = _ok(second["align"])
     assert meta["offset_ms"] != 0.0             # a take that tells a sign error from a right answer
     assert d["offset_ms"] == pytest.approx(meta["offset_ms"], abs=5.0)
     assert d["drift_ppm"] == pytest.approx(meta["drift_ppm"], abs=50.0)

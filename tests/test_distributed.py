@@ -11,6 +11,7 @@ import json
 import os
 import signal
 import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -18,7 +19,8 @@ import pytest
 
 from tests.test_determinism import ROOT, env, kinds, leftovers, run_cli, small_corpus, tree_digests
 
-DASK = ROOT / ".venv" / "bin" / "dask"
+# the ``dask`` command of the interpreter running the tests (its venv's bin/, the worktree or not)
+DASK = Path(sys.executable).with_name("dask")
 
 
 def wait_for(predicate, timeout: float, what: str):
@@ -37,6 +39,12 @@ def cluster(tmp_path: Path):
 
 
 @pytest.fixture
+def one_plain_worker(tmp_path: Path):
+    """One worker offering no resources."""
+    yield from _cluster(tmp_path, [[]])
+
+
+@pytest.fixture
 def render_cluster(tmp_path: Path):
     """Two workers; only the second offers the ``render`` resource."""
     yield from _cluster(tmp_path, [[], ["--resources", "render=1"]])
@@ -44,7 +52,8 @@ def render_cluster(tmp_path: Path):
 
 def _cluster(tmp_path: Path, worker_args: list[list[str]]):
     if not DASK.exists():
-        pytest.skip(f"{DASK} is not installed")
+        pytest.skip(f"no dask command beside {sys.executable} ({DASK} is missing): install distributed into "
+                    "that environment (it brings the dask scheduler and worker commands) to run the cluster tests")
     scheduler_file = tmp_path / "scheduler.json"
     logs = tmp_path / "dask-logs"
     logs.mkdir()
@@ -144,3 +153,29 @@ def test_a_resource_no_worker_offers_is_not_waited_for() -> None:
     by_stage, warnings = worker_resources(items, set())
     assert by_stage == {} and len(warnings) == 1
     assert "stage render" in warnings[0] and "--resources \"render=1\"" in warnings[0]
+
+
+def test_a_run_whose_stage_wants_a_resource_no_worker_offers_warns_and_finishes(tmp_path: Path,
+                                                                                one_plain_worker: str) -> None:
+    """The fixture corpus on a one-worker TCP cluster, its retarget stage asking for ``render``:
+    the run says so on stderr and in its events, and every item still runs (none waits forever)."""
+    from tests.test_engine import FIXTURE_STAGES, make_corpus
+
+    stages = tmp_path / "stages"
+    stages.mkdir()
+    for f in FIXTURE_STAGES.glob("*.yaml"):
+        text = f.read_text()
+        (stages / f.name).write_text(text + "resources: {render: 1}\n" if f.name == "retarget.yaml" else text)
+    corpus = make_corpus(tmp_path / "c", n_takes=1)
+    proc = subprocess.run([sys.executable, "-m", "pipeline", "run", "--corpus", str(corpus), "--stages-dir",
+                           str(stages), "--build", str(tmp_path / "c" / "build"), "--scheduler", one_plain_worker],
+                          cwd=ROOT, env=env(), capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    warning = ("warning: stage retarget asks for worker resource(s) render, which no worker offers "
+               '(dask worker --resources "render=1"): its items run on any worker')
+    assert warning in proc.stderr.splitlines()
+    events = [json.loads(line) for line in
+              (tmp_path / "c" / "build" / "runs" / "latest" / "events.jsonl").read_text().splitlines()]
+    assert [e["message"] for e in events if e["event"] == "warning"] == [warning.removeprefix("warning: ")]
+    assert {e["item"] for e in events if e["event"] == "ok" and e["item"].startswith("retarget/")} == {
+        "retarget/alpha/S0001", "retarget/alpha/S0002", "retarget/beta/S0001", "retarget/beta/S0002"}
