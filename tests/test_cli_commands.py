@@ -39,6 +39,9 @@ HUMAN_MESH = ROOT / "manifests" / "characters" / "meshes" / "human.ply"
 ENV = {**os.environ, "PYTHONPATH": str(ROOT)}
 KEEP_RUNS = 30          # RunOptions.keep_runs: the run records build/runs/ keeps
 
+# the commands that import the stages, scipy.signal, USD: ~4 s of CPU each, ~60 s in all (more on a busy
+# machine), shared by the tests below through module fixtures
+slow = pytest.mark.slow
 real = pytest.mark.skipif(not (VICON.exists() and SPEECH.exists() and BROKEN_C3D.exists()),
                           reason=f"the shared real files are not at {SHARED}")
 
@@ -144,14 +147,27 @@ def _calls(in_processes: dict[str, Sequence[Any]],
 
 
 @pytest.fixture(scope="module")
+def light(work: Path) -> dict[str, subprocess.CompletedProcess[str]]:
+    """The commands that import little (usage errors, stats, mos): seconds, not slow."""
+    return _calls({
+        "no_command": [],
+        "stats": ["stats", work / "table.csv", "--json"],
+        "mos_bad": ["mos", work / "bad_ratings.csv", "--json"],
+    }, {
+        "bad_choice": ["character", "frobnicate", HUMAN],
+        "no_path": ["inspect", "--json"],
+        "stats_human": ["stats", work / "table.csv"],
+        "stats_negative": ["stats", work / "negative.csv", "--json"],
+        "mos": ["mos", work / "ratings.csv", "--json"],
+    })
+
+
+@pytest.fixture(scope="module")
 def first(work: Path) -> dict[str, subprocess.CompletedProcess[str]]:
     # Every command at least once through a real process (its exit code is the process's), the
     # other cases in this process: a Python start and the imports cost seconds each.
     return _calls({
-        "no_command": [],
         "params": ["params", "--json"],
-        "stats": ["stats", work / "table.csv", "--json"],
-        "mos_bad": ["mos", work / "bad_ratings.csv", "--json"],
         "inspect_c3d": ["inspect", VICON, "--json"],
         "clean": ["clean", VICON, work / "vicon.clean.c3d", "--json"],
         "check_off": ["character", "check", work / "human_off.yaml", "--json"],
@@ -160,13 +176,8 @@ def first(work: Path) -> dict[str, subprocess.CompletedProcess[str]]:
         "run_broken": ["run", *_corpus_args(work, "broken", "--scheduler", "sync")],
         "plan_fresh": ["plan", *_corpus_args(work, "fresh", "--json")],
     }, {
-        "bad_choice": ["character", "frobnicate", HUMAN],
-        "no_path": ["inspect", "--json"],
         "params_clean": ["params", "clean"],
         "params_nosuch": ["params", "nosuch", "--json"],
-        "stats_human": ["stats", work / "table.csv"],
-        "stats_negative": ["stats", work / "negative.csv", "--json"],
-        "mos": ["mos", work / "ratings.csv", "--json"],
         "inspect_wav": ["inspect", SPEECH, "--json"],
         "inspect_broken": ["inspect", BROKEN_C3D, "--json"],
         "clean_missing": ["clean", work / "nope.c3d", work / "nope.clean.c3d", "--json"],
@@ -206,8 +217,8 @@ def second(work: Path, first: dict[str, subprocess.CompletedProcess[str]]) -> di
 
 
 @pytest.mark.parametrize("call", ["no_command", "bad_choice", "no_path"])
-def test_a_usage_error_exits_2_with_the_usage(first, call):
-    proc = first[call]
+def test_a_usage_error_exits_2_with_the_usage(light, call):
+    proc = light[call]
     assert proc.returncode == 2, proc.stdout + proc.stderr
     assert proc.stderr.startswith("usage: python -m pipeline") and "error:" in proc.stderr
     assert proc.stdout == ""
@@ -216,6 +227,7 @@ def test_a_usage_error_exits_2_with_the_usage(first, call):
 # --- params ------------------------------------------------------------------------------------
 
 
+@slow
 def test_params_lists_every_stage_with_its_defaults_and_corpus_keys(first):
     from pipeline.engine.manifests import load_stages
     from stages.clean import Params as CleanParams
@@ -235,6 +247,7 @@ def test_params_lists_every_stage_with_its_defaults_and_corpus_keys(first):
     assert "align" not in human.stdout.split("\n")[0]
 
 
+@slow
 def test_params_of_an_unknown_stage_is_a_json_error_naming_the_stages(first):
     doc = _error(first["params_nosuch"], None, "no stage 'nosuch'", "clean", "retarget")
     assert doc["type"] == "ValueError"
@@ -243,38 +256,39 @@ def test_params_of_an_unknown_stage_is_a_json_error_naming_the_stages(first):
 # --- stats and mos: known answers ----------------------------------------------------------------
 
 
-def test_stats_of_a_table_with_known_statistics(first, work):
-    d = _ok(first["stats"])
+def test_stats_of_a_table_with_known_statistics(light, work):
+    d = _ok(light["stats"])
     values = np.array([1, 2, 3, 0, 0, 6], float)
     assert d["std"] == pytest.approx(values.std(ddof=1), abs=1e-12) and d["std"] != pytest.approx(values.std())
     assert (d["mean"], d["max"], d["n_values"], d["n_feature_points"], d["n_frames"]) == (2.0, 6.0, 6, 2, 3)
     assert d["per_feature_point"]["A"] == {"std": 1.0, "mean": 2.0, "max": 3.0}
     assert d["per_feature_point"]["B"]["std"] == pytest.approx(np.sqrt(12.0), abs=1e-12)
     assert d["file"] == str(work / "table.csv")
-    human = first["stats_human"]
+    human = light["stats_human"]
     assert human.returncode == 0 and f"{values.std(ddof=1):.6f}" in human.stdout and "B " in human.stdout
 
 
-def test_stats_refuses_a_negative_displacement_naming_the_file_and_line(first, work):
-    doc = _error(first["stats_negative"], work / "negative.csv", "line 2", "-2 is negative")
+def test_stats_refuses_a_negative_displacement_naming_the_file_and_line(light, work):
+    doc = _error(light["stats_negative"], work / "negative.csv", "line 2", "-2 is negative")
     assert doc["type"] == "InputError"
 
 
-def test_mos_of_ratings_with_a_known_score(first):
-    d = _ok(first["mos"])
+def test_mos_of_ratings_with_a_known_score(light):
+    d = _ok(light["mos"])
     assert d["mos"] == pytest.approx(16 / 5) and d["n_ratings"] == 5 and d["n_raters"] == 3
     assert d["per_character"] == pytest.approx({"human": 13 / 3, "ape": 1.5})
     assert d["counts"] == {"human": [0, 0, 0, 2, 1], "ape": [1, 1, 0, 0, 0]}
     assert d["per_sentence"] == pytest.approx({"S0001": 10 / 3, "S0002": 3.0})
 
 
-def test_mos_refuses_a_score_out_of_range_naming_the_file_and_line(first, work):
-    _error(first["mos_bad"], work / "bad_ratings.csv", "line 3", "'6' is not an integer in 1..5")
+def test_mos_refuses_a_score_out_of_range_naming_the_file_and_line(light, work):
+    _error(light["mos_bad"], work / "bad_ratings.csv", "line 3", "'6' is not an integer in 1..5")
 
 
 # --- inspect and clean on real files -------------------------------------------------------------
 
 
+@slow
 @real
 def test_inspect_reads_a_real_c3d_as_ezc3d_does(first):
     import ezc3d
@@ -290,6 +304,7 @@ def test_inspect_reads_a_real_c3d_as_ezc3d_does(first):
     assert 0.0 < d["gap_share"] < 0.05 and set(d["gap_share_per_marker"]) == set(labels)
 
 
+@slow
 @real
 def test_inspect_reads_a_real_wav_as_soundfile_does(first):
     import soundfile
@@ -302,6 +317,7 @@ def test_inspect_reads_a_real_wav_as_soundfile_does(first):
     assert d["peak"] == pytest.approx(float(np.abs(soundfile.read(str(SPEECH))[0]).max()))
 
 
+@slow
 @real
 def test_inspect_of_a_broken_c3d_names_the_file_and_the_cause(first):
     proc = first["inspect_broken"]
@@ -310,6 +326,7 @@ def test_inspect_of_a_broken_c3d_names_the_file_and_the_cause(first):
     assert d["file"] == str(BROKEN_C3D) and "corrupt parameter section" in d["error"] and "LABELS" in d["error"]
 
 
+@slow
 @real
 def test_clean_writes_a_gap_free_take_and_reports_it(first, work):
     from pipeline.formats.c3d import read_c3d
@@ -324,6 +341,7 @@ def test_clean_writes_a_gap_free_take_and_reports_it(first, work):
     assert take.labels == _json(first["inspect_c3d"])["labels"] and take.rate == 100.0
 
 
+@slow
 def test_clean_errors_name_the_file_or_the_option(first, work):
     doc = _error(first["clean_missing"], work / "nope.c3d", "file not found")
     assert doc["type"] == "InputError"
@@ -335,6 +353,7 @@ def test_clean_errors_name_the_file_or_the_option(first, work):
 # --- character: init and check, meshes as GLB, STL and OFF ---------------------------------------
 
 
+@slow
 def test_character_init_on_an_stl_mesh_places_and_checks_it(first, work):
     from pipeline.characters.manifest import load_character
 
@@ -348,6 +367,7 @@ def test_character_init_on_an_stl_mesh_places_and_checks_it(first, work):
     assert len(load_character(work / "human_stl_init.yaml").vertices) == 16233
 
 
+@slow
 @pytest.mark.parametrize("suffix", ["glb", "off"])
 def test_character_check_on_a_glb_or_off_mesh_keeps_the_vertex_ids(first, work, suffix):
     proc = first[f"check_{suffix}"]
@@ -359,6 +379,7 @@ def test_character_check_on_a_glb_or_off_mesh_keeps_the_vertex_ids(first, work, 
     assert summary["max_snap_distance"] < 1e-3 and summary["facing"] == "+Z"     # cm: the float32 of GLB
 
 
+@slow
 def test_character_errors_exit_1_naming_the_file(first, work):
     missing = first["check_missing"]
     assert missing.returncode == 1, missing.stdout + missing.stderr
@@ -372,6 +393,7 @@ def test_character_errors_exit_1_naming_the_file(first, work):
 # --- sample, validate, align --------------------------------------------------------------------
 
 
+@slow
 def test_sample_writes_a_corpus_that_validates(first, second, work):
     proc = first["sample"]
     manifest = work / "sample" / "corpus.yaml"
@@ -391,12 +413,14 @@ def test_sample_writes_a_corpus_that_validates(first, second, work):
     assert v["characters"] == doc["characters"] and sorted(v["stages"]) == sorted(load_stages(None))
 
 
+@slow
 def test_sample_refuses_zero_sentences(first, work):
     proc = first["sample_zero"]
     assert proc.returncode == 1 and "must be in 1..1529 sentences, got 0" in proc.stderr
     assert not (work / "sample0" / "corpus.yaml").exists()
 
 
+@slow
 def test_validate_names_a_missing_take_file(second, work):
     missing = work / "sample" / "takes" / "T009.c3d"
     proc = second["validate_missing"]
@@ -405,6 +429,7 @@ def test_validate_names_a_missing_take_file(second, work):
     assert str(missing) in d["error"] or str(missing) in json.dumps(d.get("errors")), d
 
 
+@slow
 def test_align_finds_the_sample_takes_true_offset(second, work):
     take = work / "sample" / "takes" / "T002"
     truth = np.load(take.with_suffix(".truth.npz"))
@@ -419,6 +444,7 @@ def test_align_finds_the_sample_takes_true_offset(second, work):
     assert [s["sentence"] for s in d["segments"]] == ["S0002"]
 
 
+@slow
 def test_align_of_a_file_that_is_not_a_wav_names_it(second, work):
     _error(second["align_junk"], work / "junk.wav", "not a readable audio file")
 
@@ -436,6 +462,7 @@ def _runs(work: Path, name: str) -> list[Path]:
     return sorted(p for p in runs.iterdir() if p.is_dir() and not p.is_symlink())
 
 
+@slow
 def test_nightly_runs_every_character_and_then_nothing(first, second, work):
     proc = first["nightly"]
     assert proc.returncode == 0, proc.stdout + proc.stderr
@@ -451,6 +478,7 @@ def test_nightly_runs_every_character_and_then_nothing(first, second, work):
     assert again_record["run_id"] == _record(work, "nightly")["run_id"]
 
 
+@slow
 def test_the_last_30_run_records_are_kept(first, second, work):
     """31 old records were seeded before the first nightly: after two runs the 30 newest are left,
     the two runs among them, and latest is the second."""
@@ -462,6 +490,7 @@ def test_the_last_30_run_records_are_kept(first, second, work):
     assert os.readlink(runs / "latest") == kept[-1] and kept[-1] == _record(work, "nightly")["run_id"]
 
 
+@slow
 def test_a_run_where_a_take_fails_exits_2_and_names_it(first, work):
     proc = first["run_broken"]
     assert proc.returncode == 2, proc.stdout + proc.stderr
@@ -471,6 +500,7 @@ def test_a_run_where_a_take_fails_exits_2_and_names_it(first, work):
     assert "ingest/T002" in proc.stdout and record["counts"]["ingest"] == {"ok": 2, "failed": 1}
 
 
+@slow
 def test_a_run_that_cannot_start_exits_1_naming_the_manifest(first, work):
     proc = first["run_missing"]
     assert proc.returncode == 1, proc.stdout + proc.stderr
@@ -478,6 +508,7 @@ def test_a_run_that_cannot_start_exits_1_naming_the_manifest(first, work):
     assert not (work / "nope-build" / "runs").exists()
 
 
+@slow
 def test_plan_says_what_runs_and_why_then_that_it_is_cached(first, second):
     fresh = first["plan_fresh"]
     assert fresh.returncode == 0, fresh.stderr
@@ -493,5 +524,6 @@ def test_plan_says_what_runs_and_why_then_that_it_is_cached(first, second):
     assert all(row["reason"] == "cached" and row["key"] for i, row in after.items() if i != "qa/corpus")
 
 
+@slow
 def test_plan_of_a_missing_corpus_is_a_json_error(first, work):
     _error(first["plan_missing"], work / "nope.yaml", "cannot read manifest")
