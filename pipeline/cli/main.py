@@ -4,7 +4,9 @@ Corpus commands (``run``, ``plan``, ``validate``, ``nightly``) take the selector
 SENTENCES, STAGE, ITEMS and FORCE as options; ``params`` lists every stage's parameters.
 Single-item commands (``inspect``, ``clean``, ``align``, ``stats``, ``mos``, ``character check``,
 ``character init``) print a human report, or one JSON object with ``--json``; on failure they
-print the cause (``{"error": ...}`` with ``--json``) and exit non-zero.
+print the cause (``{"error": ...}`` with ``--json``) and exit non-zero. ``plan``, ``validate`` and
+``params`` with ``--json`` give the same ``{"error", "type", "file"}`` when they cannot start (a
+manifest that does not load, no such stage); argparse's usage errors exit 2.
 """
 
 from __future__ import annotations
