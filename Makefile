@@ -5,6 +5,7 @@ SHELL := /bin/bash
 PYTHON ?= python3
 VENV := .venv
 PY := $(VENV)/bin/python
+MUTMUT := mutmut==3.10.0    # make mutate only
 STAMP := $(VENV)/.installed
 # Blender as a Python module, for tests/test_blender.py and pipeline/dcc/blender_import.py: its own
 # environment, since bpy 5.0.1 pins numpy<2 (the project needs numpy 2) and only has CPython 3.11 wheels
@@ -30,7 +31,7 @@ SELECT = --corpus $(CORPUS) \
 	$(if $(filter 1 yes true,$(FORCE)),--force) \
 	$(if $(OUT),--out $(OUT))
 
-.PHONY: help setup blender system-packages corpus plan validate nightly test test-fast bench lint serve clean-cache
+.PHONY: help setup blender system-packages corpus plan validate nightly test test-fast bench mutate lint serve clean-cache
 
 help: ## List the targets
 	@grep -E '^[a-zA-Z_-]+:.*## ' $(MAKEFILE_LIST) | awk -F':.*## ' '{printf "  make %-16s %s\n", $$1, $$2}'
@@ -74,6 +75,16 @@ test-fast: setup ## Run the tests not marked slow
 
 bench: setup ## Run the benchmarks (each prints a table)
 	@for b in benchmarks/bench_*.py; do echo "== $$b"; $(PY) $$b || exit 1; done
+
+mutate: setup ## Mutation testing (mutmut) of the core modules with the tests that cover them; prints each module's score and the survivors (not in CI; about an hour)
+	$(PY) -m pip install --quiet $(MUTMUT)
+	mkdir -p build && ln -sfn $(abspath ..)/shared build/shared   # the tests find ../shared beside build/mutants
+	$(VENV)/bin/mutmut run $(MUTATE_ARGS) || true
+	$(VENV)/bin/mutmut results --all true > build/mutants/results.txt
+	@awk -F'[ :]+' 'NF >= 3 { name = $$2; sub(/\.x.*/, "", name); total[name]++; if ($$3 == "killed") killed[name]++ } \
+	  END { for (m in total) printf "%-40s %5d / %5d killed  %5.1f %%\n", m, killed[m], total[m], 100 * killed[m] / total[m] }' \
+	  build/mutants/results.txt | sort
+	@echo "survivors: $$(grep -c ': survived' build/mutants/results.txt) (build/mutants/results.txt; mutmut show NAME shows one)"
 
 lint: setup ## ruff and mypy over the whole project (pipeline, stages, tests, benchmarks; CI runs it)
 	$(PY) -m ruff check pipeline stages tests benchmarks
