@@ -83,8 +83,10 @@ def lock(path: Path, *, wait: bool = False) -> Iterator[None]:
         fh.close()
 
 
-def ensure_sample(corpus_path: Path, out: TextIO = sys.stdout) -> None:
-    """Generate the embedded sample corpus on first use (the manifest's ``sample:`` section)."""
+def ensure_sample(corpus_path: Path, out: TextIO | None = None) -> None:
+    """Generate the embedded sample corpus on first use (the manifest's ``sample:`` section);
+    ``out`` (default: ``sys.stdout`` at the call, not at import) says so."""
+    out = out or sys.stdout
     from pipeline.engine.manifests import load_yaml
 
     doc = load_yaml(corpus_path)
@@ -181,8 +183,10 @@ class _Progress:
 _ENGINE_ERRORS = (OSError, sqlite3.Error)   # a full disk, a read-only folder, a database it cannot write
 
 
-def run_corpus(options: RunOptions, out: TextIO = sys.stdout) -> int:
-    """Run the corpus; return the exit code (0 ok, 2 some items failed, 1 engine could not run)."""
+def run_corpus(options: RunOptions, out: TextIO | None = None) -> int:
+    """Run the corpus; return the exit code (0 ok, 2 some items failed, 1 engine could not run).
+    ``out`` (default: ``sys.stdout`` at the call) gets the progress and the summary."""
+    out = out or sys.stdout
     build = Path(options.build_dir)
     try:
         with lock(build / ".lock", wait=options.wait_for_lock):
