@@ -330,20 +330,26 @@ def _fast_decompress(buf: bytes) -> bytes:
     return bytes(out)
 
 
+def _lz4_length(src: bytes, i: int, length: int) -> tuple[int, int]:
+    """An LZ4 length nibble extended by the bytes after it (15 means: add bytes up to one under
+    255); the length and the index after them."""
+    if length == 15:
+        while True:
+            b = src[i]
+            i += 1
+            length += b
+            if b != 255:
+                break
+    return length, i
+
+
 def _lz4_block(src: bytes) -> bytes:
     """Decode one LZ4 block (the raw block format, no frame)."""
     dst, i, n = bytearray(), 0, len(src)
     while i < n:
         token = src[i]
         i += 1
-        length = token >> 4
-        if length == 15:
-            while True:
-                b = src[i]
-                i += 1
-                length += b
-                if b != 255:
-                    break
+        length, i = _lz4_length(src, i, token >> 4)
         dst += src[i:i + length]
         i += length
         if i >= n:        # the last sequence has literals only
@@ -352,14 +358,7 @@ def _lz4_block(src: bytes) -> bytes:
         i += 2
         if offset == 0 or offset > len(dst):
             raise ValueError(f"LZ4 match offset {offset} outside the {len(dst)} bytes decoded")
-        match = token & 15
-        if match == 15:
-            while True:
-                b = src[i]
-                i += 1
-                match += b
-                if b != 255:
-                    break
+        match, i = _lz4_length(src, i, token & 15)
         match += 4
         start = len(dst) - offset
         if offset >= match:
