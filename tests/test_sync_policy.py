@@ -6,13 +6,17 @@ sample corpus's takes through real engine runs (a corpus of two takes, one with 
 which is never uncertain): ``fail`` fails the one take naming its WAV while the other completes;
 ``manual`` holds it (not a failure: status held, its dependents upstream-held, exit code 3, listed
 in the run summary, run.json and the dashboard with the candidate offsets) until the manifest gives
-``offset_ms``, and then it proceeds; ``flag`` cuts its clips and QA reports ``sync_uncertain``.
+``offset_ms`` (the rerun of a held take goes through ``python -m pipeline run``: exit code 3 in a shell),
+and then it proceeds; ``flag`` cuts its clips and QA reports ``sync_uncertain``.
 """
 
 from __future__ import annotations
 
 import io
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -31,6 +35,8 @@ from pipeline.qa import checks as qa_checks
 from stages import align as align_stage
 from tests.test_align import _ctx, _write_inputs, synth_take
 from tests.test_corpus_run import sample_corpus_in
+
+ROOT = Path(__file__).resolve().parents[1]
 
 FORCED = {"sync_threshold": 0.99995}      # every data-correlation offset is uncertain
 
@@ -197,7 +203,8 @@ class _Corpus:
         _, meta = load_npz(self.tmp / "sample" / "takes" / f"{take}.truth.npz")
         return float(meta["offset_ms"])
 
-    def run(self, policy: str, *, offsets: dict[str, float]) -> tuple[int, str]:
+    def run(self, policy: str, *, offsets: dict[str, float], cli: bool = False) -> tuple[int, str]:
+        """Run the corpus to the dashboard, through ``run_corpus`` or (``cli``) ``python -m pipeline run``."""
         for t in self.doc["takes"]:
             t.pop("offset_ms", None)
             if t["id"] in offsets:
@@ -205,6 +212,12 @@ class _Corpus:
         self.doc["stage_parameters"] = {"align": {**FORCED, "on_uncertain_sync": policy},
                                         "render": CHEAP_RENDER}
         self.path.write_text(yaml.safe_dump(self.doc, sort_keys=False))
+        if cli:
+            proc = subprocess.run([sys.executable, "-m", "pipeline", "run", "--corpus", str(self.path),
+                                   "--build", str(self.build), "--scheduler", "sync", "--stage", "dashboard"],
+                                  cwd=ROOT, env={**os.environ, "PYTHONPATH": str(ROOT)},
+                                  capture_output=True, text=True, timeout=600, check=False)
+            return proc.returncode, proc.stdout + proc.stderr
         out = io.StringIO()
         code = run_corpus(RunOptions(corpus=self.path, build_dir=self.build, scheduler="sync",
                                      selection=Selection(stages=["dashboard"])), out=out)
@@ -243,7 +256,7 @@ def held_runs(corpus: _Corpus, failed_run: dict) -> dict:
     run_json = json.loads((corpus.build / "runs" / "latest" / "run.json").read_text())
     index = (corpus.tmp / "out" / "qa" / "index.html").read_text()
     published = load_json(corpus.tmp / "out" / "takes" / "T001.alignment.json")
-    again = corpus.run("manual", offsets={"T004": corpus.truth("T004")})
+    again = corpus.run("manual", offsets={"T004": corpus.truth("T004")}, cli=True)   # the exit code a shell sees
     planned = {e["item"]: e["reason"] for e in _events(corpus.build) if e["event"] == "planned"}
     return {"first": first, "final": final_first, "run_json": run_json, "index": index,
             "published": published, "again": again, "final_again": _final(corpus.build),
