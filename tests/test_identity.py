@@ -8,14 +8,31 @@ output; retarget writes the text, so a change to it reruns retarget.
 
 from __future__ import annotations
 
+import hashlib
+import importlib.metadata
 import json
+import os
 import sqlite3
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import pytest
 
+from pipeline.engine import identity
 from pipeline.engine.executor import upstream_failure
-from pipeline.engine.identity import output_digest
+from pipeline.engine.identity import (
+    FILES_KEY,
+    KEY_LIBRARIES,
+    META,
+    check_artifact,
+    digest,
+    hash_files,
+    item_key,
+    library_versions,
+    meta_output_digest,
+    output_digest,
+)
 from pipeline.engine.item import Declared, UndeclaredReadError
 from pipeline.engine.manifests import load_stages
 from pipeline.engine.runner import plan_corpus
@@ -244,3 +261,196 @@ def test_one_upstream_failed_decision() -> None:
     assert upstream_failure({"x": {"items": ["b", "c"], "optional": True}}, status) == []
     assert upstream_failure({"x": {"items": []}}, status) == []
 
+
+
+# -- the key and digest primitives, against hashlib and importlib.metadata -------------------------
+
+
+def test_the_key_is_the_sha256_of_canonical_json() -> None:
+    # canonical: sorted keys, no spaces (the bytes every existing artifact folder's name was made of)
+    want = hashlib.sha256(b'{"a":"x","b":[1,{"c":null}]}').hexdigest()
+    assert digest({"b": [1, {"c": None}], "a": "x"}) == want
+    assert item_key({"b": [1, {"c": None}], "a": "x"}) == want[:24]
+
+
+def test_every_key_library_has_its_installed_version_or_absent(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(identity, "KEY_LIBRARIES", (*KEY_LIBRARIES, "no-such-distribution-in-any-key"))
+    assert library_versions() == {**{name: importlib.metadata.version(name) for name in KEY_LIBRARIES},
+                                  "no-such-distribution-in-any-key": "absent"}
+
+
+def make_artifact(folder: Path, files: dict[str, bytes], *, record: bool = True, **meta) -> Path:
+    """An artifact folder with these files and a ``_meta.json`` as the executor writes it (the
+    per-file record left out with ``record=False``: a folder from before per-file digests)."""
+    folder.mkdir()
+    for rel, data in files.items():
+        (folder / rel).parent.mkdir(parents=True, exist_ok=True)
+        (folder / rel).write_bytes(data)
+    found, per_file = hash_files(folder)
+    doc = {"item": "ingest/T001", "output_digest": found, **({FILES_KEY: per_file} if record else {}), **meta}
+    (folder / META).write_text(json.dumps({k: v for k, v in doc.items() if v is not None}, indent=1, sort_keys=True))
+    return folder
+
+
+def read_meta(folder: Path) -> dict:
+    return json.loads((folder / META).read_text())
+
+
+FILES = {"a.json": b"12345", "sub/b.bin": b"\x00\x01"}
+
+
+def test_hash_files_records_each_files_sha256_size_and_mtime(tmp_path: Path) -> None:
+    folder = make_artifact(tmp_path / "art", FILES)
+    found, record = hash_files(folder)
+    assert record == {rel: {"sha256": hashlib.sha256(data).hexdigest(), "size": len(data),
+                            "mtime_ns": (folder / rel).stat().st_mtime_ns} for rel, data in FILES.items()}
+    # the output digest: relative POSIX name, size and bytes of each file, by name
+    whole = b"".join(f"{rel}\0{len(data)}\0".encode() + data for rel, data in sorted(FILES.items()))
+    assert found == output_digest(folder) == hashlib.sha256(whole).hexdigest()
+
+
+def test_a_folder_as_made_and_a_touched_file_pass_the_check(tmp_path: Path) -> None:
+    folder = make_artifact(tmp_path / "art", FILES)
+    assert check_artifact(folder) == ""
+    a = folder / "a.json"
+    os.utime(a, ns=(a.stat().st_atime_ns, a.stat().st_mtime_ns + 10**9))   # touched: read again, same bytes
+    assert check_artifact(folder) == ""
+
+
+def test_a_file_whose_size_and_mtime_match_is_not_read_again(tmp_path: Path) -> None:
+    """One ``stat`` per file: a recorded sha256 is compared only when the mtime changed."""
+    folder = make_artifact(tmp_path / "art", FILES)
+    meta = read_meta(folder)
+    meta[FILES_KEY]["a.json"]["sha256"] = "0" * 64
+    (folder / META).write_text(json.dumps(meta))
+    assert check_artifact(folder) == ""
+    a = folder / "a.json"
+    os.utime(a, ns=(a.stat().st_atime_ns, a.stat().st_mtime_ns + 10**9))
+    assert check_artifact(folder) == f"{a} was changed after it was made (its sha256 differs from _meta.json's)"
+
+
+def _same_size_edit(folder: Path) -> None:
+    (folder / "a.json").write_bytes(b"54321")
+    os.utime(folder / "a.json", ns=(0, 10**9))      # a new mtime however coarse the file system's clock
+
+
+DAMAGE: list[tuple[Callable[[Path], object], str]] = [
+    (lambda f: (f / "a.json").write_bytes(b"12"), "{f}/a.json is 2 bytes, 5 when it was made (truncated or overwritten)"),
+    (_same_size_edit, "{f}/a.json was changed after it was made (its sha256 differs from _meta.json's)"),
+    (lambda f: (f / "sub" / "b.bin").unlink(), "{f}/sub/b.bin is missing"),
+    (lambda f: [(f / n).write_bytes(b"?") for n in ("y.bin", "x.bin")],
+     "{f}/x.bin is not in _meta.json's record of the artifact's files"),
+    (lambda f: (f / META).write_text("[1, 2]"), "{f}/_meta.json is unreadable (not a JSON object)"),
+]
+
+
+@pytest.mark.parametrize(("damage", "words"), DAMAGE, ids=["truncated", "edited", "missing", "stray", "not-an-object"])
+def test_a_damaged_artifact_is_refused_naming_the_file_and_the_cause(tmp_path: Path, damage, words: str) -> None:
+    folder = make_artifact(tmp_path / "art", FILES)
+    damage(folder)
+    assert check_artifact(folder) == words.format(f=folder)
+
+
+def test_a_file_that_cannot_be_read_is_named_with_the_cause(tmp_path: Path) -> None:
+    target = tmp_path / "upstream.bin"
+    target.write_bytes(b"made upstream")
+    folder = make_artifact(tmp_path / "art", FILES)
+    (folder / "link.bin").symlink_to(target)           # a stage's link to a file it did not copy
+    make_artifact(tmp_path / "old", {}, record=False)  # (the same link in a folder from before the record)
+    (tmp_path / "old" / "link.bin").symlink_to(target)
+    found, record = hash_files(folder)
+    (folder / META).write_text(json.dumps({"output_digest": found, FILES_KEY: record}))
+    assert check_artifact(folder) == ""
+    target.unlink()
+    assert check_artifact(folder) == f"{folder}/link.bin is unreadable (No such file or directory)"
+    assert check_artifact(tmp_path / "old") == f"{tmp_path / 'old'} is unreadable (No such file or directory)"
+
+
+@contextmanager
+def without_root() -> Iterator[None]:
+    """File permissions as an ordinary user sees them: root ignores them, so a test run as root
+    does its checks as ``nobody`` (on relative paths from the folder: its parents are private)."""
+    if os.geteuid() != 0:
+        yield
+        return
+    os.seteuid(65534)
+    try:
+        yield
+    finally:
+        os.seteuid(0)
+
+
+def test_a_file_or_folder_without_read_permission_is_named_with_the_cause(tmp_path: Path,
+                                                                          monkeypatch: pytest.MonkeyPatch) -> None:
+    folder = make_artifact(tmp_path / "art", FILES)
+    monkeypatch.chdir(folder)
+    a, sub = folder / "a.json", folder / "sub"
+    os.utime(a, ns=(0, 10**9))
+    a.chmod(0)
+    try:
+        with without_root():
+            assert check_artifact(".") == "./a.json is unreadable (Permission denied)"
+        a.chmod(0o644)
+        sub.chmod(0)
+        with without_root():
+            assert check_artifact(".") == ". is unreadable (Permission denied)"
+    finally:
+        a.chmod(0o644)
+        sub.chmod(0o755)
+
+
+# -- a folder from before the per-file record ------------------------------------------------------
+
+
+def test_a_folder_from_before_the_record_is_hashed_whole_then_recorded(tmp_path: Path) -> None:
+    folder = make_artifact(tmp_path / "art", FILES, record=False, summary={"frames": 3})
+    before = read_meta(folder)
+    assert check_artifact(folder) == ""
+    assert read_meta(folder) == {**before, FILES_KEY: hash_files(folder)[1]}
+    assert sorted(p.name for p in folder.iterdir()) == ["_meta.json", "a.json", "sub"]    # no temporary left
+    assert check_artifact(folder) == ""                 # from the record now
+
+
+def test_a_changed_folder_from_before_the_record_is_refused(tmp_path: Path) -> None:
+    folder = make_artifact(tmp_path / "art", FILES, record=False)
+    before = (folder / META).read_bytes()
+    (folder / "a.json").write_bytes(b"54321")
+    assert check_artifact(folder) == f"{folder}: its files differ from the output digest _meta.json records"
+    assert (folder / META).read_bytes() == before       # no record of what is wrong
+
+
+def test_a_folder_with_no_digest_at_all_gains_both(tmp_path: Path) -> None:
+    """A ``_meta.json`` from before output digests: nothing to compare, the folder is recorded as it is."""
+    folder = make_artifact(tmp_path / "art", FILES, record=False, output_digest=None)
+    assert "output_digest" not in read_meta(folder)
+    assert check_artifact(folder) == ""
+    found, record = hash_files(folder)
+    assert read_meta(folder) == {"item": "ingest/T001", "output_digest": found, FILES_KEY: record}
+
+
+def test_a_read_only_folder_from_before_the_record_is_checked_without_it(tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """A cache on a read-only share: the record cannot be added, the check still answers."""
+    folder = make_artifact(tmp_path / "art", FILES, record=False)
+    before = (folder / META).read_bytes()
+    monkeypatch.chdir(folder)
+    folder.chmod(0o555)
+    try:
+        with without_root():
+            assert check_artifact(".") == ""
+    finally:
+        folder.chmod(0o755)
+    assert (folder / META).read_bytes() == before
+    assert sorted(p.name for p in folder.iterdir()) == ["_meta.json", "a.json", "sub"]
+
+
+# -- the recorded output digest ----------------------------------------------------------------------
+
+
+def test_the_recorded_output_digest_is_trusted_and_a_missing_one_hashed(tmp_path: Path) -> None:
+    folder = make_artifact(tmp_path / "art", FILES, output_digest="as recorded")
+    assert meta_output_digest(folder) == "as recorded"          # read, not hashed again
+    (folder / META).write_text(json.dumps({"output_digest": ""}))
+    assert meta_output_digest(folder) == output_digest(folder)
+    (folder / META).unlink()
+    assert meta_output_digest(folder) == output_digest(folder) == hash_files(folder)[0]
