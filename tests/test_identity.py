@@ -4,6 +4,10 @@ upstream items made (early cutoff); a stage reads nothing else; one upstream-fai
 On the fixture engine (tests/fixture_engine): ingest writes the C3D text without its ``#``
 comment lines, and ignores its ``timeout_s`` parameter, so both change ingest's key but not its
 output; retarget writes the text, so a change to it reruns retarget.
+
+The primitives under it (key, output digest, the artifact check) on small real folders: known
+answers from hashlib and importlib.metadata, exact refusals naming the file and the cause, and
+permissions as an ordinary user sees them (``nobody`` when the tests run as root).
 """
 
 from __future__ import annotations
@@ -335,7 +339,8 @@ def _same_size_edit(folder: Path) -> None:
 
 
 DAMAGE: list[tuple[Callable[[Path], object], str]] = [
-    (lambda f: (f / "a.json").write_bytes(b"12"), "{f}/a.json is 2 bytes, 5 when it was made (truncated or overwritten)"),
+    (lambda f: (f / "a.json").write_bytes(b"12"),
+     "{f}/a.json is 2 bytes, 5 when it was made (truncated or overwritten)"),
     (_same_size_edit, "{f}/a.json was changed after it was made (its sha256 differs from _meta.json's)"),
     (lambda f: (f / "sub" / "b.bin").unlink(), "{f}/sub/b.bin is missing"),
     (lambda f: [(f / n).write_bytes(b"?") for n in ("y.bin", "x.bin")],
