@@ -3,6 +3,8 @@ artifacts refused when their arrays are wrong."""
 
 from __future__ import annotations
 
+import inspect
+import re
 from pathlib import Path
 
 import numpy as np
@@ -10,7 +12,13 @@ import pytest
 
 from pipeline.artifacts import ArtifactError, Retargeted, Rig, SentenceClip
 from pipeline.characters.model import Character
-from pipeline.characters.retargeting import RetargetParams, actor_to_character_similarity, retarget_clip
+from pipeline.characters.rbf import IllConditionedWarning, fit_rbf
+from pipeline.characters.retargeting import (
+    RetargetParams,
+    actor_to_character_similarity,
+    retarget_clip,
+    retarget_sentence,
+)
 from pipeline.characters.skinning import RigParams, build_rig, deform
 from pipeline.engine.item import ItemContext
 from pipeline.errors import ManifestError
@@ -195,6 +203,181 @@ def test_bad_inputs() -> None:
         retarget_clip(face, neutral, LABELS, neutral[drive], (*MOUTH13[:-1], MOUTH13[0]))
     with pytest.raises(ValueError, match="neutral_face"):
         retarget_clip(face, neutral[:5], LABELS, neutral[drive], MOUTH13)
+
+
+def test_similarity_of_a_mirrored_character_is_a_proper_rotation() -> None:
+    """A character that is the actor mirrored (x -> -x) and halved: the best rotation (Kabsch, no
+    reflection) is scipy's Rotation.align_vectors of the centred sets, det Q = +1."""
+    from scipy.spatial.transform import Rotation
+
+    x = actor_neutral()[[LABELS.index(m) for m in MOUTH13]]
+    y = 0.5 * x * np.array([-1.0, 1.0, 1.0]) + [1.0, 2.0, 3.0]
+    s, q, b = actor_to_character_similarity(x, y)
+    assert s == pytest.approx(0.5, rel=1e-12)
+    assert np.linalg.det(q) == pytest.approx(1.0, abs=1e-12)
+    rot, _ = Rotation.align_vectors(y - y.mean(axis=0), x - x.mean(axis=0))
+    np.testing.assert_allclose(q, rot.as_matrix(), atol=1e-9)
+    np.testing.assert_allclose(b, y.mean(axis=0) - s * q @ x.mean(axis=0), atol=1e-12)
+
+
+def test_similarity_in_float64_in_any_unit_and_refused_without_spread() -> None:
+    x = actor_neutral()[[LABELS.index(m) for m in MOUTH13]]
+    y = 0.02 * x @ np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]).T + [1.0, 5.0, -2.0]
+    want = actor_to_character_similarity(x.astype(np.float32).astype(np.float64), y.astype(np.float32).astype(np.float64))
+    got = actor_to_character_similarity(x.astype(np.float32), y.astype(np.float32))
+    assert got[0] == pytest.approx(want[0], rel=1e-13)
+    np.testing.assert_allclose(got[1], want[1], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(got[2], want[2], rtol=0, atol=1e-13)
+    # the actor in metres (spread below 1): the scale is a thousand times the one from mm
+    assert actor_to_character_similarity(x, y)[0] == pytest.approx(0.02, rel=1e-12)
+    assert actor_to_character_similarity(x / 1000.0, y)[0] == pytest.approx(20.0, rel=1e-12)
+    with pytest.raises(ValueError, match="^`source` points all coincide: no scale$"):
+        actor_to_character_similarity(np.ones((13, 3)), y)
+
+
+def _clip_and_rig() -> tuple[SentenceClip, Rig]:
+    """A 12-frame clip with a turning head at 30 fps and a rig on a small grid mesh (no files)."""
+    vertices, faces = _grid()
+    feature_vertex = _pick_features(vertices, len(MOUTH13))
+    rig = build_rig(Character(name="grid", vertices=vertices, faces=faces,
+                              feature_names=tuple(m.lower() for m in MOUTH13),
+                              feature_points=vertices[feature_vertex], feature_vertex=feature_vertex,
+                              feature_markers=MOUTH13))
+    neutral = actor_neutral()
+    face = sentence_face(neutral, n_frames=12)
+    angles = np.linspace(0.0, 0.2, 12)
+    pose = np.tile(np.eye(4), (12, 1, 1))
+    pose[:, 0, 0] = pose[:, 2, 2] = np.cos(angles)
+    pose[:, 0, 2], pose[:, 2, 0] = np.sin(angles), -np.sin(angles)
+    pose[:, :3, 3] = np.c_[angles * 20.0, angles, -angles * 3.0]
+    clip = SentenceClip(face=face, head_pose=pose, status=np.zeros(face.shape[:2], np.uint8),
+                        neutral_face=neutral, sentence="S0007", take="T003", labels=LABELS, fps=30,
+                        n_frames=12)
+    return clip, rig
+
+
+def test_retarget_sentence_is_retarget_clip_with_the_clip_the_rig_and_the_parameters() -> None:
+    clip, rig = _clip_and_rig()
+    params = RetargetParams(kernel="multiquadric_c", polynomial=False, max_condition=10.0)
+    with pytest.warns(IllConditionedWarning):            # max_condition 10: every map is "ill"
+        got = retarget_sentence(clip, rig, params)
+    with pytest.warns(IllConditionedWarning):
+        want = retarget_clip(clip.face, clip.neutral_face, clip.labels, rig.feature_points, rig.feature_markers,
+                             head_pose=clip.head_pose, kernel="multiquadric_c", polynomial=False,
+                             max_condition=10.0)
+    assert got.rbf == want.rbf
+    assert got.rbf["kernel"] == "multiquadric_c" and got.rbf["polynomial"] is False
+    assert got.rbf["ill_conditioned"] is True
+    for name in ("displacements", "mapped", "head_pose", "actor_displacements"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+    assert np.abs(got.head_pose - np.eye(4)).max() > 0.1          # the head turned
+    assert (got.fps, got.sentence, got.take, got.character) == (30, "S0007", "T003", "grid")
+    assert got.feature_names == tuple(m.lower() for m in MOUTH13) and got.feature_markers == MOUTH13
+
+
+def test_defaults_are_the_stage_parameters() -> None:
+    """The domain functions' defaults and RetargetParams' are one setting: a direct call and the
+    stage with no parameters give the same map."""
+    defaults = RetargetParams().to_dict()
+    for fn in (retarget_clip, fit_rbf):
+        sig = inspect.signature(fn).parameters
+        assert {k: sig[k].default for k in defaults} == defaults, fn.__name__
+    neutral = actor_neutral()
+    face = sentence_face(neutral, n_frames=8)
+    drive = [LABELS.index(m) for m in MOUTH13]
+    res = retarget_clip(face, neutral, LABELS, neutral[drive], MOUTH13)    # defaults: with the linear term
+    np.testing.assert_allclose(res.mapped, face[:, drive], rtol=0, atol=1e-9)
+    assert res.rbf["polynomial"] is True and res.rbf["kernel"] == "multiquadric"
+
+
+def test_retarget_clip_passes_kernel_and_max_condition_to_the_fit() -> None:
+    neutral = actor_neutral()
+    face = sentence_face(neutral, n_frames=6)
+    drive = [LABELS.index(m) for m in MOUTH13]
+    feature_points = 0.02 * neutral[drive] * np.array([1.0, 0.7, 1.0])
+    res = retarget_clip(face, neutral, LABELS, feature_points, MOUTH13, kernel="multiquadric_c")
+    m = fit_rbf(neutral[drive], feature_points, kernel="multiquadric_c")
+    assert res.rbf == m.settings() and res.rbf["kernel"] == "multiquadric_c"
+    with pytest.warns(IllConditionedWarning):
+        res = retarget_clip(face, neutral, LABELS, feature_points, MOUTH13, max_condition=10.0)
+    assert res.rbf["ill_conditioned"] is True
+
+
+def test_filled_samples_counts_every_held_sample() -> None:
+    neutral = actor_neutral()
+    face = sentence_face(neutral, n_frames=10)
+    drive = [LABELS.index(m) for m in MOUTH13]
+    face[2, drive[0]] = np.nan
+    face[5, drive[4], 1] = np.nan           # one coordinate missing: one sample held
+    face[5, drive[7]] = np.nan
+    res = retarget_clip(face, neutral, LABELS, neutral[drive], MOUTH13)
+    assert res.filled_samples == 3
+    assert res.actor_displacements[5, 4, 1] == 0.0 and np.isfinite(res.mapped).all()
+
+
+def test_neutral_pose_is_the_reference_of_the_head_motion() -> None:
+    clip, _ = _clip_and_rig()
+    drive = [LABELS.index(m) for m in MOUTH13]
+    feature_points = 0.03 * clip.neutral_face[drive] + [0.5, 1.0, 2.0]
+    ref = clip.head_pose[4]
+    res = retarget_clip(clip.face, clip.neutral_face, LABELS, feature_points, MOUTH13, head_pose=clip.head_pose,
+                        neutral_pose=ref)
+    np.testing.assert_allclose(res.head_pose[4], np.eye(4), atol=1e-12)
+    # S H_n^-1 H_f S^-1 is the result without neutral_pose for the poses H_n^-1 H_f
+    rel = np.linalg.inv(ref) @ clip.head_pose
+    want = retarget_clip(clip.face, clip.neutral_face, LABELS, feature_points, MOUTH13, head_pose=rel)
+    np.testing.assert_allclose(res.head_pose, want.head_pose, rtol=0, atol=1e-12)
+    assert np.abs(res.head_pose[0] - np.eye(4)).max() > 0.01
+
+
+def test_outputs_are_float64_whatever_the_input_dtype() -> None:
+    """float32 and long double inputs give the float64 arrays of the same values in float64."""
+    clip, _ = _clip_and_rig()
+    drive = [LABELS.index(m) for m in MOUTH13]
+    feature_points = 0.03 * clip.neutral_face[drive] + [0.5, 1.0, 2.0]
+    args = (clip.face, clip.neutral_face, feature_points, clip.head_pose, clip.head_pose[3])
+    for dtype in (np.float32, np.longdouble):
+        face, neutral, points, pose, ref = (a.astype(dtype) for a in args)
+        got = retarget_clip(face, neutral, LABELS, points, MOUTH13, head_pose=pose, neutral_pose=ref)
+        f64 = (a.astype(np.float64) for a in (face, neutral, points, pose, ref))
+        face, neutral, points, pose, ref = f64
+        want = retarget_clip(face, neutral, LABELS, points, MOUTH13, head_pose=pose, neutral_pose=ref)
+        for name in ("displacements", "mapped", "head_pose", "actor_displacements"):
+            assert getattr(got, name).dtype == np.float64, (dtype, name)
+            np.testing.assert_array_equal(getattr(got, name), getattr(want, name))
+
+
+def _bad(**change):
+    neutral = actor_neutral()
+    args = {"face": sentence_face(neutral, n_frames=4), "neutral_face": neutral, "labels": LABELS,
+            "feature_points": neutral[[LABELS.index(m) for m in MOUTH13]], "feature_markers": MOUTH13}
+    kwargs = {k: change.pop(k) for k in ("head_pose", "neutral_pose") if k in change}
+    args.update(change)
+    return lambda: retarget_clip(*args.values(), **kwargs)
+
+
+def _nan_neutral() -> np.ndarray:
+    neutral = actor_neutral()
+    neutral[LABELS.index(MOUTH13[3]), 2] = np.nan
+    return neutral
+
+
+@pytest.mark.parametrize(("call", "message"), [
+    (_bad(face=np.zeros((4, 37))), "`face` must have shape (F, M, 3), got (4, 37)"),
+    (_bad(face=np.zeros((4, 37, 2))), "`face` must have shape (F, M, 3), got (4, 37, 2)"),
+    (_bad(neutral_face=np.zeros((36, 3))), "`neutral_face` must have shape (37, 3), got (36, 3)"),
+    (_bad(labels=LABELS[:-1]), "`labels` must have 37 entries, got 36"),
+    (_bad(feature_points=np.zeros((12, 3))), "`feature_points` must have shape (13, 3), got (12, 3)"),
+    (_bad(feature_markers=(*MOUTH13[:-1], MOUTH13[0])),
+     "`feature_markers` must be distinct: one marker drives one feature point"),
+    (_bad(neutral_face=_nan_neutral()), "`neutral_face` has NaN at driving markers"),
+    (_bad(head_pose=np.tile(np.eye(4), (3, 1, 1))), "`head_pose` must have shape (4, 4, 4), got (3, 4, 4)"),
+    (_bad(neutral_pose=np.eye(3)), "`neutral_pose` must have shape (4, 4), got (3, 3)"),
+], ids=["face-2d", "face-xy", "neutral", "labels", "feature-points", "distinct", "neutral-nan", "head-pose",
+        "neutral-pose"])
+def test_refusals_name_the_argument_and_the_shape(call, message: str) -> None:
+    with pytest.raises(ValueError, match=f"^{re.escape(message)}$"):
+        call()
 
 
 # ---- real meshes ---------------------------------------------------------------------------
