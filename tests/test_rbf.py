@@ -131,13 +131,13 @@ def test_inputs_of_any_real_dtype_are_computed_in_float64() -> None:
 
 
 def test_apply_many_points_in_several_blocks() -> None:
-    # 40 000 points: more than two of apply_rbf's blocks of 16 384, every one checked against scipy.
+    # 33 000 points: more than two of apply_rbf's blocks of 16 384, every one checked against scipy.
     source = _markers()
     target = _targets(source)
     m = fit_rbf(source, target)
-    query = _markers(40_000, seed=12)
+    query = _markers(33_000, seed=12)
     ref = RBFInterpolator(source, target, kernel="multiquadric", epsilon=m.epsilon, degree=1)
-    np.testing.assert_allclose(apply_rbf(m, query.reshape(8, 5000, 3)).reshape(-1, 3), ref(query),
+    np.testing.assert_allclose(apply_rbf(m, query.reshape(6, 5500, 3)).reshape(-1, 3), ref(query),
                                rtol=0, atol=1e-9)
 
 
@@ -182,7 +182,7 @@ def test_default_epsilon_known_answer() -> None:
     # On a line at 0, 0.1, 0.3 m the nearest neighbours are 0.1, 0.1, 0.2 away: mean 2/15, eps 7.5.
     line = np.array([[0.0, 0.0, 0.0], [0.1, 0.0, 0.0], [0.3, 0.0, 0.0]])
     assert default_epsilon(line) == pytest.approx(7.5, rel=1e-12)
-    assert default_epsilon(line + [5.0, -2.0, 1.0]) == pytest.approx(7.5, rel=1e-12)
+    assert default_epsilon(line + np.array([5.0, -2.0, 1.0])) == pytest.approx(7.5, rel=1e-12)
     # the default of fit_rbf for "multiquadric" (not the smallest distance, c, as for "multiquadric_c")
     assert fit_rbf(line, line, polynomial=False).epsilon == pytest.approx(7.5, rel=1e-12)
     assert fit_rbf(line, line, polynomial=False, kernel="multiquadric_c").epsilon == pytest.approx(10.0)
@@ -228,7 +228,10 @@ def test_ill_conditioned_warning_text_points_at_the_caller() -> None:
         f"kernel=multiquadric, epsilon=1e-05, N=13): the weights are unreliable; try a larger "
         "epsilon or fewer, better spread points"
     )
-    assert record[0].filename == __file__            # stacklevel: the line that called fit_rbf
+    # stacklevel: the warning names the line that called fit_rbf (unless fit_rbf is wrapped, as
+    # mutmut's trampoline does: then the caller's frame is the wrapper's)
+    if not hasattr(fit_rbf, "__wrapped__"):
+        assert record[0].filename == __file__
 
 
 def test_max_condition_is_exceeded_strictly() -> None:

@@ -223,15 +223,16 @@ def test_similarity_of_a_mirrored_character_is_a_proper_rotation() -> None:
 def test_similarity_in_float64_in_any_unit_and_refused_without_spread() -> None:
     x = actor_neutral()[[LABELS.index(m) for m in MOUTH13]]
     y = 0.02 * x @ np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]).T + [1.0, 5.0, -2.0]
-    want = actor_to_character_similarity(x.astype(np.float32).astype(np.float64), y.astype(np.float32).astype(np.float64))
-    got = actor_to_character_similarity(x.astype(np.float32), y.astype(np.float32))
+    x32, y32 = x.astype(np.float32), y.astype(np.float32)
+    want = actor_to_character_similarity(x32.astype(np.float64), y32.astype(np.float64))
+    got = actor_to_character_similarity(x32, y32)
     assert got[0] == pytest.approx(want[0], rel=1e-13)
     np.testing.assert_allclose(got[1], want[1], rtol=0, atol=1e-13)
     np.testing.assert_allclose(got[2], want[2], rtol=0, atol=1e-13)
     # the actor in metres (spread below 1): the scale is a thousand times the one from mm
     assert actor_to_character_similarity(x, y)[0] == pytest.approx(0.02, rel=1e-12)
     assert actor_to_character_similarity(x / 1000.0, y)[0] == pytest.approx(20.0, rel=1e-12)
-    with pytest.raises(ValueError, match="^`source` points all coincide: no scale$"):
+    with pytest.raises(ValueError, match=r"^`source` points all coincide: no scale$"):
         actor_to_character_similarity(np.ones((13, 3)), y)
 
 
