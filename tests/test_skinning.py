@@ -433,3 +433,169 @@ def test_pruned_and_capped_rig_deforms_as_usdskel(face: SlitFace) -> None:
     np.testing.assert_allclose(deform(face.vertices, rig.weights, disp), usd, rtol=0, atol=1e-5)
     # and the cap changed the deformation (the check can fail)
     assert np.abs(deform(face.vertices, build_rig(_character(face)).weights, disp) - usd).max() > 1e-3
+
+
+# ---- the weights themselves: known answers and the documented rules, computed independently ----
+
+
+def test_feature_sides_known_answer() -> None:
+    labels = ["LIP_LO_MID", "CHIN", "JAW_L", "MOUTH_CORNER_R", "PUFF_L", "EAR_R", "LIP_UP_MID",
+              "NOSE_TIP", "?label"]
+    sides = feature_sides(labels)
+    assert sides.dtype == np.int8                      # as documented
+    np.testing.assert_array_equal(sides, [-1, -1, -1, 0, 0, 0, 1, 1, 1])
+
+
+def strip(n: int = 6) -> tuple[np.ndarray, np.ndarray]:
+    """Unit-wide strip of n x 2 vertices: bottom row ids 0..n-1 at x = id, y = 0; top row n..2n-1 at
+    y = 1. The surface distance between bottom vertices is exactly the difference of their x."""
+    verts = np.array([(x, y, 0.0) for y in (0.0, 1.0) for x in range(n)])
+    tris = []
+    for i in range(n - 1):
+        tris += [(i, i + 1, n + i + 1), (i, n + i + 1, n + i)]
+    return verts, np.array(tris, dtype=np.int64)
+
+
+# Feature points on the strip's bottom vertices 0, 3, 5: vertex 1 is 1, 2, 4 away, vertex 2 is 2, 1,
+# 3 away, vertex 4 is 3, 1, 1 away. Franke-Little by hand, R the (k+1)-th nearest distance:
+# ((R - d) / (R d))^2, linear 1 - d / R, R = inf (k >= 3): 1 / d^2 and 1; normalised.
+_STRIP_FEATURES = np.array([0, 3, 5])
+_STRIP_KNOWN = [
+    ("shepard", 2, 1, [0.9, 0.1, 0.0]),                # 9/16, 1/16
+    ("linear", 2, 1, [0.6, 0.4, 0.0]),                 # 3/4, 1/2
+    ("shepard", 2, 2, [1 / 17, 16 / 17, 0.0]),         # R = 3: 1/36, 16/36
+    ("shepard", 3, 1, [16 / 21, 4 / 21, 1 / 21]),      # k = K: inverse distance squared
+    ("shepard", 9, 1, [16 / 21, 4 / 21, 1 / 21]),      # k > K: the same
+    ("linear", 3, 1, [1 / 3, 1 / 3, 1 / 3]),
+    ("shepard", 1, 1, [1.0, 0.0, 0.0]),
+    ("nearest", 4, 1, [1.0, 0.0, 0.0]),
+    ("shepard", 1, 0, [1.0, 0.0, 0.0]),                # on its own feature point
+    # ties: vertex 4 is 1 from both feature points 3 and 5, which share it (k = 1: R = d = 1,
+    # the falloff alone would give both 0 and leave the vertex to nobody)
+    ("shepard", 1, 4, [0.0, 0.5, 0.5]),
+    ("linear", 1, 4, [0.0, 0.5, 0.5]),
+    ("nearest", 1, 4, [0.0, 0.5, 0.5]),
+    ("shepard", 2, 4, [0.0, 0.5, 0.5]),                # R = 3: 4/9 each
+]
+
+
+@pytest.mark.parametrize(("falloff", "k", "vertex", "want"), _STRIP_KNOWN)
+def test_falloff_known_answers(falloff: str, k: int, vertex: int, want: list[float]) -> None:
+    verts, faces = strip()
+    w = skinning_weights(verts, faces, _STRIP_FEATURES, k=k, falloff=falloff)
+    np.testing.assert_allclose(w[vertex], want, rtol=1e-12, atol=1e-15)
+    # no rigid region: no static skull, every vertex's weights sum to 1
+    np.testing.assert_allclose(w.sum(axis=1), 1.0, rtol=0, atol=1e-12)
+
+
+def test_a_vertex_no_feature_point_may_reach_stays_still() -> None:
+    # every feature point on the lower side, vertices 1 and 2 on the upper lip: they get no weight
+    # (zeros, not NaN), the others blend as without the seam
+    verts, faces = strip()
+    lip = {"upper_lip": np.array([1, 2])}
+    w = skinning_weights(verts, faces, _STRIP_FEATURES, feature_side=np.array([-1, -1, 0]), regions=lip,
+                         k=2, falloff="linear")
+    np.testing.assert_array_equal(w[[1, 2], :2], 0.0)
+    np.testing.assert_array_equal(w[[1, 2], 2], 1.0)       # the seam's feature point may drive both
+    w = skinning_weights(verts, faces, _STRIP_FEATURES, feature_side=np.array([-1, -1, -1]), regions=lip)
+    assert np.isfinite(w).all()
+    np.testing.assert_array_equal(w[[1, 2]], 0.0)
+    np.testing.assert_allclose(np.delete(w, [1, 2], axis=0).sum(axis=1), 1.0, rtol=0, atol=1e-12)
+
+
+def _reference_row(d: np.ndarray, k: int, falloff: str) -> np.ndarray:
+    """One vertex's weights by the module docstring's rules, from its candidate distances ``d``."""
+    r = np.sort(d)[k] if k < len(d) else np.inf           # the (k+1)-th nearest
+    near = np.isfinite(d) & (d < r)                       # the k nearest, less ties at R
+    w = np.zeros(len(d))
+    if (d[near] == 0.0).any():
+        w[near & (d == 0.0)] = 1.0
+    elif falloff == "nearest" or not near.any():
+        w[np.isfinite(d) & (d == d.min())] = 1.0
+    elif falloff == "shepard":
+        w[near] = ((r - d[near]) / (r * d[near])) ** 2 if np.isfinite(r) else d[near] ** -2.0
+    else:
+        w[near] = 1.0 - d[near] / r
+    return w / w.sum() if w.sum() > 0 else w
+
+
+def _reference_weights(vertices: np.ndarray, faces: np.ndarray, fv: np.ndarray, markers: tuple[str, ...],
+                       regions: dict[str, np.ndarray], k: int, falloff: str,
+                       loose: np.ndarray | None = None) -> np.ndarray:
+    """Surface distances (Dijkstra), the seam (a vertex never takes a feature point of the other
+    side), a skull candidate at the surface distance of the nearest rigid vertex, rigid vertices all
+    skull; ``loose`` vertices (no feature point on their part) measured in straight lines."""
+    d = surface_distances(vertices, faces, fv).T
+    rigid = regions["rigid_skull"]
+    skull = surface_distances(vertices, faces, rigid).min(axis=0)
+    if loose is not None:
+        d[loose] = np.linalg.norm(vertices[loose, None] - vertices[fv][None], axis=2)
+        skull[loose] = np.linalg.norm(vertices[loose, None] - vertices[rigid][None], axis=2).min(axis=1)
+    vside = np.zeros(len(vertices))
+    vside[regions["upper_lip"]] = 1
+    vside[np.r_[regions["lower_lip"], regions["jaw"]]] = -1
+    d[vside[:, None] * feature_sides(markers)[None] < 0] = np.inf
+    cand = np.c_[d, skull]
+    cand[rigid] = np.inf
+    cand[rigid, -1] = 0.0
+    return np.array([_reference_row(row, 1 if falloff == "nearest" else k, falloff) for row in cand])[:, :len(fv)]
+
+
+@pytest.mark.parametrize(("falloff", "k"), [("shepard", 4), ("shepard", 2), ("shepard", 1), ("linear", 4),
+                                            ("linear", 1), ("nearest", 4), ("shepard", 14), ("shepard", 15),
+                                            ("linear", 14), ("linear", 15)])
+def test_weights_follow_the_documented_rules(face: SlitFace, falloff: str, k: int) -> None:
+    # 14 feature points + the skull = 15 candidates: k = 14 and 15 are the edges of the top-k
+    want = _reference_weights(face.vertices, face.faces, face.feature_vertex, face.feature_markers,
+                              face.regions, k, falloff)
+    got = skinning_weights(face.vertices, face.faces, face.feature_vertex,
+                           feature_side=feature_sides(face.feature_markers), regions=face.regions, k=k,
+                           falloff=falloff)
+    np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-13)
+    assert (got.sum(axis=1) > 0.5).mean() > 0.6          # the check is not a comparison of zeros
+
+
+def test_default_k_is_4(face: SlitFace, weights: np.ndarray) -> None:
+    w = skinning_weights(face.vertices, face.faces, face.feature_vertex,
+                         feature_side=feature_sides(face.feature_markers), regions=face.regions)
+    np.testing.assert_array_equal(w, weights)
+
+
+def test_loose_parts_fall_back_to_straight_lines(face: SlitFace) -> None:
+    # two loose triangles (an eyeball in front of the nose, a tooth against the skull): no surface
+    # path reaches them, so they are weighted by straight-line distances
+    nose = face.vertices[face.feature_vertex[face.feature_markers.index("NOSE_TIP")]]
+    tri = np.array([[0.0, 0.0, 0.0], [0.02, 0.0, 0.0], [0.0, 0.02, 0.0]])
+    eye, tooth = tri + nose + np.array([0.01, 0.01, 0.05]), tri + np.array([0.0, 1.0, 0.05])
+    n = len(face.vertices)
+    verts = np.vstack([face.vertices, eye, tooth])
+    faces = np.vstack([face.faces, [[n, n + 1, n + 2], [n + 3, n + 4, n + 5]]])
+    loose = np.arange(n, n + 6)
+    for falloff in ("shepard", "nearest"):
+        got = skinning_weights(verts, faces, face.feature_vertex, feature_side=feature_sides(face.feature_markers),
+                               regions=face.regions, falloff=falloff)
+        want = _reference_weights(verts, faces, face.feature_vertex, face.feature_markers, face.regions, 4, falloff,
+                                  loose=loose)
+        np.testing.assert_allclose(got, want, rtol=1e-10, atol=1e-13)
+        np.testing.assert_allclose(got[:n], skinning_weights(face.vertices, face.faces, face.feature_vertex,
+                                                             feature_side=feature_sides(face.feature_markers),
+                                                             regions=face.regions, falloff=falloff),
+                                   rtol=0, atol=1e-15)
+    assert (got[loose[:3]].argmax(axis=1) == face.feature_markers.index("NOSE_TIP")).all()
+    np.testing.assert_array_equal(got[loose[3:]], 0.0)       # the tooth: the static skull's
+
+
+def test_skinning_weights_refuses_bad_input() -> None:
+    verts, faces = strip()
+    with pytest.raises(ValueError, match=r"`k` must be >= 1, got 0"):
+        skinning_weights(verts, faces, _STRIP_FEATURES, k=0)
+    with pytest.raises(ValueError, match=r"`feature_vertex` must hold vertex ids in 0\.\.11"):
+        skinning_weights(verts, faces, np.array([0, 12]))
+    with pytest.raises(ValueError, match=r"`rigid` must hold vertex ids in 0\.\.11"):
+        skinning_weights(verts, faces, _STRIP_FEATURES, rigid=np.array([-1]))
+    with pytest.raises(ValueError, match=r"`feature_side` must have shape \(3,\), got \(2,\)"):
+        skinning_weights(verts, faces, _STRIP_FEATURES, feature_side=np.array([1, -1]))
+    for name in ("upper_lip", "jaw"):
+        with pytest.raises(ValueError, match=rf"`regions\['{name}'\]` must hold vertex ids in 0\.\.11"):
+            skinning_weights(verts, faces, _STRIP_FEATURES, feature_side=np.array([1, -1, 0]),
+                             regions={name: np.array([3, 40])})

@@ -15,7 +15,9 @@ Weights (lab paper ``000_*`` eq. 4 needs ``W_i in [0, 1]``, ``sum_i W_i = 1``):
    ``k`` nearest with Franke-Little modified Shepard weights ``((R - d) / (R d))^2``, ``R`` the
    distance to the (k+1)-th nearest, normalised: continuous everywhere (a feature point's weight
    reaches 0 exactly when it leaves the k nearest), 1 at the feature point's own vertex.
-   ``"linear"`` uses ``1 - d / R``.
+   ``"linear"`` uses ``1 - d / R``. Where the k nearest are all as far as the (k+1)-th (with
+   ``k = 1``: the two nearest at one distance) both give 0, and the nearest share the vertex
+   equally, as with ``"nearest"``.
 3. Lip seam: a vertex on the upper-lip side (region ``upper_lip``) takes no weight from
    lower-side feature points and a vertex on the lower side (``lower_lip``, ``jaw``) none from
    upper-side ones (:func:`feature_sides`), so the mouth opens.
@@ -492,10 +494,10 @@ def _falloff_weights(dist: np.ndarray, k: int, falloff: str) -> np.ndarray:
         radius = np.full(n_vert, np.inf)
         kth = dist.max(axis=1)
     keep = np.isfinite(dist) & (dist <= kth[:, None]) & (dist < radius[:, None])
+    nearest = (dist == dist.min(axis=1, keepdims=True)) & np.isfinite(dist)
     with np.errstate(divide="ignore", invalid="ignore"):
         if falloff == "nearest":
-            w = (dist == dist.min(axis=1, keepdims=True)) & np.isfinite(dist)
-            w = w.astype(np.float64)
+            w = nearest.astype(np.float64)
         elif falloff == "linear":
             w = np.where(keep, 1.0 - dist / radius[:, None], 0.0)
             w = np.where(keep & ~np.isfinite(radius)[:, None], 1.0, w)
@@ -505,6 +507,11 @@ def _falloff_weights(dist: np.ndarray, k: int, falloff: str) -> np.ndarray:
     hit = keep & (dist == 0.0)
     rows = hit.any(axis=1)
     w[rows] = hit[rows] / hit[rows].sum(axis=1, keepdims=True)
+    # The k nearest all as far as the (k+1)-th (k = 1: the two nearest at one distance; 1-2
+    # vertices on 4 of the 6 shipped characters): the falloff gives each 0, so the nearest share
+    # the vertex equally (as "nearest" does) instead of leaving it to the static skull.
+    tied = ~w.any(axis=1)
+    w[tied] = nearest[tied]
     total = w.sum(axis=1, keepdims=True)
     np.divide(w, total, out=w, where=total > 0)
     return w
