@@ -1,5 +1,5 @@
 name: rig
-version: 3                # 2: sheet.png, the placement sheet; 3: weights under prune_below (1e-4) of a vertex's total pruned, max_influences
+version: 4                # 2: sheet.png, the placement sheet; 3: weights under prune_below (1e-4) of a vertex's total pruned, max_influences; 4: a vertex whose k nearest tie with the next shares them (k = 1), not left still
 implementation: stages.rig
 partition: character
 description: skinning weights of the character mesh to its feature points (surface-distance blend, lip seam, static skull, negligible weights pruned)
