@@ -81,8 +81,8 @@ mutate: setup ## Mutation testing (mutmut) of the core modules with the tests th
 	mkdir -p build && ln -sfn $(abspath ..)/shared build/shared   # the tests find ../shared beside build/mutants
 	$(VENV)/bin/mutmut run $(MUTATE_ARGS) || true
 	$(VENV)/bin/mutmut results --all true > build/mutants/results.txt
-	@awk -F'[ :]+' 'NF >= 3 { name = $$2; sub(/\.x.*/, "", name); total[name]++; if ($$3 == "killed") killed[name]++ } \
-	  END { for (m in total) printf "%-40s %5d / %5d killed  %5.1f %%\n", m, killed[m], total[m], 100 * killed[m] / total[m] }' \
+	@awk -F'[ :]+' 'NF >= 3 { name = $$2; sub(/\.x.*/, "", name); total[name]++; if ($$3 == "killed" || $$3 == "timeout") killed[name]++ } \
+	  END { for (m in total) printf "%-40s %5d / %5d detected (killed or timed out)  %5.1f %%\n", m, killed[m], total[m], 100 * killed[m] / total[m] }' \
 	  build/mutants/results.txt | sort
 	@echo "survivors: $$(grep -c ': survived' build/mutants/results.txt) (build/mutants/results.txt; mutmut show NAME shows one)"
 
