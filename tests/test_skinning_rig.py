@@ -202,6 +202,18 @@ def test_deform_refuses_bad_rest_vertices_and_out() -> None:
             deform(rest, w, d, out=out)
 
 
+
+def test_deform_covers_every_frame_of_a_take_longer_than_several_blocks() -> None:
+    """A mesh large enough that a block holds few frames (2 MiB / 12 V = 8 at V = 20,000): every
+    frame of a 43-frame take equals v0 + W d, the last block a short one."""
+    rng = np.random.default_rng(7)
+    n_vert, n_feat, n_frames = 20_000, 5, 43
+    rest = rng.normal(size=(n_vert, 3))
+    w = rng.dirichlet(np.ones(n_feat), size=n_vert)
+    d = rng.normal(size=(n_frames, n_feat, 3))
+    want = rest[None] + np.einsum("vk,fkc->fvc", w, d)
+    np.testing.assert_allclose(deform(rest, w, d), want, rtol=0, atol=1e-4)
+
 # ---- with_static_joint: the usd_rig stage's joints ---------------------------------------------
 
 
