@@ -214,3 +214,254 @@ def test_pca_fill_at_its_default_variance_beats_the_spline_on_a_long_real_gap():
     assert not left and filled[_mask(filled.shape, cut(name).long)].all()
     err, base = rmse(out, name, cut(name).long), rmse(spline(name), name, cut(name).long)
     assert err <= 70.0 and err <= 0.25 * base, (err, base)
+
+
+# ------------------------------------------------------------------------------------------------
+# Synthetic known answers for the fillers' contracts (fast; written against mutants that the tests
+# above let through: the spline's gap rules, kabsch's weights, the reference of a long take,
+# rigid_fill's max_len and single frames, the PCA regression's rank, units and training residual).
+
+
+def _traj(n_frames: int, n_markers: int) -> np.ndarray:
+    t = np.arange(n_frames, dtype=float)[:, None, None]
+    k = np.arange(n_markers, dtype=float)[None, :, None] + np.array([1.0, 2.0, 3.0])
+    return 400.0 + 30.0 * np.sin(0.21 * t * k / 3 + k) + 0.05 * t * k
+
+
+@pytest.mark.parametrize("degree", [3, 5])
+def test_spline_fill_is_scipys_spline_on_exactly_the_interior_gaps_up_to_max_len(degree):
+    """Against scipy's own splines; the gap rules at their boundaries (a gap starting at frame 1,
+    one of exactly max_len, one of max_len + 1, one touching each end); float32 in, float64 out."""
+    from scipy.interpolate import CubicSpline, make_interp_spline
+
+    truth_ = _traj(40, 2)
+    x = truth_.astype(np.float32)
+    gaps_ = {0: [(1, 3), (10, 15), (20, 26), (37, 40)], 1: [(0, 2), (5, 8)]}
+    for m, spans in gaps_.items():
+        for s, e in spans:
+            x[s:e, m] = np.nan
+    out, filled = gapfill.spline_fill(x, 5, degree=degree)
+    assert out.dtype == np.float64
+    want = {0: [(1, 3), (10, 15)], 1: [(5, 8)]}
+    for m in range(2):
+        expect = np.zeros(40, bool)
+        for s, e in want[m]:
+            expect[s:e] = True
+        assert (filled[:, m] == expect).all(), (m, np.flatnonzero(filled[:, m]))
+        t = np.flatnonzero(np.isfinite(x[:, m]).all(axis=1))
+        y = x[t, m].astype(np.float64)
+        sp = CubicSpline(t, y, axis=0) if degree == 3 else make_interp_spline(t, y, k=degree, axis=0)
+        idx = np.flatnonzero(expect)
+        np.testing.assert_allclose(out[idx, m], sp(idx), rtol=0, atol=1e-9)
+        # what was measured stays, what was not filled stays missing
+        np.testing.assert_array_equal(out[t, m], y)
+        assert np.isnan(out[~expect & ~np.isfinite(x[:, m]).all(axis=1), m]).all()
+
+
+def test_spline_fill_refuses_a_degree_it_does_not_have():
+    with pytest.raises(ValueError, match="degree must be 3 or 5, got 4"):
+        gapfill.spline_fill(_traj(10, 1), 3, degree=4)
+
+
+def _rigid_motion(n_frames: int, seed: int):
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    rot = Rotation.from_rotvec(np.outer(np.arange(n_frames) * 0.01 + 0.3, [0.3, -0.5, 0.8])
+                               + rng.normal(0, 0.05, 3))
+    trans = np.stack([np.arange(n_frames) * 0.7, 20 * np.sin(np.arange(n_frames) / 50.0),
+                      np.full(n_frames, -35.0)], axis=1) + 100.0
+    return rot, trans
+
+
+def test_kabsch_is_scipys_weighted_fit_with_small_float32_weights_and_an_empty_frame():
+    """Weighted fit = scipy's align_vectors on the weighted-centred points; the weights are small
+    (a total below 1), float32, one point has weight 0 (and is NaN), one frame has no weight at all
+    (its rms is NaN and it does not spoil the others)."""
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(3)
+    ref = rng.normal(0, 40, (6, 3)) + 500.0
+    rot, trans = _rigid_motion(4, 1)
+    pts = np.einsum("fij,kj->fki", rot.as_matrix(), ref) + trans[:, None] + rng.normal(0, 1.0, (4, 6, 3))
+    w = rng.uniform(0.02, 0.15, (4, 6)).astype(np.float32)
+    w[1, 2] = 0
+    pts[1, 2] = np.nan
+    w[3] = 0
+    pts[3] = np.nan
+    r, t, rms = gapfill.kabsch(ref, pts, w)
+    assert np.isnan(rms[3]) and np.isfinite(rms[:3]).all()
+    for f in range(3):
+        wf = w[f].astype(np.float64)
+        keep = wf > 0
+        cr, cp = wf[keep] @ ref[keep] / wf.sum(), wf[keep] @ pts[f, keep] / wf.sum()
+        want, _ = Rotation.align_vectors(pts[f, keep] - cp, ref[keep] - cr, weights=wf[keep])
+        np.testing.assert_allclose(r[f], want.as_matrix(), atol=1e-9)
+        np.testing.assert_allclose(t[f], cp - want.as_matrix() @ cr, rtol=0, atol=1e-8)
+        res = ref[keep] @ r[f].T + t[f] - pts[f, keep]
+        np.testing.assert_allclose(rms[f], np.sqrt(wf[keep] @ np.sum(res**2, axis=1) / wf.sum()),
+                                   rtol=1e-9)
+        assert rms[f] > 0.5
+
+
+def test_rigid_reference_of_a_long_take_is_the_shape_over_the_whole_take_in_its_first_pose():
+    """2,500 complete frames (more than the 2,000 it averages) of a moving cluster whose size drifts
+    by 2 % over the take: the reference is the mean size over the whole take, posed as frame 0."""
+    n = 2500
+    base = np.array([[0.0, 0, 0], [60, 0, 0], [0, 45, 0], [10, 20, 35]])
+    centre = base.mean(axis=0)
+    scale = 1 + 0.02 * np.arange(n) / (n - 1)
+    shapes = centre + scale[:, None, None] * (base - centre)
+    rot, trans = _rigid_motion(n, 2)
+    cluster = np.einsum("fij,fkj->fki", rot.as_matrix(), shapes) + trans[:, None]
+    got = gapfill.rigid_reference(cluster)
+    want = (centre + scale.mean() * (base - centre)) @ rot.as_matrix()[0].T + trans[0]
+    np.testing.assert_allclose(got, want, rtol=0, atol=0.01)
+
+
+def test_rigid_reference_averages_the_noise_of_a_long_take():
+    """With 0.5 mm of marker noise the mean of ~2,000 frames is within a few hundredths of a mm."""
+    n = 2500
+    rng = np.random.default_rng(4)
+    base = np.array([[0.0, 0, 0], [60, 0, 0], [0, 45, 0], [10, 20, 35], [40, 40, 10]])
+    rot, trans = _rigid_motion(n, 3)
+    cluster = np.einsum("fij,kj->fki", rot.as_matrix(), base) + trans[:, None]
+    got = gapfill.rigid_reference(cluster + rng.normal(0, 0.5, cluster.shape))
+    _, _, rms = gapfill.kabsch(base, got[None], np.ones((1, len(base))))
+    assert rms[0] < 0.03, rms
+
+
+def _rigid_take(n_frames: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(F, 5, 3): a rigid cluster of markers 0, 1, 2, 4 (with 0.3 mm noise) and a free marker 3."""
+    rng = np.random.default_rng(seed)
+    base = np.array([[0.0, 0, 0], [60, 0, 0], [0, 45, 0], [10, 20, 35]])
+    rot, trans = _rigid_motion(n_frames, seed)
+    body = np.einsum("fij,kj->fki", rot.as_matrix(), base) + trans[:, None]
+    x = np.empty((n_frames, 5, 3))
+    x[:, [0, 1, 2, 4]] = body + rng.normal(0, 0.3, body.shape)
+    x[:, 3] = rng.normal(0, 100, (n_frames, 3))
+    return x, base
+
+
+def test_rigid_fill_of_one_missing_sample_is_the_fit_of_the_others_and_keeps_them():
+    """A single frame with one member missing (float32 input): the filled sample is the reference
+    posed by scipy's fit of the three present members, in float64; the present ones are kept."""
+    from scipy.spatial.transform import Rotation
+
+    x64, base = _rigid_take(6, 5)
+    x = x64.astype(np.float32)
+    x[2, 1] = np.nan
+    out, filled, rms = gapfill.rigid_fill(x, [0, 1, 2, 4], base)
+    assert out.dtype == np.float64
+    assert np.flatnonzero(filled.ravel()).tolist() == [2 * 5 + 1]
+    pres = x[2, [0, 2, 4]].astype(np.float64)
+    ref = base[[0, 2, 3]]
+    want, _ = Rotation.align_vectors(pres - pres.mean(0), ref - ref.mean(0))
+    expect = want.as_matrix() @ (base[1] - ref.mean(0)) + pres.mean(0)
+    np.testing.assert_allclose(out[2, 1], expect, rtol=0, atol=1e-8)
+    keep = ~filled
+    np.testing.assert_array_equal(out[keep], x[keep].astype(np.float64))
+    assert np.isfinite(rms[2]) and np.isnan(np.delete(rms, 2)).all()
+
+
+def test_rigid_fill_fills_gaps_up_to_max_len_and_no_longer():
+    x, base = _rigid_take(14, 6)
+    x[1:4, 0] = np.nan      # 3 frames = max_len: filled
+    x[6:10, 1] = np.nan     # 4 frames: left
+    x[11:14, 2] = np.nan    # 3 frames at the end: filled
+    out, filled, rms = gapfill.rigid_fill(x, [0, 1, 2, 4], base, max_len=3)
+    expect = np.zeros(filled.shape, bool)
+    expect[1:4, 0] = expect[11:14, 2] = True
+    np.testing.assert_array_equal(filled, expect)
+    assert np.isnan(out[6:10, 1]).all() and np.isfinite(out[expect]).all()
+    np.testing.assert_array_equal(np.isfinite(rms), expect.any(axis=1))
+
+
+def _pca_take(n_frames: int, seed: int, scale: float = 1.0):
+    """Donors 0..3 driven by 12 latent signals of decaying amplitude (the 0.999 variance threshold
+    keeps 5 of the 12 components), target 4 a linear map of all of them plus 0.1 mm noise."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_frames)[:, None]
+    amps = np.array([30, 10, 5, 2, 1, 0.5, 0.2, 0.1, 0.05, 0.02, 0.01, 0.005])
+    z = np.sin(t * rng.uniform(0.01, 0.2, 12) + rng.uniform(0, 6, 12)) * amps
+    q, _ = np.linalg.qr(rng.normal(size=(12, 12)))
+    x = np.empty((n_frames, 5, 3))
+    x[:, :4] = (z @ q + rng.uniform(-500, 500, 12)).reshape(n_frames, 4, 3)
+    x[:, 4] = z @ rng.normal(0, 1, (12, 3)) / amps.mean() * 5 + rng.normal(0, 0.1, (n_frames, 3)) + 300
+    return x * scale
+
+
+def _svd_regression(x: np.ndarray, rows: np.ndarray, variance: float):
+    """The same regression by an SVD: (rank, training 3-D RMS residual)."""
+    xs, ys = x[rows, :4].reshape(rows.size, -1), x[rows, 4]
+    xc, yc = xs - xs.mean(0), ys - ys.mean(0)
+    u, s, _ = np.linalg.svd(xc, full_matrices=False)
+    rank = int(np.searchsorted(np.cumsum(s**2) / np.sum(s**2), variance) + 1)
+    fit = u[:, :rank] @ (u[:, :rank].T @ yc)
+    return rank, float(np.sqrt(np.mean(np.sum((yc - fit) ** 2, axis=1))))
+
+
+def test_pca_fill_training_residual_is_the_truncated_regressions_and_min_train_is_enough():
+    x = _pca_take(300, 7)
+    x[100:130, 4] = np.nan
+    rows = np.flatnonzero(np.isfinite(x[:, 4]).all(axis=1))
+    rank, want = _svd_regression(x, rows, 0.999)
+    assert rank == 5
+    _, filled, residual, left = gapfill.pca_fill(x, [4], [0, 1, 2, 3], min_len=5, max_len=50,
+                                                   min_train=rows.size)
+    assert not left and filled[100:130, 4].all() and filled.sum() == 30
+    np.testing.assert_allclose(residual[100:130, 4], want, rtol=1e-9)
+    assert np.isnan(residual[~filled]).all()
+    # one training frame short: refused, and the reason says so
+    _, filled2, _, left2 = gapfill.pca_fill(x, [4], [0, 1, 2, 3], min_len=5, max_len=50,
+                                            min_train=rows.size + 1)
+    assert not filled2.any()
+    assert [(g.marker, g.start, g.stop) for g in left2] == [(4, 100, 130)]
+    assert left2[0].reason == f"fewer than {rows.size + 1} training frames"
+
+
+def test_pca_fill_does_not_depend_on_the_unit():
+    """The same take in metres (variances far below 1) fills as in millimetres, to rounding."""
+    x = _pca_take(300, 8)
+    x[150:200, 4] = np.nan
+    mm = gapfill.pca_fill(x, [4], [0, 1, 2, 3], min_len=5, max_len=60)
+    m = gapfill.pca_fill(x * 1e-3, [4], [0, 1, 2, 3], min_len=5, max_len=60)
+    np.testing.assert_array_equal(mm[1], m[1])
+    assert mm[1][150:200, 4].all()
+    np.testing.assert_allclose(m[0][mm[1]] * 1e3, mm[0][mm[1]], rtol=1e-9)
+    np.testing.assert_allclose(m[2][mm[1]] * 1e3, mm[2][mm[1]], rtol=1e-7)
+
+
+def test_pca_fill_trains_on_frames_spread_over_the_whole_take():
+    """max_train 200 of 940 training frames; the target is noisy (1 mm) only in the first 20 %
+    of the take, so the training residual shows where the frames were taken from: the 200 give
+    the residual of all 940 (1.05 mm) to within 15 %, not that of the first 200 frames (2.0 mm)
+    or of the last 740 (0.65 mm, the truncation's alone)."""
+    rng = np.random.default_rng(9)
+    x = _pca_take(1000, 9)
+    x[:200, 4] += rng.normal(0, 1.0, (200, 3))
+    x[600:660, 4] = np.nan
+    rows = np.flatnonzero(np.isfinite(x[:, 4]).all(axis=1))
+    _, every = _svd_regression(x, rows, 0.999)
+    _, filled, residual, left = gapfill.pca_fill(x, [4], [0, 1, 2, 3], min_len=5, max_len=100,
+                                                 max_train=200)
+    assert not left and filled[600:660, 4].all()
+    assert abs(residual[600, 4] - every) < 0.15 * every, (residual[600, 4], every)
+
+
+@pytest.mark.parametrize("motion", ["still", "one direction"])
+def test_pca_fill_from_donors_of_rank_0_or_1_at_full_variance(motion):
+    """Donors that never move, or move together along one line: the regression keeps the
+    components that are there (none, or one) even at variance 1.0, and the fill stays finite and
+    close (the target is 2 s(t) along x plus a 0.2 mm wobble the donors do not carry)."""
+    n = 200
+    t = np.arange(n)
+    s = 20 * np.sin(t / 15.0) if motion == "one direction" else np.zeros(n)
+    x = np.empty((n, 4, 3))
+    x[:, :3] = np.array([[0.0, 0, 0], [50, 10, 0], [20, 60, 5]]) + s[:, None, None] * np.array([1.0, 2, 3]) / 3.7
+    x[:, 3] = np.stack([2 * s, 0.2 * np.sin(t / 3.0), 0.2 * np.cos(t / 4.0)], axis=1) + 100
+    truth_ = x[:, 3].copy()
+    x[80:120, 3] = np.nan
+    out, filled, _, left = gapfill.pca_fill(x, [3], [0, 1, 2], min_len=5, max_len=50, variance=1.0)
+    assert not left and filled[80:120, 3].all()
+    assert np.abs(out[80:120, 3] - truth_[80:120]).max() < 0.5
