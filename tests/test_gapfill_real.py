@@ -462,6 +462,26 @@ def test_pca_fill_from_donors_of_rank_0_or_1_at_full_variance(motion):
     x[:, 3] = np.stack([2 * s, 0.2 * np.sin(t / 3.0), 0.2 * np.cos(t / 4.0)], axis=1) + 100
     truth_ = x[:, 3].copy()
     x[80:120, 3] = np.nan
-    out, filled, _, left = gapfill.pca_fill(x, [3], [0, 1, 2], min_len=5, max_len=50, variance=1.0)
+    out, filled, residual, left = gapfill.pca_fill(x, [3], [0, 1, 2], min_len=5, max_len=50,
+                                                   variance=1.0)
     assert not left and filled[80:120, 3].all()
     assert np.abs(out[80:120, 3] - truth_[80:120]).max() < 0.5
+    # the training residual is what s(t) does not explain (least squares on [1, s]), no less
+    rows = np.flatnonzero(np.isfinite(x[:, 3]).all(axis=1))
+    basis = np.stack([np.ones(rows.size), s[rows]], axis=1)[:, : 2 if motion == "one direction" else 1]
+    fit, *_ = np.linalg.lstsq(basis, x[rows, 3], rcond=None)
+    want = np.sqrt(np.mean(np.sum((x[rows, 3] - basis @ fit) ** 2, axis=1)))
+    np.testing.assert_allclose(residual[80:120, 3], want, rtol=1e-6)
+
+
+def test_pca_fill_with_one_training_frame_more_than_components_interpolates_them():
+    """Six training frames of two randomly moving donors (6 coordinates): the centred donors have
+    rank 5 = frames - 1, and a regression on all 5 components reproduces the training frames (its
+    residual is 0 to rounding)."""
+    rng = np.random.default_rng(10)
+    x = rng.normal(0, 20, (40, 3, 3)) + 200
+    x[6:, 2] = np.nan
+    _, filled, residual, left = gapfill.pca_fill(x, [2], [0, 1], min_len=5, max_len=40,
+                                                 min_donors=2, min_train=6)
+    assert not left and filled[6:, 2].all()
+    assert residual[6, 2] < 1e-9, residual[6, 2]
