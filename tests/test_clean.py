@@ -291,6 +291,201 @@ def test_choose_cutoff_separates_signal_from_noise():
         _filtering.choose_cutoff(x, RATE, method="guess")
 
 
+def _line_odd_lowpass(x: np.ndarray, rate: float, fc: float, order: int = 4) -> np.ndarray:
+    """The documented filter, built from scipy and numpy alone: odd extension about a
+    least-squares line through the 3 (2 n_sections + 1) end samples, 4 rate / fc samples long
+    (at most n - 1), then ``scipy.signal.sosfiltfilt`` without its own padding."""
+    from scipy import signal as sps
+
+    sos = sps.butter(order, fc, btype="low", fs=rate, output="sos")
+    n, fit = len(x), min(len(x), 3 * (2 * len(sos) + 1))
+    pad = min(max(fit, round(4 * rate / fc)), n - 1)
+    t = np.arange(fit)
+    a = np.polyval(np.polyfit(t, x[:fit], 1), 0)
+    b = np.polyval(np.polyfit(t, x[n - fit:], 1), fit - 1)
+    ext = np.concatenate([2 * a - x[pad:0:-1], x, 2 * b - x[n - 2 : n - 2 - pad : -1]])
+    return sps.sosfiltfilt(sos, ext, padtype=None)[pad : pad + n]
+
+
+def test_lowpass_is_the_documented_line_padded_butterworth_on_every_run():
+    rng = np.random.default_rng(11)
+    x = rng.normal(size=(300, 2, 3)).cumsum(axis=0) + rng.normal(size=(300, 2, 3))
+    x[150:160, 1] = np.nan  # marker 1: runs [0, 150) and [160, 300) through the per-run loop
+    y = _filtering.lowpass(x, RATE, 5.0)
+    for m, runs in ((0, [(0, 300)]), (1, [(0, 150), (160, 300)])):
+        for s, e in runs:
+            for c in range(3):
+                np.testing.assert_allclose(y[s:e, m, c], _line_odd_lowpass(x[s:e, m, c], RATE, 5.0),
+                                           atol=1e-9)
+    # a sine well inside the pass band keeps its amplitude, one well above it is gone: the
+    # forward-backward gain is 1 / (1 + (f / fc)^(2 order)) (the square of Butterworth's |H|)
+    t = np.arange(2000) / RATE
+    for f, gain in ((1.0, 1 / (1 + (1 / 5) ** 8)), (5.0, 0.5)):
+        s = np.sin(2 * np.pi * f * t)
+        out = _filtering.lowpass(np.repeat(s[:, None, None], 3, axis=2), RATE, 5.0)[:, 0, 0]
+        np.testing.assert_allclose(out[400:1600], gain * s[400:1600], atol=2e-3)
+
+
+def test_lowpass_short_runs_kept_and_each_run_filtered_as_if_alone():
+    rng = np.random.default_rng(12)
+    x = rng.normal(size=(60, 2, 3))
+    x[:, 1] = np.nan
+    x[10:14, 1] = rng.normal(size=(4, 3))  # 4 samples (= _MIN_RUN): filtered
+    x[50:53, 1] = rng.normal(size=(3, 3))  # 3 samples late in the take: kept as they are
+    y = _filtering.lowpass(x, RATE, 5.0)
+    alone = _filtering.lowpass(x[10:14, 1:], RATE, 5.0)[:, 0]
+    np.testing.assert_allclose(y[10:14, 1], alone, atol=1e-12)
+    assert not np.allclose(alone, x[10:14, 1])
+    np.testing.assert_array_equal(y[50:53, 1], x[50:53, 1])
+    np.testing.assert_array_equal(_filtering.lowpass(x[:3, :1], RATE, 5.0), x[:3, :1])  # 3 frames
+    # integer input is filtered as floats, not truncated back to integers
+    ints = (x[:, :1] * 100).round().astype(int)
+    np.testing.assert_array_equal(_filtering.lowpass(ints, RATE, 5.0),
+                                  _filtering.lowpass(ints.astype(float), RATE, 5.0))
+    for bad in (np.zeros((10, 3)), np.zeros((10, 2, 2))):
+        with pytest.raises(ValueError, match=r"markers must have shape \(F, M, 3\)"):
+            _filtering.lowpass(bad, RATE, 5.0)
+
+
+def test_longest_block_is_the_middle_of_the_longest_complete_stretch():
+    x = np.arange(100 * 3 * 3, dtype=float).reshape(100, 3, 3)
+    x[:30, 0] = np.nan  # marker 0 complete on [30, 100)
+    x[60:, 1] = np.nan  # marker 1 complete on [0, 60)
+    x[:5, 2] = np.nan  # marker 2 complete on [5, 100)
+    x[98:, 2] = np.nan  # ... [5, 98): the longest run; only marker 2 is complete over all of it
+    block = _filtering._longest_block(x, 1000)
+    np.testing.assert_array_equal(block, x[5:98, 2])
+    np.testing.assert_array_equal(_filtering._longest_block(x, 93), x[5:98, 2])
+    np.testing.assert_array_equal(_filtering._longest_block(x, 10), x[5:98, 2][46 - 5 : 46 + 5])
+    np.testing.assert_array_equal(_filtering._longest_block(x, 11), x[5:98, 2][46 - 5 : 46 + 6])
+    y = x.copy()
+    y[:, 2] = np.nan  # now [30, 100) of marker 0 (70) beats [0, 60) of marker 1 found later
+    np.testing.assert_array_equal(_filtering._longest_block(y, 1000), y[30:100, 0])
+    late = np.full_like(x, np.nan)
+    vals = np.arange(300.0).reshape(100, 3)
+    late[:60, 0], late[50:90, 1] = vals[:60], vals[50:90]  # a shorter run later: not taken
+    np.testing.assert_array_equal(_filtering._longest_block(late, 1000), vals[:60])
+    y[:, 1] = np.nan
+    y[:, 0] = np.nan
+    assert _filtering._longest_block(y, 1000).shape == (0, 0)
+    z = np.zeros((5, 40, 3))  # more markers (columns) than frames
+    assert _filtering._longest_block(z, 4).shape == (4, 120)
+
+
+def _held_weight(raw: np.ndarray, hold: int) -> np.ndarray:
+    """still_blend's documented weight from the raw speed ramp of each marker (F, M): its
+    maximum over +-hold frames, then its mean over ``hold`` frames, the take's end frames
+    repeated beyond it."""
+    from numpy.lib.stride_tricks import sliding_window_view as windows
+
+    held = windows(np.pad(raw, ((hold, hold), (0, 0)), mode="edge"), 2 * hold + 1, axis=0).max(-1)
+    lo, hi = hold // 2, hold - 1 - hold // 2
+    return windows(np.pad(held, ((lo, hi), (0, 0)), mode="edge"), hold, axis=0).mean(-1)
+
+
+@pytest.mark.parametrize("hold_s", [0.1, 0.05, 0.01])
+def test_still_blend_weight_is_the_held_speed_ramp(hold_s):
+    n = 200
+    smooth = np.zeros((n, 3, 3))
+    smooth[103:, 0, 0] = 1.0  # marker 0 jumps at frame 103: 50 mm/s at frames 102 and 103
+    smooth[:, 1, 1] = 4.5 / RATE * np.arange(n)  # marker 1 creeps at 4.5 mm/s: weight 1/2
+    hold = max(round(hold_s * RATE), 1)
+    smooth[hold + 2 :, 2, 2] = 1.0  # marker 2 jumps near the take's start (frames hold + 1, + 2)
+    smooth[150:155, 2] = np.nan  # ... and has a gap: unknown speed counts as moving
+    filtered = smooth + 1.0
+    raw = np.zeros((n, 3))
+    raw[[102, 103], 0] = 1.0
+    raw[:, 1] = 0.5
+    raw[[hold + 1, hold + 2, 149, 150, 151, 152, 153, 154, 155], 2] = 1.0
+    want = _held_weight(raw, hold)
+    got = _filtering.still_blend(filtered, smooth, RATE, hold_s=hold_s) - smooth
+    ok = np.isfinite(smooth).all(axis=2)
+    np.testing.assert_allclose(got[ok], np.repeat(want[ok][:, None], 3, axis=1), atol=1e-12)
+    assert np.isnan(got[~ok]).all()
+
+
+def test_still_blend_on_three_frames_uses_the_smooth_where_still():
+    smooth = np.zeros((3, 1, 3))
+    np.testing.assert_array_equal(_filtering.still_blend(smooth + 1, smooth, RATE), smooth)
+    np.testing.assert_array_equal(_filtering.still_blend(smooth[:2] + 1, smooth[:2], RATE), smooth[:2] + 1)
+
+
+def _cutoff_oracle(block: np.ndarray, rate: float, method: str, min_hz: float, max_hz: float,
+                   step_hz: float, max_lag: int, order: int = 4) -> float:
+    """choose_cutoff's documented rules from numpy: whitest residual (np.correlate) or Winter's
+    lowest cut-off at the noise floor (np.polyfit over the upper third of the candidates)."""
+    from scipy import signal as sps
+
+    block = block - block.mean(axis=0)
+    cands = np.arange(min_hz, max_hz + step_hz / 2, step_hz)
+    score_list = []
+    for fc in cands:
+        res = block - _filtering._filt(block, sps.butter(order, fc, fs=rate, output="sos"))
+        if method == "residual":
+            score_list.append(np.sqrt(np.mean(res**2)))
+            continue
+        res = res - res.mean(axis=0)
+        per = []
+        for c in range(res.shape[1]):
+            r = np.correlate(res[:, c], res[:, c], "full")[len(res) - 1 :]
+            per.append(np.sum((r[1 : max_lag + 1] / r[0]) ** 2) if r[0] > 0 else 0.0)
+        score_list.append(np.mean(per))
+    scores = np.array(score_list)
+    if method == "autocorr":
+        return float(cands[np.argmin(scores)])
+    top = cands >= cands[0] + 2 / 3 * (cands[-1] - cands[0]) - 1e-9
+    top[-2:] = True
+    floor = np.polyval(np.polyfit(cands[top], scores[top], 1), 0.0)
+    return float(cands[np.flatnonzero(scores <= floor)[0]])
+
+
+def _cutoff_take(n: int, seed: int, noise: float, freqs=(0.8, 1.7, 2.6)) -> np.ndarray:
+    t = np.arange(n) / RATE
+    rng = np.random.default_rng(seed)
+    sig = np.stack([np.sin(2 * np.pi * f * t + rng.uniform(0, 6)) for f in freqs], 1) * 10
+    return (sig[:, None] + rng.normal(size=(n, 3, 3)) * noise) + rng.uniform(-500, 500, (1, 3, 3))
+
+
+@pytest.mark.parametrize("method", ["autocorr", "residual"])
+@pytest.mark.parametrize(("max_hz", "step_hz", "max_lag", "noise"),
+                         [(20.0, 1.0, 10, 0.3), (18.0, 1.0, 3, 1.5), (12.0, 0.5, 1, 0.05)])
+def test_choose_cutoff_follows_its_documented_rule(method, max_hz, step_hz, max_lag, noise):
+    x = _cutoff_take(600, 3, noise)
+    fc = _filtering.choose_cutoff(x, RATE, method=method, min_hz=2.0, max_hz=max_hz,
+                                  step_hz=step_hz, max_lag=max_lag)
+    assert fc == _cutoff_oracle(x.reshape(600, -1), RATE, method, 2.0, max_hz, step_hz, max_lag)
+
+
+def test_choose_cutoff_defaults_and_edge_cases():
+    x = _cutoff_take(2500, 4, 0.3)
+    x[2250] = 1e4  # just after the middle 2000 frames the default max_frames analyses
+    explicit = dict(order=4, method="autocorr", min_hz=2.0, max_hz=20.0, step_hz=1.0, max_lag=10)
+    want = _cutoff_oracle(x[250:2250].reshape(2000, -1), RATE, "autocorr", 2.0, 20.0, 1.0, 10)
+    assert _filtering.choose_cutoff(x, RATE) == want
+    assert _filtering.choose_cutoff(x, RATE, **explicit) == want
+    # a coordinate that never moves (exactly 0 after centring) carries no information
+    flat = x.copy()
+    flat[..., 2] = 7.0
+    np.testing.assert_equal(_filtering.choose_cutoff(flat, RATE), _cutoff_oracle(
+        flat[250:2250].reshape(2000, -1), RATE, "autocorr", 2.0, 20.0, 1.0, 10))
+    # too short (fewer than 4 max_lag frames) or no room between min_hz and max_hz: max_hz,
+    # clipped to 0.45 rate
+    assert _filtering.choose_cutoff(x[:39], RATE) == 20.0
+    assert _filtering.choose_cutoff(x[:40], RATE) != 20.0
+    assert 2.0 <= _filtering.choose_cutoff(x[:400:4], 25.0) <= 0.45 * 25.0  # analysed at 25 Hz
+    assert _filtering.choose_cutoff(x[:39], 30.0) == 0.45 * 30.0
+    assert _filtering.choose_cutoff(x, RATE, min_hz=8.0, max_hz=8.0) == 8.0
+    assert _filtering.choose_cutoff(x, RATE, min_hz=8.0, max_hz=6.0) == 6.0
+    # one candidate (a step wider than the range) is that candidate; max_hz itself is one
+    assert _filtering.choose_cutoff(x, RATE, step_hz=100.0) == 2.0
+    sharp = _cutoff_take(600, 5, 0.05, freqs=(4.0,))
+    assert _filtering.choose_cutoff(sharp, RATE, min_hz=2.0, max_hz=5.0) == 5.0
+    # 2 or 3 candidates: the noise-floor line goes through the top two (was a RankWarning)
+    for top in (3.0, 4.0):
+        assert _filtering.choose_cutoff(x[:600], RATE, method="residual", max_hz=top) == _cutoff_oracle(
+            x[:600].reshape(600, -1), RATE, "residual", 2.0, top, 1.0, 10)
+
+
 # --- head stabilisation --------------------------------------------------------------------------
 
 

@@ -169,6 +169,7 @@ def choose_cutoff(
     if method == "autocorr":
         return float(candidates[int(np.argmin(scores))])
     tail = candidates >= candidates[0] + 2 * (candidates[-1] - candidates[0]) / 3
+    tail[-2:] = True  # a line needs two points (a range of 2 or 3 candidates has one)
     _, intercept = np.polyfit(candidates[tail], scores[tail], 1)
     below = np.flatnonzero(scores <= max(intercept, 0.0))
     return float(candidates[below[0]] if below.size else candidates[-1])
