@@ -463,11 +463,13 @@ def test_choose_cutoff_defaults_and_edge_cases():
     want = _cutoff_oracle(x[250:2250].reshape(2000, -1), RATE, "autocorr", 2.0, 20.0, 1.0, 10)
     assert _filtering.choose_cutoff(x, RATE) == want
     assert _filtering.choose_cutoff(x, RATE, **explicit) == want
-    # a coordinate that never moves (exactly 0 after centring) carries no information
-    flat = x.copy()
-    flat[..., 2] = 7.0
-    np.testing.assert_equal(_filtering.choose_cutoff(flat, RATE), _cutoff_oracle(
-        flat[250:2250].reshape(2000, -1), RATE, "autocorr", 2.0, 20.0, 1.0, 10))
+    # a coordinate that never moves has no say (its round-off residual once swung 4 Hz to 8 Hz)
+    flat = x[:600].copy()
+    flat[..., 2] = 123.456
+    assert _filtering.choose_cutoff(flat, RATE) == _filtering.choose_cutoff(x[:600, :, :2], RATE)
+    flat[:, 1:] = 5.0  # one moving marker, then none
+    assert _filtering.choose_cutoff(flat, RATE) == _filtering.choose_cutoff(x[:600, :1, :2], RATE) != 20.0
+    assert _filtering.choose_cutoff(np.full((600, 2, 3), 5.0), RATE) == 20.0
     # too short (fewer than 4 max_lag frames) or no room between min_hz and max_hz: max_hz,
     # clipped to 0.45 rate
     assert _filtering.choose_cutoff(x[:39], RATE) == 20.0

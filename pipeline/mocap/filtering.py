@@ -151,6 +151,7 @@ def choose_cutoff(
         raise ValueError(f"method must be one of {sorted(CUTOFF_METHODS)}, got {method!r}")
     max_hz = min(max_hz, 0.45 * rate)
     block = _longest_block(np.asarray(markers, dtype=float), max_frames)
+    block = block[:, (block != block[:1]).any(axis=0)]  # a coordinate that never moves: no say
     if block.shape[0] < 4 * max_lag or block.shape[1] == 0 or max_hz <= min_hz:
         return float(max_hz)
     block = block - block.mean(axis=0)
