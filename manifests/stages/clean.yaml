@@ -1,5 +1,5 @@
 name: clean
-version: 2                # 2: the cleaned C3D keeps the take's own label spelling
+version: 3                # 2: the cleaned C3D keeps the take's own label spelling; 3: choose_cutoff ignores a coordinate that never moves and fits the residual line through two candidates at least (the sample and every real take in shared/data: the same cut-off, the same bytes)
 implementation: stages.clean
 partition: take
 description: swaps and spikes repaired, gaps filled (spline / PCA / rigid body), zero-phase low-pass, head-stabilised face with per-sample provenance
