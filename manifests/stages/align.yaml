@@ -1,5 +1,5 @@
 name: align
-version: 5                # 3: timecode and clap sources; 4: alignment.json says status (cut, held), sync_threshold, sync_uncertain, on_uncertain_sync; the feature-based offset; 5: mouth markers found by markerset.roles, motion-only takes (no WAV clips, alignment.json motion_only)
+version: 6                # 3: timecode and clap sources; 4: alignment.json says status (cut, held), sync_threshold, sync_uncertain, on_uncertain_sync; the feature-based offset; 5: mouth markers found by markerset.roles, motion-only takes (no WAV clips, alignment.json motion_only); 6: the speech envelope's bins rounded half up (a sync-audio channel at the analysis rate or an odd multiple of it had every other bin empty or uneven bins), envelope_smooth_ms = 0 no longer crashes
 implementation: stages.align
 partition: take
 description: audio offset (manual, timecode, clap or slate, sync channel, or speech-envelope x mouth correlation), clock drift, sentence segments, per-sentence clips at the output fps and audio rate

@@ -130,7 +130,7 @@ def mouth_signal(face: np.ndarray, labels: list[str] | tuple[str, ...]) -> np.nd
 def speech_envelope(audio: np.ndarray, rate: float, *, env_rate: float = 1000.0,
                     smooth_ms: float = 3.0) -> np.ndarray:
     """Amplitude envelope of speech: RMS of the 80-4000 Hz band, sampled at ``env_rate`` and
-    smoothed by a Gaussian of ``smooth_ms`` standard deviation.
+    smoothed by a Gaussian of ``smooth_ms`` standard deviation (0: not smoothed).
 
     Parameters
     ----------
@@ -146,6 +146,8 @@ def speech_envelope(audio: np.ndarray, rate: float, *, env_rate: float = 1000.0,
         raise ValueError(f"audio: expected (S,), got {audio.shape}")
     if rate <= 0 or env_rate <= 0 or env_rate > rate:
         raise ValueError(f"rate, env_rate: expected 0 < env_rate <= rate, got {env_rate}, {rate}")
+    if not smooth_ms >= 0:
+        raise ValueError(f"smooth_ms: expected >= 0, got {smooth_ms}")
     n_out = math.floor(audio.size * env_rate / rate)
     if audio.size < 32 or n_out < 2:
         return np.zeros(max(n_out, 0))
@@ -157,12 +159,15 @@ def speech_envelope(audio: np.ndarray, rate: float, *, env_rate: float = 1000.0,
     power = x * x
     # mean power per analysis sample, then a Gaussian (no ringing: the level of a pause stays
     # at the room noise instead of an IIR filter's overshoot)
-    # bin n spans [n - 1/2, n + 1/2) analysis samples, so that its value belongs to time n / env_rate
+    # bin n spans [n - 1/2, n + 1/2) analysis samples, so that its value belongs to time n / env_rate;
+    # edges rounded half up (np.round's half to even left every other bin empty at step 1 and made
+    # bins of step - 1 and step + 1 samples in turn at an odd step)
     step = rate / env_rate
-    edges = np.clip(np.round((np.arange(n_out + 1) - 0.5) * step).astype(int), 0, power.size)
+    edges = np.clip(np.floor((np.arange(n_out + 1) - 0.5) * step + 0.5).astype(int), 0, power.size)
     csum = np.concatenate([[0.0], np.cumsum(power)])
     env = (csum[edges[1:]] - csum[edges[:-1]]) / np.maximum(edges[1:] - edges[:-1], 1)
-    env = ndimage.gaussian_filter1d(env, smooth_ms * env_rate / 1000.0, mode="nearest")
+    if smooth_ms > 0:   # 0: no smoothing (scipy's Gaussian divides by its width)
+        env = ndimage.gaussian_filter1d(env, smooth_ms * env_rate / 1000.0, mode="nearest")
     return np.sqrt(np.clip(env, 0.0, None))
 
 
@@ -563,10 +568,11 @@ def refine_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *, o
         ``confidence`` is the derivatives' Pearson r at the refined peak; ``at_limit`` when the
         peak lies on the search range's edge (then ``offset_ms`` is returned unchanged).
     """
-    a = np.gradient(np.asarray(reference, dtype=float))
-    b = np.gradient(np.asarray(envelope, dtype=float))
+    a = np.asarray(reference, dtype=float)
+    b = np.asarray(envelope, dtype=float)
     if a.ndim != 1 or b.ndim != 1:
         raise ValueError(f"reference, envelope: expected 1-D, got {a.shape}, {b.shape}")
+    a, b = np.gradient(a), np.gradient(b)
     min_overlap = int(min(min_overlap_s * rate, 0.5 * min(a.size, b.size)))
     center = round(offset_ms * rate / 1000)
     search = max(1, math.ceil(search_ms * rate / 1000))
