@@ -348,8 +348,9 @@ def test_tau_is_bartletts_formula():
     for max_lag in (1, 5, 20, 100):
         assert sync._tau(a, b, max_lag) == pytest.approx(tau_oracle(a, b, max_lag), rel=1e-9)
     assert sync._tau(a, b, 20) > 5
-    # the lag cut at the shorter series
+    # the lag cut at the shorter series, either one
     assert sync._tau(a[:8], b[:12], 50) == pytest.approx(tau_oracle(a[:8], b[:12], 50), rel=1e-9)
+    assert sync._tau(a[:12], b[:8], 50) == pytest.approx(tau_oracle(a[:12], b[:8], 50), rel=1e-9)
     # anti-persistent against persistent: the sum is negative, tau floors at 1
     alt = np.cos(np.pi * np.arange(100)) + 0.1 * rng.normal(size=100)
     assert tau_oracle(alt, a[:100], 10) == 1.0 and sync._tau(alt, a[:100], 10) == 1.0
@@ -387,6 +388,7 @@ def test_taper_ramps():
     w = sync._taper(np.ones(20), 9)
     np.testing.assert_allclose(w[:5], 0.5 - 0.5 * np.cos(np.pi * np.arange(5) / 5), atol=1e-15)
     assert w[5] == 1.0 and w[-6] == 1.0 and w[-1] == 0.0
+    np.testing.assert_array_equal(sync._taper(np.ones(6), 1), [0, 1, 1, 1, 1, 0])
     x = np.arange(3.0)
     np.testing.assert_array_equal(sync._taper(x, 5), x)
     np.testing.assert_array_equal(sync._taper(np.arange(8.0), 0), np.arange(8.0))
@@ -441,7 +443,8 @@ def test_envelope_at_the_audio_rate_keeps_every_sample():
 
 @pytest.mark.parametrize(("rate", "env_rate", "smooth_ms", "size"),
                          [(16000, 1000.0, 3.0, 4000), (44100, 1000.0, 3.0, 4410), (44100, 100.0, 8.0, 8821),
-                          (300, 100.0, 20.0, 600), (260, 100.0, 20.0, 600), (280, 280.0, 10.0, 600)])
+                          (300, 100.0, 20.0, 600), (260, 100.0, 20.0, 600), (280, 280.0, 10.0, 600),
+                          (16000, 1000.0, 0.5, 1600), (3000, 1000.0, 1.0, 900)])
 def test_envelope_follows_its_documented_steps(rate, env_rate, smooth_ms, size):
     rng = np.random.default_rng(size)
     audio = rng.normal(size=size) * np.repeat(rng.uniform(0, 1, size // 40 + 1), 40)[:size] + 0.2
@@ -591,6 +594,14 @@ def test_mouth_signal_gaps_and_features_that_do_not_count(mouth_parts):
     still[:, ALL.index("LIP_UP_MID"), 1] = 4.0
     still[:, ALL.index("LIP_LO_MID"), 1] = -4.0
     np.testing.assert_allclose(sync.mouth_signal(still, ALL), zscore(jaw), atol=1e-9)
+    # a feature counts however little it moves, down to 1e-9 mm
+    small = face.copy()
+    small[:, ALL.index("LIP_UP_MID"), 1] = 4.0 + 1e-6 * p["lip"]
+    small[:, ALL.index("LIP_LO_MID"), 1] = -4.0
+    np.testing.assert_allclose(sync.mouth_signal(small, ALL), mix(jaw, p["lip"]), atol=1e-6)
+    small[:, ALL.index("LIP_UP_MID"), 1] = 1e-11 * p["lip"]
+    small[:, ALL.index("LIP_LO_MID"), 1] = 0.0
+    np.testing.assert_allclose(sync.mouth_signal(small, ALL), zscore(jaw), atol=1e-9)
     # neither counts: refused
     still[:, ALL.index("CHIN")] = np.nan
     with pytest.raises(ValueError, match="no usable mouth markers"):
@@ -640,7 +651,10 @@ def test_estimate_offset_recovers_a_known_shift(signal_f, rate, offset_ms):
 def test_estimate_offset_direct_path_is_the_brute_force_peak(noise):
     a, b = noise
     rate = 100.0
-    for max_ms, center, mo_s in ((2500.0, 0.0, 2.0), (1000.0, -300.0, 1.0), (600.0, 400.0, 0.5)):
+    echo = (a + np.roll(a, 15), b + np.roll(b, 15))        # side peaks 150 ms from the main one
+    cases = [(a, b, 2500.0, 0.0, 2.0), (a, b, 1000.0, -300.0, 1.0), (a, b, 600.0, 400.0, 0.5),
+             (*echo, 400.0, 0.0, 2.0)]
+    for a, b, max_ms, center, mo_s in cases:
         est = sync.estimate_offset(a, b, rate, max_offset_ms=max_ms, center_ms=center, min_overlap_s=mo_s)
         lags = np.arange(math.floor((center - max_ms) / 10), math.ceil((center + max_ms) / 10) + 1)
         min_overlap = int(min(mo_s * rate, 0.5 * min(a.size, b.size)))
@@ -656,7 +670,11 @@ def test_estimate_offset_coarse_path_is_the_brute_force_of_its_two_passes(noise)
     a = np.repeat(noise[0], 10)[:3000] + 0.5 * rng.normal(size=3000)
     b = np.repeat(noise[1], 10)[:2600] + 0.5 * rng.normal(size=2600)
     rate, step = 1000.0, 10
-    for max_ms, center, mo_s in ((2000.0, 0.0, 2.0), (700.0, 250.0, 1.0), (1234.0, -1111.0, 1.0)):
+    echo = (a + np.roll(a, 150), b + np.roll(b, 150))      # side peaks 150 ms from the main one
+    cases = [(a, b, 2000.0, 0.0, 2.0), (a, b, 700.0, 250.0, 1.0), (a, b, 1234.0, -1111.0, 1.0),
+             (a, b, 1500.0, 500.0, 1.0), (a, b, 900.0, -200.0, 1.5), (a, b, 333.0, 0.0, 2.0),
+             (*echo, 400.0, 0.0, 2.0), (*echo, 1000.0, 100.0, 1.0)]
+    for a, b, max_ms, center, mo_s in cases:
         est = sync.estimate_offset(a, b, rate, max_offset_ms=max_ms, center_ms=center, min_overlap_s=mo_s)
         lo, hi = math.floor(center - max_ms), math.ceil(center + max_ms)
         min_overlap = int(min(mo_s * rate, 0.5 * min(a.size, b.size)))
@@ -671,6 +689,28 @@ def test_estimate_offset_coarse_path_is_the_brute_force_of_its_two_passes(noise)
         assert est.confidence == pytest.approx(max(peak, 0.0), abs=1e-9)
         assert est.margin == pytest.approx(max(margin, 0.0), abs=1e-9)
         assert est.at_limit is bool(at_limit_c or (at_limit and (fine[0] == lo or fine[-1] == hi)))
+
+
+@pytest.mark.parametrize("fine_ms", [15, -15])
+def test_estimate_offset_fine_pass_reaches_two_coarse_steps(fine_ms):
+    """A slow component 120 ms behind and a 100 Hz one (which the 10 ms grid averages away)
+    ``fine_ms`` further: the coarse pass finds the slow one, the full-rate pass, 20 ms either
+    side of it, the sharper one."""
+    rng = np.random.default_rng(3)
+    n, lag_low = 4400, 120
+    t = np.arange(n) / 1000
+    low = ndimage.gaussian_filter1d(rng.normal(size=n), 25)
+    amp = 1 + 5 * ndimage.gaussian_filter1d(rng.normal(size=n), 40)
+    hf = np.sin(2 * np.pi * 100 * t + np.cumsum(ndimage.gaussian_filter1d(rng.normal(size=n), 40)) * 0.5) * amp
+    low, hf = low / low.std(), hf / hf.std()
+    a = 0.3 * low[200:4200] + hf[200:4200]
+    j, k = 200 + lag_low, 200 + lag_low + fine_ms
+    b = 0.3 * low[j:j + 3600] + hf[k:k + 3600]
+    est = sync.estimate_offset(a, b, 1000.0, max_offset_ms=400.0)
+    assert est.offset_ms == pytest.approx(lag_low + fine_ms, abs=0.1) and not est.at_limit
+    coarse = np.arange(-40, 41)
+    rc = brute_pearson(a.reshape(-1, 10).mean(axis=1), b.reshape(-1, 10).mean(axis=1), coarse, 200)
+    assert abs(coarse[np.nanargmax(rc)] * 10 - lag_low) <= 5          # the coarse pass sees the slow one
 
 
 def test_estimate_offset_at_the_range_edge_and_refusals(signal_f):
@@ -697,7 +737,7 @@ def test_estimate_offset_at_the_range_edge_and_refusals(signal_f):
 def test_refine_offset_is_the_brute_force_peak_of_the_derivatives(noise):
     a, b = noise
     rate = 100.0
-    for offset_ms, search_ms, mo_s in ((0.0, 20.0, 2.0), (-512.0, 55.0, 1.0), (333.0, 0.4, 2.0)):
+    for offset_ms, search_ms, mo_s in ((0.0, 20.0, 2.0), (-512.0, 55.0, 1.0), (333.0, 0.4, 2.0), (1800.0, 55.0, 2.0)):
         est = sync.refine_offset(a, b, rate, offset_ms=offset_ms, search_ms=search_ms, min_overlap_s=mo_s)
         center = round(offset_ms / 10)
         search = max(1, math.ceil(search_ms / 10))
@@ -725,6 +765,11 @@ def test_refine_offset_search_range_and_refusals(signal_f):
     assert est == sync.OffsetEstimate(offset_ms=45.0, confidence=0.0, margin=0.0, at_limit=True)
     est = sync.refine_offset(ref, env, rate, offset_ms=45.0, search_ms=18.0)
     assert est.offset_ms == pytest.approx(61.7, abs=0.1) and not est.at_limit
+    # the range is whole lags: 17.5 ms reaches 18 of them; a start of 45.7 ms is lag 46
+    assert not sync.refine_offset(ref, env, rate, offset_ms=45.0, search_ms=17.5).at_limit
+    assert sync.refine_offset(ref, env, rate, offset_ms=45.0, search_ms=17.0).at_limit
+    assert not sync.refine_offset(ref, env, rate, offset_ms=45.7, search_ms=17.0).at_limit
+    assert sync.refine_offset(ref, env, rate, offset_ms=45.4, search_ms=17.0).at_limit
     with pytest.raises(ValueError, match=r"reference, envelope: expected 1-D, got \(10, 2\), \(10,\)"):
         sync.refine_offset(np.zeros((10, 2)), np.zeros(10), rate, offset_ms=0.0)
     with pytest.raises(ValueError, match=r"reference, envelope: expected 1-D, got \(10,\), \(10, 1\)"):
@@ -882,6 +927,47 @@ def test_estimate_drift_leaves_out_windows_below_min_confidence(signal_f):
         assert conf == pytest.approx(peak, abs=1e-3) and off == pytest.approx(lag * 10.0, abs=1e-3)
 
 
+def test_estimate_drift_weights_the_windows_by_their_confidence(drift_signal):
+    """Noise growing along the take: the confidences fall from ~1 to ~0.5 and the line is fitted
+    by weighted least squares, weights = the confidences (np.polyfit's w is their square root)."""
+    rate = 100.0
+    ref, env = drifted(drift_signal, rate, drift_ppm=900.0, offset_ms=40.0)
+    rng = np.random.default_rng(17)
+    env = env + ndimage.gaussian_filter1d(rng.normal(size=env.size), 2.0) * np.linspace(0.0, 1.0, env.size)
+    kw = {"window_s": 3.0, "hop_s": 1.5, "search_ms": 60.0, "min_confidence": 0.0}
+    ppm, off, info = sync.estimate_drift(ref, env, rate, offset_ms=40.0, **kw)
+    conf = np.asarray(info["window_confidence"])
+    assert conf.max() > 0.95 and conf.min() < 0.7
+    d, new, rms, se = fit_oracle(info, 40.0, fixed=False, hop_s=1.5, window_s=3.0)
+    assert ppm == pytest.approx(d, abs=0.2) and off == pytest.approx(new, abs=1e-3)
+    assert info["fit_rms_ms"] == pytest.approx(rms, abs=2e-3)
+    assert info["drift_se_ppm"] == pytest.approx(se, rel=0.01)
+    ppm, _, info = sync.estimate_drift(ref, env, rate, offset_ms=40.0, fixed_offset=True, **kw)
+    assert ppm == pytest.approx(fit_oracle(info, 40.0, fixed=True, hop_s=1.5, window_s=3.0)[0], abs=0.2)
+
+
+def test_window_offsets_search_the_whole_range_of_a_short_window(drift_signal):
+    """A 1 s window searching +-150 ms: lags overlapping 85 % of it still count, so a start 120 ms
+    off finds the local offsets."""
+    rate = 100.0
+    ref, env = drifted(drift_signal, rate, drift_ppm=0.0, offset_ms=70.0, duration_s=8.0, audio_s=7.0)
+    _, _, info = sync.estimate_drift(ref, env, rate, offset_ms=-50.0, window_s=1.0, hop_s=1.0, search_ms=150.0)
+    assert len(info["window_offsets_ms"]) >= 5
+    np.testing.assert_allclose(info["window_offsets_ms"], 70.0, atol=0.5)
+
+
+def test_window_offsets_keep_a_window_at_exactly_min_confidence(drift_signal):
+    rate = 100.0
+    ref, env = drifted(drift_signal, rate, drift_ppm=300.0, offset_ms=10.0, duration_s=8.0, audio_s=7.5)
+    kw = {"offset_ms": 10.0, "prior_ppm": 0.0, "window_s": 2.0, "hop_s": 1.0, "search_ms": 30.0}
+    centers, _, confs = sync._window_offsets(ref, env, rate, min_confidence=0.0, **kw)
+    k = int(np.argmin(confs))
+    kept, _, _ = sync._window_offsets(ref, env, rate, min_confidence=confs[k], **kw)
+    assert kept == centers
+    kept, _, _ = sync._window_offsets(ref, env, rate, min_confidence=np.nextafter(confs[k], 2.0), **kw)
+    assert kept == centers[:k] + centers[k + 1:]
+
+
 def test_estimate_drift_drift_se_is_none_without_spread(signal_f):
     rate = 100.0
     ref = signal_f(np.arange(400) / rate)
@@ -930,10 +1016,20 @@ def combined_oracle(motion, speech, rate, *, max_offset_ms=1000.0, center_ms=0.0
     act_m = ndimage.gaussian_filter1d(sum(np.abs(np.gradient(v)) for k, v in mot.items() if k != "width"),
                                       0.05 * rate)
     act_a = ndimage.gaussian_filter1d(spe["energy"], 0.05 * rate)
-    pairs = [(m, a), (np.gradient(m), np.gradient(a)), (act_m, act_a)]
-    pairs += [(mot[mk], spe[ak]) for mk in mot if mk != "width" for ak in ("energy", "low") if ak in spe]
-    curves = [sync._z_curve(x, y, lags, rate, mo) for x, y in pairs]
-    return lags, np.mean(curves, axis=0)
+    pairs = {"level": (m, a), "derivative": (np.gradient(m), np.gradient(a)), "activity": (act_m, act_a)}
+    pairs |= {f"{mk}~{ak}": (mot[mk], spe[ak]) for mk in mot if mk != "width" for ak in ("energy", "low")
+              if ak in spe}
+    views = {k: sync._z_curve(x, y, lags, rate, mo) for k, (x, y) in pairs.items()}
+    return lags, np.mean(list(views.values()), axis=0), views
+
+
+def view_support(lags, z, lag: float, rate: float) -> float:
+    """How much of a view's own peak height above its median it reaches within 30 ms of ``lag``."""
+    at = int(np.clip(round(lag) - lags[0], 0, lags.size - 1))
+    reach = round(0.03 * rate)
+    here = np.nanmax(z[max(0, at - reach):at + reach + 1])
+    base, top = np.nanmedian(z), np.nanmax(z)
+    return float(np.clip((here - base) / (top - base), 0.0, 1.0))
 
 
 @pytest.mark.parametrize("offset_ms", [173.0, -240.0])
@@ -943,11 +1039,14 @@ def test_feature_offset_recovers_a_known_shift_by_its_documented_recipe(feature_
     fs = sync.feature_offset(motion, speech, rate)
     assert fs.offset_ms == pytest.approx(offset_ms, abs=2.0)
     assert fs.at_limit is False
-    lags, combined = combined_oracle(motion, speech, rate)
+    lags, combined, views = combined_oracle(motion, speech, rate)
     i = int(np.nanargmax(combined))
     lag, score = vertex(lags, combined, i)
     assert fs.offset_ms == pytest.approx(lag * 10.0, abs=1e-6)
     assert fs.score == pytest.approx(score, abs=1e-9)
+    for k, z in views.items():
+        assert fs.details["curve_peaks_ms"][k] == pytest.approx(lags[int(np.nanargmax(z))] * 10.0)
+        assert fs.details["curve_support"][k] == pytest.approx(view_support(lags, z, lag, rate), abs=5e-4)
     # the candidates: best first, at most 3, the margin over the second
     assert len(fs.candidates) == 3
     assert fs.candidates[0] == (round(fs.offset_ms, 3), round(fs.score, 4))
@@ -974,7 +1073,7 @@ def test_feature_offset_search_range_edges_and_no_overlap(feature_parts):
     motion, speech = features_at(feature_parts, 400.0)
     fs = sync.feature_offset(motion, speech, rate, center_ms=300.0, max_offset_ms=200.0)
     assert fs.offset_ms == pytest.approx(400.0, abs=2.0) and not fs.at_limit
-    lags, combined = combined_oracle(motion, speech, rate, center_ms=300.0, max_offset_ms=200.0)
+    lags, combined, _ = combined_oracle(motion, speech, rate, center_ms=300.0, max_offset_ms=200.0)
     assert fs.score == pytest.approx(vertex(lags, combined, int(np.nanargmax(combined)))[1], abs=1e-9)
     motion_edge, speech_edge = features_at(feature_parts, 265.0)
     fs = sync.feature_offset(motion_edge, speech_edge, rate, max_offset_ms=250.0)
@@ -983,12 +1082,42 @@ def test_feature_offset_search_range_edges_and_no_overlap(feature_parts):
     # the overlap share and the taper change the curve as documented
     for share, taper_s in ((0.9, 0.3), (0.3, 0.1)):
         fs = sync.feature_offset(motion, speech, rate, min_overlap_share=share, taper_s=taper_s)
-        lags, combined = combined_oracle(motion, speech, rate, share=share, taper_s=taper_s)
+        lags, combined, _ = combined_oracle(motion, speech, rate, share=share, taper_s=taper_s)
         assert fs.score == pytest.approx(vertex(lags, combined, int(np.nanargmax(combined)))[1], abs=1e-9)
+    # speech half as long as the motion: the share is of the shorter one
+    motion_long, speech_short = features_at(feature_parts, 1500.0, n_speech=300)
+    fs = sync.feature_offset(motion_long, speech_short, rate, max_offset_ms=2000.0)
+    assert fs.offset_ms == pytest.approx(1500.0, abs=2.0) and not fs.at_limit
+    lags, combined, _ = combined_oracle(motion_long, speech_short, rate, max_offset_ms=2000.0)
+    assert fs.score == pytest.approx(vertex(lags, combined, int(np.nanargmax(combined)))[1], abs=1e-9)
     # no lag in range overlaps: the centre comes back, with no evidence
     fs = sync.feature_offset(motion, speech, rate, center_ms=20000.0, max_offset_ms=100.0)
     assert fs == sync.FeatureSync(offset_ms=20000.0, score=0.0, margin=0.0, agreement=0.0, at_limit=True,
                                   candidates=(), confidence=0.0, details={})
+
+
+@pytest.mark.parametrize("late_s", [0.03, 0.07])
+def test_feature_offset_agreement_and_support_count_views_within_30_ms(feature_parts, late_s):
+    """The low band late: with 30 ms its views peak 10-25 ms from the offset and still agree;
+    with 70 ms the views disagree and the others reach less than their own peak's height at it."""
+    rate = 100.0
+    f, g, h = feature_parts
+    tc, ta = np.arange(600) / rate, np.arange(560) / rate + 0.173
+    motion = {"jaw": f(tc), "lips_mid": f(tc) + 0.3 * g(tc), "width": 3 * h(tc)}
+    speech = {"energy": f(ta) + 0.2 * g(ta), "low": f(ta + late_s), "flux": 3 * h(ta)}
+    fs = sync.feature_offset(motion, speech, rate)
+    away = {k: abs(v - fs.offset_ms) for k, v in fs.details["curve_peaks_ms"].items()}
+    if late_s == 0.03:
+        assert any(20.0 < v <= 30.0 for v in away.values())    # a view the 30 ms rule decides
+    assert fs.agreement == pytest.approx(np.mean([v <= 30.0 for v in away.values()]), abs=1e-12)
+    assert fs.confidence == sync.sync_confidence(fs.score, fs.margin, fs.agreement, fs.support)
+    # each view's support: the height it reaches within 30 ms of the offset
+    lags, _, views = combined_oracle(motion, speech, rate)
+    supports = {k: view_support(lags, z, fs.offset_ms / 10.0, rate) for k, z in views.items()}
+    if late_s == 0.07:
+        assert any(0.5 < v < 0.99 for v in supports.values())  # a view 30-40 ms off reaches less
+    for k, v in supports.items():
+        assert fs.details["curve_support"][k] == pytest.approx(v, abs=5e-4)
 
 
 def test_feature_offset_width_and_flux_alone_and_refusals(feature_parts):
