@@ -999,7 +999,8 @@ def features_at(parts, offset_ms, rate=100.0, n_motion=600, n_speech=560):
 def combined_oracle(motion, speech, rate, *, max_offset_ms=1000.0, center_ms=0.0, share=0.6, taper_s=0.3):
     """The documented recipe of the combined curve: tapered features, their leading components
     (width and flux left out), the level, derivative and activity curves and each articulator
-    against the loudness, averaged; lags overlapping less than ``share`` of the shorter left out."""
+    against the loudness, averaged; lags overlapping less than ``share`` of the shorter left out.
+    The views add each half of the take on its own (at least 0.8 s, lags overlapping 90 % of it)."""
     def taper(x):
         n = min(max(1, round(taper_s * rate)), x.size // 4)
         w = np.ones(x.size)
@@ -1013,21 +1014,34 @@ def combined_oracle(motion, speech, rate, *, max_offset_ms=1000.0, center_ms=0.0
     lags = np.arange(math.floor((center_ms - max_offset_ms) * rate / 1000),
                      math.ceil((center_ms + max_offset_ms) * rate / 1000) + 1)
     mo = max(4, int(share * min(m.size, a.size)))
-    act_m = ndimage.gaussian_filter1d(sum(np.abs(np.gradient(v)) for k, v in mot.items() if k != "width"),
-                                      0.05 * rate)
+    def activity(mot):
+        return ndimage.gaussian_filter1d(sum(np.abs(np.gradient(v)) for k, v in mot.items() if k != "width"),
+                                         0.05 * rate)
     act_a = ndimage.gaussian_filter1d(spe["energy"], 0.05 * rate)
-    pairs = {"level": (m, a), "derivative": (np.gradient(m), np.gradient(a)), "activity": (act_m, act_a)}
+    pairs = {"level": (m, a), "derivative": (np.gradient(m), np.gradient(a)), "activity": (activity(mot), act_a)}
     pairs |= {f"{mk}~{ak}": (mot[mk], spe[ak]) for mk in mot if mk != "width" for ak in ("energy", "low")
               if ak in spe}
     views = {k: sync._z_curve(x, y, lags, rate, mo) for k, (x, y) in pairs.items()}
-    return lags, np.mean(list(views.values()), axis=0), views
+    combined = np.mean(list(views.values()), axis=0)
+    half = m.size // 2
+    for k, (h0, h1) in enumerate(((0, half), (half, m.size))):
+        if h1 - h0 >= 0.8 * rate:
+            part = {n: v[h0:h1] for n, v in mot.items()}
+            mp = m[h0:h1]
+            parts = [(mp, a), (np.gradient(mp), np.gradient(a)), (activity(part), act_a)]
+            views[f"half{k + 1}"] = np.mean([sync._z_curve(x, y, lags - h0, rate, max(4, int(0.9 * (h1 - h0))))
+                                             for x, y in parts], axis=0)
+    return lags, combined, {k: z for k, z in views.items() if np.isfinite(z).any()}   # no lag, no view
 
 
 def view_support(lags, z, lag: float, rate: float) -> float:
     """How much of a view's own peak height above its median it reaches within 30 ms of ``lag``."""
     at = int(np.clip(round(lag) - lags[0], 0, lags.size - 1))
     reach = round(0.03 * rate)
-    here = np.nanmax(z[max(0, at - reach):at + reach + 1])
+    near = z[max(0, at - reach):at + reach + 1]
+    if np.isnan(near).all():
+        return 0.0              # the view has nothing there
+    here = np.nanmax(near)
     base, top = np.nanmedian(z), np.nanmax(z)
     return float(np.clip((here - base) / (top - base), 0.0, 1.0))
 
@@ -1079,6 +1093,10 @@ def test_feature_offset_search_range_edges_and_no_overlap(feature_parts):
     fs = sync.feature_offset(motion_edge, speech_edge, rate, max_offset_ms=250.0)
     assert fs.at_limit is True and fs.confidence == 0.0
     assert fs.offset_ms == pytest.approx(250.0, abs=1.0)
+    motion_edge, speech_edge = features_at(feature_parts, -265.0)
+    fs = sync.feature_offset(motion_edge, speech_edge, rate, max_offset_ms=250.0)
+    assert fs.at_limit is True and fs.confidence == 0.0
+    assert fs.offset_ms == pytest.approx(-250.0, abs=1.0)
     # the overlap share and the taper change the curve as documented
     for share, taper_s in ((0.9, 0.3), (0.3, 0.1)):
         fs = sync.feature_offset(motion, speech, rate, min_overlap_share=share, taper_s=taper_s)
@@ -1090,6 +1108,15 @@ def test_feature_offset_search_range_edges_and_no_overlap(feature_parts):
     assert fs.offset_ms == pytest.approx(1500.0, abs=2.0) and not fs.at_limit
     lags, combined, _ = combined_oracle(motion_long, speech_short, rate, max_offset_ms=2000.0)
     assert fs.score == pytest.approx(vertex(lags, combined, int(np.nanargmax(combined)))[1], abs=1e-9)
+    # and 450 ms late: the first half overlaps the speech by 85 % of its length at the offset
+    motion_long, speech_short = features_at(feature_parts, 450.0, n_speech=300)
+    fs = sync.feature_offset(motion_long, speech_short, rate)
+    lags, _, views = combined_oracle(motion_long, speech_short, rate)
+    assert set(views) == set(fs.details["curve_peaks_ms"])
+    for k, z in views.items():
+        assert fs.details["curve_peaks_ms"][k] == pytest.approx(lags[int(np.nanargmax(z))] * 10.0)
+        assert fs.details["curve_support"][k] == pytest.approx(view_support(lags, z, fs.offset_ms / 10, rate),
+                                                               abs=5e-4)
     # no lag in range overlaps: the centre comes back, with no evidence
     fs = sync.feature_offset(motion, speech, rate, center_ms=20000.0, max_offset_ms=100.0)
     assert fs == sync.FeatureSync(offset_ms=20000.0, score=0.0, margin=0.0, agreement=0.0, at_limit=True,
@@ -1118,6 +1145,13 @@ def test_feature_offset_agreement_and_support_count_views_within_30_ms(feature_p
         assert any(0.5 < v < 0.99 for v in supports.values())  # a view 30-40 ms off reaches less
     for k, v in supports.items():
         assert fs.details["curve_support"][k] == pytest.approx(v, abs=5e-4)
+
+
+@pytest.mark.parametrize(("n_motion", "halves"), [(160, {"half1", "half2"}), (159, {"half2"}), (158, set())])
+def test_feature_offset_halves_of_at_least_0_8_s(feature_parts, n_motion, halves):
+    motion, speech = features_at(feature_parts, 60.0, n_motion=n_motion, n_speech=150)
+    fs = sync.feature_offset(motion, speech, 100.0, max_offset_ms=300.0)
+    assert {k for k in fs.details["curve_peaks_ms"] if k.startswith("half")} == halves
 
 
 def test_feature_offset_width_and_flux_alone_and_refusals(feature_parts):
