@@ -485,3 +485,131 @@ def test_pca_fill_with_one_training_frame_more_than_components_interpolates_them
                                                  min_donors=2, min_train=6)
     assert not left and filled[6:, 2].all()
     assert residual[6, 2] < 1e-9, residual[6, 2]
+
+
+def _ols_take(n_frames: int, seed: int) -> np.ndarray:
+    """Donors 0..3 moving along 12 independent smooth signals (full rank), target 4 a linear map
+    of them plus 0.3 mm noise: at variance 1.0 the regression is ordinary least squares."""
+    rng = np.random.default_rng(seed)
+    t = np.arange(n_frames)[:, None]
+    z = 10 * np.sin(t * rng.uniform(0.01, 0.2, 12) + rng.uniform(0, 6, 12))
+    x = np.empty((n_frames, 5, 3))
+    x[:, :4] = (z @ rng.normal(size=(12, 12)) + rng.uniform(-300, 300, 12)).reshape(n_frames, 4, 3)
+    x[:, 4] = z @ rng.normal(0, 1, (12, 3)) + rng.normal(0, 0.3, (n_frames, 3)) + 250
+    return x
+
+
+def _ols_fill(x: np.ndarray, s: int, e: int, edge: int = 3) -> np.ndarray:
+    """The documented fill of the target's gap [s, e) by hand: least squares of the target on the
+    donors (with an intercept) over every frame where all are present, then the mean offset to
+    the measurement over the ``edge`` frames on each side of the gap that have target and donors,
+    ramped linearly from the one to the other ((k + 1) / (L + 1) of the way at the gap's k-th
+    frame; one side only: its offset; neither: none)."""
+    ok = np.isfinite(x).all(axis=2)
+    rows = np.flatnonzero(ok.all(axis=1))
+    design = np.c_[np.ones(rows.size), x[rows, :4].reshape(rows.size, -1)]
+    beta, *_ = np.linalg.lstsq(design, x[rows, 4], rcond=None)
+    frames = np.arange(x.shape[0])
+    usable = ok[:, :4].all(axis=1) & ok[:, 4]
+    pred = np.c_[np.ones(x.shape[0]), np.nan_to_num(x[:, :4].reshape(x.shape[0], -1))] @ beta
+    sides = []
+    for side in ((frames >= s - edge) & (frames < s), (frames >= e) & (frames < e + edge)):
+        side &= usable
+        sides.append((x[side, 4] - pred[side]).mean(axis=0) if side.any() else None)
+    d0, d1 = sides
+    k = np.arange(e - s)[:, None]
+    if d0 is not None and d1 is not None:
+        offset = d0 + (d1 - d0) * (k + 1) / (e - s + 1)
+    else:
+        offset = next((d for d in sides if d is not None), np.zeros(3)) * np.ones((e - s, 1))
+    return pred[s:e] + offset
+
+
+@pytest.mark.parametrize("case", ["interior", "at the start", "at the end", "two frames in",
+                                  "one edge frame without a donor", "no edge frame with all donors"])
+def test_pca_fill_meets_the_measured_ends_with_a_linear_ramp(case):
+    """Against the documented rule by hand (_ols_fill), on gaps with both ends, one end (the take's
+    first or last frame), only two frames before it, an edge frame whose donor is missing (that
+    frame does not count), and no edge frame with all donors (the prediction as it is)."""
+    x = _ols_take(300, 11)
+    s, e = {"interior": (100, 130), "at the start": (0, 20), "at the end": (280, 300),
+            "two frames in": (2, 30)}.get(case, (200, 230))
+    if case == "one edge frame without a donor":
+        x[[198, 231], 0] = np.nan
+    if case == "no edge frame with all donors":
+        x[197:200, 1] = x[230:233, 2] = np.nan
+    x[s:e, 4] = np.nan
+    out, filled, _, left = gapfill.pca_fill(x, [4], [0, 1, 2, 3], min_len=5, max_len=40,
+                                            variance=1.0, min_train=50)
+    assert not left and filled[s:e, 4].all() and filled.sum() == e - s
+    np.testing.assert_allclose(out[s:e, 4], _ols_fill(x, s, e), rtol=0, atol=1e-6)
+    measured = np.isfinite(x)
+    np.testing.assert_array_equal(out[measured], x[measured])
+
+
+def test_pca_fill_gap_lengths_reasons_and_later_gaps_of_the_same_marker():
+    """Only gaps longer than min_len and at most max_len are filled; a gap without enough donors
+    or training frames is listed with its reason and the marker's later gaps are still filled;
+    float32 markers are filled in float64."""
+    x = _ols_take(400, 12)
+    x[10:15, 4] = np.nan     # exactly min_len (5): not this filler's (the spline's)
+    x[30:36, 4] = np.nan     # min_len + 1: filled
+    x[50:58, 4] = np.nan     # donors 1 and 2 missing over it: 2 donors < 3
+    x[52:56, 1] = x[50:58, 2] = np.nan
+    x[100:140, 4] = np.nan   # exactly max_len (40): filled
+    x[200:241, 4] = np.nan   # max_len + 1: left for nobody (too long)
+    x[300:320, 4] = np.nan   # filled
+    out, filled, _, left = gapfill.pca_fill(x.astype(np.float32), [4], [0, 1, 2, 3], min_len=5,
+                                            max_len=40)
+    assert out.dtype == np.float64
+    want = np.zeros(400, bool)
+    for s, e in ((30, 36), (100, 140), (300, 320)):
+        want[s:e] = True
+    np.testing.assert_array_equal(filled[:, 4], want)
+    assert not filled[:, :4].any()
+    assert left == [gapfill.GapInfo(4, 50, 58, "2 donors < min_donors 3")]
+    # the same take in float64 fills to float32's rounding of the input, not of the arithmetic
+    out64, _, _, _ = gapfill.pca_fill(x.astype(np.float32).astype(np.float64), [4], [0, 1, 2, 3],
+                                      min_len=5, max_len=40)
+    np.testing.assert_allclose(out[want, 4], out64[want, 4], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize("present", [50, 49])
+def test_pca_fill_needs_min_train_frames_by_default_and_goes_on_to_later_gaps(present):
+    """Donor 3 is there only in the take's first ``20 + present - 20`` frames beside the target:
+    the first gap (all four donors) has exactly 50 (filled at the default min_train) or 49
+    training frames (left, with the reason); the second gap, where donor 3 is missing, is filled
+    from the other three either way."""
+    x = _ols_take(400, 13)
+    x[20:40, 4] = np.nan
+    x[present + 20:, 3] = np.nan
+    x[150:180, 4] = np.nan
+    _, filled, _, left = gapfill.pca_fill(x, [4], [0, 1, 2, 3], min_len=5, max_len=40)
+    assert filled[150:180, 4].all()
+    if present == 50:
+        assert not left and filled[20:40, 4].all()
+    else:
+        assert left == [gapfill.GapInfo(4, 20, 40, "fewer than 50 training frames")]
+        assert not filled[20:40, 4].any()
+
+
+@pytest.mark.parametrize("degree", [3, 5])
+def test_spline_fill_needs_degree_plus_one_measured_samples(degree):
+    """A marker with exactly degree + 1 measured samples is filled by scipy's spline through them;
+    with one fewer it is left missing (no spline of that degree passes through them)."""
+    from scipy.interpolate import CubicSpline, make_interp_spline
+
+    truth_ = _traj(20, 1)
+    for n in (degree + 1, degree):
+        x = np.full_like(truth_, np.nan)
+        t = np.linspace(0, 19, n).round().astype(int)
+        x[t] = truth_[t]
+        out, filled = gapfill.spline_fill(x, 20, degree=degree)
+        if n < degree + 1:
+            assert not filled.any() and np.isnan(out[~np.isin(np.arange(20), t)]).all()
+            continue
+        inner = np.setdiff1d(np.arange(20), t)
+        assert filled[inner, 0].all() and filled.sum() == inner.size
+        sp = (CubicSpline(t, x[t, 0], axis=0) if degree == 3
+              else make_interp_spline(t, x[t, 0], k=degree, axis=0))
+        np.testing.assert_allclose(out[inner, 0], sp(inner), rtol=0, atol=1e-9)
