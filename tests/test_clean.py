@@ -326,6 +326,23 @@ def test_lowpass_is_the_documented_line_padded_butterworth_on_every_run():
         np.testing.assert_allclose(out[400:1600], gain * s[400:1600], atol=2e-3)
 
 
+@pytest.mark.parametrize(("fc", "n"), [(40.0, 300), (5.0, 30), (0.5, 300)])
+def test_lowpass_pads_by_the_longer_of_the_line_fit_and_the_memory_but_not_past_the_run(fc, n):
+    """A cut-off whose memory (4 rate / fc = 10 samples) is shorter than the line fit (15): the
+    padding is the fit's; a run (30) shorter than the memory (80): n - 1; a cut-off under 1 Hz."""
+    rng = np.random.default_rng(13)
+    x = rng.normal(size=(n, 1, 3)).cumsum(axis=0) + rng.normal(size=(n, 1, 3))
+    y = _filtering.lowpass(x, RATE, fc)
+    for c in range(3):
+        np.testing.assert_allclose(y[:, 0, c], _line_odd_lowpass(x[:, 0, c], RATE, fc), atol=1e-9)
+
+
+@pytest.mark.parametrize("fc", [0.0, -1.0, 0.5 * RATE, RATE])
+def test_lowpass_refuses_a_cut_off_outside_zero_to_nyquist(fc):
+    with pytest.raises(ValueError, match=rf"cutoff_hz must be in \(0, {0.5 * RATE}\) for rate {RATE}, got {fc}"):
+        _filtering.lowpass(np.zeros((20, 1, 3)), RATE, fc)
+
+
 def test_lowpass_short_runs_kept_and_each_run_filtered_as_if_alone():
     rng = np.random.default_rng(12)
     x = rng.normal(size=(60, 2, 3))
