@@ -364,6 +364,17 @@ def test_lowpass_short_runs_kept_and_each_run_filtered_as_if_alone():
             _filtering.lowpass(bad, RATE, 5.0)
 
 
+def test_valid_runs_of_a_mask_of_any_dtype():
+    """Runs of True (or non-zero) as (start, stop) pairs, the first and last frame included; an int
+    or float mask means the same as the bool one."""
+    mask = [True, True, False, True, False, False, True]
+    want = [(0, 2), (3, 4), (6, 7)]
+    for dtype in (bool, np.int64, np.int32, np.float64, np.uint8):
+        assert _filtering.valid_runs(np.array(mask, dtype=dtype)) == want, dtype
+    assert _filtering.valid_runs(mask) == want
+    assert _filtering.valid_runs(np.zeros(5, bool)) == [] and _filtering.valid_runs(np.ones(3)) == [(0, 3)]
+
+
 def test_longest_block_is_the_middle_of_the_longest_complete_stretch():
     x = np.arange(100 * 3 * 3, dtype=float).reshape(100, 3, 3)
     x[:30, 0] = np.nan  # marker 0 complete on [30, 100)
