@@ -826,3 +826,231 @@ def test_a_known_lag_of_the_mouth_behind_the_sound_is_taken_out_with_its_sign():
     by_hand = align(0.0, manual_ms=offset_ms)
     assert by_hand.method == "manual"
     assert abs(by_hand.details["measured_av_lag_ms"] - lag_ms) < 5.0, by_hand.details
+
+
+# --------------------------------------------------------------------------------------------
+# known answers for the pieces around align_take: the manifest entry, alignment.json, a take
+# without audio, the measured lag and the clips (issue 19: tests that fail when the code is wrong)
+
+
+def test_take_script_from_entry_keeps_the_manifest_entry():
+    # YAML gives lists and ints; the script holds tuples of floats
+    entry = {"id": "T001", "sentences": ["S0002", "S0001"], "ranges": [[0.5, 2], [2.25, 3]], "offset_ms": -42}
+    script = al.TakeScript.from_entry(entry)
+    assert script == al.TakeScript(sentences=("S0002", "S0001"), ranges=((0.5, 2.0), (2.25, 3.0)),
+                                   offset_ms=-42.0)
+    assert all(type(v) is float for r in script.ranges for v in r) and type(script.offset_ms) is float
+    # a manual offset of 0 is a manual offset; nothing given is nothing
+    assert al.TakeScript.from_entry({"offset_ms": 0}).offset_ms == 0.0
+    empty = {"sentences": [], "ranges": None, "offset_ms": None}
+    assert al.TakeScript.from_entry(None) == al.TakeScript.from_entry(empty) == al.TakeScript()
+
+
+def test_alignment_to_dict_is_alignment_json_with_its_rounding():
+    seg = segmentation.Segment("S0001", 12, 80, 0.12345678, 0.76543211, (0.33333333, 0.66666666))
+    alignment = al.Alignment(offset_ms=-12.3456789, drift_ppm=45.678912, confidence=0.87654321, method="xcorr",
+                             segments=(seg,), flags=(al.SYNC_UNCERTAIN,), details={"sync": {"score": 1.5}})
+    record = alignment.to_dict()
+    assert record == {
+        "offset_ms": -12.3457, "drift_ppm": 45.679, "confidence": 0.8765, "method": "xcorr",
+        "segments": [{"sentence": "S0001", "frame_start": 12, "frame_end": 80, "audio_start_s": 0.123457,
+                      "audio_end_s": 0.765432, "speech_start_s": 0.333333, "speech_end_s": 0.666667}],
+        "flags": ["sync_uncertain"], "details": {"sync": {"score": 1.5}},
+    }
+    assert json.loads(json.dumps(record)) == record
+
+
+@pytest.fixture(scope="module")
+def mute_take():
+    """A two-sentence synthetic take (7.4 s at 100 Hz) whose WAV is not declared: motion only."""
+    take = synth_take(n_sentences=2, seed=5)
+    take["audio_rate"] = 0
+    raw = dataclasses.replace(_raw_take(take, audio=np.zeros(0, np.float32)), wav="")
+    return take, _clean_take(take), raw
+
+
+def test_a_motion_only_take_keeps_its_entry_s_ranges_and_offset_exactly(mute_take):
+    take, clean, raw = mute_take
+    # the second range ends past frame M (37 markers): frames count along the first axis
+    script = al.TakeScript.from_entry({"sentences": ["A", "B"], "ranges": [[0.5, 2], [2.25, 6.5]],
+                                       "offset_ms": -42})
+    result = al.align_take(clean, raw, al.AlignParams(), script=script, source="T.c3d", take="T")
+    assert result.alignment == al.Alignment(
+        offset_ms=-42.0, drift_ppm=0.0, confidence=1.0, method="manual",
+        segments=(segmentation.Segment("A", 50, 200, 0.0, 0.0, (0.5, 2.0)),      # no padding on ranges
+                  segmentation.Segment("B", 225, 650, 0.0, 0.0, (2.25, 6.5))),
+        flags=(al.MOTION_ONLY,), details={"audio": "none", "segmentation": "ranges"})
+    assert result.audio.shape == (0,)
+    bad = al.TakeScript(sentences=("A", "B", "C"), ranges=((0.5, 2.0), (2.25, 6.5)))
+    with pytest.raises(InputError, match=r"^take T: T\.c3d: the manifest gives 2 ranges for 3 sentences$"):
+        al.align_take(clean, raw, al.AlignParams(), script=bad, source="T.c3d", take="T")
+
+
+def _mouth_segments(take: dict, p: al.AlignParams) -> tuple[segmentation.Segment, ...] | None:
+    """The oracle of a motion-only take without ranges: motion_regions with align's settings,
+    grouped at the pauses of at least sentence_gap_s, padded by padding_s; None: no regions."""
+    from pipeline.mocap.motion_activity import motion_regions
+
+    regions = motion_regions(take["face"], take["labels"], take["rate"], vad_high=p.vad_high, vad_low=p.vad_low,
+                             min_range_db=p.motion_min_range_db, min_speech_s=p.min_speech_s,
+                             merge_gap_s=p.merge_gap_s, smooth_s=p.motion_smooth_s)
+    if regions.shape[0] == 0:
+        return None
+    n = 1 + int(np.sum(regions[1:, 0] - regions[:-1, 1] >= p.sentence_gap_s))
+    speech = segmentation.assign_sentences(regions, n, sentence_gap_s=p.sentence_gap_s, gap_ratio=p.gap_ratio)
+    rate, n_frames = take["rate"], take["face"].shape[0]
+    return tuple(segmentation.Segment(f"s{i + 1:02d}", max(0, int(np.floor((s0 - p.padding_s) * rate))),
+                                      min(n_frames, int(np.ceil((s1 + p.padding_s) * rate))), 0.0, 0.0,
+                                      (float(s0), float(s1)))
+                 for i, (s0, s1) in enumerate(speech))
+
+
+@pytest.mark.parametrize("setting", [{}, {"vad_high": 0.9}, {"vad_low": 0.3}, {"motion_min_range_db": 80.0},
+                                     {"min_speech_s": 2.5}, {"merge_gap_s": 1.0}, {"motion_smooth_s": 0.0},
+                                     {"padding_s": 0.05}])
+def test_a_motion_only_take_without_ranges_is_cut_where_its_mouth_moves(mute_take, setting):
+    take, clean, raw = mute_take
+    p = al.AlignParams.from_mapping(setting)
+    want = _mouth_segments(take, p)
+    if setting:   # the setting changes the answer: align must pass it on
+        assert want != _mouth_segments(take, al.AlignParams())
+    if want is None:
+        with pytest.raises(InputError, match=r"^take T: T\.c3d: the mouth does not move like speech anywhere "
+                           r"in the take, or never rests \(no audio, no ranges\); give the take's ranges$"):
+            al.align_take(clean, raw, p, source="T.c3d", take="T")
+        return
+    alignment = al.align_take(clean, raw, p, source="T.c3d", take="T").alignment
+    assert alignment == al.Alignment(offset_ms=0.0, drift_ppm=0.0, confidence=0.0, method="none", segments=want,
+                                     flags=(al.MOTION_ONLY,),
+                                     details={"audio": "none", "segmentation": "mouth_motion"})
+
+
+def test_a_motion_only_take_the_mouth_cannot_segment_names_the_file_take_and_cause(mute_take):
+    take, clean, raw = mute_take
+    own = tuple(f"m{i}" for i in range(len(LABELS)))   # no Table 1 names and no roles
+    unnamed = dataclasses.replace(clean, labels=own)
+    with pytest.raises(InputError, match=r"^take T: T\.c3d: no audio and no ranges, and the mouth's motion cannot "
+                       r"segment it: .*no marker has a mouth role.*; give the take's ranges$") as info:
+        al.align_take(unnamed, dataclasses.replace(raw, labels=own), al.AlignParams(), source="T.c3d", take="T")
+    assert info.value.file == "T.c3d" and info.value.take == "T"
+    with pytest.raises(InputError, match=r"^take T: T\.c3d: 2 regions of mouth motion \(pauses \[0\.7\] s\) "
+                       r"cannot be matched to 5 sentences$"):
+        al.align_take(clean, raw, al.AlignParams(), script=al.TakeScript(sentences=tuple("ABCDE")),
+                      source="T.c3d", take="T")
+
+
+def _lag_signals(lag_ms: float, offset_ms: float) -> al._Signals:
+    """Features of a take whose sound is at audio time ``t_c - offset`` and whose mouth moves
+    ``lag_ms`` after it (C3D time): one smoothed noise as the loudness and the lips' opening."""
+    from pipeline.mocap.features import FEATURE_RATE
+
+    rng = np.random.default_rng(0)
+    base_t = np.arange(1600) / FEATURE_RATE
+    base = np.convolve(rng.normal(size=base_t.size), np.hanning(15), mode="same")
+    t = 2.0 + np.arange(1200) / FEATURE_RATE
+    loud = np.interp(t, base_t, base)
+    mouth = np.interp(t - (offset_ms + lag_ms) / 1000, base_t, base)
+    return al._Signals(audio=np.zeros(0), envelope=np.zeros(0), mouth=None, motion_features={"lips_mid": mouth},
+                       speech_features={"energy": loud, "low": loud}, fs=1000.0, take_s=12.0, audio_s=12.0)
+
+
+@pytest.mark.parametrize(("lag_ms", "offset_ms"), [(43.7, 0.0), (-61.3, 12.5), (100.0, -300.0)])
+def test_the_measured_lag_of_the_mouth_behind_the_sound_has_its_sign(lag_ms, offset_ms):
+    details: dict = {}
+    al._measure_av_lag(_lag_signals(lag_ms, offset_ms), offset_ms, details)
+    lag, confidence = details["measured_av_lag_ms"], details["measured_av_lag_confidence"]
+    assert lag == pytest.approx(lag_ms, abs=2.0)          # measured 1.7, 0.9 and 0.1 ms off
+    # alignment.json's rounding: the lag to 0.01 ms, its confidence to 1e-4, both floats
+    assert type(lag) is float and lag == round(lag, 2)
+    assert type(confidence) is float and confidence == round(confidence, 4) and 0.99 < confidence < 1.0
+
+
+@pytest.mark.parametrize("lag_ms", [150.0, -150.0, 250.0])
+def test_a_lag_at_or_beyond_the_150_ms_window_is_not_reported_as_one(lag_ms):
+    # the lag is searched within +-150 ms of the known offset; at its edge it is not measured.
+    # 250 ms away a noise's side peak may be (76 ms, confidence 0.82), but never the 250 ms
+    details: dict = {}
+    al._measure_av_lag(_lag_signals(lag_ms, 0.0), 0.0, details)
+    if abs(lag_ms) <= 150.0:
+        assert details == {}
+    else:
+        assert abs(details.get("measured_av_lag_ms", 0.0)) < 150.0
+
+
+_CLIP_TAKES = {  # (capture rate, output fps): segments (frame_start, frame_end) -> clip frames
+    (100.0, 30): {(0, 60): 18, (100, 200): 30, (250, 300): 15, (70, 71): 1},
+    (24.0, 100): {(0, 14): 58, (24, 48): 100, (60, 72): 50, (50, 51): 4},   # the output finer than the capture
+}
+
+
+def _clip_take(rate: float, segments, *, neutral_frame: int = 10):
+    """A 3 s take of four markers moving slowly, a head turning 20 deg/s about y, random statuses
+    (a marker MISSING for 4 frames with its position kept, one NaN sample marked filled), its
+    audio a 3 Hz tone at 8 kHz recorded from 120 ms before the capture on a clock 50 ppm fast."""
+    from scipy.spatial.transform import Rotation
+
+    n, labels = int(3 * rate), ("A", "B", "C", "D")
+    t = np.arange(n) / rate
+    face = np.stack([np.sin(2 * np.pi * 0.4 * t[:, None] + np.arange(4)), np.repeat(10 * t[:, None], 4, axis=1),
+                     np.tile(np.arange(4.0), (n, 1))], axis=2)
+    rng = np.random.default_rng(1)
+    status = rng.choice(np.array([Status.MEASURED, Status.FILLED_SPLINE, Status.FILLED_PCA, Status.REPAIRED_SPIKE],
+                                 np.uint8), size=(n, 4))
+    mid = segments[1]
+    status[mid[0] + 2:mid[0] + 6, 1] = Status.MISSING
+    face[mid[0] + (mid[1] - mid[0]) // 2, 2] = np.nan
+    status[mid[0] + (mid[1] - mid[0]) // 2, 2] = Status.FILLED_SPLINE
+    pose = np.tile(np.eye(4), (n, 1, 1))
+    pose[:, :3, :3] = Rotation.from_rotvec(np.outer(np.deg2rad(20) * t, [0, 1, 0])).as_matrix()
+    pose[:, :3, 3] = np.stack([10 * t, np.zeros(n), np.zeros(n)], axis=1)
+    clean = CleanTake(markers=face, face=face, head_pose=pose, status=status, confidence=np.ones((n, 4), np.float32),
+                      labels=labels, rate=rate, neutral_frame=neutral_frame)
+    offset_ms, drift_ppm, k = -120.0, 50.0, 1 + 50e-6
+    segs = tuple(segmentation.Segment(f"S{i}", f0, f1, (f0 / rate + 0.12) * k, (f1 / rate + 0.12) * k,
+                                      (f0 / rate, f1 / rate)) for i, (f0, f1) in enumerate(segments))
+    alignment = al.Alignment(offset_ms=offset_ms, drift_ppm=drift_ppm, confidence=1.0, method="manual",
+                             segments=segs)
+    tone = np.sin(2 * np.pi * 3.0 * np.arange(int(3.5 * 8000)) / 8000)
+    return clean, al.AlignResult(alignment=alignment, audio=tone)
+
+
+@pytest.mark.parametrize(("rate", "fps"), list(_CLIP_TAKES))
+def test_cut_clips_against_the_take_sliced_at_the_output_rate(rate, fps):
+    from scipy.spatial.transform import Rotation
+
+    frames = _CLIP_TAKES[rate, fps]
+    clean, result = _clip_take(rate, list(frames))
+    p = al.AlignParams(fps=fps, audio_rate=8000)
+    cuts = al.cut_clips(result, clean, p, take="T7")
+    face, n = clean.face, clean.face.shape[0]
+    assert [c.clip.sentence for c in cuts] == ["S0", "S1", "S2", "S3"]
+    for cut, seg, n_out in zip(cuts, result.alignment.segments, frames.values(), strict=True):
+        clip, f0 = cut.clip, seg.frame_start
+        assert clip.n_frames == n_out and clip.face.shape == (n_out, 4, 3)
+        t_out = f0 / rate + np.arange(n_out) / fps
+        # each output frame's status is its nearest capture frame's (none past the last one)
+        nearest = np.abs(t_out[:, None] - np.arange(n)[None, :] / rate).argmin(axis=1)
+        np.testing.assert_array_equal(clip.status, clean.status[nearest])
+        # the motion resampled (the documented step), NaN where that frame is missing or unmeasured
+        want = resample.resample_motion(face, rate, fps, start_frame=f0, n_out=n_out)
+        want[(clean.status[nearest] == Status.MISSING) | ~np.isfinite(face[nearest]).all(axis=2)] = np.nan
+        np.testing.assert_array_equal(clip.face, want)
+        turn = Rotation.from_rotvec(np.outer(np.deg2rad(20) * np.minimum(t_out, (n - 1) / rate), [0, 1, 0]))
+        np.testing.assert_allclose(clip.head_pose[:, :3, :3], turn.as_matrix(), atol=1e-9)
+        # its audio: the tone at t_a = (t_c + 0.12 s)(1 + 50 ppm), as long as the clip
+        t_c = f0 / rate + np.arange(round(n_out / fps * 8000)) / 8000
+        assert cut.audio is not None and cut.audio.dtype == np.float32
+        np.testing.assert_allclose(cut.audio, np.sin(2 * np.pi * 3.0 * (t_c + 0.12) * (1 + 50e-6)), atol=1e-5)
+        assert (clip.take, clip.labels, clip.fps, clip.audio_rate) == ("T7", ("A", "B", "C", "D"), fps, 8000)
+        assert clip.frame_range == (f0, seg.frame_end)
+        assert clip.audio_range_s == (seg.audio_start_s, seg.audio_end_s)
+        np.testing.assert_array_equal(clip.neutral_face, face[10])    # frame 10: more frames than markers
+        for name, want_dtype in (("face", np.float64), ("head_pose", np.float64), ("status", np.uint8),
+                                 ("neutral_face", np.float64)):
+            assert getattr(clip, name).dtype == want_dtype, name
+    assert np.isnan(cuts[1].clip.face).any() and np.isfinite(cuts[1].clip.face).any()
+    # a float32 take gives the clip's declared float64 neutral face
+    single = dataclasses.replace(clean, face=face.astype(np.float32))
+    assert al.cut_clips(result, single, p)[0].clip.neutral_face.dtype == np.float64
+    with pytest.raises(ValueError, match=rf"^neutral_frame {n} outside the take$"):
+        al.cut_clips(result, dataclasses.replace(clean, neutral_frame=n), p)
