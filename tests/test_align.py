@@ -870,7 +870,7 @@ def mute_take():
 
 
 def test_a_motion_only_take_keeps_its_entry_s_ranges_and_offset_exactly(mute_take):
-    take, clean, raw = mute_take
+    _, clean, raw = mute_take
     # the second range ends past frame M (37 markers): frames count along the first axis
     script = al.TakeScript.from_entry({"sentences": ["A", "B"], "ranges": [[0.5, 2], [2.25, 6.5]],
                                        "offset_ms": -42})
@@ -898,6 +898,7 @@ def _mouth_segments(take: dict, p: al.AlignParams) -> tuple[segmentation.Segment
         return None
     n = 1 + int(np.sum(regions[1:, 0] - regions[:-1, 1] >= p.sentence_gap_s))
     speech = segmentation.assign_sentences(regions, n, sentence_gap_s=p.sentence_gap_s, gap_ratio=p.gap_ratio)
+    assert speech is not None   # the pauses of at least sentence_gap_s split it
     rate, n_frames = take["rate"], take["face"].shape[0]
     return tuple(segmentation.Segment(f"s{i + 1:02d}", max(0, int(np.floor((s0 - p.padding_s) * rate))),
                                       min(n_frames, int(np.ceil((s1 + p.padding_s) * rate))), 0.0, 0.0,
@@ -926,7 +927,7 @@ def test_a_motion_only_take_without_ranges_is_cut_where_its_mouth_moves(mute_tak
 
 
 def test_a_motion_only_take_the_mouth_cannot_segment_names_the_file_take_and_cause(mute_take):
-    take, clean, raw = mute_take
+    _, clean, raw = mute_take
     own = tuple(f"m{i}" for i in range(len(LABELS)))   # no Table 1 names and no roles
     unnamed = dataclasses.replace(clean, labels=own)
     with pytest.raises(InputError, match=r"^take T: T\.c3d: no audio and no ranges, and the mouth's motion cannot "
@@ -958,23 +959,29 @@ def _lag_signals(lag_ms: float, offset_ms: float) -> al._Signals:
 def test_the_measured_lag_of_the_mouth_behind_the_sound_has_its_sign(lag_ms, offset_ms):
     details: dict = {}
     al._measure_av_lag(_lag_signals(lag_ms, offset_ms), offset_ms, details)
+    assert details["measured_av_lag_ms"] == pytest.approx(lag_ms, abs=2.0)   # measured 1.7, 0.9 and 0.1 ms off
+    assert details["measured_av_lag_confidence"] > 0.99
+    _assert_rounded_lag(details)
+
+
+def _assert_rounded_lag(details: dict) -> None:
+    """alignment.json's rounding: the lag to 0.01 ms, its confidence (at most 0.9999) to 1e-4, floats."""
     lag, confidence = details["measured_av_lag_ms"], details["measured_av_lag_confidence"]
-    assert lag == pytest.approx(lag_ms, abs=2.0)          # measured 1.7, 0.9 and 0.1 ms off
-    # alignment.json's rounding: the lag to 0.01 ms, its confidence to 1e-4, both floats
     assert type(lag) is float and lag == round(lag, 2)
-    assert type(confidence) is float and confidence == round(confidence, 4) and 0.99 < confidence < 1.0
+    assert type(confidence) is float and confidence == round(confidence, 4) and 0.0 <= confidence < 1.0
 
 
 @pytest.mark.parametrize("lag_ms", [150.0, -150.0, 250.0])
 def test_a_lag_at_or_beyond_the_150_ms_window_is_not_reported_as_one(lag_ms):
     # the lag is searched within +-150 ms of the known offset; at its edge it is not measured.
-    # 250 ms away a noise's side peak may be (76 ms, confidence 0.82), but never the 250 ms
+    # 250 ms away this noise's side peak is found (76 ms, confidence 0.82), but never the 250 ms
     details: dict = {}
     al._measure_av_lag(_lag_signals(lag_ms, 0.0), 0.0, details)
     if abs(lag_ms) <= 150.0:
         assert details == {}
     else:
-        assert abs(details.get("measured_av_lag_ms", 0.0)) < 150.0
+        assert abs(details["measured_av_lag_ms"]) < 150.0 and details["measured_av_lag_confidence"] < 0.9
+        _assert_rounded_lag(details)
 
 
 _CLIP_TAKES = {  # (capture rate, output fps): segments (frame_start, frame_end) -> clip frames

@@ -349,9 +349,7 @@ def align_take(clean: CleanTake, raw: RawTake, params: AlignParams, *, script: T
     _check_shapes(face, clean)
     no_audio = _no_audio(raw, params, script, source=source, take=take)
     if no_audio is not None:
-        # the labels are the roles by now (see above)
-        return _align_motion_only(face, clean, params, script, no_audio, roles=None,
-                                  source=raw.c3d or source, take=take)
+        return _align_motion_only(face, clean, params, script, no_audio, source=raw.c3d or source, take=take)
     flags: list[str] = []
     details: dict[str, Any] = {}
     sig = _signals(face, clean, raw, params, details, source=source, take=take)
@@ -436,8 +434,11 @@ def _check_audio(raw: RawTake, source: str, take: str | None) -> None:
 
 
 def _align_motion_only(face: np.ndarray, clean: CleanTake, p: AlignParams, script: TakeScript, why: str, *,
-                       roles: Mapping[str, str] | None, source: str, take: str | None) -> AlignResult:
+                       source: str, take: str | None) -> AlignResult:
     """A take without usable audio: segments from its ranges, else from its mouth's motion; no audio.
+
+    ``clean.labels`` are the Table 1 roles already (:func:`align_take` renames them by the marker
+    set's roles), so the mouth's markers are found by name.
 
     The offset is the manual one when given (method ``manual``), else 0 (method ``none``, confidence
     0); the segments' audio times are 0.
@@ -449,7 +450,7 @@ def _align_motion_only(face: np.ndarray, clean: CleanTake, p: AlignParams, scrip
         details["segmentation"] = "ranges"
     else:
         try:
-            regions = motion_regions(face, clean.labels, clean.rate, roles=roles, vad_high=p.vad_high,
+            regions = motion_regions(face, clean.labels, clean.rate, vad_high=p.vad_high,
                                      vad_low=p.vad_low, min_range_db=p.motion_min_range_db,
                                      min_speech_s=p.min_speech_s, merge_gap_s=p.merge_gap_s,
                                      smooth_s=p.motion_smooth_s)
