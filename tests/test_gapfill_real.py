@@ -613,3 +613,10 @@ def test_spline_fill_needs_degree_plus_one_measured_samples(degree):
         sp = (CubicSpline(t, x[t, 0], axis=0) if degree == 3
               else make_interp_spline(t, x[t, 0], k=degree, axis=0))
         np.testing.assert_allclose(out[inner, 0], sp(inner), rtol=0, atol=1e-9)
+
+
+def test_gaps_are_the_runs_of_missing_frames_of_a_mask_of_any_dtype():
+    mask = [1, 0, 0, 1, 1, 0]
+    for dtype in (bool, np.int64, np.uint8, np.float64):
+        assert gapfill.gaps(np.array(mask, dtype=dtype)) == [(1, 3), (5, 6)], dtype
+    assert gapfill.gaps(np.ones(4, bool)) == [] and gapfill.gaps(np.zeros(3, bool)) == [(0, 3)]
