@@ -240,7 +240,7 @@ def test_pearson_lags_integer_input_is_float64():
 def test_peak_is_the_vertex_of_the_parabola(top):
     lags = np.arange(-5, 12)
     r = 0.9 - 0.01 * (lags - top) ** 2
-    lag, peak, margin, at_limit = sync._peak(lags, r, 100.0, exclude=4)
+    lag, peak, margin, at_limit = sync._peak(lags, r, exclude=4)
     assert lag == pytest.approx(top, abs=1e-12)
     assert peak == pytest.approx(0.9, abs=1e-12)
     far = np.abs(lags - lags[np.argmax(r)]) > 4
@@ -254,25 +254,25 @@ def test_peak_margin_is_over_the_best_r_further_than_exclude():
     r[9:12] = [0.8, 0.9, 0.8]         # the peak at lag 10
     r[15] = 0.7                       # exactly 5 lags away: not far enough
     r[22] = 0.6                       # 12 lags away
-    lag, peak, margin, at_limit = sync._peak(lags, r, 100.0, exclude=5)
+    lag, peak, margin, at_limit = sync._peak(lags, r, exclude=5)
     assert (lag, peak, at_limit) == (10.0, 0.9, False)
     assert margin == pytest.approx(0.3, abs=1e-12)
-    assert sync._peak(lags, r, 100.0, exclude=4)[2] == pytest.approx(0.2, abs=1e-12)
+    assert sync._peak(lags, r, exclude=4)[2] == pytest.approx(0.2, abs=1e-12)
     # nothing far enough: the margin is the peak itself
-    assert sync._peak(lags, r, 100.0, exclude=30)[2] == pytest.approx(0.9, abs=1e-12)
+    assert sync._peak(lags, r, exclude=30)[2] == pytest.approx(0.9, abs=1e-12)
 
 
 def test_peak_at_the_edge_or_beside_nan_is_at_limit_and_not_refined():
     lags = np.arange(10, 20)
     r = np.linspace(0.1, 0.9, 10)
-    assert sync._peak(lags, r, 100.0, exclude=2) == (19.0, 0.9, pytest.approx(0.9 - r[6]), True)
-    assert sync._peak(lags, r[::-1], 100.0, exclude=2)[::3] == (10.0, True)
+    assert sync._peak(lags, r, exclude=2) == (19.0, 0.9, pytest.approx(0.9 - r[6]), True)
+    assert sync._peak(lags, r[::-1], exclude=2)[::3] == (10.0, True)
     r = np.array([0.1, 0.2, 0.5, 0.7, np.nan, 0.2, 0.1, 0.0, 0.1, 0.2])
-    lag, peak, _, at_limit = sync._peak(lags, r, 100.0, exclude=2)
+    lag, peak, _, at_limit = sync._peak(lags, r, exclude=2)
     assert (lag, peak, at_limit) == (13.0, 0.7, True)
     r = np.array([0.1, 0.2, np.nan, 0.7, 0.5, 0.2, 0.1, 0.0, 0.1, 0.2])
-    assert sync._peak(lags, r, 100.0, exclude=2)[3] is True
-    assert sync._peak(lags, np.full(10, np.nan), 100.0, exclude=2) == (0.0, 0.0, 0.0, True)
+    assert sync._peak(lags, r, exclude=2)[3] is True
+    assert sync._peak(lags, np.full(10, np.nan), exclude=2) == (0.0, 0.0, 0.0, True)
 
 
 @pytest.fixture(scope="module")

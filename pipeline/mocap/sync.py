@@ -216,7 +216,7 @@ def _pearson_lags(a: np.ndarray, b: np.ndarray, lags: np.ndarray, *, min_overlap
     return r
 
 
-def _peak(lags: np.ndarray, r: np.ndarray, rate: float, *, exclude: int) -> tuple[float, float, float, bool]:
+def _peak(lags: np.ndarray, r: np.ndarray, *, exclude: int) -> tuple[float, float, float, bool]:
     """Sub-sample peak of r(lag) by parabolic interpolation: (lag, r, margin, at_limit)."""
     if not np.isfinite(r).any():
         return 0.0, 0.0, 0.0, True
@@ -527,15 +527,15 @@ def estimate_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *,
         bc = b[:n_b * step].reshape(n_b, step).mean(axis=1)
         coarse = np.arange(math.floor(lo / step), math.ceil(hi / step) + 1)
         rc = _pearson_lags(ac, bc, coarse, min_overlap=max(2, min_overlap // step))
-        lag_c, _, margin, at_limit_c = _peak(coarse, rc, rate / step, exclude=int(0.1 * rate / step))
+        lag_c, _, margin, at_limit_c = _peak(coarse, rc, exclude=int(0.1 * rate / step))
         near = round(lag_c * step)
         fine = np.arange(max(lo, near - 2 * step), min(hi, near + 2 * step) + 1)
     else:
         fine = np.arange(lo, hi + 1)
-        margin, at_limit_c = 0.0, False
+        at_limit_c = False
     rf = _pearson_lags(a, b, fine, min_overlap=min_overlap)
-    lag, peak, margin_f, at_limit = _peak(fine, rf, rate, exclude=int(0.1 * rate))
-    if step == 1:
+    lag, peak, margin_f, at_limit = _peak(fine, rf, exclude=int(0.1 * rate))
+    if step == 1:   # no coarse pass: the margin is the full-rate curve's
         margin = margin_f
     at_edge = at_limit_c or (at_limit and (fine[0] == lo or fine[-1] == hi))
     return OffsetEstimate(offset_ms=lag / rate * 1000.0, confidence=float(max(peak, 0.0)),
@@ -578,7 +578,7 @@ def refine_offset(reference: np.ndarray, envelope: np.ndarray, rate: float, *, o
     search = max(1, math.ceil(search_ms * rate / 1000))
     lags = np.arange(center - search, center + search + 1)
     r = _pearson_lags(a, b, lags, min_overlap=min_overlap)
-    lag, peak, margin, at_limit = _peak(lags, r, rate, exclude=int(0.1 * rate))
+    lag, peak, margin, at_limit = _peak(lags, r, exclude=int(0.1 * rate))
     if at_limit or not np.isfinite(peak):
         return OffsetEstimate(offset_ms=float(offset_ms), confidence=0.0, margin=0.0, at_limit=True)
     return OffsetEstimate(offset_ms=lag / rate * 1000.0, confidence=float(max(peak, 0.0)),
@@ -681,7 +681,7 @@ def _window_offsets(a: np.ndarray, b: np.ndarray, rate: float, *, offset_ms: flo
             search = math.ceil(search_ms * rate / 1000)
             lags = np.arange(-search, search + 1)
             r = _pearson_lags(seg_a, seg_b, lags, min_overlap=int(0.8 * win))
-            lag, peak, _, at_limit = _peak(lags, r, rate, exclude=int(0.1 * rate))
+            lag, peak, _, at_limit = _peak(lags, r, exclude=int(0.1 * rate))
             if not at_limit and peak >= min_confidence:
                 centers.append(t_mid)
                 offsets.append((lag0 + lag) / rate * 1000)
