@@ -665,30 +665,129 @@ def test_estimate_offset_direct_path_is_the_brute_force_peak(noise):
         assert est.at_limit is at_limit
 
 
+def two_pass_oracle(a, b, rate, step, *, max_ms=1000.0, center=0.0, mo_s=2.0) -> sync.OffsetEstimate:
+    """The documented two passes by brute force: Pearson r of the ``step``-sample means (the 10 ms
+    grid) over the coarse lags that cover the range, then at full rate 2 coarse steps either side
+    of the best coarse lag, within the range; the margin is the coarse curve's; at the limit when
+    the coarse peak is, or the full-rate one is on the range's edge."""
+    lo, hi = math.floor((center - max_ms) * rate / 1000), math.ceil((center + max_ms) * rate / 1000)
+    min_overlap = int(min(mo_s * rate, 0.5 * min(a.size, b.size)))
+    ac = a[:a.size // step * step].reshape(-1, step).mean(axis=1)
+    bc = b[:b.size // step * step].reshape(-1, step).mean(axis=1)
+    coarse = np.arange(math.floor(lo / step), math.ceil(hi / step) + 1)
+    lag_c, _, margin, at_limit_c = brute_peak(coarse, brute_pearson(ac, bc, coarse, max(2, min_overlap // step)),
+                                              int(0.1 * rate / step))
+    near = round(lag_c * step)
+    fine = np.arange(max(lo, near - 2 * step), min(hi, near + 2 * step) + 1)
+    lag, peak, _, at_limit = brute_peak(fine, brute_pearson(a, b, fine, min_overlap), int(0.1 * rate))
+    return sync.OffsetEstimate(offset_ms=lag / rate * 1000, confidence=max(peak, 0.0), margin=max(margin, 0.0),
+                               at_limit=bool(at_limit_c or (at_limit and (fine[0] == lo or fine[-1] == hi))))
+
+
+def assert_estimate(got: sync.OffsetEstimate, want: sync.OffsetEstimate) -> None:
+    assert got.offset_ms == pytest.approx(want.offset_ms, abs=1e-6)
+    assert got.confidence == pytest.approx(want.confidence, abs=1e-9)
+    assert got.margin == pytest.approx(want.margin, abs=1e-9)
+    assert got.at_limit is want.at_limit
+
+
 def test_estimate_offset_coarse_path_is_the_brute_force_of_its_two_passes(noise):
     rng = np.random.default_rng(11)
     a = np.repeat(noise[0], 10)[:3000] + 0.5 * rng.normal(size=3000)
     b = np.repeat(noise[1], 10)[:2600] + 0.5 * rng.normal(size=2600)
-    rate, step = 1000.0, 10
     echo = (a + np.roll(a, 150), b + np.roll(b, 150))      # side peaks 150 ms from the main one
     cases = [(a, b, 2000.0, 0.0, 2.0), (a, b, 700.0, 250.0, 1.0), (a, b, 1234.0, -1111.0, 1.0),
              (a, b, 1500.0, 500.0, 1.0), (a, b, 900.0, -200.0, 1.5), (a, b, 333.0, 0.0, 2.0),
-             (*echo, 400.0, 0.0, 2.0), (*echo, 1000.0, 100.0, 1.0)]
+             (*echo, 400.0, 0.0, 2.0), (*echo, 1000.0, 100.0, 1.0),
+             (a[:2469], b, 1500.0, 0.0, 2.0)]                 # a min_overlap (1234) that is not whole steps
     for a, b, max_ms, center, mo_s in cases:
-        est = sync.estimate_offset(a, b, rate, max_offset_ms=max_ms, center_ms=center, min_overlap_s=mo_s)
-        lo, hi = math.floor(center - max_ms), math.ceil(center + max_ms)
-        min_overlap = int(min(mo_s * rate, 0.5 * min(a.size, b.size)))
-        ac = a[:a.size // step * step].reshape(-1, step).mean(axis=1)   # a 10 ms grid
-        bc = b[:b.size // step * step].reshape(-1, step).mean(axis=1)
-        coarse = np.arange(math.floor(lo / step), math.ceil(hi / step) + 1)
-        lag_c, _, margin, at_limit_c = brute_peak(coarse, brute_pearson(ac, bc, coarse, min_overlap // step), 10)
-        near = round(lag_c * step)
-        fine = np.arange(max(lo, near - 2 * step), min(hi, near + 2 * step) + 1)
-        lag, peak, _, at_limit = brute_peak(fine, brute_pearson(a, b, fine, min_overlap), 100)
-        assert est.offset_ms == pytest.approx(lag, abs=1e-6)
-        assert est.confidence == pytest.approx(max(peak, 0.0), abs=1e-9)
-        assert est.margin == pytest.approx(max(margin, 0.0), abs=1e-9)
-        assert est.at_limit is bool(at_limit_c or (at_limit and (fine[0] == lo or fine[-1] == hi)))
+        est = sync.estimate_offset(a, b, 1000.0, max_offset_ms=max_ms, center_ms=center, min_overlap_s=mo_s)
+        assert_estimate(est, two_pass_oracle(a, b, 1000.0, 10, max_ms=max_ms, center=center, mo_s=mo_s))
+
+
+def test_estimate_offset_coarse_grid_of_tiny_inputs_and_odd_rates(noise):
+    """A few coarse samples (overlaps of 2 of them count), and rates whose 10 ms is not whole samples:
+    151 Hz has a grid of 2 samples (1.51 rounded), 99 Hz none (the direct path)."""
+    a, b = noise
+    for n_a, n_b in ((50, 45), (47, 58), (64, 33)):
+        est = sync.estimate_offset(a[:n_a], b[:n_b], 1000.0)
+        assert_estimate(est, two_pass_oracle(a[:n_a], b[:n_b], 1000.0, 10))
+    rng = np.random.default_rng(19)
+    x = ndimage.gaussian_filter1d(rng.normal(size=1400), 2.0)
+    for off in (37, -52):
+        ref, env = x[200:1100], x[200 - off:1100 - off + 50]
+        est = sync.estimate_offset(ref, env, 151.0, max_offset_ms=600.0)
+        assert est.offset_ms == pytest.approx(-off / 151 * 1000, abs=1.0)
+        assert_estimate(est, two_pass_oracle(ref, env, 151.0, 2, max_ms=600.0))
+    est = sync.estimate_offset(x[200:1100], x[170:1100], 99.0, max_offset_ms=600.0)
+    lags = np.arange(-60, 61)
+    lag, peak, margin, at_limit = brute_peak(lags, brute_pearson(x[200:1100], x[170:1100], lags, 198), 9)
+    assert_estimate(est, sync.OffsetEstimate(lag / 99 * 1000, max(peak, 0.0), max(margin, 0.0), at_limit))
+
+
+@pytest.mark.parametrize(("offset_ms", "max_ms", "at_limit"), [
+    (2343.0, 2341.0, True), (-2343.0, 2341.0, True),    # beyond the range, the coarse peak inside it
+    (2338.0, 2341.0, False), (-2338.0, 2341.0, False),
+    (1997.0, 2000.0, True), (-1997.0, 2000.0, True),    # the coarse peak on the grid's last lag
+])
+def test_estimate_offset_edges_of_the_two_passes(signal_f, offset_ms, max_ms, at_limit):
+    rate = 1000.0
+    ref = signal_f(np.arange(5000) / rate)
+    env = signal_f(np.arange(5000) / rate + offset_ms / 1000)
+    est = sync.estimate_offset(ref, env, rate, max_offset_ms=max_ms)
+    assert est.at_limit is at_limit
+    assert est.offset_ms == pytest.approx(math.copysign(min(abs(offset_ms), max_ms), offset_ms), abs=0.05)
+    assert_estimate(est, two_pass_oracle(ref, env, rate, 10, max_ms=max_ms))
+
+
+def test_estimate_offset_full_rate_pass_ends_two_steps_from_the_coarse_peak():
+    """A slow component 120 ms behind and a 100 Hz one that the 10 ms grid does not see (its 10 ms
+    blocks average out) 30 ms further: the full-rate pass, 20 ms either side of the coarse peak, ends
+    on one of the 100 Hz one's peaks (every 10 ms); that is its range's end, not the search range's
+    edge, so it is taken as it is and not at the limit."""
+    rng = np.random.default_rng(23)
+    n = 4400
+    low = ndimage.gaussian_filter1d(rng.normal(size=n), 25)
+    env = ndimage.gaussian_filter1d(rng.normal(size=n), 40)
+    hf = np.sin(2 * np.pi * np.arange(n) / 10) * (1 + 0.5 * env / env.std())
+    low, hf = low / low.std(), hf / hf.std()
+    a = 0.3 * low[200:4200] + hf[200:4200]
+    for beyond in (30, -30):
+        b = 0.3 * low[320:3920] + hf[320 + beyond:3920 + beyond]
+        sign = 1 if beyond > 0 else -1
+        end = 120 + 20 * sign
+        est = sync.estimate_offset(a, b, 1000.0, max_offset_ms=400.0)
+        assert est.offset_ms == end and est.at_limit is False
+        assert_estimate(est, two_pass_oracle(a, b, 1000.0, 10, max_ms=400.0))
+
+
+@pytest.mark.parametrize("rate", [100.0, 1000.0])
+def test_estimate_offset_default_search_range_and_overlap(signal_f, rate):
+    """The defaults: +-1000 ms around 0, lags overlapping at least 2 s."""
+    n = int(6 * rate)
+    ref = signal_f(np.arange(n) / rate)
+    for off in (1000.4, -1000.4, 1003.0):
+        est = sync.estimate_offset(ref, signal_f(np.arange(n) / rate + off / 1000), rate)
+        assert est.at_limit is True and est.offset_ms == pytest.approx(math.copysign(1000.0, off), abs=1e-9)
+    est = sync.estimate_offset(ref, signal_f(np.arange(n) / rate + 0.993), rate)
+    assert est.at_limit is False and est.offset_ms == pytest.approx(993.0, abs=0.05 * 1000 / rate)
+    # 2.5 s overlap at 7.5 s: in with the default, out with 3 s
+    ref = signal_f(np.arange(int(10 * rate)) / rate)
+    env = signal_f(np.arange(int(6 * rate)) / rate + 7.5)
+    est = sync.estimate_offset(ref, env, rate, max_offset_ms=8000.0)
+    assert est.offset_ms == pytest.approx(7500.0, abs=0.05 * 1000 / rate) and est.at_limit is False
+    assert sync.estimate_offset(ref, env, rate, max_offset_ms=8000.0, min_overlap_s=3.0).offset_ms < 7000.0
+
+
+def test_estimate_offset_float32_and_integer_inputs_are_read_as_float64(signal_f):
+    rate = 1000.0
+    ref = signal_f(np.arange(4000) / rate)
+    env = signal_f(np.arange(3500) / rate + 0.0834)
+    for x, y in ((ref.astype(np.float32), env), (ref, env.astype(np.float32)),
+                 (ref.astype(np.float32), env.astype(np.float32))):
+        assert sync.estimate_offset(x, y, rate) == sync.estimate_offset(x.astype(float), y.astype(float), rate)
+    ints = (np.round(ref * 1000).astype(np.int32), np.round(env * 1000).astype(np.int16))
+    assert sync.estimate_offset(*ints, rate) == sync.estimate_offset(*(v.astype(float) for v in ints), rate)
 
 
 @pytest.mark.parametrize("fine_ms", [15, -15])
