@@ -1075,6 +1075,170 @@ def test_estimate_drift_drift_se_is_none_without_spread(signal_f):
     assert info["drift_se_ppm"] is None
 
 
+def window_oracle(a, b, rate, *, offset_ms, prior_ppm, window_s, hop_s, search_ms, min_confidence):
+    """The documented windows by brute force: each window of ``a`` against the stretch of ``b`` at the
+    lag the line through ``offset_ms`` with slope ``-prior_ppm`` predicts at its centre, Pearson r by
+    np.corrcoef over lags of +- search_ms (whole lags) overlapping 80 % of it; kept when its peak is
+    neither on an end of those lags nor below ``min_confidence``."""
+    win, hop, search = round(window_s * rate), max(1, round(hop_s * rate)), math.ceil(search_ms * rate / 1000)
+    lags = np.arange(-search, search + 1)
+    out = []
+    for start in range(0, a.size - win + 1, hop):
+        t_mid = (start + win / 2) / rate
+        predicted_ms = offset_ms * (1 + prior_ppm * 1e-6) - prior_ppm * 1e-6 * t_mid * 1000
+        lag0 = round(predicted_ms * rate / 1000)
+        j0 = start - lag0
+        if j0 < 0 or j0 + win > b.size:
+            continue
+        lag, peak, _, at_limit = brute_peak(lags, brute_pearson(a[start:start + win], b[j0:j0 + win], lags,
+                                                                int(0.8 * win)), 0)
+        if not at_limit and peak >= min_confidence:
+            out.append((t_mid, (lag0 + lag) / rate * 1000, peak))
+    return out
+
+
+def assert_windows(got, want) -> None:
+    centers, offsets, confs = got
+    assert len(centers) == len(want) > 0
+    np.testing.assert_allclose(centers, [w[0] for w in want], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(offsets, [w[1] for w in want], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(confs, [w[2] for w in want], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(("drift_ppm", "offset_ms"), [(5000.0, 2000.0), (-4000.0, -1500.0), (3000.0, 37.0)])
+def test_window_offsets_search_around_the_line_of_the_prior(drift_signal, drift_ppm, offset_ms):
+    """The true drift as the prior and a large offset: each window is searched +- 3 ms around the
+    local offset the line predicts, offset (1 + d) - d t, and finds it there."""
+    rate = 1000.0
+    ref, env = drifted(drift_signal, rate, drift_ppm=drift_ppm, offset_ms=offset_ms, duration_s=24.0, audio_s=26.0)
+    kw = {"offset_ms": offset_ms, "prior_ppm": drift_ppm, "window_s": 1.0, "hop_s": 1.0, "search_ms": 3.0,
+          "min_confidence": 0.3}
+    got = sync._window_offsets(ref, env, rate, **kw)
+    assert len(got[0]) >= 20
+    local = offset_ms * (1 + drift_ppm * 1e-6) - drift_ppm * 1e-6 * np.asarray(got[0]) * 1000
+    np.testing.assert_allclose(got[1], local, atol=1.0)        # a window is stretched by up to 5 ms
+    assert_windows(got, window_oracle(ref, env, rate, **kw))
+
+
+def test_window_offsets_lags_overlap_80_percent_of_the_window(signal_f):
+    """1 s windows searching +-300 ms: lags beyond 200 ms overlap less than 80 % of the window and do
+    not count, so a local offset 250 ms from the start is not found (its peak lies beside them)."""
+    rate = 100.0
+    ref = signal_f(np.arange(900) / rate)
+    env = signal_f(np.arange(900) / rate + 0.25)
+    for start in (0.0, 150.0, 250.0):
+        kw = {"offset_ms": start, "prior_ppm": 0.0, "window_s": 1.0, "hop_s": 0.5, "search_ms": 300.0,
+              "min_confidence": -1.0}
+        got = sync._window_offsets(ref, env, rate, **kw)
+        want = window_oracle(ref, env, rate, **kw)
+        assert_windows(got, want)
+        if start == 0.0:
+            assert all(abs(o - 250.0) > 5.0 for o in got[1])
+        else:
+            np.testing.assert_allclose(got[1], 250.0, atol=0.5)
+
+
+def test_window_offsets_windows_hop_and_search_in_whole_samples(signal_f):
+    rate = 100.0
+    ref = signal_f(np.arange(1000) / rate)
+    env = signal_f(np.arange(1200) / rate + 0.033)
+    kw = {"offset_ms": 0.0, "prior_ppm": 0.0, "min_confidence": 0.3}
+    # a hop of one sample (or less): every sample
+    for hop_s in (0.01, 0.004):
+        centers, _, _ = sync._window_offsets(ref[:110], env, rate, window_s=1.0, hop_s=hop_s, search_ms=50.0, **kw)
+        assert centers == pytest.approx([(k + 50) / 100 for k in range(11)], abs=1e-12)
+    # the windows end with the reference, however long the audio: the last one ends on its last sample
+    centers, _, _ = sync._window_offsets(ref, env, rate, window_s=4.0, hop_s=0.5, search_ms=50.0, **kw)
+    assert centers == pytest.approx([2.0 + 0.5 * k for k in range(13)], abs=1e-12)
+    # 33 ms away: 30.001 ms reaches 4 lags and finds it, 30 ms does not (its peak is on the end)
+    got = sync._window_offsets(ref, env, rate, window_s=2.0, hop_s=2.0, search_ms=30.001, **kw)
+    assert len(got[0]) == 5
+    np.testing.assert_allclose(got[1], 33.0, atol=0.3)
+    assert sync._window_offsets(ref, env, rate, window_s=2.0, hop_s=2.0, search_ms=30.0, **kw) == ([], [], [])
+    # beyond the search on either side: +-33 ms from 0 with 30 ms; the mirror image too
+    assert sync._window_offsets(env[:1000], ref, rate, window_s=2.0, hop_s=2.0, search_ms=30.0, **kw)[0] == []
+
+
+@pytest.fixture(scope="module")
+def long_signal():
+    return bumps(62.0, seed=8)
+
+
+def test_estimate_drift_defaults_windows_of_15_s_every_7_5_s_searching_40_ms(long_signal):
+    """A 60 s take at 100 Hz with the defaults: 7 windows, centred every 7.5 s; a start of -25 ms
+    (lag -2.5, rounded to -2) searches lags -6..+2: the offset +13 ms is found, +23 ms is not."""
+    rate = 100.0
+    ref = long_signal(np.arange(6000) / rate)
+    env = long_signal(np.arange(6100) / rate + 0.013)
+    ppm, off, info = sync.estimate_drift(ref, env, rate, offset_ms=-25.0)
+    assert info["window_centers_s"] == [7.5, 15.0, 22.5, 30.0, 37.5, 45.0, 52.5]
+    np.testing.assert_allclose(info["window_offsets_ms"], 13.0, atol=0.2)
+    assert ppm == pytest.approx(0.0, abs=2.0) and off == pytest.approx(13.0, abs=0.1)
+    env = long_signal(np.arange(6100) / rate + 0.023)
+    ppm, off, info = sync.estimate_drift(ref, env, rate, offset_ms=-25.0)
+    assert info["reason"] == "0 confident windows, need 3" and (ppm, off) == (0.0, -25.0)
+
+
+def test_estimate_drift_float32_inputs_are_read_as_float64(drift_signal):
+    ref, env = drifted(drift_signal, 100.0, drift_ppm=-700.0, offset_ms=30.0, duration_s=12.0, audio_s=12.0)
+    kw = {"offset_ms": 30.0, "window_s": 3.0, "hop_s": 1.5, "search_ms": 20.0, "derivative": True}
+    want = sync.estimate_drift(ref, env, 100.0, **kw)
+    for x, y in ((ref.astype(np.float32), env), (ref, env.astype(np.float32))):
+        assert sync.estimate_drift(x, y, 100.0, **kw) == sync.estimate_drift(x.astype(float), y.astype(float),
+                                                                             100.0, **kw) != want
+
+
+def exact_fit(windows, offset_ms, *, fixed, hop_s, window_s):
+    """fit_oracle on the unrounded windows (np.polyfit, or the slope through the fixed offset)."""
+    info = {"window_centers_s": windows[0], "window_offsets_ms": windows[1], "window_confidence": windows[2]}
+    return fit_oracle(info, offset_ms, fixed=fixed, hop_s=hop_s, window_s=window_s)
+
+
+@pytest.mark.parametrize(("window_s", "hop_s"), [(3.0, 1.234), (2.0, 3.0)])
+def test_estimate_drift_is_the_fit_of_its_windows_and_rounds_what_it_reports(drift_signal, window_s, hop_s):
+    """At 120 Hz the window centres are not whole ms: the reported lists are the windows' values to
+    3 decimals, the fit's RMS to 4 and the slope's SE to 2; drift and offset are the exact fit's.
+    A hop longer than the window: every window counts as independent (no more)."""
+    rate = 120.0
+    ref, env = drifted(drift_signal, rate, drift_ppm=1500.0, offset_ms=120.0)
+    rng = np.random.default_rng(29)
+    env = env + 0.3 * ndimage.gaussian_filter1d(rng.normal(size=env.size), 2.0)
+    kw = {"window_s": window_s, "hop_s": hop_s, "search_ms": 80.0}
+    windows = sync._window_offsets(ref, env, rate, offset_ms=125.0, prior_ppm=0.0, min_confidence=0.3, **kw)
+    if hop_s < window_s:
+        assert any(round(v, 3) != v for v in windows[0])   # centres of more than 3 decimals
+    sensitive = []
+    for fixed in (False, True):
+        ppm, off, info = sync.estimate_drift(ref, env, rate, offset_ms=125.0, fixed_offset=fixed, **kw)
+        for key, values in zip(("window_centers_s", "window_offsets_ms", "window_confidence"), windows, strict=True):
+            assert info[key] == [round(v, 3) for v in values]
+        d, new, rms, se = exact_fit(windows, 125.0, fixed=fixed, hop_s=hop_s, window_s=window_s)
+        assert ppm == pytest.approx(d, rel=1e-9) and off == pytest.approx(new, rel=1e-9)
+        assert info["fit_rms_ms"] == round(info["fit_rms_ms"], 4) and abs(info["fit_rms_ms"] - rms) <= 5.0001e-5
+        assert info["drift_se_ppm"] == round(info["drift_se_ppm"], 2) and abs(info["drift_se_ppm"] - se) <= 0.0050001
+        sensitive.append((round(rms, 4) != round(rms, 5), round(se, 2) != round(se, 3)))
+    assert np.any(sensitive, axis=0).all()              # more decimals would show
+
+
+def test_estimate_drift_se_of_a_short_take(signal_f):
+    """Four 1 s windows whose offsets do not lie on a line through the fixed offset: their spread is
+    under 1 s and the effective count is the floor of 3, and the SE (tens of thousands of ppm) is
+    still reported, to 2 decimals."""
+    rate = 100.0
+    ref = signal_f(np.arange(250) / rate)
+    env = signal_f(np.arange(250) / rate + 0.03)
+    env[100:] = signal_f(np.arange(100, 250) / rate + 0.05)
+    kw = {"offset_ms": 0.0, "window_s": 1.0, "hop_s": 0.5, "search_ms": 80.0, "fixed_offset": True}
+    windows = sync._window_offsets(ref, env, rate, offset_ms=0.0, prior_ppm=0.0, window_s=1.0, hop_s=0.5,
+                                   search_ms=80.0, min_confidence=0.3)
+    ppm, off, info = sync.estimate_drift(ref, env, rate, **kw)
+    assert len(windows[0]) == 4 and off == 0.0
+    d, _, _, se = exact_fit(windows, 0.0, fixed=True, hop_s=0.5, window_s=1.0)
+    assert ppm == pytest.approx(d, rel=1e-9)
+    assert np.std(windows[0]) * math.sqrt(3 - 1) < 1.0 and se > 1e4
+    assert abs(info["drift_se_ppm"] - se) <= 0.0050001
+
+
 # --------------------------------------------------------------------------------------------
 # feature_offset
 
