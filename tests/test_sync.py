@@ -1108,10 +1108,12 @@ def assert_windows(got, want) -> None:
 @pytest.mark.parametrize(("drift_ppm", "offset_ms"), [(5000.0, 2000.0), (-4000.0, -1500.0), (3000.0, 37.0)])
 def test_window_offsets_search_around_the_line_of_the_prior(drift_signal, drift_ppm, offset_ms):
     """The true drift as the prior and a large offset: each window is searched +- 3 ms around the
-    local offset the line predicts, offset (1 + d) - d t, and finds it there."""
+    local offset the line predicts at its centre, offset (1 + d) - d t, and finds it there. A hop of
+    937 ms puts the centres off whole seconds, so that the prediction's rounding to a lag is tested
+    on values of every fraction."""
     rate = 1000.0
     ref, env = drifted(drift_signal, rate, drift_ppm=drift_ppm, offset_ms=offset_ms, duration_s=24.0, audio_s=26.0)
-    kw = {"offset_ms": offset_ms, "prior_ppm": drift_ppm, "window_s": 1.0, "hop_s": 1.0, "search_ms": 3.0,
+    kw = {"offset_ms": offset_ms, "prior_ppm": drift_ppm, "window_s": 1.0, "hop_s": 0.937, "search_ms": 3.0,
           "min_confidence": 0.3}
     got = sync._window_offsets(ref, env, rate, **kw)
     assert len(got[0]) >= 20
