@@ -240,7 +240,7 @@ def test_pearson_lags_integer_input_is_float64():
 def test_peak_is_the_vertex_of_the_parabola(top):
     lags = np.arange(-5, 12)
     r = 0.9 - 0.01 * (lags - top) ** 2
-    lag, peak, margin, at_limit = sync._peak(lags, r, 100.0, exclude=4)
+    lag, peak, margin, at_limit = sync._peak(lags, r, exclude=4)
     assert lag == pytest.approx(top, abs=1e-12)
     assert peak == pytest.approx(0.9, abs=1e-12)
     far = np.abs(lags - lags[np.argmax(r)]) > 4
@@ -254,25 +254,25 @@ def test_peak_margin_is_over_the_best_r_further_than_exclude():
     r[9:12] = [0.8, 0.9, 0.8]         # the peak at lag 10
     r[15] = 0.7                       # exactly 5 lags away: not far enough
     r[22] = 0.6                       # 12 lags away
-    lag, peak, margin, at_limit = sync._peak(lags, r, 100.0, exclude=5)
+    lag, peak, margin, at_limit = sync._peak(lags, r, exclude=5)
     assert (lag, peak, at_limit) == (10.0, 0.9, False)
     assert margin == pytest.approx(0.3, abs=1e-12)
-    assert sync._peak(lags, r, 100.0, exclude=4)[2] == pytest.approx(0.2, abs=1e-12)
+    assert sync._peak(lags, r, exclude=4)[2] == pytest.approx(0.2, abs=1e-12)
     # nothing far enough: the margin is the peak itself
-    assert sync._peak(lags, r, 100.0, exclude=30)[2] == pytest.approx(0.9, abs=1e-12)
+    assert sync._peak(lags, r, exclude=30)[2] == pytest.approx(0.9, abs=1e-12)
 
 
 def test_peak_at_the_edge_or_beside_nan_is_at_limit_and_not_refined():
     lags = np.arange(10, 20)
     r = np.linspace(0.1, 0.9, 10)
-    assert sync._peak(lags, r, 100.0, exclude=2) == (19.0, 0.9, pytest.approx(0.9 - r[6]), True)
-    assert sync._peak(lags, r[::-1], 100.0, exclude=2)[::3] == (10.0, True)
+    assert sync._peak(lags, r, exclude=2) == (19.0, 0.9, pytest.approx(0.9 - r[6]), True)
+    assert sync._peak(lags, r[::-1], exclude=2)[::3] == (10.0, True)
     r = np.array([0.1, 0.2, 0.5, 0.7, np.nan, 0.2, 0.1, 0.0, 0.1, 0.2])
-    lag, peak, _, at_limit = sync._peak(lags, r, 100.0, exclude=2)
+    lag, peak, _, at_limit = sync._peak(lags, r, exclude=2)
     assert (lag, peak, at_limit) == (13.0, 0.7, True)
     r = np.array([0.1, 0.2, np.nan, 0.7, 0.5, 0.2, 0.1, 0.0, 0.1, 0.2])
-    assert sync._peak(lags, r, 100.0, exclude=2)[3] is True
-    assert sync._peak(lags, np.full(10, np.nan), 100.0, exclude=2) == (0.0, 0.0, 0.0, True)
+    assert sync._peak(lags, r, exclude=2)[3] is True
+    assert sync._peak(lags, np.full(10, np.nan), exclude=2) == (0.0, 0.0, 0.0, True)
 
 
 @pytest.fixture(scope="module")
@@ -665,30 +665,129 @@ def test_estimate_offset_direct_path_is_the_brute_force_peak(noise):
         assert est.at_limit is at_limit
 
 
+def two_pass_oracle(a, b, rate, step, *, max_ms=1000.0, center=0.0, mo_s=2.0) -> sync.OffsetEstimate:
+    """The documented two passes by brute force: Pearson r of the ``step``-sample means (the 10 ms
+    grid) over the coarse lags that cover the range, then at full rate 2 coarse steps either side
+    of the best coarse lag, within the range; the margin is the coarse curve's; at the limit when
+    the coarse peak is, or the full-rate one is on the range's edge."""
+    lo, hi = math.floor((center - max_ms) * rate / 1000), math.ceil((center + max_ms) * rate / 1000)
+    min_overlap = int(min(mo_s * rate, 0.5 * min(a.size, b.size)))
+    ac = a[:a.size // step * step].reshape(-1, step).mean(axis=1)
+    bc = b[:b.size // step * step].reshape(-1, step).mean(axis=1)
+    coarse = np.arange(math.floor(lo / step), math.ceil(hi / step) + 1)
+    lag_c, _, margin, at_limit_c = brute_peak(coarse, brute_pearson(ac, bc, coarse, max(2, min_overlap // step)),
+                                              int(0.1 * rate / step))
+    near = round(lag_c * step)
+    fine = np.arange(max(lo, near - 2 * step), min(hi, near + 2 * step) + 1)
+    lag, peak, _, at_limit = brute_peak(fine, brute_pearson(a, b, fine, min_overlap), int(0.1 * rate))
+    return sync.OffsetEstimate(offset_ms=lag / rate * 1000, confidence=max(peak, 0.0), margin=max(margin, 0.0),
+                               at_limit=bool(at_limit_c or (at_limit and (fine[0] == lo or fine[-1] == hi))))
+
+
+def assert_estimate(got: sync.OffsetEstimate, want: sync.OffsetEstimate) -> None:
+    assert got.offset_ms == pytest.approx(want.offset_ms, abs=1e-6)
+    assert got.confidence == pytest.approx(want.confidence, abs=1e-9)
+    assert got.margin == pytest.approx(want.margin, abs=1e-9)
+    assert got.at_limit is want.at_limit
+
+
 def test_estimate_offset_coarse_path_is_the_brute_force_of_its_two_passes(noise):
     rng = np.random.default_rng(11)
     a = np.repeat(noise[0], 10)[:3000] + 0.5 * rng.normal(size=3000)
     b = np.repeat(noise[1], 10)[:2600] + 0.5 * rng.normal(size=2600)
-    rate, step = 1000.0, 10
     echo = (a + np.roll(a, 150), b + np.roll(b, 150))      # side peaks 150 ms from the main one
     cases = [(a, b, 2000.0, 0.0, 2.0), (a, b, 700.0, 250.0, 1.0), (a, b, 1234.0, -1111.0, 1.0),
              (a, b, 1500.0, 500.0, 1.0), (a, b, 900.0, -200.0, 1.5), (a, b, 333.0, 0.0, 2.0),
-             (*echo, 400.0, 0.0, 2.0), (*echo, 1000.0, 100.0, 1.0)]
+             (*echo, 400.0, 0.0, 2.0), (*echo, 1000.0, 100.0, 1.0),
+             (a[:2469], b, 1500.0, 0.0, 2.0)]                 # a min_overlap (1234) that is not whole steps
     for a, b, max_ms, center, mo_s in cases:
-        est = sync.estimate_offset(a, b, rate, max_offset_ms=max_ms, center_ms=center, min_overlap_s=mo_s)
-        lo, hi = math.floor(center - max_ms), math.ceil(center + max_ms)
-        min_overlap = int(min(mo_s * rate, 0.5 * min(a.size, b.size)))
-        ac = a[:a.size // step * step].reshape(-1, step).mean(axis=1)   # a 10 ms grid
-        bc = b[:b.size // step * step].reshape(-1, step).mean(axis=1)
-        coarse = np.arange(math.floor(lo / step), math.ceil(hi / step) + 1)
-        lag_c, _, margin, at_limit_c = brute_peak(coarse, brute_pearson(ac, bc, coarse, min_overlap // step), 10)
-        near = round(lag_c * step)
-        fine = np.arange(max(lo, near - 2 * step), min(hi, near + 2 * step) + 1)
-        lag, peak, _, at_limit = brute_peak(fine, brute_pearson(a, b, fine, min_overlap), 100)
-        assert est.offset_ms == pytest.approx(lag, abs=1e-6)
-        assert est.confidence == pytest.approx(max(peak, 0.0), abs=1e-9)
-        assert est.margin == pytest.approx(max(margin, 0.0), abs=1e-9)
-        assert est.at_limit is bool(at_limit_c or (at_limit and (fine[0] == lo or fine[-1] == hi)))
+        est = sync.estimate_offset(a, b, 1000.0, max_offset_ms=max_ms, center_ms=center, min_overlap_s=mo_s)
+        assert_estimate(est, two_pass_oracle(a, b, 1000.0, 10, max_ms=max_ms, center=center, mo_s=mo_s))
+
+
+def test_estimate_offset_coarse_grid_of_tiny_inputs_and_odd_rates(noise):
+    """A few coarse samples (overlaps of 2 of them count), and rates whose 10 ms is not whole samples:
+    151 Hz has a grid of 2 samples (1.51 rounded), 99 Hz none (the direct path)."""
+    a, b = noise
+    for n_a, n_b in ((50, 45), (47, 58), (64, 33)):
+        est = sync.estimate_offset(a[:n_a], b[:n_b], 1000.0)
+        assert_estimate(est, two_pass_oracle(a[:n_a], b[:n_b], 1000.0, 10))
+    rng = np.random.default_rng(19)
+    x = ndimage.gaussian_filter1d(rng.normal(size=1400), 2.0)
+    for off in (37, -52):
+        ref, env = x[200:1100], x[200 - off:1100 - off + 50]
+        est = sync.estimate_offset(ref, env, 151.0, max_offset_ms=600.0)
+        assert est.offset_ms == pytest.approx(-off / 151 * 1000, abs=1.0)
+        assert_estimate(est, two_pass_oracle(ref, env, 151.0, 2, max_ms=600.0))
+    est = sync.estimate_offset(x[200:1100], x[170:1100], 99.0, max_offset_ms=600.0)
+    lags = np.arange(-60, 61)
+    lag, peak, margin, at_limit = brute_peak(lags, brute_pearson(x[200:1100], x[170:1100], lags, 198), 9)
+    assert_estimate(est, sync.OffsetEstimate(lag / 99 * 1000, max(peak, 0.0), max(margin, 0.0), at_limit))
+
+
+@pytest.mark.parametrize(("offset_ms", "max_ms", "at_limit"), [
+    (2343.0, 2341.0, True), (-2343.0, 2341.0, True),    # beyond the range, the coarse peak inside it
+    (2338.0, 2341.0, False), (-2338.0, 2341.0, False),
+    (1997.0, 2000.0, True), (-1997.0, 2000.0, True),    # the coarse peak on the grid's last lag
+])
+def test_estimate_offset_edges_of_the_two_passes(signal_f, offset_ms, max_ms, at_limit):
+    rate = 1000.0
+    ref = signal_f(np.arange(5000) / rate)
+    env = signal_f(np.arange(5000) / rate + offset_ms / 1000)
+    est = sync.estimate_offset(ref, env, rate, max_offset_ms=max_ms)
+    assert est.at_limit is at_limit
+    assert est.offset_ms == pytest.approx(math.copysign(min(abs(offset_ms), max_ms), offset_ms), abs=0.05)
+    assert_estimate(est, two_pass_oracle(ref, env, rate, 10, max_ms=max_ms))
+
+
+def test_estimate_offset_full_rate_pass_ends_two_steps_from_the_coarse_peak():
+    """A slow component 120 ms behind and a 100 Hz one that the 10 ms grid does not see (its 10 ms
+    blocks average out) 30 ms further: the full-rate pass, 20 ms either side of the coarse peak, ends
+    on one of the 100 Hz one's peaks (every 10 ms); that is its range's end, not the search range's
+    edge, so it is taken as it is and not at the limit."""
+    rng = np.random.default_rng(23)
+    n = 4400
+    low = ndimage.gaussian_filter1d(rng.normal(size=n), 25)
+    env = ndimage.gaussian_filter1d(rng.normal(size=n), 40)
+    hf = np.sin(2 * np.pi * np.arange(n) / 10) * (1 + 0.5 * env / env.std())
+    low, hf = low / low.std(), hf / hf.std()
+    a = 0.3 * low[200:4200] + hf[200:4200]
+    for beyond in (30, -30):
+        b = 0.3 * low[320:3920] + hf[320 + beyond:3920 + beyond]
+        sign = 1 if beyond > 0 else -1
+        end = 120 + 20 * sign
+        est = sync.estimate_offset(a, b, 1000.0, max_offset_ms=400.0)
+        assert est.offset_ms == end and est.at_limit is False
+        assert_estimate(est, two_pass_oracle(a, b, 1000.0, 10, max_ms=400.0))
+
+
+@pytest.mark.parametrize("rate", [100.0, 1000.0])
+def test_estimate_offset_default_search_range_and_overlap(signal_f, rate):
+    """The defaults: +-1000 ms around 0, lags overlapping at least 2 s."""
+    n = int(6 * rate)
+    ref = signal_f(np.arange(n) / rate)
+    for off in (1000.4, -1000.4, 1003.0):
+        est = sync.estimate_offset(ref, signal_f(np.arange(n) / rate + off / 1000), rate)
+        assert est.at_limit is True and est.offset_ms == pytest.approx(math.copysign(1000.0, off), abs=1e-9)
+    est = sync.estimate_offset(ref, signal_f(np.arange(n) / rate + 0.993), rate)
+    assert est.at_limit is False and est.offset_ms == pytest.approx(993.0, abs=0.05 * 1000 / rate)
+    # 2.5 s overlap at 7.5 s: in with the default, out with 3 s
+    ref = signal_f(np.arange(int(10 * rate)) / rate)
+    env = signal_f(np.arange(int(6 * rate)) / rate + 7.5)
+    est = sync.estimate_offset(ref, env, rate, max_offset_ms=8000.0)
+    assert est.offset_ms == pytest.approx(7500.0, abs=0.05 * 1000 / rate) and est.at_limit is False
+    assert sync.estimate_offset(ref, env, rate, max_offset_ms=8000.0, min_overlap_s=3.0).offset_ms < 7000.0
+
+
+def test_estimate_offset_float32_and_integer_inputs_are_read_as_float64(signal_f):
+    rate = 1000.0
+    ref = signal_f(np.arange(4000) / rate)
+    env = signal_f(np.arange(3500) / rate + 0.0834)
+    for x, y in ((ref.astype(np.float32), env), (ref, env.astype(np.float32)),
+                 (ref.astype(np.float32), env.astype(np.float32))):
+        assert sync.estimate_offset(x, y, rate) == sync.estimate_offset(x.astype(float), y.astype(float), rate)
+    ints = (np.round(ref * 1000).astype(np.int32), np.round(env * 1000).astype(np.int16))
+    assert sync.estimate_offset(*ints, rate) == sync.estimate_offset(*(v.astype(float) for v in ints), rate)
 
 
 @pytest.mark.parametrize("fine_ms", [15, -15])
@@ -974,6 +1073,172 @@ def test_estimate_drift_drift_se_is_none_without_spread(signal_f):
     _, _, info = sync.estimate_drift(ref, ref, rate, offset_ms=0.0, window_s=4.0, hop_s=1.0, min_windows=1)
     assert info["window_centers_s"] == [2.0]
     assert info["drift_se_ppm"] is None
+
+
+def window_oracle(a, b, rate, *, offset_ms, prior_ppm, window_s, hop_s, search_ms, min_confidence):
+    """The documented windows by brute force: each window of ``a`` against the stretch of ``b`` at the
+    lag the line through ``offset_ms`` with slope ``-prior_ppm`` predicts at its centre, Pearson r by
+    np.corrcoef over lags of +- search_ms (whole lags) overlapping 80 % of it; kept when its peak is
+    neither on an end of those lags nor below ``min_confidence``."""
+    win, hop, search = round(window_s * rate), max(1, round(hop_s * rate)), math.ceil(search_ms * rate / 1000)
+    lags = np.arange(-search, search + 1)
+    out = []
+    for start in range(0, a.size - win + 1, hop):
+        t_mid = (start + win / 2) / rate
+        predicted_ms = offset_ms * (1 + prior_ppm * 1e-6) - prior_ppm * 1e-6 * t_mid * 1000
+        lag0 = round(predicted_ms * rate / 1000)
+        j0 = start - lag0
+        if j0 < 0 or j0 + win > b.size:
+            continue
+        lag, peak, _, at_limit = brute_peak(lags, brute_pearson(a[start:start + win], b[j0:j0 + win], lags,
+                                                                int(0.8 * win)), 0)
+        if not at_limit and peak >= min_confidence:
+            out.append((t_mid, (lag0 + lag) / rate * 1000, peak))
+    return out
+
+
+def assert_windows(got, want) -> None:
+    centers, offsets, confs = got
+    assert len(centers) == len(want) > 0
+    np.testing.assert_allclose(centers, [w[0] for w in want], rtol=0, atol=1e-12)
+    np.testing.assert_allclose(offsets, [w[1] for w in want], rtol=0, atol=1e-7)
+    np.testing.assert_allclose(confs, [w[2] for w in want], rtol=0, atol=1e-9)
+
+
+@pytest.mark.parametrize(("drift_ppm", "offset_ms"), [(5000.0, 2000.0), (-4000.0, -1500.0), (3000.0, 37.0)])
+def test_window_offsets_search_around_the_line_of_the_prior(drift_signal, drift_ppm, offset_ms):
+    """The true drift as the prior and a large offset: each window is searched +- 3 ms around the
+    local offset the line predicts at its centre, offset (1 + d) - d t, and finds it there. A hop of
+    937 ms puts the centres off whole seconds, so that the prediction's rounding to a lag is tested
+    on values of every fraction."""
+    rate = 1000.0
+    ref, env = drifted(drift_signal, rate, drift_ppm=drift_ppm, offset_ms=offset_ms, duration_s=24.0, audio_s=26.0)
+    kw = {"offset_ms": offset_ms, "prior_ppm": drift_ppm, "window_s": 1.0, "hop_s": 0.937, "search_ms": 3.0,
+          "min_confidence": 0.3}
+    got = sync._window_offsets(ref, env, rate, **kw)
+    assert len(got[0]) >= 20
+    local = offset_ms * (1 + drift_ppm * 1e-6) - drift_ppm * 1e-6 * np.asarray(got[0]) * 1000
+    np.testing.assert_allclose(got[1], local, atol=1.0)        # a window is stretched by up to 5 ms
+    assert_windows(got, window_oracle(ref, env, rate, **kw))
+
+
+def test_window_offsets_lags_overlap_80_percent_of_the_window(signal_f):
+    """1 s windows searching +-300 ms: lags beyond 200 ms overlap less than 80 % of the window and do
+    not count, so a local offset 250 ms from the start is not found (its peak lies beside them)."""
+    rate = 100.0
+    ref = signal_f(np.arange(900) / rate)
+    env = signal_f(np.arange(900) / rate + 0.25)
+    for start in (0.0, 150.0, 250.0):
+        kw = {"offset_ms": start, "prior_ppm": 0.0, "window_s": 1.0, "hop_s": 0.5, "search_ms": 300.0,
+              "min_confidence": -1.0}
+        got = sync._window_offsets(ref, env, rate, **kw)
+        want = window_oracle(ref, env, rate, **kw)
+        assert_windows(got, want)
+        if start == 0.0:
+            assert all(abs(o - 250.0) > 5.0 for o in got[1])
+        else:
+            np.testing.assert_allclose(got[1], 250.0, atol=0.5)
+
+
+def test_window_offsets_windows_hop_and_search_in_whole_samples(signal_f):
+    rate = 100.0
+    ref = signal_f(np.arange(1000) / rate)
+    env = signal_f(np.arange(1200) / rate + 0.033)
+    kw = {"offset_ms": 0.0, "prior_ppm": 0.0, "min_confidence": 0.3}
+    # a hop of one sample (or less): every sample
+    for hop_s in (0.01, 0.004):
+        centers, _, _ = sync._window_offsets(ref[:110], env, rate, window_s=1.0, hop_s=hop_s, search_ms=50.0, **kw)
+        assert centers == pytest.approx([(k + 50) / 100 for k in range(11)], abs=1e-12)
+    # the windows end with the reference, however long the audio: the last one ends on its last sample
+    centers, _, _ = sync._window_offsets(ref, env, rate, window_s=4.0, hop_s=0.5, search_ms=50.0, **kw)
+    assert centers == pytest.approx([2.0 + 0.5 * k for k in range(13)], abs=1e-12)
+    # 33 ms away: 30.001 ms reaches 4 lags and finds it, 30 ms does not (its peak is on the end)
+    got = sync._window_offsets(ref, env, rate, window_s=2.0, hop_s=2.0, search_ms=30.001, **kw)
+    assert len(got[0]) == 5
+    np.testing.assert_allclose(got[1], 33.0, atol=0.3)
+    assert sync._window_offsets(ref, env, rate, window_s=2.0, hop_s=2.0, search_ms=30.0, **kw) == ([], [], [])
+    # beyond the search on either side: +-33 ms from 0 with 30 ms; the mirror image too
+    assert sync._window_offsets(env[:1000], ref, rate, window_s=2.0, hop_s=2.0, search_ms=30.0, **kw)[0] == []
+
+
+@pytest.fixture(scope="module")
+def long_signal():
+    return bumps(62.0, seed=8)
+
+
+def test_estimate_drift_defaults_windows_of_15_s_every_7_5_s_searching_40_ms(long_signal):
+    """A 60 s take at 100 Hz with the defaults: 7 windows, centred every 7.5 s; a start of -25 ms
+    (lag -2.5, rounded to -2) searches lags -6..+2: the offset +13 ms is found, +23 ms is not."""
+    rate = 100.0
+    ref = long_signal(np.arange(6000) / rate)
+    env = long_signal(np.arange(6100) / rate + 0.013)
+    ppm, off, info = sync.estimate_drift(ref, env, rate, offset_ms=-25.0)
+    assert info["window_centers_s"] == [7.5, 15.0, 22.5, 30.0, 37.5, 45.0, 52.5]
+    np.testing.assert_allclose(info["window_offsets_ms"], 13.0, atol=0.2)
+    assert ppm == pytest.approx(0.0, abs=2.0) and off == pytest.approx(13.0, abs=0.1)
+    env = long_signal(np.arange(6100) / rate + 0.023)
+    ppm, off, info = sync.estimate_drift(ref, env, rate, offset_ms=-25.0)
+    assert info["reason"] == "0 confident windows, need 3" and (ppm, off) == (0.0, -25.0)
+
+
+def test_estimate_drift_float32_inputs_are_read_as_float64(drift_signal):
+    ref, env = drifted(drift_signal, 100.0, drift_ppm=-700.0, offset_ms=30.0, duration_s=12.0, audio_s=12.0)
+    kw = {"offset_ms": 30.0, "window_s": 3.0, "hop_s": 1.5, "search_ms": 20.0, "derivative": True}
+    want = sync.estimate_drift(ref, env, 100.0, **kw)
+    for x, y in ((ref.astype(np.float32), env), (ref, env.astype(np.float32))):
+        assert sync.estimate_drift(x, y, 100.0, **kw) == sync.estimate_drift(x.astype(float), y.astype(float),
+                                                                             100.0, **kw) != want
+
+
+def exact_fit(windows, offset_ms, *, fixed, hop_s, window_s):
+    """fit_oracle on the unrounded windows (np.polyfit, or the slope through the fixed offset)."""
+    info = {"window_centers_s": windows[0], "window_offsets_ms": windows[1], "window_confidence": windows[2]}
+    return fit_oracle(info, offset_ms, fixed=fixed, hop_s=hop_s, window_s=window_s)
+
+
+@pytest.mark.parametrize(("window_s", "hop_s"), [(3.0, 1.234), (2.0, 3.0)])
+def test_estimate_drift_is_the_fit_of_its_windows_and_rounds_what_it_reports(drift_signal, window_s, hop_s):
+    """At 120 Hz the window centres are not whole ms: the reported lists are the windows' values to
+    3 decimals, the fit's RMS to 4 and the slope's SE to 2; drift and offset are the exact fit's.
+    A hop longer than the window: every window counts as independent (no more)."""
+    rate = 120.0
+    ref, env = drifted(drift_signal, rate, drift_ppm=1500.0, offset_ms=120.0)
+    rng = np.random.default_rng(29)
+    env = env + 0.3 * ndimage.gaussian_filter1d(rng.normal(size=env.size), 2.0)
+    kw = {"window_s": window_s, "hop_s": hop_s, "search_ms": 80.0}
+    windows = sync._window_offsets(ref, env, rate, offset_ms=125.0, prior_ppm=0.0, min_confidence=0.3, **kw)
+    if hop_s < window_s:
+        assert any(round(v, 3) != v for v in windows[0])   # centres of more than 3 decimals
+    sensitive = []
+    for fixed in (False, True):
+        ppm, off, info = sync.estimate_drift(ref, env, rate, offset_ms=125.0, fixed_offset=fixed, **kw)
+        for key, values in zip(("window_centers_s", "window_offsets_ms", "window_confidence"), windows, strict=True):
+            assert info[key] == [round(v, 3) for v in values]
+        d, new, rms, se = exact_fit(windows, 125.0, fixed=fixed, hop_s=hop_s, window_s=window_s)
+        assert ppm == pytest.approx(d, rel=1e-9) and off == pytest.approx(new, rel=1e-9)
+        assert info["fit_rms_ms"] == round(info["fit_rms_ms"], 4) and abs(info["fit_rms_ms"] - rms) <= 5.0001e-5
+        assert info["drift_se_ppm"] == round(info["drift_se_ppm"], 2) and abs(info["drift_se_ppm"] - se) <= 0.0050001
+        sensitive.append((round(rms, 4) != round(rms, 5), round(se, 2) != round(se, 3)))
+    assert np.any(sensitive, axis=0).all()              # more decimals would show
+
+
+def test_estimate_drift_se_of_a_short_take(signal_f):
+    """Four 1 s windows whose offsets do not lie on a line through the fixed offset: their spread is
+    under 1 s and the effective count is the floor of 3, and the SE (tens of thousands of ppm) is
+    still reported, to 2 decimals."""
+    rate = 100.0
+    ref = signal_f(np.arange(250) / rate)
+    env = signal_f(np.arange(250) / rate + 0.03)
+    env[100:] = signal_f(np.arange(100, 250) / rate + 0.05)
+    kw = {"offset_ms": 0.0, "window_s": 1.0, "hop_s": 0.5, "search_ms": 80.0, "fixed_offset": True}
+    windows = sync._window_offsets(ref, env, rate, offset_ms=0.0, prior_ppm=0.0, window_s=1.0, hop_s=0.5,
+                                   search_ms=80.0, min_confidence=0.3)
+    ppm, off, info = sync.estimate_drift(ref, env, rate, **kw)
+    assert len(windows[0]) == 4 and off == 0.0
+    d, _, _, se = exact_fit(windows, 0.0, fixed=True, hop_s=0.5, window_s=1.0)
+    assert ppm == pytest.approx(d, rel=1e-9)
+    assert np.std(windows[0]) * math.sqrt(3 - 1) < 1.0 and se > 1e4
+    assert abs(info["drift_se_ppm"] - se) <= 0.0050001
 
 
 # --------------------------------------------------------------------------------------------
