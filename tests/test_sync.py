@@ -232,6 +232,42 @@ def test_pearson_lags_integer_input_is_float64():
     np.testing.assert_allclose(got, want, atol=1e-9)
 
 
+def test_pearson_lags_float32_input_is_read_as_float64():
+    """A float32 ``a`` or ``b`` is read as float64 before the sums (float32 sums are ~1e-7 off)."""
+    rng = np.random.default_rng(11)
+    a, b = rng.normal(size=200) * 3 + 50, rng.normal(size=150) * 2 - 7
+    lags = np.arange(-100, 150)
+    for x, y in ((a.astype(np.float32), b), (a, b.astype(np.float32))):
+        want = brute_pearson(x.astype(float), y.astype(float), lags, 20)
+        np.testing.assert_allclose(sync._pearson_lags(x, y, lags, min_overlap=20), want, rtol=0, atol=1e-12)
+
+
+def test_pearson_lags_signals_far_from_zero_keep_their_precision():
+    """r ignores a signal's level and so must the sums: signals of 1e5 +- 1 (a coordinate far
+    from the origin) give corrcoef's r to 1e-10, either one (uncentred sums lose ~1e-5)."""
+    rng = np.random.default_rng(12)
+    a, b = rng.normal(size=200), ndimage.gaussian_filter1d(rng.normal(size=150), 2.0)
+    lags = np.arange(-100, 150)
+    for x, y in ((a + 1e5, b), (a, b - 1e5), (a + 1e5, b + 1e5)):
+        want = brute_pearson(x, y, lags, 20)
+        np.testing.assert_allclose(sync._pearson_lags(x, y, lags, min_overlap=20), want, rtol=0, atol=1e-10)
+
+
+def test_pearson_lags_constant_stretch_in_either_signal_is_quiet():
+    """A constant stretch's variance from the cumulative sums can come out a few 1e-14 below 0:
+    it counts as 0 (no r, no 'invalid value' from a square root), in ``a`` as in ``b``."""
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        x = rng.normal(size=60) * 3 + 1
+        x[10:40] = rng.uniform(-2, 2)
+        y = rng.normal(size=12)
+        with np.errstate(invalid="raise", divide="raise"):
+            ra = sync._pearson_lags(x, y, np.arange(10, 29), min_overlap=2)     # a[n + L] in the stretch
+            rb = sync._pearson_lags(y, x, np.arange(-28, -9), min_overlap=2)    # b[n] in the stretch
+        for r in (ra, rb):
+            assert np.all(np.isnan(r) | (np.abs(r) < 1e-5))
+
+
 # --------------------------------------------------------------------------------------------
 # _peak and _peaks
 
@@ -275,6 +311,19 @@ def test_peak_at_the_edge_or_beside_nan_is_at_limit_and_not_refined():
     assert sync._peak(lags, np.full(10, np.nan), exclude=2) == (0.0, 0.0, 0.0, True)
 
 
+def test_peak_flat_top_of_round_off_stays_within_half_a_sample():
+    """Two equal maxima beside a neighbour a few ulps lower: the parabola's denominator is
+    round-off (0, or smaller than the numerator): the sample itself, or half a sample off."""
+    lags = np.arange(7)
+    eps = 2.0 ** -53
+    r = np.array([0.0, 0.2, 1.0 - eps, 1.0, 1.0, 0.2, 0.0])      # y0 - 2 y1 + y2 rounds to 0
+    assert sync._peak(lags, r, exclude=1) == (3.0, 1.0, pytest.approx(0.8), False)
+    r[2] = 1.0 - 5 * eps                                          # to -4 eps: the vertex 0.625 away
+    lag, peak, _, at_limit = sync._peak(lags, r, exclude=1)
+    assert (lag, at_limit) == (3.5, False)
+    assert peak == pytest.approx(1.0, abs=1e-15)
+
+
 @pytest.fixture(scope="module")
 def peaked_curve():
     """Four parabolic peaks with known vertices and heights, and a shoulder that is not a peak."""
@@ -309,6 +358,28 @@ def test_peaks_beside_nan_edges_and_all_nan(peaked_curve):
     rising = np.linspace(0, 1, 20)
     assert sync._peaks(np.arange(20), rising, 100.0) == [(19.0, 1.0)]
     assert sync._peaks(np.arange(20), rising[::-1], 100.0) == [(0.0, 1.0)]
+
+
+def test_peaks_at_the_second_and_the_second_to_last_sample_are_refined():
+    lags = np.arange(8) - 3
+    z = np.array([0.5, 1.0, 0.8, 0.3, 0.1, 0.4, 0.9, 0.7])
+    got = sync._peaks(lags, z, 100.0)
+    assert len(got) == 2
+    for g, w in zip(got, [vertex(lags, z, 1), vertex(lags, z, 6)], strict=True):
+        assert g == pytest.approx(w, abs=1e-12)
+
+
+def test_peaks_flat_tops_are_not_refined_by_a_zero_denominator():
+    # a three-sample plateau: find_peaks gives its middle, whose neighbours are as high (0 / 0)
+    z = np.array([0.0, 0.3, 1.0, 0.6, 0.2, 0.5, 0.5, 0.5, 0.1, 0.0])
+    got = sync._peaks(np.arange(10), z, 100.0)
+    assert got[1] == (6.0, 0.5)
+    # round-off flat tops (as in _peak's test): the sample itself, or half a sample off
+    eps = 2.0 ** -53
+    r = np.array([0.0, 0.2, 1.0 - eps, 1.0, 1.0, 0.2, 0.0])
+    assert sync._peaks(np.arange(7), r, 100.0) == [(3.0, 1.0)]
+    r[2] = 1.0 - 5 * eps
+    assert sync._peaks(np.arange(7), r, 100.0) == [(3.5, pytest.approx(1.0, abs=1e-15))]
 
 
 # --------------------------------------------------------------------------------------------
@@ -482,6 +553,30 @@ def test_envelope_refusals():
     for bad in (-1.0, math.nan):
         with pytest.raises(ValueError, match=rf"smooth_ms: expected >= 0, got {bad}"):
             sync.speech_envelope(np.zeros(1000), 16000, smooth_ms=bad)
+
+
+def test_envelope_of_two_and_three_bins_is_computed():
+    """The shortest envelope computed has 2 bins (fewer, or under 32 samples: zeros)."""
+    rng = np.random.default_rng(24)
+    for size in (32, 40, 48):                     # 16 kHz -> 1 kHz: 2, 2, 3 bins
+        x = rng.normal(size=size)
+        got = sync.speech_envelope(x, 16000)
+        assert got.shape == (size // 16,) and np.all(got > 0)
+        np.testing.assert_allclose(got, envelope_oracle(x, 16000), rtol=1e-9, atol=1e-12)
+
+
+def test_envelope_accepts_rates_of_1_hz_and_below():
+    """0 < env_rate <= rate is the whole condition: an envelope of one value a second, and audio
+    at 1 Hz or less (no band to filter: the centred samples' magnitude)."""
+    rng = np.random.default_rng(25)
+    x = rng.normal(size=4400)
+    np.testing.assert_allclose(sync.speech_envelope(x, 2000, env_rate=1.0), envelope_oracle(x, 2000, 1.0),
+                               rtol=1e-9, atol=1e-12)
+    for rate, env_rate in ((1.0, 1.0), (0.5, 0.25)):
+        got = sync.speech_envelope(x[:400], rate, env_rate=env_rate)
+        np.testing.assert_allclose(got, envelope_oracle(x[:400], rate, env_rate), rtol=1e-9, atol=1e-12)
+    np.testing.assert_allclose(sync.speech_envelope(x[:400], 1.0, env_rate=1.0, smooth_ms=0.0),
+                               np.abs(x[:400] - x[:400].mean()), rtol=1e-9, atol=1e-11)   # bins: cumsum's round-off
 
 
 # --------------------------------------------------------------------------------------------
