@@ -377,6 +377,44 @@ def test_z_curve_is_fisher_z_times_the_effective_size():
     assert same[0] == pytest.approx(np.arctanh(0.999) * np.sqrt(max(240 / tau_oracle(a, a, 20) - 3, 1)))
 
 
+def test_tau_does_not_depend_on_the_signals_scale():
+    """Bartlett's factor is of autocorrelations: the same for a signal of a small unit (sum of
+    squares below 1) as for the same signal in a large one."""
+    rng = np.random.default_rng(5)
+    e = rng.normal(size=(2, 300))
+    ar = np.zeros((2, 300))
+    for n in range(1, 300):
+        ar[:, n] = 0.9 * ar[:, n - 1] + e[:, n]
+    a, b = ar[0], ar[1, :211]
+    want = tau_oracle(a, b, 20)
+    assert want > 5
+    for scale in (1e-3, 1e3):
+        assert sync._tau(scale * a, scale * b, 20) == pytest.approx(want, rel=1e-9)
+
+
+def test_z_curve_of_overlaps_of_a_few_samples():
+    """White noise over every overlap from 1 to 30 samples: r = +-1 over 2 samples is clipped to
+    +-0.999 both ways, and an overlap under 4 effective samples counts as 1 (not less, not more)."""
+    rng = np.random.default_rng(9)
+    a, b = rng.normal(size=40), rng.normal(size=30)
+    lags = np.arange(-29, 40)
+    rate, min_overlap = 3.0, 2
+    z = sync._z_curve(a, b, lags, rate, min_overlap)
+    r = brute_pearson(a, b, lags, min_overlap)
+    n = np.array([np.subtract(*overlap(a.size, b.size, int(L))[::-1]) for L in lags], float)
+    tau = tau_oracle(a, b, 3)
+    want = np.arctanh(np.clip(r, -0.999, 0.999)) * np.sqrt(np.maximum(n / tau - 3.0, 1.0))
+    np.testing.assert_array_equal(np.isnan(z), np.isnan(want))
+    np.testing.assert_allclose(z[~np.isnan(z)], want[~np.isnan(want)], atol=1e-8)
+    two = n == 2
+    assert np.any(r[two] < -0.9999) and np.any(r[two] > 0.9999)
+    np.testing.assert_allclose(np.abs(z[two]), np.arctanh(0.999), atol=1e-12)
+    assert np.any((n / tau - 3.0 > 1.0) & (n / tau - 3.0 < 2.0))   # floored at 1, not at 2
+    # an anticorrelated copy: r = -1 clipped to -0.999
+    anti = sync._z_curve(a, -a, np.array([0]), rate, 2)
+    assert anti[0] == pytest.approx(-np.arctanh(0.999) * np.sqrt(max(40 / tau_oracle(a, a, 3) - 3, 1)), rel=1e-12)
+
+
 def test_taper_ramps():
     x = np.full(20, 2.0)
     w = sync._taper(x, 4) / 2.0
@@ -1432,6 +1470,99 @@ def test_feature_offset_width_and_flux_alone_and_refusals(feature_parts):
         sync.feature_offset(motion, {}, rate)
 
 
+def feature_evidence_oracle(motion, speech, rate, *, min_overlap_share=0.6, **kw):
+    """FeatureSync's offset (ms), at_limit, views' own peaks (ms) and supports by the documented
+    recipe (:func:`combined_oracle`), unrounded: at the limit when the peak is on the first or last
+    lag with a finite combined curve."""
+    lags, combined, views = combined_oracle(motion, speech, rate, share=min_overlap_share, **kw)
+    i = int(np.nanargmax(combined))
+    edge = i in (0, lags.size - 1) or not (np.isfinite(combined[i - 1]) and np.isfinite(combined[i + 1]))
+    lag = float(lags[i]) if edge else vertex(lags, combined, i)[0]
+    valid = lags[np.isfinite(combined)]
+    own = {k: lags[int(np.nanargmax(z))] * 1000.0 / rate for k, z in views.items()}
+    support = {k: view_support(lags, z, lag, rate) for k, z in views.items()}
+    return lag * 1000.0 / rate, bool(round(lag) <= valid[0] or round(lag) >= valid[-1]), own, support
+
+
+@pytest.mark.parametrize(("rate", "offset_ms", "low_shift_s", "n", "kw", "away"), [
+    (30.0, 173.0, 0.0, (180, 168), {}, None),       # 33.3 ms lags: peaks in tenths of ms, 30 ms = 1 lag
+    (100.0, 173.0, 0.0, (200, 190), {}, None),      # a 2 s take: the first half's view rises < 1 above its median
+    (100.0, 173.0, 0.0, (600, 560), {"min_overlap_share": 0.9}, None),
+    (100.0, 173.0, 0.0, (600, 560), {"min_overlap_share": 0.0, "max_offset_ms": 6000.0}, None),  # overlaps of 4
+    (100.0, 173.0, 0.0, (600, 560), {"taper_s": 0.01}, None),                                   # a 1-sample taper
+    (100.0, 991.0, 0.0, (600, 560), {}, None),      # one lag inside the default range's edges
+    (100.0, -991.0, 0.0, (600, 560), {}, None),
+    (100.0, 1004.0, 0.0, (600, 560), {}, None),     # beyond them: at the limit
+    (100.0, -1004.0, 0.0, (600, 560), {}, None),
+    (100.0, 1003.0, 0.0, (600, 560), {"max_offset_ms": 1000.5}, None),   # the range in whole lags: +-101
+    (100.0, -1003.0, 0.0, (600, 560), {"max_offset_ms": 1000.5}, None),
+    (100.0, 1004.0, 0.04, (600, 560), {}, None),    # at the limit, the low band's views peak inside it
+    (100.0, -1004.0, -0.04, (600, 560), {}, None),
+    (100.0, 1020.0, -0.05, (600, 560), {}, 30.0),   # a view exactly 30 ms from the offset agrees
+    (100.0, 173.0, -0.06, (600, 560), {}, 30.57),   # one 30.57 ms away does not
+])
+def test_feature_offset_offset_limit_and_evidence_are_the_documented_recipe_s(feature_parts, rate, offset_ms,
+                                                                               low_shift_s, n, kw, away):
+    """Everything FeatureSync reports against the oracle, unrounded where it is reported unrounded:
+    short takes, 30 Hz, overlap shares and tapers, the range's whole-lag edges, a view at 30 ms."""
+    motion, speech = features_at(feature_parts, offset_ms, rate=rate, n_motion=n[0], n_speech=n[1])
+    if low_shift_s:
+        speech["low"] = feature_parts[0](np.arange(n[1]) / rate + offset_ms / 1000 + low_shift_s)
+    fs = sync.feature_offset(motion, speech, rate, **kw)
+    want_ms, at_limit, own, support = feature_evidence_oracle(motion, speech, rate, **kw)
+    assert fs.offset_ms == pytest.approx(want_ms, abs=1e-6)
+    assert fs.at_limit is at_limit
+    assert (fs.confidence == 0.0) is at_limit
+    assert fs.details["curve_peaks_ms"] == {k: round(v, 1) for k, v in own.items()}
+    assert fs.details["curve_support"] == pytest.approx(support, abs=5e-4)
+    assert all(v == round(v, 3) for v in fs.details["curve_support"].values())
+    assert fs.support == pytest.approx(np.mean(list(support.values())), abs=1e-9)
+    dist = [abs(v - fs.offset_ms) for v in own.values()]
+    assert fs.agreement == np.mean([d <= 30.0 for d in dist])
+    if away is not None:                           # the case exercises the 30 ms rule's edge
+        assert min(abs(d - away) for d in dist) < 0.01
+
+
+@pytest.mark.parametrize("lip", ["lips_mid", "lips_side"])
+def test_feature_offset_components_take_the_sign_of_the_lips_and_of_the_energy(feature_parts, lip):
+    """A jaw feature measured the other way (and larger), a low band of the other sign: the
+    components still follow the lips and the energy, so the offset is the true one."""
+    rate = 100.0
+    f, g, _ = feature_parts
+    tc, ta = np.arange(600) / rate, np.arange(560) / rate + 0.173
+    motion = {lip: f(tc) + 0.3 * g(tc), "jaw": -3.0 * f(tc)}
+    speech = {"energy": f(ta) + 0.2 * g(ta), "low": -3.0 * f(ta)}
+    fs = sync.feature_offset(motion, speech, rate)
+    mw, sw = fs.details["motion_weights"], fs.details["speech_weights"]
+    assert mw[lip] > 0 > mw["jaw"] and abs(mw["jaw"]) > abs(mw[lip])
+    assert sw["energy"] > 0 > sw["low"] and abs(sw["low"]) > abs(sw["energy"])
+    assert fs.offset_ms == pytest.approx(173.0, abs=3.0) and not fs.at_limit
+
+
+def test_feature_offset_margin_over_a_single_rival_and_a_second_half_alone(feature_parts):
+    rate = 100.0
+    motion, speech = features_at(feature_parts, 173.0)
+    fs = sync.feature_offset(motion, speech, rate, center_ms=100.0, max_offset_ms=300.0)
+    assert len(fs.candidates) == 2                 # one other local maximum in -200..400 ms
+    assert fs.margin == pytest.approx(fs.score - fs.candidates[1][1], abs=1e-4)
+    assert 0 < fs.margin < fs.score - 1.0
+    # the speech overlaps the motion's second half only: the first half's view is all NaN and
+    # left out, the second half's is still there
+    motion, speech = features_at(feature_parts, 3000.0, n_speech=300)
+    fs = sync.feature_offset(motion, speech, rate, center_ms=3000.0)
+    assert fs.offset_ms == pytest.approx(3000.0, abs=2.0)
+    _, _, views = combined_oracle(motion, speech, rate, center_ms=3000.0)
+    assert "half1" not in views and "half2" in views
+    assert set(fs.details["curve_peaks_ms"]) == set(views)
+
+
+def test_feature_offset_refusal_message_is_exact(feature_parts):
+    motion, speech = features_at(feature_parts, 120.0)
+    for m, s in (({}, speech), (motion, {})):
+        with pytest.raises(ValueError, match=r"^motion, speech: features needed on both sides$"):
+            sync.feature_offset(m, s, 100.0)
+
+
 def test_activity_and_half_curves():
     rate = 50.0
     rng = np.random.default_rng(13)
@@ -1461,3 +1592,22 @@ def test_half_curves_peak_at_the_true_lag(feature_parts):
     for h0, h1 in ((0, 300), (300, 600), (150, 450)):
         z = sync._half_curve(m, a, mot, spe, lags, rate, h0, h1)
         assert lags[int(np.nanargmax(z))] == 13
+
+
+def test_half_curve_counts_lags_overlapping_4_samples_of_a_short_half():
+    """A half of 5 frames at 5 Hz (the 0.8 s minimum is 4 frames): the lags whose overlap with the
+    speech is at least max(4, 90 % of 5) = 4 frames count, those of 3 do not."""
+    rate = 5.0
+    rng = np.random.default_rng(21)
+    m, a = rng.normal(size=10), rng.normal(size=12)
+    mot, spe = {"jaw": m}, {"energy": a}
+    lags = np.arange(-12, 14)
+    z = sync._half_curve(m, a, mot, spe, lags, rate, 5, 10)
+    part = {"jaw": m[5:]}
+    want = np.mean([sync._z_curve(x, y, lags - 5, rate, 4) for x, y in (
+        (m[5:], a), (np.gradient(m[5:]), np.gradient(a)),
+        (sync._activity(part, rate), sync._activity_audio(spe, rate)))], axis=0)
+    n = np.array([np.subtract(*overlap(5, a.size, int(L) - 5)[::-1]) for L in lags])
+    np.testing.assert_array_equal(np.isfinite(z), n >= 4)
+    assert np.any(n == 4)
+    np.testing.assert_allclose(z[n >= 4], want[n >= 4], atol=1e-12)
