@@ -392,18 +392,22 @@ def test_tau_does_not_depend_on_the_signals_scale():
         assert sync._tau(scale * a, scale * b, 20) == pytest.approx(want, rel=1e-9)
 
 
+def z_curve_oracle(a, b, lags, rate: float, min_overlap: int):
+    """(r, overlap n, tau, z) of the z curve's formula, r by brute force and tau by Bartlett's."""
+    r = brute_pearson(a, b, lags, min_overlap)
+    n = np.array([np.subtract(*overlap(len(a), len(b), int(L))[::-1]) for L in lags], float)
+    tau = tau_oracle(a, b, round(rate))
+    return r, n, tau, np.arctanh(np.clip(r, -0.999, 0.999)) * np.sqrt(np.maximum(n / tau - 3.0, 1.0))
+
+
 def test_z_curve_of_overlaps_of_a_few_samples():
     """White noise over every overlap from 1 to 30 samples: r = +-1 over 2 samples is clipped to
     +-0.999 both ways, and an overlap under 4 effective samples counts as 1 (not less, not more)."""
     rng = np.random.default_rng(9)
     a, b = rng.normal(size=40), rng.normal(size=30)
     lags = np.arange(-29, 40)
-    rate, min_overlap = 3.0, 2
-    z = sync._z_curve(a, b, lags, rate, min_overlap)
-    r = brute_pearson(a, b, lags, min_overlap)
-    n = np.array([np.subtract(*overlap(a.size, b.size, int(L))[::-1]) for L in lags], float)
-    tau = tau_oracle(a, b, 3)
-    want = np.arctanh(np.clip(r, -0.999, 0.999)) * np.sqrt(np.maximum(n / tau - 3.0, 1.0))
+    z = sync._z_curve(a, b, lags, 3.0, 2)
+    r, n, tau, want = z_curve_oracle(a, b, lags, 3.0, 2)
     np.testing.assert_array_equal(np.isnan(z), np.isnan(want))
     np.testing.assert_allclose(z[~np.isnan(z)], want[~np.isnan(want)], atol=1e-8)
     two = n == 2
@@ -411,7 +415,7 @@ def test_z_curve_of_overlaps_of_a_few_samples():
     np.testing.assert_allclose(np.abs(z[two]), np.arctanh(0.999), atol=1e-12)
     assert np.any((n / tau - 3.0 > 1.0) & (n / tau - 3.0 < 2.0))   # floored at 1, not at 2
     # an anticorrelated copy: r = -1 clipped to -0.999
-    anti = sync._z_curve(a, -a, np.array([0]), rate, 2)
+    anti = sync._z_curve(a, -a, np.array([0]), 3.0, 2)
     assert anti[0] == pytest.approx(-np.arctanh(0.999) * np.sqrt(max(40 / tau_oracle(a, a, 3) - 3, 1)), rel=1e-12)
 
 
