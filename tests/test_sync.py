@@ -1489,10 +1489,10 @@ def feature_evidence_oracle(motion, speech, rate, *, min_overlap_share=0.6, **kw
 
 
 @pytest.mark.parametrize(("rate", "offset_ms", "low_shift_s", "n", "kw", "away"), [
-    (30.0, 173.0, 0.0, (180, 168), {}, None),       # 33.3 ms lags: peaks in tenths of ms, 30 ms = 1 lag
+    (30.0, 173.0, -0.1, (180, 168), {}, None),      # 33.3 ms lags: peaks in tenths of ms, 30 ms = 1 lag
     (100.0, 173.0, 0.0, (200, 190), {}, None),      # a 2 s take: the first half's view rises < 1 above its median
     (100.0, 173.0, 0.0, (600, 560), {"min_overlap_share": 0.9}, None),
-    (100.0, 173.0, 0.0, (600, 560), {"min_overlap_share": 0.0, "max_offset_ms": 6000.0}, None),  # overlaps of 4
+    (100.0, 173.0, -0.08, (600, 560), {"min_overlap_share": 0.0, "max_offset_ms": 6000.0}, None),  # overlaps of 4
     (100.0, 173.0, 0.0, (600, 560), {"taper_s": 0.01}, None),                                   # a 1-sample taper
     (100.0, 991.0, 0.0, (600, 560), {}, None),      # one lag inside the default range's edges
     (100.0, -991.0, 0.0, (600, 560), {}, None),
@@ -1500,8 +1500,8 @@ def feature_evidence_oracle(motion, speech, rate, *, min_overlap_share=0.6, **kw
     (100.0, -1004.0, 0.0, (600, 560), {}, None),
     (100.0, 1003.0, 0.0, (600, 560), {"max_offset_ms": 1000.5}, None),   # the range in whole lags: +-101
     (100.0, -1003.0, 0.0, (600, 560), {"max_offset_ms": 1000.5}, None),
-    (100.0, 1004.0, 0.04, (600, 560), {}, None),    # at the limit, the low band's views peak inside it
-    (100.0, -1004.0, -0.04, (600, 560), {}, None),
+    (100.0, 1030.0, -0.08, (600, 560), {}, None),   # at the limit, the low band's views peak inside it
+    (100.0, -1030.0, 0.06, (600, 560), {}, None),
     (100.0, 1020.0, -0.05, (600, 560), {}, 30.0),   # a view exactly 30 ms from the offset agrees
     (100.0, 173.0, -0.06, (600, 560), {}, 30.57),   # one 30.57 ms away does not
 ])
