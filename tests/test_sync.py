@@ -503,14 +503,17 @@ def mouth_parts():
 
 
 def make_face(parts, names):
-    """Markers on the y axis, so each distance is a difference of y: CHIN at -jaw, lips around 0."""
+    """Markers on the y axis, so each distance is a difference of y: CHIN at -jaw, lips around 0.
+    The two markers of a left/right pair move apart and together (``swing``), so only their
+    midpoint gives the pair's distance: either marker alone does not."""
     f = parts["jaw"].size
+    swing = 0.4 + 0.3 * np.sin(2 * np.pi * np.arange(f) / 23.0)
     pos = {
         "CHIN": -parts["jaw"], "LIP_UP_MID": parts["lip"] / 2, "LIP_LO_MID": -parts["lip"] / 2,
-        "LIP_UP_L": parts["side"] / 2 + 0.4, "LIP_UP_R": parts["side"] / 2 - 0.4,
-        "LIP_LO_L": -parts["side"] / 2 - 0.3, "LIP_LO_R": -parts["side"] / 2 + 0.3,
+        "LIP_UP_L": parts["side"] / 2 + swing, "LIP_UP_R": parts["side"] / 2 - swing,
+        "LIP_LO_L": -parts["side"] / 2 - swing ** 2, "LIP_LO_R": -parts["side"] / 2 + swing ** 2,
         "NOSE_BRIDGE": parts["bridge"], "NOSE_TIP": parts["tip"],
-        "JAW_L": parts["jaws"] + 0.6, "JAW_R": parts["jaws"] - 0.6,
+        "JAW_L": parts["jaws"] + 1.5 * swing, "JAW_R": parts["jaws"] - 1.5 * swing,
         "FOREHEAD": np.full(f, 50.0),
     }
     face = np.zeros((f, len(names), 3))
@@ -527,11 +530,19 @@ ALL = ["FOREHEAD", "LIP_UP_MID", "LIP_LO_MID", "LIP_UP_L", "LIP_UP_R", "LIP_LO_L
        "NOSE_BRIDGE", "NOSE_TIP", "JAW_L", "JAW_R"]
 
 
+NO_MOUTH = r"^face: no usable mouth markers \(LIP_UP_MID/LIP_LO_MID, CHIN, \.\.\.\)$"   # the message in full
+
+
 def test_mouth_signal_is_the_weighted_z_mix(mouth_parts):
     p = mouth_parts
     got = sync.mouth_signal(make_face(p, ALL), ALL)
     np.testing.assert_allclose(got, mix(p["jaw"] + p["bridge"], p["lip"]), atol=1e-9)
     assert got.mean() == pytest.approx(0.0, abs=1e-12) and got.std() == pytest.approx(1.0, abs=1e-12)
+    # float32 coordinates are read as float64: exactly what their float64 copy gives
+    face32 = make_face(p, ALL).astype(np.float32)
+    got = sync.mouth_signal(face32, ALL)
+    assert got.dtype == np.float64
+    np.testing.assert_array_equal(got, sync.mouth_signal(face32.astype(float), ALL))
     # a tuple of labels, integer coordinates: the same in float64
     face = np.round(make_face(p, ALL) * 1000).astype(np.int64)
     got = sync.mouth_signal(face, tuple(ALL))
@@ -556,7 +567,7 @@ def test_mouth_signal_fallbacks_in_the_documented_order(mouth_parts, drop, jaw_r
     names = [n for n in ALL if n not in drop]
     face = make_face(p, names)
     if jaw_ref is None and lip is None:
-        with pytest.raises(ValueError, match=r"face: no usable mouth markers \(LIP_UP_MID/LIP_LO_MID, CHIN"):
+        with pytest.raises(ValueError, match=NO_MOUTH):
             sync.mouth_signal(face, names)
         return
     if jaw_ref is None:
@@ -604,7 +615,7 @@ def test_mouth_signal_gaps_and_features_that_do_not_count(mouth_parts):
     np.testing.assert_allclose(sync.mouth_signal(small, ALL), zscore(jaw), atol=1e-9)
     # neither counts: refused
     still[:, ALL.index("CHIN")] = np.nan
-    with pytest.raises(ValueError, match="no usable mouth markers"):
+    with pytest.raises(ValueError, match=NO_MOUTH):
         sync.mouth_signal(still, ALL)
 
 
@@ -836,7 +847,8 @@ def test_estimate_offset_at_the_range_edge_and_refusals(signal_f):
 def test_refine_offset_is_the_brute_force_peak_of_the_derivatives(noise):
     a, b = noise
     rate = 100.0
-    for offset_ms, search_ms, mo_s in ((0.0, 20.0, 2.0), (-512.0, 55.0, 1.0), (333.0, 0.4, 2.0), (1800.0, 55.0, 2.0)):
+    for offset_ms, search_ms, mo_s in ((0.0, 20.0, 2.0), (-512.0, 55.0, 1.0), (333.0, 0.4, 2.0), (1800.0, 55.0, 2.0),
+                                (-150.0, 400.0, 1.0)):   # the last one has lags over 100 ms from the peak
         est = sync.refine_offset(a, b, rate, offset_ms=offset_ms, search_ms=search_ms, min_overlap_s=mo_s)
         center = round(offset_ms / 10)
         search = max(1, math.ceil(search_ms / 10))
@@ -873,6 +885,65 @@ def test_refine_offset_search_range_and_refusals(signal_f):
         sync.refine_offset(np.zeros((10, 2)), np.zeros(10), rate, offset_ms=0.0)
     with pytest.raises(ValueError, match=r"reference, envelope: expected 1-D, got \(10,\), \(10, 1\)"):
         sync.refine_offset(np.zeros(10), np.zeros((10, 1)), rate, offset_ms=0.0)
+
+
+def test_refine_offset_default_range_is_20_ms_and_the_lags_are_rounded_from_the_start(signal_f):
+    """The search covers ``round(offset_ms * rate / 1000) +- ceil(search_ms * rate / 1000)``
+    lags (at least one); a true lag on the range's last lag is at the limit, one inside it is not."""
+    rate = 1000.0
+    ref = signal_f(np.arange(4000) / rate)
+    env = signal_f(np.arange(4000) / rate + 0.062)            # the true lag: 62 samples
+    # the default 20 ms: 42 + 20 reaches 62 on the edge, 43 + 20 has it inside
+    assert sync.refine_offset(ref, env, rate, offset_ms=42.0) == sync.OffsetEstimate(
+        offset_ms=42.0, confidence=0.0, margin=0.0, at_limit=True)
+    est = sync.refine_offset(ref, env, rate, offset_ms=43.0)
+    assert est.offset_ms == pytest.approx(62.0, abs=0.01) and est.at_limit is False
+    assert est == sync.refine_offset(ref, env, rate, offset_ms=43.0, search_ms=20.0)
+    # 17.01 ms is 18 lags (ceil), 17 ms is 17: 45 + 17 is the edge
+    assert sync.refine_offset(ref, env, rate, offset_ms=45.0, search_ms=17.01).at_limit is False
+    assert sync.refine_offset(ref, env, rate, offset_ms=45.0, search_ms=17.0).at_limit is True
+    # a far start: 1000.6 ms is lag 1001, so 1001 + 17 reaches a true 1017 inside the range
+    far = signal_f(np.arange(4000) / rate + 1.017)
+    est = sync.refine_offset(ref, far, rate, offset_ms=1000.6, search_ms=17.0)
+    assert est.offset_ms == pytest.approx(1017.0, abs=0.01) and est.at_limit is False
+    assert sync.refine_offset(ref, far, rate, offset_ms=1000.4, search_ms=17.0).at_limit is True
+    # at 30 Hz 20 ms is under one sample: the range is +-1 lag, so a true lag of one sample is its edge
+    slow = signal_f(np.arange(300) / 30.0)
+    one = signal_f(np.arange(300) / 30.0 + 1 / 30.0)
+    assert sync.refine_offset(slow, one, 30.0, offset_ms=0.0).at_limit is True
+    est = sync.refine_offset(slow, one, 30.0, offset_ms=1000 / 30.0)
+    assert est.offset_ms == pytest.approx(1000 / 30.0, abs=0.5) and est.at_limit is False
+
+
+def test_refine_offset_needs_two_seconds_of_overlap_by_default(signal_f):
+    """10 s signals at 100 Hz, the envelope 8.5 s (1.5 s of overlap) or 7.5 s (2.5 s) ahead: the
+    default minimum overlap of 2 s (below half the shorter signal) refuses the first, not the second."""
+    rate = 100.0
+    ref = signal_f(np.arange(1000) / rate)
+    for shift_s, overlap_s in ((8.5, 1.5), (7.5, 2.5)):
+        env = signal_f(np.arange(1000) / rate + shift_s)
+        est = sync.refine_offset(ref, env, rate, offset_ms=shift_s * 1000)
+        if overlap_s < 2.0:
+            assert est == sync.OffsetEstimate(offset_ms=shift_s * 1000, confidence=0.0, margin=0.0,
+                                              at_limit=True)
+        else:
+            assert est.offset_ms == pytest.approx(shift_s * 1000, abs=0.5) and est.at_limit is False
+        found = sync.refine_offset(ref, env, rate, offset_ms=shift_s * 1000, min_overlap_s=1.0)
+        assert found.offset_ms == pytest.approx(shift_s * 1000, abs=0.5) and found.at_limit is False
+
+
+def test_refine_offset_float32_inputs_are_read_as_float64(signal_f):
+    """The derivatives are taken in float64: float32 signals give exactly what their float64
+    copies give."""
+    rate = 1000.0
+    ref = signal_f(np.arange(4000) / rate) + np.random.default_rng(5).normal(0, 0.01, 4000)
+    env = signal_f(np.arange(3500) / rate + 0.0834) + np.random.default_rng(6).normal(0, 0.01, 3500)
+    # (noise, so that neighbouring samples differ by more than a factor of 2: a float32 difference
+    # of two close samples would be exact and hide the dtype)
+    for x, y in ((ref.astype(np.float32), env), (ref, env.astype(np.float32))):
+        got = sync.refine_offset(x, y, rate, offset_ms=80.0)
+        assert got == sync.refine_offset(x.astype(float), y.astype(float), rate, offset_ms=80.0)
+        assert got.at_limit is False
 
 
 # --------------------------------------------------------------------------------------------
